@@ -1,0 +1,28 @@
+//! Numerics of shearflow: the incompressible Navier–Stokes equations on a uniform MAC grid,
+//! periodic in x (flow) and z (vorticity), between walls in y moving at ±½, for Newtonian,
+//! Oldroyd-B and Giesekus fluids (the fluid half of the paper's method; `../shared/design/
+//! solver.md` has the equations and reference values).
+//!
+//! One step ([`Model::step`]): explicit terms `G = −∇·(uu) + (1 − η_r)/(Re De) ∇·C` (AB2),
+//! Crank–Nicolson viscous terms solved by [`spectral::SpectralSolver`] (FFT in x, z;
+//! tridiagonal in y), an incremental-pressure projection, then the conformation update of the
+//! paper's eq. 15 with MUSCL convection ([`conformation`]).
+//!
+//! This crate does no I/O and knows nothing of HTTP, SQL or async runtimes. Parallel loops use
+//! rayon over y-planes, and every reduction combines per-plane results in plane order, so
+//! results are bit-identical for any thread count.
+
+pub mod conformation;
+pub mod diagnostics;
+mod error;
+pub mod grid;
+mod model;
+mod momentum;
+pub mod params;
+pub mod spectral;
+
+pub use diagnostics::Sample;
+pub use error::{ConfigError, SolverError};
+pub use grid::Grid;
+pub use model::{FieldInfo, MIN_CELLS_Y, Model, Plan, State};
+pub use params::{Fluid, InitialFlow, Limit, ModelConfig, Polymer, StepLimit, auto_dt, step_limits};

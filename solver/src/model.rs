@@ -1,0 +1,493 @@
+//! The model: state, workspace and the time step in the order of solver.md §2.3 (fluid only).
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::conformation::{self, Conf};
+use crate::diagnostics::{self, Sample};
+use crate::error::{ConfigError, SolverError};
+use crate::grid::{Grid, inc};
+use crate::momentum::{self, Coefficients, Velocity};
+use crate::params::{Fluid, InitialFlow, ModelConfig, WALL_SPEED};
+use crate::spectral::{Operator, SpectralSolver, YBoundary};
+
+/// Prognostic state: what a checkpoint must hold (everything else is rebuilt).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct State {
+    /// x-velocity on x-faces.
+    pub u: Vec<f64>,
+    /// y-velocity on y-faces (`ny + 1` planes; the wall planes hold 0).
+    pub v: Vec<f64>,
+    /// z-velocity on z-faces.
+    pub w: Vec<f64>,
+    /// Pressure `pⁿ⁻½` at cell centres.
+    pub p: Vec<f64>,
+    /// `C = B − I` (see [`crate::conformation`]); `None` for a Newtonian fluid.
+    pub conf: Option<Vec<f64>>,
+    /// `Gⁿ⁻¹` of the three components (AB2); `None` before the first step.
+    pub g_prev: Option<[Vec<f64>; 3]>,
+    /// Steps taken.
+    pub step: u64,
+}
+
+/// Scratch rebuilt on construction (and on restore).
+#[derive(Debug)]
+struct Workspace {
+    g: [Vec<f64>; 3],
+    rhs: [Vec<f64>; 3],
+    phi: Vec<f64>,
+    conf_new: Option<Vec<f64>>,
+    spectral: SpectralSolver,
+}
+
+/// One field of the plan: name and number of `f64` values.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FieldInfo {
+    /// Field name.
+    pub name: String,
+    /// Values held.
+    pub values: usize,
+}
+
+/// What a model computes and holds, printed at the start of a run and recorded in provenance.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Plan {
+    /// Constitutive model.
+    pub model: String,
+    /// Stages of one step, in order.
+    pub stages: Vec<String>,
+    /// Allocated fields.
+    pub fields: Vec<FieldInfo>,
+    /// Bytes of the field arrays.
+    pub field_bytes: usize,
+    /// Bytes of the spectral solver's buffers.
+    pub solver_bytes: usize,
+}
+
+impl Plan {
+    /// Total bytes.
+    pub fn bytes(&self) -> usize {
+        self.field_bytes + self.solver_bytes
+    }
+}
+
+/// The fluid model on its grid.
+#[derive(Debug)]
+pub struct Model {
+    cfg: ModelConfig,
+    state: State,
+    ws: Workspace,
+}
+
+/// Minimum cells between the walls: the wall stencils need two interior rows.
+pub const MIN_CELLS_Y: usize = 4;
+
+impl ModelConfig {
+    /// Checks the invariants the numerics rely on; lists every problem.
+    pub fn check(&self) -> Result<(), ConfigError> {
+        let mut problems = Vec::new();
+        let g = &self.grid;
+        if g.ny < MIN_CELLS_Y {
+            problems.push(format!("ny = {} < {MIN_CELLS_Y} cells between the walls", g.ny));
+        }
+        if g.nx < 1 || g.nz < 1 {
+            problems.push("nx and nz must be at least 1".into());
+        }
+        if !(g.h.is_finite() && g.h > 0.0) {
+            problems.push(format!("h = {} must be positive", g.h));
+        }
+        if !(self.dt.is_finite() && self.dt > 0.0) {
+            problems.push(format!("dt = {} must be positive", self.dt));
+        }
+        let f = &self.fluid;
+        if !(f.re.is_finite() && f.re > 0.0) {
+            problems.push(format!("re = {} must be positive", f.re));
+        }
+        if !(f.eta_r > 0.0 && f.eta_r <= 1.0) {
+            problems.push(format!("eta_r = {} must be in (0, 1]", f.eta_r));
+        }
+        match f.polymer {
+            None if f.eta_r != 1.0 => {
+                problems.push("a Newtonian fluid has eta_r = 1".into());
+            }
+            Some(p) => {
+                if !(p.de.is_finite() && p.de > 0.0) {
+                    problems.push(format!("de = {} must be positive", p.de));
+                }
+                if !(0.0..=0.5).contains(&p.alpha) {
+                    problems.push(format!("alpha = {} must be in [0, 0.5]", p.alpha));
+                }
+            }
+            None => {}
+        }
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(ConfigError { problems })
+        }
+    }
+}
+
+impl Model {
+    /// Builds the model and its initial state. Allocates only what the fluid needs.
+    pub fn new(cfg: ModelConfig) -> Result<Self, ConfigError> {
+        cfg.check()?;
+        let grid = cfg.grid;
+        let n = grid.cells();
+        let mut u = vec![0.0; n];
+        if cfg.initial == InitialFlow::Couette {
+            let shear = 2.0 * WALL_SPEED / grid.ly();
+            for j in 0..grid.ny {
+                let y = grid.yc(j);
+                u[j * grid.plane()..(j + 1) * grid.plane()].fill(shear * y);
+            }
+        }
+        let conf = cfg.fluid.polymer.map(|_| vec![0.0; 6 * n]);
+        let state = State {
+            u,
+            v: vec![0.0; grid.v_len()],
+            w: vec![0.0; n],
+            p: vec![0.0; n],
+            conf,
+            g_prev: None,
+            step: 0,
+        };
+        Ok(Self::with_state(cfg, state))
+    }
+
+    /// Builds the model around an existing state (a restored checkpoint).
+    pub fn with_state(cfg: ModelConfig, state: State) -> Self {
+        let grid = cfg.grid;
+        let n = grid.cells();
+        let ws = Workspace {
+            g: [vec![0.0; n], vec![0.0; grid.v_len()], vec![0.0; n]],
+            rhs: [vec![0.0; n], vec![0.0; grid.v_len()], vec![0.0; n]],
+            phi: vec![0.0; n],
+            conf_new: cfg.fluid.polymer.map(|_| vec![0.0; 6 * n]),
+            spectral: SpectralSolver::new(grid.nx, grid.ny, grid.nz, grid.h),
+        };
+        Self { cfg, state, ws }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    /// The grid.
+    pub fn grid(&self) -> &Grid {
+        &self.cfg.grid
+    }
+
+    /// The prognostic state.
+    pub fn state(&self) -> &State {
+        &self.state
+    }
+
+    /// Mutable access to the prognostic state (tests and initial conditions).
+    pub fn state_mut(&mut self) -> &mut State {
+        &mut self.state
+    }
+
+    /// Simulated time `step · dt`.
+    pub fn time(&self) -> f64 {
+        self.state.step as f64 * self.cfg.dt
+    }
+
+    /// Stages, fields and memory.
+    pub fn plan(&self) -> Plan {
+        let mut stages = vec!["explicit terms (advection".to_string()];
+        if self.cfg.fluid.polymer.is_some() {
+            stages[0].push_str(", polymer stress divergence");
+        }
+        stages[0].push_str(") + CN/AB2 right-hand side");
+        stages.push("Helmholtz solves u, v, w (FFT x,z + tridiagonal y)".into());
+        stages.push("pressure Poisson solve and projection".into());
+        match self.cfg.fluid.polymer {
+            Some(p) if p.alpha == 0.0 => stages.push(
+                "conformation update (MUSCL convection, upper-convected stretching, implicit relaxation)"
+                    .into(),
+            ),
+            Some(_) => stages.push(
+                "conformation update (MUSCL convection, upper-convected stretching, Giesekus term, implicit relaxation)"
+                    .into(),
+            ),
+            None => {}
+        }
+        let mut fields = Vec::new();
+        let mut add = |name: &str, values: usize| {
+            fields.push(FieldInfo {
+                name: name.into(),
+                values,
+            })
+        };
+        let s = &self.state;
+        add("u", s.u.len());
+        add("v", s.v.len());
+        add("w", s.w.len());
+        add("p", s.p.len());
+        if let Some(c) = &s.conf {
+            add("conformation (6 components)", c.len());
+        }
+        add("G previous (3 components)", self.ws.g.iter().map(Vec::len).sum());
+        add("G (3 components)", self.ws.g.iter().map(Vec::len).sum());
+        add("right-hand sides (3 components)", self.ws.rhs.iter().map(Vec::len).sum());
+        add("phi", self.ws.phi.len());
+        if let Some(c) = &self.ws.conf_new {
+            add("conformation next (6 components)", c.len());
+        }
+        let field_bytes = fields.iter().map(|f| f.values * 8).sum();
+        Plan {
+            model: self.cfg.fluid.model_name().into(),
+            stages,
+            fields,
+            field_bytes,
+            solver_bytes: self.ws.spectral.bytes(),
+        }
+    }
+
+    /// Advances one step (solver.md §2.3 steps 1, 3 and 7; the particle stages come later).
+    pub fn step(&mut self) {
+        let grid = self.cfg.grid;
+        let dt = self.cfg.dt;
+        let Fluid { re, eta_r, polymer } = self.cfg.fluid;
+        let first = self.state.g_prev.is_none();
+        let coef = Coefficients {
+            dt,
+            nu_half: eta_r / (2.0 * re),
+            polymer: polymer.map_or(0.0, |p| (1.0 - eta_r) / (re * p.de)),
+            ab_new: if first { 1.0 } else { 1.5 },
+            ab_old: if first { 0.0 } else { -0.5 },
+        };
+        let beta = dt * coef.nu_half;
+        let s = &mut self.state;
+        let ws = &mut self.ws;
+        // 1 + 3a. Explicit terms and the Helmholtz right-hand sides.
+        {
+            let vel = Velocity {
+                u: &s.u,
+                v: &s.v,
+                w: &s.w,
+            };
+            let conf = s.conf.as_deref().map(|data| Conf { data, grid: &grid });
+            let [gu, gv, gw] = &mut ws.g;
+            let [ru, rv, rw] = &mut ws.rhs;
+            // On the first step Gⁿ⁻¹ has weight 0; the velocity stands in as a placeholder.
+            let (pu, pv, pw) = match &s.g_prev {
+                Some([a, b, c]) => (a.as_slice(), b.as_slice(), c.as_slice()),
+                None => (s.u.as_slice(), s.v.as_slice(), s.w.as_slice()),
+            };
+            momentum::rhs_u(&grid, coef, vel, &s.p, conf, pu, gu, ru);
+            momentum::rhs_v(&grid, coef, vel, &s.p, conf, pv, gv, rv);
+            momentum::rhs_w(&grid, coef, vel, &s.p, conf, pw, gw, rw);
+        }
+        // 3b. Crank–Nicolson Helmholtz solves: ũ.
+        let helm_cell = Operator {
+            a: 1.0,
+            b: -beta,
+            ybc: YBoundary::DirichletCell,
+        };
+        let helm_face = Operator {
+            a: 1.0,
+            b: -beta,
+            ybc: YBoundary::DirichletFace,
+        };
+        let plane = grid.plane();
+        ws.spectral.solve(&mut ws.rhs[0], helm_cell);
+        ws.spectral
+            .solve(&mut ws.rhs[1][plane..grid.ny * plane], helm_face);
+        ws.spectral.solve(&mut ws.rhs[2], helm_cell);
+        // 3c. Projection: ∇²φ = ∇·ũ/Δt, u = ũ − Δt∇φ, p += φ − β∇²φ.
+        divergence(&grid, &ws.rhs, 1.0 / dt, &mut ws.phi);
+        let poisson = Operator {
+            a: 0.0,
+            b: 1.0,
+            ybc: YBoundary::Neumann,
+        };
+        // p gets −β∇²φ = −β ∇·ũ/Δt before φ overwrites its right-hand side.
+        s.p.par_iter_mut()
+            .zip(ws.phi.par_iter())
+            .for_each(|(p, d)| *p -= beta * d);
+        ws.spectral.solve(&mut ws.phi, poisson);
+        s.p.par_iter_mut()
+            .zip(ws.phi.par_iter())
+            .for_each(|(p, phi)| *p += phi);
+        project(&grid, dt, &ws.phi, &mut ws.rhs);
+        std::mem::swap(&mut s.u, &mut ws.rhs[0]);
+        std::mem::swap(&mut s.v, &mut ws.rhs[1]);
+        std::mem::swap(&mut s.w, &mut ws.rhs[2]);
+        // AB2 history: Gⁿ becomes Gⁿ⁻¹.
+        match &mut s.g_prev {
+            Some(prev) => std::mem::swap(prev, &mut ws.g),
+            None => {
+                let n = grid.cells();
+                let fresh = [vec![0.0; n], vec![0.0; grid.v_len()], vec![0.0; n]];
+                s.g_prev = Some(std::mem::replace(&mut ws.g, fresh));
+            }
+        }
+        // 7. Conformation with uⁿ⁺¹.
+        if let (Some(p), Some(old), Some(new)) = (polymer, &mut s.conf, &mut ws.conf_new) {
+            conformation::advance(&grid, &p, dt, &s.u, &s.v, &s.w, old, new);
+            std::mem::swap(old, new);
+        }
+        s.step += 1;
+    }
+
+    /// The sampled quantities now.
+    pub fn sample(&self) -> Sample {
+        let grid = &self.cfg.grid;
+        let s = &self.state;
+        let fluid = &self.cfg.fluid;
+        let dudy = diagnostics::wall_velocity_gradient(grid, &s.u);
+        let (mut wall, mut n1, mut min_eig_b) = (fluid.eta_r * dudy, 0.0, 1.0);
+        if let (Some(p), Some(c)) = (fluid.polymer, &s.conf) {
+            let (cxy_wall, dn, lmin) = diagnostics::polymer_stats(grid, c);
+            let k = (1.0 - fluid.eta_r) / p.de;
+            wall += k * cxy_wall;
+            n1 = k * dn;
+            min_eig_b = lmin;
+        }
+        Sample {
+            t: self.time(),
+            step: s.step,
+            wall_shear_stress: wall,
+            n1,
+            max_divergence: diagnostics::max_divergence(grid, &s.u, &s.v, &s.w),
+            min_eig_b,
+        }
+    }
+
+    /// Health check: every value finite and bounded, `B` positive definite. Names the first
+    /// offending field and cell.
+    pub fn check_health(&self, sample: Option<&Sample>) -> Result<(), SolverError> {
+        let grid = &self.cfg.grid;
+        let s = &self.state;
+        let bad = |field: &'static str, data: &[f64], stride_planes: usize| {
+            let plane = grid.plane();
+            data.par_iter()
+                .position_first(|x| !x.is_finite() || x.abs() > BLOW_UP)
+                .map(|at| {
+                    let (j, rest) = (at / (plane * stride_planes), at % plane);
+                    let value = data[at];
+                    SolverError::Diverged {
+                        time: self.time(),
+                        step: s.step,
+                        field: field.into(),
+                        cell: [rest % grid.nx, j, rest / grid.nx],
+                        value,
+                    }
+                })
+        };
+        let checks = [
+            bad("u", &s.u, 1),
+            bad("v", &s.v, 1),
+            bad("w", &s.w, 1),
+            bad("p", &s.p, 1),
+        ];
+        if let Some(e) = checks.into_iter().flatten().next() {
+            return Err(e);
+        }
+        if let Some(c) = &s.conf {
+            if let Some(e) = bad("conformation", c, 6) {
+                return Err(e);
+            }
+            let lmin = match sample {
+                Some(smp) => smp.min_eig_b,
+                None => diagnostics::polymer_stats(grid, c).2,
+            };
+            if lmin <= 0.0 {
+                return Err(SolverError::Diverged {
+                    time: self.time(),
+                    step: s.step,
+                    field: "conformation (lost positive definiteness)".into(),
+                    cell: first_non_spd(grid, c),
+                    value: lmin,
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Values beyond this magnitude count as a blow-up (the wall speed is ½).
+const BLOW_UP: f64 = 1e8;
+
+fn first_non_spd(grid: &Grid, data: &[f64]) -> [usize; 3] {
+    let conf = Conf { data, grid };
+    for j in 0..grid.ny {
+        for k in 0..grid.nz {
+            for i in 0..grid.nx {
+                let g = |c| conf.get(c, i, j, k);
+                use crate::conformation::{XX, XY, XZ, YY, YZ, ZZ};
+                let l = diagnostics::min_eigenvalue(
+                    1.0 + g(XX),
+                    1.0 + g(YY),
+                    1.0 + g(ZZ),
+                    g(XY),
+                    g(XZ),
+                    g(YZ),
+                );
+                if l <= 0.0 {
+                    return [i, j, k];
+                }
+            }
+        }
+    }
+    [0, 0, 0]
+}
+
+/// `out = scale · ∇·(u, v, w)` at cell centres.
+fn divergence(grid: &Grid, vel: &[Vec<f64>; 3], scale: f64, out: &mut [f64]) {
+    let Grid { nx, nz, h, .. } = *grid;
+    let [u, v, w] = vel;
+    let c = scale / h;
+    out.par_chunks_mut(grid.plane())
+        .enumerate()
+        .for_each(|(j, out)| {
+            for k in 0..nz {
+                let kp = inc(k, nz);
+                for i in 0..nx {
+                    let d = u[grid.idx(inc(i, nx), j, k)] - u[grid.idx(i, j, k)]
+                        + v[grid.idx(i, j + 1, k)]
+                        - v[grid.idx(i, j, k)]
+                        + w[grid.idx(i, j, kp)]
+                        - w[grid.idx(i, j, k)];
+                    out[k * nx + i] = c * d;
+                }
+            }
+        });
+}
+
+/// `u −= Δt ∇φ` on every interior face (the wall faces of v stay 0).
+fn project(grid: &Grid, dt: f64, phi: &[f64], vel: &mut [Vec<f64>; 3]) {
+    let Grid { nx, ny, nz, h } = *grid;
+    let c = dt / h;
+    let plane = grid.plane();
+    let [u, v, w] = vel;
+    u.par_chunks_mut(plane).enumerate().for_each(|(j, u)| {
+        for k in 0..nz {
+            for i in 0..nx {
+                let im = crate::grid::dec(i, nx);
+                u[k * nx + i] -= c * (phi[grid.idx(i, j, k)] - phi[grid.idx(im, j, k)]);
+            }
+        }
+    });
+    v.par_chunks_mut(plane).enumerate().for_each(|(j, v)| {
+        if j == 0 || j == ny {
+            return;
+        }
+        for k in 0..nz {
+            for i in 0..nx {
+                v[k * nx + i] -= c * (phi[grid.idx(i, j, k)] - phi[grid.idx(i, j - 1, k)]);
+            }
+        }
+    });
+    w.par_chunks_mut(plane).enumerate().for_each(|(j, w)| {
+        for k in 0..nz {
+            let km = crate::grid::dec(k, nz);
+            for i in 0..nx {
+                w[k * nx + i] -= c * (phi[grid.idx(i, j, k)] - phi[grid.idx(i, j, km)]);
+            }
+        }
+    });
+}

@@ -1,0 +1,430 @@
+//! Direct solver for `(a I + b ∇²_h) x = r` on the MAC grid: FFT in x and z, tridiagonal in y.
+//!
+//! `∇²_h` is the 7-point Laplacian with periodic x and z and one of three wall closures in y
+//! (solver.md §3.2–3.3):
+//!
+//! * [`YBoundary::DirichletCell`]: cell-centred unknowns (u, w) with the ghost `x₋₁ = −x₀`, so the
+//!   boundary row reads `(x₁ − 3x₀)/h²`. The inhomogeneous wall part (`2U_w/h²`) belongs to the
+//!   caller's right-hand side.
+//! * [`YBoundary::Neumann`]: cell-centred unknowns (p, φ) with the ghost `x₋₁ = x₀`.
+//! * [`YBoundary::DirichletFace`]: face-centred unknowns (v) strictly between the walls, which hold 0.
+//!
+//! Per Fourier mode `(l, n)` the y-operator is `a + b(λ_l + λ_n) + b δ_yy/h²` with
+//! `λ_m h² = −4 sin²(π m / N)`, solved by the Thomas algorithm. The Neumann Poisson problem
+//! (`a = 0`) is singular in the mode (0, 0); it is pinned and the solution returned with zero mean.
+//!
+//! Data layout of the physical field: index `(j · nz + k) · nx + i` (x fastest). The solve works in
+//! five passes, each parallel over independent, contiguous blocks (so no thread ever shares a
+//! cache line with another and the result does not depend on the thread count):
+//! r2c along x per y-plane → transpose to slabs `[kx][y][z]` → per slab: FFT along z, Thomas in y
+//! (vectorised across kz), inverse FFT along z → transpose back → c2r along x.
+//! Plans and buffers are made once in [`SpectralSolver::new`]; `solve` allocates nothing.
+
+use std::sync::{Arc, Mutex};
+
+use rayon::prelude::*;
+use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
+use rustfft::num_complex::Complex64;
+use rustfft::{Fft, FftPlanner};
+
+/// Wall closure of the y-direction (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum YBoundary {
+    /// Cell-centred unknowns, homogeneous Dirichlet at the wall through the ghost `x₋₁ = −x₀`.
+    DirichletCell,
+    /// Cell-centred unknowns, homogeneous Neumann through the ghost `x₋₁ = x₀`.
+    Neumann,
+    /// Face-centred unknowns between the walls; the wall faces hold 0.
+    DirichletFace,
+}
+
+/// Per-thread scratch of one solve.
+struct Scratch {
+    real_fft: Vec<Complex64>,
+    z_fft: Vec<Complex64>,
+    /// Thomas forward-sweep coefficients, `ny · nz`.
+    thomas: Vec<f64>,
+}
+
+/// One operator `(a I + b ∇²_h)` with its wall closure.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Operator {
+    /// Coefficient of the identity.
+    pub a: f64,
+    /// Coefficient of the Laplacian.
+    pub b: f64,
+    /// Closure in y.
+    pub ybc: YBoundary,
+}
+
+/// Planned transforms and buffers for `nx × ny × nz` fields (and for `nx × (ny − 1) × nz` face
+/// fields, the v-component): one instance serves every operator of a run.
+pub struct SpectralSolver {
+    nx: usize,
+    ny: usize,
+    nz: usize,
+    nkx: usize,
+    h2inv: f64,
+    lam_x: Vec<f64>,
+    lam_z: Vec<f64>,
+    r2c: Arc<dyn RealToComplex<f64>>,
+    c2r: Arc<dyn ComplexToReal<f64>>,
+    fz: Arc<dyn Fft<f64>>,
+    iz: Arc<dyn Fft<f64>>,
+    /// Half spectrum along x, layout `[y][z][kx]`.
+    half: Vec<Complex64>,
+    /// Slabs, layout `[kx][y][z]`.
+    slab: Vec<Complex64>,
+    scratch: Vec<Mutex<Scratch>>,
+}
+
+impl std::fmt::Debug for SpectralSolver {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SpectralSolver")
+            .field("nx", &self.nx)
+            .field("ny", &self.ny)
+            .field("nz", &self.nz)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Eigenvalues `λ_m = −4 sin²(π m / n) / h²` of the periodic second difference.
+fn periodic_eigenvalues(n: usize, count: usize, h2inv: f64) -> Vec<f64> {
+    (0..count)
+        .map(|m| {
+            let s = (std::f64::consts::PI * m as f64 / n as f64).sin();
+            -4.0 * s * s * h2inv
+        })
+        .collect()
+}
+
+impl SpectralSolver {
+    /// Plans the solver for fields of at most `ny` planes in y.
+    pub fn new(nx: usize, ny: usize, nz: usize, h: f64) -> Self {
+        assert!(nx >= 1 && ny >= 1 && nz >= 1, "empty grid");
+        let h2inv = 1.0 / (h * h);
+        let nkx = nx / 2 + 1;
+        let mut rplanner = RealFftPlanner::<f64>::new();
+        let r2c = rplanner.plan_fft_forward(nx);
+        let c2r = rplanner.plan_fft_inverse(nx);
+        let mut planner = FftPlanner::<f64>::new();
+        let fz = planner.plan_fft_forward(nz);
+        let iz = planner.plan_fft_inverse(nz);
+        let real_len = r2c.get_scratch_len().max(c2r.get_scratch_len());
+        let z_len = fz
+            .get_inplace_scratch_len()
+            .max(iz.get_inplace_scratch_len());
+        let threads = rayon::current_num_threads().max(1);
+        let scratch = (0..threads)
+            .map(|_| {
+                Mutex::new(Scratch {
+                    real_fft: vec![Complex64::default(); real_len],
+                    z_fft: vec![Complex64::default(); z_len],
+                    thomas: vec![0.0; ny * nz],
+                })
+            })
+            .collect();
+        Self {
+            nx,
+            ny,
+            nz,
+            nkx,
+            h2inv,
+            lam_x: periodic_eigenvalues(nx, nkx, h2inv),
+            lam_z: periodic_eigenvalues(nz, nz, h2inv),
+            r2c,
+            c2r,
+            fz,
+            iz,
+            half: vec![Complex64::default(); ny * nz * nkx],
+            slab: vec![Complex64::default(); nkx * ny * nz],
+            scratch,
+        }
+    }
+
+    /// Bytes held by the solver's buffers (for the plan's memory estimate).
+    pub fn bytes(&self) -> usize {
+        (self.half.len() + self.slab.len()) * std::mem::size_of::<Complex64>()
+            + self.scratch.len() * self.ny * self.nz * 8
+    }
+
+    /// Solves `op · x = rhs` in place: `data` holds the right-hand side on entry and the
+    /// solution on return. Its length fixes the number of planes in y (at most the planned `ny`).
+    pub fn solve(&mut self, data: &mut [f64], op: Operator) {
+        let (nx, nz, nkx) = (self.nx, self.nz, self.nkx);
+        let ny = data.len() / (nx * nz);
+        assert!(
+            ny >= 1 && ny <= self.ny && ny * nx * nz == data.len(),
+            "field size does not match the solver"
+        );
+        let half_buf = &mut self.half[..ny * nz * nkx];
+        let slab_buf = &mut self.slab[..nkx * ny * nz];
+        let scratch = &self.scratch;
+        // 1. r2c along x, per y-plane.
+        {
+            let r2c = &self.r2c;
+            data.par_chunks_mut(nx * nz)
+                .zip(half_buf.par_chunks_mut(nz * nkx))
+                .for_each(|(plane, half)| {
+                    with_scratch(scratch, ny, nz, r2c.get_scratch_len(), |s| {
+                        for (row, out) in plane.chunks_exact_mut(nx).zip(half.chunks_exact_mut(nkx))
+                        {
+                            r2c.process_with_scratch(row, out, &mut s.real_fft)
+                                .expect("buffer lengths match the plan");
+                        }
+                    });
+                });
+        }
+        // 2. transpose [y][z][kx] -> [kx][y][z].
+        {
+            let half = &*half_buf;
+            slab_buf
+                .par_chunks_mut(ny * nz)
+                .enumerate()
+                .for_each(|(kx, slab)| {
+                    for (jk, value) in slab.iter_mut().enumerate() {
+                        *value = half[jk * nkx + kx];
+                    }
+                });
+        }
+        // 3. per slab: FFT along z, Thomas in y, inverse FFT along z.
+        {
+            let (fz, iz) = (&self.fz, &self.iz);
+            let (lam_x, lam_z) = (&self.lam_x, &self.lam_z);
+            let (a, b, h2inv, ybc) = (op.a, op.b, self.h2inv, op.ybc);
+            let norm = 1.0 / (nx * nz) as f64;
+            slab_buf
+                .par_chunks_mut(ny * nz)
+                .enumerate()
+                .for_each(|(kx, slab)| {
+                    with_scratch(scratch, ny, nz, 0, |s| {
+                        fz.process_with_scratch(slab, &mut s.z_fft);
+                        thomas_slab(
+                            slab,
+                            &mut s.thomas,
+                            ny,
+                            nz,
+                            ThomasParams {
+                                a,
+                                b,
+                                h2inv,
+                                ybc,
+                                lam_x: lam_x[kx],
+                                lam_z,
+                                norm,
+                                pin_mean: kx == 0,
+                            },
+                        );
+                        iz.process_with_scratch(slab, &mut s.z_fft);
+                    });
+                });
+        }
+        // 4. transpose back [kx][y][z] -> [y][z][kx].
+        {
+            let slab = &*slab_buf;
+            half_buf
+                .par_chunks_mut(nz * nkx)
+                .enumerate()
+                .for_each(|(j, half)| {
+                    for k in 0..nz {
+                        for kx in 0..nkx {
+                            half[k * nkx + kx] = slab[(kx * ny + j) * nz + k];
+                        }
+                    }
+                });
+        }
+        // 5. c2r along x.
+        {
+            let c2r = &self.c2r;
+            let even = nx % 2 == 0;
+            data.par_chunks_mut(nx * nz)
+                .zip(half_buf.par_chunks_mut(nz * nkx))
+                .for_each(|(plane, half)| {
+                    with_scratch(scratch, ny, nz, c2r.get_scratch_len(), |s| {
+                        for (row, spec) in plane.chunks_exact_mut(nx).zip(half.chunks_exact_mut(nkx))
+                        {
+                            // The mean and Nyquist coefficients of a real row are real; drop the
+                            // round-off the z-transforms left in their imaginary parts.
+                            spec[0].im = 0.0;
+                            if even {
+                                spec[nkx - 1].im = 0.0;
+                            }
+                            c2r.process_with_scratch(spec, row, &mut s.real_fft)
+                                .expect("buffer lengths match the plan");
+                        }
+                    });
+                });
+        }
+    }
+}
+
+/// Runs `f` with this thread's preallocated scratch (or a fresh one on a foreign thread pool).
+fn with_scratch(
+    pool: &[Mutex<Scratch>],
+    ny: usize,
+    nz: usize,
+    real_len: usize,
+    f: impl FnOnce(&mut Scratch),
+) {
+    match rayon::current_thread_index().and_then(|i| pool.get(i)) {
+        Some(slot) => f(&mut slot.lock().expect("scratch lock poisoned")),
+        None => {
+            // Outside the pool the solver was planned for: still correct, just allocates.
+            let mut s = Scratch {
+                real_fft: vec![Complex64::default(); real_len.max(pool_real_len(pool))],
+                z_fft: vec![Complex64::default(); pool_z_len(pool)],
+                thomas: vec![0.0; ny * nz],
+            };
+            f(&mut s)
+        }
+    }
+}
+
+fn pool_real_len(pool: &[Mutex<Scratch>]) -> usize {
+    pool.first()
+        .map(|s| s.lock().expect("scratch lock poisoned").real_fft.len())
+        .unwrap_or(0)
+}
+
+fn pool_z_len(pool: &[Mutex<Scratch>]) -> usize {
+    pool.first()
+        .map(|s| s.lock().expect("scratch lock poisoned").z_fft.len())
+        .unwrap_or(0)
+}
+
+struct ThomasParams<'a> {
+    a: f64,
+    b: f64,
+    h2inv: f64,
+    ybc: YBoundary,
+    lam_x: f64,
+    lam_z: &'a [f64],
+    norm: f64,
+    /// Whether this slab holds the (0, 0) mode of a possibly singular operator.
+    pin_mean: bool,
+}
+
+/// Thomas algorithm along y for every kz of one slab `[y][z]`, vectorised across kz.
+fn thomas_slab(slab: &mut [Complex64], cp: &mut [f64], ny: usize, nz: usize, p: ThomasParams<'_>) {
+    let off = p.b * p.h2inv;
+    // Diagonal correction of the boundary rows relative to the interior `−2b/h²`.
+    let edge = match p.ybc {
+        YBoundary::DirichletCell => -off,
+        YBoundary::Neumann => off,
+        YBoundary::DirichletFace => 0.0,
+    };
+    let diag_at = |j: usize, m: usize| -> f64 {
+        let mut d = p.a + p.b * (p.lam_x + p.lam_z[m]) - 2.0 * off;
+        if j == 0 {
+            d += edge;
+        }
+        if j == ny - 1 {
+            d += edge;
+        }
+        d
+    };
+    // The Neumann Poisson operator (a = 0) is singular in the mode (0, 0): solved apart below.
+    let singular = p.pin_mean && p.a == 0.0 && p.ybc == YBoundary::Neumann;
+    let m0 = usize::from(singular);
+    if singular {
+        solve_mean_mode(slab, cp, ny, nz, off, edge, p.norm);
+    }
+    // Forward sweep.
+    for m in m0..nz {
+        let d = diag_at(0, m);
+        cp[m] = off / d;
+        slab[m] *= p.norm / d;
+    }
+    for j in 1..ny {
+        let (prev, cur) = slab.split_at_mut(j * nz);
+        let prev = &prev[(j - 1) * nz..];
+        let cur = &mut cur[..nz];
+        let (cprev, ccur) = cp.split_at_mut(j * nz);
+        let cprev = &cprev[(j - 1) * nz..];
+        let ccur = &mut ccur[..nz];
+        for m in m0..nz {
+            let inv = 1.0 / (diag_at(j, m) - off * cprev[m]);
+            ccur[m] = off * inv;
+            cur[m] = (cur[m] * p.norm - prev[m] * off) * inv;
+        }
+    }
+    // Back substitution.
+    for j in (0..ny.saturating_sub(1)).rev() {
+        let (cur, next) = slab.split_at_mut((j + 1) * nz);
+        let cur = &mut cur[j * nz..];
+        let next = &next[..nz];
+        let ccur = &cp[j * nz..(j + 1) * nz];
+        for m in m0..nz {
+            cur[m] -= ccur[m] * next[m];
+        }
+    }
+}
+
+/// The (0, 0) mode of the Neumann Poisson operator, `off·(x_{j−1} − 2x_j + x_{j+1}) = r_j` with
+/// mirrored ends, has the constants as its null space. Its first row is replaced by `x₀ = 0`
+/// (the rows sum to zero, so for a compatible right-hand side the dropped row holds anyway) and
+/// the mean is removed afterwards. Works on column `m = 0` of the slab and of `cp`.
+fn solve_mean_mode(
+    slab: &mut [Complex64],
+    cp: &mut [f64],
+    ny: usize,
+    nz: usize,
+    off: f64,
+    edge: f64,
+    norm: f64,
+) {
+    slab[0] = Complex64::default();
+    cp[0] = 0.0;
+    for j in 1..ny {
+        let mut d = -2.0 * off;
+        if j == ny - 1 {
+            d += edge;
+        }
+        let inv = 1.0 / (d - off * cp[(j - 1) * nz]);
+        cp[j * nz] = off * inv;
+        slab[j * nz] = (slab[j * nz] * norm - slab[(j - 1) * nz] * off) * inv;
+    }
+    for j in (0..ny.saturating_sub(1)).rev() {
+        let next = slab[(j + 1) * nz];
+        slab[j * nz] -= cp[j * nz] * next;
+    }
+    let mean = (0..ny).map(|j| slab[j * nz]).sum::<Complex64>() / ny as f64;
+    for j in 0..ny {
+        slab[j * nz] -= mean;
+    }
+}
+
+/// Applies `(a I + b ∇²_h)` to `x` (same layout and closures as the solver); for tests and for
+/// residual checks.
+pub fn apply_operator(
+    dims: (usize, usize, usize),
+    h: f64,
+    op: Operator,
+    x: &[f64],
+    out: &mut [f64],
+) {
+    let (nx, ny, nz) = dims;
+    let Operator { a, b, ybc } = op;
+    let h2inv = 1.0 / (h * h);
+    let at = |i: usize, j: usize, k: usize| x[(j * nz + k) * nx + i];
+    for j in 0..ny {
+        for k in 0..nz {
+            for i in 0..nx {
+                let c = at(i, j, k);
+                let xm = at((i + nx - 1) % nx, j, k);
+                let xp = at((i + 1) % nx, j, k);
+                let zm = at(i, j, (k + nz - 1) % nz);
+                let zp = at(i, j, (k + 1) % nz);
+                let ghost = |inside: f64| match ybc {
+                    YBoundary::DirichletCell => -inside,
+                    YBoundary::Neumann => inside,
+                    YBoundary::DirichletFace => 0.0,
+                };
+                let ym = if j == 0 { ghost(c) } else { at(i, j - 1, k) };
+                let yp = if j == ny - 1 { ghost(c) } else { at(i, j + 1, k) };
+                let lap = (xm + xp + ym + yp + zm + zp - 6.0 * c) * h2inv;
+                out[(j * nz + k) * nx + i] = a * c + b * lap;
+            }
+        }
+    }
+}
