@@ -256,8 +256,16 @@ pub(crate) fn velocity_gradient(
     let wbar = |i: usize, j: usize, k: usize| 0.5 * (at(w, i, j, k) + at(w, i, j, inc(k, nz)));
     let uc = ubar(i, j, k);
     let wc = wbar(i, j, k);
-    let u_up = if j + 1 < ny { ubar(i, j + 1, k) } else { 2.0 * WALL_SPEED - uc };
-    let u_dn = if j > 0 { ubar(i, j - 1, k) } else { -2.0 * WALL_SPEED - uc };
+    let u_up = if j + 1 < ny {
+        ubar(i, j + 1, k)
+    } else {
+        2.0 * WALL_SPEED - uc
+    };
+    let u_dn = if j > 0 {
+        ubar(i, j - 1, k)
+    } else {
+        -2.0 * WALL_SPEED - uc
+    };
     let w_up = if j + 1 < ny { wbar(i, j + 1, k) } else { -wc };
     let w_dn = if j > 0 { wbar(i, j - 1, k) } else { -wc };
     let half = 0.5 * ih;

@@ -76,7 +76,10 @@ pub(crate) fn max_divergence(grid: &Grid, u: &[f64], v: &[f64], w: &[f64]) -> f6
 pub(crate) fn wall_velocity_gradient(grid: &Grid, u: &[f64]) -> f64 {
     let Grid { nx, ny, nz, h } = *grid;
     let plane = grid.plane();
-    let bottom: f64 = u[..plane].iter().map(|&u0| (u0 + WALL_SPEED) * 2.0 / h).sum();
+    let bottom: f64 = u[..plane]
+        .iter()
+        .map(|&u0| (u0 + WALL_SPEED) * 2.0 / h)
+        .sum();
     let top: f64 = u[(ny - 1) * plane..ny * plane]
         .iter()
         .map(|&un| (WALL_SPEED - un) * 2.0 / h)
@@ -99,14 +102,8 @@ pub(crate) fn polymer_stats(grid: &Grid, data: &[f64]) -> (f64, f64, f64) {
                 for i in 0..nx {
                     let g = |c| conf.get(c, i, j, k);
                     n1 += g(XX) - g(YY);
-                    let l = min_eigenvalue(
-                        1.0 + g(XX),
-                        1.0 + g(YY),
-                        1.0 + g(ZZ),
-                        g(XY),
-                        g(XZ),
-                        g(YZ),
-                    );
+                    let l =
+                        min_eigenvalue(1.0 + g(XX), 1.0 + g(YY), 1.0 + g(ZZ), g(XY), g(XZ), g(YZ));
                     lmin = lmin.min(l);
                 }
             }

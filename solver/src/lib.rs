@@ -24,5 +24,7 @@ pub mod spectral;
 pub use diagnostics::Sample;
 pub use error::{ConfigError, SolverError};
 pub use grid::Grid;
-pub use model::{FieldInfo, MIN_CELLS_Y, Model, Plan, State};
-pub use params::{Fluid, InitialFlow, Limit, ModelConfig, Polymer, StepLimit, auto_dt, step_limits};
+pub use model::{FieldInfo, MIN_CELLS_Y, Model, Plan, STARTUP_IMPLICIT_STEPS, State};
+pub use params::{
+    Fluid, InitialFlow, Limit, ModelConfig, Polymer, StepLimit, auto_dt, step_limits,
+};

@@ -65,6 +65,41 @@ pub struct Plan {
 }
 
 impl Plan {
+    fn new(cfg: &ModelConfig, fields: Vec<(&str, usize)>, solver_bytes: usize) -> Self {
+        let mut stages = vec![match cfg.fluid.polymer {
+            None => "explicit terms: advection; CN/AB2 right-hand sides".to_string(),
+            Some(_) => {
+                "explicit terms: advection, polymer stress divergence; CN/AB2 right-hand sides"
+                    .to_string()
+            }
+        }];
+        stages.push("Crank-Nicolson Helmholtz solves for u, v, w (FFT x,z + tridiagonal y)".into());
+        stages.push("pressure Poisson solve and projection".into());
+        match cfg.fluid.polymer {
+            Some(p) if p.alpha == 0.0 => stages.push(
+                "conformation: MUSCL convection, upper-convected stretching, implicit relaxation (Oldroyd-B: no quadratic term)".into(),
+            ),
+            Some(_) => stages.push(
+                "conformation: MUSCL convection, upper-convected stretching, Giesekus term, implicit relaxation".into(),
+            ),
+            None => {}
+        }
+        let fields: Vec<FieldInfo> = fields
+            .into_iter()
+            .map(|(name, values)| FieldInfo {
+                name: name.into(),
+                values,
+            })
+            .collect();
+        Self {
+            model: cfg.fluid.model_name().into(),
+            stages,
+            field_bytes: fields.iter().map(|f| f.values * 8).sum(),
+            fields,
+            solver_bytes,
+        }
+    }
+
     /// Total bytes.
     pub fn bytes(&self) -> usize {
         self.field_bytes + self.solver_bytes
@@ -79,16 +114,44 @@ pub struct Model {
     ws: Workspace,
 }
 
+/// Steps at the start of a run that treat the viscous term by backward Euler (Rannacher).
+pub const STARTUP_IMPLICIT_STEPS: u64 = 4;
+
 /// Minimum cells between the walls: the wall stencils need two interior rows.
 pub const MIN_CELLS_Y: usize = 4;
 
 impl ModelConfig {
+    /// The plan of a model with this configuration, computed without allocating it.
+    pub fn plan(&self) -> Plan {
+        let g = &self.grid;
+        let (n, nv) = (g.cells(), g.v_len());
+        let mut fields = vec![("u", n), ("v", nv), ("w", n), ("p", n)];
+        if self.fluid.polymer.is_some() {
+            fields.push(("conformation C = B - I (6 components)", 6 * n));
+        }
+        fields.push(("explicit terms G previous (3 components)", 2 * n + nv));
+        fields.push(("explicit terms G (3 components)", 2 * n + nv));
+        fields.push(("Helmholtz right-hand sides (3 components)", 2 * n + nv));
+        fields.push(("pressure correction phi", n));
+        if self.fluid.polymer.is_some() {
+            fields.push(("conformation next step (6 components)", 6 * n));
+        }
+        Plan::new(
+            self,
+            fields,
+            SpectralSolver::estimate_bytes(g.nx, g.ny, g.nz),
+        )
+    }
+
     /// Checks the invariants the numerics rely on; lists every problem.
     pub fn check(&self) -> Result<(), ConfigError> {
         let mut problems = Vec::new();
         let g = &self.grid;
         if g.ny < MIN_CELLS_Y {
-            problems.push(format!("ny = {} < {MIN_CELLS_Y} cells between the walls", g.ny));
+            problems.push(format!(
+                "ny = {} < {MIN_CELLS_Y} cells between the walls",
+                g.ny
+            ));
         }
         if g.nx < 1 || g.nz < 1 {
             problems.push("nx and nz must be at least 1".into());
@@ -194,56 +257,29 @@ impl Model {
         self.state.step as f64 * self.cfg.dt
     }
 
-    /// Stages, fields and memory.
+    /// Stages, fields and memory, from what is actually allocated.
     pub fn plan(&self) -> Plan {
-        let mut stages = vec!["explicit terms (advection".to_string()];
-        if self.cfg.fluid.polymer.is_some() {
-            stages[0].push_str(", polymer stress divergence");
-        }
-        stages[0].push_str(") + CN/AB2 right-hand side");
-        stages.push("Helmholtz solves u, v, w (FFT x,z + tridiagonal y)".into());
-        stages.push("pressure Poisson solve and projection".into());
-        match self.cfg.fluid.polymer {
-            Some(p) if p.alpha == 0.0 => stages.push(
-                "conformation update (MUSCL convection, upper-convected stretching, implicit relaxation)"
-                    .into(),
-            ),
-            Some(_) => stages.push(
-                "conformation update (MUSCL convection, upper-convected stretching, Giesekus term, implicit relaxation)"
-                    .into(),
-            ),
-            None => {}
-        }
-        let mut fields = Vec::new();
-        let mut add = |name: &str, values: usize| {
-            fields.push(FieldInfo {
-                name: name.into(),
-                values,
-            })
-        };
         let s = &self.state;
-        add("u", s.u.len());
-        add("v", s.v.len());
-        add("w", s.w.len());
-        add("p", s.p.len());
+        let ws = &self.ws;
+        let sum = |f: &[Vec<f64>; 3]| f.iter().map(Vec::len).sum::<usize>();
+        let mut fields = vec![
+            ("u", s.u.len()),
+            ("v", s.v.len()),
+            ("w", s.w.len()),
+            ("p", s.p.len()),
+        ];
         if let Some(c) = &s.conf {
-            add("conformation (6 components)", c.len());
+            fields.push(("conformation C = B - I (6 components)", c.len()));
         }
-        add("G previous (3 components)", self.ws.g.iter().map(Vec::len).sum());
-        add("G (3 components)", self.ws.g.iter().map(Vec::len).sum());
-        add("right-hand sides (3 components)", self.ws.rhs.iter().map(Vec::len).sum());
-        add("phi", self.ws.phi.len());
-        if let Some(c) = &self.ws.conf_new {
-            add("conformation next (6 components)", c.len());
+        // Gⁿ⁻¹ is allocated by the first step; count it as the plan does.
+        fields.push(("explicit terms G previous (3 components)", sum(&ws.g)));
+        fields.push(("explicit terms G (3 components)", sum(&ws.g)));
+        fields.push(("Helmholtz right-hand sides (3 components)", sum(&ws.rhs)));
+        fields.push(("pressure correction phi", ws.phi.len()));
+        if let Some(c) = &ws.conf_new {
+            fields.push(("conformation next step (6 components)", c.len()));
         }
-        let field_bytes = fields.iter().map(|f| f.values * 8).sum();
-        Plan {
-            model: self.cfg.fluid.model_name().into(),
-            stages,
-            fields,
-            field_bytes,
-            solver_bytes: self.ws.spectral.bytes(),
-        }
+        Plan::new(&self.cfg, fields, ws.spectral.bytes())
     }
 
     /// Advances one step (solver.md §2.3 steps 1, 3 and 7; the particle stages come later).
@@ -252,14 +288,20 @@ impl Model {
         let dt = self.cfg.dt;
         let Fluid { re, eta_r, polymer } = self.cfg.fluid;
         let first = self.state.g_prev.is_none();
+        // Rannacher start: the first steps treat viscosity fully implicitly (backward Euler),
+        // which damps the high modes of an impulsive start that Crank–Nicolson would carry
+        // along undamped (its amplification tends to −1); Crank–Nicolson afterwards.
+        let startup = self.state.step < STARTUP_IMPLICIT_STEPS;
+        let nu = eta_r / re;
         let coef = Coefficients {
             dt,
-            nu_half: eta_r / (2.0 * re),
+            nu_explicit: if startup { 0.0 } else { 0.5 * nu },
+            beta: if startup { dt * nu } else { 0.5 * dt * nu },
             polymer: polymer.map_or(0.0, |p| (1.0 - eta_r) / (re * p.de)),
             ab_new: if first { 1.0 } else { 1.5 },
             ab_old: if first { 0.0 } else { -0.5 },
         };
-        let beta = dt * coef.nu_half;
+        let beta = coef.beta;
         let s = &mut self.state;
         let ws = &mut self.ws;
         // 1 + 3a. Explicit terms and the Helmholtz right-hand sides.

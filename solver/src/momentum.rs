@@ -17,8 +17,10 @@ use crate::params::WALL_SPEED;
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Coefficients {
     pub dt: f64,
-    /// `η_r / (2 Re)`: half the solvent viscosity (each Crank–Nicolson side).
-    pub nu_half: f64,
+    /// Viscosity of the explicit side: `η_r / (2 Re)` (Crank–Nicolson), 0 on start-up steps.
+    pub nu_explicit: f64,
+    /// `Δt ν` of the implicit side: `Δt η_r / (2 Re)`, or `Δt η_r / Re` on start-up steps.
+    pub beta: f64,
     /// `(1 − η_r)/(Re De)`, 0 without polymer.
     pub polymer: f64,
     /// Weights of `Gⁿ` and `Gⁿ⁻¹` (3/2 and −1/2, or 1 and 0 on the first step).
@@ -50,7 +52,7 @@ pub(crate) fn rhs_u(
     let ih = 1.0 / h;
     let ih2 = ih * ih;
     let (ub, ut) = (-WALL_SPEED, WALL_SPEED);
-    let beta = k.dt * k.nu_half;
+    let beta = k.beta;
     let plane = grid.plane();
     g.par_chunks_mut(plane)
         .zip(rhs.par_chunks_mut(plane))
@@ -70,8 +72,16 @@ pub(crate) fn rhs_u(
                     let mut adv = ue * ue - uw * uw;
                     let vt = 0.5 * (at(v, im, j + 1, kk) + at(v, i, j + 1, kk));
                     let vb = 0.5 * (at(v, im, j, kk) + at(v, i, j, kk));
-                    let uyp = if j + 1 < ny { at(u, i, j + 1, kk) } else { 2.0 * ut - uc };
-                    let uym = if j > 0 { at(u, i, j - 1, kk) } else { 2.0 * ub - uc };
+                    let uyp = if j + 1 < ny {
+                        at(u, i, j + 1, kk)
+                    } else {
+                        2.0 * ut - uc
+                    };
+                    let uym = if j > 0 {
+                        at(u, i, j - 1, kk)
+                    } else {
+                        2.0 * ub - uc
+                    };
                     adv += vt * 0.5 * (uc + uyp) - vb * 0.5 * (uym + uc);
                     let wt = 0.5 * (at(w, im, j, kp) + at(w, i, j, kp));
                     let wb = 0.5 * (at(w, im, j, kk) + at(w, i, j, kk));
@@ -92,8 +102,8 @@ pub(crate) fn rhs_u(
                         * ih2;
                     let dpdx = (at(p, i, j, kk) - at(p, im, j, kk)) * ih;
                     let gpv = g_prev[grid.idx(i, j, kk)];
-                    let mut r = uc
-                        + k.dt * (-dpdx + k.ab_new * gi + k.ab_old * gpv + k.nu_half * lap);
+                    let mut r =
+                        uc + k.dt * (-dpdx + k.ab_new * gi + k.ab_old * gpv + k.nu_explicit * lap);
                     if j == 0 {
                         r += beta * 2.0 * ub * ih2;
                     }
@@ -158,8 +168,7 @@ pub(crate) fn rhs_v(
                     adv += wt * 0.5 * (vc + vzp) - wb * 0.5 * (vzm + vc);
                     let mut gi = -adv * ih;
                     if let Some(c) = conf {
-                        let div = c.edge_xy(ip, j, kk) - c.edge_xy(i, j, kk)
-                            + c.get(YY, i, j, kk)
+                        let div = c.edge_xy(ip, j, kk) - c.edge_xy(i, j, kk) + c.get(YY, i, j, kk)
                             - c.get(YY, i, j - 1, kk)
                             + c.edge_yz(i, j, kp)
                             - c.edge_yz(i, j, kk);
@@ -170,7 +179,7 @@ pub(crate) fn rhs_v(
                     let gpv = g_prev[grid.idx(i, j, kk)];
                     g[kk * nx + i] = gi;
                     rhs[kk * nx + i] =
-                        vc + k.dt * (-dpdy + k.ab_new * gi + k.ab_old * gpv + k.nu_half * lap);
+                        vc + k.dt * (-dpdy + k.ab_new * gi + k.ab_old * gpv + k.nu_explicit * lap);
                 }
             }
         });
@@ -233,7 +242,7 @@ pub(crate) fn rhs_w(
                     let gpv = g_prev[grid.idx(i, j, kk)];
                     g[kk * nx + i] = gi;
                     rhs[kk * nx + i] =
-                        wc + k.dt * (-dpdz + k.ab_new * gi + k.ab_old * gpv + k.nu_half * lap);
+                        wc + k.dt * (-dpdz + k.ab_new * gi + k.ab_old * gpv + k.nu_explicit * lap);
                 }
             }
         });

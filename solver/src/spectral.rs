@@ -148,6 +148,13 @@ impl SpectralSolver {
             + self.scratch.len() * self.ny * self.nz * 8
     }
 
+    /// Bytes [`SpectralSolver::new`] will allocate for these dimensions in the current thread
+    /// pool (the FFT scratch of a few rows is left out).
+    pub fn estimate_bytes(nx: usize, ny: usize, nz: usize) -> usize {
+        2 * (nx / 2 + 1) * ny * nz * std::mem::size_of::<Complex64>()
+            + rayon::current_num_threads().max(1) * ny * nz * 8
+    }
+
     /// Solves `op · x = rhs` in place: `data` holds the right-hand side on entry and the
     /// solution on return. Its length fixes the number of planes in y (at most the planned `ny`).
     pub fn solve(&mut self, data: &mut [f64], op: Operator) {
@@ -241,7 +248,8 @@ impl SpectralSolver {
                 .zip(half_buf.par_chunks_mut(nz * nkx))
                 .for_each(|(plane, half)| {
                     with_scratch(scratch, ny, nz, c2r.get_scratch_len(), |s| {
-                        for (row, spec) in plane.chunks_exact_mut(nx).zip(half.chunks_exact_mut(nkx))
+                        for (row, spec) in
+                            plane.chunks_exact_mut(nx).zip(half.chunks_exact_mut(nkx))
                         {
                             // The mean and Nyquist coefficients of a real row are real; drop the
                             // round-off the z-transforms left in their imaginary parts.
@@ -421,7 +429,11 @@ pub fn apply_operator(
                     YBoundary::DirichletFace => 0.0,
                 };
                 let ym = if j == 0 { ghost(c) } else { at(i, j - 1, k) };
-                let yp = if j == ny - 1 { ghost(c) } else { at(i, j + 1, k) };
+                let yp = if j == ny - 1 {
+                    ghost(c)
+                } else {
+                    at(i, j + 1, k)
+                };
                 let lap = (xm + xp + ym + yp + zm + zp - 6.0 * c) * h2inv;
                 out[(j * nz + k) * nx + i] = a * c + b * lap;
             }

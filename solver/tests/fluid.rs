@@ -73,7 +73,10 @@ fn newtonian_startup_converges_at_second_order_in_space() {
     for w in errs.windows(2) {
         let order = (w[0] / w[1]).log2();
         println!("order {order:.3}");
-        assert!((1.8..=2.2).contains(&order), "order {order}, errors {errs:?}");
+        assert!(
+            (1.8..=2.2).contains(&order),
+            "order {order}, errors {errs:?}"
+        );
     }
     assert!(errs[2] < 1e-4);
 }
@@ -128,7 +131,10 @@ fn oldroyd_b_startup_follows_the_modal_solution_through_the_overshoot() {
         fluid: Fluid {
             re: 0.5,
             eta_r: 0.091,
-            polymer: Some(Polymer { de: 1.0, alpha: 0.0 }),
+            polymer: Some(Polymer {
+                de: 1.0,
+                alpha: 0.0,
+            }),
         },
         initial: InitialFlow::Rest,
         dt: 1e-4,
@@ -142,7 +148,9 @@ fn oldroyd_b_startup_follows_the_modal_solution_through_the_overshoot() {
         let conf = s.conf.as_ref().unwrap();
         let plane = grid.plane();
         let cxy = |j: usize| {
-            conf[(6 * j + XY) * plane..(6 * j + XY + 1) * plane].iter().sum::<f64>()
+            conf[(6 * j + XY) * plane..(6 * j + XY + 1) * plane]
+                .iter()
+                .sum::<f64>()
                 / plane as f64
         };
         let e = [
@@ -150,7 +158,10 @@ fn oldroyd_b_startup_follows_the_modal_solution_through_the_overshoot() {
             (at_y(&grid, cxy, 0.25) - bxy25).abs(),
             (at_y(&grid, u, 0.375) - u375).abs(),
         ];
-        println!("t = {t}: errors u(0.25) {:.2e}, B_xy(0.25) {:.2e}, u(0.375) {:.2e}", e[0], e[1], e[2]);
+        println!(
+            "t = {t}: errors u(0.25) {:.2e}, B_xy(0.25) {:.2e}, u(0.375) {:.2e}",
+            e[0], e[1], e[2]
+        );
         worst = worst.max(e[0]).max(e[1]).max(e[2]);
     }
     assert!(worst < 1e-3, "largest error {worst:e}");
@@ -192,13 +203,19 @@ fn constitutive_kernel_matches_homogeneous_startup_at_first_order() {
         let (o1, o2) = ((e1 / e2).log2(), (e2 / e3).log2());
         println!("De = {de}, t = {t}: errors {e1:.2e} {e2:.2e} {e3:.2e}, orders {o1:.3} {o2:.3}");
         assert!(e3 < 2e-3, "error {e3:e}");
-        assert!((0.9..=1.1).contains(&o1) && (0.9..=1.1).contains(&o2), "orders {o1} {o2}");
+        assert!(
+            (0.9..=1.1).contains(&o1) && (0.9..=1.1).contains(&o2),
+            "orders {o1} {o2}"
+        );
     }
     // Oldroyd-B exact at De = 1, t = 1 (α = 0 skips the quadratic term)
     let mut l = [[0.0; 3]; 3];
     l[0][1] = 1.0;
     let mut c = [0.0; 6];
-    let p = Polymer { de: 1.0, alpha: 0.0 };
+    let p = Polymer {
+        de: 1.0,
+        alpha: 0.0,
+    };
     for _ in 0..10000 {
         update_point(&mut c, &l, &[0.0; 6], 1e-4, &p);
     }
@@ -238,5 +255,64 @@ fn giesekus_couette_reaches_the_steady_viscometric_functions() {
         );
         assert!(es < 5e-3 && en < 5e-3);
         assert!(s.min_eig_b > 0.0);
+    }
+}
+
+#[test]
+fn plans_allocate_only_what_the_fluid_needs() {
+    let grid = Grid::new(8, 8, 8, 0.125);
+    let n = grid.cells();
+    let extra_v = 4 * grid.plane(); // v, G_v (twice) and rhs_v carry one more plane
+    let fluids = [
+        ("newtonian", Fluid::newtonian(0.5), 14),
+        (
+            "oldroyd-b",
+            Fluid {
+                re: 0.5,
+                eta_r: 0.091,
+                polymer: Some(Polymer {
+                    de: 1.0,
+                    alpha: 0.0,
+                }),
+            },
+            26,
+        ),
+        (
+            "giesekus",
+            Fluid {
+                re: 0.5,
+                eta_r: 0.091,
+                polymer: Some(Polymer {
+                    de: 1.0,
+                    alpha: 0.2,
+                }),
+            },
+            26,
+        ),
+    ];
+    for (name, fluid, fields) in fluids {
+        let cfg = ModelConfig {
+            grid,
+            fluid,
+            initial: InitialFlow::Couette,
+            dt: 1e-3,
+        };
+        let mut model = Model::new(cfg).unwrap();
+        model.step(); // allocates G previous
+        let plan = model.plan();
+        assert_eq!(
+            plan,
+            cfg.plan(),
+            "{name}: the estimate is what gets allocated"
+        );
+        assert_eq!(plan.model, name);
+        assert_eq!(plan.field_bytes, (fields * n + extra_v) * 8, "{name}");
+        let conf_stage = plan.stages.iter().any(|s| s.starts_with("conformation"));
+        assert_eq!(conf_stage, name != "newtonian", "{name}: {:?}", plan.stages);
+        let has_conf = model.state().conf.is_some();
+        assert_eq!(has_conf, name != "newtonian");
+        if name == "oldroyd-b" {
+            assert!(plan.stages.iter().any(|s| s.contains("no quadratic term")));
+        }
     }
 }

@@ -47,8 +47,15 @@ fn inverts_the_discrete_operator_to_round_off() {
         let mut back = vec![0.0; len];
         apply_operator((nx, planes, nz), h, op, &x, &mut back);
         let scale = max_abs(&rhs);
-        let err = back.iter().zip(&rhs).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
-        assert!(err < 1e-12 * scale.max(1.0), "{ybc:?} a={a} b={b}: residual {err:e}");
+        let err = back
+            .iter()
+            .zip(&rhs)
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            err < 1e-12 * scale.max(1.0),
+            "{ybc:?} a={a} b={b}: residual {err:e}"
+        );
     }
 }
 
@@ -68,7 +75,11 @@ fn singular_poisson_mode_returns_the_zero_mean_solution() {
     apply_operator((nx, ny, nz), h, op, &exact, &mut rhs);
     let mut x = rhs.clone();
     solver.solve(&mut x, op);
-    let err = x.iter().zip(&exact).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
+    let err = x
+        .iter()
+        .zip(&exact)
+        .map(|(p, q)| (p - q).abs())
+        .fold(0.0, f64::max);
     assert!(err < 1e-12, "error {err:e}");
     let m = x.iter().sum::<f64>() / x.len() as f64;
     assert!(m.abs() < 1e-14, "mean {m:e}");
@@ -113,7 +124,11 @@ fn moving_wall_rows_reproduce_the_linear_couette_profile() {
 /// `n³` grid of the unit box.
 fn mms_error(n: usize, ybc: YBoundary, a: f64, b: f64) -> f64 {
     let h = 1.0 / n as f64;
-    let planes = if ybc == YBoundary::DirichletFace { n - 1 } else { n };
+    let planes = if ybc == YBoundary::DirichletFace {
+        n - 1
+    } else {
+        n
+    };
     let y_of = |j: usize| match ybc {
         YBoundary::DirichletFace => -0.5 + (j + 1) as f64 * h,
         _ => -0.5 + (j as f64 + 0.5) * h,
@@ -157,11 +172,17 @@ fn manufactured_solutions_converge_at_second_order() {
         (YBoundary::DirichletCell, 1.0, -0.05),
         (YBoundary::DirichletFace, 1.0, -0.05),
     ] {
-        let errs: Vec<f64> = [16, 32, 64].iter().map(|&n| mms_error(n, ybc, a, b)).collect();
+        let errs: Vec<f64> = [16, 32, 64]
+            .iter()
+            .map(|&n| mms_error(n, ybc, a, b))
+            .collect();
         for w in errs.windows(2) {
             let order = (w[0] / w[1]).log2();
             println!("{ybc:?}: errors {errs:?}, order {order:.3}");
-            assert!((1.8..=2.2).contains(&order), "{ybc:?}: order {order} ({errs:?})");
+            assert!(
+                (1.8..=2.2).contains(&order),
+                "{ybc:?}: order {order} ({errs:?})"
+            );
         }
     }
 }

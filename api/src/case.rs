@@ -1,0 +1,331 @@
+//! The case as submitted: one struct per section of the document (see `docs/case-format.md`).
+//!
+//! These types only describe the shape of the document. Whether the numbers make a runnable
+//! simulation is decided by [`Case::validate`](crate::Case::validate), which turns a `Case` into
+//! a [`ResolvedCase`](crate::ResolvedCase) with every default and preset applied.
+
+use serde::de::{self, Unexpected, Visitor};
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+use std::fmt;
+
+/// One simulation: a scene (domain, walls, fluid, particles) plus numerics and run control.
+///
+/// `flow`, `fluid` and `run` are required sections; the others have defaults. Unknown fields
+/// are refused everywhere, so a typo never goes unnoticed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Case {
+    /// Free text naming the case.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
+    /// The periodic box between the walls.
+    #[serde(default)]
+    pub domain: Domain,
+    /// The imposed flow.
+    pub flow: Flow,
+    /// The constitutive model of the suspending fluid.
+    pub fluid: Fluid,
+    /// The state at t = 0.
+    #[serde(default)]
+    pub initial: Initial,
+    /// Grid and time step.
+    #[serde(default)]
+    pub numerics: Numerics,
+    /// Run control: end time and output intervals.
+    pub run: Run,
+    /// Explicitly placed particles.
+    ///
+    /// Pairwise overlap of these particles is not checked by [`Case::validate`]: it needs the
+    /// solver's ellipsoid distance, and the solver checks it when the run is planned.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub particles: Vec<Particle>,
+    /// Particles placed at random (without overlap) by the solver.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub random_particles: Option<RandomParticles>,
+}
+
+/// The computational box: x in `[0, lx)` periodic (flow direction), y in `[-ly/2, ly/2]`
+/// between the walls (gradient direction), z in `[0, lz)` periodic (vorticity direction).
+/// Lengths are in units of the gap H.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Domain {
+    /// Period in x. Default 1.
+    #[serde(default = "one")]
+    pub lx: f64,
+    /// Distance between the walls. Default 1.
+    #[serde(default = "one")]
+    pub ly: f64,
+    /// Period in z. Default 1.
+    #[serde(default = "one")]
+    pub lz: f64,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+impl Default for Domain {
+    fn default() -> Self {
+        Self {
+            lx: 1.0,
+            ly: 1.0,
+            lz: 1.0,
+        }
+    }
+}
+
+/// The imposed flow. The walls move at +1/2 (top) and -1/2 (bottom) in x: fixed by the scaling.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Flow {
+    /// Reynolds number `rho U_c H / eta_0`.
+    pub re: f64,
+}
+
+/// The suspending fluid as written in the case; which fields are required depends on `model`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Fluid {
+    /// The constitutive model.
+    pub model: FluidModel,
+    /// Deborah number `lambda U_c / H`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub de: Option<f64>,
+    /// Giesekus mobility factor.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub alpha: Option<f64>,
+    /// Solvent viscosity ratio `eta_s / eta_0`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eta_r: Option<f64>,
+}
+
+/// The constitutive model of the fluid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FluidModel {
+    /// A Newtonian fluid of viscosity `eta_0`.
+    Newtonian,
+    /// Oldroyd-B: a Newtonian solvent plus an upper-convected Maxwell polymer.
+    OldroydB,
+    /// Giesekus: Oldroyd-B with the quadratic mobility term `alpha`.
+    Giesekus,
+}
+
+impl FluidModel {
+    /// The name as written in a case (`"oldroyd-b"`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Newtonian => "newtonian",
+            Self::OldroydB => "oldroyd-b",
+            Self::Giesekus => "giesekus",
+        }
+    }
+}
+
+impl fmt::Display for FluidModel {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// The state at t = 0.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Initial {
+    /// The initial velocity field (the conformation tensor starts at `B = I` in both cases).
+    #[serde(default)]
+    pub flow: InitialFlow,
+}
+
+/// The initial velocity field.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum InitialFlow {
+    /// The undisturbed Couette profile `u = y` (the default).
+    #[default]
+    Couette,
+    /// Fluid at rest, `u = 0`: the start-up of the flow.
+    Rest,
+}
+
+/// Grid and time step. Explicit fields override the preset named by `fidelity`.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Numerics {
+    /// A preset for `cells` and `dt`; `standard` when neither it nor the fields are given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fidelity: Option<Fidelity>,
+    /// Cells across the gap; `h = ly / cells` in all three directions.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cells: Option<u32>,
+    /// The time step: a number, or `"auto"` (the largest stable step).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dt: Option<TimeStep>,
+    /// Spacing of the Lagrangian nodes on a particle surface, in units of `h`. Default 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lagrangian_spacing: Option<f64>,
+}
+
+/// A named set of numerics: cells across the gap and time step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Fidelity {
+    /// 32 cells across the gap, `dt = "auto"`: quick looks.
+    Draft,
+    /// 64 cells across the gap, `dt = "auto"`: the default.
+    Standard,
+    /// The paper's resolution: 128 cells across the gap, `dt = 5e-4`.
+    Paper,
+}
+
+impl Fidelity {
+    /// Cells across the gap of this preset.
+    pub fn cells(self) -> u32 {
+        match self {
+            Self::Draft => 32,
+            Self::Standard => 64,
+            Self::Paper => 128,
+        }
+    }
+
+    /// Time step of this preset.
+    pub fn dt(self) -> TimeStep {
+        match self {
+            Self::Draft | Self::Standard => TimeStep::Auto,
+            Self::Paper => TimeStep::Fixed(5e-4),
+        }
+    }
+
+    /// The name as written in a case (`"paper"`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Draft => "draft",
+            Self::Standard => "standard",
+            Self::Paper => "paper",
+        }
+    }
+}
+
+/// The time step: written as the string `"auto"` or as a number.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum TimeStep {
+    /// The largest stable step, chosen by the solver when the run is planned.
+    Auto,
+    /// A fixed step (must be positive; checked by validation).
+    Fixed(f64),
+}
+
+impl Serialize for TimeStep {
+    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        match *self {
+            Self::Auto => serializer.serialize_str("auto"),
+            Self::Fixed(dt) => serializer.serialize_f64(dt),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for TimeStep {
+    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        deserializer.deserialize_any(TimeStepVisitor)
+    }
+}
+
+struct TimeStepVisitor;
+
+impl Visitor<'_> for TimeStepVisitor {
+    type Value = TimeStep;
+
+    fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str("the string \"auto\" or a positive number")
+    }
+
+    fn visit_str<E: de::Error>(self, v: &str) -> Result<TimeStep, E> {
+        if v == "auto" {
+            Ok(TimeStep::Auto)
+        } else {
+            Err(E::invalid_value(Unexpected::Str(v), &self))
+        }
+    }
+
+    fn visit_f64<E: de::Error>(self, v: f64) -> Result<TimeStep, E> {
+        Ok(TimeStep::Fixed(v))
+    }
+
+    // Integers are accepted as numbers (`dt = 1` in TOML is an integer), as serde does for
+    // every `f64` field.
+    fn visit_i64<E: de::Error>(self, v: i64) -> Result<TimeStep, E> {
+        Ok(TimeStep::Fixed(v as f64))
+    }
+
+    fn visit_u64<E: de::Error>(self, v: u64) -> Result<TimeStep, E> {
+        Ok(TimeStep::Fixed(v as f64))
+    }
+}
+
+impl fmt::Display for TimeStep {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Auto => f.write_str("auto"),
+            Self::Fixed(dt) => write!(f, "{dt:?}"),
+        }
+    }
+}
+
+/// Run control. Times are in units of `H / U_c`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Run {
+    /// Simulated time at which the run ends.
+    pub t_end: f64,
+    /// Time between progress samples (series rows, SSE events). Default `min(0.1, t_end)`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sample_every: Option<f64>,
+    /// Time between checkpoints of a service run. Default 10.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checkpoint_every: Option<f64>,
+}
+
+/// One explicitly placed rigid prolate spheroid (`a = b` is a sphere).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Particle {
+    /// Semi-major axis (along the symmetry axis).
+    pub a: f64,
+    /// Semi-minor axis.
+    pub b: f64,
+    /// Centre `[x, y, z]`.
+    pub position: [f64; 3],
+    /// Direction of the major axis; normalised by validation.
+    pub orientation: [f64; 3],
+    /// Which motions the particle is free to make. Default free.
+    #[serde(default)]
+    pub motion: Motion,
+}
+
+/// Which motions a particle is free to make.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Motion {
+    /// Translates and rotates with the flow (the default).
+    #[default]
+    Free,
+    /// Rotates freely; the centre is held in place.
+    FixedCenter,
+    /// Neither translates nor rotates.
+    Fixed,
+}
+
+/// `count` identical particles placed at random, without overlap, by the solver.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RandomParticles {
+    /// How many particles.
+    pub count: u32,
+    /// Semi-major axis.
+    pub a: f64,
+    /// Semi-minor axis.
+    pub b: f64,
+    /// Seed of the placement: the same seed gives the same placement on any machine.
+    pub seed: u64,
+}

@@ -1,0 +1,215 @@
+//! Property: any case built from valid ranges validates, and its canonical JSON is a fixed
+//! point of reading and writing (as is the TOML form and the resolved case's JSON).
+
+use proptest::prelude::*;
+use shearflow_api::{
+    Case, Domain, Fidelity, Flow, Fluid, FluidModel, Initial, InitialFlow, Motion, Numerics,
+    Particle, RandomParticles, ResolvedCase, Run, TimeStep,
+};
+
+/// A domain whose lx and lz are whole multiples of h = ly / cells, with lx, lz >= 0.4 ly.
+fn domain_and_cells() -> impl Strategy<Value = (Domain, u32)> {
+    (0.5_f64..2.0, 4_u32..=96)
+        .prop_flat_map(|(ly, cells)| {
+            let lowest = (cells / 2).max(2);
+            (
+                Just(ly),
+                Just(cells),
+                lowest..=2 * cells,
+                lowest..=2 * cells,
+            )
+        })
+        .prop_map(|(ly, cells, kx, kz)| {
+            let h = ly / f64::from(cells);
+            let domain = Domain {
+                lx: f64::from(kx) * h,
+                ly,
+                lz: f64::from(kz) * h,
+            };
+            (domain, cells)
+        })
+}
+
+fn fluid() -> impl Strategy<Value = Fluid> {
+    prop_oneof![
+        (
+            prop::option::of(Just(0.0)),
+            prop::option::of(0.01_f64..=1.0)
+        )
+            .prop_map(|(de, eta_r)| Fluid {
+                model: FluidModel::Newtonian,
+                de,
+                alpha: None,
+                eta_r,
+            }),
+        (
+            0.0_f64..=1000.0,
+            prop::option::of(Just(0.0)),
+            0.001_f64..=1.0
+        )
+            .prop_map(|(de, alpha, eta_r)| Fluid {
+                model: FluidModel::OldroydB,
+                de: Some(de),
+                alpha,
+                eta_r: Some(eta_r),
+            }),
+        (0.0_f64..=1000.0, 0.001_f64..=0.5, 0.001_f64..=1.0).prop_map(|(de, alpha, eta_r)| {
+            Fluid {
+                model: FluidModel::Giesekus,
+                de: Some(de),
+                alpha: Some(alpha),
+                eta_r: Some(eta_r),
+            }
+        }),
+    ]
+}
+
+fn numerics(cells: u32) -> impl Strategy<Value = Numerics> {
+    let fidelity = prop::option::of(prop_oneof![
+        Just(Fidelity::Draft),
+        Just(Fidelity::Standard),
+        Just(Fidelity::Paper),
+    ]);
+    let dt = prop::option::of(prop_oneof![
+        Just(TimeStep::Auto),
+        (1e-6_f64..1.0).prop_map(TimeStep::Fixed),
+    ]);
+    let spacing = prop::option::of(0.26_f64..=2.0);
+    (fidelity, dt, spacing).prop_map(move |(fidelity, dt, lagrangian_spacing)| Numerics {
+        fidelity,
+        cells: Some(cells),
+        dt,
+        lagrangian_spacing,
+    })
+}
+
+fn run() -> impl Strategy<Value = Run> {
+    (
+        0.01_f64..=1e7,
+        prop::option::of(0.001_f64..=1.0),
+        prop::option::of(0.01_f64..=100.0),
+    )
+        .prop_map(|(t_end, fraction, checkpoint_every)| Run {
+            t_end,
+            // fraction <= 1, so fraction * t_end <= t_end exactly.
+            sample_every: fraction.map(|f| f * t_end),
+            checkpoint_every,
+        })
+}
+
+fn motion() -> impl Strategy<Value = Motion> {
+    prop_oneof![
+        Just(Motion::Free),
+        Just(Motion::FixedCenter),
+        Just(Motion::Fixed)
+    ]
+}
+
+/// A particle well inside the walls, no longer than 0.36 ly (< lx, lz).
+fn particle(domain: Domain) -> impl Strategy<Value = Particle> {
+    let Domain { lx, ly, lz } = domain;
+    let direction = prop_oneof![-1.0_f64..=1.0, Just(0.0)];
+    (
+        0.02_f64..=0.06,
+        1.0_f64..=3.0,
+        0.0..1.0_f64,
+        -1.0_f64..=1.0,
+        0.0..1.0_f64,
+        [direction.clone(), direction.clone(), direction],
+        motion(),
+    )
+        .prop_filter("orientation must not be zero", |(_, _, _, _, _, p, _)| {
+            p.iter().any(|&x| x != 0.0)
+        })
+        .prop_map(move |(b, aspect, fx, fy, fz, orientation, motion)| {
+            let b = b * ly;
+            let a = (aspect * b).max(b);
+            // |y| + a stays below ly/2 - 0.01 ly: no wall is touched in any orientation.
+            let y_max = ly / 2.0 - a - 0.01 * ly;
+            Particle {
+                a,
+                b,
+                position: [fx * lx, fy * y_max, fz * lz],
+                orientation,
+                motion,
+            }
+        })
+}
+
+fn random_particles(ly: f64) -> impl Strategy<Value = Option<RandomParticles>> {
+    prop::option::of(
+        (
+            1_u32..=50,
+            0.01_f64..=0.02,
+            1.0_f64..=3.0,
+            0..=i64::MAX as u64,
+        )
+            .prop_map(move |(count, b, aspect, seed)| {
+                let b = b * ly;
+                RandomParticles {
+                    count,
+                    a: (aspect * b).max(b),
+                    b,
+                    seed,
+                }
+            }),
+    )
+}
+
+fn case() -> impl Strategy<Value = Case> {
+    domain_and_cells().prop_flat_map(|(domain, cells)| {
+        (
+            prop::option::of("\\PC{0,16}"),
+            0.001_f64..=1e4,
+            fluid(),
+            prop_oneof![Just(InitialFlow::Couette), Just(InitialFlow::Rest)],
+            numerics(cells),
+            run(),
+            prop::collection::vec(particle(domain), 0..=3),
+            random_particles(domain.ly),
+        )
+            .prop_map(
+                move |(name, re, fluid, initial, numerics, run, particles, random_particles)| {
+                    Case {
+                        name,
+                        domain,
+                        flow: Flow { re },
+                        fluid,
+                        initial: Initial { flow: initial },
+                        numerics,
+                        run,
+                        particles,
+                        random_particles,
+                    }
+                },
+            )
+    })
+}
+
+proptest! {
+    #[test]
+    fn valid_cases_validate_and_canonical_json_is_a_fixed_point(case in case()) {
+        let resolved = match case.validate() {
+            Ok(resolved) => resolved,
+            Err(problems) => {
+                return Err(TestCaseError::fail(format!("refused: {problems:#?}\n{case:#?}")));
+            }
+        };
+
+        let json = case.canonical_json();
+        let back = Case::from_json_str(&json).expect("canonical JSON reads back");
+        prop_assert_eq!(&back, &case);
+        prop_assert_eq!(back.canonical_json(), json);
+
+        let toml = case.to_toml_string().expect("writes TOML");
+        let from_toml = Case::from_toml_str(&toml).expect("TOML reads back");
+        prop_assert_eq!(&from_toml, &case, "{}", toml);
+        prop_assert_eq!(from_toml.hash(), case.hash());
+
+        let resolved_json = resolved.canonical_json();
+        let resolved_back = ResolvedCase::from_json_str(&resolved_json).expect("reads back");
+        prop_assert_eq!(resolved_back.canonical_json(), resolved_json);
+        prop_assert_eq!(&resolved_back, &resolved);
+        prop_assert_eq!(back.validate().expect("still valid").hash(), resolved.hash());
+    }
+}

@@ -1,0 +1,210 @@
+//! `shearflow`: run, validate and benchmark simulation cases.
+
+mod bench;
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use shearflow_api::{Case, CaseError, Problem};
+use shearflow_runner::{Outcome, Resources, RunOptions, RunPlan};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "shearflow",
+    version,
+    about = "Particle-laden viscoelastic Couette flow"
+)]
+struct Cli {
+    /// Log format on stderr.
+    #[arg(long, value_enum, default_value_t = LogFormat::Text, global = true)]
+    log_format: LogFormat,
+    /// Solver threads (default: RAYON_NUM_THREADS, else every core).
+    #[arg(long, global = true)]
+    threads: Option<usize>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Run a case (TOML or JSON) and write series.csv and provenance.json into DIR.
+    Run {
+        /// The case file.
+        case: PathBuf,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Check a case: print every problem, or the plan of the run.
+    Validate {
+        /// The case file.
+        case: PathBuf,
+        /// Print the plan as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Measure the solver: ns per cell per step for each grid, model and thread count.
+    Bench(bench::BenchArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_logging(cli.log_format);
+    if let Some(n) = cli.threads
+        && let Err(e) = rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build_global()
+    {
+        eprintln!("error: setting {n} threads: {e}");
+        return ExitCode::from(2);
+    }
+    let result = match cli.command {
+        Command::Run { case, out, quiet } => run(&case, &out, quiet),
+        Command::Validate { case, json } => validate(&case, json),
+        Command::Bench(args) => bench::bench(&args).map(|()| ExitCode::SUCCESS),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn init_logging(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    match format {
+        LogFormat::Text => builder.init(),
+        LogFormat::Json => builder.json().init(),
+    }
+}
+
+/// Reads, validates and plans a case; `Err(problems)` lists everything wrong with it.
+fn load(path: &Path) -> Result<std::result::Result<RunPlan, Vec<Problem>>> {
+    let case = match Case::from_path(path) {
+        Ok(c) => c,
+        Err(e @ CaseError::Io { .. }) => {
+            return Err(e).with_context(|| format!("reading {}", path.display()));
+        }
+        Err(e) => {
+            let problems = e.problems();
+            if problems.is_empty() {
+                return Err(e).with_context(|| format!("reading {}", path.display()));
+            }
+            return Ok(Err(problems));
+        }
+    };
+    let resolved = match case.validate() {
+        Ok(r) => r,
+        Err(problems) => return Ok(Err(problems)),
+    };
+    Ok(shearflow_runner::plan(&resolved, &Resources::detect()))
+}
+
+fn print_problems(path: &Path, problems: &[Problem]) {
+    eprintln!("{}: {} problem(s):", path.display(), problems.len());
+    for p in problems {
+        eprintln!("  {p}");
+    }
+}
+
+fn validate(path: &Path, json: bool) -> Result<ExitCode> {
+    match load(path)? {
+        Ok(plan) => {
+            if json {
+                println!("{}", serde_json::to_string_pretty(&plan)?);
+            } else {
+                print!("{}", plan.describe());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(problems) => {
+            print_problems(path, &problems);
+            Ok(ExitCode::from(2))
+        }
+    }
+}
+
+fn run(path: &Path, out: &Path, quiet: bool) -> Result<ExitCode> {
+    let plan = match load(path)? {
+        Ok(plan) => plan,
+        Err(problems) => {
+            print_problems(path, &problems);
+            return Ok(ExitCode::from(2));
+        }
+    };
+    eprint!("{}", plan.describe());
+    eprintln!("  threads: {}", rayon::current_num_threads());
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed))
+            .context("installing the Ctrl-C handler")?;
+    }
+    let bar = if quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(plan.total_steps)
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} steps, {per_sec}, ETA {eta} {msg}",
+        )
+        .expect("valid template"),
+    );
+    let t_end = plan.case.t_end;
+    let opts = RunOptions {
+        stop,
+        on_sample: Box::new(|s| {
+            bar.set_message(format!(
+                "t = {:.4}/{t_end}, wall stress {:.5}, N1 {:.5}",
+                s.t, s.wall_shear_stress, s.n1
+            ))
+        }),
+        on_step: Box::new(|step, _t| bar.set_position(step)),
+    };
+    let report = shearflow_runner::run(&plan, out, opts)?;
+    bar.finish_and_clear();
+    eprintln!(
+        "{}: {} steps, {} samples in {:.2} s ({:.1} steps/s); outputs in {}",
+        report.outcome.name(),
+        report.steps,
+        report.samples,
+        report.wall_seconds,
+        report.steps as f64 / report.wall_seconds.max(1e-9),
+        out.display()
+    );
+    Ok(match report.outcome {
+        Outcome::Completed => ExitCode::SUCCESS,
+        Outcome::Interrupted => ExitCode::from(130),
+        Outcome::Diverged {
+            time,
+            step,
+            field,
+            cell,
+            value,
+        } => {
+            eprintln!("diverged at t = {time}, step {step}: {field} = {value} at cell {cell:?}");
+            ExitCode::from(3)
+        }
+    })
+}

@@ -1,0 +1,12 @@
+//! From a validated case to a finished run: the plan (grid, fluid, time step and which
+//! stability limit binds it, memory), the time loop with health checks, and the outputs of the
+//! contract (`series.csv`, `provenance.json`). Used by the `shearflow` CLI and, later, by the
+//! worker; it is the one place where `shearflow_api` types become `shearflow_solver` types.
+
+mod plan;
+mod provenance;
+mod run;
+
+pub use plan::{DtChoice, Resources, RunPlan, plan};
+pub use provenance::{BuildInfo, HostInfo, OutputFile, Provenance};
+pub use run::{Outcome, RunError, RunOptions, RunReport, SERIES_HEADER, run};

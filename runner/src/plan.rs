@@ -1,0 +1,231 @@
+//! The plan of a run: a resolved case turned into a solver configuration, with every numerical
+//! limit checked before anything is allocated.
+
+use serde::{Deserialize, Serialize};
+use shearflow_api::{Problem, ResolvedCase, ResolvedFluid, TimeStep};
+use shearflow_solver::params::{AUTO_SAFETY, InitialFlow as SolverInitial};
+use shearflow_solver::{Fluid, Grid, Limit, ModelConfig, Plan, Polymer, StepLimit, step_limits};
+
+/// What the machine offers a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Resources {
+    /// Memory a run may use, in bytes.
+    pub memory_bytes: u64,
+}
+
+impl Resources {
+    /// The memory this machine has available now (`MemAvailable` of /proc/meminfo), or 8 GiB
+    /// where that cannot be read.
+    pub fn detect() -> Self {
+        let available = std::fs::read_to_string("/proc/meminfo").ok().and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("MemAvailable:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|kb| kb.parse::<u64>().ok())
+                .map(|kb| kb * 1024)
+        });
+        Self {
+            memory_bytes: available.unwrap_or(8 << 30),
+        }
+    }
+}
+
+/// How the time step was chosen.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "choice", rename_all = "kebab-case")]
+pub enum DtChoice {
+    /// `dt = "auto"`: the binding limit times the safety factor, shortened so that a whole
+    /// number of steps fits each sample interval.
+    Auto {
+        /// The limit that binds.
+        binding: Limit,
+        /// Safety factor applied to it.
+        safety: f64,
+    },
+    /// A step given in the case, checked against every limit.
+    Fixed,
+}
+
+/// Everything a run needs, decided before it starts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunPlan {
+    /// The case with every default applied.
+    pub case: ResolvedCase,
+    /// Its hash (`blake3:` + hex of the canonical JSON).
+    pub case_hash: String,
+    /// The solver configuration.
+    pub model: ModelConfig,
+    /// How `model.dt` was chosen.
+    pub dt_choice: DtChoice,
+    /// Every time-step limit, smallest first (no safety factor).
+    pub limits: Vec<StepLimit>,
+    /// Steps to `t_end`.
+    pub total_steps: u64,
+    /// Steps between samples.
+    pub steps_per_sample: u64,
+    /// Stages, fields, memory.
+    pub solver: Plan,
+}
+
+impl RunPlan {
+    /// A human-readable summary (printed at the start of a run and by `shearflow validate`).
+    pub fn describe(&self) -> String {
+        let c = &self.case;
+        let g = &self.model.grid;
+        let mut s = String::new();
+        let name = c.name.as_deref().unwrap_or("(unnamed)");
+        s += &format!("case {name} ({})\n", self.case_hash);
+        s += &format!("  fluid: {} (Re = {}", self.solver.model, c.re);
+        match c.fluid {
+            ResolvedFluid::Newtonian => s += ")\n",
+            ResolvedFluid::OldroydB { de, eta_r } => {
+                s += &format!(", De = {de}, eta_r = {eta_r})\n")
+            }
+            ResolvedFluid::Giesekus { de, alpha, eta_r } => {
+                s += &format!(", De = {de}, alpha = {alpha}, eta_r = {eta_r})\n")
+            }
+        }
+        for note in &c.notes {
+            s += &format!("  note: {note}\n");
+        }
+        s += &format!(
+            "  grid: {} x {} x {} cells (h = 1/{}), {} cells\n",
+            g.nx,
+            g.ny,
+            g.nz,
+            (1.0 / g.h).round(),
+            g.cells()
+        );
+        let dt = self.model.dt;
+        match &self.dt_choice {
+            DtChoice::Auto { binding, safety } => {
+                s += &format!("  dt = {dt:.4e} (auto: {safety} x the {binding} limit)\n")
+            }
+            DtChoice::Fixed => s += &format!("  dt = {dt:.4e} (fixed)\n"),
+        }
+        for l in &self.limits {
+            s += &format!("    limit {}: dt <= {:.4e}\n", l.limit, l.dt_max);
+        }
+        s += &format!(
+            "  steps: {} to t_end = {}, a sample every {} steps\n",
+            self.total_steps, c.t_end, self.steps_per_sample
+        );
+        s += "  stages:\n";
+        for st in &self.solver.stages {
+            s += &format!("    - {st}\n");
+        }
+        s += &format!(
+            "  fields: {} arrays, {:.1} MiB (+ {:.1} MiB solver buffers)\n",
+            self.solver.fields.len(),
+            self.solver.field_bytes as f64 / 1048576.0,
+            self.solver.solver_bytes as f64 / 1048576.0
+        );
+        for f in &self.solver.fields {
+            s += &format!("    - {} ({} values)\n", f.name, f.values);
+        }
+        s
+    }
+}
+
+/// Plans a run of a validated case, or lists every reason it cannot run here.
+pub fn plan(case: &ResolvedCase, resources: &Resources) -> Result<RunPlan, Vec<Problem>> {
+    let mut problems = Vec::new();
+    if !case.particles.is_empty() {
+        problems.push(Problem::new(
+            "/particles",
+            "particles are not supported by this solver version yet (fluid only)",
+        ));
+    }
+    if case.random_particles.is_some() {
+        problems.push(Problem::new(
+            "/random_particles",
+            "particles are not supported by this solver version yet (fluid only)",
+        ));
+    }
+    let grid = Grid::new(case.nx as usize, case.ny as usize, case.nz as usize, case.h);
+    let fluid = match case.fluid {
+        ResolvedFluid::Newtonian => Fluid::newtonian(case.re),
+        ResolvedFluid::OldroydB { de, eta_r } => Fluid {
+            re: case.re,
+            eta_r,
+            polymer: Some(Polymer { de, alpha: 0.0 }),
+        },
+        ResolvedFluid::Giesekus { de, alpha, eta_r } => Fluid {
+            re: case.re,
+            eta_r,
+            polymer: Some(Polymer { de, alpha }),
+        },
+    };
+    let limits = step_limits(&grid, &fluid);
+    let sample_every = case.sample_every;
+    let (dt, dt_choice, steps_per_sample) = match case.dt {
+        TimeStep::Auto => {
+            let dt_max = limits[0].dt_max * AUTO_SAFETY;
+            let n = (sample_every / dt_max).ceil().max(1.0);
+            (
+                sample_every / n,
+                DtChoice::Auto {
+                    binding: limits[0].limit,
+                    safety: AUTO_SAFETY,
+                },
+                n as u64,
+            )
+        }
+        TimeStep::Fixed(dt) => {
+            for l in limits.iter().filter(|l| dt > l.dt_max) {
+                problems.push(Problem::new(
+                    "/numerics/dt",
+                    format!(
+                        "dt = {dt} exceeds the {} stability limit dt <= {:.4e} on this grid; use a smaller dt or dt = \"auto\"",
+                        l.limit, l.dt_max
+                    ),
+                ));
+            }
+            (
+                dt,
+                DtChoice::Fixed,
+                (sample_every / dt).round().max(1.0) as u64,
+            )
+        }
+    };
+    let total_steps = (case.t_end / dt - 1e-9).ceil().max(1.0) as u64;
+    let model = ModelConfig {
+        grid,
+        fluid,
+        initial: match case.initial_flow {
+            shearflow_api::InitialFlow::Couette => SolverInitial::Couette,
+            shearflow_api::InitialFlow::Rest => SolverInitial::Rest,
+        },
+        dt,
+    };
+    if let Err(e) = model.check() {
+        for p in e.problems {
+            problems.push(Problem::new("", p));
+        }
+    }
+    let solver = model.plan();
+    let need = solver.bytes() as u64;
+    if need > resources.memory_bytes {
+        problems.push(Problem::new(
+            "/numerics/cells",
+            format!(
+                "the run needs {:.2} GiB but {:.2} GiB are available; use fewer cells",
+                need as f64 / (1u64 << 30) as f64,
+                resources.memory_bytes as f64 / (1u64 << 30) as f64
+            ),
+        ));
+    }
+    if !problems.is_empty() {
+        return Err(problems);
+    }
+    Ok(RunPlan {
+        case_hash: case.hash(),
+        case: case.clone(),
+        model,
+        dt_choice,
+        limits,
+        total_steps,
+        steps_per_sample,
+        solver,
+    })
+}

@@ -1,0 +1,254 @@
+//! Runs through the whole pipeline: case text → validation → plan → run → outputs.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use shearflow_api::{Case, Problem};
+use shearflow_runner::{Outcome, Provenance, Resources, RunOptions, RunPlan, plan, run};
+
+fn plan_of(toml: &str) -> Result<RunPlan, Vec<Problem>> {
+    let case = Case::from_toml_str(toml).map_err(|e| e.problems())?;
+    let resolved = case.validate()?;
+    plan(&resolved, &Resources::detect())
+}
+
+/// A thin-channel case (4 cells in x and z): the flow is one-dimensional.
+fn thin_case(fluid: &str, re: f64, cells: u32, t_end: f64, initial: &str) -> String {
+    let l = 4.0 / cells as f64;
+    format!(
+        r#"
+[domain]
+lx = {l}
+lz = {l}
+[flow]
+re = {re}
+[fluid]
+{fluid}
+[initial]
+flow = "{initial}"
+[numerics]
+cells = {cells}
+dt = "auto"
+[run]
+t_end = {t_end}
+sample_every = {sample}
+"#,
+        sample = t_end / 20.0
+    )
+}
+
+fn series_rows(dir: &std::path::Path) -> Vec<Vec<f64>> {
+    let text = std::fs::read_to_string(dir.join("series.csv")).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next().unwrap(), shearflow_runner::SERIES_HEADER);
+    lines
+        .map(|l| l.split(',').map(|x| x.parse::<f64>().unwrap()).collect())
+        .collect()
+}
+
+/// Each extreme of solver.md §8.2 / issue 2 either runs to t_end with finite, bounded,
+/// positive-definite B, or is refused up front naming the limit.
+#[test]
+fn extremes_run_stably_or_are_refused() {
+    let giesekus = |de: f64, alpha: f64, eta_r: f64| {
+        format!("model = \"giesekus\"\nde = {de}\nalpha = {alpha}\neta_r = {eta_r}")
+    };
+    let oldroyd = |de: f64| format!("model = \"oldroyd-b\"\nde = {de}\neta_r = 0.091");
+    let cases: Vec<(&str, String)> = vec![
+        (
+            "De = 1e-3",
+            thin_case(&giesekus(1e-3, 0.2, 0.091), 0.5, 16, 1.0, "rest"),
+        ),
+        (
+            "De = 0.02",
+            thin_case(&giesekus(0.02, 0.2, 0.091), 0.5, 16, 1.0, "rest"),
+        ),
+        (
+            "De = 20",
+            thin_case(&giesekus(20.0, 0.2, 0.091), 0.5, 16, 10.0, "rest"),
+        ),
+        (
+            "eta_r = 0.01",
+            thin_case(&giesekus(1.0, 0.2, 0.01), 0.5, 16, 4.0, "rest"),
+        ),
+        (
+            "eta_r = 1",
+            thin_case(&giesekus(1.0, 0.2, 1.0), 0.5, 16, 4.0, "rest"),
+        ),
+        (
+            "alpha = 0 (Oldroyd-B)",
+            thin_case(&oldroyd(1.0), 0.5, 16, 4.0, "rest"),
+        ),
+        (
+            "Oldroyd-B De = 20",
+            thin_case(&oldroyd(20.0), 0.5, 16, 10.0, "rest"),
+        ),
+        (
+            "alpha = 0.5",
+            thin_case(&giesekus(1.0, 0.5, 0.091), 0.5, 16, 4.0, "rest"),
+        ),
+        (
+            "Re = 1e-3",
+            thin_case(&giesekus(1.0, 0.2, 0.091), 1e-3, 16, 1.0, "rest"),
+        ),
+        (
+            "Re = 50",
+            thin_case(&giesekus(1.0, 0.2, 0.091), 50.0, 16, 4.0, "rest"),
+        ),
+        (
+            "Newtonian Re = 1e-3",
+            thin_case("model = \"newtonian\"", 1e-3, 16, 1.0, "rest"),
+        ),
+        (
+            "Newtonian Re = 50",
+            thin_case("model = \"newtonian\"", 50.0, 16, 4.0, "rest"),
+        ),
+        (
+            "cells = 8",
+            thin_case(&giesekus(1.0, 0.2, 0.091), 0.5, 8, 4.0, "rest"),
+        ),
+        (
+            "cells = 128",
+            thin_case(&giesekus(1.0, 0.2, 0.091), 0.5, 128, 1.0, "rest"),
+        ),
+    ];
+    for (label, toml) in cases {
+        let plan = match plan_of(&toml) {
+            Ok(p) => p,
+            Err(problems) => {
+                // a refusal must say why
+                assert!(!problems.is_empty() && problems.iter().all(|p| !p.message.is_empty()));
+                println!("{label}: refused: {problems:?}");
+                continue;
+            }
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let report = run(&plan, dir.path(), RunOptions::default()).unwrap();
+        let rows = series_rows(dir.path());
+        let last = rows.last().unwrap();
+        let min_eig = rows.iter().map(|r| r[5]).fold(f64::INFINITY, f64::min);
+        let max_stress = rows
+            .iter()
+            .map(|r| r[2].abs().max(r[3].abs()))
+            .fold(0.0, f64::max);
+        println!(
+            "{label}: {} steps, dt = {:.3e} ({:?}), final wall stress {:.5}, N1 {:.5}, min eig B {:.4}, max |stress| {:.3}",
+            report.steps, plan.model.dt, plan.dt_choice, last[2], last[3], min_eig, max_stress
+        );
+        assert_eq!(report.outcome, Outcome::Completed, "{label}");
+        assert!(
+            (last[0] - plan.case.t_end).abs() < 1e-9,
+            "{label}: ended at {}",
+            last[0]
+        );
+        assert!(rows.iter().flatten().all(|x| x.is_finite()), "{label}");
+        assert!(
+            min_eig > 0.0,
+            "{label}: B lost positive definiteness ({min_eig})"
+        );
+        assert!(max_stress < 1e4, "{label}: unbounded stress {max_stress}");
+    }
+}
+
+#[test]
+fn a_fixed_dt_above_the_stability_limit_is_refused_naming_the_limit() {
+    let toml = thin_case(
+        "model = \"giesekus\"\nde = 0.001\nalpha = 0.2\neta_r = 0.091",
+        0.5,
+        16,
+        1.0,
+        "rest",
+    )
+    .replace("dt = \"auto\"", "dt = 0.01");
+    let problems = plan_of(&toml).unwrap_err();
+    assert_eq!(problems.len(), 1, "{problems:?}");
+    assert_eq!(problems[0].pointer, "/numerics/dt");
+    assert!(
+        problems[0].message.contains("elastic shear wave"),
+        "{problems:?}"
+    );
+}
+
+#[test]
+fn a_diverging_run_stops_naming_time_step_field_and_cell_and_writes_no_bad_rows() {
+    let toml = thin_case(
+        "model = \"giesekus\"\nde = 0.01\nalpha = 0.2\neta_r = 0.091",
+        0.5,
+        16,
+        2.0,
+        "rest",
+    );
+    let mut plan = plan_of(&toml).unwrap();
+    // force a step far beyond the elastic limit (bypassing validation on purpose)
+    plan.model.dt = 8.0 * plan.limits[0].dt_max;
+    plan.total_steps = (plan.case.t_end / plan.model.dt).ceil() as u64;
+    plan.steps_per_sample = 1;
+    let dir = tempfile::tempdir().unwrap();
+    let report = run(&plan, dir.path(), RunOptions::default()).unwrap();
+    match &report.outcome {
+        Outcome::Diverged {
+            time, step, field, ..
+        } => {
+            println!("diverged: {:?}", report.outcome);
+            assert!(*time > 0.0 && *step > 0 && !field.is_empty());
+        }
+        other => panic!("expected divergence, got {other:?}"),
+    }
+    let rows = series_rows(dir.path());
+    assert!(rows.iter().flatten().all(|x| x.is_finite()));
+    let prov: Provenance =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("provenance.json")).unwrap())
+            .unwrap();
+    assert_eq!(prov.outcome, report.outcome);
+}
+
+#[test]
+fn stopping_leaves_complete_outputs_and_provenance_with_matching_hashes() {
+    let toml = thin_case("model = \"newtonian\"", 0.5, 16, 1.0, "rest");
+    let plan = plan_of(&toml).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    let opts = RunOptions {
+        stop,
+        on_step: Box::new(move |step, _| {
+            if step == 25 {
+                flag.store(true, Ordering::Relaxed)
+            }
+        }),
+        ..RunOptions::default()
+    };
+    let report = run(&plan, dir.path(), opts).unwrap();
+    assert_eq!(report.outcome, Outcome::Interrupted);
+    assert_eq!(report.steps, 25);
+    let rows = series_rows(dir.path());
+    assert!(rows.len() >= 2);
+    let prov: Provenance =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("provenance.json")).unwrap())
+            .unwrap();
+    assert_eq!(prov.outcome, Outcome::Interrupted);
+    assert_eq!(prov.steps, 25);
+    assert_eq!(prov.case_hash, plan.case.hash());
+    let series = &prov.outputs["series.csv"];
+    let bytes = std::fs::read(dir.path().join("series.csv")).unwrap();
+    assert_eq!(series.bytes, bytes.len() as u64);
+    assert_eq!(
+        series.blake3,
+        format!("blake3:{}", blake3::hash(&bytes).to_hex())
+    );
+    assert!(!prov.build.git_commit.is_empty());
+    assert_eq!(prov.plan.solver.model, "newtonian");
+}
+
+#[test]
+fn particles_are_refused_until_the_solver_carries_them() {
+    let toml = thin_case("model = \"newtonian\"", 0.5, 32, 1.0, "rest")
+        .replace("lx = 0.125", "lx = 1")
+        .replace("lz = 0.125", "lz = 1")
+        + "\n[[particles]]\na = 0.1\nb = 0.05\nposition = [0.5, 0.0, 0.5]\norientation = [1, 0, 0]\n";
+    let problems = plan_of(&toml).unwrap_err();
+    assert!(
+        problems.iter().any(|p| p.pointer == "/particles"),
+        "{problems:?}"
+    );
+}
