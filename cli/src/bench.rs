@@ -29,6 +29,9 @@ pub(crate) struct BenchArgs {
     /// Print a Markdown table instead of plain columns.
     #[arg(long)]
     markdown: bool,
+    /// Also print the share of each stage (from an extra profiled block).
+    #[arg(long)]
+    profile: bool,
 }
 
 fn fluid(name: &str) -> Result<Fluid> {
@@ -73,7 +76,7 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
                 let pool = rayon::ThreadPoolBuilder::new()
                     .num_threads(threads)
                     .build()?;
-                let (best, bytes) = pool.install(|| measure(fluid, n, args));
+                let (best, bytes, stages) = pool.install(|| measure(fluid, n, args));
                 let cells = (n * n * n) as f64;
                 let ns = best * 1e9 / cells;
                 if args.markdown {
@@ -92,14 +95,34 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
                         bytes as f64 / cells
                     );
                 }
+                if let Some(st) = stages {
+                    let total: f64 = st.seconds.iter().sum();
+                    let parts: Vec<String> = shearflow_solver::STAGES
+                        .iter()
+                        .zip(st.seconds)
+                        .filter(|(_, s)| *s > 0.0)
+                        .map(|(name, s)| {
+                            format!(
+                                "{name} {:.2} ms ({:.0} %)",
+                                s * 1e3 / st.steps as f64,
+                                100.0 * s / total
+                            )
+                        })
+                        .collect();
+                    println!("    stages: {}", parts.join("; "));
+                }
             }
         }
     }
     Ok(())
 }
 
-/// Minimum seconds per step, and the model's bytes.
-fn measure(fluid: Fluid, n: usize, args: &BenchArgs) -> (f64, usize) {
+/// Minimum seconds per step, the model's bytes, and (if asked) stage times of one more block.
+fn measure(
+    fluid: Fluid,
+    n: usize,
+    args: &BenchArgs,
+) -> (f64, usize, Option<shearflow_solver::StageTimes>) {
     let grid = Grid::new(n, n, n, 1.0 / n as f64);
     let cfg = ModelConfig {
         grid,
@@ -124,5 +147,12 @@ fn measure(fluid: Fluid, n: usize, args: &BenchArgs) -> (f64, usize) {
         }
         best = best.min(t.elapsed().as_secs_f64() / steps as f64);
     }
-    (best, model.plan().bytes())
+    let stages = args.profile.then(|| {
+        model.enable_profiling();
+        for _ in 0..steps {
+            model.step();
+        }
+        model.stage_times().expect("profiling enabled")
+    });
+    (best, model.plan().bytes(), stages)
 }

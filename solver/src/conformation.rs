@@ -16,6 +16,7 @@ use rayon::prelude::*;
 
 use crate::grid::{Grid, dec, inc};
 use crate::params::{Polymer, WALL_SPEED};
+use crate::rows::{Nb, RowScratch, for_each_x, row};
 
 /// Component indices.
 pub const XX: usize = 0;
@@ -43,7 +44,11 @@ impl Conf<'_> {
         let g = self.grid;
         self.data[(6 * j + c) * g.plane() + k * g.nx + i]
     }
+}
 
+/// Per-cell edge values, used by the reference kernels of the unit tests.
+#[cfg(test)]
+impl Conf<'_> {
     /// Value on the wall below cell row 0 (`jf = 0`) or above row `ny − 1` (`jf = ny`), by
     /// linear extrapolation `(3C₀ − C₁)/2`.
     #[inline]
@@ -163,6 +168,9 @@ pub fn update_point(c: &mut [f64; 6], l: &[[f64; 3]; 3], adv: &[f64; 6], dt: f64
 }
 
 /// Advances the conformation field `old` into `new` with the velocity `(u, v, w)` at `tⁿ⁺¹`.
+///
+/// Two passes per x-row: the six advective divergences into a row buffer, then the velocity
+/// gradient and the pointwise update.
 pub(crate) fn advance(
     grid: &Grid,
     polymer: &Polymer,
@@ -172,14 +180,145 @@ pub(crate) fn advance(
     w: &[f64],
     old: &[f64],
     new: &mut [f64],
+    scratch: &RowScratch,
 ) {
     let Grid { nx, ny, nz, h } = *grid;
     let ih = 1.0 / h;
-    let conf = Conf { data: old, grid };
+    let half = 0.5 * ih;
     let plane = grid.plane();
     new.par_chunks_mut(6 * plane)
         .enumerate()
         .for_each(|(j, out)| {
+            scratch.with(|buf| {
+                let adv_rows = &mut buf[..6 * nx];
+                let jm = j.saturating_sub(1);
+                let jmm = j.saturating_sub(2);
+                let jp = (j + 1).min(ny - 1);
+                let jpp = (j + 2).min(ny - 1);
+                let (north, south) = (j + 1 < ny, j > 0);
+                for k in 0..nz {
+                    let km = dec(k, nz);
+                    let kmm = dec(km, nz);
+                    let kp = inc(k, nz);
+                    let kpp = inc(kp, nz);
+                    let ue = row(u, nx, nz, j, k);
+                    let vs = row(v, nx, nz, j, k);
+                    let vn = row(v, nx, nz, j + 1, k);
+                    let wb = row(w, nx, nz, j, k);
+                    let wt = row(w, nx, nz, j, kp);
+                    // pass 1: ∇·(u C) for each component
+                    for n in 0..6 {
+                        let c = |jj: usize, kk: usize| {
+                            let start = ((6 * jj + n) * nz + kk) * nx;
+                            &old[start..start + nx]
+                        };
+                        let (c0, cym, cymm, cyp, cypp) =
+                            (c(j, k), c(jm, k), c(jmm, k), c(jp, k), c(jpp, k));
+                        let (czm, czmm, czp, czpp) = (c(j, km), c(j, kmm), c(j, kp), c(j, kpp));
+                        let adv = &mut adv_rows[n * nx..(n + 1) * nx];
+                        for_each_x(nx, |nb| {
+                            let i = nb.i;
+                            let fx = flux(c0[nb.im], c0[i], c0[nb.ip], c0[nb.ip2], ue[nb.ip])
+                                - flux(c0[nb.im2], c0[nb.im], c0[i], c0[nb.ip], ue[i]);
+                            let fyn = if north {
+                                flux(cym[i], c0[i], cyp[i], cypp[i], vn[i])
+                            } else {
+                                0.0
+                            };
+                            let fys = if south {
+                                flux(cymm[i], cym[i], c0[i], cyp[i], vs[i])
+                            } else {
+                                0.0
+                            };
+                            let fz = flux(czm[i], c0[i], czp[i], czpp[i], wt[i])
+                                - flux(czmm[i], czm[i], c0[i], czp[i], wb[i]);
+                            adv[i] = (fx + fyn - fys + fz) * ih;
+                        });
+                    }
+                    // pass 2: velocity gradient (solver.md §4.1) and the pointwise update
+                    let u_up = north.then(|| row(u, nx, nz, j + 1, k));
+                    let u_dn = south.then(|| row(u, nx, nz, j - 1, k));
+                    let (u_zp, u_zm) = (row(u, nx, nz, j, kp), row(u, nx, nz, j, km));
+                    let (vs_zp, vn_zp) = (row(v, nx, nz, j, kp), row(v, nx, nz, j + 1, kp));
+                    let (vs_zm, vn_zm) = (row(v, nx, nz, j, km), row(v, nx, nz, j + 1, km));
+                    let w_up = north.then(|| (row(w, nx, nz, j + 1, k), row(w, nx, nz, j + 1, kp)));
+                    let w_dn = south.then(|| (row(w, nx, nz, j - 1, k), row(w, nx, nz, j - 1, kp)));
+                    let cc_rows: [&[f64]; 6] = std::array::from_fn(|n| {
+                        let start = ((6 * j + n) * nz + k) * nx;
+                        &old[start..start + nx]
+                    });
+                    let adv_rows = &*adv_rows;
+                    for_each_x(nx, |nb| {
+                        let Nb { i, im, ip, .. } = nb;
+                        let ub = 0.5 * (ue[i] + ue[ip]);
+                        let uy_p = match u_up {
+                            Some(r) => 0.5 * (r[i] + r[ip]),
+                            None => 2.0 * WALL_SPEED - ub,
+                        };
+                        let uy_m = match u_dn {
+                            Some(r) => 0.5 * (r[i] + r[ip]),
+                            None => -2.0 * WALL_SPEED - ub,
+                        };
+                        let wbar = 0.5 * (wb[i] + wt[i]);
+                        let wy_p = match w_up {
+                            Some((a, b)) => 0.5 * (a[i] + b[i]),
+                            None => -wbar,
+                        };
+                        let wy_m = match w_dn {
+                            Some((a, b)) => 0.5 * (a[i] + b[i]),
+                            None => -wbar,
+                        };
+                        let l = [
+                            [
+                                (ue[ip] - ue[i]) * ih,
+                                (uy_p - uy_m) * half,
+                                0.5 * (u_zp[i] + u_zp[ip] - u_zm[i] - u_zm[ip]) * half,
+                            ],
+                            [
+                                0.5 * (vs[ip] + vn[ip] - vs[im] - vn[im]) * half,
+                                (vn[i] - vs[i]) * ih,
+                                0.5 * (vs_zp[i] + vn_zp[i] - vs_zm[i] - vn_zm[i]) * half,
+                            ],
+                            [
+                                0.5 * (wb[ip] + wt[ip] - wb[im] - wt[im]) * half,
+                                (wy_p - wy_m) * half,
+                                (wt[i] - wb[i]) * ih,
+                            ],
+                        ];
+                        let mut cc: [f64; 6] = std::array::from_fn(|n| cc_rows[n][i]);
+                        let adv: [f64; 6] = std::array::from_fn(|n| adv_rows[n * nx + i]);
+                        update_point(&mut cc, &l, &adv, dt, polymer);
+                        for n in 0..6 {
+                            out[n * plane + k * nx + i] = cc[n];
+                        }
+                    });
+                }
+            })
+        });
+}
+
+#[cfg(test)]
+mod tests {
+    //! The row-wise kernel against the plain per-cell transcription of the same formulas, on
+    //! random three-dimensional fields (the physics tests only exercise one-dimensional flows).
+    use super::*;
+
+    /// Advances the conformation field `old` into `new` with the velocity `(u, v, w)` at `tⁿ⁺¹`.
+    fn advance_reference(
+        grid: &Grid,
+        polymer: &Polymer,
+        dt: f64,
+        u: &[f64],
+        v: &[f64],
+        w: &[f64],
+        old: &[f64],
+        new: &mut [f64],
+    ) {
+        let Grid { nx, ny, nz, h } = *grid;
+        let ih = 1.0 / h;
+        let conf = Conf { data: old, grid };
+        let plane = grid.plane();
+        new.chunks_mut(6 * plane).enumerate().for_each(|(j, out)| {
             let at = |a: &[f64], i: usize, j: usize, k: usize| a[grid.idx(i, j, k)];
             let jm = j.saturating_sub(1);
             let jmm = j.saturating_sub(2);
@@ -231,59 +370,100 @@ pub(crate) fn advance(
                 }
             }
         });
-}
+    }
 
-/// `L_ab = ∂u_a/∂x_b` at the centre of cell `(i, j, k)` (solver.md §4.1): compact differences on
-/// the diagonal, central differences of cell-averaged velocities off it, wall ghosts
-/// `ū₋₁ = 2U_w − ū₀` (and `w̄₋₁ = −w̄₀`).
-#[inline]
-pub(crate) fn velocity_gradient(
-    grid: &Grid,
-    u: &[f64],
-    v: &[f64],
-    w: &[f64],
-    i: usize,
-    j: usize,
-    k: usize,
-) -> [[f64; 3]; 3] {
-    let Grid { nx, ny, nz, h } = *grid;
-    let ih = 1.0 / h;
-    let at = |a: &[f64], i: usize, j: usize, k: usize| a[grid.idx(i, j, k)];
-    let (im, ip) = (dec(i, nx), inc(i, nx));
-    let (km, kp) = (dec(k, nz), inc(k, nz));
-    let ubar = |i: usize, j: usize, k: usize| 0.5 * (at(u, i, j, k) + at(u, inc(i, nx), j, k));
-    let vbar = |i: usize, j: usize, k: usize| 0.5 * (at(v, i, j, k) + at(v, i, j + 1, k));
-    let wbar = |i: usize, j: usize, k: usize| 0.5 * (at(w, i, j, k) + at(w, i, j, inc(k, nz)));
-    let uc = ubar(i, j, k);
-    let wc = wbar(i, j, k);
-    let u_up = if j + 1 < ny {
-        ubar(i, j + 1, k)
-    } else {
-        2.0 * WALL_SPEED - uc
-    };
-    let u_dn = if j > 0 {
-        ubar(i, j - 1, k)
-    } else {
-        -2.0 * WALL_SPEED - uc
-    };
-    let w_up = if j + 1 < ny { wbar(i, j + 1, k) } else { -wc };
-    let w_dn = if j > 0 { wbar(i, j - 1, k) } else { -wc };
-    let half = 0.5 * ih;
-    [
+    /// `L_ab = ∂u_a/∂x_b` at the centre of cell `(i, j, k)` (solver.md §4.1): compact differences on
+    /// the diagonal, central differences of cell-averaged velocities off it, wall ghosts
+    /// `ū₋₁ = 2U_w − ū₀` (and `w̄₋₁ = −w̄₀`).
+    #[inline]
+    fn velocity_gradient(
+        grid: &Grid,
+        u: &[f64],
+        v: &[f64],
+        w: &[f64],
+        i: usize,
+        j: usize,
+        k: usize,
+    ) -> [[f64; 3]; 3] {
+        let Grid { nx, ny, nz, h } = *grid;
+        let ih = 1.0 / h;
+        let at = |a: &[f64], i: usize, j: usize, k: usize| a[grid.idx(i, j, k)];
+        let (im, ip) = (dec(i, nx), inc(i, nx));
+        let (km, kp) = (dec(k, nz), inc(k, nz));
+        let ubar = |i: usize, j: usize, k: usize| 0.5 * (at(u, i, j, k) + at(u, inc(i, nx), j, k));
+        let vbar = |i: usize, j: usize, k: usize| 0.5 * (at(v, i, j, k) + at(v, i, j + 1, k));
+        let wbar = |i: usize, j: usize, k: usize| 0.5 * (at(w, i, j, k) + at(w, i, j, inc(k, nz)));
+        let uc = ubar(i, j, k);
+        let wc = wbar(i, j, k);
+        let u_up = if j + 1 < ny {
+            ubar(i, j + 1, k)
+        } else {
+            2.0 * WALL_SPEED - uc
+        };
+        let u_dn = if j > 0 {
+            ubar(i, j - 1, k)
+        } else {
+            -2.0 * WALL_SPEED - uc
+        };
+        let w_up = if j + 1 < ny { wbar(i, j + 1, k) } else { -wc };
+        let w_dn = if j > 0 { wbar(i, j - 1, k) } else { -wc };
+        let half = 0.5 * ih;
         [
-            (at(u, ip, j, k) - at(u, i, j, k)) * ih,
-            (u_up - u_dn) * half,
-            (ubar(i, j, kp) - ubar(i, j, km)) * half,
-        ],
-        [
-            (vbar(ip, j, k) - vbar(im, j, k)) * half,
-            (at(v, i, j + 1, k) - at(v, i, j, k)) * ih,
-            (vbar(i, j, kp) - vbar(i, j, km)) * half,
-        ],
-        [
-            (wbar(ip, j, k) - wbar(im, j, k)) * half,
-            (w_up - w_dn) * half,
-            (at(w, i, j, kp) - at(w, i, j, k)) * ih,
-        ],
-    ]
+            [
+                (at(u, ip, j, k) - at(u, i, j, k)) * ih,
+                (u_up - u_dn) * half,
+                (ubar(i, j, kp) - ubar(i, j, km)) * half,
+            ],
+            [
+                (vbar(ip, j, k) - vbar(im, j, k)) * half,
+                (at(v, i, j + 1, k) - at(v, i, j, k)) * ih,
+                (vbar(i, j, kp) - vbar(i, j, km)) * half,
+            ],
+            [
+                (wbar(ip, j, k) - wbar(im, j, k)) * half,
+                (w_up - w_dn) * half,
+                (at(w, i, j, kp) - at(w, i, j, k)) * ih,
+            ],
+        ]
+    }
+
+    fn noise(n: usize, seed: u64, amp: f64) -> Vec<f64> {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                amp * ((s >> 11) as f64 / (1u64 << 52) as f64 - 1.0)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn row_kernel_equals_the_per_cell_formulas() {
+        for (nx, ny, nz) in [(7, 6, 5), (3, 4, 2), (16, 8, 9)] {
+            let grid = Grid::new(nx, ny, nz, 0.1);
+            let n = grid.cells();
+            let u = noise(n, 1, 0.5);
+            let mut v = noise(grid.v_len(), 2, 0.5);
+            let plane = grid.plane();
+            v[..plane].fill(0.0);
+            let nv = v.len();
+            v[nv - plane..].fill(0.0);
+            let w = noise(n, 3, 0.5);
+            let old = noise(6 * n, 4, 0.3);
+            let p = Polymer {
+                de: 0.7,
+                alpha: 0.2,
+            };
+            let mut a = vec![0.0; 6 * n];
+            let mut b = vec![0.0; 6 * n];
+            advance_reference(&grid, &p, 1e-2, &u, &v, &w, &old, &mut a);
+            let scratch = RowScratch::new(8 * nx);
+            advance(&grid, &p, 1e-2, &u, &v, &w, &old, &mut b, &scratch);
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() <= 1e-14 * x.abs().max(1.0), "{x} vs {y}");
+            }
+        }
+    }
 }

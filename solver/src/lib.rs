@@ -19,12 +19,15 @@ pub mod grid;
 mod model;
 mod momentum;
 pub mod params;
+mod rows;
 pub mod spectral;
 
 pub use diagnostics::Sample;
 pub use error::{ConfigError, SolverError};
 pub use grid::Grid;
-pub use model::{FieldInfo, MIN_CELLS_Y, Model, Plan, STARTUP_IMPLICIT_STEPS, State};
+pub use model::{
+    FieldInfo, MIN_CELLS_Y, Model, Plan, STAGES, STARTUP_IMPLICIT_STEPS, StageTimes, State,
+};
 pub use params::{
     Fluid, InitialFlow, Limit, ModelConfig, Polymer, StepLimit, auto_dt, step_limits,
 };

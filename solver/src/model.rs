@@ -9,6 +9,7 @@ use crate::error::{ConfigError, SolverError};
 use crate::grid::{Grid, inc};
 use crate::momentum::{self, Coefficients, Velocity};
 use crate::params::{Fluid, InitialFlow, ModelConfig, WALL_SPEED};
+use crate::rows::RowScratch;
 use crate::spectral::{Operator, SpectralSolver, YBoundary};
 
 /// Prognostic state: what a checkpoint must hold (everything else is rebuilt).
@@ -38,6 +39,7 @@ struct Workspace {
     phi: Vec<f64>,
     conf_new: Option<Vec<f64>>,
     spectral: SpectralSolver,
+    rows: RowScratch,
 }
 
 /// One field of the plan: name and number of `f64` values.
@@ -112,10 +114,32 @@ pub struct Model {
     cfg: ModelConfig,
     state: State,
     ws: Workspace,
+    profile: Option<StageTimes>,
+}
+
+/// Names of the stages timed by [`Model::enable_profiling`].
+pub const STAGES: [&str; 5] = [
+    "explicit terms + right-hand sides",
+    "Helmholtz solves (3)",
+    "divergence + Poisson solve + pressure",
+    "projection",
+    "conformation update",
+];
+
+/// Accumulated wall time per stage, in seconds (order of [`STAGES`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageTimes {
+    /// Seconds per stage.
+    pub seconds: [f64; 5],
+    /// Steps timed.
+    pub steps: u64,
 }
 
 /// Steps at the start of a run that treat the viscous term by backward Euler (Rannacher).
 pub const STARTUP_IMPLICIT_STEPS: u64 = 4;
+
+/// Scratch x-rows per thread for the row-wise kernels.
+const ROW_SCRATCH: usize = 8;
 
 /// Minimum cells between the walls: the wall stencils need two interior rows.
 pub const MIN_CELLS_Y: usize = 4;
@@ -139,7 +163,8 @@ impl ModelConfig {
         Plan::new(
             self,
             fields,
-            SpectralSolver::estimate_bytes(g.nx, g.ny, g.nz),
+            SpectralSolver::estimate_bytes(g.nx, g.ny, g.nz)
+                + rayon::current_num_threads().max(1) * ROW_SCRATCH * g.nx * 8,
         )
     }
 
@@ -228,8 +253,24 @@ impl Model {
             phi: vec![0.0; n],
             conf_new: cfg.fluid.polymer.map(|_| vec![0.0; 6 * n]),
             spectral: SpectralSolver::new(grid.nx, grid.ny, grid.nz, grid.h),
+            rows: RowScratch::new(ROW_SCRATCH * grid.nx),
         };
-        Self { cfg, state, ws }
+        Self {
+            cfg,
+            state,
+            ws,
+            profile: None,
+        }
+    }
+
+    /// Starts timing each stage of every step (for benchmarks; costs a clock read per stage).
+    pub fn enable_profiling(&mut self) {
+        self.profile = Some(StageTimes::default());
+    }
+
+    /// Stage times accumulated since [`Model::enable_profiling`].
+    pub fn stage_times(&self) -> Option<StageTimes> {
+        self.profile
     }
 
     /// The configuration.
@@ -279,7 +320,7 @@ impl Model {
         if let Some(c) = &ws.conf_new {
             fields.push(("conformation next step (6 components)", c.len()));
         }
-        Plan::new(&self.cfg, fields, ws.spectral.bytes())
+        Plan::new(&self.cfg, fields, ws.spectral.bytes() + ws.rows.bytes())
     }
 
     /// Advances one step (solver.md §2.3 steps 1, 3 and 7; the particle stages come later).
@@ -304,6 +345,15 @@ impl Model {
         let beta = coef.beta;
         let s = &mut self.state;
         let ws = &mut self.ws;
+        let profile = &mut self.profile;
+        let mut clock = profile.as_ref().map(|_| std::time::Instant::now());
+        let mut mark = |stage: usize| {
+            if let (Some(p), Some(c)) = (profile.as_mut(), clock.as_mut()) {
+                let now = std::time::Instant::now();
+                p.seconds[stage] += (now - *c).as_secs_f64();
+                *c = now;
+            }
+        };
         // 1 + 3a. Explicit terms and the Helmholtz right-hand sides.
         {
             let vel = Velocity {
@@ -323,6 +373,7 @@ impl Model {
             momentum::rhs_v(&grid, coef, vel, &s.p, conf, pv, gv, rv);
             momentum::rhs_w(&grid, coef, vel, &s.p, conf, pw, gw, rw);
         }
+        mark(0);
         // 3b. Crank–Nicolson Helmholtz solves: ũ.
         let helm_cell = Operator {
             a: 1.0,
@@ -339,6 +390,7 @@ impl Model {
         ws.spectral
             .solve(&mut ws.rhs[1][plane..grid.ny * plane], helm_face);
         ws.spectral.solve(&mut ws.rhs[2], helm_cell);
+        mark(1);
         // 3c. Projection: ∇²φ = ∇·ũ/Δt, u = ũ − Δt∇φ, p += φ − β∇²φ.
         divergence(&grid, &ws.rhs, 1.0 / dt, &mut ws.phi);
         let poisson = Operator {
@@ -354,6 +406,7 @@ impl Model {
         s.p.par_iter_mut()
             .zip(ws.phi.par_iter())
             .for_each(|(p, phi)| *p += phi);
+        mark(2);
         project(&grid, dt, &ws.phi, &mut ws.rhs);
         std::mem::swap(&mut s.u, &mut ws.rhs[0]);
         std::mem::swap(&mut s.v, &mut ws.rhs[1]);
@@ -367,10 +420,15 @@ impl Model {
                 s.g_prev = Some(std::mem::replace(&mut ws.g, fresh));
             }
         }
+        mark(3);
         // 7. Conformation with uⁿ⁺¹.
         if let (Some(p), Some(old), Some(new)) = (polymer, &mut s.conf, &mut ws.conf_new) {
-            conformation::advance(&grid, &p, dt, &s.u, &s.v, &s.w, old, new);
+            conformation::advance(&grid, &p, dt, &s.u, &s.v, &s.w, old, new, &ws.rows);
             std::mem::swap(old, new);
+        }
+        mark(4);
+        if let Some(p) = profile.as_mut() {
+            p.steps += 1;
         }
         s.step += 1;
     }

@@ -9,9 +9,10 @@
 
 use rayon::prelude::*;
 
-use crate::conformation::{Conf, XX, YY, ZZ};
+use crate::conformation::{Conf, XX, XY, XZ, YY, YZ, ZZ};
 use crate::grid::{Grid, dec, inc};
 use crate::params::WALL_SPEED;
+use crate::rows::{Nb, for_each_x, row};
 
 /// Coefficients shared by the three components.
 #[derive(Debug, Clone, Copy)]
@@ -36,6 +37,53 @@ pub(crate) struct Velocity<'a> {
     pub w: &'a [f64],
 }
 
+/// A component row of the conformation at `(j, k)`.
+#[inline(always)]
+fn crow<'a>(c: &Conf<'a>, n: usize, j: usize, k: usize) -> &'a [f64] {
+    let g = c.grid;
+    let start = ((6 * j + n) * g.nz + k) * g.nx;
+    &c.data[start..start + g.nx]
+}
+
+/// Rows of `C_n` at the cell rows `j − 1`, `j` (the two sides of y-face `j`), or the wall value
+/// `(3C₀ − C₁)/2` written twice for a wall face: the edge average over that face is then the
+/// same expression everywhere, `¼(a[i] + a[im] + b[i] + b[im])`.
+enum YPair<'a> {
+    Rows(&'a [f64], &'a [f64]),
+    Wall(&'a [f64], &'a [f64]),
+}
+
+impl YPair<'_> {
+    #[inline(always)]
+    fn sum2(&self, i: usize, im: usize) -> f64 {
+        match self {
+            YPair::Rows(a, b) => a[i] + a[im] + b[i] + b[im],
+            YPair::Wall(c0, c1) => 3.0 * (c0[i] + c0[im]) - (c1[i] + c1[im]),
+        }
+    }
+
+    #[inline(always)]
+    fn sum1(&self, i: usize) -> f64 {
+        match self {
+            YPair::Rows(a, b) => a[i] + b[i],
+            YPair::Wall(c0, c1) => 3.0 * c0[i] - c1[i],
+        }
+    }
+}
+
+/// The pair of rows around y-face `jf` of component `n` at z-row `k`.
+#[inline(always)]
+fn ypair<'a>(c: &Conf<'a>, n: usize, jf: usize, k: usize) -> YPair<'a> {
+    let ny = c.grid.ny;
+    if jf == 0 {
+        YPair::Wall(crow(c, n, 0, k), crow(c, n, 1, k))
+    } else if jf == ny {
+        YPair::Wall(crow(c, n, ny - 1, k), crow(c, n, ny - 2, k))
+    } else {
+        YPair::Rows(crow(c, n, jf - 1, k), crow(c, n, jf, k))
+    }
+}
+
 /// Computes `Gⁿ` of the u-component into `g` and the Helmholtz right-hand side into `rhs`.
 pub(crate) fn rhs_u(
     grid: &Grid,
@@ -52,67 +100,63 @@ pub(crate) fn rhs_u(
     let ih = 1.0 / h;
     let ih2 = ih * ih;
     let (ub, ut) = (-WALL_SPEED, WALL_SPEED);
-    let beta = k.beta;
     let plane = grid.plane();
     g.par_chunks_mut(plane)
         .zip(rhs.par_chunks_mut(plane))
         .enumerate()
         .for_each(|(j, (g, rhs))| {
-            let at = |a: &[f64], i: usize, j: usize, kk: usize| a[grid.idx(i, j, kk)];
+            let wall = if j == 0 { k.beta * 2.0 * ub * ih2 } else { 0.0 }
+                + if j + 1 == ny {
+                    k.beta * 2.0 * ut * ih2
+                } else {
+                    0.0
+                };
             for kk in 0..nz {
                 let km = dec(kk, nz);
                 let kp = inc(kk, nz);
-                for i in 0..nx {
-                    let im = dec(i, nx);
-                    let ip = inc(i, nx);
-                    let uc = at(u, i, j, kk);
-                    // advection
-                    let ue = 0.5 * (uc + at(u, ip, j, kk));
-                    let uw = 0.5 * (at(u, im, j, kk) + uc);
-                    let mut adv = ue * ue - uw * uw;
-                    let vt = 0.5 * (at(v, im, j + 1, kk) + at(v, i, j + 1, kk));
-                    let vb = 0.5 * (at(v, im, j, kk) + at(v, i, j, kk));
-                    let uyp = if j + 1 < ny {
-                        at(u, i, j + 1, kk)
-                    } else {
-                        2.0 * ut - uc
-                    };
-                    let uym = if j > 0 {
-                        at(u, i, j - 1, kk)
-                    } else {
-                        2.0 * ub - uc
-                    };
-                    adv += vt * 0.5 * (uc + uyp) - vb * 0.5 * (uym + uc);
-                    let wt = 0.5 * (at(w, im, j, kp) + at(w, i, j, kp));
-                    let wb = 0.5 * (at(w, im, j, kk) + at(w, i, j, kk));
-                    let uzp = at(u, i, j, kp);
-                    let uzm = at(u, i, j, km);
-                    adv += wt * 0.5 * (uc + uzp) - wb * 0.5 * (uzm + uc);
+                let uc = row(u, nx, nz, j, kk);
+                let u_up = (j + 1 < ny).then(|| row(u, nx, nz, j + 1, kk));
+                let u_dn = (j > 0).then(|| row(u, nx, nz, j - 1, kk));
+                let (u_zp, u_zm) = (row(u, nx, nz, j, kp), row(u, nx, nz, j, km));
+                let (vt, vb) = (row(v, nx, nz, j + 1, kk), row(v, nx, nz, j, kk));
+                let (wt, wb) = (row(w, nx, nz, j, kp), row(w, nx, nz, j, kk));
+                let pc = row(p, nx, nz, j, kk);
+                let gp = row(g_prev, nx, nz, j, kk);
+                let g = &mut g[kk * nx..(kk + 1) * nx];
+                let rhs = &mut rhs[kk * nx..(kk + 1) * nx];
+                let poly = conf.as_ref().map(|c| {
+                    (
+                        crow(c, XX, j, kk),
+                        ypair(c, XY, j + 1, kk),
+                        ypair(c, XY, j, kk),
+                        (crow(c, XZ, j, km), crow(c, XZ, j, kp)),
+                    )
+                });
+                for_each_x(nx, |nb| {
+                    let Nb { i, im, ip, .. } = nb;
+                    let c = uc[i];
+                    let uyp = u_up.map_or(2.0 * ut - c, |r| r[i]);
+                    let uym = u_dn.map_or(2.0 * ub - c, |r| r[i]);
+                    let ue = 0.5 * (c + uc[ip]);
+                    let uw = 0.5 * (uc[im] + c);
+                    let adv = ue * ue - uw * uw + 0.25 * (vt[im] + vt[i]) * (c + uyp)
+                        - 0.25 * (vb[im] + vb[i]) * (uym + c)
+                        + 0.25 * (wt[im] + wt[i]) * (c + u_zp[i])
+                        - 0.25 * (wb[im] + wb[i]) * (u_zm[i] + c);
                     let mut gi = -adv * ih;
-                    if let Some(c) = conf {
-                        let div = c.get(XX, i, j, kk) - c.get(XX, im, j, kk)
-                            + c.edge_xy(i, j + 1, kk)
-                            - c.edge_xy(i, j, kk)
-                            + c.edge_xz(i, j, kp)
-                            - c.edge_xz(i, j, kk);
+                    if let Some((xx, top, bot, (zm, zp))) = &poly {
+                        let div = xx[i] - xx[im]
+                            + 0.25 * (top.sum2(i, im) - bot.sum2(i, im))
+                            + 0.25 * (zp[i] + zp[im] - zm[i] - zm[im]);
                         gi += k.polymer * div * ih;
                     }
-                    let lap = (at(u, im, j, kk) + at(u, ip, j, kk) + uym + uyp + uzm + uzp
-                        - 6.0 * uc)
-                        * ih2;
-                    let dpdx = (at(p, i, j, kk) - at(p, im, j, kk)) * ih;
-                    let gpv = g_prev[grid.idx(i, j, kk)];
-                    let mut r =
-                        uc + k.dt * (-dpdx + k.ab_new * gi + k.ab_old * gpv + k.nu_explicit * lap);
-                    if j == 0 {
-                        r += beta * 2.0 * ub * ih2;
-                    }
-                    if j + 1 == ny {
-                        r += beta * 2.0 * ut * ih2;
-                    }
-                    g[kk * nx + i] = gi;
-                    rhs[kk * nx + i] = r;
-                }
+                    let lap = (uc[im] + uc[ip] + uym + uyp + u_zm[i] + u_zp[i] - 6.0 * c) * ih2;
+                    let dpdx = (pc[i] - pc[im]) * ih;
+                    g[i] = gi;
+                    rhs[i] = c
+                        + k.dt * (-dpdx + k.ab_new * gi + k.ab_old * gp[i] + k.nu_explicit * lap)
+                        + wall;
+                });
             }
         });
 }
@@ -143,44 +187,53 @@ pub(crate) fn rhs_v(
                 rhs.fill(0.0);
                 return;
             }
-            let at = |a: &[f64], i: usize, j: usize, kk: usize| a[grid.idx(i, j, kk)];
             for kk in 0..nz {
                 let km = dec(kk, nz);
                 let kp = inc(kk, nz);
-                for i in 0..nx {
-                    let im = dec(i, nx);
-                    let ip = inc(i, nx);
-                    let vc = at(v, i, j, kk);
-                    let vxp = at(v, ip, j, kk);
-                    let vxm = at(v, im, j, kk);
-                    let ur = 0.5 * (at(u, ip, j - 1, kk) + at(u, ip, j, kk));
-                    let ul = 0.5 * (at(u, i, j - 1, kk) + at(u, i, j, kk));
-                    let mut adv = ur * 0.5 * (vc + vxp) - ul * 0.5 * (vxm + vc);
-                    let vyp = at(v, i, j + 1, kk);
-                    let vym = at(v, i, j - 1, kk);
-                    let vt = 0.5 * (vc + vyp);
-                    let vb = 0.5 * (vym + vc);
-                    adv += vt * vt - vb * vb;
-                    let vzp = at(v, i, j, kp);
-                    let vzm = at(v, i, j, km);
-                    let wt = 0.5 * (at(w, i, j - 1, kp) + at(w, i, j, kp));
-                    let wb = 0.5 * (at(w, i, j - 1, kk) + at(w, i, j, kk));
-                    adv += wt * 0.5 * (vc + vzp) - wb * 0.5 * (vzm + vc);
+                let vc = row(v, nx, nz, j, kk);
+                let (v_yp, v_ym) = (row(v, nx, nz, j + 1, kk), row(v, nx, nz, j - 1, kk));
+                let (v_zp, v_zm) = (row(v, nx, nz, j, kp), row(v, nx, nz, j, km));
+                let (u_lo, u_hi) = (row(u, nx, nz, j - 1, kk), row(u, nx, nz, j, kk));
+                let (wt_lo, wt_hi) = (row(w, nx, nz, j - 1, kp), row(w, nx, nz, j, kp));
+                let (wb_lo, wb_hi) = (row(w, nx, nz, j - 1, kk), row(w, nx, nz, j, kk));
+                let (p_hi, p_lo) = (row(p, nx, nz, j, kk), row(p, nx, nz, j - 1, kk));
+                let gp = row(g_prev, nx, nz, j, kk);
+                let g = &mut g[kk * nx..(kk + 1) * nx];
+                let rhs = &mut rhs[kk * nx..(kk + 1) * nx];
+                let poly = conf.as_ref().map(|c| {
+                    (
+                        (crow(c, XY, j - 1, kk), crow(c, XY, j, kk)),
+                        (crow(c, YY, j - 1, kk), crow(c, YY, j, kk)),
+                        ypair(c, YZ, j, km),
+                        ypair(c, YZ, j, kp),
+                    )
+                });
+                for_each_x(nx, |nb| {
+                    let Nb { i, im, ip, .. } = nb;
+                    let c = vc[i];
+                    let ur = 0.5 * (u_lo[ip] + u_hi[ip]);
+                    let ul = 0.5 * (u_lo[i] + u_hi[i]);
+                    let vt = 0.5 * (c + v_yp[i]);
+                    let vb = 0.5 * (v_ym[i] + c);
+                    let adv = ur * 0.5 * (c + vc[ip]) - ul * 0.5 * (vc[im] + c) + vt * vt - vb * vb
+                        + 0.25 * (wt_lo[i] + wt_hi[i]) * (c + v_zp[i])
+                        - 0.25 * (wb_lo[i] + wb_hi[i]) * (v_zm[i] + c);
                     let mut gi = -adv * ih;
-                    if let Some(c) = conf {
-                        let div = c.edge_xy(ip, j, kk) - c.edge_xy(i, j, kk) + c.get(YY, i, j, kk)
-                            - c.get(YY, i, j - 1, kk)
-                            + c.edge_yz(i, j, kp)
-                            - c.edge_yz(i, j, kk);
+                    if let Some(((xy_lo, xy_hi), (yy_lo, yy_hi), yz_m, yz_p)) = &poly {
+                        // edge averages of C_xy on x-faces ip and i, of C_yz on z-faces kp and
+                        // k: the shared cells cancel
+                        let exy = 0.25 * (xy_lo[ip] + xy_hi[ip] - xy_lo[im] - xy_hi[im]);
+                        let eyz = 0.25 * (yz_p.sum1(i) - yz_m.sum1(i));
+                        let div = exy + yy_hi[i] - yy_lo[i] + eyz;
                         gi += k.polymer * div * ih;
                     }
-                    let lap = (vxm + vxp + vym + vyp + vzm + vzp - 6.0 * vc) * ih2;
-                    let dpdy = (at(p, i, j, kk) - at(p, i, j - 1, kk)) * ih;
-                    let gpv = g_prev[grid.idx(i, j, kk)];
-                    g[kk * nx + i] = gi;
-                    rhs[kk * nx + i] =
-                        vc + k.dt * (-dpdy + k.ab_new * gi + k.ab_old * gpv + k.nu_explicit * lap);
-                }
+                    let lap =
+                        (vc[im] + vc[ip] + v_ym[i] + v_yp[i] + v_zm[i] + v_zp[i] - 6.0 * c) * ih2;
+                    let dpdy = (p_hi[i] - p_lo[i]) * ih;
+                    g[i] = gi;
+                    rhs[i] =
+                        c + k.dt * (-dpdy + k.ab_new * gi + k.ab_old * gp[i] + k.nu_explicit * lap);
+                });
             }
         });
 }
@@ -205,45 +258,349 @@ pub(crate) fn rhs_w(
         .zip(rhs.par_chunks_mut(plane))
         .enumerate()
         .for_each(|(j, (g, rhs))| {
-            let at = |a: &[f64], i: usize, j: usize, kk: usize| a[grid.idx(i, j, kk)];
             for kk in 0..nz {
                 let km = dec(kk, nz);
                 let kp = inc(kk, nz);
-                for i in 0..nx {
-                    let im = dec(i, nx);
-                    let ip = inc(i, nx);
-                    let wc = at(w, i, j, kk);
-                    let wxp = at(w, ip, j, kk);
-                    let wxm = at(w, im, j, kk);
-                    let ur = 0.5 * (at(u, ip, j, km) + at(u, ip, j, kk));
-                    let ul = 0.5 * (at(u, i, j, km) + at(u, i, j, kk));
-                    let mut adv = ur * 0.5 * (wc + wxp) - ul * 0.5 * (wxm + wc);
-                    let vt = 0.5 * (at(v, i, j + 1, km) + at(v, i, j + 1, kk));
-                    let vb = 0.5 * (at(v, i, j, km) + at(v, i, j, kk));
-                    let wyp = if j + 1 < ny { at(w, i, j + 1, kk) } else { -wc };
-                    let wym = if j > 0 { at(w, i, j - 1, kk) } else { -wc };
-                    adv += vt * 0.5 * (wc + wyp) - vb * 0.5 * (wym + wc);
-                    let wzp = at(w, i, j, kp);
-                    let wzm = at(w, i, j, km);
-                    let wt = 0.5 * (wc + wzp);
-                    let wb = 0.5 * (wzm + wc);
-                    adv += wt * wt - wb * wb;
+                let wc = row(w, nx, nz, j, kk);
+                let w_up = (j + 1 < ny).then(|| row(w, nx, nz, j + 1, kk));
+                let w_dn = (j > 0).then(|| row(w, nx, nz, j - 1, kk));
+                let (w_zp, w_zm) = (row(w, nx, nz, j, kp), row(w, nx, nz, j, km));
+                let (u_lo, u_hi) = (row(u, nx, nz, j, km), row(u, nx, nz, j, kk));
+                let (vt_lo, vt_hi) = (row(v, nx, nz, j + 1, km), row(v, nx, nz, j + 1, kk));
+                let (vb_lo, vb_hi) = (row(v, nx, nz, j, km), row(v, nx, nz, j, kk));
+                let (p_hi, p_lo) = (row(p, nx, nz, j, kk), row(p, nx, nz, j, km));
+                let gp = row(g_prev, nx, nz, j, kk);
+                let g = &mut g[kk * nx..(kk + 1) * nx];
+                let rhs = &mut rhs[kk * nx..(kk + 1) * nx];
+                let poly = conf.as_ref().map(|c| {
+                    (
+                        (crow(c, XZ, j, km), crow(c, XZ, j, kk)),
+                        (ypair(c, YZ, j + 1, km), ypair(c, YZ, j + 1, kk)),
+                        (ypair(c, YZ, j, km), ypair(c, YZ, j, kk)),
+                        (crow(c, ZZ, j, km), crow(c, ZZ, j, kk)),
+                    )
+                });
+                for_each_x(nx, |nb| {
+                    let Nb { i, im, ip, .. } = nb;
+                    let c = wc[i];
+                    let wyp = w_up.map_or(-c, |r| r[i]);
+                    let wym = w_dn.map_or(-c, |r| r[i]);
+                    let ur = 0.5 * (u_lo[ip] + u_hi[ip]);
+                    let ul = 0.5 * (u_lo[i] + u_hi[i]);
+                    let wt = 0.5 * (c + w_zp[i]);
+                    let wb = 0.5 * (w_zm[i] + c);
+                    let adv = ur * 0.5 * (c + wc[ip]) - ul * 0.5 * (wc[im] + c)
+                        + 0.25 * (vt_lo[i] + vt_hi[i]) * (c + wyp)
+                        - 0.25 * (vb_lo[i] + vb_hi[i]) * (wym + c)
+                        + wt * wt
+                        - wb * wb;
                     let mut gi = -adv * ih;
-                    if let Some(c) = conf {
-                        let div = c.edge_xz(ip, j, kk) - c.edge_xz(i, j, kk)
-                            + c.edge_yz(i, j + 1, kk)
-                            - c.edge_yz(i, j, kk)
-                            + c.get(ZZ, i, j, kk)
-                            - c.get(ZZ, i, j, km);
+                    if let Some(((xz_lo, xz_hi), (yt_m, yt_0), (yb_m, yb_0), (zz_lo, zz_hi))) =
+                        &poly
+                    {
+                        let exz = 0.25 * (xz_lo[ip] + xz_hi[ip] - xz_lo[im] - xz_hi[im]);
+                        let eyz =
+                            0.25 * (yt_m.sum1(i) + yt_0.sum1(i) - yb_m.sum1(i) - yb_0.sum1(i));
+                        let div = exz + eyz + zz_hi[i] - zz_lo[i];
                         gi += k.polymer * div * ih;
                     }
-                    let lap = (wxm + wxp + wym + wyp + wzm + wzp - 6.0 * wc) * ih2;
-                    let dpdz = (at(p, i, j, kk) - at(p, i, j, km)) * ih;
-                    let gpv = g_prev[grid.idx(i, j, kk)];
-                    g[kk * nx + i] = gi;
-                    rhs[kk * nx + i] =
-                        wc + k.dt * (-dpdz + k.ab_new * gi + k.ab_old * gpv + k.nu_explicit * lap);
-                }
+                    let lap = (wc[im] + wc[ip] + wym + wyp + w_zm[i] + w_zp[i] - 6.0 * c) * ih2;
+                    let dpdz = (p_hi[i] - p_lo[i]) * ih;
+                    g[i] = gi;
+                    rhs[i] =
+                        c + k.dt * (-dpdz + k.ab_new * gi + k.ab_old * gp[i] + k.nu_explicit * lap);
+                });
             }
         });
+}
+
+#[cfg(test)]
+mod tests {
+    //! The row-wise kernels against the plain per-cell transcription of the same formulas, on
+    //! random three-dimensional fields.
+    use super::*;
+
+    /// Computes `Gⁿ` of the u-component into `g` and the Helmholtz right-hand side into `rhs`.
+    fn rhs_u_reference(
+        grid: &Grid,
+        k: Coefficients,
+        vel: Velocity<'_>,
+        p: &[f64],
+        conf: Option<Conf<'_>>,
+        g_prev: &[f64],
+        g: &mut [f64],
+        rhs: &mut [f64],
+    ) {
+        let Grid { nx, ny, nz, h } = *grid;
+        let (u, v, w) = (vel.u, vel.v, vel.w);
+        let ih = 1.0 / h;
+        let ih2 = ih * ih;
+        let (ub, ut) = (-WALL_SPEED, WALL_SPEED);
+        let beta = k.beta;
+        let plane = grid.plane();
+        g.chunks_mut(plane)
+            .zip(rhs.chunks_mut(plane))
+            .enumerate()
+            .for_each(|(j, (g, rhs))| {
+                let at = |a: &[f64], i: usize, j: usize, kk: usize| a[grid.idx(i, j, kk)];
+                for kk in 0..nz {
+                    let km = dec(kk, nz);
+                    let kp = inc(kk, nz);
+                    for i in 0..nx {
+                        let im = dec(i, nx);
+                        let ip = inc(i, nx);
+                        let uc = at(u, i, j, kk);
+                        // advection
+                        let ue = 0.5 * (uc + at(u, ip, j, kk));
+                        let uw = 0.5 * (at(u, im, j, kk) + uc);
+                        let mut adv = ue * ue - uw * uw;
+                        let vt = 0.5 * (at(v, im, j + 1, kk) + at(v, i, j + 1, kk));
+                        let vb = 0.5 * (at(v, im, j, kk) + at(v, i, j, kk));
+                        let uyp = if j + 1 < ny {
+                            at(u, i, j + 1, kk)
+                        } else {
+                            2.0 * ut - uc
+                        };
+                        let uym = if j > 0 {
+                            at(u, i, j - 1, kk)
+                        } else {
+                            2.0 * ub - uc
+                        };
+                        adv += vt * 0.5 * (uc + uyp) - vb * 0.5 * (uym + uc);
+                        let wt = 0.5 * (at(w, im, j, kp) + at(w, i, j, kp));
+                        let wb = 0.5 * (at(w, im, j, kk) + at(w, i, j, kk));
+                        let uzp = at(u, i, j, kp);
+                        let uzm = at(u, i, j, km);
+                        adv += wt * 0.5 * (uc + uzp) - wb * 0.5 * (uzm + uc);
+                        let mut gi = -adv * ih;
+                        if let Some(c) = conf {
+                            let div = c.get(XX, i, j, kk) - c.get(XX, im, j, kk)
+                                + c.edge_xy(i, j + 1, kk)
+                                - c.edge_xy(i, j, kk)
+                                + c.edge_xz(i, j, kp)
+                                - c.edge_xz(i, j, kk);
+                            gi += k.polymer * div * ih;
+                        }
+                        let lap = (at(u, im, j, kk) + at(u, ip, j, kk) + uym + uyp + uzm + uzp
+                            - 6.0 * uc)
+                            * ih2;
+                        let dpdx = (at(p, i, j, kk) - at(p, im, j, kk)) * ih;
+                        let gpv = g_prev[grid.idx(i, j, kk)];
+                        let mut r = uc
+                            + k.dt * (-dpdx + k.ab_new * gi + k.ab_old * gpv + k.nu_explicit * lap);
+                        if j == 0 {
+                            r += beta * 2.0 * ub * ih2;
+                        }
+                        if j + 1 == ny {
+                            r += beta * 2.0 * ut * ih2;
+                        }
+                        g[kk * nx + i] = gi;
+                        rhs[kk * nx + i] = r;
+                    }
+                }
+            });
+    }
+
+    /// Computes `Gⁿ` and the right-hand side of the v-component on the interior faces
+    /// `j = 1..ny`; the wall planes of `g` and `rhs` are set to 0.
+    fn rhs_v_reference(
+        grid: &Grid,
+        k: Coefficients,
+        vel: Velocity<'_>,
+        p: &[f64],
+        conf: Option<Conf<'_>>,
+        g_prev: &[f64],
+        g: &mut [f64],
+        rhs: &mut [f64],
+    ) {
+        let Grid { nx, ny, nz, h } = *grid;
+        let (u, v, w) = (vel.u, vel.v, vel.w);
+        let ih = 1.0 / h;
+        let ih2 = ih * ih;
+        let plane = grid.plane();
+        g.chunks_mut(plane)
+            .zip(rhs.chunks_mut(plane))
+            .enumerate()
+            .for_each(|(j, (g, rhs))| {
+                if j == 0 || j == ny {
+                    g.fill(0.0);
+                    rhs.fill(0.0);
+                    return;
+                }
+                let at = |a: &[f64], i: usize, j: usize, kk: usize| a[grid.idx(i, j, kk)];
+                for kk in 0..nz {
+                    let km = dec(kk, nz);
+                    let kp = inc(kk, nz);
+                    for i in 0..nx {
+                        let im = dec(i, nx);
+                        let ip = inc(i, nx);
+                        let vc = at(v, i, j, kk);
+                        let vxp = at(v, ip, j, kk);
+                        let vxm = at(v, im, j, kk);
+                        let ur = 0.5 * (at(u, ip, j - 1, kk) + at(u, ip, j, kk));
+                        let ul = 0.5 * (at(u, i, j - 1, kk) + at(u, i, j, kk));
+                        let mut adv = ur * 0.5 * (vc + vxp) - ul * 0.5 * (vxm + vc);
+                        let vyp = at(v, i, j + 1, kk);
+                        let vym = at(v, i, j - 1, kk);
+                        let vt = 0.5 * (vc + vyp);
+                        let vb = 0.5 * (vym + vc);
+                        adv += vt * vt - vb * vb;
+                        let vzp = at(v, i, j, kp);
+                        let vzm = at(v, i, j, km);
+                        let wt = 0.5 * (at(w, i, j - 1, kp) + at(w, i, j, kp));
+                        let wb = 0.5 * (at(w, i, j - 1, kk) + at(w, i, j, kk));
+                        adv += wt * 0.5 * (vc + vzp) - wb * 0.5 * (vzm + vc);
+                        let mut gi = -adv * ih;
+                        if let Some(c) = conf {
+                            let div = c.edge_xy(ip, j, kk) - c.edge_xy(i, j, kk)
+                                + c.get(YY, i, j, kk)
+                                - c.get(YY, i, j - 1, kk)
+                                + c.edge_yz(i, j, kp)
+                                - c.edge_yz(i, j, kk);
+                            gi += k.polymer * div * ih;
+                        }
+                        let lap = (vxm + vxp + vym + vyp + vzm + vzp - 6.0 * vc) * ih2;
+                        let dpdy = (at(p, i, j, kk) - at(p, i, j - 1, kk)) * ih;
+                        let gpv = g_prev[grid.idx(i, j, kk)];
+                        g[kk * nx + i] = gi;
+                        rhs[kk * nx + i] = vc
+                            + k.dt * (-dpdy + k.ab_new * gi + k.ab_old * gpv + k.nu_explicit * lap);
+                    }
+                }
+            });
+    }
+
+    /// Computes `Gⁿ` and the right-hand side of the w-component.
+    fn rhs_w_reference(
+        grid: &Grid,
+        k: Coefficients,
+        vel: Velocity<'_>,
+        p: &[f64],
+        conf: Option<Conf<'_>>,
+        g_prev: &[f64],
+        g: &mut [f64],
+        rhs: &mut [f64],
+    ) {
+        let Grid { nx, ny, nz, h } = *grid;
+        let (u, v, w) = (vel.u, vel.v, vel.w);
+        let ih = 1.0 / h;
+        let ih2 = ih * ih;
+        let plane = grid.plane();
+        g.chunks_mut(plane)
+            .zip(rhs.chunks_mut(plane))
+            .enumerate()
+            .for_each(|(j, (g, rhs))| {
+                let at = |a: &[f64], i: usize, j: usize, kk: usize| a[grid.idx(i, j, kk)];
+                for kk in 0..nz {
+                    let km = dec(kk, nz);
+                    let kp = inc(kk, nz);
+                    for i in 0..nx {
+                        let im = dec(i, nx);
+                        let ip = inc(i, nx);
+                        let wc = at(w, i, j, kk);
+                        let wxp = at(w, ip, j, kk);
+                        let wxm = at(w, im, j, kk);
+                        let ur = 0.5 * (at(u, ip, j, km) + at(u, ip, j, kk));
+                        let ul = 0.5 * (at(u, i, j, km) + at(u, i, j, kk));
+                        let mut adv = ur * 0.5 * (wc + wxp) - ul * 0.5 * (wxm + wc);
+                        let vt = 0.5 * (at(v, i, j + 1, km) + at(v, i, j + 1, kk));
+                        let vb = 0.5 * (at(v, i, j, km) + at(v, i, j, kk));
+                        let wyp = if j + 1 < ny { at(w, i, j + 1, kk) } else { -wc };
+                        let wym = if j > 0 { at(w, i, j - 1, kk) } else { -wc };
+                        adv += vt * 0.5 * (wc + wyp) - vb * 0.5 * (wym + wc);
+                        let wzp = at(w, i, j, kp);
+                        let wzm = at(w, i, j, km);
+                        let wt = 0.5 * (wc + wzp);
+                        let wb = 0.5 * (wzm + wc);
+                        adv += wt * wt - wb * wb;
+                        let mut gi = -adv * ih;
+                        if let Some(c) = conf {
+                            let div = c.edge_xz(ip, j, kk) - c.edge_xz(i, j, kk)
+                                + c.edge_yz(i, j + 1, kk)
+                                - c.edge_yz(i, j, kk)
+                                + c.get(ZZ, i, j, kk)
+                                - c.get(ZZ, i, j, km);
+                            gi += k.polymer * div * ih;
+                        }
+                        let lap = (wxm + wxp + wym + wyp + wzm + wzp - 6.0 * wc) * ih2;
+                        let dpdz = (at(p, i, j, kk) - at(p, i, j, km)) * ih;
+                        let gpv = g_prev[grid.idx(i, j, kk)];
+                        g[kk * nx + i] = gi;
+                        rhs[kk * nx + i] = wc
+                            + k.dt * (-dpdz + k.ab_new * gi + k.ab_old * gpv + k.nu_explicit * lap);
+                    }
+                }
+            });
+    }
+
+    fn noise(n: usize, seed: u64) -> Vec<f64> {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                (s >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn row_kernels_equal_the_per_cell_formulas() {
+        for (nx, ny, nz) in [(7, 6, 5), (3, 4, 2), (16, 8, 9)] {
+            let grid = Grid::new(nx, ny, nz, 0.1);
+            let n = grid.cells();
+            let nv = grid.v_len();
+            let plane = grid.plane();
+            let (u, w, p) = (noise(n, 1), noise(n, 3), noise(n, 5));
+            let mut v = noise(nv, 2);
+            v[..plane].fill(0.0);
+            v[nv - plane..].fill(0.0);
+            let conf = noise(6 * n, 4);
+            let vel = Velocity {
+                u: &u,
+                v: &v,
+                w: &w,
+            };
+            let k = Coefficients {
+                dt: 1e-2,
+                nu_explicit: 0.3,
+                beta: 0.003,
+                polymer: 0.7,
+                ab_new: 1.5,
+                ab_old: -0.5,
+            };
+            type Kernel = fn(
+                &Grid,
+                Coefficients,
+                Velocity<'_>,
+                &[f64],
+                Option<Conf<'_>>,
+                &[f64],
+                &mut [f64],
+                &mut [f64],
+            );
+            let pairs: [(Kernel, Kernel, usize); 3] = [
+                (rhs_u, rhs_u_reference, n),
+                (rhs_v, rhs_v_reference, nv),
+                (rhs_w, rhs_w_reference, n),
+            ];
+            for (fast, reference, len) in pairs {
+                for with_polymer in [false, true] {
+                    let c = with_polymer.then_some(Conf {
+                        data: &conf,
+                        grid: &grid,
+                    });
+                    let gp = noise(len, 6);
+                    let (mut g1, mut r1) = (vec![0.0; len], vec![0.0; len]);
+                    let (mut g2, mut r2) = (vec![0.0; len], vec![0.0; len]);
+                    fast(&grid, k, vel, &p, c, &gp, &mut g1, &mut r1);
+                    reference(&grid, k, vel, &p, c, &gp, &mut g2, &mut r2);
+                    for (a, b) in g1.iter().zip(&g2).chain(r1.iter().zip(&r2)) {
+                        assert!((a - b).abs() <= 1e-12 * a.abs().max(1.0), "{a} vs {b}");
+                    }
+                }
+            }
+        }
+    }
 }

@@ -14,10 +14,10 @@
 //! (`a = 0`) is singular in the mode (0, 0); it is pinned and the solution returned with zero mean.
 //!
 //! Data layout of the physical field: index `(j · nz + k) · nx + i` (x fastest). The solve works in
-//! five passes, each parallel over independent, contiguous blocks (so no thread ever shares a
-//! cache line with another and the result does not depend on the thread count):
-//! r2c along x per y-plane → transpose to slabs `[kx][y][z]` → per slab: FFT along z, Thomas in y
-//! (vectorised across kz), inverse FFT along z → transpose back → c2r along x.
+//! three passes, each parallel over independent, contiguous blocks (the result does not depend
+//! on the thread count): per y-plane, r2c along x, an in-plane transpose to `[kx][z]` and the
+//! FFT along z; per kx, a gather of the slab `[y][z]` (contiguous runs of nz) and the Thomas
+//! algorithm in y vectorised across kz; per y-plane again, the inverse of the first pass.
 //! Plans and buffers are made once in [`SpectralSolver::new`]; `solve` allocates nothing.
 
 use std::sync::{Arc, Mutex};
@@ -44,6 +44,8 @@ struct Scratch {
     z_fft: Vec<Complex64>,
     /// Thomas forward-sweep coefficients, `ny · nz`.
     thomas: Vec<f64>,
+    /// One y-plane of half spectra, `nz · nkx`.
+    plane: Vec<Complex64>,
 }
 
 /// One operator `(a I + b ∇²_h)` with its wall closure.
@@ -121,6 +123,7 @@ impl SpectralSolver {
                     real_fft: vec![Complex64::default(); real_len],
                     z_fft: vec![Complex64::default(); z_len],
                     thomas: vec![0.0; ny * nz],
+                    plane: vec![Complex64::default(); nz * nkx],
                 })
             })
             .collect();
@@ -145,14 +148,17 @@ impl SpectralSolver {
     /// Bytes held by the solver's buffers (for the plan's memory estimate).
     pub fn bytes(&self) -> usize {
         (self.half.len() + self.slab.len()) * std::mem::size_of::<Complex64>()
-            + self.scratch.len() * self.ny * self.nz * 8
+            + self.scratch.len()
+                * (self.ny * self.nz * 8 + self.nz * self.nkx * std::mem::size_of::<Complex64>())
     }
 
     /// Bytes [`SpectralSolver::new`] will allocate for these dimensions in the current thread
     /// pool (the FFT scratch of a few rows is left out).
     pub fn estimate_bytes(nx: usize, ny: usize, nz: usize) -> usize {
-        2 * (nx / 2 + 1) * ny * nz * std::mem::size_of::<Complex64>()
-            + rayon::current_num_threads().max(1) * ny * nz * 8
+        let nkx = nx / 2 + 1;
+        2 * nkx * ny * nz * std::mem::size_of::<Complex64>()
+            + rayon::current_num_threads().max(1)
+                * (ny * nz * 8 + nz * nkx * std::mem::size_of::<Complex64>())
     }
 
     /// Solves `op · x = rhs` in place: `data` holds the right-hand side on entry and the
@@ -167,36 +173,33 @@ impl SpectralSolver {
         let half_buf = &mut self.half[..ny * nz * nkx];
         let slab_buf = &mut self.slab[..nkx * ny * nz];
         let scratch = &self.scratch;
-        // 1. r2c along x, per y-plane.
+        let plane_c = nz * nkx;
+        // A. Per y-plane: r2c along x, transpose [z][kx] -> [kx][z] inside the plane, FFT along z.
         {
-            let r2c = &self.r2c;
+            let (r2c, fz) = (&self.r2c, &self.fz);
             data.par_chunks_mut(nx * nz)
-                .zip(half_buf.par_chunks_mut(nz * nkx))
+                .zip(half_buf.par_chunks_mut(plane_c))
                 .for_each(|(plane, half)| {
-                    with_scratch(scratch, ny, nz, r2c.get_scratch_len(), |s| {
-                        for (row, out) in plane.chunks_exact_mut(nx).zip(half.chunks_exact_mut(nkx))
+                    with_scratch(scratch, ny, nz, nkx, |s| {
+                        let rows = &mut s.plane[..plane_c];
+                        for (row, out) in plane.chunks_exact_mut(nx).zip(rows.chunks_exact_mut(nkx))
                         {
                             r2c.process_with_scratch(row, out, &mut s.real_fft)
                                 .expect("buffer lengths match the plan");
                         }
+                        for kx in 0..nkx {
+                            let dst = &mut half[kx * nz..(kx + 1) * nz];
+                            for (k, d) in dst.iter_mut().enumerate() {
+                                *d = rows[k * nkx + kx];
+                            }
+                        }
+                        fz.process_with_scratch(half, &mut s.z_fft);
                     });
                 });
         }
-        // 2. transpose [y][z][kx] -> [kx][y][z].
+        // B. Per kx: gather the slab [y][z] (contiguous runs of nz), Thomas in y.
         {
             let half = &*half_buf;
-            slab_buf
-                .par_chunks_mut(ny * nz)
-                .enumerate()
-                .for_each(|(kx, slab)| {
-                    for (jk, value) in slab.iter_mut().enumerate() {
-                        *value = half[jk * nkx + kx];
-                    }
-                });
-        }
-        // 3. per slab: FFT along z, Thomas in y, inverse FFT along z.
-        {
-            let (fz, iz) = (&self.fz, &self.iz);
             let (lam_x, lam_z) = (&self.lam_x, &self.lam_z);
             let (a, b, h2inv, ybc) = (op.a, op.b, self.h2inv, op.ybc);
             let norm = 1.0 / (nx * nz) as f64;
@@ -204,8 +207,11 @@ impl SpectralSolver {
                 .par_chunks_mut(ny * nz)
                 .enumerate()
                 .for_each(|(kx, slab)| {
-                    with_scratch(scratch, ny, nz, 0, |s| {
-                        fz.process_with_scratch(slab, &mut s.z_fft);
+                    for (j, dst) in slab.chunks_exact_mut(nz).enumerate() {
+                        let at = (j * nkx + kx) * nz;
+                        dst.copy_from_slice(&half[at..at + nz]);
+                    }
+                    with_scratch(scratch, ny, nz, nkx, |s| {
                         thomas_slab(
                             slab,
                             &mut s.thomas,
@@ -222,34 +228,33 @@ impl SpectralSolver {
                                 pin_mean: kx == 0,
                             },
                         );
-                        iz.process_with_scratch(slab, &mut s.z_fft);
                     });
                 });
         }
-        // 4. transpose back [kx][y][z] -> [y][z][kx].
+        // C. Per y-plane: gather [kx][z] back, inverse FFT along z, transpose, c2r along x.
         {
             let slab = &*slab_buf;
-            half_buf
-                .par_chunks_mut(nz * nkx)
-                .enumerate()
-                .for_each(|(j, half)| {
-                    for k in 0..nz {
-                        for kx in 0..nkx {
-                            half[k * nkx + kx] = slab[(kx * ny + j) * nz + k];
-                        }
-                    }
-                });
-        }
-        // 5. c2r along x.
-        {
-            let c2r = &self.c2r;
+            let (c2r, iz) = (&self.c2r, &self.iz);
             let even = nx % 2 == 0;
             data.par_chunks_mut(nx * nz)
-                .zip(half_buf.par_chunks_mut(nz * nkx))
-                .for_each(|(plane, half)| {
-                    with_scratch(scratch, ny, nz, c2r.get_scratch_len(), |s| {
+                .zip(half_buf.par_chunks_mut(plane_c))
+                .enumerate()
+                .for_each(|(j, (plane, half))| {
+                    for (kx, dst) in half.chunks_exact_mut(nz).enumerate() {
+                        let at = (kx * ny + j) * nz;
+                        dst.copy_from_slice(&slab[at..at + nz]);
+                    }
+                    with_scratch(scratch, ny, nz, nkx, |s| {
+                        iz.process_with_scratch(half, &mut s.z_fft);
+                        let rows = &mut s.plane[..plane_c];
+                        for kx in 0..nkx {
+                            let src = &half[kx * nz..(kx + 1) * nz];
+                            for (k, v) in src.iter().enumerate() {
+                                rows[k * nkx + kx] = *v;
+                            }
+                        }
                         for (row, spec) in
-                            plane.chunks_exact_mut(nx).zip(half.chunks_exact_mut(nkx))
+                            plane.chunks_exact_mut(nx).zip(rows.chunks_exact_mut(nkx))
                         {
                             // The mean and Nyquist coefficients of a real row are real; drop the
                             // round-off the z-transforms left in their imaginary parts.
@@ -271,7 +276,7 @@ fn with_scratch(
     pool: &[Mutex<Scratch>],
     ny: usize,
     nz: usize,
-    real_len: usize,
+    nkx: usize,
     f: impl FnOnce(&mut Scratch),
 ) {
     match rayon::current_thread_index().and_then(|i| pool.get(i)) {
@@ -279,9 +284,10 @@ fn with_scratch(
         None => {
             // Outside the pool the solver was planned for: still correct, just allocates.
             let mut s = Scratch {
-                real_fft: vec![Complex64::default(); real_len.max(pool_real_len(pool))],
+                real_fft: vec![Complex64::default(); pool_real_len(pool)],
                 z_fft: vec![Complex64::default(); pool_z_len(pool)],
                 thomas: vec![0.0; ny * nz],
+                plane: vec![Complex64::default(); nz * nkx],
             };
             f(&mut s)
         }
