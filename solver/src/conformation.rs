@@ -190,7 +190,8 @@ pub(crate) fn advance(
         .enumerate()
         .for_each(|(j, out)| {
             scratch.with(|buf| {
-                let adv_rows = &mut buf[..6 * nx];
+                let (adv_rows, rest) = buf.split_at_mut(6 * nx);
+                let xface = &mut rest[..nx];
                 let jm = j.saturating_sub(1);
                 let jmm = j.saturating_sub(2);
                 let jp = (j + 1).min(ny - 1);
@@ -216,10 +217,15 @@ pub(crate) fn advance(
                             (c(j, k), c(jm, k), c(jmm, k), c(jp, k), c(jpp, k));
                         let (czm, czmm, czp, czpp) = (c(j, km), c(j, kmm), c(j, kp), c(j, kpp));
                         let adv = &mut adv_rows[n * nx..(n + 1) * nx];
+                        // x-fluxes once per face: face i lies between cells i − 1 and i
+                        for_each_x(nx, |nb| {
+                            xface[nb.i] =
+                                flux(c0[nb.im2], c0[nb.im], c0[nb.i], c0[nb.ip], ue[nb.i]);
+                        });
+                        let xface = &*xface;
                         for_each_x(nx, |nb| {
                             let i = nb.i;
-                            let fx = flux(c0[nb.im], c0[i], c0[nb.ip], c0[nb.ip2], ue[nb.ip])
-                                - flux(c0[nb.im2], c0[nb.im], c0[i], c0[nb.ip], ue[i]);
+                            let fx = xface[nb.ip] - xface[i];
                             let fyn = if north {
                                 flux(cym[i], c0[i], cyp[i], cypp[i], vn[i])
                             } else {

@@ -14,7 +14,6 @@ pub(crate) struct Nb {
     pub im2: usize,
     pub im: usize,
     pub ip: usize,
-    pub ip2: usize,
 }
 
 /// Calls `f` for every cell of a periodic row of `nx` cells, in order.
@@ -26,9 +25,8 @@ pub(crate) fn for_each_x(nx: usize, mut f: impl FnMut(Nb)) {
         im2: wrap(i, -2),
         im: wrap(i, -1),
         ip: wrap(i, 1),
-        ip2: wrap(i, 2),
     };
-    if nx < 5 {
+    if nx < 4 {
         for i in 0..nx {
             f(edge(i));
         }
@@ -36,16 +34,14 @@ pub(crate) fn for_each_x(nx: usize, mut f: impl FnMut(Nb)) {
     }
     f(edge(0));
     f(edge(1));
-    for i in 2..nx - 2 {
+    for i in 2..nx - 1 {
         f(Nb {
             i,
             im2: i - 2,
             im: i - 1,
             ip: i + 1,
-            ip2: i + 2,
         });
     }
-    f(edge(nx - 2));
     f(edge(nx - 1));
 }
 

@@ -167,6 +167,63 @@ fn oldroyd_b_startup_follows_the_modal_solution_through_the_overshoot() {
     assert!(worst < 1e-3, "largest error {worst:e}");
 }
 
+/// solver.md §7.3 (Giesekus start-up, De = 1, α = 0.2, 1-D reference with error ≲ 1e-5):
+/// t, u(0.25), u(0.375), B_xy(0.25), B_xx(0.25).
+const GIESEKUS_STARTUP: [(f64, f64, f64, f64, f64); 5] = [
+    (0.10, 0.152676, 0.337381, 0.061451, 1.003833),
+    (0.25, 0.334761, 0.442555, 0.218439, 1.050424),
+    (0.50, 0.266677, 0.386650, 0.391188, 1.173795),
+    (1.00, 0.252019, 0.376391, 0.610948, 1.484339),
+    (2.00, 0.250037, 0.375010, 0.756033, 1.940334),
+];
+
+#[test]
+fn giesekus_startup_follows_the_one_dimensional_reference() {
+    let grid = thin(64, 4);
+    let mut m = Model::new(ModelConfig {
+        grid,
+        fluid: Fluid {
+            re: 0.5,
+            eta_r: 0.091,
+            polymer: Some(Polymer {
+                de: 1.0,
+                alpha: 0.2,
+            }),
+        },
+        initial: InitialFlow::Rest,
+        dt: 1e-4,
+    })
+    .unwrap();
+    let plane = grid.plane();
+    let mut worst: f64 = 0.0;
+    for (t, u25, u375, bxy25, bxx25) in GIESEKUS_STARTUP {
+        run_to(&mut m, t);
+        let s = m.state();
+        let conf = s.conf.as_ref().unwrap();
+        let u = |j| row_mean(&grid, &s.u, j);
+        let comp = |c: usize| {
+            move |j: usize| {
+                conf[(6 * j + c) * plane..(6 * j + c + 1) * plane]
+                    .iter()
+                    .sum::<f64>()
+                    / plane as f64
+            }
+        };
+        let e = [
+            (at_y(&grid, u, 0.25) - u25).abs(),
+            (at_y(&grid, u, 0.375) - u375).abs(),
+            (at_y(&grid, comp(XY), 0.25) - bxy25).abs(),
+            (at_y(&grid, comp(XX), 0.25) + 1.0 - bxx25).abs(),
+        ];
+        println!(
+            "t = {t}: errors u(0.25) {:.2e}, u(0.375) {:.2e}, B_xy(0.25) {:.2e}, B_xx(0.25) {:.2e}",
+            e[0], e[1], e[2], e[3]
+        );
+        worst = e.iter().fold(worst, |a, &b| a.max(b));
+    }
+    assert!(worst < 1e-3, "largest error {worst:e}");
+}
+
 /// solver.md §7.4: homogeneous start-up of shear, Giesekus α = 0.2: (De, t, B_xx, B_xy, B_yy).
 const HOMOGENEOUS: [(f64, f64, f64, f64, f64); 6] = [
     (1.0, 1.0, 1.48486414, 0.61108585, 0.97515238),
