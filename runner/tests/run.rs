@@ -252,3 +252,55 @@ fn particles_are_refused_until_the_solver_carries_them() {
         "{problems:?}"
     );
 }
+
+/// Measures where the explicit polymer stress actually goes unstable, in units of the
+/// elastic-wave limit that `plan` uses (`ELASTIC_CRITICAL`): a thin channel started from rest,
+/// run for 2 time units at dt = factor × limit. Run by hand:
+/// `cargo test --release -p shearflow-runner -- --ignored --nocapture stability_threshold`.
+#[test]
+#[ignore = "validation: prints the measured stability threshold table for docs/verification.md"]
+fn stability_threshold_of_the_elastic_wave_limit() {
+    println!(
+        "| De | Re | eta_r | cells | limit dt | largest stable factor tried | first unstable factor |"
+    );
+    println!("|---|---|---|---|---|---|---|");
+    for (de, re, eta_r, cells) in [
+        (0.01, 0.5, 0.091, 32),
+        (0.1, 0.5, 0.091, 32),
+        (1.0, 0.5, 0.091, 32),
+        (0.1, 0.05, 0.091, 32),
+        (0.1, 0.5, 0.01, 32),
+        (0.01, 0.5, 0.091, 64),
+    ] {
+        let toml = thin_case(
+            &format!("model = \"giesekus\"\nde = {de}\nalpha = 0.2\neta_r = {eta_r}"),
+            re,
+            cells,
+            2.0,
+            "rest",
+        );
+        let base = plan_of(&toml).unwrap();
+        let limit = base
+            .limits
+            .iter()
+            .find(|l| l.limit == shearflow_solver::Limit::ElasticWave)
+            .unwrap()
+            .dt_max;
+        let (mut stable, mut unstable) = (0.0, f64::NAN);
+        for factor in [0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 3.0] {
+            let mut plan = base.clone();
+            plan.model.dt = factor * limit;
+            plan.total_steps = (plan.case.t_end / plan.model.dt).ceil() as u64;
+            plan.steps_per_sample = 10;
+            let dir = tempfile::tempdir().unwrap();
+            let report = run(&plan, dir.path(), RunOptions::default()).unwrap();
+            if report.outcome == Outcome::Completed {
+                stable = factor;
+            } else {
+                unstable = factor;
+                break;
+            }
+        }
+        println!("| {de} | {re} | {eta_r} | {cells} | {limit:.3e} | {stable} | {unstable} |");
+    }
+}
