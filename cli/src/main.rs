@@ -1,6 +1,8 @@
 //! `shearflow`: run, validate and benchmark simulation cases.
 
 mod bench;
+mod client;
+mod service;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -59,6 +61,20 @@ enum Command {
     },
     /// Measure the solver: ns per cell per step for each grid, model and thread count.
     Bench(bench::BenchArgs),
+    /// Start the service: the server (SQLite and artifacts under --data) and N local workers.
+    Up(service::UpArgs),
+    /// Run a worker: lease runs from a server and run them.
+    Worker(service::WorkerArgs),
+    /// Submit a case to a server; prints the run id.
+    Submit(client::SubmitArgs),
+    /// Follow a run's progress (server-sent events) to its end.
+    Watch(client::WatchArgs),
+    /// Cancel a run (queued: at once; running: within one heartbeat).
+    Cancel(client::CancelArgs),
+    /// List runs, newest first.
+    Runs(client::RunsArgs),
+    /// Manage the server's bearer tokens.
+    Token(service::TokenArgs),
 }
 
 fn main() -> ExitCode {
@@ -76,6 +92,13 @@ fn main() -> ExitCode {
         Command::Run { case, out, quiet } => run(&case, &out, quiet),
         Command::Validate { case, json } => validate(&case, json),
         Command::Bench(args) => bench::bench(&args).map(|()| ExitCode::SUCCESS),
+        Command::Up(args) => service::up(&args, cli.threads),
+        Command::Worker(args) => service::worker(&args),
+        Command::Submit(args) => client::submit(&args),
+        Command::Watch(args) => client::watch(&args),
+        Command::Cancel(args) => client::cancel(&args),
+        Command::Runs(args) => client::runs(&args),
+        Command::Token(args) => service::token(&args),
     };
     match result {
         Ok(code) => code,

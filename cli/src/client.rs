@@ -1,0 +1,356 @@
+//! `shearflow submit`, `watch`, `cancel`, `runs`: the lab's client of the service.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use futures_util::StreamExt;
+use indicatif::{ProgressBar, ProgressStyle};
+use shearflow_api::Case;
+use shearflow_protocol::{ProblemDetails, RunEvent, RunList, RunState, RunView, SseParser};
+
+#[derive(Args, Debug)]
+pub(crate) struct ServerArgs {
+    /// The server.
+    #[arg(
+        long,
+        env = "SHEARFLOW_SERVER",
+        default_value = "http://127.0.0.1:8640"
+    )]
+    server: String,
+    /// Bearer token (needed once the server has tokens).
+    #[arg(long, env = "SHEARFLOW_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+}
+
+#[derive(Args, Debug)]
+pub(crate) struct SubmitArgs {
+    /// The case file (TOML or JSON).
+    case: PathBuf,
+    /// Sent as Idempotency-Key: submitting again with the same key gives the same run.
+    #[arg(long)]
+    idempotency_key: Option<String>,
+    /// Follow the run's progress after submitting.
+    #[arg(long)]
+    watch: bool,
+    #[command(flatten)]
+    server: ServerArgs,
+}
+
+#[derive(Args, Debug)]
+pub(crate) struct WatchArgs {
+    /// The run id.
+    run: i64,
+    /// No progress bar: print each event as a JSON line instead.
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    server: ServerArgs,
+}
+
+#[derive(Args, Debug)]
+pub(crate) struct CancelArgs {
+    /// The run id.
+    run: i64,
+    #[command(flatten)]
+    server: ServerArgs,
+}
+
+#[derive(Args, Debug)]
+pub(crate) struct RunsArgs {
+    /// Only runs in this state.
+    #[arg(long)]
+    state: Option<String>,
+    /// At most this many runs (newest first).
+    #[arg(long, default_value_t = 50)]
+    limit: u32,
+    /// Print the JSON page instead of a table.
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    server: ServerArgs,
+}
+
+struct Client {
+    http: reqwest::Client,
+    base: String,
+    token: Option<String>,
+}
+
+impl Client {
+    fn new(args: &ServerArgs) -> Result<Self> {
+        Ok(Self {
+            http: reqwest::Client::builder()
+                .connect_timeout(Duration::from_secs(10))
+                .build()?,
+            base: args.server.trim_end_matches('/').to_owned(),
+            token: args.token.clone(),
+        })
+    }
+
+    fn req(&self, method: reqwest::Method, path: &str) -> reqwest::RequestBuilder {
+        let r = self.http.request(method, format!("{}{path}", self.base));
+        match &self.token {
+            Some(t) => r.bearer_auth(t),
+            None => r,
+        }
+    }
+
+    async fn send(&self, req: reqwest::RequestBuilder) -> Result<reqwest::Response> {
+        req.send()
+            .await
+            .with_context(|| format!("cannot reach the server at {}", self.base))
+    }
+}
+
+/// Prints a problem answer; returns the exit code for it.
+async fn refused(response: reqwest::Response) -> Result<ExitCode> {
+    let status = response.status();
+    let text = response.text().await.unwrap_or_default();
+    match serde_json::from_str::<ProblemDetails>(&text) {
+        Ok(p) => {
+            eprintln!("{} {}: {}", p.status, p.title, p.detail);
+            for problem in &p.problems {
+                let at = if problem.pointer.is_empty() {
+                    "(document)"
+                } else {
+                    &problem.pointer
+                };
+                eprintln!("  {at}: {}", problem.message);
+            }
+        }
+        Err(_) => eprintln!("the server answered {status}: {text}"),
+    }
+    Ok(ExitCode::from(if status.as_u16() == 422 { 2 } else { 1 }))
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")
+}
+
+pub(crate) fn submit(args: &SubmitArgs) -> Result<ExitCode> {
+    let case = match Case::from_path(&args.case) {
+        Ok(case) => case,
+        Err(e) if !e.problems().is_empty() => {
+            eprintln!("{}: {e}", args.case.display());
+            return Ok(ExitCode::from(2));
+        }
+        Err(e) => return Err(e).with_context(|| format!("reading {}", args.case.display())),
+    };
+    runtime()?.block_on(async {
+        let client = Client::new(&args.server)?;
+        let mut req = client
+            .req(reqwest::Method::POST, "/v1/runs")
+            .header(reqwest::header::CONTENT_TYPE, "application/json")
+            .body(case.canonical_json());
+        if let Some(key) = &args.idempotency_key {
+            req = req.header("idempotency-key", key);
+        }
+        let response = client.send(req).await?;
+        if !response.status().is_success() {
+            return refused(response).await;
+        }
+        let run: RunView = response.json().await.context("reading the answer")?;
+        println!("{}", run.id);
+        eprintln!(
+            "run {} {}: {}{}",
+            run.id,
+            run.state.as_str(),
+            client.base,
+            run.links.this
+        );
+        if args.watch {
+            follow(&client, run.id, false).await
+        } else {
+            Ok(ExitCode::SUCCESS)
+        }
+    })
+}
+
+pub(crate) fn watch(args: &WatchArgs) -> Result<ExitCode> {
+    runtime()?.block_on(async {
+        let client = Client::new(&args.server)?;
+        follow(&client, args.run, args.json).await
+    })
+}
+
+/// Exit code of a finished run: 0 succeeded, 3 failed, 130 cancelled.
+fn exit_for(state: RunState) -> ExitCode {
+    match state {
+        RunState::Succeeded => ExitCode::SUCCESS,
+        RunState::Cancelled => ExitCode::from(130),
+        _ => ExitCode::from(3),
+    }
+}
+
+/// Follows a run's events to its end, reconnecting with Last-Event-ID when the stream drops.
+async fn follow(client: &Client, run_id: i64, json: bool) -> Result<ExitCode> {
+    let response = client
+        .send(client.req(
+            reqwest::Method::GET,
+            &format!("/v1/runs/{run_id}/provenance"),
+        ))
+        .await?;
+    if !response.status().is_success() {
+        return refused(response).await;
+    }
+    let provenance: serde_json::Value = response.json().await?;
+    let t_end = provenance["platform"]["case"]["t_end"]
+        .as_f64()
+        .unwrap_or(1.0);
+    let bar = if json {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(1000)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {wide_bar} {percent}% {msg}")
+            .expect("valid template"),
+    );
+    bar.set_message(format!("run {run_id}"));
+    let mut last: Option<i64> = None;
+    let mut failures = 0u32;
+    loop {
+        let mut req = client.req(reqwest::Method::GET, &format!("/v1/runs/{run_id}/events"));
+        if let Some(id) = last {
+            req = req.header("last-event-id", id.to_string());
+        }
+        let response = match req.send().await {
+            Ok(r) if r.status().is_success() => r,
+            Ok(r) => {
+                bar.finish_and_clear();
+                return refused(r).await;
+            }
+            Err(e) => {
+                failures += 1;
+                if failures > 30 {
+                    bail!("lost the server: {e}");
+                }
+                tokio::time::sleep(Duration::from_millis(500)).await;
+                continue;
+            }
+        };
+        let mut parser = SseParser::default();
+        let mut body = response.bytes_stream();
+        while let Some(chunk) = body.next().await {
+            let Ok(chunk) = chunk else { break };
+            failures = 0;
+            for message in parser.feed(&chunk) {
+                if let Some(seq) = message.seq() {
+                    last = Some(seq);
+                }
+                let Ok(event) = message.run_event() else {
+                    continue;
+                };
+                if json {
+                    println!(
+                        "{{\"id\":{},\"event\":\"{}\",\"data\":{}}}",
+                        message.id.as_deref().unwrap_or("null"),
+                        message.event,
+                        message.data
+                    );
+                }
+                match event {
+                    RunEvent::Progress(s) => {
+                        bar.set_position(((s.t / t_end).clamp(0.0, 1.0) * 1000.0) as u64);
+                        bar.set_message(format!(
+                            "run {run_id}: t = {:.4}/{t_end}, step {}, wall stress {:.5}, N1 {:.5}",
+                            s.t, s.step, s.wall_shear_stress, s.n1
+                        ));
+                    }
+                    RunEvent::State(change) => {
+                        bar.println(format!(
+                            "run {run_id}: {} ({}, attempt {})",
+                            change.to.as_str(),
+                            change.reason,
+                            change.attempt
+                        ));
+                    }
+                    RunEvent::CancelRequested(_) => {
+                        bar.println(format!("run {run_id}: cancel requested"))
+                    }
+                    RunEvent::Artifact(a) => bar.println(format!(
+                        "run {run_id}: stored {} ({} bytes, {})",
+                        a.name, a.bytes, a.blake3
+                    )),
+                    RunEvent::End(end) => {
+                        bar.finish_and_clear();
+                        let outcome = serde_json::to_string(&end.outcome)?;
+                        eprintln!("run {run_id} {}: {outcome}", end.state.as_str());
+                        return Ok(exit_for(end.state));
+                    }
+                }
+            }
+        }
+        // The stream ended without the end event: reconnect after the last id seen.
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+pub(crate) fn cancel(args: &CancelArgs) -> Result<ExitCode> {
+    runtime()?.block_on(async {
+        let client = Client::new(&args.server)?;
+        let response = client
+            .send(client.req(
+                reqwest::Method::POST,
+                &format!("/v1/runs/{}/cancel", args.run),
+            ))
+            .await?;
+        if !response.status().is_success() {
+            return refused(response).await;
+        }
+        let run: RunView = response.json().await?;
+        let note = if run.cancel_requested {
+            " (cancel requested: the worker stops within one heartbeat)"
+        } else {
+            ""
+        };
+        println!("run {} {}{note}", run.id, run.state.as_str());
+        Ok(ExitCode::SUCCESS)
+    })
+}
+
+pub(crate) fn runs(args: &RunsArgs) -> Result<ExitCode> {
+    runtime()?.block_on(async {
+        let client = Client::new(&args.server)?;
+        let mut req = client
+            .req(reqwest::Method::GET, "/v1/runs")
+            .query(&[("limit", args.limit.to_string())]);
+        if let Some(state) = &args.state {
+            req = req.query(&[("state", state)]);
+        }
+        let response = client.send(req).await?;
+        if !response.status().is_success() {
+            return refused(response).await;
+        }
+        let page: RunList = response.json().await?;
+        if args.json {
+            println!("{}", serde_json::to_string_pretty(&page)?);
+            return Ok(ExitCode::SUCCESS);
+        }
+        println!(
+            "{:>6}  {:<10} {:>7}  {:>12}  {:<24}  NAME",
+            "ID", "STATE", "ATTEMPT", "T", "CREATED"
+        );
+        for run in &page.runs {
+            let t = run
+                .progress
+                .map_or_else(|| "-".to_string(), |p| format!("{:.4}", p.t));
+            println!(
+                "{:>6}  {:<10} {:>7}  {:>12}  {:<24}  {}",
+                run.id,
+                run.state.as_str(),
+                run.attempt,
+                t,
+                run.created_at,
+                run.name.as_deref().unwrap_or("")
+            );
+        }
+        Ok(ExitCode::SUCCESS)
+    })
+}

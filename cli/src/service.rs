@@ -1,0 +1,250 @@
+//! `shearflow up`, `shearflow worker` and `shearflow token create`: the service's processes.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::process::{ExitCode, Stdio};
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand, ValueEnum};
+use shearflow_server::{Config, Role, Server, Store};
+use shearflow_worker::WorkerConfig;
+use tokio::io::AsyncReadExt;
+use tokio::sync::watch;
+
+/// Name of the worker tokens `up` mints for its own workers.
+const LOCAL_WORKER: &str = "up-local-workers";
+
+#[derive(Args, Debug)]
+pub(crate) struct UpArgs {
+    /// Local worker processes to start (each uses cores / N solver threads).
+    #[arg(long, default_value_t = 1)]
+    workers: usize,
+    /// Data directory: holds shearflow.db and artifacts/.
+    #[arg(long, default_value = "shearflow-data")]
+    data: PathBuf,
+    /// Address to listen on. Anything but loopback needs tokens (`shearflow token create`).
+    #[arg(long, default_value = "127.0.0.1:8640")]
+    bind: SocketAddr,
+    /// Lease length in seconds (workers heartbeat every third of it).
+    #[arg(long, default_value_t = 30.0)]
+    lease_ttl: f64,
+}
+
+#[derive(Args, Debug)]
+pub(crate) struct WorkerArgs {
+    /// The server, e.g. http://127.0.0.1:8640.
+    #[arg(long, env = "SHEARFLOW_SERVER")]
+    server: String,
+    /// Bearer token with the worker role (needed once the server has tokens).
+    #[arg(long, env = "SHEARFLOW_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// Where runs write their outputs before upload (default: a folder in the temp dir).
+    #[arg(long)]
+    work_dir: Option<PathBuf>,
+    /// Stop (as on SIGTERM) when standard input closes: set by `shearflow up` for its
+    /// children, so they never outlive it.
+    #[arg(long, hide = true)]
+    stop_on_stdin_eof: bool,
+}
+
+#[derive(Args, Debug)]
+pub(crate) struct TokenArgs {
+    #[command(subcommand)]
+    command: TokenCommand,
+}
+
+#[derive(Subcommand, Debug)]
+enum TokenCommand {
+    /// Create a token and print it (only its hash is stored; it is shown this once).
+    Create {
+        /// Data directory of the server.
+        #[arg(long, default_value = "shearflow-data")]
+        data: PathBuf,
+        /// Who the token speaks for: runs submitted with it belong to this name.
+        #[arg(long)]
+        name: String,
+        /// What it may do.
+        #[arg(long, value_enum, default_value_t = RoleArg::User)]
+        role: RoleArg,
+    },
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum RoleArg {
+    /// Submits, reads and cancels its own runs.
+    User,
+    /// Leases runs and writes only the runs it holds.
+    Worker,
+    /// Everything.
+    Admin,
+}
+
+impl From<RoleArg> for Role {
+    fn from(r: RoleArg) -> Self {
+        match r {
+            RoleArg::User => Role::User,
+            RoleArg::Worker => Role::Worker,
+            RoleArg::Admin => Role::Admin,
+        }
+    }
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")
+}
+
+/// Resolves on SIGTERM or SIGINT.
+async fn terminated() {
+    use tokio::signal::unix::{SignalKind, signal};
+    let mut term = signal(SignalKind::terminate()).expect("installing the SIGTERM handler");
+    let mut int = signal(SignalKind::interrupt()).expect("installing the SIGINT handler");
+    tokio::select! {
+        _ = term.recv() => {}
+        _ = int.recv() => {}
+    }
+}
+
+pub(crate) fn up(args: &UpArgs, threads: Option<usize>) -> Result<ExitCode> {
+    runtime()?.block_on(up_async(args, threads))
+}
+
+async fn up_async(args: &UpArgs, threads: Option<usize>) -> Result<ExitCode> {
+    anyhow::ensure!(
+        args.lease_ttl.is_finite() && args.lease_ttl >= 0.3,
+        "--lease-ttl must be at least 0.3 s"
+    );
+    let config = Config::new(args.data.clone(), args.bind)
+        .with_lease_ttl(Duration::from_secs_f64(args.lease_ttl));
+    let server = Server::build(config)
+        .await
+        .with_context(|| format!("starting the server in {}", args.data.display()))?;
+    let url = server.url();
+    // Local workers need a token once the server has any; mint a fresh one per start.
+    let worker_token = if args.workers > 0 && server.store().any_active_token().await? {
+        server
+            .store()
+            .revoke_tokens(LOCAL_WORKER, Role::Worker)
+            .await?;
+        Some(shearflow_server::create_token(server.store(), LOCAL_WORKER, Role::Worker).await?)
+    } else {
+        None
+    };
+    println!("shearflow: serving {url} (data in {})", args.data.display());
+    println!("  submit:   shearflow submit CASE --server {url}");
+    println!("  API:      {url}/v1/runs");
+    println!("  OpenAPI:  {url}/openapi.json");
+    println!("  metrics:  {url}/metrics");
+    println!("  workers:  {}", args.workers);
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let mut stop_server = stop_rx.clone();
+    let serving = tokio::spawn(server.run_until(async move {
+        let _ = stop_server.wait_for(|stop| *stop).await;
+    }));
+
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let per_worker = threads.unwrap_or_else(|| (cores / args.workers.max(1)).max(1));
+    let exe = std::env::current_exe().context("finding the shearflow executable")?;
+    let mut children = Vec::new();
+    for i in 0..args.workers {
+        let mut cmd = tokio::process::Command::new(&exe);
+        cmd.arg("worker")
+            .arg("--server")
+            .arg(&url)
+            .arg("--stop-on-stdin-eof")
+            .env("RAYON_NUM_THREADS", per_worker.to_string())
+            .stdin(Stdio::piped())
+            .kill_on_drop(true);
+        match &worker_token {
+            Some(token) => cmd.env("SHEARFLOW_TOKEN", token),
+            None => cmd.env_remove("SHEARFLOW_TOKEN"),
+        };
+        let child = cmd
+            .spawn()
+            .with_context(|| format!("starting worker {i}"))?;
+        children.push(child);
+    }
+    println!("shearflow: ready");
+    use std::io::Write;
+    let _ = std::io::stdout().flush();
+
+    terminated().await;
+    eprintln!("shearflow: stopping {} worker(s)", children.len());
+    // Closing their stdin is the workers' SIGTERM: they release their runs and exit.
+    for child in &mut children {
+        drop(child.stdin.take());
+    }
+    for child in &mut children {
+        if tokio::time::timeout(Duration::from_secs(30), child.wait())
+            .await
+            .is_err()
+        {
+            let _ = child.start_kill();
+        }
+    }
+    let _ = stop_tx.send(true);
+    serving
+        .await
+        .context("the server task failed")?
+        .context("serving")?;
+    Ok(ExitCode::SUCCESS)
+}
+
+pub(crate) fn worker(args: &WorkerArgs) -> Result<ExitCode> {
+    runtime()?.block_on(async {
+        let mut config = WorkerConfig::new(&args.server, args.token.clone());
+        if let Some(dir) = &args.work_dir {
+            config.work_dir = dir.clone();
+        }
+        let (stop_tx, stop_rx) = watch::channel(false);
+        let on_stdin = args.stop_on_stdin_eof;
+        tokio::spawn(async move {
+            let stdin_closed = async {
+                if on_stdin {
+                    let mut stdin = tokio::io::stdin();
+                    let mut buf = [0u8; 64];
+                    while matches!(stdin.read(&mut buf).await, Ok(n) if n > 0) {}
+                } else {
+                    std::future::pending::<()>().await;
+                }
+            };
+            tokio::select! {
+                _ = terminated() => {}
+                _ = stdin_closed => {}
+            }
+            let _ = stop_tx.send(true);
+        });
+        shearflow_worker::run_until_stopped(config, stop_rx)
+            .await
+            .context("the worker failed")?;
+        Ok(ExitCode::SUCCESS)
+    })
+}
+
+pub(crate) fn token(args: &TokenArgs) -> Result<ExitCode> {
+    match &args.command {
+        TokenCommand::Create { data, name, role } => runtime()?.block_on(async {
+            anyhow::ensure!(
+                !name.is_empty() && name.len() <= 100,
+                "--name must be 1 to 100 characters"
+            );
+            std::fs::create_dir_all(data)
+                .with_context(|| format!("creating {}", data.display()))?;
+            let path = data.join("shearflow.db");
+            let store = Store::open(&path)
+                .await
+                .with_context(|| format!("opening {}", path.display()))?;
+            let token = shearflow_server::create_token(&store, name, (*role).into()).await?;
+            store.close().await;
+            println!("{token}");
+            eprintln!(
+                "token for {name} ({}) created; it is not stored, keep it now",
+                Role::from(*role).as_str()
+            );
+            Ok(ExitCode::SUCCESS)
+        }),
+    }
+}

@@ -1,0 +1,888 @@
+//! End-to-end tests of the service with real processes: `shearflow up` (server and local
+//! workers) and `shearflow worker`, a real SQLite file in a temp dir, port 0, and polling with
+//! deadlines (never a sleep as synchronisation).
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use futures_util::StreamExt;
+use shearflow_protocol::{
+    ArtifactList, LeaseGrant, ProblemDetails, RunEvent, RunList, RunState, RunView, SseMessage,
+    SseParser,
+};
+
+const BIN: &str = env!("CARGO_BIN_EXE_shearflow");
+const DEADLINE: Duration = Duration::from_secs(60);
+
+/// A fluid-only case on an 8-cell grid: about 50 steps per time unit.
+fn case(name: &str, t_end: f64, sample_every: f64) -> String {
+    format!(
+        r#"{{"name":"{name}","domain":{{"lx":0.5,"ly":1.0,"lz":0.5}},"flow":{{"re":0.5}},
+        "fluid":{{"model":"giesekus","de":1.0,"alpha":0.2,"eta_r":0.091}},
+        "numerics":{{"cells":8}},"run":{{"t_end":{t_end},"sample_every":{sample_every}}}}}"#
+    )
+}
+
+/// A running `shearflow up`.
+struct Up {
+    child: Child,
+    url: String,
+    http: reqwest::Client,
+    token: Option<String>,
+}
+
+impl Drop for Up {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn spawn_up(data: &Path, workers: usize, bind: &str, lease_ttl: f64) -> Up {
+    let mut child = Command::new(BIN)
+        .args(["up", "--workers", &workers.to_string(), "--bind", bind])
+        .arg("--data")
+        .arg(data)
+        .args(["--lease-ttl", &lease_ttl.to_string()])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("starting shearflow up");
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    let mut url = None;
+    loop {
+        let line = rx
+            .recv_timeout(Duration::from_secs(30))
+            .expect("shearflow up printed its URL and `ready`");
+        if let Some(rest) = line.strip_prefix("shearflow: serving ") {
+            url = Some(rest.split_whitespace().next().unwrap().to_string());
+        }
+        if line == "shearflow: ready" {
+            break;
+        }
+    }
+    Up {
+        child,
+        url: url.expect("a serving line"),
+        http: reqwest::Client::new(),
+        token: None,
+    }
+}
+
+fn spawn_worker(url: &str, token: Option<&str>) -> Child {
+    let mut cmd = Command::new(BIN);
+    cmd.args(["worker", "--server", url])
+        .env("RUST_LOG", "warn")
+        .env("RAYON_NUM_THREADS", "1");
+    match token {
+        Some(t) => cmd.env("SHEARFLOW_TOKEN", t),
+        None => cmd.env_remove("SHEARFLOW_TOKEN"),
+    };
+    cmd.spawn().expect("starting shearflow worker")
+}
+
+fn create_token(data: &Path, name: &str, role: &str) -> String {
+    let out = Command::new(BIN)
+        .args(["token", "create", "--name", name, "--role", role])
+        .arg("--data")
+        .arg(data)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap().trim().to_string()
+}
+
+impl Up {
+    fn req(&self, method: reqwest::Method, path: &str) -> reqwest::RequestBuilder {
+        let r = self.http.request(method, format!("{}{path}", self.url));
+        match &self.token {
+            Some(t) => r.bearer_auth(t),
+            None => r,
+        }
+    }
+
+    async fn submit(&self, body: &str) -> RunView {
+        let response = self
+            .req(reqwest::Method::POST, "/v1/runs")
+            .header("content-type", "application/json")
+            .body(body.to_string())
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(response.status(), 202, "{}", response.text().await.unwrap());
+        let location = response.headers()["location"].to_str().unwrap().to_string();
+        let run: RunView = response.json().await.unwrap();
+        assert_eq!(location, format!("/v1/runs/{}", run.id));
+        run
+    }
+
+    async fn run(&self, id: i64) -> RunView {
+        let response = self
+            .req(reqwest::Method::GET, &format!("/v1/runs/{id}"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(response.status(), 200);
+        response.json().await.unwrap()
+    }
+
+    async fn cancel(&self, id: i64) -> RunView {
+        let response = self
+            .req(reqwest::Method::POST, &format!("/v1/runs/{id}/cancel"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(response.status(), 202);
+        response.json().await.unwrap()
+    }
+
+    /// Polls run `id` until `done` holds, or panics at the deadline.
+    async fn wait_for(&self, id: i64, what: &str, done: impl Fn(&RunView) -> bool) -> RunView {
+        let start = Instant::now();
+        loop {
+            let run = self.run(id).await;
+            if done(&run) {
+                return run;
+            }
+            assert!(
+                start.elapsed() < DEADLINE,
+                "run {id} never became {what}: {run:?}"
+            );
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    /// Reads run `id`'s events after `last`, up to `max` events or the end of the stream.
+    async fn events(&self, id: i64, last: Option<i64>, max: usize) -> Vec<SseMessage> {
+        let mut req = self.req(reqwest::Method::GET, &format!("/v1/runs/{id}/events"));
+        if let Some(last) = last {
+            req = req.header("last-event-id", last.to_string());
+        }
+        let response = req.send().await.unwrap();
+        assert_eq!(response.status(), 200);
+        assert!(
+            response.headers()["content-type"]
+                .to_str()
+                .unwrap()
+                .starts_with("text/event-stream")
+        );
+        let mut body = response.bytes_stream();
+        let mut parser = SseParser::default();
+        let mut out = Vec::new();
+        let read = async {
+            while let Some(chunk) = body.next().await {
+                out.extend(parser.feed(&chunk.unwrap()));
+                if out.len() >= max {
+                    out.truncate(max);
+                    break;
+                }
+            }
+        };
+        tokio::time::timeout(DEADLINE, read)
+            .await
+            .expect("events within the deadline");
+        out
+    }
+}
+
+fn seqs(events: &[SseMessage]) -> Vec<i64> {
+    events.iter().map(|e| e.seq().unwrap()).collect()
+}
+
+fn blake3_of(bytes: &[u8]) -> String {
+    format!("blake3:{}", blake3::hash(bytes).to_hex())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn submit_run_stream_and_download_artifacts() {
+    let data = tempfile::tempdir().unwrap();
+    let up = spawn_up(data.path(), 1, "127.0.0.1:0", 3.0);
+    let health: serde_json::Value = up
+        .req(reqwest::Method::GET, "/healthz")
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(health["status"], "ok");
+
+    let run = up.submit(&case("one", 1.0, 0.1)).await;
+    assert_eq!(run.state, RunState::Queued);
+    let events = up.events(run.id, None, usize::MAX).await;
+    assert_eq!(seqs(&events), (1..=events.len() as i64).collect::<Vec<_>>());
+    let parsed: Vec<RunEvent> = events.iter().map(|e| e.run_event().unwrap()).collect();
+    let states: Vec<RunState> = parsed
+        .iter()
+        .filter_map(|e| match e {
+            RunEvent::State(s) => Some(s.to),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        states,
+        [RunState::Queued, RunState::Running, RunState::Succeeded]
+    );
+    let samples: Vec<_> = parsed
+        .iter()
+        .filter_map(|e| match e {
+            RunEvent::Progress(s) => Some(*s),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(samples.len(), 11, "t = 0, 0.1, ..., 1");
+    match parsed.last().unwrap() {
+        RunEvent::End(end) => assert_eq!(end.state, RunState::Succeeded),
+        other => panic!("the last event is {other:?}"),
+    }
+
+    let list: ArtifactList = up
+        .req(
+            reqwest::Method::GET,
+            &format!("/v1/runs/{}/artifacts", run.id),
+        )
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let names: Vec<_> = list.artifacts.iter().map(|a| a.name.as_str()).collect();
+    assert_eq!(names, ["provenance.json", "series.csv"]);
+    for artifact in &list.artifacts {
+        let response = up
+            .req(reqwest::Method::GET, &artifact.href)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(response.status(), 200);
+        let etag = response.headers()["etag"].to_str().unwrap().to_string();
+        assert_eq!(etag, format!("\"{}\"", artifact.blake3));
+        let bytes = response.bytes().await.unwrap();
+        assert_eq!(bytes.len() as u64, artifact.bytes);
+        assert_eq!(blake3_of(&bytes), artifact.blake3);
+        let again = up
+            .req(reqwest::Method::GET, &artifact.href)
+            .header("if-none-match", &etag)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(again.status(), 304);
+        if artifact.name == "series.csv" {
+            // The SSE samples carry exactly the numbers of the series rows.
+            let text = String::from_utf8(bytes.to_vec()).unwrap();
+            let rows: Vec<Vec<f64>> = text
+                .lines()
+                .skip(1)
+                .map(|l| l.split(',').map(|x| x.parse().unwrap()).collect())
+                .collect();
+            assert_eq!(rows.len(), samples.len());
+            for (row, s) in rows.iter().zip(&samples) {
+                assert!((row[0] - s.t).abs() < 1e-9);
+                assert_eq!(row[1], s.step as f64);
+                assert_eq!(row[2], s.wall_shear_stress);
+                assert_eq!(row[3], s.n1);
+                assert_eq!(row[5], s.min_eig_b);
+            }
+        }
+    }
+    let done = up.run(run.id).await;
+    assert_eq!(done.state, RunState::Succeeded);
+    assert_eq!(done.attempts.len(), 1);
+    assert_eq!(done.progress.unwrap().t, 1.0);
+    let provenance: serde_json::Value = up
+        .req(
+            reqwest::Method::GET,
+            &format!("/v1/runs/{}/provenance", run.id),
+        )
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(provenance["solver"]["case_hash"], run.case_hash);
+    assert_eq!(provenance["platform"]["attempts"][0]["attempt"], 1);
+
+    let metrics = up
+        .req(reqwest::Method::GET, "/metrics")
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        metrics.contains("shearflow_runs{state=\"succeeded\"} 1"),
+        "{metrics}"
+    );
+    assert!(metrics.contains("shearflow_runs_submitted_total 1"));
+    assert!(metrics.contains("route=\"/v1/runs/{id}\""));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sse_reconnect_with_last_event_id_misses_and_repeats_nothing() {
+    let data = tempfile::tempdir().unwrap();
+    let up = spawn_up(data.path(), 1, "127.0.0.1:0", 3.0);
+    let run = up.submit(&case("reconnect", 30.0, 0.05)).await;
+    let mut seen = up.events(run.id, None, 5).await;
+    assert_eq!(seqs(&seen), [1, 2, 3, 4, 5]);
+    // Reconnect (twice) in the middle of the run, each time after the last id seen.
+    for _ in 0..2 {
+        let last = seen.last().unwrap().seq();
+        let more = up.events(run.id, last, 40).await;
+        seen.extend(more);
+    }
+    let mid = up.run(run.id).await;
+    let last = seen.last().unwrap().seq();
+    seen.extend(up.events(run.id, last, usize::MAX).await);
+    assert_eq!(seqs(&seen), (1..=seen.len() as i64).collect::<Vec<_>>());
+    assert!(matches!(
+        seen.last().unwrap().run_event().unwrap(),
+        RunEvent::End(_)
+    ));
+    // The whole log replayed afterwards is the same, byte for byte.
+    let replay = up.events(run.id, None, usize::MAX).await;
+    assert_eq!(replay, seen);
+    eprintln!(
+        "{} events; reconnected while the run was {:?} at t = {:?}",
+        seen.len(),
+        mid.state,
+        mid.progress.map(|p| p.t)
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cancel_a_queued_and_a_running_run() {
+    let data = tempfile::tempdir().unwrap();
+    let lease_ttl = 1.5;
+    let heartbeat = Duration::from_secs_f64(lease_ttl / 3.0);
+    let up = spawn_up(data.path(), 1, "127.0.0.1:0", lease_ttl);
+    let long = up.submit(&case("long", 5000.0, 1.0)).await;
+    let queued = up.submit(&case("behind", 1.0, 0.1)).await;
+    up.wait_for(long.id, "running with progress", |r| {
+        r.state == RunState::Running && r.progress.is_some_and(|p| p.t >= 1.0)
+    })
+    .await;
+
+    let cancelled = up.cancel(queued.id).await;
+    assert_eq!(cancelled.state, RunState::Cancelled);
+    assert_eq!(up.cancel(queued.id).await.state, RunState::Cancelled);
+    assert!(cancelled.attempts.is_empty());
+
+    let asked = Instant::now();
+    let flagged = up.cancel(long.id).await;
+    assert!(flagged.cancel_requested);
+    let again = up.cancel(long.id).await;
+    assert!(again.state == RunState::Running || again.state == RunState::Cancelled);
+    let done = up
+        .wait_for(long.id, "cancelled", |r| r.state.is_terminal())
+        .await;
+    let took = asked.elapsed();
+    assert_eq!(done.state, RunState::Cancelled);
+    assert!(
+        took < 2 * heartbeat + Duration::from_millis(500),
+        "the worker took {took:?} to stop (heartbeat {heartbeat:?})"
+    );
+    eprintln!("running run cancelled {took:?} after the request (heartbeat {heartbeat:?})");
+    assert_eq!(up.cancel(long.id).await.state, RunState::Cancelled);
+    let t = done.progress.unwrap().t;
+    assert!(t < 5000.0);
+    // What was written up to the stop is kept.
+    let list: ArtifactList = up
+        .req(
+            reqwest::Method::GET,
+            &format!("/v1/runs/{}/artifacts", long.id),
+        )
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(list.artifacts.len(), 2);
+    // The worker goes on to the next run.
+    let next = up.submit(&case("after", 0.5, 0.1)).await;
+    up.wait_for(next.id, "succeeded", |r| r.state == RunState::Succeeded)
+        .await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_workers_twenty_runs_each_run_once() {
+    let data = tempfile::tempdir().unwrap();
+    let up = spawn_up(data.path(), 2, "127.0.0.1:0", 3.0);
+    let started = Instant::now();
+    let mut ids = Vec::new();
+    for i in 0..20 {
+        ids.push(up.submit(&case(&format!("many-{i}"), 2.0, 0.5)).await.id);
+    }
+    let mut workers = std::collections::BTreeSet::new();
+    for id in &ids {
+        let run = up
+            .wait_for(*id, "finished", |r| r.state.is_terminal())
+            .await;
+        assert_eq!(run.state, RunState::Succeeded, "{run:?}");
+        assert_eq!(
+            run.attempts.len(),
+            1,
+            "run {id} ran more than once: {run:?}"
+        );
+        workers.insert(run.attempts[0].worker.clone());
+    }
+    eprintln!(
+        "20 runs in {:?} on {} worker(s)",
+        started.elapsed(),
+        workers.len()
+    );
+    let page: RunList = up
+        .req(reqwest::Method::GET, "/v1/runs?state=succeeded&limit=100")
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(page.runs.len(), 20);
+    // Cursor pagination covers the same runs, newest first.
+    let mut paged = Vec::new();
+    let mut cursor: Option<String> = None;
+    loop {
+        let path = match &cursor {
+            Some(c) => format!("/v1/runs?limit=7&cursor={c}"),
+            None => "/v1/runs?limit=7".into(),
+        };
+        let page: RunList = up
+            .req(reqwest::Method::GET, &path)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        paged.extend(page.runs.iter().map(|r| r.id));
+        match page.next_cursor {
+            Some(c) => cursor = Some(c),
+            None => break,
+        }
+    }
+    let mut expected = ids.clone();
+    expected.reverse();
+    assert_eq!(paged, expected);
+}
+
+async fn worker_post(
+    up: &Up,
+    path: &str,
+    token: &str,
+    body: serde_json::Value,
+) -> reqwest::Response {
+    up.req(reqwest::Method::POST, path)
+        .header("lease-token", token)
+        .json(&body)
+        .send()
+        .await
+        .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stale_lease_token_gets_409_and_changes_nothing() {
+    let data = tempfile::tempdir().unwrap();
+    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 1.0);
+    let run = up.submit(&case("stolen", 1.0, 0.1)).await;
+    let lease = |worker: &'static str| {
+        let up = &up;
+        async move {
+            let response = up
+                .req(reqwest::Method::POST, "/v1/worker/lease")
+                .json(&serde_json::json!({"worker_id": worker, "host": "test", "wait_ms": 5000}))
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(response.status(), 200);
+            response.json::<LeaseGrant>().await.unwrap()
+        }
+    };
+    let first = lease("a").await;
+    assert_eq!((first.run_id, first.attempt), (run.id, 1));
+    // Worker a goes silent; the reaper returns the run to the queue and b gets it.
+    up.wait_for(run.id, "requeued", |r| r.state == RunState::Queued)
+        .await;
+    let second = lease("b").await;
+    assert_eq!((second.run_id, second.attempt), (run.id, 2));
+    assert_ne!(first.lease_token, second.lease_token);
+    let before = up.events(run.id, None, usize::MAX);
+    let before = tokio::time::timeout(Duration::from_millis(300), before).await;
+    assert!(before.is_err(), "the stream of a running run stays open");
+    let count_events = || async {
+        let list = up.run(run.id).await;
+        (list.attempt, list.state, list.progress)
+    };
+    let snapshot = count_events().await;
+    let id = run.id;
+    let sample = serde_json::json!({"t": 0.5, "step": 3, "wall_shear_stress": 1.0, "n1": 0.0,
+        "max_divergence": 0.0, "min_eig_b": 1.0});
+    for (path, body) in [
+        (
+            format!("/v1/worker/runs/{id}/heartbeat"),
+            serde_json::json!({}),
+        ),
+        (
+            format!("/v1/worker/runs/{id}/progress"),
+            serde_json::json!({"samples": [sample]}),
+        ),
+        (
+            format!("/v1/worker/runs/{id}/complete"),
+            serde_json::json!({"outcome": {"outcome": "completed"}, "steps": 5, "wall_seconds": 0.1}),
+        ),
+        (
+            format!("/v1/worker/runs/{id}/fail"),
+            serde_json::json!({"reason": "worker_error", "message": "late"}),
+        ),
+        (
+            format!("/v1/worker/runs/{id}/release"),
+            serde_json::json!({}),
+        ),
+    ] {
+        let response = worker_post(&up, &path, &first.lease_token, body).await;
+        assert_eq!(response.status(), 409, "{path}");
+        let problem: ProblemDetails = response.json().await.unwrap();
+        assert_eq!(problem.kind, "/problems/stale-lease");
+    }
+    let upload = up
+        .req(
+            reqwest::Method::PUT,
+            &format!("/v1/worker/runs/{id}/artifacts/series.csv"),
+        )
+        .header("lease-token", &first.lease_token)
+        .header("content-blake3", blake3_of(b"late"))
+        .body("late")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(upload.status(), 409);
+    assert_eq!(count_events().await, snapshot);
+    // The live lease still works.
+    let response = worker_post(
+        &up,
+        &format!("/v1/worker/runs/{id}/heartbeat"),
+        &second.lease_token,
+        serde_json::json!({"step": 1, "t": 0.1}),
+    )
+    .await;
+    assert_eq!(response.status(), 200);
+    let artifacts: ArtifactList = up
+        .req(reqwest::Method::GET, &format!("/v1/runs/{id}/artifacts"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert!(artifacts.artifacts.is_empty());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_input_gets_problem_json_and_stores_nothing() {
+    let data = tempfile::tempdir().unwrap();
+    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 3.0);
+    let post = |body: Vec<u8>, content_type: &'static str| {
+        let up = &up;
+        async move {
+            let response = up
+                .req(reqwest::Method::POST, "/v1/runs")
+                .header("content-type", content_type)
+                .body(body)
+                .send()
+                .await
+                .unwrap();
+            let status = response.status().as_u16();
+            assert_eq!(
+                response.headers()["content-type"],
+                "application/problem+json"
+            );
+            let problem: ProblemDetails = response.json().await.unwrap();
+            assert_eq!(problem.status, status);
+            (status, problem)
+        }
+    };
+    let (status, p) = post(b"{\"flow\": ".to_vec(), "application/json").await;
+    assert_eq!(status, 400, "{p:?}");
+    let (status, p) = post(
+        case("typo", 1.0, 0.1)
+            .replace("\"re\"", "\"reynolds\"")
+            .into_bytes(),
+        "application/json",
+    )
+    .await;
+    assert_eq!(status, 422);
+    assert_eq!(p.problems[0].pointer, "/flow/reynolds", "{p:?}");
+    // Several problems at once, each with its pointer.
+    let (status, p) = post(
+        case("bad", -1.0, 0.1)
+            .replace("\"alpha\":0.2", "\"alpha\":0.9")
+            .into_bytes(),
+        "application/json",
+    )
+    .await;
+    assert_eq!(status, 422);
+    let pointers: Vec<_> = p.problems.iter().map(|x| x.pointer.as_str()).collect();
+    assert!(
+        pointers.contains(&"/fluid/alpha") && pointers.contains(&"/run/t_end"),
+        "{p:?}"
+    );
+    // A particle through the wall.
+    let with_particle = case("wall", 1.0, 0.1).replace(
+        "\"run\":",
+        "\"particles\":[{\"a\":0.3,\"b\":0.1,\"position\":[0.25,0.4,0.25],\"orientation\":[0,1,0],\"motion\":\"fixed\"}],\"run\":",
+    );
+    let (status, p) = post(with_particle.into_bytes(), "application/json").await;
+    assert_eq!(status, 422);
+    assert!(
+        p.problems
+            .iter()
+            .any(|x| x.pointer.starts_with("/particles/0")),
+        "{p:?}"
+    );
+    let (status, _) = post(vec![b' '; 2 << 20], "application/json").await;
+    assert_eq!(status, 413);
+    let (status, _) = post(case("toml", 1.0, 0.1).into_bytes(), "text/plain").await;
+    assert_eq!(status, 415);
+
+    // Idempotency: same key and body, the same run; same key, other body: 422.
+    let keyed = |body: String| {
+        let up = &up;
+        async move {
+            up.req(reqwest::Method::POST, "/v1/runs")
+                .header("content-type", "application/json")
+                .header("idempotency-key", "k-1")
+                .body(body)
+                .send()
+                .await
+                .unwrap()
+        }
+    };
+    let a: RunView = keyed(case("idem", 1.0, 0.1)).await.json().await.unwrap();
+    let b: RunView = keyed(case("idem", 1.0, 0.1)).await.json().await.unwrap();
+    assert_eq!(a.id, b.id);
+    assert_eq!(keyed(case("idem", 2.0, 0.1)).await.status(), 422);
+
+    for path in [
+        format!("/v1/runs/{}/artifacts/..%2F..%2Fshearflow.db", a.id),
+        format!("/v1/runs/{}/artifacts/%2Fetc%2Fpasswd", a.id),
+        "/v1/runs/abc".to_string(),
+        "/v1/runs/0".to_string(),
+        "/v1/runs/999".to_string(),
+        "/nowhere".to_string(),
+    ] {
+        let response = up.req(reqwest::Method::GET, &path).send().await.unwrap();
+        assert_eq!(response.status(), 404, "{path}");
+        assert_eq!(
+            response.headers()["content-type"],
+            "application/problem+json"
+        );
+    }
+    let bad_query = up
+        .req(reqwest::Method::GET, "/v1/runs?state=sleeping")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(bad_query.status(), 400);
+    let page: RunList = up
+        .req(reqwest::Method::GET, "/v1/runs")
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(
+        page.runs.len(),
+        1,
+        "only the idempotent submission was stored"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tokens_roles_and_ownership() {
+    let data = tempfile::tempdir().unwrap();
+    // Bound beyond loopback without tokens: refused.
+    let out = Command::new(BIN)
+        .args(["up", "--workers", "0", "--bind", "0.0.0.0:0"])
+        .arg("--data")
+        .arg(data.path())
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("without tokens"));
+
+    let alice = create_token(data.path(), "alice", "user");
+    let bob = create_token(data.path(), "bob", "user");
+    let worker = create_token(data.path(), "w", "worker");
+    let admin = create_token(data.path(), "root", "admin");
+    assert!(alice.starts_with("sf_") && alice != bob);
+    // The secret is not in the database.
+    let db = std::fs::read(data.path().join("shearflow.db")).unwrap();
+    assert!(!db.windows(alice.len()).any(|w| w == alice.as_bytes()));
+
+    let mut up = spawn_up(data.path(), 1, "127.0.0.1:0", 3.0);
+    let status = |r: reqwest::Response| r.status().as_u16();
+    let anonymous = up
+        .http
+        .get(format!("{}/v1/runs", up.url))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(status(anonymous), 401);
+    let wrong = up
+        .http
+        .get(format!("{}/v1/runs", up.url))
+        .bearer_auth("sf_wrong")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(status(wrong), 401);
+
+    up.token = Some(alice.clone());
+    let run = up.submit(&case("alice", 0.5, 0.1)).await;
+    assert_eq!(run.owner, "alice");
+    // up's own workers got a worker token: the run completes.
+    up.wait_for(run.id, "succeeded", |r| r.state == RunState::Succeeded)
+        .await;
+
+    up.token = Some(bob.clone());
+    for (method, path) in [
+        (reqwest::Method::GET, format!("/v1/runs/{}", run.id)),
+        (reqwest::Method::POST, format!("/v1/runs/{}/cancel", run.id)),
+        (reqwest::Method::GET, format!("/v1/runs/{}/events", run.id)),
+        (
+            reqwest::Method::GET,
+            format!("/v1/runs/{}/artifacts/series.csv", run.id),
+        ),
+    ] {
+        assert_eq!(
+            status(up.req(method, &path).send().await.unwrap()),
+            404,
+            "{path}"
+        );
+    }
+    let bobs: RunList = up
+        .req(reqwest::Method::GET, "/v1/runs")
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert!(bobs.runs.is_empty());
+
+    up.token = Some(worker.clone());
+    let submit = up
+        .req(reqwest::Method::POST, "/v1/runs")
+        .header("content-type", "application/json")
+        .body(case("w", 0.5, 0.1))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(status(submit), 403);
+
+    up.token = Some(alice.clone());
+    let lease = up
+        .req(reqwest::Method::POST, "/v1/worker/lease")
+        .json(&serde_json::json!({"worker_id": "x", "host": "h"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(status(lease), 403);
+
+    up.token = Some(admin);
+    let all: RunList = up
+        .req(reqwest::Method::GET, "/v1/runs")
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(all.runs.len(), 1);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn worker_sigterm_releases_its_run() {
+    let data = tempfile::tempdir().unwrap();
+    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 30.0);
+    let mut worker = spawn_worker(&up.url, None);
+    let run = up.submit(&case("term", 5000.0, 1.0)).await;
+    up.wait_for(run.id, "running with progress", |r| {
+        r.state == RunState::Running && r.progress.is_some()
+    })
+    .await;
+    let asked = Instant::now();
+    let kill = Command::new("kill")
+        .args(["-TERM", &worker.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let released = up
+        .wait_for(run.id, "queued again", |r| r.state == RunState::Queued)
+        .await;
+    // Well before the 30 s lease could have expired: released, not reaped.
+    assert!(asked.elapsed() < Duration::from_secs(10));
+    assert_eq!(released.attempts[0].exit.as_deref(), Some("released"));
+    let status = worker.wait().unwrap();
+    assert!(status.success(), "{status:?}");
+    up.cancel(run.id).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn server_killed_and_restarted_loses_nothing() {
+    let data = tempfile::tempdir().unwrap();
+    let mut up = spawn_up(data.path(), 0, "127.0.0.1:0", 4.0);
+    let bind = up.url.trim_start_matches("http://").to_string();
+    let mut worker = spawn_worker(&up.url, None);
+    let mut ids = Vec::new();
+    for i in 0..4 {
+        ids.push(up.submit(&case(&format!("k{i}"), 40.0, 1.0)).await.id);
+    }
+    up.wait_for(ids[0], "running with progress", |r| {
+        r.state == RunState::Running && r.progress.is_some()
+    })
+    .await;
+    up.child.kill().unwrap();
+    up.child.wait().unwrap();
+    drop(up);
+    let up = spawn_up(data.path(), 0, &bind, 4.0);
+    for id in &ids {
+        let run = up
+            .wait_for(*id, "finished", |r| r.state.is_terminal())
+            .await;
+        assert_eq!(run.state, RunState::Succeeded, "{run:?}");
+        eprintln!("run {id}: {} attempt(s)", run.attempts.len());
+    }
+    let page: RunList = up
+        .req(reqwest::Method::GET, "/v1/runs")
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(page.runs.len(), ids.len());
+    let _ = worker.kill();
+    let _ = worker.wait();
+}

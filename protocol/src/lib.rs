@@ -1,0 +1,637 @@
+//! Wire types of the shearflow service: what `shearflow-server` answers, what
+//! `shearflow-worker` and the CLI send and read. Serde and OpenAPI schemas only; no I/O.
+//!
+//! JSON is snake_case; states and reasons are lowercase strings; times are RFC 3339 (UTC).
+//! The worker protocol carries the lease token in the [`LEASE_TOKEN_HEADER`] header of every
+//! write.
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+/// Header that carries the lease token on every worker write.
+pub const LEASE_TOKEN_HEADER: &str = "lease-token";
+/// Header that carries the BLAKE3 hash (`blake3:<hex>`) of an uploaded artifact.
+pub const CONTENT_HASH_HEADER: &str = "content-blake3";
+/// Media type of every error answer (RFC 9457).
+pub const PROBLEM_JSON: &str = "application/problem+json";
+
+/// Lifecycle state of a run. The outcome (why it ended) is kept apart, in [`RunOutcome`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum RunState {
+    /// Waiting for a worker.
+    Queued,
+    /// Held by a worker under a live lease.
+    Running,
+    /// Reached `t_end`; the artifacts are complete.
+    Succeeded,
+    /// Ended without reaching `t_end`; the outcome says why.
+    Failed,
+    /// Cancelled on request.
+    Cancelled,
+}
+
+impl RunState {
+    /// Every state, in lifecycle order.
+    pub const ALL: [RunState; 5] = [
+        RunState::Queued,
+        RunState::Running,
+        RunState::Succeeded,
+        RunState::Failed,
+        RunState::Cancelled,
+    ];
+
+    /// The lowercase name, as stored and sent.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RunState::Queued => "queued",
+            RunState::Running => "running",
+            RunState::Succeeded => "succeeded",
+            RunState::Failed => "failed",
+            RunState::Cancelled => "cancelled",
+        }
+    }
+
+    /// The state named `s`, if any.
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|state| state.as_str() == s)
+    }
+
+    /// Whether no transition leaves this state.
+    pub fn is_terminal(self) -> bool {
+        matches!(
+            self,
+            RunState::Succeeded | RunState::Failed | RunState::Cancelled
+        )
+    }
+}
+
+/// Why a run ended (or, for `completed`, that it ended well).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(tag = "reason", rename_all = "snake_case")]
+pub enum RunOutcome {
+    /// Reached `t_end`.
+    Completed,
+    /// Stopped on a cancel request.
+    Cancelled {
+        /// Who or what cancelled it: `user` (while queued or by the worker on request), or
+        /// `lease_expired` (the worker vanished after the request).
+        by: String,
+    },
+    /// A field blew up.
+    Diverged {
+        /// Simulated time of detection.
+        time: f64,
+        /// Step of detection.
+        step: u64,
+        /// The quantity that blew up.
+        field: String,
+        /// Cell `(i, j, k)`.
+        cell: [u64; 3],
+        /// The offending value.
+        value: f64,
+    },
+    /// The worker could not plan the case (e.g. less memory than the server assumed).
+    Invalid {
+        /// Every problem, with its JSON pointer.
+        problems: Vec<FieldProblem>,
+    },
+    /// The worker failed for a reason of its own.
+    WorkerError {
+        /// What the worker said.
+        message: String,
+    },
+    /// Its lease expired too often (workers vanished repeatedly).
+    LeaseLostTooOften {
+        /// Leases lost.
+        lost_leases: u32,
+    },
+}
+
+/// One progress sample: the numbers of one `series.csv` row.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ProgressSample {
+    /// Simulated time.
+    pub t: f64,
+    /// Steps taken.
+    pub step: u64,
+    /// Mean over both walls of the total x-y stress (units of eta_0 U_c / H).
+    pub wall_shear_stress: f64,
+    /// Domain-mean first normal stress difference of the polymer stress.
+    pub n1: f64,
+    /// Largest |div u| over the cells.
+    pub max_divergence: f64,
+    /// Smallest eigenvalue of the conformation tensor B over the cells.
+    pub min_eig_b: f64,
+}
+
+/// One attempt at a run: one lease granted to one worker.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct AttemptView {
+    /// 1 for the first lease, then one more per lease.
+    pub attempt: u32,
+    /// The worker's id.
+    pub worker: String,
+    /// The worker's host name.
+    pub host: String,
+    /// When the lease was granted.
+    pub started_at: String,
+    /// When the attempt ended, if it has.
+    pub ended_at: Option<String>,
+    /// How it ended: `completed`, `failed`, `cancelled`, `released`, `lease_expired`.
+    pub exit: Option<String>,
+}
+
+/// Links from a run to its resources.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct RunLinks {
+    /// This run.
+    #[serde(rename = "self")]
+    pub this: String,
+    /// Its server-sent events.
+    pub events: String,
+    /// Its artifacts.
+    pub artifacts: String,
+    /// Its provenance.
+    pub provenance: String,
+    /// Where to POST a cancel request.
+    pub cancel: String,
+}
+
+impl RunLinks {
+    /// The links of run `id`.
+    pub fn of(id: i64) -> Self {
+        let this = format!("/v1/runs/{id}");
+        Self {
+            events: format!("{this}/events"),
+            artifacts: format!("{this}/artifacts"),
+            provenance: format!("{this}/provenance"),
+            cancel: format!("{this}/cancel"),
+            this,
+        }
+    }
+}
+
+/// A run as the API shows it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct RunView {
+    /// The run's id.
+    pub id: i64,
+    /// The case's `name`, if it has one.
+    pub name: Option<String>,
+    /// The user who submitted it.
+    pub owner: String,
+    /// Lifecycle state.
+    pub state: RunState,
+    /// Why it ended, once it has.
+    pub outcome: Option<RunOutcome>,
+    /// Whether a cancel was requested (and not yet carried out).
+    pub cancel_requested: bool,
+    /// Attempts so far (0 while first queued).
+    pub attempt: u32,
+    /// Leases that expired without the worker finishing.
+    pub lost_leases: u32,
+    /// `blake3:` hash of the resolved case: the run's identity.
+    pub case_hash: String,
+    /// When it was submitted.
+    pub created_at: String,
+    /// When its current (or last) attempt started.
+    pub started_at: Option<String>,
+    /// When it reached a terminal state.
+    pub ended_at: Option<String>,
+    /// The latest progress sample.
+    pub progress: Option<ProgressSample>,
+    /// Every attempt, oldest first.
+    pub attempts: Vec<AttemptView>,
+    /// Related resources.
+    pub links: RunLinks,
+}
+
+/// One page of runs, newest first.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct RunList {
+    /// The runs of this page.
+    pub runs: Vec<RunView>,
+    /// Pass as `cursor` to get the next page; absent on the last page.
+    pub next_cursor: Option<String>,
+}
+
+/// One stored output of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ArtifactView {
+    /// File name (`series.csv`, `provenance.json`).
+    pub name: String,
+    /// Size in bytes.
+    pub bytes: u64,
+    /// `blake3:` + hex of the content; also the download's ETag.
+    pub blake3: String,
+    /// The attempt that produced it.
+    pub attempt: u32,
+    /// Where to download it.
+    pub href: String,
+}
+
+/// The artifacts of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ArtifactList {
+    /// Every artifact, by name.
+    pub artifacts: Vec<ArtifactView>,
+}
+
+/// One event of a run's log, as stored and as sent over SSE. The SSE `event:` field is the
+/// variant's name (`state`, `progress`, `cancel_requested`, `artifact`, `end`), `data:` is the
+/// JSON of its fields and `id:` is the per-run sequence number.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(tag = "kind", content = "data", rename_all = "snake_case")]
+pub enum RunEvent {
+    /// A state transition.
+    State(StateChange),
+    /// A progress sample.
+    Progress(ProgressSample),
+    /// A cancel was requested while the run was running.
+    CancelRequested(CancelRequested),
+    /// An artifact was stored.
+    Artifact(ArtifactStored),
+    /// The run reached a terminal state: the last event of the stream.
+    End(RunEnded),
+}
+
+impl RunEvent {
+    /// The SSE event name.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            RunEvent::State(_) => "state",
+            RunEvent::Progress(_) => "progress",
+            RunEvent::CancelRequested(_) => "cancel_requested",
+            RunEvent::Artifact(_) => "artifact",
+            RunEvent::End(_) => "end",
+        }
+    }
+
+    /// The JSON of the event's fields (the SSE `data:`).
+    pub fn data_json(&self) -> String {
+        let result = match self {
+            RunEvent::State(x) => serde_json::to_string(x),
+            RunEvent::Progress(x) => serde_json::to_string(x),
+            RunEvent::CancelRequested(x) => serde_json::to_string(x),
+            RunEvent::Artifact(x) => serde_json::to_string(x),
+            RunEvent::End(x) => serde_json::to_string(x),
+        };
+        result.expect("event data serialises")
+    }
+
+    /// The event named `kind` with fields `data`, as read back from the log or a stream.
+    pub fn from_parts(kind: &str, data: &str) -> Result<Self, serde_json::Error> {
+        let value = serde_json::json!({
+            "kind": kind,
+            "data": serde_json::from_str::<serde_json::Value>(data)?,
+        });
+        serde_json::from_value(value)
+    }
+}
+
+/// A state transition of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct StateChange {
+    /// The state before (absent for the first event, the submission).
+    pub from: Option<RunState>,
+    /// The state after.
+    pub to: RunState,
+    /// Why: `submitted`, `leased`, `completed`, `cancel_requested`, `lease_expired`,
+    /// `released`, `failed`.
+    pub reason: String,
+    /// The attempt the transition belongs to.
+    pub attempt: u32,
+    /// When (RFC 3339).
+    pub at: String,
+}
+
+/// A cancel request reached a running run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct CancelRequested {
+    /// When (RFC 3339).
+    pub at: String,
+}
+
+/// An artifact was stored.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ArtifactStored {
+    /// File name.
+    pub name: String,
+    /// Size in bytes.
+    pub bytes: u64,
+    /// `blake3:` + hex.
+    pub blake3: String,
+}
+
+/// The run ended.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct RunEnded {
+    /// The terminal state.
+    pub state: RunState,
+    /// Why.
+    pub outcome: RunOutcome,
+}
+
+/// An error answer (`application/problem+json`, RFC 9457), with every field problem listed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ProblemDetails {
+    /// A URI naming the kind of problem, e.g. `/problems/invalid-case`.
+    #[serde(rename = "type")]
+    pub kind: String,
+    /// Short summary of the kind.
+    pub title: String,
+    /// The HTTP status code.
+    pub status: u16,
+    /// What went wrong this time.
+    pub detail: String,
+    /// One entry per field, with its JSON pointer (may be empty).
+    #[serde(default)]
+    pub problems: Vec<FieldProblem>,
+}
+
+/// One thing wrong with a field of the request.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub struct FieldProblem {
+    /// RFC 6901 JSON pointer into the document (empty: the whole document).
+    pub pointer: String,
+    /// Why it is refused.
+    pub message: String,
+}
+
+impl From<shearflow_api::Problem> for FieldProblem {
+    fn from(p: shearflow_api::Problem) -> Self {
+        Self {
+            pointer: p.pointer,
+            message: p.message,
+        }
+    }
+}
+
+/// Health of the server.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Health {
+    /// `ok` when the database answers.
+    pub status: String,
+    /// The server's version.
+    pub version: String,
+}
+
+// ---------------------------------------------------------------------------------------------
+// The worker protocol.
+
+/// A worker asks for a run (`POST /v1/worker/lease`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LeaseRequest {
+    /// The worker's id (unique per process).
+    pub worker_id: String,
+    /// The worker's host name.
+    pub host: String,
+    /// How long to wait for a run when none is queued, in milliseconds (at most 30 000).
+    #[serde(default)]
+    pub wait_ms: u64,
+}
+
+/// A run granted to a worker.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct LeaseGrant {
+    /// The run.
+    pub run_id: i64,
+    /// The attempt this lease is (1, 2, ...).
+    pub attempt: u32,
+    /// Carry this in the `lease-token` header of every write for this run.
+    pub lease_token: String,
+    /// When the lease expires unless renewed (server clock).
+    pub lease_expires_at: String,
+    /// The lease's length, in milliseconds: a heartbeat renews it by this much.
+    pub lease_ttl_ms: u64,
+    /// How often to heartbeat, in milliseconds.
+    pub heartbeat_interval_ms: u64,
+    /// The resolved case (`ResolvedCase` JSON).
+    #[schema(value_type = Object)]
+    pub case: serde_json::Value,
+}
+
+/// A heartbeat: renews the lease and reports how far the run is.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Heartbeat {
+    /// Steps taken so far.
+    #[serde(default)]
+    pub step: Option<u64>,
+    /// Simulated time reached.
+    #[serde(default)]
+    pub t: Option<f64>,
+}
+
+/// The answer to a heartbeat: the lease's new expiry, and whether to stop.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct HeartbeatReply {
+    /// Stop at the next step, upload what was written and complete with `interrupted`.
+    pub cancel_requested: bool,
+    /// The lease's new expiry (server clock).
+    pub lease_expires_at: String,
+    /// The lease's length, in milliseconds.
+    pub lease_ttl_ms: u64,
+}
+
+/// Progress samples, in order.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ProgressBatch {
+    /// At most 10 000 samples.
+    pub samples: Vec<ProgressSample>,
+}
+
+/// How the solver's run ended, as the worker reports it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(tag = "outcome", rename_all = "snake_case", deny_unknown_fields)]
+pub enum WorkerOutcome {
+    /// Reached `t_end`.
+    Completed,
+    /// Stopped on a cancel request (the worker's own stops use `release`).
+    Interrupted,
+    /// A field blew up.
+    Diverged {
+        /// Simulated time of detection.
+        time: f64,
+        /// Step of detection.
+        step: u64,
+        /// The quantity that blew up.
+        field: String,
+        /// Cell `(i, j, k)`.
+        cell: [u64; 3],
+        /// The offending value.
+        value: f64,
+    },
+}
+
+/// The worker's run ended (`POST /v1/worker/runs/{id}/complete`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CompleteRequest {
+    /// How it ended.
+    pub outcome: WorkerOutcome,
+    /// Steps taken.
+    pub steps: u64,
+    /// Wall-clock seconds of the solver.
+    pub wall_seconds: f64,
+}
+
+/// Why the worker gives a run up for good.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum FailReason {
+    /// The case cannot be planned on this worker.
+    Invalid,
+    /// Anything else (an output that cannot be written, ...).
+    WorkerError,
+}
+
+/// The worker cannot run the run (`POST /v1/worker/runs/{id}/fail`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FailRequest {
+    /// Why.
+    pub reason: FailReason,
+    /// What happened.
+    pub message: String,
+    /// For `invalid`: every problem.
+    #[serde(default)]
+    pub problems: Vec<FieldProblem>,
+}
+
+/// What a worker write that was accepted answers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Accepted {
+    /// The run's state after the write.
+    pub state: RunState,
+    /// Whether a cancel has been requested.
+    pub cancel_requested: bool,
+}
+
+// ---------------------------------------------------------------------------------------------
+// Reading an SSE stream.
+
+/// One server-sent event as read from a stream.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SseMessage {
+    /// `id:` (the per-run sequence number), if given.
+    pub id: Option<String>,
+    /// `event:` (defaults to `message`).
+    pub event: String,
+    /// `data:` lines joined by newlines.
+    pub data: String,
+}
+
+impl SseMessage {
+    /// The run event this message carries.
+    pub fn run_event(&self) -> Result<RunEvent, serde_json::Error> {
+        RunEvent::from_parts(&self.event, &self.data)
+    }
+
+    /// The id as a sequence number.
+    pub fn seq(&self) -> Option<i64> {
+        self.id.as_deref().and_then(|s| s.parse().ok())
+    }
+}
+
+/// An incremental parser of `text/event-stream` (the WHATWG rules, less `retry:`): feed it
+/// bytes as they arrive, take whole events out. Comments (keep-alives) are counted.
+#[derive(Debug, Default)]
+pub struct SseParser {
+    buffer: Vec<u8>,
+    id: Option<String>,
+    event: Option<String>,
+    data: Option<String>,
+    /// Comment lines (`: ...`) seen so far: keep-alives.
+    pub comments: u64,
+}
+
+impl SseParser {
+    /// Adds bytes; returns every event completed by them.
+    pub fn feed(&mut self, bytes: &[u8]) -> Vec<SseMessage> {
+        self.buffer.extend_from_slice(bytes);
+        let mut out = Vec::new();
+        while let Some(end) = self.buffer.iter().position(|b| *b == b'\n') {
+            let mut line: Vec<u8> = self.buffer.drain(..=end).collect();
+            line.pop();
+            if line.last() == Some(&b'\r') {
+                line.pop();
+            }
+            let line = String::from_utf8_lossy(&line).into_owned();
+            if line.is_empty() {
+                if let Some(data) = self.data.take() {
+                    out.push(SseMessage {
+                        id: self.id.take(),
+                        event: self.event.take().unwrap_or_else(|| "message".into()),
+                        data,
+                    });
+                } else {
+                    self.event = None;
+                }
+                continue;
+            }
+            if line.starts_with(':') {
+                self.comments += 1;
+                continue;
+            }
+            let (field, value) = match line.split_once(':') {
+                Some((f, v)) => (f.to_owned(), v.strip_prefix(' ').unwrap_or(v).to_owned()),
+                None => (line.clone(), String::new()),
+            };
+            match field.as_str() {
+                "id" => self.id = Some(value),
+                "event" => self.event = Some(value),
+                "data" => match &mut self.data {
+                    Some(d) => {
+                        d.push('\n');
+                        d.push_str(&value);
+                    }
+                    None => self.data = Some(value),
+                },
+                _ => {}
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sse_parser_splits_events_across_chunks() {
+        let mut p = SseParser::default();
+        assert!(
+            p.feed(b": keep-alive\n\nid: 1\nevent: state\nda")
+                .is_empty()
+        );
+        let events = p.feed(b"ta: {\"a\":1}\n\nid: 2\r\ndata: x\r\ndata: y\r\n\r\n");
+        assert_eq!(events.len(), 2);
+        assert_eq!(events[0].id.as_deref(), Some("1"));
+        assert_eq!(events[0].event, "state");
+        assert_eq!(events[0].data, "{\"a\":1}");
+        assert_eq!(events[1].event, "message");
+        assert_eq!(events[1].data, "x\ny");
+        assert_eq!(p.comments, 1);
+    }
+
+    #[test]
+    fn run_events_round_trip_through_kind_and_data() {
+        let event = RunEvent::Progress(ProgressSample {
+            t: 0.5,
+            step: 10,
+            wall_shear_stress: 1.0,
+            n1: 0.25,
+            max_divergence: 1e-12,
+            min_eig_b: 1.0,
+        });
+        let back = RunEvent::from_parts(event.kind(), &event.data_json()).unwrap();
+        assert_eq!(back, event);
+        assert_eq!(RunState::parse("cancelled"), Some(RunState::Cancelled));
+        assert!(RunState::Failed.is_terminal() && !RunState::Running.is_terminal());
+    }
+}

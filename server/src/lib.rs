@@ -1,0 +1,246 @@
+//! The shearflow service: an axum HTTP API over one SQLite database (runs, attempts, leases,
+//! cancel requests, idempotency keys, the per-run event log, artifact records, tokens), with
+//! server-sent progress events and a reaper that returns expired leases to the queue.
+//!
+//! The server never runs the solver: workers (`shearflow-worker`) lease runs over HTTP and
+//! write back only under their lease token. The protocol is in `design/service.md`; the wire
+//! types are in `shearflow-protocol`.
+//!
+//! ```no_run
+//! # async fn demo() -> Result<(), shearflow_server::ServerError> {
+//! let config = shearflow_server::Config::new("data".into(), "127.0.0.1:0".parse().unwrap());
+//! let server = shearflow_server::Server::build(config).await?;
+//! println!("listening on {}", server.url());
+//! server.run_until(std::future::pending()).await?;
+//! # Ok(()) }
+//! ```
+
+mod auth;
+mod clock;
+mod error;
+mod extract;
+mod metrics;
+mod openapi;
+mod routes;
+pub mod store;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::Router;
+use tokio::net::TcpListener;
+use tokio::sync::{Notify, broadcast};
+
+pub use auth::{create_token, hash_token};
+pub use error::ApiError;
+pub use openapi::openapi_json;
+pub use store::{Role, Store, StoreError};
+
+/// Settings of a server.
+#[derive(Debug, Clone)]
+pub struct Config {
+    /// Holds `shearflow.db` and `artifacts/`.
+    pub data_dir: PathBuf,
+    /// Address to listen on (port 0: any free port).
+    pub bind: SocketAddr,
+    /// Length of a lease; a heartbeat renews it by this much.
+    pub lease_ttl: Duration,
+    /// How often workers are told to heartbeat (a third of the lease by default).
+    pub heartbeat_interval: Duration,
+    /// How often the reaper looks for expired leases.
+    pub reap_interval: Duration,
+    /// Interval of SSE keep-alive comments.
+    pub keep_alive: Duration,
+    /// Largest JSON request body, in bytes.
+    pub max_body_bytes: usize,
+    /// Largest artifact upload, in bytes.
+    pub max_artifact_bytes: u64,
+    /// Refuse requests without a token even while no token exists (set for non-loopback
+    /// binds).
+    pub require_tokens: bool,
+}
+
+impl Config {
+    /// Defaults: 30 s leases with 10 s heartbeats, 1 s reaper, 15 s keep-alive, 1 MiB JSON
+    /// bodies, 4 GiB artifacts.
+    pub fn new(data_dir: PathBuf, bind: SocketAddr) -> Self {
+        Self {
+            data_dir,
+            bind,
+            lease_ttl: Duration::from_secs(30),
+            heartbeat_interval: Duration::from_secs(10),
+            reap_interval: Duration::from_secs(1),
+            keep_alive: Duration::from_secs(15),
+            max_body_bytes: 1 << 20,
+            max_artifact_bytes: 4 << 30,
+            require_tokens: !bind.ip().is_loopback(),
+        }
+    }
+
+    /// Sets the lease length, with heartbeats at a third of it and the reaper at a quarter
+    /// (at most 1 s).
+    pub fn with_lease_ttl(mut self, ttl: Duration) -> Self {
+        self.lease_ttl = ttl;
+        self.heartbeat_interval = ttl / 3;
+        self.reap_interval = (ttl / 4).min(Duration::from_secs(1));
+        self
+    }
+
+    /// The database file.
+    pub fn database_path(&self) -> PathBuf {
+        self.data_dir.join("shearflow.db")
+    }
+
+    /// The artifact folder.
+    pub fn artifacts_dir(&self) -> PathBuf {
+        self.data_dir.join("artifacts")
+    }
+}
+
+/// Why a server could not start or stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    /// The store failed.
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    /// Binding, serving or the data folder failed.
+    #[error("{context}: {source}")]
+    Io {
+        /// What was being done.
+        context: String,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// Bound to a non-loopback address while no token exists.
+    #[error(
+        "refusing to listen on {0} without tokens: create one with `shearflow token create` \
+         (or bind to 127.0.0.1)"
+    )]
+    NoTokens(SocketAddr),
+}
+
+/// Shared state of the handlers.
+#[derive(Debug, Clone)]
+pub(crate) struct AppState {
+    pub(crate) store: Store,
+    pub(crate) config: Arc<Config>,
+    /// Ids of runs whose event log grew.
+    pub(crate) run_changed: broadcast::Sender<i64>,
+    /// A run became queued.
+    pub(crate) queued: Arc<Notify>,
+    pub(crate) metrics: Arc<metrics::Metrics>,
+}
+
+impl AppState {
+    pub(crate) fn changed(&self, run_id: i64) {
+        // No receiver is fine: nobody is watching.
+        let _ = self.run_changed.send(run_id);
+    }
+}
+
+/// A server bound to its address, ready to serve.
+#[derive(Debug)]
+pub struct Server {
+    listener: TcpListener,
+    state: AppState,
+}
+
+impl Server {
+    /// Opens the store (applying migrations), checks the auth rule and binds the listener.
+    pub async fn build(mut config: Config) -> Result<Self, ServerError> {
+        let io = |context: String| move |source| ServerError::Io { context, source };
+        std::fs::create_dir_all(config.artifacts_dir())
+            .map_err(io(format!("creating {}", config.artifacts_dir().display())))?;
+        let store = Store::open(&config.database_path()).await?;
+        if !config.bind.ip().is_loopback() {
+            config.require_tokens = true;
+            if !store.any_active_token().await? {
+                return Err(ServerError::NoTokens(config.bind));
+            }
+        }
+        let listener = TcpListener::bind(config.bind)
+            .await
+            .map_err(io(format!("binding {}", config.bind)))?;
+        let (run_changed, _) = broadcast::channel(4096);
+        let state = AppState {
+            store,
+            config: Arc::new(config),
+            run_changed,
+            queued: Arc::new(Notify::new()),
+            metrics: Arc::new(metrics::Metrics::default()),
+        };
+        Ok(Self { listener, state })
+    }
+
+    /// The bound address (with the real port when the config said 0).
+    pub fn local_addr(&self) -> SocketAddr {
+        self.listener
+            .local_addr()
+            .expect("a bound listener has an address")
+    }
+
+    /// `http://ADDR`.
+    pub fn url(&self) -> String {
+        format!("http://{}", self.local_addr())
+    }
+
+    /// The store (for tools running beside the server, e.g. token creation).
+    pub fn store(&self) -> &Store {
+        &self.state.store
+    }
+
+    /// Serves until `shutdown` completes, with the reaper running beside it.
+    pub async fn run_until(
+        self,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> Result<(), ServerError> {
+        let state = self.state.clone();
+        let reaper = tokio::spawn(reap_forever(state.clone()));
+        let app = app(state.clone());
+        let served = axum::serve(self.listener, app)
+            .with_graceful_shutdown(shutdown)
+            .await;
+        reaper.abort();
+        state.store.close().await;
+        served.map_err(|source| ServerError::Io {
+            context: "serving".into(),
+            source,
+        })
+    }
+}
+
+/// The router.
+fn app(state: AppState) -> Router {
+    routes::router(state)
+}
+
+async fn reap_forever(state: AppState) {
+    let mut tick = tokio::time::interval(state.config.reap_interval);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tick.tick().await;
+        match state.store.reap().await {
+            Ok(reaped) => {
+                if reaped.requeued > 0 {
+                    state.queued.notify_waiters();
+                }
+                for id in &reaped.runs {
+                    state.changed(*id);
+                }
+                if !reaped.runs.is_empty() {
+                    tracing::warn!(
+                        requeued = reaped.requeued,
+                        failed = reaped.failed,
+                        cancelled = reaped.cancelled,
+                        "reaped expired leases"
+                    );
+                }
+                state.metrics.leases_expired(reaped.runs.len() as u64);
+            }
+            Err(e) => tracing::error!(error.message = %e, "reaper failed"),
+        }
+    }
+}

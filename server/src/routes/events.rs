@@ -1,0 +1,142 @@
+//! Server-sent events of a run: the stored log after `Last-Event-ID`, then live events, then
+//! the stream ends after the `end` event.
+//!
+//! Every event comes from the `run_events` table, so a replay and a live stream are the same
+//! bytes. The handler subscribes to the in-process "run changed" channel *before* it reads the
+//! log, so an event appended between the read and the wait is never missed; it also re-reads
+//! the log every few seconds in case a notification was dropped (a lagging receiver).
+
+use std::collections::VecDeque;
+use std::convert::Infallible;
+use std::time::Duration;
+
+use axum::extract::rejection::PathRejection;
+use axum::extract::{Path, State};
+use axum::http::HeaderMap;
+use axum::response::sse::{Event, KeepAlive, Sse};
+use futures_util::Stream;
+use shearflow_protocol::{ProblemDetails, RunEvent};
+use tokio::sync::broadcast;
+
+use crate::AppState;
+use crate::auth::Auth;
+use crate::error::ApiError;
+use crate::metrics::StreamGuard;
+use crate::routes::runs::{path_error, visible_run};
+use crate::store::{Role, StoredEvent};
+
+/// Events read from the log per query.
+const PAGE: u32 = 500;
+/// Re-read the log at least this often while waiting.
+const RECHECK: Duration = Duration::from_secs(5);
+
+struct Follow {
+    state: AppState,
+    run_id: i64,
+    last: i64,
+    buffer: VecDeque<StoredEvent>,
+    changes: broadcast::Receiver<i64>,
+    ended: bool,
+    _guard: StreamGuard,
+}
+
+/// Follow a run's events (server-sent events).
+///
+/// Each event has `id` (the per-run sequence number, from 1), `event` (`state`, `progress`,
+/// `cancel_requested`, `artifact`, `end`) and `data` (the JSON of the matching schema in
+/// `RunEvent`). Reconnecting with `Last-Event-ID: N` replays everything after N. Keep-alive
+/// comments are sent while idle; the stream ends after the `end` event.
+#[utoipa::path(
+    get,
+    path = "/v1/runs/{id}/events",
+    tag = "runs",
+    params(
+        ("id" = i64, Path, description = "Run id"),
+        ("Last-Event-ID" = Option<i64>, Header, description = "Replay only the events after this id"),
+    ),
+    responses(
+        (status = 200, description = "The event stream", content_type = "text/event-stream", body = String),
+        (status = 400, description = "Bad Last-Event-ID", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Role may not read runs", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 404, description = "No such run visible to this token", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn events(
+    State(state): State<AppState>,
+    auth: Auth,
+    headers: HeaderMap,
+    path: Result<Path<String>, PathRejection>,
+) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
+    auth.require(&[Role::User, Role::Admin])?;
+    let Path(raw) = path.map_err(path_error)?;
+    let changes = state.run_changed.subscribe();
+    let row = visible_run(&state, &auth, &raw).await?;
+    let last = match headers.get("last-event-id") {
+        None => 0,
+        Some(v) => v
+            .to_str()
+            .ok()
+            .and_then(|s| s.trim().parse::<i64>().ok())
+            .filter(|n| *n >= 0)
+            .ok_or_else(|| ApiError::bad_request("Last-Event-ID must be a non-negative integer"))?,
+    };
+    let keep_alive = state.config.keep_alive;
+    let guard = state.metrics.sse_stream();
+    let follow = Follow {
+        state,
+        run_id: row.id,
+        last,
+        buffer: VecDeque::new(),
+        changes,
+        ended: false,
+        _guard: guard,
+    };
+    let stream = futures_util::stream::unfold(follow, next_event);
+    Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(keep_alive)))
+}
+
+async fn next_event(mut f: Follow) -> Option<(Result<Event, Infallible>, Follow)> {
+    loop {
+        if let Some(stored) = f.buffer.pop_front() {
+            f.last = stored.seq;
+            if matches!(stored.event, RunEvent::End(_)) {
+                f.ended = true;
+            }
+            let event = Event::default()
+                .id(stored.seq.to_string())
+                .event(stored.event.kind())
+                .data(stored.event.data_json());
+            return Some((Ok(event), f));
+        }
+        if f.ended {
+            return None;
+        }
+        match f.state.store.events_after(f.run_id, f.last, PAGE).await {
+            Ok(page) if !page.is_empty() => {
+                f.buffer.extend(page);
+                continue;
+            }
+            Ok(_) => {}
+            Err(e) => {
+                tracing::error!(error.message = %e, run_id = f.run_id, "reading events");
+                return None;
+            }
+        }
+        // Wait for this run to change (or re-read after RECHECK regardless).
+        let wait = async {
+            loop {
+                match f.changes.recv().await {
+                    Ok(id) if id == f.run_id => return true,
+                    Ok(_) => continue,
+                    Err(broadcast::error::RecvError::Lagged(_)) => return true,
+                    Err(broadcast::error::RecvError::Closed) => return false,
+                }
+            }
+        };
+        if let Ok(false) = tokio::time::timeout(RECHECK, wait).await {
+            return None;
+        }
+    }
+}

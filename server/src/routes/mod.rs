@@ -1,0 +1,73 @@
+//! The routes: one module per resource, merged here.
+//!
+//! JSON routes take bodies up to `Config::max_body_bytes`; the artifact upload streams up to
+//! `Config::max_artifact_bytes`. No route has a timeout or compression layer, so the SSE
+//! stream and the lease long-poll are never cut short.
+
+mod events;
+mod meta;
+mod runs;
+mod worker;
+
+use axum::Router;
+use axum::extract::DefaultBodyLimit;
+use axum::middleware;
+use axum::routing::{get, post, put};
+use tower_http::trace::TraceLayer;
+
+use crate::AppState;
+use crate::error::ApiError;
+
+pub(crate) use events::__path_events;
+pub(crate) use meta::{__path_healthz, __path_metrics, __path_openapi};
+pub(crate) use runs::{
+    __path_artifact, __path_artifacts, __path_cancel, __path_get_run, __path_list_runs,
+    __path_provenance, __path_submit,
+};
+pub(crate) use worker::{
+    __path_complete, __path_fail, __path_heartbeat, __path_lease, __path_progress, __path_release,
+    __path_upload_artifact,
+};
+
+pub(crate) fn router(state: AppState) -> Router {
+    let uploads = Router::new().route(
+        "/v1/worker/runs/{id}/artifacts/{name}",
+        put(worker::upload_artifact),
+    );
+    let api = Router::new()
+        .route("/v1/runs", post(runs::submit).get(runs::list_runs))
+        .route("/v1/runs/{id}", get(runs::get_run))
+        .route("/v1/runs/{id}/cancel", post(runs::cancel))
+        .route("/v1/runs/{id}/events", get(events::events))
+        .route("/v1/runs/{id}/artifacts", get(runs::artifacts))
+        .route("/v1/runs/{id}/artifacts/{name}", get(runs::artifact))
+        .route("/v1/runs/{id}/provenance", get(runs::provenance))
+        .route("/v1/worker/lease", post(worker::lease))
+        .route("/v1/worker/runs/{id}/heartbeat", post(worker::heartbeat))
+        .route("/v1/worker/runs/{id}/progress", post(worker::progress))
+        .route("/v1/worker/runs/{id}/complete", post(worker::complete))
+        .route("/v1/worker/runs/{id}/fail", post(worker::fail))
+        .route("/v1/worker/runs/{id}/release", post(worker::release))
+        .route("/healthz", get(meta::healthz))
+        .route("/metrics", get(meta::metrics))
+        .route("/openapi.json", get(meta::openapi));
+    // Bodies are read by `extract::body_bytes` with the configured limit.
+    api.merge(uploads)
+        .layer(DefaultBodyLimit::disable())
+        .fallback(|| async { ApiError::NotFound("no such path".into()) })
+        .method_not_allowed_fallback(|| async { ApiError::MethodNotAllowed })
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            crate::metrics::track,
+        ))
+        .layer(TraceLayer::new_for_http())
+        .with_state(state)
+}
+
+/// A run id from the path: anything but a positive integer names no run.
+pub(crate) fn run_id(raw: &str) -> Result<i64, ApiError> {
+    raw.parse::<i64>()
+        .ok()
+        .filter(|id| *id > 0)
+        .ok_or_else(|| ApiError::NotFound(format!("no run {raw:?}")))
+}

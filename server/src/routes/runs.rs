@@ -1,0 +1,525 @@
+//! Runs: submit, list, get, cancel, artifacts, provenance.
+
+use axum::Json;
+use axum::body::Body;
+use axum::extract::rejection::{PathRejection, QueryRejection};
+use axum::extract::{Path, Query, Request, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::Deserialize;
+use shearflow_api::{Case, CaseError};
+use shearflow_protocol::{
+    ArtifactList, ArtifactView, FieldProblem, ProblemDetails, RunEvent, RunLinks, RunList,
+    RunState, RunView,
+};
+use utoipa::IntoParams;
+
+use crate::AppState;
+use crate::auth::Auth;
+use crate::clock::{parse_rfc3339, rfc3339};
+use crate::error::ApiError;
+use crate::extract::{body_bytes, require_json};
+use crate::routes::run_id;
+use crate::store::{NewRun, Role, RunFilter, RunRow};
+
+/// Longest accepted `Idempotency-Key`.
+const MAX_IDEMPOTENCY_KEY: usize = 255;
+
+pub(crate) async fn view(state: &AppState, row: RunRow) -> Result<RunView, ApiError> {
+    let attempts = state.store.attempts(row.id).await?;
+    Ok(RunView {
+        id: row.id,
+        name: row.name,
+        owner: row.owner,
+        state: row.state,
+        outcome: row.outcome,
+        cancel_requested: row.cancel_requested,
+        attempt: row.attempt,
+        lost_leases: row.lost_leases,
+        case_hash: row.case_hash,
+        created_at: rfc3339(row.created_at),
+        started_at: row.started_at.map(rfc3339),
+        ended_at: row.ended_at.map(rfc3339),
+        progress: row.progress,
+        attempts,
+        links: RunLinks::of(row.id),
+    })
+}
+
+/// The run `raw` if it exists and `auth` may see it (404 otherwise: another user's run is
+/// not even acknowledged).
+pub(crate) async fn visible_run(
+    state: &AppState,
+    auth: &Auth,
+    raw: &str,
+) -> Result<RunRow, ApiError> {
+    let id = run_id(raw)?;
+    match state.store.run(id).await? {
+        Some(row) if auth.may_see(&row.owner) => Ok(row),
+        _ => Err(ApiError::NotFound(format!("no run {id}"))),
+    }
+}
+
+pub(crate) fn path_error(e: PathRejection) -> ApiError {
+    ApiError::NotFound(format!("no such resource: {e}"))
+}
+
+/// Submit a case.
+///
+/// The body is a case (JSON, `docs/case-format.md`). It is parsed, validated and planned
+/// before anything is stored; every problem is listed with its JSON pointer.
+#[utoipa::path(
+    post,
+    path = "/v1/runs",
+    tag = "runs",
+    request_body(content = Object, content_type = "application/json",
+        description = "A case, as in docs/case-format.md"),
+    params(
+        ("Idempotency-Key" = Option<String>, Header,
+            description = "Same key and same case: the same run back; same key, other case: 422"),
+    ),
+    responses(
+        (status = 202, description = "Queued (or the run an earlier request with the same key made)",
+            body = RunView, headers(("Location" = String, description = "/v1/runs/{id}"))),
+        (status = 400, description = "Not JSON", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Role may not submit", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 413, description = "Body too large", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 415, description = "Not application/json", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 422, description = "Every problem of the case", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn submit(
+    State(state): State<AppState>,
+    auth: Auth,
+    req: Request,
+) -> Result<Response, ApiError> {
+    auth.require(&[Role::User, Role::Admin])?;
+    let key = idempotency_key(req.headers())?;
+    require_json(req.headers())?;
+    let bytes = body_bytes(req, state.config.max_body_bytes).await?;
+    let text = std::str::from_utf8(&bytes).map_err(|e| ApiError::BadRequest {
+        detail: "the request body is not UTF-8".into(),
+        problems: vec![FieldProblem {
+            pointer: String::new(),
+            message: e.to_string(),
+        }],
+    })?;
+    if let Err(e) = serde_json::from_str::<serde::de::IgnoredAny>(text) {
+        return Err(ApiError::BadRequest {
+            detail: "the request body is not valid JSON".into(),
+            problems: vec![FieldProblem {
+                pointer: String::new(),
+                message: e.to_string(),
+            }],
+        });
+    }
+    let case = Case::from_json_str(text).map_err(|e: CaseError| {
+        ApiError::invalid_case(e.problems().into_iter().map(Into::into).collect())
+    })?;
+    let resolved = case
+        .validate()
+        .map_err(|ps| ApiError::invalid_case(ps.into_iter().map(Into::into).collect()))?;
+    let resources = shearflow_runner::Resources::detect();
+    if let Err(ps) = shearflow_runner::plan(&resolved, &resources) {
+        return Err(ApiError::invalid_case(
+            ps.into_iter().map(Into::into).collect(),
+        ));
+    }
+    let case_json = resolved.canonical_json();
+    let case_hash = resolved.hash();
+    let request_hash = case.hash();
+    let new = NewRun {
+        owner: &auth.0.name,
+        name: resolved.name.as_deref(),
+        case_json: &case_json,
+        case_hash: &case_hash,
+        request_hash: &request_hash,
+        idempotency_key: key.as_deref(),
+    };
+    let (row, created) = state.store.submit(&new).await?;
+    if created {
+        state.metrics.run_submitted();
+        state.queued.notify_waiters();
+        state.changed(row.id);
+    }
+    let id = row.id;
+    let body = view(&state, row).await?;
+    let mut response = (StatusCode::ACCEPTED, Json(body)).into_response();
+    response.headers_mut().insert(
+        header::LOCATION,
+        HeaderValue::from_str(&format!("/v1/runs/{id}")).expect("ascii"),
+    );
+    Ok(response)
+}
+
+fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>, ApiError> {
+    let Some(value) = headers.get("idempotency-key") else {
+        return Ok(None);
+    };
+    let key = value
+        .to_str()
+        .ok()
+        .filter(|k| !k.is_empty() && k.len() <= MAX_IDEMPOTENCY_KEY)
+        .ok_or_else(|| {
+            ApiError::bad_request(format!(
+                "Idempotency-Key must be 1 to {MAX_IDEMPOTENCY_KEY} visible ASCII characters"
+            ))
+        })?;
+    Ok(Some(key.to_owned()))
+}
+
+/// Filters and page of the run list.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct ListQuery {
+    /// Only runs in this state (`queued`, `running`, `succeeded`, `failed`, `cancelled`).
+    state: Option<String>,
+    /// Only runs submitted at or after this time (RFC 3339).
+    created_after: Option<String>,
+    /// Only runs submitted before this time (RFC 3339).
+    created_before: Option<String>,
+    /// `next_cursor` of the previous page.
+    cursor: Option<String>,
+    /// Page size, 1 to 100 (default 50).
+    limit: Option<String>,
+}
+
+fn query_problem(parameter: &str, message: String) -> ApiError {
+    ApiError::BadRequest {
+        detail: format!("bad query parameter `{parameter}`"),
+        problems: vec![FieldProblem {
+            pointer: format!("/{parameter}"),
+            message,
+        }],
+    }
+}
+
+/// List runs, newest first.
+///
+/// Users see their own runs; admins see every run.
+#[utoipa::path(
+    get,
+    path = "/v1/runs",
+    tag = "runs",
+    params(ListQuery),
+    responses(
+        (status = 200, description = "A page of runs", body = RunList),
+        (status = 400, description = "Bad filter", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Role may not list runs", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn list_runs(
+    State(state): State<AppState>,
+    auth: Auth,
+    query: Result<Query<ListQuery>, QueryRejection>,
+) -> Result<Json<RunList>, ApiError> {
+    auth.require(&[Role::User, Role::Admin])?;
+    let Query(q) = query.map_err(|e| ApiError::bad_request(e.body_text()))?;
+    let state_filter = q
+        .state
+        .as_deref()
+        .map(|s| {
+            RunState::parse(s).ok_or_else(|| {
+                query_problem(
+                    "state",
+                    format!("{s:?} is not a state (queued, running, succeeded, failed, cancelled)"),
+                )
+            })
+        })
+        .transpose()?;
+    let time = |name: &str, v: &Option<String>| {
+        v.as_deref()
+            .map(|s| {
+                parse_rfc3339(s)
+                    .ok_or_else(|| query_problem(name, format!("{s:?} is not an RFC 3339 time")))
+            })
+            .transpose()
+    };
+    let created_after = time("created_after", &q.created_after)?;
+    let created_before = time("created_before", &q.created_before)?;
+    let before_id = q
+        .cursor
+        .as_deref()
+        .map(|c| {
+            c.parse::<i64>()
+                .ok()
+                .filter(|id| *id > 0)
+                .ok_or_else(|| query_problem("cursor", format!("{c:?} is not a cursor")))
+        })
+        .transpose()?;
+    let limit = match q.limit.as_deref() {
+        None => 50,
+        Some(s) => s
+            .parse::<u32>()
+            .ok()
+            .filter(|n| (1..=100).contains(n))
+            .ok_or_else(|| query_problem("limit", format!("{s:?} is not in 1..=100")))?,
+    };
+    let filter = RunFilter {
+        owner: (auth.0.role != Role::Admin).then(|| auth.0.name.clone()),
+        state: state_filter,
+        created_after,
+        created_before,
+        before_id,
+        limit,
+    };
+    let rows = state.store.list(&filter).await?;
+    let next_cursor = (rows.len() == limit as usize)
+        .then(|| rows.last().map(|r| r.id.to_string()))
+        .flatten();
+    let mut runs = Vec::with_capacity(rows.len());
+    for row in rows {
+        runs.push(view(&state, row).await?);
+    }
+    Ok(Json(RunList { runs, next_cursor }))
+}
+
+/// One run: state, outcome, latest progress sample, attempts, links.
+#[utoipa::path(
+    get,
+    path = "/v1/runs/{id}",
+    tag = "runs",
+    params(("id" = i64, Path, description = "Run id")),
+    responses(
+        (status = 200, description = "The run", body = RunView),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Role may not read runs", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 404, description = "No such run visible to this token", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn get_run(
+    State(state): State<AppState>,
+    auth: Auth,
+    path: Result<Path<String>, PathRejection>,
+) -> Result<Json<RunView>, ApiError> {
+    auth.require(&[Role::User, Role::Admin])?;
+    let Path(raw) = path.map_err(path_error)?;
+    let row = visible_run(&state, &auth, &raw).await?;
+    Ok(Json(view(&state, row).await?))
+}
+
+/// Cancel a run (idempotent).
+///
+/// A queued run is cancelled at once; a running run is flagged and its worker stops within
+/// one heartbeat; a finished run is left as it is.
+#[utoipa::path(
+    post,
+    path = "/v1/runs/{id}/cancel",
+    tag = "runs",
+    params(("id" = i64, Path, description = "Run id")),
+    responses(
+        (status = 202, description = "The run after the request", body = RunView),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Role may not cancel", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 404, description = "No such run visible to this token", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn cancel(
+    State(state): State<AppState>,
+    auth: Auth,
+    path: Result<Path<String>, PathRejection>,
+) -> Result<Response, ApiError> {
+    auth.require(&[Role::User, Role::Admin])?;
+    let Path(raw) = path.map_err(path_error)?;
+    let row = visible_run(&state, &auth, &raw).await?;
+    let row = state.store.cancel(row.id).await?;
+    state.changed(row.id);
+    Ok((StatusCode::ACCEPTED, Json(view(&state, row).await?)).into_response())
+}
+
+fn artifact_view(run_id: i64, a: &crate::store::ArtifactRow) -> ArtifactView {
+    ArtifactView {
+        name: a.name.clone(),
+        bytes: a.bytes,
+        blake3: a.blake3.clone(),
+        attempt: a.attempt,
+        href: format!("/v1/runs/{run_id}/artifacts/{}", a.name),
+    }
+}
+
+/// The artifacts of a run, each with its size and BLAKE3 hash.
+#[utoipa::path(
+    get,
+    path = "/v1/runs/{id}/artifacts",
+    tag = "runs",
+    params(("id" = i64, Path, description = "Run id")),
+    responses(
+        (status = 200, description = "The artifacts", body = ArtifactList),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Role may not read runs", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 404, description = "No such run visible to this token", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn artifacts(
+    State(state): State<AppState>,
+    auth: Auth,
+    path: Result<Path<String>, PathRejection>,
+) -> Result<Json<ArtifactList>, ApiError> {
+    auth.require(&[Role::User, Role::Admin])?;
+    let Path(raw) = path.map_err(path_error)?;
+    let row = visible_run(&state, &auth, &raw).await?;
+    let list = state.store.artifacts(row.id).await?;
+    Ok(Json(ArtifactList {
+        artifacts: list.iter().map(|a| artifact_view(row.id, a)).collect(),
+    }))
+}
+
+/// Download an artifact. The ETag is its BLAKE3 hash; `If-None-Match` with it gives 304.
+///
+/// Only names recorded for the run are served, from the path the server chose when it
+/// stored them: a name never becomes part of a file path.
+#[utoipa::path(
+    get,
+    path = "/v1/runs/{id}/artifacts/{name}",
+    tag = "runs",
+    params(
+        ("id" = i64, Path, description = "Run id"),
+        ("name" = String, Path, description = "Artifact name"),
+    ),
+    responses(
+        (status = 200, description = "The file", content_type = "application/octet-stream",
+            headers(("ETag" = String, description = "\"blake3:<hex>\""))),
+        (status = 304, description = "Unchanged (If-None-Match)"),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Role may not read runs", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 404, description = "No such run or artifact", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn artifact(
+    State(state): State<AppState>,
+    auth: Auth,
+    headers: HeaderMap,
+    path: Result<Path<(String, String)>, PathRejection>,
+) -> Result<Response, ApiError> {
+    auth.require(&[Role::User, Role::Admin])?;
+    let Path((raw, name)) = path.map_err(path_error)?;
+    let row = visible_run(&state, &auth, &raw).await?;
+    let list = state.store.artifacts(row.id).await?;
+    let Some(found) = list.into_iter().find(|a| a.name == name) else {
+        return Err(ApiError::NotFound(format!(
+            "run {} has no artifact {name:?}",
+            row.id
+        )));
+    };
+    let etag = format!("\"{}\"", found.blake3);
+    let etag_value = HeaderValue::from_str(&etag).expect("ascii hash");
+    if headers
+        .get(header::IF_NONE_MATCH)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.split(',').any(|t| t.trim() == etag || t.trim() == "*"))
+    {
+        let mut response = StatusCode::NOT_MODIFIED.into_response();
+        response.headers_mut().insert(header::ETAG, etag_value);
+        return Ok(response);
+    }
+    let path = state.config.artifacts_dir().join(&found.stored_as);
+    let file = tokio::fs::File::open(&path)
+        .await
+        .map_err(|e| ApiError::Internal(format!("opening {}: {e}", path.display())))?;
+    let stream = futures_util::stream::unfold(file, |mut file| async move {
+        use tokio::io::AsyncReadExt;
+        let mut buf = vec![0u8; 64 * 1024];
+        match file.read(&mut buf).await {
+            Ok(0) => None,
+            Ok(n) => {
+                buf.truncate(n);
+                Some((Ok::<_, std::io::Error>(axum::body::Bytes::from(buf)), file))
+            }
+            Err(e) => Some((Err(e), file)),
+        }
+    });
+    let content_type = if name.ends_with(".json") {
+        "application/json"
+    } else if name.ends_with(".csv") {
+        "text/csv"
+    } else {
+        "application/octet-stream"
+    };
+    let mut response = Response::new(Body::from_stream(stream));
+    let h = response.headers_mut();
+    h.insert(header::ETAG, etag_value);
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
+    h.insert(header::CONTENT_LENGTH, HeaderValue::from(found.bytes));
+    Ok(response)
+}
+
+/// Provenance of a run: the platform's record (owner, case hash, every attempt with its
+/// worker and host, every state transition with its time and reason) and the solver's
+/// `provenance.json` once uploaded (build, host, threads, times, output hashes).
+#[utoipa::path(
+    get,
+    path = "/v1/runs/{id}/provenance",
+    tag = "runs",
+    params(("id" = i64, Path, description = "Run id")),
+    responses(
+        (status = 200, description = "The provenance", body = Object),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Role may not read runs", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 404, description = "No such run visible to this token", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn provenance(
+    State(state): State<AppState>,
+    auth: Auth,
+    path: Result<Path<String>, PathRejection>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    auth.require(&[Role::User, Role::Admin])?;
+    let Path(raw) = path.map_err(path_error)?;
+    let row = visible_run(&state, &auth, &raw).await?;
+    let id = row.id;
+    let mut transitions = Vec::new();
+    let mut after = 0;
+    loop {
+        let page = state.store.events_after(id, after, 1000).await?;
+        let Some(last) = page.last() else { break };
+        after = last.seq;
+        transitions.extend(page.into_iter().filter_map(|e| match e.event {
+            RunEvent::State(change) => Some(change),
+            _ => None,
+        }));
+    }
+    let solver = match state
+        .store
+        .artifacts(id)
+        .await?
+        .into_iter()
+        .find(|a| a.name == "provenance.json")
+    {
+        Some(a) => {
+            let path = state.config.artifacts_dir().join(&a.stored_as);
+            let text = tokio::fs::read_to_string(&path)
+                .await
+                .map_err(|e| ApiError::Internal(format!("reading {}: {e}", path.display())))?;
+            serde_json::from_str(&text).unwrap_or(serde_json::Value::Null)
+        }
+        None => serde_json::Value::Null,
+    };
+    let case: serde_json::Value =
+        serde_json::from_str(&row.case_json).unwrap_or(serde_json::Value::Null);
+    let platform = serde_json::json!({
+        "run": id,
+        "owner": row.owner,
+        "case": case,
+        "case_hash": row.case_hash,
+        "state": row.state,
+        "outcome": row.outcome,
+        "attempts": state.store.attempts(id).await?,
+        "transitions": transitions,
+        "server_version": env!("CARGO_PKG_VERSION"),
+    });
+    Ok(Json(serde_json::json!({
+        "format": "shearflow-run-provenance/1",
+        "platform": platform,
+        "solver": solver,
+    })))
+}

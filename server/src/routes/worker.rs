@@ -1,0 +1,533 @@
+//! The worker protocol: lease, heartbeat, progress, artifact upload, complete, fail, release.
+//! Every write after the lease carries the lease token (`lease-token` header) and is refused
+//! with 409 unless that token is the run's live, unexpired lease.
+
+use std::time::Duration;
+
+use axum::Json;
+use axum::body::Body;
+use axum::extract::rejection::PathRejection;
+use axum::extract::{Path, Request, State};
+use axum::http::{HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use futures_util::StreamExt;
+use shearflow_protocol::{
+    Accepted, ArtifactView, CONTENT_HASH_HEADER, CompleteRequest, FailReason, FailRequest,
+    Heartbeat, HeartbeatReply, LEASE_TOKEN_HEADER, LeaseGrant, LeaseRequest, ProblemDetails,
+    ProgressBatch, RunOutcome, RunState, WorkerOutcome,
+};
+use tokio::io::AsyncWriteExt;
+
+use crate::AppState;
+use crate::auth::{Auth, random_hex};
+use crate::clock::rfc3339;
+use crate::error::ApiError;
+use crate::extract::JsonBody;
+use crate::routes::run_id;
+use crate::routes::runs::path_error;
+use crate::store::{ArtifactRow, Finish, LeaseState, Role};
+
+/// Longest lease long-poll.
+const MAX_WAIT_MS: u64 = 30_000;
+/// Most samples in one progress batch.
+const MAX_SAMPLES: usize = 10_000;
+/// Artifacts a run must have before it may complete as `succeeded`.
+const REQUIRED_ARTIFACTS: [&str; 2] = ["series.csv", "provenance.json"];
+
+fn worker_auth(auth: &Auth) -> Result<(), ApiError> {
+    auth.require(&[Role::Worker, Role::Admin])
+}
+
+fn lease_token(headers: &HeaderMap) -> Result<String, ApiError> {
+    headers
+        .get(LEASE_TOKEN_HEADER)
+        .and_then(|v| v.to_str().ok())
+        .filter(|t| !t.is_empty())
+        .map(str::to_owned)
+        .ok_or_else(|| ApiError::bad_request("the lease-token header is required"))
+}
+
+fn accepted(lease: LeaseState) -> Json<Accepted> {
+    Json(Accepted {
+        state: lease.state,
+        cancel_requested: lease.cancel_requested,
+    })
+}
+
+/// Ask for a run.
+///
+/// Grants the oldest queued run with a fresh lease token, or waits up to `wait_ms` for one
+/// to be queued and answers 204 if none was.
+#[utoipa::path(
+    post,
+    path = "/v1/worker/lease",
+    tag = "worker",
+    request_body = LeaseRequest,
+    responses(
+        (status = 200, description = "A run and its lease", body = LeaseGrant),
+        (status = 204, description = "Nothing queued"),
+        (status = 400, description = "Not JSON", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Not a worker token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 415, description = "Not application/json", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 422, description = "Bad request body", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn lease(
+    State(state): State<AppState>,
+    auth: Auth,
+    JsonBody(req): JsonBody<LeaseRequest>,
+) -> Result<Response, ApiError> {
+    worker_auth(&auth)?;
+    if req.worker_id.is_empty() || req.worker_id.len() > 200 || req.host.len() > 200 {
+        return Err(ApiError::invalid_body(
+            "/worker_id".into(),
+            "worker_id must be 1 to 200 characters, host at most 200".into(),
+        ));
+    }
+    let deadline =
+        tokio::time::Instant::now() + Duration::from_millis(req.wait_ms.min(MAX_WAIT_MS));
+    let ttl = state.config.lease_ttl;
+    loop {
+        let notified = state.queued.notified();
+        tokio::pin!(notified);
+        notified.as_mut().enable();
+        if let Some(claim) = state.store.claim(&req.worker_id, &req.host, ttl).await? {
+            state.metrics.lease_granted();
+            state.changed(claim.run_id);
+            let case = serde_json::from_str(&claim.case_json)
+                .map_err(|e| ApiError::Internal(format!("stored case: {e}")))?;
+            let grant = LeaseGrant {
+                run_id: claim.run_id,
+                attempt: claim.attempt,
+                lease_token: claim.lease_token,
+                lease_expires_at: rfc3339(claim.lease_expires_at),
+                lease_ttl_ms: ttl.as_millis() as u64,
+                heartbeat_interval_ms: state.config.heartbeat_interval.as_millis() as u64,
+                case,
+            };
+            return Ok(Json(grant).into_response());
+        }
+        if tokio::time::timeout_at(deadline, notified).await.is_err() {
+            return Ok(StatusCode::NO_CONTENT.into_response());
+        }
+    }
+}
+
+/// Renew a lease; the answer says whether a cancel was requested.
+#[utoipa::path(
+    post,
+    path = "/v1/worker/runs/{id}/heartbeat",
+    tag = "worker",
+    request_body = Heartbeat,
+    params(
+        ("id" = i64, Path, description = "Run id"),
+        ("lease-token" = String, Header, description = "The lease token"),
+    ),
+    responses(
+        (status = 200, description = "Renewed", body = HeartbeatReply),
+        (status = 400, description = "No lease token, or not JSON", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Not a worker token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 409, description = "Stale lease: stop and discard", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 415, description = "Not application/json", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 422, description = "Bad request body", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn heartbeat(
+    State(state): State<AppState>,
+    auth: Auth,
+    headers: HeaderMap,
+    path: Result<Path<String>, PathRejection>,
+    JsonBody(_beat): JsonBody<Heartbeat>,
+) -> Result<Json<HeartbeatReply>, ApiError> {
+    worker_auth(&auth)?;
+    let Path(raw) = path.map_err(path_error)?;
+    let id = run_id(&raw)?;
+    let token = lease_token(&headers)?;
+    let ttl = state.config.lease_ttl;
+    let lease = state.store.heartbeat(id, &token, ttl).await?;
+    Ok(Json(HeartbeatReply {
+        cancel_requested: lease.cancel_requested,
+        lease_expires_at: rfc3339(lease.lease_expires_at.unwrap_or_default()),
+        lease_ttl_ms: ttl.as_millis() as u64,
+    }))
+}
+
+/// Store progress samples (the numbers of `series.csv` rows), in order.
+#[utoipa::path(
+    post,
+    path = "/v1/worker/runs/{id}/progress",
+    tag = "worker",
+    request_body = ProgressBatch,
+    params(
+        ("id" = i64, Path, description = "Run id"),
+        ("lease-token" = String, Header, description = "The lease token"),
+    ),
+    responses(
+        (status = 200, description = "Stored", body = Accepted),
+        (status = 400, description = "No lease token, or not JSON", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Not a worker token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 409, description = "Stale lease: stop and discard", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 413, description = "Body too large", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 415, description = "Not application/json", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 422, description = "Bad request body", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn progress(
+    State(state): State<AppState>,
+    auth: Auth,
+    headers: HeaderMap,
+    path: Result<Path<String>, PathRejection>,
+    JsonBody(batch): JsonBody<ProgressBatch>,
+) -> Result<Json<Accepted>, ApiError> {
+    worker_auth(&auth)?;
+    let Path(raw) = path.map_err(path_error)?;
+    let id = run_id(&raw)?;
+    let token = lease_token(&headers)?;
+    if batch.samples.len() > MAX_SAMPLES {
+        return Err(ApiError::invalid_body(
+            "/samples".into(),
+            format!("at most {MAX_SAMPLES} samples per batch"),
+        ));
+    }
+    let lease = state.store.progress(id, &token, &batch.samples).await?;
+    state.metrics.progress_samples(batch.samples.len() as u64);
+    state.changed(id);
+    Ok(accepted(lease))
+}
+
+/// Whether `name` may name an artifact: 1 to 128 of `[A-Za-z0-9._-]`, starting with a
+/// letter or digit (so never `..`, never a path).
+pub(crate) fn valid_artifact_name(name: &str) -> bool {
+    (1..=128).contains(&name.len())
+        && name
+            .chars()
+            .next()
+            .is_some_and(|c| c.is_ascii_alphanumeric())
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'))
+}
+
+/// Upload an artifact (the raw bytes), with its BLAKE3 hash in `content-blake3`.
+///
+/// The server streams the body to a temporary file, checks the hash, moves it into the
+/// attempt's own folder and registers it under the lease; a stale lease registers nothing.
+#[utoipa::path(
+    put,
+    path = "/v1/worker/runs/{id}/artifacts/{name}",
+    tag = "worker",
+    request_body(content = Vec<u8>, content_type = "application/octet-stream"),
+    params(
+        ("id" = i64, Path, description = "Run id"),
+        ("name" = String, Path, description = "Artifact name: 1 to 128 of [A-Za-z0-9._-], starting with a letter or digit"),
+        ("lease-token" = String, Header, description = "The lease token"),
+        ("content-blake3" = String, Header, description = "blake3:<hex> of the body"),
+    ),
+    responses(
+        (status = 200, description = "Stored", body = ArtifactView),
+        (status = 400, description = "No lease token or hash header", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Not a worker token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 409, description = "Stale lease: stop and discard", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 413, description = "Larger than the server accepts", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 422, description = "Bad name, or the hash does not match", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn upload_artifact(
+    State(state): State<AppState>,
+    auth: Auth,
+    path: Result<Path<(String, String)>, PathRejection>,
+    req: Request,
+) -> Result<Json<ArtifactView>, ApiError> {
+    worker_auth(&auth)?;
+    let Path((raw, name)) = path.map_err(path_error)?;
+    let id = run_id(&raw)?;
+    let token = lease_token(req.headers())?;
+    if !valid_artifact_name(&name) {
+        return Err(ApiError::invalid_body(
+            String::new(),
+            format!(
+                "{name:?} is not an artifact name (1 to 128 of [A-Za-z0-9._-], starting with a letter or digit)"
+            ),
+        ));
+    }
+    let claimed = req
+        .headers()
+        .get(CONTENT_HASH_HEADER)
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_owned)
+        .ok_or_else(|| ApiError::bad_request("the content-blake3 header is required"))?;
+    // Cheap fence first, so a stale worker does not even upload; the registration below is
+    // fenced again in its own transaction.
+    let run = state
+        .store
+        .run(id)
+        .await?
+        .ok_or(ApiError::NotFound(format!("no run {id}")))?;
+    let attempt = run.attempt;
+    state
+        .store
+        .heartbeat(id, &token, state.config.lease_ttl)
+        .await?;
+
+    let dir = state.config.artifacts_dir();
+    let tmp_dir = dir.join("tmp");
+    let internal =
+        |what: String| move |e: std::io::Error| ApiError::Internal(format!("{what}: {e}"));
+    tokio::fs::create_dir_all(&tmp_dir)
+        .await
+        .map_err(internal(format!("creating {}", tmp_dir.display())))?;
+    let tmp = tmp_dir.join(format!("{id}-{attempt}-{}", random_hex(8)));
+    let result = receive(req.into_body(), &tmp, state.config.max_artifact_bytes).await;
+    let (bytes, hash) = match result {
+        Ok(x) => x,
+        Err(e) => {
+            let _ = tokio::fs::remove_file(&tmp).await;
+            return Err(e);
+        }
+    };
+    if hash != claimed {
+        let _ = tokio::fs::remove_file(&tmp).await;
+        return Err(ApiError::Unprocessable {
+            detail: format!("the body hashes to {hash}, not {claimed}"),
+            problems: Vec::new(),
+            kind: "hash-mismatch",
+        });
+    }
+    let stored_as = format!("{id}/{attempt}/{name}");
+    let final_dir = dir.join(format!("{id}/{attempt}"));
+    tokio::fs::create_dir_all(&final_dir)
+        .await
+        .map_err(internal(format!("creating {}", final_dir.display())))?;
+    tokio::fs::rename(&tmp, dir.join(&stored_as))
+        .await
+        .map_err(internal(format!("storing {stored_as}")))?;
+    let row = ArtifactRow {
+        name: name.clone(),
+        attempt,
+        bytes,
+        blake3: hash,
+        stored_as,
+    };
+    state.store.register_artifact(id, &token, &row).await?;
+    state.changed(id);
+    Ok(Json(ArtifactView {
+        href: format!("/v1/runs/{id}/artifacts/{name}"),
+        name,
+        bytes,
+        blake3: row.blake3,
+        attempt,
+    }))
+}
+
+/// Streams `body` into `path` (fsynced), returning its size and hash.
+async fn receive(body: Body, path: &std::path::Path, max: u64) -> Result<(u64, String), ApiError> {
+    let internal = |e: std::io::Error| ApiError::Internal(format!("writing an upload: {e}"));
+    let mut file = tokio::fs::File::create(path).await.map_err(internal)?;
+    let mut hasher = blake3::Hasher::new();
+    let mut bytes = 0u64;
+    let mut stream = body.into_data_stream();
+    while let Some(chunk) = stream.next().await {
+        let chunk = chunk.map_err(|e| ApiError::bad_request(format!("reading the upload: {e}")))?;
+        bytes += chunk.len() as u64;
+        if bytes > max {
+            return Err(ApiError::PayloadTooLarge(format!(
+                "artifacts may be at most {max} bytes"
+            )));
+        }
+        hasher.update(&chunk);
+        file.write_all(&chunk).await.map_err(internal)?;
+    }
+    file.sync_all().await.map_err(internal)?;
+    Ok((bytes, format!("blake3:{}", hasher.finalize().to_hex())))
+}
+
+/// The solver's run ended: `completed` (needs `series.csv` and `provenance.json` uploaded)
+/// makes the run `succeeded`, `diverged` makes it `failed`, `interrupted` makes it
+/// `cancelled` when a cancel was requested (otherwise it goes back to the queue).
+#[utoipa::path(
+    post,
+    path = "/v1/worker/runs/{id}/complete",
+    tag = "worker",
+    request_body = CompleteRequest,
+    params(
+        ("id" = i64, Path, description = "Run id"),
+        ("lease-token" = String, Header, description = "The lease token"),
+    ),
+    responses(
+        (status = 200, description = "Recorded", body = Accepted),
+        (status = 400, description = "No lease token, or not JSON", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Not a worker token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 409, description = "Stale lease: the result is discarded", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 415, description = "Not application/json", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 422, description = "Bad body, or artifacts missing", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn complete(
+    State(state): State<AppState>,
+    auth: Auth,
+    headers: HeaderMap,
+    path: Result<Path<String>, PathRejection>,
+    JsonBody(req): JsonBody<CompleteRequest>,
+) -> Result<Json<Accepted>, ApiError> {
+    worker_auth(&auth)?;
+    let Path(raw) = path.map_err(path_error)?;
+    let id = run_id(&raw)?;
+    let token = lease_token(&headers)?;
+    // Fences (and renews) before looking at anything else.
+    let lease = state
+        .store
+        .heartbeat(id, &token, state.config.lease_ttl)
+        .await?;
+    let finish = match req.outcome {
+        WorkerOutcome::Completed => {
+            let stored = state.store.artifacts(id).await?;
+            let run = state
+                .store
+                .run(id)
+                .await?
+                .ok_or(ApiError::NotFound(format!("no run {id}")))?;
+            let missing: Vec<_> = REQUIRED_ARTIFACTS
+                .iter()
+                .filter(|n| {
+                    !stored
+                        .iter()
+                        .any(|a| a.name == **n && a.attempt == run.attempt)
+                })
+                .collect();
+            if !missing.is_empty() {
+                return Err(ApiError::Unprocessable {
+                    detail: format!("upload {missing:?} before completing"),
+                    problems: Vec::new(),
+                    kind: "artifacts-missing",
+                });
+            }
+            Finish::Terminal(RunState::Succeeded, RunOutcome::Completed)
+        }
+        WorkerOutcome::Interrupted if lease.cancel_requested => Finish::Terminal(
+            RunState::Cancelled,
+            RunOutcome::Cancelled { by: "user".into() },
+        ),
+        WorkerOutcome::Interrupted => Finish::Release,
+        WorkerOutcome::Diverged {
+            time,
+            step,
+            field,
+            cell,
+            value,
+        } => Finish::Terminal(
+            RunState::Failed,
+            RunOutcome::Diverged {
+                time,
+                step,
+                field,
+                cell,
+                value,
+            },
+        ),
+    };
+    let released = finish == Finish::Release;
+    let lease = state.store.finish(id, &token, finish).await?;
+    if released {
+        state.queued.notify_waiters();
+    }
+    state.changed(id);
+    Ok(accepted(lease))
+}
+
+/// The worker gives the run up for good: it fails with the reason.
+#[utoipa::path(
+    post,
+    path = "/v1/worker/runs/{id}/fail",
+    tag = "worker",
+    request_body = FailRequest,
+    params(
+        ("id" = i64, Path, description = "Run id"),
+        ("lease-token" = String, Header, description = "The lease token"),
+    ),
+    responses(
+        (status = 200, description = "Recorded", body = Accepted),
+        (status = 400, description = "No lease token, or not JSON", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Not a worker token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 409, description = "Stale lease", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 415, description = "Not application/json", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 422, description = "Bad request body", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn fail(
+    State(state): State<AppState>,
+    auth: Auth,
+    headers: HeaderMap,
+    path: Result<Path<String>, PathRejection>,
+    JsonBody(req): JsonBody<FailRequest>,
+) -> Result<Json<Accepted>, ApiError> {
+    worker_auth(&auth)?;
+    let Path(raw) = path.map_err(path_error)?;
+    let id = run_id(&raw)?;
+    let token = lease_token(&headers)?;
+    let outcome = match req.reason {
+        FailReason::Invalid => RunOutcome::Invalid {
+            problems: req.problems,
+        },
+        FailReason::WorkerError => RunOutcome::WorkerError {
+            message: req.message,
+        },
+    };
+    let lease = state
+        .store
+        .finish(id, &token, Finish::Terminal(RunState::Failed, outcome))
+        .await?;
+    state.changed(id);
+    Ok(accepted(lease))
+}
+
+/// The worker stops without finishing (e.g. SIGTERM): the run goes back to the queue.
+#[utoipa::path(
+    post,
+    path = "/v1/worker/runs/{id}/release",
+    tag = "worker",
+    params(
+        ("id" = i64, Path, description = "Run id"),
+        ("lease-token" = String, Header, description = "The lease token"),
+    ),
+    responses(
+        (status = 200, description = "Back in the queue", body = Accepted),
+        (status = 400, description = "No lease token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Not a worker token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 409, description = "Stale lease", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn release(
+    State(state): State<AppState>,
+    auth: Auth,
+    headers: HeaderMap,
+    path: Result<Path<String>, PathRejection>,
+) -> Result<Json<Accepted>, ApiError> {
+    worker_auth(&auth)?;
+    let Path(raw) = path.map_err(path_error)?;
+    let id = run_id(&raw)?;
+    let token = lease_token(&headers)?;
+    let lease = state.store.finish(id, &token, Finish::Release).await?;
+    state.queued.notify_waiters();
+    state.changed(id);
+    Ok(accepted(lease))
+}

@@ -1,0 +1,1040 @@
+//! The SQLite store: the one source of truth, and the only module with SQL.
+//!
+//! Every connection gets its pragmas from [`SqliteConnectOptions`] (WAL, `foreign_keys`,
+//! `busy_timeout`, `synchronous = FULL`: an acknowledged submission survives a power loss, and
+//! the write rate of this service is far below what FULL costs). Writes go through a pool of
+//! one connection, so they are serialised inside the process and a second process (the CLI's
+//! `token create`) waits on `busy_timeout`. Every transaction that reads and then writes opens
+//! with `BEGIN IMMEDIATE`; the claim itself is one `UPDATE ... RETURNING`. Every worker write is
+//! fenced: it names the lease token and changes nothing unless that lease is the run's live one.
+
+use std::path::Path;
+use std::str::FromStr;
+use std::time::Duration;
+
+use serde::Serialize;
+use shearflow_protocol::{
+    ArtifactStored, AttemptView, CancelRequested, ProgressSample, RunEnded, RunEvent, RunOutcome,
+    RunState, StateChange,
+};
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
+    SqliteSynchronous,
+};
+use sqlx::{Row, Sqlite, Transaction};
+
+use crate::clock::{now_ms, rfc3339};
+
+/// Errors of the store.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// No such run (or token, or artifact).
+    #[error("not found")]
+    NotFound,
+    /// The lease token is not the run's live lease (expired, reaped, or another attempt's).
+    #[error("the lease of run {run_id} is not held by this token")]
+    StaleLease {
+        /// The run.
+        run_id: i64,
+    },
+    /// The `Idempotency-Key` was used before with another body.
+    #[error("idempotency key reused with a different body")]
+    IdempotencyMismatch,
+    /// A stored value could not be read back.
+    #[error("corrupt stored value: {0}")]
+    Corrupt(String),
+    /// The database failed.
+    #[error(transparent)]
+    Sqlx(#[from] sqlx::Error),
+    /// The migrations failed.
+    #[error(transparent)]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+}
+
+type Result<T, E = StoreError> = std::result::Result<T, E>;
+
+/// Roles a token can have.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    /// Submits, reads and cancels its own runs.
+    User,
+    /// Leases runs and writes only the runs it holds.
+    Worker,
+    /// Everything.
+    Admin,
+}
+
+impl Role {
+    /// The stored name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::User => "user",
+            Role::Worker => "worker",
+            Role::Admin => "admin",
+        }
+    }
+
+    /// The role named `s`.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "user" => Some(Role::User),
+            "worker" => Some(Role::Worker),
+            "admin" => Some(Role::Admin),
+            _ => None,
+        }
+    }
+}
+
+/// Who a request speaks for.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Principal {
+    /// The name runs are owned by.
+    pub name: String,
+    /// What it may do.
+    pub role: Role,
+}
+
+/// A run as stored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunRow {
+    /// Id.
+    pub id: i64,
+    /// Owner (principal name).
+    pub owner: String,
+    /// Case name.
+    pub name: Option<String>,
+    /// State.
+    pub state: RunState,
+    /// Outcome, once terminal.
+    pub outcome: Option<RunOutcome>,
+    /// Cancel requested.
+    pub cancel_requested: bool,
+    /// Resolved case, canonical JSON.
+    pub case_json: String,
+    /// Its hash.
+    pub case_hash: String,
+    /// Attempts so far.
+    pub attempt: u32,
+    /// Leases lost.
+    pub lost_leases: u32,
+    /// Worker holding the live lease.
+    pub lease_worker: Option<String>,
+    /// Expiry of the live lease, ms.
+    pub lease_expires_at: Option<i64>,
+    /// Latest sample.
+    pub progress: Option<ProgressSample>,
+    /// Submitted, ms.
+    pub created_at: i64,
+    /// Current attempt started, ms.
+    pub started_at: Option<i64>,
+    /// Terminal, ms.
+    pub ended_at: Option<i64>,
+}
+
+const RUN_COLUMNS: &str = "id, owner, name, state, outcome, cancel_requested, case_json, \
+    case_hash, attempt, lost_leases, lease_worker, lease_expires_at, progress, created_at, \
+    started_at, ended_at";
+
+fn run_from_row(row: &SqliteRow) -> Result<RunRow> {
+    let state: String = row.try_get("state")?;
+    let outcome: Option<String> = row.try_get("outcome")?;
+    let progress: Option<String> = row.try_get("progress")?;
+    Ok(RunRow {
+        id: row.try_get("id")?,
+        owner: row.try_get("owner")?,
+        name: row.try_get("name")?,
+        state: RunState::parse(&state)
+            .ok_or_else(|| StoreError::Corrupt(format!("state {state:?}")))?,
+        outcome: outcome
+            .map(|s| serde_json::from_str(&s).map_err(|e| StoreError::Corrupt(e.to_string())))
+            .transpose()?,
+        cancel_requested: row.try_get::<i64, _>("cancel_requested")? != 0,
+        case_json: row.try_get("case_json")?,
+        case_hash: row.try_get("case_hash")?,
+        attempt: row.try_get::<i64, _>("attempt")? as u32,
+        lost_leases: row.try_get::<i64, _>("lost_leases")? as u32,
+        lease_worker: row.try_get("lease_worker")?,
+        lease_expires_at: row.try_get("lease_expires_at")?,
+        progress: progress
+            .map(|s| serde_json::from_str(&s).map_err(|e| StoreError::Corrupt(e.to_string())))
+            .transpose()?,
+        created_at: row.try_get("created_at")?,
+        started_at: row.try_get("started_at")?,
+        ended_at: row.try_get("ended_at")?,
+    })
+}
+
+/// A new run, validated.
+#[derive(Debug, Clone)]
+pub struct NewRun<'a> {
+    /// Owner.
+    pub owner: &'a str,
+    /// Case name.
+    pub name: Option<&'a str>,
+    /// Resolved case, canonical JSON.
+    pub case_json: &'a str,
+    /// Its hash.
+    pub case_hash: &'a str,
+    /// Hash of the submitted document (to compare repeated idempotency keys).
+    pub request_hash: &'a str,
+    /// The `Idempotency-Key` header.
+    pub idempotency_key: Option<&'a str>,
+}
+
+/// A run granted to a worker.
+#[derive(Debug, Clone)]
+pub struct Claim {
+    /// The run.
+    pub run_id: i64,
+    /// The attempt.
+    pub attempt: u32,
+    /// The lease token.
+    pub lease_token: String,
+    /// Expiry, ms.
+    pub lease_expires_at: i64,
+    /// Resolved case JSON.
+    pub case_json: String,
+}
+
+/// What a fenced worker write leaves.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LeaseState {
+    /// The run's state after the write.
+    pub state: RunState,
+    /// Whether a cancel was requested.
+    pub cancel_requested: bool,
+    /// The lease's expiry after the write (ms), while running.
+    pub lease_expires_at: Option<i64>,
+}
+
+/// How a worker finishes its lease.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Finish {
+    /// To a terminal state with this outcome.
+    Terminal(RunState, RunOutcome),
+    /// Back to the queue (the worker stopped on its own, e.g. SIGTERM).
+    Release,
+}
+
+/// One stored event.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StoredEvent {
+    /// Per-run sequence number (the SSE id).
+    pub seq: i64,
+    /// The event.
+    pub event: RunEvent,
+}
+
+/// An artifact record.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ArtifactRow {
+    /// Name.
+    pub name: String,
+    /// Attempt.
+    pub attempt: u32,
+    /// Size.
+    pub bytes: u64,
+    /// Hash.
+    pub blake3: String,
+    /// Path under the artifact folder.
+    pub stored_as: String,
+}
+
+/// Filters of the run list.
+#[derive(Debug, Clone, Default)]
+pub struct RunFilter {
+    /// Only this owner's runs.
+    pub owner: Option<String>,
+    /// Only runs in this state.
+    pub state: Option<RunState>,
+    /// Created at or after (ms).
+    pub created_after: Option<i64>,
+    /// Created before (ms).
+    pub created_before: Option<i64>,
+    /// Ids below this (the cursor).
+    pub before_id: Option<i64>,
+    /// Page size.
+    pub limit: u32,
+}
+
+/// What the reaper did.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Reaped {
+    /// Every run it changed.
+    pub runs: Vec<i64>,
+    /// Runs back in the queue.
+    pub requeued: u32,
+    /// Runs failed with `lease_lost_too_often`.
+    pub failed: u32,
+    /// Runs cancelled (a cancel was pending when the lease expired).
+    pub cancelled: u32,
+}
+
+/// The store.
+#[derive(Debug, Clone)]
+pub struct Store {
+    writer: SqlitePool,
+    reader: SqlitePool,
+}
+
+/// Lost leases after which a run fails with `lease_lost_too_often`.
+pub const MAX_LOST_LEASES: u32 = 3;
+
+impl Store {
+    /// Opens (creating if needed) the database at `path` and applies the migrations.
+    pub async fn open(path: &Path) -> Result<Self> {
+        let options = SqliteConnectOptions::from_str("sqlite://")?
+            .filename(path)
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Full)
+            .foreign_keys(true)
+            .busy_timeout(Duration::from_secs(10));
+        let writer = SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(options.clone())
+            .await?;
+        sqlx::migrate!("../migrations").run(&writer).await?;
+        let reader = SqlitePoolOptions::new()
+            .max_connections(4)
+            .connect_with(options)
+            .await?;
+        Ok(Self { writer, reader })
+    }
+
+    /// Closes both pools.
+    pub async fn close(&self) {
+        self.writer.close().await;
+        self.reader.close().await;
+    }
+
+    /// A pragma's value as a connection of the writer pool sees it (for tests).
+    pub async fn pragma(&self, name: &str) -> Result<String> {
+        let row = sqlx::query(&format!("PRAGMA {name}"))
+            .fetch_one(&self.writer)
+            .await?;
+        let value: sqlx::sqlite::SqliteValueRef<'_> = row.try_get_raw(0)?;
+        use sqlx::{TypeInfo, ValueRef};
+        if value.type_info().name() == "TEXT" {
+            Ok(row.try_get::<String, _>(0)?)
+        } else {
+            Ok(row.try_get::<i64, _>(0)?.to_string())
+        }
+    }
+
+    /// Whether the database answers.
+    pub async fn ping(&self) -> Result<()> {
+        sqlx::query("SELECT 1").execute(&self.reader).await?;
+        Ok(())
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // Tokens
+
+    /// Whether any token is active (then every request needs one).
+    pub async fn any_active_token(&self) -> Result<bool> {
+        let row = sqlx::query("SELECT EXISTS (SELECT 1 FROM tokens WHERE revoked_at IS NULL)")
+            .fetch_one(&self.reader)
+            .await?;
+        Ok(row.try_get::<i64, _>(0)? != 0)
+    }
+
+    /// Stores a token by its hash.
+    pub async fn insert_token(&self, principal: &str, role: Role, token_hash: &str) -> Result<()> {
+        sqlx::query(
+            "INSERT INTO tokens (principal, role, token_hash, created_at) VALUES (?, ?, ?, ?)",
+        )
+        .bind(principal)
+        .bind(role.as_str())
+        .bind(token_hash)
+        .bind(now_ms())
+        .execute(&self.writer)
+        .await?;
+        Ok(())
+    }
+
+    /// Revokes every active token of `principal` with `role`.
+    pub async fn revoke_tokens(&self, principal: &str, role: Role) -> Result<u64> {
+        let done = sqlx::query(
+            "UPDATE tokens SET revoked_at = ? WHERE principal = ? AND role = ? \
+             AND revoked_at IS NULL",
+        )
+        .bind(now_ms())
+        .bind(principal)
+        .bind(role.as_str())
+        .execute(&self.writer)
+        .await?;
+        Ok(done.rows_affected())
+    }
+
+    /// The principal of an active token, by the token's hash.
+    pub async fn principal_for(&self, token_hash: &str) -> Result<Option<Principal>> {
+        let row = sqlx::query(
+            "SELECT principal, role FROM tokens WHERE token_hash = ? AND revoked_at IS NULL",
+        )
+        .bind(token_hash)
+        .fetch_optional(&self.reader)
+        .await?;
+        row.map(|row| {
+            let role: String = row.try_get("role")?;
+            Ok(Principal {
+                name: row.try_get("principal")?,
+                role: Role::parse(&role)
+                    .ok_or_else(|| StoreError::Corrupt(format!("role {role:?}")))?,
+            })
+        })
+        .transpose()
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // Runs
+
+    /// Queues a run, or returns the run an earlier request with the same idempotency key
+    /// made (`false`: not newly created).
+    pub async fn submit(&self, new: &NewRun<'_>) -> Result<(RunRow, bool)> {
+        let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
+        if let Some(key) = new.idempotency_key {
+            let existing = sqlx::query(
+                "SELECT id, request_hash FROM runs WHERE owner = ? AND idempotency_key = ?",
+            )
+            .bind(new.owner)
+            .bind(key)
+            .fetch_optional(&mut *tx)
+            .await?;
+            if let Some(row) = existing {
+                let id: i64 = row.try_get("id")?;
+                let hash: String = row.try_get("request_hash")?;
+                tx.rollback().await?;
+                if hash != new.request_hash {
+                    return Err(StoreError::IdempotencyMismatch);
+                }
+                return Ok((self.run(id).await?.ok_or(StoreError::NotFound)?, false));
+            }
+        }
+        let now = now_ms();
+        let id: i64 = sqlx::query(
+            "INSERT INTO runs (owner, name, state, case_json, case_hash, created_at, \
+             idempotency_key, request_hash) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?) RETURNING id",
+        )
+        .bind(new.owner)
+        .bind(new.name)
+        .bind(new.case_json)
+        .bind(new.case_hash)
+        .bind(now)
+        .bind(new.idempotency_key)
+        .bind(new.request_hash)
+        .fetch_one(&mut *tx)
+        .await?
+        .try_get(0)?;
+        append_state(&mut tx, id, None, RunState::Queued, "submitted", 0, now).await?;
+        tx.commit().await?;
+        Ok((self.run(id).await?.ok_or(StoreError::NotFound)?, true))
+    }
+
+    /// One run.
+    pub async fn run(&self, id: i64) -> Result<Option<RunRow>> {
+        let row = sqlx::query(&format!("SELECT {RUN_COLUMNS} FROM runs WHERE id = ?"))
+            .bind(id)
+            .fetch_optional(&self.reader)
+            .await?;
+        row.as_ref().map(run_from_row).transpose()
+    }
+
+    /// A page of runs, newest first.
+    pub async fn list(&self, filter: &RunFilter) -> Result<Vec<RunRow>> {
+        let rows = sqlx::query(&format!(
+            "SELECT {RUN_COLUMNS} FROM runs \
+             WHERE (?1 IS NULL OR owner = ?1) AND (?2 IS NULL OR state = ?2) \
+               AND (?3 IS NULL OR created_at >= ?3) AND (?4 IS NULL OR created_at < ?4) \
+               AND (?5 IS NULL OR id < ?5) \
+             ORDER BY id DESC LIMIT ?6"
+        ))
+        .bind(filter.owner.as_deref())
+        .bind(filter.state.map(RunState::as_str))
+        .bind(filter.created_after)
+        .bind(filter.created_before)
+        .bind(filter.before_id)
+        .bind(i64::from(filter.limit))
+        .fetch_all(&self.reader)
+        .await?;
+        rows.iter().map(run_from_row).collect()
+    }
+
+    /// The attempts of a run, oldest first.
+    pub async fn attempts(&self, run_id: i64) -> Result<Vec<AttemptView>> {
+        let rows = sqlx::query(
+            "SELECT attempt, worker, host, started_at, ended_at, exit FROM attempts \
+             WHERE run_id = ? ORDER BY attempt",
+        )
+        .bind(run_id)
+        .fetch_all(&self.reader)
+        .await?;
+        rows.iter()
+            .map(|row| {
+                Ok(AttemptView {
+                    attempt: row.try_get::<i64, _>("attempt")? as u32,
+                    worker: row.try_get("worker")?,
+                    host: row.try_get("host")?,
+                    started_at: rfc3339(row.try_get("started_at")?),
+                    ended_at: row.try_get::<Option<i64>, _>("ended_at")?.map(rfc3339),
+                    exit: row.try_get("exit")?,
+                })
+            })
+            .collect()
+    }
+
+    /// Requests a cancel: a queued run is cancelled at once, a running one is flagged (its
+    /// worker learns it from the next heartbeat), a terminal one is left as it is.
+    pub async fn cancel(&self, id: i64) -> Result<RunRow> {
+        let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
+        let row = sqlx::query("SELECT state, cancel_requested, attempt FROM runs WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&mut *tx)
+            .await?
+            .ok_or(StoreError::NotFound)?;
+        let state: String = row.try_get("state")?;
+        let requested = row.try_get::<i64, _>("cancel_requested")? != 0;
+        let attempt = row.try_get::<i64, _>("attempt")? as u32;
+        let now = now_ms();
+        match RunState::parse(&state) {
+            Some(RunState::Queued) => {
+                let outcome = RunOutcome::Cancelled { by: "user".into() };
+                sqlx::query(
+                    "UPDATE runs SET state = 'cancelled', cancel_requested = 0, outcome = ?, \
+                     ended_at = ? WHERE id = ?",
+                )
+                .bind(json(&outcome))
+                .bind(now)
+                .bind(id)
+                .execute(&mut *tx)
+                .await?;
+                append_state(
+                    &mut tx,
+                    id,
+                    Some(RunState::Queued),
+                    RunState::Cancelled,
+                    "cancelled",
+                    attempt,
+                    now,
+                )
+                .await?;
+                append_end(&mut tx, id, RunState::Cancelled, outcome, now).await?;
+            }
+            Some(RunState::Running) if !requested => {
+                sqlx::query("UPDATE runs SET cancel_requested = 1 WHERE id = ?")
+                    .bind(id)
+                    .execute(&mut *tx)
+                    .await?;
+                append_event(
+                    &mut tx,
+                    id,
+                    &RunEvent::CancelRequested(CancelRequested { at: rfc3339(now) }),
+                    now,
+                )
+                .await?;
+            }
+            _ => {}
+        }
+        tx.commit().await?;
+        self.run(id).await?.ok_or(StoreError::NotFound)
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // Leases
+
+    /// Leases the oldest queued run to `worker` for `ttl`, if any: one `UPDATE ... RETURNING`.
+    pub async fn claim(&self, worker: &str, host: &str, ttl: Duration) -> Result<Option<Claim>> {
+        let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
+        let now = now_ms();
+        let expires = now + ttl.as_millis() as i64;
+        let token = crate::auth::random_hex(16);
+        let row = sqlx::query(
+            "UPDATE runs SET state = 'running', attempt = attempt + 1, lease_token = ?1, \
+                    lease_worker = ?2, lease_expires_at = ?3, started_at = ?4 \
+              WHERE id = (SELECT id FROM runs WHERE state = 'queued' \
+                          ORDER BY created_at, id LIMIT 1) \
+             RETURNING id, attempt, case_json",
+        )
+        .bind(&token)
+        .bind(worker)
+        .bind(expires)
+        .bind(now)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let Some(row) = row else {
+            tx.rollback().await?;
+            return Ok(None);
+        };
+        let run_id: i64 = row.try_get("id")?;
+        let attempt = row.try_get::<i64, _>("attempt")? as u32;
+        sqlx::query(
+            "INSERT INTO attempts (run_id, attempt, worker, host, started_at) VALUES (?, ?, ?, ?, ?)",
+        )
+        .bind(run_id)
+        .bind(i64::from(attempt))
+        .bind(worker)
+        .bind(host)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        append_state(
+            &mut tx,
+            run_id,
+            Some(RunState::Queued),
+            RunState::Running,
+            "leased",
+            attempt,
+            now,
+        )
+        .await?;
+        tx.commit().await?;
+        Ok(Some(Claim {
+            run_id,
+            attempt,
+            lease_token: token,
+            lease_expires_at: expires,
+            case_json: row.try_get("case_json")?,
+        }))
+    }
+
+    /// Renews a lease by `ttl`.
+    pub async fn heartbeat(&self, run_id: i64, token: &str, ttl: Duration) -> Result<LeaseState> {
+        let now = now_ms();
+        let row = sqlx::query(
+            "UPDATE runs SET lease_expires_at = ?1 \
+              WHERE id = ?2 AND lease_token = ?3 AND state = 'running' AND lease_expires_at > ?4 \
+             RETURNING cancel_requested, lease_expires_at",
+        )
+        .bind(now + ttl.as_millis() as i64)
+        .bind(run_id)
+        .bind(token)
+        .bind(now)
+        .fetch_optional(&self.writer)
+        .await?;
+        match row {
+            Some(row) => Ok(LeaseState {
+                state: RunState::Running,
+                cancel_requested: row.try_get::<i64, _>(0)? != 0,
+                lease_expires_at: row.try_get(1)?,
+            }),
+            None => Err(self.stale_or_missing(run_id).await),
+        }
+    }
+
+    /// Stores progress samples under a lease.
+    pub async fn progress(
+        &self,
+        run_id: i64,
+        token: &str,
+        samples: &[ProgressSample],
+    ) -> Result<LeaseState> {
+        let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
+        let now = now_ms();
+        let lease = fence(&mut tx, run_id, token, now).await?;
+        let Some(lease) = lease else {
+            tx.rollback().await?;
+            return Err(self.stale_or_missing(run_id).await);
+        };
+        for sample in samples {
+            append_event(&mut tx, run_id, &RunEvent::Progress(*sample), now).await?;
+        }
+        if let Some(last) = samples.last() {
+            sqlx::query("UPDATE runs SET progress = ? WHERE id = ?")
+                .bind(json(last))
+                .bind(run_id)
+                .execute(&mut *tx)
+                .await?;
+        }
+        tx.commit().await?;
+        Ok(lease)
+    }
+
+    /// Registers an uploaded artifact under a lease (replacing one of the same name).
+    pub async fn register_artifact(
+        &self,
+        run_id: i64,
+        token: &str,
+        artifact: &ArtifactRow,
+    ) -> Result<LeaseState> {
+        let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
+        let now = now_ms();
+        let Some(lease) = fence(&mut tx, run_id, token, now).await? else {
+            tx.rollback().await?;
+            return Err(self.stale_or_missing(run_id).await);
+        };
+        sqlx::query(
+            "INSERT INTO artifacts (run_id, name, attempt, bytes, blake3, stored_as, created_at) \
+             VALUES (?1, ?2, (SELECT attempt FROM runs WHERE id = ?1), ?3, ?4, ?5, ?6) \
+             ON CONFLICT (run_id, name) DO UPDATE SET attempt = excluded.attempt, \
+               bytes = excluded.bytes, blake3 = excluded.blake3, stored_as = excluded.stored_as, \
+               created_at = excluded.created_at",
+        )
+        .bind(run_id)
+        .bind(&artifact.name)
+        .bind(artifact.bytes as i64)
+        .bind(&artifact.blake3)
+        .bind(&artifact.stored_as)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        append_event(
+            &mut tx,
+            run_id,
+            &RunEvent::Artifact(ArtifactStored {
+                name: artifact.name.clone(),
+                bytes: artifact.bytes,
+                blake3: artifact.blake3.clone(),
+            }),
+            now,
+        )
+        .await?;
+        tx.commit().await?;
+        Ok(lease)
+    }
+
+    /// Ends a lease: to a terminal state, or back to the queue.
+    pub async fn finish(&self, run_id: i64, token: &str, finish: Finish) -> Result<LeaseState> {
+        let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
+        let now = now_ms();
+        let Some(lease) = fence(&mut tx, run_id, token, now).await? else {
+            tx.rollback().await?;
+            return Err(self.stale_or_missing(run_id).await);
+        };
+        let attempt: i64 = sqlx::query("SELECT attempt FROM runs WHERE id = ?")
+            .bind(run_id)
+            .fetch_one(&mut *tx)
+            .await?
+            .try_get(0)?;
+        let attempt = attempt as u32;
+        // A run released while a cancel is pending is cancelled, not queued again.
+        let finish = match finish {
+            Finish::Release if lease.cancel_requested => Finish::Terminal(
+                RunState::Cancelled,
+                RunOutcome::Cancelled { by: "user".into() },
+            ),
+            other => other,
+        };
+        let (state, exit, reason) = match &finish {
+            Finish::Terminal(state, outcome) => {
+                sqlx::query(
+                    "UPDATE runs SET state = ?, outcome = ?, cancel_requested = 0, \
+                     lease_token = NULL, lease_worker = NULL, lease_expires_at = NULL, \
+                     ended_at = ? WHERE id = ?",
+                )
+                .bind(state.as_str())
+                .bind(json(outcome))
+                .bind(now)
+                .bind(run_id)
+                .execute(&mut *tx)
+                .await?;
+                let (exit, reason) = match state {
+                    RunState::Succeeded => ("completed", "completed"),
+                    RunState::Cancelled => ("cancelled", "cancelled"),
+                    _ => ("failed", "failed"),
+                };
+                (*state, exit, reason)
+            }
+            Finish::Release => {
+                sqlx::query(
+                    "UPDATE runs SET state = 'queued', lease_token = NULL, lease_worker = NULL, \
+                     lease_expires_at = NULL WHERE id = ?",
+                )
+                .bind(run_id)
+                .execute(&mut *tx)
+                .await?;
+                (RunState::Queued, "released", "released")
+            }
+        };
+        end_attempt(&mut tx, run_id, attempt, exit, now).await?;
+        append_state(
+            &mut tx,
+            run_id,
+            Some(RunState::Running),
+            state,
+            reason,
+            attempt,
+            now,
+        )
+        .await?;
+        if let Finish::Terminal(state, outcome) = finish {
+            append_end(&mut tx, run_id, state, outcome, now).await?;
+        }
+        tx.commit().await?;
+        Ok(LeaseState {
+            state,
+            cancel_requested: false,
+            lease_expires_at: None,
+        })
+    }
+
+    /// Returns every run whose lease has expired to the queue (or fails it after
+    /// [`MAX_LOST_LEASES`], or cancels it when a cancel was pending).
+    pub async fn reap(&self) -> Result<Reaped> {
+        let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
+        let now = now_ms();
+        let rows = sqlx::query(
+            "SELECT id, attempt, lost_leases, cancel_requested FROM runs \
+             WHERE state = 'running' AND lease_expires_at <= ?",
+        )
+        .bind(now)
+        .fetch_all(&mut *tx)
+        .await?;
+        let mut reaped = Reaped::default();
+        for row in rows {
+            let id: i64 = row.try_get("id")?;
+            let attempt = row.try_get::<i64, _>("attempt")? as u32;
+            let lost = row.try_get::<i64, _>("lost_leases")? as u32 + 1;
+            let cancel = row.try_get::<i64, _>("cancel_requested")? != 0;
+            reaped.runs.push(id);
+            end_attempt(&mut tx, id, attempt, "lease_expired", now).await?;
+            let terminal = if cancel {
+                reaped.cancelled += 1;
+                Some((
+                    RunState::Cancelled,
+                    RunOutcome::Cancelled {
+                        by: "lease_expired".into(),
+                    },
+                ))
+            } else if lost >= MAX_LOST_LEASES {
+                reaped.failed += 1;
+                Some((
+                    RunState::Failed,
+                    RunOutcome::LeaseLostTooOften { lost_leases: lost },
+                ))
+            } else {
+                reaped.requeued += 1;
+                None
+            };
+            match terminal {
+                Some((state, outcome)) => {
+                    sqlx::query(
+                        "UPDATE runs SET state = ?, outcome = ?, lost_leases = ?, \
+                         cancel_requested = 0, lease_token = NULL, lease_worker = NULL, \
+                         lease_expires_at = NULL, ended_at = ? WHERE id = ?",
+                    )
+                    .bind(state.as_str())
+                    .bind(json(&outcome))
+                    .bind(i64::from(lost))
+                    .bind(now)
+                    .bind(id)
+                    .execute(&mut *tx)
+                    .await?;
+                    append_state(
+                        &mut tx,
+                        id,
+                        Some(RunState::Running),
+                        state,
+                        "lease_expired",
+                        attempt,
+                        now,
+                    )
+                    .await?;
+                    append_end(&mut tx, id, state, outcome, now).await?;
+                }
+                None => {
+                    sqlx::query(
+                        "UPDATE runs SET state = 'queued', lost_leases = ?, lease_token = NULL, \
+                         lease_worker = NULL, lease_expires_at = NULL WHERE id = ?",
+                    )
+                    .bind(i64::from(lost))
+                    .bind(id)
+                    .execute(&mut *tx)
+                    .await?;
+                    append_state(
+                        &mut tx,
+                        id,
+                        Some(RunState::Running),
+                        RunState::Queued,
+                        "lease_expired",
+                        attempt,
+                        now,
+                    )
+                    .await?;
+                }
+            }
+        }
+        tx.commit().await?;
+        Ok(reaped)
+    }
+
+    /// The earliest lease expiry of a running run (ms), for the reaper's next wake-up.
+    pub async fn next_expiry(&self) -> Result<Option<i64>> {
+        let row = sqlx::query("SELECT MIN(lease_expires_at) FROM runs WHERE state = 'running'")
+            .fetch_one(&self.reader)
+            .await?;
+        Ok(row.try_get(0)?)
+    }
+
+    async fn stale_or_missing(&self, run_id: i64) -> StoreError {
+        match self.run(run_id).await {
+            Ok(Some(_)) => StoreError::StaleLease { run_id },
+            Ok(None) => StoreError::NotFound,
+            Err(e) => e,
+        }
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // Events and artifacts
+
+    /// Up to `limit` events of a run after `after_seq`, in order.
+    pub async fn events_after(
+        &self,
+        run_id: i64,
+        after_seq: i64,
+        limit: u32,
+    ) -> Result<Vec<StoredEvent>> {
+        let rows = sqlx::query(
+            "SELECT seq, kind, data FROM run_events WHERE run_id = ? AND seq > ? \
+             ORDER BY seq LIMIT ?",
+        )
+        .bind(run_id)
+        .bind(after_seq)
+        .bind(i64::from(limit))
+        .fetch_all(&self.reader)
+        .await?;
+        rows.iter()
+            .map(|row| {
+                let kind: String = row.try_get("kind")?;
+                let data: String = row.try_get("data")?;
+                Ok(StoredEvent {
+                    seq: row.try_get("seq")?,
+                    event: RunEvent::from_parts(&kind, &data)
+                        .map_err(|e| StoreError::Corrupt(format!("event {kind}: {e}")))?,
+                })
+            })
+            .collect()
+    }
+
+    /// The artifacts of a run, by name.
+    pub async fn artifacts(&self, run_id: i64) -> Result<Vec<ArtifactRow>> {
+        let rows = sqlx::query(
+            "SELECT name, attempt, bytes, blake3, stored_as FROM artifacts WHERE run_id = ? \
+             ORDER BY name",
+        )
+        .bind(run_id)
+        .fetch_all(&self.reader)
+        .await?;
+        rows.iter()
+            .map(|row| {
+                Ok(ArtifactRow {
+                    name: row.try_get("name")?,
+                    attempt: row.try_get::<i64, _>("attempt")? as u32,
+                    bytes: row.try_get::<i64, _>("bytes")? as u64,
+                    blake3: row.try_get("blake3")?,
+                    stored_as: row.try_get("stored_as")?,
+                })
+            })
+            .collect()
+    }
+
+    /// Number of runs in each state.
+    pub async fn count_by_state(&self) -> Result<Vec<(RunState, i64)>> {
+        let rows = sqlx::query("SELECT state, COUNT(*) FROM runs GROUP BY state")
+            .fetch_all(&self.reader)
+            .await?;
+        let mut counts: Vec<(RunState, i64)> = RunState::ALL.iter().map(|s| (*s, 0)).collect();
+        for row in rows {
+            let state: String = row.try_get(0)?;
+            if let Some(entry) = counts.iter_mut().find(|(s, _)| s.as_str() == state) {
+                entry.1 = row.try_get(1)?;
+            }
+        }
+        Ok(counts)
+    }
+}
+
+fn json<T: Serialize>(value: &T) -> String {
+    serde_json::to_string(value).expect("serialises")
+}
+
+/// The live lease named by `token`, read inside a write transaction.
+async fn fence(
+    tx: &mut Transaction<'_, Sqlite>,
+    run_id: i64,
+    token: &str,
+    now: i64,
+) -> Result<Option<LeaseState>> {
+    let row = sqlx::query(
+        "SELECT cancel_requested, lease_expires_at FROM runs \
+         WHERE id = ? AND lease_token = ? AND state = 'running' AND lease_expires_at > ?",
+    )
+    .bind(run_id)
+    .bind(token)
+    .bind(now)
+    .fetch_optional(&mut **tx)
+    .await?;
+    row.map(|row| {
+        Ok(LeaseState {
+            state: RunState::Running,
+            cancel_requested: row.try_get::<i64, _>(0)? != 0,
+            lease_expires_at: row.try_get(1)?,
+        })
+    })
+    .transpose()
+}
+
+async fn end_attempt(
+    tx: &mut Transaction<'_, Sqlite>,
+    run_id: i64,
+    attempt: u32,
+    exit: &str,
+    now: i64,
+) -> Result<()> {
+    sqlx::query("UPDATE attempts SET ended_at = ?, exit = ? WHERE run_id = ? AND attempt = ?")
+        .bind(now)
+        .bind(exit)
+        .bind(run_id)
+        .bind(i64::from(attempt))
+        .execute(&mut **tx)
+        .await?;
+    Ok(())
+}
+
+async fn append_event(
+    tx: &mut Transaction<'_, Sqlite>,
+    run_id: i64,
+    event: &RunEvent,
+    now: i64,
+) -> Result<()> {
+    sqlx::query(
+        "INSERT INTO run_events (run_id, seq, kind, data, created_at) VALUES \
+         (?1, (SELECT COALESCE(MAX(seq), 0) + 1 FROM run_events WHERE run_id = ?1), ?2, ?3, ?4)",
+    )
+    .bind(run_id)
+    .bind(event.kind())
+    .bind(event.data_json())
+    .bind(now)
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}
+
+async fn append_state(
+    tx: &mut Transaction<'_, Sqlite>,
+    run_id: i64,
+    from: Option<RunState>,
+    to: RunState,
+    reason: &str,
+    attempt: u32,
+    now: i64,
+) -> Result<()> {
+    let event = RunEvent::State(StateChange {
+        from,
+        to,
+        reason: reason.into(),
+        attempt,
+        at: rfc3339(now),
+    });
+    append_event(tx, run_id, &event, now).await
+}
+
+async fn append_end(
+    tx: &mut Transaction<'_, Sqlite>,
+    run_id: i64,
+    state: RunState,
+    outcome: RunOutcome,
+    now: i64,
+) -> Result<()> {
+    append_event(tx, run_id, &RunEvent::End(RunEnded { state, outcome }), now).await
+}

@@ -1,0 +1,189 @@
+//! The worker's side of the HTTP protocol: one method per endpoint, errors classified.
+
+use std::path::Path;
+use std::time::Duration;
+
+use reqwest::StatusCode;
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+use shearflow_protocol::{
+    Accepted, ArtifactView, CONTENT_HASH_HEADER, CompleteRequest, FailRequest, Heartbeat,
+    HeartbeatReply, LEASE_TOKEN_HEADER, LeaseGrant, LeaseRequest, ProblemDetails, ProgressBatch,
+};
+
+use crate::WorkerError;
+
+/// Time allowed for one request other than the lease long-poll.
+const REQUEST_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// A client of one server.
+#[derive(Debug, Clone)]
+pub struct Api {
+    http: reqwest::Client,
+    base: String,
+    token: Option<String>,
+}
+
+impl Api {
+    /// A client of the server at `base` (`http://host:port`), with an optional bearer token.
+    pub fn new(base: &str, token: Option<String>) -> Result<Self, WorkerError> {
+        let http = reqwest::Client::builder()
+            .connect_timeout(Duration::from_secs(10))
+            .build()
+            .map_err(WorkerError::Transport)?;
+        Ok(Self {
+            http,
+            base: base.trim_end_matches('/').to_owned(),
+            token,
+        })
+    }
+
+    fn request(&self, method: reqwest::Method, path: &str) -> reqwest::RequestBuilder {
+        let mut req = self
+            .http
+            .request(method, format!("{}{path}", self.base))
+            .timeout(REQUEST_TIMEOUT);
+        if let Some(token) = &self.token {
+            req = req.bearer_auth(token);
+        }
+        req
+    }
+
+    async fn send<T: DeserializeOwned>(req: reqwest::RequestBuilder) -> Result<T, WorkerError> {
+        let response = req.send().await.map_err(WorkerError::Transport)?;
+        let status = response.status();
+        if status.is_success() {
+            return response.json().await.map_err(WorkerError::Transport);
+        }
+        Err(Self::refusal(status, response).await)
+    }
+
+    async fn refusal(status: StatusCode, response: reqwest::Response) -> WorkerError {
+        let problem = response.json::<ProblemDetails>().await.ok();
+        match status {
+            StatusCode::CONFLICT => WorkerError::StaleLease,
+            StatusCode::NOT_FOUND => WorkerError::StaleLease,
+            _ => WorkerError::Refused {
+                status: status.as_u16(),
+                detail: problem.map_or_else(|| status.to_string(), |p| p.detail),
+            },
+        }
+    }
+
+    fn write<B: Serialize>(
+        &self,
+        run_id: i64,
+        what: &str,
+        token: &str,
+        body: &B,
+    ) -> reqwest::RequestBuilder {
+        self.request(
+            reqwest::Method::POST,
+            &format!("/v1/worker/runs/{run_id}/{what}"),
+        )
+        .header(LEASE_TOKEN_HEADER, token)
+        .json(body)
+    }
+
+    /// Asks for a run, waiting up to `wait` for one; `None` when none was queued.
+    pub async fn lease(
+        &self,
+        req: &LeaseRequest,
+        wait: Duration,
+    ) -> Result<Option<LeaseGrant>, WorkerError> {
+        let response = self
+            .request(reqwest::Method::POST, "/v1/worker/lease")
+            .timeout(wait + REQUEST_TIMEOUT)
+            .json(req)
+            .send()
+            .await
+            .map_err(WorkerError::Transport)?;
+        match response.status() {
+            StatusCode::NO_CONTENT => Ok(None),
+            s if s.is_success() => response
+                .json()
+                .await
+                .map(Some)
+                .map_err(WorkerError::Transport),
+            s => Err(Self::refusal(s, response).await),
+        }
+    }
+
+    /// Renews the lease.
+    pub async fn heartbeat(
+        &self,
+        run_id: i64,
+        token: &str,
+        beat: &Heartbeat,
+    ) -> Result<HeartbeatReply, WorkerError> {
+        Self::send(self.write(run_id, "heartbeat", token, beat)).await
+    }
+
+    /// Posts progress samples.
+    pub async fn progress(
+        &self,
+        run_id: i64,
+        token: &str,
+        batch: &ProgressBatch,
+    ) -> Result<Accepted, WorkerError> {
+        Self::send(self.write(run_id, "progress", token, batch)).await
+    }
+
+    /// Uploads the file at `path` as artifact `name`, with its BLAKE3 hash.
+    pub async fn upload(
+        &self,
+        run_id: i64,
+        token: &str,
+        name: &str,
+        path: &Path,
+    ) -> Result<ArtifactView, WorkerError> {
+        let data = tokio::fs::read(path)
+            .await
+            .map_err(|source| WorkerError::Io {
+                context: format!("reading {}", path.display()),
+                source,
+            })?;
+        let hash = format!("blake3:{}", blake3::hash(&data).to_hex());
+        let req = self
+            .request(
+                reqwest::Method::PUT,
+                &format!("/v1/worker/runs/{run_id}/artifacts/{name}"),
+            )
+            .header(LEASE_TOKEN_HEADER, token)
+            .header(CONTENT_HASH_HEADER, hash)
+            .header(reqwest::header::CONTENT_TYPE, "application/octet-stream")
+            .body(data);
+        Self::send(req).await
+    }
+
+    /// Reports how the solver's run ended.
+    pub async fn complete(
+        &self,
+        run_id: i64,
+        token: &str,
+        req: &CompleteRequest,
+    ) -> Result<Accepted, WorkerError> {
+        Self::send(self.write(run_id, "complete", token, req)).await
+    }
+
+    /// Gives the run up for good.
+    pub async fn fail(
+        &self,
+        run_id: i64,
+        token: &str,
+        req: &FailRequest,
+    ) -> Result<Accepted, WorkerError> {
+        Self::send(self.write(run_id, "fail", token, req)).await
+    }
+
+    /// Puts the run back in the queue.
+    pub async fn release(&self, run_id: i64, token: &str) -> Result<Accepted, WorkerError> {
+        let req = self
+            .request(
+                reqwest::Method::POST,
+                &format!("/v1/worker/runs/{run_id}/release"),
+            )
+            .header(LEASE_TOKEN_HEADER, token);
+        Self::send(req).await
+    }
+}

@@ -1,0 +1,471 @@
+//! The shearflow worker: leases runs from the server over HTTP (it never opens the database),
+//! runs each with `shearflow_runner::run` on a blocking thread, heartbeats, posts progress at
+//! a bounded rate, uploads the outputs with their hashes and completes, fails or releases.
+//!
+//! * Every write carries the lease token; a 409 (or 404) means the lease is gone: the worker
+//!   stops the solver and discards the attempt without writing anything more.
+//! * The heartbeat answer carries `cancel_requested`: the solver stops at its next step, the
+//!   outputs written so far are uploaded and the run completes as `interrupted` (cancelled).
+//! * When the server cannot be reached, the worker keeps running while its lease would still
+//!   be live by its own clock (last renewal + TTL, less a margin), retrying; past that it
+//!   stops and discards.
+//! * Shutdown (SIGTERM, or the `shutdown` channel): the solver finishes its step, progress is
+//!   flushed and the lease is released, so the run goes back to the queue at once.
+
+mod client;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+pub use client::Api;
+use shearflow_api::ResolvedCase;
+use shearflow_protocol::{
+    CompleteRequest, FailReason, FailRequest, FieldProblem, Heartbeat, LeaseGrant, LeaseRequest,
+    ProgressBatch, ProgressSample, WorkerOutcome,
+};
+use shearflow_runner::{Outcome, Resources, RunOptions};
+use tokio::sync::{mpsc, watch};
+
+/// Errors of the worker.
+#[derive(Debug, thiserror::Error)]
+pub enum WorkerError {
+    /// The server could not be reached (or the answer not read).
+    #[error("talking to the server: {0}")]
+    Transport(#[source] reqwest::Error),
+    /// The lease is gone (409 or 404): stop and discard.
+    #[error("the lease is no longer held")]
+    StaleLease,
+    /// The server refused the request.
+    #[error("the server answered {status}: {detail}")]
+    Refused {
+        /// HTTP status.
+        status: u16,
+        /// The problem's detail.
+        detail: String,
+    },
+    /// A local file operation failed.
+    #[error("{context}: {source}")]
+    Io {
+        /// What was being done.
+        context: String,
+        /// Cause.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The solver thread panicked.
+    #[error("the solver thread failed: {0}")]
+    Join(String),
+}
+
+/// Settings of a worker.
+#[derive(Debug, Clone)]
+pub struct WorkerConfig {
+    /// The server, `http://host:port`.
+    pub server: String,
+    /// Bearer token (a `worker` or `admin` token), when the server requires one.
+    pub token: Option<String>,
+    /// This worker's id (unique per process).
+    pub worker_id: String,
+    /// Host name reported with each lease.
+    pub host: String,
+    /// Where runs write their outputs before upload.
+    pub work_dir: PathBuf,
+    /// Least time between two progress posts.
+    pub progress_interval: Duration,
+    /// How long one lease request waits for work.
+    pub lease_wait: Duration,
+}
+
+impl WorkerConfig {
+    /// Defaults for a worker of `server`: id `host-pid`, outputs under the temp folder,
+    /// progress at most 4 times a second, 20 s lease long-polls.
+    pub fn new(server: &str, token: Option<String>) -> Self {
+        let host = shearflow_runner::HostInfo::current().hostname;
+        let worker_id = format!("{host}-{}", std::process::id());
+        Self {
+            server: server.to_owned(),
+            token,
+            work_dir: std::env::temp_dir().join(format!("shearflow-worker-{worker_id}")),
+            worker_id,
+            host,
+            progress_interval: Duration::from_millis(250),
+            lease_wait: Duration::from_secs(20),
+        }
+    }
+}
+
+/// How one leased run ended, from the worker's side.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Executed {
+    /// The server recorded the end (`succeeded`, `failed`, `cancelled`).
+    Finished {
+        /// The run.
+        run_id: i64,
+    },
+    /// The lease was released (shutdown).
+    Released {
+        /// The run.
+        run_id: i64,
+    },
+    /// The lease was lost; nothing more was written.
+    LeaseLost {
+        /// The run.
+        run_id: i64,
+    },
+}
+
+/// Runs leased runs one after the other until `shutdown` turns true.
+pub async fn run_until_stopped(
+    config: WorkerConfig,
+    mut shutdown: watch::Receiver<bool>,
+) -> Result<(), WorkerError> {
+    let api = Api::new(&config.server, config.token.clone())?;
+    let mut backoff = Duration::from_millis(100);
+    tracing::info!(worker = %config.worker_id, server = %config.server, "worker started");
+    while !*shutdown.borrow() {
+        let req = LeaseRequest {
+            worker_id: config.worker_id.clone(),
+            host: config.host.clone(),
+            wait_ms: config.lease_wait.as_millis() as u64,
+        };
+        let lease = tokio::select! {
+            lease = api.lease(&req, config.lease_wait) => lease,
+            _ = shutdown.changed() => break,
+        };
+        match lease {
+            Ok(Some(grant)) => {
+                backoff = Duration::from_millis(100);
+                let run_id = grant.run_id;
+                match execute(&api, &config, grant, shutdown.clone()).await {
+                    Ok(done) => tracing::info!(run_id, ?done, "run handled"),
+                    Err(e) => tracing::error!(run_id, error.message = %e, "run abandoned"),
+                }
+            }
+            Ok(None) => {}
+            Err(
+                e @ WorkerError::Refused {
+                    status: 401 | 403, ..
+                },
+            ) => return Err(e),
+            Err(e) => {
+                tracing::warn!(error.message = %e, retry_in = ?backoff, "lease request failed");
+                tokio::select! {
+                    _ = tokio::time::sleep(backoff) => {}
+                    _ = shutdown.changed() => break,
+                }
+                backoff = (backoff * 2).min(Duration::from_secs(5));
+            }
+        }
+    }
+    tracing::info!(worker = %config.worker_id, "worker stopped");
+    Ok(())
+}
+
+fn sample(s: &shearflow_solver::Sample) -> ProgressSample {
+    ProgressSample {
+        t: s.t,
+        step: s.step,
+        wall_shear_stress: s.wall_shear_stress,
+        n1: s.n1,
+        max_divergence: s.max_divergence,
+        min_eig_b: s.min_eig_b,
+    }
+}
+
+/// The lease as the worker tracks it.
+struct Lease {
+    run_id: i64,
+    token: String,
+    ttl: Duration,
+    /// Last successful renewal (local clock).
+    renewed: Instant,
+}
+
+impl Lease {
+    /// Whether the lease may still be live: renewed within 90 % of the TTL.
+    fn may_be_live(&self) -> bool {
+        self.renewed.elapsed() < self.ttl.mul_f64(0.9)
+    }
+}
+
+/// Runs one leased run to its end, as far as this worker is concerned.
+pub async fn execute(
+    api: &Api,
+    config: &WorkerConfig,
+    grant: LeaseGrant,
+    mut shutdown: watch::Receiver<bool>,
+) -> Result<Executed, WorkerError> {
+    let run_id = grant.run_id;
+    let mut lease = Lease {
+        run_id,
+        token: grant.lease_token.clone(),
+        ttl: Duration::from_millis(grant.lease_ttl_ms),
+        renewed: Instant::now(),
+    };
+    tracing::info!(run_id, attempt = grant.attempt, "leased");
+    let plan = ResolvedCase::from_json_str(&grant.case.to_string())
+        .map_err(|e| e.problems())
+        .and_then(|case| shearflow_runner::plan(&case, &Resources::detect()));
+    let plan = match plan {
+        Ok(plan) => plan,
+        Err(problems) => {
+            let req = FailRequest {
+                reason: FailReason::Invalid,
+                message: "the case cannot be planned on this worker".into(),
+                problems: problems.into_iter().map(FieldProblem::from).collect(),
+            };
+            let token = lease.token.clone();
+            return retrying(&mut lease, || {
+                let (api, token, req) = (api.clone(), token.clone(), req.clone());
+                async move { api.fail(run_id, &token, &req).await.map(|_| ()) }
+            })
+            .await
+            .map(|()| Executed::Finished { run_id })
+            .or_else(|e| discard(run_id, e));
+        }
+    };
+    let out = config
+        .work_dir
+        .join(format!("run-{run_id}-{}", grant.attempt));
+    let _ = std::fs::remove_dir_all(&out);
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let step = Arc::new(AtomicU64::new(0));
+    let t_bits = Arc::new(AtomicU64::new(0));
+    let (samples_tx, mut samples_rx) = mpsc::unbounded_channel::<ProgressSample>();
+    let solver = {
+        let (stop, step, t_bits, out) = (stop.clone(), step.clone(), t_bits.clone(), out.clone());
+        tokio::task::spawn_blocking(move || {
+            let options = RunOptions {
+                stop,
+                on_sample: Box::new(move |s| {
+                    let _ = samples_tx.send(sample(s));
+                }),
+                on_step: Box::new(move |n, t| {
+                    step.store(n, Ordering::Relaxed);
+                    t_bits.store(t.to_bits(), Ordering::Relaxed);
+                }),
+            };
+            shearflow_runner::run(&plan, &out, options)
+        })
+    };
+    tokio::pin!(solver);
+
+    let mut heartbeat =
+        tokio::time::interval(Duration::from_millis(grant.heartbeat_interval_ms.max(10)));
+    heartbeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    heartbeat.tick().await;
+    let mut flush = tokio::time::interval(config.progress_interval);
+    flush.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut pending: Vec<ProgressSample> = Vec::new();
+    let mut cancelled = false;
+    let mut stopping = *shutdown.borrow();
+    let mut lost = false;
+    if stopping {
+        stop.store(true, Ordering::Relaxed);
+    }
+    let result = loop {
+        tokio::select! {
+            result = &mut solver => break result,
+            _ = heartbeat.tick() => {
+                let beat = Heartbeat {
+                    step: Some(step.load(Ordering::Relaxed)),
+                    t: Some(f64::from_bits(t_bits.load(Ordering::Relaxed))),
+                };
+                match api.heartbeat(run_id, &lease.token, &beat).await {
+                    Ok(reply) => {
+                        lease.renewed = Instant::now();
+                        lease.ttl = Duration::from_millis(reply.lease_ttl_ms);
+                        if reply.cancel_requested && !cancelled {
+                            tracing::info!(run_id, "cancel requested: stopping");
+                            cancelled = true;
+                            stop.store(true, Ordering::Relaxed);
+                        }
+                    }
+                    Err(WorkerError::StaleLease) => {
+                        lost = true;
+                        stop.store(true, Ordering::Relaxed);
+                    }
+                    Err(e) => {
+                        tracing::warn!(run_id, error.message = %e, "heartbeat failed");
+                        if !lease.may_be_live() {
+                            lost = true;
+                            stop.store(true, Ordering::Relaxed);
+                        }
+                    }
+                }
+            }
+            _ = flush.tick(), if !lost => {
+                while let Ok(s) = samples_rx.try_recv() {
+                    pending.push(s);
+                }
+                match post_progress(api, run_id, &lease.token, &mut pending).await {
+                    Ok(()) => {}
+                    Err(WorkerError::StaleLease) => {
+                        lost = true;
+                        stop.store(true, Ordering::Relaxed);
+                    }
+                    Err(e) => tracing::warn!(run_id, error.message = %e, "progress post failed; kept for the next"),
+                }
+            }
+            changed = shutdown.changed(), if !stopping => {
+                if changed.is_err() || *shutdown.borrow() {
+                    tracing::info!(run_id, "shutting down: stopping the run");
+                    stopping = true;
+                    stop.store(true, Ordering::Relaxed);
+                }
+            }
+        }
+    };
+    let cleanup = || {
+        let _ = std::fs::remove_dir_all(&out);
+    };
+    if lost {
+        cleanup();
+        tracing::warn!(run_id, "lease lost: attempt discarded");
+        return Ok(Executed::LeaseLost { run_id });
+    }
+    while let Ok(s) = samples_rx.try_recv() {
+        pending.push(s);
+    }
+    let token = lease.token.clone();
+    let flushed = retrying(&mut lease, || {
+        let (api, token, mut batch) = (api.clone(), token.clone(), pending.clone());
+        async move { post_progress(&api, run_id, &token, &mut batch).await }
+    })
+    .await;
+    if let Err(e) = flushed {
+        cleanup();
+        return discard(run_id, e);
+    }
+    let report = match result {
+        Ok(Ok(report)) => report,
+        Ok(Err(e)) => {
+            let req = FailRequest {
+                reason: FailReason::WorkerError,
+                message: e.to_string(),
+                problems: Vec::new(),
+            };
+            let r = retrying(&mut lease, || {
+                let (api, token, req) = (api.clone(), token.clone(), req.clone());
+                async move { api.fail(run_id, &token, &req).await.map(|_| ()) }
+            })
+            .await;
+            cleanup();
+            return r
+                .map(|()| Executed::Finished { run_id })
+                .or_else(|e| discard(run_id, e));
+        }
+        Err(join) => {
+            cleanup();
+            return Err(WorkerError::Join(join.to_string()));
+        }
+    };
+    let outcome = match report.outcome {
+        Outcome::Completed => WorkerOutcome::Completed,
+        Outcome::Interrupted if cancelled => WorkerOutcome::Interrupted,
+        Outcome::Interrupted => {
+            let r = retrying(&mut lease, || {
+                let (api, token) = (api.clone(), token.clone());
+                async move { api.release(run_id, &token).await.map(|_| ()) }
+            })
+            .await;
+            cleanup();
+            return r
+                .map(|()| Executed::Released { run_id })
+                .or_else(|e| discard(run_id, e));
+        }
+        Outcome::Diverged {
+            time,
+            step,
+            field,
+            cell,
+            value,
+        } => WorkerOutcome::Diverged {
+            time,
+            step,
+            field,
+            cell: cell.map(|c| c as u64),
+            value,
+        },
+    };
+    for name in ["series.csv", "provenance.json"] {
+        let path = out.join(name);
+        let r = retrying(&mut lease, || {
+            let (api, token, path) = (api.clone(), token.clone(), path.clone());
+            async move { api.upload(run_id, &token, name, &path).await.map(|_| ()) }
+        })
+        .await;
+        if let Err(e) = r {
+            cleanup();
+            return discard(run_id, e);
+        }
+    }
+    let req = CompleteRequest {
+        outcome,
+        steps: report.steps,
+        wall_seconds: report.wall_seconds,
+    };
+    let r = retrying(&mut lease, || {
+        let (api, token, req) = (api.clone(), token.clone(), req.clone());
+        async move { api.complete(run_id, &token, &req).await.map(|_| ()) }
+    })
+    .await;
+    cleanup();
+    r.map(|()| Executed::Finished { run_id })
+        .or_else(|e| discard(run_id, e))
+}
+
+fn discard(run_id: i64, e: WorkerError) -> Result<Executed, WorkerError> {
+    match e {
+        WorkerError::StaleLease => {
+            tracing::warn!(run_id, "lease lost: attempt discarded");
+            Ok(Executed::LeaseLost { run_id })
+        }
+        other => Err(other),
+    }
+}
+
+/// Posts `pending` in batches, emptying it as the server accepts them.
+async fn post_progress(
+    api: &Api,
+    run_id: i64,
+    token: &str,
+    pending: &mut Vec<ProgressSample>,
+) -> Result<(), WorkerError> {
+    while !pending.is_empty() {
+        let n = pending.len().min(5_000);
+        let batch = ProgressBatch {
+            samples: pending[..n].to_vec(),
+        };
+        api.progress(run_id, token, &batch).await?;
+        pending.drain(..n);
+    }
+    Ok(())
+}
+
+/// Does a final write, retrying transport failures while the lease may still be live.
+async fn retrying<F, Fut>(lease: &mut Lease, mut write: F) -> Result<(), WorkerError>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<(), WorkerError>>,
+{
+    let mut backoff = Duration::from_millis(100);
+    loop {
+        match write().await {
+            Ok(()) => {
+                // Every fenced write renews the lease on the server.
+                lease.renewed = Instant::now();
+                return Ok(());
+            }
+            Err(WorkerError::Transport(e)) if lease.may_be_live() => {
+                tracing::warn!(run_id = lease.run_id, error.message = %e, retry_in = ?backoff, "retrying");
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(Duration::from_secs(2));
+            }
+            Err(e) => return Err(e),
+        }
+    }
+}
