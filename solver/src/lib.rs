@@ -19,6 +19,7 @@ pub mod grid;
 mod model;
 mod momentum;
 pub mod params;
+pub mod particles;
 mod rows;
 pub mod spectral;
 

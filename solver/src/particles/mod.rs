@@ -1,0 +1,29 @@
+//! Rigid prolate spheroids for the direct-forcing fictitious-domain (DF/FD) method of
+//! Yu & Shao (2007) as the paper uses it (solver.md §§2, 5.2, 6): the pure building blocks of
+//! the particle stages, without the coupling to [`crate::Model`].
+//!
+//! * [`quaternion`]: orientation with the corrected convention of solver.md §6 and a
+//!   second-order integrator.
+//! * [`ellipsoid`]: spheroid geometry and inertia, the body-frame node lattice of §2.4, the
+//!   closed-form wall gap of §5.2.
+//! * [`transfer`]: trilinear interpolation and spreading on the staggered lattices (§2.5).
+//! * [`rigid`]: the rigid-body sub-problem and the new multiplier (§2.3 steps 4–5, paper
+//!   eqs. 9–11).
+//!
+//! Vectors are plain `[f64; 3]`, matrices row-major `[[f64; 3]; 3]`.
+
+pub mod ellipsoid;
+mod linalg;
+pub mod quaternion;
+pub mod rigid;
+pub mod transfer;
+
+/// A 3-vector.
+pub type Vec3 = [f64; 3];
+/// A 3×3 matrix, row-major (`m[row][col]`).
+pub type Mat3 = [[f64; 3]; 3];
+
+pub use ellipsoid::{GeometryError, NodeSet, Spheroid, WallGaps};
+pub use quaternion::Quaternion;
+pub use rigid::{Impulse, RigidBody, RigidError, RigidMotion, update_multiplier};
+pub use transfer::{Component, Stencil, Stencils};
