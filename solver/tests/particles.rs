@@ -341,6 +341,11 @@ fn jeffery_orbit_aspect_ratio_4() {
         "p(T/4) = {:?}",
         run.p_quarter
     );
+    // Second order: halving Δt divides the orbit error by about 4.
+    let coarse = run_jeffery(r, 2e-3);
+    let order = (coarse.max_p_error / run.max_p_error).log2();
+    println!("Jeffery r = 4: observed order {order:.2} (Δt = 2e-3 -> 1e-3)");
+    assert!((order - 2.0).abs() < 0.2, "order {order}");
     // The paper's orbit constant (§7.6).
     assert!((orbit_constant(unit([0.0, 0.31, 0.95]), r) - 0.3263).abs() < 5e-5);
 }
