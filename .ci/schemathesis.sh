@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# Property-based API test: schemathesis (from PyPI, in a venv outside the clone) against the
+# /openapi.json of a running `shearflow up` (fresh data dir, loopback, no tokens, no
+# workers, so every generated case is checked by the server alone). Fails on any 5xx and on
+# any response that does not match the document.
+#
+# Usage: .ci/schemathesis.sh [path to the shearflow binary]
+#   (default: $CARGO_TARGET_DIR/release/shearflow, built if missing)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/shearflow/target}"
+BIN="${1:-$CARGO_TARGET_DIR/release/shearflow}"
+[ -x "$BIN" ] || cargo build --release -p shearflow
+VENV="${SCHEMATHESIS_VENV:-$HOME/.cache/shearflow/schemathesis-venv}"
+if [ ! -x "$VENV/bin/schemathesis" ]; then
+    python3 -m venv "$VENV"
+    "$VENV/bin/pip" install --quiet "schemathesis>=4,<5"
+fi
+
+DATA="$(mktemp -d)"
+LOG="$DATA/up.log"
+"$BIN" up --workers 0 --data "$DATA/data" --bind 127.0.0.1:0 > "$LOG" 2>&1 &
+UP=$!
+trap 'kill "$UP" 2>/dev/null || true; wait "$UP" 2>/dev/null || true; rm -rf "$DATA"' EXIT
+for _ in $(seq 300); do
+    grep -q '^shearflow: ready' "$LOG" && break
+    kill -0 "$UP" 2>/dev/null || { cat "$LOG"; exit 1; }
+    sleep 0.1
+done
+URL="$(sed -n 's/^shearflow: serving \(http:[^ ]*\).*/\1/p' "$LOG")"
+echo "schemathesis against $URL"
+# positive_data_acceptance is left out: a case's rules (ranges that depend on the model,
+# stability limits of dt, particles inside the walls) are not expressible in JSON Schema, so
+# the document says `object` and the server answers 422 with every problem; what is checked is
+# that nothing answers 5xx and every answer (status, content type, headers, body) matches it.
+# The SSE route streams until a run ends and the lease route long-polls: both are excluded
+# from generated traffic (their behaviour is covered by cli/tests/service.rs).
+"$VENV/bin/schemathesis" run "$URL/openapi.json" \
+    --checks all \
+    --exclude-checks positive_data_acceptance \
+    --exclude-path '/v1/runs/{id}/events' \
+    --exclude-path '/v1/worker/lease' \
+    --max-examples "${SCHEMATHESIS_EXAMPLES:-50}" \
+    --request-timeout 10 \
+    --suppress-health-check all

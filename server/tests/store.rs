@@ -1,0 +1,119 @@
+//! The store on a real SQLite file: pragmas on every connection, one claim per run under
+//! contention, fenced writes, the reaper.
+
+use std::time::Duration;
+
+use shearflow_protocol::{ProgressSample, RunState};
+use shearflow_server::store::{Finish, NewRun, Store, StoreError};
+
+async fn store() -> (tempfile::TempDir, Store) {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(&dir.path().join("t.db")).await.unwrap();
+    (dir, store)
+}
+
+async fn submit(store: &Store, n: usize) -> Vec<i64> {
+    let mut ids = Vec::new();
+    for i in 0..n {
+        let hash = format!("h{i}");
+        let new = NewRun {
+            owner: "u",
+            name: None,
+            case_json: "{}",
+            case_hash: &hash,
+            request_hash: &hash,
+            idempotency_key: None,
+        };
+        ids.push(store.submit(&new).await.unwrap().0.id);
+    }
+    ids
+}
+
+#[tokio::test]
+async fn pragmas_are_set_on_the_connections() {
+    let (_dir, store) = store().await;
+    assert_eq!(store.pragma("journal_mode").await.unwrap(), "wal");
+    assert_eq!(store.pragma("foreign_keys").await.unwrap(), "1");
+    assert_eq!(store.pragma("synchronous").await.unwrap(), "2", "FULL");
+    assert_eq!(store.pragma("busy_timeout").await.unwrap(), "10000");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn concurrent_claims_take_each_run_once() {
+    let (_dir, store) = store().await;
+    let ids = submit(&store, 30).await;
+    let mut tasks = Vec::new();
+    for w in 0..6 {
+        let store = store.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut got = Vec::new();
+            while let Some(claim) = store
+                .claim(&format!("w{w}"), "h", Duration::from_secs(30))
+                .await
+                .unwrap()
+            {
+                got.push(claim.run_id);
+            }
+            got
+        }));
+    }
+    let mut all = Vec::new();
+    for t in tasks {
+        all.extend(t.await.unwrap());
+    }
+    all.sort();
+    assert_eq!(all, ids);
+}
+
+#[tokio::test]
+async fn expired_leases_are_requeued_then_failed_and_stale_tokens_change_nothing() {
+    let (_dir, store) = store().await;
+    let id = submit(&store, 1).await[0];
+    let ttl = Duration::from_millis(50);
+    let mut tokens = Vec::new();
+    for attempt in 1..=3 {
+        let claim = store.claim("w", "h", ttl).await.unwrap().unwrap();
+        assert_eq!((claim.run_id, claim.attempt), (id, attempt));
+        tokens.push(claim.lease_token);
+        // Poll the reaper until the lease is past its expiry.
+        let deadline = std::time::Instant::now() + Duration::from_secs(5);
+        loop {
+            let reaped = store.reap().await.unwrap();
+            if reaped.runs == [id] {
+                break;
+            }
+            assert!(std::time::Instant::now() < deadline);
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    }
+    let run = store.run(id).await.unwrap().unwrap();
+    assert_eq!(run.state, RunState::Failed);
+    assert_eq!(run.lost_leases, 3);
+    let sample = ProgressSample {
+        t: 1.0,
+        step: 1,
+        wall_shear_stress: 0.0,
+        n1: 0.0,
+        max_divergence: 0.0,
+        min_eig_b: 1.0,
+    };
+    for token in &tokens {
+        assert!(matches!(
+            store.heartbeat(id, token, ttl).await,
+            Err(StoreError::StaleLease { .. })
+        ));
+        assert!(matches!(
+            store.progress(id, token, &[sample]).await,
+            Err(StoreError::StaleLease { .. })
+        ));
+        assert!(matches!(
+            store.finish(id, token, Finish::Release).await,
+            Err(StoreError::StaleLease { .. })
+        ));
+    }
+    assert!(store.run(id).await.unwrap().unwrap().progress.is_none());
+    assert!(matches!(
+        store.heartbeat(999, "x", ttl).await,
+        Err(StoreError::NotFound)
+    ));
+}
