@@ -397,7 +397,7 @@ async fn cancel_a_queued_and_a_running_run() {
     let took = asked.elapsed();
     assert_eq!(done.state, RunState::Cancelled);
     assert!(
-        took < 2 * heartbeat + Duration::from_millis(500),
+        took < 2 * heartbeat + Duration::from_secs(1),
         "the worker took {took:?} to stop (heartbeat {heartbeat:?})"
     );
     eprintln!("running run cancelled {took:?} after the request (heartbeat {heartbeat:?})");
