@@ -191,6 +191,7 @@ pub(crate) fn advance(
         .for_each(|(j, out)| {
             scratch.with(|buf| {
                 let (adv_rows, rest) = buf.split_at_mut(6 * nx);
+                let (ztop_rows, rest) = rest.split_at_mut(6 * nx);
                 let xface = &mut rest[..nx];
                 let jm = j.saturating_sub(1);
                 let jmm = j.saturating_sub(2);
@@ -223,6 +224,15 @@ pub(crate) fn advance(
                                 flux(c0[nb.im2], c0[nb.im], c0[nb.i], c0[nb.ip], ue[nb.i]);
                         });
                         let xface = &*xface;
+                        // z-fluxes once per face: the top face of row k is the bottom face of
+                        // row k + 1 (rows run in order within a plane); row 0 computes its own
+                        let ztop = &mut ztop_rows[n * nx..(n + 1) * nx];
+                        if k == 0 {
+                            for_each_x(nx, |nb| {
+                                let i = nb.i;
+                                ztop[i] = flux(czmm[i], czm[i], c0[i], czp[i], wb[i]);
+                            });
+                        }
                         for_each_x(nx, |nb| {
                             let i = nb.i;
                             let fx = xface[nb.ip] - xface[i];
@@ -236,8 +246,9 @@ pub(crate) fn advance(
                             } else {
                                 0.0
                             };
-                            let fz = flux(czm[i], c0[i], czp[i], czpp[i], wt[i])
-                                - flux(czmm[i], czm[i], c0[i], czp[i], wb[i]);
+                            let top = flux(czm[i], c0[i], czp[i], czpp[i], wt[i]);
+                            let fz = top - ztop[i];
+                            ztop[i] = top;
                             adv[i] = (fx + fyn - fys + fz) * ih;
                         });
                     }
@@ -465,7 +476,7 @@ mod tests {
             let mut a = vec![0.0; 6 * n];
             let mut b = vec![0.0; 6 * n];
             advance_reference(&grid, &p, 1e-2, &u, &v, &w, &old, &mut a);
-            let scratch = RowScratch::new(8 * nx);
+            let scratch = RowScratch::new(16 * nx);
             advance(&grid, &p, 1e-2, &u, &v, &w, &old, &mut b, &scratch);
             for (x, y) in a.iter().zip(&b) {
                 assert!((x - y).abs() <= 1e-14 * x.abs().max(1.0), "{x} vs {y}");

@@ -139,7 +139,7 @@ pub struct StageTimes {
 pub const STARTUP_IMPLICIT_STEPS: u64 = 4;
 
 /// Scratch x-rows per thread for the row-wise kernels.
-const ROW_SCRATCH: usize = 8;
+const ROW_SCRATCH: usize = 16;
 
 /// Minimum cells between the walls: the wall stencils need two interior rows.
 pub const MIN_CELLS_Y: usize = 4;
