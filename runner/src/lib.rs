@@ -7,6 +7,9 @@ mod plan;
 mod provenance;
 mod run;
 
-pub use plan::{DtChoice, Resources, RunPlan, plan};
+pub use plan::{DtChoice, MIN_CELLS_PER_SEMI_MINOR_AXIS, Resources, RunPlan, plan};
 pub use provenance::{BuildInfo, HostInfo, OutputFile, Provenance};
-pub use run::{Outcome, RunError, RunOptions, RunReport, SERIES_HEADER, run};
+pub use run::{
+    Outcome, PARTICLE_COLUMNS, PARTICLES_HEADER, RunError, RunOptions, RunReport, SERIES_HEADER,
+    run,
+};

@@ -4,7 +4,15 @@
 use serde::{Deserialize, Serialize};
 use shearflow_api::{Problem, ResolvedCase, ResolvedFluid, TimeStep};
 use shearflow_solver::params::{AUTO_SAFETY, InitialFlow as SolverInitial};
-use shearflow_solver::{Fluid, Grid, Limit, ModelConfig, Plan, Polymer, StepLimit, step_limits};
+use shearflow_solver::particles::{Motion, ParticleSpec, Spheroid, WallContact};
+use shearflow_solver::{
+    Fluid, Grid, Limit, ModelConfig, Plan, Polymer, Scene, StepLimit, step_limits,
+};
+
+/// Smallest semi-minor axis, in cells, that the solver resolves: with nodes spaced h, a
+/// smaller b leaves fewer than two nodes across the minor axis, and the trilinear kernel (2h
+/// wide) could not tell the particle from a point force.
+pub const MIN_CELLS_PER_SEMI_MINOR_AXIS: f64 = 1.0;
 
 /// What the machine offers a run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -55,6 +63,9 @@ pub struct RunPlan {
     pub case_hash: String,
     /// The solver configuration.
     pub model: ModelConfig,
+    /// The particles.
+    #[serde(default)]
+    pub scene: Scene,
     /// How `model.dt` was chosen.
     pub dt_choice: DtChoice,
     /// Every time-step limit, smallest first (no safety factor).
@@ -130,18 +141,51 @@ impl RunPlan {
 /// Plans a run of a validated case, or lists every reason it cannot run here.
 pub fn plan(case: &ResolvedCase, resources: &Resources) -> Result<RunPlan, Vec<Problem>> {
     let mut problems = Vec::new();
-    if !case.particles.is_empty() {
+    if case.particles.len() > 1 {
         problems.push(Problem::new(
             "/particles",
-            "particles are not supported by this solver version yet (fluid only)",
+            format!(
+                "{} particles: pair collisions (Lin-Han distance + DEM) are not implemented yet, so a case holds at most one particle",
+                case.particles.len()
+            ),
         ));
     }
     if case.random_particles.is_some() {
         problems.push(Problem::new(
             "/random_particles",
-            "particles are not supported by this solver version yet (fluid only)",
+            "random particle placement is not implemented yet (it needs the pair collisions); list the particle explicitly",
         ));
     }
+    let mut specs = Vec::new();
+    for (n, p) in case.particles.iter().enumerate() {
+        let cells = p.b / case.h;
+        if cells < MIN_CELLS_PER_SEMI_MINOR_AXIS {
+            problems.push(Problem::new(
+                format!("/particles/{n}/b"),
+                format!(
+                    "b = {} is {cells:.2} cells on this grid; the solver needs at least {MIN_CELLS_PER_SEMI_MINOR_AXIS} cell per semi-minor axis (fewer leaves under two Lagrangian nodes across the minor axis); use at least {} cells",
+                    p.b,
+                    (MIN_CELLS_PER_SEMI_MINOR_AXIS * case.domain.ly / p.b).ceil()
+                ),
+            ));
+        }
+        specs.push(ParticleSpec {
+            a: p.a,
+            b: p.b,
+            position: [p.position[0], p.position[1], p.position[2]],
+            axis: p.orientation,
+            motion: match p.motion {
+                shearflow_api::Motion::Free => Motion::Free,
+                shearflow_api::Motion::FixedCenter => Motion::FixedCenter,
+                shearflow_api::Motion::Fixed => Motion::Fixed,
+            },
+        });
+    }
+    let scene = Scene {
+        particles: specs,
+        spacing: case.lagrangian_spacing,
+        contact: WallContact::default(),
+    };
     let grid = Grid::new(case.nx as usize, case.ny as usize, case.nz as usize, case.h);
     let fluid = match case.fluid {
         ResolvedFluid::Newtonian => Fluid::newtonian(case.re),
@@ -156,7 +200,16 @@ pub fn plan(case: &ResolvedCase, resources: &Resources) -> Result<RunPlan, Vec<P
             polymer: Some(Polymer { de, alpha }),
         },
     };
-    let limits = step_limits(&grid, &fluid);
+    let mut limits = step_limits(&grid, &fluid);
+    for p in scene.particles.iter().filter(|p| p.motion == Motion::Free) {
+        if let Ok(shape) = Spheroid::new(p.a, p.b) {
+            limits.push(StepLimit {
+                limit: Limit::WallContact,
+                dt_max: scene.contact.dt_max(&shape),
+            });
+        }
+    }
+    limits.sort_by(|a, b| a.dt_max.total_cmp(&b.dt_max));
     let sample_every = case.sample_every;
     let (dt, dt_choice, steps_per_sample) = match case.dt {
         TimeStep::Auto => {
@@ -203,7 +256,15 @@ pub fn plan(case: &ResolvedCase, resources: &Resources) -> Result<RunPlan, Vec<P
             problems.push(Problem::new("", p));
         }
     }
-    let solver = model.plan();
+    let solver = match model.plan_scene(&scene) {
+        Ok(p) => p,
+        Err(e) => {
+            for m in e.problems {
+                problems.push(Problem::new("/particles", m));
+            }
+            model.plan()
+        }
+    };
     let need = solver.bytes() as u64;
     if need > resources.memory_bytes {
         problems.push(Problem::new(
@@ -222,6 +283,7 @@ pub fn plan(case: &ResolvedCase, resources: &Resources) -> Result<RunPlan, Vec<P
         case_hash: case.hash(),
         case: case.clone(),
         model,
+        scene,
         dt_choice,
         limits,
         total_steps,

@@ -9,13 +9,18 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
+use shearflow_solver::particles::ParticleSample;
 use shearflow_solver::{Model, Sample, SolverError};
 
 use crate::plan::RunPlan;
 use crate::provenance::{BuildInfo, HostInfo, OutputFile, Provenance};
 
-/// Header of `series.csv`.
+/// Header of `series.csv` (the particle columns follow when the scene has particles).
 pub const SERIES_HEADER: &str = "t,step,wall_shear_stress,n1,max_divergence,min_eig_b";
+/// The particle columns of `series.csv`: means over the particles.
+pub const PARTICLE_COLUMNS: &str = "mean_abs_yp,mean_abs_px,mean_abs_py,mean_abs_pz";
+/// Header of `particles.csv`: one row per particle per sample.
+pub const PARTICLES_HEADER: &str = "t,id,x,y,z,px,py,pz,ux,uy,uz,wx,wy,wz";
 
 /// Steps between health checks when samples are further apart.
 const HEALTH_EVERY: u64 = 100;
@@ -142,17 +147,55 @@ pub(crate) fn fmt_time(t: f64) -> String {
     fmt_float((t * scale).round() / scale)
 }
 
-/// One `series.csv` row.
-fn series_row(s: &Sample) -> String {
-    format!(
-        "{},{},{},{},{},{}\n",
+/// One `series.csv` row (with the particle means when there are particles).
+fn series_row(s: &Sample, particles: &[ParticleSample]) -> String {
+    let mut row = format!(
+        "{},{},{},{},{},{}",
         fmt_time(s.t),
         s.step,
         fmt_float(s.wall_shear_stress),
         fmt_float(s.n1),
         fmt_float(s.max_divergence),
         fmt_float(s.min_eig_b)
-    )
+    );
+    if !particles.is_empty() {
+        let n = particles.len() as f64;
+        let mean = |f: &dyn Fn(&ParticleSample) -> f64| particles.iter().map(f).sum::<f64>() / n;
+        let cols = [
+            mean(&|p| p.position[1].abs()),
+            mean(&|p| p.axis[0].abs()),
+            mean(&|p| p.axis[1].abs()),
+            mean(&|p| p.axis[2].abs()),
+        ];
+        for c in cols {
+            row.push(',');
+            row.push_str(&fmt_float(c));
+        }
+    }
+    row.push('\n');
+    row
+}
+
+/// The `particles.csv` rows of one sample.
+fn particle_rows(t: f64, particles: &[ParticleSample]) -> String {
+    let mut out = String::new();
+    for (id, p) in particles.iter().enumerate() {
+        out.push_str(&fmt_time(t));
+        out.push(',');
+        out.push_str(&id.to_string());
+        for x in p
+            .position
+            .iter()
+            .chain(&p.axis)
+            .chain(&p.velocity)
+            .chain(&p.omega)
+        {
+            out.push(',');
+            out.push_str(&fmt_float(*x));
+        }
+        out.push('\n');
+    }
+    out
 }
 
 /// Runs the plan, writing `series.csv` and `provenance.json` into `out`.
@@ -160,26 +203,48 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
     std::fs::create_dir_all(out).map_err(io_err(out))?;
     let started_at = chrono::Utc::now();
     let clock = Instant::now();
-    let mut model = Model::new(plan.model)?;
+    let mut model = Model::with_scene(plan.model, &plan.scene)?;
+    let with_particles = !plan.scene.particles.is_empty();
     let series_path = out.join("series.csv");
+    let particles_path = out.join("particles.csv");
     let file = File::create(&series_path).map_err(io_err(&series_path))?;
     let mut series = BufWriter::new(file);
-    writeln!(series, "{SERIES_HEADER}").map_err(io_err(&series_path))?;
+    if with_particles {
+        writeln!(series, "{SERIES_HEADER},{PARTICLE_COLUMNS}")
+    } else {
+        writeln!(series, "{SERIES_HEADER}")
+    }
+    .map_err(io_err(&series_path))?;
+    let mut particles_out = if with_particles {
+        let file = File::create(&particles_path).map_err(io_err(&particles_path))?;
+        let mut w = BufWriter::new(file);
+        writeln!(w, "{PARTICLES_HEADER}").map_err(io_err(&particles_path))?;
+        Some(w)
+    } else {
+        None
+    };
     let mut samples = 0u64;
     let mut last = None;
-    let mut write_sample = |s: &Sample, series: &mut BufWriter<File>| -> Result<(), RunError> {
-        series
-            .write_all(series_row(s).as_bytes())
-            .and_then(|_| series.flush())
-            .map_err(io_err(&series_path))?;
-        samples += 1;
-        Ok(())
-    };
+    let mut write_sample =
+        |s: &Sample, model: &Model, series: &mut BufWriter<File>| -> Result<(), RunError> {
+            let ps = model.particle_samples();
+            if let Some(w) = particles_out.as_mut() {
+                w.write_all(particle_rows(s.t, &ps).as_bytes())
+                    .and_then(|_| w.flush())
+                    .map_err(io_err(&particles_path))?;
+            }
+            series
+                .write_all(series_row(s, &ps).as_bytes())
+                .and_then(|_| series.flush())
+                .map_err(io_err(&series_path))?;
+            samples += 1;
+            Ok(())
+        };
     let first = model.sample();
     let mut outcome = Outcome::Completed;
     match model.check_health(Some(&first)) {
         Ok(()) => {
-            write_sample(&first, &mut series)?;
+            write_sample(&first, &model, &mut series)?;
             (opts.on_sample)(&first);
             last = Some(first);
         }
@@ -200,7 +265,7 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
                 outcome = diverged(e);
                 break;
             }
-            write_sample(&s, &mut series)?;
+            write_sample(&s, &model, &mut series)?;
             (opts.on_sample)(&s);
             last = Some(s);
         } else if step % HEALTH_EVERY == 0
@@ -217,6 +282,12 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
         "series.csv".to_string(),
         OutputFile::of(&series_path).map_err(io_err(&series_path))?,
     );
+    if with_particles {
+        outputs.insert(
+            "particles.csv".to_string(),
+            OutputFile::of(&particles_path).map_err(io_err(&particles_path))?,
+        );
+    }
     let provenance = Provenance {
         format: Provenance::FORMAT.into(),
         case: serde_json::from_str(&plan.case.canonical_json()).expect("canonical JSON parses"),

@@ -240,19 +240,6 @@ fn stopping_leaves_complete_outputs_and_provenance_with_matching_hashes() {
     assert_eq!(prov.plan.solver.model, "newtonian");
 }
 
-#[test]
-fn particles_are_refused_until_the_solver_carries_them() {
-    let toml = thin_case("model = \"newtonian\"", 0.5, 32, 1.0, "rest")
-        .replace("lx = 0.125", "lx = 1")
-        .replace("lz = 0.125", "lz = 1")
-        + "\n[[particles]]\na = 0.1\nb = 0.05\nposition = [0.5, 0.0, 0.5]\norientation = [1, 0, 0]\n";
-    let problems = plan_of(&toml).unwrap_err();
-    assert!(
-        problems.iter().any(|p| p.pointer == "/particles"),
-        "{problems:?}"
-    );
-}
-
 /// Measures where the explicit polymer stress actually goes unstable, in units of the
 /// elastic-wave limit that `plan` uses (`ELASTIC_CRITICAL`): a thin channel started from rest,
 /// run for 2 time units at dt = factor × limit. Run by hand:

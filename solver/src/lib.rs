@@ -27,7 +27,7 @@ pub use diagnostics::Sample;
 pub use error::{ConfigError, SolverError};
 pub use grid::Grid;
 pub use model::{
-    FieldInfo, MIN_CELLS_Y, Model, Plan, STAGES, STARTUP_IMPLICIT_STEPS, StageTimes, State,
+    FieldInfo, MIN_CELLS_Y, Model, Plan, STAGES, STARTUP_IMPLICIT_STEPS, Scene, StageTimes, State,
 };
 pub use params::{
     Fluid, InitialFlow, Limit, ModelConfig, Polymer, StepLimit, auto_dt, step_limits,

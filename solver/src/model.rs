@@ -9,6 +9,10 @@ use crate::error::{ConfigError, SolverError};
 use crate::grid::{Grid, inc};
 use crate::momentum::{self, Coefficients, Velocity};
 use crate::params::{Fluid, InitialFlow, ModelConfig, WALL_SPEED};
+use crate::particles::{
+    GeometryError, Motion, ParticleSample, ParticleSpec, ParticleState, Particles, Spheroid,
+    WallContact,
+};
 use crate::rows::RowScratch;
 use crate::spectral::{Operator, SpectralSolver, YBoundary};
 
@@ -29,6 +33,27 @@ pub struct State {
     pub g_prev: Option<[Vec<f64>; 3]>,
     /// Steps taken.
     pub step: u64,
+    /// Particles (empty without).
+    #[serde(default)]
+    pub particles: Vec<ParticleState>,
+}
+
+/// The particles of a scene and how they are resolved; empty for a fluid-only model.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Scene {
+    /// Particles at `t = 0`.
+    pub particles: Vec<ParticleSpec>,
+    /// Lagrangian node spacing in units of h.
+    pub spacing: f64,
+    /// Wall contact model.
+    pub contact: WallContact,
+}
+
+/// Particle scratch: the particles' own buffers and the spread multiplier `f_E`.
+#[derive(Debug)]
+struct ParticleWork {
+    particles: Particles,
+    forcing: [Vec<f64>; 3],
 }
 
 /// Scratch rebuilt on construction (and on restore).
@@ -40,6 +65,7 @@ struct Workspace {
     conf_new: Option<Vec<f64>>,
     spectral: SpectralSolver,
     rows: RowScratch,
+    particles: Option<ParticleWork>,
 }
 
 /// One field of the plan: name and number of `f64` values.
@@ -62,8 +88,11 @@ pub struct Plan {
     pub fields: Vec<FieldInfo>,
     /// Bytes of the field arrays.
     pub field_bytes: usize,
-    /// Bytes of the spectral solver's buffers.
+    /// Bytes of the spectral solver's buffers (and the particles' node buffers).
     pub solver_bytes: usize,
+    /// Lagrangian nodes of each particle (empty without particles).
+    #[serde(default)]
+    pub particle_nodes: Vec<usize>,
 }
 
 impl Plan {
@@ -99,7 +128,69 @@ impl Plan {
             field_bytes: fields.iter().map(|f| f.values * 8).sum(),
             fields,
             solver_bytes,
+            particle_nodes: Vec::new(),
         }
+    }
+
+    /// Adds the particle stages and buffers of a scene (nothing for an empty one).
+    fn add_particles(&mut self, scene: &Scene, nodes: Vec<usize>, forcing_values: usize) {
+        if scene.particles.is_empty() {
+            return;
+        }
+        let count = scene.particles.len();
+        let total: usize = nodes.iter().sum();
+        let has = |m: Motion| scene.particles.iter().any(|p| p.motion == m);
+        self.stages.insert(
+            0,
+            format!(
+                "particles: spread the multipliers of {count} particle(s), {total} Lagrangian nodes (trilinear)"
+            ),
+        );
+        let mut kinds = Vec::new();
+        if has(Motion::Free) {
+            kinds.push("free: translation and rotation");
+        }
+        if has(Motion::FixedCenter) {
+            kinds.push("fixed-center: rotation only, no translation");
+        }
+        if has(Motion::Fixed) {
+            kinds.push("fixed: no motion");
+        }
+        let at = self
+            .stages
+            .iter()
+            .position(|s| s.starts_with("pressure"))
+            .map_or(self.stages.len(), |i| i + 1);
+        self.stages.insert(
+            at,
+            format!(
+                "particles: rigid-body projection of u* - dt f ({}), new multiplier (eq. 11), velocity correction (eq. 12)",
+                kinds.join("; ")
+            ),
+        );
+        if has(Motion::Free) {
+            self.stages.insert(
+                at + 1,
+                "particles: wall contact (Hertz + damping, dt/10 sub-steps)".into(),
+            );
+        }
+        if count > 1 {
+            self.stages.push("particles: pair search".into());
+        }
+        if has(Motion::Free) || has(Motion::FixedCenter) {
+            self.stages.push(if has(Motion::Free) {
+                "particles: kinematics (centres of free particles, quaternions)".into()
+            } else {
+                "particles: kinematics (quaternions only)".into()
+            });
+        }
+        self.fields.push(FieldInfo {
+            name: "particle forcing f_E (3 components)".into(),
+            values: forcing_values,
+        });
+        self.field_bytes += forcing_values * 8;
+        self.solver_bytes += Particles::estimate_bytes(&nodes);
+        self.particle_nodes = nodes;
     }
 
     /// Total bytes.
@@ -112,6 +203,7 @@ impl Plan {
 #[derive(Debug)]
 pub struct Model {
     cfg: ModelConfig,
+    scene: Scene,
     state: State,
     ws: Workspace,
     profile: Option<StageTimes>,
@@ -119,11 +211,11 @@ pub struct Model {
 
 /// Names of the stages timed by [`Model::enable_profiling`].
 pub const STAGES: [&str; 5] = [
-    "explicit terms + right-hand sides",
+    "explicit terms + right-hand sides (+ particle spreading)",
     "Helmholtz solves (3)",
     "divergence + Poisson solve + pressure",
-    "projection",
-    "conformation update",
+    "projection (+ particle rigid-body stage)",
+    "conformation update (+ particle kinematics)",
 ];
 
 /// Accumulated wall time per stage, in seconds (order of [`STAGES`]).
@@ -166,6 +258,25 @@ impl ModelConfig {
             SpectralSolver::estimate_bytes(g.nx, g.ny, g.nz)
                 + rayon::current_num_threads().max(1) * ROW_SCRATCH * g.nx * 8,
         )
+    }
+
+    /// The plan of a model of this configuration and scene, computed without allocating it.
+    pub fn plan_scene(&self, scene: &Scene) -> Result<Plan, ConfigError> {
+        let mut plan = self.plan();
+        if !scene.particles.is_empty() {
+            let mut nodes = Vec::new();
+            for p in &scene.particles {
+                let n = Spheroid::new(p.a, p.b)
+                    .and_then(|s| s.nodes(scene.spacing * self.grid.h))
+                    .map_err(|e| ConfigError {
+                        problems: vec![e.to_string()],
+                    })?;
+                nodes.push(n.len());
+            }
+            let g = &self.grid;
+            plan.add_particles(scene, nodes, 2 * g.cells() + g.v_len());
+        }
+        Ok(plan)
     }
 
     /// Checks the invariants the numerics rely on; lists every problem.
@@ -217,8 +328,13 @@ impl ModelConfig {
 }
 
 impl Model {
-    /// Builds the model and its initial state. Allocates only what the fluid needs.
+    /// Builds a fluid-only model and its initial state. Allocates only what the fluid needs.
     pub fn new(cfg: ModelConfig) -> Result<Self, ConfigError> {
+        Self::with_scene(cfg, &Scene::default())
+    }
+
+    /// Builds the model of a scene with particles (none: the same as [`Model::new`]).
+    pub fn with_scene(cfg: ModelConfig, scene: &Scene) -> Result<Self, ConfigError> {
         cfg.check()?;
         let grid = cfg.grid;
         let n = grid.cells();
@@ -239,11 +355,27 @@ impl Model {
             conf,
             g_prev: None,
             step: 0,
+            particles: Vec::new(),
         };
-        Ok(Self::with_state(cfg, state))
+        let mut model = Self::with_state(cfg, state);
+        if !scene.particles.is_empty() {
+            let (particles, states) =
+                Particles::new(&grid, &scene.particles, scene.spacing, scene.contact).map_err(
+                    |e: GeometryError| ConfigError {
+                        problems: vec![e.to_string()],
+                    },
+                )?;
+            model.state.particles = states;
+            model.scene = scene.clone();
+            model.ws.particles = Some(ParticleWork {
+                particles,
+                forcing: [vec![0.0; n], vec![0.0; grid.v_len()], vec![0.0; n]],
+            });
+        }
+        Ok(model)
     }
 
-    /// Builds the model around an existing state (a restored checkpoint).
+    /// Builds the fluid model around an existing state (a restored checkpoint).
     pub fn with_state(cfg: ModelConfig, state: State) -> Self {
         let grid = cfg.grid;
         let n = grid.cells();
@@ -254,9 +386,11 @@ impl Model {
             conf_new: cfg.fluid.polymer.map(|_| vec![0.0; 6 * n]),
             spectral: SpectralSolver::new(grid.nx, grid.ny, grid.nz, grid.h),
             rows: RowScratch::new(ROW_SCRATCH * grid.nx),
+            particles: None,
         };
         Self {
             cfg,
+            scene: Scene::default(),
             state,
             ws,
             profile: None,
@@ -320,10 +454,15 @@ impl Model {
         if let Some(c) = &ws.conf_new {
             fields.push(("conformation next step (6 components)", c.len()));
         }
-        Plan::new(&self.cfg, fields, ws.spectral.bytes() + ws.rows.bytes())
+        let mut plan = Plan::new(&self.cfg, fields, ws.spectral.bytes() + ws.rows.bytes());
+        if let Some(pw) = &ws.particles {
+            let forcing = pw.forcing.iter().map(Vec::len).sum();
+            plan.add_particles(&self.scene, pw.particles.node_counts(), forcing);
+        }
+        plan
     }
 
-    /// Advances one step (solver.md §2.3 steps 1, 3 and 7; the particle stages come later).
+    /// Advances one step in the order of solver.md §2.3.
     pub fn step(&mut self) {
         let grid = self.cfg.grid;
         let dt = self.cfg.dt;
@@ -354,6 +493,15 @@ impl Model {
                 *c = now;
             }
         };
+        // 2. Spread the multipliers fⁿ at the nodes' positions at tⁿ.
+        if let Some(pw) = &mut ws.particles {
+            for f in &mut pw.forcing {
+                f.fill(0.0);
+            }
+            let [fu, fv, fw] = &mut pw.forcing;
+            pw.particles
+                .spread_multiplier(&grid, &s.particles, fu, fv, fw);
+        }
         // 1 + 3a. Explicit terms and the Helmholtz right-hand sides.
         {
             let vel = Velocity {
@@ -372,6 +520,13 @@ impl Model {
             momentum::rhs_u(&grid, coef, vel, &s.p, conf, pu, gu, ru);
             momentum::rhs_v(&grid, coef, vel, &s.p, conf, pv, gv, rv);
             momentum::rhs_w(&grid, coef, vel, &s.p, conf, pw, gw, rw);
+        }
+        if let Some(pw) = &ws.particles {
+            for (rhs, f) in ws.rhs.iter_mut().zip(&pw.forcing) {
+                rhs.par_iter_mut()
+                    .zip(f.par_iter())
+                    .for_each(|(r, f)| *r += dt * f);
+            }
         }
         mark(0);
         // 3b. Crank–Nicolson Helmholtz solves: ũ.
@@ -411,6 +566,17 @@ impl Model {
         std::mem::swap(&mut s.u, &mut ws.rhs[0]);
         std::mem::swap(&mut s.v, &mut ws.rhs[1]);
         std::mem::swap(&mut s.w, &mut ws.rhs[2]);
+        // 4–6. Rigid-body sub-problem, new multipliers, velocity correction.
+        if let Some(pw) = &mut ws.particles {
+            pw.particles.enforce_rigid_motion(
+                &grid,
+                dt,
+                &mut s.particles,
+                &mut s.u,
+                &mut s.v,
+                &mut s.w,
+            );
+        }
         // AB2 history: Gⁿ becomes Gⁿ⁻¹.
         match &mut s.g_prev {
             Some(prev) => std::mem::swap(prev, &mut ws.g),
@@ -426,11 +592,20 @@ impl Model {
             conformation::advance(&grid, &p, dt, &s.u, &s.v, &s.w, old, new, &ws.rows);
             std::mem::swap(old, new);
         }
+        // 8. Kinematics.
+        if let Some(pw) = &mut ws.particles {
+            pw.particles.advance(&grid, dt, &mut s.particles);
+        }
         mark(4);
         if let Some(p) = profile.as_mut() {
             p.steps += 1;
         }
         s.step += 1;
+    }
+
+    /// Position, axis, velocity and angular velocity of every particle now.
+    pub fn particle_samples(&self) -> Vec<ParticleSample> {
+        Particles::samples(&self.state.particles)
     }
 
     /// The sampled quantities now.

@@ -81,6 +81,8 @@ pub enum Limit {
     ElasticWave,
     /// Explicit Giesekus term, `Δt α |B − I| / De`.
     GiesekusTerm,
+    /// Explicit damper of the particle–wall contact, `Δt/10 < 2M/η_n`.
+    WallContact,
 }
 
 impl std::fmt::Display for Limit {
@@ -89,6 +91,7 @@ impl std::fmt::Display for Limit {
             Limit::Advective => "advective CFL",
             Limit::ElasticWave => "elastic shear wave",
             Limit::GiesekusTerm => "explicit Giesekus term",
+            Limit::WallContact => "particle-wall contact damping",
         })
     }
 }

@@ -1,6 +1,6 @@
 //! Rigid prolate spheroids for the direct-forcing fictitious-domain (DF/FD) method of
 //! Yu & Shao (2007) as the paper uses it (solver.md §§2, 5.2, 6): the pure building blocks of
-//! the particle stages, without the coupling to [`crate::Model`].
+//! the particle stages, and [`coupling`], the stages [`crate::Model`] runs with them.
 //!
 //! * [`quaternion`]: orientation with the corrected convention of solver.md §6 and a
 //!   second-order integrator.
@@ -12,6 +12,7 @@
 //!
 //! Vectors are plain `[f64; 3]`, matrices row-major `[[f64; 3]; 3]`.
 
+pub mod coupling;
 pub mod ellipsoid;
 mod linalg;
 pub mod quaternion;
@@ -23,6 +24,7 @@ pub type Vec3 = [f64; 3];
 /// A 3×3 matrix, row-major (`m[row][col]`).
 pub type Mat3 = [[f64; 3]; 3];
 
+pub use coupling::{Motion, ParticleSample, ParticleSpec, ParticleState, Particles, WallContact};
 pub use ellipsoid::{GeometryError, NodeSet, Spheroid, WallGaps};
 pub use quaternion::Quaternion;
 pub use rigid::{Impulse, RigidBody, RigidError, RigidMotion, update_multiplier};

@@ -1,0 +1,225 @@
+//! One rigid particle in Couette flow through the whole pipeline (issue 3's CI checks).
+
+use shearflow_api::{Case, Problem};
+use shearflow_runner::{Outcome, Resources, RunOptions, RunPlan, plan, run};
+
+fn plan_of(toml: &str) -> Result<RunPlan, Vec<Problem>> {
+    let case = Case::from_toml_str(toml).map_err(|e| e.problems())?;
+    let resolved = case.validate()?;
+    plan(&resolved, &Resources::detect())
+}
+
+fn case(fluid: &str, re: f64, cells: u32, t_end: f64, particle: &str) -> String {
+    format!(
+        r#"
+[flow]
+re = {re}
+[fluid]
+{fluid}
+[numerics]
+cells = {cells}
+[run]
+t_end = {t_end}
+sample_every = 0.1
+[[particles]]
+{particle}
+"#
+    )
+}
+
+/// particles.csv rows: t, id, x, y, z, px, py, pz, ux, uy, uz, wx, wy, wz.
+fn particle_rows(dir: &std::path::Path) -> Vec<Vec<f64>> {
+    let text = std::fs::read_to_string(dir.join("particles.csv")).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next().unwrap(), shearflow_runner::PARTICLES_HEADER);
+    lines
+        .map(|l| l.split(',').map(|x| x.parse::<f64>().unwrap()).collect())
+        .collect()
+}
+
+fn run_case(toml: &str) -> (RunPlan, tempfile::TempDir, Vec<Vec<f64>>) {
+    let plan = plan_of(toml).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let report = run(&plan, dir.path(), RunOptions::default()).unwrap();
+    assert_eq!(report.outcome, Outcome::Completed);
+    let rows = particle_rows(dir.path());
+    (plan, dir, rows)
+}
+
+#[test]
+fn a_sphere_at_the_mid_plane_spins_at_half_the_shear_rate_and_stays_put() {
+    let sphere = "a = 0.125\nb = 0.125\nposition = [0.5, 0.0, 0.5]\norientation = [1, 0, 0]\nmotion = \"free\"";
+    let mut last = 0.0;
+    for cells in [16, 24, 32] {
+        let (_, dir, rows) = run_case(&case("model = \"newtonian\"", 0.1, cells, 2.0, sphere));
+        let end = rows.last().unwrap();
+        let drift = ((end[2] - 0.5).powi(2) + end[3].powi(2) + (end[4] - 0.5).powi(2)).sqrt();
+        println!(
+            "sphere a = 0.125, {cells} cells: omega_z = {:.5} ({:+.2} % from -0.5), centre drift {drift:.2e}",
+            end[13],
+            (end[13] / -0.5 - 1.0) * 100.0
+        );
+        assert!(drift < 1e-6, "centre drifted by {drift}");
+        let series = std::fs::read_to_string(dir.path().join("series.csv")).unwrap();
+        assert!(
+            series
+                .lines()
+                .next()
+                .unwrap()
+                .ends_with("mean_abs_yp,mean_abs_px,mean_abs_py,mean_abs_pz")
+        );
+        last = end[13];
+    }
+    assert!((last / -0.5 - 1.0).abs() < 0.03, "omega_z = {last}");
+}
+
+#[test]
+fn a_free_spheroid_at_the_mid_plane_stays_there() {
+    let spheroid = "a = 0.125\nb = 0.05\nposition = [0.5, 0.0, 0.5]\norientation = [0.0, 0.31, 0.95]\nmotion = \"free\"";
+    let (_, _, rows) = run_case(&case("model = \"newtonian\"", 0.1, 24, 5.0, spheroid));
+    let max_y = rows.iter().map(|r| r[3].abs()).fold(0.0, f64::max);
+    println!("free spheroid at the mid-plane: max |y_p| over 5 time units = {max_y:.2e}");
+    assert!(max_y < 1e-6);
+}
+
+/// Tumbling of a = 0.125, b = 0.05 (aspect ratio 2.5) with the centre fixed, in the
+/// flow-gradient plane, Newtonian, Re = 0.1: the half period (φ advancing by π) against
+/// Jeffery's T = 2π(2.5 + 1/2.5) = 18.22.
+#[test]
+fn a_tumbling_spheroid_has_the_jeffery_period_within_8_percent() {
+    let jeffery = 2.0 * std::f64::consts::PI * (2.5 + 1.0 / 2.5);
+    let mut periods = Vec::new();
+    for cells in [24, 32, 48] {
+        let spheroid = "a = 0.125\nb = 0.05\nposition = [0.5, 0.0, 0.5]\norientation = [1, 0, 0]\nmotion = \"fixed-center\"";
+        let toml = case("model = \"newtonian\"", 0.1, cells, 11.0, spheroid)
+            .replace("sample_every = 0.1", "sample_every = 0.02");
+        let (plan, _, rows) = run_case(&toml);
+        assert!(
+            plan.solver
+                .stages
+                .iter()
+                .any(|s| s.contains("rotation only, no translation"))
+        );
+        // unwrap φ = atan2(p_y, p_x) and find when it has turned by −π (clockwise)
+        let mut phi_prev = rows[0][6].atan2(rows[0][5]);
+        let mut turned = 0.0;
+        let mut half = f64::NAN;
+        for w in rows.windows(2) {
+            let phi = w[1][6].atan2(w[1][5]);
+            let mut d = phi - phi_prev;
+            if d > std::f64::consts::PI {
+                d -= 2.0 * std::f64::consts::PI;
+            }
+            if d < -std::f64::consts::PI {
+                d += 2.0 * std::f64::consts::PI;
+            }
+            let before = turned;
+            turned += d;
+            phi_prev = phi;
+            if turned <= -std::f64::consts::PI {
+                // linear interpolation of the crossing
+                let s = (-std::f64::consts::PI - before) / (turned - before);
+                half = w[0][0] + s * (w[1][0] - w[0][0]);
+                break;
+            }
+        }
+        let period = 2.0 * half;
+        println!(
+            "tumbling a/b = 2.5, {cells} cells: period {period:.3} vs Jeffery {jeffery:.3} ({:+.2} %)",
+            (period / jeffery - 1.0) * 100.0
+        );
+        assert!(period.is_finite(), "{cells} cells: did not turn by pi");
+        periods.push(period);
+    }
+    let finest = *periods.last().unwrap();
+    assert!((finest / jeffery - 1.0).abs() < 0.08, "period {finest}");
+}
+
+#[test]
+fn plans_model_only_what_the_scene_requires() {
+    let fluid_only =
+        plan_of(&case("model = \"newtonian\"", 0.5, 16, 1.0, "").replace("[[particles]]", ""))
+            .unwrap();
+    assert!(
+        fluid_only
+            .solver
+            .stages
+            .iter()
+            .all(|s| !s.starts_with("particles"))
+    );
+    assert!(fluid_only.solver.particle_nodes.is_empty());
+    assert!(
+        fluid_only
+            .solver
+            .fields
+            .iter()
+            .all(|f| !f.name.contains("particle"))
+    );
+
+    let fixed_center = plan_of(&case(
+        "model = \"newtonian\"",
+        0.5,
+        32,
+        1.0,
+        "a = 0.125\nb = 0.05\nposition = [0.5, 0.0, 0.5]\norientation = [1, 0, 0]\nmotion = \"fixed-center\"",
+    ))
+    .unwrap();
+    let st = &fixed_center.solver.stages;
+    assert!(
+        st.iter()
+            .any(|s| s.contains("fixed-center: rotation only, no translation")),
+        "{st:?}"
+    );
+    assert!(
+        st.iter()
+            .all(|s| !s.contains("wall contact") && !s.contains("pair search")),
+        "{st:?}"
+    );
+    assert!(
+        st.iter()
+            .any(|s| s == "particles: kinematics (quaternions only)"),
+        "{st:?}"
+    );
+    assert_eq!(fixed_center.solver.particle_nodes.len(), 1);
+
+    let free = plan_of(&case(
+        "model = \"newtonian\"",
+        0.5,
+        32,
+        1.0,
+        "a = 0.125\nb = 0.05\nposition = [0.5, 0.0, 0.5]\norientation = [1, 0, 0]\nmotion = \"free\"",
+    ))
+    .unwrap();
+    let st = &free.solver.stages;
+    assert!(st.iter().any(|s| s.contains("wall contact")), "{st:?}");
+    assert!(
+        st.iter().all(|s| !s.contains("pair search")),
+        "one particle: no pair search"
+    );
+}
+
+#[test]
+fn particles_the_grid_cannot_carry_or_that_need_collisions_are_refused() {
+    let thin = "a = 0.1\nb = 0.02\nposition = [0.5, 0.0, 0.5]\norientation = [1, 0, 0]";
+    let problems = plan_of(&case("model = \"newtonian\"", 0.5, 32, 1.0, thin)).unwrap_err();
+    assert!(
+        problems.iter().any(
+            |p| p.pointer == "/particles/0/b" && p.message.contains("cell per semi-minor axis")
+        ),
+        "{problems:?}"
+    );
+    let two = case(
+        "model = \"newtonian\"",
+        0.5,
+        32,
+        1.0,
+        "a = 0.1\nb = 0.05\nposition = [0.3, 0.0, 0.5]\norientation = [1, 0, 0]",
+    ) + "\n[[particles]]\na = 0.1\nb = 0.05\nposition = [0.7, 0.0, 0.5]\norientation = [1, 0, 0]\n";
+    let problems = plan_of(&two).unwrap_err();
+    assert!(
+        problems
+            .iter()
+            .any(|p| p.pointer == "/particles" && p.message.contains("pair collisions")),
+        "{problems:?}"
+    );
+}
