@@ -7,7 +7,8 @@ use std::time::Instant;
 
 use anyhow::{Result, bail};
 use clap::Args;
-use shearflow_solver::{Fluid, Grid, InitialFlow, Model, ModelConfig, Polymer};
+use shearflow_solver::particles::{Motion, ParticleSpec, WallContact};
+use shearflow_solver::{Fluid, Grid, InitialFlow, Model, ModelConfig, Polymer, Scene};
 
 #[derive(Args, Debug)]
 pub(crate) struct BenchArgs {
@@ -32,6 +33,10 @@ pub(crate) struct BenchArgs {
     /// Also print the share of each stage (from an extra profiled block).
     #[arg(long)]
     profile: bool,
+    /// Add one particle: the paper's spheroid (a = 1/6, b = 1/24) at the centre, p0 = (0, 0.31,
+    /// 0.95), free.
+    #[arg(long)]
+    particle: bool,
 }
 
 fn fluid(name: &str) -> Result<Fluid> {
@@ -59,7 +64,15 @@ fn fluid(name: &str) -> Result<Fluid> {
 
 pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
     let cpu = shearflow_runner::HostInfo::current().cpu_model;
-    println!("# shearflow bench: {cpu}; min of {} blocks", args.repeats);
+    println!(
+        "# shearflow bench: {cpu}; min of {} blocks{}",
+        args.repeats,
+        if args.particle {
+            "; one free particle (a = 1/6, b = 1/24)"
+        } else {
+            ""
+        }
+    );
     if args.markdown {
         println!("| model | grid | threads | ms/step | ns/cell/step | steps/s | bytes/cell |");
         println!("|---|---|---|---|---|---|---|");
@@ -130,7 +143,22 @@ fn measure(
         initial: InitialFlow::Couette,
         dt: 5e-4,
     };
-    let mut model = Model::new(cfg).expect("benchmark configuration is valid");
+    let scene = if args.particle {
+        Scene {
+            particles: vec![ParticleSpec {
+                a: 1.0 / 6.0,
+                b: 1.0 / 24.0,
+                position: [0.5, 0.0, 0.5],
+                axis: [0.0, 0.31, 0.95],
+                motion: Motion::Free,
+            }],
+            spacing: 1.0,
+            contact: WallContact::default(),
+        }
+    } else {
+        Scene::default()
+    };
+    let mut model = Model::with_scene(cfg, &scene).expect("benchmark configuration is valid");
     // Warm-up: the first step allocates the AB2 history; then time one step to size blocks.
     model.step();
     let t0 = Instant::now();

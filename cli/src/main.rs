@@ -197,7 +197,7 @@ fn run(path: &Path, out: &Path, quiet: bool) -> Result<ExitCode> {
     let t_end = plan.case.t_end;
     let opts = RunOptions {
         stop,
-        on_sample: Box::new(|s| {
+        on_sample: Box::new(|s, _| {
             bar.set_message(format!(
                 "t = {:.4}/{t_end}, wall stress {:.5}, N1 {:.5}",
                 s.t, s.wall_shear_stress, s.n1

@@ -109,7 +109,7 @@ pub enum RunOutcome {
 }
 
 /// One progress sample: the numbers of one `series.csv` row.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+#[derive(Default, Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct ProgressSample {
     /// Simulated time.
     pub t: f64,
@@ -123,6 +123,21 @@ pub struct ProgressSample {
     pub max_divergence: f64,
     /// Smallest eigenvalue of the conformation tensor B over the cells.
     pub min_eig_b: f64,
+    /// Mean over the particles of |y_p| (absent without particles).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mean_abs_yp: Option<f64>,
+    /// Mean over the particles of |p_x|.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mean_abs_px: Option<f64>,
+    /// Mean over the particles of |p_y|.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mean_abs_py: Option<f64>,
+    /// Mean over the particles of |p_z|.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mean_abs_pz: Option<f64>,
+    /// The axis component p_z of the single particle (present when there is exactly one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pz: Option<f64>,
 }
 
 /// One attempt at a run: one lease granted to one worker.
@@ -628,6 +643,7 @@ mod tests {
             n1: 0.25,
             max_divergence: 1e-12,
             min_eig_b: 1.0,
+            ..Default::default()
         });
         let back = RunEvent::from_parts(event.kind(), &event.data_json()).unwrap();
         assert_eq!(back, event);

@@ -11,5 +11,5 @@ pub use plan::{DtChoice, MIN_CELLS_PER_SEMI_MINOR_AXIS, Resources, RunPlan, plan
 pub use provenance::{BuildInfo, HostInfo, OutputFile, Provenance};
 pub use run::{
     Outcome, PARTICLE_COLUMNS, PARTICLES_HEADER, RunError, RunOptions, RunReport, SERIES_HEADER,
-    run,
+    SampleHook, run,
 };

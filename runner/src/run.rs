@@ -75,12 +75,15 @@ pub enum RunError {
     },
 }
 
+/// Callback of every written sample: the fluid sample and the particles' samples.
+pub type SampleHook<'a> = Box<dyn FnMut(&Sample, &[ParticleSample]) + 'a>;
+
 /// Hooks of a run.
 pub struct RunOptions<'a> {
     /// Set to stop at the next step boundary.
     pub stop: Arc<AtomicBool>,
-    /// Called after every sample is written.
-    pub on_sample: Box<dyn FnMut(&Sample) + 'a>,
+    /// Called after every sample is written, with the particles' samples (empty without).
+    pub on_sample: SampleHook<'a>,
     /// Called after every step with the step count and the simulated time.
     pub on_step: Box<dyn FnMut(u64, f64) + 'a>,
 }
@@ -97,7 +100,7 @@ impl Default for RunOptions<'_> {
     fn default() -> Self {
         Self {
             stop: Arc::new(AtomicBool::new(false)),
-            on_sample: Box::new(|_| {}),
+            on_sample: Box::new(|_, _| {}),
             on_step: Box::new(|_, _| {}),
         }
     }
@@ -245,7 +248,7 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
     match model.check_health(Some(&first)) {
         Ok(()) => {
             write_sample(&first, &model, &mut series)?;
-            (opts.on_sample)(&first);
+            (opts.on_sample)(&first, &model.particle_samples());
             last = Some(first);
         }
         Err(e) => outcome = diverged(e),
@@ -266,7 +269,7 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
                 break;
             }
             write_sample(&s, &model, &mut series)?;
-            (opts.on_sample)(&s);
+            (opts.on_sample)(&s, &model.particle_samples());
             last = Some(s);
         } else if step % HEALTH_EVERY == 0
             && let Err(e) = model.check_health(None)

@@ -223,3 +223,37 @@ fn particles_the_grid_cannot_carry_or_that_need_collisions_are_refused() {
         "{problems:?}"
     );
 }
+
+/// Giesekus De = 1: a free spheroid started off-centre (y = 0.2) migrates toward the nearer
+/// wall (the paper's Fig. 4), faster than in the Newtonian fluid, and never crosses the wall.
+#[test]
+fn an_off_centre_spheroid_migrates_toward_the_nearer_wall_in_giesekus() {
+    let spheroid = "a = 0.125\nb = 0.05\nposition = [0.5, 0.2, 0.5]\norientation = [0.0, 0.309, 0.951]\nmotion = \"free\"";
+    let mut growth = Vec::new();
+    for fluid in [
+        "model = \"giesekus\"\nde = 1.0\nalpha = 0.2\neta_r = 0.091",
+        "model = \"newtonian\"",
+    ] {
+        let (_, _, rows) = run_case(&case(fluid, 0.5, 24, 6.0, spheroid));
+        let y0 = rows[0][3];
+        let y_end = rows.last().unwrap()[3];
+        for r in &rows {
+            // top-wall gap of the spheroid (closed form, solver.md §5.2)
+            let (a, b) = (0.125f64, 0.05f64);
+            let half = (b * b + (a * a - b * b) * r[6] * r[6]).sqrt();
+            assert!(0.5 - r[3] - half > 0.0, "crossed the wall at t = {}", r[0]);
+        }
+        println!(
+            "{}: y_p from {y0} to {y_end:.5} over 6 time units",
+            fluid.lines().next().unwrap()
+        );
+        growth.push(y_end - y0);
+    }
+    assert!(growth[0] > 0.004, "Giesekus: y_p grew by {}", growth[0]);
+    assert!(
+        growth[0] > growth[1],
+        "Giesekus {} vs Newtonian {}",
+        growth[0],
+        growth[1]
+    );
+}

@@ -96,6 +96,7 @@ async fn expired_leases_are_requeued_then_failed_and_stale_tokens_change_nothing
         n1: 0.0,
         max_divergence: 0.0,
         min_eig_b: 1.0,
+        ..Default::default()
     };
     for token in &tokens {
         assert!(matches!(

@@ -210,19 +210,20 @@ pub struct Model {
 }
 
 /// Names of the stages timed by [`Model::enable_profiling`].
-pub const STAGES: [&str; 5] = [
-    "explicit terms + right-hand sides (+ particle spreading)",
+pub const STAGES: [&str; 6] = [
+    "explicit terms + right-hand sides",
     "Helmholtz solves (3)",
     "divergence + Poisson solve + pressure",
-    "projection (+ particle rigid-body stage)",
-    "conformation update (+ particle kinematics)",
+    "projection",
+    "conformation update",
+    "particle stages",
 ];
 
 /// Accumulated wall time per stage, in seconds (order of [`STAGES`]).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StageTimes {
     /// Seconds per stage.
-    pub seconds: [f64; 5],
+    pub seconds: [f64; 6],
     /// Steps timed.
     pub steps: u64,
 }
@@ -501,6 +502,7 @@ impl Model {
             let [fu, fv, fw] = &mut pw.forcing;
             pw.particles
                 .spread_multiplier(&grid, &s.particles, fu, fv, fw);
+            mark(5);
         }
         // 1 + 3a. Explicit terms and the Helmholtz right-hand sides.
         {
@@ -566,6 +568,7 @@ impl Model {
         std::mem::swap(&mut s.u, &mut ws.rhs[0]);
         std::mem::swap(&mut s.v, &mut ws.rhs[1]);
         std::mem::swap(&mut s.w, &mut ws.rhs[2]);
+        mark(3);
         // 4–6. Rigid-body sub-problem, new multipliers, velocity correction.
         if let Some(pw) = &mut ws.particles {
             pw.particles.enforce_rigid_motion(
@@ -576,6 +579,7 @@ impl Model {
                 &mut s.v,
                 &mut s.w,
             );
+            mark(5);
         }
         // AB2 history: Gⁿ becomes Gⁿ⁻¹.
         match &mut s.g_prev {
@@ -586,17 +590,17 @@ impl Model {
                 s.g_prev = Some(std::mem::replace(&mut ws.g, fresh));
             }
         }
-        mark(3);
         // 7. Conformation with uⁿ⁺¹.
         if let (Some(p), Some(old), Some(new)) = (polymer, &mut s.conf, &mut ws.conf_new) {
             conformation::advance(&grid, &p, dt, &s.u, &s.v, &s.w, old, new, &ws.rows);
             std::mem::swap(old, new);
         }
+        mark(4);
         // 8. Kinematics.
         if let Some(pw) = &mut ws.particles {
             pw.particles.advance(&grid, dt, &mut s.particles);
+            mark(5);
         }
-        mark(4);
         if let Some(p) = profile.as_mut() {
             p.steps += 1;
         }
