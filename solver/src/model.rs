@@ -666,6 +666,32 @@ impl Model {
         if let Some(e) = checks.into_iter().flatten().next() {
             return Err(e);
         }
+        for (n, p) in s.particles.iter().enumerate() {
+            let values = p
+                .position
+                .iter()
+                .chain(&p.motion.velocity)
+                .chain(&p.motion.omega)
+                .chain(&p.orientation.q);
+            if let Some(value) = values
+                .copied()
+                .find(|x| !x.is_finite() || x.abs() > BLOW_UP)
+            {
+                let cell = |x: f64, n: usize| ((x / grid.h).floor().max(0.0) as usize).min(n - 1);
+                let y = p.position[1] + 0.5 * grid.ly();
+                return Err(SolverError::Diverged {
+                    time: self.time(),
+                    step: s.step,
+                    field: format!("particle {n}"),
+                    cell: [
+                        cell(p.position[0], grid.nx),
+                        cell(y, grid.ny),
+                        cell(p.position[2], grid.nz),
+                    ],
+                    value,
+                });
+            }
+        }
         if let Some(c) = &s.conf {
             if let Some(e) = bad("conformation", c, 6) {
                 return Err(e);
