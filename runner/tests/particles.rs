@@ -100,29 +100,7 @@ fn a_tumbling_spheroid_has_the_jeffery_period_within_8_percent() {
                 .iter()
                 .any(|s| s.contains("rotation only, no translation"))
         );
-        // unwrap φ = atan2(p_y, p_x) and find when it has turned by −π (clockwise)
-        let mut phi_prev = rows[0][6].atan2(rows[0][5]);
-        let mut turned = 0.0;
-        let mut half = f64::NAN;
-        for w in rows.windows(2) {
-            let phi = w[1][6].atan2(w[1][5]);
-            let mut d = phi - phi_prev;
-            if d > std::f64::consts::PI {
-                d -= 2.0 * std::f64::consts::PI;
-            }
-            if d < -std::f64::consts::PI {
-                d += 2.0 * std::f64::consts::PI;
-            }
-            let before = turned;
-            turned += d;
-            phi_prev = phi;
-            if turned <= -std::f64::consts::PI {
-                // linear interpolation of the crossing
-                let s = (-std::f64::consts::PI - before) / (turned - before);
-                half = w[0][0] + s * (w[1][0] - w[0][0]);
-                break;
-            }
-        }
+        let half = half_turn_time(&rows);
         let period = 2.0 * half;
         println!(
             "tumbling a/b = 2.5, {cells} cells: period {period:.3} vs Jeffery {jeffery:.3} ({:+.2} %)",
@@ -256,4 +234,110 @@ fn an_off_centre_spheroid_migrates_toward_the_nearer_wall_in_giesekus() {
         growth[0],
         growth[1]
     );
+}
+
+/// Time for φ = atan2(p_y, p_x) to turn by −π (clockwise), linearly interpolated between
+/// samples; NaN if it never does.
+fn half_turn_time(rows: &[Vec<f64>]) -> f64 {
+    use std::f64::consts::PI;
+    let mut phi_prev = rows[0][6].atan2(rows[0][5]);
+    let mut turned = 0.0;
+    for w in rows.windows(2) {
+        let phi = w[1][6].atan2(w[1][5]);
+        let mut d = phi - phi_prev;
+        if d > PI {
+            d -= 2.0 * PI;
+        }
+        if d < -PI {
+            d += 2.0 * PI;
+        }
+        let before = turned;
+        turned += d;
+        phi_prev = phi;
+        if turned <= -PI {
+            let s = (-PI - before) / (turned - before);
+            return w[0][0] + s * (w[1][0] - w[0][0]);
+        }
+    }
+    f64::NAN
+}
+
+/// The paper's spheroid (a = 1/6, b = 1/24, aspect ratio 4), centre fixed at the mid-plane,
+/// tumbling in the flow-gradient plane of Newtonian Couette flow at the paper's Re = 0.5:
+/// the period against cells, next to Jeffery's 2π(4 + 1/4) = 26.70. A validation (several
+/// minutes at 64 cells), run by hand:
+/// `cargo test --release -p shearflow-runner --test particles -- --ignored --nocapture paper_spheroid`.
+#[test]
+#[ignore = "validation: prints the period table of docs/verification.md"]
+fn the_paper_spheroid_tumbling_period_against_cells() {
+    let jeffery = 2.0 * std::f64::consts::PI * (4.0 + 0.25);
+    let spheroid = "a = 0.16666666666666666\nb = 0.041666666666666664\nposition = [0.5, 0.0, 0.5]\norientation = [1, 0, 0]\nmotion = \"fixed-center\"";
+    let mut finest = f64::NAN;
+    for cells in [32u32, 48, 64] {
+        let toml = case("model = \"newtonian\"", 0.5, cells, 16.0, spheroid)
+            .replace("sample_every = 0.1", "sample_every = 0.02");
+        let (_, _, rows) = run_case(&toml);
+        let period = 2.0 * half_turn_time(&rows);
+        println!(
+            "paper spheroid a/b = 4, {cells} cells (b = {:.2} h): period {period:.3} vs Jeffery {jeffery:.3} ({:+.2} %)",
+            cells as f64 / 24.0,
+            (period / jeffery - 1.0) * 100.0
+        );
+        finest = period;
+    }
+    assert!(
+        (finest / jeffery - 1.0).abs() < 0.05,
+        "finest period {finest}"
+    );
+}
+
+/// An orbit started out of the flow-gradient plane (p0 = (0, 0.31, 0.95)): Jeffery's orbit
+/// constant C = tanθ √(cos²φ + r² sin²φ)/r, compared after one full turn of φ (the same φ, so
+/// the comparison does not depend on the aspect ratio used in C), drifts less than 5 %.
+#[test]
+#[ignore = "known to fail (the axis stalls near p = (0.6, 0.09, 0.79)); see docs/verification.md"]
+fn the_orbit_constant_drifts_less_than_5_percent_over_a_period() {
+    use std::f64::consts::PI;
+    let r = 2.5f64;
+    let spheroid = "a = 0.125\nb = 0.05\nposition = [0.5, 0.0, 0.5]\norientation = [0.0, 0.31, 0.95]\nmotion = \"fixed-center\"";
+    let toml = case("model = \"newtonian\"", 0.1, 32, 19.0, spheroid)
+        .replace("sample_every = 0.1", "sample_every = 0.02");
+    let (_, _, rows) = run_case(&toml);
+    let c = |p: [f64; 3]| {
+        let st = (p[0] * p[0] + p[1] * p[1]).sqrt();
+        let phi = p[1].atan2(p[0]);
+        (st / p[2]).abs() * (phi.cos().powi(2) + r * r * phi.sin().powi(2)).sqrt() / r
+    };
+    let axis = |row: &Vec<f64>| [row[5], row[6], row[7]];
+    let c0 = c(axis(&rows[0]));
+    // unwrap φ and find the full turn
+    let mut phi_prev = rows[0][6].atan2(rows[0][5]);
+    let mut turned = 0.0;
+    let mut after = None;
+    for w in rows.windows(2) {
+        let phi = w[1][6].atan2(w[1][5]);
+        let mut d = phi - phi_prev;
+        if d > PI {
+            d -= 2.0 * PI;
+        }
+        if d < -PI {
+            d += 2.0 * PI;
+        }
+        let before = turned;
+        turned += d;
+        phi_prev = phi;
+        if turned <= -2.0 * PI {
+            let s = (-2.0 * PI - before) / (turned - before);
+            let (a, b) = (axis(&w[0]), axis(&w[1]));
+            let p = [0, 1, 2].map(|k| a[k] + s * (b[k] - a[k]));
+            after = Some((w[0][0] + s * (w[1][0] - w[0][0]), c(p)));
+            break;
+        }
+    }
+    let (period, c1) = after.expect("the spheroid completes an orbit within 19 time units");
+    let drift = (c1 / c0 - 1.0).abs();
+    println!(
+        "orbit constant: C = {c0:.4} at t = 0, {c1:.4} after one orbit (t = {period:.3}): drift {drift:.4}"
+    );
+    assert!(drift < 0.05, "C drifted by {drift}");
 }
