@@ -360,7 +360,7 @@ async def main_async(args):
     for data in stats.outcomes.values():
         try:
             d = json.loads(data)
-            key = f"{d.get('state')}/{d.get('outcome')}"
+            key = f"{d.get('state')}/{json.dumps(d.get('outcome'), sort_keys=True)}"
         except ValueError:
             key = "unparsable"
         outcomes[key] = outcomes.get(key, 0) + 1

@@ -63,6 +63,7 @@ status=0
 for k in $(seq "$REPEATS"); do
     DATA="$WORK/data-$k"
     LOG="$OUT/up-$k.log"
+    : > "$LOG"  # exists before the background job opens it (the readiness loop greps it)
     RUST_LOG="${RUST_LOG:-warn}" "$BIN" up --workers "$WORKERS" --data "$DATA" \
         --bind 127.0.0.1:0 > "$LOG" 2>&1 &
     UP=$!
