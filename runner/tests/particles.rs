@@ -295,12 +295,14 @@ fn the_paper_spheroid_tumbling_period_against_cells() {
 /// constant C = tanθ √(cos²φ + r² sin²φ)/r, compared after one full turn of φ (the same φ, so
 /// the comparison does not depend on the aspect ratio used in C), drifts less than 5 %.
 #[test]
-#[ignore = "known to fail (the axis stalls near p = (0.6, 0.09, 0.79)); see docs/verification.md"]
+#[ignore = "known to fail: the out-of-plane orbit drifts toward the vorticity axis; see docs/verification.md"]
 fn the_orbit_constant_drifts_less_than_5_percent_over_a_period() {
     use std::f64::consts::PI;
     let r = 2.5f64;
     let spheroid = "a = 0.125\nb = 0.05\nposition = [0.5, 0.0, 0.5]\norientation = [0.0, 0.31, 0.95]\nmotion = \"fixed-center\"";
-    let toml = case("model = \"newtonian\"", 0.1, 32, 19.0, spheroid)
+    // 48 cells (b = 2.4 h); at 32 cells (b = 1.6 h) the axis stalls mid-orbit, at 48 it drifts
+    // toward the vorticity axis (see docs/verification.md)
+    let toml = case("model = \"newtonian\"", 0.1, 48, 21.0, spheroid)
         .replace("sample_every = 0.1", "sample_every = 0.02");
     let (_, _, rows) = run_case(&toml);
     let c = |p: [f64; 3]| {
@@ -334,7 +336,7 @@ fn the_orbit_constant_drifts_less_than_5_percent_over_a_period() {
             break;
         }
     }
-    let (period, c1) = after.expect("the spheroid completes an orbit within 19 time units");
+    let (period, c1) = after.expect("the spheroid completes an orbit within 21 time units");
     let drift = (c1 / c0 - 1.0).abs();
     println!(
         "orbit constant: C = {c0:.4} at t = 0, {c1:.4} after one orbit (t = {period:.3}): drift {drift:.4}"
