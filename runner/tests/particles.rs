@@ -239,6 +239,12 @@ fn an_off_centre_spheroid_migrates_toward_the_nearer_wall_in_giesekus() {
 /// Time for φ = atan2(p_y, p_x) to turn by −π (clockwise), linearly interpolated between
 /// samples; NaN if it never does.
 fn half_turn_time(rows: &[Vec<f64>]) -> f64 {
+    turn(rows, std::f64::consts::PI).map_or(f64::NAN, |(t, _)| t)
+}
+
+/// When the unwrapped φ = atan2(p_y, p_x) has turned clockwise by `angle`: the time and the
+/// axis there, linearly interpolated between samples.
+fn turn(rows: &[Vec<f64>], angle: f64) -> Option<(f64, [f64; 3])> {
     use std::f64::consts::PI;
     let mut phi_prev = rows[0][6].atan2(rows[0][5]);
     let mut turned = 0.0;
@@ -254,12 +260,13 @@ fn half_turn_time(rows: &[Vec<f64>]) -> f64 {
         let before = turned;
         turned += d;
         phi_prev = phi;
-        if turned <= -PI {
-            let s = (-PI - before) / (turned - before);
-            return w[0][0] + s * (w[1][0] - w[0][0]);
+        if turned <= -angle {
+            let s = (-angle - before) / (turned - before);
+            let p = [5, 6, 7].map(|k| w[0][k] + s * (w[1][k] - w[0][k]));
+            return Some((w[0][0] + s * (w[1][0] - w[0][0]), p));
         }
     }
-    f64::NAN
+    None
 }
 
 /// The paper's spheroid (a = 1/6, b = 1/24, aspect ratio 4), centre fixed at the mid-plane,
@@ -297,7 +304,6 @@ fn the_paper_spheroid_tumbling_period_against_cells() {
 #[test]
 #[ignore = "known to fail: the out-of-plane orbit drifts toward the vorticity axis; see docs/verification.md"]
 fn the_orbit_constant_drifts_less_than_5_percent_over_a_period() {
-    use std::f64::consts::PI;
     let r = 2.5f64;
     let spheroid = "a = 0.125\nb = 0.05\nposition = [0.5, 0.0, 0.5]\norientation = [0.0, 0.31, 0.95]\nmotion = \"fixed-center\"";
     // 48 cells (b = 2.4 h); at 32 cells (b = 1.6 h) the axis stalls mid-orbit, at 48 it drifts
@@ -310,32 +316,8 @@ fn the_orbit_constant_drifts_less_than_5_percent_over_a_period() {
         let phi = p[1].atan2(p[0]);
         (st / p[2]).abs() * (phi.cos().powi(2) + r * r * phi.sin().powi(2)).sqrt() / r
     };
-    let axis = |row: &Vec<f64>| [row[5], row[6], row[7]];
-    let c0 = c(axis(&rows[0]));
-    // unwrap φ and find the full turn
-    let mut phi_prev = rows[0][6].atan2(rows[0][5]);
-    let mut turned = 0.0;
-    let mut after = None;
-    for w in rows.windows(2) {
-        let phi = w[1][6].atan2(w[1][5]);
-        let mut d = phi - phi_prev;
-        if d > PI {
-            d -= 2.0 * PI;
-        }
-        if d < -PI {
-            d += 2.0 * PI;
-        }
-        let before = turned;
-        turned += d;
-        phi_prev = phi;
-        if turned <= -2.0 * PI {
-            let s = (-2.0 * PI - before) / (turned - before);
-            let (a, b) = (axis(&w[0]), axis(&w[1]));
-            let p = [0, 1, 2].map(|k| a[k] + s * (b[k] - a[k]));
-            after = Some((w[0][0] + s * (w[1][0] - w[0][0]), c(p)));
-            break;
-        }
-    }
+    let c0 = c([rows[0][5], rows[0][6], rows[0][7]]);
+    let after = turn(&rows, 2.0 * std::f64::consts::PI).map(|(t, p)| (t, c(p)));
     let (period, c1) = after.expect("the spheroid completes an orbit within 21 time units");
     let drift = (c1 / c0 - 1.0).abs();
     println!(
