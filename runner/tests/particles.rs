@@ -301,15 +301,18 @@ fn the_paper_spheroid_tumbling_period_against_cells() {
 /// An orbit started out of the flow-gradient plane (p0 = (0, 0.31, 0.95)): Jeffery's orbit
 /// constant C = tanθ √(cos²φ + r² sin²φ)/r, compared after one full turn of φ (the same φ, so
 /// the comparison does not depend on the aspect ratio used in C), drifts less than 5 %.
+///
+/// The step is fixed (ν Δt/h² = 10): at the advective `dt = "auto"` step (ν Δt/h² = 160) the
+/// explicit DF/FD coupling loses this orbit, at ν Δt/h² = 20 C drifts 8.3 %
+/// (docs/verification.md).
 #[test]
-#[ignore = "known to fail: the out-of-plane orbit drifts toward the vorticity axis; see docs/verification.md"]
+#[ignore = "fails at dt = auto (time-step limit of the DF/FD coupling missing); takes ~70 s at dt = 0.001"]
 fn the_orbit_constant_drifts_less_than_5_percent_over_a_period() {
     let r = 2.5f64;
     let spheroid = "a = 0.125\nb = 0.05\nposition = [0.5, 0.0, 0.5]\norientation = [0.0, 0.31, 0.95]\nmotion = \"fixed-center\"";
-    // 48 cells (b = 2.4 h); at 32 cells (b = 1.6 h) the axis stalls mid-orbit, at 48 it drifts
-    // toward the vorticity axis (see docs/verification.md)
-    let toml = case("model = \"newtonian\"", 0.1, 48, 21.0, spheroid)
-        .replace("sample_every = 0.1", "sample_every = 0.02");
+    let toml = case("model = \"newtonian\"", 0.1, 32, 19.0, spheroid)
+        .replace("sample_every = 0.1", "sample_every = 0.02")
+        .replace("cells = 32", "cells = 32\ndt = 0.001");
     let (_, _, rows) = run_case(&toml);
     let c = |p: [f64; 3]| {
         let st = (p[0] * p[0] + p[1] * p[1]).sqrt();
@@ -318,7 +321,7 @@ fn the_orbit_constant_drifts_less_than_5_percent_over_a_period() {
     };
     let c0 = c([rows[0][5], rows[0][6], rows[0][7]]);
     let after = turn(&rows, 2.0 * std::f64::consts::PI).map(|(t, p)| (t, c(p)));
-    let (period, c1) = after.expect("the spheroid completes an orbit within 21 time units");
+    let (period, c1) = after.expect("the spheroid completes an orbit within 19 time units");
     let drift = (c1 / c0 - 1.0).abs();
     println!(
         "orbit constant: C = {c0:.4} at t = 0, {c1:.4} after one orbit (t = {period:.3}): drift {drift:.4}"
