@@ -319,6 +319,7 @@ mod tests {
     //! The row-wise kernel against the plain per-cell transcription of the same formulas, on
     //! random three-dimensional fields (the physics tests only exercise one-dimensional flows).
     use super::*;
+    use crate::testing::noise;
 
     /// Advances the conformation field `old` into `new` with the velocity `(u, v, w)` at `tⁿ⁺¹`.
     fn advance_reference(
@@ -442,18 +443,6 @@ mod tests {
                 (at(w, i, j, kp) - at(w, i, j, k)) * ih,
             ],
         ]
-    }
-
-    fn noise(n: usize, seed: u64, amp: f64) -> Vec<f64> {
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        (0..n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                amp * ((s >> 11) as f64 / (1u64 << 52) as f64 - 1.0)
-            })
-            .collect()
     }
 
     #[test]

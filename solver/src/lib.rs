@@ -22,6 +22,8 @@ pub mod params;
 pub mod particles;
 mod rows;
 pub mod spectral;
+#[cfg(test)]
+mod testing;
 
 pub use diagnostics::Sample;
 pub use error::{ConfigError, SolverError};

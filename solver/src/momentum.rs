@@ -319,6 +319,7 @@ mod tests {
     //! The row-wise kernels against the plain per-cell transcription of the same formulas, on
     //! random three-dimensional fields.
     use super::*;
+    use crate::testing::noise;
 
     /// Computes `Gⁿ` of the u-component into `g` and the Helmholtz right-hand side into `rhs`.
     fn rhs_u_reference(
@@ -533,18 +534,6 @@ mod tests {
             });
     }
 
-    fn noise(n: usize, seed: u64) -> Vec<f64> {
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        (0..n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                (s >> 11) as f64 / (1u64 << 52) as f64 - 1.0
-            })
-            .collect()
-    }
-
     #[test]
     fn row_kernels_equal_the_per_cell_formulas() {
         for (nx, ny, nz) in [(7, 6, 5), (3, 4, 2), (16, 8, 9)] {
@@ -552,11 +541,11 @@ mod tests {
             let n = grid.cells();
             let nv = grid.v_len();
             let plane = grid.plane();
-            let (u, w, p) = (noise(n, 1), noise(n, 3), noise(n, 5));
-            let mut v = noise(nv, 2);
+            let (u, w, p) = (noise(n, 1, 1.0), noise(n, 3, 1.0), noise(n, 5, 1.0));
+            let mut v = noise(nv, 2, 1.0);
             v[..plane].fill(0.0);
             v[nv - plane..].fill(0.0);
-            let conf = noise(6 * n, 4);
+            let conf = noise(6 * n, 4, 1.0);
             let vel = Velocity {
                 u: &u,
                 v: &v,
@@ -591,7 +580,7 @@ mod tests {
                         data: &conf,
                         grid: &grid,
                     });
-                    let gp = noise(len, 6);
+                    let gp = noise(len, 6, 1.0);
                     let (mut g1, mut r1) = (vec![0.0; len], vec![0.0; len]);
                     let (mut g2, mut r2) = (vec![0.0; len], vec![0.0; len]);
                     fast(&grid, k, vel, &p, c, &gp, &mut g1, &mut r1);

@@ -122,37 +122,43 @@ const OLDROYD_B: [(f64, f64, f64, f64); 6] = [
     (2.00, 0.25008623, 0.86466472, 0.37506098),
 ];
 
-#[test]
-fn oldroyd_b_startup_follows_the_modal_solution_through_the_overshoot() {
-    let ny = 64;
-    let grid = thin(ny, 4);
-    let mut m = Model::new(ModelConfig {
+/// The start-up from rest of solver.md §7.2–7.3: De = 1, Re = 0.5, η_r = 0.091, 64 cells,
+/// Δt = 1e-4, with mobility `alpha` (0: Oldroyd-B).
+fn viscoelastic_startup(alpha: f64) -> (Grid, Model) {
+    let grid = thin(64, 4);
+    let model = Model::new(ModelConfig {
         grid,
         fluid: Fluid {
             re: 0.5,
             eta_r: 0.091,
-            polymer: Some(Polymer {
-                de: 1.0,
-                alpha: 0.0,
-            }),
+            polymer: Some(Polymer { de: 1.0, alpha }),
         },
         initial: InitialFlow::Rest,
         dt: 1e-4,
     })
     .unwrap();
+    (grid, model)
+}
+
+/// Mean of conformation component `c` over the x-z plane of cell row j.
+fn conf_row_mean(grid: &Grid, s: &shearflow_solver::State, c: usize, j: usize) -> f64 {
+    let plane = grid.plane();
+    let conf = s.conf.as_ref().expect("a viscoelastic model");
+    conf[(6 * j + c) * plane..(6 * j + c + 1) * plane]
+        .iter()
+        .sum::<f64>()
+        / plane as f64
+}
+
+#[test]
+fn oldroyd_b_startup_follows_the_modal_solution_through_the_overshoot() {
+    let (grid, mut m) = viscoelastic_startup(0.0);
     let mut worst: f64 = 0.0;
     for (t, u25, bxy25, u375) in OLDROYD_B {
         run_to(&mut m, t);
         let s = m.state();
         let u = |j| row_mean(&grid, &s.u, j);
-        let conf = s.conf.as_ref().unwrap();
-        let plane = grid.plane();
-        let cxy = |j: usize| {
-            conf[(6 * j + XY) * plane..(6 * j + XY + 1) * plane]
-                .iter()
-                .sum::<f64>()
-                / plane as f64
-        };
+        let cxy = |j| conf_row_mean(&grid, s, XY, j);
         let e = [
             (at_y(&grid, u, 0.25) - u25).abs(),
             (at_y(&grid, cxy, 0.25) - bxy25).abs(),
@@ -179,36 +185,13 @@ const GIESEKUS_STARTUP: [(f64, f64, f64, f64, f64); 5] = [
 
 #[test]
 fn giesekus_startup_follows_the_one_dimensional_reference() {
-    let grid = thin(64, 4);
-    let mut m = Model::new(ModelConfig {
-        grid,
-        fluid: Fluid {
-            re: 0.5,
-            eta_r: 0.091,
-            polymer: Some(Polymer {
-                de: 1.0,
-                alpha: 0.2,
-            }),
-        },
-        initial: InitialFlow::Rest,
-        dt: 1e-4,
-    })
-    .unwrap();
-    let plane = grid.plane();
+    let (grid, mut m) = viscoelastic_startup(0.2);
     let mut worst: f64 = 0.0;
     for (t, u25, u375, bxy25, bxx25) in GIESEKUS_STARTUP {
         run_to(&mut m, t);
         let s = m.state();
-        let conf = s.conf.as_ref().unwrap();
         let u = |j| row_mean(&grid, &s.u, j);
-        let comp = |c: usize| {
-            move |j: usize| {
-                conf[(6 * j + c) * plane..(6 * j + c + 1) * plane]
-                    .iter()
-                    .sum::<f64>()
-                    / plane as f64
-            }
-        };
+        let comp = |c: usize| move |j| conf_row_mean(&grid, s, c, j);
         let e = [
             (at_y(&grid, u, 0.25) - u25).abs(),
             (at_y(&grid, u, 0.375) - u375).abs(),
