@@ -12,6 +12,7 @@
 //! rayon over y-planes, and every reduction combines per-plane results in plane order, so
 //! results are bit-identical for any thread count.
 
+pub mod checkpoint;
 pub mod conformation;
 pub mod diagnostics;
 mod error;
@@ -25,6 +26,7 @@ pub mod spectral;
 #[cfg(test)]
 mod testing;
 
+pub use checkpoint::{RestoreError, STATE_CODEC_VERSION};
 pub use diagnostics::Sample;
 pub use error::{ConfigError, SolverError};
 pub use grid::Grid;

@@ -10,8 +10,8 @@ use crate::grid::{Grid, inc};
 use crate::momentum::{self, Coefficients, Velocity};
 use crate::params::{Fluid, InitialFlow, ModelConfig, WALL_SPEED};
 use crate::particles::{
-    GeometryError, Motion, ParticleSample, ParticleSpec, ParticleState, Particles, Spheroid,
-    WallContact,
+    GeometryError, Motion, ParticleSample, ParticleSpec, ParticleState, Particles, RigidMotion,
+    Spheroid, WallContact,
 };
 use crate::rows::RowScratch;
 use crate::spectral::{Operator, SpectralSolver, YBoundary};
@@ -359,21 +359,86 @@ impl Model {
             particles: Vec::new(),
         };
         let mut model = Self::with_state(cfg, state);
-        if !scene.particles.is_empty() {
-            let (particles, states) =
-                Particles::new(&grid, &scene.particles, scene.spacing, scene.contact).map_err(
-                    |e: GeometryError| ConfigError {
-                        problems: vec![e.to_string()],
-                    },
-                )?;
+        if let Some(states) = model.attach_scene(scene)? {
             model.state.particles = states;
-            model.scene = scene.clone();
-            model.ws.particles = Some(ParticleWork {
-                particles,
-                forcing: [vec![0.0; n], vec![0.0; grid.v_len()], vec![0.0; n]],
-            });
         }
         Ok(model)
+    }
+
+    /// Builds the particle workspace of `scene` (nothing for an empty one) and returns the
+    /// particles' initial states.
+    fn attach_scene(&mut self, scene: &Scene) -> Result<Option<Vec<ParticleState>>, ConfigError> {
+        if scene.particles.is_empty() {
+            return Ok(None);
+        }
+        let grid = self.cfg.grid;
+        let n = grid.cells();
+        let (particles, states) =
+            Particles::new(&grid, &scene.particles, scene.spacing, scene.contact).map_err(
+                |e: GeometryError| ConfigError {
+                    problems: vec![e.to_string()],
+                },
+            )?;
+        self.scene = scene.clone();
+        self.ws.particles = Some(ParticleWork {
+            particles,
+            forcing: [vec![0.0; n], vec![0.0; grid.v_len()], vec![0.0; n]],
+        });
+        Ok(Some(states))
+    }
+
+    /// Builds the model of `scene` around a restored state whose particles keep `previous`
+    /// (`Uⁿ`, `ωⁿ` of the kinematics, one per particle). The caller checked the field lengths;
+    /// this checks the particles against the scene.
+    pub(crate) fn from_checkpoint(
+        cfg: ModelConfig,
+        scene: &Scene,
+        state: State,
+        previous: &[RigidMotion],
+    ) -> Result<Self, ConfigError> {
+        cfg.check()?;
+        let mut model = Self::with_state(cfg, state);
+        let mut problems = Vec::new();
+        let count = model.state.particles.len();
+        if count != scene.particles.len() || previous.len() != count {
+            problems.push(format!(
+                "{count} particle state(s) and {} previous motion(s) for a scene of {} particle(s)",
+                previous.len(),
+                scene.particles.len()
+            ));
+        }
+        if problems.is_empty() && model.attach_scene(scene)?.is_some() {
+            let pw = model.ws.particles.as_mut().expect("attached");
+            for (n, (nodes, s)) in pw
+                .particles
+                .node_counts()
+                .into_iter()
+                .zip(&model.state.particles)
+                .enumerate()
+            {
+                if s.multiplier.len() != nodes {
+                    problems.push(format!(
+                        "particle {n}: {} multiplier values for {nodes} Lagrangian nodes",
+                        s.multiplier.len()
+                    ));
+                }
+            }
+            pw.particles.set_previous_motions(previous);
+        }
+        if problems.is_empty() {
+            Ok(model)
+        } else {
+            Err(ConfigError { problems })
+        }
+    }
+
+    /// `Uⁿ`, `ωⁿ` the particle kinematics kept from the last rigid-body stage, one per particle
+    /// (empty without particles).
+    pub(crate) fn previous_motions(&self) -> Vec<RigidMotion> {
+        self.ws
+            .particles
+            .as_ref()
+            .map_or_else(Vec::new, |pw| pw.particles.previous_motions())
     }
 
     /// Builds the fluid model around an existing state (a restored checkpoint).

@@ -203,6 +203,20 @@ impl Particles {
         self.specs.is_empty()
     }
 
+    /// `Uⁿ`, `ωⁿ` of each particle as kept by the last rigid-body stage for the kinematics (a
+    /// checkpoint stores them; [`Particles::advance`] reads them within the same step).
+    pub fn previous_motions(&self) -> Vec<RigidMotion> {
+        self.work.iter().map(|w| w.previous).collect()
+    }
+
+    /// Restores what [`Particles::previous_motions`] returned (extra or missing entries are
+    /// ignored; the caller checks the count).
+    pub fn set_previous_motions(&mut self, previous: &[RigidMotion]) {
+        for (w, &m) in self.work.iter_mut().zip(previous) {
+            w.previous = m;
+        }
+    }
+
     /// Lagrangian nodes of each particle.
     pub fn node_counts(&self) -> Vec<usize> {
         self.work.iter().map(|w| w.nodes.len()).collect()

@@ -1,0 +1,453 @@
+//! The checkpoint state of a [`Model`] and its binary codec.
+//!
+//! A checkpoint holds everything a step reads from the previous one: the [`State`] (velocity,
+//! pressure `pⁿ⁻½`, `C = B − I`, the AB2 history `Gⁿ⁻¹`, the step count, each particle's
+//! centre, quaternion, `U`, `ω` and multipliers) and the `Uⁿ`, `ωⁿ` the particle kinematics
+//! keeps from the rigid-body stage. There is no other carried state: the wall contact is
+//! elastic-with-damping without tangential history (no DEM contact history exists), nothing is
+//! random, and the workspace (FFT plans, buffers, stencils, the spread forcing) is overwritten
+//! before it is read in every step, so it is rebuilt on restore, never stored.
+//!
+//! The codec is plain little-endian (`f64` as its IEEE-754 bits, so every value round-trips
+//! exactly), versioned by [`STATE_CODEC_VERSION`]:
+//!
+//! ```text
+//! u32 codec version | u64 step | u64 nx, ny, nz | u64 particles
+//! f64 array u, v, w, p            (each: u64 length, then the values)
+//! u8 has C, [f64 array C]
+//! u8 has G^{n-1}, [3 f64 arrays]
+//! per particle: position (3), quaternion (4), U (3), ω (3), Uⁿ (3), ωⁿ (3), f64 array of
+//!               the multipliers (3 per node)
+//! ```
+//!
+//! The solver does no I/O of its own: [`Model::encode_state`] writes into any [`Write`] the
+//! caller hands it, and [`Model::restore`] reads from bytes. Framing, checksums and files are
+//! the runner's.
+
+use std::io::{self, Write};
+
+use crate::error::ConfigError;
+use crate::model::{Model, Scene, State};
+use crate::params::ModelConfig;
+use crate::particles::{ParticleState, Quaternion, RigidMotion};
+
+/// Version of the state codec; bumped whenever the layout above changes.
+pub const STATE_CODEC_VERSION: u32 = 1;
+
+/// Why a state could not be restored.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RestoreError {
+    /// The bytes end before the state does.
+    #[error("the state ends early: {what} needs {needed} bytes at offset {at}, {left} left")]
+    Truncated {
+        /// What was being read.
+        what: &'static str,
+        /// Offset.
+        at: usize,
+        /// Bytes needed.
+        needed: usize,
+        /// Bytes left.
+        left: usize,
+    },
+    /// Written by another codec version.
+    #[error("state codec version {found}; this build reads version {STATE_CODEC_VERSION}")]
+    Codec {
+        /// Version found.
+        found: u32,
+    },
+    /// The state is not one of this model (grid, fluid or particles differ).
+    #[error("the state does not fit this model: {0}")]
+    Mismatch(String),
+    /// The configuration or scene is invalid.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+}
+
+/// Values converted per write call.
+const CHUNK: usize = 8192;
+
+fn put_u64<W: Write>(w: &mut W, x: u64) -> io::Result<()> {
+    w.write_all(&x.to_le_bytes())
+}
+
+fn put_f64s<W: Write>(w: &mut W, xs: &[f64]) -> io::Result<()> {
+    let mut buf = vec![0u8; 8 * CHUNK.min(xs.len())];
+    for chunk in xs.chunks(CHUNK) {
+        for (b, x) in buf.chunks_exact_mut(8).zip(chunk) {
+            b.copy_from_slice(&x.to_le_bytes());
+        }
+        w.write_all(&buf[..8 * chunk.len()])?;
+    }
+    Ok(())
+}
+
+fn put_array<W: Write>(w: &mut W, xs: &[f64]) -> io::Result<()> {
+    put_u64(w, xs.len() as u64)?;
+    put_f64s(w, xs)
+}
+
+fn array_len(values: usize) -> u64 {
+    8 + 8 * values as u64
+}
+
+/// Fixed `f64`s per particle besides its multipliers: position, quaternion, U, ω, Uⁿ, ωⁿ.
+const PARTICLE_SCALARS: usize = 3 + 4 + 3 + 3 + 3 + 3;
+
+impl Model {
+    /// Bytes [`Model::encode_state`] writes.
+    pub fn encoded_state_len(&self) -> u64 {
+        let s = self.state();
+        let mut n = 4 + 8 + 3 * 8 + 8;
+        n += [&s.u, &s.v, &s.w, &s.p]
+            .iter()
+            .map(|a| array_len(a.len()))
+            .sum::<u64>();
+        n += 1 + s.conf.as_ref().map_or(0, |c| array_len(c.len()));
+        n += 1 + s
+            .g_prev
+            .as_ref()
+            .map_or(0, |g| g.iter().map(|a| array_len(a.len())).sum());
+        n += s
+            .particles
+            .iter()
+            .map(|p| 8 * PARTICLE_SCALARS as u64 + array_len(3 * p.multiplier.len()))
+            .sum::<u64>();
+        n
+    }
+
+    /// Writes the checkpoint state (layout in the module documentation) into `w`.
+    pub fn encode_state<W: Write>(&self, w: &mut W) -> io::Result<()> {
+        let s = self.state();
+        let g = self.grid();
+        w.write_all(&STATE_CODEC_VERSION.to_le_bytes())?;
+        put_u64(w, s.step)?;
+        for n in [g.nx, g.ny, g.nz] {
+            put_u64(w, n as u64)?;
+        }
+        put_u64(w, s.particles.len() as u64)?;
+        for a in [&s.u, &s.v, &s.w, &s.p] {
+            put_array(w, a)?;
+        }
+        match &s.conf {
+            Some(c) => {
+                w.write_all(&[1])?;
+                put_array(w, c)?;
+            }
+            None => w.write_all(&[0])?,
+        }
+        match &s.g_prev {
+            Some(gp) => {
+                w.write_all(&[1])?;
+                for a in gp {
+                    put_array(w, a)?;
+                }
+            }
+            None => w.write_all(&[0])?,
+        }
+        let previous = self.previous_motions();
+        for (n, p) in s.particles.iter().enumerate() {
+            let prev = previous.get(n).copied().unwrap_or_default();
+            let mut scalars = Vec::with_capacity(PARTICLE_SCALARS);
+            scalars.extend_from_slice(&p.position);
+            scalars.extend_from_slice(&p.orientation.q);
+            scalars.extend_from_slice(&p.motion.velocity);
+            scalars.extend_from_slice(&p.motion.omega);
+            scalars.extend_from_slice(&prev.velocity);
+            scalars.extend_from_slice(&prev.omega);
+            put_f64s(w, &scalars)?;
+            let flat: Vec<f64> = p.multiplier.iter().flatten().copied().collect();
+            put_array(w, &flat)?;
+        }
+        Ok(())
+    }
+
+    /// Rebuilds a model of `cfg` and `scene` from [`Model::encode_state`]'s bytes: the state is
+    /// taken as stored, the workspace is made anew. Refuses bytes of another codec version, a
+    /// truncated state, and one whose grid, fluid or particles differ from `cfg` and `scene`.
+    pub fn restore(cfg: ModelConfig, scene: &Scene, bytes: &[u8]) -> Result<Self, RestoreError> {
+        let mut r = Reader { bytes, at: 0 };
+        let version = u32::from_le_bytes(r.take::<4>("codec version")?);
+        if version != STATE_CODEC_VERSION {
+            return Err(RestoreError::Codec { found: version });
+        }
+        let step = r.u64("step")?;
+        let grid = cfg.grid;
+        let dims = [r.u64("nx")?, r.u64("ny")?, r.u64("nz")?];
+        if dims != [grid.nx as u64, grid.ny as u64, grid.nz as u64] {
+            return Err(RestoreError::Mismatch(format!(
+                "grid {} x {} x {} stored, {} x {} x {} configured",
+                dims[0], dims[1], dims[2], grid.nx, grid.ny, grid.nz
+            )));
+        }
+        let count = r.u64("particle count")?;
+        if count != scene.particles.len() as u64 {
+            return Err(RestoreError::Mismatch(format!(
+                "{count} particle(s) stored, {} in the scene",
+                scene.particles.len()
+            )));
+        }
+        let (n, nv) = (grid.cells(), grid.v_len());
+        let u = r.array("u", Some(n))?;
+        let v = r.array("v", Some(nv))?;
+        let w = r.array("w", Some(n))?;
+        let p = r.array("p", Some(n))?;
+        let conf = match (r.flag("conformation flag")?, cfg.fluid.polymer.is_some()) {
+            (true, true) => Some(r.array("conformation", Some(6 * n))?),
+            (false, false) => None,
+            (stored, _) => {
+                return Err(RestoreError::Mismatch(format!(
+                    "conformation {} but the fluid is {}",
+                    if stored { "stored" } else { "absent" },
+                    cfg.fluid.model_name()
+                )));
+            }
+        };
+        let g_prev = if r.flag("AB2 history flag")? {
+            Some([
+                r.array("G previous (u)", Some(n))?,
+                r.array("G previous (v)", Some(nv))?,
+                r.array("G previous (w)", Some(n))?,
+            ])
+        } else {
+            None
+        };
+        if g_prev.is_none() != (step == 0) {
+            return Err(RestoreError::Mismatch(format!(
+                "step {step} with{} an AB2 history",
+                if g_prev.is_some() { "" } else { "out" }
+            )));
+        }
+        let mut particles = Vec::with_capacity(count as usize);
+        let mut previous = Vec::with_capacity(count as usize);
+        for _ in 0..count {
+            let x = r.f64s::<PARTICLE_SCALARS>("particle state")?;
+            let v3 = |at: usize| [x[at], x[at + 1], x[at + 2]];
+            let flat = r.array("particle multipliers", None)?;
+            if flat.len() % 3 != 0 {
+                return Err(RestoreError::Mismatch(format!(
+                    "{} multiplier values (not 3 per node)",
+                    flat.len()
+                )));
+            }
+            particles.push(ParticleState {
+                position: v3(0),
+                orientation: Quaternion {
+                    q: [x[3], x[4], x[5], x[6]],
+                },
+                motion: RigidMotion {
+                    velocity: v3(7),
+                    omega: v3(10),
+                },
+                multiplier: flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            });
+            previous.push(RigidMotion {
+                velocity: v3(13),
+                omega: v3(16),
+            });
+        }
+        if r.at != bytes.len() {
+            return Err(RestoreError::Mismatch(format!(
+                "{} bytes after the end of the state",
+                bytes.len() - r.at
+            )));
+        }
+        let state = State {
+            u,
+            v,
+            w,
+            p,
+            conf,
+            g_prev,
+            step,
+            particles,
+        };
+        Model::from_checkpoint(cfg, scene, state, &previous).map_err(|e| {
+            // a scene that builds but does not fit the stored particles
+            if cfg.check().is_ok() {
+                RestoreError::Mismatch(e.problems.join("; "))
+            } else {
+                RestoreError::Config(e)
+            }
+        })
+    }
+}
+
+struct Reader<'a> {
+    bytes: &'a [u8],
+    at: usize,
+}
+
+impl Reader<'_> {
+    fn slice(&mut self, what: &'static str, len: usize) -> Result<&[u8], RestoreError> {
+        let left = self.bytes.len() - self.at;
+        if len > left {
+            return Err(RestoreError::Truncated {
+                what,
+                at: self.at,
+                needed: len,
+                left,
+            });
+        }
+        let s = &self.bytes[self.at..self.at + len];
+        self.at += len;
+        Ok(s)
+    }
+
+    fn take<const N: usize>(&mut self, what: &'static str) -> Result<[u8; N], RestoreError> {
+        Ok(self.slice(what, N)?.try_into().expect("length N"))
+    }
+
+    fn u64(&mut self, what: &'static str) -> Result<u64, RestoreError> {
+        Ok(u64::from_le_bytes(self.take::<8>(what)?))
+    }
+
+    fn flag(&mut self, what: &'static str) -> Result<bool, RestoreError> {
+        match self.take::<1>(what)?[0] {
+            0 => Ok(false),
+            1 => Ok(true),
+            b => Err(RestoreError::Mismatch(format!("{what} = {b}, not 0 or 1"))),
+        }
+    }
+
+    fn f64s<const N: usize>(&mut self, what: &'static str) -> Result<[f64; N], RestoreError> {
+        let s = self.slice(what, 8 * N)?;
+        let mut out = [0.0; N];
+        for (x, b) in out.iter_mut().zip(s.chunks_exact(8)) {
+            *x = f64::from_le_bytes(b.try_into().expect("8 bytes"));
+        }
+        Ok(out)
+    }
+
+    /// A length-prefixed array, of `expected` values when given.
+    fn array(
+        &mut self,
+        what: &'static str,
+        expected: Option<usize>,
+    ) -> Result<Vec<f64>, RestoreError> {
+        let len = self.u64(what)?;
+        if let Some(e) = expected
+            && len != e as u64
+        {
+            return Err(RestoreError::Mismatch(format!(
+                "{what}: {len} values stored, {e} expected"
+            )));
+        }
+        let bytes = usize::try_from(len)
+            .ok()
+            .and_then(|l| l.checked_mul(8))
+            .ok_or(RestoreError::Mismatch(format!("{what}: length {len}")))?;
+        let s = self.slice(what, bytes)?;
+        Ok(s.chunks_exact(8)
+            .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
+            .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::particles::{Motion, ParticleSpec, WallContact};
+    use crate::{Fluid, Grid, InitialFlow, Polymer};
+
+    fn giesekus(n: usize) -> ModelConfig {
+        ModelConfig {
+            grid: Grid::new(n, n, n, 1.0 / n as f64),
+            fluid: Fluid {
+                re: 0.5,
+                eta_r: 0.091,
+                polymer: Some(Polymer {
+                    de: 1.0,
+                    alpha: 0.2,
+                }),
+            },
+            initial: InitialFlow::Rest,
+            dt: 2e-3,
+        }
+    }
+
+    fn scene() -> Scene {
+        Scene {
+            particles: vec![ParticleSpec {
+                a: 0.25,
+                b: 0.125,
+                position: [0.5, 0.05, 0.5],
+                axis: [0.0, 0.31, 0.95],
+                motion: Motion::Free,
+            }],
+            spacing: 1.0,
+            contact: WallContact::default(),
+        }
+    }
+
+    fn encode(m: &Model) -> Vec<u8> {
+        let mut out = Vec::new();
+        m.encode_state(&mut out).unwrap();
+        assert_eq!(out.len() as u64, m.encoded_state_len());
+        out
+    }
+
+    /// Stepping a restored model gives the same bits as stepping the original, at every
+    /// start-up stage (before the first step, during the backward-Euler steps, after).
+    #[test]
+    fn a_restored_model_steps_bit_identically() {
+        let cfg = giesekus(8);
+        let scene = scene();
+        let mut a = Model::with_scene(cfg, &scene).unwrap();
+        for stop in [0, 2, 5] {
+            while a.state().step < stop {
+                a.step();
+            }
+            let bytes = encode(&a);
+            let mut b = Model::restore(cfg, &scene, &bytes).unwrap();
+            assert_eq!(b.state(), a.state());
+            assert_eq!(encode(&b), bytes);
+            let mut a2 = Model::restore(cfg, &scene, &bytes).unwrap();
+            for _ in 0..3 {
+                a2.step();
+                b.step();
+            }
+            assert_eq!(encode(&a2), encode(&b));
+        }
+        let mut c = Model::restore(cfg, &scene, &encode(&a)).unwrap();
+        for _ in 0..3 {
+            a.step();
+            c.step();
+        }
+        assert_eq!(encode(&a), encode(&c));
+    }
+
+    #[test]
+    fn restore_refuses_other_versions_truncation_and_other_models() {
+        let cfg = giesekus(8);
+        let scene = scene();
+        let mut m = Model::with_scene(cfg, &scene).unwrap();
+        m.step();
+        let bytes = encode(&m);
+        let mut other = bytes.clone();
+        other[0] = 9;
+        assert_eq!(
+            Model::restore(cfg, &scene, &other).unwrap_err(),
+            RestoreError::Codec { found: 9 }
+        );
+        assert!(matches!(
+            Model::restore(cfg, &scene, &bytes[..bytes.len() - 5]).unwrap_err(),
+            RestoreError::Truncated { .. }
+        ));
+        assert!(matches!(
+            Model::restore(cfg, &Scene::default(), &bytes).unwrap_err(),
+            RestoreError::Mismatch(_)
+        ));
+        assert!(matches!(
+            Model::restore(giesekus(12), &scene, &bytes).unwrap_err(),
+            RestoreError::Mismatch(_)
+        ));
+        let newtonian = ModelConfig {
+            fluid: Fluid::newtonian(0.5),
+            ..cfg
+        };
+        assert!(matches!(
+            Model::restore(newtonian, &scene, &bytes).unwrap_err(),
+            RestoreError::Mismatch(_)
+        ));
+    }
+}
