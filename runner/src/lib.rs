@@ -3,13 +3,20 @@
 //! contract (`series.csv`, `provenance.json`). Used by the `shearflow` CLI and, later, by the
 //! worker; it is the one place where `shearflow_api` types become `shearflow_solver` types.
 
+mod checkpoint;
 mod plan;
 mod provenance;
 mod run;
 
+pub use checkpoint::{
+    CHECKPOINT_DIR, CHECKPOINT_EXTENSION, CHECKPOINT_FORMAT_VERSION, CHECKPOINT_MAGIC,
+    CheckpointError, CheckpointHeader, CheckpointInfo, CheckpointPolicy, DEFAULT_KEEP, Restored,
+    RunOutputs, SkippedCheckpoint, checkpoint_path, list_checkpoints, newest_valid_checkpoint,
+    restore_checkpoint, verify_checkpoint, write_checkpoint,
+};
 pub use plan::{DtChoice, MIN_CELLS_PER_SEMI_MINOR_AXIS, Resources, RunPlan, plan};
-pub use provenance::{BuildInfo, HostInfo, OutputFile, Provenance};
+pub use provenance::{BuildInfo, HostInfo, OutputFile, Provenance, ResumedFrom};
 pub use run::{
-    Outcome, PARTICLE_COLUMNS, PARTICLES_HEADER, RunError, RunOptions, RunReport, SERIES_HEADER,
-    SampleHook, run,
+    CheckpointHook, Outcome, PARTICLE_COLUMNS, PARTICLES_HEADER, RunError, RunOptions, RunReport,
+    SERIES_HEADER, SampleHook, run,
 };

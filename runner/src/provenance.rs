@@ -134,6 +134,25 @@ pub struct Provenance {
     pub outcome: Outcome,
     /// Every output file but this one.
     pub outputs: BTreeMap<String, OutputFile>,
+    /// The checkpoint this attempt resumed from (`None`: it started at step 0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub resumed_from: Option<ResumedFrom>,
+    /// Checkpoints this attempt wrote.
+    #[serde(default)]
+    pub checkpoints_written: u64,
+}
+
+/// The checkpoint a run resumed from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ResumedFrom {
+    /// File name (`ckpt-{step:012}.sfck`).
+    pub file: String,
+    /// Step it held.
+    pub step: u64,
+    /// Simulated time it held.
+    pub t: f64,
+    /// `blake3:` + hex of the file.
+    pub blake3: String,
 }
 
 impl Provenance {

@@ -12,8 +12,12 @@ use serde::{Deserialize, Serialize};
 use shearflow_solver::particles::ParticleSample;
 use shearflow_solver::{Model, Sample, SolverError};
 
+use crate::checkpoint::{
+    CHECKPOINT_DIR, CheckpointError, CheckpointInfo, CheckpointPolicy, RunOutputs, prune,
+    restore_checkpoint, write_checkpoint,
+};
 use crate::plan::RunPlan;
-use crate::provenance::{BuildInfo, HostInfo, OutputFile, Provenance};
+use crate::provenance::{BuildInfo, HostInfo, OutputFile, Provenance, ResumedFrom};
 
 /// Header of `series.csv` (the particle columns follow when the scene has particles).
 pub const SERIES_HEADER: &str = "t,step,wall_shear_stress,n1,max_divergence,min_eig_b";
@@ -65,6 +69,9 @@ pub enum RunError {
     /// The solver refused the configuration.
     #[error(transparent)]
     Config(#[from] shearflow_solver::ConfigError),
+    /// A checkpoint could not be written, or the one to resume from cannot be used.
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
     /// An output could not be written.
     #[error("writing {path}: {source}")]
     Io {
@@ -78,20 +85,33 @@ pub enum RunError {
 /// Callback of every written sample: the fluid sample and the particles' samples.
 pub type SampleHook<'a> = Box<dyn FnMut(&Sample, &[ParticleSample]) + 'a>;
 
-/// Hooks of a run.
+/// Callback of every checkpoint once it is durable.
+pub type CheckpointHook<'a> = Box<dyn FnMut(&CheckpointInfo) + 'a>;
+
+/// Hooks of a run, its checkpoints and where it resumes from.
 pub struct RunOptions<'a> {
-    /// Set to stop at the next step boundary.
+    /// Set to stop at the next step boundary (with checkpoints on, a checkpoint of that step
+    /// is written first).
     pub stop: Arc<AtomicBool>,
     /// Called after every sample is written, with the particles' samples (empty without).
     pub on_sample: SampleHook<'a>,
     /// Called after every step with the step count and the simulated time.
     pub on_step: Box<dyn FnMut(u64, f64) + 'a>,
+    /// Checkpoints into `OUT/checkpoints/` (`None`: none).
+    pub checkpoint: Option<CheckpointPolicy>,
+    /// A checkpoint file to resume from: `series.csv` and `particles.csv` are rewritten from
+    /// it and the run goes on from its step.
+    pub resume_from: Option<PathBuf>,
+    /// Called after each checkpoint is durable. The file stays until `keep` newer ones exist.
+    pub on_checkpoint: CheckpointHook<'a>,
 }
 
 impl std::fmt::Debug for RunOptions<'_> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("RunOptions")
             .field("stop", &self.stop)
+            .field("checkpoint", &self.checkpoint)
+            .field("resume_from", &self.resume_from)
             .finish_non_exhaustive()
     }
 }
@@ -102,6 +122,9 @@ impl Default for RunOptions<'_> {
             stop: Arc::new(AtomicBool::new(false)),
             on_sample: Box::new(|_, _| {}),
             on_step: Box::new(|_, _| {}),
+            checkpoint: None,
+            resume_from: None,
+            on_checkpoint: Box::new(|_| {}),
         }
     }
 }
@@ -201,60 +224,154 @@ fn particle_rows(t: f64, particles: &[ParticleSample]) -> String {
     out
 }
 
-/// Runs the plan, writing `series.csv` and `provenance.json` into `out`.
+/// `series.csv` and `particles.csv` as they are written, with an in-memory copy of their
+/// bytes for the checkpoints.
+struct Outputs {
+    series_path: PathBuf,
+    series: BufWriter<File>,
+    particles_path: PathBuf,
+    particles: Option<BufWriter<File>>,
+    record: RunOutputs,
+}
+
+impl Outputs {
+    /// Creates the files with their headers, or (resuming) with the bytes of a checkpoint.
+    fn create(
+        out: &Path,
+        with_particles: bool,
+        from: Option<RunOutputs>,
+    ) -> Result<Self, RunError> {
+        let series_path = out.join("series.csv");
+        let particles_path = out.join("particles.csv");
+        let record = from.unwrap_or_else(|| {
+            let mut series = SERIES_HEADER.to_string();
+            if with_particles {
+                series.push(',');
+                series.push_str(PARTICLE_COLUMNS);
+            }
+            series.push('\n');
+            RunOutputs {
+                samples: 0,
+                series_csv: series.into_bytes(),
+                particles_csv: with_particles.then(|| format!("{PARTICLES_HEADER}\n").into_bytes()),
+            }
+        });
+        let open = |path: &Path, bytes: &[u8]| -> Result<BufWriter<File>, RunError> {
+            let mut w = BufWriter::new(File::create(path).map_err(io_err(path))?);
+            w.write_all(bytes)
+                .and_then(|_| w.flush())
+                .map_err(io_err(path))?;
+            Ok(w)
+        };
+        let series = open(&series_path, &record.series_csv)?;
+        let particles = match &record.particles_csv {
+            Some(bytes) => Some(open(&particles_path, bytes)?),
+            None => None,
+        };
+        Ok(Self {
+            series_path,
+            series,
+            particles_path,
+            particles,
+            record,
+        })
+    }
+
+    /// Appends one sample's rows, flushed.
+    fn append(&mut self, s: &Sample, ps: &[ParticleSample]) -> Result<(), RunError> {
+        if let Some(w) = self.particles.as_mut() {
+            let rows = particle_rows(s.t, ps);
+            w.write_all(rows.as_bytes())
+                .and_then(|_| w.flush())
+                .map_err(io_err(&self.particles_path))?;
+            if let Some(r) = self.record.particles_csv.as_mut() {
+                r.extend_from_slice(rows.as_bytes());
+            }
+        }
+        let row = series_row(s, ps);
+        self.series
+            .write_all(row.as_bytes())
+            .and_then(|_| self.series.flush())
+            .map_err(io_err(&self.series_path))?;
+        self.record.series_csv.extend_from_slice(row.as_bytes());
+        self.record.samples += 1;
+        Ok(())
+    }
+}
+
+/// Runs the plan (or resumes it from `opts.resume_from`), writing `series.csv`,
+/// `particles.csv` (with particles), `provenance.json` and, with `opts.checkpoint`, the
+/// checkpoints into `out`.
 pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunReport, RunError> {
     std::fs::create_dir_all(out).map_err(io_err(out))?;
     let started_at = chrono::Utc::now();
     let clock = Instant::now();
-    let mut model = Model::with_scene(plan.model, &plan.scene)?;
     let with_particles = !plan.scene.particles.is_empty();
-    let series_path = out.join("series.csv");
-    let particles_path = out.join("particles.csv");
-    let file = File::create(&series_path).map_err(io_err(&series_path))?;
-    let mut series = BufWriter::new(file);
-    if with_particles {
-        writeln!(series, "{SERIES_HEADER},{PARTICLE_COLUMNS}")
-    } else {
-        writeln!(series, "{SERIES_HEADER}")
-    }
-    .map_err(io_err(&series_path))?;
-    let mut particles_out = if with_particles {
-        let file = File::create(&particles_path).map_err(io_err(&particles_path))?;
-        let mut w = BufWriter::new(file);
-        writeln!(w, "{PARTICLES_HEADER}").map_err(io_err(&particles_path))?;
-        Some(w)
-    } else {
-        None
-    };
-    let mut samples = 0u64;
-    let mut last = None;
-    let mut write_sample =
-        |s: &Sample, model: &Model, series: &mut BufWriter<File>| -> Result<(), RunError> {
-            let ps = model.particle_samples();
-            if let Some(w) = particles_out.as_mut() {
-                w.write_all(particle_rows(s.t, &ps).as_bytes())
-                    .and_then(|_| w.flush())
-                    .map_err(io_err(&particles_path))?;
+    let (mut model, restored_outputs, resumed_from) = match &opts.resume_from {
+        Some(path) => {
+            let r = restore_checkpoint(path, plan)?;
+            if r.outputs.particles_csv.is_some() != with_particles {
+                return Err(CheckpointError::Malformed {
+                    path: path.clone(),
+                    reason: "particles.csv embedded for a scene without particles, or missing for one with".into(),
+                }
+                .into());
             }
-            series
-                .write_all(series_row(s, &ps).as_bytes())
-                .and_then(|_| series.flush())
-                .map_err(io_err(&series_path))?;
-            samples += 1;
-            Ok(())
-        };
-    let first = model.sample();
-    let mut outcome = Outcome::Completed;
-    match model.check_health(Some(&first)) {
-        Ok(()) => {
-            write_sample(&first, &model, &mut series)?;
-            (opts.on_sample)(&first, &model.particle_samples());
-            last = Some(first);
+            let from = ResumedFrom {
+                file: path.file_name().map_or_else(
+                    || path.display().to_string(),
+                    |n| n.to_string_lossy().into_owned(),
+                ),
+                step: r.header.step,
+                t: r.header.t,
+                blake3: r.header.blake3.clone(),
+            };
+            (r.model, Some(r.outputs), Some(from))
         }
-        Err(e) => outcome = diverged(e),
+        None => (Model::with_scene(plan.model, &plan.scene)?, None, None),
+    };
+    let resuming = resumed_from.is_some();
+    let mut outputs = Outputs::create(out, with_particles, restored_outputs)?;
+    let ckpt_dir = out.join(CHECKPOINT_DIR);
+    let policy = opts.checkpoint.map(|p| CheckpointPolicy {
+        every_steps: p.every_steps.max(1),
+        keep: p.keep.max(1),
+    });
+    // The step whose checkpoint exists (the one resumed from counts).
+    let mut checkpointed = resumed_from.as_ref().map(|r| r.step);
+    let mut checkpoints = 0u64;
+    let mut checkpoint = |model: &Model, outputs: &Outputs| -> Result<(), RunError> {
+        let Some(p) = policy else { return Ok(()) };
+        let info = write_checkpoint(&ckpt_dir, plan, model, &outputs.record)?;
+        (opts.on_checkpoint)(&info);
+        prune(&ckpt_dir, info.step, p.keep)?;
+        checkpoints += 1;
+        Ok(())
+    };
+    let mut last = None;
+    let mut outcome = Outcome::Completed;
+    if !resuming {
+        let first = model.sample();
+        match model.check_health(Some(&first)) {
+            Ok(()) => {
+                outputs.append(&first, &model.particle_samples())?;
+                (opts.on_sample)(&first, &model.particle_samples());
+                last = Some(first);
+            }
+            Err(e) => outcome = diverged(e),
+        }
     }
     while outcome == Outcome::Completed && model.state().step < plan.total_steps {
         if opts.stop.load(Ordering::Relaxed) {
+            let step = model.state().step;
+            if policy.is_some() && checkpointed != Some(step) {
+                // checkpoint before the kill, of a healthy state only
+                if let Err(e) = model.check_health(None) {
+                    outcome = diverged(e);
+                    break;
+                }
+                checkpoint(&model, &outputs)?;
+            }
             outcome = Outcome::Interrupted;
             break;
         }
@@ -262,31 +379,45 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
         let step = model.state().step;
         (opts.on_step)(step, model.time());
         let sampling = step % plan.steps_per_sample == 0 || step == plan.total_steps;
+        let due = policy.is_some_and(|p| step % p.every_steps == 0) && step < plan.total_steps;
         if sampling {
             let s = model.sample();
             if let Err(e) = model.check_health(Some(&s)) {
                 outcome = diverged(e);
                 break;
             }
-            write_sample(&s, &model, &mut series)?;
+            outputs.append(&s, &model.particle_samples())?;
             (opts.on_sample)(&s, &model.particle_samples());
             last = Some(s);
-        } else if step % HEALTH_EVERY == 0
+        } else if (step % HEALTH_EVERY == 0 || due)
             && let Err(e) = model.check_health(None)
         {
             outcome = diverged(e);
             break;
         }
+        if due {
+            checkpoint(&model, &outputs)?;
+            checkpointed = Some(step);
+        }
     }
+    let samples = outputs.record.samples;
+    let Outputs {
+        series_path,
+        series,
+        particles_path,
+        particles,
+        ..
+    } = outputs;
     drop(series);
+    drop(particles);
     let wall_seconds = clock.elapsed().as_secs_f64();
-    let mut outputs = BTreeMap::new();
-    outputs.insert(
+    let mut files = BTreeMap::new();
+    files.insert(
         "series.csv".to_string(),
         OutputFile::of(&series_path).map_err(io_err(&series_path))?,
     );
     if with_particles {
-        outputs.insert(
+        files.insert(
             "particles.csv".to_string(),
             OutputFile::of(&particles_path).map_err(io_err(&particles_path))?,
         );
@@ -305,7 +436,9 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
         steps: model.state().step,
         t: model.time(),
         outcome: outcome.clone(),
-        outputs,
+        outputs: files,
+        resumed_from,
+        checkpoints_written: checkpoints,
     };
     let prov_path = out.join("provenance.json");
     let tmp = out.join("provenance.json.tmp");
