@@ -6,7 +6,7 @@ use shearflow_api::{Problem, ResolvedCase, ResolvedFluid, TimeStep};
 use shearflow_solver::params::{AUTO_SAFETY, InitialFlow as SolverInitial};
 use shearflow_solver::particles::{Motion, ParticleSpec, Spheroid, WallContact};
 use shearflow_solver::{
-    Fluid, Grid, Limit, ModelConfig, Plan, Polymer, Scene, StepLimit, step_limits,
+    Fluid, Grid, Limit, ModelConfig, Plan, Polymer, Scene, StepLimit, coupling_limit, step_limits,
 };
 
 /// Smallest semi-minor axis, in cells, that the solver resolves: with nodes spaced h, a
@@ -201,6 +201,9 @@ pub fn plan(case: &ResolvedCase, resources: &Resources) -> Result<RunPlan, Vec<P
         },
     };
     let mut limits = step_limits(&grid, &fluid);
+    if !scene.particles.is_empty() {
+        limits.push(coupling_limit(&grid, &fluid));
+    }
     for p in scene.particles.iter().filter(|p| p.motion == Motion::Free) {
         if let Ok(shape) = Spheroid::new(p.a, p.b) {
             limits.push(StepLimit {

@@ -34,5 +34,6 @@ pub use model::{
     FieldInfo, MIN_CELLS_Y, Model, Plan, STAGES, STARTUP_IMPLICIT_STEPS, Scene, StageTimes, State,
 };
 pub use params::{
-    Fluid, InitialFlow, Limit, ModelConfig, Polymer, StepLimit, auto_dt, step_limits,
+    COUPLING_CRITICAL, Fluid, InitialFlow, Limit, ModelConfig, Polymer, StepLimit, auto_dt,
+    coupling_limit, step_limits,
 };

@@ -83,6 +83,10 @@ pub enum Limit {
     GiesekusTerm,
     /// Explicit damper of the particle–wall contact, `Δt/10 < 2M/η_n`.
     WallContact,
+    /// Direct-forcing coupling: the multiplier `fⁿ` enters the implicit viscous predictor and
+    /// diffuses `√(ν_s Δt)` out of the particle, so `ν_s Δt / h²` (with `ν_s = η_r / Re`) is
+    /// bounded. An accuracy limit, measured (docs/verification.md), not a stability one.
+    ParticleCoupling,
 }
 
 impl std::fmt::Display for Limit {
@@ -92,6 +96,7 @@ impl std::fmt::Display for Limit {
             Limit::ElasticWave => "elastic shear wave",
             Limit::GiesekusTerm => "explicit Giesekus term",
             Limit::WallContact => "particle-wall contact damping",
+            Limit::ParticleCoupling => "particle coupling (nu_s dt/h^2)",
         })
     }
 }
@@ -111,6 +116,20 @@ pub const AUTO_SAFETY: f64 = 0.5;
 pub const CFL_CRITICAL: f64 = 0.5;
 /// Critical `c Δt / h` of the explicit polymer stress (von Neumann analysis, solver.md §8.1).
 pub const ELASTIC_CRITICAL: f64 = 0.7;
+
+/// Largest `ν_s Δt / h²` of the direct-forcing coupling: above it the orbit constant of an
+/// out-of-plane Jeffery orbit drifts more than 10 % per period (measured at 32 cells; at the
+/// advective step, `ν_s Δt/h² = 160`, the orbit is lost). `dt = "auto"` takes half, where the
+/// drift is under 5 % (docs/verification.md).
+pub const COUPLING_CRITICAL: f64 = 10.0;
+
+/// The coupling limit of a scene with particles: `Δt ≤ COUPLING_CRITICAL h² / ν_s`.
+pub fn coupling_limit(grid: &Grid, fluid: &Fluid) -> StepLimit {
+    StepLimit {
+        limit: Limit::ParticleCoupling,
+        dt_max: COUPLING_CRITICAL * grid.h * grid.h * fluid.re / fluid.eta_r,
+    }
+}
 
 /// Steady `B_xx` of simple shear at Weissenberg number `wi` (solver.md §7.5).
 pub fn steady_bxx(alpha: f64, wi: f64) -> f64 {
