@@ -1,0 +1,220 @@
+#!/usr/bin/env python3
+"""Tables and plots of docs/validation.md from the runs of validation/run.sh.
+
+    validation/.venv/bin/python validation/analyze.py     (validation/setup.sh makes the venv)
+
+Reads validation/runs/*/particles.csv, writes docs/validation/*.png, the per-run summary
+docs/validation/summary.csv and prints the markdown tables pasted into docs/validation.md.
+"""
+import csv
+import json
+import math
+import pathlib
+import re
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+HERE = pathlib.Path(__file__).resolve().parent
+RUNS = HERE / "runs"
+OUT = HERE.parent / "docs" / "validation"
+# p_z amplitude (max - min over the last third) below which an orientation counts as steady
+STEADY_AMPLITUDE = 0.02
+
+
+def load(run):
+    rows = []
+    with open(run / "particles.csv") as f:
+        r = csv.DictReader(f)
+        for row in r:
+            rows.append({k: float(v) for k, v in row.items()})
+    return rows
+
+
+def meta(run):
+    m = re.match(r"(fig3-p0|fig3|fig45)-(\d+)-de([0-9.]+)$", run.name)
+    prov = json.loads((run / "provenance.json").read_text())
+    wall = float((run / "wall_seconds").read_text()) if (run / "wall_seconds").exists() else prov["wall_seconds"]
+    return {
+        "set": m.group(1),
+        "cells": int(m.group(2)),
+        "de": float(m.group(3)),
+        "outcome": prov["outcome"]["outcome"],
+        "t": prov["t"],
+        "steps": prov["steps"],
+        "dt": prov["plan"]["model"]["dt"],
+        "binding": prov["plan"]["dt_choice"].get("binding", "fixed"),
+        "threads": prov["threads"],
+        "cpu": prov["host"]["cpu_model"],
+        "wall": wall,
+    }
+
+
+def classify(rows, t_end):
+    tail = [r for r in rows if r["t"] >= t_end * 2.0 / 3.0]
+    pz = [abs(r["pz"]) for r in tail]
+    amp = max(pz) - min(pz)
+    mean_pz = sum(pz) / len(pz)
+    mean_px = sum(abs(r["px"]) for r in tail) / len(tail)
+    mean_py = sum(abs(r["py"]) for r in tail) / len(tail)
+    if amp < STEADY_AMPLITUDE:
+        mode = "steady"
+        period = float("nan")
+    else:
+        mode = "kayaking"
+        # period from upward crossings of the mean of |p_z| over the tail
+        ups = []
+        for a, b in zip(tail, tail[1:]):
+            fa, fb = abs(a["pz"]) - mean_pz, abs(b["pz"]) - mean_pz
+            if fa < 0 <= fb:
+                ups.append(a["t"] + (b["t"] - a["t"]) * (-fa) / (fb - fa))
+        # p_z passes its mean twice per half turn of the axis; a full orbit is two rises
+        period = (ups[-1] - ups[0]) / (len(ups) - 1) * 2 if len(ups) >= 2 else float("nan")
+    return {
+        "mode": mode,
+        "amp_pz": amp,
+        "mean_pz": mean_pz,
+        "mean_px": mean_px,
+        "mean_py": mean_py,
+        "period": period,
+    }
+
+
+def main():
+    OUT.mkdir(parents=True, exist_ok=True)
+    runs = sorted(p for p in RUNS.iterdir() if (p / "provenance.json").exists())
+    data = []
+    for run in runs:
+        m = meta(run)
+        rows = load(run)
+        m["rows"] = rows
+        if m["set"].startswith("fig3"):
+            m.update(classify(rows, m["t"]))
+        else:
+            last = rows[-1]
+            m.update({
+                "y_end": last["y"], "px_end": last["px"], "py_end": last["py"], "pz_end": last["pz"],
+                "y_max": max(abs(r["y"]) for r in rows),
+            })
+        data.append(m)
+
+    # ---- Fig. 3: p_z(t) per De, one panel per grid
+    fig3 = [d for d in data if d["set"] == "fig3"]
+    grids = sorted({d["cells"] for d in fig3})
+    if fig3:
+        fig, axes = plt.subplots(len(grids), 1, figsize=(8, 3.2 * len(grids)), squeeze=False)
+        for ax, cells in zip(axes[:, 0], grids):
+            for d in sorted((d for d in fig3 if d["cells"] == cells), key=lambda d: d["de"]):
+                ax.plot([r["t"] for r in d["rows"]], [abs(r["pz"]) for r in d["rows"]],
+                        lw=0.8, label=f"De = {d['de']:g}")
+            ax.set_xlabel("t (1/shear rate)")
+            ax.set_ylabel("|p_z|")
+            ax.set_title(f"mid-plane spheroid, centre fixed, p0 = (0, 0.31, 0.95), {cells} cells")
+            ax.legend(fontsize=7, ncol=4)
+        fig.tight_layout()
+        fig.savefig(OUT / "fig3a-pz-vs-t.png", dpi=110)
+        plt.close(fig)
+
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for cells in grids:
+            ds = sorted((d for d in fig3 if d["cells"] == cells), key=lambda d: d["de"])
+            ax.plot([d["de"] for d in ds], [d["mean_pz"] for d in ds], "o-", label=f"{cells} cells")
+        ax.axvspan(1.8, 2.0, color="0.85", label="paper: 1.8 < De_c < 2.0")
+        ax.set_xlabel("De")
+        ax.set_ylabel("time-averaged |p_z| (last third)")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(OUT / "fig3b-mean-pz-vs-de.png", dpi=110)
+        plt.close(fig)
+
+    # ---- p0 independence
+    p0 = [d for d in data if d["set"] == "fig3-p0"]
+    if p0:
+        fig, ax = plt.subplots(figsize=(8, 3.5))
+        for d in sorted(p0, key=lambda d: d["de"]):
+            twin = next((e for e in fig3 if e["cells"] == d["cells"] and e["de"] == d["de"]), None)
+            line, = ax.plot([r["t"] for r in d["rows"]], [abs(r["pz"]) for r in d["rows"]],
+                            lw=0.8, label=f"De = {d['de']:g}, p0 = (0, 0.95, 0.31)")
+            if twin:
+                ax.plot([r["t"] for r in twin["rows"]], [abs(r["pz"]) for r in twin["rows"]],
+                        lw=0.8, ls="--", color=line.get_color(), label=f"De = {d['de']:g}, p0 = (0, 0.31, 0.95)")
+        ax.set_xlabel("t")
+        ax.set_ylabel("|p_z|")
+        ax.set_title(f"terminal state against the initial orientation ({p0[0]['cells']} cells)")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(OUT / "fig3-p0-independence.png", dpi=110)
+        plt.close(fig)
+
+    # ---- Figs. 4-5
+    f45 = [d for d in data if d["set"] == "fig45"]
+    if f45:
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        for d in sorted(f45, key=lambda d: (d["cells"], d["de"])):
+            ax.plot([r["t"] for r in d["rows"]], [r["y"] for r in d["rows"]],
+                    lw=1, label=f"De = {d['de']:g}, {d['cells']} cells")
+        ax.axhline(0.5, color="k", lw=0.6)
+        ax.set_xlabel("t")
+        ax.set_ylabel("y_p")
+        ax.set_title("free spheroid from (0.5, 0.2, 0.5), p0 = (0, 0.31, 0.95) (paper Fig. 4)")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(OUT / "fig4-yp-vs-t.png", dpi=110)
+        plt.close(fig)
+
+        ds = sorted(f45, key=lambda d: (d["cells"], d["de"]))
+        fig, axes = plt.subplots(len(ds), 1, figsize=(7, 2.6 * len(ds)), squeeze=False)
+        for ax, d in zip(axes[:, 0], ds):
+            for k in ("px", "py", "pz"):
+                ax.plot([r["t"] for r in d["rows"]], [r[k] for r in d["rows"]], lw=0.9, label=k)
+            ax.set_title(f"De = {d['de']:g}, {d['cells']} cells (paper Fig. 5)")
+            ax.set_xlabel("t")
+            ax.legend(fontsize=7, ncol=3)
+        fig.tight_layout()
+        fig.savefig(OUT / "fig5-p-vs-t.png", dpi=110)
+        plt.close(fig)
+
+    # ---- tables
+    keys = ["set", "cells", "de", "outcome", "t", "steps", "dt", "binding", "threads", "wall",
+            "mode", "amp_pz", "mean_pz", "mean_px", "mean_py", "period",
+            "y_end", "y_max", "px_end", "py_end", "pz_end"]
+    with open(OUT / "summary.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(keys)
+        for d in data:
+            w.writerow([fmt(d.get(k, "")) for k in keys])
+    cpu = {d["cpu"] for d in data}
+    print(f"machines: {', '.join(sorted(cpu))}\n")
+    if fig3 or p0:
+        print("| set | cells | De | mode (last third) | p_z amplitude | mean \\|p_z\\| | mean \\|p_x\\| | mean \\|p_y\\| | period | dt (binding) | steps | wall s (threads) |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+        for d in sorted(fig3 + p0, key=lambda d: (d["set"], d["cells"], d["de"])):
+            print(f"| {d['set']} | {d['cells']} | {d['de']:g} | {d['mode']} | {d['amp_pz']:.3f} | {d['mean_pz']:.3f} | "
+                  f"{d['mean_px']:.3f} | {d['mean_py']:.3f} | {fmt(d['period'])} | {d['dt']:.3g} ({d['binding']}) | "
+                  f"{d['steps']} | {d['wall']:.0f} ({d['threads']}) |")
+        for cells in grids:
+            ds = sorted((d for d in fig3 if d["cells"] == cells), key=lambda d: d["de"])
+            kay = [d["de"] for d in ds if d["mode"] == "kayaking" and d["de"] > 0]
+            st = [d["de"] for d in ds if d["mode"] == "steady"]
+            lo = max(kay) if kay else None
+            hi = min((s for s in st if lo is None or s > lo), default=None)
+            print(f"\n{cells} cells: critical De bracket {lo} < De_c < {hi}")
+    if f45:
+        print("\n| cells | De | y_p at end | max \\|y_p\\| | p at end | dt (binding) | steps | wall s (threads) |")
+        print("|---|---|---|---|---|---|---|---|")
+        for d in sorted(f45, key=lambda d: (d["cells"], d["de"])):
+            print(f"| {d['cells']} | {d['de']:g} | {d['y_end']:.4f} | {d['y_max']:.4f} | "
+                  f"({d['px_end']:.3f}, {d['py_end']:.3f}, {d['pz_end']:.3f}) | {d['dt']:.3g} ({d['binding']}) | "
+                  f"{d['steps']} | {d['wall']:.0f} ({d['threads']}) |")
+
+
+def fmt(x):
+    if isinstance(x, float):
+        return "" if math.isnan(x) else f"{x:.6g}"
+    return x
+
+
+if __name__ == "__main__":
+    main()

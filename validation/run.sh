@@ -1,0 +1,68 @@
+#!/usr/bin/env bash
+# Runs the paper's single-spheroid validation cases (issue 3) with the release binary and
+# records each run's wall time. Long: minutes to hours per case; run by hand, not in CI.
+#
+#   validation/run.sh fig3 CELLS [DE ...]      mid-plane spheroid, centre fixed (paper Fig. 3)
+#   validation/run.sh fig3-p0 CELLS [DE ...]   same, started from p0 = (0, 0.95, 0.31)
+#   validation/run.sh fig45 CELLS [DE ...]     free spheroid from (0.5, 0.2, 0.5) (Figs. 4-5)
+#
+# Outputs go to validation/runs/<set>-<cells>-de<DE>/ (ignored by git); validation/analyze.py
+# turns them into the tables and plots of docs/validation.md. THREADS (default: all cores)
+# and T_END override the defaults; a finished run (provenance.json present) is skipped.
+set -euo pipefail
+here="$(cd "$(dirname "$0")" && pwd)"
+root="$(dirname "$here")"
+set_name="$1"; cells="$2"; shift 2
+case "$set_name" in
+  fig3)    des=("${@:-0 1 1.5 1.8 2.0 2.7 3 4}"); p0="[0.0, 0.31, 0.95]"; pos="[0.5, 0.0, 0.5]"; motion="fixed-center"; t_end="${T_END:-200}";;
+  fig3-p0) des=("${@:-1.5 2.7}");                 p0="[0.0, 0.95, 0.31]"; pos="[0.5, 0.0, 0.5]"; motion="fixed-center"; t_end="${T_END:-200}";;
+  fig45)   des=("${@:-0.1 1 3}");                 p0="[0.0, 0.31, 0.95]"; pos="[0.5, 0.2, 0.5]"; motion="free"; t_end="${T_END:-100}";;
+  *) echo "unknown set $set_name (fig3 | fig3-p0 | fig45)" >&2; exit 2;;
+esac
+# shellcheck disable=SC2206
+des=(${des[*]})
+bin="${SHEARFLOW_BIN:-$root/target/release/shearflow}"
+if [[ ! -x "$bin" ]]; then
+  (cd "$root" && cargo build --release -p shearflow)
+fi
+mkdir -p "$here/runs"
+for de in "${des[@]}"; do
+  name="$set_name-$cells-de$de"
+  dir="$here/runs/$name"
+  if [[ -f "$dir/provenance.json" ]]; then
+    echo "$name: done already"; continue
+  fi
+  if [[ "$de" == "0" ]]; then
+    fluid='model = "newtonian"'
+  else
+    fluid="model = \"giesekus\"
+de = $de
+alpha = 0.2
+eta_r = 0.091"
+  fi
+  mkdir -p "$dir"
+  cat > "$dir/case.toml" <<TOML
+name = "$name"
+[flow]
+re = 0.5
+[fluid]
+$fluid
+[numerics]
+cells = $cells
+dt = "auto"
+[run]
+t_end = $t_end
+sample_every = 0.25
+[[particles]]
+a = 0.16666666666666666
+b = 0.041666666666666664
+position = $pos
+orientation = $p0
+motion = "$motion"
+TOML
+  start=$(date +%s.%N)
+  "$bin" run --quiet ${THREADS:+--threads "$THREADS"} --out "$dir" "$dir/case.toml" > "$dir/log.txt" 2>&1 || true
+  end=$(date +%s.%N)
+  python3 -c "print(f'{$end - $start:.1f}')" > "$dir/wall_seconds"
+  echo "$name: $(tail -1 "$dir/log.txt") ($(cat "$dir/wall_seconds") s)"
+done
