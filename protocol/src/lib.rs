@@ -155,6 +155,10 @@ pub struct AttemptView {
     pub ended_at: Option<String>,
     /// How it ended: `completed`, `failed`, `cancelled`, `released`, `lease_expired`.
     pub exit: Option<String>,
+    /// The checkpoint this attempt resumed from (as its worker reported after verifying it);
+    /// absent when it started from the initial state.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub resumed_from: Option<CheckpointRef>,
 }
 
 /// Links from a run to its resources.
@@ -171,6 +175,10 @@ pub struct RunLinks {
     pub provenance: String,
     /// Where to POST a cancel request.
     pub cancel: String,
+    /// Where to POST a resume request (a cancelled or failed run, from its newest checkpoint).
+    pub resume: String,
+    /// The run as one archive: outputs and an RO-Crate `ro-crate-metadata.json`.
+    pub bundle: String,
 }
 
 impl RunLinks {
@@ -182,6 +190,8 @@ impl RunLinks {
             artifacts: format!("{this}/artifacts"),
             provenance: format!("{this}/provenance"),
             cancel: format!("{this}/cancel"),
+            resume: format!("{this}/resume"),
+            bundle: format!("{this}/bundle"),
             this,
         }
     }
@@ -231,11 +241,50 @@ pub struct RunList {
     pub next_cursor: Option<String>,
 }
 
-/// One stored output of a run.
+/// What an artifact is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ArtifactKind {
+    /// An output of the contract (`series.csv`, `particles.csv`, `provenance.json`).
+    #[default]
+    Output,
+    /// A solver checkpoint (`ckpt-{step:012}.sfck`); the newest few of a run are kept.
+    Checkpoint,
+}
+
+impl ArtifactKind {
+    /// The stored name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ArtifactKind::Output => "output",
+            ArtifactKind::Checkpoint => "checkpoint",
+        }
+    }
+
+    /// The kind named `s`.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "output" => Some(ArtifactKind::Output),
+            "checkpoint" => Some(ArtifactKind::Checkpoint),
+            _ => None,
+        }
+    }
+}
+
+/// One stored output or checkpoint of a run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct ArtifactView {
-    /// File name (`series.csv`, `provenance.json`).
+    /// File name (`series.csv`, `provenance.json`, `ckpt-000000000120.sfck`).
     pub name: String,
+    /// Output or checkpoint.
+    #[serde(default)]
+    pub kind: ArtifactKind,
+    /// For a checkpoint: the step it holds the state after.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub step: Option<u64>,
+    /// For a checkpoint: the simulated time it holds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub t: Option<f64>,
     /// Size in bytes.
     pub bytes: u64,
     /// `blake3:` + hex of the content; also the download's ETag.
@@ -251,6 +300,23 @@ pub struct ArtifactView {
 pub struct ArtifactList {
     /// Every artifact, by name.
     pub artifacts: Vec<ArtifactView>,
+}
+
+/// A stored checkpoint, as the lease grant and the attempt records name it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct CheckpointRef {
+    /// Artifact name (`ckpt-{step:012}.sfck`).
+    pub name: String,
+    /// The step it holds the state after.
+    pub step: u64,
+    /// The simulated time it holds.
+    pub t: f64,
+    /// Size in bytes.
+    pub bytes: u64,
+    /// `blake3:` + hex of the file.
+    pub blake3: String,
+    /// The attempt that wrote it.
+    pub attempt: u32,
 }
 
 /// One event of a run's log, as stored and as sent over SSE. The SSE `event:` field is the
@@ -303,6 +369,123 @@ impl RunEvent {
         });
         serde_json::from_value(value)
     }
+}
+
+/// Events of a run's log about its checkpoints. They share the log, the sequence numbers and
+/// the SSE stream with [`RunEvent`] (same `kind`/`data` encoding) but are kept in their own
+/// enum so that clients matching every `RunEvent` keep compiling; such clients skip these
+/// (their `RunEvent::from_parts` fails on the unknown name).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(tag = "kind", content = "data", rename_all = "snake_case")]
+pub enum CheckpointEvent {
+    /// A checkpoint was stored (registered as an artifact of the attempt).
+    Checkpoint(CheckpointRef),
+    /// A worker found a stored checkpoint invalid and passed over it for an older one.
+    CheckpointSkipped(CheckpointSkipped),
+    /// An attempt resumed from a checkpoint.
+    Restored(Restored),
+}
+
+impl CheckpointEvent {
+    /// The SSE event name.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            CheckpointEvent::Checkpoint(_) => "checkpoint",
+            CheckpointEvent::CheckpointSkipped(_) => "checkpoint_skipped",
+            CheckpointEvent::Restored(_) => "restored",
+        }
+    }
+
+    /// The JSON of the event's fields (the SSE `data:`).
+    pub fn data_json(&self) -> String {
+        let result = match self {
+            CheckpointEvent::Checkpoint(x) => serde_json::to_string(x),
+            CheckpointEvent::CheckpointSkipped(x) => serde_json::to_string(x),
+            CheckpointEvent::Restored(x) => serde_json::to_string(x),
+        };
+        result.expect("event data serialises")
+    }
+}
+
+/// Any event of a run's log: what the SSE stream and the log replay carry.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LogEvent {
+    /// Lifecycle, progress, artifacts, the end.
+    Run(RunEvent),
+    /// Checkpoints stored, skipped, restored.
+    Checkpoint(CheckpointEvent),
+}
+
+impl LogEvent {
+    /// The SSE event name.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            LogEvent::Run(e) => e.kind(),
+            LogEvent::Checkpoint(e) => e.kind(),
+        }
+    }
+
+    /// The JSON of the event's fields.
+    pub fn data_json(&self) -> String {
+        match self {
+            LogEvent::Run(e) => e.data_json(),
+            LogEvent::Checkpoint(e) => e.data_json(),
+        }
+    }
+
+    /// The event named `kind` with fields `data`.
+    pub fn from_parts(kind: &str, data: &str) -> Result<Self, serde_json::Error> {
+        let value = serde_json::json!({
+            "kind": kind,
+            "data": serde_json::from_str::<serde_json::Value>(data)?,
+        });
+        match kind {
+            "checkpoint" | "checkpoint_skipped" | "restored" => {
+                serde_json::from_value(value).map(LogEvent::Checkpoint)
+            }
+            _ => serde_json::from_value(value).map(LogEvent::Run),
+        }
+    }
+
+    /// Whether this is the `end` event.
+    pub fn is_end(&self) -> bool {
+        matches!(self, LogEvent::Run(RunEvent::End(_)))
+    }
+}
+
+impl From<RunEvent> for LogEvent {
+    fn from(e: RunEvent) -> Self {
+        LogEvent::Run(e)
+    }
+}
+
+impl From<CheckpointEvent> for LogEvent {
+    fn from(e: CheckpointEvent) -> Self {
+        LogEvent::Checkpoint(e)
+    }
+}
+
+/// A checkpoint a worker passed over.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct CheckpointSkipped {
+    /// Artifact name.
+    pub name: String,
+    /// Its step.
+    pub step: u64,
+    /// Why: a hash mismatch on download, a server that refused to serve a corrupt blob, or
+    /// the solver's verification error.
+    pub reason: String,
+    /// The attempt that skipped it.
+    pub attempt: u32,
+}
+
+/// An attempt resumed from a checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Restored {
+    /// The attempt.
+    pub attempt: u32,
+    /// The checkpoint.
+    pub checkpoint: CheckpointRef,
 }
 
 /// A state transition of a run.
@@ -406,6 +589,33 @@ pub struct LeaseRequest {
     /// How long to wait for a run when none is queued, in milliseconds (at most 30 000).
     #[serde(default)]
     pub wait_ms: u64,
+    /// The worker's build and machine, recorded with each attempt it gets.
+    #[serde(default)]
+    pub worker_info: Option<WorkerInfo>,
+}
+
+/// The build and machine of a worker (what the platform records per attempt).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct WorkerInfo {
+    /// Solver version (crate version).
+    pub version: String,
+    /// Git commit of the worker's build.
+    pub git_commit: String,
+    /// Whether the build's tree differed from that commit.
+    pub git_dirty: bool,
+    /// Cargo profile of the build.
+    pub profile: String,
+    /// Target architecture.
+    pub arch: String,
+    /// SIMD target features compiled in.
+    pub target_features: Vec<String>,
+    /// CPU model name.
+    pub cpu_model: String,
+    /// Logical CPUs of the machine.
+    pub logical_cpus: u32,
+    /// Solver threads the worker uses.
+    pub threads: u32,
 }
 
 /// A run granted to a worker.
@@ -426,6 +636,33 @@ pub struct LeaseGrant {
     /// The resolved case (`ResolvedCase` JSON).
     #[schema(value_type = Object)]
     pub case: serde_json::Value,
+    /// The run's stored checkpoints, newest first: resume from the first that downloads
+    /// with its hash and verifies, report the others skipped (`POST .../started`).
+    #[serde(default)]
+    pub checkpoints: Vec<CheckpointRef>,
+}
+
+/// What an attempt starts from (`POST /v1/worker/runs/{id}/started`), sent once the worker
+/// has chosen and verified its checkpoint.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct AttemptStarted {
+    /// Name of the checkpoint it resumes from (one of the grant's); absent: from the start.
+    #[serde(default)]
+    pub resumed_from: Option<String>,
+    /// Checkpoints of the grant it passed over, newest first, each with the reason.
+    #[serde(default)]
+    pub skipped: Vec<SkippedCheckpoint>,
+}
+
+/// A checkpoint a worker passed over, as it reports it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SkippedCheckpoint {
+    /// Artifact name (one of the grant's).
+    pub name: String,
+    /// Why it was not used.
+    pub reason: String,
 }
 
 /// A heartbeat: renews the lease and reports how far the run is.

@@ -5,6 +5,7 @@ use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use shearflow_protocol::{FieldProblem, PROBLEM_JSON, ProblemDetails};
 
+use crate::blobs::BlobError;
 use crate::store::StoreError;
 
 /// An error answer.
@@ -33,6 +34,28 @@ pub enum ApiError {
     /// 409: the lease token is not the run's live lease.
     #[error("stale lease on run {0}")]
     StaleLease(i64),
+    /// 409: the run's state does not allow this.
+    #[error("conflict: {detail}")]
+    Conflict {
+        /// The problem type (last path segment).
+        kind: &'static str,
+        /// What is wrong.
+        detail: String,
+    },
+    /// 416: the Range header names no byte of the artifact.
+    #[error("range not satisfiable: {0}")]
+    RangeNotSatisfiable(String),
+    /// 507: the artifact store is full or refuses writes; nothing was stored.
+    #[error("insufficient storage: {detail}")]
+    InsufficientStorage {
+        /// `storage-full` or `storage-unwritable`.
+        kind: &'static str,
+        /// The operating system's reason.
+        detail: String,
+    },
+    /// 500 with its reason shown: a stored artifact no longer matches its hash.
+    #[error("corrupt artifact: {0}")]
+    CorruptArtifact(String),
     /// 413.
     #[error("payload too large: {0}")]
     PayloadTooLarge(String),
@@ -92,7 +115,10 @@ impl ApiError {
             ApiError::Forbidden(_) => StatusCode::FORBIDDEN,
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
             ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
-            ApiError::StaleLease(_) => StatusCode::CONFLICT,
+            ApiError::StaleLease(_) | ApiError::Conflict { .. } => StatusCode::CONFLICT,
+            ApiError::RangeNotSatisfiable(_) => StatusCode::RANGE_NOT_SATISFIABLE,
+            ApiError::InsufficientStorage { .. } => StatusCode::INSUFFICIENT_STORAGE,
+            ApiError::CorruptArtifact(_) => StatusCode::INTERNAL_SERVER_ERROR,
             ApiError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::Unprocessable { .. } => StatusCode::UNPROCESSABLE_ENTITY,
@@ -123,6 +149,10 @@ impl ApiError {
                 ),
                 Vec::new(),
             ),
+            ApiError::Conflict { kind, detail } => (*kind, detail.clone(), Vec::new()),
+            ApiError::RangeNotSatisfiable(d) => ("range-not-satisfiable", d.clone(), Vec::new()),
+            ApiError::InsufficientStorage { kind, detail } => (*kind, detail.clone(), Vec::new()),
+            ApiError::CorruptArtifact(d) => ("artifact-corrupt", d.clone(), Vec::new()),
             ApiError::PayloadTooLarge(d) => ("payload-too-large", d.clone(), Vec::new()),
             ApiError::UnsupportedMediaType(d) => ("unsupported-media-type", d.clone(), Vec::new()),
             ApiError::Unprocessable {
@@ -151,6 +181,12 @@ impl From<StoreError> for ApiError {
         match e {
             StoreError::NotFound => ApiError::NotFound("no such run".into()),
             StoreError::StaleLease { run_id } => ApiError::StaleLease(run_id),
+            StoreError::Conflict { kind, detail } => ApiError::Conflict { kind, detail },
+            StoreError::Invalid(detail) => ApiError::Unprocessable {
+                detail,
+                problems: Vec::new(),
+                kind: "invalid-body",
+            },
             StoreError::IdempotencyMismatch => ApiError::Unprocessable {
                 detail: "this Idempotency-Key was used before with a different body".into(),
                 problems: Vec::new(),
@@ -164,8 +200,15 @@ impl From<StoreError> for ApiError {
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let status = self.status();
-        if let ApiError::Internal(cause) = &self {
-            tracing::error!(error.message = %cause, "internal error");
+        match &self {
+            ApiError::Internal(cause) => tracing::error!(error.message = %cause, "internal error"),
+            ApiError::CorruptArtifact(cause) => {
+                tracing::error!(error.message = %cause, "refused to serve a corrupt artifact")
+            }
+            ApiError::InsufficientStorage { detail, .. } => {
+                tracing::error!(error.message = %detail, "artifact store refused a write")
+            }
+            _ => {}
         }
         let body = serde_json::to_vec(&self.details()).expect("problem serialises");
         let mut response = (status, body).into_response();
@@ -175,5 +218,31 @@ impl IntoResponse for ApiError {
             headers.insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
         }
         response
+    }
+}
+
+impl From<BlobError> for ApiError {
+    fn from(e: BlobError) -> Self {
+        match e {
+            BlobError::HashMismatch { .. } => ApiError::Unprocessable {
+                detail: format!("{e}; nothing was stored"),
+                problems: Vec::new(),
+                kind: "hash-mismatch",
+            },
+            BlobError::TooLarge { .. } => ApiError::PayloadTooLarge(e.to_string()),
+            BlobError::Body(d) => ApiError::bad_request(format!("reading the upload: {d}")),
+            BlobError::Full(_) => ApiError::InsufficientStorage {
+                kind: "storage-full",
+                detail: format!("{e}; nothing was stored, earlier artifacts are intact"),
+            },
+            BlobError::Unwritable(_) => ApiError::InsufficientStorage {
+                kind: "storage-unwritable",
+                detail: format!("{e}; nothing was stored, earlier artifacts are intact"),
+            },
+            BlobError::Corrupt { .. } => {
+                ApiError::CorruptArtifact(format!("{e}; it is not served (the error is logged)"))
+            }
+            other => ApiError::Internal(other.to_string()),
+        }
     }
 }

@@ -16,6 +16,7 @@
 //! ```
 
 mod auth;
+pub mod blobs;
 mod clock;
 mod error;
 mod extract;
@@ -61,22 +62,38 @@ pub struct Config {
     /// Refuse requests without a token even while no token exists (set for non-loopback
     /// binds).
     pub require_tokens: bool,
+    /// Checkpoints kept per run (the newest by step); older ones are pruned as new ones
+    /// arrive.
+    pub keep_checkpoints: usize,
+    /// Whether the artifact store's fault switch (`PUT /v1/admin/faults`) exists: for tests
+    /// of a full or read-only data directory. Off unless `SHEARFLOW_FAULT_INJECTION=1`.
+    pub fault_injection: bool,
 }
 
 impl Config {
     /// Defaults: 30 s leases with 10 s heartbeats, 1 s reaper, 15 s keep-alive, 1 MiB JSON
-    /// bodies, 4 GiB artifacts.
+    /// bodies, 4 GiB artifacts, 3 checkpoints kept per run. Then the environment:
+    /// `SHEARFLOW_FAULT_INJECTION=1` enables the artifact store's fault switch,
+    /// `SHEARFLOW_KEEP_CHECKPOINTS=N` sets the checkpoints kept (at least 1),
+    /// `SHEARFLOW_SSE_KEEP_ALIVE_MS=N` the keep-alive interval (at least 10 ms).
     pub fn new(data_dir: PathBuf, bind: SocketAddr) -> Self {
+        let env_u64 = |name: &str| std::env::var(name).ok().and_then(|v| v.parse::<u64>().ok());
         Self {
             data_dir,
             bind,
             lease_ttl: Duration::from_secs(30),
             heartbeat_interval: Duration::from_secs(10),
             reap_interval: Duration::from_secs(1),
-            keep_alive: Duration::from_secs(15),
+            keep_alive: env_u64("SHEARFLOW_SSE_KEEP_ALIVE_MS")
+                .map_or(Duration::from_secs(15), |ms| {
+                    Duration::from_millis(ms.max(10))
+                }),
             max_body_bytes: 1 << 20,
             max_artifact_bytes: 4 << 30,
             require_tokens: !bind.ip().is_loopback(),
+            keep_checkpoints: env_u64("SHEARFLOW_KEEP_CHECKPOINTS")
+                .map_or(3, |n| n.max(1) as usize),
+            fault_injection: std::env::var("SHEARFLOW_FAULT_INJECTION").is_ok_and(|v| v == "1"),
         }
     }
 
@@ -126,6 +143,7 @@ pub enum ServerError {
 #[derive(Debug, Clone)]
 pub(crate) struct AppState {
     pub(crate) store: Store,
+    pub(crate) blobs: blobs::BlobStore,
     pub(crate) config: Arc<Config>,
     /// Ids of runs whose event log grew.
     pub(crate) run_changed: broadcast::Sender<i64>,
@@ -165,8 +183,13 @@ impl Server {
             .await
             .map_err(io(format!("binding {}", config.bind)))?;
         let (run_changed, _) = broadcast::channel(4096);
+        let blobs = blobs::BlobStore::new(config.artifacts_dir(), config.fault_injection);
+        if config.fault_injection {
+            tracing::warn!("fault injection is enabled (SHEARFLOW_FAULT_INJECTION=1)");
+        }
         let state = AppState {
             store,
+            blobs,
             config: Arc::new(config),
             run_changed,
             queued: Arc::new(Notify::new()),

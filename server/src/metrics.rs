@@ -28,6 +28,7 @@ pub(crate) struct Metrics {
     leases_expired: AtomicU64,
     stale_lease_writes: AtomicU64,
     progress_samples: AtomicU64,
+    artifact_write_failures: AtomicU64,
     sse_streams: AtomicI64,
 }
 
@@ -43,6 +44,9 @@ impl Metrics {
     }
     pub(crate) fn stale_lease_write(&self) {
         self.stale_lease_writes.fetch_add(1, Ordering::Relaxed);
+    }
+    pub(crate) fn artifact_write_failed(&self) {
+        self.artifact_write_failures.fetch_add(1, Ordering::Relaxed);
     }
     pub(crate) fn progress_samples(&self, n: u64) {
         self.progress_samples.fetch_add(n, Ordering::Relaxed);
@@ -116,6 +120,12 @@ impl Metrics {
             "Progress samples stored.",
             self.progress_samples.load(Ordering::Relaxed),
         );
+        counter(
+            &mut out,
+            "shearflow_artifact_write_failures_total",
+            "Artifact uploads that were not stored (hash mismatch, full or unwritable store).",
+            self.artifact_write_failures.load(Ordering::Relaxed),
+        );
         let _ = writeln!(
             out,
             "# HELP shearflow_sse_streams Open server-sent event streams.\n\
@@ -158,7 +168,7 @@ pub(crate) async fn track(State(state): State<AppState>, req: Request, next: Nex
     let response = next.run(req).await;
     let seconds = started.elapsed().as_secs_f64();
     let status = response.status().as_u16();
-    if status == 409 {
+    if status == 409 && route.starts_with("/v1/worker/") {
         state.metrics.stale_lease_write();
     }
     let mut http = state.metrics.http.lock().expect("metrics lock");

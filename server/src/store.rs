@@ -14,8 +14,9 @@ use std::time::Duration;
 
 use serde::Serialize;
 use shearflow_protocol::{
-    ArtifactStored, AttemptView, CancelRequested, ProgressSample, RunEnded, RunEvent, RunOutcome,
-    RunState, StateChange,
+    ArtifactKind, ArtifactStored, AttemptStarted, AttemptView, CancelRequested, CheckpointEvent,
+    CheckpointRef, CheckpointSkipped, LogEvent, ProgressSample, Restored, RunEnded, RunEvent,
+    RunOutcome, RunState, StateChange, WorkerInfo,
 };
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
@@ -40,6 +41,17 @@ pub enum StoreError {
     /// The `Idempotency-Key` was used before with another body.
     #[error("idempotency key reused with a different body")]
     IdempotencyMismatch,
+    /// The run is not in a state that allows this (409).
+    #[error("{detail}")]
+    Conflict {
+        /// The problem type (last path segment).
+        kind: &'static str,
+        /// What is wrong.
+        detail: String,
+    },
+    /// A worker write names something the run does not have (422).
+    #[error("{0}")]
+    Invalid(String),
     /// A stored value could not be read back.
     #[error("corrupt stored value: {0}")]
     Corrupt(String),
@@ -195,6 +207,8 @@ pub struct Claim {
     pub lease_expires_at: i64,
     /// Resolved case JSON.
     pub case_json: String,
+    /// The run's checkpoints, newest first.
+    pub checkpoints: Vec<CheckpointRef>,
 }
 
 /// What a fenced worker write leaves.
@@ -223,7 +237,28 @@ pub struct StoredEvent {
     /// Per-run sequence number (the SSE id).
     pub seq: i64,
     /// The event.
-    pub event: RunEvent,
+    pub event: LogEvent,
+}
+
+/// An attempt with everything the platform recorded about it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AttemptRecord {
+    /// What the API shows.
+    pub view: AttemptView,
+    /// The worker's build and machine, as sent with its lease request.
+    pub worker_info: Option<WorkerInfo>,
+    /// The solver's `provenance.json` of this attempt, once uploaded.
+    pub solver_provenance: Option<serde_json::Value>,
+}
+
+/// What registering an artifact did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Registered {
+    /// The lease after the write.
+    pub lease: LeaseState,
+    /// Blob paths no record names any more (pruned checkpoints, replaced outputs): the
+    /// caller removes them from the blob store.
+    pub unreferenced: Vec<String>,
 }
 
 /// An artifact record.
@@ -231,6 +266,12 @@ pub struct StoredEvent {
 pub struct ArtifactRow {
     /// Name.
     pub name: String,
+    /// Output or checkpoint.
+    pub kind: ArtifactKind,
+    /// A checkpoint's step.
+    pub step: Option<u64>,
+    /// A checkpoint's simulated time.
+    pub t: Option<f64>,
     /// Attempt.
     pub attempt: u32,
     /// Size.
@@ -280,6 +321,9 @@ pub struct Store {
 
 /// Lost leases after which a run fails with `lease_lost_too_often`.
 pub const MAX_LOST_LEASES: u32 = 3;
+
+/// Largest `provenance.json` kept in an attempt's record, in bytes.
+const MAX_SOLVER_PROVENANCE: usize = 1 << 20;
 
 impl Store {
     /// Opens (creating if needed) the database at `path` and applies the migrations.
@@ -463,25 +507,117 @@ impl Store {
 
     /// The attempts of a run, oldest first.
     pub async fn attempts(&self, run_id: i64) -> Result<Vec<AttemptView>> {
+        Ok(self
+            .attempt_records(run_id)
+            .await?
+            .into_iter()
+            .map(|r| r.view)
+            .collect())
+    }
+
+    /// The attempts of a run with the worker's info and the solver's provenance, oldest
+    /// first.
+    pub async fn attempt_records(&self, run_id: i64) -> Result<Vec<AttemptRecord>> {
         let rows = sqlx::query(
-            "SELECT attempt, worker, host, started_at, ended_at, exit FROM attempts \
-             WHERE run_id = ? ORDER BY attempt",
+            "SELECT attempt, worker, host, started_at, ended_at, exit, worker_info, \
+             resumed_from, solver_provenance FROM attempts WHERE run_id = ? ORDER BY attempt",
         )
         .bind(run_id)
         .fetch_all(&self.reader)
         .await?;
         rows.iter()
             .map(|row| {
-                Ok(AttemptView {
-                    attempt: row.try_get::<i64, _>("attempt")? as u32,
-                    worker: row.try_get("worker")?,
-                    host: row.try_get("host")?,
-                    started_at: rfc3339(row.try_get("started_at")?),
-                    ended_at: row.try_get::<Option<i64>, _>("ended_at")?.map(rfc3339),
-                    exit: row.try_get("exit")?,
+                let resumed_from: Option<String> = row.try_get("resumed_from")?;
+                let worker_info: Option<String> = row.try_get("worker_info")?;
+                let solver: Option<String> = row.try_get("solver_provenance")?;
+                Ok(AttemptRecord {
+                    view: AttemptView {
+                        attempt: row.try_get::<i64, _>("attempt")? as u32,
+                        worker: row.try_get("worker")?,
+                        host: row.try_get("host")?,
+                        started_at: rfc3339(row.try_get("started_at")?),
+                        ended_at: row.try_get::<Option<i64>, _>("ended_at")?.map(rfc3339),
+                        exit: row.try_get("exit")?,
+                        resumed_from: resumed_from.as_deref().map(parse_json).transpose()?,
+                    },
+                    worker_info: worker_info.as_deref().map(parse_json).transpose()?,
+                    solver_provenance: solver.as_deref().map(parse_json).transpose()?,
                 })
             })
             .collect()
+    }
+
+    /// Puts a cancelled or failed run back in the queue, to continue from its newest
+    /// checkpoint as a new attempt. Refused (409) for a queued, running or succeeded run and
+    /// for a run without a checkpoint.
+    pub async fn resume(&self, id: i64) -> Result<RunRow> {
+        let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
+        let row = sqlx::query("SELECT state, attempt FROM runs WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&mut *tx)
+            .await?
+            .ok_or(StoreError::NotFound)?;
+        let state: String = row.try_get("state")?;
+        let state =
+            RunState::parse(&state).ok_or_else(|| StoreError::Corrupt(format!("state {state}")))?;
+        let attempt = row.try_get::<i64, _>("attempt")? as u32;
+        if !matches!(state, RunState::Cancelled | RunState::Failed) {
+            tx.rollback().await?;
+            return Err(StoreError::Conflict {
+                kind: "not-resumable",
+                detail: format!(
+                    "run {id} is {}: only a cancelled or failed run can be resumed",
+                    state.as_str()
+                ),
+            });
+        }
+        let newest = checkpoints_in(&mut tx, id).await?;
+        let Some(newest) = newest.first() else {
+            tx.rollback().await?;
+            return Err(StoreError::Conflict {
+                kind: "no-checkpoint",
+                detail: format!("run {id} has no checkpoint to resume from: submit its case again"),
+            });
+        };
+        let now = now_ms();
+        sqlx::query(
+            "UPDATE runs SET state = 'queued', outcome = NULL, ended_at = NULL, \
+             cancel_requested = 0, lost_leases = 0 WHERE id = ?",
+        )
+        .bind(id)
+        .execute(&mut *tx)
+        .await?;
+        let reason = format!(
+            "resumed (newest checkpoint: {}, step {})",
+            newest.name, newest.step
+        );
+        append_state(
+            &mut tx,
+            id,
+            Some(state),
+            RunState::Queued,
+            &reason,
+            attempt,
+            now,
+        )
+        .await?;
+        tx.commit().await?;
+        self.run(id).await?.ok_or(StoreError::NotFound)
+    }
+
+    /// Whether any artifact record names the blob at `stored_as`.
+    pub async fn blob_referenced(&self, stored_as: &str) -> Result<bool> {
+        let row = sqlx::query("SELECT EXISTS (SELECT 1 FROM artifacts WHERE stored_as = ?)")
+            .bind(stored_as)
+            .fetch_one(&self.writer)
+            .await?;
+        Ok(row.try_get::<i64, _>(0)? != 0)
+    }
+
+    /// The checkpoints of a run, newest (highest step) first.
+    pub async fn checkpoints(&self, run_id: i64) -> Result<Vec<CheckpointRef>> {
+        let mut conn = self.reader.acquire().await?;
+        checkpoint_rows(&mut conn, run_id).await
     }
 
     /// Requests a cancel: a queued run is cancelled at once, a running one is flagged (its
@@ -529,7 +665,7 @@ impl Store {
                 append_event(
                     &mut tx,
                     id,
-                    &RunEvent::CancelRequested(CancelRequested { at: rfc3339(now) }),
+                    &RunEvent::CancelRequested(CancelRequested { at: rfc3339(now) }).into(),
                     now,
                 )
                 .await?;
@@ -544,7 +680,13 @@ impl Store {
     // Leases
 
     /// Leases the oldest queued run to `worker` for `ttl`, if any: one `UPDATE ... RETURNING`.
-    pub async fn claim(&self, worker: &str, host: &str, ttl: Duration) -> Result<Option<Claim>> {
+    pub async fn claim(
+        &self,
+        worker: &str,
+        host: &str,
+        worker_info: Option<&WorkerInfo>,
+        ttl: Duration,
+    ) -> Result<Option<Claim>> {
         let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
         let now = now_ms();
         let expires = now + ttl.as_millis() as i64;
@@ -569,15 +711,18 @@ impl Store {
         let run_id: i64 = row.try_get("id")?;
         let attempt = row.try_get::<i64, _>("attempt")? as u32;
         sqlx::query(
-            "INSERT INTO attempts (run_id, attempt, worker, host, started_at) VALUES (?, ?, ?, ?, ?)",
+            "INSERT INTO attempts (run_id, attempt, worker, host, started_at, worker_info) \
+             VALUES (?, ?, ?, ?, ?, ?)",
         )
         .bind(run_id)
         .bind(i64::from(attempt))
         .bind(worker)
         .bind(host)
         .bind(now)
+        .bind(worker_info.map(json))
         .execute(&mut *tx)
         .await?;
+        let checkpoints = checkpoints_in(&mut tx, run_id).await?;
         append_state(
             &mut tx,
             run_id,
@@ -595,6 +740,7 @@ impl Store {
             lease_token: token,
             lease_expires_at: expires,
             case_json: row.try_get("case_json")?,
+            checkpoints,
         }))
     }
 
@@ -637,7 +783,7 @@ impl Store {
             return Err(self.stale_or_missing(run_id).await);
         };
         for sample in samples {
-            append_event(&mut tx, run_id, &RunEvent::Progress(*sample), now).await?;
+            append_event(&mut tx, run_id, &RunEvent::Progress(*sample).into(), now).await?;
         }
         if let Some(last) = samples.last() {
             sqlx::query("UPDATE runs SET progress = ? WHERE id = ?")
@@ -650,12 +796,140 @@ impl Store {
         Ok(lease)
     }
 
-    /// Registers an uploaded artifact under a lease (replacing one of the same name).
+    /// Registers an uploaded artifact under a lease (replacing one of the same name). A
+    /// checkpoint is announced as a `checkpoint` event and only the newest `keep_checkpoints`
+    /// of the run are kept; a `provenance.json` is also kept in the attempt's record.
     pub async fn register_artifact(
         &self,
         run_id: i64,
         token: &str,
         artifact: &ArtifactRow,
+        keep_checkpoints: usize,
+        solver_provenance: Option<&str>,
+    ) -> Result<Registered> {
+        let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
+        let now = now_ms();
+        let Some(lease) = fence(&mut tx, run_id, token, now).await? else {
+            tx.rollback().await?;
+            return Err(self.stale_or_missing(run_id).await);
+        };
+        let attempt: i64 = sqlx::query("SELECT attempt FROM runs WHERE id = ?")
+            .bind(run_id)
+            .fetch_one(&mut *tx)
+            .await?
+            .try_get(0)?;
+        let replaced: Option<String> =
+            sqlx::query("SELECT stored_as FROM artifacts WHERE run_id = ? AND name = ?")
+                .bind(run_id)
+                .bind(&artifact.name)
+                .fetch_optional(&mut *tx)
+                .await?
+                .map(|r| r.try_get(0))
+                .transpose()?;
+        sqlx::query(
+            "INSERT INTO artifacts (run_id, name, attempt, bytes, blake3, stored_as, created_at, \
+               kind, step, t) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10) \
+             ON CONFLICT (run_id, name) DO UPDATE SET attempt = excluded.attempt, \
+               bytes = excluded.bytes, blake3 = excluded.blake3, stored_as = excluded.stored_as, \
+               created_at = excluded.created_at, kind = excluded.kind, step = excluded.step, \
+               t = excluded.t",
+        )
+        .bind(run_id)
+        .bind(&artifact.name)
+        .bind(attempt)
+        .bind(artifact.bytes as i64)
+        .bind(&artifact.blake3)
+        .bind(&artifact.stored_as)
+        .bind(now)
+        .bind(artifact.kind.as_str())
+        .bind(artifact.step.map(|s| s as i64))
+        .bind(artifact.t)
+        .execute(&mut *tx)
+        .await?;
+        let mut dropped: Vec<String> = replaced.into_iter().collect();
+        match artifact.kind {
+            ArtifactKind::Checkpoint => {
+                let checkpoint = CheckpointRef {
+                    name: artifact.name.clone(),
+                    step: artifact.step.unwrap_or(0),
+                    t: artifact.t.unwrap_or(0.0),
+                    bytes: artifact.bytes,
+                    blake3: artifact.blake3.clone(),
+                    attempt: attempt as u32,
+                };
+                append_event(
+                    &mut tx,
+                    run_id,
+                    &CheckpointEvent::Checkpoint(checkpoint).into(),
+                    now,
+                )
+                .await?;
+                // Keep the newest few: by step, then by time of registration.
+                let pruned = sqlx::query(
+                    "DELETE FROM artifacts WHERE run_id = ?1 AND kind = 'checkpoint' AND name NOT IN \
+                       (SELECT name FROM artifacts WHERE run_id = ?1 AND kind = 'checkpoint' \
+                        ORDER BY step DESC, created_at DESC LIMIT ?2) \
+                     RETURNING stored_as",
+                )
+                .bind(run_id)
+                .bind(keep_checkpoints.max(1) as i64)
+                .fetch_all(&mut *tx)
+                .await?;
+                for row in pruned {
+                    dropped.push(row.try_get(0)?);
+                }
+            }
+            ArtifactKind::Output => {
+                append_event(
+                    &mut tx,
+                    run_id,
+                    &RunEvent::Artifact(ArtifactStored {
+                        name: artifact.name.clone(),
+                        bytes: artifact.bytes,
+                        blake3: artifact.blake3.clone(),
+                    })
+                    .into(),
+                    now,
+                )
+                .await?;
+            }
+        }
+        if let Some(text) = solver_provenance.filter(|t| t.len() <= MAX_SOLVER_PROVENANCE) {
+            sqlx::query(
+                "UPDATE attempts SET solver_provenance = ? WHERE run_id = ? AND attempt = ?",
+            )
+            .bind(text)
+            .bind(run_id)
+            .bind(attempt)
+            .execute(&mut *tx)
+            .await?;
+        }
+        // Blobs are shared by content: only those no record names any more go.
+        let mut unreferenced = Vec::new();
+        for stored_as in dropped {
+            let still: i64 = sqlx::query("SELECT COUNT(*) FROM artifacts WHERE stored_as = ?")
+                .bind(&stored_as)
+                .fetch_one(&mut *tx)
+                .await?
+                .try_get(0)?;
+            if still == 0 && !unreferenced.contains(&stored_as) {
+                unreferenced.push(stored_as);
+            }
+        }
+        tx.commit().await?;
+        Ok(Registered {
+            lease,
+            unreferenced,
+        })
+    }
+
+    /// Records what an attempt starts from: the checkpoint it resumed from (a `restored`
+    /// event) and every checkpoint it passed over (a `checkpoint_skipped` event each).
+    pub async fn attempt_started(
+        &self,
+        run_id: i64,
+        token: &str,
+        started: &AttemptStarted,
     ) -> Result<LeaseState> {
         let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
         let now = now_ms();
@@ -663,32 +937,61 @@ impl Store {
             tx.rollback().await?;
             return Err(self.stale_or_missing(run_id).await);
         };
-        sqlx::query(
-            "INSERT INTO artifacts (run_id, name, attempt, bytes, blake3, stored_as, created_at) \
-             VALUES (?1, ?2, (SELECT attempt FROM runs WHERE id = ?1), ?3, ?4, ?5, ?6) \
-             ON CONFLICT (run_id, name) DO UPDATE SET attempt = excluded.attempt, \
-               bytes = excluded.bytes, blake3 = excluded.blake3, stored_as = excluded.stored_as, \
-               created_at = excluded.created_at",
-        )
-        .bind(run_id)
-        .bind(&artifact.name)
-        .bind(artifact.bytes as i64)
-        .bind(&artifact.blake3)
-        .bind(&artifact.stored_as)
-        .bind(now)
-        .execute(&mut *tx)
-        .await?;
-        append_event(
-            &mut tx,
-            run_id,
-            &RunEvent::Artifact(ArtifactStored {
-                name: artifact.name.clone(),
-                bytes: artifact.bytes,
-                blake3: artifact.blake3.clone(),
-            }),
-            now,
-        )
-        .await?;
+        let attempt = sqlx::query("SELECT attempt FROM runs WHERE id = ?")
+            .bind(run_id)
+            .fetch_one(&mut *tx)
+            .await?
+            .try_get::<i64, _>(0)? as u32;
+        let known = checkpoints_in(&mut tx, run_id).await?;
+        let find = |name: &str| {
+            known
+                .iter()
+                .find(|c| c.name == name)
+                .cloned()
+                .ok_or_else(|| {
+                    StoreError::Invalid(format!("run {run_id} has no checkpoint {name:?}"))
+                })
+        };
+        let mut skipped = Vec::new();
+        for s in &started.skipped {
+            let c = match find(&s.name) {
+                Ok(c) => c,
+                Err(e) => {
+                    tx.rollback().await?;
+                    return Err(e);
+                }
+            };
+            skipped.push((c, s.reason.chars().take(2000).collect::<String>()));
+        }
+        let resumed = match started.resumed_from.as_deref().map(find).transpose() {
+            Ok(r) => r,
+            Err(e) => {
+                tx.rollback().await?;
+                return Err(e);
+            }
+        };
+        for (c, reason) in skipped {
+            let event = CheckpointEvent::CheckpointSkipped(CheckpointSkipped {
+                name: c.name,
+                step: c.step,
+                reason,
+                attempt,
+            });
+            append_event(&mut tx, run_id, &event.into(), now).await?;
+        }
+        sqlx::query("UPDATE attempts SET resumed_from = ? WHERE run_id = ? AND attempt = ?")
+            .bind(resumed.as_ref().map(json))
+            .bind(run_id)
+            .bind(i64::from(attempt))
+            .execute(&mut *tx)
+            .await?;
+        if let Some(checkpoint) = resumed {
+            let event = CheckpointEvent::Restored(Restored {
+                attempt,
+                checkpoint,
+            });
+            append_event(&mut tx, run_id, &event.into(), now).await?;
+        }
         tx.commit().await?;
         Ok(lease)
     }
@@ -899,7 +1202,7 @@ impl Store {
                 let data: String = row.try_get("data")?;
                 Ok(StoredEvent {
                     seq: row.try_get("seq")?,
-                    event: RunEvent::from_parts(&kind, &data)
+                    event: LogEvent::from_parts(&kind, &data)
                         .map_err(|e| StoreError::Corrupt(format!("event {kind}: {e}")))?,
                 })
             })
@@ -909,16 +1212,21 @@ impl Store {
     /// The artifacts of a run, by name.
     pub async fn artifacts(&self, run_id: i64) -> Result<Vec<ArtifactRow>> {
         let rows = sqlx::query(
-            "SELECT name, attempt, bytes, blake3, stored_as FROM artifacts WHERE run_id = ? \
-             ORDER BY name",
+            "SELECT name, attempt, bytes, blake3, stored_as, kind, step, t FROM artifacts \
+             WHERE run_id = ? ORDER BY name",
         )
         .bind(run_id)
         .fetch_all(&self.reader)
         .await?;
         rows.iter()
             .map(|row| {
+                let kind: String = row.try_get("kind")?;
                 Ok(ArtifactRow {
                     name: row.try_get("name")?,
+                    kind: ArtifactKind::parse(&kind)
+                        .ok_or_else(|| StoreError::Corrupt(format!("artifact kind {kind:?}")))?,
+                    step: row.try_get::<Option<i64>, _>("step")?.map(|s| s as u64),
+                    t: row.try_get("t")?,
                     attempt: row.try_get::<i64, _>("attempt")? as u32,
                     bytes: row.try_get::<i64, _>("bytes")? as u64,
                     blake3: row.try_get("blake3")?,
@@ -946,6 +1254,42 @@ impl Store {
 
 fn json<T: Serialize>(value: &T) -> String {
     serde_json::to_string(value).expect("serialises")
+}
+
+fn parse_json<T: serde::de::DeserializeOwned>(text: &str) -> Result<T> {
+    serde_json::from_str(text).map_err(|e| StoreError::Corrupt(e.to_string()))
+}
+
+async fn checkpoints_in(
+    tx: &mut Transaction<'_, Sqlite>,
+    run_id: i64,
+) -> Result<Vec<CheckpointRef>> {
+    checkpoint_rows(tx, run_id).await
+}
+
+async fn checkpoint_rows(
+    conn: &mut sqlx::SqliteConnection,
+    run_id: i64,
+) -> Result<Vec<CheckpointRef>> {
+    let rows = sqlx::query(
+        "SELECT name, step, t, bytes, blake3, attempt FROM artifacts \
+         WHERE run_id = ? AND kind = 'checkpoint' ORDER BY step DESC, created_at DESC",
+    )
+    .bind(run_id)
+    .fetch_all(&mut *conn)
+    .await?;
+    rows.iter()
+        .map(|row| {
+            Ok(CheckpointRef {
+                name: row.try_get("name")?,
+                step: row.try_get::<Option<i64>, _>("step")?.unwrap_or(0) as u64,
+                t: row.try_get::<Option<f64>, _>("t")?.unwrap_or(0.0),
+                bytes: row.try_get::<i64, _>("bytes")? as u64,
+                blake3: row.try_get("blake3")?,
+                attempt: row.try_get::<i64, _>("attempt")? as u32,
+            })
+        })
+        .collect()
 }
 
 /// The live lease named by `token`, read inside a write transaction.
@@ -994,7 +1338,7 @@ async fn end_attempt(
 async fn append_event(
     tx: &mut Transaction<'_, Sqlite>,
     run_id: i64,
-    event: &RunEvent,
+    event: &LogEvent,
     now: i64,
 ) -> Result<()> {
     sqlx::query(
@@ -1026,7 +1370,7 @@ async fn append_state(
         attempt,
         at: rfc3339(now),
     });
-    append_event(tx, run_id, &event, now).await
+    append_event(tx, run_id, &event.into(), now).await
 }
 
 async fn append_end(
@@ -1036,5 +1380,11 @@ async fn append_end(
     outcome: RunOutcome,
     now: i64,
 ) -> Result<()> {
-    append_event(tx, run_id, &RunEvent::End(RunEnded { state, outcome }), now).await
+    append_event(
+        tx,
+        run_id,
+        &RunEvent::End(RunEnded { state, outcome }).into(),
+        now,
+    )
+    .await
 }

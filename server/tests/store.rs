@@ -48,7 +48,7 @@ async fn concurrent_claims_take_each_run_once() {
         tasks.push(tokio::spawn(async move {
             let mut got = Vec::new();
             while let Some(claim) = store
-                .claim(&format!("w{w}"), "h", Duration::from_secs(30))
+                .claim(&format!("w{w}"), "h", None, Duration::from_secs(30))
                 .await
                 .unwrap()
             {
@@ -72,7 +72,7 @@ async fn expired_leases_are_requeued_then_failed_and_stale_tokens_change_nothing
     let ttl = Duration::from_millis(50);
     let mut tokens = Vec::new();
     for attempt in 1..=3 {
-        let claim = store.claim("w", "h", ttl).await.unwrap().unwrap();
+        let claim = store.claim("w", "h", None, ttl).await.unwrap().unwrap();
         assert_eq!((claim.run_id, claim.attempt), (id, attempt));
         tokens.push(claim.lease_token);
         // Poll the reaper until the lease is past its expiry.

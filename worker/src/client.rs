@@ -3,13 +3,16 @@
 use std::path::Path;
 use std::time::Duration;
 
+use futures_util::StreamExt;
 use reqwest::StatusCode;
 use serde::Serialize;
 use serde::de::DeserializeOwned;
 use shearflow_protocol::{
-    Accepted, ArtifactView, CONTENT_HASH_HEADER, CompleteRequest, FailRequest, Heartbeat,
-    HeartbeatReply, LEASE_TOKEN_HEADER, LeaseGrant, LeaseRequest, ProblemDetails, ProgressBatch,
+    Accepted, ArtifactView, AttemptStarted, CONTENT_HASH_HEADER, CompleteRequest, FailRequest,
+    Heartbeat, HeartbeatReply, LEASE_TOKEN_HEADER, LeaseGrant, LeaseRequest, ProblemDetails,
+    ProgressBatch,
 };
+use tokio::io::AsyncWriteExt;
 
 use crate::WorkerError;
 
@@ -137,6 +140,95 @@ impl Api {
         name: &str,
         path: &Path,
     ) -> Result<ArtifactView, WorkerError> {
+        self.put_file(
+            &format!("/v1/worker/runs/{run_id}/artifacts/{name}"),
+            token,
+            path,
+        )
+        .await
+    }
+
+    /// Uploads the checkpoint file at `path` as `name`, holding `step` and time `t`.
+    pub async fn upload_checkpoint(
+        &self,
+        run_id: i64,
+        token: &str,
+        name: &str,
+        step: u64,
+        t: f64,
+        path: &Path,
+    ) -> Result<ArtifactView, WorkerError> {
+        self.put_file(
+            &format!("/v1/worker/runs/{run_id}/checkpoints/{name}?step={step}&t={t:?}"),
+            token,
+            path,
+        )
+        .await
+    }
+
+    /// Downloads checkpoint `name` into `dest`; returns the `blake3:` hash of the bytes
+    /// received.
+    pub async fn download_checkpoint(
+        &self,
+        run_id: i64,
+        token: &str,
+        name: &str,
+        dest: &Path,
+    ) -> Result<String, WorkerError> {
+        let response = self
+            .request(
+                reqwest::Method::GET,
+                &format!("/v1/worker/runs/{run_id}/checkpoints/{name}"),
+            )
+            .timeout(Duration::from_secs(600))
+            .header(LEASE_TOKEN_HEADER, token)
+            .send()
+            .await
+            .map_err(WorkerError::Transport)?;
+        let status = response.status();
+        if status == StatusCode::NOT_FOUND {
+            // The checkpoint is gone (pruned), not the lease: the caller tries the next.
+            let problem = response.json::<ProblemDetails>().await.ok();
+            return Err(WorkerError::Refused {
+                status: 404,
+                detail: problem.map_or_else(|| status.to_string(), |p| p.detail),
+            });
+        }
+        if !status.is_success() {
+            return Err(Self::refusal(status, response).await);
+        }
+        let io = |source| WorkerError::Io {
+            context: format!("writing {}", dest.display()),
+            source,
+        };
+        let mut file = tokio::fs::File::create(dest).await.map_err(io)?;
+        let mut hasher = blake3::Hasher::new();
+        let mut body = response.bytes_stream();
+        while let Some(chunk) = body.next().await {
+            let chunk = chunk.map_err(WorkerError::Transport)?;
+            hasher.update(&chunk);
+            file.write_all(&chunk).await.map_err(io)?;
+        }
+        file.flush().await.map_err(io)?;
+        Ok(format!("blake3:{}", hasher.finalize().to_hex()))
+    }
+
+    /// Says what the attempt starts from.
+    pub async fn started(
+        &self,
+        run_id: i64,
+        token: &str,
+        req: &AttemptStarted,
+    ) -> Result<Accepted, WorkerError> {
+        Self::send(self.write(run_id, "started", token, req)).await
+    }
+
+    async fn put_file(
+        &self,
+        url_path: &str,
+        token: &str,
+        path: &Path,
+    ) -> Result<ArtifactView, WorkerError> {
         let data = tokio::fs::read(path)
             .await
             .map_err(|source| WorkerError::Io {
@@ -145,10 +237,7 @@ impl Api {
             })?;
         let hash = format!("blake3:{}", blake3::hash(&data).to_hex());
         let req = self
-            .request(
-                reqwest::Method::PUT,
-                &format!("/v1/worker/runs/{run_id}/artifacts/{name}"),
-            )
+            .request(reqwest::Method::PUT, url_path)
             .header(LEASE_TOKEN_HEADER, token)
             .header(CONTENT_HASH_HEADER, hash)
             .header(reqwest::header::CONTENT_TYPE, "application/octet-stream")

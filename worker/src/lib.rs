@@ -11,6 +11,15 @@
 //!   stops and discards.
 //! * Shutdown (SIGTERM, or the `shutdown` channel): the solver finishes its step, progress is
 //!   flushed and the lease is released, so the run goes back to the queue at once.
+//! * Checkpoints: the run writes them every `run.checkpoint_every` (and when it is stopped on
+//!   request); each one, once durable, is hard-linked aside and uploaded by a task of its own,
+//!   in order, off the solver thread (`PUT .../checkpoints/{name}`). Before the outputs are
+//!   uploaded and the run completed, every checkpoint upload has finished. A refused
+//!   checkpoint upload (a full data directory: 507) is logged and the run goes on.
+//! * Resume: the lease grant lists the run's checkpoints, newest first. The worker downloads
+//!   each in turn, checks the bytes against the listed hash and `verify_checkpoint`s them
+//!   against its plan, and resumes from the first that passes; it reports that one and every
+//!   one it passed over, with the reason (`POST .../started`), before the solver starts.
 
 mod client;
 
@@ -22,10 +31,11 @@ use std::time::{Duration, Instant};
 pub use client::Api;
 use shearflow_api::ResolvedCase;
 use shearflow_protocol::{
-    CompleteRequest, FailReason, FailRequest, FieldProblem, Heartbeat, LeaseGrant, LeaseRequest,
-    ProgressBatch, ProgressSample, WorkerOutcome,
+    AttemptStarted, CheckpointRef, CompleteRequest, FailReason, FailRequest, FieldProblem,
+    Heartbeat, LeaseGrant, LeaseRequest, ProgressBatch, ProgressSample, SkippedCheckpoint,
+    WorkerInfo, WorkerOutcome,
 };
-use shearflow_runner::{Outcome, Resources, RunOptions};
+use shearflow_runner::{CheckpointInfo, CheckpointPolicy, Outcome, Resources, RunOptions, RunPlan};
 use tokio::sync::{mpsc, watch};
 
 /// Errors of the worker.
@@ -116,6 +126,23 @@ pub enum Executed {
     },
 }
 
+/// This worker's build and machine, sent with every lease request.
+pub fn worker_info() -> WorkerInfo {
+    let build = shearflow_runner::BuildInfo::current();
+    let host = shearflow_runner::HostInfo::current();
+    WorkerInfo {
+        version: build.version,
+        git_commit: build.git_commit,
+        git_dirty: build.git_dirty,
+        profile: build.profile,
+        arch: build.arch,
+        target_features: build.target_features,
+        cpu_model: host.cpu_model,
+        logical_cpus: host.logical_cpus as u32,
+        threads: rayon::current_num_threads() as u32,
+    }
+}
+
 /// Runs leased runs one after the other until `shutdown` turns true.
 pub async fn run_until_stopped(
     config: WorkerConfig,
@@ -123,12 +150,14 @@ pub async fn run_until_stopped(
 ) -> Result<(), WorkerError> {
     let api = Api::new(&config.server, config.token.clone())?;
     let mut backoff = Duration::from_millis(100);
+    let info = worker_info();
     tracing::info!(worker = %config.worker_id, server = %config.server, "worker started");
     while !*shutdown.borrow() {
         let req = LeaseRequest {
             worker_id: config.worker_id.clone(),
             host: config.host.clone(),
             wait_ms: config.lease_wait.as_millis() as u64,
+            worker_info: Some(info.clone()),
         };
         let lease = tokio::select! {
             lease = api.lease(&req, config.lease_wait) => lease,
@@ -243,13 +272,51 @@ pub async fn execute(
         .work_dir
         .join(format!("run-{run_id}-{}", grant.attempt));
     let _ = std::fs::remove_dir_all(&out);
+    let staging = out.join("upload");
+    if let Err(source) = std::fs::create_dir_all(&staging) {
+        return Err(WorkerError::Io {
+            context: format!("creating {}", staging.display()),
+            source,
+        });
+    }
+
+    // Where to resume from: the newest checkpoint that downloads intact and verifies.
+    let token = lease.token.clone();
+    let (resume_from, started) =
+        match choose_checkpoint(api, &mut lease, &plan, &grant.checkpoints, &out).await {
+            Ok(x) => x,
+            Err(e) => {
+                let _ = std::fs::remove_dir_all(&out);
+                return discard(run_id, e);
+            }
+        };
+    let reported = retrying(&mut lease, || {
+        let (api, token, started) = (api.clone(), token.clone(), started.clone());
+        async move { api.started(run_id, &token, &started).await.map(|_| ()) }
+    })
+    .await;
+    if let Err(e) = reported {
+        let _ = std::fs::remove_dir_all(&out);
+        return discard(run_id, e);
+    }
 
     let stop = Arc::new(AtomicBool::new(false));
     let step = Arc::new(AtomicU64::new(0));
     let t_bits = Arc::new(AtomicU64::new(0));
     let (samples_tx, mut samples_rx) = mpsc::unbounded_channel::<ProgressSample>();
+    let (ckpt_tx, ckpt_rx) = mpsc::unbounded_channel::<(CheckpointInfo, PathBuf)>();
+    let lost_flag = Arc::new(AtomicBool::new(false));
+    let uploader = tokio::spawn(upload_checkpoints(
+        api.clone(),
+        run_id,
+        lease.token.clone(),
+        ckpt_rx,
+        lost_flag.clone(),
+        stop.clone(),
+    ));
     let solver = {
         let (stop, step, t_bits, out) = (stop.clone(), step.clone(), t_bits.clone(), out.clone());
+        let staging = staging.clone();
         tokio::task::spawn_blocking(move || {
             let options = RunOptions {
                 stop,
@@ -260,11 +327,36 @@ pub async fn execute(
                     step.store(n, Ordering::Relaxed);
                     t_bits.store(t.to_bits(), Ordering::Relaxed);
                 }),
+                checkpoint: Some(CheckpointPolicy::from_plan(&plan)),
+                resume_from,
+                on_checkpoint: Box::new(move |info: &CheckpointInfo| {
+                    // The runner deletes old checkpoints as new ones come; a hard link (or a
+                    // copy) keeps this one for its upload.
+                    let name = info
+                        .path
+                        .file_name()
+                        .map(|n| n.to_string_lossy().into_owned())
+                        .unwrap_or_else(|| format!("ckpt-{:012}.sfck", info.step));
+                    let staged = staging.join(&name);
+                    let _ = std::fs::remove_file(&staged);
+                    let kept = std::fs::hard_link(&info.path, &staged)
+                        .or_else(|_| std::fs::copy(&info.path, &staged).map(|_| ()));
+                    match kept {
+                        Ok(()) => {
+                            let _ = ckpt_tx.send((info.clone(), staged));
+                        }
+                        Err(e) => tracing::warn!(
+                            run_id, step = info.step, error.message = %e,
+                            "cannot keep a checkpoint for upload"
+                        ),
+                    }
+                }),
             };
             shearflow_runner::run(&plan, &out, options)
         })
     };
     tokio::pin!(solver);
+    tokio::pin!(uploader);
 
     let mut heartbeat =
         tokio::time::interval(Duration::from_millis(grant.heartbeat_interval_ms.max(10)));
@@ -279,9 +371,13 @@ pub async fn execute(
     if stopping {
         stop.store(true, Ordering::Relaxed);
     }
-    let result = loop {
+    let mut result = None;
+    let mut uploads_done = false;
+    // Until the solver has returned and every checkpoint it wrote is uploaded.
+    while result.is_none() || !uploads_done {
         tokio::select! {
-            result = &mut solver => break result,
+            r = &mut solver, if result.is_none() => result = Some(r),
+            _ = &mut uploader, if !uploads_done => uploads_done = true,
             _ = heartbeat.tick() => {
                 let beat = Heartbeat {
                     step: Some(step.load(Ordering::Relaxed)),
@@ -331,7 +427,11 @@ pub async fn execute(
                 }
             }
         }
-    };
+        if lost_flag.load(Ordering::Relaxed) {
+            lost = true;
+        }
+    }
+    let result = result.expect("the loop ends once the solver has returned");
     let cleanup = || {
         let _ = std::fs::remove_dir_all(&out);
     };
@@ -404,8 +504,11 @@ pub async fn execute(
             value,
         },
     };
-    for name in ["series.csv", "provenance.json"] {
+    for name in ["series.csv", "particles.csv", "provenance.json"] {
         let path = out.join(name);
+        if name == "particles.csv" && !path.exists() {
+            continue;
+        }
         let r = retrying(&mut lease, || {
             let (api, token, path) = (api.clone(), token.clone(), path.clone());
             async move { api.upload(run_id, &token, name, &path).await.map(|_| ()) }
@@ -429,6 +532,142 @@ pub async fn execute(
     cleanup();
     r.map(|()| Executed::Finished { run_id })
         .or_else(|e| discard(run_id, e))
+}
+
+/// Downloads the grant's checkpoints (newest first) until one has the listed hash and
+/// verifies against `plan`; returns its path and the report for `POST .../started`.
+async fn choose_checkpoint(
+    api: &Api,
+    lease: &mut Lease,
+    plan: &RunPlan,
+    checkpoints: &[CheckpointRef],
+    out: &std::path::Path,
+) -> Result<(Option<PathBuf>, AttemptStarted), WorkerError> {
+    let mut started = AttemptStarted::default();
+    if checkpoints.is_empty() {
+        return Ok((None, started));
+    }
+    let dir = out.join("resume");
+    std::fs::create_dir_all(&dir).map_err(|source| WorkerError::Io {
+        context: format!("creating {}", dir.display()),
+        source,
+    })?;
+    let run_id = lease.run_id;
+    let token = lease.token.clone();
+    for c in checkpoints {
+        let dest = dir.join(format!("ckpt-{:012}.sfck", c.step));
+        let mut backoff = Duration::from_millis(100);
+        let downloaded = loop {
+            match api
+                .download_checkpoint(run_id, &token, &c.name, &dest)
+                .await
+            {
+                Ok(hash) => {
+                    lease.renewed = Instant::now();
+                    break Ok(hash);
+                }
+                Err(WorkerError::Transport(e)) if lease.may_be_live() => {
+                    tracing::warn!(run_id, error.message = %e, retry_in = ?backoff, "retrying a download");
+                    tokio::time::sleep(backoff).await;
+                    backoff = (backoff * 2).min(Duration::from_secs(2));
+                }
+                Err(e) => break Err(e),
+            }
+        };
+        let reason = match downloaded {
+            Ok(hash) => {
+                if hash != c.blake3 {
+                    Some(format!(
+                        "the downloaded bytes hash to {hash}, not the recorded {}",
+                        c.blake3
+                    ))
+                } else {
+                    let (path, plan) = (dest.clone(), plan.clone());
+                    match tokio::task::spawn_blocking(move || {
+                        shearflow_runner::verify_checkpoint(&path, &plan)
+                    })
+                    .await
+                    {
+                        Ok(Ok(_header)) => None,
+                        Ok(Err(e)) => Some(e.to_string()),
+                        Err(e) => Some(format!("verifying failed: {e}")),
+                    }
+                }
+            }
+            Err(WorkerError::StaleLease) => return Err(WorkerError::StaleLease),
+            Err(WorkerError::Refused { status, detail }) => {
+                Some(format!("the server answered {status}: {detail}"))
+            }
+            Err(e) => Some(e.to_string()),
+        };
+        match reason {
+            None => {
+                tracing::info!(run_id, checkpoint = %c.name, step = c.step, "resuming");
+                started.resumed_from = Some(c.name.clone());
+                return Ok((Some(dest), started));
+            }
+            Some(reason) => {
+                tracing::warn!(run_id, checkpoint = %c.name, %reason, "checkpoint skipped");
+                let _ = std::fs::remove_file(&dest);
+                started.skipped.push(SkippedCheckpoint {
+                    name: c.name.clone(),
+                    reason,
+                });
+            }
+        }
+    }
+    Ok((None, started))
+}
+
+/// Uploads checkpoints in the order they were written, each once; stops (and flags the
+/// lease lost) on a stale lease. A refused upload is logged and the next one is tried.
+async fn upload_checkpoints(
+    api: Api,
+    run_id: i64,
+    token: String,
+    mut rx: mpsc::UnboundedReceiver<(CheckpointInfo, PathBuf)>,
+    lost: Arc<AtomicBool>,
+    stop: Arc<AtomicBool>,
+) {
+    while let Some((info, staged)) = rx.recv().await {
+        if lost.load(Ordering::Relaxed) {
+            let _ = std::fs::remove_file(&staged);
+            continue;
+        }
+        let name = staged
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let mut backoff = Duration::from_millis(100);
+        let mut tries = 0;
+        loop {
+            tries += 1;
+            match api
+                .upload_checkpoint(run_id, &token, &name, info.step, info.t, &staged)
+                .await
+            {
+                Ok(_) => {
+                    tracing::debug!(run_id, step = info.step, "checkpoint uploaded");
+                    break;
+                }
+                Err(WorkerError::StaleLease) => {
+                    lost.store(true, Ordering::Relaxed);
+                    stop.store(true, Ordering::Relaxed);
+                    break;
+                }
+                Err(WorkerError::Transport(e)) if tries < 5 => {
+                    tracing::warn!(run_id, error.message = %e, "checkpoint upload failed; retrying");
+                    tokio::time::sleep(backoff).await;
+                    backoff *= 2;
+                }
+                Err(e) => {
+                    tracing::warn!(run_id, step = info.step, error.message = %e, "checkpoint not stored");
+                    break;
+                }
+            }
+        }
+        let _ = std::fs::remove_file(&staged);
+    }
 }
 
 fn discard(run_id: i64, e: WorkerError) -> Result<Executed, WorkerError> {

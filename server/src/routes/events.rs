@@ -15,7 +15,7 @@ use axum::extract::{Path, State};
 use axum::http::HeaderMap;
 use axum::response::sse::{Event, KeepAlive, Sse};
 use futures_util::Stream;
-use shearflow_protocol::{ProblemDetails, RunEvent};
+use shearflow_protocol::ProblemDetails;
 use tokio::sync::broadcast;
 
 use crate::AppState;
@@ -43,9 +43,11 @@ struct Follow {
 /// Follow a run's events (server-sent events).
 ///
 /// Each event has `id` (the per-run sequence number, from 1), `event` (`state`, `progress`,
-/// `cancel_requested`, `artifact`, `end`) and `data` (the JSON of the matching schema in
-/// `RunEvent`). Reconnecting with `Last-Event-ID: N` replays everything after N. Keep-alive
-/// comments are sent while idle; the stream ends after the `end` event.
+/// `cancel_requested`, `artifact`, `end`, and for checkpoints `checkpoint`,
+/// `checkpoint_skipped`, `restored`) and `data` (the JSON of the matching schema in
+/// `RunEvent` or `CheckpointEvent`). Reconnecting with `Last-Event-ID: N` replays everything
+/// after N. Keep-alive comments are sent while idle; the stream ends after the `end` event
+/// (a resumed run's log goes on after it: reconnect with its id to follow the next attempt).
 #[utoipa::path(
     get,
     path = "/v1/runs/{id}/events",
@@ -101,7 +103,7 @@ async fn next_event(mut f: Follow) -> Option<(Result<Event, Infallible>, Follow)
     loop {
         if let Some(stored) = f.buffer.pop_front() {
             f.last = stored.seq;
-            if matches!(stored.event, RunEvent::End(_)) {
+            if stored.event.is_end() {
                 f.ended = true;
             }
             let event = Event::default()
@@ -110,14 +112,15 @@ async fn next_event(mut f: Follow) -> Option<(Result<Event, Infallible>, Follow)
                 .data(stored.event.data_json());
             return Some((Ok(event), f));
         }
-        if f.ended {
-            return None;
-        }
+        // After an `end` event the stream ends, unless the log goes on (the run was resumed
+        // after it ended: its next attempt's events follow, up to the next `end`).
         match f.state.store.events_after(f.run_id, f.last, PAGE).await {
             Ok(page) if !page.is_empty() => {
+                f.ended = false;
                 f.buffer.extend(page);
                 continue;
             }
+            Ok(_) if f.ended => return None,
             Ok(_) => {}
             Err(e) => {
                 tracing::error!(error.message = %e, run_id = f.run_id, "reading events");

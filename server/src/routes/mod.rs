@@ -4,8 +4,10 @@
 //! `Config::max_artifact_bytes`. No route has a timeout or compression layer, so the SSE
 //! stream and the lease long-poll are never cut short.
 
+mod admin;
 mod events;
 mod meta;
+mod provenance;
 mod runs;
 mod worker;
 
@@ -20,30 +22,40 @@ use crate::error::ApiError;
 
 pub(crate) use events::__path_events;
 pub(crate) use meta::{__path_healthz, __path_metrics, __path_openapi};
+pub(crate) use provenance::{__path_bundle, __path_provenance};
 pub(crate) use runs::{
     __path_artifact, __path_artifacts, __path_cancel, __path_get_run, __path_list_runs,
-    __path_provenance, __path_submit,
+    __path_resume, __path_submit,
 };
 pub(crate) use worker::{
-    __path_complete, __path_fail, __path_heartbeat, __path_lease, __path_progress, __path_release,
-    __path_upload_artifact,
+    __path_complete, __path_download_checkpoint, __path_fail, __path_heartbeat, __path_lease,
+    __path_progress, __path_release, __path_started, __path_upload_artifact,
+    __path_upload_checkpoint,
 };
 
 pub(crate) fn router(state: AppState) -> Router {
-    let uploads = Router::new().route(
-        "/v1/worker/runs/{id}/artifacts/{name}",
-        put(worker::upload_artifact),
-    );
+    let uploads = Router::new()
+        .route(
+            "/v1/worker/runs/{id}/artifacts/{name}",
+            put(worker::upload_artifact),
+        )
+        .route(
+            "/v1/worker/runs/{id}/checkpoints/{name}",
+            put(worker::upload_checkpoint).get(worker::download_checkpoint),
+        );
     let api = Router::new()
         .route("/v1/runs", post(runs::submit).get(runs::list_runs))
         .route("/v1/runs/{id}", get(runs::get_run))
         .route("/v1/runs/{id}/cancel", post(runs::cancel))
+        .route("/v1/runs/{id}/resume", post(runs::resume))
+        .route("/v1/runs/{id}/bundle", get(provenance::bundle))
         .route("/v1/runs/{id}/events", get(events::events))
         .route("/v1/runs/{id}/artifacts", get(runs::artifacts))
         .route("/v1/runs/{id}/artifacts/{name}", get(runs::artifact))
-        .route("/v1/runs/{id}/provenance", get(runs::provenance))
+        .route("/v1/runs/{id}/provenance", get(provenance::provenance))
         .route("/v1/worker/lease", post(worker::lease))
         .route("/v1/worker/runs/{id}/heartbeat", post(worker::heartbeat))
+        .route("/v1/worker/runs/{id}/started", post(worker::started))
         .route("/v1/worker/runs/{id}/progress", post(worker::progress))
         .route("/v1/worker/runs/{id}/complete", post(worker::complete))
         .route("/v1/worker/runs/{id}/fail", post(worker::fail))
@@ -51,6 +63,16 @@ pub(crate) fn router(state: AppState) -> Router {
         .route("/healthz", get(meta::healthz))
         .route("/metrics", get(meta::metrics))
         .route("/openapi.json", get(meta::openapi));
+    // The fault switch of the artifact store exists only where it was enabled at start
+    // (SHEARFLOW_FAULT_INJECTION=1); it is a test hook and not in the OpenAPI document.
+    let api = if state.blobs.faults_enabled() {
+        api.route(
+            "/v1/admin/faults",
+            put(admin::set_faults).get(admin::faults),
+        )
+    } else {
+        api
+    };
     // Bodies are read by `extract::body_bytes` with the configured limit.
     api.merge(uploads)
         .layer(DefaultBodyLimit::disable())

@@ -9,8 +9,7 @@ use axum::response::{IntoResponse, Response};
 use serde::Deserialize;
 use shearflow_api::{Case, CaseError};
 use shearflow_protocol::{
-    ArtifactList, ArtifactView, FieldProblem, ProblemDetails, RunEvent, RunLinks, RunList,
-    RunState, RunView,
+    ArtifactList, ArtifactView, FieldProblem, ProblemDetails, RunLinks, RunList, RunState, RunView,
 };
 use utoipa::IntoParams;
 
@@ -334,9 +333,12 @@ pub(crate) async fn cancel(
     Ok((StatusCode::ACCEPTED, Json(view(&state, row).await?)).into_response())
 }
 
-fn artifact_view(run_id: i64, a: &crate::store::ArtifactRow) -> ArtifactView {
+pub(crate) fn artifact_view(run_id: i64, a: &crate::store::ArtifactRow) -> ArtifactView {
     ArtifactView {
         name: a.name.clone(),
+        kind: a.kind,
+        step: a.step,
+        t: a.t,
         bytes: a.bytes,
         blake3: a.blake3.clone(),
         attempt: a.attempt,
@@ -344,7 +346,41 @@ fn artifact_view(run_id: i64, a: &crate::store::ArtifactRow) -> ArtifactView {
     }
 }
 
-/// The artifacts of a run, each with its size and BLAKE3 hash.
+/// Resume a cancelled or failed run from its newest checkpoint, as a new attempt.
+///
+/// The run goes back to the queue (`resumed` transition) and the worker that leases it gets
+/// the run's checkpoints, newest first. A queued, running or succeeded run answers 409
+/// (`not-resumable`), so repeating the request never queues it twice; a run without a
+/// checkpoint answers 409 (`no-checkpoint`).
+#[utoipa::path(
+    post,
+    path = "/v1/runs/{id}/resume",
+    tag = "runs",
+    params(("id" = i64, Path, description = "Run id")),
+    responses(
+        (status = 202, description = "Queued again", body = RunView),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Role may not resume", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 404, description = "No such run visible to this token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 409, description = "Not cancelled or failed, or no checkpoint", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn resume(
+    State(state): State<AppState>,
+    auth: Auth,
+    path: Result<Path<String>, PathRejection>,
+) -> Result<Response, ApiError> {
+    auth.require(&[Role::User, Role::Admin])?;
+    let Path(raw) = path.map_err(path_error)?;
+    let row = visible_run(&state, &auth, &raw).await?;
+    let row = state.store.resume(row.id).await?;
+    state.queued.notify_waiters();
+    state.changed(row.id);
+    Ok((StatusCode::ACCEPTED, Json(view(&state, row).await?)).into_response())
+}
+
+/// The artifacts of a run (outputs and checkpoints), each with its size and BLAKE3 hash.
 #[utoipa::path(
     get,
     path = "/v1/runs/{id}/artifacts",
@@ -372,10 +408,12 @@ pub(crate) async fn artifacts(
     }))
 }
 
-/// Download an artifact. The ETag is its BLAKE3 hash; `If-None-Match` with it gives 304.
+/// Download an artifact. The ETag is its BLAKE3 hash (`If-None-Match` with it gives 304);
+/// a single `Range` (`bytes=a-b`, `bytes=a-`, `bytes=-n`) gives 206, one past the end 416.
 ///
 /// Only names recorded for the run are served, from the path the server chose when it
-/// stored them: a name never becomes part of a file path.
+/// stored them: a name never becomes part of a file path. The stored blob is re-hashed
+/// before it is served; one that no longer matches answers 500 `artifact-corrupt`.
 #[utoipa::path(
     get,
     path = "/v1/runs/{id}/artifacts/{name}",
@@ -386,11 +424,16 @@ pub(crate) async fn artifacts(
     ),
     responses(
         (status = 200, description = "The file", content_type = "application/octet-stream",
-            headers(("ETag" = String, description = "\"blake3:<hex>\""))),
+            headers(("ETag" = String, description = "\"blake3:<hex>\""),
+                ("Accept-Ranges" = String, description = "bytes"))),
+        (status = 206, description = "The requested range", content_type = "application/octet-stream",
+            headers(("Content-Range" = String, description = "bytes first-last/size"))),
         (status = 304, description = "Unchanged (If-None-Match)"),
         (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 403, description = "Role may not read runs", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 404, description = "No such run or artifact", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 416, description = "Range not satisfiable", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 500, description = "The stored blob does not match its hash", body = ProblemDetails, content_type = "application/problem+json"),
     ),
     security(("bearer" = []), ()),
 )]
@@ -410,8 +453,64 @@ pub(crate) async fn artifact(
             row.id
         )));
     };
+    serve_artifact(&state, &headers, &found).await
+}
+
+/// A byte range of a file of `len` bytes: `Ok(None)` for the whole file (no Range, or one we
+/// ignore: other units, several ranges, bad syntax), `Err` when it names no byte of the file.
+fn byte_range(value: Option<&str>, len: u64) -> Result<Option<(u64, u64)>, ()> {
+    let Some(spec) = value.and_then(|v| v.trim().strip_prefix("bytes=")) else {
+        return Ok(None);
+    };
+    if spec.contains(',') {
+        return Ok(None);
+    }
+    let Some((a, b)) = spec.trim().split_once('-') else {
+        return Ok(None);
+    };
+    let (a, b) = (a.trim(), b.trim());
+    let num = |s: &str| {
+        (!s.is_empty() && s.bytes().all(|c| c.is_ascii_digit()))
+            .then(|| s.parse::<u64>().ok())
+            .flatten()
+    };
+    match (a.is_empty(), b.is_empty()) {
+        (true, true) => Ok(None),
+        (true, false) => {
+            let Some(n) = num(b) else { return Ok(None) };
+            if n == 0 || len == 0 {
+                return Err(());
+            }
+            Ok(Some((len - n.min(len), len - 1)))
+        }
+        (false, _) => {
+            let Some(first) = num(a) else { return Ok(None) };
+            let last = if b.is_empty() {
+                u64::MAX
+            } else {
+                match num(b) {
+                    Some(l) if l >= first => l,
+                    _ => return Ok(None),
+                }
+            };
+            if first >= len {
+                return Err(());
+            }
+            Ok(Some((first, last.min(len - 1))))
+        }
+    }
+}
+
+/// Serves a stored artifact: ETag, `If-None-Match`, `Range`/`If-Range`, after checking the
+/// blob against its hash.
+pub(crate) async fn serve_artifact(
+    state: &AppState,
+    headers: &HeaderMap,
+    found: &crate::store::ArtifactRow,
+) -> Result<Response, ApiError> {
     let etag = format!("\"{}\"", found.blake3);
-    let etag_value = HeaderValue::from_str(&etag).expect("ascii hash");
+    let etag_value = HeaderValue::from_str(&etag)
+        .map_err(|_| ApiError::Internal(format!("stored hash {:?}", found.blake3)))?;
     if headers
         .get(header::IF_NONE_MATCH)
         .and_then(|v| v.to_str().ok())
@@ -421,22 +520,74 @@ pub(crate) async fn artifact(
         response.headers_mut().insert(header::ETAG, etag_value);
         return Ok(response);
     }
-    let path = state.config.artifacts_dir().join(&found.stored_as);
-    let file = tokio::fs::File::open(&path)
+    let path = state.blobs.verify(&found.stored_as, &found.blake3).await?;
+    let len = found.bytes;
+    // If-Range with another validator: the whole file.
+    let if_range_ok = headers
+        .get(header::IF_RANGE)
+        .and_then(|v| v.to_str().ok())
+        .is_none_or(|v| v.trim() == etag);
+    let range_header = headers.get(header::RANGE).and_then(|v| v.to_str().ok());
+    let range = if if_range_ok {
+        match byte_range(range_header, len) {
+            Ok(r) => r,
+            Err(()) => {
+                let mut response = ApiError::RangeNotSatisfiable(format!(
+                    "{:?} names no byte of {} ({len} bytes)",
+                    range_header.unwrap_or(""),
+                    found.name
+                ))
+                .into_response();
+                let h = response.headers_mut();
+                h.insert(
+                    header::CONTENT_RANGE,
+                    HeaderValue::from_str(&format!("bytes */{len}")).expect("ascii"),
+                );
+                h.insert(header::ETAG, etag_value);
+                return Ok(response);
+            }
+        }
+    } else {
+        None
+    };
+    let (first, count) = match range {
+        Some((a, b)) => (a, b - a + 1),
+        None => (0, len),
+    };
+    let mut file = tokio::fs::File::open(&path)
         .await
         .map_err(|e| ApiError::Internal(format!("opening {}: {e}", path.display())))?;
-    let stream = futures_util::stream::unfold(file, |mut file| async move {
+    if first > 0 {
+        use tokio::io::AsyncSeekExt;
+        file.seek(std::io::SeekFrom::Start(first))
+            .await
+            .map_err(|e| ApiError::Internal(format!("seeking {}: {e}", path.display())))?;
+    }
+    let stream = futures_util::stream::unfold((file, count), |(mut file, left)| async move {
         use tokio::io::AsyncReadExt;
-        let mut buf = vec![0u8; 64 * 1024];
+        if left == 0 {
+            return None;
+        }
+        let mut buf = vec![0u8; (64 * 1024).min(left as usize)];
         match file.read(&mut buf).await {
-            Ok(0) => None,
+            Ok(0) => Some((
+                Err(std::io::Error::new(
+                    std::io::ErrorKind::UnexpectedEof,
+                    "the artifact is shorter than recorded",
+                )),
+                (file, 0),
+            )),
             Ok(n) => {
                 buf.truncate(n);
-                Some((Ok::<_, std::io::Error>(axum::body::Bytes::from(buf)), file))
+                Some((
+                    Ok::<_, std::io::Error>(axum::body::Bytes::from(buf)),
+                    (file, left - n as u64),
+                ))
             }
-            Err(e) => Some((Err(e), file)),
+            Err(e) => Some((Err(e), (file, 0))),
         }
     });
+    let name = &found.name;
     let content_type = if name.ends_with(".json") {
         "application/json"
     } else if name.ends_with(".csv") {
@@ -448,78 +599,38 @@ pub(crate) async fn artifact(
     let h = response.headers_mut();
     h.insert(header::ETAG, etag_value);
     h.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
-    h.insert(header::CONTENT_LENGTH, HeaderValue::from(found.bytes));
+    h.insert(header::CONTENT_LENGTH, HeaderValue::from(count));
+    h.insert(header::ACCEPT_RANGES, HeaderValue::from_static("bytes"));
+    if let Some((a, b)) = range {
+        *response.status_mut() = StatusCode::PARTIAL_CONTENT;
+        response.headers_mut().insert(
+            header::CONTENT_RANGE,
+            HeaderValue::from_str(&format!("bytes {a}-{b}/{len}")).expect("ascii"),
+        );
+    }
     Ok(response)
 }
 
-/// Provenance of a run: the platform's record (owner, case hash, every attempt with its
-/// worker and host, every state transition with its time and reason) and the solver's
-/// `provenance.json` once uploaded (build, host, threads, times, output hashes).
-#[utoipa::path(
-    get,
-    path = "/v1/runs/{id}/provenance",
-    tag = "runs",
-    params(("id" = i64, Path, description = "Run id")),
-    responses(
-        (status = 200, description = "The provenance", body = Object),
-        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
-        (status = 403, description = "Role may not read runs", body = ProblemDetails, content_type = "application/problem+json"),
-        (status = 404, description = "No such run visible to this token", body = ProblemDetails, content_type = "application/problem+json"),
-    ),
-    security(("bearer" = []), ()),
-)]
-pub(crate) async fn provenance(
-    State(state): State<AppState>,
-    auth: Auth,
-    path: Result<Path<String>, PathRejection>,
-) -> Result<Json<serde_json::Value>, ApiError> {
-    auth.require(&[Role::User, Role::Admin])?;
-    let Path(raw) = path.map_err(path_error)?;
-    let row = visible_run(&state, &auth, &raw).await?;
-    let id = row.id;
-    let mut transitions = Vec::new();
-    let mut after = 0;
-    loop {
-        let page = state.store.events_after(id, after, 1000).await?;
-        let Some(last) = page.last() else { break };
-        after = last.seq;
-        transitions.extend(page.into_iter().filter_map(|e| match e.event {
-            RunEvent::State(change) => Some(change),
-            _ => None,
-        }));
+#[cfg(test)]
+mod tests {
+    use super::byte_range;
+
+    #[test]
+    fn ranges() {
+        assert_eq!(byte_range(None, 10), Ok(None));
+        assert_eq!(byte_range(Some("bytes=0-3"), 10), Ok(Some((0, 3))));
+        assert_eq!(byte_range(Some("bytes=4-"), 10), Ok(Some((4, 9))));
+        assert_eq!(byte_range(Some("bytes=5-100"), 10), Ok(Some((5, 9))));
+        assert_eq!(byte_range(Some("bytes=-3"), 10), Ok(Some((7, 9))));
+        assert_eq!(byte_range(Some("bytes=-30"), 10), Ok(Some((0, 9))));
+        assert_eq!(byte_range(Some("bytes=10-"), 10), Err(()));
+        assert_eq!(byte_range(Some("bytes=-0"), 10), Err(()));
+        assert_eq!(byte_range(Some("bytes=0-0"), 0), Err(()));
+        // Ignored: the whole file.
+        assert_eq!(byte_range(Some("bytes=3-1"), 10), Ok(None));
+        assert_eq!(byte_range(Some("bytes=0-1,4-5"), 10), Ok(None));
+        assert_eq!(byte_range(Some("items=0-1"), 10), Ok(None));
+        assert_eq!(byte_range(Some("bytes=x-"), 10), Ok(None));
+        assert_eq!(byte_range(Some("bytes=+1-2"), 10), Ok(None));
     }
-    let solver = match state
-        .store
-        .artifacts(id)
-        .await?
-        .into_iter()
-        .find(|a| a.name == "provenance.json")
-    {
-        Some(a) => {
-            let path = state.config.artifacts_dir().join(&a.stored_as);
-            let text = tokio::fs::read_to_string(&path)
-                .await
-                .map_err(|e| ApiError::Internal(format!("reading {}: {e}", path.display())))?;
-            serde_json::from_str(&text).unwrap_or(serde_json::Value::Null)
-        }
-        None => serde_json::Value::Null,
-    };
-    let case: serde_json::Value =
-        serde_json::from_str(&row.case_json).unwrap_or(serde_json::Value::Null);
-    let platform = serde_json::json!({
-        "run": id,
-        "owner": row.owner,
-        "case": case,
-        "case_hash": row.case_hash,
-        "state": row.state,
-        "outcome": row.outcome,
-        "attempts": state.store.attempts(id).await?,
-        "transitions": transitions,
-        "server_version": env!("CARGO_PKG_VERSION"),
-    });
-    Ok(Json(serde_json::json!({
-        "format": "shearflow-run-provenance/1",
-        "platform": platform,
-        "solver": solver,
-    })))
 }

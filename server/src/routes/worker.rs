@@ -5,26 +5,25 @@
 use std::time::Duration;
 
 use axum::Json;
-use axum::body::Body;
-use axum::extract::rejection::PathRejection;
-use axum::extract::{Path, Request, State};
+use axum::extract::rejection::{PathRejection, QueryRejection};
+use axum::extract::{Path, Query, Request, State};
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
-use futures_util::StreamExt;
+use serde::Deserialize;
 use shearflow_protocol::{
-    Accepted, ArtifactView, CONTENT_HASH_HEADER, CompleteRequest, FailReason, FailRequest,
-    Heartbeat, HeartbeatReply, LEASE_TOKEN_HEADER, LeaseGrant, LeaseRequest, ProblemDetails,
-    ProgressBatch, RunOutcome, RunState, WorkerOutcome,
+    Accepted, ArtifactKind, ArtifactView, AttemptStarted, CONTENT_HASH_HEADER, CompleteRequest,
+    FailReason, FailRequest, Heartbeat, HeartbeatReply, LEASE_TOKEN_HEADER, LeaseGrant,
+    LeaseRequest, ProblemDetails, ProgressBatch, RunOutcome, RunState, WorkerOutcome,
 };
-use tokio::io::AsyncWriteExt;
+use utoipa::IntoParams;
 
 use crate::AppState;
-use crate::auth::{Auth, random_hex};
+use crate::auth::Auth;
 use crate::clock::rfc3339;
 use crate::error::ApiError;
 use crate::extract::JsonBody;
 use crate::routes::run_id;
-use crate::routes::runs::path_error;
+use crate::routes::runs::{artifact_view, path_error, serve_artifact};
 use crate::store::{ArtifactRow, Finish, LeaseState, Role};
 
 /// Longest lease long-poll.
@@ -93,7 +92,11 @@ pub(crate) async fn lease(
         let notified = state.queued.notified();
         tokio::pin!(notified);
         notified.as_mut().enable();
-        if let Some(claim) = state.store.claim(&req.worker_id, &req.host, ttl).await? {
+        let claim = state
+            .store
+            .claim(&req.worker_id, &req.host, req.worker_info.as_ref(), ttl)
+            .await?;
+        if let Some(claim) = claim {
             state.metrics.lease_granted();
             state.changed(claim.run_id);
             let case = serde_json::from_str(&claim.case_json)
@@ -106,6 +109,7 @@ pub(crate) async fn lease(
                 lease_ttl_ms: ttl.as_millis() as u64,
                 heartbeat_interval_ms: state.config.heartbeat_interval.as_millis() as u64,
                 case,
+                checkpoints: claim.checkpoints,
             };
             return Ok(Json(grant).into_response());
         }
@@ -216,10 +220,11 @@ pub(crate) fn valid_artifact_name(name: &str) -> bool {
             .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'))
 }
 
-/// Upload an artifact (the raw bytes), with its BLAKE3 hash in `content-blake3`.
+/// Upload an output (the raw bytes), with its BLAKE3 hash in `content-blake3`.
 ///
-/// The server streams the body to a temporary file, checks the hash, moves it into the
-/// attempt's own folder and registers it under the lease; a stale lease registers nothing.
+/// The server streams the body into its content-addressed store (temporary file, fsync,
+/// hash check, rename), then registers it under the lease; a stale lease registers nothing.
+/// A full or read-only data directory answers 507 and stores nothing.
 #[utoipa::path(
     put,
     path = "/v1/worker/runs/{id}/artifacts/{name}",
@@ -240,6 +245,7 @@ pub(crate) fn valid_artifact_name(name: &str) -> bool {
         (status = 409, description = "Stale lease: stop and discard", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 413, description = "Larger than the server accepts", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 422, description = "Bad name, or the hash does not match", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 507, description = "The artifact store is full or refuses writes; nothing was stored", body = ProblemDetails, content_type = "application/problem+json"),
     ),
     security(("bearer" = []), ()),
 )]
@@ -251,7 +257,90 @@ pub(crate) async fn upload_artifact(
 ) -> Result<Json<ArtifactView>, ApiError> {
     worker_auth(&auth)?;
     let Path((raw, name)) = path.map_err(path_error)?;
-    let id = run_id(&raw)?;
+    store_upload(&state, &raw, name, ArtifactKind::Output, None, req).await
+}
+
+/// Step and simulated time of an uploaded checkpoint.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct CheckpointQuery {
+    /// The step the checkpoint holds the state after.
+    step: String,
+    /// The simulated time it holds.
+    t: String,
+}
+
+/// Upload a checkpoint (`ckpt-{step:012}.sfck`), with its BLAKE3 hash in `content-blake3`.
+///
+/// Stored like an output, registered as a checkpoint of the attempt and announced as a
+/// `checkpoint` event; only the newest few of the run are kept.
+#[utoipa::path(
+    put,
+    path = "/v1/worker/runs/{id}/checkpoints/{name}",
+    tag = "worker",
+    request_body(content = Vec<u8>, content_type = "application/octet-stream"),
+    params(
+        ("id" = i64, Path, description = "Run id"),
+        ("name" = String, Path, description = "Checkpoint name: 1 to 128 of [A-Za-z0-9._-], starting with a letter or digit"),
+        ("lease-token" = String, Header, description = "The lease token"),
+        ("content-blake3" = String, Header, description = "blake3:<hex> of the body"),
+        CheckpointQuery,
+    ),
+    responses(
+        (status = 200, description = "Stored", body = ArtifactView),
+        (status = 400, description = "No lease token or hash header, bad step or t", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Not a worker token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 409, description = "Stale lease: stop and discard", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 413, description = "Larger than the server accepts", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 422, description = "Bad name, or the hash does not match", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 507, description = "The artifact store is full or refuses writes; nothing was stored", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn upload_checkpoint(
+    State(state): State<AppState>,
+    auth: Auth,
+    path: Result<Path<(String, String)>, PathRejection>,
+    query: Result<Query<CheckpointQuery>, QueryRejection>,
+    req: Request,
+) -> Result<Json<ArtifactView>, ApiError> {
+    worker_auth(&auth)?;
+    let Path((raw, name)) = path.map_err(path_error)?;
+    let Query(q) = query.map_err(|e| ApiError::bad_request(e.body_text()))?;
+    let step = q
+        .step
+        .parse::<u64>()
+        .ok()
+        .filter(|s| *s <= i64::MAX as u64)
+        .ok_or_else(|| ApiError::bad_request(format!("step {:?} is not a step count", q.step)))?;
+    let t =
+        q.t.parse::<f64>()
+            .ok()
+            .filter(|t| t.is_finite())
+            .ok_or_else(|| ApiError::bad_request(format!("t {:?} is not a finite number", q.t)))?;
+    store_upload(
+        &state,
+        &raw,
+        name,
+        ArtifactKind::Checkpoint,
+        Some((step, t)),
+        req,
+    )
+    .await
+}
+
+async fn store_upload(
+    state: &AppState,
+    raw: &str,
+    name: String,
+    kind: ArtifactKind,
+    checkpoint: Option<(u64, f64)>,
+    req: Request,
+) -> Result<Json<ArtifactView>, ApiError> {
+    let id = run_id(raw)?;
     let token = lease_token(req.headers())?;
     if !valid_artifact_name(&name) {
         return Err(ApiError::invalid_body(
@@ -269,87 +358,169 @@ pub(crate) async fn upload_artifact(
         .ok_or_else(|| ApiError::bad_request("the content-blake3 header is required"))?;
     // Cheap fence first, so a stale worker does not even upload; the registration below is
     // fenced again in its own transaction.
-    let run = state
-        .store
-        .run(id)
-        .await?
-        .ok_or(ApiError::NotFound(format!("no run {id}")))?;
-    let attempt = run.attempt;
     state
         .store
         .heartbeat(id, &token, state.config.lease_ttl)
         .await?;
-
-    let dir = state.config.artifacts_dir();
-    let tmp_dir = dir.join("tmp");
-    let internal =
-        |what: String| move |e: std::io::Error| ApiError::Internal(format!("{what}: {e}"));
-    tokio::fs::create_dir_all(&tmp_dir)
+    let gate = state.blobs.hold().await;
+    let blob = match state
+        .blobs
+        .put(req.into_body(), &claimed, state.config.max_artifact_bytes)
         .await
-        .map_err(internal(format!("creating {}", tmp_dir.display())))?;
-    let tmp = tmp_dir.join(format!("{id}-{attempt}-{}", random_hex(8)));
-    let result = receive(req.into_body(), &tmp, state.config.max_artifact_bytes).await;
-    let (bytes, hash) = match result {
-        Ok(x) => x,
+    {
+        Ok(blob) => blob,
         Err(e) => {
-            let _ = tokio::fs::remove_file(&tmp).await;
-            return Err(e);
+            state.metrics.artifact_write_failed();
+            return Err(e.into());
         }
     };
-    if hash != claimed {
-        let _ = tokio::fs::remove_file(&tmp).await;
-        return Err(ApiError::Unprocessable {
-            detail: format!("the body hashes to {hash}, not {claimed}"),
-            problems: Vec::new(),
-            kind: "hash-mismatch",
-        });
-    }
-    let stored_as = format!("{id}/{attempt}/{name}");
-    let final_dir = dir.join(format!("{id}/{attempt}"));
-    tokio::fs::create_dir_all(&final_dir)
-        .await
-        .map_err(internal(format!("creating {}", final_dir.display())))?;
-    tokio::fs::rename(&tmp, dir.join(&stored_as))
-        .await
-        .map_err(internal(format!("storing {stored_as}")))?;
-    let row = ArtifactRow {
-        name: name.clone(),
-        attempt,
-        bytes,
-        blake3: hash,
-        stored_as,
+    // The solver's provenance.json is also kept in the attempt's record.
+    let solver_provenance = if kind == ArtifactKind::Output && name == "provenance.json" {
+        let path = state.blobs.path_of(&blob.stored_as)?;
+        tokio::fs::read_to_string(&path)
+            .await
+            .ok()
+            .filter(|text| serde_json::from_str::<serde_json::Value>(text).is_ok())
+    } else {
+        None
     };
-    state.store.register_artifact(id, &token, &row).await?;
-    state.changed(id);
-    Ok(Json(ArtifactView {
-        href: format!("/v1/runs/{id}/artifacts/{name}"),
+    let row = ArtifactRow {
         name,
-        bytes,
-        blake3: row.blake3,
-        attempt,
-    }))
+        kind,
+        step: checkpoint.map(|c| c.0),
+        t: checkpoint.map(|c| c.1),
+        attempt: 0,
+        bytes: blob.bytes,
+        blake3: blob.blake3,
+        stored_as: blob.stored_as,
+    };
+    let registered = state
+        .store
+        .register_artifact(
+            id,
+            &token,
+            &row,
+            state.config.keep_checkpoints,
+            solver_provenance.as_deref(),
+        )
+        .await;
+    drop(gate);
+    let registered = match registered {
+        Ok(r) => r,
+        Err(e) => {
+            // Not registered: the blob may be orphaned (unless another record shares it).
+            state
+                .blobs
+                .remove_unreferenced(&state.store, std::slice::from_ref(&row.stored_as))
+                .await;
+            return Err(e.into());
+        }
+    };
+    state
+        .blobs
+        .remove_unreferenced(&state.store, &registered.unreferenced)
+        .await;
+    state.changed(id);
+    let attempt = state.store.run(id).await?.map_or(0, |r| r.attempt);
+    Ok(Json(artifact_view(id, &ArtifactRow { attempt, ..row })))
 }
 
-/// Streams `body` into `path` (fsynced), returning its size and hash.
-async fn receive(body: Body, path: &std::path::Path, max: u64) -> Result<(u64, String), ApiError> {
-    let internal = |e: std::io::Error| ApiError::Internal(format!("writing an upload: {e}"));
-    let mut file = tokio::fs::File::create(path).await.map_err(internal)?;
-    let mut hasher = blake3::Hasher::new();
-    let mut bytes = 0u64;
-    let mut stream = body.into_data_stream();
-    while let Some(chunk) = stream.next().await {
-        let chunk = chunk.map_err(|e| ApiError::bad_request(format!("reading the upload: {e}")))?;
-        bytes += chunk.len() as u64;
-        if bytes > max {
-            return Err(ApiError::PayloadTooLarge(format!(
-                "artifacts may be at most {max} bytes"
-            )));
-        }
-        hasher.update(&chunk);
-        file.write_all(&chunk).await.map_err(internal)?;
+/// Download one of the run's checkpoints under the lease (to resume from it).
+///
+/// Served like `GET /v1/runs/{id}/artifacts/{name}` (ETag, Range), after the stored blob is
+/// checked against its hash: a corrupt one answers 500 `artifact-corrupt`, never the bytes.
+#[utoipa::path(
+    get,
+    path = "/v1/worker/runs/{id}/checkpoints/{name}",
+    tag = "worker",
+    params(
+        ("id" = i64, Path, description = "Run id"),
+        ("name" = String, Path, description = "Checkpoint name"),
+        ("lease-token" = String, Header, description = "The lease token"),
+    ),
+    responses(
+        (status = 200, description = "The checkpoint", content_type = "application/octet-stream",
+            headers(("ETag" = String, description = "\"blake3:<hex>\""))),
+        (status = 206, description = "Part of it (Range)", content_type = "application/octet-stream"),
+        (status = 304, description = "Unchanged (If-None-Match)"),
+        (status = 400, description = "No lease token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Not a worker token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 404, description = "No such run or checkpoint", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 409, description = "Stale lease", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 416, description = "Range not satisfiable", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 500, description = "The stored blob does not match its hash", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn download_checkpoint(
+    State(state): State<AppState>,
+    auth: Auth,
+    headers: HeaderMap,
+    path: Result<Path<(String, String)>, PathRejection>,
+) -> Result<Response, ApiError> {
+    worker_auth(&auth)?;
+    let Path((raw, name)) = path.map_err(path_error)?;
+    let id = run_id(&raw)?;
+    let token = lease_token(&headers)?;
+    state
+        .store
+        .heartbeat(id, &token, state.config.lease_ttl)
+        .await?;
+    let found = state
+        .store
+        .artifacts(id)
+        .await?
+        .into_iter()
+        .find(|a| a.name == name && a.kind == ArtifactKind::Checkpoint)
+        .ok_or_else(|| ApiError::NotFound(format!("run {id} has no checkpoint {name:?}")))?;
+    serve_artifact(&state, &headers, &found).await
+}
+
+/// Say what the attempt starts from: the checkpoint it resumed from (after checking its hash
+/// and verifying it) and the ones it passed over, with the reasons. Appends a `restored`
+/// event and a `checkpoint_skipped` event per skipped checkpoint.
+#[utoipa::path(
+    post,
+    path = "/v1/worker/runs/{id}/started",
+    tag = "worker",
+    request_body = AttemptStarted,
+    params(
+        ("id" = i64, Path, description = "Run id"),
+        ("lease-token" = String, Header, description = "The lease token"),
+    ),
+    responses(
+        (status = 200, description = "Recorded", body = Accepted),
+        (status = 400, description = "No lease token, or not JSON", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Not a worker token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 409, description = "Stale lease", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 415, description = "Not application/json", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 422, description = "Names a checkpoint the run does not have", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn started(
+    State(state): State<AppState>,
+    auth: Auth,
+    headers: HeaderMap,
+    path: Result<Path<String>, PathRejection>,
+    JsonBody(req): JsonBody<AttemptStarted>,
+) -> Result<Json<Accepted>, ApiError> {
+    worker_auth(&auth)?;
+    let Path(raw) = path.map_err(path_error)?;
+    let id = run_id(&raw)?;
+    let token = lease_token(&headers)?;
+    if req.skipped.len() > 1000 {
+        return Err(ApiError::invalid_body(
+            "/skipped".into(),
+            "at most 1000 skipped checkpoints".into(),
+        ));
     }
-    file.sync_all().await.map_err(internal)?;
-    Ok((bytes, format!("blake3:{}", hasher.finalize().to_hex())))
+    let lease = state.store.attempt_started(id, &token, &req).await?;
+    state.changed(id);
+    Ok(accepted(lease))
 }
 
 /// The solver's run ended: `completed` (needs `series.csv` and `provenance.json` uploaded)

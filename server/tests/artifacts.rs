@@ -1,0 +1,649 @@
+//! The artifact store, checkpoints, resume, provenance and the SSE keep-alive, over HTTP
+//! against a server in this process (port 0, a real SQLite file in a temp dir). The worker is
+//! played by the test, so every case (a corrupt blob, a full disk) is reached exactly; the
+//! end-to-end runs with the real worker are in `cli/tests/checkpoints.rs`.
+
+use std::io::Read;
+use std::time::{Duration, Instant};
+
+use futures_util::StreamExt;
+use shearflow_protocol::{
+    ArtifactKind, ArtifactList, ArtifactView, LeaseGrant, LogEvent, ProblemDetails, RunState,
+    RunView, SseParser,
+};
+use shearflow_server::{Config, Server};
+
+fn case() -> String {
+    r#"{"name":"ckpt","domain":{"lx":0.5,"ly":1.0,"lz":0.5},"flow":{"re":0.5},
+        "fluid":{"model":"giesekus","de":1.0,"alpha":0.2,"eta_r":0.091},
+        "numerics":{"cells":8},"run":{"t_end":1.0,"sample_every":0.1}}"#
+        .to_string()
+}
+
+fn blake3_of(data: &[u8]) -> String {
+    format!("blake3:{}", blake3::hash(data).to_hex())
+}
+
+struct Running {
+    url: String,
+    http: reqwest::Client,
+    data: tempfile::TempDir,
+    _task: tokio::task::JoinHandle<()>,
+}
+
+async fn start(configure: impl FnOnce(&mut Config)) -> Running {
+    let data = tempfile::tempdir().unwrap();
+    let mut config = Config::new(data.path().to_path_buf(), "127.0.0.1:0".parse().unwrap());
+    configure(&mut config);
+    let server = Server::build(config).await.unwrap();
+    let url = server.url();
+    let task = tokio::spawn(async move {
+        server.run_until(std::future::pending()).await.unwrap();
+    });
+    Running {
+        url,
+        http: reqwest::Client::new(),
+        data,
+        _task: task,
+    }
+}
+
+impl Running {
+    fn req(&self, method: reqwest::Method, path: &str) -> reqwest::RequestBuilder {
+        self.http.request(method, format!("{}{path}", self.url))
+    }
+
+    async fn submit(&self) -> RunView {
+        let r = self
+            .req(reqwest::Method::POST, "/v1/runs")
+            .header("content-type", "application/json")
+            .body(case())
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 202);
+        r.json().await.unwrap()
+    }
+
+    async fn lease(&self) -> LeaseGrant {
+        let r = self
+            .req(reqwest::Method::POST, "/v1/worker/lease")
+            .json(&serde_json::json!({"worker_id": "t", "host": "h", "wait_ms": 5000}))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        r.json().await.unwrap()
+    }
+
+    async fn put(&self, path: &str, token: &str, data: &[u8], hash: &str) -> reqwest::Response {
+        self.req(reqwest::Method::PUT, path)
+            .header("lease-token", token)
+            .header("content-blake3", hash)
+            .body(data.to_vec())
+            .send()
+            .await
+            .unwrap()
+    }
+
+    async fn checkpoint(&self, g: &LeaseGrant, step: u64, data: &[u8]) -> reqwest::Response {
+        let path = format!(
+            "/v1/worker/runs/{}/checkpoints/ckpt-{step:012}.sfck?step={step}&t={}",
+            g.run_id,
+            step as f64 * 0.01
+        );
+        self.put(&path, &g.lease_token, data, &blake3_of(data))
+            .await
+    }
+
+    async fn post(&self, path: &str, token: &str, body: serde_json::Value) -> reqwest::Response {
+        self.req(reqwest::Method::POST, path)
+            .header("lease-token", token)
+            .json(&body)
+            .send()
+            .await
+            .unwrap()
+    }
+
+    async fn artifacts(&self, id: i64) -> Vec<ArtifactView> {
+        let list: ArtifactList = self
+            .req(reqwest::Method::GET, &format!("/v1/runs/{id}/artifacts"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        list.artifacts
+    }
+
+    async fn get_bytes(&self, path: &str) -> (u16, reqwest::header::HeaderMap, Vec<u8>) {
+        let r = self.req(reqwest::Method::GET, path).send().await.unwrap();
+        let status = r.status().as_u16();
+        let headers = r.headers().clone();
+        (status, headers, r.bytes().await.unwrap().to_vec())
+    }
+
+    /// Every event of the run's log so far (a replay that stops when nothing new comes).
+    async fn log(&self, id: i64) -> Vec<(String, String)> {
+        let r = self
+            .req(reqwest::Method::GET, &format!("/v1/runs/{id}/events"))
+            .send()
+            .await
+            .unwrap();
+        let mut body = r.bytes_stream();
+        let mut parser = SseParser::default();
+        let mut out = Vec::new();
+        while let Ok(Some(Ok(chunk))) =
+            tokio::time::timeout(Duration::from_millis(300), body.next()).await
+        {
+            for m in parser.feed(&chunk) {
+                LogEvent::from_parts(&m.event, &m.data).expect("every logged event parses");
+                out.push((m.event, m.data));
+            }
+        }
+        out
+    }
+}
+
+fn checkpoint_bytes(step: u64) -> Vec<u8> {
+    let mut data = format!("SHFLCKPT test checkpoint of step {step}\n").into_bytes();
+    data.resize(4096 + step as usize, b'x');
+    data
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sse_sends_keep_alive_comments() {
+    let s = start(|c| c.keep_alive = Duration::from_millis(50)).await;
+    let run = s.submit().await;
+    let r = s
+        .req(reqwest::Method::GET, &format!("/v1/runs/{}/events", run.id))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let mut body = r.bytes_stream();
+    let mut parser = SseParser::default();
+    let started = Instant::now();
+    let mut events = 0;
+    while parser.comments < 3 {
+        assert!(
+            started.elapsed() < Duration::from_secs(10),
+            "only {} keep-alive comments in 10 s",
+            parser.comments
+        );
+        let chunk = tokio::time::timeout(Duration::from_secs(10), body.next())
+            .await
+            .expect("the idle stream sends something")
+            .expect("the stream stays open")
+            .unwrap();
+        events += parser.feed(&chunk).len();
+    }
+    // The submission's state event, then only comments while the run waits.
+    assert_eq!(events, 1);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn checkpoints_are_registered_pruned_served_and_checked() {
+    let s = start(|c| {
+        c.fault_injection = true;
+        c.keep_checkpoints = 3;
+    })
+    .await;
+    let run = s.submit().await;
+    let g = s.lease().await;
+    assert_eq!(g.run_id, run.id);
+    assert!(g.checkpoints.is_empty());
+    let id = run.id;
+
+    // A wrong hash: 422, nothing stored.
+    let data = checkpoint_bytes(10);
+    let path = format!("/v1/worker/runs/{id}/checkpoints/ckpt-000000000010.sfck?step=10&t=0.1");
+    let r = s
+        .put(&path, &g.lease_token, &data, &blake3_of(b"other"))
+        .await;
+    assert_eq!(r.status(), 422);
+    let p: ProblemDetails = r.json().await.unwrap();
+    assert_eq!(p.kind, "/problems/hash-mismatch");
+    assert!(s.artifacts(id).await.is_empty());
+    // Bad step: 400.
+    let bad = format!("/v1/worker/runs/{id}/checkpoints/ckpt-x.sfck?step=-1&t=0.1");
+    assert_eq!(
+        s.put(&bad, &g.lease_token, &data, &blake3_of(&data))
+            .await
+            .status(),
+        400
+    );
+
+    // Five checkpoints; the newest three are kept, their blobs and only theirs on disk.
+    for step in [10, 20, 30, 40, 50] {
+        let r = s.checkpoint(&g, step, &checkpoint_bytes(step)).await;
+        assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
+    }
+    let list = s.artifacts(id).await;
+    let steps: Vec<_> = list.iter().filter_map(|a| a.step).collect();
+    assert_eq!(steps, [30, 40, 50]);
+    assert!(list.iter().all(|a| a.kind == ArtifactKind::Checkpoint));
+    let blobs = walk(&s.data.path().join("artifacts/blobs"));
+    assert_eq!(blobs.len(), 3, "{blobs:?}");
+    let events = s.log(id).await;
+    let announced: Vec<_> = events.iter().filter(|(k, _)| k == "checkpoint").collect();
+    assert_eq!(announced.len(), 5);
+    assert!(announced[4].1.contains("\"step\":50"), "{:?}", announced[4]);
+
+    // Downloads: ETag, 304, Range, 416, and bytes that match the listed hash.
+    let newest = list.iter().find(|a| a.step == Some(50)).unwrap();
+    let (status, headers, body) = s.get_bytes(&newest.href).await;
+    assert_eq!(status, 200);
+    assert_eq!(blake3_of(&body), newest.blake3);
+    assert_eq!(headers["etag"], format!("\"{}\"", newest.blake3));
+    assert_eq!(headers["accept-ranges"], "bytes");
+    let r = s
+        .req(reqwest::Method::GET, &newest.href)
+        .header("if-none-match", format!("\"{}\"", newest.blake3))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 304);
+    let r = s
+        .req(reqwest::Method::GET, &newest.href)
+        .header("range", "bytes=5-12")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 206);
+    assert_eq!(
+        r.headers()["content-range"],
+        format!("bytes 5-12/{}", body.len())
+    );
+    assert_eq!(r.bytes().await.unwrap().as_ref(), &body[5..=12]);
+    let r = s
+        .req(reqwest::Method::GET, &newest.href)
+        .header("range", "bytes=-4")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 206);
+    assert_eq!(r.bytes().await.unwrap().as_ref(), &body[body.len() - 4..]);
+    let r = s
+        .req(reqwest::Method::GET, &newest.href)
+        .header("range", format!("bytes={}-", body.len()))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 416);
+    assert_eq!(
+        r.headers()["content-range"],
+        format!("bytes */{}", body.len())
+    );
+    assert_eq!(r.headers()["content-type"], "application/problem+json");
+
+    // The disk fills up: 507 with the reason, nothing stored, the earlier ones intact.
+    let fault = |f: serde_json::Value| {
+        s.req(reqwest::Method::PUT, "/v1/admin/faults")
+            .json(&serde_json::json!({ "artifact_writes": f }))
+            .send()
+    };
+    assert_eq!(
+        fault(serde_json::json!("full")).await.unwrap().status(),
+        200
+    );
+    let r = s.checkpoint(&g, 60, &checkpoint_bytes(60)).await;
+    assert_eq!(r.status(), 507);
+    assert_eq!(r.headers()["content-type"], "application/problem+json");
+    let p: ProblemDetails = r.json().await.unwrap();
+    assert_eq!(p.kind, "/problems/storage-full");
+    assert!(p.detail.contains("No space left on device"), "{p:?}");
+    assert_eq!(
+        fault(serde_json::json!("read_only"))
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    let r = s.checkpoint(&g, 60, &checkpoint_bytes(60)).await;
+    assert_eq!(r.status(), 507);
+    let p: ProblemDetails = r.json().await.unwrap();
+    assert_eq!(p.kind, "/problems/storage-unwritable");
+    assert!(p.detail.contains("Read-only file system"), "{p:?}");
+    assert_eq!(fault(serde_json::Value::Null).await.unwrap().status(), 200);
+    assert_eq!(s.artifacts(id).await, list, "nothing earlier lost");
+    for a in &list {
+        let (status, _, body) = s.get_bytes(&a.href).await;
+        assert_eq!(status, 200);
+        assert_eq!(blake3_of(&body), a.blake3);
+    }
+    assert!(walk(&s.data.path().join("artifacts/tmp")).is_empty());
+
+    // A flipped byte in the newest blob: never served, neither to users nor to workers.
+    let blob = s
+        .data
+        .path()
+        .join("artifacts/blobs")
+        .join(&newest.blake3[7..9])
+        .join(&newest.blake3[7..]);
+    let mut bytes = std::fs::read(&blob).unwrap();
+    bytes[100] ^= 0x01;
+    std::fs::write(&blob, bytes).unwrap();
+    let (status, headers, body) = s.get_bytes(&newest.href).await;
+    assert_eq!(status, 500);
+    assert_eq!(headers["content-type"], "application/problem+json");
+    let p: ProblemDetails = serde_json::from_slice(&body).unwrap();
+    assert_eq!(p.kind, "/problems/artifact-corrupt");
+    let r = s
+        .req(
+            reqwest::Method::GET,
+            &format!("/v1/worker/runs/{id}/checkpoints/{}", newest.name),
+        )
+        .header("lease-token", &g.lease_token)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 500);
+
+    // The worker goes; the next lease lists the checkpoints newest first.
+    let r = s
+        .post(
+            &format!("/v1/worker/runs/{id}/release"),
+            &g.lease_token,
+            serde_json::json!({}),
+        )
+        .await;
+    assert_eq!(r.status(), 200);
+    let g2 = s.lease().await;
+    assert_eq!(g2.attempt, 2);
+    let listed: Vec<_> = g2.checkpoints.iter().map(|c| c.step).collect();
+    assert_eq!(listed, [50, 40, 30]);
+    // The stale token may not fetch them.
+    let r = s
+        .req(
+            reqwest::Method::GET,
+            &format!(
+                "/v1/worker/runs/{id}/checkpoints/{}",
+                g2.checkpoints[1].name
+            ),
+        )
+        .header("lease-token", &g.lease_token)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 409);
+    // It names a checkpoint the run does not have: 422.
+    let r = s
+        .post(
+            &format!("/v1/worker/runs/{id}/started"),
+            &g2.lease_token,
+            serde_json::json!({"resumed_from": "ckpt-nope.sfck"}),
+        )
+        .await;
+    assert_eq!(r.status(), 422);
+    let r = s
+        .post(
+            &format!("/v1/worker/runs/{id}/started"),
+            &g2.lease_token,
+            serde_json::json!({
+                "resumed_from": g2.checkpoints[1].name,
+                "skipped": [{"name": g2.checkpoints[0].name, "reason": "the server answered 500"}],
+            }),
+        )
+        .await;
+    assert_eq!(r.status(), 200);
+    let events = s.log(id).await;
+    let kinds: Vec<_> = events.iter().map(|(k, _)| k.as_str()).collect();
+    let skipped = kinds
+        .iter()
+        .position(|k| *k == "checkpoint_skipped")
+        .unwrap();
+    assert_eq!(kinds[skipped + 1], "restored");
+    assert!(events[skipped].1.contains("\"step\":50"));
+    assert!(events[skipped + 1].1.contains("\"step\":40"));
+    let view: RunView = s
+        .req(reqwest::Method::GET, &format!("/v1/runs/{id}"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let resumed = view.attempts[1].resumed_from.as_ref().unwrap();
+    assert_eq!(
+        (resumed.step, resumed.name.as_str()),
+        (40, g2.checkpoints[1].name.as_str())
+    );
+
+    // Resume: refused while running; cancel; resume; refused again (idempotent-safe).
+    let resume = || {
+        s.req(reqwest::Method::POST, &format!("/v1/runs/{id}/resume"))
+            .send()
+    };
+    let r = resume().await.unwrap();
+    assert_eq!(r.status(), 409);
+    let p: ProblemDetails = r.json().await.unwrap();
+    assert_eq!(p.kind, "/problems/not-resumable");
+    s.req(reqwest::Method::POST, &format!("/v1/runs/{id}/cancel"))
+        .send()
+        .await
+        .unwrap();
+    let r = s
+        .post(
+            &format!("/v1/worker/runs/{id}/complete"),
+            &g2.lease_token,
+            serde_json::json!({"outcome": {"outcome": "interrupted"}, "steps": 45, "wall_seconds": 0.1}),
+        )
+        .await;
+    assert_eq!(r.status(), 200);
+    let r = resume().await.unwrap();
+    assert_eq!(r.status(), 202);
+    let view: RunView = r.json().await.unwrap();
+    assert_eq!(view.state, RunState::Queued);
+    assert!(view.outcome.is_none());
+    assert_eq!(resume().await.unwrap().status(), 409);
+    let g3 = s.lease().await;
+    assert_eq!(g3.attempt, 3);
+    assert_eq!(g3.checkpoints.len(), 3);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn provenance_and_bundle_describe_every_artifact() {
+    let s = start(|_| {}).await;
+    let run = s.submit().await;
+    let id = run.id;
+    // No checkpoint yet: cancelled, then resume is refused with the reason.
+    s.req(reqwest::Method::POST, &format!("/v1/runs/{id}/cancel"))
+        .send()
+        .await
+        .unwrap();
+    let r = s
+        .req(reqwest::Method::POST, &format!("/v1/runs/{id}/resume"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 409);
+    let p: ProblemDetails = r.json().await.unwrap();
+    assert_eq!(p.kind, "/problems/no-checkpoint");
+
+    let run = s.submit().await;
+    let id = run.id;
+    let r = s
+        .req(reqwest::Method::POST, "/v1/worker/lease")
+        .json(
+            &serde_json::json!({"worker_id": "w-1", "host": "node-7", "wait_ms": 5000,
+            "worker_info": {"version": "0.1.0", "git_commit": "abc123", "git_dirty": false,
+                "profile": "release", "arch": "x86_64", "target_features": ["sse2", "avx2"],
+                "cpu_model": "Test CPU", "logical_cpus": 2, "threads": 1}}),
+        )
+        .send()
+        .await
+        .unwrap();
+    let g: LeaseGrant = r.json().await.unwrap();
+    assert_eq!(g.run_id, id);
+    let ckpt = checkpoint_bytes(7);
+    assert_eq!(s.checkpoint(&g, 7, &ckpt).await.status(), 200);
+    let series = b"t,step,wall_shear_stress,n1,max_divergence,min_eig_b\n0,0,1,0,0,1\n".to_vec();
+    let solver = serde_json::json!({"format": "shearflow-provenance/1", "threads": 1,
+        "outputs": {"series.csv": {"bytes": series.len(), "blake3": blake3_of(&series)}}});
+    let solver = serde_json::to_vec(&solver).unwrap();
+    for (name, data) in [("series.csv", &series), ("provenance.json", &solver)] {
+        let r = s
+            .put(
+                &format!("/v1/worker/runs/{id}/artifacts/{name}"),
+                &g.lease_token,
+                data,
+                &blake3_of(data),
+            )
+            .await;
+        assert_eq!(r.status(), 200);
+    }
+    let r = s
+        .post(
+            &format!("/v1/worker/runs/{id}/complete"),
+            &g.lease_token,
+            serde_json::json!({"outcome": {"outcome": "completed"}, "steps": 50, "wall_seconds": 0.1}),
+        )
+        .await;
+    assert_eq!(r.status(), 200);
+
+    let prov: serde_json::Value = s
+        .req(reqwest::Method::GET, &format!("/v1/runs/{id}/provenance"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(prov["format"], "shearflow-run-provenance/2");
+    assert_eq!(prov["case_hash"], run.case_hash);
+    let attempt = &prov["attempts"][0];
+    assert_eq!(attempt["worker"], "w-1");
+    assert_eq!(attempt["host"], "node-7");
+    assert_eq!(attempt["worker_info"]["git_commit"], "abc123");
+    assert_eq!(attempt["worker_info"]["cpu_model"], "Test CPU");
+    assert_eq!(attempt["exit"], "completed");
+    assert_eq!(attempt["solver"]["threads"], 1);
+    assert!(attempt["transitions"].as_array().unwrap().len() >= 2);
+    let listed = prov["artifacts"].as_array().unwrap();
+    assert_eq!(listed.len(), 3);
+    for a in listed {
+        let (status, _, body) = s.get_bytes(a["href"].as_str().unwrap()).await;
+        assert_eq!(status, 200);
+        assert_eq!(blake3_of(&body), a["blake3"].as_str().unwrap());
+        assert_eq!(body.len() as u64, a["bytes"].as_u64().unwrap());
+    }
+
+    let (status, headers, archive) = s.get_bytes(&format!("/v1/runs/{id}/bundle")).await;
+    assert_eq!(status, 200);
+    assert_eq!(headers["content-type"], "application/x-tar");
+    let mut files = std::collections::BTreeMap::new();
+    let mut tar = tar::Archive::new(archive.as_slice());
+    for entry in tar.entries().unwrap() {
+        let mut entry = entry.unwrap();
+        let name = entry.path().unwrap().to_string_lossy().into_owned();
+        let mut data = Vec::new();
+        entry.read_to_end(&mut data).unwrap();
+        files.insert(name, data);
+    }
+    let prefix = format!("run-{id}/");
+    assert_eq!(files[&format!("{prefix}series.csv")], series);
+    let meta: serde_json::Value =
+        serde_json::from_slice(&files[&format!("{prefix}ro-crate-metadata.json")]).unwrap();
+    let graph = meta["@graph"].as_array().unwrap();
+    let entity = |id: &str| {
+        graph
+            .iter()
+            .find(|e| e["@id"] == id)
+            .unwrap_or_else(|| panic!("no entity {id}"))
+    };
+    assert_eq!(meta["@context"][0], "https://w3id.org/ro/crate/1.1/context");
+    let descriptor = entity("ro-crate-metadata.json");
+    assert_eq!(
+        descriptor["conformsTo"]["@id"],
+        "https://w3id.org/ro/crate/1.1"
+    );
+    assert_eq!(descriptor["about"]["@id"], "./");
+    let root = entity("./");
+    assert_eq!(root["@type"], "Dataset");
+    for key in ["name", "description", "datePublished"] {
+        assert!(root[key].is_string(), "root {key}");
+    }
+    for part in root["hasPart"].as_array().unwrap() {
+        let name = part["@id"].as_str().unwrap();
+        let file = entity(name);
+        assert_eq!(file["@type"], "File");
+        let data = &files[&format!("{prefix}{name}")];
+        assert_eq!(file["contentSize"], data.len().to_string());
+        assert_eq!(file["blake3"], blake3::hash(data).to_hex().to_string());
+        assert_eq!(file["sha256"].as_str().unwrap().len(), 64);
+    }
+    let action = graph.iter().find(|e| e["@type"] == "CreateAction").unwrap();
+    let solver = entity(action["instrument"]["@id"].as_str().unwrap());
+    assert_eq!(solver["@type"], "SoftwareApplication");
+    assert_eq!(solver["identifier"], "git:abc123");
+    assert_eq!(
+        entity(action["agent"]["@id"].as_str().unwrap())["@type"],
+        "Person"
+    );
+    assert_eq!(action["object"][0]["@id"], "case.json");
+    assert!(action["startTime"].is_string() && action["endTime"].is_string());
+    let results: Vec<_> = action["result"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["@id"].as_str().unwrap())
+        .collect();
+    assert!(results.contains(&"series.csv") && results.contains(&"provenance.json"));
+    // Checkpoints are listed among the artifacts but not bundled.
+    assert!(!files.keys().any(|k| k.ends_with(".sfck")));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_read_only_artifact_folder_fails_the_write_and_keeps_the_rest() {
+    if std::fs::read_to_string("/proc/self/status")
+        .unwrap_or_default()
+        .lines()
+        .any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(1) == Some("0"))
+    {
+        eprintln!("skipped: root ignores permissions (the fault switch covers this case)");
+        return;
+    }
+    use std::os::unix::fs::PermissionsExt;
+    let s = start(|_| {}).await;
+    let run = s.submit().await;
+    let g = s.lease().await;
+    assert_eq!(
+        s.checkpoint(&g, 1, &checkpoint_bytes(1)).await.status(),
+        200
+    );
+    let before = s.artifacts(run.id).await;
+    let dirs = ["artifacts/tmp", "artifacts/blobs"].map(|d| s.data.path().join(d));
+    for d in &dirs {
+        std::fs::set_permissions(d, std::fs::Permissions::from_mode(0o555)).unwrap();
+    }
+    let r = s.checkpoint(&g, 2, &checkpoint_bytes(2)).await;
+    for d in &dirs {
+        std::fs::set_permissions(d, std::fs::Permissions::from_mode(0o755)).unwrap();
+    }
+    assert_eq!(r.status(), 507);
+    let p: ProblemDetails = r.json().await.unwrap();
+    assert_eq!(p.kind, "/problems/storage-unwritable");
+    assert!(p.detail.contains("Permission denied"), "{p:?}");
+    assert_eq!(s.artifacts(run.id).await, before);
+    let (status, _, body) = s.get_bytes(&before[0].href).await;
+    assert_eq!(status, 200);
+    assert_eq!(blake3_of(&body), before[0].blake3);
+}
+
+fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return out;
+    };
+    for e in entries.flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
+}
