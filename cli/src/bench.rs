@@ -37,6 +37,14 @@ pub(crate) struct BenchArgs {
     /// 0.95), free.
     #[arg(long)]
     particle: bool,
+    /// Measure checkpoints instead: write (with fsync) and restore time and file size for the
+    /// Giesekus case with the paper's spheroid at each size (`--sizes`, default 64,128 here),
+    /// and their cost against the run at `checkpoint_every = 10` with `dt = "auto"`.
+    #[arg(long)]
+    checkpoint: bool,
+    /// Directory for the checkpoint files of `--checkpoint` (default: the system temp dir).
+    #[arg(long)]
+    checkpoint_dir: Option<std::path::PathBuf>,
 }
 
 fn fluid(name: &str) -> Result<Fluid> {
@@ -63,6 +71,9 @@ fn fluid(name: &str) -> Result<Fluid> {
 }
 
 pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
+    if args.checkpoint {
+        return bench_checkpoint(args);
+    }
     let cpu = shearflow_runner::HostInfo::current().cpu_model;
     println!(
         "# shearflow bench: {cpu}; min of {} blocks{}",
@@ -183,4 +194,158 @@ fn measure(
         model.stage_times().expect("profiling enabled")
     });
     (best, model.plan().bytes(), stages)
+}
+
+/// The case of the checkpoint benchmark: Giesekus (De = 1, alpha = 0.2, eta_r = 0.091,
+/// Re = 0.5) on `n` cells with the paper's spheroid, free, `dt = "auto"`, checkpoint_every 10.
+fn checkpoint_case(n: usize) -> Result<shearflow_runner::RunPlan> {
+    let toml = format!(
+        r#"
+name = "checkpoint-bench"
+[flow]
+re = 0.5
+[fluid]
+model = "giesekus"
+de = 1.0
+alpha = 0.2
+eta_r = 0.091
+[numerics]
+cells = {n}
+[run]
+t_end = 100.0
+sample_every = 0.1
+checkpoint_every = 10.0
+[[particles]]
+a = 0.16666666666666666
+b = 0.041666666666666664
+position = [0.5, 0.0, 0.5]
+orientation = [0.0, 0.31, 0.95]
+motion = "free"
+"#
+    );
+    let case = shearflow_api::Case::from_toml_str(&toml)?;
+    let resolved = case
+        .validate()
+        .map_err(|p| anyhow::anyhow!("benchmark case invalid: {p:?}"))?;
+    shearflow_runner::plan(&resolved, &shearflow_runner::Resources::detect())
+        .map_err(|p| anyhow::anyhow!("benchmark case cannot run here: {p:?}"))
+}
+
+/// `shearflow bench --checkpoint`: min over `--repeats` of the checkpoint write (temporary
+/// file, fsync, rename, directory fsync) and of the restore (read, checksum, decode, model
+/// and workspace rebuilt), the file size, the step time, and the write's share of the run.
+fn bench_checkpoint(args: &BenchArgs) -> Result<()> {
+    use shearflow_runner::{CheckpointPolicy, RunOutputs, restore_checkpoint, write_checkpoint};
+    let sizes: Vec<usize> = if args.sizes == [32, 64, 128] {
+        vec![64, 128]
+    } else {
+        args.sizes.clone()
+    };
+    let base = args
+        .checkpoint_dir
+        .clone()
+        .unwrap_or_else(std::env::temp_dir)
+        .join(format!("shearflow-bench-checkpoint-{}", std::process::id()));
+    let cpu = shearflow_runner::HostInfo::current().cpu_model;
+    println!(
+        "# shearflow bench --checkpoint: {cpu}; {} threads; min of {} runs; files in {}",
+        rayon::current_num_threads(),
+        args.repeats,
+        base.display()
+    );
+    println!(
+        "| grid | nodes | file MiB | write ms | write MB/s | restore ms | ms/step | dt | steps per checkpoint | write / run |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|");
+    for n in sizes {
+        let plan = checkpoint_case(n)?;
+        let policy = CheckpointPolicy::from_plan(&plan);
+        let mut model = Model::with_scene(plan.model, &plan.scene)?;
+        model.step();
+        model.step();
+        let t0 = Instant::now();
+        model.step();
+        let one = t0.elapsed().as_secs_f64();
+        let steps = args
+            .steps
+            .unwrap_or_else(|| ((0.5 / one.max(1e-6)) as usize).clamp(2, 200));
+        let mut step_s = f64::INFINITY;
+        for _ in 0..args.repeats.max(1) {
+            let t = Instant::now();
+            for _ in 0..steps {
+                model.step();
+            }
+            step_s = step_s.min(t.elapsed().as_secs_f64() / steps as f64);
+        }
+        // the embedded outputs at t = 10: 100 samples of series.csv and particles.csv rows
+        let s = model.sample();
+        let p = model.particle_samples()[0];
+        let mut outputs = RunOutputs {
+            samples: 100,
+            series_csv: Vec::new(),
+            particles_csv: Some(Vec::new()),
+        };
+        for _ in 0..100 {
+            let row = format!(
+                "{},{},{},{},{},{},{},{},{},{}\n",
+                s.t,
+                s.step,
+                s.wall_shear_stress,
+                s.n1,
+                s.max_divergence,
+                s.min_eig_b,
+                p.position[1],
+                p.axis[0],
+                p.axis[1],
+                p.axis[2]
+            );
+            outputs.series_csv.extend_from_slice(row.as_bytes());
+            let mut prow = format!("{},0", s.t);
+            for x in p
+                .position
+                .iter()
+                .chain(&p.axis)
+                .chain(&p.velocity)
+                .chain(&p.omega)
+            {
+                prow += &format!(",{x}");
+            }
+            prow.push('\n');
+            if let Some(pc) = outputs.particles_csv.as_mut() {
+                pc.extend_from_slice(prow.as_bytes());
+            }
+        }
+        let dir = base.join(format!("{n}"));
+        let (mut write_s, mut restore_s, mut bytes) = (f64::INFINITY, f64::INFINITY, 0);
+        for _ in 0..args.repeats.max(1) {
+            let t = Instant::now();
+            let info = write_checkpoint(&dir, &plan, &model, &outputs)?;
+            write_s = write_s.min(t.elapsed().as_secs_f64());
+            bytes = info.bytes;
+            let t = Instant::now();
+            let restored = restore_checkpoint(&info.path, &plan)?;
+            restore_s = restore_s.min(t.elapsed().as_secs_f64());
+            if restored.model.state() != model.state() {
+                bail!("restored state differs at {n}^3");
+            }
+            drop(restored);
+            std::fs::remove_file(&info.path)?;
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+        let run_s = policy.every_steps as f64 * step_s;
+        println!(
+            "| {n}³ | {} | {:.1} | {:.0} | {:.0} | {:.0} | {:.1} | {:.3e} | {} | {:.3} % |",
+            plan.solver.particle_nodes.iter().sum::<usize>(),
+            bytes as f64 / 1048576.0,
+            write_s * 1e3,
+            bytes as f64 / write_s / 1e6,
+            restore_s * 1e3,
+            step_s * 1e3,
+            plan.model.dt,
+            policy.every_steps,
+            100.0 * write_s / run_s
+        );
+    }
+    let _ = std::fs::remove_dir_all(&base);
+    Ok(())
 }

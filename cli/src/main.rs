@@ -13,7 +13,10 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use shearflow_api::{Case, CaseError, Problem};
-use shearflow_runner::{Outcome, Resources, RunOptions, RunPlan};
+use shearflow_runner::{
+    CHECKPOINT_DIR, CheckpointInfo, CheckpointPolicy, Outcome, Resources, RunOptions, RunPlan,
+    newest_valid_checkpoint,
+};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -40,7 +43,8 @@ enum LogFormat {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Run a case (TOML or JSON) and write series.csv and provenance.json into DIR.
+    /// Run a case (TOML or JSON) and write series.csv, particles.csv (with a particle),
+    /// provenance.json and checkpoints (DIR/checkpoints, every run.checkpoint_every) into DIR.
     Run {
         /// The case file.
         case: PathBuf,
@@ -50,6 +54,16 @@ enum Command {
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
+        /// Continue from the newest valid checkpoint in DIR/checkpoints (refused if there is
+        /// none of this case).
+        #[arg(long)]
+        resume: bool,
+        /// Write no checkpoints.
+        #[arg(long)]
+        no_checkpoints: bool,
+        /// Checkpoints kept (the newest).
+        #[arg(long, default_value_t = shearflow_runner::DEFAULT_KEEP, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+        keep_checkpoints: usize,
     },
     /// Check a case: print every problem, or the plan of the run.
     Validate {
@@ -89,7 +103,23 @@ fn main() -> ExitCode {
         return ExitCode::from(2);
     }
     let result = match cli.command {
-        Command::Run { case, out, quiet } => run(&case, &out, quiet),
+        Command::Run {
+            case,
+            out,
+            quiet,
+            resume,
+            no_checkpoints,
+            keep_checkpoints,
+        } => run(
+            &case,
+            &out,
+            RunFlags {
+                quiet,
+                resume,
+                checkpoints: !no_checkpoints,
+                keep: keep_checkpoints,
+            },
+        ),
         Command::Validate { case, json } => validate(&case, json),
         Command::Bench(args) => bench::bench(&args).map(|()| ExitCode::SUCCESS),
         Command::Up(args) => service::up(&args, cli.threads),
@@ -167,7 +197,16 @@ fn validate(path: &Path, json: bool) -> Result<ExitCode> {
     }
 }
 
-fn run(path: &Path, out: &Path, quiet: bool) -> Result<ExitCode> {
+/// Options of `shearflow run`.
+#[derive(Debug, Clone, Copy)]
+struct RunFlags {
+    quiet: bool,
+    resume: bool,
+    checkpoints: bool,
+    keep: usize,
+}
+
+fn run(path: &Path, out: &Path, flags: RunFlags) -> Result<ExitCode> {
     let plan = match load(path)? {
         Ok(plan) => plan,
         Err(problems) => {
@@ -177,6 +216,61 @@ fn run(path: &Path, out: &Path, quiet: bool) -> Result<ExitCode> {
     };
     eprint!("{}", plan.describe());
     eprintln!("  threads: {}", rayon::current_num_threads());
+    let checkpoint = flags.checkpoints.then(|| CheckpointPolicy {
+        keep: flags.keep,
+        ..CheckpointPolicy::from_plan(&plan)
+    });
+    match checkpoint {
+        Some(p) => eprintln!(
+            "  checkpoints: every {} steps (t = {}) into {}, the newest {} kept",
+            p.every_steps,
+            plan.case.checkpoint_every,
+            out.join(CHECKPOINT_DIR).display(),
+            p.keep
+        ),
+        None => eprintln!("  checkpoints: none (--no-checkpoints)"),
+    }
+    let resume_from = if flags.resume {
+        let dir = out.join(CHECKPOINT_DIR);
+        let (newest, skipped) = newest_valid_checkpoint(&dir, &plan);
+        for s in &skipped {
+            eprintln!("skipped checkpoint {}: {}", s.path.display(), s.reason);
+        }
+        match newest {
+            Some(p) => {
+                let step = p
+                    .file_name()
+                    .and_then(|n| n.to_str())
+                    .and_then(|n| n.strip_prefix("ckpt-"))
+                    .and_then(|n| n.split('.').next())
+                    .and_then(|n| n.parse::<u64>().ok())
+                    .unwrap_or(0);
+                eprintln!(
+                    "resuming from {} (step {step} of {}, t = {})",
+                    p.display(),
+                    plan.total_steps,
+                    step as f64 * plan.model.dt
+                );
+                Some(p)
+            }
+            None => {
+                eprintln!(
+                    "error: nothing to resume: no valid checkpoint of this case ({}) in {}{}",
+                    plan.case_hash,
+                    dir.display(),
+                    if skipped.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" ({} skipped, see above)", skipped.len())
+                    }
+                );
+                return Ok(ExitCode::from(2));
+            }
+        }
+    } else {
+        None
+    };
+    let quiet = flags.quiet;
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
@@ -195,6 +289,7 @@ fn run(path: &Path, out: &Path, quiet: bool) -> Result<ExitCode> {
         .expect("valid template"),
     );
     let t_end = plan.case.t_end;
+    let mut last_checkpoint: Option<CheckpointInfo> = None;
     let opts = RunOptions {
         stop,
         on_sample: Box::new(|s, _| {
@@ -204,6 +299,9 @@ fn run(path: &Path, out: &Path, quiet: bool) -> Result<ExitCode> {
             ))
         }),
         on_step: Box::new(|step, _t| bar.set_position(step)),
+        checkpoint,
+        resume_from,
+        on_checkpoint: Box::new(|info| last_checkpoint = Some(info.clone())),
     };
     let report = shearflow_runner::run(&plan, out, opts)?;
     bar.finish_and_clear();
@@ -216,6 +314,15 @@ fn run(path: &Path, out: &Path, quiet: bool) -> Result<ExitCode> {
         report.steps as f64 / report.wall_seconds.max(1e-9),
         out.display()
     );
+    if let Some(c) = &last_checkpoint {
+        eprintln!(
+            "last checkpoint: {} (step {}, t = {}, {:.1} MiB)",
+            c.path.display(),
+            c.step,
+            c.t,
+            c.bytes as f64 / 1048576.0
+        );
+    }
     Ok(match report.outcome {
         Outcome::Completed => ExitCode::SUCCESS,
         Outcome::Interrupted => ExitCode::from(130),

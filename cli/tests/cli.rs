@@ -149,3 +149,115 @@ fn ctrl_c_stops_cleanly_with_the_outputs_intact() {
             .unwrap();
     assert_eq!(prov["outcome"]["outcome"], "interrupted");
 }
+
+fn run_cli(args: &[&str]) -> std::process::Output {
+    Command::new(BIN).args(args).output().unwrap()
+}
+
+/// Ctrl-C writes a checkpoint; `--resume` continues from the newest valid one (skipping a
+/// corrupt newest one, saying so) and the outputs equal those of a run never stopped.
+#[test]
+fn resume_continues_from_the_newest_valid_checkpoint_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = CASE_3D
+        .replace("t_end = 0.5", "t_end = 3.0\ncheckpoint_every = 0.05")
+        .replace("sample_every = 0.05", "sample_every = 0.02");
+    let case = write_case(dir.path(), &text);
+    let case_s = case.to_str().unwrap();
+    // the reference, never stopped, without checkpoints
+    let reference = dir.path().join("reference");
+    let out = run_cli(&[
+        "run",
+        case_s,
+        "--out",
+        reference.to_str().unwrap(),
+        "--quiet",
+        "--no-checkpoints",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(!reference.join("checkpoints").exists());
+    let expected = std::fs::read(reference.join("series.csv")).unwrap();
+
+    // stopped with Ctrl-C after 10 samples
+    let stopped = dir.path().join("stopped");
+    let stopped_s = stopped.to_str().unwrap();
+    let mut child = Command::new(BIN)
+        .args(["run", case_s, "--out", stopped_s, "--quiet"])
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let series = stopped.join("series.csv");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    while std::fs::read_to_string(&series).map_or(0, |s| s.lines().count()) < 11 {
+        assert!(std::time::Instant::now() < deadline, "no progress");
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    assert_eq!(child.wait().unwrap().code(), Some(130));
+    let mut ckpts: Vec<_> = std::fs::read_dir(stopped.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    ckpts.sort();
+    assert!(ckpts.len() >= 2, "{ckpts:?}");
+    assert!(std::fs::read(&series).unwrap().len() < expected.len());
+    // corrupt the newest (the one written on Ctrl-C)
+    let newest = ckpts.last().unwrap();
+    let mut bytes = std::fs::read(newest).unwrap();
+    let at = bytes.len() - 100;
+    bytes[at] ^= 1;
+    std::fs::write(newest, bytes).unwrap();
+    let out = run_cli(&["run", case_s, "--out", stopped_s, "--quiet", "--resume"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    let name = newest.file_name().unwrap().to_str().unwrap();
+    assert!(
+        err.contains("skipped checkpoint") && err.contains(name) && err.contains("checksum"),
+        "{err}"
+    );
+    let used = ckpts[ckpts.len() - 2]
+        .file_name()
+        .unwrap()
+        .to_str()
+        .unwrap();
+    assert!(err.contains("resuming from") && err.contains(used), "{err}");
+    assert!(
+        std::fs::read(&series).unwrap() == expected,
+        "resumed series.csv differs from the run never stopped"
+    );
+    let prov: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(stopped.join("provenance.json")).unwrap())
+            .unwrap();
+    assert_eq!(prov["outcome"]["outcome"], "completed");
+    assert_eq!(prov["resumed_from"]["file"], used);
+
+    // nothing to resume: refused
+    let empty = dir.path().join("empty");
+    let out = run_cli(&["run", case_s, "--out", empty.to_str().unwrap(), "--resume"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("nothing to resume"));
+    // another case in the same directory: refused, naming the reason
+    let other = dir.path().join("other.toml");
+    std::fs::write(&other, text.replace("de = 1.0", "de = 2.0")).unwrap();
+    let out = run_cli(&[
+        "run",
+        other.to_str().unwrap(),
+        "--out",
+        stopped_s,
+        "--resume",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("belongs to case") && err.contains("nothing to resume"),
+        "{err}"
+    );
+}

@@ -19,7 +19,7 @@
 //! renamed, and the directory fsynced; older ones are deleted only after the new one is durable.
 
 use std::fs::File;
-use std::io::{BufWriter, Read, Write};
+use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -370,15 +370,12 @@ fn write_file(
 }
 
 /// A checkpoint file read into memory and checked: magic, version, length, checksum and
-/// case hash. Returns the header and the payload bytes.
+/// case hash. Returns the header, the file's bytes and where the payload lies in them.
 fn read_verified(
     path: &Path,
     plan: &RunPlan,
-) -> Result<(CheckpointHeader, Vec<u8>), CheckpointError> {
-    let mut data = Vec::new();
-    File::open(path)
-        .and_then(|mut f| f.read_to_end(&mut data))
-        .map_err(CheckpointError::io(path))?;
+) -> Result<(CheckpointHeader, Vec<u8>, std::ops::Range<usize>), CheckpointError> {
+    let data = std::fs::read(path).map_err(CheckpointError::io(path))?;
     let found = data.len() as u64;
     let truncated = |expected: u64| CheckpointError::Truncated {
         path: path.to_path_buf(),
@@ -442,7 +439,9 @@ fn read_verified(
         )));
     }
     let end = data.len() - TRAILER;
-    let computed = blake3::hash(&data[..end]);
+    let mut hasher = blake3::Hasher::new();
+    hasher.update(&data[..end]);
+    let computed = hasher.finalize();
     let stored: [u8; 32] = data[end..].try_into().expect("32 bytes");
     if computed.as_bytes() != &stored {
         return Err(CheckpointError::Checksum {
@@ -465,16 +464,15 @@ fn read_verified(
         t,
         payload_bytes,
         bytes: found,
-        blake3: hex(&blake3::hash(&data)),
+        blake3: hex(&hasher.update(&data[end..]).finalize()),
     };
-    let payload = data[PREAMBLE + hlen..end].to_vec();
-    Ok((header, payload))
+    Ok((header, data, PREAMBLE + hlen..end))
 }
 
 /// Checks a checkpoint file against a plan: magic bytes, format version, length, checksum and
 /// case hash. The state itself is decoded only on restore.
 pub fn verify_checkpoint(path: &Path, plan: &RunPlan) -> Result<CheckpointHeader, CheckpointError> {
-    read_verified(path, plan).map(|(h, _)| h)
+    read_verified(path, plan).map(|(h, _, _)| h)
 }
 
 /// The newest checkpoint of `dir` that passes [`verify_checkpoint`], and every newer one that
@@ -509,7 +507,8 @@ pub fn newest_valid_checkpoint(
 /// Reads, verifies and decodes a checkpoint of `plan`: the model at its step (workspace
 /// rebuilt) and the outputs up to it.
 pub fn restore_checkpoint(path: &Path, plan: &RunPlan) -> Result<Restored, CheckpointError> {
-    let (header, payload) = read_verified(path, plan)?;
+    let (header, data, range) = read_verified(path, plan)?;
+    let payload = &data[range];
     let malformed = |reason: String| CheckpointError::Malformed {
         path: path.to_path_buf(),
         reason,
