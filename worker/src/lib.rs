@@ -514,9 +514,32 @@ pub async fn execute(
             async move { api.upload(run_id, &token, name, &path).await.map(|_| ()) }
         })
         .await;
-        if let Err(e) = r {
-            cleanup();
-            return discard(run_id, e);
+        match r {
+            Ok(()) => {}
+            // The server refused to store an output (a full or read-only data directory,
+            // 507): the run fails with the server's reason; its checkpoints stay, so
+            // `POST /v1/runs/{id}/resume` can continue it once the store takes writes again.
+            Err(WorkerError::Refused { status, detail }) => {
+                let req = FailRequest {
+                    reason: FailReason::WorkerError,
+                    message: format!("storing {name}: the server answered {status}: {detail}"),
+                    problems: Vec::new(),
+                };
+                tracing::error!(run_id, message = %req.message, "output refused: failing the run");
+                let r = retrying(&mut lease, || {
+                    let (api, token, req) = (api.clone(), token.clone(), req.clone());
+                    async move { api.fail(run_id, &token, &req).await.map(|_| ()) }
+                })
+                .await;
+                cleanup();
+                return r
+                    .map(|()| Executed::Finished { run_id })
+                    .or_else(|e| discard(run_id, e));
+            }
+            Err(e) => {
+                cleanup();
+                return discard(run_id, e);
+            }
         }
     }
     let req = CompleteRequest {

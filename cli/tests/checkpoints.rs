@@ -1,0 +1,585 @@
+//! Checkpoints and resume through the service, with real processes: `shearflow up` (no local
+//! workers), `shearflow worker` processes killed with SIGKILL, a real SQLite file in a temp
+//! dir, port 0, short leases, polling with deadlines (never a sleep as synchronisation).
+//! Every finished run's `series.csv`, downloaded from the server, is compared byte for byte
+//! with `shearflow run` of the same case, never interrupted.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use futures_util::StreamExt;
+use shearflow_protocol::{
+    ArtifactKind, ArtifactList, ArtifactView, LogEvent, ProblemDetails, RunEvent, RunOutcome,
+    RunState, RunView, SseParser,
+};
+
+const BIN: &str = env!("CARGO_BIN_EXE_shearflow");
+const DEADLINE: Duration = Duration::from_secs(120);
+/// Lease length of these tests: a killed worker's run is back in the queue within it.
+const LEASE_TTL: f64 = 1.5;
+
+/// A Giesekus case on a 16-cell grid: about 4000 steps, a few seconds of one core, a
+/// checkpoint every time unit (100 steps, 40 in the run).
+fn case(name: &str) -> String {
+    format!(
+        r#"{{"name":"{name}","domain":{{"lx":0.5,"ly":1.0,"lz":0.5}},"flow":{{"re":0.5}},
+        "fluid":{{"model":"giesekus","de":1.0,"alpha":0.2,"eta_r":0.091}},
+        "numerics":{{"cells":16}},
+        "run":{{"t_end":40.0,"sample_every":0.05,"checkpoint_every":1.0}}}}"#
+    )
+}
+
+/// `series.csv` of the case run by `shearflow run`, never interrupted (once per process).
+fn reference_series() -> &'static [u8] {
+    static REFERENCE: std::sync::OnceLock<Vec<u8>> = std::sync::OnceLock::new();
+    REFERENCE.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let case_path = dir.path().join("case.json");
+        std::fs::write(&case_path, case("reference")).unwrap();
+        let out = dir.path().join("out");
+        let started = Instant::now();
+        let status = Command::new(BIN)
+            .arg("run")
+            .arg(&case_path)
+            .arg("--out")
+            .arg(&out)
+            .env("RAYON_NUM_THREADS", "1")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .unwrap();
+        assert!(status.success(), "shearflow run failed: {status:?}");
+        eprintln!("reference run: {:?}", started.elapsed());
+        std::fs::read(out.join("series.csv")).unwrap()
+    })
+}
+
+/// A deterministic generator for the kill points (xorshift64*).
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545_f491_4f6c_dd1d)
+    }
+
+    /// Uniform in `[lo, hi)`.
+    fn between(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * (self.next() >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+struct Up {
+    child: Child,
+    url: String,
+    data: PathBuf,
+    http: reqwest::Client,
+    workers: Vec<Child>,
+    work: tempfile::TempDir,
+}
+
+impl Drop for Up {
+    fn drop(&mut self) {
+        for w in &mut self.workers {
+            let _ = w.kill();
+            let _ = w.wait();
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn spawn_up(data: &Path) -> Up {
+    let mut child = Command::new(BIN)
+        .args(["up", "--workers", "0", "--bind", "127.0.0.1:0"])
+        .arg("--data")
+        .arg(data)
+        .args(["--lease-ttl", &LEASE_TTL.to_string()])
+        .env("RUST_LOG", "warn")
+        .env("SHEARFLOW_FAULT_INJECTION", "1")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("starting shearflow up");
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    let mut url = None;
+    loop {
+        let line = rx
+            .recv_timeout(Duration::from_secs(30))
+            .expect("shearflow up printed its URL and `ready`");
+        if let Some(rest) = line.strip_prefix("shearflow: serving ") {
+            url = Some(rest.split_whitespace().next().unwrap().to_string());
+        }
+        if line == "shearflow: ready" {
+            break;
+        }
+    }
+    Up {
+        child,
+        url: url.expect("a serving line"),
+        data: data.to_path_buf(),
+        http: reqwest::Client::new(),
+        workers: Vec::new(),
+        work: tempfile::tempdir().unwrap(),
+    }
+}
+
+impl Up {
+    /// Starts a worker process (one solver thread); returns its index.
+    fn start_worker(&mut self) -> usize {
+        let n = self.workers.len();
+        let child = Command::new(BIN)
+            .args(["worker", "--server", &self.url])
+            .arg("--work-dir")
+            .arg(self.work.path().join(format!("w{n}")))
+            .env("RUST_LOG", "warn")
+            .env("RAYON_NUM_THREADS", "1")
+            .env_remove("SHEARFLOW_TOKEN")
+            .spawn()
+            .expect("starting shearflow worker");
+        self.workers.push(child);
+        n
+    }
+
+    fn kill_worker(&mut self, n: usize) {
+        // SIGKILL: no release, no last upload; only the lease's expiry frees the run.
+        self.workers[n].kill().unwrap();
+        self.workers[n].wait().unwrap();
+    }
+
+    fn req(&self, method: reqwest::Method, path: &str) -> reqwest::RequestBuilder {
+        self.http.request(method, format!("{}{path}", self.url))
+    }
+
+    async fn submit(&self, body: &str) -> RunView {
+        let r = self
+            .req(reqwest::Method::POST, "/v1/runs")
+            .header("content-type", "application/json")
+            .body(body.to_string())
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 202, "{}", r.text().await.unwrap());
+        r.json().await.unwrap()
+    }
+
+    async fn run(&self, id: i64) -> RunView {
+        let r = self
+            .req(reqwest::Method::GET, &format!("/v1/runs/{id}"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        r.json().await.unwrap()
+    }
+
+    async fn wait_for(&self, id: i64, what: &str, done: impl Fn(&RunView) -> bool) -> RunView {
+        let start = Instant::now();
+        loop {
+            let run = self.run(id).await;
+            if done(&run) {
+                return run;
+            }
+            assert!(
+                start.elapsed() < DEADLINE,
+                "run {id} never became {what}: {run:?}"
+            );
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    async fn artifacts(&self, id: i64) -> Vec<ArtifactView> {
+        let list: ArtifactList = self
+            .req(reqwest::Method::GET, &format!("/v1/runs/{id}/artifacts"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        list.artifacts
+    }
+
+    async fn checkpoints(&self, id: i64) -> Vec<ArtifactView> {
+        let mut c: Vec<_> = self
+            .artifacts(id)
+            .await
+            .into_iter()
+            .filter(|a| a.kind == ArtifactKind::Checkpoint)
+            .collect();
+        c.sort_by_key(|a| std::cmp::Reverse(a.step));
+        c
+    }
+
+    async fn download(&self, href: &str) -> Vec<u8> {
+        let r = self.req(reqwest::Method::GET, href).send().await.unwrap();
+        assert_eq!(r.status(), 200, "{href}");
+        r.bytes().await.unwrap().to_vec()
+    }
+
+    /// `series.csv` as the server serves it, checked against its listed hash.
+    async fn series(&self, id: i64) -> Vec<u8> {
+        let a = self
+            .artifacts(id)
+            .await
+            .into_iter()
+            .find(|a| a.name == "series.csv")
+            .expect("series.csv stored");
+        let data = self.download(&a.href).await;
+        assert_eq!(blake3_of(&data), a.blake3);
+        data
+    }
+
+    /// The run's whole log, read from the SSE route up to the last `end` event.
+    async fn log(&self, id: i64) -> Vec<LogEvent> {
+        let r = self
+            .req(reqwest::Method::GET, &format!("/v1/runs/{id}/events"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        let mut body = r.bytes_stream();
+        let mut parser = SseParser::default();
+        let mut out = Vec::new();
+        while let Ok(Some(Ok(chunk))) =
+            tokio::time::timeout(Duration::from_secs(2), body.next()).await
+        {
+            for m in parser.feed(&chunk) {
+                out.push(LogEvent::from_parts(&m.event, &m.data).unwrap());
+            }
+        }
+        out
+    }
+
+    fn blob_path(&self, blake3: &str) -> PathBuf {
+        let hex = blake3.strip_prefix("blake3:").unwrap();
+        self.data.join("artifacts/blobs").join(&hex[..2]).join(hex)
+    }
+}
+
+fn blake3_of(data: &[u8]) -> String {
+    format!("blake3:{}", blake3::hash(data).to_hex())
+}
+
+fn steps_of(series: &[u8]) -> u64 {
+    let text = std::str::from_utf8(series).unwrap();
+    let last = text.lines().last().unwrap();
+    last.split(',').nth(1).unwrap().parse().unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn workers_killed_at_random_moments_resume_bit_for_bit() {
+    let reference = reference_series();
+    let total = steps_of(reference);
+    let data = tempfile::tempdir().unwrap();
+    let mut up = spawn_up(data.path());
+    let mut rng = Rng(0x5eed_c0ff_ee15_2026);
+    let started = Instant::now();
+    // Two runs, two kills each (a third lost lease would fail the run: MAX_LOST_LEASES).
+    for r in 0..2 {
+        let run = up.submit(&case(&format!("killed-{r}"))).await;
+        let mut worker = up.start_worker();
+        let mut kills = Vec::new();
+        for k in 0..2 {
+            let from = if k == 0 { 0.1 } else { 0.55 };
+            let target = (rng.between(from, from + 0.35) * total as f64) as u64;
+            let seen = up
+                .wait_for(run.id, &format!("past step {target}"), |v| {
+                    v.state.is_terminal()
+                        || (v.state == RunState::Running
+                            && v.progress.is_some_and(|p| p.step >= target))
+                })
+                .await;
+            assert_eq!(seen.state, RunState::Running, "finished before the kill");
+            up.kill_worker(worker);
+            kills.push(seen.progress.unwrap().step);
+            // The next worker waits for the lease to expire, then resumes.
+            worker = up.start_worker();
+        }
+        let done = up
+            .wait_for(run.id, "finished", |v| v.state.is_terminal())
+            .await;
+        assert_eq!(done.state, RunState::Succeeded, "{done:?}");
+        assert_eq!(done.attempts.len(), 3, "{done:?}");
+        for (a, kill) in done.attempts.iter().zip(&kills) {
+            assert_eq!(a.exit.as_deref(), Some("lease_expired"));
+            eprintln!(
+                "run {}: attempt {} killed near step {kill}",
+                run.id, a.attempt
+            );
+        }
+        for a in &done.attempts[1..] {
+            let from = a.resumed_from.as_ref().expect("resumed from a checkpoint");
+            eprintln!("  attempt {} resumed from step {}", a.attempt, from.step);
+        }
+        assert_eq!(up.series(run.id).await, reference, "run {}", run.id);
+        up.kill_worker(worker);
+    }
+    eprintln!("4 kills in {:?}", started.elapsed());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_corrupt_newest_checkpoint_is_skipped_for_the_one_before() {
+    let reference = reference_series();
+    let data = tempfile::tempdir().unwrap();
+    let mut up = spawn_up(data.path());
+    let run = up.submit(&case("corrupt")).await;
+    let w = up.start_worker();
+    let id = run.id;
+    let start = Instant::now();
+    while up.checkpoints(id).await.len() < 2 {
+        assert!(start.elapsed() < DEADLINE, "no two checkpoints");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    up.kill_worker(w);
+    let listed = up.checkpoints(id).await;
+    let (newest, older) = (&listed[0], &listed[1]);
+    let blob = up.blob_path(&newest.blake3);
+    let mut bytes = std::fs::read(&blob).unwrap();
+    let at = bytes.len() / 2;
+    bytes[at] ^= 0x40;
+    std::fs::write(&blob, bytes).unwrap();
+    // Never served as good.
+    let r = up
+        .req(reqwest::Method::GET, &newest.href)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 500);
+    let p: ProblemDetails = r.json().await.unwrap();
+    assert_eq!(p.kind, "/problems/artifact-corrupt");
+
+    let w = up.start_worker();
+    let done = up.wait_for(id, "finished", |v| v.state.is_terminal()).await;
+    assert_eq!(done.state, RunState::Succeeded, "{done:?}");
+    let resumed = done.attempts[1].resumed_from.as_ref().unwrap();
+    assert_eq!(resumed.name, older.name);
+    let log = up.log(id).await;
+    let skipped = log
+        .iter()
+        .find_map(|e| match e {
+            LogEvent::Checkpoint(shearflow_protocol::CheckpointEvent::CheckpointSkipped(s)) => {
+                Some(s.clone())
+            }
+            _ => None,
+        })
+        .expect("the log says a checkpoint was skipped");
+    assert_eq!(
+        (skipped.name.as_str(), skipped.attempt),
+        (newest.name.as_str(), 2)
+    );
+    assert!(skipped.reason.contains("500"), "{skipped:?}");
+    assert_eq!(up.series(id).await, reference);
+    up.kill_worker(w);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cancelled_run_resumes_from_its_checkpoint_with_provenance_and_bundle() {
+    let reference = reference_series();
+    let total = steps_of(reference);
+    let data = tempfile::tempdir().unwrap();
+    let mut up = spawn_up(data.path());
+    let run = up.submit(&case("resumed")).await;
+    let id = run.id;
+    let w = up.start_worker();
+    up.wait_for(id, "a third done", |v| {
+        v.progress.is_some_and(|p| p.step >= total / 3)
+    })
+    .await;
+    let r = up
+        .req(reqwest::Method::POST, &format!("/v1/runs/{id}/cancel"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let cancelled = up
+        .wait_for(id, "cancelled", |v| v.state.is_terminal())
+        .await;
+    assert_eq!(cancelled.state, RunState::Cancelled, "{cancelled:?}");
+    // The stop wrote (and the worker uploaded) a checkpoint of the step it stopped at.
+    let newest = up.checkpoints(id).await[0].clone();
+    let stopped_at = newest.step.unwrap();
+    assert!(stopped_at < total);
+    let log_before = up.log(id).await.len();
+
+    let r = up
+        .req(reqwest::Method::POST, &format!("/v1/runs/{id}/resume"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let again = up
+        .req(reqwest::Method::POST, &format!("/v1/runs/{id}/resume"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(again.status(), 409, "a second resume queues nothing");
+    let done = up
+        .wait_for(id, "finished", |v| v.state.is_terminal() && v.attempt == 2)
+        .await;
+    assert_eq!(done.state, RunState::Succeeded, "{done:?}");
+    assert_eq!(done.outcome, Some(RunOutcome::Completed));
+    let resumed = done.attempts[1].resumed_from.as_ref().unwrap();
+    assert_eq!(resumed.step, stopped_at);
+
+    // Continued, not restarted: the new attempt's first sample is after the checkpoint.
+    let log = up.log(id).await;
+    let first = log[log_before..]
+        .iter()
+        .find_map(|e| match e {
+            LogEvent::Run(RunEvent::Progress(p)) => Some(p.step),
+            _ => None,
+        })
+        .unwrap();
+    assert!(
+        first > stopped_at,
+        "first step {first} after resuming at {stopped_at}"
+    );
+    assert_eq!(up.series(id).await, reference);
+
+    // Provenance: per attempt, captured by the platform; every hash matches what is served.
+    let prov: serde_json::Value = up
+        .req(reqwest::Method::GET, &format!("/v1/runs/{id}/provenance"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let attempts = prov["attempts"].as_array().unwrap();
+    assert_eq!(attempts.len(), 2);
+    assert_eq!(attempts[0]["exit"], "cancelled");
+    assert_eq!(attempts[1]["resumed_from"]["step"], stopped_at);
+    assert_eq!(attempts[1]["solver"]["resumed_from"]["step"], stopped_at);
+    for a in attempts {
+        let info = &a["worker_info"];
+        for key in ["git_commit", "profile", "cpu_model", "version"] {
+            assert!(info[key].is_string(), "worker_info.{key}: {info}");
+        }
+        assert!(info["git_dirty"].is_boolean() && info["threads"] == 1);
+        assert_eq!(a["solver"]["case_hash"], prov["case_hash"]);
+    }
+    for a in prov["artifacts"].as_array().unwrap() {
+        let data = up.download(a["href"].as_str().unwrap()).await;
+        assert_eq!(blake3_of(&data), a["blake3"].as_str().unwrap(), "{a}");
+    }
+
+    let r = up
+        .req(reqwest::Method::GET, &format!("/v1/runs/{id}/bundle"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let archive = r.bytes().await.unwrap();
+    let names = tar_names(&archive);
+    for n in [
+        "ro-crate-metadata.json",
+        "series.csv",
+        "provenance.json",
+        "case.json",
+    ] {
+        assert!(names.contains(&format!("run-{id}/{n}")), "{n} in {names:?}");
+    }
+    up.kill_worker(w);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_data_directory_that_refuses_writes_fails_clearly_and_loses_nothing() {
+    let reference = reference_series();
+    let data = tempfile::tempdir().unwrap();
+    let mut up = spawn_up(data.path());
+    let run = up.submit(&case("full")).await;
+    let id = run.id;
+    let w = up.start_worker();
+    let start = Instant::now();
+    while up.checkpoints(id).await.is_empty() {
+        assert!(start.elapsed() < DEADLINE, "no checkpoint");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let fault = |f: serde_json::Value| {
+        up.req(reqwest::Method::PUT, "/v1/admin/faults")
+            .json(&serde_json::json!({ "artifact_writes": f }))
+            .send()
+    };
+    assert_eq!(
+        fault(serde_json::json!("full")).await.unwrap().status(),
+        200
+    );
+    let kept = up.checkpoints(id).await;
+    let failed = up.wait_for(id, "failed", |v| v.state.is_terminal()).await;
+    assert_eq!(failed.state, RunState::Failed, "{failed:?}");
+    let Some(RunOutcome::WorkerError { message }) = &failed.outcome else {
+        panic!("{failed:?}");
+    };
+    assert!(
+        message.contains("507") && message.contains("No space left on device"),
+        "{message}"
+    );
+    // Everything stored before the fault is listed, served and intact.
+    let after = up.checkpoints(id).await;
+    assert_eq!(after, kept);
+    for a in &after {
+        assert_eq!(blake3_of(&up.download(&a.href).await), a.blake3);
+    }
+    assert_eq!(
+        up.req(reqwest::Method::GET, "/healthz")
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    // Space again: resume finishes the run, byte for byte.
+    assert_eq!(fault(serde_json::Value::Null).await.unwrap().status(), 200);
+    let r = up
+        .req(reqwest::Method::POST, &format!("/v1/runs/{id}/resume"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let done = up
+        .wait_for(id, "finished", |v| v.state.is_terminal() && v.attempt == 2)
+        .await;
+    assert_eq!(done.state, RunState::Succeeded, "{done:?}");
+    assert_eq!(up.series(id).await, reference);
+    up.kill_worker(w);
+}
+
+fn tar_names(archive: &[u8]) -> Vec<String> {
+    // ustar headers: 512-byte blocks, name in the first 100 bytes, size (octal) at 124.
+    let mut names = Vec::new();
+    let mut at = 0;
+    while at + 512 <= archive.len() {
+        let header = &archive[at..at + 512];
+        if header.iter().all(|b| *b == 0) {
+            break;
+        }
+        let name_end = header[..100].iter().position(|b| *b == 0).unwrap_or(100);
+        let prefix_end = header[345..500].iter().position(|b| *b == 0).unwrap_or(155);
+        let name = String::from_utf8_lossy(&header[..name_end]).into_owned();
+        let prefix = String::from_utf8_lossy(&header[345..345 + prefix_end]).into_owned();
+        names.push(if prefix.is_empty() {
+            name
+        } else {
+            format!("{prefix}/{name}")
+        });
+        let size_text = String::from_utf8_lossy(&header[124..136]);
+        let size = u64::from_str_radix(size_text.trim_matches(|c: char| c == '\0' || c == ' '), 8)
+            .unwrap() as usize;
+        at += 512 + size.div_ceil(512) * 512;
+    }
+    names
+}
