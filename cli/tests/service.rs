@@ -10,8 +10,8 @@ use std::time::{Duration, Instant};
 
 use futures_util::StreamExt;
 use shearflow_protocol::{
-    ArtifactList, LeaseGrant, ProblemDetails, RunEvent, RunList, RunState, RunView, SseMessage,
-    SseParser,
+    ArtifactKind, ArtifactList, LeaseGrant, ProblemDetails, RunEvent, RunList, RunState, RunView,
+    SseMessage, SseParser,
 };
 
 const BIN: &str = env!("CARGO_BIN_EXE_shearflow");
@@ -317,8 +317,12 @@ async fn submit_run_stream_and_download_artifacts() {
         .json()
         .await
         .unwrap();
-    assert_eq!(provenance["solver"]["case_hash"], run.case_hash);
-    assert_eq!(provenance["platform"]["attempts"][0]["attempt"], 1);
+    assert_eq!(provenance["case_hash"], run.case_hash);
+    assert_eq!(provenance["attempts"][0]["attempt"], 1);
+    assert_eq!(
+        provenance["attempts"][0]["solver"]["case_hash"],
+        run.case_hash
+    );
 
     let metrics = up
         .req(reqwest::Method::GET, "/metrics")
@@ -416,7 +420,23 @@ async fn cancel_a_queued_and_a_running_run() {
         .json()
         .await
         .unwrap();
-    assert_eq!(list.artifacts.len(), 2);
+    let outputs: Vec<_> = list
+        .artifacts
+        .iter()
+        .filter(|a| a.kind == ArtifactKind::Output)
+        .map(|a| a.name.as_str())
+        .collect();
+    assert_eq!(outputs, ["provenance.json", "series.csv"]);
+    // The stop wrote a checkpoint of the step it stopped at (at or after the last sample),
+    // uploaded before the end.
+    let newest = list
+        .artifacts
+        .iter()
+        .filter(|a| a.kind == ArtifactKind::Checkpoint)
+        .filter_map(|a| a.step)
+        .max()
+        .expect("a checkpoint of the stop");
+    assert!(newest >= done.progress.unwrap().step, "{list:?}");
     // The worker goes on to the next run.
     let next = up.submit(&case("after", 0.5, 0.1)).await;
     up.wait_for(next.id, "succeeded", |r| r.state == RunState::Succeeded)
