@@ -155,9 +155,24 @@ fn describe(name: &str) -> String {
     }
 }
 
+/// `#owner-<name>` with every byte outside `[A-Za-z0-9._-]` percent-encoded (a valid IRI
+/// fragment whatever the principal's name).
+fn owner_id(owner: &str) -> String {
+    let mut out = String::from("#owner-");
+    for b in owner.bytes() {
+        if b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'-') {
+            out.push(b as char);
+        } else {
+            out.push_str(&format!("%{b:02X}"));
+        }
+    }
+    out
+}
+
 /// The RO-Crate 1.1 metadata of the bundle's files.
 fn ro_crate(row: &RunRow, provenance: &Value, files: &[Entry]) -> Value {
     let id = row.id;
+    let owner = owner_id(&row.owner);
     let hashes = |e: &Entry| {
         json!({
             "@id": e.name,
@@ -227,7 +242,7 @@ fn ro_crate(row: &RunRow, provenance: &Value, files: &[Entry]) -> Value {
         "@type": "CreateAction",
         "name": format!("Simulation of case {} (run {id}, {} attempt(s))", row.case_hash, row.attempt),
         "instrument": {"@id": "#shearflow"},
-        "agent": {"@id": format!("#owner-{}", row.owner)},
+        "agent": {"@id": owner},
         "object": [{"@id": "case.json"}],
         "result": outputs,
         "actionStatus": {"@id": status},
@@ -264,7 +279,7 @@ fn ro_crate(row: &RunRow, provenance: &Value, files: &[Entry]) -> Value {
     graph.extend(files.iter().map(hashes));
     graph.push(solver);
     graph.push(json!({
-        "@id": format!("#owner-{}", row.owner),
+        "@id": owner,
         "@type": "Person",
         "name": row.owner,
         "description": "The principal that submitted the run",
