@@ -22,6 +22,8 @@ RUNS = HERE / "runs"
 OUT = HERE.parent / "docs" / "validation"
 # p_z amplitude (max - min over the last third) below which an orientation counts as steady
 STEADY_AMPLITUDE = 0.02
+# a Fig. 3 run shorter than this is plotted but not classified (the paper's runs reach 200+)
+MIN_CLASSIFY_T = 150.0
 
 
 def load(run):
@@ -92,6 +94,9 @@ def main():
         m["rows"] = rows
         if m["set"].startswith("fig3"):
             m.update(classify(rows, m["t"]))
+            if m["t"] < MIN_CLASSIFY_T:
+                m["mode"] = f"too short (t = {m['t']:g})"
+                m["period"] = float("nan")
         else:
             last = rows[-1]
             m.update({
