@@ -124,7 +124,10 @@ def main():
 
         fig, ax = plt.subplots(figsize=(6, 4))
         for cells in grids:
-            ds = sorted((d for d in fig3 if d["cells"] == cells), key=lambda d: d["de"])
+            ds = sorted((d for d in fig3 if d["cells"] == cells and not d["mode"].startswith("too short")),
+                        key=lambda d: d["de"])
+            if not ds:
+                continue
             ax.plot([d["de"] for d in ds], [d["mean_pz"] for d in ds], "o-", label=f"{cells} cells")
         ax.axvspan(1.8, 2.0, color="0.85", label="paper: 1.8 < De_c < 2.0")
         ax.set_xlabel("De")
