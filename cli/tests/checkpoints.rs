@@ -4,10 +4,8 @@
 //! Every finished run's `series.csv`, downloaded from the server, is compared byte for byte
 //! with `shearflow run` of the same case, never interrupted.
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use futures_util::StreamExt;
@@ -15,6 +13,8 @@ use shearflow_protocol::{
     ArtifactKind, ArtifactList, ArtifactView, LogEvent, ProblemDetails, RunEvent, RunOutcome,
     RunState, RunView, SseParser,
 };
+
+mod common;
 
 const BIN: &str = env!("CARGO_BIN_EXE_shearflow");
 const DEADLINE: Duration = Duration::from_secs(120);
@@ -95,41 +95,17 @@ impl Drop for Up {
 }
 
 fn spawn_up(data: &Path) -> Up {
-    let mut child = Command::new(BIN)
-        .args(["up", "--workers", "0", "--bind", "127.0.0.1:0"])
+    let mut cmd = Command::new(BIN);
+    cmd.args(["up", "--workers", "0", "--bind", "127.0.0.1:0"])
         .arg("--data")
         .arg(data)
         .args(["--lease-ttl", &LEASE_TTL.to_string()])
         .env("RUST_LOG", "warn")
-        .env("SHEARFLOW_FAULT_INJECTION", "1")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("starting shearflow up");
-    let stdout = child.stdout.take().unwrap();
-    let (tx, rx) = mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            if tx.send(line).is_err() {
-                break;
-            }
-        }
-    });
-    let mut url = None;
-    loop {
-        let line = rx
-            .recv_timeout(Duration::from_secs(30))
-            .expect("shearflow up printed its URL and `ready`");
-        if let Some(rest) = line.strip_prefix("shearflow: serving ") {
-            url = Some(rest.split_whitespace().next().unwrap().to_string());
-        }
-        if line == "shearflow: ready" {
-            break;
-        }
-    }
+        .env("SHEARFLOW_FAULT_INJECTION", "1");
+    let (child, url) = common::start_up(cmd);
     Up {
         child,
-        url: url.expect("a serving line"),
+        url,
         data: data.to_path_buf(),
         http: reqwest::Client::new(),
         workers: Vec::new(),

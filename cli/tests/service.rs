@@ -2,10 +2,8 @@
 //! workers) and `shearflow worker`, a real SQLite file in a temp dir, port 0, and polling with
 //! deadlines (never a sleep as synchronisation).
 
-use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
-use std::sync::mpsc;
+use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
 use futures_util::StreamExt;
@@ -13,6 +11,8 @@ use shearflow_protocol::{
     ArtifactKind, ArtifactList, LeaseGrant, ProblemDetails, RunEvent, RunList, RunState, RunView,
     SseMessage, SseParser,
 };
+
+mod common;
 
 const BIN: &str = env!("CARGO_BIN_EXE_shearflow");
 const DEADLINE: Duration = Duration::from_secs(60);
@@ -42,40 +42,16 @@ impl Drop for Up {
 }
 
 fn spawn_up(data: &Path, workers: usize, bind: &str, lease_ttl: f64) -> Up {
-    let mut child = Command::new(BIN)
-        .args(["up", "--workers", &workers.to_string(), "--bind", bind])
+    let mut cmd = Command::new(BIN);
+    cmd.args(["up", "--workers", &workers.to_string(), "--bind", bind])
         .arg("--data")
         .arg(data)
         .args(["--lease-ttl", &lease_ttl.to_string()])
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("starting shearflow up");
-    let stdout = child.stdout.take().unwrap();
-    let (tx, rx) = mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            if tx.send(line).is_err() {
-                break;
-            }
-        }
-    });
-    let mut url = None;
-    loop {
-        let line = rx
-            .recv_timeout(Duration::from_secs(30))
-            .expect("shearflow up printed its URL and `ready`");
-        if let Some(rest) = line.strip_prefix("shearflow: serving ") {
-            url = Some(rest.split_whitespace().next().unwrap().to_string());
-        }
-        if line == "shearflow: ready" {
-            break;
-        }
-    }
+        .env("RUST_LOG", "warn");
+    let (child, url) = common::start_up(cmd);
     Up {
         child,
-        url: url.expect("a serving line"),
+        url,
         http: reqwest::Client::new(),
         token: None,
     }
