@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 use shearflow_api::{Problem, ResolvedCase, ResolvedFluid, TimeStep};
 use shearflow_solver::params::{AUTO_SAFETY, InitialFlow as SolverInitial};
-use shearflow_solver::particles::{Motion, ParticleSpec, Spheroid, WallContact};
+use shearflow_solver::particles::{Motion, ParticleSpec, WallContact};
 use shearflow_solver::{
     Fluid, Grid, Limit, ModelConfig, Plan, Polymer, Scene, StepLimit, coupling_limit, step_limits,
 };
@@ -203,14 +203,6 @@ pub fn plan(case: &ResolvedCase, resources: &Resources) -> Result<RunPlan, Vec<P
     let mut limits = step_limits(&grid, &fluid);
     if !scene.particles.is_empty() {
         limits.push(coupling_limit(&grid, &fluid));
-    }
-    for p in scene.particles.iter().filter(|p| p.motion == Motion::Free) {
-        if let Ok(shape) = Spheroid::new(p.a, p.b) {
-            limits.push(StepLimit {
-                limit: Limit::WallContact,
-                dt_max: scene.contact.dt_max(&shape),
-            });
-        }
     }
     limits.sort_by(|a, b| a.dt_max.total_cmp(&b.dt_max));
     let sample_every = case.sample_every;

@@ -2,10 +2,10 @@
 //!
 //! A checkpoint holds everything a step reads from the previous one: the [`State`] (velocity,
 //! pressure `pⁿ⁻½`, `C = B − I`, the AB2 history `Gⁿ⁻¹`, the step count, each particle's
-//! centre, quaternion, `U`, `ω` and multipliers) and the `Uⁿ`, `ωⁿ` the particle kinematics
-//! keeps from the rigid-body stage. There is no other carried state: the wall contact is
-//! elastic-with-damping without tangential history (no DEM contact history exists), nothing is
-//! random, and the workspace (FFT plans, buffers, stencils, the spread forcing) is overwritten
+//! centre, quaternion, `U`, `ω`, multipliers and the tangential springs of its wall contacts)
+//! and the `Uⁿ`, `ωⁿ` the particle kinematics keeps from the rigid-body stage. There is no
+//! other carried state: the springs are the only DEM contact history, nothing is random, and
+//! the workspace (FFT plans, buffers, stencils, the spread forcing) is overwritten
 //! before it is read in every step, so it is rebuilt on restore, never stored.
 //!
 //! The codec is plain little-endian (`f64` as its IEEE-754 bits, so every value round-trips
@@ -16,8 +16,8 @@
 //! f64 array u, v, w, p            (each: u64 length, then the values)
 //! u8 has C, [f64 array C]
 //! u8 has G^{n-1}, [3 f64 arrays]
-//! per particle: position (3), quaternion (4), U (3), ω (3), Uⁿ (3), ωⁿ (3), f64 array of
-//!               the multipliers (3 per node)
+//! per particle: position (3), quaternion (4), U (3), ω (3), Uⁿ (3), ωⁿ (3), bottom- and
+//!               top-wall tangential springs (3 + 3), f64 array of the multipliers (3 per node)
 //! ```
 //!
 //! The solver does no I/O of its own: [`Model::encode_state`] writes into any [`Write`] the
@@ -31,8 +31,9 @@ use crate::model::{Model, Scene, State};
 use crate::params::ModelConfig;
 use crate::particles::{ParticleState, Quaternion, RigidMotion};
 
-/// Version of the state codec; bumped whenever the layout above changes.
-pub const STATE_CODEC_VERSION: u32 = 1;
+/// Version of the state codec; bumped whenever the layout above changes (2: the wall
+/// contacts' tangential springs).
+pub const STATE_CODEC_VERSION: u32 = 2;
 
 /// Why a state could not be restored.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -90,8 +91,9 @@ fn array_len(values: usize) -> u64 {
     8 + 8 * values as u64
 }
 
-/// Fixed `f64`s per particle besides its multipliers: position, quaternion, U, ω, Uⁿ, ωⁿ.
-const PARTICLE_SCALARS: usize = 3 + 4 + 3 + 3 + 3 + 3;
+/// Fixed `f64`s per particle besides its multipliers: position, quaternion, U, ω, Uⁿ, ωⁿ and
+/// the two wall springs.
+const PARTICLE_SCALARS: usize = 3 + 4 + 3 + 3 + 3 + 3 + 6;
 
 impl Model {
     /// Bytes [`Model::encode_state`] writes.
@@ -154,6 +156,7 @@ impl Model {
             scalars.extend_from_slice(&p.motion.omega);
             scalars.extend_from_slice(&prev.velocity);
             scalars.extend_from_slice(&prev.omega);
+            scalars.extend(p.wall_springs.iter().flatten());
             put_f64s(w, &scalars)?;
             let flat: Vec<f64> = p.multiplier.iter().flatten().copied().collect();
             put_array(w, &flat)?;
@@ -239,6 +242,7 @@ impl Model {
                     omega: v3(10),
                 },
                 multiplier: flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+                wall_springs: [v3(19), v3(22)],
             });
             previous.push(RigidMotion {
                 velocity: v3(13),
@@ -414,6 +418,29 @@ mod tests {
             c.step();
         }
         assert_eq!(encode(&a), encode(&c));
+    }
+
+    /// The wall contact's tangential springs are state: a particle pressed against the moving
+    /// top wall from the first step builds up a spring, and a model restored mid-contact steps
+    /// on bit-identically.
+    #[test]
+    fn a_restored_model_in_wall_contact_steps_bit_identically() {
+        let cfg = giesekus(8);
+        let mut scene = scene();
+        // half-width 0.142 along y: a gap of 0.05 < d_c = h = 0.125
+        scene.particles[0].position[1] = 0.5 - 0.142 - 0.05;
+        let mut a = Model::with_scene(cfg, &scene).unwrap();
+        for _ in 0..4 {
+            a.step();
+        }
+        assert_ne!(a.state().particles[0].wall_springs[1], [0.0; 3]);
+        let mut b = Model::restore(cfg, &scene, &encode(&a)).unwrap();
+        assert_eq!(b.state(), a.state());
+        for _ in 0..3 {
+            a.step();
+            b.step();
+        }
+        assert_eq!(encode(&a), encode(&b));
     }
 
     #[test]

@@ -133,7 +133,7 @@ impl Plan {
     }
 
     /// Adds the particle stages and buffers of a scene (nothing for an empty one).
-    fn add_particles(&mut self, scene: &Scene, nodes: Vec<usize>, forcing_values: usize) {
+    fn add_particles(&mut self, scene: &Scene, h: f64, nodes: Vec<usize>, forcing_values: usize) {
         if scene.particles.is_empty() {
             return;
         }
@@ -169,9 +169,21 @@ impl Plan {
             ),
         );
         if has(Motion::Free) {
+            let c = &scene.contact;
             self.stages.insert(
                 at + 1,
-                "particles: wall contact (Hertz + damping, dt/10 sub-steps)".into(),
+                format!(
+                    "particles: wall contact (Hertz normal force + damping, Mindlin tangential spring with Coulomb limit mu = {}; at least {} sub-steps per step, each <= {:.2e})",
+                    c.friction,
+                    c.substeps,
+                    scene
+                        .particles
+                        .iter()
+                        .filter(|p| p.motion == Motion::Free)
+                        .filter_map(|p| Spheroid::new(p.a, p.b).ok())
+                        .map(|shape| c.substep_max(&shape, h))
+                        .fold(f64::INFINITY, f64::min)
+                ),
             );
         }
         if count > 1 {
@@ -275,7 +287,7 @@ impl ModelConfig {
                 nodes.push(n.len());
             }
             let g = &self.grid;
-            plan.add_particles(scene, nodes, 2 * g.cells() + g.v_len());
+            plan.add_particles(scene, g.h, nodes, 2 * g.cells() + g.v_len());
         }
         Ok(plan)
     }
@@ -523,7 +535,12 @@ impl Model {
         let mut plan = Plan::new(&self.cfg, fields, ws.spectral.bytes() + ws.rows.bytes());
         if let Some(pw) = &ws.particles {
             let forcing = pw.forcing.iter().map(Vec::len).sum();
-            plan.add_particles(&self.scene, pw.particles.node_counts(), forcing);
+            plan.add_particles(
+                &self.scene,
+                self.cfg.grid.h,
+                pw.particles.node_counts(),
+                forcing,
+            );
         }
         plan
     }

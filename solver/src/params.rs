@@ -81,8 +81,6 @@ pub enum Limit {
     ElasticWave,
     /// Explicit Giesekus term, `Δt α |B − I| / De`.
     GiesekusTerm,
-    /// Explicit damper of the particle–wall contact, `Δt/10 < 2M/η_n`.
-    WallContact,
     /// Direct-forcing coupling: the multiplier `fⁿ` enters the implicit viscous predictor and
     /// diffuses `√(ν_s Δt)` out of the particle, so `ν_s Δt / h²` (with `ν_s = η_r / Re`) is
     /// bounded. An accuracy limit, measured (docs/verification.md), not a stability one.
@@ -95,7 +93,6 @@ impl std::fmt::Display for Limit {
             Limit::Advective => "advective CFL",
             Limit::ElasticWave => "elastic shear wave",
             Limit::GiesekusTerm => "explicit Giesekus term",
-            Limit::WallContact => "particle-wall contact damping",
             Limit::ParticleCoupling => "particle coupling (nu_s dt/h^2)",
         })
     }
