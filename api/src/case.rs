@@ -301,6 +301,10 @@ pub struct Particle {
     /// Which motions the particle is free to make. Default free.
     #[serde(default)]
     pub motion: Motion,
+    /// Density of the particle over that of the fluid, `ρ_p/ρ_f`. Default 1 (neutrally
+    /// buoyant, the paper's cases); must be > 0.5, where the explicit coupling is stable.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub density_ratio: Option<f64>,
 }
 
 /// Which motions a particle is free to make.

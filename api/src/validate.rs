@@ -557,8 +557,9 @@ impl Checker {
             );
         }
 
-        let (true, Some(p)) = (shape_ok, orientation) else {
-            return (shape_ok, None);
+        let density_ok = self.density_ratio(&base, particle.density_ratio);
+        let (true, true, Some(p)) = (shape_ok, density_ok, orientation) else {
+            return (shape_ok && density_ok, None);
         };
 
         if y_inside {
@@ -576,6 +577,21 @@ impl Checker {
             ..*particle
         };
         (true, Some(resolved))
+    }
+
+    /// `ρ_p/ρ_f` of a particle: finite and above ½. The particle sub-problem is explicit in
+    /// the particle's own inertia (solver.md §2.3 step 4): `Uⁿ⁺¹ = (1 − 1/ρ_r) Uⁿ + …`, which
+    /// amplifies `Uⁿ` once `|1 − 1/ρ_r| ≥ 1`, i.e. for `ρ_r ≤ ½`.
+    fn density_ratio(&mut self, base: &str, rho: Option<f64>) -> bool {
+        let Some(rho) = rho else { return true };
+        let pointer = format!("{base}/density_ratio");
+        self.finite(&pointer, "density_ratio", rho)
+            && self.check(&pointer, rho > 0.5, || {
+                format!(
+                    "density_ratio (particle over fluid density) must be > 0.5: lighter particles make the explicit particle sub-problem unstable (U_new = (1 - 1/density_ratio) U_old + ..., amplified once |1 - 1/density_ratio| >= 1); got {}",
+                    num(rho)
+                )
+            })
     }
 
     /// The particle must not touch or cross a wall at t = 0.

@@ -132,6 +132,7 @@ fn particle(domain: Domain) -> impl Strategy<Value = Particle> {
                 position: [fx * lx, fy * y_max, fz * lz],
                 orientation,
                 motion,
+                density_ratio: None,
             }
         })
 }

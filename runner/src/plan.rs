@@ -179,6 +179,7 @@ pub fn plan(case: &ResolvedCase, resources: &Resources) -> Result<RunPlan, Vec<P
                 shearflow_api::Motion::FixedCenter => Motion::FixedCenter,
                 shearflow_api::Motion::Fixed => Motion::Fixed,
             },
+            density_ratio: p.density_ratio.unwrap_or(1.0),
         });
     }
     let scene = Scene {

@@ -383,3 +383,49 @@ fn particle_cases_respect_the_coupling_limit() {
         "{problems:?}"
     );
 }
+
+/// General density ratio (solver.md §2.3 step 4, paper eqs. 9–10): a free sphere at rest at the
+/// mid-plane of Couette flow at Re = 5 is spun up by the fluid; four times denser, it spins up
+/// more slowly, to the same torque-free spin (ω_z → −½, independent of the density), and
+/// both stay at the centre. A density ratio of ½ or less is refused naming the instability.
+#[test]
+fn a_denser_sphere_spins_up_more_slowly_to_the_same_spin() {
+    let sphere = |rho: f64| {
+        format!(
+            "a = 0.125\nb = 0.125\nposition = [0.5, 0.0, 0.5]\norientation = [1, 0, 0]\nmotion = \"free\"\ndensity_ratio = {rho}"
+        )
+    };
+    let spin = |rho: f64| {
+        let toml = case("model = \"newtonian\"", 5.0, 16, 1.5, &sphere(rho))
+            .replace("sample_every = 0.1", "sample_every = 0.01");
+        let (_, _, rows) = run_case(&toml);
+        let drift = rows
+            .iter()
+            .map(|r| ((r[2] - 0.5).powi(2) + r[3].powi(2) + (r[4] - 0.5).powi(2)).sqrt())
+            .fold(0.0, f64::max);
+        assert!(drift < 1e-9, "centre drifted by {drift}");
+        rows.iter().map(|r| (r[0], r[13])).collect::<Vec<_>>()
+    };
+    let (light, dense) = (spin(1.0), spin(4.0));
+    for (l, d) in light.iter().zip(&dense).take(5) {
+        println!(
+            "t = {:.2}: omega_z {:.5} (rho_r 1), {:.5} (rho_r 4)",
+            l.0, l.1, d.1
+        );
+    }
+    let (l_end, d_end) = (light.last().unwrap().1, dense.last().unwrap().1);
+    println!("t = 1.5: omega_z {l_end:.5} (rho_r 1), {d_end:.5} (rho_r 4)");
+    // spin-up: the denser sphere lags at every early sample
+    for (l, d) in light.iter().zip(&dense).skip(1).take(5) {
+        assert!(d.1 > l.1 && d.1 < 0.0, "t = {}: {} vs {}", l.0, d.1, l.1);
+    }
+    assert!((d_end / l_end - 1.0).abs() < 0.01, "{d_end} vs {l_end}");
+    assert!((l_end / -0.5 - 1.0).abs() < 0.05, "{l_end}");
+    let problems = plan_of(&case("model = \"newtonian\"", 5.0, 16, 1.0, &sphere(0.5))).unwrap_err();
+    assert!(
+        problems
+            .iter()
+            .any(|p| p.pointer == "/particles/0/density_ratio" && p.message.contains("unstable")),
+        "{problems:?}"
+    );
+}

@@ -377,6 +377,7 @@ mod tests {
                 position: [0.5, 0.05, 0.5],
                 axis: [0.0, 0.31, 0.95],
                 motion: Motion::Free,
+                density_ratio: 1.0,
             }],
             spacing: 1.0,
             contact: WallContact::default(),

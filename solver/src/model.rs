@@ -180,8 +180,10 @@ impl Plan {
                         .particles
                         .iter()
                         .filter(|p| p.motion == Motion::Free)
-                        .filter_map(|p| Spheroid::new(p.a, p.b).ok())
-                        .map(|shape| c.substep_max(&shape, h))
+                        .filter_map(|p| {
+                            let shape = Spheroid::new(p.a, p.b).ok()?;
+                            Some(c.substep_max(&shape, p.density_ratio, h))
+                        })
                         .fold(f64::INFINITY, f64::min)
                 ),
             );

@@ -46,6 +46,13 @@ pub struct ParticleSpec {
     pub axis: Vec3,
     /// Motion.
     pub motion: Motion,
+    /// `ρ_p/ρ_f` (1: neutrally buoyant; the planner refuses ≤ ½).
+    #[serde(default = "neutrally_buoyant")]
+    pub density_ratio: f64,
+}
+
+fn neutrally_buoyant() -> f64 {
+    1.0
 }
 
 /// The paper's DEM wall contact (eqs. 16–20 with the ellipsoid adaptation of solver.md §5.3):
@@ -117,43 +124,44 @@ impl WallContact {
         8.0 * g_star * contact_radius(shape).sqrt()
     }
 
-    /// The paper's damping `η_n = 2√(M k_n)` with `M = V` (ρ_r = 1).
-    pub fn damping(&self, shape: &Spheroid) -> f64 {
-        2.0 * (shape.volume() * self.stiffness(shape)).sqrt()
+    /// The paper's damping `η_n = 2√(M k_n)` with `M = ρ_r V`.
+    pub fn damping(&self, shape: &Spheroid, rho: f64) -> f64 {
+        2.0 * (rho * shape.volume() * self.stiffness(shape)).sqrt()
     }
 
     /// A lower bound of the mass the contact point carries, `1/(1/M + l²/J_⊥)` with lever
-    /// `l ≤ a` and `J_⊥ = M(a² + b²)/5`: `M/(1 + 5a²/(a² + b²))` (2M/7 for a sphere).
-    pub fn effective_mass(shape: &Spheroid) -> f64 {
+    /// `l ≤ a` and `J_⊥ = M(a² + b²)/5`: `M/(1 + 5a²/(a² + b²))` (2M/7 for a sphere), with
+    /// `M = ρ_r V`.
+    pub fn effective_mass(shape: &Spheroid, rho: f64) -> f64 {
         let (a2, b2) = (shape.a * shape.a, shape.b * shape.b);
-        shape.volume() / (1.0 + 5.0 * a2 / (a2 + b2))
+        rho * shape.volume() / (1.0 + 5.0 * a2 / (a2 + b2))
     }
 
     /// Longest DEM sub-step: half the explicit-Euler limit `2 m_eff/η` of the stiffer damper
     /// (`η_n`, or `η_t` at the deepest activation `δ = d_c`; the Hertz springs are far softer
     /// at these gaps and do not bind).
-    pub fn substep_max(&self, shape: &Spheroid, h: f64) -> f64 {
-        let m = shape.volume();
+    pub fn substep_max(&self, shape: &Spheroid, rho: f64, h: f64) -> f64 {
+        let m = rho * shape.volume();
         let eta_t =
             2.0 * (m * self.shear_coefficient(shape) * (self.activation_cells * h).sqrt()).sqrt();
-        Self::effective_mass(shape) / self.damping(shape).max(eta_t)
+        Self::effective_mass(shape, rho) / self.damping(shape, rho).max(eta_t)
     }
 
     /// DEM sub-steps over a fluid step `dt`: at least [`WallContact::substeps`], and enough
     /// that none exceeds [`WallContact::substep_max`].
-    pub fn substeps_for(&self, shape: &Spheroid, dt: f64, h: f64) -> u32 {
-        let need = (dt / self.substep_max(shape, h)).ceil();
+    pub fn substeps_for(&self, shape: &Spheroid, rho: f64, dt: f64, h: f64) -> u32 {
+        let need = (dt / self.substep_max(shape, rho, h)).ceil();
         // a fluid step is far below 2³² sub-steps; saturate rather than wrap
         self.substeps
             .max(1)
             .max(need.min(f64::from(u32::MAX)) as u32)
     }
 
-    fn law(&self, shape: &Spheroid, h: f64) -> ContactLaw {
+    fn law(&self, shape: &Spheroid, rho: f64, h: f64) -> ContactLaw {
         ContactLaw {
             k_n: self.stiffness(shape),
             c_t: self.shear_coefficient(shape),
-            mass: shape.volume(),
+            mass: rho * shape.volume(),
             mu: self.friction,
             d_c: self.activation_cells * h,
         }
@@ -383,12 +391,30 @@ impl Particles {
                 _ => {
                     let body = RigidBody::discrete(&work.offsets, &work.dv)
                         .expect("node sets have positive volume and inertia");
-                    let hydro = body.project(&work.offsets, &work.dv, &work.g, Impulse::default());
+                    let rho = spec.density_ratio;
+                    let hydro = if rho == 1.0 {
+                        body.project(&work.offsets, &work.dv, &work.g, Impulse::default())
+                    } else {
+                        body.advance(
+                            rho,
+                            &s.motion,
+                            dt,
+                            &work.offsets,
+                            &work.dv,
+                            &work.g,
+                            Impulse::default(),
+                        )
+                    };
                     let mut m = if spec.motion == Motion::Free {
+                        // the particle's own inertia ρ_r V, ρ_r J takes the contact impulse
+                        let inertial = RigidBody {
+                            volume: rho * body.volume,
+                            inertia: body.inertia.map(|row| row.map(|x| rho * x)),
+                        };
                         let impulse = wall_impulse(
                             &self.contact,
                             &work.shape,
-                            &body,
+                            (&inertial, rho),
                             (s.position, s.orientation),
                             &mut s.wall_springs,
                             hydro,
@@ -396,7 +422,7 @@ impl Particles {
                             grid.h,
                             ly,
                         );
-                        add_impulse(&body, hydro, impulse)
+                        add_impulse(&inertial, hydro, impulse)
                     } else {
                         hydro
                     };
@@ -465,7 +491,7 @@ fn add_impulse(body: &RigidBody, m: RigidMotion, impulse: Impulse) -> RigidMotio
 fn wall_impulse(
     contact: &WallContact,
     shape: &Spheroid,
-    body: &RigidBody,
+    (body, rho): (&RigidBody, f64),
     (position, orientation): (Vec3, Quaternion),
     springs: &mut [Vec3; 2],
     hydro: RigidMotion,
@@ -473,7 +499,7 @@ fn wall_impulse(
     h: f64,
     ly: f64,
 ) -> Impulse {
-    let law = contact.law(shape, h);
+    let law = contact.law(shape, rho, h);
     // cheap exit: no wall within reach over the step (the contacts stay open)
     let gaps = shape.wall_gaps(position[1], orientation.axis(), ly);
     let reach = dt
@@ -482,7 +508,7 @@ fn wall_impulse(
         *springs = [[0.0; 3]; 2];
         return Impulse::default();
     }
-    let n_sub = contact.substeps_for(shape, dt, h);
+    let n_sub = contact.substeps_for(shape, rho, dt, h);
     let ds = dt / f64::from(n_sub);
     let walls = [
         ([0.0, 1.0, 0.0], -0.5 * ly, [-WALL_SPEED, 0.0, 0.0]),
@@ -553,7 +579,7 @@ mod tests {
             let impulse = wall_impulse(
                 &contact,
                 shape,
-                &body,
+                (&body, 1.0),
                 (s.position, s.orientation),
                 &mut s.wall_springs,
                 s.motion,
@@ -587,7 +613,7 @@ mod tests {
         let shape = paper_spheroid();
         let contact = WallContact::default();
         let dt = 5e-3;
-        assert!(contact.substeps_for(&shape, dt, H) > contact.substeps);
+        assert!(contact.substeps_for(&shape, 1.0, dt, H) > contact.substeps);
         let axis = unit([0.6, 0.8, 0.1]);
         let hw = 0.5 - shape.wall_gaps(0.0, axis, 1.0).bottom;
         let start = [0.5, -0.5 + hw + 2.0 * H, 0.5];
@@ -632,7 +658,7 @@ mod tests {
             let impulse = wall_impulse(
                 &contact,
                 &shape,
-                &body,
+                (&body, 1.0),
                 (s.position, s.orientation),
                 &mut s.wall_springs,
                 s.motion,
@@ -693,7 +719,7 @@ mod tests {
         let impulse = wall_impulse(
             &frictionless,
             &shape,
-            &body,
+            (&body, 1.0),
             (start, Quaternion::from_axis([1.0, 0.0, 0.0]).unwrap()),
             &mut springs,
             RigidMotion::default(),
@@ -718,11 +744,13 @@ mod tests {
             Spheroid::new(0.125, 0.05).unwrap(),
             Spheroid::new(0.1, 0.1).unwrap(),
         ] {
-            let ds_max = contact.substep_max(&shape, H);
+            let ds_max = contact.substep_max(&shape, 1.0, H);
             // half the explicit limit of the normal damper with the effective mass
-            assert!(ds_max <= WallContact::effective_mass(&shape) / contact.damping(&shape));
+            assert!(
+                ds_max <= WallContact::effective_mass(&shape, 1.0) / contact.damping(&shape, 1.0)
+            );
             for dt in [1e-5, 5e-4, 2e-3, 1e-2, 0.05] {
-                let n = contact.substeps_for(&shape, dt, H);
+                let n = contact.substeps_for(&shape, 1.0, dt, H);
                 assert!(n >= contact.substeps);
                 assert!(
                     dt / f64::from(n) <= ds_max * (1.0 + 1e-12),
@@ -731,11 +759,11 @@ mod tests {
             }
         }
         // the paper's step at its grid needs no more than its 10 sub-steps of 5e-5... at h = 1/128
-        let paper = contact.substeps_for(&paper_spheroid(), 5e-4, 1.0 / 128.0);
+        let paper = contact.substeps_for(&paper_spheroid(), 1.0, 5e-4, 1.0 / 128.0);
         assert!((10..=20).contains(&paper), "{paper}");
         // a sphere's effective mass is 2/7 of its mass
         let sphere = Spheroid::new(0.1, 0.1).unwrap();
-        let ratio = WallContact::effective_mass(&sphere) / sphere.volume();
+        let ratio = WallContact::effective_mass(&sphere, 1.0) / sphere.volume();
         assert!((ratio - 2.0 / 7.0).abs() < 1e-15);
     }
 
@@ -751,7 +779,7 @@ mod tests {
     }
 
     fn law() -> ContactLaw {
-        WallContact::default().law(&paper_spheroid(), H)
+        WallContact::default().law(&paper_spheroid(), 1.0, H)
     }
 
     proptest! {
