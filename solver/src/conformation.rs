@@ -16,7 +16,7 @@ use rayon::prelude::*;
 
 use crate::grid::{Grid, dec, inc};
 use crate::params::{Polymer, WALL_SPEED};
-use crate::rows::{Nb, RowScratch, for_each_x, row};
+use crate::rows::{RowScratch, row};
 
 /// Component indices.
 pub const XX: usize = 0;
@@ -102,26 +102,84 @@ impl Conf<'_> {
     }
 }
 
-/// Koren-limited slope term: the face value is `upwind + koren(d_up, d_down)` where `d_up` is the
-/// difference across the upwind cell and `d_down` across the face (Koren φ(r) with
-/// `r = d_down/d_up`: `½ φ(r) d_up`, φ(r) = max(0, min(2r, (1 + 2r)/3, 2))).
-#[inline]
-fn koren(d_up: f64, d_down: f64) -> f64 {
-    if d_up * d_down <= 0.0 {
-        return 0.0;
-    }
-    let (a, b) = (d_up.abs(), d_down.abs());
-    0.5 * d_up.signum() * (2.0 * b).min((a + 2.0 * b) / 3.0).min(2.0 * a)
+/// `a < b ? a : b`: the `minpd` instruction, and `f64::min` for non-NaN arguments (the limiter
+/// only compares magnitudes, so signed zeros do not matter).
+#[inline(always)]
+fn min(a: f64, b: f64) -> f64 {
+    if a < b { a } else { b }
 }
 
 /// Upwind MUSCL flux through the face between cells `c0` and `c1` (with their outer neighbours
-/// `cm` and `c2`) at face velocity `vel`.
-#[inline]
+/// `cm` and `c2`) at face velocity `vel`:
+/// `vel ≥ 0`: `vel (c0 + koren(c0 − cm, c1 − c0))`, else `vel (c1 + koren(c1 − c2, c0 − c1))`.
+/// The upwind side is chosen by selecting the three cells first, so only one limited face value
+/// is computed, without branches.
+#[inline(always)]
 fn flux(cm: f64, c0: f64, c1: f64, c2: f64, vel: f64) -> f64 {
-    if vel >= 0.0 {
-        vel * (c0 + koren(c0 - cm, c1 - c0))
-    } else {
-        vel * (c1 + koren(c1 - c2, c0 - c1))
+    let pos = vel >= 0.0;
+    let far = if pos { cm } else { c2 };
+    let up = if pos { c0 } else { c1 };
+    let down = if pos { c1 } else { c0 };
+    vel * (up + koren(up - far, down - up))
+}
+
+/// `koren(d_up, d_down) = ½ φ(r) d_up`, the Koren-limited slope term: `d_up` is the difference
+/// across the upwind cell, `d_down` across the face, `φ(r) = max(0, min(2r, (1 + 2r)/3, 2))`,
+/// `r = d_down/d_up`. Written without branches (`min`, `copysign`, a select) so that the row
+/// loops vectorise; bit for bit the branching form (`koren_branching` in the tests) for every
+/// non-NaN input.
+#[inline(always)]
+fn koren(d_up: f64, d_down: f64) -> f64 {
+    let (a, b) = (d_up.abs(), d_down.abs());
+    let lim = (0.5 * min(min(2.0 * b, (a + 2.0 * b) / 3.0), 2.0 * a)).copysign(d_up);
+    if d_up * d_down <= 0.0 { 0.0 } else { lim }
+}
+
+/// Fluxes of a row of faces: `out[i] = flux(cm[i], c0[i], c1[i], c2[i], vel[i])`.
+///
+/// A function of its own so that the output is a `noalias` argument and the loop vectorises
+/// without run-time overlap checks.
+#[inline(never)]
+fn flux_row(out: &mut [f64], cm: &[f64], c0: &[f64], c1: &[f64], c2: &[f64], vel: &[f64]) {
+    let n = out.len();
+    let (cm, c0, c1, c2, vel) = (&cm[..n], &c0[..n], &c1[..n], &c2[..n], &vel[..n]);
+    for i in 0..n {
+        out[i] = flux(cm[i], c0[i], c1[i], c2[i], vel[i]);
+    }
+}
+
+/// `∇·(u C)` of one component on one x-row, from the row's x-face fluxes `xf` (`nx + 1`, the
+/// last repeating the first), its y-face flux below (`ys`, carried from the row below, 0 at the
+/// wall) and z-face flux below (`zb`, carried from the previous z-row). Computes the fluxes of
+/// the faces above (the y-face only below the upper wall, `NORTH`) and leaves them in `ys` and
+/// `zb` for the next rows.
+#[inline(never)]
+fn divergence_row<const NORTH: bool>(
+    adv: &mut [f64],
+    ys: &mut [f64],
+    zb: &mut [f64],
+    xf: &[f64],
+    c0: &[f64],
+    (cym, cyp, cypp, vn): (&[f64], &[f64], &[f64], &[f64]),
+    (czm, czp, czpp, wt): (&[f64], &[f64], &[f64], &[f64]),
+    ih: f64,
+) {
+    let n = adv.len();
+    let (ys, zb, xf, c0) = (&mut ys[..n], &mut zb[..n], &xf[..n + 1], &c0[..n]);
+    let (cym, cyp, cypp, vn) = (&cym[..n], &cyp[..n], &cypp[..n], &vn[..n]);
+    let (czm, czp, czpp, wt) = (&czm[..n], &czp[..n], &czpp[..n], &wt[..n]);
+    for i in 0..n {
+        let fx = xf[i + 1] - xf[i];
+        let fyn = if NORTH {
+            flux(cym[i], c0[i], cyp[i], cypp[i], vn[i])
+        } else {
+            0.0
+        };
+        let top = flux(czm[i], c0[i], czp[i], czpp[i], wt[i]);
+        let fz = top - zb[i];
+        adv[i] = (fx + fyn - ys[i] + fz) * ih;
+        ys[i] = fyn;
+        zb[i] = top;
     }
 }
 
@@ -129,6 +187,42 @@ fn flux(cm: f64, c0: f64, c1: f64, c2: f64, vel: f64) -> f64 {
 /// `c` holds `Cⁿ` on entry and `Cⁿ⁺¹` on return; `adv` is `∇·(u C)`; `l[a][b] = ∂u_a/∂x_b`.
 #[inline]
 pub fn update_point(c: &mut [f64; 6], l: &[[f64; 3]; 3], adv: &[f64; 6], dt: f64, p: &Polymer) {
+    let k = PointCoefficients::new(dt, p);
+    if p.alpha != 0.0 {
+        update_point_with::<true>(c, l, adv, &k);
+    } else {
+        update_point_with::<false>(c, l, adv, &k);
+    }
+}
+
+/// The step's constants of [`update_point`], computed once per step.
+#[derive(Debug, Clone, Copy)]
+struct PointCoefficients {
+    dt: f64,
+    /// `α / De`.
+    q: f64,
+    /// `1 / (1 + Δt/De)`.
+    relax: f64,
+}
+
+impl PointCoefficients {
+    fn new(dt: f64, p: &Polymer) -> Self {
+        Self {
+            dt,
+            q: p.alpha / p.de,
+            relax: 1.0 / (1.0 + dt / p.de),
+        }
+    }
+}
+
+/// [`update_point`] with the Giesekus term present (`GIESEKUS`, α ≠ 0) or absent (Oldroyd-B).
+#[inline(always)]
+fn update_point_with<const GIESEKUS: bool>(
+    c: &mut [f64; 6],
+    l: &[[f64; 3]; 3],
+    adv: &[f64; 6],
+    k: &PointCoefficients,
+) {
     let m = |a: usize, b: usize| -> f64 {
         // (L C)_ab with C symmetric
         let col = |k: usize| -> f64 {
@@ -151,8 +245,8 @@ pub fn update_point(c: &mut [f64; 6], l: &[[f64; 3]; 3], adv: &[f64; 6], dt: f64
         m(0, 2) + m(2, 0) + l[0][2] + l[2][0],
         m(1, 2) + m(2, 1) + l[1][2] + l[2][1],
     ];
-    if p.alpha != 0.0 {
-        let q = p.alpha / p.de;
+    if GIESEKUS {
+        let q = k.q;
         let (xx, yy, zz, xy, xz, yz) = (c[XX], c[YY], c[ZZ], c[XY], c[XZ], c[YZ]);
         rate[XX] -= q * (xx * xx + xy * xy + xz * xz);
         rate[YY] -= q * (xy * xy + yy * yy + yz * yz);
@@ -161,16 +255,237 @@ pub fn update_point(c: &mut [f64; 6], l: &[[f64; 3]; 3], adv: &[f64; 6], dt: f64
         rate[XZ] -= q * (xx * xz + xy * yz + xz * zz);
         rate[YZ] -= q * (xy * xz + yy * yz + yz * zz);
     }
-    let relax = 1.0 / (1.0 + dt / p.de);
     for n in 0..6 {
-        c[n] = (c[n] + dt * (rate[n] - adv[n])) * relax;
+        c[n] = (c[n] + k.dt * (rate[n] - adv[n])) * k.relax;
     }
+}
+
+/// The velocity rows around cell row `(j, k)` that the velocity gradient needs; the rows
+/// across a wall are absent (`None`) and replaced by the wall ghosts of solver.md §4.1.
+struct GradientRows<'a> {
+    ue: &'a [f64],
+    u_up: Option<&'a [f64]>,
+    u_dn: Option<&'a [f64]>,
+    u_zp: &'a [f64],
+    u_zm: &'a [f64],
+    vs: &'a [f64],
+    vn: &'a [f64],
+    vs_zp: &'a [f64],
+    vn_zp: &'a [f64],
+    vs_zm: &'a [f64],
+    vn_zm: &'a [f64],
+    wb: &'a [f64],
+    wt: &'a [f64],
+    w_up: Option<(&'a [f64], &'a [f64])>,
+    w_dn: Option<(&'a [f64], &'a [f64])>,
+}
+
+/// The rows [`update_row`] reads, cut to the row length.
+struct UpdateRows<'a> {
+    c: [&'a [f64]; 6],
+    adv: [&'a [f64]; 6],
+    ue: &'a [f64],
+    u_up: &'a [f64],
+    u_dn: &'a [f64],
+    u_zp: &'a [f64],
+    u_zm: &'a [f64],
+    vs: &'a [f64],
+    vn: &'a [f64],
+    vs_zp: &'a [f64],
+    vn_zp: &'a [f64],
+    vs_zm: &'a [f64],
+    vn_zm: &'a [f64],
+    wb: &'a [f64],
+    wt: &'a [f64],
+    w_up0: &'a [f64],
+    w_up1: &'a [f64],
+    w_dn0: &'a [f64],
+    w_dn1: &'a [f64],
+}
+
+/// Velocity gradient (solver.md §4.1) and the pointwise update of one x-row: `o*` receive
+/// `Cⁿ⁺¹` from the rows `c` of `Cⁿ` and the advective divergences `adv` (six rows of `nx`).
+/// `NORTH`/`SOUTH`: whether a cell row lies above/below (otherwise the wall ghosts apply).
+#[inline(never)]
+fn update_row<const NORTH: bool, const SOUTH: bool, const GIESEKUS: bool>(
+    [o0, o1, o2, o3, o4, o5]: [&mut [f64]; 6],
+    c: &[&[f64]; 6],
+    adv: &[f64],
+    r: &GradientRows<'_>,
+    k: &PointCoefficients,
+    ih: f64,
+) {
+    let nx = o0.len();
+    let (o1, o2, o3, o4, o5) = (
+        &mut o1[..nx],
+        &mut o2[..nx],
+        &mut o3[..nx],
+        &mut o4[..nx],
+        &mut o5[..nx],
+    );
+    let empty: &[f64] = &[];
+    fn prefix(a: &[f64], n: usize) -> &[f64] {
+        &a[..n]
+    }
+    let cut = |a| prefix(a, nx);
+    let (w_up0, w_up1) = match r.w_up {
+        Some((a, b)) if NORTH => (cut(a), cut(b)),
+        _ => (empty, empty),
+    };
+    let (w_dn0, w_dn1) = match r.w_dn {
+        Some((a, b)) if SOUTH => (cut(a), cut(b)),
+        _ => (empty, empty),
+    };
+    let rows = UpdateRows {
+        c: std::array::from_fn(|n| cut(c[n])),
+        adv: std::array::from_fn(|n| &adv[n * nx..(n + 1) * nx]),
+        ue: cut(r.ue),
+        u_up: if NORTH {
+            cut(r.u_up.unwrap_or(empty))
+        } else {
+            empty
+        },
+        u_dn: if SOUTH {
+            cut(r.u_dn.unwrap_or(empty))
+        } else {
+            empty
+        },
+        u_zp: cut(r.u_zp),
+        u_zm: cut(r.u_zm),
+        vs: cut(r.vs),
+        vn: cut(r.vn),
+        vs_zp: cut(r.vs_zp),
+        vn_zp: cut(r.vn_zp),
+        vs_zm: cut(r.vs_zm),
+        vn_zm: cut(r.vn_zm),
+        wb: cut(r.wb),
+        wt: cut(r.wt),
+        w_up0,
+        w_up1,
+        w_dn0,
+        w_dn1,
+    };
+    macro_rules! at {
+        ($i:expr, $im:expr, $ip:expr) => {{
+            let i = $i;
+            let cc = update_cell::<NORTH, SOUTH, GIESEKUS>(&rows, i, $im, $ip, k, ih);
+            o0[i] = cc[0];
+            o1[i] = cc[1];
+            o2[i] = cc[2];
+            o3[i] = cc[3];
+            o4[i] = cc[4];
+            o5[i] = cc[5];
+        }};
+    }
+    if nx < 3 {
+        for i in 0..nx {
+            at!(i, (i + nx - 1) % nx, (i + 1) % nx);
+        }
+        return;
+    }
+    at!(0, nx - 1, 1);
+    for i in 1..nx - 1 {
+        at!(i, i - 1, i + 1);
+    }
+    at!(nx - 1, nx - 2, 0);
+}
+
+/// `Cⁿ⁺¹` of cell `i` of a row, with its periodic x-neighbours `im`, `ip`.
+#[inline(always)]
+fn update_cell<const NORTH: bool, const SOUTH: bool, const GIESEKUS: bool>(
+    r: &UpdateRows<'_>,
+    i: usize,
+    im: usize,
+    ip: usize,
+    k: &PointCoefficients,
+    ih: f64,
+) -> [f64; 6] {
+    let half = 0.5 * ih;
+    let (ue, vs, vn, wb, wt) = (r.ue, r.vs, r.vn, r.wb, r.wt);
+    let ub = 0.5 * (ue[i] + ue[ip]);
+    let uy_p = if NORTH {
+        0.5 * (r.u_up[i] + r.u_up[ip])
+    } else {
+        2.0 * WALL_SPEED - ub
+    };
+    let uy_m = if SOUTH {
+        0.5 * (r.u_dn[i] + r.u_dn[ip])
+    } else {
+        -2.0 * WALL_SPEED - ub
+    };
+    let wbar = 0.5 * (wb[i] + wt[i]);
+    let wy_p = if NORTH {
+        0.5 * (r.w_up0[i] + r.w_up1[i])
+    } else {
+        -wbar
+    };
+    let wy_m = if SOUTH {
+        0.5 * (r.w_dn0[i] + r.w_dn1[i])
+    } else {
+        -wbar
+    };
+    let l = [
+        [
+            (ue[ip] - ue[i]) * ih,
+            (uy_p - uy_m) * half,
+            0.5 * (r.u_zp[i] + r.u_zp[ip] - r.u_zm[i] - r.u_zm[ip]) * half,
+        ],
+        [
+            0.5 * (vs[ip] + vn[ip] - vs[im] - vn[im]) * half,
+            (vn[i] - vs[i]) * ih,
+            0.5 * (r.vs_zp[i] + r.vn_zp[i] - r.vs_zm[i] - r.vn_zm[i]) * half,
+        ],
+        [
+            0.5 * (wb[ip] + wt[ip] - wb[im] - wt[im]) * half,
+            (wy_p - wy_m) * half,
+            (wt[i] - wb[i]) * ih,
+        ],
+    ];
+    let mut cc: [f64; 6] = std::array::from_fn(|n| r.c[n][i]);
+    let a: [f64; 6] = std::array::from_fn(|n| r.adv[n][i]);
+    update_point_with::<GIESEKUS>(&mut cc, &l, &a, k);
+    cc
+}
+
+/// `ext[q] = c[(q − 2) mod n]` for `q` in `0..n + 3`.
+#[inline(always)]
+fn periodic_extension(ext: &mut [f64], c: &[f64]) {
+    let n = c.len();
+    if n >= 2 {
+        ext[..2].copy_from_slice(&c[n - 2..]);
+        ext[2..n + 2].copy_from_slice(c);
+        ext[n + 2] = c[0];
+    } else {
+        ext[..n + 3].fill(c[0]);
+    }
+}
+
+/// y-planes per parallel task of [`advance`]: a task walks its planes in order and carries
+/// the y-face fluxes from one plane to the next, so only its first plane computes the faces
+/// below it a second time. A function of `ny` alone (the split never changes the numbers, but
+/// this keeps the work identical for every thread count).
+fn block_planes(ny: usize) -> usize {
+    (ny / 8).clamp(1, 16)
+}
+
+/// Scratch values per thread that [`advance`] needs on a grid.
+pub(crate) fn scratch_len(grid: &Grid) -> usize {
+    block_scratch_len(grid.nx, block_planes(grid.ny))
+}
+
+/// Scratch values of a task of `block` planes of rows of `nx` cells: the periodic extension
+/// of a row, its x-face fluxes, six rows of divergences, the six y-face rows carried upwards
+/// and the six z-face rows carried along z for each plane.
+fn block_scratch_len(nx: usize, block: usize) -> usize {
+    (nx + 3) + (nx + 1) + 12 * nx + 6 * nx * block
 }
 
 /// Advances the conformation field `old` into `new` with the velocity `(u, v, w)` at `tⁿ⁺¹`.
 ///
-/// Two passes per x-row: the six advective divergences into a row buffer, then the velocity
-/// gradient and the pointwise update.
+/// Parallel over blocks of y-planes ([`block_planes`]); within a block, z-rows outside and the
+/// block's planes inside. Per cell row two passes: the six advective divergences into a row
+/// buffer (each face flux computed once: x-faces per row, z-faces carried along z per plane,
+/// y-faces carried along y), then the velocity gradient and the pointwise update.
 pub(crate) fn advance(
     grid: &Grid,
     polymer: &Polymer,
@@ -182,133 +497,155 @@ pub(crate) fn advance(
     new: &mut [f64],
     scratch: &RowScratch,
 ) {
+    let block = block_planes(grid.ny);
+    advance_in_blocks(grid, polymer, dt, u, v, w, old, new, scratch, block);
+}
+
+/// [`advance`] with `block` planes per task (the result does not depend on it).
+fn advance_in_blocks(
+    grid: &Grid,
+    polymer: &Polymer,
+    dt: f64,
+    u: &[f64],
+    v: &[f64],
+    w: &[f64],
+    old: &[f64],
+    new: &mut [f64],
+    scratch: &RowScratch,
+    block: usize,
+) {
     let Grid { nx, ny, nz, h } = *grid;
     let ih = 1.0 / h;
-    let half = 0.5 * ih;
     let plane = grid.plane();
-    new.par_chunks_mut(6 * plane)
+    let coef = PointCoefficients::new(dt, polymer);
+    let giesekus = polymer.alpha != 0.0;
+    let crow = |n: usize, j: usize, k: usize| {
+        let start = ((6 * j + n) * nz + k) * nx;
+        &old[start..start + nx]
+    };
+    new.par_chunks_mut(6 * plane * block)
         .enumerate()
-        .for_each(|(j, out)| {
+        .for_each(|(b, out)| {
+            let j0 = b * block;
+            let planes = out.len() / (6 * plane);
             scratch.with(|buf| {
-                let (adv_rows, rest) = buf.split_at_mut(6 * nx);
-                let (ztop_rows, rest) = rest.split_at_mut(6 * nx);
-                let xface = &mut rest[..nx];
-                let jm = j.saturating_sub(1);
-                let jmm = j.saturating_sub(2);
-                let jp = (j + 1).min(ny - 1);
-                let jpp = (j + 2).min(ny - 1);
-                let (north, south) = (j + 1 < ny, j > 0);
+                let (ext, rest) = buf.split_at_mut(nx + 3);
+                let (xf, rest) = rest.split_at_mut(nx + 1);
+                let (adv, rest) = rest.split_at_mut(6 * nx);
+                let (ys, rest) = rest.split_at_mut(6 * nx);
+                let zb = &mut rest[..6 * nx * planes];
                 for k in 0..nz {
                     let km = dec(k, nz);
                     let kmm = dec(km, nz);
                     let kp = inc(k, nz);
                     let kpp = inc(kp, nz);
-                    let ue = row(u, nx, nz, j, k);
-                    let vs = row(v, nx, nz, j, k);
-                    let vn = row(v, nx, nz, j + 1, k);
-                    let wb = row(w, nx, nz, j, k);
-                    let wt = row(w, nx, nz, j, kp);
-                    // pass 1: ∇·(u C) for each component
-                    for n in 0..6 {
-                        let c = |jj: usize, kk: usize| {
-                            let start = ((6 * jj + n) * nz + kk) * nx;
-                            &old[start..start + nx]
-                        };
-                        let (c0, cym, cymm, cyp, cypp) =
-                            (c(j, k), c(jm, k), c(jmm, k), c(jp, k), c(jpp, k));
-                        let (czm, czmm, czp, czpp) = (c(j, km), c(j, kmm), c(j, kp), c(j, kpp));
-                        let adv = &mut adv_rows[n * nx..(n + 1) * nx];
-                        // x-fluxes once per face: face i lies between cells i − 1 and i
-                        for_each_x(nx, |nb| {
-                            xface[nb.i] =
-                                flux(c0[nb.im2], c0[nb.im], c0[nb.i], c0[nb.ip], ue[nb.i]);
-                        });
-                        let xface = &*xface;
-                        // z-fluxes once per face: the top face of row k is the bottom face of
-                        // row k + 1 (rows run in order within a plane); row 0 computes its own
-                        let ztop = &mut ztop_rows[n * nx..(n + 1) * nx];
-                        if k == 0 {
-                            for_each_x(nx, |nb| {
-                                let i = nb.i;
-                                ztop[i] = flux(czmm[i], czm[i], c0[i], czp[i], wb[i]);
-                            });
-                        }
-                        for_each_x(nx, |nb| {
-                            let i = nb.i;
-                            let fx = xface[nb.ip] - xface[i];
-                            let fyn = if north {
-                                flux(cym[i], c0[i], cyp[i], cypp[i], vn[i])
-                            } else {
-                                0.0
-                            };
-                            let fys = if south {
-                                flux(cymm[i], cym[i], c0[i], cyp[i], vs[i])
-                            } else {
-                                0.0
-                            };
-                            let top = flux(czm[i], c0[i], czp[i], czpp[i], wt[i]);
-                            let fz = top - ztop[i];
-                            ztop[i] = top;
-                            adv[i] = (fx + fyn - fys + fz) * ih;
-                        });
-                    }
-                    // pass 2: velocity gradient (solver.md §4.1) and the pointwise update
-                    let u_up = north.then(|| row(u, nx, nz, j + 1, k));
-                    let u_dn = south.then(|| row(u, nx, nz, j - 1, k));
-                    let (u_zp, u_zm) = (row(u, nx, nz, j, kp), row(u, nx, nz, j, km));
-                    let (vs_zp, vn_zp) = (row(v, nx, nz, j, kp), row(v, nx, nz, j + 1, kp));
-                    let (vs_zm, vn_zm) = (row(v, nx, nz, j, km), row(v, nx, nz, j + 1, km));
-                    let w_up = north.then(|| (row(w, nx, nz, j + 1, k), row(w, nx, nz, j + 1, kp)));
-                    let w_dn = south.then(|| (row(w, nx, nz, j - 1, k), row(w, nx, nz, j - 1, kp)));
-                    let cc_rows: [&[f64]; 6] = std::array::from_fn(|n| {
-                        let start = ((6 * j + n) * nz + k) * nx;
-                        &old[start..start + nx]
-                    });
-                    let adv_rows = &*adv_rows;
-                    for_each_x(nx, |nb| {
-                        let Nb { i, im, ip, .. } = nb;
-                        let ub = 0.5 * (ue[i] + ue[ip]);
-                        let uy_p = match u_up {
-                            Some(r) => 0.5 * (r[i] + r[ip]),
-                            None => 2.0 * WALL_SPEED - ub,
-                        };
-                        let uy_m = match u_dn {
-                            Some(r) => 0.5 * (r[i] + r[ip]),
-                            None => -2.0 * WALL_SPEED - ub,
-                        };
-                        let wbar = 0.5 * (wb[i] + wt[i]);
-                        let wy_p = match w_up {
-                            Some((a, b)) => 0.5 * (a[i] + b[i]),
-                            None => -wbar,
-                        };
-                        let wy_m = match w_dn {
-                            Some((a, b)) => 0.5 * (a[i] + b[i]),
-                            None => -wbar,
-                        };
-                        let l = [
-                            [
-                                (ue[ip] - ue[i]) * ih,
-                                (uy_p - uy_m) * half,
-                                0.5 * (u_zp[i] + u_zp[ip] - u_zm[i] - u_zm[ip]) * half,
-                            ],
-                            [
-                                0.5 * (vs[ip] + vn[ip] - vs[im] - vn[im]) * half,
-                                (vn[i] - vs[i]) * ih,
-                                0.5 * (vs_zp[i] + vn_zp[i] - vs_zm[i] - vn_zm[i]) * half,
-                            ],
-                            [
-                                0.5 * (wb[ip] + wt[ip] - wb[im] - wt[im]) * half,
-                                (wy_p - wy_m) * half,
-                                (wt[i] - wb[i]) * ih,
-                            ],
-                        ];
-                        let mut cc: [f64; 6] = std::array::from_fn(|n| cc_rows[n][i]);
-                        let adv: [f64; 6] = std::array::from_fn(|n| adv_rows[n * nx + i]);
-                        update_point(&mut cc, &l, &adv, dt, polymer);
+                    // y-faces below the block's first plane (none at the wall)
+                    if j0 == 0 {
+                        ys.fill(0.0);
+                    } else {
+                        let j = j0;
                         for n in 0..6 {
-                            out[n * plane + k * nx + i] = cc[n];
+                            flux_row(
+                                &mut ys[n * nx..(n + 1) * nx],
+                                crow(n, j.saturating_sub(2), k),
+                                crow(n, j - 1, k),
+                                crow(n, j, k),
+                                crow(n, (j + 1).min(ny - 1), k),
+                                row(v, nx, nz, j, k),
+                            );
                         }
-                    });
+                    }
+                    for jl in 0..planes {
+                        let j = j0 + jl;
+                        let jm = j.saturating_sub(1);
+                        let jp = (j + 1).min(ny - 1);
+                        let jpp = (j + 2).min(ny - 1);
+                        let (north, south) = (j + 1 < ny, j > 0);
+                        let ue = row(u, nx, nz, j, k);
+                        let vn = row(v, nx, nz, j + 1, k);
+                        let wb = row(w, nx, nz, j, k);
+                        let wt = row(w, nx, nz, j, kp);
+                        let zb = &mut zb[6 * nx * jl..6 * nx * (jl + 1)];
+                        // pass 1: ∇·(u C) for each component
+                        for n in 0..6 {
+                            let c0 = crow(n, j, k);
+                            // x-faces: face i between cells i − 1 and i, from the periodic
+                            // extension ext[q] = c0[q − 2]
+                            periodic_extension(ext, c0);
+                            flux_row(&mut xf[..nx], ext, &ext[1..], &ext[2..], &ext[3..], ue);
+                            xf[nx] = xf[0];
+                            let zb = &mut zb[n * nx..(n + 1) * nx];
+                            if k == 0 {
+                                flux_row(
+                                    zb,
+                                    crow(n, j, kmm),
+                                    crow(n, j, km),
+                                    c0,
+                                    crow(n, j, kp),
+                                    wb,
+                                );
+                            }
+                            let yrows = (crow(n, jm, k), crow(n, jp, k), crow(n, jpp, k), vn);
+                            let zrows = (crow(n, j, km), crow(n, j, kp), crow(n, j, kpp), wt);
+                            let (adv, ys) = (
+                                &mut adv[n * nx..(n + 1) * nx],
+                                &mut ys[n * nx..(n + 1) * nx],
+                            );
+                            if north {
+                                divergence_row::<true>(adv, ys, zb, xf, c0, yrows, zrows, ih);
+                            } else {
+                                divergence_row::<false>(adv, ys, zb, xf, c0, yrows, zrows, ih);
+                            }
+                        }
+                        // pass 2: velocity gradient and the pointwise update
+                        let rows = GradientRows {
+                            ue,
+                            u_up: north.then(|| row(u, nx, nz, j + 1, k)),
+                            u_dn: south.then(|| row(u, nx, nz, j - 1, k)),
+                            u_zp: row(u, nx, nz, j, kp),
+                            u_zm: row(u, nx, nz, j, km),
+                            vs: row(v, nx, nz, j, k),
+                            vn,
+                            vs_zp: row(v, nx, nz, j, kp),
+                            vn_zp: row(v, nx, nz, j + 1, kp),
+                            vs_zm: row(v, nx, nz, j, km),
+                            vn_zm: row(v, nx, nz, j + 1, km),
+                            wb,
+                            wt,
+                            w_up: north
+                                .then(|| (row(w, nx, nz, j + 1, k), row(w, nx, nz, j + 1, kp))),
+                            w_dn: south
+                                .then(|| (row(w, nx, nz, j - 1, k), row(w, nx, nz, j - 1, kp))),
+                        };
+                        let c: [&[f64]; 6] = std::array::from_fn(|n| crow(n, j, k));
+                        let mut planes_out = out[6 * plane * jl..6 * plane * (jl + 1)]
+                            .chunks_exact_mut(plane)
+                            .map(|p| &mut p[k * nx..(k + 1) * nx]);
+                        let o: [&mut [f64]; 6] =
+                            std::array::from_fn(|_| planes_out.next().expect("six components"));
+                        let adv = &*adv;
+                        match (north, south, giesekus) {
+                            (true, true, true) => {
+                                update_row::<true, true, true>(o, &c, adv, &rows, &coef, ih)
+                            }
+                            (true, false, true) => {
+                                update_row::<true, false, true>(o, &c, adv, &rows, &coef, ih)
+                            }
+                            (false, true, true) => {
+                                update_row::<false, true, true>(o, &c, adv, &rows, &coef, ih)
+                            }
+                            (true, true, false) => {
+                                update_row::<true, true, false>(o, &c, adv, &rows, &coef, ih)
+                            }
+                            (true, false, false) => {
+                                update_row::<true, false, false>(o, &c, adv, &rows, &coef, ih)
+                            }
+                            (false, true, false) => {
+                                update_row::<false, true, false>(o, &c, adv, &rows, &coef, ih)
+                            }
+                            (false, false, _) => unreachable!("ny ≥ 2 cells between the walls"),
+                        }
+                    }
                 }
             })
         });
@@ -320,6 +657,24 @@ mod tests {
     //! random three-dimensional fields (the physics tests only exercise one-dimensional flows).
     use super::*;
     use crate::testing::noise;
+
+    /// The limiter as first written, with branches: the definition the kernel must reproduce.
+    fn koren_branching(d_up: f64, d_down: f64) -> f64 {
+        if d_up * d_down <= 0.0 {
+            return 0.0;
+        }
+        let (a, b) = (d_up.abs(), d_down.abs());
+        0.5 * d_up.signum() * (2.0 * b).min((a + 2.0 * b) / 3.0).min(2.0 * a)
+    }
+
+    /// The upwind flux as first written, with branches.
+    fn flux_branching(cm: f64, c0: f64, c1: f64, c2: f64, vel: f64) -> f64 {
+        if vel >= 0.0 {
+            vel * (c0 + koren_branching(c0 - cm, c1 - c0))
+        } else {
+            vel * (c1 + koren_branching(c1 - c2, c0 - c1))
+        }
+    }
 
     /// Advances the conformation field `old` into `new` with the velocity `(u, v, w)` at `tⁿ⁺¹`.
     fn advance_reference(
@@ -364,20 +719,20 @@ mod tests {
                         let g = |i: usize, j: usize, k: usize| conf.get(n, i, j, k);
                         let c0 = g(i, j, k);
                         cc[n] = c0;
-                        let fx = flux(g(im, j, k), c0, g(ip, j, k), g(ipp, j, k), ue)
-                            - flux(g(imm, j, k), g(im, j, k), c0, g(ip, j, k), uw);
+                        let fx = flux_branching(g(im, j, k), c0, g(ip, j, k), g(ipp, j, k), ue)
+                            - flux_branching(g(imm, j, k), g(im, j, k), c0, g(ip, j, k), uw);
                         let fy_n = if j + 1 < ny {
-                            flux(g(i, jm, k), c0, g(i, jp, k), g(i, jpp, k), vn)
+                            flux_branching(g(i, jm, k), c0, g(i, jp, k), g(i, jpp, k), vn)
                         } else {
                             0.0
                         };
                         let fy_s = if j > 0 {
-                            flux(g(i, jmm, k), g(i, jm, k), c0, g(i, jp, k), vs)
+                            flux_branching(g(i, jmm, k), g(i, jm, k), c0, g(i, jp, k), vs)
                         } else {
                             0.0
                         };
-                        let fz = flux(g(i, j, km), c0, g(i, j, kp), g(i, j, kpp), wt)
-                            - flux(g(i, j, kmm), g(i, j, km), c0, g(i, j, kp), wb);
+                        let fz = flux_branching(g(i, j, km), c0, g(i, j, kp), g(i, j, kpp), wt)
+                            - flux_branching(g(i, j, kmm), g(i, j, km), c0, g(i, j, kp), wb);
                         adv[n] = (fx + fy_n - fy_s + fz) * ih;
                     }
                     let l = velocity_gradient(grid, u, v, w, i, j, k);
@@ -465,10 +820,94 @@ mod tests {
             let mut a = vec![0.0; 6 * n];
             let mut b = vec![0.0; 6 * n];
             advance_reference(&grid, &p, 1e-2, &u, &v, &w, &old, &mut a);
-            let scratch = RowScratch::new(16 * nx);
+            let scratch = RowScratch::new(scratch_len(&grid));
             advance(&grid, &p, 1e-2, &u, &v, &w, &old, &mut b, &scratch);
             for (x, y) in a.iter().zip(&b) {
                 assert!((x - y).abs() <= 1e-14 * x.abs().max(1.0), "{x} vs {y}");
+            }
+        }
+    }
+
+    #[test]
+    fn branch_free_flux_is_bit_identical_to_the_branching_form() {
+        let r = noise(5 * 4000, 7, 2.0);
+        let special = [0.0, -0.0, 1.0, -1.0, 0.5, 1e-300, -3.0];
+        let mut cases: Vec<[f64; 5]> = r
+            .chunks_exact(5)
+            .map(|c| [c[0], c[1], c[2], c[3], c[4]])
+            .collect();
+        for &a in &special {
+            for &b in &special {
+                for &v in &[0.0, -0.0, 0.7, -0.7] {
+                    cases.push([a, b, a, b, v]);
+                    cases.push([a, a, b, b, v]);
+                    cases.push([b, a, a, 0.0, v]);
+                    cases.push([a, b, 2.0 * b - a, b, v]);
+                }
+            }
+        }
+        for [cm, c0, c1, c2, vel] in cases {
+            let (x, y) = (
+                flux(cm, c0, c1, c2, vel),
+                flux_branching(cm, c0, c1, c2, vel),
+            );
+            assert_eq!(
+                x.to_bits(),
+                y.to_bits(),
+                "{cm} {c0} {c1} {c2} {vel}: {x} vs {y}"
+            );
+        }
+    }
+
+    #[test]
+    fn row_kernel_is_bit_identical_for_every_block_split_and_thread_count() {
+        for (nx, ny, nz) in [(7, 6, 5), (3, 4, 2), (6, 40, 5), (5, 21, 3), (1, 9, 1)] {
+            let grid = Grid::new(nx, ny, nz, 0.1);
+            let n = grid.cells();
+            let u = noise(n, 11, 0.5);
+            let mut v = noise(grid.v_len(), 12, 0.5);
+            let plane = grid.plane();
+            v[..plane].fill(0.0);
+            let nv = v.len();
+            v[nv - plane..].fill(0.0);
+            let w = noise(n, 13, 0.5);
+            let old = noise(6 * n, 14, 0.3);
+            for alpha in [0.2, 0.0] {
+                let p = Polymer { de: 0.7, alpha };
+                let mut reference = vec![0.0; 6 * n];
+                advance_reference(&grid, &p, 1e-2, &u, &v, &w, &old, &mut reference);
+                let mut first: Option<Vec<f64>> = None;
+                for threads in [1, 2, 3] {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads)
+                        .build()
+                        .unwrap();
+                    for block in [1, 2, 3, ny, block_planes(ny)] {
+                        let b = pool.install(|| {
+                            let scratch = RowScratch::new(block_scratch_len(nx, block));
+                            let mut b = vec![0.0; 6 * n];
+                            advance_in_blocks(
+                                &grid, &p, 1e-2, &u, &v, &w, &old, &mut b, &scratch, block,
+                            );
+                            b
+                        });
+                        for (x, y) in reference.iter().zip(&b) {
+                            assert!((x - y).abs() <= 1e-14 * x.abs().max(1.0), "{x} vs {y}");
+                        }
+                        match &first {
+                            None => first = Some(b),
+                            Some(a) => {
+                                for (x, y) in a.iter().zip(&b) {
+                                    assert_eq!(
+                                        x.to_bits(),
+                                        y.to_bits(),
+                                        "{nx}x{ny}x{nz}: {threads} threads, blocks of {block}"
+                                    );
+                                }
+                            }
+                        }
+                    }
+                }
             }
         }
     }

@@ -231,8 +231,10 @@ pub struct StageTimes {
 /// Steps at the start of a run that treat the viscous term by backward Euler (Rannacher).
 pub const STARTUP_IMPLICIT_STEPS: u64 = 4;
 
-/// Scratch x-rows per thread for the row-wise kernels.
-const ROW_SCRATCH: usize = 16;
+/// Scratch values per thread for the row-wise kernels (only the conformation update uses them).
+fn row_scratch_len(grid: &Grid) -> usize {
+    conformation::scratch_len(grid)
+}
 
 /// Minimum cells between the walls: the wall stencils need two interior rows.
 pub const MIN_CELLS_Y: usize = 4;
@@ -257,7 +259,7 @@ impl ModelConfig {
             self,
             fields,
             SpectralSolver::estimate_bytes(g.nx, g.ny, g.nz)
-                + rayon::current_num_threads().max(1) * ROW_SCRATCH * g.nx * 8,
+                + rayon::current_num_threads().max(1) * row_scratch_len(g) * 8,
         )
     }
 
@@ -451,7 +453,7 @@ impl Model {
             phi: vec![0.0; n],
             conf_new: cfg.fluid.polymer.map(|_| vec![0.0; 6 * n]),
             spectral: SpectralSolver::new(grid.nx, grid.ny, grid.nz, grid.h),
-            rows: RowScratch::new(ROW_SCRATCH * grid.nx),
+            rows: RowScratch::new(row_scratch_len(&grid)),
             particles: None,
         };
         Self {

@@ -2,7 +2,7 @@
 //!
 //! Kernels take whole x-rows as slices of length `nx` and run the cell body through
 //! [`for_each_x`], which calls it with explicit neighbour indices: the two cells at each end
-//! wrap periodically, the interior uses `i ± 1`, `i ± 2`. Inlined, the interior loop has no
+//! wrap periodically, the interior uses `i ± 1`. Inlined, the interior loop has no
 //! wrap logic and no bounds checks left, so it vectorises.
 
 use std::sync::Mutex;
@@ -11,7 +11,6 @@ use std::sync::Mutex;
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Nb {
     pub i: usize,
-    pub im2: usize,
     pub im: usize,
     pub ip: usize,
 }
@@ -22,7 +21,6 @@ pub(crate) fn for_each_x(nx: usize, mut f: impl FnMut(Nb)) {
     let wrap = |i: usize, d: isize| ((i as isize + d).rem_euclid(nx as isize)) as usize;
     let edge = |i: usize| Nb {
         i,
-        im2: wrap(i, -2),
         im: wrap(i, -1),
         ip: wrap(i, 1),
     };
@@ -37,7 +35,6 @@ pub(crate) fn for_each_x(nx: usize, mut f: impl FnMut(Nb)) {
     for i in 2..nx - 1 {
         f(Nb {
             i,
-            im2: i - 2,
             im: i - 1,
             ip: i + 1,
         });
