@@ -13,7 +13,7 @@ use crate::particles::{
     GeometryError, Motion, ParticleSample, ParticleSpec, ParticleState, Particles, RigidMotion,
     Spheroid, WallContact,
 };
-use crate::rows::RowScratch;
+use crate::rows::{RowScratch, row};
 use crate::spectral::{Operator, SpectralSolver, YBoundary};
 
 /// Prognostic state: what a checkpoint must hold (everything else is rebuilt).
@@ -816,18 +816,45 @@ fn divergence(grid: &Grid, vel: &[Vec<f64>; 3], scale: f64, out: &mut [f64]) {
     out.par_chunks_mut(grid.plane())
         .enumerate()
         .for_each(|(j, out)| {
-            for k in 0..nz {
+            for (k, out) in out.chunks_exact_mut(nx).enumerate() {
                 let kp = inc(k, nz);
-                for i in 0..nx {
-                    let d = u[grid.idx(inc(i, nx), j, k)] - u[grid.idx(i, j, k)]
-                        + v[grid.idx(i, j + 1, k)]
-                        - v[grid.idx(i, j, k)]
-                        + w[grid.idx(i, j, kp)]
-                        - w[grid.idx(i, j, k)];
-                    out[k * nx + i] = c * d;
-                }
+                divergence_row(
+                    out,
+                    row(u, nx, nz, j, k),
+                    (row(v, nx, nz, j, k), row(v, nx, nz, j + 1, k)),
+                    (row(w, nx, nz, j, k), row(w, nx, nz, j, kp)),
+                    c,
+                );
             }
         });
+}
+
+/// One x-row of [`divergence`] (`out` is `noalias`, so the loop vectorises).
+#[inline(never)]
+fn divergence_row(
+    out: &mut [f64],
+    u: &[f64],
+    (vs, vn): (&[f64], &[f64]),
+    (wb, wt): (&[f64], &[f64]),
+    c: f64,
+) {
+    let nx = out.len();
+    let (u, vs, vn, wb, wt) = (&u[..nx], &vs[..nx], &vn[..nx], &wb[..nx], &wt[..nx]);
+    for i in 0..nx - 1 {
+        out[i] = c * (u[i + 1] - u[i] + vn[i] - vs[i] + wt[i] - wb[i]);
+    }
+    let i = nx - 1;
+    out[i] = c * (u[0] - u[i] + vn[i] - vs[i] + wt[i] - wb[i]);
+}
+
+/// `a[i] −= c (φ₁[i] − φ₀[i])` along a row (`a` is `noalias`, so the loop vectorises).
+#[inline(never)]
+fn project_row(a: &mut [f64], phi1: &[f64], phi0: &[f64], c: f64) {
+    let n = a.len();
+    let (phi1, phi0) = (&phi1[..n], &phi0[..n]);
+    for i in 0..n {
+        a[i] -= c * (phi1[i] - phi0[i]);
+    }
 }
 
 /// `u −= Δt ∇φ` on every interior face (the wall faces of v stay 0).
@@ -837,29 +864,25 @@ fn project(grid: &Grid, dt: f64, phi: &[f64], vel: &mut [Vec<f64>; 3]) {
     let plane = grid.plane();
     let [u, v, w] = vel;
     u.par_chunks_mut(plane).enumerate().for_each(|(j, u)| {
-        for k in 0..nz {
-            for i in 0..nx {
-                let im = crate::grid::dec(i, nx);
-                u[k * nx + i] -= c * (phi[grid.idx(i, j, k)] - phi[grid.idx(im, j, k)]);
-            }
+        for (k, u) in u.chunks_exact_mut(nx).enumerate() {
+            let p = row(phi, nx, nz, j, k);
+            // x-face i lies between cells i − 1 and i (periodic)
+            u[0] -= c * (p[0] - p[nx - 1]);
+            project_row(&mut u[1..], &p[1..], &p[..nx - 1], c);
         }
     });
     v.par_chunks_mut(plane).enumerate().for_each(|(j, v)| {
         if j == 0 || j == ny {
             return;
         }
-        for k in 0..nz {
-            for i in 0..nx {
-                v[k * nx + i] -= c * (phi[grid.idx(i, j, k)] - phi[grid.idx(i, j - 1, k)]);
-            }
+        for (k, v) in v.chunks_exact_mut(nx).enumerate() {
+            project_row(v, row(phi, nx, nz, j, k), row(phi, nx, nz, j - 1, k), c);
         }
     });
     w.par_chunks_mut(plane).enumerate().for_each(|(j, w)| {
-        for k in 0..nz {
+        for (k, w) in w.chunks_exact_mut(nx).enumerate() {
             let km = crate::grid::dec(k, nz);
-            for i in 0..nx {
-                w[k * nx + i] -= c * (phi[grid.idx(i, j, k)] - phi[grid.idx(i, j, km)]);
-            }
+            project_row(w, row(phi, nx, nz, j, k), row(phi, nx, nz, j, km), c);
         }
     });
 }

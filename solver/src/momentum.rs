@@ -12,7 +12,7 @@ use rayon::prelude::*;
 use crate::conformation::{Conf, XX, XY, XZ, YY, YZ, ZZ};
 use crate::grid::{Grid, dec, inc};
 use crate::params::WALL_SPEED;
-use crate::rows::{Nb, for_each_x, row};
+use crate::rows::row;
 
 /// Coefficients shared by the three components.
 #[derive(Debug, Clone, Copy)]
@@ -45,43 +45,186 @@ fn crow<'a>(c: &Conf<'a>, n: usize, j: usize, k: usize) -> &'a [f64] {
     &c.data[start..start + g.nx]
 }
 
-/// Rows of `C_n` at the cell rows `j − 1`, `j` (the two sides of y-face `j`), or the wall value
-/// `(3C₀ − C₁)/2` written twice for a wall face: the edge average over that face is then the
-/// same expression everywhere, `¼(a[i] + a[im] + b[i] + b[im])`.
-enum YPair<'a> {
-    Rows(&'a [f64], &'a [f64]),
-    Wall(&'a [f64], &'a [f64]),
-}
-
-impl YPair<'_> {
-    #[inline(always)]
-    fn sum2(&self, i: usize, im: usize) -> f64 {
-        match self {
-            YPair::Rows(a, b) => a[i] + a[im] + b[i] + b[im],
-            YPair::Wall(c0, c1) => 3.0 * (c0[i] + c0[im]) - (c1[i] + c1[im]),
-        }
-    }
-
-    #[inline(always)]
-    fn sum1(&self, i: usize) -> f64 {
-        match self {
-            YPair::Rows(a, b) => a[i] + b[i],
-            YPair::Wall(c0, c1) => 3.0 * c0[i] - c1[i],
-        }
-    }
-}
-
-/// The pair of rows around y-face `jf` of component `n` at z-row `k`.
+/// The rows of `C_n` on the two sides of y-face `jf` at z-row `k`: cell rows `jf − 1` and
+/// `jf` inside; at a wall face the wall row and the one next to it (`C₀`, `C₁`), whose edge
+/// value is the extrapolation `(3C₀ − C₁)/2` (the kernels pick the formula by `NORTH`/`SOUTH`).
 #[inline(always)]
-fn ypair<'a>(c: &Conf<'a>, n: usize, jf: usize, k: usize) -> YPair<'a> {
+fn ypair<'a>(c: &Conf<'a>, n: usize, jf: usize, k: usize) -> (&'a [f64], &'a [f64]) {
     let ny = c.grid.ny;
     if jf == 0 {
-        YPair::Wall(crow(c, n, 0, k), crow(c, n, 1, k))
+        (crow(c, n, 0, k), crow(c, n, 1, k))
     } else if jf == ny {
-        YPair::Wall(crow(c, n, ny - 1, k), crow(c, n, ny - 2, k))
+        (crow(c, n, ny - 1, k), crow(c, n, ny - 2, k))
     } else {
-        YPair::Rows(crow(c, n, jf - 1, k), crow(c, n, jf, k))
+        (crow(c, n, jf - 1, k), crow(c, n, jf, k))
     }
+}
+
+/// `a[i] + a[im] + b[i] + b[im]` for the rows of an inner y-face, `3(C₀[i] + C₀[im]) −
+/// (C₁[i] + C₁[im])` for a wall face: four times the edge average over the face.
+#[inline(always)]
+fn sum2<const INNER: bool>((a, b): (&[f64], &[f64]), i: usize, im: usize) -> f64 {
+    if INNER {
+        a[i] + a[im] + b[i] + b[im]
+    } else {
+        3.0 * (a[i] + a[im]) - (b[i] + b[im])
+    }
+}
+
+/// `a[i] + b[i]` for an inner y-face, `3C₀[i] − C₁[i]` for a wall face.
+#[inline(always)]
+fn sum1<const INNER: bool>((a, b): (&[f64], &[f64]), i: usize) -> f64 {
+    if INNER {
+        a[i] + b[i]
+    } else {
+        3.0 * a[i] - b[i]
+    }
+}
+
+/// Rebinds rows to their first `n` values, so that every index below `n` is known to be in
+/// bounds. Absent rows (across a wall, or without polymer) hold a placeholder row that the
+/// kernel never reads.
+macro_rules! cut_rows {
+    ($n:expr; $($a:ident),*) => {
+        $(let $a = cut($a, $n);)*
+    };
+}
+
+/// [`cut_rows`] for pairs of rows.
+macro_rules! cut_pairs {
+    ($n:expr; $($a:ident),*) => {
+        $(let $a = cut2($a, $n);)*
+    };
+}
+
+/// Cuts a row (or a pair of rows) to `n` values, so the kernels index without bounds checks.
+#[inline(always)]
+fn cut(a: &[f64], n: usize) -> &[f64] {
+    &a[..n]
+}
+
+#[inline(always)]
+fn cut2<'a>((a, b): (&'a [f64], &'a [f64]), n: usize) -> (&'a [f64], &'a [f64]) {
+    (&a[..n], &b[..n])
+}
+
+/// Runs `cell(i, im, ip)` over a periodic row of `n` cells: the two ends with the wrapped
+/// neighbours, the interior as a plain loop the compiler can vectorise.
+macro_rules! periodic_row {
+    ($n:expr, $cell:ident) => {{
+        let n = $n;
+        if n < 3 {
+            for i in 0..n {
+                $cell!(i, (i + n - 1) % n, (i + 1) % n);
+            }
+        } else {
+            $cell!(0, n - 1, 1);
+            for i in 1..n - 1 {
+                $cell!(i, i - 1, i + 1);
+            }
+            $cell!(n - 1, n - 2, 0);
+        }
+    }};
+}
+
+/// Calls `$f::<POLY, NORTH, SOUTH>(args)` with the booleans known at compile time.
+macro_rules! dispatch {
+    ($f:ident, $poly:expr, $north:expr, $south:expr, ($($arg:expr),*)) => {
+        match ($poly, $north, $south) {
+            (true, true, true) => $f::<true, true, true>($($arg),*),
+            (true, true, false) => $f::<true, true, false>($($arg),*),
+            (true, false, true) => $f::<true, false, true>($($arg),*),
+            (true, false, false) => $f::<true, false, false>($($arg),*),
+            (false, true, true) => $f::<false, true, true>($($arg),*),
+            (false, true, false) => $f::<false, true, false>($($arg),*),
+            (false, false, true) => $f::<false, false, true>($($arg),*),
+            (false, false, false) => $f::<false, false, false>($($arg),*),
+        }
+    };
+}
+
+/// Rows of one x-row of the u-kernel, cut to `nx` (absent ones empty).
+struct URows<'a> {
+    uc: &'a [f64],
+    u_up: &'a [f64],
+    u_dn: &'a [f64],
+    u_zp: &'a [f64],
+    u_zm: &'a [f64],
+    vt: &'a [f64],
+    vb: &'a [f64],
+    wt: &'a [f64],
+    wb: &'a [f64],
+    pc: &'a [f64],
+    gp: &'a [f64],
+    xx: &'a [f64],
+    top: (&'a [f64], &'a [f64]),
+    bot: (&'a [f64], &'a [f64]),
+    xz_m: &'a [f64],
+    xz_p: &'a [f64],
+}
+
+/// One x-row of [`rhs_u`]: `POLY` with the polymer force, `NORTH`/`SOUTH` whether a cell row
+/// lies above/below (otherwise the wall ghost `u = 2U_w − u₀` and the extrapolated edge).
+#[inline(never)]
+fn rhs_u_row<const POLY: bool, const NORTH: bool, const SOUTH: bool>(
+    g: &mut [f64],
+    rhs: &mut [f64],
+    r: &URows<'_>,
+    k: &Coefficients,
+    wall: f64,
+    ih: f64,
+) {
+    let nx = g.len();
+    let rhs = &mut rhs[..nx];
+    let ih2 = ih * ih;
+    let (ub, ut) = (-WALL_SPEED, WALL_SPEED);
+    let URows {
+        uc,
+        u_up,
+        u_dn,
+        u_zp,
+        u_zm,
+        vt,
+        vb,
+        wt,
+        wb,
+        pc,
+        gp,
+        xx,
+        top,
+        bot,
+        xz_m,
+        xz_p,
+    } = *r;
+    cut_rows!(nx; uc, u_up, u_dn, u_zp, u_zm, vt, vb, wt, wb, pc, gp, xx, xz_m, xz_p);
+    cut_pairs!(nx; top, bot);
+    macro_rules! cell {
+        ($i:expr, $im:expr, $ip:expr) => {{
+            let (i, im, ip) = ($i, $im, $ip);
+            let c = uc[i];
+            let uyp = if NORTH { u_up[i] } else { 2.0 * ut - c };
+            let uym = if SOUTH { u_dn[i] } else { 2.0 * ub - c };
+            let ue = 0.5 * (c + uc[ip]);
+            let uw = 0.5 * (uc[im] + c);
+            let adv = ue * ue - uw * uw + 0.25 * (vt[im] + vt[i]) * (c + uyp)
+                - 0.25 * (vb[im] + vb[i]) * (uym + c)
+                + 0.25 * (wt[im] + wt[i]) * (c + u_zp[i])
+                - 0.25 * (wb[im] + wb[i]) * (u_zm[i] + c);
+            let mut gi = -adv * ih;
+            if POLY {
+                let div = xx[i] - xx[im]
+                    + 0.25 * (sum2::<NORTH>(top, i, im) - sum2::<SOUTH>(bot, i, im))
+                    + 0.25 * (xz_p[i] + xz_p[im] - xz_m[i] - xz_m[im]);
+                gi += k.polymer * div * ih;
+            }
+            let lap = (uc[im] + uc[ip] + uym + uyp + u_zm[i] + u_zp[i] - 6.0 * c) * ih2;
+            let dpdx = (pc[i] - pc[im]) * ih;
+            g[i] = gi;
+            rhs[i] =
+                c + k.dt * (-dpdx + k.ab_new * gi + k.ab_old * gp[i] + k.nu_explicit * lap) + wall;
+        }};
+    }
+    periodic_row!(nx, cell);
 }
 
 /// Computes `Gⁿ` of the u-component into `g` and the Helmholtz right-hand side into `rhs`.
@@ -111,54 +254,134 @@ pub(crate) fn rhs_u(
                 } else {
                     0.0
                 };
+            let (north, south) = (j + 1 < ny, j > 0);
             for kk in 0..nz {
                 let km = dec(kk, nz);
                 let kp = inc(kk, nz);
-                let uc = row(u, nx, nz, j, kk);
-                let u_up = (j + 1 < ny).then(|| row(u, nx, nz, j + 1, kk));
-                let u_dn = (j > 0).then(|| row(u, nx, nz, j - 1, kk));
-                let (u_zp, u_zm) = (row(u, nx, nz, j, kp), row(u, nx, nz, j, km));
-                let (vt, vb) = (row(v, nx, nz, j + 1, kk), row(v, nx, nz, j, kk));
-                let (wt, wb) = (row(w, nx, nz, j, kp), row(w, nx, nz, j, kk));
-                let pc = row(p, nx, nz, j, kk);
-                let gp = row(g_prev, nx, nz, j, kk);
+                let ph = row(u, nx, nz, j, kk);
+                let mut r = URows {
+                    uc: row(u, nx, nz, j, kk),
+                    u_up: if north { row(u, nx, nz, j + 1, kk) } else { ph },
+                    u_dn: if south { row(u, nx, nz, j - 1, kk) } else { ph },
+                    u_zp: row(u, nx, nz, j, kp),
+                    u_zm: row(u, nx, nz, j, km),
+                    vt: row(v, nx, nz, j + 1, kk),
+                    vb: row(v, nx, nz, j, kk),
+                    wt: row(w, nx, nz, j, kp),
+                    wb: row(w, nx, nz, j, kk),
+                    pc: row(p, nx, nz, j, kk),
+                    gp: row(g_prev, nx, nz, j, kk),
+                    xx: ph,
+                    top: (ph, ph),
+                    bot: (ph, ph),
+                    xz_m: ph,
+                    xz_p: ph,
+                };
+                if let Some(c) = &conf {
+                    r.xx = crow(c, XX, j, kk);
+                    r.top = cut2(ypair(c, XY, j + 1, kk), nx);
+                    r.bot = cut2(ypair(c, XY, j, kk), nx);
+                    r.xz_m = crow(c, XZ, j, km);
+                    r.xz_p = crow(c, XZ, j, kp);
+                }
                 let g = &mut g[kk * nx..(kk + 1) * nx];
                 let rhs = &mut rhs[kk * nx..(kk + 1) * nx];
-                let poly = conf.as_ref().map(|c| {
-                    (
-                        crow(c, XX, j, kk),
-                        ypair(c, XY, j + 1, kk),
-                        ypair(c, XY, j, kk),
-                        (crow(c, XZ, j, km), crow(c, XZ, j, kp)),
-                    )
-                });
-                for_each_x(nx, |nb| {
-                    let Nb { i, im, ip, .. } = nb;
-                    let c = uc[i];
-                    let uyp = u_up.map_or(2.0 * ut - c, |r| r[i]);
-                    let uym = u_dn.map_or(2.0 * ub - c, |r| r[i]);
-                    let ue = 0.5 * (c + uc[ip]);
-                    let uw = 0.5 * (uc[im] + c);
-                    let adv = ue * ue - uw * uw + 0.25 * (vt[im] + vt[i]) * (c + uyp)
-                        - 0.25 * (vb[im] + vb[i]) * (uym + c)
-                        + 0.25 * (wt[im] + wt[i]) * (c + u_zp[i])
-                        - 0.25 * (wb[im] + wb[i]) * (u_zm[i] + c);
-                    let mut gi = -adv * ih;
-                    if let Some((xx, top, bot, (zm, zp))) = &poly {
-                        let div = xx[i] - xx[im]
-                            + 0.25 * (top.sum2(i, im) - bot.sum2(i, im))
-                            + 0.25 * (zp[i] + zp[im] - zm[i] - zm[im]);
-                        gi += k.polymer * div * ih;
-                    }
-                    let lap = (uc[im] + uc[ip] + uym + uyp + u_zm[i] + u_zp[i] - 6.0 * c) * ih2;
-                    let dpdx = (pc[i] - pc[im]) * ih;
-                    g[i] = gi;
-                    rhs[i] = c
-                        + k.dt * (-dpdx + k.ab_new * gi + k.ab_old * gp[i] + k.nu_explicit * lap)
-                        + wall;
-                });
+                dispatch!(
+                    rhs_u_row,
+                    conf.is_some(),
+                    north,
+                    south,
+                    (g, rhs, &r, &k, wall, ih)
+                );
             }
         });
+}
+
+/// Rows of one x-row of the v-kernel, cut to `nx` (absent ones empty).
+struct VRows<'a> {
+    vc: &'a [f64],
+    v_yp: &'a [f64],
+    v_ym: &'a [f64],
+    v_zp: &'a [f64],
+    v_zm: &'a [f64],
+    u_lo: &'a [f64],
+    u_hi: &'a [f64],
+    wt_lo: &'a [f64],
+    wt_hi: &'a [f64],
+    wb_lo: &'a [f64],
+    wb_hi: &'a [f64],
+    p_hi: &'a [f64],
+    p_lo: &'a [f64],
+    gp: &'a [f64],
+    xy: (&'a [f64], &'a [f64]),
+    yy: (&'a [f64], &'a [f64]),
+    yz_m: (&'a [f64], &'a [f64]),
+    yz_p: (&'a [f64], &'a [f64]),
+}
+
+/// One x-row of [`rhs_v`] on an interior face plane (`NORTH`/`SOUTH` are always true there:
+/// the y-faces of a v-row are never wall faces).
+#[inline(never)]
+fn rhs_v_row<const POLY: bool, const NORTH: bool, const SOUTH: bool>(
+    g: &mut [f64],
+    rhs: &mut [f64],
+    r: &VRows<'_>,
+    k: &Coefficients,
+    ih: f64,
+) {
+    let nx = g.len();
+    let rhs = &mut rhs[..nx];
+    let ih2 = ih * ih;
+    let VRows {
+        vc,
+        v_yp,
+        v_ym,
+        v_zp,
+        v_zm,
+        u_lo,
+        u_hi,
+        wt_lo,
+        wt_hi,
+        wb_lo,
+        wb_hi,
+        p_hi,
+        p_lo,
+        gp,
+        xy: (xy_lo, xy_hi),
+        yy: (yy_lo, yy_hi),
+        yz_m,
+        yz_p,
+    } = *r;
+    cut_rows!(nx; vc, v_yp, v_ym, v_zp, v_zm, u_lo, u_hi, wt_lo, wt_hi, wb_lo, wb_hi, p_hi, p_lo, gp);
+    cut_rows!(nx; xy_lo, xy_hi, yy_lo, yy_hi);
+    cut_pairs!(nx; yz_m, yz_p);
+    macro_rules! cell {
+        ($i:expr, $im:expr, $ip:expr) => {{
+            let (i, im, ip) = ($i, $im, $ip);
+            let c = vc[i];
+            let ur = 0.5 * (u_lo[ip] + u_hi[ip]);
+            let ul = 0.5 * (u_lo[i] + u_hi[i]);
+            let vt = 0.5 * (c + v_yp[i]);
+            let vb = 0.5 * (v_ym[i] + c);
+            let adv = ur * 0.5 * (c + vc[ip]) - ul * 0.5 * (vc[im] + c) + vt * vt - vb * vb
+                + 0.25 * (wt_lo[i] + wt_hi[i]) * (c + v_zp[i])
+                - 0.25 * (wb_lo[i] + wb_hi[i]) * (v_zm[i] + c);
+            let mut gi = -adv * ih;
+            if POLY {
+                // edge averages of C_xy on x-faces ip and i, of C_yz on z-faces kp and k: the
+                // shared cells cancel
+                let exy = 0.25 * (xy_lo[ip] + xy_hi[ip] - xy_lo[im] - xy_hi[im]);
+                let eyz = 0.25 * (sum1::<true>(yz_p, i) - sum1::<true>(yz_m, i));
+                let div = exy + yy_hi[i] - yy_lo[i] + eyz;
+                gi += k.polymer * div * ih;
+            }
+            let lap = (vc[im] + vc[ip] + v_ym[i] + v_yp[i] + v_zm[i] + v_zp[i] - 6.0 * c) * ih2;
+            let dpdy = (p_hi[i] - p_lo[i]) * ih;
+            g[i] = gi;
+            rhs[i] = c + k.dt * (-dpdy + k.ab_new * gi + k.ab_old * gp[i] + k.nu_explicit * lap);
+        }};
+    }
+    periodic_row!(nx, cell);
 }
 
 /// Computes `Gⁿ` and the right-hand side of the v-component on the interior faces
@@ -176,7 +399,6 @@ pub(crate) fn rhs_v(
     let Grid { nx, ny, nz, h } = *grid;
     let (u, v, w) = (vel.u, vel.v, vel.w);
     let ih = 1.0 / h;
-    let ih2 = ih * ih;
     let plane = grid.plane();
     g.par_chunks_mut(plane)
         .zip(rhs.par_chunks_mut(plane))
@@ -190,52 +412,138 @@ pub(crate) fn rhs_v(
             for kk in 0..nz {
                 let km = dec(kk, nz);
                 let kp = inc(kk, nz);
-                let vc = row(v, nx, nz, j, kk);
-                let (v_yp, v_ym) = (row(v, nx, nz, j + 1, kk), row(v, nx, nz, j - 1, kk));
-                let (v_zp, v_zm) = (row(v, nx, nz, j, kp), row(v, nx, nz, j, km));
-                let (u_lo, u_hi) = (row(u, nx, nz, j - 1, kk), row(u, nx, nz, j, kk));
-                let (wt_lo, wt_hi) = (row(w, nx, nz, j - 1, kp), row(w, nx, nz, j, kp));
-                let (wb_lo, wb_hi) = (row(w, nx, nz, j - 1, kk), row(w, nx, nz, j, kk));
-                let (p_hi, p_lo) = (row(p, nx, nz, j, kk), row(p, nx, nz, j - 1, kk));
-                let gp = row(g_prev, nx, nz, j, kk);
+                let ph = row(v, nx, nz, j, kk);
+                let mut r = VRows {
+                    vc: row(v, nx, nz, j, kk),
+                    v_yp: row(v, nx, nz, j + 1, kk),
+                    v_ym: row(v, nx, nz, j - 1, kk),
+                    v_zp: row(v, nx, nz, j, kp),
+                    v_zm: row(v, nx, nz, j, km),
+                    u_lo: row(u, nx, nz, j - 1, kk),
+                    u_hi: row(u, nx, nz, j, kk),
+                    wt_lo: row(w, nx, nz, j - 1, kp),
+                    wt_hi: row(w, nx, nz, j, kp),
+                    wb_lo: row(w, nx, nz, j - 1, kk),
+                    wb_hi: row(w, nx, nz, j, kk),
+                    p_hi: row(p, nx, nz, j, kk),
+                    p_lo: row(p, nx, nz, j - 1, kk),
+                    gp: row(g_prev, nx, nz, j, kk),
+                    xy: (ph, ph),
+                    yy: (ph, ph),
+                    yz_m: (ph, ph),
+                    yz_p: (ph, ph),
+                };
+                if let Some(c) = &conf {
+                    r.xy = cut2((crow(c, XY, j - 1, kk), crow(c, XY, j, kk)), nx);
+                    r.yy = cut2((crow(c, YY, j - 1, kk), crow(c, YY, j, kk)), nx);
+                    r.yz_m = cut2(ypair(c, YZ, j, km), nx);
+                    r.yz_p = cut2(ypair(c, YZ, j, kp), nx);
+                }
                 let g = &mut g[kk * nx..(kk + 1) * nx];
                 let rhs = &mut rhs[kk * nx..(kk + 1) * nx];
-                let poly = conf.as_ref().map(|c| {
-                    (
-                        (crow(c, XY, j - 1, kk), crow(c, XY, j, kk)),
-                        (crow(c, YY, j - 1, kk), crow(c, YY, j, kk)),
-                        ypair(c, YZ, j, km),
-                        ypair(c, YZ, j, kp),
-                    )
-                });
-                for_each_x(nx, |nb| {
-                    let Nb { i, im, ip, .. } = nb;
-                    let c = vc[i];
-                    let ur = 0.5 * (u_lo[ip] + u_hi[ip]);
-                    let ul = 0.5 * (u_lo[i] + u_hi[i]);
-                    let vt = 0.5 * (c + v_yp[i]);
-                    let vb = 0.5 * (v_ym[i] + c);
-                    let adv = ur * 0.5 * (c + vc[ip]) - ul * 0.5 * (vc[im] + c) + vt * vt - vb * vb
-                        + 0.25 * (wt_lo[i] + wt_hi[i]) * (c + v_zp[i])
-                        - 0.25 * (wb_lo[i] + wb_hi[i]) * (v_zm[i] + c);
-                    let mut gi = -adv * ih;
-                    if let Some(((xy_lo, xy_hi), (yy_lo, yy_hi), yz_m, yz_p)) = &poly {
-                        // edge averages of C_xy on x-faces ip and i, of C_yz on z-faces kp and
-                        // k: the shared cells cancel
-                        let exy = 0.25 * (xy_lo[ip] + xy_hi[ip] - xy_lo[im] - xy_hi[im]);
-                        let eyz = 0.25 * (yz_p.sum1(i) - yz_m.sum1(i));
-                        let div = exy + yy_hi[i] - yy_lo[i] + eyz;
-                        gi += k.polymer * div * ih;
-                    }
-                    let lap =
-                        (vc[im] + vc[ip] + v_ym[i] + v_yp[i] + v_zm[i] + v_zp[i] - 6.0 * c) * ih2;
-                    let dpdy = (p_hi[i] - p_lo[i]) * ih;
-                    g[i] = gi;
-                    rhs[i] =
-                        c + k.dt * (-dpdy + k.ab_new * gi + k.ab_old * gp[i] + k.nu_explicit * lap);
-                });
+                if conf.is_some() {
+                    rhs_v_row::<true, true, true>(g, rhs, &r, &k, ih);
+                } else {
+                    rhs_v_row::<false, true, true>(g, rhs, &r, &k, ih);
+                }
             }
         });
+}
+
+/// Rows of one x-row of the w-kernel, cut to `nx` (absent ones empty).
+struct WRows<'a> {
+    wc: &'a [f64],
+    w_up: &'a [f64],
+    w_dn: &'a [f64],
+    w_zp: &'a [f64],
+    w_zm: &'a [f64],
+    u_lo: &'a [f64],
+    u_hi: &'a [f64],
+    vt_lo: &'a [f64],
+    vt_hi: &'a [f64],
+    vb_lo: &'a [f64],
+    vb_hi: &'a [f64],
+    p_hi: &'a [f64],
+    p_lo: &'a [f64],
+    gp: &'a [f64],
+    xz: (&'a [f64], &'a [f64]),
+    yt_m: (&'a [f64], &'a [f64]),
+    yt_0: (&'a [f64], &'a [f64]),
+    yb_m: (&'a [f64], &'a [f64]),
+    yb_0: (&'a [f64], &'a [f64]),
+    zz: (&'a [f64], &'a [f64]),
+}
+
+/// One x-row of [`rhs_w`]: `POLY` with the polymer force, `NORTH`/`SOUTH` whether a cell row
+/// lies above/below (otherwise the wall ghost `w = −w₀` and the extrapolated edge).
+#[inline(never)]
+fn rhs_w_row<const POLY: bool, const NORTH: bool, const SOUTH: bool>(
+    g: &mut [f64],
+    rhs: &mut [f64],
+    r: &WRows<'_>,
+    k: &Coefficients,
+    ih: f64,
+) {
+    let nx = g.len();
+    let rhs = &mut rhs[..nx];
+    let ih2 = ih * ih;
+    let WRows {
+        wc,
+        w_up,
+        w_dn,
+        w_zp,
+        w_zm,
+        u_lo,
+        u_hi,
+        vt_lo,
+        vt_hi,
+        vb_lo,
+        vb_hi,
+        p_hi,
+        p_lo,
+        gp,
+        xz: (xz_lo, xz_hi),
+        yt_m,
+        yt_0,
+        yb_m,
+        yb_0,
+        zz: (zz_lo, zz_hi),
+    } = *r;
+    cut_rows!(nx; wc, w_up, w_dn, w_zp, w_zm, u_lo, u_hi, vt_lo, vt_hi, vb_lo, vb_hi, p_hi, p_lo, gp);
+    cut_rows!(nx; xz_lo, xz_hi, zz_lo, zz_hi);
+    cut_pairs!(nx; yt_m, yt_0, yb_m, yb_0);
+    macro_rules! cell {
+        ($i:expr, $im:expr, $ip:expr) => {{
+            let (i, im, ip) = ($i, $im, $ip);
+            let c = wc[i];
+            let wyp = if NORTH { w_up[i] } else { -c };
+            let wym = if SOUTH { w_dn[i] } else { -c };
+            let ur = 0.5 * (u_lo[ip] + u_hi[ip]);
+            let ul = 0.5 * (u_lo[i] + u_hi[i]);
+            let wt = 0.5 * (c + w_zp[i]);
+            let wb = 0.5 * (w_zm[i] + c);
+            let adv = ur * 0.5 * (c + wc[ip]) - ul * 0.5 * (wc[im] + c)
+                + 0.25 * (vt_lo[i] + vt_hi[i]) * (c + wyp)
+                - 0.25 * (vb_lo[i] + vb_hi[i]) * (wym + c)
+                + wt * wt
+                - wb * wb;
+            let mut gi = -adv * ih;
+            if POLY {
+                let exz = 0.25 * (xz_lo[ip] + xz_hi[ip] - xz_lo[im] - xz_hi[im]);
+                let eyz = 0.25
+                    * (sum1::<NORTH>(yt_m, i) + sum1::<NORTH>(yt_0, i)
+                        - sum1::<SOUTH>(yb_m, i)
+                        - sum1::<SOUTH>(yb_0, i));
+                let div = exz + eyz + zz_hi[i] - zz_lo[i];
+                gi += k.polymer * div * ih;
+            }
+            let lap = (wc[im] + wc[ip] + wym + wyp + w_zm[i] + w_zp[i] - 6.0 * c) * ih2;
+            let dpdz = (p_hi[i] - p_lo[i]) * ih;
+            g[i] = gi;
+            rhs[i] = c + k.dt * (-dpdz + k.ab_new * gi + k.ab_old * gp[i] + k.nu_explicit * lap);
+        }};
+    }
+    periodic_row!(nx, cell);
 }
 
 /// Computes `Gⁿ` and the right-hand side of the w-component.
@@ -252,64 +560,55 @@ pub(crate) fn rhs_w(
     let Grid { nx, ny, nz, h } = *grid;
     let (u, v, w) = (vel.u, vel.v, vel.w);
     let ih = 1.0 / h;
-    let ih2 = ih * ih;
     let plane = grid.plane();
     g.par_chunks_mut(plane)
         .zip(rhs.par_chunks_mut(plane))
         .enumerate()
         .for_each(|(j, (g, rhs))| {
+            let (north, south) = (j + 1 < ny, j > 0);
             for kk in 0..nz {
                 let km = dec(kk, nz);
                 let kp = inc(kk, nz);
-                let wc = row(w, nx, nz, j, kk);
-                let w_up = (j + 1 < ny).then(|| row(w, nx, nz, j + 1, kk));
-                let w_dn = (j > 0).then(|| row(w, nx, nz, j - 1, kk));
-                let (w_zp, w_zm) = (row(w, nx, nz, j, kp), row(w, nx, nz, j, km));
-                let (u_lo, u_hi) = (row(u, nx, nz, j, km), row(u, nx, nz, j, kk));
-                let (vt_lo, vt_hi) = (row(v, nx, nz, j + 1, km), row(v, nx, nz, j + 1, kk));
-                let (vb_lo, vb_hi) = (row(v, nx, nz, j, km), row(v, nx, nz, j, kk));
-                let (p_hi, p_lo) = (row(p, nx, nz, j, kk), row(p, nx, nz, j, km));
-                let gp = row(g_prev, nx, nz, j, kk);
+                let ph = row(w, nx, nz, j, kk);
+                let mut r = WRows {
+                    wc: row(w, nx, nz, j, kk),
+                    w_up: if north { row(w, nx, nz, j + 1, kk) } else { ph },
+                    w_dn: if south { row(w, nx, nz, j - 1, kk) } else { ph },
+                    w_zp: row(w, nx, nz, j, kp),
+                    w_zm: row(w, nx, nz, j, km),
+                    u_lo: row(u, nx, nz, j, km),
+                    u_hi: row(u, nx, nz, j, kk),
+                    vt_lo: row(v, nx, nz, j + 1, km),
+                    vt_hi: row(v, nx, nz, j + 1, kk),
+                    vb_lo: row(v, nx, nz, j, km),
+                    vb_hi: row(v, nx, nz, j, kk),
+                    p_hi: row(p, nx, nz, j, kk),
+                    p_lo: row(p, nx, nz, j, km),
+                    gp: row(g_prev, nx, nz, j, kk),
+                    xz: (ph, ph),
+                    yt_m: (ph, ph),
+                    yt_0: (ph, ph),
+                    yb_m: (ph, ph),
+                    yb_0: (ph, ph),
+                    zz: (ph, ph),
+                };
+                if let Some(c) = &conf {
+                    r.xz = cut2((crow(c, XZ, j, km), crow(c, XZ, j, kk)), nx);
+                    r.yt_m = cut2(ypair(c, YZ, j + 1, km), nx);
+                    r.yt_0 = cut2(ypair(c, YZ, j + 1, kk), nx);
+                    r.yb_m = cut2(ypair(c, YZ, j, km), nx);
+                    r.yb_0 = cut2(ypair(c, YZ, j, kk), nx);
+                    r.zz = cut2((crow(c, ZZ, j, km), crow(c, ZZ, j, kk)), nx);
+                }
                 let g = &mut g[kk * nx..(kk + 1) * nx];
                 let rhs = &mut rhs[kk * nx..(kk + 1) * nx];
-                let poly = conf.as_ref().map(|c| {
-                    (
-                        (crow(c, XZ, j, km), crow(c, XZ, j, kk)),
-                        (ypair(c, YZ, j + 1, km), ypair(c, YZ, j + 1, kk)),
-                        (ypair(c, YZ, j, km), ypair(c, YZ, j, kk)),
-                        (crow(c, ZZ, j, km), crow(c, ZZ, j, kk)),
-                    )
-                });
-                for_each_x(nx, |nb| {
-                    let Nb { i, im, ip, .. } = nb;
-                    let c = wc[i];
-                    let wyp = w_up.map_or(-c, |r| r[i]);
-                    let wym = w_dn.map_or(-c, |r| r[i]);
-                    let ur = 0.5 * (u_lo[ip] + u_hi[ip]);
-                    let ul = 0.5 * (u_lo[i] + u_hi[i]);
-                    let wt = 0.5 * (c + w_zp[i]);
-                    let wb = 0.5 * (w_zm[i] + c);
-                    let adv = ur * 0.5 * (c + wc[ip]) - ul * 0.5 * (wc[im] + c)
-                        + 0.25 * (vt_lo[i] + vt_hi[i]) * (c + wyp)
-                        - 0.25 * (vb_lo[i] + vb_hi[i]) * (wym + c)
-                        + wt * wt
-                        - wb * wb;
-                    let mut gi = -adv * ih;
-                    if let Some(((xz_lo, xz_hi), (yt_m, yt_0), (yb_m, yb_0), (zz_lo, zz_hi))) =
-                        &poly
-                    {
-                        let exz = 0.25 * (xz_lo[ip] + xz_hi[ip] - xz_lo[im] - xz_hi[im]);
-                        let eyz =
-                            0.25 * (yt_m.sum1(i) + yt_0.sum1(i) - yb_m.sum1(i) - yb_0.sum1(i));
-                        let div = exz + eyz + zz_hi[i] - zz_lo[i];
-                        gi += k.polymer * div * ih;
-                    }
-                    let lap = (wc[im] + wc[ip] + wym + wyp + w_zm[i] + w_zp[i] - 6.0 * c) * ih2;
-                    let dpdz = (p_hi[i] - p_lo[i]) * ih;
-                    g[i] = gi;
-                    rhs[i] =
-                        c + k.dt * (-dpdz + k.ab_new * gi + k.ab_old * gp[i] + k.nu_explicit * lap);
-                });
+                dispatch!(
+                    rhs_w_row,
+                    conf.is_some(),
+                    north,
+                    south,
+                    (g, rhs, &r, &k, ih)
+                );
             }
         });
 }

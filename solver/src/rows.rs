@@ -1,46 +1,11 @@
-//! Row-wise iteration helpers for the stencil kernels.
+//! Row-wise helpers for the stencil kernels.
 //!
-//! Kernels take whole x-rows as slices of length `nx` and run the cell body through
-//! [`for_each_x`], which calls it with explicit neighbour indices: the two cells at each end
-//! wrap periodically, the interior uses `i ± 1`. Inlined, the interior loop has no
-//! wrap logic and no bounds checks left, so it vectorises.
+//! Kernels take whole x-rows as slices of length `nx`, cut to that length inside the row
+//! function (so no index needs a bounds check), write through `&mut` arguments of their own
+//! (so the compiler knows the output aliases nothing it reads) and treat the two periodic ends
+//! apart from the interior loop, which then vectorises.
 
 use std::sync::Mutex;
-
-/// Neighbour indices of cell `i` in a periodic row.
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct Nb {
-    pub i: usize,
-    pub im: usize,
-    pub ip: usize,
-}
-
-/// Calls `f` for every cell of a periodic row of `nx` cells, in order.
-#[inline(always)]
-pub(crate) fn for_each_x(nx: usize, mut f: impl FnMut(Nb)) {
-    let wrap = |i: usize, d: isize| ((i as isize + d).rem_euclid(nx as isize)) as usize;
-    let edge = |i: usize| Nb {
-        i,
-        im: wrap(i, -1),
-        ip: wrap(i, 1),
-    };
-    if nx < 4 {
-        for i in 0..nx {
-            f(edge(i));
-        }
-        return;
-    }
-    f(edge(0));
-    f(edge(1));
-    for i in 2..nx - 1 {
-        f(Nb {
-            i,
-            im: i - 1,
-            ip: i + 1,
-        });
-    }
-    f(edge(nx - 1));
-}
 
 /// The x-row `(j, k)` of a field with `nz` rows per plane.
 #[inline(always)]
