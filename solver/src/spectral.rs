@@ -18,7 +18,9 @@
 //! on the thread count): per y-plane, r2c along x, an in-plane transpose to `[kx][z]` and the
 //! FFT along z; per kx, a gather of the slab `[y][z]` (contiguous runs of nz) and the Thomas
 //! algorithm in y vectorised across kz; per y-plane again, the inverse of the first pass.
-//! Plans and buffers are made once in [`SpectralSolver::new`]; `solve` allocates nothing.
+//! Plans and buffers are made once in [`SpectralSolver::new`]; `solve` allocates nothing. The
+//! Thomas factors (the reciprocal pivots) depend only on the grid and the operator: they are
+//! computed on the first solve with an operator and kept for the three most recently used.
 
 use std::sync::{Arc, Mutex};
 
@@ -78,6 +80,24 @@ pub struct SpectralSolver {
     /// Slabs, layout `[kx][y][z]`.
     slab: Vec<Complex64>,
     scratch: Vec<Mutex<Scratch>>,
+    /// Thomas factors of the operators last used (they depend only on the grid and the
+    /// operator, so a run computes them once per operator instead of in every solve).
+    factors: Vec<Factors>,
+    /// Solves so far (the age of a factor slot, for replacing the least recently used).
+    solves: u64,
+}
+
+/// Operators whose Thomas factors are kept: a step uses three (the Helmholtz operators of the
+/// cell- and face-centred components and the Poisson operator).
+const FACTOR_SLOTS: usize = 3;
+
+/// The Thomas factors of one operator on fields of `ny` planes, per kx `(ny + 1) · nz` values:
+/// the first row's `norm/d₀` and `c₀ = off/d₀`, then `1/(d_j − off·c_{j−1})` for
+/// `j = 1..ny` (`c_j` is `off` times that). Exactly the numbers the sweep computed on the fly.
+struct Factors {
+    key: Option<(Operator, usize)>,
+    last_used: u64,
+    data: Vec<f64>,
 }
 
 impl std::fmt::Debug for SpectralSolver {
@@ -142,6 +162,14 @@ impl SpectralSolver {
             half: vec![Complex64::default(); ny * nz * nkx],
             slab: vec![Complex64::default(); nkx * ny * nz],
             scratch,
+            factors: (0..FACTOR_SLOTS)
+                .map(|_| Factors {
+                    key: None,
+                    last_used: 0,
+                    data: vec![0.0; nkx * (ny + 1) * nz],
+                })
+                .collect(),
+            solves: 0,
         }
     }
 
@@ -150,6 +178,7 @@ impl SpectralSolver {
         (self.half.len() + self.slab.len()) * std::mem::size_of::<Complex64>()
             + self.scratch.len()
                 * (self.ny * self.nz * 8 + self.nz * self.nkx * std::mem::size_of::<Complex64>())
+            + self.factors.iter().map(|f| f.data.len() * 8).sum::<usize>()
     }
 
     /// Bytes [`SpectralSolver::new`] will allocate for these dimensions in the current thread
@@ -159,6 +188,54 @@ impl SpectralSolver {
         2 * nkx * ny * nz * std::mem::size_of::<Complex64>()
             + rayon::current_num_threads().max(1)
                 * (ny * nz * 8 + nz * nkx * std::mem::size_of::<Complex64>())
+            + FACTOR_SLOTS * nkx * (ny + 1) * nz * 8
+    }
+
+    /// The slot holding the Thomas factors of `op` on `ny` planes, computed first if no slot
+    /// holds them (replacing the least recently used).
+    fn factor_slot(&mut self, op: Operator, ny: usize) -> usize {
+        self.solves += 1;
+        let key = Some((op, ny));
+        let slot = match self.factors.iter().position(|f| f.key == key) {
+            Some(i) => i,
+            None => {
+                let i = (0..self.factors.len())
+                    .min_by_key(|&i| self.factors[i].last_used)
+                    .expect("factor slots");
+                let (nz, nkx) = (self.nz, self.nkx);
+                let norm = 1.0 / (self.nx * nz) as f64;
+                let (lam_x, lam_z, h2inv, scratch) =
+                    (&self.lam_x, &self.lam_z, self.h2inv, &self.scratch);
+                let f = &mut self.factors[i];
+                f.data[..nkx * (ny + 1) * nz]
+                    .par_chunks_mut((ny + 1) * nz)
+                    .enumerate()
+                    .for_each(|(kx, out)| {
+                        with_scratch(scratch, ny, nz, nkx, |s| {
+                            thomas_factors(
+                                out,
+                                &mut s.thomas,
+                                ny,
+                                nz,
+                                &ThomasParams {
+                                    a: op.a,
+                                    b: op.b,
+                                    h2inv,
+                                    ybc: op.ybc,
+                                    lam_x: lam_x[kx],
+                                    lam_z,
+                                    norm,
+                                    pin_mean: kx == 0,
+                                },
+                            );
+                        });
+                    });
+                f.key = key;
+                i
+            }
+        };
+        self.factors[slot].last_used = self.solves;
+        slot
     }
 
     /// Solves `op · x = rhs` in place: `data` holds the right-hand side on entry and the
@@ -170,6 +247,8 @@ impl SpectralSolver {
             ny >= 1 && ny <= self.ny && ny * nx * nz == data.len(),
             "field size does not match the solver"
         );
+        let slot = self.factor_slot(op, ny);
+        let factors = &self.factors[slot].data[..nkx * (ny + 1) * nz];
         let half_buf = &mut self.half[..ny * nz * nkx];
         let slab_buf = &mut self.slab[..nkx * ny * nz];
         let scratch = &self.scratch;
@@ -214,10 +293,11 @@ impl SpectralSolver {
                     with_scratch(scratch, ny, nz, nkx, |s| {
                         thomas_slab(
                             slab,
+                            &factors[kx * (ny + 1) * nz..(kx + 1) * (ny + 1) * nz],
                             &mut s.thomas,
                             ny,
                             nz,
-                            ThomasParams {
+                            &ThomasParams {
                                 a,
                                 b,
                                 h2inv,
@@ -318,15 +398,31 @@ struct ThomasParams<'a> {
     pin_mean: bool,
 }
 
-/// Thomas algorithm along y for every kz of one slab `[y][z]`, vectorised across kz.
-fn thomas_slab(slab: &mut [Complex64], cp: &mut [f64], ny: usize, nz: usize, p: ThomasParams<'_>) {
-    let off = p.b * p.h2inv;
-    // Diagonal correction of the boundary rows relative to the interior `−2b/h²`.
-    let edge = match p.ybc {
-        YBoundary::DirichletCell => -off,
-        YBoundary::Neumann => off,
-        YBoundary::DirichletFace => 0.0,
-    };
+impl ThomasParams<'_> {
+    /// `b/h²`, the off-diagonal.
+    fn off(&self) -> f64 {
+        self.b * self.h2inv
+    }
+
+    /// Diagonal correction of the boundary rows relative to the interior `−2b/h²`.
+    fn edge(&self) -> f64 {
+        match self.ybc {
+            YBoundary::DirichletCell => -self.off(),
+            YBoundary::Neumann => self.off(),
+            YBoundary::DirichletFace => 0.0,
+        }
+    }
+
+    /// The Neumann Poisson operator (a = 0) is singular in the mode (0, 0): solved apart.
+    fn singular(&self) -> bool {
+        self.pin_mean && self.a == 0.0 && self.ybc == YBoundary::Neumann
+    }
+}
+
+/// The Thomas factors of one kx slab (layout of [`Factors`]); `cp` is `ny · nz` scratch.
+fn thomas_factors(out: &mut [f64], cp: &mut [f64], ny: usize, nz: usize, p: &ThomasParams<'_>) {
+    let off = p.off();
+    let edge = p.edge();
     let diag_at = |j: usize, m: usize| -> f64 {
         let mut d = p.a + p.b * (p.lam_x + p.lam_z[m]) - 2.0 * off;
         if j == 0 {
@@ -337,39 +433,71 @@ fn thomas_slab(slab: &mut [Complex64], cp: &mut [f64], ny: usize, nz: usize, p: 
         }
         d
     };
-    // The Neumann Poisson operator (a = 0) is singular in the mode (0, 0): solved apart below.
-    let singular = p.pin_mean && p.a == 0.0 && p.ybc == YBoundary::Neumann;
-    let m0 = usize::from(singular);
-    if singular {
-        solve_mean_mode(slab, cp, ny, nz, off, edge, p.norm);
-    }
-    // Forward sweep.
+    let m0 = usize::from(p.singular());
+    out.fill(0.0);
+    let (first, inv) = out.split_at_mut(2 * nz);
+    let (s0, c0) = first.split_at_mut(nz);
     for m in m0..nz {
         let d = diag_at(0, m);
-        cp[m] = off / d;
-        slab[m] *= p.norm / d;
+        c0[m] = off / d;
+        s0[m] = p.norm / d;
+        cp[m] = c0[m];
+    }
+    for j in 1..ny {
+        let inv = &mut inv[(j - 1) * nz..j * nz];
+        for m in m0..nz {
+            let v = 1.0 / (diag_at(j, m) - off * cp[(j - 1) * nz + m]);
+            inv[m] = v;
+            cp[j * nz + m] = off * v;
+        }
+    }
+}
+
+/// Thomas algorithm along y for every kz of one slab `[y][z]` with its precomputed factors
+/// `f` ([`Factors`]), vectorised across kz; `cp` is scratch for the singular mean mode.
+fn thomas_slab(
+    slab: &mut [Complex64],
+    f: &[f64],
+    cp: &mut [f64],
+    ny: usize,
+    nz: usize,
+    p: &ThomasParams<'_>,
+) {
+    let off = p.off();
+    let singular = p.singular();
+    let m0 = usize::from(singular);
+    if singular {
+        solve_mean_mode(slab, cp, ny, nz, off, p.edge(), p.norm);
+    }
+    let (first, inv) = f.split_at(2 * nz);
+    let (s0, c0) = first.split_at(nz);
+    // Forward sweep.
+    for m in m0..nz {
+        slab[m] *= s0[m];
     }
     for j in 1..ny {
         let (prev, cur) = slab.split_at_mut(j * nz);
         let prev = &prev[(j - 1) * nz..];
         let cur = &mut cur[..nz];
-        let (cprev, ccur) = cp.split_at_mut(j * nz);
-        let cprev = &cprev[(j - 1) * nz..];
-        let ccur = &mut ccur[..nz];
+        let inv = &inv[(j - 1) * nz..j * nz];
         for m in m0..nz {
-            let inv = 1.0 / (diag_at(j, m) - off * cprev[m]);
-            ccur[m] = off * inv;
-            cur[m] = (cur[m] * p.norm - prev[m] * off) * inv;
+            cur[m] = (cur[m] * p.norm - prev[m] * off) * inv[m];
         }
     }
-    // Back substitution.
+    // Back substitution, with c_j = off · inv_j (c₀ stored).
     for j in (0..ny.saturating_sub(1)).rev() {
         let (cur, next) = slab.split_at_mut((j + 1) * nz);
         let cur = &mut cur[j * nz..];
         let next = &next[..nz];
-        let ccur = &cp[j * nz..(j + 1) * nz];
-        for m in m0..nz {
-            cur[m] -= ccur[m] * next[m];
+        if j == 0 {
+            for m in m0..nz {
+                cur[m] -= c0[m] * next[m];
+            }
+        } else {
+            let inv = &inv[(j - 1) * nz..j * nz];
+            for m in m0..nz {
+                cur[m] -= (off * inv[m]) * next[m];
+            }
         }
     }
 }
@@ -442,6 +570,59 @@ pub fn apply_operator(
                 };
                 let lap = (xm + xp + ym + yp + zm + zp - 6.0 * c) * h2inv;
                 out[(j * nz + k) * nx + i] = a * c + b * lap;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::noise;
+
+    /// The cached Thomas factors give bit for bit the solution of a fresh solver, whichever
+    /// operators were used before (more than the slots hold, so some were replaced), for each
+    /// wall closure and for the singular Poisson operator.
+    #[test]
+    fn cached_factors_solve_like_a_fresh_solver() {
+        let (nx, ny, nz, h) = (8, 6, 5, 0.125);
+        let ops = [
+            Operator {
+                a: 1.0,
+                b: -0.01,
+                ybc: YBoundary::DirichletCell,
+            },
+            Operator {
+                a: 1.0,
+                b: -0.01,
+                ybc: YBoundary::DirichletFace,
+            },
+            Operator {
+                a: 0.0,
+                b: 1.0,
+                ybc: YBoundary::Neumann,
+            },
+            Operator {
+                a: 1.0,
+                b: -0.02,
+                ybc: YBoundary::DirichletCell,
+            },
+        ];
+        let rhs = noise(nx * ny * nz, 3, 1.0);
+        let mut cached = SpectralSolver::new(nx, ny, nz, h);
+        for (n, &op) in ops.iter().chain(&ops).chain(ops.iter().rev()).enumerate() {
+            // the face-centred component has one plane fewer
+            let len = if op.ybc == YBoundary::DirichletFace {
+                nx * (ny - 1) * nz
+            } else {
+                nx * ny * nz
+            };
+            let mut a = rhs[..len].to_vec();
+            cached.solve(&mut a, op);
+            let mut b = rhs[..len].to_vec();
+            SpectralSolver::new(nx, ny, nz, h).solve(&mut b, op);
+            for (x, y) in a.iter().zip(&b) {
+                assert_eq!(x.to_bits(), y.to_bits(), "solve {n}: {op:?}");
             }
         }
     }
