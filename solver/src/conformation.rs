@@ -307,8 +307,16 @@ struct UpdateRows<'a> {
 /// `Cⁿ⁺¹` from the rows `c` of `Cⁿ` and the advective divergences `adv` (six rows of `nx`).
 /// `NORTH`/`SOUTH`: whether a cell row lies above/below (otherwise the wall ghosts apply).
 #[inline(never)]
+///
+/// The six output rows are separate `&mut` parameters (not an array of them) so that each is a
+/// `noalias` argument: only then does the loop vectorise.
 fn update_row<const NORTH: bool, const SOUTH: bool, const GIESEKUS: bool>(
-    [o0, o1, o2, o3, o4, o5]: [&mut [f64]; 6],
+    o0: &mut [f64],
+    o1: &mut [f64],
+    o2: &mut [f64],
+    o3: &mut [f64],
+    o4: &mut [f64],
+    o5: &mut [f64],
     c: &[&[f64]; 6],
     adv: &[f64],
     r: &GradientRows<'_>,
@@ -621,28 +629,29 @@ fn advance_in_blocks(
                         let mut planes_out = out[6 * plane * jl..6 * plane * (jl + 1)]
                             .chunks_exact_mut(plane)
                             .map(|p| &mut p[k * nx..(k + 1) * nx]);
-                        let o: [&mut [f64]; 6] =
-                            std::array::from_fn(|_| planes_out.next().expect("six components"));
+                        let mut next = || planes_out.next().expect("six components");
+                        let (o0, o1, o2, o3, o4, o5) =
+                            (next(), next(), next(), next(), next(), next());
                         let adv = &*adv;
                         match (north, south, giesekus) {
-                            (true, true, true) => {
-                                update_row::<true, true, true>(o, &c, adv, &rows, &coef, ih)
-                            }
-                            (true, false, true) => {
-                                update_row::<true, false, true>(o, &c, adv, &rows, &coef, ih)
-                            }
-                            (false, true, true) => {
-                                update_row::<false, true, true>(o, &c, adv, &rows, &coef, ih)
-                            }
-                            (true, true, false) => {
-                                update_row::<true, true, false>(o, &c, adv, &rows, &coef, ih)
-                            }
-                            (true, false, false) => {
-                                update_row::<true, false, false>(o, &c, adv, &rows, &coef, ih)
-                            }
-                            (false, true, false) => {
-                                update_row::<false, true, false>(o, &c, adv, &rows, &coef, ih)
-                            }
+                            (true, true, true) => update_row::<true, true, true>(
+                                o0, o1, o2, o3, o4, o5, &c, adv, &rows, &coef, ih,
+                            ),
+                            (true, false, true) => update_row::<true, false, true>(
+                                o0, o1, o2, o3, o4, o5, &c, adv, &rows, &coef, ih,
+                            ),
+                            (false, true, true) => update_row::<false, true, true>(
+                                o0, o1, o2, o3, o4, o5, &c, adv, &rows, &coef, ih,
+                            ),
+                            (true, true, false) => update_row::<true, true, false>(
+                                o0, o1, o2, o3, o4, o5, &c, adv, &rows, &coef, ih,
+                            ),
+                            (true, false, false) => update_row::<true, false, false>(
+                                o0, o1, o2, o3, o4, o5, &c, adv, &rows, &coef, ih,
+                            ),
+                            (false, true, false) => update_row::<false, true, false>(
+                                o0, o1, o2, o3, o4, o5, &c, adv, &rows, &coef, ih,
+                            ),
                             (false, false, _) => unreachable!("ny ≥ 2 cells between the walls"),
                         }
                     }
