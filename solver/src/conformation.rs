@@ -109,14 +109,43 @@ fn min(a: f64, b: f64) -> f64 {
     if a < b { a } else { b }
 }
 
+/// Sign pattern of a row of face velocities: mixed, all `≥ 0`, or all `< 0` (see [`direction`]).
+const MIXED: u8 = 0;
+/// Every face velocity of the row is `≥ 0`.
+const FORWARD: u8 = 1;
+/// No face velocity of the row is `≥ 0`.
+const BACKWARD: u8 = 2;
+
+/// The sign pattern of a row of face velocities. Where the whole row flows one way (most rows
+/// of a shear flow in x, and wherever v or w vanish), [`flux_in`] needs no per-face select: the
+/// same formula, fewer instructions.
+#[inline(always)]
+fn direction(vel: &[f64]) -> u8 {
+    let forward = vel.iter().filter(|&&v| v >= 0.0).count();
+    if forward == vel.len() {
+        FORWARD
+    } else if forward == 0 {
+        BACKWARD
+    } else {
+        MIXED
+    }
+}
+
 /// Upwind MUSCL flux through the face between cells `c0` and `c1` (with their outer neighbours
 /// `cm` and `c2`) at face velocity `vel`:
 /// `vel ≥ 0`: `vel (c0 + koren(c0 − cm, c1 − c0))`, else `vel (c1 + koren(c1 − c2, c0 − c1))`.
 /// The upwind side is chosen by selecting the three cells first, so only one limited face value
 /// is computed, without branches.
+///
+/// `D` is the sign pattern of the face velocities of the row ([`direction`]): with `FORWARD` or
+/// `BACKWARD` the select is known at compile time.
 #[inline(always)]
-fn flux(cm: f64, c0: f64, c1: f64, c2: f64, vel: f64) -> f64 {
-    let pos = vel >= 0.0;
+fn flux_in<const D: u8>(cm: f64, c0: f64, c1: f64, c2: f64, vel: f64) -> f64 {
+    let pos = match D {
+        FORWARD => true,
+        BACKWARD => false,
+        _ => vel >= 0.0,
+    };
     let far = if pos { cm } else { c2 };
     let up = if pos { c0 } else { c1 };
     let down = if pos { c1 } else { c0 };
@@ -135,16 +164,31 @@ fn koren(d_up: f64, d_down: f64) -> f64 {
     if d_up * d_down <= 0.0 { 0.0 } else { lim }
 }
 
-/// Fluxes of a row of faces: `out[i] = flux(cm[i], c0[i], c1[i], c2[i], vel[i])`.
-///
-/// A function of its own so that the output is a `noalias` argument and the loop vectorises
-/// without run-time overlap checks.
+/// Fluxes of a row of faces: `out[i] = flux_in(cm[i], c0[i], c1[i], c2[i], vel[i])`, `dir` the
+/// sign pattern of `vel`.
+fn flux_row(out: &mut [f64], cm: &[f64], c0: &[f64], c1: &[f64], c2: &[f64], vel: &[f64], dir: u8) {
+    match dir {
+        FORWARD => flux_row_in::<FORWARD>(out, cm, c0, c1, c2, vel),
+        BACKWARD => flux_row_in::<BACKWARD>(out, cm, c0, c1, c2, vel),
+        _ => flux_row_in::<MIXED>(out, cm, c0, c1, c2, vel),
+    }
+}
+
+/// [`flux_row`] for one sign pattern. A function of its own so that the output is a `noalias`
+/// argument and the loop vectorises without run-time overlap checks.
 #[inline(never)]
-fn flux_row(out: &mut [f64], cm: &[f64], c0: &[f64], c1: &[f64], c2: &[f64], vel: &[f64]) {
+fn flux_row_in<const D: u8>(
+    out: &mut [f64],
+    cm: &[f64],
+    c0: &[f64],
+    c1: &[f64],
+    c2: &[f64],
+    vel: &[f64],
+) {
     let n = out.len();
     let (cm, c0, c1, c2, vel) = (&cm[..n], &c0[..n], &c1[..n], &c2[..n], &vel[..n]);
     for i in 0..n {
-        out[i] = flux(cm[i], c0[i], c1[i], c2[i], vel[i]);
+        out[i] = flux_in::<D>(cm[i], c0[i], c1[i], c2[i], vel[i]);
     }
 }
 
@@ -152,9 +196,9 @@ fn flux_row(out: &mut [f64], cm: &[f64], c0: &[f64], c1: &[f64], c2: &[f64], vel
 /// last repeating the first), its y-face flux below (`ys`, carried from the row below, 0 at the
 /// wall) and z-face flux below (`zb`, carried from the previous z-row). Computes the fluxes of
 /// the faces above (the y-face only below the upper wall, `NORTH`) and leaves them in `ys` and
-/// `zb` for the next rows.
+/// `zb` for the next rows. `DY`, `DZ`: the sign patterns of `vn` and `wt` ([`direction`]).
 #[inline(never)]
-fn divergence_row<const NORTH: bool>(
+fn divergence_row<const NORTH: bool, const DY: u8, const DZ: u8>(
     adv: &mut [f64],
     ys: &mut [f64],
     zb: &mut [f64],
@@ -171,15 +215,50 @@ fn divergence_row<const NORTH: bool>(
     for i in 0..n {
         let fx = xf[i + 1] - xf[i];
         let fyn = if NORTH {
-            flux(cym[i], c0[i], cyp[i], cypp[i], vn[i])
+            flux_in::<DY>(cym[i], c0[i], cyp[i], cypp[i], vn[i])
         } else {
             0.0
         };
-        let top = flux(czm[i], c0[i], czp[i], czpp[i], wt[i]);
+        let top = flux_in::<DZ>(czm[i], c0[i], czp[i], czpp[i], wt[i]);
         let fz = top - zb[i];
         adv[i] = (fx + fyn - ys[i] + fz) * ih;
         ys[i] = fyn;
         zb[i] = top;
+    }
+}
+
+/// Calls [`divergence_row`] with the wall switch and the sign patterns known at compile time.
+#[inline(always)]
+fn divergence_dispatch(
+    north: bool,
+    dy: u8,
+    dz: u8,
+    (adv, ys, zb): (&mut [f64], &mut [f64], &mut [f64]),
+    xf: &[f64],
+    c0: &[f64],
+    yrows: (&[f64], &[f64], &[f64], &[f64]),
+    zrows: (&[f64], &[f64], &[f64], &[f64]),
+    ih: f64,
+) {
+    macro_rules! go {
+        ($n:expr, $dy:expr) => {
+            match dz {
+                FORWARD => {
+                    divergence_row::<$n, $dy, FORWARD>(adv, ys, zb, xf, c0, yrows, zrows, ih)
+                }
+                BACKWARD => {
+                    divergence_row::<$n, $dy, BACKWARD>(adv, ys, zb, xf, c0, yrows, zrows, ih)
+                }
+                _ => divergence_row::<$n, $dy, MIXED>(adv, ys, zb, xf, c0, yrows, zrows, ih),
+            }
+        };
+    }
+    match (north, dy) {
+        (true, FORWARD) => go!(true, FORWARD),
+        (true, BACKWARD) => go!(true, BACKWARD),
+        (true, _) => go!(true, MIXED),
+        // no y-face above: its sign pattern does not matter
+        (false, _) => go!(false, MIXED),
     }
 }
 
@@ -552,6 +631,8 @@ fn advance_in_blocks(
                         ys.fill(0.0);
                     } else {
                         let j = j0;
+                        let vs = row(v, nx, nz, j, k);
+                        let dir = direction(vs);
                         for n in 0..6 {
                             flux_row(
                                 &mut ys[n * nx..(n + 1) * nx],
@@ -559,7 +640,8 @@ fn advance_in_blocks(
                                 crow(n, j - 1, k),
                                 crow(n, j, k),
                                 crow(n, (j + 1).min(ny - 1), k),
-                                row(v, nx, nz, j, k),
+                                vs,
+                                dir,
                             );
                         }
                     }
@@ -574,13 +656,15 @@ fn advance_in_blocks(
                         let wb = row(w, nx, nz, j, k);
                         let wt = row(w, nx, nz, j, kp);
                         let zb = &mut zb[6 * nx * jl..6 * nx * (jl + 1)];
+                        let (dx, dy, dz) = (direction(ue), direction(vn), direction(wt));
+                        let db = if k == 0 { direction(wb) } else { MIXED };
                         // pass 1: ∇·(u C) for each component
                         for n in 0..6 {
                             let c0 = crow(n, j, k);
                             // x-faces: face i between cells i − 1 and i, from the periodic
                             // extension ext[q] = c0[q − 2]
                             periodic_extension(ext, c0);
-                            flux_row(&mut xf[..nx], ext, &ext[1..], &ext[2..], &ext[3..], ue);
+                            flux_row(&mut xf[..nx], ext, &ext[1..], &ext[2..], &ext[3..], ue, dx);
                             xf[nx] = xf[0];
                             let zb = &mut zb[n * nx..(n + 1) * nx];
                             if k == 0 {
@@ -591,6 +675,7 @@ fn advance_in_blocks(
                                     c0,
                                     crow(n, j, kp),
                                     wb,
+                                    db,
                                 );
                             }
                             let yrows = (crow(n, jm, k), crow(n, jp, k), crow(n, jpp, k), vn);
@@ -599,11 +684,17 @@ fn advance_in_blocks(
                                 &mut adv[n * nx..(n + 1) * nx],
                                 &mut ys[n * nx..(n + 1) * nx],
                             );
-                            if north {
-                                divergence_row::<true>(adv, ys, zb, xf, c0, yrows, zrows, ih);
-                            } else {
-                                divergence_row::<false>(adv, ys, zb, xf, c0, yrows, zrows, ih);
-                            }
+                            divergence_dispatch(
+                                north,
+                                dy,
+                                dz,
+                                (adv, ys, zb),
+                                xf,
+                                c0,
+                                yrows,
+                                zrows,
+                                ih,
+                            );
                         }
                         // pass 2: velocity gradient and the pointwise update
                         let rows = GradientRows {
@@ -856,10 +947,14 @@ mod tests {
             }
         }
         for [cm, c0, c1, c2, vel] in cases {
-            let (x, y) = (
-                flux(cm, c0, c1, c2, vel),
-                flux_branching(cm, c0, c1, c2, vel),
-            );
+            let y = flux_branching(cm, c0, c1, c2, vel);
+            let known = if vel >= 0.0 {
+                flux_in::<FORWARD>(cm, c0, c1, c2, vel)
+            } else {
+                flux_in::<BACKWARD>(cm, c0, c1, c2, vel)
+            };
+            assert_eq!(known.to_bits(), y.to_bits());
+            let x = flux_in::<MIXED>(cm, c0, c1, c2, vel);
             assert_eq!(
                 x.to_bits(),
                 y.to_bits(),
