@@ -20,10 +20,12 @@ pub mod blobs;
 mod clock;
 mod error;
 mod extract;
+mod group_commit;
 mod metrics;
 mod openapi;
 mod routes;
 pub mod store;
+mod watch;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -33,7 +35,7 @@ use std::time::Duration;
 
 use axum::Router;
 use tokio::net::TcpListener;
-use tokio::sync::{Notify, broadcast};
+use tokio::sync::Notify;
 
 pub use auth::{create_token, hash_token};
 pub use error::ApiError;
@@ -145,8 +147,8 @@ pub(crate) struct AppState {
     pub(crate) store: Store,
     pub(crate) blobs: blobs::BlobStore,
     pub(crate) config: Arc<Config>,
-    /// Ids of runs whose event log grew.
-    pub(crate) run_changed: broadcast::Sender<i64>,
+    /// Followers of runs, woken when their run's event log grew.
+    pub(crate) watchers: Arc<watch::RunWatchers>,
     /// A run became queued.
     pub(crate) queued: Arc<Notify>,
     pub(crate) metrics: Arc<metrics::Metrics>,
@@ -154,8 +156,7 @@ pub(crate) struct AppState {
 
 impl AppState {
     pub(crate) fn changed(&self, run_id: i64) {
-        // No receiver is fine: nobody is watching.
-        let _ = self.run_changed.send(run_id);
+        self.watchers.changed(run_id);
     }
 }
 
@@ -182,7 +183,6 @@ impl Server {
         let listener = TcpListener::bind(config.bind)
             .await
             .map_err(io(format!("binding {}", config.bind)))?;
-        let (run_changed, _) = broadcast::channel(4096);
         let blobs = blobs::BlobStore::new(config.artifacts_dir(), config.fault_injection);
         if config.fault_injection {
             tracing::warn!("fault injection is enabled (SHEARFLOW_FAULT_INJECTION=1)");
@@ -191,7 +191,7 @@ impl Server {
             store,
             blobs,
             config: Arc::new(config),
-            run_changed,
+            watchers: Arc::default(),
             queued: Arc::new(Notify::new()),
             metrics: Arc::new(metrics::Metrics::default()),
         };

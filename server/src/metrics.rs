@@ -14,6 +14,7 @@ use axum::response::Response;
 use shearflow_protocol::RunState;
 
 use crate::AppState;
+use crate::store::WriteBatches;
 
 /// Requests and seconds spent, by (method, route template, status).
 type HttpCounts = BTreeMap<(String, String, u16), (u64, f64)>;
@@ -58,7 +59,7 @@ impl Metrics {
     }
 
     /// The exposition text, with the run counts by state.
-    pub(crate) fn render(&self, runs: &[(RunState, i64)]) -> String {
+    pub(crate) fn render(&self, runs: &[(RunState, i64)], writes: WriteBatches) -> String {
         let mut out = String::new();
         let counter = |out: &mut String, name: &str, help: &str, value: u64| {
             let _ = writeln!(
@@ -125,6 +126,33 @@ impl Metrics {
             "shearflow_artifact_write_failures_total",
             "Artifact uploads that were not stored (hash mismatch, full or unwritable store).",
             self.artifact_write_failures.load(Ordering::Relaxed),
+        );
+        counter(
+            &mut out,
+            "shearflow_write_batches_total",
+            "Write transactions (group commits, one fsync each) of the store.",
+            writes.batches,
+        );
+        counter(
+            &mut out,
+            "shearflow_writes_total",
+            "Writes run in those transactions.",
+            writes.writes,
+        );
+        let _ = writeln!(
+            out,
+            "# HELP shearflow_write_batch_seconds_sum Time the writer spent per phase of its \
+             transactions (run: the writes, commit: writing and syncing the WAL).\n\
+             # TYPE shearflow_write_batch_seconds_sum counter\n\
+             shearflow_write_batch_seconds_sum{{phase=\"run\"}} {}\n\
+             shearflow_write_batch_seconds_sum{{phase=\"commit\"}} {}",
+            writes.run_seconds, writes.commit_seconds
+        );
+        counter(
+            &mut out,
+            "shearflow_write_batches_failed_total",
+            "Write transactions whose COMMIT failed (none of their writes stored).",
+            writes.failed,
         );
         let _ = writeln!(
             out,

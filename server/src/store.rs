@@ -1,17 +1,21 @@
 //! The SQLite store: the one source of truth, and the only module with SQL.
 //!
 //! Every connection gets its pragmas from [`SqliteConnectOptions`] (WAL, `foreign_keys`,
-//! `busy_timeout`, `synchronous = FULL`: an acknowledged submission survives a power loss, and
-//! the write rate of this service is far below what FULL costs). Writes go through a pool of
-//! one connection, so they are serialised inside the process and a second process (the CLI's
-//! `token create`) waits on `busy_timeout`. Every transaction that reads and then writes opens
-//! with `BEGIN IMMEDIATE`; the claim itself is one `UPDATE ... RETURNING`. Every worker write is
-//! fenced: it names the lease token and changes nothing unless that lease is the run's live one.
+//! `busy_timeout`, `synchronous = FULL`: an acknowledged submission survives a power loss).
+//! Writes go through one writer connection, owned by the group-commit task
+//! ([`crate::group_commit`]): the writes of concurrent requests run one after the other, each in
+//! its own savepoint, inside one `BEGIN IMMEDIATE` transaction with one `COMMIT` (one WAL fsync)
+//! per batch, and each request is answered only after its batch has committed. So writes are
+//! serialised inside the process, a second process (the CLI's `token create`) waits on
+//! `busy_timeout`, and an acknowledged write is as durable as with a transaction of its own.
+//! The claim itself is one `UPDATE ... RETURNING`. Every worker write is fenced: it names the
+//! lease token and changes nothing unless that lease is the run's live one.
 
 use std::path::Path;
 use std::str::FromStr;
 use std::time::Duration;
 
+use futures_util::future::BoxFuture;
 use serde::Serialize;
 use shearflow_protocol::{
     ArtifactKind, ArtifactStored, AttemptStarted, AttemptView, CancelRequested, CheckpointEvent,
@@ -22,9 +26,11 @@ use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
     SqliteSynchronous,
 };
-use sqlx::{Row, Sqlite, Transaction};
+use sqlx::{Connection, Row, Sqlite, SqliteConnection, Transaction};
 
 use crate::clock::{now_ms, rfc3339};
+pub use crate::group_commit::WriteBatches;
+use crate::group_commit::Writer;
 
 /// Errors of the store.
 #[derive(Debug, thiserror::Error)]
@@ -61,6 +67,12 @@ pub enum StoreError {
     /// The migrations failed.
     #[error(transparent)]
     Migrate(#[from] sqlx::migrate::MigrateError),
+    /// The batch that held this write did not commit: nothing of it was stored.
+    #[error("the write was not committed: {0}")]
+    NotCommitted(String),
+    /// The writer task is gone (the store was closed).
+    #[error("the store's writer has stopped")]
+    WriterStopped,
 }
 
 type Result<T, E = StoreError> = std::result::Result<T, E>;
@@ -315,7 +327,10 @@ pub struct Reaped {
 /// The store.
 #[derive(Debug, Clone)]
 pub struct Store {
-    writer: SqlitePool,
+    /// The group-commit task every write goes through.
+    writer: Writer,
+    /// The writer's pool of one connection (the task takes it per batch).
+    writer_pool: SqlitePool,
     reader: SqlitePool,
 }
 
@@ -326,7 +341,8 @@ pub const MAX_LOST_LEASES: u32 = 3;
 const MAX_SOLVER_PROVENANCE: usize = 1 << 20;
 
 impl Store {
-    /// Opens (creating if needed) the database at `path` and applies the migrations.
+    /// Opens (creating if needed) the database at `path`, applies the migrations and starts
+    /// the writer task (so this needs a Tokio runtime).
     pub async fn open(path: &Path) -> Result<Self> {
         let options = SqliteConnectOptions::from_str("sqlite://")?
             .filename(path)
@@ -344,19 +360,37 @@ impl Store {
             .max_connections(4)
             .connect_with(options)
             .await?;
-        Ok(Self { writer, reader })
+        Ok(Self {
+            writer: Writer::start(writer.clone()),
+            writer_pool: writer,
+            reader,
+        })
     }
 
-    /// Closes both pools.
+    /// Runs `f` on the writer connection in the next batch; answers once it has committed.
+    async fn write<T, F>(&self, f: F) -> Result<T>
+    where
+        T: Send + 'static,
+        F: for<'c> FnOnce(&'c mut SqliteConnection) -> BoxFuture<'c, Result<T>> + Send + 'static,
+    {
+        self.writer.write(f).await
+    }
+
+    /// What group commit has done so far: batches (transactions) and the writes in them.
+    pub fn write_batches(&self) -> WriteBatches {
+        self.writer.batches()
+    }
+
+    /// Closes both pools (writes after this fail).
     pub async fn close(&self) {
-        self.writer.close().await;
+        self.writer_pool.close().await;
         self.reader.close().await;
     }
 
     /// A pragma's value as a connection of the writer pool sees it (for tests).
     pub async fn pragma(&self, name: &str) -> Result<String> {
         let row = sqlx::query(&format!("PRAGMA {name}"))
-            .fetch_one(&self.writer)
+            .fetch_one(&self.writer_pool)
             .await?;
         let value: sqlx::sqlite::SqliteValueRef<'_> = row.try_get_raw(0)?;
         use sqlx::{TypeInfo, ValueRef};
@@ -386,30 +420,43 @@ impl Store {
 
     /// Stores a token by its hash.
     pub async fn insert_token(&self, principal: &str, role: Role, token_hash: &str) -> Result<()> {
-        sqlx::query(
-            "INSERT INTO tokens (principal, role, token_hash, created_at) VALUES (?, ?, ?, ?)",
-        )
-        .bind(principal)
-        .bind(role.as_str())
-        .bind(token_hash)
-        .bind(now_ms())
-        .execute(&self.writer)
-        .await?;
-        Ok(())
+        let (principal, token_hash) = (principal.to_owned(), token_hash.to_owned());
+        self.write(move |conn| {
+            Box::pin(async move {
+                sqlx::query(
+                    "INSERT INTO tokens (principal, role, token_hash, created_at) \
+                     VALUES (?, ?, ?, ?)",
+                )
+                .bind(principal)
+                .bind(role.as_str())
+                .bind(token_hash)
+                .bind(now_ms())
+                .execute(&mut *conn)
+                .await?;
+                Ok(())
+            })
+        })
+        .await
     }
 
     /// Revokes every active token of `principal` with `role`.
     pub async fn revoke_tokens(&self, principal: &str, role: Role) -> Result<u64> {
-        let done = sqlx::query(
-            "UPDATE tokens SET revoked_at = ? WHERE principal = ? AND role = ? \
-             AND revoked_at IS NULL",
-        )
-        .bind(now_ms())
-        .bind(principal)
-        .bind(role.as_str())
-        .execute(&self.writer)
-        .await?;
-        Ok(done.rows_affected())
+        let principal = principal.to_owned();
+        self.write(move |conn| {
+            Box::pin(async move {
+                let done = sqlx::query(
+                    "UPDATE tokens SET revoked_at = ? WHERE principal = ? AND role = ? \
+                     AND revoked_at IS NULL",
+                )
+                .bind(now_ms())
+                .bind(principal)
+                .bind(role.as_str())
+                .execute(&mut *conn)
+                .await?;
+                Ok(done.rows_affected())
+            })
+        })
+        .await
     }
 
     /// The principal of an active token, by the token's hash.
@@ -437,43 +484,9 @@ impl Store {
     /// Queues a run, or returns the run an earlier request with the same idempotency key
     /// made (`false`: not newly created).
     pub async fn submit(&self, new: &NewRun<'_>) -> Result<(RunRow, bool)> {
-        let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
-        if let Some(key) = new.idempotency_key {
-            let existing = sqlx::query(
-                "SELECT id, request_hash FROM runs WHERE owner = ? AND idempotency_key = ?",
-            )
-            .bind(new.owner)
-            .bind(key)
-            .fetch_optional(&mut *tx)
-            .await?;
-            if let Some(row) = existing {
-                let id: i64 = row.try_get("id")?;
-                let hash: String = row.try_get("request_hash")?;
-                tx.rollback().await?;
-                if hash != new.request_hash {
-                    return Err(StoreError::IdempotencyMismatch);
-                }
-                return Ok((self.run(id).await?.ok_or(StoreError::NotFound)?, false));
-            }
-        }
-        let now = now_ms();
-        let id: i64 = sqlx::query(
-            "INSERT INTO runs (owner, name, state, case_json, case_hash, created_at, \
-             idempotency_key, request_hash) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?) RETURNING id",
-        )
-        .bind(new.owner)
-        .bind(new.name)
-        .bind(new.case_json)
-        .bind(new.case_hash)
-        .bind(now)
-        .bind(new.idempotency_key)
-        .bind(new.request_hash)
-        .fetch_one(&mut *tx)
-        .await?
-        .try_get(0)?;
-        append_state(&mut tx, id, None, RunState::Queued, "submitted", 0, now).await?;
-        tx.commit().await?;
-        Ok((self.run(id).await?.ok_or(StoreError::NotFound)?, true))
+        let new = OwnedNewRun::from(new);
+        self.write(move |conn| Box::pin(async move { submit_in(conn, &new).await }))
+            .await
     }
 
     /// One run.
@@ -551,65 +564,73 @@ impl Store {
     /// checkpoint as a new attempt. Refused (409) for a queued, running or succeeded run and
     /// for a run without a checkpoint.
     pub async fn resume(&self, id: i64) -> Result<RunRow> {
-        let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
-        let row = sqlx::query("SELECT state, attempt FROM runs WHERE id = ?")
-            .bind(id)
-            .fetch_optional(&mut *tx)
-            .await?
-            .ok_or(StoreError::NotFound)?;
-        let state: String = row.try_get("state")?;
-        let state =
-            RunState::parse(&state).ok_or_else(|| StoreError::Corrupt(format!("state {state}")))?;
-        let attempt = row.try_get::<i64, _>("attempt")? as u32;
-        if !matches!(state, RunState::Cancelled | RunState::Failed) {
-            tx.rollback().await?;
-            return Err(StoreError::Conflict {
-                kind: "not-resumable",
-                detail: format!(
-                    "run {id} is {}: only a cancelled or failed run can be resumed",
-                    state.as_str()
-                ),
-            });
-        }
-        let newest = checkpoints_in(&mut tx, id).await?;
-        let Some(newest) = newest.first() else {
-            tx.rollback().await?;
-            return Err(StoreError::Conflict {
-                kind: "no-checkpoint",
-                detail: format!("run {id} has no checkpoint to resume from: submit its case again"),
-            });
-        };
-        let now = now_ms();
-        sqlx::query(
-            "UPDATE runs SET state = 'queued', outcome = NULL, ended_at = NULL, \
+        self.write(move |conn| {
+            Box::pin(async move {
+                let mut tx = conn.begin().await?;
+                let row = sqlx::query("SELECT state, attempt FROM runs WHERE id = ?")
+                    .bind(id)
+                    .fetch_optional(&mut *tx)
+                    .await?
+                    .ok_or(StoreError::NotFound)?;
+                let state: String = row.try_get("state")?;
+                let state = RunState::parse(&state)
+                    .ok_or_else(|| StoreError::Corrupt(format!("state {state}")))?;
+                let attempt = row.try_get::<i64, _>("attempt")? as u32;
+                if !matches!(state, RunState::Cancelled | RunState::Failed) {
+                    tx.rollback().await?;
+                    return Err(StoreError::Conflict {
+                        kind: "not-resumable",
+                        detail: format!(
+                            "run {id} is {}: only a cancelled or failed run can be resumed",
+                            state.as_str()
+                        ),
+                    });
+                }
+                let newest = checkpoints_in(&mut tx, id).await?;
+                let Some(newest) = newest.first() else {
+                    tx.rollback().await?;
+                    return Err(StoreError::Conflict {
+                        kind: "no-checkpoint",
+                        detail: format!(
+                            "run {id} has no checkpoint to resume from: submit its case again"
+                        ),
+                    });
+                };
+                let now = now_ms();
+                sqlx::query(
+                    "UPDATE runs SET state = 'queued', outcome = NULL, ended_at = NULL, \
              cancel_requested = 0, lost_leases = 0 WHERE id = ?",
-        )
-        .bind(id)
-        .execute(&mut *tx)
-        .await?;
-        let reason = format!(
-            "resumed (newest checkpoint: {}, step {})",
-            newest.name, newest.step
-        );
-        append_state(
-            &mut tx,
-            id,
-            Some(state),
-            RunState::Queued,
-            &reason,
-            attempt,
-            now,
-        )
-        .await?;
-        tx.commit().await?;
-        self.run(id).await?.ok_or(StoreError::NotFound)
+                )
+                .bind(id)
+                .execute(&mut *tx)
+                .await?;
+                let reason = format!(
+                    "resumed (newest checkpoint: {}, step {})",
+                    newest.name, newest.step
+                );
+                append_state(
+                    &mut tx,
+                    id,
+                    Some(state),
+                    RunState::Queued,
+                    &reason,
+                    attempt,
+                    now,
+                )
+                .await?;
+                let row = run_in(&mut tx, id).await?.ok_or(StoreError::NotFound)?;
+                tx.commit().await?;
+                Ok(row)
+            })
+        })
+        .await
     }
 
     /// Whether any artifact record names the blob at `stored_as`.
     pub async fn blob_referenced(&self, stored_as: &str) -> Result<bool> {
         let row = sqlx::query("SELECT EXISTS (SELECT 1 FROM artifacts WHERE stored_as = ?)")
             .bind(stored_as)
-            .fetch_one(&self.writer)
+            .fetch_one(&self.writer_pool)
             .await?;
         Ok(row.try_get::<i64, _>(0)? != 0)
     }
@@ -623,20 +644,23 @@ impl Store {
     /// Requests a cancel: a queued run is cancelled at once, a running one is flagged (its
     /// worker learns it from the next heartbeat), a terminal one is left as it is.
     pub async fn cancel(&self, id: i64) -> Result<RunRow> {
-        let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
-        let row = sqlx::query("SELECT state, cancel_requested, attempt FROM runs WHERE id = ?")
-            .bind(id)
-            .fetch_optional(&mut *tx)
-            .await?
-            .ok_or(StoreError::NotFound)?;
-        let state: String = row.try_get("state")?;
-        let requested = row.try_get::<i64, _>("cancel_requested")? != 0;
-        let attempt = row.try_get::<i64, _>("attempt")? as u32;
-        let now = now_ms();
-        match RunState::parse(&state) {
-            Some(RunState::Queued) => {
-                let outcome = RunOutcome::Cancelled { by: "user".into() };
-                sqlx::query(
+        self.write(move |conn| {
+            Box::pin(async move {
+                let mut tx = conn.begin().await?;
+                let row =
+                    sqlx::query("SELECT state, cancel_requested, attempt FROM runs WHERE id = ?")
+                        .bind(id)
+                        .fetch_optional(&mut *tx)
+                        .await?
+                        .ok_or(StoreError::NotFound)?;
+                let state: String = row.try_get("state")?;
+                let requested = row.try_get::<i64, _>("cancel_requested")? != 0;
+                let attempt = row.try_get::<i64, _>("attempt")? as u32;
+                let now = now_ms();
+                match RunState::parse(&state) {
+                    Some(RunState::Queued) => {
+                        let outcome = RunOutcome::Cancelled { by: "user".into() };
+                        sqlx::query(
                     "UPDATE runs SET state = 'cancelled', cancel_requested = 0, outcome = ?, \
                      ended_at = ? WHERE id = ?",
                 )
@@ -645,35 +669,39 @@ impl Store {
                 .bind(id)
                 .execute(&mut *tx)
                 .await?;
-                append_state(
-                    &mut tx,
-                    id,
-                    Some(RunState::Queued),
-                    RunState::Cancelled,
-                    "cancelled",
-                    attempt,
-                    now,
-                )
-                .await?;
-                append_end(&mut tx, id, RunState::Cancelled, outcome, now).await?;
-            }
-            Some(RunState::Running) if !requested => {
-                sqlx::query("UPDATE runs SET cancel_requested = 1 WHERE id = ?")
-                    .bind(id)
-                    .execute(&mut *tx)
-                    .await?;
-                append_event(
-                    &mut tx,
-                    id,
-                    &RunEvent::CancelRequested(CancelRequested { at: rfc3339(now) }).into(),
-                    now,
-                )
-                .await?;
-            }
-            _ => {}
-        }
-        tx.commit().await?;
-        self.run(id).await?.ok_or(StoreError::NotFound)
+                        append_state(
+                            &mut tx,
+                            id,
+                            Some(RunState::Queued),
+                            RunState::Cancelled,
+                            "cancelled",
+                            attempt,
+                            now,
+                        )
+                        .await?;
+                        append_end(&mut tx, id, RunState::Cancelled, outcome, now).await?;
+                    }
+                    Some(RunState::Running) if !requested => {
+                        sqlx::query("UPDATE runs SET cancel_requested = 1 WHERE id = ?")
+                            .bind(id)
+                            .execute(&mut *tx)
+                            .await?;
+                        append_event(
+                            &mut tx,
+                            id,
+                            &RunEvent::CancelRequested(CancelRequested { at: rfc3339(now) }).into(),
+                            now,
+                        )
+                        .await?;
+                    }
+                    _ => {}
+                }
+                let row = run_in(&mut tx, id).await?.ok_or(StoreError::NotFound)?;
+                tx.commit().await?;
+                Ok(row)
+            })
+        })
+        .await
     }
 
     // -----------------------------------------------------------------------------------------
@@ -687,85 +715,101 @@ impl Store {
         worker_info: Option<&WorkerInfo>,
         ttl: Duration,
     ) -> Result<Option<Claim>> {
-        let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
-        let now = now_ms();
-        let expires = now + ttl.as_millis() as i64;
-        let token = crate::auth::random_hex(16);
-        let row = sqlx::query(
-            "UPDATE runs SET state = 'running', attempt = attempt + 1, lease_token = ?1, \
+        let (worker, host, worker_info) =
+            (worker.to_owned(), host.to_owned(), worker_info.cloned());
+        self.write(move |conn| {
+            Box::pin(async move {
+                let (worker, host, worker_info) =
+                    (worker.as_str(), host.as_str(), worker_info.as_ref());
+                let mut tx = conn.begin().await?;
+                let now = now_ms();
+                let expires = now + ttl.as_millis() as i64;
+                let token = crate::auth::random_hex(16);
+                let row = sqlx::query(
+                    "UPDATE runs SET state = 'running', attempt = attempt + 1, lease_token = ?1, \
                     lease_worker = ?2, lease_expires_at = ?3, started_at = ?4 \
               WHERE id = (SELECT id FROM runs WHERE state = 'queued' \
                           ORDER BY created_at, id LIMIT 1) \
              RETURNING id, attempt, case_json",
-        )
-        .bind(&token)
-        .bind(worker)
-        .bind(expires)
-        .bind(now)
-        .fetch_optional(&mut *tx)
-        .await?;
-        let Some(row) = row else {
-            tx.rollback().await?;
-            return Ok(None);
-        };
-        let run_id: i64 = row.try_get("id")?;
-        let attempt = row.try_get::<i64, _>("attempt")? as u32;
-        sqlx::query(
-            "INSERT INTO attempts (run_id, attempt, worker, host, started_at, worker_info) \
+                )
+                .bind(&token)
+                .bind(worker)
+                .bind(expires)
+                .bind(now)
+                .fetch_optional(&mut *tx)
+                .await?;
+                let Some(row) = row else {
+                    tx.rollback().await?;
+                    return Ok(None);
+                };
+                let run_id: i64 = row.try_get("id")?;
+                let attempt = row.try_get::<i64, _>("attempt")? as u32;
+                sqlx::query(
+                    "INSERT INTO attempts (run_id, attempt, worker, host, started_at, worker_info) \
              VALUES (?, ?, ?, ?, ?, ?)",
-        )
-        .bind(run_id)
-        .bind(i64::from(attempt))
-        .bind(worker)
-        .bind(host)
-        .bind(now)
-        .bind(worker_info.map(json))
-        .execute(&mut *tx)
-        .await?;
-        let checkpoints = checkpoints_in(&mut tx, run_id).await?;
-        append_state(
-            &mut tx,
-            run_id,
-            Some(RunState::Queued),
-            RunState::Running,
-            "leased",
-            attempt,
-            now,
-        )
-        .await?;
-        tx.commit().await?;
-        Ok(Some(Claim {
-            run_id,
-            attempt,
-            lease_token: token,
-            lease_expires_at: expires,
-            case_json: row.try_get("case_json")?,
-            checkpoints,
-        }))
+                )
+                .bind(run_id)
+                .bind(i64::from(attempt))
+                .bind(worker)
+                .bind(host)
+                .bind(now)
+                .bind(worker_info.map(json))
+                .execute(&mut *tx)
+                .await?;
+                let checkpoints = checkpoints_in(&mut tx, run_id).await?;
+                append_state(
+                    &mut tx,
+                    run_id,
+                    Some(RunState::Queued),
+                    RunState::Running,
+                    "leased",
+                    attempt,
+                    now,
+                )
+                .await?;
+                tx.commit().await?;
+                Ok(Some(Claim {
+                    run_id,
+                    attempt,
+                    lease_token: token,
+                    lease_expires_at: expires,
+                    case_json: row.try_get("case_json")?,
+                    checkpoints,
+                }))
+            })
+        })
+        .await
     }
 
     /// Renews a lease by `ttl`.
     pub async fn heartbeat(&self, run_id: i64, token: &str, ttl: Duration) -> Result<LeaseState> {
-        let now = now_ms();
-        let row = sqlx::query(
-            "UPDATE runs SET lease_expires_at = ?1 \
+        let token = token.to_owned();
+        self.write(move |conn| {
+            Box::pin(async move {
+                let token = token.as_str();
+                let now = now_ms();
+                let row = sqlx::query(
+                    "UPDATE runs SET lease_expires_at = ?1 \
               WHERE id = ?2 AND lease_token = ?3 AND state = 'running' AND lease_expires_at > ?4 \
              RETURNING cancel_requested, lease_expires_at",
-        )
-        .bind(now + ttl.as_millis() as i64)
-        .bind(run_id)
-        .bind(token)
-        .bind(now)
-        .fetch_optional(&self.writer)
-        .await?;
-        match row {
-            Some(row) => Ok(LeaseState {
-                state: RunState::Running,
-                cancel_requested: row.try_get::<i64, _>(0)? != 0,
-                lease_expires_at: row.try_get(1)?,
-            }),
-            None => Err(self.stale_or_missing(run_id).await),
-        }
+                )
+                .bind(now + ttl.as_millis() as i64)
+                .bind(run_id)
+                .bind(token)
+                .bind(now)
+                .fetch_optional(&mut *conn)
+                .await?;
+                match row {
+                    Some(row) => Ok(LeaseState {
+                        state: RunState::Running,
+                        cancel_requested: row.try_get::<i64, _>(0)? != 0,
+                        lease_expires_at: row.try_get(1)?,
+                    }),
+                    None => Err(stale_or_missing_in(conn, run_id).await),
+                }
+            })
+        })
+        .await
     }
 
     /// Stores progress samples under a lease.
@@ -775,25 +819,33 @@ impl Store {
         token: &str,
         samples: &[ProgressSample],
     ) -> Result<LeaseState> {
-        let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
-        let now = now_ms();
-        let lease = fence(&mut tx, run_id, token, now).await?;
-        let Some(lease) = lease else {
-            tx.rollback().await?;
-            return Err(self.stale_or_missing(run_id).await);
-        };
-        for sample in samples {
-            append_event(&mut tx, run_id, &RunEvent::Progress(*sample).into(), now).await?;
-        }
-        if let Some(last) = samples.last() {
-            sqlx::query("UPDATE runs SET progress = ? WHERE id = ?")
-                .bind(json(last))
-                .bind(run_id)
-                .execute(&mut *tx)
-                .await?;
-        }
-        tx.commit().await?;
-        Ok(lease)
+        let (token, samples) = (token.to_owned(), samples.to_vec());
+        self.write(move |conn| {
+            Box::pin(async move {
+                let (token, samples) = (token.as_str(), samples.as_slice());
+                let mut tx = conn.begin().await?;
+                let now = now_ms();
+                let lease = fence(&mut tx, run_id, token, now).await?;
+                let Some(lease) = lease else {
+                    let e = stale_or_missing_in(&mut tx, run_id).await;
+                    tx.rollback().await?;
+                    return Err(e);
+                };
+                for sample in samples {
+                    append_event(&mut tx, run_id, &RunEvent::Progress(*sample).into(), now).await?;
+                }
+                if let Some(last) = samples.last() {
+                    sqlx::query("UPDATE runs SET progress = ? WHERE id = ?")
+                        .bind(json(last))
+                        .bind(run_id)
+                        .execute(&mut *tx)
+                        .await?;
+                }
+                tx.commit().await?;
+                Ok(lease)
+            })
+        })
+        .await
     }
 
     /// Registers an uploaded artifact under a lease (replacing one of the same name). A
@@ -807,11 +859,20 @@ impl Store {
         keep_checkpoints: usize,
         solver_provenance: Option<&str>,
     ) -> Result<Registered> {
-        let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
+        let (token, artifact, solver_provenance) = (
+            token.to_owned(),
+            artifact.clone(),
+            solver_provenance.map(str::to_owned),
+        );
+        self.write(move |conn| {
+            Box::pin(async move {
+                let (token, artifact, solver_provenance) = (token.as_str(), &artifact, solver_provenance.as_deref());
+        let mut tx = conn.begin().await?;
         let now = now_ms();
         let Some(lease) = fence(&mut tx, run_id, token, now).await? else {
+            let e = stale_or_missing_in(&mut tx, run_id).await;
             tx.rollback().await?;
-            return Err(self.stale_or_missing(run_id).await);
+            return Err(e);
         };
         let attempt: i64 = sqlx::query("SELECT attempt FROM runs WHERE id = ?")
             .bind(run_id)
@@ -921,6 +982,9 @@ impl Store {
             lease,
             unreferenced,
         })
+            })
+        })
+        .await
     }
 
     /// Records what an attempt starts from: the checkpoint it resumed from (a `restored`
@@ -931,212 +995,232 @@ impl Store {
         token: &str,
         started: &AttemptStarted,
     ) -> Result<LeaseState> {
-        let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
-        let now = now_ms();
-        let Some(lease) = fence(&mut tx, run_id, token, now).await? else {
-            tx.rollback().await?;
-            return Err(self.stale_or_missing(run_id).await);
-        };
-        let attempt = sqlx::query("SELECT attempt FROM runs WHERE id = ?")
-            .bind(run_id)
-            .fetch_one(&mut *tx)
-            .await?
-            .try_get::<i64, _>(0)? as u32;
-        let known = checkpoints_in(&mut tx, run_id).await?;
-        let find = |name: &str| {
-            known
-                .iter()
-                .find(|c| c.name == name)
-                .cloned()
-                .ok_or_else(|| {
-                    StoreError::Invalid(format!("run {run_id} has no checkpoint {name:?}"))
-                })
-        };
-        let mut skipped = Vec::new();
-        for s in &started.skipped {
-            let c = match find(&s.name) {
-                Ok(c) => c,
-                Err(e) => {
+        let (token, started) = (token.to_owned(), started.clone());
+        self.write(move |conn| {
+            Box::pin(async move {
+                let (token, started) = (token.as_str(), &started);
+                let mut tx = conn.begin().await?;
+                let now = now_ms();
+                let Some(lease) = fence(&mut tx, run_id, token, now).await? else {
+                    let e = stale_or_missing_in(&mut tx, run_id).await;
                     tx.rollback().await?;
                     return Err(e);
+                };
+                let attempt = sqlx::query("SELECT attempt FROM runs WHERE id = ?")
+                    .bind(run_id)
+                    .fetch_one(&mut *tx)
+                    .await?
+                    .try_get::<i64, _>(0)? as u32;
+                let known = checkpoints_in(&mut tx, run_id).await?;
+                let find = |name: &str| {
+                    known
+                        .iter()
+                        .find(|c| c.name == name)
+                        .cloned()
+                        .ok_or_else(|| {
+                            StoreError::Invalid(format!("run {run_id} has no checkpoint {name:?}"))
+                        })
+                };
+                let mut skipped = Vec::new();
+                for s in &started.skipped {
+                    let c = match find(&s.name) {
+                        Ok(c) => c,
+                        Err(e) => {
+                            tx.rollback().await?;
+                            return Err(e);
+                        }
+                    };
+                    skipped.push((c, s.reason.chars().take(2000).collect::<String>()));
                 }
-            };
-            skipped.push((c, s.reason.chars().take(2000).collect::<String>()));
-        }
-        let resumed = match started.resumed_from.as_deref().map(find).transpose() {
-            Ok(r) => r,
-            Err(e) => {
-                tx.rollback().await?;
-                return Err(e);
-            }
-        };
-        for (c, reason) in skipped {
-            let event = CheckpointEvent::CheckpointSkipped(CheckpointSkipped {
-                name: c.name,
-                step: c.step,
-                reason,
-                attempt,
-            });
-            append_event(&mut tx, run_id, &event.into(), now).await?;
-        }
-        sqlx::query("UPDATE attempts SET resumed_from = ? WHERE run_id = ? AND attempt = ?")
-            .bind(resumed.as_ref().map(json))
-            .bind(run_id)
-            .bind(i64::from(attempt))
-            .execute(&mut *tx)
-            .await?;
-        if let Some(checkpoint) = resumed {
-            let event = CheckpointEvent::Restored(Restored {
-                attempt,
-                checkpoint,
-            });
-            append_event(&mut tx, run_id, &event.into(), now).await?;
-        }
-        tx.commit().await?;
-        Ok(lease)
+                let resumed = match started.resumed_from.as_deref().map(find).transpose() {
+                    Ok(r) => r,
+                    Err(e) => {
+                        tx.rollback().await?;
+                        return Err(e);
+                    }
+                };
+                for (c, reason) in skipped {
+                    let event = CheckpointEvent::CheckpointSkipped(CheckpointSkipped {
+                        name: c.name,
+                        step: c.step,
+                        reason,
+                        attempt,
+                    });
+                    append_event(&mut tx, run_id, &event.into(), now).await?;
+                }
+                sqlx::query(
+                    "UPDATE attempts SET resumed_from = ? WHERE run_id = ? AND attempt = ?",
+                )
+                .bind(resumed.as_ref().map(json))
+                .bind(run_id)
+                .bind(i64::from(attempt))
+                .execute(&mut *tx)
+                .await?;
+                if let Some(checkpoint) = resumed {
+                    let event = CheckpointEvent::Restored(Restored {
+                        attempt,
+                        checkpoint,
+                    });
+                    append_event(&mut tx, run_id, &event.into(), now).await?;
+                }
+                tx.commit().await?;
+                Ok(lease)
+            })
+        })
+        .await
     }
 
     /// Ends a lease: to a terminal state, or back to the queue.
     pub async fn finish(&self, run_id: i64, token: &str, finish: Finish) -> Result<LeaseState> {
-        let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
-        let now = now_ms();
-        let Some(lease) = fence(&mut tx, run_id, token, now).await? else {
-            tx.rollback().await?;
-            return Err(self.stale_or_missing(run_id).await);
-        };
-        let attempt: i64 = sqlx::query("SELECT attempt FROM runs WHERE id = ?")
-            .bind(run_id)
-            .fetch_one(&mut *tx)
-            .await?
-            .try_get(0)?;
-        let attempt = attempt as u32;
-        // A run released while a cancel is pending is cancelled, not queued again.
-        let finish = match finish {
-            Finish::Release if lease.cancel_requested => Finish::Terminal(
-                RunState::Cancelled,
-                RunOutcome::Cancelled { by: "user".into() },
-            ),
-            other => other,
-        };
-        let (state, exit, reason) = match &finish {
-            Finish::Terminal(state, outcome) => {
-                sqlx::query(
-                    "UPDATE runs SET state = ?, outcome = ?, cancel_requested = 0, \
+        let token = token.to_owned();
+        self.write(move |conn| {
+            Box::pin(async move {
+                let token = token.as_str();
+                let mut tx = conn.begin().await?;
+                let now = now_ms();
+                let Some(lease) = fence(&mut tx, run_id, token, now).await? else {
+                    let e = stale_or_missing_in(&mut tx, run_id).await;
+                    tx.rollback().await?;
+                    return Err(e);
+                };
+                let attempt: i64 = sqlx::query("SELECT attempt FROM runs WHERE id = ?")
+                    .bind(run_id)
+                    .fetch_one(&mut *tx)
+                    .await?
+                    .try_get(0)?;
+                let attempt = attempt as u32;
+                // A run released while a cancel is pending is cancelled, not queued again.
+                let finish = match finish {
+                    Finish::Release if lease.cancel_requested => Finish::Terminal(
+                        RunState::Cancelled,
+                        RunOutcome::Cancelled { by: "user".into() },
+                    ),
+                    other => other,
+                };
+                let (state, exit, reason) = match &finish {
+                    Finish::Terminal(state, outcome) => {
+                        sqlx::query(
+                            "UPDATE runs SET state = ?, outcome = ?, cancel_requested = 0, \
                      lease_token = NULL, lease_worker = NULL, lease_expires_at = NULL, \
                      ended_at = ? WHERE id = ?",
-                )
-                .bind(state.as_str())
-                .bind(json(outcome))
-                .bind(now)
-                .bind(run_id)
-                .execute(&mut *tx)
-                .await?;
-                let (exit, reason) = match state {
-                    RunState::Succeeded => ("completed", "completed"),
-                    RunState::Cancelled => ("cancelled", "cancelled"),
-                    _ => ("failed", "failed"),
-                };
-                (*state, exit, reason)
-            }
-            Finish::Release => {
-                sqlx::query(
+                        )
+                        .bind(state.as_str())
+                        .bind(json(outcome))
+                        .bind(now)
+                        .bind(run_id)
+                        .execute(&mut *tx)
+                        .await?;
+                        let (exit, reason) = match state {
+                            RunState::Succeeded => ("completed", "completed"),
+                            RunState::Cancelled => ("cancelled", "cancelled"),
+                            _ => ("failed", "failed"),
+                        };
+                        (*state, exit, reason)
+                    }
+                    Finish::Release => {
+                        sqlx::query(
                     "UPDATE runs SET state = 'queued', lease_token = NULL, lease_worker = NULL, \
                      lease_expires_at = NULL WHERE id = ?",
                 )
                 .bind(run_id)
                 .execute(&mut *tx)
                 .await?;
-                (RunState::Queued, "released", "released")
-            }
-        };
-        end_attempt(&mut tx, run_id, attempt, exit, now).await?;
-        append_state(
-            &mut tx,
-            run_id,
-            Some(RunState::Running),
-            state,
-            reason,
-            attempt,
-            now,
-        )
-        .await?;
-        if let Finish::Terminal(state, outcome) = finish {
-            append_end(&mut tx, run_id, state, outcome, now).await?;
-        }
-        tx.commit().await?;
-        Ok(LeaseState {
-            state,
-            cancel_requested: false,
-            lease_expires_at: None,
+                        (RunState::Queued, "released", "released")
+                    }
+                };
+                end_attempt(&mut tx, run_id, attempt, exit, now).await?;
+                append_state(
+                    &mut tx,
+                    run_id,
+                    Some(RunState::Running),
+                    state,
+                    reason,
+                    attempt,
+                    now,
+                )
+                .await?;
+                if let Finish::Terminal(state, outcome) = finish {
+                    append_end(&mut tx, run_id, state, outcome, now).await?;
+                }
+                tx.commit().await?;
+                Ok(LeaseState {
+                    state,
+                    cancel_requested: false,
+                    lease_expires_at: None,
+                })
+            })
         })
+        .await
     }
 
     /// Returns every run whose lease has expired to the queue (or fails it after
     /// [`MAX_LOST_LEASES`], or cancels it when a cancel was pending).
     pub async fn reap(&self) -> Result<Reaped> {
-        let mut tx = self.writer.begin_with("BEGIN IMMEDIATE").await?;
-        let now = now_ms();
-        let rows = sqlx::query(
-            "SELECT id, attempt, lost_leases, cancel_requested FROM runs \
+        self.write(move |conn| {
+            Box::pin(async move {
+                let mut tx = conn.begin().await?;
+                let now = now_ms();
+                let rows = sqlx::query(
+                    "SELECT id, attempt, lost_leases, cancel_requested FROM runs \
              WHERE state = 'running' AND lease_expires_at <= ?",
-        )
-        .bind(now)
-        .fetch_all(&mut *tx)
-        .await?;
-        let mut reaped = Reaped::default();
-        for row in rows {
-            let id: i64 = row.try_get("id")?;
-            let attempt = row.try_get::<i64, _>("attempt")? as u32;
-            let lost = row.try_get::<i64, _>("lost_leases")? as u32 + 1;
-            let cancel = row.try_get::<i64, _>("cancel_requested")? != 0;
-            reaped.runs.push(id);
-            end_attempt(&mut tx, id, attempt, "lease_expired", now).await?;
-            let terminal = if cancel {
-                reaped.cancelled += 1;
-                Some((
-                    RunState::Cancelled,
-                    RunOutcome::Cancelled {
-                        by: "lease_expired".into(),
-                    },
-                ))
-            } else if lost >= MAX_LOST_LEASES {
-                reaped.failed += 1;
-                Some((
-                    RunState::Failed,
-                    RunOutcome::LeaseLostTooOften { lost_leases: lost },
-                ))
-            } else {
-                reaped.requeued += 1;
-                None
-            };
-            match terminal {
-                Some((state, outcome)) => {
-                    sqlx::query(
-                        "UPDATE runs SET state = ?, outcome = ?, lost_leases = ?, \
+                )
+                .bind(now)
+                .fetch_all(&mut *tx)
+                .await?;
+                let mut reaped = Reaped::default();
+                for row in rows {
+                    let id: i64 = row.try_get("id")?;
+                    let attempt = row.try_get::<i64, _>("attempt")? as u32;
+                    let lost = row.try_get::<i64, _>("lost_leases")? as u32 + 1;
+                    let cancel = row.try_get::<i64, _>("cancel_requested")? != 0;
+                    reaped.runs.push(id);
+                    end_attempt(&mut tx, id, attempt, "lease_expired", now).await?;
+                    let terminal = if cancel {
+                        reaped.cancelled += 1;
+                        Some((
+                            RunState::Cancelled,
+                            RunOutcome::Cancelled {
+                                by: "lease_expired".into(),
+                            },
+                        ))
+                    } else if lost >= MAX_LOST_LEASES {
+                        reaped.failed += 1;
+                        Some((
+                            RunState::Failed,
+                            RunOutcome::LeaseLostTooOften { lost_leases: lost },
+                        ))
+                    } else {
+                        reaped.requeued += 1;
+                        None
+                    };
+                    match terminal {
+                        Some((state, outcome)) => {
+                            sqlx::query(
+                                "UPDATE runs SET state = ?, outcome = ?, lost_leases = ?, \
                          cancel_requested = 0, lease_token = NULL, lease_worker = NULL, \
                          lease_expires_at = NULL, ended_at = ? WHERE id = ?",
-                    )
-                    .bind(state.as_str())
-                    .bind(json(&outcome))
-                    .bind(i64::from(lost))
-                    .bind(now)
-                    .bind(id)
-                    .execute(&mut *tx)
-                    .await?;
-                    append_state(
-                        &mut tx,
-                        id,
-                        Some(RunState::Running),
-                        state,
-                        "lease_expired",
-                        attempt,
-                        now,
-                    )
-                    .await?;
-                    append_end(&mut tx, id, state, outcome, now).await?;
-                }
-                None => {
-                    sqlx::query(
+                            )
+                            .bind(state.as_str())
+                            .bind(json(&outcome))
+                            .bind(i64::from(lost))
+                            .bind(now)
+                            .bind(id)
+                            .execute(&mut *tx)
+                            .await?;
+                            append_state(
+                                &mut tx,
+                                id,
+                                Some(RunState::Running),
+                                state,
+                                "lease_expired",
+                                attempt,
+                                now,
+                            )
+                            .await?;
+                            append_end(&mut tx, id, state, outcome, now).await?;
+                        }
+                        None => {
+                            sqlx::query(
                         "UPDATE runs SET state = 'queued', lost_leases = ?, lease_token = NULL, \
                          lease_worker = NULL, lease_expires_at = NULL WHERE id = ?",
                     )
@@ -1144,21 +1228,24 @@ impl Store {
                     .bind(id)
                     .execute(&mut *tx)
                     .await?;
-                    append_state(
-                        &mut tx,
-                        id,
-                        Some(RunState::Running),
-                        RunState::Queued,
-                        "lease_expired",
-                        attempt,
-                        now,
-                    )
-                    .await?;
+                            append_state(
+                                &mut tx,
+                                id,
+                                Some(RunState::Running),
+                                RunState::Queued,
+                                "lease_expired",
+                                attempt,
+                                now,
+                            )
+                            .await?;
+                        }
+                    }
                 }
-            }
-        }
-        tx.commit().await?;
-        Ok(reaped)
+                tx.commit().await?;
+                Ok(reaped)
+            })
+        })
+        .await
     }
 
     /// The earliest lease expiry of a running run (ms), for the reaper's next wake-up.
@@ -1167,14 +1254,6 @@ impl Store {
             .fetch_one(&self.reader)
             .await?;
         Ok(row.try_get(0)?)
-    }
-
-    async fn stale_or_missing(&self, run_id: i64) -> StoreError {
-        match self.run(run_id).await {
-            Ok(Some(_)) => StoreError::StaleLease { run_id },
-            Ok(None) => StoreError::NotFound,
-            Err(e) => e,
-        }
     }
 
     // -----------------------------------------------------------------------------------------
@@ -1249,6 +1328,96 @@ impl Store {
             }
         }
         Ok(counts)
+    }
+}
+
+/// A [`NewRun`] the writer task can own.
+#[derive(Debug)]
+struct OwnedNewRun {
+    owner: String,
+    name: Option<String>,
+    case_json: String,
+    case_hash: String,
+    request_hash: String,
+    idempotency_key: Option<String>,
+}
+
+impl From<&NewRun<'_>> for OwnedNewRun {
+    fn from(new: &NewRun<'_>) -> Self {
+        Self {
+            owner: new.owner.to_owned(),
+            name: new.name.map(str::to_owned),
+            case_json: new.case_json.to_owned(),
+            case_hash: new.case_hash.to_owned(),
+            request_hash: new.request_hash.to_owned(),
+            idempotency_key: new.idempotency_key.map(str::to_owned),
+        }
+    }
+}
+
+async fn submit_in(conn: &mut SqliteConnection, new: &OwnedNewRun) -> Result<(RunRow, bool)> {
+    let mut tx = conn.begin().await?;
+
+    if let Some(key) = new.idempotency_key.as_deref() {
+        let existing = sqlx::query(
+            "SELECT id, request_hash FROM runs WHERE owner = ? AND idempotency_key = ?",
+        )
+        .bind(&new.owner)
+        .bind(key)
+        .fetch_optional(&mut *tx)
+        .await?;
+        if let Some(row) = existing {
+            let id: i64 = row.try_get("id")?;
+            let hash: String = row.try_get("request_hash")?;
+            if hash != new.request_hash {
+                tx.rollback().await?;
+                return Err(StoreError::IdempotencyMismatch);
+            }
+            let run = run_in(&mut tx, id).await?.ok_or(StoreError::NotFound)?;
+            tx.rollback().await?;
+            return Ok((run, false));
+        }
+    }
+    let now = now_ms();
+    let row = sqlx::query(&format!(
+        "INSERT INTO runs (owner, name, state, case_json, case_hash, created_at, \
+         idempotency_key, request_hash) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?) \
+         RETURNING {RUN_COLUMNS}"
+    ))
+    .bind(&new.owner)
+    .bind(&new.name)
+    .bind(&new.case_json)
+    .bind(&new.case_hash)
+    .bind(now)
+    .bind(&new.idempotency_key)
+    .bind(&new.request_hash)
+    .fetch_one(&mut *tx)
+    .await?;
+    let run = run_from_row(&row)?;
+    append_state(&mut tx, run.id, None, RunState::Queued, "submitted", 0, now).await?;
+    tx.commit().await?;
+    Ok((run, true))
+}
+
+/// One run, read on `conn` (inside the writer's transaction: it sees the batch's writes).
+async fn run_in(conn: &mut SqliteConnection, id: i64) -> Result<Option<RunRow>> {
+    let row = sqlx::query(&format!("SELECT {RUN_COLUMNS} FROM runs WHERE id = ?"))
+        .bind(id)
+        .fetch_optional(&mut *conn)
+        .await?;
+    row.as_ref().map(run_from_row).transpose()
+}
+
+/// Why a fenced write found no live lease: the run is there (stale lease) or not.
+async fn stale_or_missing_in(conn: &mut SqliteConnection, run_id: i64) -> StoreError {
+    match sqlx::query("SELECT 1 FROM runs WHERE id = ?")
+        .bind(run_id)
+        .fetch_optional(&mut *conn)
+        .await
+    {
+        Ok(Some(_)) => StoreError::StaleLease { run_id },
+        Ok(None) => StoreError::NotFound,
+        Err(e) => e.into(),
     }
 }
 

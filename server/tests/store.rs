@@ -118,3 +118,132 @@ async fn expired_leases_are_requeued_then_failed_and_stale_tokens_change_nothing
         Err(StoreError::NotFound)
     ));
 }
+
+/// Group commit: many concurrent writes share transactions, yet each gets its own answer (new
+/// run, the same run again for a repeated idempotency key, a refusal for a reused key with
+/// another body or a stale lease), a refusal changes nothing, the event log of every run is
+/// numbered from 1 without gaps, and everything acknowledged is in the file when it is opened
+/// again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn concurrent_writes_share_commits_and_keep_their_own_outcomes() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("t.db");
+    let store = Store::open(&path).await.unwrap();
+    let keyed = |hash: &'static str| NewRun {
+        owner: "u",
+        name: None,
+        case_json: "{}",
+        case_hash: hash,
+        request_hash: hash,
+        idempotency_key: Some("k"),
+    };
+    let (first, created) = store.submit(&keyed("a")).await.unwrap();
+    assert!(created);
+    let queued = submit(&store, 1).await[0];
+    let claim = store
+        .claim("w", "h", None, Duration::from_secs(30))
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(claim.run_id, first.id, "the oldest queued run");
+    let before = store.write_batches();
+    let first_id = first.id;
+
+    let mut tasks = Vec::new();
+    for i in 0..150usize {
+        let store = store.clone();
+        tasks.push(tokio::spawn(async move {
+            match i % 5 {
+                // Same key, same body: the first run back.
+                0 => {
+                    let (row, created) = store.submit(&keyed("a")).await.unwrap();
+                    (i, Ok((row.id, created)))
+                }
+                // Same key, other body: refused.
+                1 => (i, store.submit(&keyed("b")).await.map(|(r, c)| (r.id, c))),
+                // A stale lease token: refused, nothing written.
+                2 => {
+                    let sample = ProgressSample::default();
+                    let r = store.progress(first_id, "not-the-token", &[sample]).await;
+                    (i, r.map(|_| (first_id, false)))
+                }
+                // New runs.
+                _ => {
+                    let hash = format!("n{i}");
+                    let new = NewRun {
+                        owner: "u",
+                        name: None,
+                        case_json: "{}",
+                        case_hash: &hash,
+                        request_hash: &hash,
+                        idempotency_key: None,
+                    };
+                    (i, store.submit(&new).await.map(|(r, c)| (r.id, c)))
+                }
+            }
+        }));
+    }
+    let mut new_ids = Vec::new();
+    for t in tasks {
+        let (i, result) = t.await.unwrap();
+        match i % 5 {
+            0 => assert_eq!(result.unwrap(), (first.id, false)),
+            1 => assert!(
+                matches!(result, Err(StoreError::IdempotencyMismatch)),
+                "{result:?}"
+            ),
+            2 => assert!(
+                matches!(result, Err(StoreError::StaleLease { .. })),
+                "{result:?}"
+            ),
+            _ => {
+                let (id, created) = result.unwrap();
+                assert!(created);
+                new_ids.push(id);
+            }
+        }
+    }
+    let after = store.write_batches();
+    assert_eq!(after.writes - before.writes, 150);
+    assert!(
+        after.batches - before.batches < 150,
+        "150 concurrent writes in {} transactions",
+        after.batches - before.batches
+    );
+    assert_eq!(after.failed, 0);
+    new_ids.sort();
+    new_ids.dedup();
+    assert_eq!(new_ids.len(), 60, "every new run has its own id");
+    for id in &new_ids {
+        let events = store.events_after(*id, 0, 10).await.unwrap();
+        assert_eq!(
+            events.iter().map(|e| e.seq).collect::<Vec<_>>(),
+            [1],
+            "one `queued` event"
+        );
+    }
+    // The refused progress writes left the run as it was.
+    assert!(
+        store
+            .run(first.id)
+            .await
+            .unwrap()
+            .unwrap()
+            .progress
+            .is_none()
+    );
+    store.close().await;
+
+    let reopened = Store::open(&path).await.unwrap();
+    for id in new_ids.iter().chain([&first.id, &queued]) {
+        assert!(reopened.run(*id).await.unwrap().is_some(), "run {id}");
+    }
+    let all = reopened
+        .list(&shearflow_server::store::RunFilter {
+            limit: 100,
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    assert_eq!(all.len(), 62);
+}

@@ -2,9 +2,9 @@
 //! the stream ends after the `end` event.
 //!
 //! Every event comes from the `run_events` table, so a replay and a live stream are the same
-//! bytes. The handler subscribes to the in-process "run changed" channel *before* it reads the
-//! log, so an event appended between the read and the wait is never missed; it also re-reads
-//! the log every few seconds in case a notification was dropped (a lagging receiver).
+//! bytes. The handler subscribes to the run's in-process change notification
+//! ([`crate::watch`]) *before* it reads the log, so an event appended between the read and the
+//! wait is never missed; it also re-reads the log every few seconds regardless.
 
 use std::collections::VecDeque;
 use std::convert::Infallible;
@@ -16,7 +16,6 @@ use axum::http::HeaderMap;
 use axum::response::sse::{Event, KeepAlive, Sse};
 use futures_util::Stream;
 use shearflow_protocol::ProblemDetails;
-use tokio::sync::broadcast;
 
 use crate::AppState;
 use crate::auth::Auth;
@@ -24,6 +23,7 @@ use crate::error::ApiError;
 use crate::metrics::StreamGuard;
 use crate::routes::runs::{path_error, visible_run};
 use crate::store::{Role, StoredEvent};
+use crate::watch::RunWatch;
 
 /// Events read from the log per query.
 const PAGE: u32 = 500;
@@ -35,7 +35,7 @@ struct Follow {
     run_id: i64,
     last: i64,
     buffer: VecDeque<StoredEvent>,
-    changes: broadcast::Receiver<i64>,
+    changes: RunWatch,
     ended: bool,
     _guard: StreamGuard,
 }
@@ -73,7 +73,8 @@ pub(crate) async fn events(
 ) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
     auth.require(&[Role::User, Role::Admin])?;
     let Path(raw) = path.map_err(path_error)?;
-    let changes = state.run_changed.subscribe();
+    let id = crate::routes::run_id(&raw)?;
+    let changes = state.watchers.watch(id);
     let row = visible_run(&state, &auth, &raw).await?;
     let last = match headers.get("last-event-id") {
         None => 0,
@@ -128,18 +129,6 @@ async fn next_event(mut f: Follow) -> Option<(Result<Event, Infallible>, Follow)
             }
         }
         // Wait for this run to change (or re-read after RECHECK regardless).
-        let wait = async {
-            loop {
-                match f.changes.recv().await {
-                    Ok(id) if id == f.run_id => return true,
-                    Ok(_) => continue,
-                    Err(broadcast::error::RecvError::Lagged(_)) => return true,
-                    Err(broadcast::error::RecvError::Closed) => return false,
-                }
-            }
-        };
-        if let Ok(false) = tokio::time::timeout(RECHECK, wait).await {
-            return None;
-        }
+        let _ = tokio::time::timeout(RECHECK, f.changes.changed()).await;
     }
 }

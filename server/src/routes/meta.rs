@@ -39,7 +39,7 @@ pub(crate) async fn healthz(State(state): State<AppState>) -> Result<Json<Health
 )]
 pub(crate) async fn metrics(State(state): State<AppState>) -> Result<Response, ApiError> {
     let counts = state.store.count_by_state().await?;
-    let text = state.metrics.render(&counts);
+    let text = state.metrics.render(&counts, state.store.write_batches());
     let mut response = (StatusCode::OK, text).into_response();
     response.headers_mut().insert(
         header::CONTENT_TYPE,

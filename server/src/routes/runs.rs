@@ -26,7 +26,12 @@ const MAX_IDEMPOTENCY_KEY: usize = 255;
 
 pub(crate) async fn view(state: &AppState, row: RunRow) -> Result<RunView, ApiError> {
     let attempts = state.store.attempts(row.id).await?;
-    Ok(RunView {
+    Ok(view_with(row, attempts))
+}
+
+/// The view of `row` with these attempts.
+fn view_with(row: RunRow, attempts: Vec<shearflow_protocol::AttemptView>) -> RunView {
+    RunView {
         id: row.id,
         name: row.name,
         owner: row.owner,
@@ -42,7 +47,7 @@ pub(crate) async fn view(state: &AppState, row: RunRow) -> Result<RunView, ApiEr
         progress: row.progress,
         attempts,
         links: RunLinks::of(row.id),
-    })
+    }
 }
 
 /// The run `raw` if it exists and `auth` may see it (404 otherwise: another user's run is
@@ -144,7 +149,12 @@ pub(crate) async fn submit(
         state.changed(row.id);
     }
     let id = row.id;
-    let body = view(&state, row).await?;
+    // A run created just now has no attempt yet: no need to ask the store.
+    let body = if created {
+        view_with(row, Vec::new())
+    } else {
+        view(&state, row).await?
+    };
     let mut response = (StatusCode::ACCEPTED, Json(body)).into_response();
     response.headers_mut().insert(
         header::LOCATION,
