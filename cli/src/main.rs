@@ -93,6 +93,13 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // Before any thread starts (the rayon pool below, the runtime later): they inherit it.
+    if let Command::Worker(args) = &cli.command
+        && let Err(e) = service::lower_priority(args)
+    {
+        eprintln!("error: {e:#}");
+        return ExitCode::FAILURE;
+    }
     init_logging(cli.log_format);
     if let Some(n) = cli.threads
         && let Err(e) = rayon::ThreadPoolBuilder::new()

@@ -29,6 +29,10 @@ pub(crate) struct UpArgs {
     /// Lease length in seconds (workers heartbeat every third of it).
     #[arg(long, default_value_t = 30.0)]
     lease_ttl: f64,
+    /// Run the local workers this many nice levels below the server (0 to 19; 0: the same
+    /// priority), so that the API stays responsive while the solver saturates the cores.
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(i32).range(0..=19))]
+    worker_nice: i32,
 }
 
 #[derive(Args, Debug)]
@@ -46,6 +50,20 @@ pub(crate) struct WorkerArgs {
     /// children, so they never outlive it.
     #[arg(long, hide = true)]
     stop_on_stdin_eof: bool,
+    /// Lower this worker's CPU priority by N nice levels (0 to 19, like `nice -n N`) before
+    /// it starts: batch compute that yields the cores to interactive work on the machine.
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(i32).range(0..=19))]
+    nice: i32,
+}
+
+/// Applies `worker --nice`. Called first thing in `main`, before any thread exists: on Linux
+/// a nice value belongs to a thread, and new threads inherit it from the thread creating them.
+pub(crate) fn lower_priority(args: &WorkerArgs) -> Result<()> {
+    if args.nice > 0 {
+        rustix::process::nice(args.nice)
+            .with_context(|| format!("lowering the worker's priority by {}", args.nice))?;
+    }
+    Ok(())
 }
 
 #[derive(Args, Debug)]
@@ -138,7 +156,7 @@ async fn up_async(args: &UpArgs, threads: Option<usize>) -> Result<ExitCode> {
     println!("  API:      {url}/v1/runs");
     println!("  OpenAPI:  {url}/openapi.json");
     println!("  metrics:  {url}/metrics");
-    println!("  workers:  {}", args.workers);
+    println!("  workers:  {} (nice +{})", args.workers, args.worker_nice);
     let (stop_tx, stop_rx) = watch::channel(false);
     let mut stop_server = stop_rx.clone();
     let serving = tokio::spawn(server.run_until(async move {
@@ -155,6 +173,8 @@ async fn up_async(args: &UpArgs, threads: Option<usize>) -> Result<ExitCode> {
             .arg("--server")
             .arg(&url)
             .arg("--stop-on-stdin-eof")
+            .arg("--nice")
+            .arg(args.worker_nice.to_string())
             .env("RAYON_NUM_THREADS", per_worker.to_string())
             .stdin(Stdio::piped())
             .kill_on_drop(true);
