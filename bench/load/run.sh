@@ -4,7 +4,10 @@
 # 1000 submissions from 50 concurrent clients while 200 SSE subscribers follow runs, each
 # checked against a full replay. Builds nothing: it takes a built binary.
 #
-# Usage: bench/load/run.sh BIN [--workers N] [--repeats R] [--out DIR] [-- load.py options]
+# Usage: bench/load/run.sh BIN [--workers N] [--worker-nice K] [--repeats R] [--out DIR]
+#                            [--client EXE] [-- load options]
+#   --client EXE: the load client (default: load.py); it takes load.py's options and writes
+#   the same JSON, e.g. the Rust one: cargo build --release -p shearflow --example load
 #   e.g. bench/load/run.sh target/release/shearflow --repeats 3
 #        bench/load/run.sh target/release/shearflow -- --submissions 200 --subscribers 40
 #
@@ -15,17 +18,21 @@
 set -euo pipefail
 HERE="$(cd "$(dirname "$0")" && pwd)"
 
-[ $# -ge 1 ] || { sed -n '2,14p' "$0"; exit 2; }
+[ $# -ge 1 ] || { sed -n '2,18p' "$0"; exit 2; }
 BIN="$(realpath "$1")"; shift
 [ -x "$BIN" ] || { echo "run.sh: $BIN is not an executable" >&2; exit 2; }
 WORKERS=2
+NICE=()  # --worker-nice K for `up` (its default when not given)
 REPEATS=1
 OUT=""
+CLIENT=""
 while [ $# -gt 0 ]; do
     case "$1" in
         --workers) WORKERS="$2"; shift 2 ;;
+        --worker-nice) NICE=(--worker-nice "$2"); shift 2 ;;
         --repeats) REPEATS="$2"; shift 2 ;;
         --out) OUT="$2"; shift 2 ;;
+        --client) CLIENT="$(realpath "$2")"; shift 2 ;;
         --) shift; break ;;
         *) echo "run.sh: unknown option $1" >&2; exit 2 ;;
     esac
@@ -58,13 +65,13 @@ stop_up() {
 }
 trap 'stop_up; rm -rf "$WORK"' EXIT
 
-echo "run.sh: $BIN, $WORKERS workers, $REPEATS repeat(s), results in $OUT" >&2
+echo "run.sh: $BIN, $WORKERS workers ${NICE[*]}, client ${CLIENT:-load.py}, $REPEATS repeat(s), results in $OUT" >&2
 status=0
 for k in $(seq "$REPEATS"); do
     DATA="$WORK/data-$k"
     LOG="$OUT/up-$k.log"
     : > "$LOG"  # exists before the background job opens it (the readiness loop greps it)
-    RUST_LOG="${RUST_LOG:-warn}" "$BIN" up --workers "$WORKERS" --data "$DATA" \
+    RUST_LOG="${RUST_LOG:-warn}" "$BIN" up --workers "$WORKERS" "${NICE[@]}" --data "$DATA" \
         --bind 127.0.0.1:0 > "$LOG" 2>&1 &
     UP=$!
     for _ in $(seq 300); do
@@ -76,7 +83,8 @@ for k in $(seq "$REPEATS"); do
     URL="$(sed -n 's/^shearflow: serving \(http:[^ ]*\).*/\1/p' "$LOG")"
     echo "run.sh: repeat $k against $URL" >&2
     rc=0
-    timeout -k 10 "$((${DEADLINE%.*} + 120))" "$VENV/bin/python" "$HERE/load.py" \
+    if [ -n "$CLIENT" ]; then LOAD=("$CLIENT"); else LOAD=("$VENV/bin/python" "$HERE/load.py"); fi
+    timeout -k 10 "$((${DEADLINE%.*} + 120))" "${LOAD[@]}" \
         --url "$URL" --json "$OUT/run-$k.json" "${LOAD_ARGS[@]}" > /dev/null || rc=$?
     stop_up
     [ -f "$OUT/run-$k.json" ] || { echo "run.sh: repeat $k produced no result (rc=$rc)" >&2; status=1; continue; }
