@@ -1,20 +1,24 @@
 //! Group commit: one task owns the writer connection and runs the writes of concurrent
-//! requests in one transaction, each write in its own savepoint, with one `COMMIT` (under
-//! `synchronous = FULL`: one WAL fsync) for the whole batch. A request is answered only after
-//! the batch that holds its write has committed, so an acknowledged write is exactly as durable
-//! as with a transaction of its own.
+//! requests in one transaction, with one `COMMIT` (under `synchronous = FULL`: one WAL fsync)
+//! for the whole batch. A request is answered only after the batch that holds its write has
+//! committed, so an acknowledged write is exactly as durable as with a transaction of its own.
 //!
 //! Batches form by themselves: while one commits (waits for its fsync), the writes that arrive
 //! queue up, and the next batch takes all of them (up to [`MAX_BATCH`]). A lone write is a
 //! batch of one and waits for nothing. Writes run in arrival order and each sees the ones
 //! before it, exactly as if they had been serialised one transaction each.
 //!
-//! A write that fails with a refusal (stale lease, conflict, not found, ...) rolls back its own
-//! savepoint and the batch goes on. A write that fails in the database ends the batch there
-//! (SQLite may have rolled the whole transaction back): the writes before it get the outcome of
-//! the `COMMIT`, the ones after it go into the next batch. If the `COMMIT` fails, every write of
-//! the batch gets [`StoreError::NotCommitted`] and the connection is closed (the pool opens a
-//! fresh one). A write whose requester has gone away before its batch starts is not run.
+//! A batch is stored whole or not at all. A write that refuses (stale lease, conflict, not
+//! found, reused idempotency key, invalid: [`StoreError::is_refusal`]) does so *before* it
+//! changes anything (the rule every write in `store.rs` keeps), so the batch goes on without
+//! it. Any other failure (the database's, or a stored value that cannot be read) rolls the
+//! whole batch back: that write gets its error, the writes before it in the batch get
+//! [`StoreError::NotCommitted`] (nothing of them was stored: a 500, which a client may retry,
+//! with its `Idempotency-Key` for a submission), and the writes after it go into the next
+//! batch. So no savepoint per write is needed (two fewer round trips to SQLite's thread per
+//! write). If the `COMMIT` fails, every write of the batch gets [`StoreError::NotCommitted`];
+//! after any failure the connection is closed (the pool opens a fresh one). A write whose
+//! requester has gone away before its batch starts is not run.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -33,8 +37,8 @@ pub(crate) const MAX_BATCH: usize = 256;
 trait Job: Send {
     /// Whether nobody waits for the answer any more.
     fn abandoned(&self) -> bool;
-    /// Runs the write inside the batch's transaction; `true` when it failed in the database
-    /// (the batch ends after it).
+    /// Runs the write inside the batch's transaction; `true` when it failed other than by a
+    /// refusal (the batch is rolled back).
     fn run<'a>(&'a mut self, conn: &'a mut SqliteConnection) -> BoxFuture<'a, bool>;
     /// Answers the requester once the batch's `COMMIT` is done (or failed).
     fn answer(self: Box<Self>, committed: &Result<(), String>);
@@ -63,7 +67,7 @@ where
                 return false;
             };
             let result = f(conn).await;
-            let broken = matches!(result, Err(StoreError::Sqlx(_)));
+            let broken = matches!(&result, Err(e) if !e.is_refusal());
             self.result = Some(result);
             broken
         })
@@ -140,9 +144,8 @@ impl Writer {
         }
     }
 
-    /// Runs `f` in the next batch and answers once that batch has committed. `f` opens its own
-    /// savepoint when it writes more than one statement (`conn.begin()`: the batch's
-    /// transaction is already open, so this is a `SAVEPOINT`).
+    /// Runs `f` in the next batch (inside its open transaction) and answers once that batch
+    /// has committed. `f` must refuse before it writes anything (see the module comment).
     pub(crate) async fn write<T, F>(&self, f: F) -> Result<T, StoreError>
     where
         T: Send + 'static,
@@ -222,14 +225,21 @@ async fn commit_batch(
     };
     let started = std::time::Instant::now();
     let mut ran = 0;
+    let mut broken = false;
     for job in batch.iter_mut() {
         ran += 1;
         if job.run(&mut tx).await {
+            broken = true;
             break;
         }
     }
     let ran_at = std::time::Instant::now();
-    let committed = tx.commit().await.map_err(|e| e.to_string());
+    let committed = if broken {
+        let _ = tx.rollback().await;
+        Err("another write of the same transaction failed; nothing of it was stored".into())
+    } else {
+        tx.commit().await.map_err(|e| e.to_string())
+    };
     let micros = |d: std::time::Duration| d.as_micros() as u64;
     stats
         .run_us
@@ -239,7 +249,7 @@ async fn commit_batch(
         .fetch_add(micros(ran_at.elapsed()), Ordering::Relaxed);
     if committed.is_err() || conn.is_in_transaction() {
         if let Err(e) = &committed {
-            tracing::error!(error.message = %e, writes = ran, "a write batch did not commit");
+            tracing::error!(error.message = %e, writes = ran, "a write batch was not committed");
         }
         // The connection's transaction state is unknown: a fresh one replaces it.
         let _ = conn.close().await;

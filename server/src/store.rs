@@ -3,9 +3,10 @@
 //! Every connection gets its pragmas from [`SqliteConnectOptions`] (WAL, `foreign_keys`,
 //! `busy_timeout`, `synchronous = FULL`: an acknowledged submission survives a power loss).
 //! Writes go through one writer connection, owned by the group-commit task
-//! ([`crate::group_commit`]): the writes of concurrent requests run one after the other, each in
-//! its own savepoint, inside one `BEGIN IMMEDIATE` transaction with one `COMMIT` (one WAL fsync)
-//! per batch, and each request is answered only after its batch has committed. So writes are
+//! ([`crate::group_commit`]): the writes of concurrent requests run one after the other inside
+//! one `BEGIN IMMEDIATE` transaction with one `COMMIT` (one WAL fsync) per batch, and each
+//! request is answered only after its batch has committed. A write refuses (stale lease,
+//! conflict, ...) before it changes anything; any other failure rolls its whole batch back. So writes are
 //! serialised inside the process, a second process (the CLI's `token create`) waits on
 //! `busy_timeout`, and an acknowledged write is as durable as with a transaction of its own.
 //! The claim itself is one `UPDATE ... RETURNING`. Every worker write is fenced: it names the
@@ -26,7 +27,7 @@ use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
     SqliteSynchronous,
 };
-use sqlx::{Connection, Row, Sqlite, SqliteConnection, Transaction};
+use sqlx::{Row, SqliteConnection};
 
 use crate::clock::{now_ms, rfc3339};
 pub use crate::group_commit::WriteBatches;
@@ -73,6 +74,21 @@ pub enum StoreError {
     /// The writer task is gone (the store was closed).
     #[error("the store's writer has stopped")]
     WriterStopped,
+}
+
+impl StoreError {
+    /// Whether this is a refusal of the request (the write changed nothing and its
+    /// transaction goes on), not a failure.
+    pub fn is_refusal(&self) -> bool {
+        matches!(
+            self,
+            StoreError::NotFound
+                | StoreError::StaleLease { .. }
+                | StoreError::IdempotencyMismatch
+                | StoreError::Conflict { .. }
+                | StoreError::Invalid(_)
+        )
+    }
 }
 
 type Result<T, E = StoreError> = std::result::Result<T, E>;
@@ -566,7 +582,7 @@ impl Store {
     pub async fn resume(&self, id: i64) -> Result<RunRow> {
         self.write(move |conn| {
             Box::pin(async move {
-                let mut tx = conn.begin().await?;
+                let tx = conn;
                 let row = sqlx::query("SELECT state, attempt FROM runs WHERE id = ?")
                     .bind(id)
                     .fetch_optional(&mut *tx)
@@ -577,7 +593,6 @@ impl Store {
                     .ok_or_else(|| StoreError::Corrupt(format!("state {state}")))?;
                 let attempt = row.try_get::<i64, _>("attempt")? as u32;
                 if !matches!(state, RunState::Cancelled | RunState::Failed) {
-                    tx.rollback().await?;
                     return Err(StoreError::Conflict {
                         kind: "not-resumable",
                         detail: format!(
@@ -586,9 +601,8 @@ impl Store {
                         ),
                     });
                 }
-                let newest = checkpoints_in(&mut tx, id).await?;
+                let newest = checkpoints_in(tx, id).await?;
                 let Some(newest) = newest.first() else {
-                    tx.rollback().await?;
                     return Err(StoreError::Conflict {
                         kind: "no-checkpoint",
                         detail: format!(
@@ -608,18 +622,11 @@ impl Store {
                     "resumed (newest checkpoint: {}, step {})",
                     newest.name, newest.step
                 );
-                append_state(
-                    &mut tx,
-                    id,
-                    Some(state),
-                    RunState::Queued,
-                    &reason,
-                    attempt,
-                    now,
-                )
-                .await?;
-                let row = run_in(&mut tx, id).await?.ok_or(StoreError::NotFound)?;
-                tx.commit().await?;
+                append_state(tx, id, Some(state), RunState::Queued, &reason, attempt, now).await?;
+                // Not a refusal: the run was written just now (see `StoreError::is_refusal`).
+                let row = run_in(tx, id).await?.ok_or_else(|| {
+                    StoreError::Corrupt(format!("run {id} vanished inside its transaction"))
+                })?;
                 Ok(row)
             })
         })
@@ -646,7 +653,7 @@ impl Store {
     pub async fn cancel(&self, id: i64) -> Result<RunRow> {
         self.write(move |conn| {
             Box::pin(async move {
-                let mut tx = conn.begin().await?;
+                let tx = conn;
                 let row =
                     sqlx::query("SELECT state, cancel_requested, attempt FROM runs WHERE id = ?")
                         .bind(id)
@@ -670,7 +677,7 @@ impl Store {
                 .execute(&mut *tx)
                 .await?;
                         append_state(
-                            &mut tx,
+                            tx,
                             id,
                             Some(RunState::Queued),
                             RunState::Cancelled,
@@ -679,7 +686,7 @@ impl Store {
                             now,
                         )
                         .await?;
-                        append_end(&mut tx, id, RunState::Cancelled, outcome, now).await?;
+                        append_end(tx, id, RunState::Cancelled, outcome, now).await?;
                     }
                     Some(RunState::Running) if !requested => {
                         sqlx::query("UPDATE runs SET cancel_requested = 1 WHERE id = ?")
@@ -687,7 +694,7 @@ impl Store {
                             .execute(&mut *tx)
                             .await?;
                         append_event(
-                            &mut tx,
+                            tx,
                             id,
                             &RunEvent::CancelRequested(CancelRequested { at: rfc3339(now) }).into(),
                             now,
@@ -696,8 +703,10 @@ impl Store {
                     }
                     _ => {}
                 }
-                let row = run_in(&mut tx, id).await?.ok_or(StoreError::NotFound)?;
-                tx.commit().await?;
+                // Not a refusal: the run was written just now (see `StoreError::is_refusal`).
+                let row = run_in(tx, id).await?.ok_or_else(|| {
+                    StoreError::Corrupt(format!("run {id} vanished inside its transaction"))
+                })?;
                 Ok(row)
             })
         })
@@ -721,7 +730,7 @@ impl Store {
             Box::pin(async move {
                 let (worker, host, worker_info) =
                     (worker.as_str(), host.as_str(), worker_info.as_ref());
-                let mut tx = conn.begin().await?;
+                let tx = conn;
                 let now = now_ms();
                 let expires = now + ttl.as_millis() as i64;
                 let token = crate::auth::random_hex(16);
@@ -739,7 +748,6 @@ impl Store {
                 .fetch_optional(&mut *tx)
                 .await?;
                 let Some(row) = row else {
-                    tx.rollback().await?;
                     return Ok(None);
                 };
                 let run_id: i64 = row.try_get("id")?;
@@ -756,9 +764,9 @@ impl Store {
                 .bind(worker_info.map(json))
                 .execute(&mut *tx)
                 .await?;
-                let checkpoints = checkpoints_in(&mut tx, run_id).await?;
+                let checkpoints = checkpoints_in(tx, run_id).await?;
                 append_state(
-                    &mut tx,
+                    tx,
                     run_id,
                     Some(RunState::Queued),
                     RunState::Running,
@@ -767,7 +775,6 @@ impl Store {
                     now,
                 )
                 .await?;
-                tx.commit().await?;
                 Ok(Some(Claim {
                     run_id,
                     attempt,
@@ -823,16 +830,15 @@ impl Store {
         self.write(move |conn| {
             Box::pin(async move {
                 let (token, samples) = (token.as_str(), samples.as_slice());
-                let mut tx = conn.begin().await?;
+                let tx = conn;
                 let now = now_ms();
-                let lease = fence(&mut tx, run_id, token, now).await?;
+                let lease = fence(tx, run_id, token, now).await?;
                 let Some(lease) = lease else {
-                    let e = stale_or_missing_in(&mut tx, run_id).await;
-                    tx.rollback().await?;
+                    let e = stale_or_missing_in(tx, run_id).await;
                     return Err(e);
                 };
                 for sample in samples {
-                    append_event(&mut tx, run_id, &RunEvent::Progress(*sample).into(), now).await?;
+                    append_event(tx, run_id, &RunEvent::Progress(*sample).into(), now).await?;
                 }
                 if let Some(last) = samples.last() {
                     sqlx::query("UPDATE runs SET progress = ? WHERE id = ?")
@@ -841,7 +847,6 @@ impl Store {
                         .execute(&mut *tx)
                         .await?;
                 }
-                tx.commit().await?;
                 Ok(lease)
             })
         })
@@ -867,11 +872,10 @@ impl Store {
         self.write(move |conn| {
             Box::pin(async move {
                 let (token, artifact, solver_provenance) = (token.as_str(), &artifact, solver_provenance.as_deref());
-        let mut tx = conn.begin().await?;
+        let tx = conn;
         let now = now_ms();
-        let Some(lease) = fence(&mut tx, run_id, token, now).await? else {
-            let e = stale_or_missing_in(&mut tx, run_id).await;
-            tx.rollback().await?;
+        let Some(lease) = fence(tx, run_id, token, now).await? else {
+            let e = stale_or_missing_in(tx, run_id).await;
             return Err(e);
         };
         let attempt: i64 = sqlx::query("SELECT attempt FROM runs WHERE id = ?")
@@ -919,7 +923,7 @@ impl Store {
                     attempt: attempt as u32,
                 };
                 append_event(
-                    &mut tx,
+                    tx,
                     run_id,
                     &CheckpointEvent::Checkpoint(checkpoint).into(),
                     now,
@@ -942,7 +946,7 @@ impl Store {
             }
             ArtifactKind::Output => {
                 append_event(
-                    &mut tx,
+                    tx,
                     run_id,
                     &RunEvent::Artifact(ArtifactStored {
                         name: artifact.name.clone(),
@@ -977,7 +981,6 @@ impl Store {
                 unreferenced.push(stored_as);
             }
         }
-        tx.commit().await?;
         Ok(Registered {
             lease,
             unreferenced,
@@ -999,11 +1002,10 @@ impl Store {
         self.write(move |conn| {
             Box::pin(async move {
                 let (token, started) = (token.as_str(), &started);
-                let mut tx = conn.begin().await?;
+                let tx = conn;
                 let now = now_ms();
-                let Some(lease) = fence(&mut tx, run_id, token, now).await? else {
-                    let e = stale_or_missing_in(&mut tx, run_id).await;
-                    tx.rollback().await?;
+                let Some(lease) = fence(tx, run_id, token, now).await? else {
+                    let e = stale_or_missing_in(tx, run_id).await;
                     return Err(e);
                 };
                 let attempt = sqlx::query("SELECT attempt FROM runs WHERE id = ?")
@@ -1011,7 +1013,7 @@ impl Store {
                     .fetch_one(&mut *tx)
                     .await?
                     .try_get::<i64, _>(0)? as u32;
-                let known = checkpoints_in(&mut tx, run_id).await?;
+                let known = checkpoints_in(tx, run_id).await?;
                 let find = |name: &str| {
                     known
                         .iter()
@@ -1026,7 +1028,6 @@ impl Store {
                     let c = match find(&s.name) {
                         Ok(c) => c,
                         Err(e) => {
-                            tx.rollback().await?;
                             return Err(e);
                         }
                     };
@@ -1035,7 +1036,6 @@ impl Store {
                 let resumed = match started.resumed_from.as_deref().map(find).transpose() {
                     Ok(r) => r,
                     Err(e) => {
-                        tx.rollback().await?;
                         return Err(e);
                     }
                 };
@@ -1046,7 +1046,7 @@ impl Store {
                         reason,
                         attempt,
                     });
-                    append_event(&mut tx, run_id, &event.into(), now).await?;
+                    append_event(tx, run_id, &event.into(), now).await?;
                 }
                 sqlx::query(
                     "UPDATE attempts SET resumed_from = ? WHERE run_id = ? AND attempt = ?",
@@ -1061,9 +1061,8 @@ impl Store {
                         attempt,
                         checkpoint,
                     });
-                    append_event(&mut tx, run_id, &event.into(), now).await?;
+                    append_event(tx, run_id, &event.into(), now).await?;
                 }
-                tx.commit().await?;
                 Ok(lease)
             })
         })
@@ -1076,11 +1075,10 @@ impl Store {
         self.write(move |conn| {
             Box::pin(async move {
                 let token = token.as_str();
-                let mut tx = conn.begin().await?;
+                let tx = conn;
                 let now = now_ms();
-                let Some(lease) = fence(&mut tx, run_id, token, now).await? else {
-                    let e = stale_or_missing_in(&mut tx, run_id).await;
-                    tx.rollback().await?;
+                let Some(lease) = fence(tx, run_id, token, now).await? else {
+                    let e = stale_or_missing_in(tx, run_id).await;
                     return Err(e);
                 };
                 let attempt: i64 = sqlx::query("SELECT attempt FROM runs WHERE id = ?")
@@ -1128,9 +1126,9 @@ impl Store {
                         (RunState::Queued, "released", "released")
                     }
                 };
-                end_attempt(&mut tx, run_id, attempt, exit, now).await?;
+                end_attempt(tx, run_id, attempt, exit, now).await?;
                 append_state(
-                    &mut tx,
+                    tx,
                     run_id,
                     Some(RunState::Running),
                     state,
@@ -1140,9 +1138,8 @@ impl Store {
                 )
                 .await?;
                 if let Finish::Terminal(state, outcome) = finish {
-                    append_end(&mut tx, run_id, state, outcome, now).await?;
+                    append_end(tx, run_id, state, outcome, now).await?;
                 }
-                tx.commit().await?;
                 Ok(LeaseState {
                     state,
                     cancel_requested: false,
@@ -1158,7 +1155,7 @@ impl Store {
     pub async fn reap(&self) -> Result<Reaped> {
         self.write(move |conn| {
             Box::pin(async move {
-                let mut tx = conn.begin().await?;
+                let tx = conn;
                 let now = now_ms();
                 let rows = sqlx::query(
                     "SELECT id, attempt, lost_leases, cancel_requested FROM runs \
@@ -1174,7 +1171,7 @@ impl Store {
                     let lost = row.try_get::<i64, _>("lost_leases")? as u32 + 1;
                     let cancel = row.try_get::<i64, _>("cancel_requested")? != 0;
                     reaped.runs.push(id);
-                    end_attempt(&mut tx, id, attempt, "lease_expired", now).await?;
+                    end_attempt(tx, id, attempt, "lease_expired", now).await?;
                     let terminal = if cancel {
                         reaped.cancelled += 1;
                         Some((
@@ -1208,7 +1205,7 @@ impl Store {
                             .execute(&mut *tx)
                             .await?;
                             append_state(
-                                &mut tx,
+                                tx,
                                 id,
                                 Some(RunState::Running),
                                 state,
@@ -1217,7 +1214,7 @@ impl Store {
                                 now,
                             )
                             .await?;
-                            append_end(&mut tx, id, state, outcome, now).await?;
+                            append_end(tx, id, state, outcome, now).await?;
                         }
                         None => {
                             sqlx::query(
@@ -1229,7 +1226,7 @@ impl Store {
                     .execute(&mut *tx)
                     .await?;
                             append_state(
-                                &mut tx,
+                                tx,
                                 id,
                                 Some(RunState::Running),
                                 RunState::Queued,
@@ -1241,7 +1238,6 @@ impl Store {
                         }
                     }
                 }
-                tx.commit().await?;
                 Ok(reaped)
             })
         })
@@ -1356,7 +1352,7 @@ impl From<&NewRun<'_>> for OwnedNewRun {
 }
 
 async fn submit_in(conn: &mut SqliteConnection, new: &OwnedNewRun) -> Result<(RunRow, bool)> {
-    let mut tx = conn.begin().await?;
+    let tx = conn;
 
     if let Some(key) = new.idempotency_key.as_deref() {
         let existing = sqlx::query(
@@ -1370,11 +1366,9 @@ async fn submit_in(conn: &mut SqliteConnection, new: &OwnedNewRun) -> Result<(Ru
             let id: i64 = row.try_get("id")?;
             let hash: String = row.try_get("request_hash")?;
             if hash != new.request_hash {
-                tx.rollback().await?;
                 return Err(StoreError::IdempotencyMismatch);
             }
-            let run = run_in(&mut tx, id).await?.ok_or(StoreError::NotFound)?;
-            tx.rollback().await?;
+            let run = run_in(tx, id).await?.ok_or(StoreError::NotFound)?;
             return Ok((run, false));
         }
     }
@@ -1394,8 +1388,7 @@ async fn submit_in(conn: &mut SqliteConnection, new: &OwnedNewRun) -> Result<(Ru
     .fetch_one(&mut *tx)
     .await?;
     let run = run_from_row(&row)?;
-    append_state(&mut tx, run.id, None, RunState::Queued, "submitted", 0, now).await?;
-    tx.commit().await?;
+    append_state(tx, run.id, None, RunState::Queued, "submitted", 0, now).await?;
     Ok((run, true))
 }
 
@@ -1429,10 +1422,7 @@ fn parse_json<T: serde::de::DeserializeOwned>(text: &str) -> Result<T> {
     serde_json::from_str(text).map_err(|e| StoreError::Corrupt(e.to_string()))
 }
 
-async fn checkpoints_in(
-    tx: &mut Transaction<'_, Sqlite>,
-    run_id: i64,
-) -> Result<Vec<CheckpointRef>> {
+async fn checkpoints_in(tx: &mut SqliteConnection, run_id: i64) -> Result<Vec<CheckpointRef>> {
     checkpoint_rows(tx, run_id).await
 }
 
@@ -1463,7 +1453,7 @@ async fn checkpoint_rows(
 
 /// The live lease named by `token`, read inside a write transaction.
 async fn fence(
-    tx: &mut Transaction<'_, Sqlite>,
+    tx: &mut SqliteConnection,
     run_id: i64,
     token: &str,
     now: i64,
@@ -1475,7 +1465,7 @@ async fn fence(
     .bind(run_id)
     .bind(token)
     .bind(now)
-    .fetch_optional(&mut **tx)
+    .fetch_optional(&mut *tx)
     .await?;
     row.map(|row| {
         Ok(LeaseState {
@@ -1488,7 +1478,7 @@ async fn fence(
 }
 
 async fn end_attempt(
-    tx: &mut Transaction<'_, Sqlite>,
+    tx: &mut SqliteConnection,
     run_id: i64,
     attempt: u32,
     exit: &str,
@@ -1499,13 +1489,13 @@ async fn end_attempt(
         .bind(exit)
         .bind(run_id)
         .bind(i64::from(attempt))
-        .execute(&mut **tx)
+        .execute(&mut *tx)
         .await?;
     Ok(())
 }
 
 async fn append_event(
-    tx: &mut Transaction<'_, Sqlite>,
+    tx: &mut SqliteConnection,
     run_id: i64,
     event: &LogEvent,
     now: i64,
@@ -1518,13 +1508,13 @@ async fn append_event(
     .bind(event.kind())
     .bind(event.data_json())
     .bind(now)
-    .execute(&mut **tx)
+    .execute(&mut *tx)
     .await?;
     Ok(())
 }
 
 async fn append_state(
-    tx: &mut Transaction<'_, Sqlite>,
+    tx: &mut SqliteConnection,
     run_id: i64,
     from: Option<RunState>,
     to: RunState,
@@ -1543,7 +1533,7 @@ async fn append_state(
 }
 
 async fn append_end(
-    tx: &mut Transaction<'_, Sqlite>,
+    tx: &mut SqliteConnection,
     run_id: i64,
     state: RunState,
     outcome: RunOutcome,
