@@ -31,9 +31,8 @@ pub(crate) struct UpArgs {
     lease_ttl: f64,
     /// Run the local workers this many nice levels below the server (0 to 19; 0: the same
     /// priority), so that the solver yields the cores to the API and to other work on the
-    /// machine. Off by default: on the load benchmark it made no measurable difference
-    /// (docs/performance.md, "Service under load").
-    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(i32).range(0..=19))]
+    /// machine (measured: docs/performance.md, "Service under load").
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(i32).range(0..=19))]
     worker_nice: i32,
 }
 
