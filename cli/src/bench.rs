@@ -173,20 +173,7 @@ fn measure(
     let mut model = Model::with_scene(cfg, &scene).expect("benchmark configuration is valid");
     // Warm-up: the first step allocates the AB2 history; then time one step to size blocks.
     model.step();
-    let t0 = Instant::now();
-    model.step();
-    let one = t0.elapsed().as_secs_f64();
-    let steps = args
-        .steps
-        .unwrap_or_else(|| ((0.5 / one.max(1e-6)) as usize).clamp(2, 200));
-    let mut best = f64::INFINITY;
-    for _ in 0..args.repeats.max(1) {
-        let t = Instant::now();
-        for _ in 0..steps {
-            model.step();
-        }
-        best = best.min(t.elapsed().as_secs_f64() / steps as f64);
-    }
+    let (best, steps) = min_step_seconds(&mut model, args.steps, args.repeats);
     let stages = args.profile.then(|| {
         model.enable_profiling();
         for _ in 0..steps {
@@ -264,20 +251,7 @@ fn bench_checkpoint(args: &BenchArgs) -> Result<()> {
         let mut model = Model::with_scene(plan.model, &plan.scene)?;
         model.step();
         model.step();
-        let t0 = Instant::now();
-        model.step();
-        let one = t0.elapsed().as_secs_f64();
-        let steps = args
-            .steps
-            .unwrap_or_else(|| ((0.5 / one.max(1e-6)) as usize).clamp(2, 200));
-        let mut step_s = f64::INFINITY;
-        for _ in 0..args.repeats.max(1) {
-            let t = Instant::now();
-            for _ in 0..steps {
-                model.step();
-            }
-            step_s = step_s.min(t.elapsed().as_secs_f64() / steps as f64);
-        }
+        let (step_s, _) = min_step_seconds(&mut model, args.steps, args.repeats);
         // the embedded outputs at t = 10: 100 samples of series.csv and particles.csv rows
         let s = model.sample();
         let p = model.particle_samples()[0];
@@ -349,4 +323,22 @@ fn bench_checkpoint(args: &BenchArgs) -> Result<()> {
     }
     let _ = std::fs::remove_dir_all(&base);
     Ok(())
+}
+
+/// Seconds per step: one timed step sizes blocks of ≈ 0.5 s (`steps` overrides, 2..=200
+/// steps), then the minimum over `repeats` blocks. Returns it and the block length.
+fn min_step_seconds(model: &mut Model, steps: Option<usize>, repeats: usize) -> (f64, usize) {
+    let t0 = Instant::now();
+    model.step();
+    let one = t0.elapsed().as_secs_f64();
+    let steps = steps.unwrap_or_else(|| ((0.5 / one.max(1e-6)) as usize).clamp(2, 200));
+    let mut best = f64::INFINITY;
+    for _ in 0..repeats.max(1) {
+        let t = Instant::now();
+        for _ in 0..steps {
+            model.step();
+        }
+        best = best.min(t.elapsed().as_secs_f64() / steps as f64);
+    }
+    (best, steps)
 }

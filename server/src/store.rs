@@ -832,11 +832,7 @@ impl Store {
                 let (token, samples) = (token.as_str(), samples.as_slice());
                 let tx = conn;
                 let now = now_ms();
-                let lease = fence(tx, run_id, token, now).await?;
-                let Some(lease) = lease else {
-                    let e = stale_or_missing_in(tx, run_id).await;
-                    return Err(e);
-                };
+                let lease = fenced(tx, run_id, token, now).await?;
                 for sample in samples {
                     append_event(tx, run_id, &RunEvent::Progress(*sample).into(), now).await?;
                 }
@@ -871,18 +867,12 @@ impl Store {
         );
         self.write(move |conn| {
             Box::pin(async move {
-                let (token, artifact, solver_provenance) = (token.as_str(), &artifact, solver_provenance.as_deref());
+                let (token, artifact) = (token.as_str(), &artifact);
+                let solver_provenance = solver_provenance.as_deref();
         let tx = conn;
         let now = now_ms();
-        let Some(lease) = fence(tx, run_id, token, now).await? else {
-            let e = stale_or_missing_in(tx, run_id).await;
-            return Err(e);
-        };
-        let attempt: i64 = sqlx::query("SELECT attempt FROM runs WHERE id = ?")
-            .bind(run_id)
-            .fetch_one(&mut *tx)
-            .await?
-            .try_get(0)?;
+        let lease = fenced(tx, run_id, token, now).await?;
+        let attempt = current_attempt(tx, run_id).await?;
         let replaced: Option<String> =
             sqlx::query("SELECT stored_as FROM artifacts WHERE run_id = ? AND name = ?")
                 .bind(run_id)
@@ -901,7 +891,7 @@ impl Store {
         )
         .bind(run_id)
         .bind(&artifact.name)
-        .bind(attempt)
+        .bind(i64::from(attempt))
         .bind(artifact.bytes as i64)
         .bind(&artifact.blake3)
         .bind(&artifact.stored_as)
@@ -920,7 +910,7 @@ impl Store {
                     t: artifact.t.unwrap_or(0.0),
                     bytes: artifact.bytes,
                     blake3: artifact.blake3.clone(),
-                    attempt: attempt as u32,
+                    attempt,
                 };
                 append_event(
                     tx,
@@ -1004,15 +994,8 @@ impl Store {
                 let (token, started) = (token.as_str(), &started);
                 let tx = conn;
                 let now = now_ms();
-                let Some(lease) = fence(tx, run_id, token, now).await? else {
-                    let e = stale_or_missing_in(tx, run_id).await;
-                    return Err(e);
-                };
-                let attempt = sqlx::query("SELECT attempt FROM runs WHERE id = ?")
-                    .bind(run_id)
-                    .fetch_one(&mut *tx)
-                    .await?
-                    .try_get::<i64, _>(0)? as u32;
+                let lease = fenced(tx, run_id, token, now).await?;
+                let attempt = current_attempt(tx, run_id).await?;
                 let known = checkpoints_in(tx, run_id).await?;
                 let find = |name: &str| {
                     known
@@ -1077,16 +1060,8 @@ impl Store {
                 let token = token.as_str();
                 let tx = conn;
                 let now = now_ms();
-                let Some(lease) = fence(tx, run_id, token, now).await? else {
-                    let e = stale_or_missing_in(tx, run_id).await;
-                    return Err(e);
-                };
-                let attempt: i64 = sqlx::query("SELECT attempt FROM runs WHERE id = ?")
-                    .bind(run_id)
-                    .fetch_one(&mut *tx)
-                    .await?
-                    .try_get(0)?;
-                let attempt = attempt as u32;
+                let lease = fenced(tx, run_id, token, now).await?;
+                let attempt = current_attempt(tx, run_id).await?;
                 // A run released while a cancel is pending is cancelled, not queued again.
                 let finish = match finish {
                     Finish::Release if lease.cancel_requested => Finish::Terminal(
@@ -1449,6 +1424,30 @@ async fn checkpoint_rows(
             })
         })
         .collect()
+}
+
+/// The live lease named by `token`, or the stale-lease / not-found error of a write made
+/// without one (every worker write starts here).
+async fn fenced(
+    tx: &mut SqliteConnection,
+    run_id: i64,
+    token: &str,
+    now: i64,
+) -> Result<LeaseState> {
+    match fence(tx, run_id, token, now).await? {
+        Some(lease) => Ok(lease),
+        None => Err(stale_or_missing_in(tx, run_id).await),
+    }
+}
+
+/// The run's current attempt number.
+async fn current_attempt(tx: &mut SqliteConnection, run_id: i64) -> Result<u32> {
+    let attempt: i64 = sqlx::query("SELECT attempt FROM runs WHERE id = ?")
+        .bind(run_id)
+        .fetch_one(&mut *tx)
+        .await?
+        .try_get(0)?;
+    Ok(attempt as u32)
 }
 
 /// The live lease named by `token`, read inside a write transaction.
