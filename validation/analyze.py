@@ -51,6 +51,8 @@ def meta(run):
         "threads": prov["threads"],
         "cpu": prov["host"]["cpu_model"],
         "wall": wall,
+        # a run resumed from a checkpoint: its wall time is that of the last segment only
+        "resumed": (run / "resumed").read_text().strip() if (run / "resumed").exists() else "",
     }
 
 
@@ -201,7 +203,7 @@ def main():
         for d in sorted(fig3 + p0, key=lambda d: (d["set"], d["cells"], d["de"])):
             print(f"| {d['set']} | {d['cells']} | {d['de']:g} | {d['mode']} | {d['amp_pz']:.3f} | {d['mean_pz']:.3f} | "
                   f"{d['mean_px']:.3f} | {d['mean_py']:.3f} | {fmt(d['period'])} | {d['dt']:.3g} ({d['binding']}) | "
-                  f"{d['steps']} | {d['wall']:.0f} ({d['threads']}) |")
+                  f"{d['steps']} | {wall_cell(d)} |")
         for cells in grids:
             ds = sorted((d for d in fig3 if d["cells"] == cells), key=lambda d: d["de"])
             kay = [d["de"] for d in ds if d["mode"] == "kayaking" and d["de"] > 0]
@@ -215,7 +217,12 @@ def main():
         for d in sorted(f45, key=lambda d: (d["cells"], d["de"])):
             print(f"| {d['cells']} | {d['de']:g} | {d['y_end']:.4f} | {d['y_max']:.4f} | "
                   f"({d['px_end']:.3f}, {d['py_end']:.3f}, {d['pz_end']:.3f}) | {d['dt']:.3g} ({d['binding']}) | "
-                  f"{d['steps']} | {d['wall']:.0f} ({d['threads']}) |")
+                  f"{d['steps']} | {wall_cell(d)} |")
+
+
+def wall_cell(d):
+    resumed = f", last segment: {d['resumed']}" if d["resumed"] else ""
+    return f"{d['wall']:.0f} ({d['threads']}{resumed})"
 
 
 def fmt(x):

@@ -6,7 +6,8 @@ Usage: orbit_constant.py ASPECT_RATIO particles.csv [more.csv ...]
 C = tan(theta) sqrt(cos^2 phi + r^2 sin^2 phi) / r with phi = atan2(p_y, p_x) and
 tan(theta) = |p_xy| / |p_z|, compared after phi has turned once clockwise (2 pi), so the
 comparison does not depend on the aspect ratio used in C. Same arithmetic as the CI test
-`the_orbit_constant_drifts_less_than_5_percent_over_a_period` (runner/tests/particles.rs).
+`the_orbit_constant_drifts_less_than_5_percent_over_a_period_at_48_cells`
+(runner/tests/particles.rs).
 """
 import csv
 import math

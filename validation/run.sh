@@ -8,7 +8,11 @@
 #
 # Outputs go to validation/runs/<set>-<cells>-de<DE>/ (ignored by git); validation/analyze.py
 # turns them into the tables and plots of docs/validation.md. THREADS (default: all cores)
-# and T_END override the defaults; a finished run (provenance.json present) is skipped.
+# and T_END override the defaults; a finished run (provenance.json present) is skipped, and
+# an unfinished one with checkpoints (a run killed, e.g. at the end of a session) is resumed
+# from its newest checkpoint (bit-identical to an uninterrupted run). The wall time of a
+# resumed run is that of its last segment; the file `resumed` records from which
+# checkpoint (step, t).
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 root="$(dirname "$here")"
@@ -40,6 +44,10 @@ de = $de
 alpha = 0.2
 eta_r = 0.091"
   fi
+  resume=()
+  if compgen -G "$dir/checkpoints/*" > /dev/null; then
+    resume=(--resume)
+  fi
   mkdir -p "$dir"
   cat > "$dir/case.toml" <<TOML
 name = "$name"
@@ -61,8 +69,11 @@ orientation = $p0
 motion = "$motion"
 TOML
   start=$(date +%s.%N)
-  "$bin" run --quiet ${THREADS:+--threads "$THREADS"} --out "$dir" "$dir/case.toml" > "$dir/log.txt" 2>&1 || true
+  "$bin" run --quiet ${THREADS:+--threads "$THREADS"} "${resume[@]}" --out "$dir" "$dir/case.toml" >> "$dir/log.txt" 2>&1 || true
   end=$(date +%s.%N)
+  if [[ ${#resume[@]} -gt 0 ]]; then
+    grep -o 'resuming from .*' "$dir/log.txt" | tail -n 1 > "$dir/resumed" || true
+  fi
   python3 -c "print(f'{$end - $start:.1f}')" > "$dir/wall_seconds"
   echo "$name: $(tail -1 "$dir/log.txt") ($(cat "$dir/wall_seconds") s)"
 done

@@ -308,41 +308,51 @@ fn the_paper_spheroid_tumbling_period_against_cells() {
 
 /// An orbit started out of the flow-gradient plane (p0 = (0, 0.31, 0.95)): Jeffery's orbit
 /// constant C = tanθ √(cos²φ + r² sin²φ)/r, compared after one full turn of φ (the same φ, so
-/// the comparison does not depend on the aspect ratio used in C), drifts less than 10 % at
-/// 32 cells and `dt = "auto"` (ν_s Δt/h² = 4.6, set by the particle-coupling limit).
+/// the comparison does not depend on the aspect ratio used in C), drifts less than 5 % over
+/// one period at 48 cells, and less than at 32 cells, at `dt = "auto"` (ν_s Δt/h² = 4.6, set
+/// by the particle-coupling limit).
 ///
-/// The issue asks for 5 %; docs/verification.md has why 32 cells cannot honestly give it: as
-/// Δt → 0 the drift tends to +8 % (a spatial error, ≈ +5.5 % at 48 cells, first order in h),
-/// and the time error of the explicit coupling pulls the other way (measured here: +5.2 %;
-/// at the advective step, ν_s Δt/h² = 32, the orbit is lost). The bound guards against the
-/// latter and against a regression of the former.
+/// The box is 0.5 × 1 × 0.5 (x and z periodic, half the default lengths) so that 48 cells
+/// across the gap fit the CI budget (24 × 48 × 24 cells, about a minute and a half on 2
+/// cores). The periodic images change the period (confinement), not the drift: at 32 cells
+/// the full box and this one give the same drift to three digits (docs/verification.md). The
+/// drift is a spatial error of the lattice particle (b = 1.6 h at 32 cells) that falls with h;
+/// at the advective step (ν_s Δt/h² = 32) the orbit is lost, which the coupling limit prevents.
 #[test]
-fn the_orbit_constant_drifts_less_than_10_percent_over_a_period_at_32_cells() {
+fn the_orbit_constant_drifts_less_than_5_percent_over_a_period_at_48_cells() {
     let r = 2.5f64;
-    let spheroid = "a = 0.125\nb = 0.05\nposition = [0.5, 0.0, 0.5]\norientation = [0.0, 0.31, 0.95]\nmotion = \"fixed-center\"";
-    let toml = case("model = \"newtonian\"", 0.5, 32, 19.0, spheroid)
-        .replace("sample_every = 0.1", "sample_every = 0.02");
-    let (plan, _, rows) = run_case(&toml);
-    assert!(matches!(
-        plan.dt_choice,
-        shearflow_runner::DtChoice::Auto {
-            binding: shearflow_solver::Limit::ParticleCoupling,
-            ..
-        }
-    ));
+    let spheroid = "a = 0.125\nb = 0.05\nposition = [0.25, 0.0, 0.25]\norientation = [0.0, 0.31, 0.95]\nmotion = \"fixed-center\"";
     let c = |p: [f64; 3]| {
         let st = (p[0] * p[0] + p[1] * p[1]).sqrt();
         let phi = p[1].atan2(p[0]);
         (st / p[2]).abs() * (phi.cos().powi(2) + r * r * phi.sin().powi(2)).sqrt() / r
     };
-    let c0 = c([rows[0][5], rows[0][6], rows[0][7]]);
-    let after = turn(&rows, 2.0 * std::f64::consts::PI).map(|(t, p)| (t, c(p)));
-    let (period, c1) = after.expect("the spheroid completes an orbit within 19 time units");
-    let drift = (c1 / c0 - 1.0).abs();
-    println!(
-        "orbit constant: C = {c0:.4} at t = 0, {c1:.4} after one orbit (t = {period:.3}): drift {drift:.4}"
-    );
-    assert!(drift < 0.10, "C drifted by {drift}");
+    let drift_at = |cells: u32| {
+        let toml = format!(
+            "[domain]\nlx = 0.5\nlz = 0.5\n{}",
+            case("model = \"newtonian\"", 0.5, cells, 21.0, spheroid)
+        )
+        .replace("sample_every = 0.1", "sample_every = 0.02");
+        let (plan, _, rows) = run_case(&toml);
+        assert!(matches!(
+            plan.dt_choice,
+            shearflow_runner::DtChoice::Auto {
+                binding: shearflow_solver::Limit::ParticleCoupling,
+                ..
+            }
+        ));
+        let c0 = c([rows[0][5], rows[0][6], rows[0][7]]);
+        let after = turn(&rows, 2.0 * std::f64::consts::PI).map(|(t, p)| (t, c(p)));
+        let (period, c1) = after.expect("the spheroid completes an orbit within 21 time units");
+        let drift = (c1 / c0 - 1.0).abs();
+        println!(
+            "{cells} cells: C = {c0:.4} at t = 0, {c1:.4} after one orbit (t = {period:.3}): drift {drift:.4}"
+        );
+        drift
+    };
+    let (coarse, fine) = (drift_at(32), drift_at(48));
+    assert!(fine < 0.05, "C drifted by {fine} at 48 cells");
+    assert!(fine < coarse, "the drift grew with the grid: {coarse} -> {fine}");
 }
 
 /// The particle-coupling limit ν_s Δt/h² ≤ 10 holds only where there are particles: `auto`
