@@ -12,7 +12,8 @@
 # an unfinished one with checkpoints (a run killed, e.g. at the end of a session) is resumed
 # from its newest checkpoint (bit-identical to an uninterrupted run). The wall time of a
 # resumed run is that of its last segment; the file `resumed` records from which
-# checkpoint (step, t).
+# checkpoint (step, t). Queues may run side by side over the same list: a run being computed
+# by one (DIR/.lock held) is skipped by the others.
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 root="$(dirname "$here")"
@@ -33,8 +34,14 @@ mkdir -p "$here/runs"
 for de in "${des[@]}"; do
   name="$set_name-$cells-de$de"
   dir="$here/runs/$name"
+  mkdir -p "$dir"
+  # one process per run: several queues may share a list (the lock goes with the process)
+  exec {lock}> "$dir/.lock"
+  if ! flock -n "$lock"; then
+    echo "$name: running in another queue"; exec {lock}>&-; continue
+  fi
   if [[ -f "$dir/provenance.json" ]]; then
-    echo "$name: done already"; continue
+    echo "$name: done already"; exec {lock}>&-; continue
   fi
   if [[ "$de" == "0" ]]; then
     fluid='model = "newtonian"'
@@ -48,7 +55,6 @@ eta_r = 0.091"
   if compgen -G "$dir/checkpoints/*" > /dev/null; then
     resume=(--resume)
   fi
-  mkdir -p "$dir"
   cat > "$dir/case.toml" <<TOML
 name = "$name"
 [flow]
@@ -76,4 +82,5 @@ TOML
   fi
   python3 -c "print(f'{$end - $start:.1f}')" > "$dir/wall_seconds"
   echo "$name: $(tail -1 "$dir/log.txt") ($(cat "$dir/wall_seconds") s)"
+  exec {lock}>&-
 done
