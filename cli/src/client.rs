@@ -9,7 +9,9 @@ use clap::Args;
 use futures_util::StreamExt;
 use indicatif::{ProgressBar, ProgressStyle};
 use shearflow_api::Case;
-use shearflow_protocol::{ProblemDetails, RunEvent, RunList, RunState, RunView, SseParser};
+use shearflow_protocol::{
+    CheckpointEvent, LogEvent, ProblemDetails, RunEvent, RunList, RunState, RunView, SseParser,
+};
 
 #[derive(Args, Debug)]
 pub(crate) struct ServerArgs {
@@ -215,6 +217,8 @@ async fn follow(client: &Client, run_id: i64, json: bool) -> Result<ExitCode> {
     bar.set_message(format!("run {run_id}"));
     let mut last: Option<i64> = None;
     let mut failures = 0u32;
+    // The state of the `end` event last received, if nothing came after it.
+    let mut ended: Option<RunState> = None;
     loop {
         let mut req = client.req(reqwest::Method::GET, &format!("/v1/runs/{run_id}/events"));
         if let Some(id) = last {
@@ -244,9 +248,11 @@ async fn follow(client: &Client, run_id: i64, json: bool) -> Result<ExitCode> {
                 if let Some(seq) = message.seq() {
                     last = Some(seq);
                 }
-                let Ok(event) = message.run_event() else {
+                // Events of kinds this build does not know are skipped (newer servers).
+                let Ok(event) = LogEvent::from_parts(&message.event, &message.data) else {
                     continue;
                 };
+                ended = None;
                 if json {
                     println!(
                         "{{\"id\":{},\"event\":\"{}\",\"data\":{}}}",
@@ -255,6 +261,13 @@ async fn follow(client: &Client, run_id: i64, json: bool) -> Result<ExitCode> {
                         message.data
                     );
                 }
+                let event = match event {
+                    LogEvent::Run(e) => e,
+                    LogEvent::Checkpoint(c) => {
+                        say(&bar, json, &checkpoint_line(run_id, &c));
+                        continue;
+                    }
+                };
                 match event {
                     RunEvent::Progress(s) => {
                         bar.set_position(((s.t / t_end).clamp(0.0, 1.0) * 1000.0) as u64);
@@ -264,31 +277,75 @@ async fn follow(client: &Client, run_id: i64, json: bool) -> Result<ExitCode> {
                         ));
                     }
                     RunEvent::State(change) => {
-                        bar.println(format!(
-                            "run {run_id}: {} ({}, attempt {})",
-                            change.to.as_str(),
-                            change.reason,
-                            change.attempt
-                        ));
+                        say(
+                            &bar,
+                            json,
+                            &format!(
+                                "run {run_id}: {} ({}, attempt {})",
+                                change.to.as_str(),
+                                change.reason,
+                                change.attempt
+                            ),
+                        );
                     }
                     RunEvent::CancelRequested(_) => {
-                        bar.println(format!("run {run_id}: cancel requested"))
+                        say(&bar, json, &format!("run {run_id}: cancel requested"))
                     }
-                    RunEvent::Artifact(a) => bar.println(format!(
-                        "run {run_id}: stored {} ({} bytes, {})",
-                        a.name, a.bytes, a.blake3
-                    )),
+                    RunEvent::Artifact(a) => say(
+                        &bar,
+                        json,
+                        &format!(
+                            "run {run_id}: stored {} ({} bytes, {})",
+                            a.name, a.bytes, a.blake3
+                        ),
+                    ),
+                    // Not necessarily the last: a resumed run's log goes on after the end of
+                    // the attempt it resumes, and the server then keeps the stream open.
                     RunEvent::End(end) => {
-                        bar.finish_and_clear();
                         let outcome = serde_json::to_string(&end.outcome)?;
-                        eprintln!("run {run_id} {}: {outcome}", end.state.as_str());
-                        return Ok(exit_for(end.state));
+                        say(
+                            &bar,
+                            json,
+                            &format!("run {run_id} {}: {outcome}", end.state.as_str()),
+                        );
+                        ended = Some(end.state);
                     }
                 }
             }
         }
+        // The server closes the stream after an `end` event with nothing after it.
+        if let Some(state) = ended {
+            bar.finish_and_clear();
+            return Ok(exit_for(state));
+        }
         // The stream ended without the end event: reconnect after the last id seen.
         tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+/// One line of `watch` on stderr, above the bar (not in `--json` mode, which prints every
+/// event on stdout). `ProgressBar::println` would drop it when stderr is not a terminal.
+fn say(bar: &ProgressBar, json: bool, line: &str) {
+    if !json {
+        bar.suspend(|| eprintln!("{line}"));
+    }
+}
+
+/// The line `watch` prints for a checkpoint event.
+fn checkpoint_line(run_id: i64, event: &CheckpointEvent) -> String {
+    match event {
+        CheckpointEvent::Checkpoint(c) => format!(
+            "run {run_id}: checkpoint {} (step {}, t = {}, {} bytes, attempt {})",
+            c.name, c.step, c.t, c.bytes, c.attempt
+        ),
+        CheckpointEvent::CheckpointSkipped(s) => format!(
+            "run {run_id}: skipped checkpoint {} (step {}, attempt {}): {}",
+            s.name, s.step, s.attempt, s.reason
+        ),
+        CheckpointEvent::Restored(r) => format!(
+            "run {run_id}: attempt {} resumed from {} (step {}, t = {})",
+            r.attempt, r.checkpoint.name, r.checkpoint.step, r.checkpoint.t
+        ),
     }
 }
 

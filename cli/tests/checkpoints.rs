@@ -426,6 +426,52 @@ async fn a_cancelled_run_resumes_from_its_checkpoint_with_provenance_and_bundle(
     );
     assert_eq!(up.series(id).await, reference);
 
+    // `shearflow watch` replays the whole log of a finished run, checkpoints included, in
+    // both modes, and exits with the run's outcome (0: succeeded).
+    let watch = |json: bool| {
+        let mut cmd = Command::new(BIN);
+        cmd.args(["watch", &id.to_string(), "--server", &up.url])
+            .env_remove("SHEARFLOW_TOKEN");
+        if json {
+            cmd.arg("--json");
+        }
+        cmd.output().expect("running shearflow watch")
+    };
+    let text = watch(false);
+    assert!(text.status.success(), "{text:?}");
+    let lines = String::from_utf8(text.stderr).unwrap();
+    let checkpoint_lines = lines.lines().filter(|l| l.contains(": checkpoint ckpt-"));
+    assert!(checkpoint_lines.count() >= 2, "{lines}");
+    assert!(
+        lines.contains(&format!(
+            "attempt 2 resumed from {} (step {stopped_at}",
+            newest.name
+        )),
+        "{lines}"
+    );
+    assert!(lines.contains(&format!("run {id}: cancelled")), "{lines}");
+    assert!(lines.contains(&format!("run {id} succeeded: ")), "{lines}");
+    let json = watch(true);
+    assert!(json.status.success(), "{json:?}");
+    let events: Vec<serde_json::Value> = String::from_utf8(json.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let kinds: Vec<&str> = events
+        .iter()
+        .map(|e| e["event"].as_str().unwrap())
+        .collect();
+    for kind in ["state", "progress", "checkpoint", "restored", "end"] {
+        assert!(kinds.contains(&kind), "{kind} in {kinds:?}");
+    }
+    assert_eq!(*kinds.last().unwrap(), "end");
+    let ids: Vec<i64> = events.iter().map(|e| e["id"].as_i64().unwrap()).collect();
+    assert!(
+        ids.windows(2).all(|w| w[1] == w[0] + 1),
+        "ids in order, no gap"
+    );
+
     // Provenance: per attempt, captured by the platform; every hash matches what is served.
     let prov: serde_json::Value = up
         .req(reqwest::Method::GET, &format!("/v1/runs/{id}/provenance"))

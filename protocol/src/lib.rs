@@ -333,7 +333,8 @@ pub enum RunEvent {
     CancelRequested(CancelRequested),
     /// An artifact was stored.
     Artifact(ArtifactStored),
-    /// The run reached a terminal state: the last event of the stream.
+    /// The run reached a terminal state: the last event of the stream, unless the run is
+    /// resumed later (its next attempt's events then follow in the same log and stream).
     End(RunEnded),
 }
 

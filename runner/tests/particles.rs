@@ -314,8 +314,9 @@ fn the_paper_spheroid_tumbling_period_against_cells() {
 ///
 /// The box is 0.5 × 1 × 0.5 (x and z periodic, half the default lengths) so that 48 cells
 /// across the gap fit the CI budget (24 × 48 × 24 cells, about a minute and a half on 2
-/// cores). The periodic images change the period (confinement), not the drift: at 32 cells
-/// the full box and this one give the same drift to three digits (docs/verification.md). The
+/// cores). The periodic images change the period (confinement) much more than the drift: the
+/// full box gives +5.2 % at 32 cells (the same) and +4.3 % at 48 (+3.9 % here;
+/// docs/verification.md). The
 /// drift is a spatial error of the lattice particle (b = 1.6 h at 32 cells) that falls with h;
 /// at the advective step (ν_s Δt/h² = 32) the orbit is lost, which the coupling limit prevents.
 #[test]
@@ -352,7 +353,10 @@ fn the_orbit_constant_drifts_less_than_5_percent_over_a_period_at_48_cells() {
     };
     let (coarse, fine) = (drift_at(32), drift_at(48));
     assert!(fine < 0.05, "C drifted by {fine} at 48 cells");
-    assert!(fine < coarse, "the drift grew with the grid: {coarse} -> {fine}");
+    assert!(
+        fine < coarse,
+        "the drift grew with the grid: {coarse} -> {fine}"
+    );
 }
 
 /// The particle-coupling limit ν_s Δt/h² ≤ 10 holds only where there are particles: `auto`
