@@ -60,6 +60,9 @@ def classify(rows, t_end):
     tail = [r for r in rows if r["t"] >= t_end * 2.0 / 3.0]
     pz = [abs(r["pz"]) for r in tail]
     amp = max(pz) - min(pz)
+    middle = [abs(r["pz"]) for r in rows if t_end / 3.0 <= r["t"] < t_end * 2.0 / 3.0]
+    # the swing's trend: last third's p_z range over the middle third's (< 1: decaying)
+    trend = amp / (max(middle) - min(middle)) if middle and max(middle) > min(middle) else float("nan")
     mean_pz = sum(pz) / len(pz)
     mean_px = sum(abs(r["px"]) for r in tail) / len(tail)
     mean_py = sum(abs(r["py"]) for r in tail) / len(tail)
@@ -76,8 +79,11 @@ def classify(rows, t_end):
                 ups.append(a["t"] + (b["t"] - a["t"]) * (-fa) / (fb - fa))
         # p_z passes its mean twice per half turn of the axis; a full orbit is two rises
         period = (ups[-1] - ups[0]) / (len(ups) - 1) * 2 if len(ups) >= 2 else float("nan")
+    if mode == "kayaking" and trend < 0.8:
+        mode = "kayaking, decaying"
     return {
         "mode": mode,
+        "trend": trend,
         "amp_pz": amp,
         "mean_pz": mean_pz,
         "mean_px": mean_px,
@@ -92,6 +98,9 @@ def main():
     data = []
     for run in runs:
         m = meta(run)
+        if m["outcome"] != "completed":
+            print(f"skipped {run.name}: {m['outcome']} at t = {m['t']:g} (run.sh resumes it)")
+            continue
         rows = load(run)
         m["rows"] = rows
         if m["set"].startswith("fig3"):
@@ -188,7 +197,7 @@ def main():
 
     # ---- tables
     keys = ["set", "cells", "de", "outcome", "t", "steps", "dt", "binding", "threads", "wall",
-            "mode", "amp_pz", "mean_pz", "mean_px", "mean_py", "period",
+            "mode", "amp_pz", "trend", "mean_pz", "mean_px", "mean_py", "period",
             "y_end", "y_max", "px_end", "py_end", "pz_end"]
     with open(OUT / "summary.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -198,15 +207,15 @@ def main():
     cpu = {d["cpu"] for d in data}
     print(f"machines: {', '.join(sorted(cpu))}\n")
     if fig3 or p0:
-        print("| set | cells | De | mode (last third) | p_z amplitude | mean \\|p_z\\| | mean \\|p_x\\| | mean \\|p_y\\| | period | dt (binding) | steps | wall s (threads) |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+        print("| set | cells | De | mode (last third) | p_z amplitude | amplitude / previous third's | mean \\|p_z\\| | mean \\|p_x\\| | mean \\|p_y\\| | period | dt (binding) | steps | wall s (threads) |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for d in sorted(fig3 + p0, key=lambda d: (d["set"], d["cells"], d["de"])):
-            print(f"| {d['set']} | {d['cells']} | {d['de']:g} | {d['mode']} | {d['amp_pz']:.3f} | {d['mean_pz']:.3f} | "
+            print(f"| {d['set']} | {d['cells']} | {d['de']:g} | {d['mode']} | {d['amp_pz']:.3f} | {d['trend']:.2f} | {d['mean_pz']:.3f} | "
                   f"{d['mean_px']:.3f} | {d['mean_py']:.3f} | {fmt(d['period'])} | {d['dt']:.3g} ({d['binding']}) | "
                   f"{d['steps']} | {wall_cell(d)} |")
         for cells in grids:
             ds = sorted((d for d in fig3 if d["cells"] == cells), key=lambda d: d["de"])
-            kay = [d["de"] for d in ds if d["mode"] == "kayaking" and d["de"] > 0]
+            kay = [d["de"] for d in ds if d["mode"].startswith("kayaking") and d["de"] > 0]
             st = [d["de"] for d in ds if d["mode"] == "steady"]
             lo = max(kay) if kay else None
             hi = min((s for s in st if lo is None or s > lo), default=None)

@@ -8,8 +8,8 @@
 #
 # Outputs go to validation/runs/<set>-<cells>-de<DE>/ (ignored by git); validation/analyze.py
 # turns them into the tables and plots of docs/validation.md. THREADS (default: all cores)
-# and T_END override the defaults; a finished run (provenance.json present) is skipped, and
-# an unfinished one with checkpoints (a run killed, e.g. at the end of a session) is resumed
+# and T_END override the defaults; a finished run (provenance.json with outcome `completed`)
+# is skipped, and an unfinished one with checkpoints (a run interrupted or killed) is resumed
 # from its newest checkpoint (bit-identical to an uninterrupted run). The wall time of a
 # resumed run is that of its last segment; the file `resumed` records from which
 # checkpoint (step, t). Queues may run side by side over the same list: a run being computed
@@ -40,7 +40,9 @@ for de in "${des[@]}"; do
   if ! flock -n "$lock"; then
     echo "$name: running in another queue"; exec {lock}>&-; continue
   fi
-  if [[ -f "$dir/provenance.json" ]]; then
+  # done: a provenance.json whose outcome is `completed` (an interrupted run writes one too)
+  if [[ -f "$dir/provenance.json" ]] && python3 -c 'import json, sys
+sys.exit(json.load(open(sys.argv[1]))["outcome"]["outcome"] != "completed")' "$dir/provenance.json"; then
     echo "$name: done already"; exec {lock}>&-; continue
   fi
   if [[ "$de" == "0" ]]; then
