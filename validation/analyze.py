@@ -79,11 +79,14 @@ def classify(rows, t_end):
                 ups.append(a["t"] + (b["t"] - a["t"]) * (-fa) / (fb - fa))
         # p_z passes its mean twice per half turn of the axis; a full orbit is two rises
         period = (ups[-1] - ups[0]) / (len(ups) - 1) * 2 if len(ups) >= 2 else float("nan")
+    # e-folding time of the swing, if it decays: (t_end / 3) / ln(1 / trend)
+    decay = (t_end / 3.0) / math.log(1.0 / trend) if 0.0 < trend < 1.0 else float("nan")
     if mode == "kayaking" and trend < 0.8:
         mode = "kayaking, decaying"
     return {
         "mode": mode,
         "trend": trend,
+        "decay": decay,
         "amp_pz": amp,
         "mean_pz": mean_pz,
         "mean_px": mean_px,
@@ -197,7 +200,7 @@ def main():
 
     # ---- tables
     keys = ["set", "cells", "de", "outcome", "t", "steps", "dt", "binding", "threads", "wall",
-            "mode", "amp_pz", "trend", "mean_pz", "mean_px", "mean_py", "period",
+            "mode", "amp_pz", "trend", "decay", "mean_pz", "mean_px", "mean_py", "period",
             "y_end", "y_max", "px_end", "py_end", "pz_end"]
     with open(OUT / "summary.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -207,10 +210,10 @@ def main():
     cpu = {d["cpu"] for d in data}
     print(f"machines: {', '.join(sorted(cpu))}\n")
     if fig3 or p0:
-        print("| set | cells | De | mode (last third) | p_z amplitude | amplitude / previous third's | mean \\|p_z\\| | mean \\|p_x\\| | mean \\|p_y\\| | period | dt (binding) | steps | wall s (threads) |")
+        print("| set | cells | De | mode (last third) | p_z amplitude | amplitude / previous third's (decay time) | mean \\|p_z\\| | mean \\|p_x\\| | mean \\|p_y\\| | period | dt (binding) | steps | wall s (threads) |")
         print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for d in sorted(fig3 + p0, key=lambda d: (d["set"], d["cells"], d["de"])):
-            print(f"| {d['set']} | {d['cells']} | {d['de']:g} | {d['mode']} | {d['amp_pz']:.3f} | {d['trend']:.2f} | {d['mean_pz']:.3f} | "
+            print(f"| {d['set']} | {d['cells']} | {d['de']:g} | {d['mode']} | {d['amp_pz']:.3f} | {d['trend']:.2f} ({fmt_decay(d)}) | {d['mean_pz']:.3f} | "
                   f"{d['mean_px']:.3f} | {d['mean_py']:.3f} | {fmt(d['period'])} | {d['dt']:.3g} ({d['binding']}) | "
                   f"{d['steps']} | {wall_cell(d)} |")
         for cells in grids:
@@ -227,6 +230,12 @@ def main():
             print(f"| {d['cells']} | {d['de']:g} | {d['y_end']:.4f} | {d['y_max']:.4f} | "
                   f"({d['px_end']:.3f}, {d['py_end']:.3f}, {d['pz_end']:.3f}) | {d['dt']:.3g} ({d['binding']}) | "
                   f"{d['steps']} | {wall_cell(d)} |")
+
+
+def fmt_decay(d):
+    if d["mode"] == "steady" or math.isnan(d["decay"]):
+        return "–"
+    return f"{d['decay']:.0f}"
 
 
 def wall_cell(d):
