@@ -239,7 +239,8 @@ def fmt_decay(d):
 
 
 def wall_cell(d):
-    resumed = f", last segment: {d['resumed']}" if d["resumed"] else ""
+    m = re.search(r"t = ([0-9.]+)", d["resumed"])
+    resumed = f", the segment after t = {float(m.group(1)):.1f}" if m else ""
     return f"{d['wall']:.0f} ({d['threads']}{resumed})"
 
 
