@@ -559,12 +559,12 @@ mod tests {
     /// A dry particle (no fluid: its hydrodynamic prediction is its own motion) stepped with
     /// the model's kinematics; returns the smallest wall gap seen and the final state.
     fn dry_run(
+        contact: &WallContact,
         shape: &Spheroid,
         start: (Vec3, Vec3, RigidMotion),
         dt: f64,
         steps: usize,
     ) -> (f64, ParticleState) {
-        let contact = WallContact::default();
         let (position, axis, motion) = start;
         let mut s = ParticleState {
             position,
@@ -577,7 +577,7 @@ mod tests {
         for _ in 0..steps {
             let body = RigidBody::analytic(shape, &s.orientation).unwrap();
             let impulse = wall_impulse(
-                &contact,
+                contact,
                 shape,
                 (&body, 1.0),
                 (s.position, s.orientation),
@@ -621,7 +621,13 @@ mod tests {
             velocity: [0.0, -0.2, 0.0],
             omega: [0.0; 3],
         };
-        let (min_gap, end) = dry_run(&shape, (start, axis, thrown), dt, 400);
+        let (min_gap, end) = dry_run(
+            &WallContact::default(),
+            &shape,
+            (start, axis, thrown),
+            dt,
+            400,
+        );
         assert!(min_gap > 0.5 * H, "came within {min_gap:.3e} of the wall");
         assert!(
             end.motion.velocity[0] < 0.0,
@@ -644,36 +650,13 @@ mod tests {
             friction: 0.0,
             ..WallContact::default()
         };
-        let mut s = ParticleState {
-            position: start,
-            orientation: Quaternion::from_axis([1.0, 0.0, 0.0]).unwrap(),
-            motion: thrown,
-            multiplier: Vec::new(),
-            wall_springs: [[0.0; 3]; 2],
-        };
-        let dt = 1e-3;
-        let mut min_gap = f64::INFINITY;
-        for _ in 0..2000 {
-            let body = RigidBody::analytic(&shape, &s.orientation).unwrap();
-            let impulse = wall_impulse(
-                &contact,
-                &shape,
-                (&body, 1.0),
-                (s.position, s.orientation),
-                &mut s.wall_springs,
-                s.motion,
-                dt,
-                H,
-                1.0,
-            );
-            let next = add_impulse(&body, s.motion, impulse);
-            s.position = add(
-                s.position,
-                scale(0.5 * dt, add(s.motion.velocity, next.velocity)),
-            );
-            s.motion = next;
-            min_gap = min_gap.min(s.position[1] + 0.5 - 0.1);
-        }
+        let (min_gap, s) = dry_run(
+            &contact,
+            &shape,
+            (start, [1.0, 0.0, 0.0], thrown),
+            1e-3,
+            2000,
+        );
         let gap = s.position[1] + 0.5 - 0.1;
         assert!(min_gap > 0.5 * H, "came within {min_gap:.3e}");
         assert!(gap > H, "still in contact at gap {gap:.4e}: {:?}", s.motion);
@@ -694,6 +677,7 @@ mod tests {
         let shape = Spheroid::new(0.1, 0.1).unwrap();
         let start = [0.5, -0.5 + 0.1 + 0.5 * H, 0.5];
         let (_, end) = dry_run(
+            &WallContact::default(),
             &shape,
             (start, [1.0, 0.0, 0.0], RigidMotion::default()),
             1e-4,
