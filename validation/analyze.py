@@ -3,8 +3,18 @@
 
     validation/.venv/bin/python validation/analyze.py     (validation/setup.sh makes the venv)
 
-Reads validation/runs/*/particles.csv, writes docs/validation/*.png, the per-run summary
-docs/validation/summary.csv and prints the markdown tables pasted into docs/validation.md.
+First archives every completed run of validation/runs/ (ignored by git: hundreds of MB of
+checkpoints) into validation/results/ (committed): <run>.csv, the particle's t, x, y, z, p
+at every sample (7 significant digits), and <run>.json, the run's metadata. Then works from
+the archive only, so that a fresh checkout reproduces every table and plot. Writes
+docs/validation/*.png, the per-run summary docs/validation/summary.csv and prints the
+markdown tables pasted into docs/validation.md.
+
+Runs of 2026-12-13/14 were made before the archive existed and their series were lost with
+that machine: their rows of summary.csv are kept as they were (column `series` = lost) and
+the combined figures that show them (fig3a-pz-vs-t.png, fig3-p0-independence.png,
+fig4-yp-vs-t.png, fig5-p-vs-t.png) are left as committed; archived runs get one figure per
+grid (suffix -<cells>) and enter the De plot and the tables.
 """
 import csv
 import json
@@ -14,46 +24,17 @@ import re
 
 import matplotlib
 
+from archive import ARCHIVE, RUNS, RUN_NAME, archive, load
+
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
-RUNS = HERE / "runs"
 OUT = HERE.parent / "docs" / "validation"
 # p_z amplitude (max - min over the last third) below which an orientation counts as steady
 STEADY_AMPLITUDE = 0.02
 # a Fig. 3 run shorter than this is plotted but not classified (the paper's runs reach 200+)
 MIN_CLASSIFY_T = 150.0
-
-
-def load(run):
-    rows = []
-    with open(run / "particles.csv") as f:
-        r = csv.DictReader(f)
-        for row in r:
-            rows.append({k: float(v) for k, v in row.items()})
-    return rows
-
-
-def meta(run):
-    m = re.match(r"(fig3-p0|fig3|fig45)-(\d+)-de([0-9.]+)$", run.name)
-    prov = json.loads((run / "provenance.json").read_text())
-    wall = float((run / "wall_seconds").read_text()) if (run / "wall_seconds").exists() else prov["wall_seconds"]
-    return {
-        "set": m.group(1),
-        "cells": int(m.group(2)),
-        "de": float(m.group(3)),
-        "outcome": prov["outcome"]["outcome"],
-        "t": prov["t"],
-        "steps": prov["steps"],
-        "dt": prov["plan"]["model"]["dt"],
-        "binding": prov["plan"]["dt_choice"].get("binding", "fixed"),
-        "threads": prov["threads"],
-        "cpu": prov["host"]["cpu_model"],
-        "wall": wall,
-        # a run resumed from a checkpoint: its wall time is that of the last segment only
-        "resumed": (run / "resumed").read_text().strip() if (run / "resumed").exists() else "",
-    }
 
 
 def classify(rows, t_end):
@@ -95,17 +76,51 @@ def classify(rows, t_end):
     }
 
 
+SUMMARY_KEYS = ["set", "cells", "de", "outcome", "t", "steps", "dt", "binding", "threads", "wall",
+                "mode", "amp_pz", "trend", "decay", "mean_pz", "mean_px", "mean_py", "period",
+                "y_end", "y_max", "px_end", "py_end", "pz_end", "resumed_t", "series"]
+
+
+def run_name(d):
+    return f"{d['set']}-{d['cells']}-de{d['de']:g}"
+
+
+def lost_rows(archived):
+    """Rows of the committed summary.csv whose series were never archived (kept as they are)."""
+    path = OUT / "summary.csv"
+    if not path.exists():
+        return []
+    rows = []
+    with open(path) as f:
+        for row in csv.DictReader(f):
+            if row.get("series", "lost") == "archived":
+                continue
+            d = {k: row.get(k, "") for k in SUMMARY_KEYS}
+            d["cells"], d["de"], d["series"] = int(d["cells"]), float(d["de"]), "lost"
+            if run_name(d) in archived:
+                continue
+            for k in ("t", "dt", "wall", "amp_pz", "trend", "decay", "mean_pz", "mean_px", "mean_py", "period",
+                      "y_end", "y_max", "px_end", "py_end", "pz_end", "resumed_t"):
+                d[k] = float(d[k]) if d[k] != "" else float("nan")
+            d["steps"], d["threads"] = int(d["steps"]), int(d["threads"])
+            rows.append(d)
+    return rows
+
+
 def main():
     OUT.mkdir(parents=True, exist_ok=True)
-    runs = sorted(p for p in RUNS.iterdir() if (p / "provenance.json").exists())
+    if RUNS.exists():
+        for run in sorted(p for p in RUNS.iterdir() if (p / "provenance.json").exists()):
+            if RUN_NAME.match(run.name):
+                archive(run)
     data = []
-    for run in runs:
-        m = meta(run)
-        if m["outcome"] != "completed":
-            print(f"skipped {run.name}: {m['outcome']} at t = {m['t']:g} (run.sh resumes it)")
-            continue
-        rows = load(run)
+    for js in sorted(ARCHIVE.glob("*.json")) if ARCHIVE.exists() else []:
+        m = json.loads(js.read_text())
+        rows = load(js.with_suffix(".csv"))
         m["rows"] = rows
+        m["series"] = "archived"
+        r = re.search(r"t = ([0-9.]+)", m.get("resumed", ""))
+        m["resumed_t"] = float(r.group(1)) if r else float("nan")
         if m["set"].startswith("fig3"):
             m.update(classify(rows, m["t"]))
             if m["t"] < MIN_CLASSIFY_T:
@@ -118,27 +133,32 @@ def main():
                 "y_max": max(abs(r["y"]) for r in rows),
             })
         data.append(m)
+    archived = {run_name(d) for d in data}
+    lost = lost_rows(archived)
+    everything = sorted(data + lost, key=lambda d: (d["set"], d["cells"], d["de"]))
 
-    # ---- Fig. 3: p_z(t) per De, one panel per grid
+    # ---- Fig. 3: p_z(t) per De, one figure per grid (archived series only)
     fig3 = [d for d in data if d["set"] == "fig3"]
-    grids = sorted({d["cells"] for d in fig3})
-    if fig3:
-        fig, axes = plt.subplots(len(grids), 1, figsize=(8, 3.2 * len(grids)), squeeze=False)
-        for ax, cells in zip(axes[:, 0], grids):
-            for d in sorted((d for d in fig3 if d["cells"] == cells), key=lambda d: d["de"]):
-                ax.plot([r["t"] for r in d["rows"]], [abs(r["pz"]) for r in d["rows"]],
-                        lw=0.8, label=f"De = {d['de']:g}")
-            ax.set_xlabel("t (1/shear rate)")
-            ax.set_ylabel("|p_z|")
-            ax.set_title(f"mid-plane spheroid, centre fixed, p0 = (0, 0.31, 0.95), {cells} cells")
-            ax.legend(fontsize=7, ncol=4)
+    for cells in sorted({d["cells"] for d in fig3}):
+        fig, ax = plt.subplots(figsize=(8, 3.4))
+        for d in sorted((d for d in fig3 if d["cells"] == cells), key=lambda d: d["de"]):
+            ax.plot([r["t"] for r in d["rows"]], [abs(r["pz"]) for r in d["rows"]],
+                    lw=0.8, label=f"De = {d['de']:g}")
+        ax.set_xlabel("t (1/shear rate)")
+        ax.set_ylabel("|p_z|")
+        ax.set_title(f"mid-plane spheroid, centre fixed, p0 = (0, 0.31, 0.95), {cells} cells")
+        ax.legend(fontsize=7, ncol=4)
         fig.tight_layout()
-        fig.savefig(OUT / "fig3a-pz-vs-t.png", dpi=110)
+        fig.savefig(OUT / f"fig3a-pz-vs-t-{cells}.png", dpi=110)
         plt.close(fig)
 
+    # ---- time-averaged |p_z| against De: from the summary, so every run of every grid
+    f3all = [d for d in everything if d["set"] == "fig3"]
+    grids = sorted({d["cells"] for d in f3all})
+    if f3all:
         fig, ax = plt.subplots(figsize=(6, 4))
         for cells in grids:
-            ds = sorted((d for d in fig3 if d["cells"] == cells and not d["mode"].startswith("too short")),
+            ds = sorted((d for d in f3all if d["cells"] == cells and not d["mode"].startswith("too short")),
                         key=lambda d: d["de"])
             if not ds:
                 continue
@@ -151,11 +171,11 @@ def main():
         fig.savefig(OUT / "fig3b-mean-pz-vs-de.png", dpi=110)
         plt.close(fig)
 
-    # ---- p0 independence
+    # ---- p0 independence, one figure per grid
     p0 = [d for d in data if d["set"] == "fig3-p0"]
-    if p0:
+    for cells in sorted({d["cells"] for d in p0}):
         fig, ax = plt.subplots(figsize=(8, 3.5))
-        for d in sorted(p0, key=lambda d: d["de"]):
+        for d in sorted((d for d in p0 if d["cells"] == cells), key=lambda d: d["de"]):
             twin = next((e for e in fig3 if e["cells"] == d["cells"] and e["de"] == d["de"]), None)
             line, = ax.plot([r["t"] for r in d["rows"]], [abs(r["pz"]) for r in d["rows"]],
                             lw=0.8, label=f"De = {d['de']:g}, p0 = (0, 0.95, 0.31)")
@@ -164,29 +184,28 @@ def main():
                         lw=0.8, ls="--", color=line.get_color(), label=f"De = {d['de']:g}, p0 = (0, 0.31, 0.95)")
         ax.set_xlabel("t")
         ax.set_ylabel("|p_z|")
-        ax.set_title(f"terminal state against the initial orientation ({p0[0]['cells']} cells)")
+        ax.set_title(f"terminal state against the initial orientation ({cells} cells)")
         ax.legend(fontsize=7)
         fig.tight_layout()
-        fig.savefig(OUT / "fig3-p0-independence.png", dpi=110)
+        fig.savefig(OUT / f"fig3-p0-independence-{cells}.png", dpi=110)
         plt.close(fig)
 
-    # ---- Figs. 4-5
+    # ---- Figs. 4-5, one pair per grid
     f45 = [d for d in data if d["set"] == "fig45"]
-    if f45:
+    for cells in sorted({d["cells"] for d in f45}):
+        ds = sorted((d for d in f45 if d["cells"] == cells), key=lambda d: d["de"])
         fig, ax = plt.subplots(figsize=(7, 3.5))
-        for d in sorted(f45, key=lambda d: (d["cells"], d["de"])):
-            ax.plot([r["t"] for r in d["rows"]], [r["y"] for r in d["rows"]],
-                    lw=1, label=f"De = {d['de']:g}, {d['cells']} cells")
+        for d in ds:
+            ax.plot([r["t"] for r in d["rows"]], [r["y"] for r in d["rows"]], lw=1, label=f"De = {d['de']:g}")
         ax.axhline(0.5, color="k", lw=0.6)
         ax.set_xlabel("t")
         ax.set_ylabel("y_p")
-        ax.set_title("free spheroid from (0.5, 0.2, 0.5), p0 = (0, 0.31, 0.95) (paper Fig. 4)")
+        ax.set_title(f"free spheroid from (0.5, 0.2, 0.5), p0 = (0, 0.31, 0.95), {cells} cells (paper Fig. 4)")
         ax.legend(fontsize=7)
         fig.tight_layout()
-        fig.savefig(OUT / "fig4-yp-vs-t.png", dpi=110)
+        fig.savefig(OUT / f"fig4-yp-vs-t-{cells}.png", dpi=110)
         plt.close(fig)
 
-        ds = sorted(f45, key=lambda d: (d["cells"], d["de"]))
         fig, axes = plt.subplots(len(ds), 1, figsize=(7, 2.6 * len(ds)), squeeze=False)
         for ax, d in zip(axes[:, 0], ds):
             for k in ("px", "py", "pz"):
@@ -195,38 +214,37 @@ def main():
             ax.set_xlabel("t")
             ax.legend(fontsize=7, ncol=3)
         fig.tight_layout()
-        fig.savefig(OUT / "fig5-p-vs-t.png", dpi=110)
+        fig.savefig(OUT / f"fig5-p-vs-t-{cells}.png", dpi=110)
         plt.close(fig)
 
-    # ---- tables
-    keys = ["set", "cells", "de", "outcome", "t", "steps", "dt", "binding", "threads", "wall",
-            "mode", "amp_pz", "trend", "decay", "mean_pz", "mean_px", "mean_py", "period",
-            "y_end", "y_max", "px_end", "py_end", "pz_end"]
+    # ---- tables (every run: archived and lost-series rows)
     with open(OUT / "summary.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(keys)
-        for d in data:
-            w.writerow([fmt(d.get(k, "")) for k in keys])
+        w.writerow(SUMMARY_KEYS)
+        for d in everything:
+            w.writerow([fmt(d.get(k, "")) for k in SUMMARY_KEYS])
     cpu = {d["cpu"] for d in data}
-    print(f"machines: {', '.join(sorted(cpu))}\n")
-    if fig3 or p0:
+    print(f"machines of the archived runs: {', '.join(sorted(cpu))}\n")
+    f3 = [d for d in everything if d["set"].startswith("fig3")]
+    if f3:
         print("| set | cells | De | mode (last third) | p_z amplitude | amplitude / previous third's (decay time) | mean \\|p_z\\| | mean \\|p_x\\| | mean \\|p_y\\| | period | dt (binding) | steps | wall s (threads) |")
         print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-        for d in sorted(fig3 + p0, key=lambda d: (d["set"], d["cells"], d["de"])):
+        for d in f3:
             print(f"| {d['set']} | {d['cells']} | {d['de']:g} | {d['mode']} | {d['amp_pz']:.3f} | {d['trend']:.2f} ({fmt_decay(d)}) | {d['mean_pz']:.3f} | "
                   f"{d['mean_px']:.3f} | {d['mean_py']:.3f} | {fmt(d['period'])} | {d['dt']:.3g} ({d['binding']}) | "
                   f"{d['steps']} | {wall_cell(d)} |")
         for cells in grids:
-            ds = sorted((d for d in fig3 if d["cells"] == cells), key=lambda d: d["de"])
+            ds = sorted((d for d in f3all if d["cells"] == cells), key=lambda d: d["de"])
             kay = [d["de"] for d in ds if d["mode"].startswith("kayaking") and d["de"] > 0]
             st = [d["de"] for d in ds if d["mode"] == "steady"]
             lo = max(kay) if kay else None
             hi = min((s for s in st if lo is None or s > lo), default=None)
             print(f"\n{cells} cells: critical De bracket {lo} < De_c < {hi}")
-    if f45:
+    f45all = [d for d in everything if d["set"] == "fig45"]
+    if f45all:
         print("\n| cells | De | y_p at end | max \\|y_p\\| | p at end | dt (binding) | steps | wall s (threads) |")
         print("|---|---|---|---|---|---|---|---|")
-        for d in sorted(f45, key=lambda d: (d["cells"], d["de"])):
+        for d in f45all:
             print(f"| {d['cells']} | {d['de']:g} | {d['y_end']:.4f} | {d['y_max']:.4f} | "
                   f"({d['px_end']:.3f}, {d['py_end']:.3f}, {d['pz_end']:.3f}) | {d['dt']:.3g} ({d['binding']}) | "
                   f"{d['steps']} | {wall_cell(d)} |")
@@ -239,8 +257,8 @@ def fmt_decay(d):
 
 
 def wall_cell(d):
-    m = re.search(r"t = ([0-9.]+)", d["resumed"])
-    resumed = f", the segment after t = {float(m.group(1)):.1f}" if m else ""
+    # a resumed run's wall time is that of its last segment
+    resumed = "" if math.isnan(d["resumed_t"]) else f", the segment after t = {d['resumed_t']:.1f}"
     return f"{d['wall']:.0f} ({d['threads']}{resumed})"
 
 

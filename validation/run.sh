@@ -6,8 +6,10 @@
 #   validation/run.sh fig3-p0 CELLS [DE ...]   same, started from p0 = (0, 0.95, 0.31)
 #   validation/run.sh fig45 CELLS [DE ...]     free spheroid from (0.5, 0.2, 0.5) (Figs. 4-5)
 #
-# Outputs go to validation/runs/<set>-<cells>-de<DE>/ (ignored by git); validation/analyze.py
-# turns them into the tables and plots of docs/validation.md. THREADS (default: all cores)
+# Outputs go to validation/runs/<set>-<cells>-de<DE>/ (ignored by git: checkpoints, hundreds
+# of MB); a finished run's particle series and metadata are archived at once into
+# validation/results/ (committed, validation/archive.py), from which validation/analyze.py
+# makes the tables and plots of docs/validation.md. THREADS (default: all cores)
 # and T_END override the defaults; a finished run (provenance.json with outcome `completed`)
 # is skipped, and an unfinished one with checkpoints (a run interrupted or killed) is resumed
 # from its newest checkpoint (bit-identical to an uninterrupted run). The wall time of a
@@ -83,6 +85,7 @@ TOML
     grep -o 'resuming from .*' "$dir/log.txt" | tail -n 1 > "$dir/resumed" || true
   fi
   python3 -c "print(f'{$end - $start:.1f}')" > "$dir/wall_seconds"
+  python3 "$here/archive.py" "$dir" || true
   echo "$name: $(tail -1 "$dir/log.txt") ($(cat "$dir/wall_seconds") s)"
   exec {lock}>&-
 done

@@ -1,0 +1,78 @@
+#!/usr/bin/env python3
+"""Archives finished validation runs into validation/results/ (committed; standard library only).
+
+    python3 validation/archive.py validation/runs/fig3-64-de3 [...]
+
+validation/runs/ (ignored by git) holds each run's full outputs and checkpoints, hundreds of
+MB, and does not outlive the machine. The archive keeps what the tables and plots need:
+<run>.csv, the particle's t, x, y, z and axis p at every sample (7 significant digits), and
+<run>.json, the run's metadata (outcome, steps, dt and what bound it, threads, CPU, commit,
+wall time, the checkpoint it was resumed from). run.sh calls this after every run;
+analyze.py calls it for every run it finds and then works from the archive only.
+"""
+import csv
+import json
+import pathlib
+import re
+import sys
+
+HERE = pathlib.Path(__file__).resolve().parent
+RUNS = HERE / "runs"
+ARCHIVE = HERE / "results"
+ARCHIVE_COLUMNS = ["t", "x", "y", "z", "px", "py", "pz"]
+RUN_NAME = re.compile(r"(fig3-p0|fig3|fig45)-(\d+)-de([0-9.]+)$")
+
+
+def load(path):
+    rows = []
+    with open(path) as f:
+        r = csv.DictReader(f)
+        for row in r:
+            rows.append({k: float(v) for k, v in row.items()})
+    return rows
+
+
+def archive(run):
+    """Copies a completed run's particle series and metadata into validation/results/."""
+    if not (run / "provenance.json").exists():
+        print(f"skipped {run.name}: no provenance.json (refused or still running)")
+        return
+    m = meta(run)
+    if m["outcome"] != "completed":
+        print(f"skipped {run.name}: {m['outcome']} at t = {m['t']:g} (run.sh resumes it)")
+        return
+    ARCHIVE.mkdir(exist_ok=True)
+    with open(ARCHIVE / f"{run.name}.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(ARCHIVE_COLUMNS)
+        for row in load(run / "particles.csv"):
+            w.writerow([f"{row[k]:.7g}" for k in ARCHIVE_COLUMNS])
+    (ARCHIVE / f"{run.name}.json").write_text(json.dumps(m, indent=1, sort_keys=True) + "\n")
+
+
+def meta(run):
+    m = RUN_NAME.match(run.name)
+    prov = json.loads((run / "provenance.json").read_text())
+    wall = float((run / "wall_seconds").read_text()) if (run / "wall_seconds").exists() else prov["wall_seconds"]
+    return {
+        "set": m.group(1),
+        "cells": int(m.group(2)),
+        "de": float(m.group(3)),
+        "outcome": prov["outcome"]["outcome"],
+        "t": prov["t"],
+        "steps": prov["steps"],
+        "dt": prov["plan"]["model"]["dt"],
+        "binding": prov["plan"]["dt_choice"].get("binding", "fixed"),
+        "threads": prov["threads"],
+        "cpu": prov["host"]["cpu_model"],
+        "commit": prov.get("build", {}).get("git_commit", ""),
+        "dirty": prov.get("build", {}).get("git_dirty", False),
+        "wall": wall,
+        # a run resumed from a checkpoint: its wall time is that of the last segment only
+        "resumed": (run / "resumed").read_text().strip() if (run / "resumed").exists() else "",
+    }
+
+
+if __name__ == "__main__":
+    for arg in sys.argv[1:]:
+        archive(pathlib.Path(arg))
