@@ -24,7 +24,7 @@ import re
 
 import matplotlib
 
-from archive import ARCHIVE, RUNS, RUN_NAME, archive, load
+from archive import ARCHIVE, RUNS, RUN_NAME, archive, load, run_name
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -79,10 +79,6 @@ def classify(rows, t_end):
 SUMMARY_KEYS = ["set", "cells", "de", "outcome", "t", "steps", "dt", "binding", "threads", "wall",
                 "mode", "amp_pz", "trend", "decay", "mean_pz", "mean_px", "mean_py", "period",
                 "y_end", "y_max", "px_end", "py_end", "pz_end", "resumed_t", "series"]
-
-
-def run_name(d):
-    return f"{d['set']}-{d['cells']}-de{d['de']:g}"
 
 
 def lost_rows(archived):

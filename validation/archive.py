@@ -23,6 +23,11 @@ ARCHIVE_COLUMNS = ["t", "x", "y", "z", "px", "py", "pz"]
 RUN_NAME = re.compile(r"(fig3-p0|fig3|fig45)-(\d+)-de([0-9.]+)$")
 
 
+def run_name(d):
+    """The canonical name of a case (`fig3-32-de2` whether run.sh was given 2 or 2.0)."""
+    return f"{d['set']}-{d['cells']}-de{d['de']:g}"
+
+
 def load(path):
     rows = []
     with open(path) as f:
@@ -42,12 +47,13 @@ def archive(run):
         print(f"skipped {run.name}: {m['outcome']} at t = {m['t']:g} (run.sh resumes it)")
         return
     ARCHIVE.mkdir(exist_ok=True)
-    with open(ARCHIVE / f"{run.name}.csv", "w", newline="") as f:
+    name = run_name(m)
+    with open(ARCHIVE / f"{name}.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(ARCHIVE_COLUMNS)
         for row in load(run / "particles.csv"):
             w.writerow([f"{row[k]:.7g}" for k in ARCHIVE_COLUMNS])
-    (ARCHIVE / f"{run.name}.json").write_text(json.dumps(m, indent=1, sort_keys=True) + "\n")
+    (ARCHIVE / f"{name}.json").write_text(json.dumps(m, indent=1, sort_keys=True) + "\n")
 
 
 def meta(run):
