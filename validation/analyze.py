@@ -110,7 +110,10 @@ def main():
             if RUN_NAME.match(run.name):
                 archive(run)
     data = []
+    # the runs of run.sh only (validation/results/tumbling/ is tumbling.py's)
     for js in sorted(ARCHIVE.glob("*.json")) if ARCHIVE.exists() else []:
+        if not RUN_NAME.match(js.stem):
+            continue
         m = json.loads(js.read_text())
         rows = load(js.with_suffix(".csv"))
         m["rows"] = rows

@@ -1,0 +1,153 @@
+#!/usr/bin/env python3
+"""The paper's spheroid tumbling in the flow-gradient plane: its period against cells (issue 3).
+
+    SHEARFLOW_BIN=... THREADS=1 python3 validation/tumbling.py run 40 56 72
+    python3 validation/tumbling.py table
+
+The case is that of the ignored test `the_paper_spheroid_tumbling_period_against_cells`
+(runner/tests/particles.rs): a = 1/6, b = 1/24 (aspect ratio 4), centre fixed at the
+mid-plane, p0 = (1, 0, 0) along the flow, Newtonian, Re = 0.5, `dt = "auto"` (the
+particle-coupling limit), t = 16, samples every 0.02. The period is twice the time the
+unwrapped phi = atan2(p_y, p_x) takes to turn clockwise by pi, interpolated linearly between
+samples, as in the test. Each run goes to validation/runs/tumbling-<cells>/ (ignored) and its
+result to validation/results/tumbling/tumbling-<cells>.json (committed); `table` prints them all with
+Jeffery's 2 pi (r + 1/r) = 26.704 beside them. Standard library only.
+"""
+import json
+import math
+import os
+import pathlib
+import re
+import subprocess
+import sys
+import time
+
+HERE = pathlib.Path(__file__).resolve().parent
+ROOT = HERE.parent
+RUNS = HERE / "runs"
+ARCHIVE = HERE / "results" / "tumbling"
+JEFFERY = 2.0 * math.pi * (4.0 + 0.25)
+
+CASE = """name = "tumbling-{cells}"
+[flow]
+re = 0.5
+[fluid]
+model = "newtonian"
+[numerics]
+cells = {cells}
+[run]
+t_end = 16
+sample_every = 0.02
+[[particles]]
+a = 0.16666666666666666
+b = 0.041666666666666664
+position = [0.5, 0.0, 0.5]
+orientation = [1, 0, 0]
+motion = "fixed-center"
+"""
+
+
+def half_turn_time(path):
+    """When phi has turned clockwise by pi (linear interpolation between samples), or None."""
+    rows = []
+    with open(path) as f:
+        header = f.readline().strip().split(",")
+        ix = {k: i for i, k in enumerate(header)}
+        for line in f:
+            v = line.strip().split(",")
+            rows.append((float(v[ix["t"]]), float(v[ix["px"]]), float(v[ix["py"]])))
+    phi_prev = math.atan2(rows[0][2], rows[0][1])
+    turned = 0.0
+    for (t0, _, _), (t1, px, py) in zip(rows, rows[1:]):
+        phi = math.atan2(py, px)
+        d = phi - phi_prev
+        if d > math.pi:
+            d -= 2.0 * math.pi
+        if d < -math.pi:
+            d += 2.0 * math.pi
+        before = turned
+        turned += d
+        phi_prev = phi
+        if turned <= -math.pi:
+            s = (-math.pi - before) / (turned - before)
+            return t0 + s * (t1 - t0)
+    return None
+
+
+def run(cells):
+    out = RUNS / f"tumbling-{cells}"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "case.toml").write_text(CASE.format(cells=cells))
+    binary = os.environ.get("SHEARFLOW_BIN", str(ROOT / "target/release/shearflow"))
+    cmd = [binary, "run", "--quiet"]
+    if os.environ.get("THREADS"):
+        cmd += ["--threads", os.environ["THREADS"]]
+    cmd += ["--out", str(out), str(out / "case.toml")]
+    start = time.time()
+    with open(out / "log.txt", "w") as log:
+        subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True)
+    wall = time.time() - start
+    prov = json.loads((out / "provenance.json").read_text())
+    half = half_turn_time(out / "particles.csv")
+    result = {
+        "cells": cells,
+        "b_in_cells": cells / 24.0,
+        "lagrangian_nodes": int(re.search(r"(\d+) Lagrangian nodes", (out / "log.txt").read_text()).group(1)),
+        "period": 2.0 * half if half is not None else None,
+        "vs_jeffery": 2.0 * half / JEFFERY - 1.0 if half is not None else None,
+        "outcome": prov["outcome"]["outcome"],
+        "steps": prov["steps"],
+        "dt": prov["plan"]["model"]["dt"],
+        "binding": prov["plan"]["dt_choice"].get("binding", "fixed"),
+        "threads": prov["threads"],
+        "cpu": prov["host"]["cpu_model"],
+        "commit": prov.get("build", {}).get("git_commit", ""),
+        "dirty": prov.get("build", {}).get("git_dirty", False),
+        "wall": round(wall, 1),
+    }
+    ARCHIVE.mkdir(parents=True, exist_ok=True)
+    (ARCHIVE / f"tumbling-{cells}.json").write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
+    print(json.dumps(result, sort_keys=True))
+
+
+def table():
+    rows = sorted(
+        (json.loads(p.read_text()) for p in ARCHIVE.glob("tumbling-*.json")), key=lambda r: r["cells"]
+    )
+    print("| cells | b in cells | Lagrangian nodes | period | vs Jeffery 26.704 | dt (binding) | steps | wall s (threads) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(
+            f"| {r['cells']} | {r['b_in_cells']:.2f} | {r['lagrangian_nodes']} | {r['period']:.3f} | {100 * r['vs_jeffery']:+.1f} % "
+            f"| {r['dt']:.3g} ({r['binding']}) | {r['steps']} | {r['wall']:.0f} ({r['threads']}) |"
+        )
+    fit(rows)
+
+
+def fit(rows):
+    """Least-squares T(h) = T_inf + c h^k, k = 1 and 2, over the grids with b >= 2 h."""
+    pts = [(1.0 / r["cells"], r["period"]) for r in rows if r["b_in_cells"] >= 2.0 and r["period"]]
+    if len(pts) < 3:
+        return
+    for k in (1, 2):
+        xs = [h**k for h, _ in pts]
+        ys = [t for _, t in pts]
+        n = len(pts)
+        mx, my = sum(xs) / n, sum(ys) / n
+        c = sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sum((x - mx) ** 2 for x in xs)
+        t_inf = my - c * mx
+        rms = math.sqrt(sum((y - t_inf - c * x) ** 2 for x, y in zip(xs, ys)) / (n - 2))
+        print(
+            f"fit T = T_inf + c h^{k} over {n} grids with b >= 2 h: T_inf = {t_inf:.3f} "
+            f"({100 * (t_inf / JEFFERY - 1):+.1f} % from Jeffery), residual rms {rms:.3f}"
+        )
+
+
+if __name__ == "__main__":
+    if sys.argv[1:2] == ["run"]:
+        for c in sys.argv[2:]:
+            run(int(c))
+    elif sys.argv[1:2] == ["table"]:
+        table()
+    else:
+        sys.exit(__doc__)
