@@ -58,12 +58,23 @@ def archive(run):
 
 def meta(run):
     m = RUN_NAME.match(run.name)
-    prov = json.loads((run / "provenance.json").read_text())
-    wall = float((run / "wall_seconds").read_text()) if (run / "wall_seconds").exists() else prov["wall_seconds"]
     return {
         "set": m.group(1),
         "cells": int(m.group(2)),
         "de": float(m.group(3)),
+        **provenance_meta(run),
+        # a run resumed from a checkpoint: its wall time is that of the last segment only
+        "resumed": (run / "resumed").read_text().strip() if (run / "resumed").exists() else "",
+    }
+
+
+def provenance_meta(run):
+    """What every archived run records from its provenance.json: outcome, steps, dt and what
+    bound it, threads, CPU, commit, and the wall time (DIR/wall_seconds, the caller's clock,
+    where the caller wrote one)."""
+    prov = json.loads((run / "provenance.json").read_text())
+    wall = float((run / "wall_seconds").read_text()) if (run / "wall_seconds").exists() else prov["wall_seconds"]
+    return {
         "outcome": prov["outcome"]["outcome"],
         "t": prov["t"],
         "steps": prov["steps"],
@@ -74,8 +85,6 @@ def meta(run):
         "commit": prov.get("build", {}).get("git_commit", ""),
         "dirty": prov.get("build", {}).get("git_dirty", False),
         "wall": wall,
-        # a run resumed from a checkpoint: its wall time is that of the last segment only
-        "resumed": (run / "resumed").read_text().strip() if (run / "resumed").exists() else "",
     }
 
 

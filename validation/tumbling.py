@@ -22,6 +22,9 @@ import subprocess
 import sys
 import time
 
+from archive import provenance_meta
+from orbit_constant import rows_of, turn
+
 HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
 RUNS = HERE / "runs"
@@ -49,29 +52,8 @@ motion = "fixed-center"
 
 def half_turn_time(path):
     """When phi has turned clockwise by pi (linear interpolation between samples), or None."""
-    rows = []
-    with open(path) as f:
-        header = f.readline().strip().split(",")
-        ix = {k: i for i, k in enumerate(header)}
-        for line in f:
-            v = line.strip().split(",")
-            rows.append((float(v[ix["t"]]), float(v[ix["px"]]), float(v[ix["py"]])))
-    phi_prev = math.atan2(rows[0][2], rows[0][1])
-    turned = 0.0
-    for (t0, _, _), (t1, px, py) in zip(rows, rows[1:]):
-        phi = math.atan2(py, px)
-        d = phi - phi_prev
-        if d > math.pi:
-            d -= 2.0 * math.pi
-        if d < -math.pi:
-            d += 2.0 * math.pi
-        before = turned
-        turned += d
-        phi_prev = phi
-        if turned <= -math.pi:
-            s = (-math.pi - before) / (turned - before)
-            return t0 + s * (t1 - t0)
-    return None
+    after = turn(rows_of(path), math.pi)
+    return after[0] if after else None
 
 
 def run(cells):
@@ -86,8 +68,7 @@ def run(cells):
     start = time.time()
     with open(out / "log.txt", "w") as log:
         subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True)
-    wall = time.time() - start
-    prov = json.loads((out / "provenance.json").read_text())
+    (out / "wall_seconds").write_text(f"{time.time() - start:.1f}\n")
     half = half_turn_time(out / "particles.csv")
     result = {
         "cells": cells,
@@ -95,15 +76,7 @@ def run(cells):
         "lagrangian_nodes": int(re.search(r"(\d+) Lagrangian nodes", (out / "log.txt").read_text()).group(1)),
         "period": 2.0 * half if half is not None else None,
         "vs_jeffery": 2.0 * half / JEFFERY - 1.0 if half is not None else None,
-        "outcome": prov["outcome"]["outcome"],
-        "steps": prov["steps"],
-        "dt": prov["plan"]["model"]["dt"],
-        "binding": prov["plan"]["dt_choice"].get("binding", "fixed"),
-        "threads": prov["threads"],
-        "cpu": prov["host"]["cpu_model"],
-        "commit": prov.get("build", {}).get("git_commit", ""),
-        "dirty": prov.get("build", {}).get("git_dirty", False),
-        "wall": round(wall, 1),
+        **provenance_meta(out),
     }
     ARCHIVE.mkdir(parents=True, exist_ok=True)
     (ARCHIVE / f"tumbling-{cells}.json").write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
