@@ -8,9 +8,13 @@
 //! contiguous chunk (the unit of parallel work).
 //!
 //! Update (paper eq. 15 in terms of `C`), with `L_ab = ∂u_a/∂x_b` at the cell centre:
-//! `Cⁿ⁺¹ = {Cⁿ + Δt[−∇·(u Cⁿ) + L Cⁿ + Cⁿ Lᵀ + L + Lᵀ − (α/De)(Cⁿ)²]} / (1 + Δt/De)`.
-//! Convection is conservative with Koren-limited κ = ⅓ MUSCL face values (third order where
-//! smooth, TVD near steep layers); the wall faces carry `v = 0`, so no flux crosses them.
+//! `Cⁿ⁺¹ = {Cⁿ + Δt[−u·∇Cⁿ + L Cⁿ + Cⁿ Lᵀ + L + Lᵀ − (α/De)(Cⁿ)²]} / (1 + Δt/De)`.
+//! The transport is eq. 15's non-conservative `u·∇C`, computed as `∇·(u C) − C ∇·u` from
+//! Koren-limited κ = ⅓ MUSCL face values (third order where smooth, TVD near steep layers) and
+//! the discrete divergence of the same face velocities; the wall faces carry `v = 0`, so no
+//! flux crosses them. The conservative `∇·(u C)` alone would add `−Δt C ∇·u` where `uⁿ⁺¹` is
+//! not divergence-free: in the shell about the particle that the rigid-body correction
+//! (eq. 12) leaves (docs/verification.md, "Conformation transport").
 
 use rayon::prelude::*;
 
@@ -262,8 +266,10 @@ fn divergence_dispatch(
     }
 }
 
-/// The pointwise part of the update: stretching, Giesekus term and implicit relaxation.
-/// `c` holds `Cⁿ` on entry and `Cⁿ⁺¹` on return; `adv` is `∇·(u C)`; `l[a][b] = ∂u_a/∂x_b`.
+/// The pointwise part of the update: transport, stretching, Giesekus term and implicit
+/// relaxation. `c` holds `Cⁿ` on entry and `Cⁿ⁺¹` on return; `adv` is the flux divergence
+/// `∇·(u C)` and `l[a][b] = ∂u_a/∂x_b`, whose trace is taken as `∇·u`: the update transports
+/// with `u·∇C = ∇·(u C) − C ∇·u`, the non-conservative form of eq. 15.
 #[inline]
 pub fn update_point(c: &mut [f64; 6], l: &[[f64; 3]; 3], adv: &[f64; 6], dt: f64, p: &Polymer) {
     let k = PointCoefficients::new(dt, p);
@@ -334,8 +340,12 @@ fn update_point_with<const GIESEKUS: bool>(
         rate[XZ] -= q * (xx * xz + xy * yz + xz * zz);
         rate[YZ] -= q * (xy * xz + yy * yz + yz * zz);
     }
+    // u·∇C = ∇·(u C) − C ∇·u, with ∇·u the discrete divergence of the cell's own face
+    // velocities (the trace of the compact diagonal of L): the same faces the fluxes use, so a
+    // uniform C is transported exactly (to rounding) by any velocity, divergence-free or not.
+    let div = l[0][0] + l[1][1] + l[2][2];
     for n in 0..6 {
-        c[n] = (c[n] + k.dt * (rate[n] - adv[n])) * k.relax;
+        c[n] = (c[n] + k.dt * (rate[n] - (adv[n] - c[n] * div))) * k.relax;
     }
 }
 
@@ -898,6 +908,223 @@ mod tests {
                 (at(w, i, j, kp) - at(w, i, j, k)) * ih,
             ],
         ]
+    }
+
+    /// `L C + C Lᵀ + L + Lᵀ − (α/De) C²` with full 3 × 3 matrices: an independent
+    /// transcription of the update's pointwise terms (no transport, no relaxation).
+    fn pointwise_rate(c: &[f64; 6], l: &[[f64; 3]; 3], p: &Polymer) -> [f64; 6] {
+        let m = [
+            [c[XX], c[XY], c[XZ]],
+            [c[XY], c[YY], c[YZ]],
+            [c[XZ], c[YZ], c[ZZ]],
+        ];
+        let mul = |a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]| -> [[f64; 3]; 3] {
+            std::array::from_fn(|i| {
+                std::array::from_fn(|j| (0..3).map(|k| a[i][k] * b[k][j]).sum())
+            })
+        };
+        let lc = mul(l, &m);
+        let cc = mul(&m, &m);
+        let r = |a: usize, b: usize| {
+            lc[a][b] + lc[b][a] + l[a][b] + l[b][a] - p.alpha / p.de * cc[a][b]
+        };
+        [r(0, 0), r(1, 1), r(2, 2), r(0, 1), r(0, 2), r(1, 2)]
+    }
+
+    /// Transport of a uniform `C` is exact under the velocity of a particle case, whose
+    /// divergence after the rigid-body correction of eq. 12 is far from zero in a shell about
+    /// the particle: the update of every cell is the pointwise update with no transport, to
+    /// 1e-13, at each of several steps. (The conservative `∇·(u C)` alone misses by
+    /// `Δt C ∇·u`.)
+    #[test]
+    fn a_uniform_conformation_is_transported_exactly_by_a_particle_flow() {
+        use crate::particles::{Motion, ParticleSpec, WallContact};
+        use crate::{Fluid, InitialFlow, Model, ModelConfig, Scene};
+        let n = 16;
+        let grid = Grid::new(n, n, n, 1.0 / n as f64);
+        let polymer = Polymer {
+            de: 1.0,
+            alpha: 0.2,
+        };
+        let dt = 2e-3;
+        let cfg = ModelConfig {
+            grid,
+            fluid: Fluid {
+                re: 0.5,
+                eta_r: 0.091,
+                polymer: Some(polymer),
+            },
+            initial: InitialFlow::Couette,
+            dt,
+        };
+        let scene = Scene {
+            particles: vec![ParticleSpec {
+                a: 0.25,
+                b: 0.125,
+                position: [0.5, 0.05, 0.5],
+                axis: [0.0, 0.31, 0.95],
+                motion: Motion::Free,
+                density_ratio: 1.0,
+            }],
+            spacing: 1.0,
+            contact: WallContact::default(),
+        };
+        let mut model = Model::with_scene(cfg, &scene).unwrap();
+        let uniform = [0.3, 0.2, 0.1, 0.15, -0.05, 0.07];
+        let cells = grid.cells();
+        let mut old = vec![0.0; 6 * cells];
+        for (q, component) in old.chunks_mut(grid.plane()).enumerate() {
+            component.fill(uniform[q % 6]);
+        }
+        let scratch = RowScratch::new(scratch_len(&grid));
+        for _ in 0..5 {
+            model.step();
+            let s = model.state();
+            let divergence = crate::diagnostics::max_divergence(&grid, &s.u, &s.v, &s.w);
+            assert!(divergence > 0.05, "max |div u| {divergence}: not a test");
+            let mut new = vec![0.0; 6 * cells];
+            advance(
+                &grid, &polymer, dt, &s.u, &s.v, &s.w, &old, &mut new, &scratch,
+            );
+            let conf = Conf {
+                data: &new,
+                grid: &grid,
+            };
+            let mut worst = 0.0_f64;
+            for j in 0..n {
+                for k in 0..n {
+                    for i in 0..n {
+                        let l = velocity_gradient(&grid, &s.u, &s.v, &s.w, i, j, k);
+                        let rate = pointwise_rate(&uniform, &l, &polymer);
+                        for c in 0..6 {
+                            let expected = (uniform[c] + dt * rate[c]) / (1.0 + dt / polymer.de);
+                            worst = worst.max((conf.get(c, i, j, k) - expected).abs());
+                        }
+                    }
+                }
+            }
+            assert!(worst < 1e-13, "step {}: {worst:e}", s.step);
+        }
+    }
+
+    /// Fourth-order central difference of `f` along `axis` at `x`.
+    fn derivative(f: &dyn Fn([f64; 3]) -> f64, x: [f64; 3], axis: usize) -> f64 {
+        let d = 1e-3;
+        let at = |s: f64| {
+            let mut y = x;
+            y[axis] += s * d;
+            f(y)
+        };
+        (8.0 * (at(1.0) - at(-1.0)) - (at(2.0) - at(-2.0))) / (12.0 * d)
+    }
+
+    /// The residual of the whole constitutive update, `[(1 + Δt/De)Cⁿ⁺¹ − Cⁿ]/Δt`, against
+    /// the exact `−u·∇C + L C + C Lᵀ + L + Lᵀ − (α/De) C²` of a manufactured field on an
+    /// `n³` grid: root mean square and maximum over all cells and components.
+    fn manufactured_residual(n: usize) -> (f64, f64) {
+        use std::f64::consts::PI;
+        let grid = Grid::new(n, n, n, 1.0 / n as f64);
+        let h = grid.h;
+        let tau = 2.0 * PI;
+        let amp = 0.3;
+        // s = y + ½ runs 0..1 between the walls: u = ±½, v = w = 0 there, and u'' = w'' = 0
+        // at the walls (the ghosts of solver.md §4.1 are then second order).
+        let vel: [Box<dyn Fn([f64; 3]) -> f64>; 3] = [
+            Box::new(move |[x, y, z]: [f64; 3]| {
+                y + amp * (tau * x).sin() * (tau * z).cos() * (PI * (y + 0.5)).sin()
+            }),
+            Box::new(move |[x, y, z]: [f64; 3]| {
+                amp * (tau * x).cos() * (tau * z).sin() * (PI * (y + 0.5)).sin().powi(2)
+            }),
+            Box::new(move |[x, y, z]: [f64; 3]| {
+                amp * (tau * (x + z)).sin() * (PI * (y + 0.5)).sin()
+            }),
+        ];
+        let base = [0.6, 0.4, 0.5, 0.2, -0.1, 0.15];
+        let conf = |c: usize, [x, y, z]: [f64; 3]| {
+            let ph = c as f64;
+            base[c]
+                + 0.25
+                    * (tau * x + 0.7 * ph).cos()
+                    * (tau * z + 1.3 * ph).sin()
+                    * (1.0 + 0.5 * (PI * (y + 0.5) + 0.4 * ph).sin())
+        };
+        let (nx, ny, nz) = (n, n, n);
+        let mut u = vec![0.0; grid.cells()];
+        let mut v = vec![0.0; grid.v_len()];
+        let mut w = vec![0.0; grid.cells()];
+        let mut old = vec![0.0; 6 * grid.cells()];
+        let centre =
+            |i: usize, j: usize, k: usize| [(i as f64 + 0.5) * h, grid.yc(j), (k as f64 + 0.5) * h];
+        for j in 0..ny {
+            for k in 0..nz {
+                for i in 0..nx {
+                    let [x, y, z] = centre(i, j, k);
+                    u[grid.idx(i, j, k)] = vel[0]([i as f64 * h, y, z]);
+                    w[grid.idx(i, j, k)] = vel[2]([x, y, k as f64 * h]);
+                    for c in 0..6 {
+                        old[(6 * j + c) * grid.plane() + k * nx + i] = conf(c, [x, y, z]);
+                    }
+                }
+            }
+        }
+        for j in 1..ny {
+            for k in 0..nz {
+                for i in 0..nx {
+                    let [x, _, z] = centre(i, j, k);
+                    v[grid.idx(i, j, k)] = vel[1]([x, grid.yf(j), z]);
+                }
+            }
+        }
+        let polymer = Polymer {
+            de: 0.7,
+            alpha: 0.2,
+        };
+        let dt = 1e-3;
+        let mut new = vec![0.0; 6 * grid.cells()];
+        let scratch = RowScratch::new(scratch_len(&grid));
+        advance(&grid, &polymer, dt, &u, &v, &w, &old, &mut new, &scratch);
+        let (mut sum, mut max) = (0.0_f64, 0.0_f64);
+        for j in 0..ny {
+            for k in 0..nz {
+                for i in 0..nx {
+                    let x = centre(i, j, k);
+                    let l: [[f64; 3]; 3] = std::array::from_fn(|a| {
+                        std::array::from_fn(|b| derivative(&*vel[a], x, b))
+                    });
+                    let c_exact: [f64; 6] = std::array::from_fn(|c| conf(c, x));
+                    let rate = pointwise_rate(&c_exact, &l, &polymer);
+                    for c in 0..6 {
+                        let f = |p: [f64; 3]| conf(c, p);
+                        let transport: f64 = (0..3).map(|b| vel[b](x) * derivative(&f, x, b)).sum();
+                        let got = new[(6 * j + c) * grid.plane() + k * nx + i];
+                        let residual = ((1.0 + dt / polymer.de) * got - c_exact[c]) / dt;
+                        let e = (residual - (rate[c] - transport)).abs();
+                        sum += e * e;
+                        max = max.max(e);
+                    }
+                }
+            }
+        }
+        ((sum / (6 * grid.cells()) as f64).sqrt(), max)
+    }
+
+    /// The whole constitutive update on a three-dimensional manufactured solution: all three
+    /// velocity components non-zero and varying in x, y and z, with a divergence that is not
+    /// zero (so the transport must be `u·∇C`, not `∇·(u C)`), and `C` varying in all three.
+    /// The residual converges at second order on 16/32/64 cells.
+    #[test]
+    fn the_constitutive_update_converges_at_second_order_on_a_manufactured_solution() {
+        let errors: Vec<(f64, f64)> = [16, 32, 64].map(manufactured_residual).to_vec();
+        for pair in errors.windows(2) {
+            let rms_order = (pair[0].0 / pair[1].0).log2();
+            let max_order = (pair[0].1 / pair[1].1).log2();
+            eprintln!(
+                "rms {:.3e} -> {:.3e} (order {rms_order:.2}), max {:.3e} -> {:.3e} (order {max_order:.2})",
+                pair[0].0, pair[1].0, pair[0].1, pair[1].1
+            );
+            assert!(rms_order >= 1.8, "{errors:?}");
+        }
     }
 
     #[test]
