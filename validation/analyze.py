@@ -15,6 +15,11 @@ that machine: their rows of summary.csv are kept as they were (column `series` =
 the combined figures that show them (fig3a-pz-vs-t.png, fig3-p0-independence.png,
 fig4-yp-vs-t.png, fig5-p-vs-t.png) are left as committed; archived runs get one figure per
 grid (suffix -<cells>) and enter the De plot and the tables.
+
+The Fig. 3 classifier (`classify`, below; its self-test is validation/test_analyze.py) fits the
+decay of the |p_z| swing over the last 200 time units and reports its e-folding time with the
+fit's standard uncertainty; it replaced the ratio of the last two thirds' |p_z| ranges (the
+`mode`, `amp_pz`, `trend` and `decay` columns of summary.csv, kept for the lost-series rows).
 """
 import csv
 import json
@@ -22,67 +27,235 @@ import math
 import pathlib
 import re
 
-import matplotlib
+import numpy as np
 
 from archive import ARCHIVE, RUNS, RUN_NAME, archive, load, run_name
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
 HERE = pathlib.Path(__file__).resolve().parent
 OUT = HERE.parent / "docs" / "validation"
-# p_z amplitude (max - min over the last third) below which an orientation counts as steady
-STEADY_AMPLITUDE = 0.02
-# a Fig. 3 run shorter than this is plotted but not classified (the paper's runs reach 200+)
-MIN_CLASSIFY_T = 150.0
+
+# ---- the Fig. 3 classifier (numpy only; validation/test_analyze.py tests it on known answers)
+#
+# Everything is measured over one terminal window, the last TERMINAL_WINDOW time units of the
+# run (the whole run when it is exactly that long, start-up included):
+# - steady: the ranges of |p_z| and of |p_y| over the window are both below STEADY_RANGE; a run
+#   shorter than the window is never called steady;
+# - otherwise the swing of |p_z| is fitted: its turning points in the window (hysteresis
+#   SWING_MIN, at least MIN_SEPARATION apart), one maximum and one minimum per half-orbit, each
+#   valued by a local parabola (not the noisy sample); each maximum minus the minimum after it
+#   is one swing s_i at the pair's mid-time t_i, and ln s_i = a - k t_i by least squares; k
+#   (the decay rate, 1/e-folding time) and its standard uncertainty come from the fit's
+#   covariance (residual variance / (n - 2)). Sustained when
+#   |k| <= SIGMAS sigma_k, decaying when k > SIGMAS sigma_k, growing when k < -SIGMAS sigma_k
+#   (a negative e-folding time). Fewer than MIN_ORBITS orbits between the window's first and
+#   last turning point ((turning points - 1) / 4): too short to classify.
+# - the terminal mean orientation: the time-average of |p_x|, |p_y|, |p_z| over the window, or
+#   over the last third of a run shorter than the window (`mean_window` says which).
+TERMINAL_WINDOW = 200.0
+STEADY_RANGE = 0.02
+# a reversal of |p_z| smaller than this is not a turning point (lattice wobble, noise)
+SWING_MIN = 0.5 * STEADY_RANGE
+# consecutive turning points closer than this (time units) are noise (a half-orbit is >= 6 here)
+MIN_SEPARATION = 2.0
+# a turning point's value: a parabola through the samples within this fraction of the distance
+# to its nearer neighbour (see extremum_values)
+REFINE_FRACTION = 0.3
+MIN_ORBITS = 5
+SIGMAS = 2.0
+TOO_SHORT = "too short to classify"
 
 
-def classify(rows, t_end):
-    tail = [r for r in rows if r["t"] >= t_end * 2.0 / 3.0]
-    pz = [abs(r["pz"]) for r in tail]
-    amp = max(pz) - min(pz)
-    middle = [abs(r["pz"]) for r in rows if t_end / 3.0 <= r["t"] < t_end * 2.0 / 3.0]
-    # the swing's trend: last third's p_z range over the middle third's (< 1: decaying)
-    trend = amp / (max(middle) - min(middle)) if middle and max(middle) > min(middle) else float("nan")
-    mean_pz = sum(pz) / len(pz)
-    mean_px = sum(abs(r["px"]) for r in tail) / len(tail)
-    mean_py = sum(abs(r["py"]) for r in tail) / len(tail)
-    if amp < STEADY_AMPLITUDE:
-        mode = "steady"
-        period = float("nan")
-    else:
-        mode = "kayaking"
-        # period from upward crossings of the mean of |p_z| over the tail
-        ups = []
-        for a, b in zip(tail, tail[1:]):
-            fa, fb = abs(a["pz"]) - mean_pz, abs(b["pz"]) - mean_pz
-            if fa < 0 <= fb:
-                ups.append(a["t"] + (b["t"] - a["t"]) * (-fa) / (fb - fa))
-        # p_z passes its mean twice per half turn of the axis; a full orbit is two rises
-        period = (ups[-1] - ups[0]) / (len(ups) - 1) * 2 if len(ups) >= 2 else float("nan")
-    # e-folding time of the swing, if it decays: (t_end / 3) / ln(1 / trend)
-    decay = (t_end / 3.0) / math.log(1.0 / trend) if 0.0 < trend < 1.0 else float("nan")
-    if mode == "kayaking" and trend < 0.8:
-        mode = "kayaking, decaying"
-    return {
-        "mode": mode,
-        "trend": trend,
-        "decay": decay,
-        "amp_pz": amp,
-        "mean_pz": mean_pz,
-        "mean_px": mean_px,
-        "mean_py": mean_py,
-        "period": period,
+def turning_points(t, y, swing_min=SWING_MIN, min_separation=MIN_SEPARATION):
+    """Indices of the alternating local maxima and minima of y(t), robust to noise.
+
+    A hysteresis ("zigzag") pass: a running extreme is confirmed as a turning point only once y
+    has come back from it by at least swing_min, so wiggles smaller than that never count and
+    neither end of the series is a turning point. Then any two consecutive turning points less
+    than min_separation apart are removed as a pair, the pair of smallest swing first (which
+    keeps the alternation and the larger extremes beside it).
+    """
+    t = np.asarray(t, float)
+    y = np.asarray(y, float)
+    ext = []
+    if len(y) < 3:
+        return ext
+    direction = 0  # +1: looking for a maximum, -1: for a minimum, 0: not known yet
+    hi = lo = 0
+    for i in range(1, len(y)):
+        if direction == 0:
+            if y[i] > y[hi]:
+                hi = i
+            if y[i] < y[lo]:
+                lo = i
+            # the first sample is no turning point: a running extreme counts only if y also
+            # came to it by swing_min from the start, else the series merely starts that way
+            if y[hi] - y[i] >= swing_min:
+                if y[hi] - y[0] >= swing_min:
+                    ext.append(hi)
+                direction, lo = -1, i
+            elif y[i] - y[lo] >= swing_min:
+                if y[0] - y[lo] >= swing_min:
+                    ext.append(lo)
+                direction, hi = +1, i
+        elif direction > 0:
+            if y[i] > y[hi]:
+                hi = i
+            elif y[hi] - y[i] >= swing_min:
+                ext.append(hi)
+                direction, lo = -1, i
+        else:
+            if y[i] < y[lo]:
+                lo = i
+            elif y[i] - y[lo] >= swing_min:
+                ext.append(lo)
+                direction, hi = +1, i
+    while len(ext) >= 2:
+        gaps = [(abs(y[b] - y[a]), j) for j, (a, b) in enumerate(zip(ext, ext[1:]))
+                if t[b] - t[a] < min_separation]
+        if not gaps:
+            break
+        _, j = min(gaps)
+        if j == 0:
+            del ext[0]           # the first turning point: drop it alone
+        elif j + 1 == len(ext) - 1:
+            del ext[-1]          # the last one: drop it alone
+        else:
+            del ext[j:j + 2]
+    return ext
+
+
+def extremum_values(t, y, ext, fraction=REFINE_FRACTION):
+    """Time and value of each turning point from a least-squares parabola through the samples
+    within `fraction` of the distance to its nearer neighbouring turning point: the largest
+    sample of a noisy maximum is biased upward by the noise (the smallest of a minimum
+    downward), which would add a constant to every swing and slow the fitted decay as the swing
+    shrinks; the parabola's vertex is not biased so. Falls back to the sample itself where fewer
+    than five samples are that close or the parabola does not bend the right way."""
+    t = np.asarray(t, float)
+    y = np.asarray(y, float)
+    out = []
+    for j, i in enumerate(ext):
+        gaps = [abs(t[i] - t[ext[j + d]]) for d in (-1, 1) if 0 <= j + d < len(ext)]
+        h = fraction * min(gaps) if gaps else 0.0
+        near = np.abs(t - t[i]) <= h
+        te, ye = float(t[i]), float(y[i])
+        if np.count_nonzero(near) >= 5:
+            x = t[near] - t[i]
+            c2, c1, c0 = np.polyfit(x, y[near], 2)
+            is_max = (j + 1 < len(ext) and y[i] > y[ext[j + 1]]) or (j > 0 and y[i] > y[ext[j - 1]])
+            if (c2 < 0) == is_max and c2 != 0.0:
+                xv = min(max(-c1 / (2.0 * c2), -h), h)
+                te, ye = float(t[i] + xv), float(c0 + c1 * xv + c2 * xv * xv)
+        out.append((te, ye))
+    return out
+
+
+def fit_swing(t, y, ext):
+    """Least-squares fit of ln(swing) against time over the turning points `ext` of y(t).
+
+    Returns (k, sigma_k, n): the decay rate (1/e-folding time; negative when the swing grows),
+    its standard uncertainty and the number of swings fitted; (nan, nan, n) below 3 swings.
+    """
+    vals = extremum_values(t, y, ext)
+    ts, ss = [], []
+    for (ta, ya), (tb, yb) in zip(vals, vals[1:]):
+        if ya > yb:  # a maximum and the minimum after it: one swing per half-orbit
+            ts.append(0.5 * (ta + tb))
+            ss.append(ya - yb)
+    n = len(ss)
+    if n < 3:
+        return float("nan"), float("nan"), n
+    x = np.asarray(ts) - np.mean(ts)
+    ln_s = np.log(ss)
+    sxx = float(np.sum(x * x))
+    slope = float(np.sum(x * (ln_s - ln_s.mean())) / sxx)
+    resid = ln_s - ln_s.mean() - slope * x
+    var_slope = float(np.sum(resid * resid)) / (n - 2) / sxx
+    return -slope, math.sqrt(var_slope), n
+
+
+def time_mean(t, y):
+    t = np.asarray(t, float)
+    y = np.asarray(y, float)
+    if len(t) < 2 or t[-1] <= t[0]:
+        return float(y.mean())
+    return float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(t)) / (t[-1] - t[0]))
+
+
+def classify(t, px, py, pz, window=TERMINAL_WINDOW):
+    """The Fig. 3 regime of one run from its axis series (see the comment above)."""
+    t = np.asarray(t, float)
+    ax, ay, az = (np.abs(np.asarray(v, float)) for v in (px, py, pz))
+    t_end = t[-1]
+    full = t_end - t[0] >= window - 1e-9
+    in_window = t >= t_end - window - 1e-9
+    mean_sel = in_window if full else t >= t_end - (t_end - t[0]) / 3.0 - 1e-9
+    out = {
+        "mean_window": f"last {window:g}" if full else "last third",
+        "mean_pz": time_mean(t[mean_sel], az[mean_sel]),
+        "mean_px": time_mean(t[mean_sel], ax[mean_sel]),
+        "mean_py": time_mean(t[mean_sel], ay[mean_sel]),
+        "range_pz": float(np.ptp(az[in_window])),
+        "range_py": float(np.ptp(ay[in_window])),
+        "orbits": float("nan"),
+        "swings": 0,
+        "rate": float("nan"),
+        "rate_sigma": float("nan"),
+        "efold": float("nan"),
+        "efold_sigma": float("nan"),
+        "period": last_third_period(t, az),
     }
+    if full and out["range_pz"] < STEADY_RANGE and out["range_py"] < STEADY_RANGE:
+        out["regime"] = "steady"
+        return out
+    tw, yw = t[in_window], az[in_window]
+    ext = turning_points(tw, yw)
+    out["orbits"] = max(len(ext) - 1, 0) / 4.0
+    k, sk, n = fit_swing(tw, yw, ext)
+    out["swings"] = n
+    if out["orbits"] < MIN_ORBITS or not math.isfinite(sk):
+        out["regime"] = TOO_SHORT
+        return out
+    out["rate"], out["rate_sigma"] = k, sk
+    if k != 0.0:
+        out["efold"], out["efold_sigma"] = 1.0 / k, sk / (k * k)
+    if abs(k) <= SIGMAS * sk:
+        out["regime"] = "sustained"
+    elif k > 0:
+        out["regime"] = "decaying"
+    else:
+        out["regime"] = "growing"
+    return out
+
+
+def last_third_period(t, az):
+    """The orbit period over the last third, as before the classifier changed: from the upward
+    crossings of the mean of |p_z| (two per orbit); nan where |p_z| swings by less than
+    STEADY_RANGE there."""
+    tail = t >= t[-1] * 2.0 / 3.0
+    tt, yy = t[tail], az[tail]
+    if len(yy) < 2 or np.ptp(yy) < STEADY_RANGE:
+        return float("nan")
+    f = yy - yy.mean()
+    ups = [tt[i] + (tt[i + 1] - tt[i]) * (-f[i]) / (f[i + 1] - f[i])
+           for i in range(len(f) - 1) if f[i] < 0 <= f[i + 1]]
+    return (ups[-1] - ups[0]) / (len(ups) - 1) * 2 if len(ups) >= 2 else float("nan")
 
 
 SUMMARY_KEYS = ["set", "cells", "de", "outcome", "t", "steps", "dt", "binding", "threads", "wall",
-                "mode", "amp_pz", "trend", "decay", "mean_pz", "mean_px", "mean_py", "period",
+                "regime", "orbits", "swings", "rate", "rate_sigma", "efold", "efold_sigma",
+                "range_pz", "range_py", "mean_window", "mean_pz", "mean_px", "mean_py", "period",
+                # the ratio-of-thirds classifier's (until 2026-12), kept for the lost-series rows
+                "mode", "amp_pz", "trend", "decay",
                 "y_end", "y_max", "px_end", "py_end", "pz_end", "resumed_t", "series"]
+FLOAT_KEYS = ("t", "dt", "wall", "orbits", "rate", "rate_sigma", "efold", "efold_sigma", "range_pz", "range_py",
+              "mean_pz", "mean_px", "mean_py", "period", "amp_pz", "trend", "decay",
+              "y_end", "y_max", "px_end", "py_end", "pz_end", "resumed_t")
 
 
 def lost_rows(archived):
-    """Rows of the committed summary.csv whose series were never archived (kept as they are)."""
+    """Rows of the committed summary.csv whose series were never archived (kept as they are:
+    the old classifier's mode and its last-third means, not reclassified)."""
     path = OUT / "summary.csv"
     if not path.exists():
         return []
@@ -95,15 +268,22 @@ def lost_rows(archived):
             d["cells"], d["de"], d["series"] = int(d["cells"]), float(d["de"]), "lost"
             if run_name(d) in archived:
                 continue
-            for k in ("t", "dt", "wall", "amp_pz", "trend", "decay", "mean_pz", "mean_px", "mean_py", "period",
-                      "y_end", "y_max", "px_end", "py_end", "pz_end", "resumed_t"):
+            for k in FLOAT_KEYS:
                 d[k] = float(d[k]) if d[k] != "" else float("nan")
             d["steps"], d["threads"] = int(d["steps"]), int(d["threads"])
+            d["swings"] = int(d["swings"]) if d["swings"] != "" else ""
+            if d["set"].startswith("fig3") and not d["mean_window"]:
+                d["mean_window"] = "last third"  # what the old classifier averaged over
             rows.append(d)
     return rows
 
 
 def main():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     OUT.mkdir(parents=True, exist_ok=True)
     if RUNS.exists():
         for run in sorted(p for p in RUNS.iterdir() if (p / "provenance.json").exists()):
@@ -121,10 +301,7 @@ def main():
         r = re.search(r"t = ([0-9.]+)", m.get("resumed", ""))
         m["resumed_t"] = float(r.group(1)) if r else float("nan")
         if m["set"].startswith("fig3"):
-            m.update(classify(rows, m["t"]))
-            if m["t"] < MIN_CLASSIFY_T:
-                m["mode"] = f"too short (t = {m['t']:g})"
-                m["period"] = float("nan")
+            m.update(classify(*([r[k] for r in rows] for k in ("t", "px", "py", "pz"))))
         else:
             last = rows[-1]
             m.update({
@@ -157,14 +334,16 @@ def main():
     if f3all:
         fig, ax = plt.subplots(figsize=(6, 4))
         for cells in grids:
-            ds = sorted((d for d in f3all if d["cells"] == cells and not d["mode"].startswith("too short")),
-                        key=lambda d: d["de"])
-            if not ds:
-                continue
-            ax.plot([d["de"] for d in ds], [d["mean_pz"] for d in ds], "o-", label=f"{cells} cells")
+            ds = sorted((d for d in f3all if d["cells"] == cells), key=lambda d: d["de"])
+            line, = ax.plot([d["de"] for d in ds], [d["mean_pz"] for d in ds], "-", label=f"{cells} cells")
+            for third in (False, True):
+                pts = [d for d in ds if (d["mean_window"] == "last third") == third]
+                ax.plot([d["de"] for d in pts], [d["mean_pz"] for d in pts], "o", color=line.get_color(),
+                        mfc="white" if third else line.get_color())
+        ax.plot([], [], "o", color="0.3", mfc="white", label="open: last third (lost series, old table)")
         ax.axvspan(1.8, 2.0, color="0.85", label="paper: 1.8 < De_c < 2.0")
         ax.set_xlabel("De")
-        ax.set_ylabel("time-averaged |p_z| (last third)")
+        ax.set_ylabel(f"time-averaged |p_z| (last {TERMINAL_WINDOW:g} time units)")
         ax.legend()
         fig.tight_layout()
         fig.savefig(OUT / "fig3b-mean-pz-vs-de.png", dpi=110)
@@ -226,19 +405,18 @@ def main():
     print(f"machines of the archived runs: {', '.join(sorted(cpu))}\n")
     f3 = [d for d in everything if d["set"].startswith("fig3")]
     if f3:
-        print("| set | cells | De | mode (last third) | p_z amplitude | amplitude / previous third's (decay time) | mean \\|p_z\\| | mean \\|p_x\\| | mean \\|p_y\\| | period | dt (binding) | steps | wall s (threads) |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+        print(f"| set | cells | De | regime (last {TERMINAL_WINDOW:g}) | orbits in window (swings) | swing decay rate k ± σ "
+              "(10⁻³ per time unit) | e-folding time τ ± σ | \\|p_z\\| range | \\|p_y\\| range | mean \\|p_z\\| | mean \\|p_x\\| | "
+              "mean \\|p_y\\| | period | dt (binding) | steps | wall s (threads) |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for d in f3:
-            print(f"| {d['set']} | {d['cells']} | {d['de']:g} | {d['mode']} | {d['amp_pz']:.3f} | {d['trend']:.2f} ({fmt_decay(d)}) | {d['mean_pz']:.3f} | "
-                  f"{d['mean_px']:.3f} | {d['mean_py']:.3f} | {fmt(d['period'])} | {d['dt']:.3g} ({d['binding']}) | "
-                  f"{d['steps']} | {wall_cell(d)} |")
+            third = " (last third)" if d["mean_window"] == "last third" else ""
+            print(f"| {d['set']} | {d['cells']} | {d['de']:g} | {regime_cell(d)} | {orbits_cell(d)} | {rate_cell(d)} | "
+                  f"{efold_cell(d)} | {range_cell(d, 'pz')} | {range_cell(d, 'py')} | {d['mean_pz']:.3f}{third} | "
+                  f"{d['mean_px']:.3f}{third} | {d['mean_py']:.3f}{third} | {fmt(d['period'])} | "
+                  f"{d['dt']:.3g} ({d['binding']}) | {d['steps']} | {wall_cell(d)} |")
         for cells in grids:
-            ds = sorted((d for d in f3all if d["cells"] == cells), key=lambda d: d["de"])
-            kay = [d["de"] for d in ds if d["mode"].startswith("kayaking") and d["de"] > 0]
-            st = [d["de"] for d in ds if d["mode"] == "steady"]
-            lo = max(kay) if kay else None
-            hi = min((s for s in st if lo is None or s > lo), default=None)
-            print(f"\n{cells} cells: critical De bracket {lo} < De_c < {hi}")
+            print(f"\n{cells} cells: {bracket(sorted((d for d in f3all if d['cells'] == cells), key=lambda d: d['de']))}")
     f45all = [d for d in everything if d["set"] == "fig45"]
     if f45all:
         print("\n| cells | De | y_p at end | max \\|y_p\\| | p at end | dt (binding) | steps | wall s (threads) |")
@@ -249,10 +427,62 @@ def main():
                   f"{d['steps']} | {wall_cell(d)} |")
 
 
-def fmt_decay(d):
-    if d["mode"] == "steady" or math.isnan(d["decay"]):
+def regime_cell(d):
+    if d["regime"]:
+        return d["regime"]
+    # a lost series cannot be refitted: the old classifier's verdict, as it was
+    return f"series lost; old rule: {d['mode']} (ratio {d['trend']:.2f})"
+
+
+def orbits_cell(d):
+    if math.isnan(d["orbits"]):
         return "–"
-    return f"{d['decay']:.0f}"
+    return f"{d['orbits']:.2f} ({d['swings']})"
+
+
+def rate_cell(d):
+    if math.isnan(d["rate"]):
+        return "–"
+    return f"{1e3 * d['rate']:.3f} ± {1e3 * d['rate_sigma']:.3f}"
+
+
+def efold_cell(d):
+    """tau ± sigma where the rate is nonzero beyond SIGMAS sigma (negative: growing); for a
+    sustained swing the bound |tau| > 1 / (|k| + SIGMAS sigma) that the fit allows."""
+    if math.isnan(d["rate"]):
+        return "–"
+    if d["regime"] == "sustained":
+        return f"\\|τ\\| > {1.0 / (abs(d['rate']) + SIGMAS * d['rate_sigma']):.0f}"
+    return f"{d['efold']:.0f} ± {d['efold_sigma']:.0f}"
+
+
+def range_cell(d, k):
+    if not math.isnan(d[f"range_{k}"]):
+        return f"{d[f'range_{k}']:.3f}"
+    if k == "pz" and not math.isnan(d["amp_pz"]):
+        return f"{d['amp_pz']:.3f} (last third)"
+    return "–"
+
+
+def bracket(ds):
+    """The critical De of one grid: between the largest De > 0 that keeps kayaking (sustained
+    or growing) and the next larger De that is steady or decaying, when no run between them is
+    unclassified."""
+    by = {}
+    for d in ds:
+        by.setdefault(d["regime"] or "series lost (not reclassified)", []).append(d["de"])
+    listing = "; ".join(f"{r} at De = {', '.join(f'{x:g}' for x in v)}" for r, v in by.items())
+    kay = [d["de"] for d in ds if d["regime"] in ("sustained", "growing") and d["de"] > 0]
+    lo = max(kay) if kay else 0.0
+    above = [d for d in ds if d["de"] > lo]
+    hi = next((d for d in above if d["regime"] in ("steady", "decaying")), None)
+    unknown = [d["de"] for d in above if hi is None or d["de"] < hi["de"]]
+    if hi is None or unknown or not kay:
+        why = "no De > 0 classified sustained or growing" if not kay else (
+            "no larger De settles" if hi is None else
+            f"unclassified between: De = {', '.join(f'{x:g}' for x in unknown)}")
+        return f"{listing}. Critical De: no bracket ({why})"
+    return f"{listing}. Critical De bracket {lo:g} < De_c < {hi['de']:g}"
 
 
 def wall_cell(d):

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Runs the paper's single-spheroid validation cases (issue 3) with the release binary and
-# records each run's wall time. Long: minutes to hours per case; run by hand, not in CI.
+# Runs the paper's single-spheroid validation cases (issue 3) with the release binary, without
+# the service (validation/campaign.py runs them through it), and records each run's wall time. Long: minutes to hours per case; run by hand, not in CI.
 #
 #   validation/run.sh fig3 CELLS [DE ...]      mid-plane spheroid, centre fixed (paper Fig. 3)
 #   validation/run.sh fig3-p0 CELLS [DE ...]   same, started from p0 = (0, 0.95, 0.31)
@@ -20,10 +20,11 @@ set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 root="$(dirname "$here")"
 set_name="$1"; cells="$2"; shift 2
+# the cases themselves come from validation/campaign.py (one generator for both ways of running)
 case "$set_name" in
-  fig3)    des=("${@:-0 1 1.5 1.8 2.0 2.7 3 4}"); p0="[0.0, 0.31, 0.95]"; pos="[0.5, 0.0, 0.5]"; motion="fixed-center"; t_end="${T_END:-200}";;
-  fig3-p0) des=("${@:-1.5 2.7}");                 p0="[0.0, 0.95, 0.31]"; pos="[0.5, 0.0, 0.5]"; motion="fixed-center"; t_end="${T_END:-200}";;
-  fig45)   des=("${@:-0.1 1 3}");                 p0="[0.0, 0.31, 0.95]"; pos="[0.5, 0.2, 0.5]"; motion="free"; t_end="${T_END:-100}";;
+  fig3)    des=("${@:-0 1 1.5 1.8 2.0 2.7 3 4}"); t_end="${T_END:-200}";;
+  fig3-p0) des=("${@:-1.5 2.7}");                 t_end="${T_END:-200}";;
+  fig45)   des=("${@:-0.1 1 3}");                 t_end="${T_END:-100}";;
   *) echo "unknown set $set_name (fig3 | fig3-p0 | fig45)" >&2; exit 2;;
 esac
 # shellcheck disable=SC2206
@@ -47,37 +48,11 @@ for de in "${des[@]}"; do
 sys.exit(json.load(open(sys.argv[1]))["outcome"]["outcome"] != "completed")' "$dir/provenance.json"; then
     echo "$name: done already"; exec {lock}>&-; continue
   fi
-  if [[ "$de" == "0" ]]; then
-    fluid='model = "newtonian"'
-  else
-    fluid="model = \"giesekus\"
-de = $de
-alpha = 0.2
-eta_r = 0.091"
-  fi
   resume=()
   if compgen -G "$dir/checkpoints/*" > /dev/null; then
     resume=(--resume)
   fi
-  cat > "$dir/case.toml" <<TOML
-name = "$name"
-[flow]
-re = 0.5
-[fluid]
-$fluid
-[numerics]
-cells = $cells
-dt = "auto"
-[run]
-t_end = $t_end
-sample_every = 0.25
-[[particles]]
-a = 0.16666666666666666
-b = 0.041666666666666664
-position = $pos
-orientation = $p0
-motion = "$motion"
-TOML
+  python3 "$here/campaign.py" case "$set_name" "$cells" "$de" "$t_end" > "$dir/case.toml"
   start=$(date +%s.%N)
   "$bin" run --quiet ${THREADS:+--threads "$THREADS"} "${resume[@]}" --out "$dir" "$dir/case.toml" >> "$dir/log.txt" 2>&1 || true
   end=$(date +%s.%N)

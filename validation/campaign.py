@@ -1,0 +1,151 @@
+#!/usr/bin/env python3
+"""Validation campaigns through the service (standard library only).
+
+    python3 validation/campaign.py case SET CELLS DE [T_END]        print the case (TOML)
+    python3 validation/campaign.py submit SET CELLS DE... [--t-end T] [--server URL]
+    python3 validation/campaign.py archive [--server URL]
+
+Start the service first (`shearflow up --workers N --data DIR`); its workers lease the runs,
+checkpoint them, and resume them after a restart of the machine or of the service (start the
+same `shearflow up` again: the database and the artifacts are under DIR). `submit` sends one
+case per De with the case name as Idempotency-Key plus the commit, so submitting the same list
+again never queues a run twice. `archive` downloads every succeeded run whose name is a
+validation case (`fig3-64-de2`, ...) into validation/runs/NAME/ and archives its series and
+metadata into validation/results/ (validation/archive.py): commit those.
+
+The sets: fig3 (mid-plane spheroid, centre fixed, p0 = (0, 0.31, 0.95); the paper's Fig. 3),
+fig3-p0 (the same from p0 = (0, 0.95, 0.31)), fig45 (free, from (0.5, 0.2, 0.5); Figs. 4-5).
+validation/run.sh takes its cases from `case` too (runs without the service).
+"""
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import urllib.request
+
+import archive
+
+HERE = pathlib.Path(__file__).resolve().parent
+ROOT = HERE.parent
+SETS = {
+    "fig3": ([0.0, 0.31, 0.95], [0.5, 0.0, 0.5], "fixed-center", 200),
+    "fig3-p0": ([0.0, 0.95, 0.31], [0.5, 0.0, 0.5], "fixed-center", 200),
+    "fig45": ([0.0, 0.31, 0.95], [0.5, 0.2, 0.5], "free", 100),
+}
+
+
+def case(set_name, cells, de, t_end=None):
+    """The case of a validation run, as TOML: the paper's spheroid (a = 1/6, b = 1/24) in
+    Couette flow at Re = 0.5, Newtonian at De = 0, else Giesekus with α = 0.2, η_r = 0.091."""
+    p0, pos, motion, default_end = SETS[set_name]
+    de = float(de)
+    name = f"{set_name}-{int(cells)}-de{de:g}"
+    if de == 0:
+        fluid = 'model = "newtonian"'
+    else:
+        fluid = f'model = "giesekus"\nde = {de:g}\nalpha = 0.2\neta_r = 0.091'
+    return f"""name = "{name}"
+[flow]
+re = 0.5
+[fluid]
+{fluid}
+[numerics]
+cells = {int(cells)}
+dt = "auto"
+[run]
+t_end = {t_end or default_end:g}
+sample_every = 0.25
+[[particles]]
+a = 0.16666666666666666
+b = 0.041666666666666664
+position = {json.dumps(pos)}
+orientation = {json.dumps(p0)}
+motion = "{motion}"
+"""
+
+
+def option(args, flag, default):
+    if flag in args:
+        i = args.index(flag)
+        value = args[i + 1]
+        del args[i : i + 2]
+        return value
+    return default
+
+
+def binary():
+    return os.environ.get("SHEARFLOW_BIN", str(ROOT / "target" / "release" / "shearflow"))
+
+
+def commit():
+    return subprocess.run(
+        ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+
+
+def submit(args, server):
+    t_end = option(args, "--t-end", None)
+    set_name, cells, des = args[0], args[1], args[2:]
+    cases = HERE / "runs" / "cases"
+    cases.mkdir(parents=True, exist_ok=True)
+    for de in des:
+        text = case(set_name, cells, de, t_end and float(t_end))
+        name = text.split('"')[1]
+        path = cases / f"{name}.toml"
+        path.write_text(text)
+        key = f"{name}-t{t_end or SETS[set_name][3]}-{commit()}"
+        out = subprocess.run(
+            [binary(), "submit", "--server", server, "--idempotency-key", key, str(path)],
+            capture_output=True,
+            text=True,
+        )
+        print(f"{name}: {out.stdout.strip() or out.stderr.strip()}")
+
+
+def get(server, path):
+    with urllib.request.urlopen(server + path) as r:
+        return r.read()
+
+
+def runs(server):
+    out, cursor = [], None
+    while True:
+        page = json.loads(get(server, "/v1/runs?limit=100" + (f"&cursor={cursor}" if cursor else "")))
+        out += page["runs"]
+        cursor = page.get("next_cursor")
+        if not cursor:
+            return out
+
+
+def archive_all(server):
+    for run in runs(server):
+        name = run.get("name") or ""
+        if not archive.RUN_NAME.match(name) or run["state"] != "succeeded":
+            continue
+        d = HERE / "runs" / name
+        d.mkdir(parents=True, exist_ok=True)
+        for artifact in ["particles.csv", "series.csv", "provenance.json"]:
+            (d / artifact).write_bytes(get(server, f"/v1/runs/{run['id']}/artifacts/{artifact}"))
+        archive.archive(d)
+        print(f"{name}: run {run['id']} archived")
+
+
+def main(argv):
+    args = list(argv)
+    server = option(args, "--server", os.environ.get("SHEARFLOW_SERVER", "http://127.0.0.1:8640"))
+    if not args:
+        sys.exit(__doc__)
+    verb, rest = args[0], args[1:]
+    if verb == "case":
+        sys.stdout.write(case(*rest[:3], float(rest[3]) if len(rest) > 3 else None))
+    elif verb == "submit":
+        submit(rest, server)
+    elif verb == "archive":
+        archive_all(server)
+    else:
+        sys.exit(__doc__)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

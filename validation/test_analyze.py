@@ -1,0 +1,191 @@
+#!/usr/bin/env python3
+"""Self-test of the Fig. 3 classifier of analyze.py on synthetic series with known answers.
+
+    python3 -m pytest validation/test_analyze.py      or      python3 validation/test_analyze.py
+
+Needs numpy only (the plotting packages are imported by analyze.main, not by the classifier).
+"""
+import math
+import pathlib
+import sys
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import analyze  # noqa: E402
+
+DT = 0.25  # the sampling of validation/run.sh
+
+
+def kayak(t_end, tau, half_period, swing0=0.3, centre=0.9, noise=1e-3, seed=1):
+    """|p_z| = centre + swing0/2 e^(-t/tau) cos(2 pi t / half_period) plus Gaussian noise: one
+    maximum and one minimum of |p_z| per half-orbit, the swing max - min decaying as e^(-t/tau)
+    exactly (the series is self-similar over a half-period); tau = inf: sustained, tau < 0:
+    growing. p_y swings with it (so the run is not steady), p_x closes the unit vector."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, t_end + DT / 2, DT)
+    env = np.exp(-t / tau) if math.isfinite(tau) else np.ones_like(t)
+    phase = 2 * math.pi * t / half_period
+    pz = centre + 0.5 * swing0 * env * np.cos(phase) + noise * rng.standard_normal(t.size)
+    py = 0.2 * env * np.sin(phase) + noise * rng.standard_normal(t.size)
+    px = np.sqrt(np.clip(1.0 - pz ** 2 - py ** 2, 0.0, None))
+    return t, px, py, pz
+
+
+def recovered(tau, seeds=range(1, 21), **kw):
+    """classify() over one synthetic kayak and several noise draws: the regime, the e-folding
+    times' errors in units of their own sigma and relative to |tau|."""
+    regimes, z, rel = set(), [], []
+    for seed in seeds:
+        c = analyze.classify(*kayak(tau=tau, seed=seed, **kw))
+        assert c["orbits"] >= analyze.MIN_ORBITS, c
+        regimes.add(c["regime"])
+        z.append((c["efold"] - tau) / c["efold_sigma"])
+        rel.append((c["efold"] - tau) / abs(tau))
+    return regimes, np.array(z), np.array(rel)
+
+
+def test_decaying_kayak_recovers_its_e_folding_time():
+    # 400 time units: the window is the last 200, 200 / (2 * 17) = 5.9 orbits; the swing falls
+    # from 0.11 to 0.028 there, against a noise of 0.001 in every sample
+    regimes, z, rel = recovered(150.0, t_end=400.0, half_period=17.0, swing0=0.4)
+    assert regimes == {"decaying"}
+    assert np.all(np.abs(rel) <= 0.05), rel
+    # the fit's sigma is the error's: ~95 % of the draws within 2 sigma, and no bias
+    assert np.sum(np.abs(z) <= 2.0) >= 17, z
+    assert abs(z.mean()) < 1.0, z
+
+
+def test_decaying_kayak_noisier_and_faster():
+    # the swing falls to 0.02 at the end, ten times the noise (0.002)
+    regimes, z, rel = recovered(100.0, t_end=300.0, half_period=13.0, swing0=0.4, centre=0.75, noise=2e-3)
+    assert regimes == {"decaying"}
+    assert np.all(np.abs(rel) <= 0.05), rel
+    assert np.sum(np.abs(z) <= 2.0) >= 16, z
+
+
+def test_growing_kayak_has_a_negative_e_folding_time():
+    regimes, z, rel = recovered(-300.0, t_end=200.0, half_period=12.5, swing0=0.2)
+    assert regimes == {"growing"}
+    assert np.all(np.abs(rel) <= 0.05), rel
+    assert np.sum(np.abs(z) <= 2.0) >= 17, z
+
+
+def test_sustained_kayak():
+    for seed in (1, 2, 3):
+        c = analyze.classify(*kayak(300.0, math.inf, half_period=17.0, swing0=0.15, seed=seed))
+        assert c["regime"] == "sustained", c
+        assert abs(c["rate"]) <= analyze.SIGMAS * c["rate_sigma"]
+        # the swing is known to within a fraction of a per cent per orbit
+        assert c["rate_sigma"] < 1e-3
+
+
+def test_steady_despite_a_lattice_wobble():
+    # |p_z| wobbles by 0.004 with a period of 7 (what the 32-cell runs do) and p_y by 0.002
+    t = np.arange(0.0, 300.0 + DT / 2, DT)
+    rng = np.random.default_rng(3)
+    pz = 0.937 + 0.002 * np.sin(2 * math.pi * t / 7.0) + 1e-4 * rng.standard_normal(t.size)
+    py = 0.001 * np.cos(2 * math.pi * t / 7.0)
+    px = np.sqrt(1.0 - pz ** 2 - py ** 2)
+    c = analyze.classify(t, px, py, pz)
+    assert c["regime"] == "steady", c
+    assert c["mean_window"] == "last 200"
+    assert abs(c["mean_pz"] - 0.937) < 1e-3
+    assert abs(c["mean_px"] - math.sqrt(1 - 0.937 ** 2)) < 2e-3
+    assert c["range_pz"] < analyze.STEADY_RANGE and c["range_py"] < analyze.STEADY_RANGE
+    # the wobble is smaller than SWING_MIN: no turning points
+    assert analyze.turning_points(t, np.abs(pz)) == []
+
+
+def test_steady_looks_only_at_the_last_200():
+    # a kayak that stops at t = 150 and is still for the 200 time units after it
+    t = np.arange(0.0, 350.0 + DT / 2, DT)
+    pz = np.where(t < 150.0, 0.85 + 0.1 * np.cos(2 * math.pi * t / 15.0), 0.95)
+    py = np.where(t < 150.0, 0.2 * np.sin(2 * math.pi * t / 15.0), 0.0)
+    px = np.sqrt(1.0 - pz ** 2 - py ** 2)
+    c = analyze.classify(t, px, py, pz)
+    assert c["regime"] == "steady", c
+    assert abs(c["mean_pz"] - 0.95) < 1e-12
+
+
+def test_steady_needs_p_y_too():
+    # |p_z| constant but p_y still swinging: not steady
+    t = np.arange(0.0, 300.0 + DT / 2, DT)
+    pz = np.full_like(t, 0.9)
+    py = 0.05 * np.sin(2 * math.pi * t / 17.0)
+    px = np.sqrt(1.0 - pz ** 2 - py ** 2)
+    assert analyze.classify(t, px, py, pz)["regime"] != "steady"
+
+
+def test_a_short_run_is_never_steady_and_averages_its_last_third():
+    t = np.arange(0.0, 150.0 + DT / 2, DT)
+    pz = np.where(t < 100.0, 0.5, 0.99)
+    px = np.sqrt(1.0 - pz ** 2)
+    c = analyze.classify(t, px, np.zeros_like(t), pz)
+    assert c["regime"] == analyze.TOO_SHORT, c
+    assert c["mean_window"] == "last third"
+    assert abs(c["mean_pz"] - 0.99) < 1e-12
+
+
+def test_too_few_orbits_is_too_short_to_classify():
+    # a clearly decaying kayak, but a half-orbit of 30 gives 200 / 60 = 3.3 orbits
+    c = analyze.classify(*kayak(200.0, 100.0, half_period=30.0, swing0=0.4))
+    assert c["regime"] == analyze.TOO_SHORT, c
+    assert c["orbits"] < analyze.MIN_ORBITS
+    assert math.isnan(c["efold"])
+
+
+def test_turning_points_one_max_and_one_min_per_half_orbit_despite_noise():
+    half = 17.0
+    t, _, _, pz = kayak(200.0, math.inf, half_period=half, swing0=0.15, noise=3e-3, seed=5)
+    y = np.abs(pz)
+    ext = analyze.turning_points(t, y)
+    # cos starts at its maximum (t = 0 is no turning point): minima at 8.5, 25.5, ...,
+    # maxima at 17, 34, ...: 23 turning points in (0, 200)
+    expected = [k * half / 2 for k in range(1, int(200.0 / (half / 2)) + 1) if k * half / 2 < 200.0 - 1.0]
+    assert len(ext) == len(expected), (len(ext), len(expected))
+    for i, te in zip(ext, expected):
+        assert abs(t[i] - te) < 1.5, (t[i], te)
+    # they alternate
+    d = np.sign(np.diff(y[ext]))
+    assert np.all(d[1:] == -d[:-1])
+
+
+def test_turning_points_drop_a_spike_closer_than_the_minimum_separation():
+    t = np.arange(0.0, 100.0 + DT / 2, DT)
+    y = 0.9 + 0.05 * np.cos(2 * math.pi * t / 20.0)
+    clean = analyze.turning_points(t, y)
+    spiky = y.copy()
+    spiky[(t >= 44.0) & (t < 45.0)] -= 0.03  # a 1-time-unit dip of 0.03 > SWING_MIN on a flank
+    assert analyze.turning_points(t, spiky) == clean
+
+
+def test_the_fit_uncertainty_is_the_least_squares_one():
+    # ln s = a - k t with known residuals: compare with numpy's own polyfit covariance
+    t = np.arange(0.0, 60.0, 0.25)
+    rng = np.random.default_rng(11)
+    y = 0.9 + 0.05 * np.exp(-t / 50.0) * np.cos(2 * math.pi * t / 4.0) * (1 + 0.02 * rng.standard_normal(t.size))
+    ext = analyze.turning_points(t, y, swing_min=1e-3, min_separation=0.5)
+    k, sk, n = analyze.fit_swing(t, y, ext)
+    vals = analyze.extremum_values(t, y, ext)
+    ts = [0.5 * (a[0] + b[0]) for a, b in zip(vals, vals[1:]) if a[1] > b[1]]
+    ss = [a[1] - b[1] for a, b in zip(vals, vals[1:]) if a[1] > b[1]]
+    coef, cov = np.polyfit(ts, np.log(ss), 1, cov="unscaled")
+    resid = np.log(ss) - np.polyval(coef, ts)
+    assert n == len(ss)
+    assert abs(k + coef[0]) < 1e-12
+    assert abs(sk - math.sqrt(cov[0, 0] * np.sum(resid ** 2) / (n - 2))) < 1e-12
+
+
+if __name__ == "__main__":
+    tests = [(name, f) for name, f in sorted(globals().items()) if name.startswith("test_") and callable(f)]
+    failed = 0
+    for name, f in tests:
+        try:
+            f()
+            print(f"ok      {name}")
+        except Exception as e:  # noqa: BLE001
+            failed += 1
+            print(f"FAILED  {name}: {e!r}")
+    print(f"{len(tests) - failed} passed, {failed} failed")
+    sys.exit(1 if failed else 0)
