@@ -29,7 +29,7 @@ import re
 
 import numpy as np
 
-from archive import ARCHIVE, RUNS, RUN_NAME, archive, load, run_name
+from archive import ARCHIVE, RUNS, RUN_NAME, archive, load, run_name, transport
 
 HERE = pathlib.Path(__file__).resolve().parent
 OUT = HERE.parent / "docs" / "validation"
@@ -242,7 +242,7 @@ def last_third_period(t, az):
     return (ups[-1] - ups[0]) / (len(ups) - 1) * 2 if len(ups) >= 2 else float("nan")
 
 
-SUMMARY_KEYS = ["set", "cells", "de", "outcome", "t", "steps", "dt", "binding", "threads", "wall",
+SUMMARY_KEYS = ["set", "cells", "de", "transport", "outcome", "t", "steps", "dt", "binding", "threads", "wall",
                 "regime", "orbits", "swings", "rate", "rate_sigma", "efold", "efold_sigma",
                 "range_pz", "range_py", "mean_window", "mean_pz", "mean_px", "mean_py", "period",
                 # the ratio-of-thirds classifier's (until 2026-12), kept for the lost-series rows
@@ -274,6 +274,8 @@ def lost_rows(archived):
             d["swings"] = int(d["swings"]) if d["swings"] != "" else ""
             if d["set"].startswith("fig3") and not d["mean_window"]:
                 d["mean_window"] = "last third"  # what the old classifier averaged over
+            # every lost series predates the u·∇C transport (6fae8a9)
+            d["transport"] = d["transport"] or "∇·(uC)"
             rows.append(d)
     return rows
 
@@ -295,6 +297,7 @@ def main():
         if not RUN_NAME.match(js.stem):
             continue
         m = json.loads(js.read_text())
+        m.setdefault("transport", transport(m.get("commit", "")))
         rows = load(js.with_suffix(".csv"))
         m["rows"] = rows
         m["series"] = "archived"
@@ -405,13 +408,13 @@ def main():
     print(f"machines of the archived runs: {', '.join(sorted(cpu))}\n")
     f3 = [d for d in everything if d["set"].startswith("fig3")]
     if f3:
-        print(f"| set | cells | De | regime (last {TERMINAL_WINDOW:g}) | orbits in window (swings) | swing decay rate k ± σ "
+        print(f"| set | cells | De | transport | regime (last {TERMINAL_WINDOW:g}) | orbits in window (swings) | swing decay rate k ± σ "
               "(10⁻³ per time unit) | e-folding time τ ± σ | \\|p_z\\| range | \\|p_y\\| range | mean \\|p_z\\| | mean \\|p_x\\| | "
               "mean \\|p_y\\| | period | dt (binding) | steps | wall s (threads) |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for d in f3:
             third = " (last third)" if d["mean_window"] == "last third" else ""
-            print(f"| {d['set']} | {d['cells']} | {d['de']:g} | {regime_cell(d)} | {orbits_cell(d)} | {rate_cell(d)} | "
+            print(f"| {d['set']} | {d['cells']} | {d['de']:g} | {d['transport']} | {regime_cell(d)} | {orbits_cell(d)} | {rate_cell(d)} | "
                   f"{efold_cell(d)} | {range_cell(d, 'pz')} | {range_cell(d, 'py')} | {d['mean_pz']:.3f}{third} | "
                   f"{d['mean_px']:.3f}{third} | {d['mean_py']:.3f}{third} | {fmt(d['period'])} | "
                   f"{d['dt']:.3g} ({d['binding']}) | {d['steps']} | {wall_cell(d)} |")

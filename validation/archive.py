@@ -14,6 +14,7 @@ import csv
 import json
 import pathlib
 import re
+import subprocess
 import sys
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -37,8 +38,30 @@ def load(path):
     return rows
 
 
+# The first commit whose solver transports the conformation with eq. 15's u·∇C; the runs of
+# earlier commits used the conservative ∇·(u C) (docs/verification.md, "Conformation transport").
+NONCONSERVATIVE_SINCE = "6fae8a9"
+# Where an archived run goes when a run of the same case with the other transport replaces it.
+SUPERSEDED = ARCHIVE / "conservative"
+
+
+def transport(commit):
+    """`u·∇C` or `∇·(uC)`: the conformation transport of the solver at `commit`."""
+    if not commit:
+        return "unknown"
+    root = HERE.parent
+    known = subprocess.run(["git", "-C", str(root), "cat-file", "-e", commit + "^{commit}"],
+                           capture_output=True).returncode == 0
+    if not known:
+        return "unknown"
+    newer = subprocess.run(["git", "-C", str(root), "merge-base", "--is-ancestor",
+                            NONCONSERVATIVE_SINCE, commit], capture_output=True).returncode == 0
+    return "u·∇C" if newer else "∇·(uC)"
+
+
 def archive(run):
-    """Copies a completed run's particle series and metadata into validation/results/."""
+    """Copies a completed run's particle series and metadata into validation/results/ (a run
+    of the same case with the other transport moves to validation/results/conservative/)."""
     if not (run / "provenance.json").exists():
         print(f"skipped {run.name}: no provenance.json (refused or still running)")
         return
@@ -48,6 +71,13 @@ def archive(run):
         return
     ARCHIVE.mkdir(exist_ok=True)
     name = run_name(m)
+    before = ARCHIVE / f"{name}.json"
+    if before.exists():
+        old = json.loads(before.read_text())
+        if old.get("transport", transport(old.get("commit", ""))) != m["transport"]:
+            SUPERSEDED.mkdir(exist_ok=True)
+            for ext in (".csv", ".json"):
+                (ARCHIVE / f"{name}{ext}").rename(SUPERSEDED / f"{name}{ext}")
     with open(ARCHIVE / f"{name}.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(ARCHIVE_COLUMNS)
@@ -85,6 +115,7 @@ def provenance_meta(run):
         "commit": prov.get("build", {}).get("git_commit", ""),
         "dirty": prov.get("build", {}).get("git_dirty", False),
         "wall": wall,
+        "transport": transport(prov.get("build", {}).get("git_commit", "")),
     }
 
 
