@@ -165,6 +165,47 @@ pub struct Numerics {
     /// Spacing of the Lagrangian nodes on a particle surface, in units of `h`. Default 1.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lagrangian_spacing: Option<f64>,
+    /// The regularised delta function that couples the particles to the grid. Default
+    /// `trilinear` (the paper's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub transfer_kernel: Option<TransferKernel>,
+}
+
+/// The regularised delta function of the particle–grid transfer (interpolation of the velocity
+/// at the Lagrangian nodes, spreading of their forces onto the grid).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TransferKernel {
+    /// The paper's trilinear function, 2h wide: 8 grid points per node and velocity component.
+    #[default]
+    Trilinear,
+    /// Roma, Peskin & Berger's (1999) three-point function, 3h wide: 27 points.
+    Roma3,
+    /// Peskin's four-point function, 4h wide: 64 points.
+    Peskin4,
+}
+
+impl TransferKernel {
+    /// The name as written in a case (`"roma3"`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Trilinear => "trilinear",
+            Self::Roma3 => "roma3",
+            Self::Peskin4 => "peskin4",
+        }
+    }
+
+    /// Whether this is the default, `trilinear` (left out of the resolved case's canonical
+    /// form, so that the hash of a case that does not name a kernel is what it always was).
+    pub fn is_default(&self) -> bool {
+        *self == Self::Trilinear
+    }
+}
+
+impl fmt::Display for TransferKernel {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
 }
 
 /// A named set of numerics: cells across the gap and time step.

@@ -41,7 +41,7 @@ mod validate;
 
 pub use case::{
     Case, Domain, Fidelity, Flow, Fluid, FluidModel, Initial, InitialFlow, Motion, Numerics,
-    Particle, RandomParticles, Run, TimeStep,
+    Particle, RandomParticles, Run, TimeStep, TransferKernel,
 };
 pub use problem::{CaseError, Problem};
 pub use resolved::{ResolvedCase, ResolvedFluid};

@@ -1,6 +1,6 @@
 //! The case with every default and preset applied: what the solver runs and what is hashed.
 
-use crate::case::{Domain, InitialFlow, Particle, RandomParticles, TimeStep};
+use crate::case::{Domain, InitialFlow, Particle, RandomParticles, TimeStep, TransferKernel};
 use crate::problem::CaseError;
 use serde::{Deserialize, Serialize};
 
@@ -38,6 +38,11 @@ pub struct ResolvedCase {
     pub dt: TimeStep,
     /// Spacing of the Lagrangian nodes on particle surfaces, in units of `h`.
     pub lagrangian_spacing: f64,
+    /// The particle–grid transfer kernel. Left out of the canonical form when it is the
+    /// default `trilinear`, so the hash of every case that does not name one is unchanged;
+    /// another kernel is another run (and another checkpoint identity).
+    #[serde(default, skip_serializing_if = "TransferKernel::is_default")]
+    pub transfer_kernel: TransferKernel,
     /// Simulated time at which the run ends.
     pub t_end: f64,
     /// Time between progress samples.

@@ -166,6 +166,7 @@ impl Case {
             h,
             dt,
             lagrangian_spacing: spacing,
+            transfer_kernel: self.numerics.transfer_kernel.unwrap_or_default(),
             t_end,
             sample_every,
             checkpoint_every,

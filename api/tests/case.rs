@@ -2,7 +2,7 @@
 
 use shearflow_api::{
     Case, CaseError, Fidelity, FluidModel, InitialFlow, Motion, Problem, ResolvedCase,
-    ResolvedFluid, TimeStep,
+    ResolvedFluid, TimeStep, TransferKernel,
 };
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -652,6 +652,50 @@ fn cells_and_lagrangian_spacing_ranges() {
     single_problem(&spacing("2.5"), "/numerics/lagrangian_spacing");
     assert_eq!(resolve(&spacing("2.0")).lagrangian_spacing, 2.0);
     assert_eq!(resolve(&spacing("0.3")).lagrangian_spacing, 0.3);
+}
+
+/// `numerics.transfer_kernel`: trilinear by default; the default is left out of the canonical
+/// form (the hash of a case that does not name a kernel is unchanged, and writing the default
+/// out changes nothing), another kernel is another hash; an unknown name is refused at
+/// `/numerics/transfer_kernel` with the allowed names.
+#[test]
+fn transfer_kernel_defaults_to_trilinear_and_enters_the_hash_only_when_another() {
+    let kernel = |k: &str| {
+        base_with(
+            "cells = 32",
+            &format!("cells = 32\ntransfer_kernel = \"{k}\""),
+        )
+    };
+    let default = resolve(BASE);
+    assert_eq!(default.transfer_kernel, TransferKernel::Trilinear);
+    assert!(!default.canonical_json().contains("transfer_kernel"));
+    let explicit = resolve(&kernel("trilinear"));
+    assert_eq!(explicit.hash(), default.hash());
+    let mut hashes = BTreeSet::new();
+    for (name, k) in [
+        ("trilinear", TransferKernel::Trilinear),
+        ("roma3", TransferKernel::Roma3),
+        ("peskin4", TransferKernel::Peskin4),
+    ] {
+        let r = resolve(&kernel(name));
+        assert_eq!(r.transfer_kernel, k);
+        assert_eq!(k.as_str(), name);
+        assert_eq!(
+            r.canonical_json()
+                .contains(&format!("\"transfer_kernel\":\"{name}\"")),
+            name != "trilinear"
+        );
+        let back = ResolvedCase::from_json_str(&r.canonical_json()).unwrap();
+        assert_eq!(back.transfer_kernel, k);
+        hashes.insert(r.hash());
+    }
+    assert_eq!(hashes.len(), 3);
+    let (pointer, message, line) = parse_error(&kernel("quintic"));
+    assert_eq!(pointer, "/numerics/transfer_kernel");
+    assert!(line.is_some());
+    for name in ["trilinear", "roma3", "peskin4"] {
+        assert!(message.contains(name), "{message}");
+    }
 }
 
 // ---- fluid ----------------------------------------------------------------------------------

@@ -4,7 +4,7 @@
 use proptest::prelude::*;
 use shearflow_api::{
     Case, Domain, Fidelity, Flow, Fluid, FluidModel, Initial, InitialFlow, Motion, Numerics,
-    Particle, RandomParticles, ResolvedCase, Run, TimeStep,
+    Particle, RandomParticles, ResolvedCase, Run, TimeStep, TransferKernel,
 };
 
 /// A domain whose lx and lz are whole multiples of h = ly / cells, with lx, lz >= 0.4 ly.
@@ -75,12 +75,20 @@ fn numerics(cells: u32) -> impl Strategy<Value = Numerics> {
         (1e-6_f64..1.0).prop_map(TimeStep::Fixed),
     ]);
     let spacing = prop::option::of(0.26_f64..=2.0);
-    (fidelity, dt, spacing).prop_map(move |(fidelity, dt, lagrangian_spacing)| Numerics {
-        fidelity,
-        cells: Some(cells),
-        dt,
-        lagrangian_spacing,
-    })
+    let kernel = prop::option::of(prop_oneof![
+        Just(TransferKernel::Trilinear),
+        Just(TransferKernel::Roma3),
+        Just(TransferKernel::Peskin4),
+    ]);
+    (fidelity, dt, spacing, kernel).prop_map(
+        move |(fidelity, dt, lagrangian_spacing, transfer_kernel)| Numerics {
+            fidelity,
+            cells: Some(cells),
+            dt,
+            lagrangian_spacing,
+            transfer_kernel,
+        },
+    )
 }
 
 fn run() -> impl Strategy<Value = Run> {

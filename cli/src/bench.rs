@@ -166,6 +166,7 @@ fn measure(
             }],
             spacing: 1.0,
             contact: WallContact::default(),
+            kernel: Default::default(),
         }
     } else {
         Scene::default()

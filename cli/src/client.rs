@@ -166,6 +166,9 @@ pub(crate) fn submit(args: &SubmitArgs) -> Result<ExitCode> {
             client.base,
             run.links.this
         );
+        for w in &run.warnings {
+            eprintln!("  warning: {}: {}", w.pointer, w.message);
+        }
         if args.watch {
             follow(&client, run.id, false).await
         } else {

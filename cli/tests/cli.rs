@@ -261,3 +261,147 @@ fn resume_continues_from_the_newest_valid_checkpoint_bit_for_bit() {
         "{err}"
     );
 }
+
+/// `shearflow validate` accepts the paper's numerics (`fidelity = "paper"`: h = H/128,
+/// Δt = 5e-4) at every De of its Fig. 3 (the centre-fixed Fig. 3 spheroid; Giesekus α = 0.2,
+/// η_r = 0.091, Re = 0.5; De = 0 Newtonian). De = 0 (ν_s Δt/h² = 16.384) is above the
+/// particle-coupling accuracy bound 10, and only its plan carries the warning, with the ratio
+/// and the drift measured there, in the text and in `--json`.
+#[test]
+fn validate_accepts_the_papers_numerics_at_every_deborah_number_of_fig_3() {
+    let dir = tempfile::tempdir().unwrap();
+    for de in ["0", "1", "1.5", "1.8", "2", "2.7", "3", "4"] {
+        let fluid = if de == "0" {
+            "model = \"newtonian\"".to_string()
+        } else {
+            format!("model = \"giesekus\"\nde = {de}\nalpha = 0.2\neta_r = 0.091")
+        };
+        let case = write_case(
+            dir.path(),
+            &format!(
+                r#"
+name = "paper-fig3-de{de}"
+[flow]
+re = 0.5
+[fluid]
+{fluid}
+[numerics]
+fidelity = "paper"
+[run]
+t_end = 200.0
+sample_every = 0.25
+[[particles]]
+a = 0.16666666666666666
+b = 0.041666666666666664
+position = [0.5, 0.0, 0.5]
+orientation = [0.0, 0.31, 0.95]
+motion = "fixed-center"
+"#
+            ),
+        );
+        let out = Command::new(BIN)
+            .args(["validate", case.to_str().unwrap()])
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "De = {de}: {text}{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(text.contains("128 x 128 x 128 cells"), "{text}");
+        assert!(text.contains("dt = 5.0000e-4 (fixed)"), "{text}");
+        let warned = text.contains("warning: /numerics/dt:");
+        assert_eq!(warned, de == "0", "De = {de}: {text}");
+        if warned {
+            assert!(
+                text.contains("nu_s dt/h^2 = 16.384")
+                    && text.contains("-31.1 % at nu_s dt/h^2 = 16.4 (measured at this ratio)"),
+                "{text}"
+            );
+        }
+        let out = Command::new(BIN)
+            .args(["validate", "--json", case.to_str().unwrap()])
+            .output()
+            .unwrap();
+        assert!(out.status.success());
+        let plan: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let warnings = plan["warnings"].as_array().map_or(0, Vec::len);
+        assert_eq!(warnings, usize::from(de == "0"), "De = {de}: {plan}");
+        if de == "0" {
+            let w = &plan["warnings"][0];
+            assert_eq!(w["limit"], "particle-coupling");
+            assert_eq!(w["value"], 16.384);
+            assert_eq!(w["bound"], 10.0);
+        }
+    }
+}
+
+/// `numerics.transfer_kernel`: `shearflow validate` accepts the three kernels, names the one
+/// in use in the plan (trilinear when the case names none) and in `--json`, and refuses an
+/// unknown name at `/numerics/transfer_kernel`, listing the allowed ones.
+#[test]
+fn validate_shows_the_transfer_kernel_and_refuses_an_unknown_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = |line: &str| {
+        format!(
+            r#"
+[flow]
+re = 0.5
+[fluid]
+model = "newtonian"
+[numerics]
+cells = 32
+{line}
+[run]
+t_end = 1.0
+[[particles]]
+a = 0.16666666666666666
+b = 0.041666666666666664
+position = [0.5, 0.0, 0.5]
+orientation = [0.0, 0.31, 0.95]
+motion = "fixed-center"
+"#
+        )
+    };
+    for (line, name, points) in [
+        ("", "trilinear", 8),
+        ("transfer_kernel = \"trilinear\"", "trilinear", 8),
+        ("transfer_kernel = \"roma3\"", "roma3", 27),
+        ("transfer_kernel = \"peskin4\"", "peskin4", 64),
+    ] {
+        let path = write_case(dir.path(), &case(line));
+        let out = Command::new(BIN)
+            .args(["validate", path.to_str().unwrap()])
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "{line}: {text}");
+        assert!(
+            text.contains(&format!(
+                "({name} kernel, {points} points per node and component)"
+            )),
+            "{line}: {text}"
+        );
+        let out = Command::new(BIN)
+            .args(["validate", "--json", path.to_str().unwrap()])
+            .output()
+            .unwrap();
+        assert!(out.status.success());
+        let plan: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(plan["scene"]["kernel"], name, "{line}");
+        let in_case = plan["case"].get("transfer_kernel").and_then(|k| k.as_str());
+        assert_eq!(in_case, (name != "trilinear").then_some(name), "{line}");
+    }
+    let path = write_case(dir.path(), &case("transfer_kernel = \"quintic\""));
+    let out = Command::new(BIN)
+        .args(["validate", path.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("/numerics/transfer_kernel"), "{err}");
+    for allowed in ["trilinear", "roma3", "peskin4"] {
+        assert!(err.contains(allowed), "{err}");
+    }
+}

@@ -628,6 +628,17 @@ async fn bad_input_gets_problem_json_and_stores_nothing() {
     .await;
     assert_eq!(status, 422);
     assert_eq!(p.problems[0].pointer, "/flow/reynolds", "{p:?}");
+    // An unknown transfer kernel, at its field, with the allowed names.
+    let (status, p) = post(
+        case("kernel", 1.0, 0.1)
+            .replace("\"cells\":8", "\"cells\":8,\"transfer_kernel\":\"quintic\"")
+            .into_bytes(),
+        "application/json",
+    )
+    .await;
+    assert_eq!(status, 422);
+    assert_eq!(p.problems[0].pointer, "/numerics/transfer_kernel", "{p:?}");
+    assert!(p.problems[0].message.contains("peskin4"), "{p:?}");
     // Several problems at once, each with its pointer.
     let (status, p) = post(
         case("bad", -1.0, 0.1)

@@ -228,6 +228,11 @@ pub struct RunView {
     pub progress: Option<ProgressSample>,
     /// Every attempt, oldest first.
     pub attempts: Vec<AttemptView>,
+    /// What planning the case accepted but warns about, e.g. a fixed `dt` above the
+    /// particle-coupling accuracy bound, with the error measured there (docs/case-format.md);
+    /// empty for most runs.
+    #[serde(default)]
+    pub warnings: Vec<FieldWarning>,
     /// Related resources.
     pub links: RunLinks,
 }
@@ -565,6 +570,15 @@ impl From<shearflow_api::Problem> for FieldProblem {
             message: p.message,
         }
     }
+}
+
+/// Something about a field of the case that planning accepted but a user should know.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub struct FieldWarning {
+    /// RFC 6901 JSON pointer into the case, e.g. `/numerics/dt`.
+    pub pointer: String,
+    /// What it means for the run.
+    pub message: String,
 }
 
 /// Health of the server.

@@ -14,7 +14,9 @@ pub use checkpoint::{
     RunOutputs, SkippedCheckpoint, checkpoint_path, list_checkpoints, newest_valid_checkpoint,
     restore_checkpoint, verify_checkpoint, write_checkpoint,
 };
-pub use plan::{DtChoice, MIN_CELLS_PER_SEMI_MINOR_AXIS, Resources, RunPlan, plan};
+pub use plan::{
+    DtChoice, MIN_CELLS_PER_SEMI_MINOR_AXIS, PlanWarning, Resources, RunPlan, plan, plan_warnings,
+};
 pub use provenance::{BuildInfo, HostInfo, OutputFile, Provenance, ResumedFrom};
 pub use run::{
     CheckpointHook, Outcome, PARTICLE_COLUMNS, PARTICLES_HEADER, RunError, RunOptions, RunReport,

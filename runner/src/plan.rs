@@ -4,9 +4,10 @@
 use serde::{Deserialize, Serialize};
 use shearflow_api::{Problem, ResolvedCase, ResolvedFluid, TimeStep};
 use shearflow_solver::params::{AUTO_SAFETY, InitialFlow as SolverInitial};
-use shearflow_solver::particles::{Motion, ParticleSpec, WallContact};
+use shearflow_solver::particles::{Kernel, Motion, ParticleSpec, WallContact};
 use shearflow_solver::{
-    Fluid, Grid, Limit, ModelConfig, Plan, Polymer, Scene, StepLimit, coupling_limit, step_limits,
+    COUPLING_CRITICAL, Fluid, Grid, Limit, ModelConfig, Plan, Polymer, Scene, StepLimit,
+    coupling_accuracy, coupling_limit, coupling_ratio, step_limits,
 };
 
 /// Smallest semi-minor axis, in cells, that the solver resolves: with nodes spaced h, a
@@ -54,6 +55,29 @@ pub enum DtChoice {
     Fixed,
 }
 
+/// Something the plan accepts but a user should know before spending the run on it: a fixed
+/// step above an accuracy limit ([`Limit::is_stability`] false), with the error measured there.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlanWarning {
+    /// RFC 6901 JSON pointer to the field it is about (`/numerics/dt`).
+    pub pointer: String,
+    /// The accuracy limit the step exceeds.
+    pub limit: Limit,
+    /// The case's value of the limit's dimensionless number (`ν_s Δt/h²` for the particle
+    /// coupling).
+    pub value: f64,
+    /// The bound it exceeds.
+    pub bound: f64,
+    /// What it means: the value, the bound and the error measured at that value.
+    pub message: String,
+}
+
+impl std::fmt::Display for PlanWarning {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}: {}", self.pointer, self.message)
+    }
+}
+
 /// Everything a run needs, decided before it starts.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunPlan {
@@ -70,6 +94,9 @@ pub struct RunPlan {
     pub dt_choice: DtChoice,
     /// Every time-step limit, smallest first (no safety factor).
     pub limits: Vec<StepLimit>,
+    /// What the plan accepts but warns about (a fixed step above an accuracy limit).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<PlanWarning>,
     /// Steps to `t_end`.
     pub total_steps: u64,
     /// Steps between samples.
@@ -115,7 +142,15 @@ impl RunPlan {
             DtChoice::Fixed => s += &format!("  dt = {dt:.4e} (fixed)\n"),
         }
         for l in &self.limits {
-            s += &format!("    limit {}: dt <= {:.4e}\n", l.limit, l.dt_max);
+            let kind = if l.limit.is_stability() {
+                ""
+            } else {
+                " (accuracy)"
+            };
+            s += &format!("    limit {}{kind}: dt <= {:.4e}\n", l.limit, l.dt_max);
+        }
+        for w in &self.warnings {
+            s += &format!("  warning: {w}\n");
         }
         s += &format!(
             "  steps: {} to t_end = {}, a sample every {} steps\n",
@@ -186,26 +221,13 @@ pub fn plan(case: &ResolvedCase, resources: &Resources) -> Result<RunPlan, Vec<P
         particles: specs,
         spacing: case.lagrangian_spacing,
         contact: WallContact::default(),
-    };
-    let grid = Grid::new(case.nx as usize, case.ny as usize, case.nz as usize, case.h);
-    let fluid = match case.fluid {
-        ResolvedFluid::Newtonian => Fluid::newtonian(case.re),
-        ResolvedFluid::OldroydB { de, eta_r } => Fluid {
-            re: case.re,
-            eta_r,
-            polymer: Some(Polymer { de, alpha: 0.0 }),
-        },
-        ResolvedFluid::Giesekus { de, alpha, eta_r } => Fluid {
-            re: case.re,
-            eta_r,
-            polymer: Some(Polymer { de, alpha }),
+        kernel: match case.transfer_kernel {
+            shearflow_api::TransferKernel::Trilinear => Kernel::Trilinear,
+            shearflow_api::TransferKernel::Roma3 => Kernel::Roma3,
+            shearflow_api::TransferKernel::Peskin4 => Kernel::Peskin4,
         },
     };
-    let mut limits = step_limits(&grid, &fluid);
-    if !scene.particles.is_empty() {
-        limits.push(coupling_limit(&grid, &fluid));
-    }
-    limits.sort_by(|a, b| a.dt_max.total_cmp(&b.dt_max));
+    let (grid, fluid, limits) = numerics(case);
     let sample_every = case.sample_every;
     let (dt, dt_choice, steps_per_sample) = match case.dt {
         TimeStep::Auto => {
@@ -221,7 +243,10 @@ pub fn plan(case: &ResolvedCase, resources: &Resources) -> Result<RunPlan, Vec<P
             )
         }
         TimeStep::Fixed(dt) => {
-            for l in limits.iter().filter(|l| dt > l.dt_max) {
+            for l in limits
+                .iter()
+                .filter(|l| dt > l.dt_max && l.limit.is_stability())
+            {
                 problems.push(Problem::new(
                     "/numerics/dt",
                     format!(
@@ -281,9 +306,97 @@ pub fn plan(case: &ResolvedCase, resources: &Resources) -> Result<RunPlan, Vec<P
         model,
         scene,
         dt_choice,
+        warnings: warnings_of(case, &grid, &fluid, &limits),
         limits,
         total_steps,
         steps_per_sample,
         solver,
     })
+}
+
+/// The grid, the fluid and every time-step limit of a case, smallest first: the fluid's, and
+/// the particle coupling's where the case has particles.
+fn numerics(case: &ResolvedCase) -> (Grid, Fluid, Vec<StepLimit>) {
+    let grid = Grid::new(case.nx as usize, case.ny as usize, case.nz as usize, case.h);
+    let fluid = match case.fluid {
+        ResolvedFluid::Newtonian => Fluid::newtonian(case.re),
+        ResolvedFluid::OldroydB { de, eta_r } => Fluid {
+            re: case.re,
+            eta_r,
+            polymer: Some(Polymer { de, alpha: 0.0 }),
+        },
+        ResolvedFluid::Giesekus { de, alpha, eta_r } => Fluid {
+            re: case.re,
+            eta_r,
+            polymer: Some(Polymer { de, alpha }),
+        },
+    };
+    let mut limits = step_limits(&grid, &fluid);
+    if !case.particles.is_empty() {
+        limits.push(coupling_limit(&grid, &fluid));
+    }
+    limits.sort_by(|a, b| a.dt_max.total_cmp(&b.dt_max));
+    (grid, fluid, limits)
+}
+
+/// The warnings of a case's plan (the same as [`plan`] puts in [`RunPlan::warnings`]), without
+/// planning the rest: for a case already planned, such as a stored run's.
+pub fn plan_warnings(case: &ResolvedCase) -> Vec<PlanWarning> {
+    let (grid, fluid, limits) = numerics(case);
+    warnings_of(case, &grid, &fluid, &limits)
+}
+
+/// A warning for each accuracy limit that a fixed step exceeds; `auto` stays within them all.
+fn warnings_of(
+    case: &ResolvedCase,
+    grid: &Grid,
+    fluid: &Fluid,
+    limits: &[StepLimit],
+) -> Vec<PlanWarning> {
+    let TimeStep::Fixed(dt) = case.dt else {
+        return Vec::new();
+    };
+    limits
+        .iter()
+        .filter(|l| dt > l.dt_max && !l.limit.is_stability())
+        .map(|l| match l.limit {
+            Limit::ParticleCoupling => {
+                let ratio = coupling_ratio(grid, fluid, dt);
+                PlanWarning {
+                    pointer: "/numerics/dt".into(),
+                    limit: l.limit,
+                    value: ratio,
+                    bound: COUPLING_CRITICAL,
+                    message: format!(
+                        "dt = {dt} gives nu_s dt/h^2 = {} (nu_s = eta_r/Re = {}, h = 1/{}), above the particle-coupling accuracy bound nu_s dt/h^2 <= {COUPLING_CRITICAL} (dt <= {:.4e} here); it runs, but the direct-forcing coupling loses accuracy: the drift of Jeffery's orbit constant over one orbit of a centre-fixed spheroid at 32 cells (docs/verification.md) was {}; dt = \"auto\" takes half the bound",
+                        short(ratio, 3),
+                        short(fluid.eta_r / fluid.re, 4),
+                        (1.0 / grid.h).round(),
+                        l.dt_max,
+                        coupling_accuracy(ratio),
+                    ),
+                }
+            }
+            other => PlanWarning {
+                pointer: "/numerics/dt".into(),
+                limit: other,
+                value: dt,
+                bound: l.dt_max,
+                message: format!(
+                    "dt = {dt} exceeds the {other} accuracy limit dt <= {:.4e}; it runs, with less accuracy",
+                    l.dt_max
+                ),
+            },
+        })
+        .collect()
+}
+
+/// `x` with at most `decimals` decimals and no trailing zeros (`16.384`, `2`, `0.182`).
+fn short(x: f64, decimals: usize) -> String {
+    let s = format!("{x:.decimals$}");
+    if s.contains('.') {
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        s
+    }
 }

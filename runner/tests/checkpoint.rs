@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use shearflow_api::Case;
+use shearflow_api::{Case, TransferKernel};
 use shearflow_runner::{
     CHECKPOINT_DIR, CheckpointError, CheckpointInfo, CheckpointPolicy, Outcome, Provenance,
     Resources, RunError, RunOptions, RunPlan, RunReport, checkpoint_path, list_checkpoints,
@@ -371,4 +371,70 @@ fn a_failing_checkpoint_write_is_a_typed_error_and_keeps_the_earlier_ones() {
     // the rows written so far are intact: header + samples at steps 0 and 5
     let series = std::fs::read_to_string(dir.path().join("series.csv")).unwrap();
     assert_eq!(series.lines().count(), 3, "{series}");
+}
+
+/// `plan` with another transfer kernel (`numerics.transfer_kernel`), planned again.
+fn with_kernel(plan: &RunPlan, kernel: TransferKernel) -> RunPlan {
+    let mut case = plan.case.clone();
+    case.transfer_kernel = kernel;
+    shearflow_runner::plan(&case, &Resources::detect()).unwrap()
+}
+
+/// The transfer kernel is part of the case's identity: each kernel is another case hash, so a
+/// checkpoint of one is refused by the others; a run with a smooth kernel stops and resumes
+/// bit for bit, as the trilinear one does, and its outputs differ from the trilinear run's.
+#[test]
+fn each_transfer_kernel_is_its_own_case_and_resumes_bit_for_bit() {
+    let trilinear = plan_of(true, 1.0);
+    assert_eq!(
+        trilinear.scene.kernel,
+        shearflow_solver::particles::Kernel::Trilinear
+    );
+    let roma3 = with_kernel(&trilinear, TransferKernel::Roma3);
+    let peskin4 = with_kernel(&trilinear, TransferKernel::Peskin4);
+    assert_eq!(
+        roma3.scene.kernel,
+        shearflow_solver::particles::Kernel::Roma3
+    );
+    assert_eq!(
+        peskin4.scene.kernel,
+        shearflow_solver::particles::Kernel::Peskin4
+    );
+    assert_eq!(
+        with_kernel(&trilinear, TransferKernel::Trilinear).case_hash,
+        trilinear.case_hash
+    );
+    assert_ne!(roma3.case_hash, trilinear.case_hash);
+    assert_ne!(peskin4.case_hash, trilinear.case_hash);
+    assert_ne!(peskin4.case_hash, roma3.case_hash);
+    for (plan, name, points) in [(&roma3, "roma3", 27), (&peskin4, "peskin4", 64)] {
+        assert!(
+            plan.describe().contains(&format!(
+                "({name} kernel, {points} points per node and component)"
+            )),
+            "{}",
+            plan.describe()
+        );
+        assert!(plan.solver.solver_bytes > trilinear.solver.solver_bytes);
+    }
+    let expected = reference(&roma3);
+    assert_ne!(
+        expected.1,
+        reference(&trilinear).1,
+        "the kernel changes the run"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let ckpts = dir.path().join(CHECKPOINT_DIR);
+    run_to(&roma3, dir.path(), policy(3, 3), None, Some(7)).unwrap();
+    let ckpt = checkpoint_path(&ckpts, 7);
+    for other in [&trilinear, &peskin4] {
+        assert!(matches!(
+            verify_checkpoint(&ckpt, other),
+            Err(CheckpointError::CaseMismatch { .. })
+        ));
+        let (found, _) = newest_valid_checkpoint(&ckpts, other);
+        assert_eq!(found, None);
+    }
+    run_to(&roma3, dir.path(), policy(3, 3), Some(ckpt), None).unwrap();
+    assert!(outputs(dir.path()) == expected, "roma3 resumed from step 7");
 }

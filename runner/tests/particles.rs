@@ -365,8 +365,9 @@ fn the_orbit_constant_drifts_less_than_5_percent_over_a_period_at_48_cells() {
 }
 
 /// The particle-coupling limit ν_s Δt/h² ≤ 10 holds only where there are particles: `auto`
-/// binds on it for a Newtonian particle case at Re = 0.5, a fixed step above it is refused
-/// naming it, and the same fluid without the particle keeps the advective step.
+/// binds on it for a Newtonian particle case at Re = 0.5 and the same fluid without the particle
+/// keeps the advective step. It is an accuracy limit: a fixed step above it is planned, with a
+/// warning that names it and quotes the ratio, and a step at it has no warning.
 #[test]
 fn particle_cases_respect_the_coupling_limit() {
     use shearflow_runner::DtChoice;
@@ -384,6 +385,7 @@ fn particle_cases_respect_the_coupling_limit() {
         }
     ));
     assert!(with.model.dt * nu / (h * h) <= 0.5 * COUPLING_CRITICAL);
+    assert!(with.warnings.is_empty(), "{:?}", with.warnings);
     let fluid_only = plan_of(&toml[..toml.find("[[particles]]").unwrap()]).unwrap();
     assert!(
         !fluid_only
@@ -392,15 +394,95 @@ fn particle_cases_respect_the_coupling_limit() {
             .any(|l| l.limit == Limit::ParticleCoupling)
     );
     assert!(fluid_only.model.dt > 4.0 * with.model.dt);
-    let too_big = 1.5 * COUPLING_CRITICAL * h * h / nu;
-    let problems =
-        plan_of(&toml.replace("cells = 32", &format!("cells = 32\ndt = {too_big}"))).unwrap_err();
+    let fixed = |dt: f64| plan_of(&toml.replace("cells = 32", &format!("cells = 32\ndt = {dt}")));
+    let at_bound = fixed(COUPLING_CRITICAL * h * h / nu).unwrap();
+    assert!(at_bound.warnings.is_empty(), "{:?}", at_bound.warnings);
+    let too_big = fixed(1.5 * COUPLING_CRITICAL * h * h / nu).unwrap();
+    assert_eq!(too_big.dt_choice, DtChoice::Fixed);
+    let [w] = &too_big.warnings[..] else {
+        panic!("one warning expected: {:?}", too_big.warnings);
+    };
+    assert_eq!(w.pointer, "/numerics/dt");
+    assert_eq!(w.limit, Limit::ParticleCoupling);
+    assert!((w.value - 15.0).abs() < 1e-9 && w.bound == COUPLING_CRITICAL);
+    assert!(
+        w.message.contains("nu_s dt/h^2 = 15 ")
+            && w.message
+                .contains("particle-coupling accuracy bound nu_s dt/h^2 <= 10"),
+        "{}",
+        w.message
+    );
+    // 15 lies between the measured rows at 10 and 16.4: both are quoted, no number of its own.
+    assert!(
+        w.message.contains("-11.7 % at nu_s dt/h^2 = 10")
+            && w.message.contains("-31.1 % at nu_s dt/h^2 = 16.4"),
+        "{}",
+        w.message
+    );
+    assert!(too_big.describe().contains(&format!("warning: {w}")));
+    // The fluid's stability limits still refuse: above the advective limit is a problem.
+    let problems = fixed(0.05).unwrap_err();
     assert!(
         problems
             .iter()
-            .any(|p| p.pointer == "/numerics/dt" && p.message.contains("particle coupling")),
+            .any(|p| p.pointer == "/numerics/dt" && p.message.contains("advective")),
         "{problems:?}"
     );
+}
+
+/// The paper's numerics (`fidelity = "paper"`: h = H/128, Δt = 5e-4) plan at every De of its
+/// Fig. 3 with the Fig. 3 spheroid (centre fixed, a = H/6, b = H/24, p0 = (0, 0.31, 0.95)),
+/// Giesekus α = 0.2, η_r = 0.091, Re = 0.5. Only De = 0 (Newtonian, ν_s = 2) exceeds the
+/// particle-coupling accuracy bound (ν_s Δt/h² = 16.384; 1.49 with η_r = 0.091), and only it
+/// carries the warning, which quotes the drift measured at that ratio.
+#[test]
+fn the_papers_numerics_plan_at_every_deborah_number_of_fig_3() {
+    use shearflow_solver::{COUPLING_CRITICAL, Limit};
+    for de in [0.0, 1.0, 1.5, 1.8, 2.0, 2.7, 3.0, 4.0] {
+        let fluid = if de == 0.0 {
+            "model = \"newtonian\"".to_string()
+        } else {
+            format!("model = \"giesekus\"\nde = {de}\nalpha = 0.2\neta_r = 0.091")
+        };
+        let toml = format!(
+            "[flow]\nre = 0.5\n[fluid]\n{fluid}\n[numerics]\nfidelity = \"paper\"\n[run]\nt_end = 200.0\nsample_every = 0.25\n[[particles]]\na = 0.16666666666666666\nb = 0.041666666666666664\nposition = [0.5, 0.0, 0.5]\norientation = [0.0, 0.31, 0.95]\nmotion = \"fixed-center\"\n"
+        );
+        let resolved = Case::from_toml_str(&toml).unwrap().validate().unwrap();
+        // Memory is the machine's business, not the numerics': plan as if it were ample.
+        let ample = Resources {
+            memory_bytes: u64::MAX,
+        };
+        let plan = plan(&resolved, &ample).unwrap_or_else(|p| panic!("De = {de}: {p:?}"));
+        let g = &plan.model.grid;
+        assert_eq!((g.nx, g.ny, g.nz), (128, 128, 128));
+        assert_eq!(plan.model.dt, 5e-4);
+        let fluid = &plan.model.fluid;
+        let ratio = fluid.eta_r / fluid.re * plan.model.dt / (g.h * g.h);
+        let coupling = plan
+            .limits
+            .iter()
+            .find(|l| l.limit == Limit::ParticleCoupling)
+            .unwrap();
+        assert_eq!(ratio > COUPLING_CRITICAL, plan.model.dt > coupling.dt_max);
+        if ratio > COUPLING_CRITICAL {
+            let [w] = &plan.warnings[..] else {
+                panic!("De = {de}: one warning expected: {:?}", plan.warnings);
+            };
+            assert_eq!(de, 0.0);
+            assert_eq!(w.limit, Limit::ParticleCoupling);
+            assert!((w.value - 16.384).abs() < 1e-9, "{}", w.value);
+            assert!(
+                w.message.contains("nu_s dt/h^2 = 16.384")
+                    && w.message
+                        .contains("-31.1 % at nu_s dt/h^2 = 16.4 (measured at this ratio)"),
+                "{}",
+                w.message
+            );
+        } else {
+            assert!(plan.warnings.is_empty(), "De = {de}: {:?}", plan.warnings);
+        }
+        assert_eq!(shearflow_runner::plan_warnings(&resolved), plan.warnings);
+    }
 }
 
 /// General density ratio (solver.md §2.3 step 4, paper eqs. 9–10): a free sphere at rest at the

@@ -25,7 +25,7 @@ use crate::routes::*;
         p::RunList, p::ArtifactKind, p::ArtifactView, p::ArtifactList, p::RunEvent,
         p::StateChange, p::CancelRequested, p::ArtifactStored, p::RunEnded, p::CheckpointRef,
         p::CheckpointEvent, p::CheckpointSkipped, p::Restored, p::ProblemDetails,
-        p::FieldProblem, p::Health, p::LeaseRequest, p::WorkerInfo, p::LeaseGrant,
+        p::FieldProblem, p::FieldWarning, p::Health, p::LeaseRequest, p::WorkerInfo, p::LeaseGrant,
         p::AttemptStarted, p::SkippedCheckpoint, p::Heartbeat, p::HeartbeatReply,
         p::ProgressBatch, p::WorkerOutcome, p::CompleteRequest, p::FailReason, p::FailRequest,
         p::Accepted,

@@ -381,6 +381,7 @@ mod tests {
             }],
             spacing: 1.0,
             contact: WallContact::default(),
+            kernel: Default::default(),
         }
     }
 

@@ -968,6 +968,7 @@ mod tests {
             }],
             spacing: 1.0,
             contact: WallContact::default(),
+            kernel: Default::default(),
         };
         let mut model = Model::with_scene(cfg, &scene).unwrap();
         let uniform = [0.3, 0.2, 0.1, 0.15, -0.05, 0.07];

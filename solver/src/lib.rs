@@ -34,6 +34,7 @@ pub use model::{
     FieldInfo, MIN_CELLS_Y, Model, Plan, STAGES, STARTUP_IMPLICIT_STEPS, Scene, StageTimes, State,
 };
 pub use params::{
-    COUPLING_CRITICAL, Fluid, InitialFlow, Limit, ModelConfig, Polymer, StepLimit, auto_dt,
-    coupling_limit, step_limits,
+    COUPLING_CRITICAL, COUPLING_DRIFT, CouplingAccuracy, CouplingDrift, Fluid, InitialFlow, Limit,
+    ModelConfig, Polymer, StepLimit, auto_dt, coupling_accuracy, coupling_limit, coupling_ratio,
+    step_limits,
 };

@@ -10,8 +10,8 @@ use crate::grid::{Grid, inc};
 use crate::momentum::{self, Coefficients, Velocity};
 use crate::params::{Fluid, InitialFlow, ModelConfig, WALL_SPEED};
 use crate::particles::{
-    GeometryError, Motion, ParticleSample, ParticleSpec, ParticleState, Particles, RigidMotion,
-    Spheroid, WallContact,
+    GeometryError, Kernel, Motion, ParticleSample, ParticleSpec, ParticleState, Particles,
+    RigidMotion, Spheroid, WallContact,
 };
 use crate::rows::{RowScratch, row};
 use crate::spectral::{Operator, SpectralSolver, YBoundary};
@@ -47,6 +47,10 @@ pub struct Scene {
     pub spacing: f64,
     /// Wall contact model.
     pub contact: WallContact,
+    /// The regularised delta function of interpolation and spreading (the paper's trilinear
+    /// one unless the case names another).
+    #[serde(default)]
+    pub kernel: Kernel,
 }
 
 /// Particle scratch: the particles' own buffers and the spread multiplier `f_E`.
@@ -143,7 +147,9 @@ impl Plan {
         self.stages.insert(
             0,
             format!(
-                "particles: spread the multipliers of {count} particle(s), {total} Lagrangian nodes (trilinear)"
+                "particles: spread the multipliers of {count} particle(s), {total} Lagrangian nodes ({} kernel, {} points per node and component)",
+                scene.kernel,
+                scene.kernel.points()
             ),
         );
         let mut kinds = Vec::new();
@@ -203,7 +209,7 @@ impl Plan {
             values: forcing_values,
         });
         self.field_bytes += forcing_values * 8;
-        self.solver_bytes += Particles::estimate_bytes(&nodes);
+        self.solver_bytes += Particles::estimate_bytes(&nodes, scene.kernel);
         self.particle_nodes = nodes;
     }
 
@@ -389,12 +395,16 @@ impl Model {
         }
         let grid = self.cfg.grid;
         let n = grid.cells();
-        let (particles, states) =
-            Particles::new(&grid, &scene.particles, scene.spacing, scene.contact).map_err(
-                |e: GeometryError| ConfigError {
-                    problems: vec![e.to_string()],
-                },
-            )?;
+        let (particles, states) = Particles::new(
+            &grid,
+            &scene.particles,
+            scene.spacing,
+            scene.contact,
+            scene.kernel,
+        )
+        .map_err(|e: GeometryError| ConfigError {
+            problems: vec![e.to_string()],
+        })?;
         self.scene = scene.clone();
         self.ws.particles = Some(ParticleWork {
             particles,

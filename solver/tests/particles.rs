@@ -1,12 +1,12 @@
 //! The particle building blocks (solver.md §§2.3–2.5, 5.2, 6, 7.6, 7.10 items 3, 4, 7):
 //! quaternions and the Jeffery orbit, the spheroid node lattice and wall gap, trilinear
-//! transfer, and the rigid-body sub-problem.
+//! transfer and the smoother kernels (`roma3`, `peskin4`), and the rigid-body sub-problem.
 
 use shearflow_solver::Grid;
 use shearflow_solver::particles::rigid::{discrete_inertia, forcing_target, moments};
 use shearflow_solver::particles::{
-    Component, Impulse, Quaternion, RigidBody, RigidMotion, Spheroid, Stencil, Stencils, Vec3,
-    update_multiplier,
+    Component, Impulse, Kernel, Motion, ParticleSpec, Particles, Quaternion, RigidBody,
+    RigidMotion, Spheroid, Stencil, Stencils, Vec3, WallContact, update_multiplier,
 };
 use std::f64::consts::PI;
 
@@ -823,6 +823,402 @@ fn stencils_are_periodic_and_reused() {
     for (l, o) in out.iter().enumerate() {
         assert_eq!(o[0], a.get(l, Component::U).wall);
         assert_eq!((o[1], o[2]), (0.0, 0.0));
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// every transfer kernel: trilinear (the paper's), roma3, peskin4 (issue 13, point 3)
+
+/// Node positions for the wide kernels: a fifth within 2h of the bottom wall, a fifth within
+/// 2h of the top one, a tenth exactly on a wall, a tenth beyond one (clamped onto it), the
+/// rest anywhere; x and z across the periodic seams and beyond the box.
+fn positions_near_walls(grid: &Grid, rng: &mut Rng, n: usize) -> Vec<Vec3> {
+    let (h, hy) = (grid.h, 0.5 * grid.ly());
+    random_positions(grid, rng, n)
+        .into_iter()
+        .enumerate()
+        .map(|(l, [x, _, z])| {
+            let y = match l % 10 {
+                0 | 1 => -hy + 2.0 * h * rng.next(),
+                2 | 3 => hy - 2.0 * h * rng.next(),
+                4 => -hy,
+                5 => hy,
+                6 => -hy - 0.3 * h * rng.next(),
+                7 => hy + 0.3 * h * rng.next(),
+                _ => rng.range(-hy, hy),
+            };
+            [x, y, z]
+        })
+        .collect()
+}
+
+/// The discrete moment conditions each kernel is built on, at random shifts and at the
+/// break points: `Σ_j φ(r − j) = 1` and `Σ_j (r − j) φ(r − j) = 0` for all three;
+/// `Σ_j φ(r − j)² = ½` for roma3 and `3/8` for peskin4. Also φ's support and symmetry.
+#[test]
+fn every_kernel_satisfies_its_moment_conditions() {
+    let mut rng = Rng::new(21);
+    let mut shifts: Vec<f64> = (0..2000).map(|_| rng.next()).collect();
+    shifts.extend([0.0, 0.25, 0.5, 0.75, 1.0 - 1e-12]);
+    for kernel in Kernel::ALL {
+        let half = 0.5 * kernel.width() as f64;
+        assert_eq!(kernel.phi(half), 0.0, "{kernel}: φ at the support's edge");
+        assert_eq!(kernel.phi(half + 0.1), 0.0);
+        assert_eq!(kernel.phi(-half - 0.1), 0.0);
+        let mut worst = [0.0f64; 3];
+        for &r in &shifts {
+            let (mut m0, mut m1, mut m2) = (0.0, 0.0, 0.0);
+            for j in -4..=4 {
+                let d = r - f64::from(j);
+                let p = kernel.phi(d);
+                assert!(p >= 0.0, "{kernel}: φ({d}) = {p}");
+                assert_eq!(p, kernel.phi(-d), "{kernel}: φ is even");
+                m0 += p;
+                m1 += d * p;
+                m2 += p * p;
+            }
+            worst[0] = worst[0].max((m0 - 1.0).abs());
+            worst[1] = worst[1].max(m1.abs());
+            match kernel {
+                Kernel::Roma3 => worst[2] = worst[2].max((m2 - 0.5).abs()),
+                Kernel::Peskin4 => worst[2] = worst[2].max((m2 - 0.375).abs()),
+                Kernel::Trilinear => {}
+            }
+        }
+        println!(
+            "{kernel}: |Σφ − 1| ≤ {:.1e}, |Σ(r−j)φ| ≤ {:.1e}, |Σφ² − C| ≤ {:.1e}",
+            worst[0], worst[1], worst[2]
+        );
+        assert!(worst.iter().all(|&e| e < 1e-14), "{kernel}: {worst:?}");
+        assert_eq!(kernel.points(), kernel.width().pow(3));
+    }
+    // the closed forms at a few points
+    assert!((Kernel::Roma3.phi(0.0) - 2.0 / 3.0).abs() < 1e-15);
+    assert!((Kernel::Roma3.phi(1.0) - 1.0 / 6.0).abs() < 1e-15);
+    assert!((Kernel::Peskin4.phi(0.0) - 0.5).abs() < 1e-15);
+    assert!((Kernel::Peskin4.phi(1.0) - 0.25).abs() < 1e-15);
+    assert_eq!(Kernel::Trilinear.phi(0.25), 0.75);
+}
+
+/// ⟨I u, F⟩_L = ⟨u, S F⟩_E to round-off for every kernel and component, with nodes within 2h
+/// of a wall, on it and beyond it, and across the periodic seams; on the 7 × 6 × 5 grid and on
+/// a 3 × 4 × 4 one (fewer cells in x than the wide stencils have points: indices repeat).
+#[test]
+fn interpolation_and_spreading_are_adjoint_for_every_kernel() {
+    for grid in [small_grid(), Grid::new(3, 4, 4, 0.25)] {
+        let h3 = grid.h.powi(3);
+        for kernel in Kernel::ALL {
+            let mut rng = Rng::new(22);
+            let n = 800;
+            let pos = positions_near_walls(&grid, &mut rng, n);
+            let st = Stencils::with_kernel(&grid, kernel, &pos);
+            assert_eq!((st.kernel(), st.len()), (kernel, n));
+            assert_eq!(st.get(0, Component::U).idx.len(), kernel.points());
+            let (u, v, w) = (
+                random_field(&mut rng, grid.cells()),
+                random_field(&mut rng, grid.v_len()),
+                random_field(&mut rng, grid.cells()),
+            );
+            let forces: Vec<Vec3> = (0..n).map(|_| rng.vec(1.0)).collect();
+            let dv: Vec<f64> = (0..n).map(|_| rng.range(0.5, 1.5) * 1e-3).collect();
+            let mut iu = vec![[0.0; 3]; n];
+            st.interpolate_linear(&grid, &u, &v, &w, &mut iu);
+            let (mut su, mut sv, mut sw) = (
+                vec![0.0; grid.cells()],
+                vec![0.0; grid.v_len()],
+                vec![0.0; grid.cells()],
+            );
+            st.spread(&grid, &forces, &dv, &mut su, &mut sv, &mut sw);
+            for (c, (field, spread)) in [(&u, &su), (&v, &sv), (&w, &sw)].into_iter().enumerate() {
+                let lag: f64 = (0..n).map(|l| dv[l] * forces[l][c] * iu[l][c]).sum();
+                let eul: f64 = field
+                    .iter()
+                    .zip(spread.iter())
+                    .map(|(a, b)| a * b * h3)
+                    .sum();
+                let scale: f64 = (0..n).map(|l| (dv[l] * forces[l][c]).abs()).sum();
+                let rel = (lag - eul).abs() / scale;
+                println!(
+                    "{kernel}, {}x{}x{}, component {c}: <Iu,F>_L - <u,SF>_E rel {rel:.1e}",
+                    grid.nx, grid.ny, grid.nz
+                );
+                assert!(rel < 1e-14, "{kernel}, component {c}: {lag} vs {eul}");
+            }
+            // the wall planes of v are never written
+            let plane = grid.plane();
+            assert!(
+                sv[..plane]
+                    .iter()
+                    .chain(&sv[grid.ny * plane..])
+                    .all(|&x| x == 0.0),
+                "{kernel}"
+            );
+        }
+    }
+}
+
+/// Away from the walls (2h or more) every stencil's weights sum to 1 and carry no wall term,
+/// so spreading conserves the total force: Σ f_ijk h³ = Σ F_l ΔV_l.
+#[test]
+fn weights_sum_to_one_away_from_the_walls_for_every_kernel() {
+    let grid = small_grid();
+    let h3 = grid.h.powi(3);
+    let hy = 0.5 * grid.ly() - 2.0 * grid.h;
+    for kernel in Kernel::ALL {
+        let mut rng = Rng::new(23);
+        let n = 300;
+        let pos: Vec<Vec3> = random_positions(&grid, &mut rng, n)
+            .into_iter()
+            .map(|[x, _, z]| [x, rng.range(-hy, hy), z])
+            .collect();
+        let st = Stencils::with_kernel(&grid, kernel, &pos);
+        let mut worst = 0.0f64;
+        for l in 0..n {
+            for c in Component::ALL {
+                let s = st.get(l, c);
+                let sum: f64 = s.wt.iter().sum();
+                worst = worst.max((sum - 1.0).abs());
+                assert_eq!(s.wall, 0.0, "{kernel} {c:?} at {:?}", pos[l]);
+                assert!(s.wt.iter().all(|&w| w >= 0.0), "{kernel}: no folded weight");
+            }
+        }
+        assert!(worst < 1e-14, "{kernel}: |Σ w − 1| = {worst:.1e}");
+        let forces: Vec<Vec3> = (0..n).map(|_| rng.vec(1.0)).collect();
+        let dv: Vec<f64> = (0..n).map(|_| rng.range(0.5, 1.5) * 1e-3).collect();
+        let (mut su, mut sv, mut sw) = (
+            vec![0.0; grid.cells()],
+            vec![0.0; grid.v_len()],
+            vec![0.0; grid.cells()],
+        );
+        st.spread(&grid, &forces, &dv, &mut su, &mut sv, &mut sw);
+        for (c, field) in [&su, &sv, &sw].into_iter().enumerate() {
+            let eul: f64 = field.iter().sum::<f64>() * h3;
+            let lag: f64 = (0..n).map(|l| forces[l][c] * dv[l]).sum();
+            assert!((eul - lag).abs() < 1e-15, "{kernel} {c}: {eul} vs {lag}");
+        }
+    }
+}
+
+/// Every kernel interpolates a linear field exactly away from the walls (2h) and from the x
+/// and z seams (where a linear field is not periodic); near the walls, a linear field that
+/// satisfies the wall condition (Couette u = y; w = v = y + ly/2, zero at the bottom wall,
+/// in the lower half) is reproduced exactly by the mirror rule, on the walls and beyond them
+/// too; the wall planes of v are never read.
+#[test]
+fn every_kernel_interpolates_linear_fields_exactly() {
+    let grid = small_grid();
+    let (h, lx, lz, hy) = (
+        grid.h,
+        grid.nx as f64 * grid.h,
+        grid.nz as f64 * grid.h,
+        0.5 * grid.ly(),
+    );
+    let lin = |x: Vec3| 0.3 + 1.7 * x[0] - 0.9 * x[1] + 2.3 * x[2];
+    let fields = |f: &dyn Fn(Vec3) -> f64| {
+        (
+            sample_linear(&grid, Component::U, f),
+            sample_linear(&grid, Component::V, f),
+            sample_linear(&grid, Component::W, f),
+        )
+    };
+    let (lu, lv, lw) = fields(&lin);
+    let couette = sample_linear(&grid, Component::U, |x| x[1]);
+    let (_, mut zv, zw) = fields(&|x: Vec3| x[1] + 0.5);
+    let plane = grid.plane();
+    zv[..plane].fill(1e9);
+    zv[grid.ny * plane..].fill(1e9);
+    for kernel in Kernel::ALL {
+        let mut rng = Rng::new(24);
+        let inner: Vec<Vec3> = (0..300)
+            .map(|_| {
+                [
+                    rng.range(2.0 * h, lx - 2.0 * h),
+                    rng.range(-hy + 2.0 * h, hy - 2.0 * h),
+                    rng.range(2.0 * h, lz - 2.0 * h),
+                ]
+            })
+            .collect();
+        let st = Stencils::with_kernel(&grid, kernel, &inner);
+        let mut out = vec![[0.0; 3]; inner.len()];
+        st.interpolate(&grid, &lu, &lv, &lw, &mut out);
+        for (x, o) in inner.iter().zip(&out) {
+            for c in 0..3 {
+                assert!(
+                    (o[c] - lin(*x)).abs() < 1e-13,
+                    "{kernel}, component {c} at {x:?}: {} vs {}",
+                    o[c],
+                    lin(*x)
+                );
+            }
+        }
+        let near = positions_near_walls(&grid, &mut rng, 600);
+        let st = Stencils::with_kernel(&grid, kernel, &near);
+        let mut out = vec![[0.0; 3]; near.len()];
+        st.interpolate(&grid, &couette, &zv, &zw, &mut out);
+        let mut worst = 0.0f64;
+        for (x, o) in near.iter().zip(&out) {
+            let y = x[1].clamp(-hy, hy);
+            worst = worst.max((o[0] - y).abs());
+            assert!((o[0] - y).abs() < 1e-14, "{kernel}: u at {x:?}: {}", o[0]);
+            assert!(o[1].abs() < 10.0, "{kernel}: wall plane of v read at {x:?}");
+            if y < 0.0 {
+                assert!((o[1] - (y + 0.5)).abs() < 1e-14, "{kernel}: v at {x:?}");
+                assert!((o[2] - (y + 0.5)).abs() < 1e-14, "{kernel}: w at {x:?}");
+            }
+        }
+        println!("{kernel}: Couette u = y at nodes near the walls, max error {worst:.1e}");
+    }
+}
+
+/// The rigid-body stage (interpolation, projection, new multiplier, correction) through each
+/// kernel, on the paper's spheroid at 32 cells away from the walls and seams:
+/// * a fluid in rigid motion U + ω × (x − X) gives back that U and ω to round-off and is left
+///   unchanged (the correction is zero), with zero multiplier;
+/// * from a random fluid, the correction spreads no net force and no net torque about the
+///   centre (the projection residual has neither, and the kernel's moment conditions carry
+///   both to the grid exactly); the corrected field's node velocities move toward the rigid
+///   motion.
+#[test]
+fn rigid_projection_through_every_kernel() {
+    let n = 32;
+    let grid = Grid::new(n, n, n, 1.0 / n as f64);
+    let h3 = grid.h.powi(3);
+    let centre = [0.5, 0.03, 0.5];
+    let spec = ParticleSpec {
+        a: 1.0 / 6.0,
+        b: 1.0 / 24.0,
+        position: centre,
+        axis: unit([0.3, 0.5, 0.8]),
+        motion: Motion::Free,
+        density_ratio: 1.0,
+    };
+    let dt = 1e-3;
+    let rigid = RigidMotion {
+        velocity: [0.2, -0.1, 0.05],
+        omega: [0.3, -0.7, 0.4],
+    };
+    let rigid_field = |comp: Component| {
+        sample_linear(&grid, comp, |x: Vec3| {
+            rigid.at([x[0] - centre[0], x[1] - centre[1], x[2] - centre[2]])[comp as usize]
+        })
+    };
+    for kernel in Kernel::ALL {
+        let (mut particles, mut states) =
+            Particles::new(&grid, &[spec], 1.0, WallContact::default(), kernel).unwrap();
+        let (mut fu, mut fv, mut fw) = (
+            vec![0.0; grid.cells()],
+            vec![0.0; grid.v_len()],
+            vec![0.0; grid.cells()],
+        );
+        particles.spread_multiplier(&grid, &states, &mut fu, &mut fv, &mut fw);
+        assert!(fu.iter().chain(&fv).chain(&fw).all(|&f| f == 0.0));
+        let (u0, v0, w0) = (
+            rigid_field(Component::U),
+            rigid_field(Component::V),
+            rigid_field(Component::W),
+        );
+        let (mut u, mut v, mut w) = (u0.clone(), v0.clone(), w0.clone());
+        particles.enforce_rigid_motion(&grid, dt, &mut states, &mut u, &mut v, &mut w);
+        let m = states[0].motion;
+        let e = dist(m.velocity, rigid.velocity).max(dist(m.omega, rigid.omega));
+        println!("{kernel}: rigid motion recovered to {e:.1e}");
+        assert!(e < 1e-12, "{kernel}: {m:?} vs {rigid:?}");
+        let change = u
+            .iter()
+            .zip(&u0)
+            .chain(v.iter().zip(&v0))
+            .chain(w.iter().zip(&w0))
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            change < 1e-13,
+            "{kernel}: the correction moved the field by {change:.1e}"
+        );
+        assert!(
+            states[0].multiplier.iter().all(|f| norm(*f) < 1e-9),
+            "{kernel}: multiplier of a rigid fluid"
+        );
+
+        // a random fluid
+        let (mut particles, mut states) =
+            Particles::new(&grid, &[spec], 1.0, WallContact::default(), kernel).unwrap();
+        particles.spread_multiplier(&grid, &states, &mut fu, &mut fv, &mut fw);
+        let mut rng = Rng::new(25);
+        let (u0, v0, w0) = (
+            random_field(&mut rng, grid.cells()),
+            random_field(&mut rng, grid.v_len()),
+            random_field(&mut rng, grid.cells()),
+        );
+        let (mut u, mut v, mut w) = (u0.clone(), v0.clone(), w0.clone());
+        particles.enforce_rigid_motion(&grid, dt, &mut states, &mut u, &mut v, &mut w);
+        // net force and torque (about the centre) of the correction on the grid
+        let (mut force, mut torque, mut size) = ([0.0; 3], [0.0; 3], 0.0);
+        let h = grid.h;
+        for (comp, new, old) in [
+            (Component::U, &u, &u0),
+            (Component::V, &v, &v0),
+            (Component::W, &w, &w0),
+        ] {
+            let c = comp as usize;
+            let planes = if comp == Component::V { n + 1 } else { n };
+            for j in 0..planes {
+                for k in 0..n {
+                    for i in 0..n {
+                        let x = match comp {
+                            Component::U => [i as f64 * h, grid.yc(j), (k as f64 + 0.5) * h],
+                            Component::V => {
+                                [(i as f64 + 0.5) * h, grid.yf(j), (k as f64 + 0.5) * h]
+                            }
+                            Component::W => [(i as f64 + 0.5) * h, grid.yc(j), k as f64 * h],
+                        };
+                        let d = (new[grid.idx(i, j, k)] - old[grid.idx(i, j, k)]) * h3;
+                        let mut f = [0.0; 3];
+                        f[c] = d;
+                        let r = [x[0] - centre[0], x[1] - centre[1], x[2] - centre[2]];
+                        let t = cross(r, f);
+                        for a in 0..3 {
+                            force[a] += f[a];
+                            torque[a] += t[a];
+                        }
+                        size += d.abs() * (1.0 + norm(r));
+                    }
+                }
+            }
+        }
+        println!(
+            "{kernel}: correction of a random field: |net force| {:.1e}, |net torque| {:.1e} (scale {size:.1e})",
+            norm(force),
+            norm(torque)
+        );
+        assert!(size > 1e-6, "{kernel}: the correction did something");
+        assert!(norm(force) < 1e-13 * size, "{kernel}: net force {force:?}");
+        assert!(
+            norm(torque) < 1e-13 * size,
+            "{kernel}: net torque {torque:?}"
+        );
+        // the corrected node velocities are closer to the rigid motion than before
+        let nodes = Spheroid::new(spec.a, spec.b)
+            .unwrap()
+            .nodes(grid.h)
+            .unwrap();
+        let mut offsets = Vec::new();
+        nodes.offsets_space(&states[0].orientation, &mut offsets);
+        let pos: Vec<Vec3> = offsets
+            .iter()
+            .map(|r| [centre[0] + r[0], centre[1] + r[1], centre[2] + r[2]])
+            .collect();
+        let st = Stencils::with_kernel(&grid, kernel, &pos);
+        let misfit = |u: &[f64], v: &[f64], w: &[f64]| {
+            let mut out = vec![[0.0; 3]; pos.len()];
+            st.interpolate(&grid, u, v, w, &mut out);
+            out.iter()
+                .zip(&offsets)
+                .map(|(o, &r)| dist(*o, states[0].motion.at(r)).powi(2))
+                .sum::<f64>()
+        };
+        let (before, after) = (misfit(&u0, &v0, &w0), misfit(&u, &v, &w));
+        println!("{kernel}: node misfit to the rigid motion {before:.3e} -> {after:.3e}");
+        assert!(after < before, "{kernel}: {before} -> {after}");
     }
 }
 

@@ -251,7 +251,12 @@ pub async fn execute(
         .map_err(|e| e.problems())
         .and_then(|case| shearflow_runner::plan(&case, &Resources::detect()));
     let plan = match plan {
-        Ok(plan) => plan,
+        Ok(plan) => {
+            for w in &plan.warnings {
+                tracing::warn!(run_id, pointer = %w.pointer, "{}", w.message);
+            }
+            plan
+        }
         Err(problems) => {
             let req = FailRequest {
                 reason: FailReason::Invalid,

@@ -7,9 +7,10 @@ use axum::extract::{Path, Query, Request, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::Deserialize;
-use shearflow_api::{Case, CaseError};
+use shearflow_api::{Case, CaseError, ResolvedCase};
 use shearflow_protocol::{
-    ArtifactList, ArtifactView, FieldProblem, ProblemDetails, RunLinks, RunList, RunState, RunView,
+    ArtifactList, ArtifactView, FieldProblem, FieldWarning, ProblemDetails, RunLinks, RunList,
+    RunState, RunView,
 };
 use utoipa::IntoParams;
 
@@ -31,6 +32,7 @@ pub(crate) async fn view(state: &AppState, row: RunRow) -> Result<RunView, ApiEr
 
 /// The view of `row` with these attempts.
 fn view_with(row: RunRow, attempts: Vec<shearflow_protocol::AttemptView>) -> RunView {
+    let warnings = warnings_of(&row);
     RunView {
         id: row.id,
         name: row.name,
@@ -46,7 +48,25 @@ fn view_with(row: RunRow, attempts: Vec<shearflow_protocol::AttemptView>) -> Run
         ended_at: row.ended_at.map(rfc3339),
         progress: row.progress,
         attempts,
+        warnings,
         links: RunLinks::of(row.id),
+    }
+}
+
+/// The warnings of the plan of a stored (already planned) case.
+fn warnings_of(row: &RunRow) -> Vec<FieldWarning> {
+    match ResolvedCase::from_json_str(&row.case_json) {
+        Ok(case) => shearflow_runner::plan_warnings(&case)
+            .into_iter()
+            .map(|w| FieldWarning {
+                pointer: w.pointer,
+                message: w.message,
+            })
+            .collect(),
+        Err(e) => {
+            tracing::warn!(run_id = row.id, error.message = %e, "stored case does not read back");
+            Vec::new()
+        }
     }
 }
 

@@ -17,7 +17,9 @@
 use serde::{Deserialize, Serialize};
 
 use super::linalg::{add, cross, dot, scale, solve_spd, sub};
-use super::{Impulse, NodeSet, Quaternion, RigidBody, RigidMotion, Spheroid, Stencils, Vec3};
+use super::{
+    Impulse, Kernel, NodeSet, Quaternion, RigidBody, RigidMotion, Spheroid, Stencils, Vec3,
+};
 use crate::grid::Grid;
 use crate::params::WALL_SPEED;
 
@@ -266,13 +268,14 @@ pub struct ParticleSample {
 }
 
 impl Particles {
-    /// Builds the node sets of `specs` at node spacing `spacing · h` and their initial states
-    /// (at rest, zero multiplier).
+    /// Builds the node sets of `specs` at node spacing `spacing · h`, transferred with
+    /// `kernel`, and their initial states (at rest, zero multiplier).
     pub fn new(
         grid: &Grid,
         specs: &[ParticleSpec],
         spacing: f64,
         contact: WallContact,
+        kernel: Kernel,
     ) -> Result<(Self, Vec<ParticleState>), super::GeometryError> {
         let mut work = Vec::with_capacity(specs.len());
         let mut states = Vec::with_capacity(specs.len());
@@ -298,7 +301,7 @@ impl Particles {
                 nodes,
                 offsets: Vec::with_capacity(n),
                 positions: Vec::with_capacity(n),
-                stencils: Stencils::default(),
+                stencils: Stencils::empty(kernel),
                 u_tilde: vec![[0.0; 3]; n],
                 g: vec![[0.0; 3]; n],
                 delta: vec![[0.0; 3]; n],
@@ -345,9 +348,10 @@ impl Particles {
     }
 
     /// Bytes of the particle buffers for these node counts: per node the offset, the
-    /// multiplier, five scratch vectors, the weight and three 8-point stencils.
-    pub fn estimate_bytes(nodes: &[usize]) -> usize {
-        let per_node = 7 * 24 + 8 + 3 * std::mem::size_of::<super::Stencil>();
+    /// multiplier, five scratch vectors, the weight and three stencils of `kernel` (8, 27 or
+    /// 64 points).
+    pub fn estimate_bytes(nodes: &[usize], kernel: Kernel) -> usize {
+        let per_node = 7 * 24 + 8 + 3 * kernel.stencil_bytes();
         nodes.iter().map(|n| n * per_node).sum()
     }
 

@@ -6,7 +6,9 @@
 //!   second-order integrator.
 //! * [`ellipsoid`]: spheroid geometry and inertia, the body-frame node lattice of §2.4, the
 //!   closed-form wall gap of §5.2.
-//! * [`transfer`]: trilinear interpolation and spreading on the staggered lattices (§2.5).
+//! * [`transfer`]: interpolation and spreading on the staggered lattices (§2.5) with the
+//!   paper's trilinear kernel or a smoother one ([`Kernel`]: Roma–Peskin–Berger three-point,
+//!   Peskin four-point).
 //! * [`rigid`]: the rigid-body sub-problem and the new multiplier (§2.3 steps 4–5, paper
 //!   eqs. 9–11).
 //!
@@ -28,4 +30,4 @@ pub use coupling::{Motion, ParticleSample, ParticleSpec, ParticleState, Particle
 pub use ellipsoid::{GeometryError, NodeSet, Spheroid, WallGaps};
 pub use quaternion::Quaternion;
 pub use rigid::{Impulse, RigidBody, RigidError, RigidMotion, update_multiplier};
-pub use transfer::{Component, Stencil, Stencils};
+pub use transfer::{Component, Kernel, Stencil, StencilView, Stencils};
