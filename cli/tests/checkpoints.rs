@@ -321,7 +321,19 @@ async fn a_corrupt_newest_checkpoint_is_skipped_for_the_one_before() {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     up.kill_worker(w);
-    let listed = up.checkpoints(id).await;
+    // An upload the worker sent before it died may still be landing on the server (seen on a
+    // loaded machine: a third checkpoint stored after the list was read): take the list once
+    // it has stopped changing.
+    let names = |l: &[ArtifactView]| -> Vec<String> { l.iter().map(|c| c.name.clone()).collect() };
+    let mut listed = up.checkpoints(id).await;
+    loop {
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let again = up.checkpoints(id).await;
+        if names(&again) == names(&listed) {
+            break;
+        }
+        listed = again;
+    }
     let (newest, older) = (&listed[0], &listed[1]);
     let blob = up.blob_path(&newest.blake3);
     let mut bytes = std::fs::read(&blob).unwrap();
