@@ -59,13 +59,23 @@ def transport(commit):
     return "u·∇C" if newer else "∇·(uC)"
 
 
-def archive(run):
+# Where runs stopped before their end go, with `partial=True` (a session that ends before its
+# campaign does): kept apart so that the tables never take them for finished runs.
+PARTIAL = ARCHIVE / "partial"
+
+
+def archive(run, partial=False):
     """Copies a completed run's particle series and metadata into validation/results/ (a run
-    of the same case with the other transport moves to validation/results/conservative/)."""
+    of the same case with the other transport moves to validation/results/conservative/);
+    with `partial`, an unfinished one's series so far into validation/results/partial/."""
     if not (run / "provenance.json").exists():
         print(f"skipped {run.name}: no provenance.json (refused or still running)")
         return
     m = meta(run)
+    if partial:
+        PARTIAL.mkdir(parents=True, exist_ok=True)
+        write(PARTIAL, run_name(m), run, m)
+        return
     if m["outcome"] != "completed":
         print(f"skipped {run.name}: {m['outcome']} at t = {m['t']:g} (run.sh resumes it)")
         return
@@ -78,12 +88,17 @@ def archive(run):
             SUPERSEDED.mkdir(exist_ok=True)
             for ext in (".csv", ".json"):
                 (ARCHIVE / f"{name}{ext}").rename(SUPERSEDED / f"{name}{ext}")
-    with open(ARCHIVE / f"{name}.csv", "w", newline="") as f:
+    write(ARCHIVE, name, run, m)
+
+
+def write(folder, name, run, m):
+    """The archive's two files of a run: the particle series and the metadata."""
+    with open(folder / f"{name}.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(ARCHIVE_COLUMNS)
         for row in load(run / "particles.csv"):
             w.writerow([f"{row[k]:.7g}" for k in ARCHIVE_COLUMNS])
-    (ARCHIVE / f"{name}.json").write_text(json.dumps(m, indent=1, sort_keys=True) + "\n")
+    (folder / f"{name}.json").write_text(json.dumps(m, indent=1, sort_keys=True) + "\n")
 
 
 def meta(run):

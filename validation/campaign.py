@@ -3,7 +3,7 @@
 
     python3 validation/campaign.py case SET CELLS DE [T_END]        print the case (TOML)
     python3 validation/campaign.py submit SET CELLS DE... [--t-end T] [--server URL]
-    python3 validation/campaign.py archive [--server URL]
+    python3 validation/campaign.py archive [--partial] [--server URL]
 
 Start the service first (`shearflow up --workers N --data DIR`); its workers lease the runs,
 checkpoint them, and resume them after a restart of the machine or of the service (start the
@@ -11,7 +11,8 @@ same `shearflow up` again: the database and the artifacts are under DIR). `submi
 case per De with the case name as Idempotency-Key plus the commit, so submitting the same list
 again never queues a run twice. `archive` downloads every succeeded run whose name is a
 validation case (`fig3-64-de2`, ...) into validation/runs/NAME/ and archives its series and
-metadata into validation/results/ (validation/archive.py): commit those.
+metadata into validation/results/ (validation/archive.py): commit those. With --partial it
+also archives the cancelled ones, as far as they got, into validation/results/partial/.
 
 The sets: fig3 (mid-plane spheroid, centre fixed, p0 = (0, 0.31, 0.95); the paper's Fig. 3),
 fig3-p0 (the same from p0 = (0, 0.95, 0.31)), fig45 (free, from (0.5, 0.2, 0.5); Figs. 4-5).
@@ -118,17 +119,21 @@ def runs(server):
             return out
 
 
-def archive_all(server):
+def archive_all(server, partial):
+    """Archives every succeeded validation run; with `partial`, also every cancelled one (its
+    series so far, into validation/results/partial/: cancel the runs that a session cannot
+    finish, archive them, and resume them later with `POST /v1/runs/{id}/resume`)."""
     for run in runs(server):
         name = run.get("name") or ""
-        if not archive.RUN_NAME.match(name) or run["state"] != "succeeded":
+        done = run["state"] == "succeeded"
+        if not archive.RUN_NAME.match(name) or not (done or (partial and run["state"] == "cancelled")):
             continue
         d = HERE / "runs" / name
         d.mkdir(parents=True, exist_ok=True)
         for artifact in ["particles.csv", "series.csv", "provenance.json"]:
             (d / artifact).write_bytes(get(server, f"/v1/runs/{run['id']}/artifacts/{artifact}"))
-        archive.archive(d)
-        print(f"{name}: run {run['id']} archived")
+        archive.archive(d, partial=not done)
+        print(f"{name}: run {run['id']} archived{'' if done else ' (partial)'}")
 
 
 def main(argv):
@@ -142,7 +147,7 @@ def main(argv):
     elif verb == "submit":
         submit(rest, server)
     elif verb == "archive":
-        archive_all(server)
+        archive_all(server, "--partial" in rest)
     else:
         sys.exit(__doc__)
 
