@@ -16,8 +16,11 @@
 //! Data layout of the physical field: index `(j · nz + k) · nx + i` (x fastest). The solve works in
 //! three passes, each parallel over independent, contiguous blocks (the result does not depend
 //! on the thread count): per y-plane, r2c along x, an in-plane transpose to `[kx][z]` and the
-//! FFT along z; per kx, a gather of the slab `[y][z]` (contiguous runs of nz) and the Thomas
-//! algorithm in y vectorised across kz; per y-plane again, the inverse of the first pass.
+//! FFT along z; per kx, the Thomas algorithm in y vectorised across kz, whose forward sweep reads
+//! the slab's rows `[y][z]` (contiguous runs of nz) straight from the first pass's buffer, and
+//! the inverse FFT along z while the slab is in cache; per y-plane again, one gather of the plane
+//! `[z][kx]` from the slabs and c2r along x. Between the transforms each value is copied twice:
+//! by the in-plane transpose on the way in and by the gather on the way out.
 //! Plans and buffers are made once in [`SpectralSolver::new`]; `solve` allocates nothing. The
 //! Thomas factors (the reciprocal pivots) depend only on the grid and the operator: they are
 //! computed on the first solve with an operator and kept for the three most recently used.
@@ -44,9 +47,9 @@ pub enum YBoundary {
 struct Scratch {
     real_fft: Vec<Complex64>,
     z_fft: Vec<Complex64>,
-    /// Thomas forward-sweep coefficients, `ny · nz`.
+    /// Thomas forward-sweep coefficients, `ny · nz` (factorisation and the singular mean mode).
     thomas: Vec<f64>,
-    /// One y-plane of half spectra, `nz · nkx`.
+    /// One y-plane of half spectra `[z][kx]`, gathered from the slabs for the inverse along x.
     plane: Vec<Complex64>,
 }
 
@@ -75,7 +78,7 @@ pub struct SpectralSolver {
     c2r: Arc<dyn ComplexToReal<f64>>,
     fz: Arc<dyn Fft<f64>>,
     iz: Arc<dyn Fft<f64>>,
-    /// Half spectrum along x, layout `[y][z][kx]`.
+    /// Half spectra along x, layout `[y][kx][z]` (after the in-plane transpose).
     half: Vec<Complex64>,
     /// Slabs, layout `[kx][y][z]`.
     slab: Vec<Complex64>,
@@ -173,6 +176,17 @@ impl SpectralSolver {
         }
     }
 
+    /// Lengths of the FFT scratch of the x- and z-transforms.
+    #[cfg(test)]
+    fn scratch_lens(&self) -> (usize, usize) {
+        (
+            self.r2c.get_scratch_len().max(self.c2r.get_scratch_len()),
+            self.fz
+                .get_inplace_scratch_len()
+                .max(self.iz.get_inplace_scratch_len()),
+        )
+    }
+
     /// Bytes held by the solver's buffers (for the plan's memory estimate).
     pub fn bytes(&self) -> usize {
         (self.half.len() + self.slab.len()) * std::mem::size_of::<Complex64>()
@@ -266,8 +280,7 @@ impl SpectralSolver {
                             r2c.process_with_scratch(row, out, &mut s.real_fft)
                                 .expect("buffer lengths match the plan");
                         }
-                        for kx in 0..nkx {
-                            let dst = &mut half[kx * nz..(kx + 1) * nz];
+                        for (kx, dst) in half.chunks_exact_mut(nz).enumerate() {
                             for (k, d) in dst.iter_mut().enumerate() {
                                 *d = rows[k * nkx + kx];
                             }
@@ -276,23 +289,26 @@ impl SpectralSolver {
                     });
                 });
         }
-        // B. Per kx: gather the slab [y][z] (contiguous runs of nz), Thomas in y.
+        // B. Per kx: Thomas in y reading the slab's rows [y][z] (contiguous runs of nz) from the
+        //    half spectra, inverse FFT along z.
         {
             let half = &*half_buf;
             let (lam_x, lam_z) = (&self.lam_x, &self.lam_z);
             let (a, b, h2inv, ybc) = (op.a, op.b, self.h2inv, op.ybc);
             let norm = 1.0 / (nx * nz) as f64;
+            let iz = &self.iz;
             slab_buf
                 .par_chunks_mut(ny * nz)
                 .enumerate()
                 .for_each(|(kx, slab)| {
-                    for (j, dst) in slab.chunks_exact_mut(nz).enumerate() {
-                        let at = (j * nkx + kx) * nz;
-                        dst.copy_from_slice(&half[at..at + nz]);
-                    }
+                    let rhs = Rows {
+                        data: &half[kx * nz..],
+                        stride: nkx * nz,
+                    };
                     with_scratch(scratch, ny, nz, nkx, |s| {
                         thomas_slab(
                             slab,
+                            rhs,
                             &factors[kx * (ny + 1) * nz..(kx + 1) * (ny + 1) * nz],
                             &mut s.thomas,
                             ny,
@@ -308,31 +324,24 @@ impl SpectralSolver {
                                 pin_mean: kx == 0,
                             },
                         );
+                        iz.process_with_scratch(slab, &mut s.z_fft);
                     });
                 });
         }
-        // C. Per y-plane: gather [kx][z] back, inverse FFT along z, transpose, c2r along x.
+        // C. Per y-plane: gather [z][kx] from the slabs, c2r along x.
         {
             let slab = &*slab_buf;
-            let (c2r, iz) = (&self.c2r, &self.iz);
+            let c2r = &self.c2r;
             let even = nx % 2 == 0;
             data.par_chunks_mut(nx * nz)
-                .zip(half_buf.par_chunks_mut(plane_c))
                 .enumerate()
-                .for_each(|(j, (plane, half))| {
-                    for (kx, dst) in half.chunks_exact_mut(nz).enumerate() {
-                        let at = (kx * ny + j) * nz;
-                        dst.copy_from_slice(&slab[at..at + nz]);
-                    }
+                .for_each(|(j, plane)| {
                     with_scratch(scratch, ny, nz, nkx, |s| {
-                        iz.process_with_scratch(half, &mut s.z_fft);
                         let rows = &mut s.plane[..plane_c];
-                        for kx in 0..nkx {
-                            let src = &half[kx * nz..(kx + 1) * nz];
-                            for (k, v) in src.iter().enumerate() {
-                                rows[k * nkx + kx] = *v;
-                            }
-                        }
+                        gather_columns(rows, nkx, |kx| {
+                            let at = (kx * ny + j) * nz;
+                            &slab[at..at + nz]
+                        });
                         for (row, spec) in
                             plane.chunks_exact_mut(nx).zip(rows.chunks_exact_mut(nkx))
                         {
@@ -347,6 +356,33 @@ impl SpectralSolver {
                         }
                     });
                 });
+        }
+    }
+}
+
+/// Columns written together by [`gather_columns`]: one bounds check and one write of four
+/// neighbouring values per row instead of four strided writes.
+const COPY_BLOCK: usize = 4;
+
+/// `dst[r][c] = column(c)[r]` for `dst` of rows of `cols` values: a transpose whose columns
+/// are taken from wherever `column` finds them (the kx slabs).
+fn gather_columns<'a>(
+    dst: &mut [Complex64],
+    cols: usize,
+    column: impl Fn(usize) -> &'a [Complex64],
+) {
+    let blocks = cols / COPY_BLOCK;
+    for blk in 0..blocks {
+        let c0 = blk * COPY_BLOCK;
+        let (s0, s1, s2, s3) = (column(c0), column(c0 + 1), column(c0 + 2), column(c0 + 3));
+        for ((((d, a), b), c), e) in dst.chunks_exact_mut(cols).zip(s0).zip(s1).zip(s2).zip(s3) {
+            let d = &mut d[c0..c0 + COPY_BLOCK];
+            (d[0], d[1], d[2], d[3]) = (*a, *b, *c, *e);
+        }
+    }
+    for c in blocks * COPY_BLOCK..cols {
+        for (d, s) in dst.chunks_exact_mut(cols).zip(column(c)) {
+            d[c] = *s;
         }
     }
 }
@@ -453,10 +489,27 @@ fn thomas_factors(out: &mut [f64], cp: &mut [f64], ny: usize, nz: usize, p: &Tho
     }
 }
 
+/// Rows `j · stride .. j · stride + nz` of `data`: the right-hand side of one kx slab `[y][z]`
+/// where it lies in the half spectra `[y][kx][z]`.
+#[derive(Clone, Copy)]
+struct Rows<'a> {
+    data: &'a [Complex64],
+    stride: usize,
+}
+
+impl Rows<'_> {
+    fn row(&self, j: usize, nz: usize) -> &[Complex64] {
+        &self.data[j * self.stride..j * self.stride + nz]
+    }
+}
+
 /// Thomas algorithm along y for every kz of one slab `[y][z]` with its precomputed factors
-/// `f` ([`Factors`]), vectorised across kz; `cp` is scratch for the singular mean mode.
+/// `f` ([`Factors`]), vectorised across kz: the forward sweep reads the right-hand side `rhs`
+/// where the first pass left it and writes the slab (the gather and the sweep in one pass);
+/// `cp` is scratch for the singular mean mode.
 fn thomas_slab(
     slab: &mut [Complex64],
+    rhs: Rows<'_>,
     f: &[f64],
     cp: &mut [f64],
     ny: usize,
@@ -467,21 +520,28 @@ fn thomas_slab(
     let singular = p.singular();
     let m0 = usize::from(singular);
     if singular {
+        for j in 0..ny {
+            slab[j * nz] = rhs.row(j, nz)[0];
+        }
         solve_mean_mode(slab, cp, ny, nz, off, p.edge(), p.norm);
     }
     let (first, inv) = f.split_at(2 * nz);
     let (s0, c0) = first.split_at(nz);
     // Forward sweep.
-    for m in m0..nz {
-        slab[m] *= s0[m];
+    {
+        let (cur, src) = (&mut slab[..nz], rhs.row(0, nz));
+        for m in m0..nz {
+            cur[m] = src[m] * s0[m];
+        }
     }
     for j in 1..ny {
         let (prev, cur) = slab.split_at_mut(j * nz);
         let prev = &prev[(j - 1) * nz..];
         let cur = &mut cur[..nz];
+        let src = rhs.row(j, nz);
         let inv = &inv[(j - 1) * nz..j * nz];
         for m in m0..nz {
-            cur[m] = (cur[m] * p.norm - prev[m] * off) * inv[m];
+            cur[m] = (src[m] * p.norm - prev[m] * off) * inv[m];
         }
     }
     // Back substitution, with c_j = off · inv_j (c₀ stored).
@@ -579,6 +639,176 @@ pub fn apply_operator(
 mod tests {
     use super::*;
     use crate::testing::noise;
+
+    /// The solve as it was before the copies were cut (commit fcf410c): the same transforms and
+    /// Thomas factors, the slab gathered into its own buffer, the Thomas sweep in place, the
+    /// inverse z-transform in the third pass, copies one value at a time. Serial.
+    fn reference_solve(s: &mut SpectralSolver, data: &mut [f64], op: Operator) {
+        let (nx, nz, nkx) = (s.nx, s.nz, s.nkx);
+        let ny = data.len() / (nx * nz);
+        let slot = s.factor_slot(op, ny);
+        let plane_c = nz * nkx;
+        let mut real_fft = vec![Complex64::default(); s.scratch_lens().0];
+        let mut z_fft = vec![Complex64::default(); s.scratch_lens().1];
+        let mut rows = vec![Complex64::default(); plane_c];
+        let mut half = vec![Complex64::default(); ny * plane_c];
+        let mut slab = vec![Complex64::default(); nkx * ny * nz];
+        let mut cp = vec![0.0; ny * nz];
+        for (plane, half) in data
+            .chunks_exact_mut(nx * nz)
+            .zip(half.chunks_exact_mut(plane_c))
+        {
+            for (row, out) in plane.chunks_exact_mut(nx).zip(rows.chunks_exact_mut(nkx)) {
+                s.r2c.process_with_scratch(row, out, &mut real_fft).unwrap();
+            }
+            for kx in 0..nkx {
+                for k in 0..nz {
+                    half[kx * nz + k] = rows[k * nkx + kx];
+                }
+            }
+            s.fz.process_with_scratch(half, &mut z_fft);
+        }
+        for (kx, slab) in slab.chunks_exact_mut(ny * nz).enumerate() {
+            for j in 0..ny {
+                for k in 0..nz {
+                    slab[j * nz + k] = half[(j * nkx + kx) * nz + k];
+                }
+            }
+            let p = ThomasParams {
+                a: op.a,
+                b: op.b,
+                h2inv: s.h2inv,
+                ybc: op.ybc,
+                lam_x: s.lam_x[kx],
+                lam_z: &s.lam_z,
+                norm: 1.0 / (nx * nz) as f64,
+                pin_mean: kx == 0,
+            };
+            let f = &s.factors[slot].data[kx * (ny + 1) * nz..(kx + 1) * (ny + 1) * nz];
+            reference_thomas(slab, f, &mut cp, ny, nz, &p);
+        }
+        for (j, plane) in data.chunks_exact_mut(nx * nz).enumerate() {
+            let half = &mut half[j * plane_c..(j + 1) * plane_c];
+            for kx in 0..nkx {
+                for k in 0..nz {
+                    half[kx * nz + k] = slab[(kx * ny + j) * nz + k];
+                }
+            }
+            s.iz.process_with_scratch(half, &mut z_fft);
+            for kx in 0..nkx {
+                for k in 0..nz {
+                    rows[k * nkx + kx] = half[kx * nz + k];
+                }
+            }
+            for (row, spec) in plane.chunks_exact_mut(nx).zip(rows.chunks_exact_mut(nkx)) {
+                spec[0].im = 0.0;
+                if nx % 2 == 0 {
+                    spec[nkx - 1].im = 0.0;
+                }
+                s.c2r
+                    .process_with_scratch(spec, row, &mut real_fft)
+                    .unwrap();
+            }
+        }
+    }
+
+    /// The Thomas sweep of the reference, in place on a gathered slab.
+    fn reference_thomas(
+        slab: &mut [Complex64],
+        f: &[f64],
+        cp: &mut [f64],
+        ny: usize,
+        nz: usize,
+        p: &ThomasParams<'_>,
+    ) {
+        let off = p.off();
+        let m0 = usize::from(p.singular());
+        if p.singular() {
+            solve_mean_mode(slab, cp, ny, nz, off, p.edge(), p.norm);
+        }
+        let (first, inv) = f.split_at(2 * nz);
+        let (s0, c0) = first.split_at(nz);
+        for m in m0..nz {
+            slab[m] *= s0[m];
+        }
+        for j in 1..ny {
+            for m in m0..nz {
+                slab[j * nz + m] = (slab[j * nz + m] * p.norm - slab[(j - 1) * nz + m] * off)
+                    * inv[(j - 1) * nz + m];
+            }
+        }
+        for j in (0..ny - 1).rev() {
+            for m in m0..nz {
+                let c = if j == 0 {
+                    c0[m]
+                } else {
+                    off * inv[(j - 1) * nz + m]
+                };
+                let next = slab[(j + 1) * nz + m];
+                slab[j * nz + m] -= c * next;
+            }
+        }
+    }
+
+    /// The solver gives bit for bit the numbers of the reference transcription above (the
+    /// repository's rule: a faster solve must not change a result), for every wall closure and
+    /// the singular Poisson operator, on odd and even sizes in each direction (kx counts that
+    /// are and are not multiples of the copy block) and on 1, 2 and 3 threads.
+    #[test]
+    fn solves_bit_for_bit_like_the_reference_transcription() {
+        let ops = [
+            (YBoundary::DirichletCell, 1.0, -3e-3),
+            (YBoundary::DirichletCell, 0.0, 1.0),
+            (YBoundary::DirichletFace, 1.0, -3e-3),
+            (YBoundary::Neumann, 1.0, -0.02),
+            (YBoundary::Neumann, 0.0, 1.0),
+        ];
+        let dims = [
+            (8, 8, 8),
+            (7, 9, 5),
+            (6, 5, 4),
+            (12, 5, 9),
+            (9, 6, 16),
+            (16, 11, 6),
+            (2, 4, 3),
+        ];
+        for (nx, ny, nz) in dims {
+            let h = 1.0 / nx as f64;
+            for (n, &(ybc, a, b)) in ops.iter().enumerate() {
+                let op = Operator { a, b, ybc };
+                let planes = if ybc == YBoundary::DirichletFace {
+                    ny - 1
+                } else {
+                    ny
+                };
+                let rhs = noise(nx * planes * nz, n as u64 + 1, 1.0);
+                let mut want = rhs.clone();
+                reference_solve(&mut SpectralSolver::new(nx, ny, nz, h), &mut want, op);
+                for threads in 1..=3 {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads)
+                        .build()
+                        .expect("thread pool");
+                    let got = pool.install(|| {
+                        let mut solver = SpectralSolver::new(nx, ny, nz, h);
+                        let mut x = rhs.clone();
+                        solver.solve(&mut x, op);
+                        // and again, on buffers a solve has used
+                        x.copy_from_slice(&rhs);
+                        solver.solve(&mut x, op);
+                        x
+                    });
+                    for (i, (x, y)) in got.iter().zip(&want).enumerate() {
+                        assert_eq!(
+                            x.to_bits(),
+                            y.to_bits(),
+                            "{nx}x{ny}x{nz}, {op:?}, {threads} threads, value {i}"
+                        );
+                    }
+                }
+            }
+        }
+    }
 
     /// The cached Thomas factors give bit for bit the solution of a fresh solver, whichever
     /// operators were used before (more than the slots hold, so some were replaced), for each
