@@ -610,27 +610,48 @@ fn random_field(rng: &mut Rng, n: usize) -> Vec<f64> {
 #[test]
 fn interpolation_and_spreading_are_adjoint() {
     let grid = small_grid();
-    let h3 = grid.h.powi(3);
     let mut rng = Rng::new(7);
     let n = 600;
     let pos = random_positions(&grid, &mut rng, n);
     let st = Stencils::new(&grid, &pos);
+    let (products, _) = adjointness(&grid, &st, &mut rng, n);
+    for (c, (lag, eul, rel)) in products.into_iter().enumerate() {
+        println!(
+            "adjointness, component {c}: <Iu,F>_L = {lag:.15e}, <u,SF>_E = {eul:.15e}, rel {rel:.1e}"
+        );
+        assert!(rel < 1e-14, "component {c}: {lag} vs {eul}");
+    }
+}
+
+/// Per component: `⟨I u, F⟩_L`, `⟨u, S F⟩_E` and their relative difference.
+type InnerProducts = [(f64, f64, f64); 3];
+
+/// For random fields and node forces: the [`InnerProducts`], and the spread fields `S F`
+/// (u, v, w).
+fn adjointness(
+    grid: &Grid,
+    st: &Stencils,
+    rng: &mut Rng,
+    n: usize,
+) -> (InnerProducts, [Vec<f64>; 3]) {
+    let h3 = grid.h.powi(3);
     let (u, v, w) = (
-        random_field(&mut rng, grid.cells()),
-        random_field(&mut rng, grid.v_len()),
-        random_field(&mut rng, grid.cells()),
+        random_field(rng, grid.cells()),
+        random_field(rng, grid.v_len()),
+        random_field(rng, grid.cells()),
     );
     let forces: Vec<Vec3> = (0..n).map(|_| rng.vec(1.0)).collect();
     let dv: Vec<f64> = (0..n).map(|_| rng.range(0.5, 1.5) * 1e-3).collect();
     let mut iu = vec![[0.0; 3]; n];
-    st.interpolate_linear(&grid, &u, &v, &w, &mut iu);
+    st.interpolate_linear(grid, &u, &v, &w, &mut iu);
     let (mut su, mut sv, mut sw) = (
         vec![0.0; grid.cells()],
         vec![0.0; grid.v_len()],
         vec![0.0; grid.cells()],
     );
-    st.spread(&grid, &forces, &dv, &mut su, &mut sv, &mut sw);
-    for (c, (field, spread)) in [(&u, &su), (&v, &sv), (&w, &sw)].into_iter().enumerate() {
+    st.spread(grid, &forces, &dv, &mut su, &mut sv, &mut sw);
+    let products = std::array::from_fn(|c| {
+        let (field, spread) = [(&u, &su), (&v, &sv), (&w, &sw)][c];
         let lag: f64 = (0..n).map(|l| dv[l] * forces[l][c] * iu[l][c]).sum();
         let eul: f64 = field
             .iter()
@@ -638,12 +659,9 @@ fn interpolation_and_spreading_are_adjoint() {
             .map(|(a, b)| a * b * h3)
             .sum();
         let scale: f64 = (0..n).map(|l| (dv[l] * forces[l][c]).abs()).sum();
-        let rel = (lag - eul).abs() / scale;
-        println!(
-            "adjointness, component {c}: <Iu,F>_L = {lag:.15e}, <u,SF>_E = {eul:.15e}, rel {rel:.1e}"
-        );
-        assert!(rel < 1e-14, "component {c}: {lag} vs {eul}");
-    }
+        (lag, eul, (lag - eul).abs() / scale)
+    });
+    (products, [su, sv, sw])
 }
 
 /// Away from the walls, spreading conserves the total force: Σ f_ijk h³ = Σ F_l ΔV_l
@@ -906,7 +924,6 @@ fn every_kernel_satisfies_its_moment_conditions() {
 #[test]
 fn interpolation_and_spreading_are_adjoint_for_every_kernel() {
     for grid in [small_grid(), Grid::new(3, 4, 4, 0.25)] {
-        let h3 = grid.h.powi(3);
         for kernel in Kernel::ALL {
             let mut rng = Rng::new(22);
             let n = 800;
@@ -914,30 +931,8 @@ fn interpolation_and_spreading_are_adjoint_for_every_kernel() {
             let st = Stencils::with_kernel(&grid, kernel, &pos);
             assert_eq!((st.kernel(), st.len()), (kernel, n));
             assert_eq!(st.get(0, Component::U).idx.len(), kernel.points());
-            let (u, v, w) = (
-                random_field(&mut rng, grid.cells()),
-                random_field(&mut rng, grid.v_len()),
-                random_field(&mut rng, grid.cells()),
-            );
-            let forces: Vec<Vec3> = (0..n).map(|_| rng.vec(1.0)).collect();
-            let dv: Vec<f64> = (0..n).map(|_| rng.range(0.5, 1.5) * 1e-3).collect();
-            let mut iu = vec![[0.0; 3]; n];
-            st.interpolate_linear(&grid, &u, &v, &w, &mut iu);
-            let (mut su, mut sv, mut sw) = (
-                vec![0.0; grid.cells()],
-                vec![0.0; grid.v_len()],
-                vec![0.0; grid.cells()],
-            );
-            st.spread(&grid, &forces, &dv, &mut su, &mut sv, &mut sw);
-            for (c, (field, spread)) in [(&u, &su), (&v, &sv), (&w, &sw)].into_iter().enumerate() {
-                let lag: f64 = (0..n).map(|l| dv[l] * forces[l][c] * iu[l][c]).sum();
-                let eul: f64 = field
-                    .iter()
-                    .zip(spread.iter())
-                    .map(|(a, b)| a * b * h3)
-                    .sum();
-                let scale: f64 = (0..n).map(|l| (dv[l] * forces[l][c]).abs()).sum();
-                let rel = (lag - eul).abs() / scale;
+            let (products, [_, sv, _]) = adjointness(&grid, &st, &mut rng, n);
+            for (c, (lag, eul, rel)) in products.into_iter().enumerate() {
                 println!(
                     "{kernel}, {}x{}x{}, component {c}: <Iu,F>_L - <u,SF>_E rel {rel:.1e}",
                     grid.nx, grid.ny, grid.nz
