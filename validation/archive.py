@@ -21,12 +21,16 @@ HERE = pathlib.Path(__file__).resolve().parent
 RUNS = HERE / "runs"
 ARCHIVE = HERE / "results"
 ARCHIVE_COLUMNS = ["t", "x", "y", "z", "px", "py", "pz"]
-RUN_NAME = re.compile(r"(fig3-p0|fig3|fig45)-(\d+)-de([0-9.]+)$")
+# A run of a transfer kernel other than the paper's trilinear one carries it as a suffix
+# (`fig3-48-de2-roma3`); the trilinear runs keep the names they always had.
+KERNELS = ("trilinear", "roma3", "peskin4")
+RUN_NAME = re.compile(r"(fig3-p0|fig3|fig45)-(\d+)-de([0-9.]+)(?:-(roma3|peskin4))?$")
 
 
 def run_name(d):
     """The canonical name of a case (`fig3-32-de2` whether run.sh was given 2 or 2.0)."""
-    return f"{d['set']}-{d['cells']}-de{d['de']:g}"
+    kernel = d.get("kernel", "trilinear")
+    return f"{d['set']}-{d['cells']}-de{d['de']:g}" + ("" if kernel == "trilinear" else f"-{kernel}")
 
 
 def load(path):
@@ -103,11 +107,14 @@ def write(folder, name, run, m):
 
 def meta(run):
     m = RUN_NAME.match(run.name)
+    prov = provenance_meta(run)
+    if prov["kernel"] != (m.group(4) or "trilinear"):
+        raise SystemExit(f"{run}: the name says {m.group(4) or 'trilinear'}, the run used {prov['kernel']}")
     return {
         "set": m.group(1),
         "cells": int(m.group(2)),
         "de": float(m.group(3)),
-        **provenance_meta(run),
+        **prov,
         # a run resumed from a checkpoint: its wall time is that of the last segment only
         "resumed": (run / "resumed").read_text().strip() if (run / "resumed").exists() else "",
     }
@@ -131,6 +138,8 @@ def provenance_meta(run):
         "dirty": prov.get("build", {}).get("git_dirty", False),
         "wall": wall,
         "transport": transport(prov.get("build", {}).get("git_commit", "")),
+        # the runs before the option (ebd64e0) all used the trilinear kernel
+        "kernel": prov["plan"]["case"].get("transfer_kernel", "trilinear"),
     }
 
 

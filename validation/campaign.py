@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Validation campaigns through the service (standard library only).
 
-    python3 validation/campaign.py case SET CELLS DE [T_END]        print the case (TOML)
-    python3 validation/campaign.py submit SET CELLS DE... [--t-end T] [--server URL]
+    python3 validation/campaign.py case SET CELLS DE [T_END [KERNEL]]        print the case (TOML)
+    python3 validation/campaign.py submit SET CELLS DE... [--t-end T] [--kernel K] [--server URL]
     python3 validation/campaign.py archive [--partial] [--server URL]
 
 Start the service first (`shearflow up --workers N --data DIR`); its workers lease the runs,
@@ -36,16 +36,20 @@ SETS = {
 }
 
 
-def case(set_name, cells, de, t_end=None):
+def case(set_name, cells, de, t_end=None, kernel="trilinear"):
     """The case of a validation run, as TOML: the paper's spheroid (a = 1/6, b = 1/24) in
-    Couette flow at Re = 0.5, Newtonian at De = 0, else Giesekus with α = 0.2, η_r = 0.091."""
+    Couette flow at Re = 0.5, Newtonian at De = 0, else Giesekus with α = 0.2, η_r = 0.091;
+    `kernel` is `numerics.transfer_kernel` (the paper's trilinear one unless told)."""
     p0, pos, motion, default_end = SETS[set_name]
     de = float(de)
-    name = f"{set_name}-{int(cells)}-de{de:g}"
+    if kernel not in archive.KERNELS:
+        sys.exit(f"unknown kernel {kernel!r}: one of {', '.join(archive.KERNELS)}")
+    name = archive.run_name({"set": set_name, "cells": int(cells), "de": de, "kernel": kernel})
     if de == 0:
         fluid = 'model = "newtonian"'
     else:
         fluid = f'model = "giesekus"\nde = {de:g}\nalpha = 0.2\neta_r = 0.091'
+    kernel_line = "" if kernel == "trilinear" else f'\ntransfer_kernel = "{kernel}"'
     return f"""name = "{name}"
 [flow]
 re = 0.5
@@ -53,7 +57,7 @@ re = 0.5
 {fluid}
 [numerics]
 cells = {int(cells)}
-dt = "auto"
+dt = "auto"{kernel_line}
 [run]
 t_end = {t_end or default_end:g}
 sample_every = 0.25
@@ -87,11 +91,12 @@ def commit():
 
 def submit(args, server):
     t_end = option(args, "--t-end", None)
+    kernel = option(args, "--kernel", "trilinear")
     set_name, cells, des = args[0], args[1], args[2:]
     cases = HERE / "runs" / "cases"
     cases.mkdir(parents=True, exist_ok=True)
     for de in des:
-        text = case(set_name, cells, de, t_end and float(t_end))
+        text = case(set_name, cells, de, t_end and float(t_end), kernel)
         name = text.split('"')[1]
         path = cases / f"{name}.toml"
         path.write_text(text)
@@ -143,7 +148,7 @@ def main(argv):
         sys.exit(__doc__)
     verb, rest = args[0], args[1:]
     if verb == "case":
-        sys.stdout.write(case(*rest[:3], float(rest[3]) if len(rest) > 3 else None))
+        sys.stdout.write(case(*rest[:3], float(rest[3]) if len(rest) > 3 else None, *rest[4:5]))
     elif verb == "submit":
         submit(rest, server)
     elif verb == "archive":

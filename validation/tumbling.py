@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The paper's spheroid tumbling in the flow-gradient plane: its period against cells (issue 3).
 
-    SHEARFLOW_BIN=... THREADS=1 python3 validation/tumbling.py run 40 56 72
+    SHEARFLOW_BIN=... THREADS=1 [KERNEL=roma3] python3 validation/tumbling.py run 40 56 72
     python3 validation/tumbling.py table
 
 The case is that of the ignored test `the_paper_spheroid_tumbling_period_against_cells`
@@ -11,7 +11,9 @@ particle-coupling limit), t = 16, samples every 0.02. The period is twice the ti
 unwrapped phi = atan2(p_y, p_x) takes to turn clockwise by pi, interpolated linearly between
 samples, as in the test. Each run goes to validation/runs/tumbling-<cells>/ (ignored) and its
 result to validation/results/tumbling/tumbling-<cells>.json (committed); `table` prints them all with
-Jeffery's 2 pi (r + 1/r) = 26.704 beside them. Standard library only.
+Jeffery's 2 pi (r + 1/r) = 26.704 beside them, one table per transfer kernel. KERNEL sets
+`numerics.transfer_kernel` (trilinear, the paper's, unless set); the runs of another kernel are
+named tumbling-<kernel>-<cells>. Standard library only.
 """
 import json
 import math
@@ -37,7 +39,7 @@ re = 0.5
 [fluid]
 model = "newtonian"
 [numerics]
-cells = {cells}
+cells = {cells}{kernel_line}
 [run]
 t_end = 16
 sample_every = 0.02
@@ -56,10 +58,17 @@ def half_turn_time(path):
     return after[0] if after else None
 
 
-def run(cells):
-    out = RUNS / f"tumbling-{cells}"
+def run_name(cells, kernel):
+    return f"tumbling-{cells}" if kernel == "trilinear" else f"tumbling-{kernel}-{cells}"
+
+
+def run(cells, kernel):
+    name = run_name(cells, kernel)
+    out = RUNS / name
     out.mkdir(parents=True, exist_ok=True)
-    (out / "case.toml").write_text(CASE.format(cells=cells))
+    kernel_line = "" if kernel == "trilinear" else f'\ntransfer_kernel = "{kernel}"'
+    (out / "case.toml").write_text(CASE.format(cells=cells, kernel_line=kernel_line).replace(
+        'name = "tumbling-{cells}"'.format(cells=cells), f'name = "{name}"'))
     binary = os.environ.get("SHEARFLOW_BIN", str(ROOT / "target/release/shearflow"))
     cmd = [binary, "run", "--quiet"]
     if os.environ.get("THREADS"):
@@ -72,6 +81,7 @@ def run(cells):
     half = half_turn_time(out / "particles.csv")
     result = {
         "cells": cells,
+        "kernel": kernel,
         "b_in_cells": cells / 24.0,
         "lagrangian_nodes": int(re.search(r"(\d+) Lagrangian nodes", (out / "log.txt").read_text()).group(1)),
         "period": 2.0 * half if half is not None else None,
@@ -79,14 +89,20 @@ def run(cells):
         **provenance_meta(out),
     }
     ARCHIVE.mkdir(parents=True, exist_ok=True)
-    (ARCHIVE / f"tumbling-{cells}.json").write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
+    (ARCHIVE / f"{name}.json").write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
     print(json.dumps(result, sort_keys=True))
 
 
 def table():
-    rows = sorted(
-        (json.loads(p.read_text()) for p in ARCHIVE.glob("tumbling-*.json")), key=lambda r: r["cells"]
-    )
+    every = [json.loads(p.read_text()) for p in ARCHIVE.glob("tumbling-*.json")]
+    for kernel in ("trilinear", "roma3", "peskin4"):
+        rows = sorted((r for r in every if r.get("kernel", "trilinear") == kernel), key=lambda r: r["cells"])
+        if rows:
+            print(f"\n{kernel}:\n")
+            kernel_table(rows)
+
+
+def kernel_table(rows):
     print("| cells | b in cells | Lagrangian nodes | period | vs Jeffery 26.704 | dt (binding) | steps | wall s (threads) |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
@@ -119,7 +135,7 @@ def fit(rows):
 if __name__ == "__main__":
     if sys.argv[1:2] == ["run"]:
         for c in sys.argv[2:]:
-            run(int(c))
+            run(int(c), os.environ.get("KERNEL", "trilinear"))
     elif sys.argv[1:2] == ["table"]:
         table()
     else:
