@@ -45,6 +45,21 @@ pub(crate) struct BenchArgs {
     /// Directory for the checkpoint files of `--checkpoint` (default: the system temp dir).
     #[arg(long)]
     checkpoint_dir: Option<std::path::PathBuf>,
+    /// Instruction sets of the row kernels to measure, one table row each: `auto` (the widest
+    /// the CPU has: AVX2 where present) and/or `generic` (SSE2). `generic,auto` measures both,
+    /// interleaved per grid, so that the comparison sees the same load. The results are
+    /// bit-identical either way.
+    #[arg(long, value_delimiter = ',', default_value = "auto")]
+    simd: Vec<SimdChoice>,
+}
+
+/// `--simd`: which copy of the row kernels runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum SimdChoice {
+    /// The widest instruction set the CPU has.
+    Auto,
+    /// The generic x86-64 one (SSE2).
+    Generic,
 }
 
 fn fluid(name: &str) -> Result<Fluid> {
@@ -76,7 +91,8 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
     }
     let cpu = shearflow_runner::HostInfo::current().cpu_model;
     println!(
-        "# shearflow bench: {cpu}; min of {} blocks{}",
+        "# shearflow bench: {cpu} (row kernels: {}); min of {} blocks{}",
+        shearflow_solver::simd::level(),
         args.repeats,
         if args.particle {
             "; one free particle (a = 1/6, b = 1/24)"
@@ -84,14 +100,37 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
             ""
         }
     );
+    let simd_col = args.simd.len() > 1 || args.simd != [SimdChoice::Auto];
     if args.markdown {
-        println!("| model | grid | threads | ms/step | ns/cell/step | steps/s | bytes/cell |");
-        println!("|---|---|---|---|---|---|---|");
+        println!(
+            "| model | grid | threads |{} ms/step | ns/cell/step (min) | max | CPU ns/cell/step | steps/s | bytes/cell |",
+            if simd_col { " row kernels |" } else { "" }
+        );
+        println!(
+            "|---|---|---|{}---|---|---|---|---|---|",
+            if simd_col { "---|" } else { "" }
+        );
     } else {
         println!(
-            "{:<10} {:>6} {:>7} {:>10} {:>13} {:>9} {:>10}",
-            "model", "grid", "threads", "ms/step", "ns/cell/step", "steps/s", "bytes/cell"
+            "{:<10} {:>6} {:>7} {:>8} {:>10} {:>13} {:>8} {:>9} {:>9} {:>10}",
+            "model",
+            "grid",
+            "threads",
+            "kernels",
+            "ms/step",
+            "ns/cell/step",
+            "max",
+            "CPU ns",
+            "steps/s",
+            "bytes/cell"
         );
+    }
+    let mut triads = Vec::new();
+    for &threads in &args.thread_counts {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()?;
+        triads.push((threads, pool.install(|| triad_bandwidth(args.repeats))));
     }
     for name in &args.models {
         let fluid = fluid(name)?;
@@ -100,53 +139,79 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
                 let pool = rayon::ThreadPoolBuilder::new()
                     .num_threads(threads)
                     .build()?;
-                let (best, bytes, stages) = pool.install(|| measure(fluid, n, args));
-                let cells = (n * n * n) as f64;
-                let ns = best * 1e9 / cells;
-                if args.markdown {
-                    println!(
-                        "| {name} | {n}³ | {threads} | {:.2} | {ns:.1} | {:.1} | {:.0} |",
-                        best * 1e3,
-                        1.0 / best,
-                        bytes as f64 / cells
+                for &choice in &args.simd {
+                    shearflow_solver::simd::set_enabled(choice == SimdChoice::Auto);
+                    let kernels = match choice {
+                        SimdChoice::Auto => "auto",
+                        SimdChoice::Generic => "generic",
+                    };
+                    let (timing, bytes, stages) = pool.install(|| measure(fluid, n, args));
+                    shearflow_solver::simd::set_enabled(true);
+                    let cells = (n * n * n) as f64;
+                    let per_cell = |s: f64| s * 1e9 / cells;
+                    let (ns, max, cpu) = (
+                        per_cell(timing.wall_min),
+                        per_cell(timing.wall_max),
+                        per_cell(timing.cpu_min),
                     );
-                } else {
-                    println!(
-                        "{name:<10} {:>6} {threads:>7} {:>10.2} {ns:>13.1} {:>9.1} {:>10.0}",
-                        format!("{n}^3"),
-                        best * 1e3,
-                        1.0 / best,
-                        bytes as f64 / cells
-                    );
-                }
-                if let Some(st) = stages {
-                    let total: f64 = st.seconds.iter().sum();
-                    let parts: Vec<String> = shearflow_solver::STAGES
-                        .iter()
-                        .zip(st.seconds)
-                        .filter(|(_, s)| *s > 0.0)
-                        .map(|(name, s)| {
-                            format!(
-                                "{name} {:.2} ms ({:.0} %)",
-                                s * 1e3 / st.steps as f64,
-                                100.0 * s / total
-                            )
-                        })
-                        .collect();
-                    println!("    stages: {}", parts.join("; "));
+                    if args.markdown {
+                        println!(
+                            "| {name} | {n}³ | {threads} |{} {:.2} | {ns:.1} | {max:.1} | {cpu:.1} | {:.1} | {:.0} |",
+                            if simd_col {
+                                format!(" {kernels} |")
+                            } else {
+                                String::new()
+                            },
+                            timing.wall_min * 1e3,
+                            1.0 / timing.wall_min,
+                            bytes as f64 / cells
+                        );
+                    } else {
+                        println!(
+                            "{name:<10} {:>6} {threads:>7} {kernels:>8} {:>10.2} {ns:>13.1} {max:>8.1} {cpu:>9.1} {:>9.1} {:>10.0}",
+                            format!("{n}^3"),
+                            timing.wall_min * 1e3,
+                            1.0 / timing.wall_min,
+                            bytes as f64 / cells
+                        );
+                    }
+                    if let Some(st) = stages {
+                        let total: f64 = st.seconds.iter().sum();
+                        let parts: Vec<String> = shearflow_solver::STAGES
+                            .iter()
+                            .zip(st.seconds)
+                            .filter(|(_, s)| *s > 0.0)
+                            .map(|(name, s)| {
+                                format!(
+                                    "{name} {:.2} ms ({:.0} %)",
+                                    s * 1e3 / st.steps as f64,
+                                    100.0 * s / total
+                                )
+                            })
+                            .collect();
+                        println!("    stages: {}", parts.join("; "));
+                    }
                 }
             }
         }
     }
+    for (threads, gbs) in triads {
+        println!(
+            "# triad a = b + s c over 3 x {} MiB, {threads} thread(s): {gbs:.1} GB/s (best of {}; 24 bytes per element)",
+            (TRIAD_LEN * 8) >> 20,
+            args.repeats.max(1)
+        );
+    }
     Ok(())
 }
 
-/// Minimum seconds per step, the model's bytes, and (if asked) stage times of one more block.
+/// Seconds per step over the timed blocks, the model's bytes, and (if asked) stage times of
+/// one more block.
 fn measure(
     fluid: Fluid,
     n: usize,
     args: &BenchArgs,
-) -> (f64, usize, Option<shearflow_solver::StageTimes>) {
+) -> (Timing, usize, Option<shearflow_solver::StageTimes>) {
     let grid = Grid::new(n, n, n, 1.0 / n as f64);
     let cfg = ModelConfig {
         grid,
@@ -174,7 +239,7 @@ fn measure(
     let mut model = Model::with_scene(cfg, &scene).expect("benchmark configuration is valid");
     // Warm-up: the first step allocates the AB2 history; then time one step to size blocks.
     model.step();
-    let (best, steps) = min_step_seconds(&mut model, args.steps, args.repeats);
+    let (timing, steps) = min_step_seconds(&mut model, args.steps, args.repeats);
     let stages = args.profile.then(|| {
         model.enable_profiling();
         for _ in 0..steps {
@@ -182,7 +247,7 @@ fn measure(
         }
         model.stage_times().expect("profiling enabled")
     });
-    (best, model.plan().bytes(), stages)
+    (timing, model.plan().bytes(), stages)
 }
 
 /// The case of the checkpoint benchmark: Giesekus (De = 1, alpha = 0.2, eta_r = 0.091,
@@ -252,7 +317,9 @@ fn bench_checkpoint(args: &BenchArgs) -> Result<()> {
         let mut model = Model::with_scene(plan.model, &plan.scene)?;
         model.step();
         model.step();
-        let (step_s, _) = min_step_seconds(&mut model, args.steps, args.repeats);
+        let step_s = min_step_seconds(&mut model, args.steps, args.repeats)
+            .0
+            .wall_min;
         // the embedded outputs at t = 10: 100 samples of series.csv and particles.csv rows
         let s = model.sample();
         let p = model.particle_samples()[0];
@@ -328,18 +395,73 @@ fn bench_checkpoint(args: &BenchArgs) -> Result<()> {
 
 /// Seconds per step: one timed step sizes blocks of ≈ 0.5 s (`steps` overrides, 2..=200
 /// steps), then the minimum over `repeats` blocks. Returns it and the block length.
-fn min_step_seconds(model: &mut Model, steps: Option<usize>, repeats: usize) -> (f64, usize) {
+fn min_step_seconds(model: &mut Model, steps: Option<usize>, repeats: usize) -> (Timing, usize) {
     let t0 = Instant::now();
     model.step();
     let one = t0.elapsed().as_secs_f64();
     let steps = steps.unwrap_or_else(|| ((0.5 / one.max(1e-6)) as usize).clamp(2, 200));
-    let mut best = f64::INFINITY;
+    let mut timing = Timing {
+        wall_min: f64::INFINITY,
+        wall_max: 0.0,
+        cpu_min: f64::INFINITY,
+    };
     for _ in 0..repeats.max(1) {
-        let t = Instant::now();
+        let (t, c) = (Instant::now(), cpu_seconds());
         for _ in 0..steps {
             model.step();
         }
-        best = best.min(t.elapsed().as_secs_f64() / steps as f64);
+        let wall = t.elapsed().as_secs_f64() / steps as f64;
+        timing.wall_min = timing.wall_min.min(wall);
+        timing.wall_max = timing.wall_max.max(wall);
+        timing.cpu_min = timing.cpu_min.min((cpu_seconds() - c) / steps as f64);
     }
-    (best, steps)
+    (timing, steps)
+}
+
+/// Seconds per step over the timed blocks of [`min_step_seconds`].
+#[derive(Debug, Clone, Copy)]
+struct Timing {
+    /// Wall time of the fastest block.
+    wall_min: f64,
+    /// Wall time of the slowest block (the spread).
+    wall_max: f64,
+    /// CPU time of the whole process (every thread) in the block that used least: on a shared
+    /// machine it grows much less with the load than the wall time does. With several threads
+    /// it includes the time rayon's idle workers spin.
+    cpu_min: f64,
+}
+
+/// CPU time of this process so far (every thread), in seconds.
+fn cpu_seconds() -> f64 {
+    let t = rustix::time::clock_gettime(rustix::time::ClockId::ProcessCPUTime);
+    t.tv_sec as f64 + 1e-9 * t.tv_nsec as f64
+}
+
+/// Doubles per array of the triad: 3 × 64 MiB, far beyond any cache of the machines we use.
+const TRIAD_LEN: usize = 8 << 20;
+
+/// A STREAM-like triad `a[i] = b[i] + s·c[i]` on the current rayon pool: the best of `repeats`
+/// passes, in GB/s at 24 bytes per element (STREAM's count: the write-allocate read of `a` is
+/// not counted). The memory-bandwidth reference that the stage figures are set against.
+fn triad_bandwidth(repeats: usize) -> f64 {
+    use rayon::prelude::*;
+    let b = vec![1.0_f64; TRIAD_LEN];
+    let c = vec![2.0_f64; TRIAD_LEN];
+    let mut a = vec![0.0_f64; TRIAD_LEN];
+    let s = std::hint::black_box(3.0);
+    let chunk = 1 << 14;
+    let mut best = f64::INFINITY;
+    for _ in 0..repeats.max(1) + 1 {
+        let t = Instant::now();
+        a.par_chunks_mut(chunk)
+            .zip(b.par_chunks(chunk).zip(c.par_chunks(chunk)))
+            .for_each(|(a, (b, c))| {
+                for ((a, b), c) in a.iter_mut().zip(b).zip(c) {
+                    *a = b + s * c;
+                }
+            });
+        best = best.min(t.elapsed().as_secs_f64());
+        std::hint::black_box(&a);
+    }
+    (24 * TRIAD_LEN) as f64 / best / 1e9
 }

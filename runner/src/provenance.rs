@@ -57,6 +57,11 @@ pub struct HostInfo {
     pub cpu_model: String,
     /// Logical CPUs.
     pub logical_cpus: usize,
+    /// The instruction set the solver's row kernels ran with on this machine
+    /// (`shearflow_solver::simd::level`; the results are the same bit for bit either way).
+    /// Empty in provenance written before it was recorded.
+    #[serde(default)]
+    pub simd: String,
 }
 
 impl HostInfo {
@@ -79,6 +84,7 @@ impl HostInfo {
             hostname,
             cpu_model,
             logical_cpus: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            simd: shearflow_solver::simd::level().into(),
         }
     }
 }

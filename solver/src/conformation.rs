@@ -21,6 +21,7 @@ use rayon::prelude::*;
 use crate::grid::{Grid, dec, inc};
 use crate::params::{Polymer, WALL_SPEED};
 use crate::rows::{RowScratch, row};
+use crate::simd;
 
 /// Component indices.
 pub const XX: usize = 0;
@@ -179,9 +180,25 @@ fn flux_row(out: &mut [f64], cm: &[f64], c0: &[f64], c1: &[f64], c2: &[f64], vel
 }
 
 /// [`flux_row`] for one sign pattern. A function of its own so that the output is a `noalias`
-/// argument and the loop vectorises without run-time overlap checks.
+/// argument and the loop vectorises without run-time overlap checks; compiled for the widest
+/// instruction set the CPU has ([`simd::vectorized`]).
 #[inline(never)]
 fn flux_row_in<const D: u8>(
+    out: &mut [f64],
+    cm: &[f64],
+    c0: &[f64],
+    c1: &[f64],
+    c2: &[f64],
+    vel: &[f64],
+) {
+    simd::vectorized(
+        #[inline(always)]
+        || flux_row_body::<D>(out, cm, c0, c1, c2, vel),
+    );
+}
+
+#[inline(always)]
+fn flux_row_body<const D: u8>(
     out: &mut [f64],
     cm: &[f64],
     c0: &[f64],
@@ -203,6 +220,25 @@ fn flux_row_in<const D: u8>(
 /// `zb` for the next rows. `DY`, `DZ`: the sign patterns of `vn` and `wt` ([`direction`]).
 #[inline(never)]
 fn divergence_row<const NORTH: bool, const DY: u8, const DZ: u8>(
+    adv: &mut [f64],
+    ys: &mut [f64],
+    zb: &mut [f64],
+    xf: &[f64],
+    c0: &[f64],
+    yrows: (&[f64], &[f64], &[f64], &[f64]),
+    zrows: (&[f64], &[f64], &[f64], &[f64]),
+    ih: f64,
+) {
+    simd::vectorized(
+        #[inline(always)]
+        || {
+            divergence_row_body::<NORTH, DY, DZ>(adv, ys, zb, xf, c0, yrows, zrows, ih);
+        },
+    );
+}
+
+#[inline(always)]
+fn divergence_row_body<const NORTH: bool, const DY: u8, const DZ: u8>(
     adv: &mut [f64],
     ys: &mut [f64],
     zb: &mut [f64],
@@ -395,11 +431,34 @@ struct UpdateRows<'a> {
 /// Velocity gradient (solver.md §4.1) and the pointwise update of one x-row: `o*` receive
 /// `Cⁿ⁺¹` from the rows `c` of `Cⁿ` and the advective divergences `adv` (six rows of `nx`).
 /// `NORTH`/`SOUTH`: whether a cell row lies above/below (otherwise the wall ghosts apply).
-#[inline(never)]
 ///
 /// The six output rows are separate `&mut` parameters (not an array of them) so that each is a
-/// `noalias` argument: only then does the loop vectorise.
+/// `noalias` argument: only then does the loop vectorise. Compiled for the widest instruction
+/// set the CPU has ([`simd::vectorized`]).
+#[inline(never)]
 fn update_row<const NORTH: bool, const SOUTH: bool, const GIESEKUS: bool>(
+    o0: &mut [f64],
+    o1: &mut [f64],
+    o2: &mut [f64],
+    o3: &mut [f64],
+    o4: &mut [f64],
+    o5: &mut [f64],
+    c: &[&[f64]; 6],
+    adv: &[f64],
+    r: &GradientRows<'_>,
+    k: &PointCoefficients,
+    ih: f64,
+) {
+    simd::vectorized(
+        #[inline(always)]
+        || {
+            update_row_body::<NORTH, SOUTH, GIESEKUS>(o0, o1, o2, o3, o4, o5, c, adv, r, k, ih);
+        },
+    );
+}
+
+#[inline(always)]
+fn update_row_body<const NORTH: bool, const SOUTH: bool, const GIESEKUS: bool>(
     o0: &mut [f64],
     o1: &mut [f64],
     o2: &mut [f64],

@@ -22,6 +22,7 @@ mod momentum;
 pub mod params;
 pub mod particles;
 mod rows;
+pub mod simd;
 pub mod spectral;
 #[cfg(test)]
 mod testing;

@@ -13,6 +13,7 @@ use crate::conformation::{Conf, XX, XY, XZ, YY, YZ, ZZ};
 use crate::grid::{Grid, dec, inc};
 use crate::params::WALL_SPEED;
 use crate::rows::row;
+use crate::simd;
 
 /// Coefficients shared by the three components.
 #[derive(Debug, Clone, Copy)]
@@ -167,6 +168,22 @@ struct URows<'a> {
 /// lies above/below (otherwise the wall ghost `u = 2U_w − u₀` and the extrapolated edge).
 #[inline(never)]
 fn rhs_u_row<const POLY: bool, const NORTH: bool, const SOUTH: bool>(
+    g: &mut [f64],
+    rhs: &mut [f64],
+    r: &URows<'_>,
+    k: &Coefficients,
+    wall: f64,
+    ih: f64,
+) {
+    simd::vectorized(
+        #[inline(always)]
+        || rhs_u_body::<POLY, NORTH, SOUTH>(g, rhs, r, k, wall, ih),
+    );
+}
+
+/// The loop of [`rhs_u_row`], inlined into each instruction set's copy.
+#[inline(always)]
+fn rhs_u_body<const POLY: bool, const NORTH: bool, const SOUTH: bool>(
     g: &mut [f64],
     rhs: &mut [f64],
     r: &URows<'_>,
@@ -329,6 +346,21 @@ fn rhs_v_row<const POLY: bool, const NORTH: bool, const SOUTH: bool>(
     k: &Coefficients,
     ih: f64,
 ) {
+    simd::vectorized(
+        #[inline(always)]
+        || rhs_v_body::<POLY, NORTH, SOUTH>(g, rhs, r, k, ih),
+    );
+}
+
+/// The loop of [`rhs_v_row`], inlined into each instruction set's copy.
+#[inline(always)]
+fn rhs_v_body<const POLY: bool, const NORTH: bool, const SOUTH: bool>(
+    g: &mut [f64],
+    rhs: &mut [f64],
+    r: &VRows<'_>,
+    k: &Coefficients,
+    ih: f64,
+) {
     let nx = g.len();
     let rhs = &mut rhs[..nx];
     let ih2 = ih * ih;
@@ -478,6 +510,21 @@ struct WRows<'a> {
 /// lies above/below (otherwise the wall ghost `w = −w₀` and the extrapolated edge).
 #[inline(never)]
 fn rhs_w_row<const POLY: bool, const NORTH: bool, const SOUTH: bool>(
+    g: &mut [f64],
+    rhs: &mut [f64],
+    r: &WRows<'_>,
+    k: &Coefficients,
+    ih: f64,
+) {
+    simd::vectorized(
+        #[inline(always)]
+        || rhs_w_body::<POLY, NORTH, SOUTH>(g, rhs, r, k, ih),
+    );
+}
+
+/// The loop of [`rhs_w_row`], inlined into each instruction set's copy.
+#[inline(always)]
+fn rhs_w_body<const POLY: bool, const NORTH: bool, const SOUTH: bool>(
     g: &mut [f64],
     rhs: &mut [f64],
     r: &WRows<'_>,
