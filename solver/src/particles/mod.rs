@@ -9,11 +9,15 @@
 //! * [`transfer`]: interpolation and spreading on the staggered lattices (§2.5) with the
 //!   paper's trilinear kernel or a smoother one ([`Kernel`]: Roma–Peskin–Berger three-point,
 //!   Peskin four-point).
+//! * [`closest`]: closest points between two spheroids (Lin & Han 2002, solver.md §5.1), with a
+//!   warm start and a certified distance bracket.
 //! * [`rigid`]: the rigid-body sub-problem and the new multiplier (§2.3 steps 4–5, paper
 //!   eqs. 9–11).
 //!
-//! Vectors are plain `[f64; 3]`, matrices row-major `[[f64; 3]; 3]`.
+//! Vectors are plain `[f64; 3]`, matrices row-major `[[f64; 3]; 3]` (`closest` computes with
+//! nalgebra inside and speaks these types at its boundary).
 
+pub mod closest;
 pub mod coupling;
 pub mod ellipsoid;
 mod linalg;
@@ -26,6 +30,9 @@ pub type Vec3 = [f64; 3];
 /// A 3×3 matrix, row-major (`m[row][col]`).
 pub type Mat3 = [[f64; 3]; 3];
 
+pub use closest::{
+    Closest, ClosestError, ClosestOptions, Placed, Proximity, WarmStart, closest_points,
+};
 pub use coupling::{Motion, ParticleSample, ParticleSpec, ParticleState, Particles, WallContact};
 pub use ellipsoid::{GeometryError, NodeSet, Spheroid, WallGaps};
 pub use quaternion::Quaternion;
