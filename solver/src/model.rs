@@ -58,6 +58,9 @@ pub struct Scene {
 struct ParticleWork {
     particles: Particles,
     forcing: [Vec<f64>; 3],
+    /// The x-rows of each component of `forcing` that the last spread wrote to
+    /// ([`Particles::spread_rows`]); `forcing` is zero on every other row.
+    rows: [Vec<usize>; 3],
 }
 
 /// Scratch rebuilt on construction (and on restore).
@@ -409,6 +412,7 @@ impl Model {
         self.ws.particles = Some(ParticleWork {
             particles,
             forcing: [vec![0.0; n], vec![0.0; grid.v_len()], vec![0.0; n]],
+            rows: Default::default(),
         });
         Ok(Some(states))
     }
@@ -591,13 +595,19 @@ impl Model {
             }
         };
         // 2. Spread the multipliers fⁿ at the nodes' positions at tⁿ.
+        // The forcing is zero away from the rows the spread touches: clear the rows of the last
+        // spread only, and add it to the right-hand sides on this spread's rows only (adding
+        // the zeros elsewhere changed nothing but cost three passes over six fields).
         if let Some(pw) = &mut ws.particles {
-            for f in &mut pw.forcing {
-                f.fill(0.0);
+            for (f, rows) in pw.forcing.iter_mut().zip(&pw.rows) {
+                for &r in rows {
+                    f[r * grid.nx..(r + 1) * grid.nx].fill(0.0);
+                }
             }
             let [fu, fv, fw] = &mut pw.forcing;
             pw.particles
                 .spread_multiplier(&grid, &s.particles, fu, fv, fw);
+            pw.particles.spread_rows(grid.nx, &mut pw.rows);
             mark(5);
         }
         // 1 + 3a. Explicit terms and the Helmholtz right-hand sides.
@@ -620,10 +630,13 @@ impl Model {
             momentum::rhs_w(&grid, coef, vel, &s.p, conf, pw, gw, rw);
         }
         if let Some(pw) = &ws.particles {
-            for (rhs, f) in ws.rhs.iter_mut().zip(&pw.forcing) {
-                rhs.par_iter_mut()
-                    .zip(f.par_iter())
-                    .for_each(|(r, f)| *r += dt * f);
+            for ((rhs, f), rows) in ws.rhs.iter_mut().zip(&pw.forcing).zip(&pw.rows) {
+                for &r in rows {
+                    let span = r * grid.nx..(r + 1) * grid.nx;
+                    for (r, f) in rhs[span.clone()].iter_mut().zip(&f[span]) {
+                        *r += dt * f;
+                    }
+                }
             }
         }
         mark(0);

@@ -1432,3 +1432,76 @@ fn degenerate_rigid_bodies_are_refused() {
     let r = vec![[0.1, 0.0, 0.0], [-0.1, 0.0, 0.0]];
     assert!(RigidBody::discrete(&r, &[1.0, 1.0]).is_err());
 }
+
+/// `Particles::spread_rows` names every x-row the spread writes to: after a spread of non-zero
+/// multipliers (from the rigid stage on a random fluid) into zeroed fields, the forcing is zero
+/// on every other row, for each kernel, with the particle near the lower wall (the mirror fold)
+/// and across the periodic seams in x and z; the rows come sorted and without repeats. The step
+/// clears and adds the forcing on these rows only.
+#[test]
+fn the_spread_writes_only_the_rows_it_names() {
+    let n = 24;
+    let grid = Grid::new(n, n, n, 1.0 / n as f64);
+    let spec = ParticleSpec {
+        a: 1.0 / 6.0,
+        b: 1.0 / 16.0,
+        position: [0.02, -0.4, 0.97],
+        axis: unit([0.6, 0.2, 0.7]),
+        motion: Motion::Free,
+        density_ratio: 1.0,
+    };
+    for kernel in Kernel::ALL {
+        let (mut particles, mut states) =
+            Particles::new(&grid, &[spec], 1.0, WallContact::default(), kernel).unwrap();
+        let mut rng = Rng::new(7);
+        let (mut u, mut v, mut w) = (
+            random_field(&mut rng, grid.cells()),
+            random_field(&mut rng, grid.v_len()),
+            random_field(&mut rng, grid.cells()),
+        );
+        let mut f = [
+            vec![0.0; grid.cells()],
+            vec![0.0; grid.v_len()],
+            vec![0.0; grid.cells()],
+        ];
+        {
+            // the stencils of the nodes' positions, with zero multipliers
+            let [fu, fv, fw] = &mut f;
+            particles.spread_multiplier(&grid, &states, fu, fv, fw);
+        }
+        particles.enforce_rigid_motion(&grid, 1e-3, &mut states, &mut u, &mut v, &mut w);
+        assert!(states[0].multiplier.iter().any(|f| norm(*f) > 1e-6));
+        {
+            let [fu, fv, fw] = &mut f;
+            particles.spread_multiplier(&grid, &states, fu, fv, fw);
+        }
+        let mut rows: [Vec<usize>; 3] = Default::default();
+        particles.spread_rows(grid.nx, &mut rows);
+        for (c, (f, rows)) in f.iter().zip(&rows).enumerate() {
+            assert!(
+                rows.windows(2).all(|p| p[0] < p[1]),
+                "{kernel}, component {c}: not sorted"
+            );
+            let written = (0..f.len() / grid.nx)
+                .filter(|r| f[r * grid.nx..(r + 1) * grid.nx].iter().any(|&x| x != 0.0))
+                .collect::<Vec<_>>();
+            assert!(
+                !written.is_empty(),
+                "{kernel}, component {c}: nothing spread"
+            );
+            let missing: Vec<_> = written
+                .iter()
+                .filter(|r| rows.binary_search(r).is_err())
+                .collect();
+            assert!(
+                missing.is_empty(),
+                "{kernel}, component {c}: rows {missing:?} written, not named"
+            );
+            println!(
+                "{kernel}, component {c}: {} rows named, {} written",
+                rows.len(),
+                written.len()
+            );
+        }
+    }
+}

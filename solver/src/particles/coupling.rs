@@ -18,7 +18,8 @@ use serde::{Deserialize, Serialize};
 
 use super::linalg::{add, cross, dot, scale, solve_spd, sub};
 use super::{
-    Impulse, Kernel, NodeSet, Quaternion, RigidBody, RigidMotion, Spheroid, Stencils, Vec3,
+    Component, Impulse, Kernel, NodeSet, Quaternion, RigidBody, RigidMotion, Spheroid, Stencils,
+    Vec3,
 };
 use crate::grid::Grid;
 use crate::params::WALL_SPEED;
@@ -372,6 +373,27 @@ impl Particles {
                 .extend(w.offsets.iter().map(|&r| add(s.position, r)));
             w.stencils.update(grid, &w.positions);
             w.stencils.spread(grid, &s.multiplier, &w.dv, fu, fv, fw);
+        }
+    }
+
+    /// The x-rows (`j · nz + k`, index divided by `nx`) that the last [`Self::spread_multiplier`]
+    /// wrote to, per component `u, v, w`, sorted and without repeats, into `rows`: everywhere
+    /// else the spread forcing is exactly zero, so the step clears and adds it on these rows
+    /// only instead of on the whole fields.
+    pub fn spread_rows(&self, nx: usize, rows: &mut [Vec<usize>; 3]) {
+        for (c, comp) in [Component::U, Component::V, Component::W]
+            .into_iter()
+            .enumerate()
+        {
+            let out = &mut rows[c];
+            out.clear();
+            for w in &self.work {
+                for l in 0..w.stencils.len() {
+                    out.extend(w.stencils.get(l, comp).idx.iter().map(|&i| i / nx));
+                }
+            }
+            out.sort_unstable();
+            out.dedup();
         }
     }
 
