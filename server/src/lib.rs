@@ -42,6 +42,10 @@ pub use error::ApiError;
 pub use openapi::openapi_json;
 pub use store::{Role, Store, StoreError};
 
+/// Interval of SSE keep-alive comments by default: under the 5 s default read timeout of
+/// common HTTP clients (httpx), so that an idle stream is never taken for a dead one.
+pub const DEFAULT_KEEP_ALIVE: Duration = Duration::from_secs(4);
+
 /// Settings of a server.
 #[derive(Debug, Clone)]
 pub struct Config {
@@ -73,7 +77,7 @@ pub struct Config {
 }
 
 impl Config {
-    /// Defaults: 30 s leases with 10 s heartbeats, 1 s reaper, 15 s keep-alive, 1 MiB JSON
+    /// Defaults: 30 s leases with 10 s heartbeats, 1 s reaper, 4 s keep-alive, 1 MiB JSON
     /// bodies, 4 GiB artifacts, 3 checkpoints kept per run. Then the environment:
     /// `SHEARFLOW_FAULT_INJECTION=1` enables the artifact store's fault switch,
     /// `SHEARFLOW_KEEP_CHECKPOINTS=N` sets the checkpoints kept (at least 1),
@@ -87,9 +91,7 @@ impl Config {
             heartbeat_interval: Duration::from_secs(10),
             reap_interval: Duration::from_secs(1),
             keep_alive: env_u64("SHEARFLOW_SSE_KEEP_ALIVE_MS")
-                .map_or(Duration::from_secs(15), |ms| {
-                    Duration::from_millis(ms.max(10))
-                }),
+                .map_or(DEFAULT_KEEP_ALIVE, |ms| Duration::from_millis(ms.max(10))),
             max_body_bytes: 1 << 20,
             max_artifact_bytes: 4 << 30,
             require_tokens: !bind.ip().is_loopback(),

@@ -1246,17 +1246,18 @@ impl Store {
         .bind(i64::from(limit))
         .fetch_all(&self.reader)
         .await?;
-        rows.iter()
-            .map(|row| {
-                let kind: String = row.try_get("kind")?;
-                let data: String = row.try_get("data")?;
-                Ok(StoredEvent {
-                    seq: row.try_get("seq")?,
-                    event: LogEvent::from_parts(&kind, &data)
-                        .map_err(|e| StoreError::Corrupt(format!("event {kind}: {e}")))?,
-                })
-            })
-            .collect()
+        rows.iter().map(stored_event).collect()
+    }
+
+    /// The newest event of a run's log (none before it was submitted).
+    pub async fn last_event(&self, run_id: i64) -> Result<Option<StoredEvent>> {
+        let row = sqlx::query(
+            "SELECT seq, kind, data FROM run_events WHERE run_id = ? ORDER BY seq DESC LIMIT 1",
+        )
+        .bind(run_id)
+        .fetch_optional(&self.reader)
+        .await?;
+        row.as_ref().map(stored_event).transpose()
     }
 
     /// The artifacts of a run, by name.
@@ -1424,6 +1425,17 @@ async fn checkpoint_rows(
             })
         })
         .collect()
+}
+
+/// A `run_events` row (`seq`, `kind`, `data`) as a [`StoredEvent`].
+fn stored_event(row: &SqliteRow) -> Result<StoredEvent> {
+    let kind: String = row.try_get("kind")?;
+    let data: String = row.try_get("data")?;
+    Ok(StoredEvent {
+        seq: row.try_get("seq")?,
+        event: LogEvent::from_parts(&kind, &data)
+            .map_err(|e| StoreError::Corrupt(format!("event {kind}: {e}")))?,
+    })
 }
 
 /// The live lease named by `token`, or the stale-lease / not-found error of a write made

@@ -1,4 +1,4 @@
-//! The artifact store, checkpoints, resume, provenance and the SSE keep-alive, over HTTP
+//! The artifact store, checkpoints, resume, provenance and the SSE stream's keep-alive and end, over HTTP
 //! against a server in this process (port 0, a real SQLite file in a temp dir). The worker is
 //! played by the test, so every case (a corrupt blob, a full disk) is reached exactly; the
 //! end-to-end runs with the real worker are in `cli/tests/checkpoints.rs`.
@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use futures_util::StreamExt;
 use shearflow_protocol::{
     ArtifactKind, ArtifactList, ArtifactView, LeaseGrant, LogEvent, ProblemDetails, RunState,
-    RunView, SseParser,
+    RunView, SseMessage, SseParser,
 };
 use shearflow_server::{Config, Server};
 
@@ -146,6 +146,49 @@ impl Running {
     }
 }
 
+impl Running {
+    /// Every event of run `id` after `last` (all without it) up to the end of the stream,
+    /// which must end within `DEADLINE`.
+    async fn stream_to_end(&self, id: i64, last: Option<i64>) -> Vec<SseMessage> {
+        let mut req = self.req(reqwest::Method::GET, &format!("/v1/runs/{id}/events"));
+        if let Some(last) = last {
+            req = req.header("last-event-id", last.to_string());
+        }
+        let r = req.send().await.unwrap();
+        assert_eq!(r.status(), 200);
+        let mut body = r.bytes_stream();
+        let mut parser = SseParser::default();
+        let mut out = Vec::new();
+        let read = async {
+            while let Some(chunk) = body.next().await {
+                out.extend(parser.feed(&chunk.unwrap()));
+            }
+        };
+        tokio::time::timeout(DEADLINE, read)
+            .await
+            .unwrap_or_else(|_| {
+                panic!(
+                    "the stream after {last:?} did not end ({} keep-alives)",
+                    parser.comments
+                )
+            });
+        out
+    }
+
+    /// Cancels run `id`.
+    async fn cancel(&self, id: i64) {
+        let r = self
+            .req(reqwest::Method::POST, &format!("/v1/runs/{id}/cancel"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 202);
+    }
+}
+
+/// How long a stream that must end may take.
+const DEADLINE: Duration = Duration::from_secs(10);
+
 fn checkpoint_bytes(step: u64) -> Vec<u8> {
     let mut data = format!("SHFLCKPT test checkpoint of step {step}\n").into_bytes();
     data.resize(4096 + step as usize, b'x');
@@ -181,6 +224,43 @@ async fn sse_sends_keep_alive_comments() {
     }
     // The submission's state event, then only comments while the run waits.
     assert_eq!(events, 1);
+}
+
+#[test]
+fn the_default_keep_alive_is_shorter_than_httpx_read_timeout() {
+    let config = Config::new("unused".into(), "127.0.0.1:0".parse().unwrap());
+    if std::env::var_os("SHEARFLOW_SSE_KEEP_ALIVE_MS").is_none() {
+        assert!(
+            config.keep_alive < Duration::from_secs(5),
+            "{:?}",
+            config.keep_alive
+        );
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sse_reconnect_at_or_past_the_end_ends_at_once() {
+    let s = start(|c| c.keep_alive = Duration::from_millis(20)).await;
+    let run = s.submit().await;
+    s.cancel(run.id).await;
+    let log = s.stream_to_end(run.id, None).await;
+    let end = log.last().unwrap();
+    assert_eq!(end.event, "end", "{log:?}");
+    let end_id = end.seq().unwrap();
+    assert_eq!(end_id, log.len() as i64);
+    // An earlier id: the rest of the log, then the stream ends (this worked before).
+    assert_eq!(
+        s.stream_to_end(run.id, Some(end_id - 1)).await,
+        std::slice::from_ref(end)
+    );
+    // The end's id, or any id past it: nothing to send, the stream ends.
+    for last in [end_id, end_id + 1, end_id + 1000] {
+        assert_eq!(
+            s.stream_to_end(run.id, Some(last)).await,
+            Vec::<SseMessage>::new(),
+            "after {last}"
+        );
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -46,8 +46,10 @@ struct Follow {
 /// `cancel_requested`, `artifact`, `end`, and for checkpoints `checkpoint`,
 /// `checkpoint_skipped`, `restored`) and `data` (the JSON of the matching schema in
 /// `RunEvent` or `CheckpointEvent`). Reconnecting with `Last-Event-ID: N` replays everything
-/// after N. Keep-alive comments are sent while idle; the stream ends after the `end` event
-/// (a resumed run's log goes on after it: reconnect with its id to follow the next attempt).
+/// after N. Keep-alive comments are sent every 4 s while idle (under the 5 s read timeout
+/// of common clients); the stream ends after the `end` event, and a reconnect with the `end`
+/// event's id or a later one ends at once (a resumed run's log goes on after it: reconnect
+/// with its id to follow the next attempt).
 #[utoipa::path(
     get,
     path = "/v1/runs/{id}/events",
@@ -85,6 +87,13 @@ pub(crate) async fn events(
             .filter(|n| *n >= 0)
             .ok_or_else(|| ApiError::bad_request("Last-Event-ID must be a non-negative integer"))?,
     };
+    // A reconnect at or past the `end` that closes the log so far has nothing to wait for:
+    // the stream ends at once (unless the run is resumed before the first read).
+    let ended = state
+        .store
+        .last_event(row.id)
+        .await?
+        .is_some_and(|newest| newest.seq <= last && newest.event.is_end());
     let keep_alive = state.config.keep_alive;
     let guard = state.metrics.sse_stream();
     let follow = Follow {
@@ -93,7 +102,7 @@ pub(crate) async fn events(
         last,
         buffer: VecDeque::new(),
         changes,
-        ended: false,
+        ended,
         _guard: guard,
     };
     let stream = futures_util::stream::unfold(follow, next_event);
