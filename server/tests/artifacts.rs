@@ -1,4 +1,5 @@
-//! The artifact store, checkpoints, resume, provenance and the SSE stream's keep-alive and end, over HTTP
+//! The artifact store, checkpoints, resume, provenance, the SSE stream's keep-alive and end,
+//! and canonical run ids, over HTTP
 //! against a server in this process (port 0, a real SQLite file in a temp dir). The worker is
 //! played by the test, so every case (a corrupt blob, a full disk) is reached exactly; the
 //! end-to-end runs with the real worker are in `cli/tests/checkpoints.rs`.
@@ -261,6 +262,40 @@ async fn sse_reconnect_at_or_past_the_end_ends_at_once() {
             "after {last}"
         );
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn only_the_canonical_decimal_id_names_a_run() {
+    let s = start(|_| {}).await;
+    let run = s.submit().await;
+    assert_eq!(run.id, 1);
+    assert_eq!(s.get_bytes("/v1/runs/1").await.0, 200);
+    for raw in ["01", "+1", "%201", "1.0", "0x1"] {
+        for path in [
+            format!("/v1/runs/{raw}"),
+            format!("/v1/runs/{raw}/events"),
+            format!("/v1/runs/{raw}/artifacts"),
+        ] {
+            let (status, headers, _) = s.get_bytes(&path).await;
+            assert_eq!(status, 404, "{path}");
+            assert_eq!(headers["content-type"], "application/problem+json");
+        }
+        let r = s
+            .req(reqwest::Method::POST, &format!("/v1/runs/{raw}/cancel"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 404, "{raw}");
+    }
+    let view: RunView = s
+        .req(reqwest::Method::GET, "/v1/runs/1")
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(view.state, RunState::Queued, "no alias cancelled run 1");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -86,10 +86,46 @@ pub(crate) fn router(state: AppState) -> Router {
         .with_state(state)
 }
 
-/// A run id from the path: anything but a positive integer names no run.
+/// A run id from the path: only the canonical decimal form of a positive integer names a
+/// run (`01`, `+1`, ` 1` name none, so that one run has one URL).
 pub(crate) fn run_id(raw: &str) -> Result<i64, ApiError> {
-    raw.parse::<i64>()
-        .ok()
-        .filter(|id| *id > 0)
-        .ok_or_else(|| ApiError::NotFound(format!("no run {raw:?}")))
+    canonical_id(raw).ok_or_else(|| ApiError::NotFound(format!("no run {raw:?}")))
+}
+
+/// `raw` as a positive integer if it is written as one canonically: ASCII digits, no sign,
+/// no leading zero.
+pub(crate) fn canonical_id(raw: &str) -> Option<i64> {
+    let digits = raw.bytes().all(|b| b.is_ascii_digit());
+    (digits && !raw.starts_with('0'))
+        .then(|| raw.parse::<i64>().ok())
+        .flatten()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::canonical_id;
+
+    #[test]
+    fn only_canonical_decimal_ids_are_ids() {
+        assert_eq!(canonical_id("1"), Some(1));
+        assert_eq!(canonical_id("907"), Some(907));
+        assert_eq!(canonical_id("9223372036854775807"), Some(i64::MAX));
+        for raw in [
+            "",
+            "0",
+            "01",
+            "00",
+            "+1",
+            "-1",
+            " 1",
+            "1 ",
+            "1.0",
+            "1e0",
+            "0x1",
+            "١",
+            "9223372036854775808",
+        ] {
+            assert_eq!(canonical_id(raw), None, "{raw:?}");
+        }
+    }
 }

@@ -19,7 +19,7 @@ use crate::auth::Auth;
 use crate::clock::{parse_rfc3339, rfc3339};
 use crate::error::ApiError;
 use crate::extract::{body_bytes, require_json};
-use crate::routes::run_id;
+use crate::routes::{canonical_id, run_id};
 use crate::store::{NewRun, Role, RunFilter, RunRow};
 
 /// Longest accepted `Idempotency-Key`.
@@ -275,10 +275,7 @@ pub(crate) async fn list_runs(
         .cursor
         .as_deref()
         .map(|c| {
-            c.parse::<i64>()
-                .ok()
-                .filter(|id| *id > 0)
-                .ok_or_else(|| query_problem("cursor", format!("{c:?} is not a cursor")))
+            canonical_id(c).ok_or_else(|| query_problem("cursor", format!("{c:?} is not a cursor")))
         })
         .transpose()?;
     let limit = match q.limit.as_deref() {
