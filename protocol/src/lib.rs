@@ -74,8 +74,9 @@ pub enum RunOutcome {
     Completed,
     /// Stopped on a cancel request.
     Cancelled {
-        /// Who or what cancelled it: `user` (while queued or by the worker on request), or
-        /// `lease_expired` (the worker vanished after the request).
+        /// Who cancelled it: `user` (while queued, by the worker on request, or by the
+        /// reaper when the worker vanished after the request; that attempt's exit is
+        /// `lease_expired`).
         by: String,
     },
     /// A field blew up.

@@ -1151,9 +1151,9 @@ impl Store {
                         reaped.cancelled += 1;
                         Some((
                             RunState::Cancelled,
-                            RunOutcome::Cancelled {
-                                by: "lease_expired".into(),
-                            },
+                            // The cancel was the user's; the reaper only ends the
+                            // attempt of the worker that never stopped (`lease_expired`).
+                            RunOutcome::Cancelled { by: "user".into() },
                         ))
                     } else if lost >= MAX_LOST_LEASES {
                         reaped.failed += 1;

@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use shearflow_protocol::{ProgressSample, RunState};
+use shearflow_protocol::{LogEvent, ProgressSample, RunEvent, RunOutcome, RunState};
 use shearflow_server::store::{Finish, NewRun, Store, StoreError};
 
 async fn store() -> (tempfile::TempDir, Store) {
@@ -65,6 +65,45 @@ async fn concurrent_claims_take_each_run_once() {
     assert_eq!(all, ids);
 }
 
+/// Polls the reaper until it reaps run `id` (its lease is past its expiry).
+async fn reap_when_expired(store: &Store, id: i64) {
+    let deadline = std::time::Instant::now() + Duration::from_secs(5);
+    loop {
+        let reaped = store.reap().await.unwrap();
+        if reaped.runs == [id] {
+            return;
+        }
+        assert!(std::time::Instant::now() < deadline);
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+/// The user's cancel of a running run whose worker then vanished is the user's (it was
+/// recorded as `by: lease_expired`): the reaper only ends the attempt.
+#[tokio::test]
+async fn a_cancel_pending_when_the_lease_expires_is_the_users() {
+    let (_dir, store) = store().await;
+    let id = submit(&store, 1).await[0];
+    let ttl = Duration::from_millis(50);
+    store.claim("w", "h", None, ttl).await.unwrap().unwrap();
+    let flagged = store.cancel(id).await.unwrap();
+    assert!(flagged.cancel_requested && flagged.state == RunState::Running);
+    reap_when_expired(&store, id).await;
+    let run = store.run(id).await.unwrap().unwrap();
+    assert_eq!(run.state, RunState::Cancelled);
+    let by_user = RunOutcome::Cancelled { by: "user".into() };
+    assert_eq!(run.outcome, Some(by_user.clone()));
+    let log = store.events_after(id, 0, 100).await.unwrap();
+    let end = log.last().unwrap();
+    assert!(
+        matches!(&end.event, LogEvent::Run(RunEvent::End(e)) if e.outcome == by_user),
+        "{:?}",
+        end.event
+    );
+    let attempts = store.attempts(id).await.unwrap();
+    assert_eq!(attempts[0].exit.as_deref(), Some("lease_expired"));
+}
+
 #[tokio::test]
 async fn expired_leases_are_requeued_then_failed_and_stale_tokens_change_nothing() {
     let (_dir, store) = store().await;
@@ -75,16 +114,7 @@ async fn expired_leases_are_requeued_then_failed_and_stale_tokens_change_nothing
         let claim = store.claim("w", "h", None, ttl).await.unwrap().unwrap();
         assert_eq!((claim.run_id, claim.attempt), (id, attempt));
         tokens.push(claim.lease_token);
-        // Poll the reaper until the lease is past its expiry.
-        let deadline = std::time::Instant::now() + Duration::from_secs(5);
-        loop {
-            let reaped = store.reap().await.unwrap();
-            if reaped.runs == [id] {
-                break;
-            }
-            assert!(std::time::Instant::now() < deadline);
-            tokio::time::sleep(Duration::from_millis(10)).await;
-        }
+        reap_when_expired(&store, id).await;
     }
     let run = store.run(id).await.unwrap().unwrap();
     assert_eq!(run.state, RunState::Failed);
