@@ -136,7 +136,9 @@ struct Entry {
     description: String,
 }
 
-fn media_of(name: &str) -> &'static str {
+/// The media type of an artifact, by its name: what it is served as and what the bundle
+/// says it is.
+pub(crate) fn media_of(name: &str) -> &'static str {
     if name.ends_with(".json") {
         "application/json"
     } else if name.ends_with(".csv") {

@@ -19,6 +19,7 @@ use crate::auth::Auth;
 use crate::clock::{parse_rfc3339, rfc3339};
 use crate::error::ApiError;
 use crate::extract::{body_bytes, require_json};
+use crate::routes::provenance::media_of;
 use crate::routes::{canonical_id, run_id};
 use crate::store::{NewRun, Role, RunFilter, RunRow};
 
@@ -450,10 +451,12 @@ pub(crate) async fn artifacts(
         ("name" = String, Path, description = "Artifact name"),
     ),
     responses(
-        (status = 200, description = "The file", content_type = "application/octet-stream",
+        (status = 200, description = "The file: `text/csv` for the series, `application/json` for provenance.json, `application/octet-stream` for checkpoints",
+            content(("text/csv"), (Object = "application/json"), ("application/octet-stream")),
             headers(("ETag" = String, description = "\"blake3:<hex>\""),
                 ("Accept-Ranges" = String, description = "bytes"))),
-        (status = 206, description = "The requested range", content_type = "application/octet-stream",
+        (status = 206, description = "The requested range (same types)",
+            content(("text/csv"), ("application/json"), ("application/octet-stream")),
             headers(("Content-Range" = String, description = "bytes first-last/size"))),
         (status = 304, description = "Unchanged (If-None-Match)"),
         (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
@@ -614,14 +617,7 @@ pub(crate) async fn serve_artifact(
             Err(e) => Some((Err(e), (file, 0))),
         }
     });
-    let name = &found.name;
-    let content_type = if name.ends_with(".json") {
-        "application/json"
-    } else if name.ends_with(".csv") {
-        "text/csv"
-    } else {
-        "application/octet-stream"
-    };
+    let content_type = media_of(&found.name);
     let mut response = Response::new(Body::from_stream(stream));
     let h = response.headers_mut();
     h.insert(header::ETAG, etag_value);
@@ -640,7 +636,28 @@ pub(crate) async fn serve_artifact(
 
 #[cfg(test)]
 mod tests {
-    use super::byte_range;
+    use super::{byte_range, media_of};
+
+    #[test]
+    fn the_document_lists_the_type_of_every_artifact() {
+        let doc: serde_json::Value = serde_json::from_str(&crate::openapi::openapi_json()).unwrap();
+        let responses = &doc["paths"]["/v1/runs/{id}/artifacts/{name}"]["get"]["responses"];
+        for status in ["200", "206"] {
+            let content = &responses[status]["content"];
+            for name in [
+                "series.csv",
+                "particles.csv",
+                "provenance.json",
+                "ckpt-000000000050.sfck",
+            ] {
+                let served = media_of(name);
+                assert!(
+                    content[served].is_object(),
+                    "{name} is served as {served}; {status} documents {content}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn ranges() {
