@@ -1,4 +1,5 @@
-//! `shearflow up`, `shearflow worker` and `shearflow token create`: the service's processes.
+//! `shearflow up`, `shearflow worker` and `shearflow token create|list|revoke`: the service's
+//! processes and their tokens.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -34,6 +35,16 @@ pub(crate) struct UpArgs {
     /// machine (measured: docs/performance.md, "Service under load").
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(i32).range(0..=19))]
     worker_nice: i32,
+    /// Also accept requests whose Host header is HOST (`name`, with or without the port, or
+    /// `name:port`; `*`: any). By default only the bound address and localhost, 127.0.0.1,
+    /// [::1] with the bound port are (DNS rebinding; docs/service.md). Repeatable.
+    #[arg(long = "allowed-host", value_name = "HOST")]
+    allowed_hosts: Vec<String>,
+    /// Also accept POST/PUT/PATCH/DELETE requests from web pages of ORIGIN
+    /// (`scheme://host[:port]`; `*`: any). By default a request with another site's Origin
+    /// header is refused (cross-site requests; docs/service.md). Repeatable.
+    #[arg(long = "allowed-origin", value_name = "ORIGIN")]
+    allowed_origins: Vec<String>,
 }
 
 #[derive(Args, Debug)]
@@ -87,6 +98,25 @@ enum TokenCommand {
         #[arg(long, value_enum, default_value_t = RoleArg::User)]
         role: RoleArg,
     },
+    /// List the tokens (id, name, role, created; never the secrets).
+    List {
+        /// Data directory of the server.
+        #[arg(long, default_value = "shearflow-data")]
+        data: PathBuf,
+        /// Revoked tokens too (with the time of revocation).
+        #[arg(long)]
+        all: bool,
+    },
+    /// Revoke tokens by id (from `token list`); a running server refuses them at once. Once
+    /// no token is active, a server on loopback is open again (docs/service.md).
+    Revoke {
+        /// Data directory of the server.
+        #[arg(long, default_value = "shearflow-data")]
+        data: PathBuf,
+        /// The ids to revoke.
+        #[arg(required = true)]
+        ids: Vec<i64>,
+    },
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -136,8 +166,10 @@ async fn up_async(args: &UpArgs, threads: Option<usize>) -> Result<ExitCode> {
         args.lease_ttl.is_finite() && args.lease_ttl >= 0.3,
         "--lease-ttl must be at least 0.3 s"
     );
-    let config = Config::new(args.data.clone(), args.bind)
+    let mut config = Config::new(args.data.clone(), args.bind)
         .with_lease_ttl(Duration::from_secs_f64(args.lease_ttl));
+    config.allowed_hosts.clone_from(&args.allowed_hosts);
+    config.allowed_origins.clone_from(&args.allowed_origins);
     let server = Server::build(config)
         .await
         .with_context(|| format!("starting the server in {}", args.data.display()))?;
@@ -245,6 +277,19 @@ pub(crate) fn worker(args: &WorkerArgs) -> Result<ExitCode> {
     })
 }
 
+/// Opens the store of the data directory `data` (creating both when `create`).
+async fn open_store(data: &std::path::Path, create: bool) -> Result<Store> {
+    let path = data.join("shearflow.db");
+    if create {
+        std::fs::create_dir_all(data).with_context(|| format!("creating {}", data.display()))?;
+    } else {
+        anyhow::ensure!(path.exists(), "no database at {}", path.display());
+    }
+    Store::open(&path)
+        .await
+        .with_context(|| format!("opening {}", path.display()))
+}
+
 pub(crate) fn token(args: &TokenArgs) -> Result<ExitCode> {
     match &args.command {
         TokenCommand::Create { data, name, role } => runtime()?.block_on(async {
@@ -252,12 +297,7 @@ pub(crate) fn token(args: &TokenArgs) -> Result<ExitCode> {
                 !name.is_empty() && name.len() <= 100,
                 "--name must be 1 to 100 characters"
             );
-            std::fs::create_dir_all(data)
-                .with_context(|| format!("creating {}", data.display()))?;
-            let path = data.join("shearflow.db");
-            let store = Store::open(&path)
-                .await
-                .with_context(|| format!("opening {}", path.display()))?;
+            let store = open_store(data, true).await?;
             let token = shearflow_server::create_token(&store, name, (*role).into()).await?;
             store.close().await;
             println!("{token}");
@@ -266,6 +306,51 @@ pub(crate) fn token(args: &TokenArgs) -> Result<ExitCode> {
                 Role::from(*role).as_str()
             );
             Ok(ExitCode::SUCCESS)
+        }),
+        TokenCommand::List { data, all } => runtime()?.block_on(async {
+            let store = open_store(data, false).await?;
+            let tokens = store.tokens().await;
+            store.close().await;
+            let mut out = String::from("id\tname\trole\tcreated\trevoked\n");
+            for t in tokens? {
+                if t.revoked_at.is_some() && !all {
+                    continue;
+                }
+                let revoked = t.revoked_at.as_deref().unwrap_or("-");
+                out.push_str(&format!(
+                    "{}\t{}\t{}\t{}\t{revoked}\n",
+                    t.id,
+                    t.principal.escape_debug(),
+                    t.role.as_str(),
+                    t.created_at
+                ));
+            }
+            print!("{out}");
+            Ok(ExitCode::SUCCESS)
+        }),
+        TokenCommand::Revoke { data, ids } => runtime()?.block_on(async {
+            let store = open_store(data, false).await?;
+            let mut failed = false;
+            for &id in ids {
+                match store.revoke_token(id).await {
+                    Ok(true) => eprintln!("token {id} revoked"),
+                    Ok(false) => eprintln!("token {id} was revoked already"),
+                    Err(shearflow_server::StoreError::NotFound) => {
+                        eprintln!("error: no token {id}");
+                        failed = true;
+                    }
+                    Err(e) => {
+                        store.close().await;
+                        return Err(e).with_context(|| format!("revoking token {id}"));
+                    }
+                }
+            }
+            store.close().await;
+            Ok(if failed {
+                ExitCode::FAILURE
+            } else {
+                ExitCode::SUCCESS
+            })
         }),
     }
 }

@@ -42,11 +42,17 @@ impl Drop for Up {
 }
 
 fn spawn_up(data: &Path, workers: usize, bind: &str, lease_ttl: f64) -> Up {
+    spawn_up_with(data, workers, bind, lease_ttl, &[])
+}
+
+/// `spawn_up` with more arguments to `up`.
+fn spawn_up_with(data: &Path, workers: usize, bind: &str, lease_ttl: f64, more: &[&str]) -> Up {
     let mut cmd = Command::new(BIN);
     cmd.args(["up", "--workers", &workers.to_string(), "--bind", bind])
         .arg("--data")
         .arg(data)
         .args(["--lease-ttl", &lease_ttl.to_string()])
+        .args(more)
         .env("RUST_LOG", "warn");
     let (child, url) = common::start_up(cmd);
     Up {
@@ -126,6 +132,26 @@ impl Up {
             .unwrap();
         assert_eq!(response.status(), 202);
         response.json().await.unwrap()
+    }
+
+    /// The status of a request with these extra headers (and `body`, as JSON, if given).
+    async fn status(
+        &self,
+        method: reqwest::Method,
+        path: &str,
+        headers: &[(&str, &str)],
+        body: Option<&str>,
+    ) -> u16 {
+        let mut req = self.req(method, path);
+        for (name, value) in headers {
+            req = req.header(*name, *value);
+        }
+        if let Some(body) = body {
+            req = req
+                .header("content-type", "application/json")
+                .body(body.to_string());
+        }
+        req.send().await.unwrap().status().as_u16()
     }
 
     /// Polls run `id` until `done` holds, or panics at the deadline.
@@ -827,6 +853,112 @@ async fn tokens_roles_and_ownership() {
         .await
         .unwrap();
     assert_eq!(all.runs.len(), 1);
+}
+
+/// `shearflow token ARGS… --data DATA`: (success, stdout, stderr).
+fn token_command(data: &Path, args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(BIN)
+        .arg("token")
+        .args(args)
+        .arg("--data")
+        .arg(data)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8(out.stdout).unwrap(),
+        String::from_utf8(out.stderr).unwrap(),
+    )
+}
+
+/// The rows of `token list` (id, name, role, created, revoked), checked for secrets.
+fn token_rows(data: &Path, all: bool, secrets: &[&str]) -> Vec<Vec<String>> {
+    let args: &[&str] = if all { &["list", "--all"] } else { &["list"] };
+    let (ok, out, err) = token_command(data, args);
+    assert!(ok, "{err}");
+    assert!(!out.contains("blake3:"), "{out}");
+    for secret in secrets {
+        assert!(!out.contains(secret), "{out}");
+    }
+    let mut lines = out.lines();
+    assert_eq!(lines.next(), Some("id\tname\trole\tcreated\trevoked"));
+    lines
+        .map(|l| l.split('\t').map(String::from).collect())
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tokens_are_listed_and_revoked_and_up_takes_allowed_hosts_and_origins() {
+    let data = tempfile::tempdir().unwrap();
+    let alice = create_token(data.path(), "alice", "user");
+    let root = create_token(data.path(), "root", "admin");
+    let (alice_secret, root_secret) = (alice.clone(), root.clone());
+    let secrets = [alice_secret.as_str(), root_secret.as_str()];
+    let rows = token_rows(data.path(), false, &secrets);
+    let names: Vec<_> = rows
+        .iter()
+        .map(|r| (r[1].as_str(), r[2].as_str()))
+        .collect();
+    assert_eq!(names, [("alice", "user"), ("root", "admin")]);
+    assert!(rows.iter().all(|r| r[4] == "-"), "{rows:?}");
+    let alice_id = rows[0][0].clone();
+
+    let mut up = spawn_up_with(
+        data.path(),
+        0,
+        "127.0.0.1:0",
+        3.0,
+        &[
+            "--allowed-host",
+            "lab.example",
+            "--allowed-origin",
+            "https://ui.example",
+        ],
+    );
+    up.token = Some(alice);
+    let get = reqwest::Method::GET;
+    assert_eq!(up.status(get.clone(), "/v1/runs", &[], None).await, 200);
+    // Revoked while the server runs: refused at the next request.
+    let (ok, _, err) = token_command(data.path(), &["revoke", &alice_id]);
+    assert!(
+        ok && err.contains(&format!("token {alice_id} revoked")),
+        "{err}"
+    );
+    assert_eq!(up.status(get.clone(), "/v1/runs", &[], None).await, 401);
+    up.token = Some(root);
+    assert_eq!(up.status(get.clone(), "/v1/runs", &[], None).await, 200);
+    let rows = token_rows(data.path(), false, &secrets);
+    assert_eq!(rows.len(), 1);
+    assert_eq!(rows[0][1], "root");
+    let all = token_rows(data.path(), true, &secrets);
+    assert_eq!(all.len(), 2);
+    assert!(all[0][0] == alice_id && all[0][4] != "-", "{all:?}");
+    let (ok, _, err) = token_command(data.path(), &["revoke", &alice_id]);
+    assert!(ok && err.contains("revoked already"), "{err}");
+    let (ok, _, err) = token_command(data.path(), &["revoke", "999"]);
+    assert!(!ok && err.contains("no token 999"), "{err}");
+
+    // `--allowed-host` and `--allowed-origin` reached the server.
+    let port = up.url.rsplit(':').next().unwrap().to_string();
+    let lab = format!("lab.example:{port}");
+    assert_eq!(
+        up.status(get.clone(), "/v1/runs", &[("host", &lab)], None)
+            .await,
+        200
+    );
+    let evil = format!("evil.example:{port}");
+    assert_eq!(
+        up.status(get, "/v1/runs", &[("host", &evil)], None).await,
+        403
+    );
+    let post = reqwest::Method::POST;
+    for (origin, status) in [("https://ui.example", 400), ("https://evil.example", 403)] {
+        let headers = [("origin", origin)];
+        let got = up
+            .status(post.clone(), "/v1/runs", &headers, Some("{"))
+            .await;
+        assert_eq!(got, status, "{origin}");
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

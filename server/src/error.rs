@@ -25,6 +25,9 @@ pub enum ApiError {
     /// 403: the token's role may not do this.
     #[error("forbidden: {0}")]
     Forbidden(String),
+    /// 403: a cross-site request (foreign `Origin`) or a foreign `Host` (`crate::guard`).
+    #[error("cross-site request refused: {0:?}")]
+    CrossSite(Vec<FieldProblem>),
     /// 404.
     #[error("not found: {0}")]
     NotFound(String),
@@ -112,7 +115,7 @@ impl ApiError {
         match self {
             ApiError::BadRequest { .. } => StatusCode::BAD_REQUEST,
             ApiError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
-            ApiError::Forbidden(_) => StatusCode::FORBIDDEN,
+            ApiError::Forbidden(_) | ApiError::CrossSite(_) => StatusCode::FORBIDDEN,
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
             ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
             ApiError::StaleLease(_) | ApiError::Conflict { .. } => StatusCode::CONFLICT,
@@ -135,6 +138,11 @@ impl ApiError {
             }
             ApiError::Unauthorized(d) => ("unauthorized", d.clone(), Vec::new()),
             ApiError::Forbidden(d) => ("forbidden", d.clone(), Vec::new()),
+            ApiError::CrossSite(problems) => (
+                "cross-site",
+                "refused: this request could come from a web page (docs/service.md)".into(),
+                problems.clone(),
+            ),
             ApiError::NotFound(d) => ("not-found", d.clone(), Vec::new()),
             ApiError::MethodNotAllowed => (
                 "method-not-allowed",

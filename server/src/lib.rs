@@ -21,6 +21,7 @@ mod clock;
 mod error;
 mod extract;
 mod group_commit;
+mod guard;
 mod metrics;
 mod openapi;
 mod routes;
@@ -40,7 +41,7 @@ use tokio::sync::Notify;
 pub use auth::{create_token, hash_token};
 pub use error::ApiError;
 pub use openapi::openapi_json;
-pub use store::{Role, Store, StoreError};
+pub use store::{Role, Store, StoreError, TokenRow};
 
 /// Interval of SSE keep-alive comments by default: under the 5 s default read timeout of
 /// common HTTP clients (httpx), so that an idle stream is never taken for a dead one.
@@ -74,6 +75,13 @@ pub struct Config {
     /// Whether the artifact store's fault switch (`PUT /v1/admin/faults`) exists: for tests
     /// of a full or read-only data directory. Off unless `SHEARFLOW_FAULT_INJECTION=1`.
     pub fault_injection: bool,
+    /// `Host` values accepted besides the bound address and `localhost`, `127.0.0.1`, `[::1]`
+    /// with the bound port (`name`: with or without the port; `name:port`; `*`: any). Given
+    /// any, `Host` is checked on a non-loopback bind too (`crate::guard`).
+    pub allowed_hosts: Vec<String>,
+    /// Origins whose unsafe requests (POST, PUT, PATCH, DELETE) are accepted besides the
+    /// server's own (`scheme://host[:port]`; `*`: any).
+    pub allowed_origins: Vec<String>,
 }
 
 impl Config {
@@ -98,6 +106,8 @@ impl Config {
             keep_checkpoints: env_u64("SHEARFLOW_KEEP_CHECKPOINTS")
                 .map_or(3, |n| n.max(1) as usize),
             fault_injection: std::env::var("SHEARFLOW_FAULT_INJECTION").is_ok_and(|v| v == "1"),
+            allowed_hosts: Vec::new(),
+            allowed_origins: Vec::new(),
         }
     }
 
@@ -154,6 +164,8 @@ pub(crate) struct AppState {
     /// A run became queued.
     pub(crate) queued: Arc<Notify>,
     pub(crate) metrics: Arc<metrics::Metrics>,
+    /// The accepted `Host` values and origins.
+    pub(crate) guard: Arc<guard::Guard>,
 }
 
 impl AppState {
@@ -189,9 +201,13 @@ impl Server {
         if config.fault_injection {
             tracing::warn!("fault injection is enabled (SHEARFLOW_FAULT_INJECTION=1)");
         }
+        let local = listener
+            .local_addr()
+            .map_err(io(format!("reading the address bound for {}", config.bind)))?;
         let state = AppState {
             store,
             blobs,
+            guard: Arc::new(guard::Guard::new(local, &config)),
             config: Arc::new(config),
             watchers: Arc::default(),
             queued: Arc::new(Notify::new()),

@@ -135,6 +135,21 @@ pub struct Principal {
     pub role: Role,
 }
 
+/// A token as stored (its secret is never stored, nor shown again).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TokenRow {
+    /// Its number, for `revoke_token`.
+    pub id: i64,
+    /// The principal it speaks for.
+    pub principal: String,
+    /// What it may do.
+    pub role: Role,
+    /// When it was created (RFC 3339).
+    pub created_at: String,
+    /// When it was revoked (RFC 3339), if it was.
+    pub revoked_at: Option<String>,
+}
+
 /// A run as stored.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunRow {
@@ -475,6 +490,53 @@ impl Store {
         .await
     }
 
+    /// Every token, oldest first.
+    pub async fn tokens(&self) -> Result<Vec<TokenRow>> {
+        let rows = sqlx::query(
+            "SELECT id, principal, role, created_at, revoked_at FROM tokens ORDER BY id",
+        )
+        .fetch_all(&self.reader)
+        .await?;
+        rows.iter()
+            .map(|row| {
+                Ok(TokenRow {
+                    id: row.try_get("id")?,
+                    principal: row.try_get("principal")?,
+                    role: role_of(row)?,
+                    created_at: rfc3339(row.try_get("created_at")?),
+                    revoked_at: row.try_get::<Option<i64>, _>("revoked_at")?.map(rfc3339),
+                })
+            })
+            .collect()
+    }
+
+    /// Revokes token `id` (from [`Store::tokens`]); `false` if it was revoked already,
+    /// [`StoreError::NotFound`] if there is none.
+    pub async fn revoke_token(&self, id: i64) -> Result<bool> {
+        self.write(move |conn| {
+            Box::pin(async move {
+                let revoked_at: Option<Option<i64>> =
+                    sqlx::query_scalar("SELECT revoked_at FROM tokens WHERE id = ?")
+                        .bind(id)
+                        .fetch_optional(&mut *conn)
+                        .await?;
+                match revoked_at {
+                    None => Err(StoreError::NotFound),
+                    Some(Some(_)) => Ok(false),
+                    Some(None) => {
+                        sqlx::query("UPDATE tokens SET revoked_at = ? WHERE id = ?")
+                            .bind(now_ms())
+                            .bind(id)
+                            .execute(&mut *conn)
+                            .await?;
+                        Ok(true)
+                    }
+                }
+            })
+        })
+        .await
+    }
+
     /// The principal of an active token, by the token's hash.
     pub async fn principal_for(&self, token_hash: &str) -> Result<Option<Principal>> {
         let row = sqlx::query(
@@ -484,11 +546,9 @@ impl Store {
         .fetch_optional(&self.reader)
         .await?;
         row.map(|row| {
-            let role: String = row.try_get("role")?;
             Ok(Principal {
                 name: row.try_get("principal")?,
-                role: Role::parse(&role)
-                    .ok_or_else(|| StoreError::Corrupt(format!("role {role:?}")))?,
+                role: role_of(&row)?,
             })
         })
         .transpose()
@@ -1425,6 +1485,12 @@ async fn checkpoint_rows(
             })
         })
         .collect()
+}
+
+/// The `role` column of a `tokens` row.
+fn role_of(row: &SqliteRow) -> Result<Role> {
+    let role: String = row.try_get("role")?;
+    Role::parse(&role).ok_or_else(|| StoreError::Corrupt(format!("role {role:?}")))
 }
 
 /// A `run_events` row (`seq`, `kind`, `data`) as a [`StoredEvent`].

@@ -1,5 +1,5 @@
 //! The artifact store, checkpoints, resume, provenance, the SSE stream's keep-alive and end,
-//! and canonical run ids, over HTTP
+//! canonical run ids and the Host and Origin checks, over HTTP
 //! against a server in this process (port 0, a real SQLite file in a temp dir). The worker is
 //! played by the test, so every case (a corrupt blob, a full disk) is reached exactly; the
 //! end-to-end runs with the real worker are in `cli/tests/checkpoints.rs`.
@@ -296,6 +296,152 @@ async fn only_the_canonical_decimal_id_names_a_run() {
         .await
         .unwrap();
     assert_eq!(view.state, RunState::Queued, "no alias cancelled run 1");
+}
+
+impl Running {
+    /// `POST /v1/runs` with a body that is not JSON, with extra headers: 400 if the request
+    /// got past the Host and Origin checks, 403 if not; nothing is stored either way.
+    async fn post_with(&self, headers: &[(&str, &str)]) -> (u16, ProblemDetails) {
+        let mut req = self
+            .req(reqwest::Method::POST, "/v1/runs")
+            .header("content-type", "application/json")
+            .body("{");
+        for (name, value) in headers {
+            req = req.header(*name, *value);
+        }
+        let r = req.send().await.unwrap();
+        let status = r.status().as_u16();
+        assert_eq!(r.headers()["content-type"], "application/problem+json");
+        (status, r.json().await.unwrap())
+    }
+}
+
+fn pointers(p: &ProblemDetails) -> Vec<&str> {
+    p.problems.iter().map(|x| x.pointer.as_str()).collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cross_site_requests_and_foreign_hosts_are_refused() {
+    let s = start(|_| {}).await;
+    let port = s.url.rsplit(':').next().unwrap().to_string();
+    let run = s.submit().await;
+    let own = s.url.clone();
+    // The attack: a text/plain cancel from another site.
+    let r = s
+        .req(
+            reqwest::Method::POST,
+            &format!("/v1/runs/{}/cancel", run.id),
+        )
+        .header("origin", "http://evil.example")
+        .header("content-type", "text/plain")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 403);
+    let p: ProblemDetails = r.json().await.unwrap();
+    assert_eq!(p.kind, "/problems/cross-site");
+    assert_eq!(pointers(&p), ["/headers/origin"]);
+    for origin in [
+        "http://evil.example",
+        "null",
+        "https://127.0.0.1:1",
+        "http://localhost",
+    ] {
+        let (status, p) = s.post_with(&[("origin", origin)]).await;
+        assert_eq!(
+            (status, pointers(&p)),
+            (403, vec!["/headers/origin"]),
+            "{origin}"
+        );
+    }
+    for origin in [
+        own.clone(),
+        format!("http://localhost:{port}"),
+        format!("http://[::1]:{port}"),
+    ] {
+        assert_eq!(s.post_with(&[("origin", &origin)]).await.0, 400, "{origin}");
+    }
+    // DNS rebinding: the attacker's name resolved to 127.0.0.1, in any method.
+    for host in [
+        format!("evil.example:{port}"),
+        "localhost".into(),
+        "localhost:1".into(),
+    ] {
+        let (status, p) = s.post_with(&[("host", &host)]).await;
+        assert_eq!(
+            (status, pointers(&p)),
+            (403, vec!["/headers/host"]),
+            "{host}"
+        );
+        let r = s
+            .req(reqwest::Method::GET, &format!("/v1/runs/{}", run.id))
+            .header("host", &host)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 403, "{host}");
+    }
+    for host in [
+        format!("localhost:{port}"),
+        format!("LOCALHOST:{port}"),
+        format!("127.0.0.1:{port}"),
+        format!("[::1]:{port}"),
+    ] {
+        assert_eq!(s.post_with(&[("host", &host)]).await.0, 400, "{host}");
+    }
+    // Both at once: both listed.
+    let (status, p) = s
+        .post_with(&[
+            ("host", &format!("evil.example:{port}")),
+            ("origin", &format!("http://evil.example:{port}")),
+        ])
+        .await;
+    assert_eq!(status, 403);
+    assert_eq!(pointers(&p), ["/headers/host", "/headers/origin"]);
+    // A safe method with a foreign Origin is answered (the browser keeps the answer from
+    // the page: no CORS headers).
+    let r = s
+        .req(reqwest::Method::GET, &format!("/v1/runs/{}", run.id))
+        .header("origin", "http://evil.example")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert!(r.headers().get("access-control-allow-origin").is_none());
+    let view: RunView = r.json().await.unwrap();
+    assert_eq!(
+        view.state,
+        RunState::Queued,
+        "no refused request cancelled it"
+    );
+
+    // Configured otherwise: extra hosts (with or without the port) and origins.
+    let s = start(|c| {
+        c.allowed_hosts = vec!["lab.example".into()];
+        c.allowed_origins = vec!["https://ui.example/".into()];
+    })
+    .await;
+    let port = s.url.rsplit(':').next().unwrap().to_string();
+    for host in ["lab.example".to_string(), format!("lab.example:{port}")] {
+        assert_eq!(s.post_with(&[("host", &host)]).await.0, 400, "{host}");
+    }
+    for origin in ["https://ui.example", &format!("http://lab.example:{port}")] {
+        assert_eq!(s.post_with(&[("origin", origin)]).await.0, 400, "{origin}");
+    }
+    assert_eq!(s.post_with(&[("host", "evil.example")]).await.0, 403);
+    assert_eq!(
+        s.post_with(&[("origin", "https://evil.example")]).await.0,
+        403
+    );
+    let s = start(|c| {
+        c.allowed_hosts = vec!["*".into()];
+        c.allowed_origins = vec!["*".into()];
+    })
+    .await;
+    let (status, _) = s
+        .post_with(&[("host", "any.example"), ("origin", "http://any.example")])
+        .await;
+    assert_eq!(status, 400);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -80,6 +80,10 @@ pub(crate) fn router(state: AppState) -> Router {
         .method_not_allowed_fallback(|| async { ApiError::MethodNotAllowed })
         .layer(middleware::from_fn_with_state(
             state.clone(),
+            crate::guard::check,
+        ))
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
             crate::metrics::track,
         ))
         .layer(TraceLayer::new_for_http())
