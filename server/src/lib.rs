@@ -172,6 +172,20 @@ impl AppState {
     pub(crate) fn changed(&self, run_id: i64) {
         self.watchers.changed(run_id);
     }
+
+    /// Counts the duration of run `run_id` if it has ended (after a worker finished it or
+    /// the reaper ended it; a requeued run has not).
+    pub(crate) async fn observe_end(&self, run_id: i64) {
+        match self.store.run(run_id).await {
+            Ok(Some(row)) if row.state.is_terminal() => {
+                if let Some(ended) = row.ended_at {
+                    self.metrics.run_ended(row.state, ended - row.created_at);
+                }
+            }
+            Ok(_) => {}
+            Err(e) => tracing::warn!(run_id, error.message = %e, "reading a run for metrics"),
+        }
+    }
 }
 
 /// A server bound to its address, ready to serve.
@@ -269,6 +283,7 @@ async fn reap_forever(state: AppState) {
                     state.queued.notify_waiters();
                 }
                 for id in &reaped.runs {
+                    state.observe_end(*id).await;
                     state.changed(*id);
                 }
                 if !reaped.runs.is_empty() {

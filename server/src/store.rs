@@ -252,6 +252,9 @@ pub struct Claim {
     pub case_json: String,
     /// The run's checkpoints, newest first.
     pub checkpoints: Vec<CheckpointRef>,
+    /// How long the run waited in the queue (since it was submitted, requeued or resumed),
+    /// ms.
+    pub queued_ms: i64,
 }
 
 /// What a fenced worker write leaves.
@@ -825,6 +828,13 @@ impl Store {
                 .execute(&mut *tx)
                 .await?;
                 let checkpoints = checkpoints_in(tx, run_id).await?;
+                // The newest state event is the run's move into the queue.
+                let queued_at: Option<i64> = sqlx::query_scalar(
+                    "SELECT MAX(created_at) FROM run_events WHERE run_id = ? AND kind = 'state'",
+                )
+                .bind(run_id)
+                .fetch_one(&mut *tx)
+                .await?;
                 append_state(
                     tx,
                     run_id,
@@ -842,6 +852,7 @@ impl Store {
                     lease_expires_at: expires,
                     case_json: row.try_get("case_json")?,
                     checkpoints,
+                    queued_ms: queued_at.map_or(0, |at| now - at),
                 }))
             })
         })

@@ -1,5 +1,5 @@
 //! The artifact store, checkpoints, resume, provenance, the SSE stream's keep-alive and end,
-//! canonical run ids and the Host and Origin checks, over HTTP
+//! canonical run ids, the Host and Origin checks and /metrics, over HTTP
 //! against a server in this process (port 0, a real SQLite file in a temp dir). The worker is
 //! played by the test, so every case (a corrupt blob, a full disk) is reached exactly; the
 //! end-to-end runs with the real worker are in `cli/tests/checkpoints.rs`.
@@ -442,6 +442,141 @@ async fn cross_site_requests_and_foreign_hosts_are_refused() {
         .post_with(&[("host", "any.example"), ("origin", "http://any.example")])
         .await;
     assert_eq!(status, 400);
+}
+
+/// The value of the series `series` (name and labels, exactly) in a metrics text.
+fn metric(text: &str, series: &str) -> Option<f64> {
+    text.lines()
+        .find_map(|l| l.strip_prefix(series)?.strip_prefix(' ')?.parse().ok())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metrics_labels_are_bounded_and_times_are_histograms() {
+    let s = start(|_| {}).await;
+    // One run leased and failed by its worker, one cancelled while queued (never leased).
+    let leased = s.submit().await;
+    let g = s.lease().await;
+    assert_eq!(g.run_id, leased.id);
+    let fail = serde_json::json!({"reason": "worker_error", "message": "test"});
+    let r = s
+        .post(
+            &format!("/v1/worker/runs/{}/fail", g.run_id),
+            &g.lease_token,
+            fail,
+        )
+        .await;
+    assert_eq!(r.status(), 200);
+    let queued = s.submit().await;
+    s.cancel(queued.id).await;
+    for i in 0..20 {
+        let method = reqwest::Method::from_bytes(format!("FOO{i}").as_bytes()).unwrap();
+        s.req(method, "/healthz").send().await.unwrap();
+    }
+    for path in [
+        "/healthz",
+        "/v1/runs/12345",
+        "/v1/runs/777/artifacts",
+        "/no/such/path",
+    ] {
+        s.get_bytes(path).await;
+    }
+    let (status, _, body) = s.get_bytes("/metrics").await;
+    assert_eq!(status, 200);
+    let text = String::from_utf8(body).unwrap();
+    assert!(!text.contains("FOO"), "{text}");
+    for raw in ["12345", "777", "/no/such/path"] {
+        assert!(!text.contains(raw), "{raw} is a label: {text}");
+    }
+    let other = r#"method="other",route="/healthz",status="405""#;
+    assert_eq!(
+        metric(&text, &format!("shearflow_http_requests_total{{{other}}}")),
+        Some(20.0),
+        "{text}"
+    );
+    for labels in [
+        r#"method="GET",route="/v1/runs/{id}",status="404""#,
+        r#"method="GET",route="/v1/runs/{id}/artifacts",status="404""#,
+        r#"method="GET",route="unmatched",status="404""#,
+        r#"method="GET",route="/healthz",status="200""#,
+        other,
+    ] {
+        let count = metric(&text, &format!("shearflow_http_requests_total{{{labels}}}"));
+        assert!(count.is_some(), "{labels}: {text}");
+        let histogram = "shearflow_http_request_duration_seconds";
+        assert_eq!(
+            metric(&text, &format!("{histogram}_count{{{labels}}}")),
+            count
+        );
+        assert_eq!(
+            metric(
+                &text,
+                &format!("{histogram}_bucket{{{labels},le=\"+Inf\"}}")
+            ),
+            count
+        );
+        let buckets: Vec<f64> = text
+            .lines()
+            .filter(|l| l.starts_with(&format!("{histogram}_bucket{{{labels},")))
+            .map(|l| l.rsplit(' ').next().unwrap().parse().unwrap())
+            .collect();
+        assert!(buckets.len() > 2, "{labels}: {text}");
+        assert!(buckets.windows(2).all(|w| w[0] <= w[1]), "{buckets:?}");
+    }
+    assert!(text.contains("# TYPE shearflow_http_request_duration_seconds histogram"));
+    for (histogram, count) in [
+        ("shearflow_queue_wait_seconds", 1.0),
+        (r#"shearflow_run_duration_seconds{state="failed"}"#, 1.0),
+    ] {
+        let (name, labels) = histogram.split_once('{').unwrap_or((histogram, ""));
+        let labels = labels.trim_end_matches('}');
+        let sep = if labels.is_empty() { "" } else { "," };
+        assert_eq!(
+            metric(&text, &format!("{name}_count{{{labels}}}")),
+            Some(count),
+            "{text}"
+        );
+        let inf = format!("{name}_bucket{{{labels}{sep}le=\"+Inf\"}}");
+        assert_eq!(metric(&text, &inf), Some(count), "{text}");
+    }
+    assert!(!text.contains(r#"shearflow_run_duration_seconds_count{state="cancelled"}"#));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metrics_need_a_token_beyond_loopback() {
+    let data = tempfile::tempdir().unwrap();
+    let config = Config::new(data.path().to_path_buf(), "0.0.0.0:0".parse().unwrap());
+    let store = shearflow_server::Store::open(&config.database_path())
+        .await
+        .unwrap();
+    let token =
+        shearflow_server::create_token(&store, "prometheus", shearflow_server::Role::Worker)
+            .await
+            .unwrap();
+    store.close().await;
+    let server = Server::build(config).await.unwrap();
+    let url = format!("http://127.0.0.1:{}/metrics", server.local_addr().port());
+    tokio::spawn(async move { server.run_until(std::future::pending()).await.unwrap() });
+    let http = reqwest::Client::new();
+    let anonymous = http.get(&url).send().await.unwrap();
+    assert_eq!(anonymous.status(), 401);
+    assert_eq!(
+        anonymous.headers()["content-type"],
+        "application/problem+json"
+    );
+    let wrong = http.get(&url).bearer_auth("sf_wrong").send().await.unwrap();
+    assert_eq!(wrong.status(), 401);
+    let scraped = http.get(&url).bearer_auth(&token).send().await.unwrap();
+    assert_eq!(scraped.status(), 200);
+    assert!(
+        scraped
+            .text()
+            .await
+            .unwrap()
+            .contains("shearflow_runs_submitted_total")
+    );
+    // On loopback it stays open.
+    let s = start(|_| {}).await;
+    assert_eq!(s.get_bytes("/metrics").await.0, 200);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

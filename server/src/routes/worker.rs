@@ -97,7 +97,7 @@ pub(crate) async fn lease(
             .claim(&req.worker_id, &req.host, req.worker_info.as_ref(), ttl)
             .await?;
         if let Some(claim) = claim {
-            state.metrics.lease_granted();
+            state.metrics.lease_granted(claim.queued_ms);
             state.changed(claim.run_id);
             let case = serde_json::from_str(&claim.case_json)
                 .map_err(|e| ApiError::Internal(format!("stored case: {e}")))?;
@@ -614,6 +614,8 @@ pub(crate) async fn complete(
     let lease = state.store.finish(id, &token, finish).await?;
     if released {
         state.queued.notify_waiters();
+    } else {
+        state.observe_end(id).await;
     }
     state.changed(id);
     Ok(accepted(lease))
@@ -664,6 +666,7 @@ pub(crate) async fn fail(
         .store
         .finish(id, &token, Finish::Terminal(RunState::Failed, outcome))
         .await?;
+    state.observe_end(id).await;
     state.changed(id);
     Ok(accepted(lease))
 }
