@@ -18,11 +18,35 @@ fn main() {
     println!("cargo:rustc-env=SHEARFLOW_GIT_DIRTY={dirty}");
     let profile = std::env::var("PROFILE").unwrap_or_else(|_| "unknown".into());
     println!("cargo:rustc-env=SHEARFLOW_BUILD_PROFILE={profile}");
+    // HEAD and the index live in the git directory, which in a worktree is not `top/.git`
+    // (there `.git` is a file): ask git where they are. The branch ref lives in the common
+    // directory. A path that does not exist would make cargo rerun this script every time.
+    if let Some(dir) = git(&["rev-parse", "--absolute-git-dir"]) {
+        println!("cargo:rerun-if-changed={dir}/HEAD");
+        println!("cargo:rerun-if-changed={dir}/index");
+    }
+    if let (Some(common), Some(head)) = (
+        git(&["rev-parse", "--path-format=absolute", "--git-common-dir"]),
+        git(&["symbolic-ref", "-q", "HEAD"]),
+    ) {
+        println!("cargo:rerun-if-changed={common}/{head}");
+    }
+    // The dirty flag depends on the tracked sources themselves: an edit that is not staged
+    // changes neither HEAD nor the index, so watch the workspace's source directories too.
     if let Some(top) = git(&["rev-parse", "--show-toplevel"]) {
-        println!("cargo:rerun-if-changed={top}/.git/HEAD");
-        println!("cargo:rerun-if-changed={top}/.git/index");
-        if let Some(head) = git(&["symbolic-ref", "-q", "HEAD"]) {
-            println!("cargo:rerun-if-changed={top}/.git/{head}");
+        for part in [
+            "api",
+            "solver",
+            "runner",
+            "protocol",
+            "server",
+            "worker",
+            "cli",
+            "migrations",
+            "Cargo.toml",
+            "Cargo.lock",
+        ] {
+            println!("cargo:rerun-if-changed={top}/{part}");
         }
     }
     println!("cargo:rerun-if-changed=build.rs");
