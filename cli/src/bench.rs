@@ -145,7 +145,8 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
                         SimdChoice::Auto => "auto",
                         SimdChoice::Generic => "generic",
                     };
-                    let (timing, bytes, stages) = pool.install(|| measure(fluid, n, args));
+                    let (timing, bytes, stages, streamed) =
+                        pool.install(|| measure(fluid, n, args));
                     shearflow_solver::simd::set_enabled(true);
                     let cells = (n * n * n) as f64;
                     let per_cell = |s: f64| s * 1e9 / cells;
@@ -190,6 +191,11 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
                             })
                             .collect();
                         println!("    stages: {}", parts.join("; "));
+                        let gbs = triads
+                            .iter()
+                            .find(|(t, _)| *t == threads)
+                            .map_or(f64::NAN, |t| t.1);
+                        roofline(&st, &streamed, cells, gbs);
                     }
                 }
             }
@@ -205,13 +211,38 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
     Ok(())
 }
 
-/// Seconds per step over the timed blocks, the model's bytes, and (if asked) stage times of
-/// one more block.
+/// One roofline-style line per stage: its time per cell against the floor of the bytes it
+/// streams ([`Model::streamed_bytes`]) at the triad bandwidth measured in the same run.
+fn roofline(st: &shearflow_solver::StageTimes, streamed: &[f64; 6], cells: f64, gbs: f64) {
+    for ((name, s), bytes) in shearflow_solver::STAGES
+        .iter()
+        .zip(st.seconds)
+        .zip(streamed)
+    {
+        if *bytes == 0.0 || s == 0.0 {
+            continue;
+        }
+        let ns = s * 1e9 / (st.steps as f64 * cells);
+        let floor = bytes / gbs;
+        println!(
+            "    roofline: {name}: {ns:.1} ns/cell, {bytes:.0} B/cell streamed -> floor {floor:.1} ns/cell at {gbs:.1} GB/s ({:.1}x the floor)",
+            ns / floor
+        );
+    }
+}
+
+/// Seconds per step over the timed blocks, the model's bytes, (if asked) stage times of one
+/// more block, and the bytes per cell each stage streams.
 fn measure(
     fluid: Fluid,
     n: usize,
     args: &BenchArgs,
-) -> (Timing, usize, Option<shearflow_solver::StageTimes>) {
+) -> (
+    Timing,
+    usize,
+    Option<shearflow_solver::StageTimes>,
+    [f64; 6],
+) {
     let grid = Grid::new(n, n, n, 1.0 / n as f64);
     let cfg = ModelConfig {
         grid,
@@ -247,7 +278,7 @@ fn measure(
         }
         model.stage_times().expect("profiling enabled")
     });
-    (timing, model.plan().bytes(), stages)
+    (timing, model.plan().bytes(), stages, model.streamed_bytes())
 }
 
 /// The case of the checkpoint benchmark: Giesekus (De = 1, alpha = 0.2, eta_r = 0.091,

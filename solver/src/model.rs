@@ -503,6 +503,39 @@ impl Model {
         self.profile
     }
 
+    /// Bytes per cell that each stage of [`STAGES`] must move between memory and the cores in
+    /// one step, counted from the fields it reads and writes (8 bytes per value, each field
+    /// once per pass that streams it, STREAM's convention: no write-allocate reads, neighbours
+    /// assumed to hit in cache). The floor of a stage is these bytes over the machine's
+    /// triad bandwidth (`shearflow bench --profile` prints both). The particle stages work per
+    /// node and are not counted (0).
+    pub fn streamed_bytes(&self) -> [f64; 6] {
+        const F: f64 = 8.0;
+        let polymer = self.state.conf.is_some();
+        // rhs_u, rhs_v, rhs_w: each reads u, v, w, p and its G^{n-1} (5 fields) and, with a
+        // polymer, the three C components of its stress divergence; each writes G^n and the
+        // right-hand side.
+        let explicit = 3.0 * (5.0 + if polymer { 3.0 } else { 0.0 } + 2.0) * F;
+        // One FFT/tridiagonal solve: (A) reads the field, writes the half spectra; (B) reads
+        // them and the Thomas factors (one real per (y, z, kx): half a field), writes the
+        // slabs; (C) reads the slabs, writes the field.
+        let solve = (1.0 + 1.0 + 1.0 + 0.5 + 1.0 + 1.0 + 1.0) * F;
+        // divergence (u, v, w → φ), p −= β∇²φ (p, φ → p), the Poisson solve, p += φ.
+        let pressure = (4.0 + 3.0 + 3.0) * F + solve;
+        // u, v, w −= Δt ∇φ: three passes reading the component and φ, writing the component.
+        let projection = 3.0 * 3.0 * F;
+        // Cⁿ (6) and u, v, w read, Cⁿ⁺¹ (6) written; the face fluxes stay in per-block scratch.
+        let conformation = if polymer { (6.0 + 3.0 + 6.0) * F } else { 0.0 };
+        [
+            explicit,
+            3.0 * solve,
+            pressure,
+            projection,
+            conformation,
+            0.0,
+        ]
+    }
+
     /// The configuration.
     pub fn config(&self) -> &ModelConfig {
         &self.cfg
