@@ -22,15 +22,17 @@ RUNS = HERE / "runs"
 ARCHIVE = HERE / "results"
 ARCHIVE_COLUMNS = ["t", "x", "y", "z", "px", "py", "pz"]
 # A run of a transfer kernel other than the paper's trilinear one carries it as a suffix
-# (`fig3-48-de2-roma3`); the trilinear runs keep the names they always had.
+# (`fig3-48-de2-roma3`), and a node spacing other than h as `-s<spacing>` after it
+# (`fig3-48-de2-s0.5`); the runs of the defaults keep the names they always had.
 KERNELS = ("trilinear", "roma3", "peskin4")
-RUN_NAME = re.compile(r"(fig3-p0|fig3|fig45)-(\d+)-de([0-9.]+)(?:-(roma3|peskin4))?$")
+RUN_NAME = re.compile(r"(fig3-p0|fig3|fig45)-(\d+)-de([0-9.]+)(?:-(roma3|peskin4))?(?:-s([0-9.]+))?$")
 
 
 def run_name(d):
     """The canonical name of a case (`fig3-32-de2` whether run.sh was given 2 or 2.0)."""
-    kernel = d.get("kernel", "trilinear")
-    return f"{d['set']}-{d['cells']}-de{d['de']:g}" + ("" if kernel == "trilinear" else f"-{kernel}")
+    kernel, spacing = d.get("kernel", "trilinear"), d.get("spacing", 1.0)
+    return (f"{d['set']}-{d['cells']}-de{d['de']:g}" + ("" if kernel == "trilinear" else f"-{kernel}")
+            + ("" if spacing == 1.0 else f"-s{spacing:g}"))
 
 
 def load(path):
@@ -110,6 +112,8 @@ def meta(run):
     prov = provenance_meta(run)
     if prov["kernel"] != (m.group(4) or "trilinear"):
         raise SystemExit(f"{run}: the name says {m.group(4) or 'trilinear'}, the run used {prov['kernel']}")
+    if prov["spacing"] != float(m.group(5) or 1.0):
+        raise SystemExit(f"{run}: the name says node spacing {m.group(5) or 1}, the run used {prov['spacing']:g}")
     return {
         "set": m.group(1),
         "cells": int(m.group(2)),
@@ -140,6 +144,7 @@ def provenance_meta(run):
         "transport": transport(prov.get("build", {}).get("git_commit", "")),
         # the runs before the option (ebd64e0) all used the trilinear kernel
         "kernel": prov["plan"]["case"].get("transfer_kernel", "trilinear"),
+        "spacing": prov["plan"]["case"].get("lagrangian_spacing", 1.0),
     }
 
 

@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Validation campaigns through the service (standard library only).
 
-    python3 validation/campaign.py case SET CELLS DE [T_END [KERNEL]]        print the case (TOML)
-    python3 validation/campaign.py submit SET CELLS DE... [--t-end T] [--kernel K] [--server URL]
+    python3 validation/campaign.py case SET CELLS DE [T_END [KERNEL [SPACING]]]     print the case (TOML)
+    python3 validation/campaign.py submit SET CELLS DE... [--t-end T] [--kernel K] [--spacing S] [--server URL]
     python3 validation/campaign.py archive [--partial] [--server URL]
 
 Start the service first (`shearflow up --workers N --data DIR`); its workers lease the runs,
@@ -36,20 +36,24 @@ SETS = {
 }
 
 
-def case(set_name, cells, de, t_end=None, kernel="trilinear"):
+def case(set_name, cells, de, t_end=None, kernel="trilinear", spacing=1.0):
     """The case of a validation run, as TOML: the paper's spheroid (a = 1/6, b = 1/24) in
     Couette flow at Re = 0.5, Newtonian at De = 0, else Giesekus with α = 0.2, η_r = 0.091;
-    `kernel` is `numerics.transfer_kernel` (the paper's trilinear one unless told)."""
+    `kernel` is `numerics.transfer_kernel` (the paper's trilinear one unless told), `spacing`
+    `numerics.lagrangian_spacing` (h unless told)."""
     p0, pos, motion, default_end = SETS[set_name]
     de = float(de)
     if kernel not in archive.KERNELS:
         sys.exit(f"unknown kernel {kernel!r}: one of {', '.join(archive.KERNELS)}")
-    name = archive.run_name({"set": set_name, "cells": int(cells), "de": de, "kernel": kernel})
+    spacing = float(spacing)
+    name = archive.run_name({"set": set_name, "cells": int(cells), "de": de, "kernel": kernel, "spacing": spacing})
     if de == 0:
         fluid = 'model = "newtonian"'
     else:
         fluid = f'model = "giesekus"\nde = {de:g}\nalpha = 0.2\neta_r = 0.091'
     kernel_line = "" if kernel == "trilinear" else f'\ntransfer_kernel = "{kernel}"'
+    if spacing != 1.0:
+        kernel_line += f"\nlagrangian_spacing = {spacing:g}"
     return f"""name = "{name}"
 [flow]
 re = 0.5
@@ -92,11 +96,12 @@ def commit():
 def submit(args, server):
     t_end = option(args, "--t-end", None)
     kernel = option(args, "--kernel", "trilinear")
+    spacing = float(option(args, "--spacing", "1"))
     set_name, cells, des = args[0], args[1], args[2:]
     cases = HERE / "runs" / "cases"
     cases.mkdir(parents=True, exist_ok=True)
     for de in des:
-        text = case(set_name, cells, de, t_end and float(t_end), kernel)
+        text = case(set_name, cells, de, t_end and float(t_end), kernel, spacing)
         name = text.split('"')[1]
         path = cases / f"{name}.toml"
         path.write_text(text)
@@ -148,7 +153,7 @@ def main(argv):
         sys.exit(__doc__)
     verb, rest = args[0], args[1:]
     if verb == "case":
-        sys.stdout.write(case(*rest[:3], float(rest[3]) if len(rest) > 3 else None, *rest[4:5]))
+        sys.stdout.write(case(*rest[:3], float(rest[3]) if len(rest) > 3 else None, *rest[4:6]))
     elif verb == "submit":
         submit(rest, server)
     elif verb == "archive":

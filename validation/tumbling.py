@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The paper's spheroid tumbling in the flow-gradient plane: its period against cells (issue 3).
 
-    SHEARFLOW_BIN=... THREADS=1 [KERNEL=roma3] python3 validation/tumbling.py run 40 56 72
+    SHEARFLOW_BIN=... THREADS=1 [KERNEL=roma3] [SPACING=0.5] python3 validation/tumbling.py run 40 56 72
     python3 validation/tumbling.py table
 
 The case is that of the ignored test `the_paper_spheroid_tumbling_period_against_cells`
@@ -13,7 +13,9 @@ samples, as in the test. Each run goes to validation/runs/tumbling-<cells>/ (ign
 result to validation/results/tumbling/tumbling-<cells>.json (committed); `table` prints them all with
 Jeffery's 2 pi (r + 1/r) = 26.704 beside them, one table per transfer kernel. KERNEL sets
 `numerics.transfer_kernel` (trilinear, the paper's, unless set); the runs of another kernel are
-named tumbling-<kernel>-<cells>. Standard library only.
+named tumbling-<kernel>-<cells>. SPACING sets `numerics.lagrangian_spacing` (in units of h, 1
+unless set); runs at another spacing carry `-s<spacing>` at the end of their name. Standard
+library only.
 """
 import json
 import math
@@ -58,15 +60,18 @@ def half_turn_time(path):
     return after[0] if after else None
 
 
-def run_name(cells, kernel):
-    return f"tumbling-{cells}" if kernel == "trilinear" else f"tumbling-{kernel}-{cells}"
+def run_name(cells, kernel, spacing=1.0):
+    name = f"tumbling-{cells}" if kernel == "trilinear" else f"tumbling-{kernel}-{cells}"
+    return name if spacing == 1.0 else f"{name}-s{spacing:g}"
 
 
-def run(cells, kernel):
-    name = run_name(cells, kernel)
+def run(cells, kernel, spacing=1.0):
+    name = run_name(cells, kernel, spacing)
     out = RUNS / name
     out.mkdir(parents=True, exist_ok=True)
     kernel_line = "" if kernel == "trilinear" else f'\ntransfer_kernel = "{kernel}"'
+    if spacing != 1.0:
+        kernel_line += f"\nlagrangian_spacing = {spacing:g}"
     (out / "case.toml").write_text(CASE.format(cells=cells, kernel_line=kernel_line).replace(
         'name = "tumbling-{cells}"'.format(cells=cells), f'name = "{name}"'))
     binary = os.environ.get("SHEARFLOW_BIN", str(ROOT / "target/release/shearflow"))
@@ -82,6 +87,7 @@ def run(cells, kernel):
     result = {
         "cells": cells,
         "kernel": kernel,
+        "spacing": spacing,
         "b_in_cells": cells / 24.0,
         "lagrangian_nodes": int(re.search(r"(\d+) Lagrangian nodes", (out / "log.txt").read_text()).group(1)),
         "period": 2.0 * half if half is not None else None,
@@ -96,10 +102,14 @@ def run(cells, kernel):
 def table():
     every = [json.loads(p.read_text()) for p in ARCHIVE.glob("tumbling-*.json")]
     for kernel in ("trilinear", "roma3", "peskin4"):
-        rows = sorted((r for r in every if r.get("kernel", "trilinear") == kernel), key=lambda r: r["cells"])
-        if rows:
-            print(f"\n{kernel}:\n")
-            kernel_table(rows)
+        for spacing in sorted({r.get("spacing", 1.0) for r in every}):
+            rows = sorted(
+                (r for r in every if r.get("kernel", "trilinear") == kernel and r.get("spacing", 1.0) == spacing),
+                key=lambda r: r["cells"],
+            )
+            if rows:
+                print(f"\n{kernel}, node spacing {spacing:g} h:\n")
+                kernel_table(rows)
 
 
 def kernel_table(rows):
@@ -135,7 +145,7 @@ def fit(rows):
 if __name__ == "__main__":
     if sys.argv[1:2] == ["run"]:
         for c in sys.argv[2:]:
-            run(int(c), os.environ.get("KERNEL", "trilinear"))
+            run(int(c), os.environ.get("KERNEL", "trilinear"), float(os.environ.get("SPACING", "1")))
     elif sys.argv[1:2] == ["table"]:
         table()
     else:
