@@ -37,10 +37,27 @@ pub const MAX_LAGRANGIAN_SPACING: f64 = 2.0;
 pub const DEFAULT_FIDELITY: Fidelity = Fidelity::Standard;
 /// Lagrangian node spacing when not given, in units of `h`.
 pub const DEFAULT_LAGRANGIAN_SPACING: f64 = 1.0;
-/// Largest default `sample_every` (it is `min(this, t_end)`).
+/// The default `sample_every` is `min(this, t_end)`, or `t_end / MAX_SAMPLES` where that is
+/// longer.
 pub const DEFAULT_SAMPLE_EVERY: f64 = 0.1;
-/// Default `checkpoint_every`.
+/// Default `checkpoint_every`, or `t_end / MAX_CHECKPOINTS` where that is longer.
 pub const DEFAULT_CHECKPOINT_EVERY: f64 = 10.0;
+/// Most time steps of a run, `t_end / dt` (checked here for a fixed `dt`, and when the run is
+/// planned for `dt = "auto"`).
+pub const MAX_STEPS: u64 = 10_000_000;
+/// Most samples of a run after the one at t = 0, `t_end / sample_every` rounded up.
+pub const MAX_SAMPLES: u64 = 100_000;
+/// Most checkpoints of a run, `t_end / checkpoint_every` (checked again when the run is
+/// planned, with `checkpoint_every` rounded to whole steps).
+pub const MAX_CHECKPOINTS: u64 = 10_000;
+
+/// How many intervals of `every` fit in `t_end`, counting a last partial one (the count of
+/// samples after t = 0 when `every` is `sample_every`, of steps when it is `dt`); `f64::INFINITY`
+/// where the ratio overflows. A ratio within 1e-9 above a whole number counts as it (the
+/// planner's count of steps to `t_end`).
+pub fn intervals(t_end: f64, every: f64) -> f64 {
+    (t_end / every - 1e-9).ceil().max(1.0)
+}
 
 impl Case {
     /// Checks everything that can be checked without the solver and returns the case with
@@ -82,10 +99,11 @@ impl Case {
         let dt = self.numerics.dt.unwrap_or_else(|| preset.dt());
         if let TimeStep::Fixed(step) = dt
             && c.finite("/numerics/dt", "dt", step)
-        {
-            c.check("/numerics/dt", step > 0.0, || {
+            && c.check("/numerics/dt", step > 0.0, || {
                 format!("dt must be \"auto\" or a number > 0; got {}", num(step))
-            });
+            })
+        {
+            c.steps(step, self.run.t_end);
         }
         let spacing = self
             .numerics
@@ -181,6 +199,15 @@ impl Case {
 /// exponent for very large or small magnitudes (`0.5`, `1e-9`, `NaN`, `inf`).
 fn num(x: f64) -> String {
     format!("{x:?}")
+}
+
+/// A count as it appears in messages: a whole number, or [`num`]'s form beyond 2⁵³.
+fn count(x: f64) -> String {
+    if x < 9.007_199_254_740_992e15 {
+        format!("{x:.0}")
+    } else {
+        num(x)
+    }
 }
 
 /// Volume of a spheroid of semi-axes `a`, `b`, `b`.
@@ -425,6 +452,24 @@ impl Checker {
         Some(n as u32)
     }
 
+    /// A fixed `dt` must reach `t_end` in at most [`MAX_STEPS`] steps (checked only where
+    /// `t_end` itself is usable; its own problem is reported by [`Checker::run`]).
+    fn steps(&mut self, dt: f64, t_end: f64) {
+        if !(t_end.is_finite() && t_end > 0.0 && t_end <= MAX_T_END) {
+            return;
+        }
+        let steps = intervals(t_end, dt);
+        self.check("/numerics/dt", steps <= MAX_STEPS as f64, || {
+            format!(
+                "dt = {} takes {} steps to t_end = {}; at most {MAX_STEPS} steps are allowed (dt >= {:.4e} for this t_end)",
+                num(dt),
+                count(steps),
+                num(t_end),
+                t_end / MAX_STEPS as f64
+            )
+        });
+    }
+
     /// `(t_end, sample_every, checkpoint_every)` with defaults applied.
     fn run(&mut self, run: &Run) -> Option<(f64, f64, f64)> {
         let t_end = run.t_end;
@@ -434,7 +479,12 @@ impl Checker {
             });
 
         let sample_every = match run.sample_every {
-            None => t_end_ok.then(|| DEFAULT_SAMPLE_EVERY.min(t_end)),
+            // Never more than MAX_SAMPLES by default: a long run samples less often.
+            None => t_end_ok.then(|| {
+                DEFAULT_SAMPLE_EVERY
+                    .max(t_end / MAX_SAMPLES as f64)
+                    .min(t_end)
+            }),
             Some(s) => {
                 let ok = self.finite("/run/sample_every", "sample_every", s)
                     && if t_end_ok {
@@ -444,7 +494,19 @@ impl Checker {
                                 num(t_end),
                                 num(s)
                             )
-                        })
+                        }) && self.check(
+                            "/run/sample_every",
+                            intervals(t_end, s) <= MAX_SAMPLES as f64,
+                            || {
+                                format!(
+                                    "sample_every = {} gives {} samples to t_end = {}; at most {MAX_SAMPLES} are allowed (sample_every >= {} for this t_end)",
+                                    num(s),
+                                    count(intervals(t_end, s)),
+                                    num(t_end),
+                                    num(t_end / MAX_SAMPLES as f64)
+                                )
+                            },
+                        )
                     } else {
                         self.check("/run/sample_every", s > 0.0, || {
                             format!("sample_every must be > 0; got {}", num(s))
@@ -454,12 +516,32 @@ impl Checker {
             }
         };
 
-        let checkpoint_every = run.checkpoint_every.unwrap_or(DEFAULT_CHECKPOINT_EVERY);
+        // Never more than MAX_CHECKPOINTS by default: a long run checkpoints less often.
+        let checkpoint_every = run.checkpoint_every.unwrap_or_else(|| {
+            if t_end_ok {
+                DEFAULT_CHECKPOINT_EVERY.max(t_end / MAX_CHECKPOINTS as f64)
+            } else {
+                DEFAULT_CHECKPOINT_EVERY
+            }
+        });
         let checkpoint_ok = self.positive(
             "/run/checkpoint_every",
             "checkpoint_every",
             checkpoint_every,
-        );
+        ) && (!t_end_ok
+            || self.check(
+                "/run/checkpoint_every",
+                (t_end / checkpoint_every).floor() <= MAX_CHECKPOINTS as f64,
+                || {
+                    format!(
+                        "checkpoint_every = {} gives {} checkpoints to t_end = {}; at most {MAX_CHECKPOINTS} are allowed (checkpoint_every >= {} for this t_end)",
+                        num(checkpoint_every),
+                        count((t_end / checkpoint_every).floor()),
+                        num(t_end),
+                        num(t_end / MAX_CHECKPOINTS as f64)
+                    )
+                },
+            ));
 
         match (t_end_ok, sample_every, checkpoint_ok) {
             (true, Some(sample_every), true) => Some((t_end, sample_every, checkpoint_every)),

@@ -1104,3 +1104,56 @@ fn from_path_picks_the_format_by_extension() {
     assert!(err.to_string().contains("missing.toml"), "{err}");
     assert!(err.problems().is_empty());
 }
+
+// ---- cost limits ----------------------------------------------------------------------------
+
+/// Issue 19: a typo must not buy a month of CPU. Steps (a fixed `dt`), samples and checkpoints
+/// above the stated limits are refused, each at its own field, all together.
+#[test]
+fn cost_limits_refuse_too_many_steps_samples_and_checkpoints_each_at_its_field() {
+    let message = single_problem(
+        &base_with("cells = 32", "cells = 32\ndt = 1e-300"),
+        "/numerics/dt",
+    );
+    assert!(message.contains("at most 10000000 steps"), "{message}");
+    let message = single_problem(
+        &base_with("t_end = 2.0", "t_end = 2.0\nsample_every = 1e-5"),
+        "/run/sample_every",
+    );
+    assert!(
+        message.contains("200000 samples") && message.contains("at most 100000"),
+        "{message}"
+    );
+    let message = single_problem(
+        &base_with("t_end = 2.0", "t_end = 2.0\ncheckpoint_every = 1e-12"),
+        "/run/checkpoint_every",
+    );
+    assert!(message.contains("at most 10000"), "{message}");
+
+    let all = problems(
+        &base_with(
+            "t_end = 2.0",
+            "t_end = 2.0\nsample_every = 1e-5\ncheckpoint_every = 1e-12",
+        )
+        .replace("cells = 32", "cells = 32\ndt = 1e-300"),
+    );
+    assert_eq!(
+        pointers(&all),
+        BTreeSet::from(["/numerics/dt", "/run/sample_every", "/run/checkpoint_every"]),
+        "{all:#?}"
+    );
+
+    // At the limits: accepted.
+    let at = resolve(
+        &base_with(
+            "t_end = 2.0",
+            "t_end = 2.0\nsample_every = 2e-5\ncheckpoint_every = 2e-4",
+        )
+        .replace("cells = 32", "cells = 32\ndt = 2e-7"),
+    );
+    assert_eq!(at.sample_every, 2e-5);
+    assert_eq!(
+        shearflow_api::intervals(at.t_end, at.sample_every),
+        shearflow_api::MAX_SAMPLES as f64
+    );
+}

@@ -3,8 +3,8 @@
 
 use proptest::prelude::*;
 use shearflow_api::{
-    Case, Domain, Fidelity, Flow, Fluid, FluidModel, Initial, InitialFlow, Motion, Numerics,
-    Particle, RandomParticles, ResolvedCase, Run, TimeStep, TransferKernel,
+    Case, Domain, Fidelity, Flow, Fluid, FluidModel, Initial, InitialFlow, MAX_STEPS, Motion,
+    Numerics, Particle, RandomParticles, ResolvedCase, Run, TimeStep, TransferKernel,
 };
 
 /// A domain whose lx and lz are whole multiples of h = ly / cells, with lx, lz >= 0.4 ly.
@@ -91,18 +91,32 @@ fn numerics(cells: u32) -> impl Strategy<Value = Numerics> {
     )
 }
 
-fn run() -> impl Strategy<Value = Run> {
+/// `t_end`, and `sample_every` and `checkpoint_every` as fractions of it (within the sample and
+/// checkpoint limits: at most 1000 samples, 10 000 checkpoints).
+fn run() -> impl Strategy<Value = (f64, Option<f64>, Option<f64>)> {
     (
         0.01_f64..=1e7,
         prop::option::of(0.001_f64..=1.0),
-        prop::option::of(0.01_f64..=100.0),
+        prop::option::of(1.0001e-4_f64..=10.0),
     )
-        .prop_map(|(t_end, fraction, checkpoint_every)| Run {
-            t_end,
-            // fraction <= 1, so fraction * t_end <= t_end exactly.
-            sample_every: fraction.map(|f| f * t_end),
-            checkpoint_every,
-        })
+}
+
+/// The run of a case with a step `dt`: `t_end` shortened to the step limit with a fixed `dt`.
+fn run_for(
+    numerics: &Numerics,
+    (t_end, sample, checkpoint): (f64, Option<f64>, Option<f64>),
+) -> Run {
+    let preset = numerics.fidelity.map(Fidelity::dt);
+    let t_end = match numerics.dt.or(preset) {
+        Some(TimeStep::Fixed(dt)) => t_end.min(dt * 0.999 * MAX_STEPS as f64),
+        _ => t_end,
+    };
+    Run {
+        t_end,
+        // fraction <= 1, so fraction * t_end <= t_end exactly.
+        sample_every: sample.map(|f| f * t_end),
+        checkpoint_every: checkpoint.map(|f| f * t_end),
+    }
 }
 
 fn motion() -> impl Strategy<Value = Motion> {
@@ -185,8 +199,8 @@ fn case() -> impl Strategy<Value = Case> {
                         flow: Flow { re },
                         fluid,
                         initial: Initial { flow: initial },
+                        run: run_for(&numerics, run),
                         numerics,
-                        run,
                         particles,
                         random_particles,
                     }

@@ -405,3 +405,64 @@ motion = "fixed-center"
         assert!(err.contains(allowed), "{err}");
     }
 }
+
+/// Issue 19: `shearflow validate` refuses a step count, a sample count and a checkpoint count
+/// above the limits, each at its field; an auto step too small for `t_end` is the planner's
+/// refusal, at `/run/t_end`; and `sample_every` does not change the auto step.
+#[test]
+fn validate_refuses_runs_above_the_cost_limits_naming_each_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let validate = |text: &str| {
+        let case = write_case(dir.path(), text);
+        Command::new(BIN)
+            .args(["validate", case.to_str().unwrap()])
+            .output()
+            .unwrap()
+    };
+    let out = validate(
+        &CASE_3D
+            .replace("cells = 16", "cells = 16\ndt = 1e-300")
+            .replace(
+                "sample_every = 0.05",
+                "sample_every = 1e-7\ncheckpoint_every = 1e-12",
+            ),
+    );
+    assert_eq!(out.status.code(), Some(2));
+    let text = String::from_utf8_lossy(&out.stderr);
+    assert!(text.contains("3 problem(s)"), "{text}");
+    for field in ["/numerics/dt", "/run/sample_every", "/run/checkpoint_every"] {
+        assert!(text.contains(&format!("{field}: ")), "{field}: {text}");
+    }
+    assert!(!text.contains("18446744073709551615"), "{text}");
+
+    let out = validate(
+        &CASE_3D
+            .replace("t_end = 0.5", "t_end = 1e6")
+            .replace("sample_every = 0.05", "sample_every = 100"),
+    );
+    assert_eq!(out.status.code(), Some(2));
+    let text = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        text.contains("/run/t_end: dt = \"auto\"") && text.contains("10000000 allowed"),
+        "{text}"
+    );
+
+    let coarse = validate(CASE_3D);
+    let fine = validate(&CASE_3D.replace("sample_every = 0.05", "sample_every = 1e-5"));
+    assert!(coarse.status.success() && fine.status.success());
+    let dt_line = |out: &std::process::Output| {
+        String::from_utf8_lossy(&out.stdout)
+            .lines()
+            .find(|l| l.trim_start().starts_with("dt = "))
+            .unwrap()
+            .to_string()
+    };
+    assert_eq!(dt_line(&coarse), dt_line(&fine));
+    assert!(
+        dt_line(&fine).contains("auto: 0.5 x the"),
+        "{}",
+        dt_line(&fine)
+    );
+    let text = String::from_utf8_lossy(&fine.stdout);
+    assert!(text.contains("a sample after every step"), "{text}");
+}

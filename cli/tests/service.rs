@@ -751,6 +751,52 @@ async fn bad_input_gets_problem_json_and_stores_nothing() {
     );
 }
 
+/// Issue 19: the server refuses with 422 what `shearflow validate` refuses, at the same fields:
+/// too many steps of a fixed dt, samples and checkpoints (validation), and too many steps of
+/// the auto dt (the planner, at `/run/t_end`).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cost_limits_are_refused_with_422_naming_each_field() {
+    let data = tempfile::tempdir().unwrap();
+    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 3.0);
+    let post = |body: String| {
+        let up = &up;
+        async move {
+            let response = up
+                .req(reqwest::Method::POST, "/v1/runs")
+                .header("content-type", "application/json")
+                .body(body)
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(response.status(), 422);
+            assert_eq!(
+                response.headers()["content-type"],
+                "application/problem+json"
+            );
+            response.json::<ProblemDetails>().await.unwrap()
+        }
+    };
+    let p = post(
+        case("costly", 1.0, 1e-7)
+            .replace("\"cells\":8", "\"cells\":8,\"dt\":1e-300")
+            .replace(
+                "\"sample_every\"",
+                "\"checkpoint_every\":1e-12,\"sample_every\"",
+            ),
+    )
+    .await;
+    let pointers: Vec<_> = p.problems.iter().map(|x| x.pointer.as_str()).collect();
+    assert_eq!(
+        pointers,
+        ["/numerics/dt", "/run/sample_every", "/run/checkpoint_every"],
+        "{p:?}"
+    );
+    let p = post(case("long", 1e6, 100.0)).await;
+    assert_eq!(p.problems.len(), 1, "{p:?}");
+    assert_eq!(p.problems[0].pointer, "/run/t_end", "{p:?}");
+    assert!(p.problems[0].message.contains("10000000 allowed"), "{p:?}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tokens_roles_and_ownership() {
     let data = tempfile::tempdir().unwrap();

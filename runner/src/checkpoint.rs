@@ -53,16 +53,14 @@ pub struct CheckpointPolicy {
 }
 
 impl CheckpointPolicy {
-    /// The case's `run.checkpoint_every` rounded to a whole number of steps (at least 1),
+    /// The case's `run.checkpoint_every` rounded up to a whole number of steps (at least 1),
     /// keeping [`DEFAULT_KEEP`].
     pub fn from_plan(plan: &RunPlan) -> Self {
-        let steps = (plan.case.checkpoint_every / plan.model.dt).round();
         Self {
-            every_steps: if steps.is_finite() && steps >= 1.0 {
-                steps as u64
-            } else {
-                1
-            },
+            every_steps: crate::plan::checkpoint_every_steps(
+                plan.case.checkpoint_every,
+                plan.model.dt,
+            ),
             keep: DEFAULT_KEEP,
         }
     }

@@ -2,7 +2,9 @@
 //! limit checked before anything is allocated.
 
 use serde::{Deserialize, Serialize};
-use shearflow_api::{Problem, ResolvedCase, ResolvedFluid, TimeStep};
+use shearflow_api::{
+    MAX_SAMPLES, MAX_STEPS, Problem, ResolvedCase, ResolvedFluid, TimeStep, intervals,
+};
 use shearflow_solver::params::{AUTO_SAFETY, InitialFlow as SolverInitial};
 use shearflow_solver::particles::{Kernel, Motion, ParticleSpec, WallContact};
 use shearflow_solver::{
@@ -44,7 +46,8 @@ impl Resources {
 #[serde(tag = "choice", rename_all = "kebab-case")]
 pub enum DtChoice {
     /// `dt = "auto"`: the binding limit times the safety factor, shortened so that a whole
-    /// number of steps fits each sample interval.
+    /// number of steps reaches `t_end` (`sample_every` never changes it: samples are taken at
+    /// the step nearest each multiple of `sample_every`).
     Auto {
         /// The limit that binds.
         binding: Limit,
@@ -99,13 +102,77 @@ pub struct RunPlan {
     pub warnings: Vec<PlanWarning>,
     /// Steps to `t_end`.
     pub total_steps: u64,
-    /// Steps between samples.
-    pub steps_per_sample: u64,
+    /// Samples the run writes, the one at t = 0 included: at step 0, at the step nearest each
+    /// multiple of `sample_every` before `t_end` (every step where `sample_every < dt`) and at
+    /// the last step ([`RunPlan::is_sample_step`]).
+    pub samples: u64,
     /// Stages, fields, memory.
     pub solver: Plan,
 }
 
 impl RunPlan {
+    /// The sample intervals: multiples of `sample_every` up to the first at or after `t_end`.
+    fn sample_intervals(&self) -> u64 {
+        intervals(self.case.t_end, self.case.sample_every) as u64
+    }
+
+    /// The step of sample `k` (`0..=sample_intervals`): the step nearest `k · sample_every`, and
+    /// the last step for the last sample.
+    fn sample_step(&self, k: u64) -> u64 {
+        if k >= self.sample_intervals() {
+            return self.total_steps;
+        }
+        let step = (k as f64 * self.case.sample_every / self.model.dt).round();
+        (step as u64).min(self.total_steps)
+    }
+
+    /// Whether the run writes a sample after `step`: the step nearest a multiple of
+    /// `sample_every`, or the last step. `sample_every` never changes `dt`.
+    pub fn is_sample_step(&self, step: u64) -> bool {
+        if step == 0 || step >= self.total_steps {
+            return true;
+        }
+        // round(k r) = step needs |k - step / r| <= 1/2 / r: k is round(step / r), give or
+        // take one for the rounding of the products.
+        let k = (step as f64 * self.model.dt / self.case.sample_every).round() as u64;
+        (k.saturating_sub(1)..=k + 1).any(|k| self.sample_step(k) == step)
+    }
+
+    /// How many samples the run writes (t = 0 included).
+    fn count_samples(&self) -> u64 {
+        let mut count = 0;
+        let mut last = None;
+        for k in 0..=self.sample_intervals() {
+            let step = self.sample_step(k);
+            if last != Some(step) {
+                count += 1;
+                last = Some(step);
+            }
+        }
+        count
+    }
+
+    /// The line of [`RunPlan::describe`] that says when samples are taken.
+    fn sampling(&self) -> String {
+        let (every, dt) = (self.case.sample_every, self.model.dt);
+        let ratio = every / dt;
+        let spacing = if ratio < 1.0 {
+            format!("sample_every = {every} is shorter than dt: a sample after every step")
+        } else if (ratio - ratio.round()).abs() <= 1e-9 * ratio {
+            format!(
+                "a sample every {} steps (sample_every = {every})",
+                ratio.round()
+            )
+        } else {
+            format!(
+                "a sample at the step nearest each multiple of sample_every = {every} (every {} or {} steps; dt does not divide it)",
+                ratio.floor(),
+                ratio.ceil()
+            )
+        };
+        format!("{} samples, {spacing}", self.samples)
+    }
+
     /// A human-readable summary (printed at the start of a run and by `shearflow validate`).
     pub fn describe(&self) -> String {
         let c = &self.case;
@@ -137,7 +204,17 @@ impl RunPlan {
         let dt = self.model.dt;
         match &self.dt_choice {
             DtChoice::Auto { binding, safety } => {
-                s += &format!("  dt = {dt:.4e} (auto: {safety} x the {binding} limit)\n")
+                let most = safety * self.limits[0].dt_max;
+                let fit = if dt < most {
+                    format!(
+                        ", {:.2} % shorter so that {} steps reach t_end",
+                        100.0 * (1.0 - dt / most),
+                        self.total_steps
+                    )
+                } else {
+                    String::new()
+                };
+                s += &format!("  dt = {dt:.4e} (auto: {safety} x the {binding} limit{fit})\n")
             }
             DtChoice::Fixed => s += &format!("  dt = {dt:.4e} (fixed)\n"),
         }
@@ -153,8 +230,10 @@ impl RunPlan {
             s += &format!("  warning: {w}\n");
         }
         s += &format!(
-            "  steps: {} to t_end = {}, a sample every {} steps\n",
-            self.total_steps, c.t_end, self.steps_per_sample
+            "  steps: {} to t_end = {}; {}\n",
+            self.total_steps,
+            c.t_end,
+            self.sampling()
         );
         s += "  stages:\n";
         for st in &self.solver.stages {
@@ -228,20 +307,16 @@ pub fn plan(case: &ResolvedCase, resources: &Resources) -> Result<RunPlan, Vec<P
         },
     };
     let (grid, fluid, limits) = numerics(case);
-    let sample_every = case.sample_every;
-    let (dt, dt_choice, steps_per_sample) = match case.dt {
-        TimeStep::Auto => {
-            let dt_max = limits[0].dt_max * AUTO_SAFETY;
-            let n = (sample_every / dt_max).ceil().max(1.0);
-            (
-                sample_every / n,
-                DtChoice::Auto {
-                    binding: limits[0].limit,
-                    safety: AUTO_SAFETY,
-                },
-                n as u64,
-            )
-        }
+    let (dt, dt_choice) = match case.dt {
+        // The largest step that reaches t_end in whole steps: at most the binding limit times
+        // the safety factor (shorter only by the rounding of t_end / step, never by sampling).
+        TimeStep::Auto => (
+            case.t_end / intervals(case.t_end, limits[0].dt_max * AUTO_SAFETY),
+            DtChoice::Auto {
+                binding: limits[0].limit,
+                safety: AUTO_SAFETY,
+            },
+        ),
         TimeStep::Fixed(dt) => {
             for l in limits
                 .iter()
@@ -255,14 +330,31 @@ pub fn plan(case: &ResolvedCase, resources: &Resources) -> Result<RunPlan, Vec<P
                     ),
                 ));
             }
-            (
-                dt,
-                DtChoice::Fixed,
-                (sample_every / dt).round().max(1.0) as u64,
-            )
+            (dt, DtChoice::Fixed)
         }
     };
-    let total_steps = (case.t_end / dt - 1e-9).ceil().max(1.0) as u64;
+    // Counted in f64 first: a step count beyond u64 (dt = 1e-300) must be refused, not cast.
+    let steps = intervals(case.t_end, dt);
+    if steps > MAX_STEPS as f64 {
+        let (pointer, what) = match &dt_choice {
+            DtChoice::Auto { binding, safety } => (
+                "/run/t_end",
+                format!("dt = \"auto\" is {dt:.4e} here ({safety} x the {binding} limit)"),
+            ),
+            DtChoice::Fixed => ("/numerics/dt", format!("dt = {dt}")),
+        };
+        problems.push(Problem::new(
+            pointer,
+            format!(
+                "{what}: t_end = {} takes {steps:.0} steps, more than the {MAX_STEPS} allowed; use t_end <= {:.4e} or a coarser grid",
+                case.t_end,
+                MAX_STEPS as f64 * dt
+            ),
+        ));
+    }
+    // `checkpoint_every` is rounded up to whole steps, so validation's limit on
+    // `t_end / checkpoint_every` bounds the checkpoints of every plan.
+    let total_steps = (steps <= MAX_STEPS as f64).then_some(steps as u64);
     let model = ModelConfig {
         grid,
         fluid,
@@ -297,9 +389,9 @@ pub fn plan(case: &ResolvedCase, resources: &Resources) -> Result<RunPlan, Vec<P
             ),
         ));
     }
-    if !problems.is_empty() {
+    let (true, Some(total_steps)) = (problems.is_empty(), total_steps) else {
         return Err(problems);
-    }
+    };
     Ok(RunPlan {
         case_hash: case.hash(),
         case: case.clone(),
@@ -309,9 +401,33 @@ pub fn plan(case: &ResolvedCase, resources: &Resources) -> Result<RunPlan, Vec<P
         warnings: warnings_of(case, &grid, &fluid, &limits),
         limits,
         total_steps,
-        steps_per_sample,
+        samples: 0,
         solver,
-    })
+    }
+    .with_sample_count())
+}
+
+impl RunPlan {
+    fn with_sample_count(mut self) -> Self {
+        self.samples = self.count_samples();
+        debug_assert!(
+            self.samples <= MAX_SAMPLES + 1,
+            "validation bounds the samples"
+        );
+        self
+    }
+}
+
+/// `checkpoint_every` as a whole number of steps of `dt`, rounded up (a ratio within 1e-9 above
+/// a whole number counts as it), at least 1: never more checkpoints than
+/// `t_end / checkpoint_every`, which validation bounds by `shearflow_api::MAX_CHECKPOINTS`.
+pub(crate) fn checkpoint_every_steps(checkpoint_every: f64, dt: f64) -> u64 {
+    let steps = (checkpoint_every / dt - 1e-9).ceil();
+    if steps.is_finite() && steps >= 1.0 {
+        steps as u64
+    } else {
+        1
+    }
 }
 
 /// The grid, the fluid and every time-step limit of a case, smallest first: the fluid's, and

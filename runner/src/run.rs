@@ -378,7 +378,7 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
         model.step();
         let step = model.state().step;
         (opts.on_step)(step, model.time());
-        let sampling = step % plan.steps_per_sample == 0 || step == plan.total_steps;
+        let sampling = plan.is_sample_step(step);
         let due = policy.is_some_and(|p| step % p.every_steps == 0) && step < plan.total_steps;
         if sampling {
             let s = model.sample();

@@ -50,7 +50,7 @@ motion = "free"
     let case = Case::from_toml_str(&toml).unwrap();
     let plan = plan(&case.validate().unwrap(), &Resources::detect()).unwrap();
     assert_eq!(plan.total_steps, 25);
-    assert_eq!(plan.steps_per_sample, 5);
+    assert_eq!(plan.samples, 6, "t = 0 and every 5 steps");
     plan
 }
 

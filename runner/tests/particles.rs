@@ -497,8 +497,11 @@ fn a_denser_sphere_spins_up_more_slowly_to_the_same_spin() {
         )
     };
     let spin = |rho: f64| {
+        // dt = 0.01, a third of the auto step: the explicit coupling of a dense sphere
+        // overshoots the torque-free spin at the auto step (ω_z = -0.519 at t = 0.12).
         let toml = case("model = \"newtonian\"", 5.0, 16, 1.5, &sphere(rho))
-            .replace("sample_every = 0.1", "sample_every = 0.01");
+            .replace("sample_every = 0.1", "sample_every = 0.01")
+            .replace("cells = 16", "cells = 16\ndt = 0.01");
         let (_, _, rows) = run_case(&toml);
         let drift = rows
             .iter()

@@ -182,7 +182,7 @@ fn a_diverging_run_stops_naming_time_step_field_and_cell_and_writes_no_bad_rows(
     // force a step far beyond the elastic limit (bypassing validation on purpose)
     plan.model.dt = 8.0 * plan.limits[0].dt_max;
     plan.total_steps = (plan.case.t_end / plan.model.dt).ceil() as u64;
-    plan.steps_per_sample = 1;
+    plan.case.sample_every = plan.model.dt;
     let dir = tempfile::tempdir().unwrap();
     let report = run(&plan, dir.path(), RunOptions::default()).unwrap();
     match &report.outcome {
@@ -278,7 +278,7 @@ fn stability_threshold_of_the_elastic_wave_limit() {
             let mut plan = base.clone();
             plan.model.dt = factor * limit;
             plan.total_steps = (plan.case.t_end / plan.model.dt).ceil() as u64;
-            plan.steps_per_sample = 10;
+            plan.case.sample_every = 10.0 * plan.model.dt;
             let dir = tempfile::tempdir().unwrap();
             let report = run(&plan, dir.path(), RunOptions::default()).unwrap();
             if report.outcome == Outcome::Completed {
@@ -290,4 +290,86 @@ fn stability_threshold_of_the_elastic_wave_limit() {
         }
         println!("| {de} | {re} | {eta_r} | {cells} | {limit:.3e} | {stable} | {unstable} |");
     }
+}
+
+/// Issue 19: `sample_every` never changes `dt`. `auto` is half the binding limit whatever the
+/// sampling, the plan says so, and a `sample_every` shorter than `dt` samples every step.
+#[test]
+fn sample_every_never_changes_the_auto_dt() {
+    let fluid = "model = \"giesekus\"\nde = 1.0\nalpha = 0.2\neta_r = 0.091";
+    let base = thin_case(fluid, 0.5, 16, 0.5, "rest");
+    let coarse = plan_of(&base).unwrap();
+    let fine = plan_of(&base.replace("sample_every = 0.025", "sample_every = 1e-5")).unwrap();
+    // Half the binding limit, shortened only so that whole steps reach t_end = 0.5.
+    let auto = coarse.limits[0].dt_max * shearflow_solver::params::AUTO_SAFETY;
+    let steps = (0.5 / auto).ceil();
+    assert_eq!(coarse.model.dt, 0.5 / steps, "auto: {auto}");
+    assert_eq!(
+        fine.model.dt, coarse.model.dt,
+        "sample_every = 1e-5 left dt alone"
+    );
+    assert!(fine.model.dt > 1e-4, "{}", fine.model.dt);
+    assert_eq!(
+        fine.samples,
+        fine.total_steps + 1,
+        "a sample after every step"
+    );
+    let text = fine.describe();
+    assert!(text.contains("auto: 0.5 x the"), "{text}");
+    assert!(
+        text.contains("shorter than dt: a sample after every step"),
+        "{text}"
+    );
+    assert!(
+        coarse
+            .describe()
+            .contains(&format!("{} samples", coarse.samples)),
+        "{}",
+        coarse.describe()
+    );
+}
+
+/// Samples fall at the step nearest each multiple of `sample_every` (no drift where `dt` does
+/// not divide it), and at the last step.
+#[test]
+fn samples_are_taken_at_the_step_nearest_each_multiple_of_sample_every() {
+    let fluid = "model = \"newtonian\"";
+    let toml = thin_case(fluid, 0.5, 8, 1.0, "rest")
+        .replace("dt = \"auto\"", "dt = 0.003")
+        .replace("sample_every = 0.05", "sample_every = 0.1");
+    let plan = plan_of(&toml).unwrap();
+    assert_eq!(plan.model.dt, 0.003);
+    assert_eq!(plan.total_steps, 334);
+    assert_eq!(plan.samples, 11, "t = 0, 0.1, ..., 0.9 and the last step");
+    assert!(
+        plan.describe().contains("every 33 or 34 steps"),
+        "{}",
+        plan.describe()
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let report = run(&plan, dir.path(), RunOptions::default()).unwrap();
+    assert_eq!(report.outcome, Outcome::Completed);
+    let rows = series_rows(dir.path());
+    let steps: Vec<u64> = rows.iter().map(|r| r[1] as u64).collect();
+    assert_eq!(steps, [0, 33, 67, 100, 133, 167, 200, 233, 267, 300, 334]);
+    for (k, row) in rows.iter().enumerate().take(10) {
+        assert!((row[0] - 0.1 * k as f64).abs() <= 0.0015 + 1e-12, "{row:?}");
+    }
+}
+
+/// Issue 19: with `dt = "auto"` only the planner knows the step count; beyond the limit it is
+/// refused at `/run/t_end`, before anything is allocated.
+#[test]
+fn an_auto_dt_run_of_too_many_steps_is_refused_at_t_end() {
+    let fluid = "model = \"giesekus\"\nde = 1.0\nalpha = 0.2\neta_r = 0.091";
+    let toml = thin_case(fluid, 0.5, 16, 1e6, "rest");
+    let problems = plan_of(&toml).unwrap_err();
+    assert_eq!(problems.len(), 1, "{problems:#?}");
+    assert_eq!(problems[0].pointer, "/run/t_end");
+    assert!(
+        problems[0]
+            .message
+            .contains("more than the 10000000 allowed"),
+        "{problems:#?}"
+    );
 }
