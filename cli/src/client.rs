@@ -1,5 +1,7 @@
 //! `shearflow submit`, `watch`, `cancel`, `runs`: the lab's client of the service.
 
+use std::borrow::Cow;
+use std::fmt::Write as _;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
@@ -107,23 +109,54 @@ impl Client {
     }
 }
 
+/// Text from the server made safe for a terminal: control characters (C0, DEL, C1: ESC starts
+/// the sequences that recolour, retitle or clear a terminal) and the bidirectional overrides
+/// are written as `\u{1b}`, and a backslash as `\\`, so that nothing a user named a run (or
+/// a server sent) acts on the terminal, and the escaped text reads back unambiguously.
+pub(crate) fn printable(text: &str) -> Cow<'_, str> {
+    let unsafe_char = |c: char| {
+        c.is_control()
+            || c == '\\'
+            || matches!(c, '\u{202a}'..='\u{202e}' | '\u{2066}'..='\u{2069}')
+    };
+    if !text.chars().any(unsafe_char) {
+        return Cow::Borrowed(text);
+    }
+    let mut out = String::with_capacity(text.len() + 8);
+    for c in text.chars() {
+        match c {
+            '\\' => out.push_str("\\\\"),
+            c if unsafe_char(c) => {
+                let _ = write!(out, "\\u{{{:x}}}", u32::from(c));
+            }
+            c => out.push(c),
+        }
+    }
+    Cow::Owned(out)
+}
+
 /// Prints a problem answer; returns the exit code for it.
 async fn refused(response: reqwest::Response) -> Result<ExitCode> {
     let status = response.status();
     let text = response.text().await.unwrap_or_default();
     match serde_json::from_str::<ProblemDetails>(&text) {
         Ok(p) => {
-            eprintln!("{} {}: {}", p.status, p.title, p.detail);
+            eprintln!(
+                "{} {}: {}",
+                p.status,
+                printable(&p.title),
+                printable(&p.detail)
+            );
             for problem in &p.problems {
                 let at = if problem.pointer.is_empty() {
                     "(document)"
                 } else {
                     &problem.pointer
                 };
-                eprintln!("  {at}: {}", problem.message);
+                eprintln!("  {}: {}", printable(at), printable(&problem.message));
             }
         }
-        Err(_) => eprintln!("the server answered {status}: {text}"),
+        Err(_) => eprintln!("the server answered {status}: {}", printable(&text)),
     }
     Ok(ExitCode::from(if status.as_u16() == 422 { 2 } else { 1 }))
 }
@@ -167,7 +200,11 @@ pub(crate) fn submit(args: &SubmitArgs) -> Result<ExitCode> {
             run.links.this
         );
         for w in &run.warnings {
-            eprintln!("  warning: {}: {}", w.pointer, w.message);
+            eprintln!(
+                "  warning: {}: {}",
+                printable(&w.pointer),
+                printable(&w.message)
+            );
         }
         if args.watch {
             follow(&client, run.id, false).await
@@ -286,7 +323,7 @@ async fn follow(client: &Client, run_id: i64, json: bool) -> Result<ExitCode> {
                             &format!(
                                 "run {run_id}: {} ({}, attempt {})",
                                 change.to.as_str(),
-                                change.reason,
+                                printable(&change.reason),
                                 change.attempt
                             ),
                         );
@@ -299,7 +336,9 @@ async fn follow(client: &Client, run_id: i64, json: bool) -> Result<ExitCode> {
                         json,
                         &format!(
                             "run {run_id}: stored {} ({} bytes, {})",
-                            a.name, a.bytes, a.blake3
+                            printable(&a.name),
+                            a.bytes,
+                            printable(&a.blake3)
                         ),
                     ),
                     // Not necessarily the last: a resumed run's log goes on after the end of
@@ -339,15 +378,25 @@ fn checkpoint_line(run_id: i64, event: &CheckpointEvent) -> String {
     match event {
         CheckpointEvent::Checkpoint(c) => format!(
             "run {run_id}: checkpoint {} (step {}, t = {}, {} bytes, attempt {})",
-            c.name, c.step, c.t, c.bytes, c.attempt
+            printable(&c.name),
+            c.step,
+            c.t,
+            c.bytes,
+            c.attempt
         ),
         CheckpointEvent::CheckpointSkipped(s) => format!(
             "run {run_id}: skipped checkpoint {} (step {}, attempt {}): {}",
-            s.name, s.step, s.attempt, s.reason
+            printable(&s.name),
+            s.step,
+            s.attempt,
+            printable(&s.reason)
         ),
         CheckpointEvent::Restored(r) => format!(
             "run {run_id}: attempt {} resumed from {} (step {}, t = {})",
-            r.attempt, r.checkpoint.name, r.checkpoint.step, r.checkpoint.t
+            r.attempt,
+            printable(&r.checkpoint.name),
+            r.checkpoint.step,
+            r.checkpoint.t
         ),
     }
 }
@@ -407,10 +456,32 @@ pub(crate) fn runs(args: &RunsArgs) -> Result<ExitCode> {
                 run.state.as_str(),
                 run.attempt,
                 t,
-                run.created_at,
-                run.name.as_deref().unwrap_or("")
+                printable(&run.created_at),
+                printable(run.name.as_deref().unwrap_or(""))
             );
         }
         Ok(ExitCode::SUCCESS)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::printable;
+
+    #[test]
+    fn printable_escapes_control_characters_and_bidi_overrides_only() {
+        assert_eq!(printable("De 1.8, α = 0.2"), "De 1.8, α = 0.2");
+        assert_eq!(
+            printable("a\u{1b}[2Jb\u{7}\n\u{9b}c"),
+            "a\\u{1b}[2Jb\\u{7}\\u{a}\\u{9b}c"
+        );
+        assert_eq!(printable("x\u{202e}y\u{7f}"), "x\\u{202e}y\\u{7f}");
+        // A backslash is doubled, so an escaped name cannot pass for another one.
+        assert_eq!(printable("a\\u{1b}"), "a\\\\u{1b}");
+        assert!(
+            !printable("\u{1b}]0;owned\u{7}")
+                .chars()
+                .any(char::is_control)
+        );
+    }
 }

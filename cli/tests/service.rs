@@ -91,6 +91,17 @@ fn create_token(data: &Path, name: &str, role: &str) -> String {
 }
 
 impl Up {
+    /// Runs `shearflow ARGS --server URL` (with the token, where there is one) as a client.
+    fn cli(&self, args: &[&str]) -> std::process::Output {
+        let mut cmd = Command::new(BIN);
+        cmd.args(args).args(["--server", &self.url]);
+        match &self.token {
+            Some(t) => cmd.env("SHEARFLOW_TOKEN", t),
+            None => cmd.env_remove("SHEARFLOW_TOKEN"),
+        };
+        cmd.output().expect("running shearflow")
+    }
+
     fn req(&self, method: reqwest::Method, path: &str) -> reqwest::RequestBuilder {
         let r = self.http.request(method, format!("{}{path}", self.url));
         match &self.token {
@@ -795,6 +806,35 @@ async fn cost_limits_are_refused_with_422_naming_each_field() {
     assert_eq!(p.problems.len(), 1, "{p:?}");
     assert_eq!(p.problems[0].pointer, "/run/t_end", "{p:?}");
     assert!(p.problems[0].message.contains("10000000 allowed"), "{p:?}");
+}
+
+/// Issue 19: a run name with control characters (a terminal escape sequence, a bell, a C1
+/// CSI) reaches `shearflow runs` escaped, never raw.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn runs_escapes_control_characters_in_run_names() {
+    let data = tempfile::tempdir().unwrap();
+    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 3.0);
+    let name = "evil\\u001b]0;owned\\u0007\\u001b[2J\\u009bred";
+    let run = up.submit(&case(name, 1.0, 0.1)).await;
+    assert_eq!(
+        run.name.as_deref(),
+        Some("evil\u{1b}]0;owned\u{7}\u{1b}[2J\u{9b}red")
+    );
+    let out = up.cli(&["runs"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(
+        !text.contains('\u{1b}') && !text.contains('\u{7}') && !text.contains('\u{9b}'),
+        "{text:?}"
+    );
+    assert!(
+        text.contains("evil\\u{1b}]0;owned\\u{7}\\u{1b}[2J\\u{9b}red"),
+        "{text}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
