@@ -57,13 +57,16 @@ use std::path::Path;
 impl Case {
     /// Reads a case from TOML. A parse error (bad syntax, unknown field, wrong type, bad enum
     /// value) carries the JSON pointer of the field and the line and column.
+    ///
+    /// A document with several structural errors (unknown fields, missing sections, wrong
+    /// types) reports them all, as [`CaseError::Structure`].
     pub fn from_toml_str(text: &str) -> Result<Self, CaseError> {
-        parse::from_toml_str(text)
+        parse::case_from_toml_str(text)
     }
 
     /// Reads a case from JSON, with the same error locations as [`Case::from_toml_str`].
     pub fn from_json_str(text: &str) -> Result<Self, CaseError> {
-        parse::from_json_str(text)
+        parse::case_from_json_str(text)
     }
 
     /// Reads a case file, by its extension: `.toml` or `.json`.

@@ -66,6 +66,11 @@ pub enum CaseError {
         /// 1-based column (in characters) in the input, where the parser knows it.
         column: Option<usize>,
     },
+    /// The document is not a case, for several structural reasons (unknown fields, missing
+    /// sections or fields, wrong types, unknown names): every one, the parser's first with its
+    /// line and column.
+    #[error("{}", structure_display(.0))]
+    Structure(Vec<Problem>),
     /// The document is a case, but not one that can be run: every problem, at once.
     #[error("{}", invalid_display(.0))]
     Invalid(Vec<Problem>),
@@ -91,7 +96,7 @@ impl CaseError {
                 };
                 vec![Problem::new(pointer.clone(), message)]
             }
-            Self::Invalid(problems) => problems.clone(),
+            Self::Invalid(problems) | Self::Structure(problems) => problems.clone(),
         }
     }
 }
@@ -121,9 +126,17 @@ fn parse_display(
 }
 
 fn invalid_display(problems: &[Problem]) -> String {
+    listed("the case cannot be run", problems)
+}
+
+fn structure_display(problems: &[Problem]) -> String {
+    listed("the case cannot be read", problems)
+}
+
+fn listed(what: &str, problems: &[Problem]) -> String {
     let mut out = match problems.len() {
-        1 => String::from("the case cannot be run: 1 problem"),
-        n => format!("the case cannot be run: {n} problems"),
+        1 => format!("{what}: 1 problem"),
+        n => format!("{what}: {n} problems"),
     };
     for problem in problems {
         out.push_str("\n  ");

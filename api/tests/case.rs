@@ -312,7 +312,12 @@ fn unknown_top_level_field_is_refused_with_its_pointer() {
 #[test]
 fn unknown_nested_field_is_refused_with_its_pointer_and_line() {
     let text = base_with("model = \"giesekus\"", "modle = \"giesekus\"");
-    let (pointer, message, line) = parse_error(&text);
+    // The typo is unknown, and `model` is then missing: both are reported.
+    let problems = Case::from_toml_str(&text).unwrap_err().problems();
+    assert_eq!(problems.len(), 2, "{problems:#?}");
+    assert_eq!(problems[1].pointer, "/fluid");
+    assert!(problems[1].message.contains("missing field `model`"));
+    let (pointer, message) = (&problems[0].pointer, &problems[0].message);
     assert_eq!(pointer, "/fluid/modle");
     assert!(message.contains("unknown field `modle`"), "{message}");
     assert!(
@@ -320,7 +325,10 @@ fn unknown_nested_field_is_refused_with_its_pointer_and_line() {
         "lists the expected fields: {message}"
     );
     let expected_line = text.lines().position(|l| l.starts_with("modle")).unwrap() + 1;
-    assert_eq!(line, Some(expected_line));
+    assert!(
+        message.ends_with(&format!("(line {expected_line}, column 1)")),
+        "{message}"
+    );
 }
 
 #[test]
@@ -1156,4 +1164,45 @@ fn cost_limits_refuse_too_many_steps_samples_and_checkpoints_each_at_its_field()
         shearflow_api::intervals(at.t_end, at.sample_every),
         shearflow_api::MAX_SAMPLES as f64
     );
+}
+
+// ---- several structural errors --------------------------------------------------------------
+
+/// Issue 16 §5: an unknown field, a missing section and a value of the wrong type are reported
+/// together, in TOML and in JSON, the parser's first with its line.
+#[test]
+fn several_structural_errors_are_reported_together() {
+    let toml = base_with("lz = 1.0", "lz = 1.0\ncolour = \"red\"")
+        .replace("re = 0.5", "re = \"low\"")
+        .replace("[run]\nt_end = 2.0\n", "");
+    let json = r#"{"domain": {"lx": 1.0, "colour": "red"}, "flow": {"re": "low"},
+        "fluid": {"model": "newtonian"}}"#;
+    for (format, result) in [
+        ("toml", Case::from_toml_str(&toml)),
+        ("json", Case::from_json_str(json)),
+    ] {
+        let error = result.expect_err(format);
+        assert!(
+            matches!(error, CaseError::Structure(_)),
+            "{format}: {error:?}"
+        );
+        let problems = error.problems();
+        assert_eq!(
+            pointers(&problems),
+            BTreeSet::from(["", "/domain/colour", "/flow/re"]),
+            "{format}: {problems:#?}"
+        );
+        let text = error.to_string();
+        assert!(text.contains("3 problems"), "{text}");
+        assert!(text.contains("missing field `run`"), "{format}: {text}");
+        assert!(text.contains("unknown field `colour`"), "{format}: {text}");
+        assert!(
+            text.contains("invalid type: string \"low\""),
+            "{format}: {text}"
+        );
+        assert!(
+            text.contains("(line "),
+            "{format}: the parser's error keeps its line: {text}"
+        );
+    }
 }

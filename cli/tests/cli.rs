@@ -466,3 +466,37 @@ fn validate_refuses_runs_above_the_cost_limits_naming_each_field() {
     let text = String::from_utf8_lossy(&fine.stdout);
     assert!(text.contains("a sample after every step"), "{text}");
 }
+
+/// A case with three structural errors: an unknown field, a missing section, a wrong type.
+const THREE_STRUCTURAL_ERRORS: &str = r#"
+[domain]
+lx = 1.0
+colour = "red"
+[flow]
+re = "low"
+[fluid]
+model = "newtonian"
+"#;
+
+/// Issue 16 §5: `shearflow validate` lists every structural error, not only the first.
+#[test]
+fn validate_lists_every_structural_error_together() {
+    let dir = tempfile::tempdir().unwrap();
+    let case = write_case(dir.path(), THREE_STRUCTURAL_ERRORS);
+    let out = Command::new(BIN)
+        .args(["validate", case.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let text = String::from_utf8_lossy(&out.stderr);
+    assert!(text.contains("3 problem(s)"), "{text}");
+    assert!(
+        text.contains("/domain/colour: unknown field `colour`"),
+        "{text}"
+    );
+    assert!(
+        text.contains("/flow/re: invalid type: string \"low\""),
+        "{text}"
+    );
+    assert!(text.contains("(document): missing field `run`"), "{text}");
+}

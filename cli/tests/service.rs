@@ -808,6 +808,34 @@ async fn cost_limits_are_refused_with_422_naming_each_field() {
     assert!(p.problems[0].message.contains("10000000 allowed"), "{p:?}");
 }
 
+/// Issue 16 §5: a case with three structural errors (an unknown field, a missing section, a
+/// wrong type) is answered 422 with all three in the problem+json list.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn several_structural_errors_are_listed_together_in_the_422() {
+    let data = tempfile::tempdir().unwrap();
+    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 3.0);
+    let body = r#"{"domain": {"lx": 1.0, "colour": "red"}, "flow": {"re": "low"},
+        "fluid": {"model": "newtonian"}}"#;
+    let response = up
+        .req(reqwest::Method::POST, "/v1/runs")
+        .header("content-type", "application/json")
+        .body(body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 422);
+    let p: ProblemDetails = response.json().await.unwrap();
+    let mut pointers: Vec<_> = p.problems.iter().map(|x| x.pointer.as_str()).collect();
+    pointers.sort_unstable();
+    assert_eq!(pointers, ["", "/domain/colour", "/flow/re"], "{p:?}");
+    assert!(
+        p.problems
+            .iter()
+            .any(|x| x.message.contains("missing field `run`")),
+        "{p:?}"
+    );
+}
+
 /// Issue 19: a run name with control characters (a terminal escape sequence, a bell, a C1
 /// CSI) reaches `shearflow runs` escaped, never raw.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
