@@ -65,11 +65,11 @@ enum Command {
         #[arg(long, default_value_t = shearflow_runner::DEFAULT_KEEP, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
         keep_checkpoints: usize,
     },
-    /// Check a case: print every problem, or the plan of the run.
+    /// Check a case: print every problem, or the plan of the run (exit status 2 when refused).
     Validate {
         /// The case file.
         case: PathBuf,
-        /// Print the plan as JSON.
+        /// Print JSON on stdout: the plan, or `{"problems": [{"pointer", "message"}, ...]}`.
         #[arg(long)]
         json: bool,
     },
@@ -198,7 +198,12 @@ fn validate(path: &Path, json: bool) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Err(problems) => {
-            print_problems(path, &problems);
+            if json {
+                let refused = serde_json::json!({ "problems": problems });
+                println!("{}", serde_json::to_string_pretty(&refused)?);
+            } else {
+                print_problems(path, &problems);
+            }
             Ok(ExitCode::from(2))
         }
     }

@@ -500,3 +500,42 @@ fn validate_lists_every_structural_error_together() {
     );
     assert!(text.contains("(document): missing field `run`"), "{text}");
 }
+
+/// Issue 16 §5: `shearflow validate --json` prints the problems as JSON on stdout (exit status
+/// 2), or the plan (exit status 0).
+#[test]
+fn validate_json_prints_the_problems_or_the_plan_on_stdout() {
+    let dir = tempfile::tempdir().unwrap();
+    let validate = |text: &str| {
+        let case = write_case(dir.path(), text);
+        Command::new(BIN)
+            .args(["validate", "--json", case.to_str().unwrap()])
+            .output()
+            .unwrap()
+    };
+    let out = validate(THREE_STRUCTURAL_ERRORS);
+    assert_eq!(out.status.code(), Some(2));
+    let refused: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let pointers: Vec<&str> = refused["problems"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["pointer"].as_str().unwrap())
+        .collect();
+    assert_eq!(pointers.len(), 3, "{refused}");
+    for pointer in ["", "/domain/colour", "/flow/re"] {
+        assert!(pointers.contains(&pointer), "{pointer}: {refused}");
+    }
+    assert!(refused["problems"][0]["message"].is_string(), "{refused}");
+
+    let out = validate(&CASE_3D.replace("re = 0.5", "re = -1"));
+    assert_eq!(out.status.code(), Some(2));
+    let refused: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(refused["problems"][0]["pointer"], "/flow/re", "{refused}");
+
+    let out = validate(CASE_3D);
+    assert!(out.status.success());
+    let plan: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(plan["total_steps"].as_u64().unwrap() > 0, "{plan}");
+    assert_eq!(plan["case"]["name"], "determinism", "{plan}");
+}
