@@ -1,4 +1,5 @@
-//! `shearflow submit`, `watch`, `cancel`, `runs`: the lab's client of the service.
+//! `shearflow submit`, `watch`, `cancel`, `resume`, `runs`, `fetch`: the lab's client of the
+//! service.
 
 use std::borrow::Cow;
 use std::fmt::Write as _;
@@ -12,7 +13,8 @@ use futures_util::StreamExt;
 use indicatif::{ProgressBar, ProgressStyle};
 use shearflow_api::Case;
 use shearflow_protocol::{
-    CheckpointEvent, LogEvent, ProblemDetails, RunEvent, RunList, RunState, RunView, SseParser,
+    ArtifactList, ArtifactView, CheckpointEvent, LogEvent, ProblemDetails, RunEvent, RunList,
+    RunState, RunView, SseParser,
 };
 
 #[derive(Args, Debug)]
@@ -58,6 +60,28 @@ pub(crate) struct WatchArgs {
 pub(crate) struct CancelArgs {
     /// The run id.
     run: i64,
+    #[command(flatten)]
+    server: ServerArgs,
+}
+
+#[derive(Args, Debug)]
+pub(crate) struct ResumeArgs {
+    /// The run id (cancelled or failed, with a checkpoint).
+    run: i64,
+    #[command(flatten)]
+    server: ServerArgs,
+}
+
+#[derive(Args, Debug)]
+pub(crate) struct FetchArgs {
+    /// The run id.
+    run: i64,
+    /// Artifacts to download (`series.csv`, `provenance.json`, a checkpoint's name); all
+    /// when none is named.
+    names: Vec<String>,
+    /// Directory to write them into (created if missing); default `./run-<id>/`.
+    #[arg(long)]
+    dir: Option<PathBuf>,
     #[command(flatten)]
     server: ServerArgs,
 }
@@ -420,6 +444,131 @@ pub(crate) fn cancel(args: &CancelArgs) -> Result<ExitCode> {
             ""
         };
         println!("run {} {}{note}", run.id, run.state.as_str());
+        Ok(ExitCode::SUCCESS)
+    })
+}
+
+pub(crate) fn resume(args: &ResumeArgs) -> Result<ExitCode> {
+    runtime()?.block_on(async {
+        let client = Client::new(&args.server)?;
+        let response = client
+            .send(client.req(
+                reqwest::Method::POST,
+                &format!("/v1/runs/{}/resume", args.run),
+            ))
+            .await?;
+        if !response.status().is_success() {
+            return refused(response).await;
+        }
+        let run: RunView = response.json().await.context("reading the answer")?;
+        println!("run {} {}", run.id, run.state.as_str());
+        Ok(ExitCode::SUCCESS)
+    })
+}
+
+/// Whether a name from the server can be a file name in the download directory: one plain
+/// component, no control characters (never trust a path from the other side).
+fn safe_file_name(name: &str) -> bool {
+    !name.is_empty()
+        && name != "."
+        && name != ".."
+        && !name.contains(['/', '\\'])
+        && !name.chars().any(char::is_control)
+}
+
+pub(crate) fn fetch(args: &FetchArgs) -> Result<ExitCode> {
+    let dir = args
+        .dir
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("run-{}", args.run)));
+    runtime()?.block_on(async {
+        let client = Client::new(&args.server)?;
+        let response = client
+            .send(client.req(
+                reqwest::Method::GET,
+                &format!("/v1/runs/{}/artifacts", args.run),
+            ))
+            .await?;
+        if !response.status().is_success() {
+            return refused(response).await;
+        }
+        let list: ArtifactList = response.json().await.context("reading the artifact list")?;
+        let wanted: Vec<&ArtifactView> = if args.names.is_empty() {
+            list.artifacts.iter().collect()
+        } else {
+            let missing: Vec<&str> = args
+                .names
+                .iter()
+                .filter(|n| !list.artifacts.iter().any(|a| &a.name == *n))
+                .map(String::as_str)
+                .collect();
+            if !missing.is_empty() {
+                let have: Vec<String> = list
+                    .artifacts
+                    .iter()
+                    .map(|a| printable(&a.name).into_owned())
+                    .collect();
+                eprintln!(
+                    "run {} has no artifact named {}; it has: {}",
+                    args.run,
+                    missing
+                        .iter()
+                        .map(|n| printable(n))
+                        .collect::<Vec<_>>()
+                        .join(", "),
+                    if have.is_empty() {
+                        "none".to_string()
+                    } else {
+                        have.join(", ")
+                    }
+                );
+                return Ok(ExitCode::from(2));
+            }
+            list.artifacts
+                .iter()
+                .filter(|a| args.names.contains(&a.name))
+                .collect()
+        };
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        for artifact in wanted {
+            if !safe_file_name(&artifact.name) {
+                bail!(
+                    "the server named an artifact {:?}, which is not a file name",
+                    printable(&artifact.name)
+                );
+            }
+            let response = client
+                .send(client.req(reqwest::Method::GET, &artifact.href))
+                .await?;
+            if !response.status().is_success() {
+                return refused(response).await;
+            }
+            let bytes = response
+                .bytes()
+                .await
+                .with_context(|| format!("downloading {}", artifact.name))?;
+            let hash = format!("blake3:{}", blake3::hash(&bytes).to_hex());
+            if hash != artifact.blake3 {
+                bail!(
+                    "{}: the download hashes to {hash}, the server listed {}",
+                    artifact.name,
+                    printable(&artifact.blake3)
+                );
+            }
+            let path = dir.join(&artifact.name);
+            let partial = dir.join(format!(".{}.part", artifact.name));
+            std::fs::write(&partial, &bytes)
+                .with_context(|| format!("writing {}", partial.display()))?;
+            std::fs::rename(&partial, &path)
+                .with_context(|| format!("writing {}", path.display()))?;
+            eprintln!(
+                "{} ({} bytes, {})",
+                path.display(),
+                bytes.len(),
+                artifact.blake3
+            );
+            println!("{}", path.display());
+        }
         Ok(ExitCode::SUCCESS)
     })
 }

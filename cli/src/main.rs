@@ -85,8 +85,12 @@ enum Command {
     Watch(client::WatchArgs),
     /// Cancel a run (queued: at once; running: within one heartbeat).
     Cancel(client::CancelArgs),
+    /// Queue a cancelled or failed run again, from its newest checkpoint.
+    Resume(client::ResumeArgs),
     /// List runs, newest first.
     Runs(client::RunsArgs),
+    /// Download a run's artifacts (all, or those named) into a directory, checking each hash.
+    Fetch(client::FetchArgs),
     /// Manage the server's bearer tokens.
     Token(service::TokenArgs),
 }
@@ -134,7 +138,9 @@ fn main() -> ExitCode {
         Command::Submit(args) => client::submit(&args),
         Command::Watch(args) => client::watch(&args),
         Command::Cancel(args) => client::cancel(&args),
+        Command::Resume(args) => client::resume(&args),
         Command::Runs(args) => client::runs(&args),
+        Command::Fetch(args) => client::fetch(&args),
         Command::Token(args) => service::token(&args),
     };
     match result {
@@ -217,6 +223,7 @@ struct RunFlags {
     checkpoints: bool,
     keep: usize,
 }
+
 
 fn run(path: &Path, out: &Path, flags: RunFlags) -> Result<ExitCode> {
     let plan = match load(path)? {

@@ -539,3 +539,4 @@ fn validate_json_prints_the_problems_or_the_plan_on_stdout() {
     assert!(plan["total_steps"].as_u64().unwrap() > 0, "{plan}");
     assert_eq!(plan["case"]["name"], "determinism", "{plan}");
 }
+

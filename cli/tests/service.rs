@@ -93,8 +93,15 @@ fn create_token(data: &Path, name: &str, role: &str) -> String {
 impl Up {
     /// Runs `shearflow ARGS --server URL` (with the token, where there is one) as a client.
     fn cli(&self, args: &[&str]) -> std::process::Output {
+        self.cli_in(Path::new("."), args)
+    }
+
+    /// [`Up::cli`] in the working directory `dir`.
+    fn cli_in(&self, dir: &Path, args: &[&str]) -> std::process::Output {
         let mut cmd = Command::new(BIN);
-        cmd.args(args).args(["--server", &self.url]);
+        cmd.current_dir(dir)
+            .args(args)
+            .args(["--server", &self.url]);
         match &self.token {
             Some(t) => cmd.env("SHEARFLOW_TOKEN", t),
             None => cmd.env_remove("SHEARFLOW_TOKEN"),
@@ -833,6 +840,106 @@ async fn several_structural_errors_are_listed_together_in_the_422() {
             .iter()
             .any(|x| x.message.contains("missing field `run`")),
         "{p:?}"
+    );
+}
+
+/// Issue 16 §5: `shearflow resume RUN` queues a cancelled run again (and is refused, 409, a
+/// second time); `shearflow fetch RUN [NAME...]` downloads every artifact, or those named,
+/// each checked against its hash, into `--dir` or `./run-<id>/`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn resume_and_fetch_through_the_cli() {
+    let data = tempfile::tempdir().unwrap();
+    let up = spawn_up(data.path(), 1, "127.0.0.1:0", 3.0);
+    // 16 cells, about 4000 steps: a few seconds, a checkpoint every time unit.
+    let body = case("fetched", 40.0, 0.05)
+        .replace("\"cells\":8", "\"cells\":16")
+        .replace(
+            "\"sample_every\"",
+            "\"checkpoint_every\":1.0,\"sample_every\"",
+        );
+    let id = up.submit(&body).await.id;
+    let ids = id.to_string();
+    up.wait_for(id, "past a checkpoint", |v| {
+        v.progress.is_some_and(|p| p.t >= 2.0)
+    })
+    .await;
+    assert!(up.cli(&["cancel", &ids]).status.success());
+    let cancelled = up
+        .wait_for(id, "cancelled", |v| v.state.is_terminal())
+        .await;
+    assert_eq!(cancelled.state, RunState::Cancelled, "{cancelled:?}");
+
+    let out = up.cli(&["resume", &ids]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let said = String::from_utf8(out.stdout).unwrap();
+    assert!(said.starts_with(&format!("run {id} ")), "{said}");
+    let again = up.cli(&["resume", &ids]);
+    assert_eq!(again.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&again.stderr).contains("409"),
+        "{again:?}"
+    );
+    let done = up
+        .wait_for(id, "finished", |v| v.state.is_terminal() && v.attempt == 2)
+        .await;
+    assert_eq!(done.state, RunState::Succeeded, "{done:?}");
+
+    let list: ArtifactList = up
+        .req(reqwest::Method::GET, &format!("/v1/runs/{id}/artifacts"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let names: Vec<&str> = list.artifacts.iter().map(|a| a.name.as_str()).collect();
+    assert!(names.contains(&"series.csv") && names.iter().any(|n| n.ends_with(".sfck")));
+    let work = tempfile::tempdir().unwrap();
+    let out = up.cli_in(work.path(), &["fetch", &ids]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let dir = work.path().join(format!("run-{id}"));
+    let mut fetched: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    fetched.sort();
+    let mut expected: Vec<String> = names.iter().map(|n| n.to_string()).collect();
+    expected.sort();
+    assert_eq!(fetched, expected, "every artifact, nothing else");
+    for a in &list.artifacts {
+        assert_eq!(
+            blake3_of(&std::fs::read(dir.join(&a.name)).unwrap()),
+            a.blake3
+        );
+    }
+
+    let some = work.path().join("some");
+    let out = up.cli(&["fetch", &ids, "series.csv", "--dir", some.to_str().unwrap()]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let only: Vec<_> = std::fs::read_dir(&some).unwrap().collect();
+    assert_eq!(only.len(), 1);
+    assert_eq!(
+        std::fs::read(some.join("series.csv")).unwrap(),
+        std::fs::read(dir.join("series.csv")).unwrap()
+    );
+    let out = up.cli(&["fetch", &ids, "nosuch.csv", "--dir", some.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2));
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        said.contains("no artifact named nosuch.csv") && said.contains("series.csv"),
+        "{said}"
     );
 }
 
