@@ -14,8 +14,8 @@ use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use shearflow_api::{Case, CaseError, Problem};
 use shearflow_runner::{
-    CHECKPOINT_DIR, CheckpointInfo, CheckpointPolicy, Outcome, Resources, RunOptions, RunPlan,
-    newest_valid_checkpoint,
+    CHECKPOINT_DIR, CheckpointError, CheckpointInfo, CheckpointPolicy, Outcome, Resources,
+    RunOptions, RunPlan, list_checkpoints, newest_valid_checkpoint, verify_checkpoint,
 };
 
 #[derive(Parser, Debug)]
@@ -64,6 +64,9 @@ enum Command {
         /// Checkpoints kept (the newest).
         #[arg(long, default_value_t = shearflow_runner::DEFAULT_KEEP, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
         keep_checkpoints: usize,
+        /// Write into DIR even when it holds the outputs of another case.
+        #[arg(long)]
+        force: bool,
     },
     /// Check a case: print every problem, or the plan of the run (exit status 2 when refused).
     Validate {
@@ -121,6 +124,7 @@ fn main() -> ExitCode {
             resume,
             no_checkpoints,
             keep_checkpoints,
+            force,
         } => run(
             &case,
             &out,
@@ -129,6 +133,7 @@ fn main() -> ExitCode {
                 resume,
                 checkpoints: !no_checkpoints,
                 keep: keep_checkpoints,
+                force,
             },
         ),
         Command::Validate { case, json } => validate(&case, json),
@@ -222,8 +227,38 @@ struct RunFlags {
     resume: bool,
     checkpoints: bool,
     keep: usize,
+    force: bool,
 }
 
+/// Why `out` holds the outputs of a case other than `plan`'s, if it does: its
+/// `provenance.json` names another case hash, one of its checkpoints is of another case, or it
+/// has a `series.csv` and nothing that says whose it is.
+fn other_case_in(out: &Path, plan: &RunPlan) -> Option<String> {
+    let provenance = out.join("provenance.json");
+    if let Ok(text) = std::fs::read_to_string(&provenance) {
+        let hash = serde_json::from_str::<serde_json::Value>(&text)
+            .ok()
+            .and_then(|v| v["case_hash"].as_str().map(str::to_owned));
+        return match hash {
+            Some(hash) if hash == plan.case_hash => None,
+            Some(hash) => Some(format!("{} is of case {hash}", provenance.display())),
+            None => Some(format!("{} names no case", provenance.display())),
+        };
+    }
+    let checkpoints = list_checkpoints(&out.join(CHECKPOINT_DIR)).unwrap_or_default();
+    for (_, path) in &checkpoints {
+        if let Err(CheckpointError::CaseMismatch { found, .. }) = verify_checkpoint(path, plan) {
+            return Some(format!("{} is of case {found}", path.display()));
+        }
+    }
+    let series = out.join("series.csv");
+    (checkpoints.is_empty() && series.exists()).then(|| {
+        format!(
+            "{} is there with no provenance.json or checkpoint to say whose it is",
+            series.display()
+        )
+    })
+}
 
 fn run(path: &Path, out: &Path, flags: RunFlags) -> Result<ExitCode> {
     let plan = match load(path)? {
@@ -233,6 +268,16 @@ fn run(path: &Path, out: &Path, flags: RunFlags) -> Result<ExitCode> {
             return Ok(ExitCode::from(2));
         }
     };
+    if !flags.force
+        && let Some(why) = other_case_in(out, &plan)
+    {
+        eprintln!(
+            "error: {} holds the outputs of another case ({why}; this case is {}): use another --out, or --force to write over them",
+            out.display(),
+            plan.case_hash
+        );
+        return Ok(ExitCode::from(2));
+    }
     eprint!("{}", plan.describe());
     eprintln!("  threads: {}", rayon::current_num_threads());
     let checkpoint = flags.checkpoints.then(|| CheckpointPolicy {

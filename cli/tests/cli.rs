@@ -540,3 +540,67 @@ fn validate_json_prints_the_problems_or_the_plan_on_stdout() {
     assert_eq!(plan["case"]["name"], "determinism", "{plan}");
 }
 
+/// Issue 16 §5: `shearflow run` refuses an `--out` that holds another case's outputs (exit
+/// status 2, nothing written), unless `--force`; the same case may run there again.
+#[test]
+fn run_refuses_an_out_of_another_case_unless_forced() {
+    let dir = tempfile::tempdir().unwrap();
+    let short = CASE_3D.replace("t_end = 0.5", "t_end = 0.05");
+    let a = write_case(dir.path(), &short);
+    let b = dir.path().join("other.toml");
+    std::fs::write(
+        &b,
+        short.replace("name = \"determinism\"", "name = \"other\""),
+    )
+    .unwrap();
+    let out = dir.path().join("out");
+    let run = |case: &Path, force: bool| {
+        let mut args = vec![
+            "run",
+            case.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ];
+        if force {
+            args.push("--force");
+        }
+        Command::new(BIN).args(&args).output().unwrap()
+    };
+    assert!(run(&a, false).status.success());
+    let series = std::fs::read(out.join("series.csv")).unwrap();
+    let provenance = std::fs::read(out.join("provenance.json")).unwrap();
+
+    let refused = run(&b, false);
+    assert_eq!(refused.status.code(), Some(2));
+    let text = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        text.contains("holds the outputs of another case") && text.contains("--force"),
+        "{text}"
+    );
+    assert_eq!(std::fs::read(out.join("series.csv")).unwrap(), series);
+    assert_eq!(
+        std::fs::read(out.join("provenance.json")).unwrap(),
+        provenance
+    );
+
+    assert!(
+        run(&a, false).status.success(),
+        "the same case runs there again"
+    );
+    assert!(run(&b, true).status.success(), "--force writes over them");
+    assert_ne!(
+        std::fs::read(out.join("provenance.json")).unwrap(),
+        provenance
+    );
+    assert_eq!(run(&a, false).status.code(), Some(2), "now it holds b's");
+
+    // Outputs with nothing that says whose they are: refused too.
+    std::fs::remove_file(out.join("provenance.json")).unwrap();
+    assert!(
+        !out.join("checkpoints").exists(),
+        "t_end is before the first checkpoint"
+    );
+    let text = String::from_utf8_lossy(&run(&a, false).stderr).into_owned();
+    assert!(text.contains("no provenance.json or checkpoint"), "{text}");
+}
