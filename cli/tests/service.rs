@@ -91,6 +91,34 @@ fn create_token(data: &Path, name: &str, role: &str) -> String {
 }
 
 impl Up {
+    /// The artifacts of run `id`.
+    async fn artifacts(&self, id: i64) -> ArtifactList {
+        self.req(reqwest::Method::GET, &format!("/v1/runs/{id}/artifacts"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap()
+    }
+
+    /// Submits a case that must be refused: asserts the 422 problem+json answer, returns it.
+    async fn refused(&self, body: &str) -> ProblemDetails {
+        let response = self
+            .req(reqwest::Method::POST, "/v1/runs")
+            .header("content-type", "application/json")
+            .body(body.to_string())
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(response.status(), 422);
+        assert_eq!(
+            response.headers()["content-type"],
+            "application/problem+json"
+        );
+        response.json().await.unwrap()
+    }
+
     /// Runs `shearflow ARGS --server URL` (with the token, where there is one) as a client.
     fn cli(&self, args: &[&str]) -> std::process::Output {
         self.cli_in(Path::new("."), args)
@@ -272,17 +300,7 @@ async fn submit_run_stream_and_download_artifacts() {
         other => panic!("the last event is {other:?}"),
     }
 
-    let list: ArtifactList = up
-        .req(
-            reqwest::Method::GET,
-            &format!("/v1/runs/{}/artifacts", run.id),
-        )
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let list = up.artifacts(run.id).await;
     let names: Vec<_> = list.artifacts.iter().map(|a| a.name.as_str()).collect();
     assert_eq!(names, ["provenance.json", "series.csv"]);
     for artifact in &list.artifacts {
@@ -429,17 +447,7 @@ async fn cancel_a_queued_and_a_running_run() {
     let t = done.progress.unwrap().t;
     assert!(t < 5000.0);
     // What was written up to the stop is kept.
-    let list: ArtifactList = up
-        .req(
-            reqwest::Method::GET,
-            &format!("/v1/runs/{}/artifacts", long.id),
-        )
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let list = up.artifacts(long.id).await;
     let outputs: Vec<_> = list
         .artifacts
         .iter()
@@ -626,14 +634,7 @@ async fn a_stale_lease_token_gets_409_and_changes_nothing() {
     )
     .await;
     assert_eq!(response.status(), 200);
-    let artifacts: ArtifactList = up
-        .req(reqwest::Method::GET, &format!("/v1/runs/{id}/artifacts"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let artifacts = up.artifacts(id).await;
     assert!(artifacts.artifacts.is_empty());
 }
 
@@ -776,40 +777,23 @@ async fn bad_input_gets_problem_json_and_stores_nothing() {
 async fn cost_limits_are_refused_with_422_naming_each_field() {
     let data = tempfile::tempdir().unwrap();
     let up = spawn_up(data.path(), 0, "127.0.0.1:0", 3.0);
-    let post = |body: String| {
-        let up = &up;
-        async move {
-            let response = up
-                .req(reqwest::Method::POST, "/v1/runs")
-                .header("content-type", "application/json")
-                .body(body)
-                .send()
-                .await
-                .unwrap();
-            assert_eq!(response.status(), 422);
-            assert_eq!(
-                response.headers()["content-type"],
-                "application/problem+json"
-            );
-            response.json::<ProblemDetails>().await.unwrap()
-        }
-    };
-    let p = post(
-        case("costly", 1.0, 1e-7)
-            .replace("\"cells\":8", "\"cells\":8,\"dt\":1e-300")
-            .replace(
-                "\"sample_every\"",
-                "\"checkpoint_every\":1e-12,\"sample_every\"",
-            ),
-    )
-    .await;
+    let p = up
+        .refused(
+            &case("costly", 1.0, 1e-7)
+                .replace("\"cells\":8", "\"cells\":8,\"dt\":1e-300")
+                .replace(
+                    "\"sample_every\"",
+                    "\"checkpoint_every\":1e-12,\"sample_every\"",
+                ),
+        )
+        .await;
     let pointers: Vec<_> = p.problems.iter().map(|x| x.pointer.as_str()).collect();
     assert_eq!(
         pointers,
         ["/numerics/dt", "/run/sample_every", "/run/checkpoint_every"],
         "{p:?}"
     );
-    let p = post(case("long", 1e6, 100.0)).await;
+    let p = up.refused(&case("long", 1e6, 100.0)).await;
     assert_eq!(p.problems.len(), 1, "{p:?}");
     assert_eq!(p.problems[0].pointer, "/run/t_end", "{p:?}");
     assert!(p.problems[0].message.contains("10000000 allowed"), "{p:?}");
@@ -823,15 +807,7 @@ async fn several_structural_errors_are_listed_together_in_the_422() {
     let up = spawn_up(data.path(), 0, "127.0.0.1:0", 3.0);
     let body = r#"{"domain": {"lx": 1.0, "colour": "red"}, "flow": {"re": "low"},
         "fluid": {"model": "newtonian"}}"#;
-    let response = up
-        .req(reqwest::Method::POST, "/v1/runs")
-        .header("content-type", "application/json")
-        .body(body)
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(response.status(), 422);
-    let p: ProblemDetails = response.json().await.unwrap();
+    let p = up.refused(body).await;
     let mut pointers: Vec<_> = p.problems.iter().map(|x| x.pointer.as_str()).collect();
     pointers.sort_unstable();
     assert_eq!(pointers, ["", "/domain/colour", "/flow/re"], "{p:?}");
@@ -888,14 +864,7 @@ async fn resume_and_fetch_through_the_cli() {
         .await;
     assert_eq!(done.state, RunState::Succeeded, "{done:?}");
 
-    let list: ArtifactList = up
-        .req(reqwest::Method::GET, &format!("/v1/runs/{id}/artifacts"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let list = up.artifacts(id).await;
     let names: Vec<&str> = list.artifacts.iter().map(|a| a.name.as_str()).collect();
     assert!(names.contains(&"series.csv") && names.iter().any(|n| n.ends_with(".sfck")));
     let work = tempfile::tempdir().unwrap();
