@@ -104,13 +104,7 @@ impl Up {
 
     /// Submits a case that must be refused: asserts the 422 problem+json answer, returns it.
     async fn refused(&self, body: &str) -> ProblemDetails {
-        let response = self
-            .req(reqwest::Method::POST, "/v1/runs")
-            .header("content-type", "application/json")
-            .body(body.to_string())
-            .send()
-            .await
-            .unwrap();
+        let response = self.post_case(body).await;
         assert_eq!(response.status(), 422);
         assert_eq!(
             response.headers()["content-type"],
@@ -145,14 +139,18 @@ impl Up {
         }
     }
 
-    async fn submit(&self, body: &str) -> RunView {
-        let response = self
-            .req(reqwest::Method::POST, "/v1/runs")
+    /// Posts a case (JSON) to `/v1/runs`.
+    async fn post_case(&self, body: &str) -> reqwest::Response {
+        self.req(reqwest::Method::POST, "/v1/runs")
             .header("content-type", "application/json")
             .body(body.to_string())
             .send()
             .await
-            .unwrap();
+            .unwrap()
+    }
+
+    async fn submit(&self, body: &str) -> RunView {
+        let response = self.post_case(body).await;
         assert_eq!(response.status(), 202, "{}", response.text().await.unwrap());
         let location = response.headers()["location"].to_str().unwrap().to_string();
         let run: RunView = response.json().await.unwrap();
