@@ -168,6 +168,23 @@ pub enum CheckpointError {
         /// Case hash of the plan.
         expected: String,
     },
+    /// Written by a run of the same case at another time step: an `"auto"` step that a later
+    /// build chooses differently. Resuming it would go on at another Δt, silently.
+    #[error(
+        "{path} holds step {step} at t = {t}, but this plan's step {dt} puts step {step} at t = {planned}: it was written with another time step"
+    )]
+    StepMismatch {
+        /// File.
+        path: PathBuf,
+        /// Step in the file.
+        step: u64,
+        /// Simulated time in the file.
+        t: f64,
+        /// This plan's time step.
+        dt: f64,
+        /// `step · dt` of this plan.
+        planned: f64,
+    },
     /// The bytes pass the checksum but do not decode to a state of this plan.
     #[error("{path}: {reason}")]
     Malformed {
@@ -453,6 +470,17 @@ fn read_verified(
             path: path.to_path_buf(),
             found: case_hash,
             expected: plan.case_hash.clone(),
+        });
+    }
+    // The header's time is `step · dt` of the run that wrote it (`Model::time`), bit for bit.
+    let planned = step as f64 * plan.model.dt;
+    if t.to_bits() != planned.to_bits() {
+        return Err(CheckpointError::StepMismatch {
+            path: path.to_path_buf(),
+            step,
+            t,
+            dt: plan.model.dt,
+            planned,
         });
     }
     let header = CheckpointHeader {

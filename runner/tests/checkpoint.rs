@@ -438,3 +438,46 @@ fn each_transfer_kernel_is_its_own_case_and_resumes_bit_for_bit() {
     run_to(&roma3, dir.path(), policy(3, 3), Some(ckpt), None).unwrap();
     assert!(outputs(dir.path()) == expected, "roma3 resumed from step 7");
 }
+
+/// A checkpoint of the same case written at another time step (an `"auto"` step that a later
+/// build chooses differently: the case hash is the same) is refused, not resumed at the new
+/// step: its header time is not `step · dt` of this plan.
+#[test]
+fn a_checkpoint_of_another_time_step_is_refused() {
+    let plan = plan_of(false, 1.0);
+    let dir = tempfile::tempdir().unwrap();
+    let ckpts = dir.path().join(CHECKPOINT_DIR);
+    run_to(&plan, dir.path(), policy(3, 3), None, Some(4)).unwrap();
+    let ckpt = checkpoint_path(&ckpts, 3);
+    let mut other = plan.clone();
+    other.model.dt *= 1.0 + 1e-9;
+    assert_eq!(other.case_hash, plan.case_hash);
+    match verify_checkpoint(&ckpt, &other) {
+        Err(CheckpointError::StepMismatch { step, t, dt, .. }) => {
+            assert_eq!(step, 3);
+            assert_eq!(t.to_bits(), (3.0 * plan.model.dt).to_bits());
+            assert_eq!(dt.to_bits(), other.model.dt.to_bits());
+        }
+        r => panic!("{r:?}"),
+    }
+    let (found, skipped) = newest_valid_checkpoint(&ckpts, &other);
+    assert_eq!(found, None);
+    assert!(
+        !skipped.is_empty()
+            && skipped
+                .iter()
+                .all(|s| s.reason.contains("another time step")),
+        "{skipped:?}"
+    );
+    let out = tempfile::tempdir().unwrap();
+    let err = run_to(&other, out.path(), None, Some(ckpt), None).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            RunError::Checkpoint(CheckpointError::StepMismatch { .. })
+        ),
+        "{err}"
+    );
+    // the plan that wrote it still resumes from it
+    assert!(verify_checkpoint(&checkpoint_path(&ckpts, 3), &plan).is_ok());
+}
