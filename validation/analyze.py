@@ -242,13 +242,13 @@ def last_third_period(t, az):
     return (ups[-1] - ups[0]) / (len(ups) - 1) * 2 if len(ups) >= 2 else float("nan")
 
 
-SUMMARY_KEYS = ["set", "cells", "de", "transport", "outcome", "t", "steps", "dt", "binding", "threads", "wall",
+SUMMARY_KEYS = ["set", "cells", "de", "kernel", "spacing", "transport", "outcome", "t", "steps", "dt", "binding", "threads", "wall",
                 "regime", "orbits", "swings", "rate", "rate_sigma", "efold", "efold_sigma",
                 "range_pz", "range_py", "mean_window", "mean_pz", "mean_px", "mean_py", "period",
                 # the ratio-of-thirds classifier's (until 2026-12), kept for the lost-series rows
                 "mode", "amp_pz", "trend", "decay",
                 "y_end", "y_max", "px_end", "py_end", "pz_end", "resumed_t", "series"]
-FLOAT_KEYS = ("t", "dt", "wall", "orbits", "rate", "rate_sigma", "efold", "efold_sigma", "range_pz", "range_py",
+FLOAT_KEYS = ("spacing", "t", "dt", "wall", "orbits", "rate", "rate_sigma", "efold", "efold_sigma", "range_pz", "range_py",
               "mean_pz", "mean_px", "mean_py", "period", "amp_pz", "trend", "decay",
               "y_end", "y_max", "px_end", "py_end", "pz_end", "resumed_t")
 
@@ -266,6 +266,8 @@ def lost_rows(archived):
                 continue
             d = {k: row.get(k, "") for k in SUMMARY_KEYS}
             d["cells"], d["de"], d["series"] = int(d["cells"]), float(d["de"]), "lost"
+            d["kernel"] = d.get("kernel") or "trilinear"
+            d["spacing"] = float(d.get("spacing") or 1.0)
             if run_name(d) in archived:
                 continue
             for k in FLOAT_KEYS:
@@ -298,6 +300,8 @@ def main():
             continue
         m = json.loads(js.read_text())
         m.setdefault("transport", transport(m.get("commit", "")))
+        m.setdefault("kernel", "trilinear")
+        m.setdefault("spacing", 1.0)
         rows = load(js.with_suffix(".csv"))
         m["rows"] = rows
         m["series"] = "archived"
@@ -314,10 +318,10 @@ def main():
         data.append(m)
     archived = {run_name(d) for d in data}
     lost = lost_rows(archived)
-    everything = sorted(data + lost, key=lambda d: (d["set"], d["cells"], d["de"]))
+    everything = sorted(data + lost, key=lambda d: (d["set"], d["cells"], d["de"], d["kernel"], d["spacing"]))
 
     # ---- Fig. 3: p_z(t) per De, one figure per grid (archived series only)
-    fig3 = [d for d in data if d["set"] == "fig3"]
+    fig3 = [d for d in data if d["set"] == "fig3" and default_numerics(d)]
     for cells in sorted({d["cells"] for d in fig3}):
         fig, ax = plt.subplots(figsize=(8, 3.4))
         for d in sorted((d for d in fig3 if d["cells"] == cells), key=lambda d: d["de"]):
@@ -332,7 +336,7 @@ def main():
         plt.close(fig)
 
     # ---- time-averaged |p_z| against De: from the summary, so every run of every grid
-    f3all = [d for d in everything if d["set"] == "fig3"]
+    f3all = [d for d in everything if d["set"] == "fig3" and default_numerics(d)]
     grids = sorted({d["cells"] for d in f3all})
     if f3all:
         fig, ax = plt.subplots(figsize=(6, 4))
@@ -353,7 +357,7 @@ def main():
         plt.close(fig)
 
     # ---- p0 independence, one figure per grid
-    p0 = [d for d in data if d["set"] == "fig3-p0"]
+    p0 = [d for d in data if d["set"] == "fig3-p0" and default_numerics(d)]
     for cells in sorted({d["cells"] for d in p0}):
         fig, ax = plt.subplots(figsize=(8, 3.5))
         for d in sorted((d for d in p0 if d["cells"] == cells), key=lambda d: d["de"]):
@@ -372,7 +376,7 @@ def main():
         plt.close(fig)
 
     # ---- Figs. 4-5, one pair per grid
-    f45 = [d for d in data if d["set"] == "fig45"]
+    f45 = [d for d in data if d["set"] == "fig45" and default_numerics(d)]
     for cells in sorted({d["cells"] for d in f45}):
         ds = sorted((d for d in f45 if d["cells"] == cells), key=lambda d: d["de"])
         fig, ax = plt.subplots(figsize=(7, 3.5))
@@ -398,6 +402,22 @@ def main():
         fig.savefig(OUT / f"fig5-p-vs-t-{cells}.png", dpi=110)
         plt.close(fig)
 
+    # ---- the same case with other transfer kernels and node spacings (issue 13 §3)
+    variants = [d for d in data if d["set"] == "fig3" and not default_numerics(d)]
+    for cells, de in sorted({(d["cells"], d["de"]) for d in variants}):
+        fig, ax = plt.subplots(figsize=(8, 3.4))
+        for d in sorted((d for d in data if d["set"] == "fig3" and (d["cells"], d["de"]) == (cells, de)),
+                        key=lambda d: (d["kernel"], d["spacing"])):
+            ax.plot([r["t"] for r in d["rows"]], [abs(r["pz"]) for r in d["rows"]], lw=0.8,
+                    label=f"{d['kernel']}, node spacing {d['spacing']:g} h")
+        ax.set_xlabel("t (1/shear rate)")
+        ax.set_ylabel("|p_z|")
+        ax.set_title(f"Fig. 3 case at De = {de:g}, {cells} cells: transfer kernel and node spacing")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(OUT / f"fig3-numerics-{cells}-de{de:g}.png", dpi=110)
+        plt.close(fig)
+
     # ---- tables (every run: archived and lost-series rows)
     with open(OUT / "summary.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -408,13 +428,13 @@ def main():
     print(f"machines of the archived runs: {', '.join(sorted(cpu))}\n")
     f3 = [d for d in everything if d["set"].startswith("fig3")]
     if f3:
-        print(f"| set | cells | De | transport | regime (last {TERMINAL_WINDOW:g}) | orbits in window (swings) | swing decay rate k ± σ "
+        print(f"| set | cells | De | kernel, node spacing | transport | regime (last {TERMINAL_WINDOW:g}) | orbits in window (swings) | swing decay rate k ± σ "
               "(10⁻³ per time unit) | e-folding time τ ± σ | \\|p_z\\| range | \\|p_y\\| range | mean \\|p_z\\| | mean \\|p_x\\| | "
               "mean \\|p_y\\| | period | dt (binding) | steps | wall s (threads) |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for d in f3:
             third = " (last third)" if d["mean_window"] == "last third" else ""
-            print(f"| {d['set']} | {d['cells']} | {d['de']:g} | {d['transport']} | {regime_cell(d)} | {orbits_cell(d)} | {rate_cell(d)} | "
+            print(f"| {d['set']} | {d['cells']} | {d['de']:g} | {d['kernel']}, {d['spacing']:g} h | {d['transport']} | {regime_cell(d)} | {orbits_cell(d)} | {rate_cell(d)} | "
                   f"{efold_cell(d)} | {range_cell(d, 'pz')} | {range_cell(d, 'py')} | {d['mean_pz']:.3f}{third} | "
                   f"{d['mean_px']:.3f}{third} | {d['mean_py']:.3f}{third} | {fmt(d['period'])} | "
                   f"{d['dt']:.3g} ({d['binding']}) | {d['steps']} | {wall_cell(d)} |")
@@ -428,6 +448,11 @@ def main():
             print(f"| {d['cells']} | {d['de']:g} | {d['y_end']:.4f} | {d['y_max']:.4f} | "
                   f"({d['px_end']:.3f}, {d['py_end']:.3f}, {d['pz_end']:.3f}) | {d['dt']:.3g} ({d['binding']}) | "
                   f"{d['steps']} | {wall_cell(d)} |")
+
+
+def default_numerics(d):
+    """Whether a run used the paper's numerics: the trilinear kernel and nodes h apart."""
+    return d.get("kernel", "trilinear") == "trilinear" and float(d.get("spacing", 1.0)) == 1.0
 
 
 def regime_cell(d):
