@@ -6,6 +6,8 @@
 use std::time::Instant;
 
 use anyhow::{Result, bail};
+
+use crate::out::outln;
 use clap::Args;
 use shearflow_solver::particles::{Motion, ParticleSpec, WallContact};
 use shearflow_solver::{Fluid, Grid, InitialFlow, Model, ModelConfig, Polymer, Scene};
@@ -90,7 +92,7 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
         return bench_checkpoint(args);
     }
     let cpu = shearflow_runner::HostInfo::current().cpu_model;
-    println!(
+    outln!(
         "# shearflow bench: {cpu} (row kernels: {}); min of {} blocks{}",
         shearflow_solver::simd::level(),
         args.repeats,
@@ -99,19 +101,19 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
         } else {
             ""
         }
-    );
+    )?;
     let simd_col = args.simd.len() > 1 || args.simd != [SimdChoice::Auto];
     if args.markdown {
-        println!(
+        outln!(
             "| model | grid | threads |{} ms/step | ns/cell/step (min) | max | CPU ns/cell/step | steps/s | bytes/cell |",
             if simd_col { " row kernels |" } else { "" }
-        );
-        println!(
+        )?;
+        outln!(
             "|---|---|---|{}---|---|---|---|---|---|",
             if simd_col { "---|" } else { "" }
-        );
+        )?;
     } else {
-        println!(
+        outln!(
             "{:<10} {:>6} {:>7} {:>8} {:>10} {:>13} {:>8} {:>9} {:>9} {:>10}",
             "model",
             "grid",
@@ -123,7 +125,7 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
             "CPU ns",
             "steps/s",
             "bytes/cell"
-        );
+        )?;
     }
     let mut triads = Vec::new();
     for &threads in &args.thread_counts {
@@ -156,7 +158,7 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
                         per_cell(timing.cpu_min),
                     );
                     if args.markdown {
-                        println!(
+                        outln!(
                             "| {name} | {n}³ | {threads} |{} {:.2} | {ns:.1} | {max:.1} | {cpu:.1} | {:.1} | {:.0} |",
                             if simd_col {
                                 format!(" {kernels} |")
@@ -166,15 +168,15 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
                             timing.wall_min * 1e3,
                             1.0 / timing.wall_min,
                             bytes as f64 / cells
-                        );
+                        )?;
                     } else {
-                        println!(
+                        outln!(
                             "{name:<10} {:>6} {threads:>7} {kernels:>8} {:>10.2} {ns:>13.1} {max:>8.1} {cpu:>9.1} {:>9.1} {:>10.0}",
                             format!("{n}^3"),
                             timing.wall_min * 1e3,
                             1.0 / timing.wall_min,
                             bytes as f64 / cells
-                        );
+                        )?;
                     }
                     if let Some(st) = stages {
                         let total: f64 = st.seconds.iter().sum();
@@ -190,30 +192,35 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
                                 )
                             })
                             .collect();
-                        println!("    stages: {}", parts.join("; "));
+                        outln!("    stages: {}", parts.join("; "))?;
                         let gbs = triads
                             .iter()
                             .find(|(t, _)| *t == threads)
                             .map_or(f64::NAN, |t| t.1);
-                        roofline(&st, &streamed, cells, gbs);
+                        roofline(&st, &streamed, cells, gbs)?;
                     }
                 }
             }
         }
     }
     for (threads, gbs) in triads {
-        println!(
+        outln!(
             "# triad a = b + s c over 3 x {} MiB, {threads} thread(s): {gbs:.1} GB/s (best of {}; 24 bytes per element)",
             (TRIAD_LEN * 8) >> 20,
             args.repeats.max(1)
-        );
+        )?;
     }
     Ok(())
 }
 
 /// One roofline-style line per stage: its time per cell against the floor of the bytes it
 /// streams ([`Model::streamed_bytes`]) at the triad bandwidth measured in the same run.
-fn roofline(st: &shearflow_solver::StageTimes, streamed: &[f64; 6], cells: f64, gbs: f64) {
+fn roofline(
+    st: &shearflow_solver::StageTimes,
+    streamed: &[f64; 6],
+    cells: f64,
+    gbs: f64,
+) -> Result<()> {
     for ((name, s), bytes) in shearflow_solver::STAGES
         .iter()
         .zip(st.seconds)
@@ -224,11 +231,12 @@ fn roofline(st: &shearflow_solver::StageTimes, streamed: &[f64; 6], cells: f64, 
         }
         let ns = s * 1e9 / (st.steps as f64 * cells);
         let floor = bytes / gbs;
-        println!(
+        outln!(
             "    roofline: {name}: {ns:.1} ns/cell, {bytes:.0} B/cell streamed -> floor {floor:.1} ns/cell at {gbs:.1} GB/s ({:.1}x the floor)",
             ns / floor
-        );
+        )?;
     }
+    Ok(())
 }
 
 /// Seconds per step over the timed blocks, the model's bytes, (if asked) stage times of one
@@ -332,16 +340,16 @@ fn bench_checkpoint(args: &BenchArgs) -> Result<()> {
         .unwrap_or_else(std::env::temp_dir)
         .join(format!("shearflow-bench-checkpoint-{}", std::process::id()));
     let cpu = shearflow_runner::HostInfo::current().cpu_model;
-    println!(
+    outln!(
         "# shearflow bench --checkpoint: {cpu}; {} threads; min of {} runs; files in {}",
         rayon::current_num_threads(),
         args.repeats,
         base.display()
-    );
-    println!(
+    )?;
+    outln!(
         "| grid | nodes | file MiB | write ms | write MB/s | restore ms | ms/step | dt | steps per checkpoint | write / run |"
-    );
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    )?;
+    outln!("|---|---|---|---|---|---|---|---|---|---|")?;
     for n in sizes {
         let plan = checkpoint_case(n)?;
         let policy = CheckpointPolicy::from_plan(&plan);
@@ -407,7 +415,7 @@ fn bench_checkpoint(args: &BenchArgs) -> Result<()> {
         }
         let _ = std::fs::remove_dir_all(&dir);
         let run_s = policy.every_steps as f64 * step_s;
-        println!(
+        outln!(
             "| {n}³ | {} | {:.1} | {:.0} | {:.0} | {:.0} | {:.1} | {:.3e} | {} | {:.3} % |",
             plan.solver.particle_nodes.iter().sum::<usize>(),
             bytes as f64 / 1048576.0,
@@ -418,7 +426,7 @@ fn bench_checkpoint(args: &BenchArgs) -> Result<()> {
             plan.model.dt,
             policy.every_steps,
             100.0 * write_s / run_s
-        );
+        )?;
     }
     let _ = std::fs::remove_dir_all(&base);
     Ok(())

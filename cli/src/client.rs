@@ -17,6 +17,8 @@ use shearflow_protocol::{
     RunState, RunView, SseParser,
 };
 
+use crate::out::outln;
+
 #[derive(Args, Debug)]
 pub(crate) struct ServerArgs {
     /// The server.
@@ -215,7 +217,7 @@ pub(crate) fn submit(args: &SubmitArgs) -> Result<ExitCode> {
             return refused(response).await;
         }
         let run: RunView = response.json().await.context("reading the answer")?;
-        println!("{}", run.id);
+        outln!("{}", run.id)?;
         eprintln!(
             "run {} {}: {}{}",
             run.id,
@@ -318,12 +320,12 @@ async fn follow(client: &Client, run_id: i64, json: bool) -> Result<ExitCode> {
                 };
                 ended = None;
                 if json {
-                    println!(
+                    outln!(
                         "{{\"id\":{},\"event\":\"{}\",\"data\":{}}}",
                         message.id.as_deref().unwrap_or("null"),
                         message.event,
                         message.data
-                    );
+                    )?;
                 }
                 let event = match event {
                     LogEvent::Run(e) => e,
@@ -443,7 +445,7 @@ pub(crate) fn cancel(args: &CancelArgs) -> Result<ExitCode> {
         } else {
             ""
         };
-        println!("run {} {}{note}", run.id, run.state.as_str());
+        outln!("run {} {}{note}", run.id, run.state.as_str())?;
         Ok(ExitCode::SUCCESS)
     })
 }
@@ -588,18 +590,22 @@ pub(crate) fn runs(args: &RunsArgs) -> Result<ExitCode> {
         }
         let page: RunList = response.json().await?;
         if args.json {
-            println!("{}", serde_json::to_string_pretty(&page)?);
+            outln!("{}", serde_json::to_string_pretty(&page)?)?;
             return Ok(ExitCode::SUCCESS);
         }
-        println!(
+        outln!(
             "{:>6}  {:<10} {:>7}  {:>12}  {:<24}  NAME",
-            "ID", "STATE", "ATTEMPT", "T", "CREATED"
-        );
+            "ID",
+            "STATE",
+            "ATTEMPT",
+            "T",
+            "CREATED"
+        )?;
         for run in &page.runs {
             let t = run
                 .progress
                 .map_or_else(|| "-".to_string(), |p| format!("{:.4}", p.t));
-            println!(
+            outln!(
                 "{:>6}  {:<10} {:>7}  {:>12}  {:<24}  {}",
                 run.id,
                 run.state.as_str(),
@@ -607,7 +613,7 @@ pub(crate) fn runs(args: &RunsArgs) -> Result<ExitCode> {
                 t,
                 printable(&run.created_at),
                 printable(run.name.as_deref().unwrap_or(""))
-            );
+            )?;
         }
         Ok(ExitCode::SUCCESS)
     })

@@ -2,6 +2,7 @@
 
 mod bench;
 mod client;
+mod out;
 mod service;
 
 use std::path::{Path, PathBuf};
@@ -12,6 +13,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+use out::{out, outln};
 use shearflow_api::{Case, CaseError, Problem};
 use shearflow_runner::{
     CHECKPOINT_DIR, CheckpointError, CheckpointInfo, CheckpointPolicy, Outcome, Resources,
@@ -150,6 +152,8 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(code) => code,
+        // The reader of stdout went away (`shearflow runs | head -3`): it has what it wanted.
+        Err(e) if out::is_closed(&e) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::from(1)
@@ -202,9 +206,9 @@ fn validate(path: &Path, json: bool) -> Result<ExitCode> {
     match load(path)? {
         Ok(plan) => {
             if json {
-                println!("{}", serde_json::to_string_pretty(&plan)?);
+                outln!("{}", serde_json::to_string_pretty(&plan)?)?;
             } else {
-                print!("{}", plan.describe());
+                out!("{}", plan.describe())?;
             }
             Ok(ExitCode::SUCCESS)
         }

@@ -13,6 +13,8 @@ use shearflow_worker::WorkerConfig;
 use tokio::io::AsyncReadExt;
 use tokio::sync::watch;
 
+use crate::out::{self, out, outln};
+
 /// Name of the worker tokens `up` mints for its own workers.
 const LOCAL_WORKER: &str = "up-local-workers";
 
@@ -157,6 +159,15 @@ async fn terminated() {
     }
 }
 
+/// The service's lines on stdout are for whoever started it; a reader that went away does not
+/// stop the service (it keeps serving; its logs are on stderr).
+fn banner(written: Result<()>) -> Result<()> {
+    match written {
+        Err(e) if !out::is_closed(&e) => Err(e),
+        _ => Ok(()),
+    }
+}
+
 pub(crate) fn up(args: &UpArgs, threads: Option<usize>) -> Result<ExitCode> {
     runtime()?.block_on(up_async(args, threads))
 }
@@ -184,12 +195,14 @@ async fn up_async(args: &UpArgs, threads: Option<usize>) -> Result<ExitCode> {
     } else {
         None
     };
-    println!("shearflow: serving {url} (data in {})", args.data.display());
-    println!("  submit:   shearflow submit CASE --server {url}");
-    println!("  API:      {url}/v1/runs");
-    println!("  OpenAPI:  {url}/openapi.json");
-    println!("  metrics:  {url}/metrics");
-    println!("  workers:  {} (nice +{})", args.workers, args.worker_nice);
+    banner(out!(
+        "shearflow: serving {url} (data in {})\n  submit:   shearflow submit CASE --server {url}\n  \
+         API:      {url}/v1/runs\n  OpenAPI:  {url}/openapi.json\n  metrics:  {url}/metrics\n  \
+         workers:  {} (nice +{})\n",
+        args.data.display(),
+        args.workers,
+        args.worker_nice
+    ))?;
     let (stop_tx, stop_rx) = watch::channel(false);
     let mut stop_server = stop_rx.clone();
     let serving = tokio::spawn(server.run_until(async move {
@@ -220,9 +233,7 @@ async fn up_async(args: &UpArgs, threads: Option<usize>) -> Result<ExitCode> {
             .with_context(|| format!("starting worker {i}"))?;
         children.push(child);
     }
-    println!("shearflow: ready");
-    use std::io::Write;
-    let _ = std::io::stdout().flush();
+    banner(outln!("shearflow: ready"))?;
 
     terminated().await;
     eprintln!("shearflow: stopping {} worker(s)", children.len());
@@ -300,7 +311,7 @@ pub(crate) fn token(args: &TokenArgs) -> Result<ExitCode> {
             let store = open_store(data, true).await?;
             let token = shearflow_server::create_token(&store, name, (*role).into()).await?;
             store.close().await;
-            println!("{token}");
+            outln!("{token}")?;
             eprintln!(
                 "token for {name} ({}) created; it is not stored, keep it now",
                 Role::from(*role).as_str()
@@ -325,7 +336,7 @@ pub(crate) fn token(args: &TokenArgs) -> Result<ExitCode> {
                     t.created_at
                 ));
             }
-            print!("{out}");
+            out!("{out}")?;
             Ok(ExitCode::SUCCESS)
         }),
         TokenCommand::Revoke { data, ids } => runtime()?.block_on(async {

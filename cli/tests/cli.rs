@@ -603,4 +603,30 @@ fn run_refuses_an_out_of_another_case_unless_forced() {
     );
     let text = String::from_utf8_lossy(&run(&a, false).stderr).into_owned();
     assert!(text.contains("no provenance.json or checkpoint"), "{text}");
+
+/// Runs `shearflow ARGS` with stdout a pipe whose reader is already closed (`… | head -0`),
+/// and asserts that it exits with status 0 and says nothing about it on stderr.
+fn assert_quiet_on_closed_stdout(args: &[&str]) {
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let out = Command::new(BIN)
+        .args(args)
+        .stdout(writer)
+        .stderr(Stdio::piped())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !stderr.contains("panicked") && !stderr.contains("Broken pipe"),
+        "{args:?}: {stderr}"
+    );
+    assert_eq!(out.status.code(), Some(0), "{args:?}: {stderr}");
+}
+
+#[test]
+fn a_closed_stdout_ends_a_command_quietly() {
+    let case = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/giesekus-couette-de1.toml");
+    let case = case.to_str().unwrap();
+    assert_quiet_on_closed_stdout(&["validate", case]);
+    assert_quiet_on_closed_stdout(&["validate", "--json", case]);
 }

@@ -1149,6 +1149,46 @@ async fn tokens_are_listed_and_revoked_and_up_takes_allowed_hosts_and_origins() 
     }
 }
 
+/// `shearflow runs | head -1`: the reader closes the pipe after the first line; the rest of
+/// the table meets a closed stdout, which ends the command with status 0 and no panic.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn runs_into_a_closed_pipe_exits_quietly() {
+    use std::io::{BufRead, BufReader};
+    let dir = tempfile::tempdir().unwrap();
+    let up = spawn_up(dir.path(), 0, "127.0.0.1:0", 1.0);
+    for i in 0..3 {
+        up.submit(&case(&format!("queued-{i}"), 0.1, 0.05)).await;
+    }
+    // Closed before the child writes: deterministic, every line meets the closed pipe.
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let out = Command::new(BIN)
+        .args(["runs", "--server", &up.url])
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(out.status.code(), Some(0), "{stderr}");
+    // Closed after the first line, as `head -1` does.
+    let mut child = Command::new(BIN)
+        .args(["runs", "--server", &up.url])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut first)
+        .unwrap();
+    assert!(first.contains("STATE"), "{first}");
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(out.status.code(), Some(0), "{stderr}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn worker_sigterm_releases_its_run() {
     let data = tempfile::tempdir().unwrap();
