@@ -603,6 +603,7 @@ fn run_refuses_an_out_of_another_case_unless_forced() {
     );
     let text = String::from_utf8_lossy(&run(&a, false).stderr).into_owned();
     assert!(text.contains("no provenance.json or checkpoint"), "{text}");
+}
 
 /// Runs `shearflow ARGS` with stdout a pipe whose reader is already closed (`… | head -0`),
 /// and asserts that it exits with status 0 and says nothing about it on stderr.
