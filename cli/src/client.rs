@@ -463,7 +463,7 @@ pub(crate) fn resume(args: &ResumeArgs) -> Result<ExitCode> {
             return refused(response).await;
         }
         let run: RunView = response.json().await.context("reading the answer")?;
-        println!("run {} {}", run.id, run.state.as_str());
+        outln!("run {} {}", run.id, run.state.as_str())?;
         Ok(ExitCode::SUCCESS)
     })
 }
