@@ -244,7 +244,8 @@ fn resume_continues_from_the_newest_valid_checkpoint_bit_for_bit() {
     let out = run_cli(&["run", case_s, "--out", empty.to_str().unwrap(), "--resume"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("nothing to resume"));
-    // another case in the same directory: refused, naming the reason
+    // another case in the same directory: refused, naming the reason (the --out guard comes
+    // first: the directory holds another case's outputs; the checkpoints would be refused too)
     let other = dir.path().join("other.toml");
     std::fs::write(&other, text.replace("de = 1.0", "de = 2.0")).unwrap();
     let out = run_cli(&[
@@ -257,7 +258,7 @@ fn resume_continues_from_the_newest_valid_checkpoint_bit_for_bit() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(
-        err.contains("belongs to case") && err.contains("nothing to resume"),
+        err.contains("holds the outputs of another case") && err.contains("this case is"),
         "{err}"
     );
 }
