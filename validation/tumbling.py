@@ -102,7 +102,7 @@ def run(cells, kernel, spacing=1.0):
 def table():
     every = [json.loads(p.read_text()) for p in ARCHIVE.glob("tumbling-*.json")]
     for kernel in ("trilinear", "roma3", "peskin4"):
-        for spacing in sorted({r.get("spacing", 1.0) for r in every}):
+        for spacing in sorted({r.get("spacing", 1.0) for r in every}, reverse=True):
             rows = sorted(
                 (r for r in every if r.get("kernel", "trilinear") == kernel and r.get("spacing", 1.0) == spacing),
                 key=lambda r: r["cells"],
