@@ -23,16 +23,17 @@ ARCHIVE = HERE / "results"
 ARCHIVE_COLUMNS = ["t", "x", "y", "z", "px", "py", "pz"]
 # A run of a transfer kernel other than the paper's trilinear one carries it as a suffix
 # (`fig3-48-de2-roma3`), and a node spacing other than h as `-s<spacing>` after it
-# (`fig3-48-de2-s0.5`); the runs of the defaults keep the names they always had.
+# (`fig3-48-de2-s0.5`), and a fixed time step instead of "auto" as `-dt<dt>` last
+# (`fig3-48-de2-dt0.0005`); the runs of the defaults keep the names they always had.
 KERNELS = ("trilinear", "roma3", "peskin4")
-RUN_NAME = re.compile(r"(fig3-p0|fig3|fig45)-(\d+)-de([0-9.]+)(?:-(roma3|peskin4))?(?:-s([0-9.]+))?$")
+RUN_NAME = re.compile(r"(fig3-p0|fig3|fig45)-(\d+)-de([0-9.]+)(?:-(roma3|peskin4))?(?:-s([0-9.]+))?(?:-dt([0-9.e-]+))?$")
 
 
 def run_name(d):
     """The canonical name of a case (`fig3-32-de2` whether run.sh was given 2 or 2.0)."""
-    kernel, spacing = d.get("kernel", "trilinear"), d.get("spacing", 1.0)
+    kernel, spacing, dt = d.get("kernel", "trilinear"), d.get("spacing", 1.0), d.get("fixed_dt")
     return (f"{d['set']}-{d['cells']}-de{d['de']:g}" + ("" if kernel == "trilinear" else f"-{kernel}")
-            + ("" if spacing == 1.0 else f"-s{spacing:g}"))
+            + ("" if spacing == 1.0 else f"-s{spacing:g}") + ("" if dt is None else f"-dt{dt:g}"))
 
 
 def load(path):
@@ -112,6 +113,8 @@ def meta(run):
     prov = provenance_meta(run)
     if prov["kernel"] != (m.group(4) or "trilinear"):
         raise SystemExit(f"{run}: the name says {m.group(4) or 'trilinear'}, the run used {prov['kernel']}")
+    if prov["fixed_dt"] != (float(m.group(6)) if m.group(6) else None):
+        raise SystemExit(f"{run}: the name says dt {m.group(6) or 'auto'}, the run used {prov['fixed_dt'] or 'auto'}")
     if prov["spacing"] != float(m.group(5) or 1.0):
         raise SystemExit(f"{run}: the name says node spacing {m.group(5) or 1}, the run used {prov['spacing']:g}")
     return {
@@ -145,6 +148,8 @@ def provenance_meta(run):
         # the runs before the option (ebd64e0) all used the trilinear kernel
         "kernel": prov["plan"]["case"].get("transfer_kernel", "trilinear"),
         "spacing": prov["plan"]["case"].get("lagrangian_spacing", 1.0),
+        # a number when the case fixed the step, None for "auto"
+        "fixed_dt": prov["plan"]["case"]["dt"] if isinstance(prov["plan"]["case"].get("dt"), (int, float)) else None,
     }
 
 

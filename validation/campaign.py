@@ -2,7 +2,7 @@
 """Validation campaigns through the service (standard library only).
 
     python3 validation/campaign.py case SET CELLS DE [T_END [KERNEL [SPACING]]]     print the case (TOML)
-    python3 validation/campaign.py submit SET CELLS DE... [--t-end T] [--kernel K] [--spacing S] [--server URL]
+    python3 validation/campaign.py submit SET CELLS DE... [--t-end T] [--kernel K] [--spacing S] [--dt DT] [--server URL]
     python3 validation/campaign.py archive [--partial] [--server URL]
 
 Start the service first (`shearflow up --workers N --data DIR`); its workers lease the runs,
@@ -36,17 +36,19 @@ SETS = {
 }
 
 
-def case(set_name, cells, de, t_end=None, kernel="trilinear", spacing=1.0):
+def case(set_name, cells, de, t_end=None, kernel="trilinear", spacing=1.0, dt=None):
     """The case of a validation run, as TOML: the paper's spheroid (a = 1/6, b = 1/24) in
     Couette flow at Re = 0.5, Newtonian at De = 0, else Giesekus with α = 0.2, η_r = 0.091;
     `kernel` is `numerics.transfer_kernel` (the paper's trilinear one unless told), `spacing`
-    `numerics.lagrangian_spacing` (h unless told)."""
+    `numerics.lagrangian_spacing` (h unless told), `dt` a fixed time step (`"auto"` unless told)."""
     p0, pos, motion, default_end = SETS[set_name]
     de = float(de)
     if kernel not in archive.KERNELS:
         sys.exit(f"unknown kernel {kernel!r}: one of {', '.join(archive.KERNELS)}")
     spacing = float(spacing)
-    name = archive.run_name({"set": set_name, "cells": int(cells), "de": de, "kernel": kernel, "spacing": spacing})
+    dt = None if dt is None else float(dt)
+    name = archive.run_name({"set": set_name, "cells": int(cells), "de": de, "kernel": kernel, "spacing": spacing,
+                             "fixed_dt": dt})
     if de == 0:
         fluid = 'model = "newtonian"'
     else:
@@ -61,7 +63,7 @@ re = 0.5
 {fluid}
 [numerics]
 cells = {int(cells)}
-dt = "auto"{kernel_line}
+dt = {'"auto"' if dt is None else f"{dt:g}"}{kernel_line}
 [run]
 t_end = {t_end or default_end:g}
 sample_every = 0.25
@@ -97,11 +99,12 @@ def submit(args, server):
     t_end = option(args, "--t-end", None)
     kernel = option(args, "--kernel", "trilinear")
     spacing = float(option(args, "--spacing", "1"))
+    dt = option(args, "--dt", None)
     set_name, cells, des = args[0], args[1], args[2:]
     cases = HERE / "runs" / "cases"
     cases.mkdir(parents=True, exist_ok=True)
     for de in des:
-        text = case(set_name, cells, de, t_end and float(t_end), kernel, spacing)
+        text = case(set_name, cells, de, t_end and float(t_end), kernel, spacing, dt)
         name = text.split('"')[1]
         path = cases / f"{name}.toml"
         path.write_text(text)
