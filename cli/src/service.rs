@@ -212,42 +212,49 @@ async fn up_async(args: &UpArgs, threads: Option<usize>) -> Result<ExitCode> {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let per_worker = threads.unwrap_or_else(|| (cores / args.workers.max(1)).max(1));
     let exe = std::env::current_exe().context("finding the shearflow executable")?;
-    let mut children = Vec::new();
+    let spawn_worker = {
+        let (url, nice) = (url.clone(), args.worker_nice);
+        move || {
+            let mut cmd = tokio::process::Command::new(&exe);
+            cmd.arg("worker")
+                .arg("--server")
+                .arg(&url)
+                .arg("--stop-on-stdin-eof")
+                .arg("--nice")
+                .arg(nice.to_string())
+                .env("RAYON_NUM_THREADS", per_worker.to_string())
+                .stdin(Stdio::piped())
+                .kill_on_drop(true);
+            match &worker_token {
+                Some(token) => cmd.env("SHEARFLOW_TOKEN", token),
+                None => cmd.env_remove("SHEARFLOW_TOKEN"),
+            };
+            cmd.spawn()
+        }
+    };
+    let spawn_worker = std::sync::Arc::new(spawn_worker);
+    // The first start of each worker must succeed; after that a supervisor restarts it.
+    let (stop_workers_tx, stop_workers) = watch::channel(false);
+    let mut supervisors = Vec::new();
     for i in 0..args.workers {
-        let mut cmd = tokio::process::Command::new(&exe);
-        cmd.arg("worker")
-            .arg("--server")
-            .arg(&url)
-            .arg("--stop-on-stdin-eof")
-            .arg("--nice")
-            .arg(args.worker_nice.to_string())
-            .env("RAYON_NUM_THREADS", per_worker.to_string())
-            .stdin(Stdio::piped())
-            .kill_on_drop(true);
-        match &worker_token {
-            Some(token) => cmd.env("SHEARFLOW_TOKEN", token),
-            None => cmd.env_remove("SHEARFLOW_TOKEN"),
-        };
-        let child = cmd
-            .spawn()
-            .with_context(|| format!("starting worker {i}"))?;
-        children.push(child);
+        let child = spawn_worker().with_context(|| format!("starting worker {i}"))?;
+        let spawn = std::sync::Arc::clone(&spawn_worker);
+        supervisors.push(tokio::spawn(supervise(
+            i,
+            child,
+            move || spawn(),
+            stop_workers.clone(),
+        )));
     }
     banner(outln!("shearflow: ready"))?;
 
     terminated().await;
-    eprintln!("shearflow: stopping {} worker(s)", children.len());
-    // Closing their stdin is the workers' SIGTERM: they release their runs and exit.
-    for child in &mut children {
-        drop(child.stdin.take());
-    }
-    for child in &mut children {
-        if tokio::time::timeout(Duration::from_secs(30), child.wait())
-            .await
-            .is_err()
-        {
-            let _ = child.start_kill();
-        }
+    eprintln!("shearflow: stopping {} worker(s)", supervisors.len());
+    // The supervisors close their workers' stdin (the workers' SIGTERM: they release their
+    // runs and exit) and wait for them.
+    let _ = stop_workers_tx.send(true);
+    for supervisor in supervisors {
+        let _ = supervisor.await;
     }
     let _ = stop_tx.send(true);
     serving
@@ -255,6 +262,77 @@ async fn up_async(args: &UpArgs, threads: Option<usize>) -> Result<ExitCode> {
         .context("the server task failed")?
         .context("serving")?;
     Ok(ExitCode::SUCCESS)
+}
+
+/// The first restart of a local worker waits this long; each further one twice as long, up to
+/// [`RESTART_MAX`].
+const RESTART_FIRST: Duration = Duration::from_secs(1);
+/// The longest wait before restarting a local worker.
+const RESTART_MAX: Duration = Duration::from_secs(60);
+/// A worker that lived this long before it died is restarted after [`RESTART_FIRST`] again.
+const RESTART_RESET: Duration = Duration::from_secs(120);
+
+/// Keeps local worker `i` running until `stop`: reaps it when it exits (killed, crashed, out of
+/// memory) and starts it again with [`RESTART_FIRST`]…[`RESTART_MAX`] backoff, logging each
+/// restart; on `stop` closes its stdin (its SIGTERM) and waits up to 30 s before killing it.
+/// Its run, if it had one, is resumed by the next worker once the lease expires.
+async fn supervise(
+    i: usize,
+    mut child: tokio::process::Child,
+    spawn: impl Fn() -> std::io::Result<tokio::process::Child>,
+    mut stop: watch::Receiver<bool>,
+) {
+    let mut wait = RESTART_FIRST;
+    loop {
+        let started = std::time::Instant::now();
+        // Held here: `Child::wait` closes the stdin it still owns, and a closed stdin is the
+        // worker's signal to stop.
+        let stdin = child.stdin.take();
+        let exited = tokio::select! {
+            status = child.wait() => Some(status),
+            _ = stop.wait_for(|s| *s) => None,
+        };
+        let Some(status) = exited else {
+            drop(stdin);
+            if tokio::time::timeout(Duration::from_secs(30), child.wait())
+                .await
+                .is_err()
+            {
+                let _ = child.start_kill();
+                let _ = child.wait().await;
+            }
+            return;
+        };
+        if started.elapsed() >= RESTART_RESET {
+            wait = RESTART_FIRST;
+        }
+        tracing::warn!(
+            worker = i,
+            status = ?status.ok(),
+            restart_in_s = wait.as_secs_f64(),
+            "local worker exited; restarting it"
+        );
+        loop {
+            tokio::select! {
+                () = tokio::time::sleep(wait) => {}
+                _ = stop.wait_for(|s| *s) => return,
+            }
+            wait = (wait * 2).min(RESTART_MAX);
+            match spawn() {
+                Ok(c) => {
+                    child = c;
+                    tracing::info!(worker = i, "local worker restarted");
+                    break;
+                }
+                Err(e) => tracing::error!(
+                    worker = i,
+                    error = %e,
+                    retry_in_s = wait.as_secs_f64(),
+                    "restarting a local worker failed"
+                ),
+            }
+        }
+    }
 }
 
 pub(crate) fn worker(args: &WorkerArgs) -> Result<ExitCode> {

@@ -1253,3 +1253,48 @@ async fn server_killed_and_restarted_loses_nothing() {
     let _ = worker.kill();
     let _ = worker.wait();
 }
+
+/// The pids of `pid`'s child processes (Linux: `/proc/PID/task/*/children`).
+fn children_of(pid: u32) -> Vec<u32> {
+    let mut out = Vec::new();
+    for task in std::fs::read_dir(format!("/proc/{pid}/task")).unwrap() {
+        let path = task.unwrap().path().join("children");
+        if let Ok(text) = std::fs::read_to_string(path) {
+            out.extend(text.split_whitespace().map(|p| p.parse::<u32>().unwrap()));
+        }
+    }
+    out
+}
+
+/// Issue 19: a local worker of `shearflow up` killed with SIGKILL is reaped and started again
+/// (it used to stay a zombie, and the next run stayed queued forever).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_local_worker_is_restarted() {
+    let data = tempfile::tempdir().unwrap();
+    let up = spawn_up(data.path(), 1, "127.0.0.1:0", 30.0);
+    // the worker child appears once `up` has started it
+    let start = Instant::now();
+    let worker = loop {
+        if let Some(&pid) = children_of(up.child.id()).first() {
+            break pid;
+        }
+        assert!(start.elapsed() < DEADLINE, "up started no worker");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    let killed = Command::new("kill")
+        .args(["-KILL", &worker.to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    // a run submitted after the kill is done by the restarted worker
+    let run = up.submit(&case("after-the-kill", 0.1, 0.05)).await;
+    let done = up
+        .wait_for(run.id, "succeeded", |r| r.state == RunState::Succeeded)
+        .await;
+    assert_eq!(done.state, RunState::Succeeded);
+    let now = children_of(up.child.id());
+    assert!(
+        now.len() == 1 && now[0] != worker,
+        "one new worker expected, found {now:?} (the killed one was {worker})"
+    );
+}
