@@ -320,7 +320,8 @@ class Run:
 
         A broken connection (reset, a silent stream, a proxy's 502/503/504) is reconnected
         with `Last-Event-ID` set to the last event delivered, so every event is delivered once
-        and in order. Reconnects back off from 0.1 s to 5 s; after `reconnect_window` seconds
+        and in order. The first reconnect after a connection that delivered events is
+        immediate, later ones back off from 0.1 s to 5 s; after `reconnect_window` seconds
         without a working connection it raises `ConnectionLost`. With `timeout` (seconds) it
         raises `TimeoutError` once that much time has passed (checked on every chunk the
         server sends, keep-alives included, and at least once a second). An error answer
@@ -331,7 +332,7 @@ class Run:
             raise ValueError("after must be a non-negative event id")
         path = self._p(wire.RUN_EVENTS)
         outage_since: Optional[float] = None
-        delay = 0.1
+        delay = 0.0
         last_error: Optional[BaseException] = None
         while True:
             if deadline is not None and time.monotonic() >= deadline:
@@ -363,7 +364,7 @@ class Run:
                         raise ShearflowError(
                             f"run {self.id}: the event stream answered {content_type!r}"
                         )
-                    outage_since, delay = None, 0.1
+                    outage_since = None
                     decoder = SseDecoder()
                     for chunk in response.iter_bytes():
                         for item in decoder.feed(chunk):
@@ -374,6 +375,7 @@ class Run:
                                 continue  # never twice, whatever the server sends
                             last = event.id
                             ended = event.is_end
+                            delay = 0.0  # this connection worked: the next retry is at once
                             yield event
                         if deadline is not None and time.monotonic() >= deadline:
                             raise TimeoutError(f"run {self.id}: no end within {timeout} s")
@@ -406,8 +408,9 @@ class Run:
             pause = delay
             if deadline is not None:
                 pause = min(pause, max(deadline - now, 0.0))
-            time.sleep(pause)
-            delay = min(delay * 2, 5.0)
+            if pause > 0:
+                time.sleep(pause)
+            delay = min(max(delay * 2, 0.1), 5.0)
 
     def _event(self, raw: RawEvent) -> Event:
         try:
