@@ -52,6 +52,9 @@ class SweepFields:
     MEMBER_RUN = "run_id"
     MEMBER_PARAMETERS = "parameters"
     MEMBER_STATE = "state"
+    # GET /v1/sweeps/{id}/summary.csv: the state column; a parameter's column is named by
+    # its pointer (`/fluid/de`).
+    SUMMARY_STATE = "state"
     # GET /v1/sweeps.
     LIST = "sweeps"
     NEXT_CURSOR = "next_cursor"
