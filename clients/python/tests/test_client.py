@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -45,6 +46,17 @@ def test_submit_a_dict_wait_and_read_the_series(client):
     # Rows and values are those of the file itself.
     lines = run.text("series.csv").splitlines()
     assert lines[0].split(",") == SERIES_HEADER and len(lines) - 1 == len(frame)
+
+
+def test_without_pandas_series_is_a_dict_of_columns(client, monkeypatch):
+    run = client.submit(tiny_case("no-pandas", t_end=0.5)).wait(timeout=60)
+    with_pandas = run.series()
+    monkeypatch.setitem(sys.modules, "pandas", None)  # `import pandas` now fails
+    plain = run.series()
+    assert isinstance(plain, dict) and list(plain) == SERIES_HEADER
+    assert plain["t"] == with_pandas["t"].tolist()
+    with pytest.raises(ImportError):
+        run.series(pandas=True)
 
 
 def test_toml_json_and_dict_are_the_same_case(client, tmp_path):
