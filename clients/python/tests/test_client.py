@@ -182,7 +182,7 @@ def test_events_reconnect_without_losing_or_repeating_one(client, server):
     transport = httpx.HTTPTransport(limits=httpx.Limits(max_keepalive_connections=0))
     try:
         with shearflow.Client(proxy.url, transport=transport) as through:
-            followed = list(shearflow.Run(through, run.id).events())
+            followed = list(shearflow.Run(through, run.id).events(timeout=60))
     finally:
         proxy.close()
     assert run.state == "succeeded"
@@ -207,7 +207,7 @@ def test_events_of_a_finished_run_reconnect_too(client, server):
     transport = httpx.HTTPTransport(limits=httpx.Limits(max_keepalive_connections=0))
     try:
         with shearflow.Client(proxy.url, transport=transport) as through:
-            followed = list(shearflow.Run(through, run.id).events())
+            followed = list(shearflow.Run(through, run.id).events(timeout=60))
     finally:
         proxy.close()
     assert followed == whole and proxy.cuts >= 5
