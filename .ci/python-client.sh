@@ -18,7 +18,7 @@ if [ ! -x "$VENV/bin/python" ] ||
     ! "$VENV/bin/python" -c 'import pytest, pandas, blake3, httpx, hatchling' 2>/dev/null; then
     python3 -m venv "$VENV"
     "$VENV/bin/pip" install --quiet "httpx>=0.24" "pytest>=7" "pandas>=1.3" "blake3>=0.3" \
-        "hatchling>=1.18"
+        "hatchling>=1.27"
 fi
 # The package itself, from this clone, every time (not editable: what `pip install` gives;
 # the build backend from the venv, so that a warm run needs no network).

@@ -393,9 +393,14 @@ class Run:
             else:
                 # The server closes the stream after an `end` with nothing after it, and at
                 # once when asked for events after the newest `end`.
-                if ended or self.refresh()["state"] in wire.TERMINAL_STATES:
+                if ended:
                     return
-                last_error = ShearflowError("the stream ended before the run did")
+                try:
+                    if self.refresh()["state"] in wire.TERMINAL_STATES:
+                        return
+                    last_error = ShearflowError("the stream ended before the run did")
+                except httpx.TransportError as e:
+                    last_error = e
             now = time.monotonic()
             if outage_since is None:
                 outage_since = now
