@@ -44,7 +44,8 @@ def binary(pytestconfig: pytest.Config) -> str:
 class Server:
     """A running `shearflow up`."""
 
-    def __init__(self, binary: str, data: Path, workers: int, env: Optional[Dict[str, str]] = None):
+    def __init__(self, binary: str, data: Path, workers: int, env: Optional[Dict[str, str]] = None,
+                 args: Optional[List[str]] = None):
         self.data = data
         self.log = data.parent / f"{data.name}.log"
         environment = dict(os.environ, RUST_LOG="warn")
@@ -53,7 +54,7 @@ class Server:
         with open(self.log, "wb") as log:
             self.process = subprocess.Popen(
                 [binary, "up", "--workers", str(workers), "--data", str(data),
-                 "--bind", "127.0.0.1:0"],
+                 "--bind", "127.0.0.1:0", *(args or [])],
                 stdout=log, stderr=subprocess.STDOUT, env=environment,
             )
         deadline = time.monotonic() + READY_WITHIN

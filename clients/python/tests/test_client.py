@@ -260,6 +260,39 @@ def test_wait_times_out_then_cancel_ends_the_run(idle_client):
     assert caught.value.status == 409 and caught.value.kind == "no-checkpoint"
 
 
+def test_a_resumed_run_is_followed_past_its_first_end(binary, tmp_path):
+    """Cancelled after its first checkpoint and resumed: the log has two `end` events, and
+    both `wait()` and `events()` follow the second attempt past the first one."""
+    from conftest import Server
+
+    # A short lease: the worker heartbeats every 0.2 s, so a cancel lands at once.
+    s = Server(binary, tmp_path / "data", workers=1, args=["--lease-ttl", "0.6"])
+    try:
+        with shearflow.Client(s.url) as c:
+            case = tiny_case("resumed", t_end=100.0, sample_every=0.5)
+            case["run"]["checkpoint_every"] = 1.0
+            run = c.submit(case)
+            for event in run.events(timeout=60):
+                if event.kind == "checkpoint":
+                    run.cancel()
+                    break
+            assert run.wait(timeout=60).state == "cancelled"
+            first = list(run.events())
+            assert first[-1].is_end and first[-1].data["state"] == "cancelled"
+            assert run.resume().info["state"] == "queued"
+            assert run.wait(timeout=60).state == "succeeded"
+            whole = list(run.events())
+            assert whole[: len(first)] == first
+            assert ids(whole) == list(range(1, len(whole) + 1))
+            ends = [e.data["state"] for e in whole if e.is_end]
+            assert ends == ["cancelled", "succeeded"]
+            assert any(e.kind == "restored" for e in whole[len(first):])
+            assert list(run.events(after=first[-1].id)) == whole[len(first):]
+            assert run.series(pandas=False)["t"][-1] == pytest.approx(100.0)
+    finally:
+        s.stop()
+
+
 # -- outputs -----------------------------------------------------------------------------
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import time
@@ -366,8 +367,11 @@ class Run:
                         )
                     outage_since = None
                     decoder = SseDecoder()
-                    for chunk in response.iter_bytes():
-                        for item in decoder.feed(chunk):
+                    chunks = itertools.chain(response.iter_bytes(), [None])
+                    for chunk in chunks:
+                        # None: the stream ended; a line cut by it is dropped, never guessed.
+                        items = decoder.feed(chunk) if chunk is not None else decoder.close()
+                        for item in items:
                             if not isinstance(item, RawEvent):
                                 continue
                             event = self._event(item)
@@ -379,7 +383,6 @@ class Run:
                             yield event
                         if deadline is not None and time.monotonic() >= deadline:
                             raise TimeoutError(f"run {self.id}: no end within {timeout} s")
-                    decoder.close()
             except httpx.TimeoutException as e:
                 if deadline is not None and time.monotonic() >= deadline:
                     raise TimeoutError(f"run {self.id}: no end within {timeout} s") from e
