@@ -6,7 +6,6 @@ import json
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import httpx
 import pytest
@@ -211,6 +210,37 @@ def test_events_of_a_finished_run_reconnect_too(client, server):
     finally:
         proxy.close()
     assert followed == whole and proxy.cuts >= 5
+
+
+class _Unavailable(httpx.BaseTransport):
+    """The real transport, except that the first `n` event-stream requests get the 503 a
+    proxy answers while the server restarts."""
+
+    def __init__(self, n: int) -> None:
+        self.inner = httpx.HTTPTransport()
+        self.left = n
+        self.refused = 0
+
+    def handle_request(self, request: httpx.Request) -> httpx.Response:
+        if request.url.path.endswith("/events") and self.left > 0:
+            self.left -= 1
+            self.refused += 1
+            return httpx.Response(503, text="<html>upstream restarting</html>",
+                                  headers={"content-type": "text/html"})
+        return self.inner.handle_request(request)
+
+
+def test_events_retry_a_proxy_503_but_not_a_404(client, server):
+    run = client.submit(tiny_case("unavailable", t_end=0.5)).wait(timeout=60)
+    flaky = _Unavailable(3)
+    with shearflow.Client(server.url, transport=flaky) as through:
+        started = time.monotonic()
+        assert list(shearflow.Run(through, run.id).events(timeout=30)) == list(run.events())
+        assert flaky.refused == 3
+        assert time.monotonic() - started < 5  # 0, 0.1, 0.2 s of backoff
+        with pytest.raises(shearflow.ApiError) as caught:
+            list(shearflow.Run(through, 987654321).events(timeout=30))
+        assert caught.value.status == 404
 
 
 def _last_event_id(head: str):
