@@ -33,6 +33,10 @@ pub struct Case {
     pub numerics: Numerics,
     /// Run control: end time and output intervals.
     pub run: Run,
+    /// Optional outputs beyond the series: field snapshots for ParaView and x–z averaged
+    /// profiles.
+    #[serde(default, skip_serializing_if = "Output::is_empty")]
+    pub output: Output,
     /// Explicitly placed particles.
     ///
     /// Pairwise overlap of these particles is not checked by [`Case::validate`]: it needs the
@@ -325,6 +329,29 @@ pub struct Run {
     /// Time between checkpoints of a service run. Default 10.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub checkpoint_every: Option<f64>,
+}
+
+/// Optional outputs: nothing is written unless asked for. Times are in units of `H / U_c`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Output {
+    /// Time between field snapshots (VTK XML files in `fields/`: the grid as ImageData, the
+    /// particles as PolyData, a `.pvd` time series), the first at t = 0 and the last at
+    /// `t_end`. None by default.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fields_every: Option<f64>,
+    /// Time between x–z averaged profiles (`profiles.csv`: one block of rows per time), the
+    /// first at t = 0 and the last at `t_end`. None by default.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub profiles_every: Option<f64>,
+}
+
+impl Output {
+    /// Whether nothing beyond the series is asked for (the section is then left out of the
+    /// canonical form, so the hash of a case without it does not change).
+    pub fn is_empty(&self) -> bool {
+        self.fields_every.is_none() && self.profiles_every.is_none()
+    }
 }
 
 /// One explicitly placed rigid prolate spheroid (`a = b` is a sphere).

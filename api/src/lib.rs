@@ -41,15 +41,16 @@ mod validate;
 
 pub use case::{
     Case, Domain, Fidelity, Flow, Fluid, FluidModel, Initial, InitialFlow, Motion, Numerics,
-    Particle, RandomParticles, Run, TimeStep, TransferKernel,
+    Output, Particle, RandomParticles, Run, TimeStep, TransferKernel,
 };
 pub use problem::{CaseError, Problem};
 pub use resolved::{ResolvedCase, ResolvedFluid};
 pub use validate::{
     DEFAULT_CHECKPOINT_EVERY, DEFAULT_FIDELITY, DEFAULT_LAGRANGIAN_SPACING, DEFAULT_SAMPLE_EVERY,
-    MAX_ALPHA, MAX_CELLS, MAX_CHECKPOINTS, MAX_DE, MAX_LAGRANGIAN_SPACING, MAX_PERIODIC_CELLS,
-    MAX_RANDOM_PARTICLES, MAX_RE, MAX_SAMPLES, MAX_STEPS, MAX_T_END, MAX_VOLUME_FRACTION,
-    MIN_CELLS, MIN_LAGRANGIAN_SPACING, WHOLE_CELLS_TOLERANCE, intervals,
+    MAX_ALPHA, MAX_CELLS, MAX_CHECKPOINTS, MAX_DE, MAX_FIELD_SNAPSHOTS, MAX_LAGRANGIAN_SPACING,
+    MAX_PERIODIC_CELLS, MAX_PROFILES, MAX_RANDOM_PARTICLES, MAX_RE, MAX_SAMPLES, MAX_STEPS,
+    MAX_T_END, MAX_VOLUME_FRACTION, MIN_CELLS, MIN_LAGRANGIAN_SPACING, WHOLE_CELLS_TOLERANCE,
+    intervals,
 };
 
 use std::path::Path;

@@ -2,7 +2,7 @@
 
 use crate::case::{
     Case, Domain, Fidelity, Flow, Fluid, FluidModel, Initial, InitialFlow, Motion, Numerics,
-    Particle, RandomParticles, Run, TimeStep, TransferKernel,
+    Output, Particle, RandomParticles, Run, TimeStep, TransferKernel,
 };
 use crate::problem::{CaseError, Problem};
 use serde::de::DeserializeOwned;
@@ -95,6 +95,7 @@ const CASE: &[Field] = &[
     field("initial", false, Kind::Section(INITIAL, leaf::<Initial>)),
     field("numerics", false, Kind::Section(NUMERICS, leaf::<Numerics>)),
     field("run", true, Kind::Section(RUN, leaf::<Run>)),
+    field("output", false, Kind::Section(OUTPUT, leaf::<Output>)),
     field(
         "particles",
         false,
@@ -134,6 +135,10 @@ const RUN: &[Field] = &[
     field("t_end", true, Kind::Leaf(leaf::<f64>)),
     field("sample_every", false, Kind::Leaf(leaf::<Option<f64>>)),
     field("checkpoint_every", false, Kind::Leaf(leaf::<Option<f64>>)),
+];
+const OUTPUT: &[Field] = &[
+    field("fields_every", false, Kind::Leaf(leaf::<Option<f64>>)),
+    field("profiles_every", false, Kind::Leaf(leaf::<Option<f64>>)),
 ];
 const PARTICLE: &[Field] = &[
     field("a", true, Kind::Leaf(leaf::<f64>)),
@@ -354,6 +359,7 @@ mod tests {
         assert_eq!(names::<Initial>(), of(INITIAL));
         assert_eq!(names::<Numerics>(), of(NUMERICS));
         assert_eq!(names::<Run>(), of(RUN));
+        assert_eq!(names::<Output>(), of(OUTPUT));
         assert_eq!(names::<Particle>(), of(PARTICLE));
         assert_eq!(names::<RandomParticles>(), of(RANDOM_PARTICLES));
     }

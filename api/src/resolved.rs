@@ -1,6 +1,8 @@
 //! The case with every default and preset applied: what the solver runs and what is hashed.
 
-use crate::case::{Domain, InitialFlow, Particle, RandomParticles, TimeStep, TransferKernel};
+use crate::case::{
+    Domain, InitialFlow, Output, Particle, RandomParticles, TimeStep, TransferKernel,
+};
 use crate::problem::CaseError;
 use serde::{Deserialize, Serialize};
 
@@ -54,6 +56,10 @@ pub struct ResolvedCase {
     /// Randomly placed particles.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub random_particles: Option<RandomParticles>,
+    /// Field snapshots and profiles asked for (left out of the canonical form when none are,
+    /// so the hash of every case without `[output]` is unchanged).
+    #[serde(default, skip_serializing_if = "Output::is_empty")]
+    pub output: Output,
     /// What validation accepted but changed or ignored (e.g. `eta_r` of a Newtonian fluid).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub notes: Vec<String>,

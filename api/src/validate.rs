@@ -4,7 +4,9 @@
 //! stability limit of `dt`, the memory a grid needs, pairwise overlap of explicit particles,
 //! the grid resolution of a particle) are checked when the run is planned.
 
-use crate::case::{Case, Fidelity, Fluid, FluidModel, Particle, RandomParticles, Run, TimeStep};
+use crate::case::{
+    Case, Fidelity, Fluid, FluidModel, Output, Particle, RandomParticles, Run, TimeStep,
+};
 use crate::problem::Problem;
 use crate::resolved::{ResolvedCase, ResolvedFluid};
 use std::f64::consts::PI;
@@ -50,6 +52,11 @@ pub const MAX_SAMPLES: u64 = 100_000;
 /// Most checkpoints of a run, `t_end / checkpoint_every` (checked again when the run is
 /// planned, with `checkpoint_every` rounded to whole steps).
 pub const MAX_CHECKPOINTS: u64 = 10_000;
+/// Most field snapshots of a run after the one at t = 0, `t_end / fields_every` rounded up
+/// (each is a copy of every field, up to 89 bytes a cell; see docs/case-format.md).
+pub const MAX_FIELD_SNAPSHOTS: u64 = 1_000;
+/// Most profile blocks of a run after the one at t = 0, `t_end / profiles_every` rounded up.
+pub const MAX_PROFILES: u64 = 10_000;
 
 /// How many intervals of `every` fit in `t_end`, counting a last partial one (the count of
 /// samples after t = 0 when `every` is `sample_every`, of steps when it is `dt`); `f64::INFINITY`
@@ -143,6 +150,7 @@ impl Case {
         }
 
         let run = c.run(&self.run);
+        let output = run.map(|(t_end, _, _)| c.output(&self.output, t_end));
 
         let mut particles = Vec::with_capacity(self.particles.len());
         // The volume fraction needs every semi-axis to be usable.
@@ -171,6 +179,7 @@ impl Case {
         }
         let (h, nx, nz) = grid;
         let (t_end, sample_every, checkpoint_every) = run;
+        let output = output.unwrap_or_default();
         Ok(ResolvedCase {
             name: self.name.clone(),
             domain,
@@ -190,6 +199,7 @@ impl Case {
             checkpoint_every,
             particles,
             random_particles: random,
+            output,
             notes: c.notes,
         })
     }
@@ -546,6 +556,48 @@ impl Checker {
         match (t_end_ok, sample_every, checkpoint_ok) {
             (true, Some(sample_every), true) => Some((t_end, sample_every, checkpoint_every)),
             _ => None,
+        }
+    }
+
+    /// Checks `[output]` against the (valid) `t_end`: each interval in `(0, t_end]` and at most
+    /// its limit of outputs.
+    fn output(&mut self, output: &Output, t_end: f64) -> Output {
+        let mut every = |pointer: &str, name: &str, value: Option<f64>, most: u64, what: &str| {
+            let e = value?;
+            let ok = self.finite(pointer, name, e)
+                && self.check(pointer, e > 0.0 && e <= t_end, || {
+                    format!(
+                        "{name} must satisfy 0 < {name} <= t_end = {}; got {}",
+                        num(t_end),
+                        num(e)
+                    )
+                })
+                && self.check(pointer, intervals(t_end, e) <= most as f64, || {
+                    format!(
+                        "{name} = {} gives {} {what} to t_end = {}; at most {most} are allowed ({name} >= {} for this t_end)",
+                        num(e),
+                        count(intervals(t_end, e)),
+                        num(t_end),
+                        num(t_end / most as f64)
+                    )
+                });
+            ok.then_some(e)
+        };
+        Output {
+            fields_every: every(
+                "/output/fields_every",
+                "fields_every",
+                output.fields_every,
+                MAX_FIELD_SNAPSHOTS,
+                "field snapshots",
+            ),
+            profiles_every: every(
+                "/output/profiles_every",
+                "profiles_every",
+                output.profiles_every,
+                MAX_PROFILES,
+                "profile blocks",
+            ),
         }
     }
 

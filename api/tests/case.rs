@@ -1206,3 +1206,62 @@ fn several_structural_errors_are_reported_together() {
         );
     }
 }
+
+#[test]
+fn output_intervals_resolve_and_leave_the_hash_of_a_case_without_them_unchanged() {
+    let plain = resolve(BASE);
+    assert!(plain.output.is_empty());
+    assert!(!plain.canonical_json().contains("output"));
+    let with = resolve(&format!(
+        "{BASE}\n[output]\nfields_every = 0.5\nprofiles_every = 0.25\n"
+    ));
+    assert_eq!(with.output.fields_every, Some(0.5));
+    assert_eq!(with.output.profiles_every, Some(0.25));
+    assert_ne!(
+        with.hash(),
+        plain.hash(),
+        "outputs asked for are part of the run"
+    );
+    let empty = resolve(&format!("{BASE}\n[output]\n"));
+    assert_eq!(
+        empty.hash(),
+        plain.hash(),
+        "an empty [output] asks for nothing"
+    );
+}
+
+#[test]
+fn bad_output_intervals_are_refused_together_with_their_pointers_and_limits() {
+    let p = problems(&format!(
+        "{BASE}\n[output]\nfields_every = 0.001\nprofiles_every = -1.0\n"
+    ));
+    assert_eq!(
+        pointers(&p),
+        BTreeSet::from(["/output/fields_every", "/output/profiles_every"])
+    );
+    let fields = p
+        .iter()
+        .find(|p| p.pointer == "/output/fields_every")
+        .unwrap();
+    assert!(
+        fields.message.contains("2000 field snapshots") && fields.message.contains("at most 1000"),
+        "{}",
+        fields.message
+    );
+    let late = single_problem(
+        &format!("{BASE}\n[output]\nfields_every = 3.0\n"),
+        "/output/fields_every",
+    );
+    assert!(late.contains("<= t_end = 2"), "{late}");
+    // reported beside the problems of other sections, not after them
+    let both = problems(&format!(
+        "{}\n[output]\nprofiles_every = 0.0\n",
+        base_with("re = 0.5", "re = -1.0")
+    ));
+    assert_eq!(
+        pointers(&both),
+        BTreeSet::from(["/flow/re", "/output/profiles_every"])
+    );
+    let unknown = parse_error(&format!("{BASE}\n[output]\nfield_every = 1.0\n"));
+    assert_eq!(unknown.0, "/output/field_every");
+}

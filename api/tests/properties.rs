@@ -203,6 +203,7 @@ fn case() -> impl Strategy<Value = Case> {
                         numerics,
                         particles,
                         random_particles,
+                        output: Default::default(),
                     }
                 },
             )

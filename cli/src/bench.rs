@@ -366,6 +366,7 @@ fn bench_checkpoint(args: &BenchArgs) -> Result<()> {
             samples: 100,
             series_csv: Vec::new(),
             particles_csv: Some(Vec::new()),
+            profiles_csv: None,
         };
         for _ in 0..100 {
             let row = format!(

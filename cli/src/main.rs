@@ -370,6 +370,7 @@ fn run(path: &Path, out: &Path, flags: RunFlags) -> Result<ExitCode> {
         checkpoint,
         resume_from,
         on_checkpoint: Box::new(|info| last_checkpoint = Some(info.clone())),
+        ..RunOptions::default()
     };
     let report = shearflow_runner::run(&plan, out, opts)?;
     bar.finish_and_clear();

@@ -1298,3 +1298,49 @@ async fn a_killed_local_worker_is_restarted() {
         "one new worker expected, found {now:?} (the killed one was {worker})"
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn field_snapshots_and_profiles_are_uploaded_as_artifacts() {
+    let data = tempfile::tempdir().unwrap();
+    let up = spawn_up(data.path(), 1, "127.0.0.1:0", 3.0);
+    let body = case("fields", 0.2, 0.1).replace(
+        r#""run":{"t_end":0.2,"sample_every":0.1}"#,
+        r#""run":{"t_end":0.2,"sample_every":0.1},"output":{"fields_every":0.1,"profiles_every":0.1}"#,
+    );
+    assert!(body.contains("fields_every"), "{body}");
+    let run = up.submit(&body).await;
+    up.wait_for(run.id, "succeeded", |r| r.state == RunState::Succeeded)
+        .await;
+    let list = up.artifacts(run.id).await;
+    let names: Vec<&str> = list.artifacts.iter().map(|a| a.name.as_str()).collect();
+    for name in [
+        "profiles.csv",
+        "fields.pvd",
+        "series.csv",
+        "provenance.json",
+    ] {
+        assert!(names.contains(&name), "{name} in {names:?}");
+    }
+    let snapshots: Vec<&&str> = names.iter().filter(|n| n.ends_with(".vti")).collect();
+    assert_eq!(snapshots.len(), 3, "t = 0, 0.1, 0.2: {names:?}");
+    let pvd = list
+        .artifacts
+        .iter()
+        .find(|a| a.name == "fields.pvd")
+        .unwrap();
+    let text = up
+        .req(reqwest::Method::GET, &pvd.href)
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    // the series lists every snapshot by the artifact names it was uploaded under
+    for name in snapshots {
+        assert!(
+            text.contains(&format!("file=\"{name}\"")),
+            "{name} in {text}"
+        );
+    }
+}

@@ -10,7 +10,9 @@
 //! 16     H bytes   header: u32 length + case hash (UTF-8, "blake3:…"), u64 step,
 //!                  f64 t (IEEE bits), u64 payload length P
 //! 16+H   P bytes   payload: u64 samples written, u64 length + series.csv bytes,
-//!                  u8 has particles.csv [u64 length + bytes], then the solver state
+//!                  u8 flags (bit 0: particles.csv follows, bit 1: profiles.csv follows),
+//!                  [u64 length + particles.csv bytes], [u64 length + profiles.csv bytes],
+//!                  then the solver state
 //!                  (shearflow_solver::checkpoint, its own codec version first)
 //! end-32 32 bytes  BLAKE3 of every byte before it (magic, version, header, payload)
 //! ```
@@ -213,6 +215,9 @@ pub struct RunOutputs {
     pub series_csv: Vec<u8>,
     /// Bytes of `particles.csv` (`None` without particles).
     pub particles_csv: Option<Vec<u8>>,
+    /// Bytes of `profiles.csv` (`None` unless the case asks for profiles). A checkpoint
+    /// without them is byte-identical to one of a build before profiles existed.
+    pub profiles_csv: Option<Vec<u8>>,
 }
 
 /// A checkpoint read back: the model ready to step, the outputs to rewrite, and its header.
@@ -339,7 +344,10 @@ fn write_file(
     let io = CheckpointError::io(tmp);
     let file = File::create(tmp).map_err(CheckpointError::io(tmp))?;
     let mut payload = 8 + 8 + outputs.series_csv.len() as u64 + 1;
-    if let Some(p) = &outputs.particles_csv {
+    for p in [&outputs.particles_csv, &outputs.profiles_csv]
+        .into_iter()
+        .flatten()
+    {
         payload += 8 + p.len() as u64;
     }
     payload += model.encoded_state_len();
@@ -356,13 +364,15 @@ fn write_file(
         w.write_all(&outputs.samples.to_le_bytes())?;
         w.write_all(&(outputs.series_csv.len() as u64).to_le_bytes())?;
         w.write_all(&outputs.series_csv)?;
-        match &outputs.particles_csv {
-            Some(p) => {
-                w.write_all(&[1])?;
-                w.write_all(&(p.len() as u64).to_le_bytes())?;
-                w.write_all(p)?;
-            }
-            None => w.write_all(&[0])?,
+        let flags = u8::from(outputs.particles_csv.is_some())
+            | (u8::from(outputs.profiles_csv.is_some()) << 1);
+        w.write_all(&[flags])?;
+        for p in [&outputs.particles_csv, &outputs.profiles_csv]
+            .into_iter()
+            .flatten()
+        {
+            w.write_all(&(p.len() as u64).to_le_bytes())?;
+            w.write_all(p)?;
         }
         model.encode_state(&mut w)?;
         Ok(())
@@ -552,14 +562,19 @@ pub fn restore_checkpoint(path: &Path, plan: &RunPlan) -> Result<Restored, Check
     let samples = u64_of(take(8)?);
     let len = usize::try_from(u64_of(take(8)?)).map_err(|_| short())?;
     let series_csv = take(len)?.to_vec();
-    let particles_csv = match take(1)?[0] {
-        0 => None,
-        1 => {
-            let len = usize::try_from(u64_of(take(8)?)).map_err(|_| short())?;
-            Some(take(len)?.to_vec())
+    let flags = take(1)?[0];
+    if flags > 3 {
+        return Err(malformed(format!("output flags {flags}")));
+    }
+    let mut embedded = |present: bool| -> Result<Option<Vec<u8>>, CheckpointError> {
+        if !present {
+            return Ok(None);
         }
-        b => return Err(malformed(format!("particles.csv flag {b}"))),
+        let len = usize::try_from(u64_of(take(8)?)).map_err(|_| short())?;
+        Ok(Some(take(len)?.to_vec()))
     };
+    let particles_csv = embedded(flags & 1 != 0)?;
+    let profiles_csv = embedded(flags & 2 != 0)?;
     let state = &payload[at..];
     let model = Model::restore(plan.model, &plan.scene, state)
         .map_err(|e: RestoreError| malformed(format!("solver state: {e}")))?;
@@ -577,6 +592,7 @@ pub fn restore_checkpoint(path: &Path, plan: &RunPlan) -> Result<Restored, Check
             samples,
             series_csv,
             particles_csv,
+            profiles_csv,
         },
     })
 }

@@ -1,9 +1,10 @@
 //! From a validated case to a finished run: the plan (grid, fluid, time step and which
 //! stability limit binds it, memory), the time loop with health checks, and the outputs of the
-//! contract (`series.csv`, `provenance.json`). Used by the `shearflow` CLI and, later, by the
+//! contract (`series.csv`, `provenance.json`, and on request field snapshots and `profiles.csv`). Used by the `shearflow` CLI and, later, by the
 //! worker; it is the one place where `shearflow_api` types become `shearflow_solver` types.
 
 mod checkpoint;
+mod output;
 mod plan;
 mod provenance;
 mod run;
@@ -14,11 +15,15 @@ pub use checkpoint::{
     RunOutputs, SkippedCheckpoint, checkpoint_path, list_checkpoints, newest_valid_checkpoint,
     restore_checkpoint, verify_checkpoint, write_checkpoint,
 };
+pub use output::{
+    FIELDS_DIR, PROFILES_HEADER, PVD_NAME, fields_name, particles_name, snapshot_bytes,
+};
 pub use plan::{
-    DtChoice, MIN_CELLS_PER_SEMI_MINOR_AXIS, PlanWarning, Resources, RunPlan, plan, plan_warnings,
+    DtChoice, MIN_CELLS_PER_SEMI_MINOR_AXIS, PlanWarning, Resources, RunPlan, Schedule, plan,
+    plan_warnings,
 };
 pub use provenance::{BuildInfo, HostInfo, OutputFile, Provenance, ResumedFrom};
 pub use run::{
-    CheckpointHook, Outcome, PARTICLE_COLUMNS, PARTICLES_HEADER, RunError, RunOptions, RunReport,
-    SERIES_HEADER, SampleHook, run,
+    CheckpointHook, FieldsHook, Outcome, PARTICLE_COLUMNS, PARTICLES_HEADER, RunError, RunOptions,
+    RunReport, SERIES_HEADER, SampleHook, run,
 };

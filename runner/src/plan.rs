@@ -110,46 +110,100 @@ pub struct RunPlan {
     pub solver: Plan,
 }
 
-impl RunPlan {
-    /// The sample intervals: multiples of `sample_every` up to the first at or after `t_end`.
-    fn sample_intervals(&self) -> u64 {
-        intervals(self.case.t_end, self.case.sample_every) as u64
+/// When a periodic output is written: at step 0, at the step nearest each multiple of
+/// `every` before `t_end` (every step where `every < dt`), and at the last step. `every` never
+/// changes `dt`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Schedule {
+    /// The interval in simulated time.
+    pub every: f64,
+    /// The time step.
+    pub dt: f64,
+    /// Steps to `t_end`.
+    pub total_steps: u64,
+    /// `t_end`.
+    pub t_end: f64,
+}
+
+impl Schedule {
+    /// The intervals: multiples of `every` up to the first at or after `t_end`.
+    fn intervals(&self) -> u64 {
+        intervals(self.t_end, self.every) as u64
     }
 
-    /// The step of sample `k` (`0..=sample_intervals`): the step nearest `k · sample_every`, and
-    /// the last step for the last sample.
-    fn sample_step(&self, k: u64) -> u64 {
-        if k >= self.sample_intervals() {
+    /// The step of output `k` (`0..=intervals`): the step nearest `k · every`, and the last
+    /// step for the last one.
+    fn step(&self, k: u64) -> u64 {
+        if k >= self.intervals() {
             return self.total_steps;
         }
-        let step = (k as f64 * self.case.sample_every / self.model.dt).round();
+        let step = (k as f64 * self.every / self.dt).round();
         (step as u64).min(self.total_steps)
     }
 
-    /// Whether the run writes a sample after `step`: the step nearest a multiple of
-    /// `sample_every`, or the last step. `sample_every` never changes `dt`.
-    pub fn is_sample_step(&self, step: u64) -> bool {
+    /// Whether an output is due after `step`.
+    pub fn is_due(&self, step: u64) -> bool {
         if step == 0 || step >= self.total_steps {
             return true;
         }
         // round(k r) = step needs |k - step / r| <= 1/2 / r: k is round(step / r), give or
         // take one for the rounding of the products.
-        let k = (step as f64 * self.model.dt / self.case.sample_every).round() as u64;
-        (k.saturating_sub(1)..=k + 1).any(|k| self.sample_step(k) == step)
+        let k = (step as f64 * self.dt / self.every).round() as u64;
+        (k.saturating_sub(1)..=k + 1).any(|k| self.step(k) == step)
+    }
+
+    /// The steps of the outputs, in order, each once (t = 0 included).
+    pub fn steps(&self) -> impl Iterator<Item = u64> + '_ {
+        let mut last = None;
+        (0..=self.intervals()).filter_map(move |k| {
+            let step = self.step(k);
+            (last != Some(step)).then(|| {
+                last = Some(step);
+                step
+            })
+        })
+    }
+
+    /// How many outputs the run writes (t = 0 included).
+    pub fn count(&self) -> u64 {
+        self.steps().count() as u64
+    }
+}
+
+impl RunPlan {
+    /// When samples are taken.
+    pub fn sample_schedule(&self) -> Schedule {
+        self.schedule(self.case.sample_every)
+    }
+
+    /// When field snapshots are written (`[output] fields_every`), if at all.
+    pub fn fields_schedule(&self) -> Option<Schedule> {
+        self.case.output.fields_every.map(|e| self.schedule(e))
+    }
+
+    /// When profiles are written (`[output] profiles_every`), if at all.
+    pub fn profiles_schedule(&self) -> Option<Schedule> {
+        self.case.output.profiles_every.map(|e| self.schedule(e))
+    }
+
+    fn schedule(&self, every: f64) -> Schedule {
+        Schedule {
+            every,
+            dt: self.model.dt,
+            total_steps: self.total_steps,
+            t_end: self.case.t_end,
+        }
+    }
+
+    /// Whether the run writes a sample after `step`: the step nearest a multiple of
+    /// `sample_every`, or the last step. `sample_every` never changes `dt`.
+    pub fn is_sample_step(&self, step: u64) -> bool {
+        self.sample_schedule().is_due(step)
     }
 
     /// How many samples the run writes (t = 0 included).
     fn count_samples(&self) -> u64 {
-        let mut count = 0;
-        let mut last = None;
-        for k in 0..=self.sample_intervals() {
-            let step = self.sample_step(k);
-            if last != Some(step) {
-                count += 1;
-                last = Some(step);
-            }
-        }
-        count
+        self.sample_schedule().count()
     }
 
     /// The line of [`RunPlan::describe`] that says when samples are taken.
@@ -235,6 +289,29 @@ impl RunPlan {
             c.t_end,
             self.sampling()
         );
+        if let Some(f) = self.fields_schedule() {
+            let each = crate::output::snapshot_bytes(
+                g.nx as u64 * g.ny as u64 * g.nz as u64,
+                self.model.fluid.polymer.is_some(),
+                !self.scene.particles.is_empty(),
+            );
+            let n = f.count();
+            s += &format!(
+                "  field snapshots: {n} (fields_every = {}) into {}/, {:.1} MiB each, {:.1} MiB in all\n",
+                f.every,
+                crate::output::FIELDS_DIR,
+                each as f64 / 1048576.0,
+                (n * each) as f64 / 1048576.0
+            );
+        }
+        if let Some(p) = self.profiles_schedule() {
+            s += &format!(
+                "  profiles: {} blocks of {} rows (profiles_every = {}) into profiles.csv\n",
+                p.count(),
+                g.ny,
+                p.every
+            );
+        }
         s += "  stages:\n";
         for st in &self.solver.stages {
             s += &format!("    - {st}\n");

@@ -16,6 +16,7 @@ use crate::checkpoint::{
     CHECKPOINT_DIR, CheckpointError, CheckpointInfo, CheckpointPolicy, RunOutputs, prune,
     restore_checkpoint, write_checkpoint,
 };
+use crate::output::{PROFILES_HEADER, profile_rows, write_snapshot};
 use crate::plan::RunPlan;
 use crate::provenance::{BuildInfo, HostInfo, OutputFile, Provenance, ResumedFrom};
 
@@ -87,6 +88,8 @@ pub type SampleHook<'a> = Box<dyn FnMut(&Sample, &[ParticleSample]) + 'a>;
 
 /// Callback of every checkpoint once it is durable.
 pub type CheckpointHook<'a> = Box<dyn FnMut(&CheckpointInfo) + 'a>;
+/// Called with the files of each field snapshot (see [`RunOptions::on_fields`]).
+pub type FieldsHook<'a> = Box<dyn FnMut(&[PathBuf]) + 'a>;
 
 /// Hooks of a run, its checkpoints and where it resumes from.
 pub struct RunOptions<'a> {
@@ -104,6 +107,9 @@ pub struct RunOptions<'a> {
     pub resume_from: Option<PathBuf>,
     /// Called after each checkpoint is durable. The file stays until `keep` newer ones exist.
     pub on_checkpoint: CheckpointHook<'a>,
+    /// Called after each field snapshot with the files written (in `OUT/fields/`, the `.pvd`
+    /// last).
+    pub on_fields: FieldsHook<'a>,
 }
 
 impl std::fmt::Debug for RunOptions<'_> {
@@ -125,6 +131,7 @@ impl Default for RunOptions<'_> {
             checkpoint: None,
             resume_from: None,
             on_checkpoint: Box::new(|_| {}),
+            on_fields: Box::new(|_| {}),
         }
     }
 }
@@ -231,6 +238,8 @@ struct Outputs {
     series: BufWriter<File>,
     particles_path: PathBuf,
     particles: Option<BufWriter<File>>,
+    profiles_path: PathBuf,
+    profiles: Option<BufWriter<File>>,
     record: RunOutputs,
 }
 
@@ -239,10 +248,12 @@ impl Outputs {
     fn create(
         out: &Path,
         with_particles: bool,
+        with_profiles: bool,
         from: Option<RunOutputs>,
     ) -> Result<Self, RunError> {
         let series_path = out.join("series.csv");
         let particles_path = out.join("particles.csv");
+        let profiles_path = out.join("profiles.csv");
         let record = from.unwrap_or_else(|| {
             let mut series = SERIES_HEADER.to_string();
             if with_particles {
@@ -254,6 +265,7 @@ impl Outputs {
                 samples: 0,
                 series_csv: series.into_bytes(),
                 particles_csv: with_particles.then(|| format!("{PARTICLES_HEADER}\n").into_bytes()),
+                profiles_csv: with_profiles.then(|| format!("{PROFILES_HEADER}\n").into_bytes()),
             }
         });
         let open = |path: &Path, bytes: &[u8]| -> Result<BufWriter<File>, RunError> {
@@ -268,13 +280,32 @@ impl Outputs {
             Some(bytes) => Some(open(&particles_path, bytes)?),
             None => None,
         };
+        let profiles = match &record.profiles_csv {
+            Some(bytes) => Some(open(&profiles_path, bytes)?),
+            None => None,
+        };
         Ok(Self {
             series_path,
             series,
             particles_path,
             particles,
+            profiles_path,
+            profiles,
             record,
         })
+    }
+
+    /// Appends one profile block, flushed.
+    fn append_profiles(&mut self, rows: &str) -> Result<(), RunError> {
+        if let Some(w) = self.profiles.as_mut() {
+            w.write_all(rows.as_bytes())
+                .and_then(|_| w.flush())
+                .map_err(io_err(&self.profiles_path))?;
+            if let Some(r) = self.record.profiles_csv.as_mut() {
+                r.extend_from_slice(rows.as_bytes());
+            }
+        }
+        Ok(())
     }
 
     /// Appends one sample's rows, flushed.
@@ -307,6 +338,8 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
     let started_at = chrono::Utc::now();
     let clock = Instant::now();
     let with_particles = !plan.scene.particles.is_empty();
+    let fields = plan.fields_schedule();
+    let profiles = plan.profiles_schedule();
     let (mut model, restored_outputs, resumed_from) = match &opts.resume_from {
         Some(path) => {
             let r = restore_checkpoint(path, plan)?;
@@ -314,6 +347,15 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
                 return Err(CheckpointError::Malformed {
                     path: path.clone(),
                     reason: "particles.csv embedded for a scene without particles, or missing for one with".into(),
+                }
+                .into());
+            }
+            if r.outputs.profiles_csv.is_some() != profiles.is_some() {
+                return Err(CheckpointError::Malformed {
+                    path: path.clone(),
+                    reason:
+                        "profiles.csv embedded for a case without profiles, or missing for one with"
+                            .into(),
                 }
                 .into());
             }
@@ -331,7 +373,19 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
         None => (Model::with_scene(plan.model, &plan.scene)?, None, None),
     };
     let resuming = resumed_from.is_some();
-    let mut outputs = Outputs::create(out, with_particles, restored_outputs)?;
+    let mut outputs = Outputs::create(out, with_particles, profiles.is_some(), restored_outputs)?;
+    // Field snapshots and profiles of the current step, when due (after its sample).
+    let mut extras = |model: &Model, outputs: &mut Outputs| -> Result<(), RunError> {
+        let step = model.state().step;
+        if let Some(f) = fields.as_ref().filter(|f| f.is_due(step)) {
+            let written = write_snapshot(out, f, model)?;
+            (opts.on_fields)(&written);
+        }
+        if profiles.as_ref().is_some_and(|p| p.is_due(step)) {
+            outputs.append_profiles(&profile_rows(model.time(), &model.profiles()))?;
+        }
+        Ok(())
+    };
     let ckpt_dir = out.join(CHECKPOINT_DIR);
     let policy = opts.checkpoint.map(|p| CheckpointPolicy {
         every_steps: p.every_steps.max(1),
@@ -356,6 +410,7 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
             Ok(()) => {
                 outputs.append(&first, &model.particle_samples())?;
                 (opts.on_sample)(&first, &model.particle_samples());
+                extras(&model, &mut outputs)?;
                 last = Some(first);
             }
             Err(e) => outcome = diverged(e),
@@ -395,6 +450,7 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
             outcome = diverged(e);
             break;
         }
+        extras(&model, &mut outputs)?;
         if due {
             checkpoint(&model, &outputs)?;
             checkpointed = Some(step);
@@ -406,10 +462,13 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
         series,
         particles_path,
         particles,
+        profiles_path,
+        profiles: profiles_file,
         ..
     } = outputs;
     drop(series);
     drop(particles);
+    drop(profiles_file);
     let wall_seconds = clock.elapsed().as_secs_f64();
     let mut files = BTreeMap::new();
     files.insert(
@@ -421,6 +480,31 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
             "particles.csv".to_string(),
             OutputFile::of(&particles_path).map_err(io_err(&particles_path))?,
         );
+    }
+    if profiles.is_some() {
+        files.insert(
+            "profiles.csv".to_string(),
+            OutputFile::of(&profiles_path).map_err(io_err(&profiles_path))?,
+        );
+    }
+    // The snapshots in OUT/fields/ (those of earlier attempts too, where they are there).
+    let fields_dir = out.join(crate::output::FIELDS_DIR);
+    if fields.is_some()
+        && let Ok(entries) = std::fs::read_dir(&fields_dir)
+    {
+        let mut names: Vec<String> = entries
+            .flatten()
+            .filter_map(|e| e.file_name().into_string().ok())
+            .filter(|n| !n.ends_with(".tmp"))
+            .collect();
+        names.sort();
+        for name in names {
+            let path = fields_dir.join(&name);
+            files.insert(
+                format!("{}/{name}", crate::output::FIELDS_DIR),
+                OutputFile::of(&path).map_err(io_err(&path))?,
+            );
+        }
     }
     let provenance = Provenance {
         format: Provenance::FORMAT.into(),

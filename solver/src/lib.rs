@@ -16,6 +16,7 @@ pub mod checkpoint;
 pub mod conformation;
 pub mod diagnostics;
 mod error;
+pub mod fields;
 pub mod grid;
 mod model;
 mod momentum;
@@ -30,6 +31,7 @@ mod testing;
 pub use checkpoint::{RestoreError, STATE_CODEC_VERSION};
 pub use diagnostics::Sample;
 pub use error::{ConfigError, SolverError};
+pub use fields::{CellFields, Profiles};
 pub use grid::Grid;
 pub use model::{
     FieldInfo, MIN_CELLS_Y, Model, Plan, STAGES, STARTUP_IMPLICIT_STEPS, Scene, StageTimes, State,

@@ -749,6 +749,11 @@ impl Model {
         s.step += 1;
     }
 
+    /// The shapes of the particles, in scene order; `None` without particles.
+    pub fn particle_shapes(&self) -> Option<Vec<crate::particles::Spheroid>> {
+        self.ws.particles.as_ref().map(|pw| pw.particles.shapes())
+    }
+
     /// Position, axis, velocity and angular velocity of every particle now.
     pub fn particle_samples(&self) -> Vec<ParticleSample> {
         Particles::samples(&self.state.particles)

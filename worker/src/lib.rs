@@ -23,7 +23,7 @@
 
 mod client;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
@@ -309,7 +309,8 @@ pub async fn execute(
     let step = Arc::new(AtomicU64::new(0));
     let t_bits = Arc::new(AtomicU64::new(0));
     let (samples_tx, mut samples_rx) = mpsc::unbounded_channel::<ProgressSample>();
-    let (ckpt_tx, ckpt_rx) = mpsc::unbounded_channel::<(CheckpointInfo, PathBuf)>();
+    let (ckpt_tx, ckpt_rx) = mpsc::unbounded_channel::<Upload>();
+    let fields_tx = ckpt_tx.clone();
     let lost_flag = Arc::new(AtomicBool::new(false));
     let uploader = tokio::spawn(upload_checkpoints(
         api.clone(),
@@ -322,6 +323,8 @@ pub async fn execute(
     let solver = {
         let (stop, step, t_bits, out) = (stop.clone(), step.clone(), t_bits.clone(), out.clone());
         let staging = staging.clone();
+        let fields_staging = staging.clone();
+        let mut staged_files = 0u64;
         tokio::task::spawn_blocking(move || {
             let options = RunOptions {
                 stop,
@@ -348,12 +351,37 @@ pub async fn execute(
                         .or_else(|_| std::fs::copy(&info.path, &staged).map(|_| ()));
                     match kept {
                         Ok(()) => {
-                            let _ = ckpt_tx.send((info.clone(), staged));
+                            let _ = ckpt_tx.send(Upload::Checkpoint(info.clone(), staged));
                         }
                         Err(e) => tracing::warn!(
                             run_id, step = info.step, error.message = %e,
                             "cannot keep a checkpoint for upload"
                         ),
+                    }
+                }),
+                on_fields: Box::new(move |files: &[PathBuf]| {
+                    // Uploaded as written (the .pvd last, rewritten with each snapshot), so
+                    // an attempt that is released or killed keeps the snapshots it wrote. Each
+                    // file is staged under a name of its own: the .pvd of the next snapshot
+                    // must not replace this one's before it is uploaded.
+                    for path in files {
+                        let Some(name) = path.file_name().map(|n| n.to_string_lossy().into_owned())
+                        else {
+                            continue;
+                        };
+                        staged_files += 1;
+                        let staged = fields_staging.join(format!("field-{staged_files}-{name}"));
+                        let kept = std::fs::hard_link(path, &staged)
+                            .or_else(|_| std::fs::copy(path, &staged).map(|_| ()));
+                        match kept {
+                            Ok(()) => {
+                                let _ = fields_tx.send(Upload::Artifact(name, staged));
+                            }
+                            Err(e) => tracing::warn!(
+                                run_id, file = %name, error.message = %e,
+                                "cannot keep a field snapshot for upload"
+                            ),
+                        }
                     }
                 }),
             };
@@ -509,9 +537,14 @@ pub async fn execute(
             value,
         },
     };
-    for name in ["series.csv", "particles.csv", "provenance.json"] {
+    for name in [
+        "series.csv",
+        "particles.csv",
+        "profiles.csv",
+        "provenance.json",
+    ] {
         let path = out.join(name);
-        if name == "particles.csv" && !path.exists() {
+        if name != "series.csv" && name != "provenance.json" && !path.exists() {
             continue;
         }
         let r = retrying(&mut lease, || {
@@ -647,17 +680,36 @@ async fn choose_checkpoint(
     Ok((None, started))
 }
 
-/// Uploads checkpoints in the order they were written, each once; stops (and flags the
-/// lease lost) on a stale lease. A refused upload is logged and the next one is tried.
+/// A file the solver wrote, staged for upload while the run goes on.
+enum Upload {
+    /// A durable checkpoint.
+    Checkpoint(CheckpointInfo, PathBuf),
+    /// A field snapshot file (`[output] fields_every`), uploaded as an artifact of its name.
+    Artifact(String, PathBuf),
+}
+
+/// Uploads checkpoints and field snapshots in the order they were written, each once; stops
+/// (and flags the lease lost) on a stale lease. A refused upload is logged and the next one
+/// is tried.
 async fn upload_checkpoints(
     api: Api,
     run_id: i64,
     token: String,
-    mut rx: mpsc::UnboundedReceiver<(CheckpointInfo, PathBuf)>,
+    mut rx: mpsc::UnboundedReceiver<Upload>,
     lost: Arc<AtomicBool>,
     stop: Arc<AtomicBool>,
 ) {
-    while let Some((info, staged)) = rx.recv().await {
+    while let Some(item) = rx.recv().await {
+        let (info, staged) = match item {
+            Upload::Checkpoint(info, staged) => (info, staged),
+            Upload::Artifact(name, staged) => {
+                if !lost.load(Ordering::Relaxed) {
+                    upload_artifact(&api, run_id, &token, &name, &staged, &lost, &stop).await;
+                }
+                let _ = std::fs::remove_file(&staged);
+                continue;
+            }
+        };
         if lost.load(Ordering::Relaxed) {
             let _ = std::fs::remove_file(&staged);
             continue;
@@ -695,6 +747,42 @@ async fn upload_checkpoints(
             }
         }
         let _ = std::fs::remove_file(&staged);
+    }
+}
+
+/// Uploads one output file as the artifact `name`, retrying transport errors; flags the lease
+/// lost on a stale lease; logs a refusal (the run goes on without that file).
+async fn upload_artifact(
+    api: &Api,
+    run_id: i64,
+    token: &str,
+    name: &str,
+    staged: &Path,
+    lost: &AtomicBool,
+    stop: &AtomicBool,
+) {
+    let mut backoff = Duration::from_millis(100);
+    for tries in 1.. {
+        match api.upload(run_id, token, name, staged).await {
+            Ok(_) => {
+                tracing::debug!(run_id, file = %name, "field snapshot uploaded");
+                return;
+            }
+            Err(WorkerError::StaleLease) => {
+                lost.store(true, Ordering::Relaxed);
+                stop.store(true, Ordering::Relaxed);
+                return;
+            }
+            Err(WorkerError::Transport(e)) if tries < 5 => {
+                tracing::warn!(run_id, error.message = %e, "field snapshot upload failed; retrying");
+                tokio::time::sleep(backoff).await;
+                backoff *= 2;
+            }
+            Err(e) => {
+                tracing::warn!(run_id, file = %name, error.message = %e, "field snapshot not stored");
+                return;
+            }
+        }
     }
 }
 

@@ -136,6 +136,11 @@ struct Entry {
     description: String,
 }
 
+/// Whether an artifact is a file of the field snapshots (`[output] fields_every`).
+fn is_field_snapshot(name: &str) -> bool {
+    [".vti", ".vtp", ".pvd"].iter().any(|e| name.ends_with(e))
+}
+
 /// The media type of an artifact, by its name: what it is served as and what the bundle
 /// says it is.
 pub(crate) fn media_of(name: &str) -> &'static str {
@@ -153,6 +158,14 @@ fn describe(name: &str) -> String {
         "series.csv" => "Time series of the run: one row per sample (docs/case-format.md)".into(),
         "particles.csv" => "Particle state per sample (docs/case-format.md)".into(),
         "provenance.json" => "The solver's provenance record of the final attempt".into(),
+        "profiles.csv" => {
+            "x-z averaged profiles across the gap, one block per time (docs/case-format.md)".into()
+        }
+        "fields.pvd" => "ParaView time series of the field snapshots (docs/case-format.md)".into(),
+        other if other.ends_with(".vti") => {
+            format!("Field snapshot {other}: VTK ImageData, cell data")
+        }
+        other if other.ends_with(".vtp") => format!("Particle snapshot {other}: VTK PolyData"),
         other => format!("Output {other}"),
     }
 }
@@ -336,7 +349,9 @@ pub(crate) async fn bundle(
         description: "The canonical case (every default applied) the run was made from".into(),
     }];
     for a in state.store.artifacts(row.id).await? {
-        if a.kind != ArtifactKind::Output {
+        // The bundle is built in memory: field snapshots (up to 1 000 of up to hundreds of MiB
+        // each) stay out of it; `shearflow fetch` downloads them.
+        if a.kind != ArtifactKind::Output || is_field_snapshot(&a.name) {
             continue;
         }
         let path = state.blobs.verify(&a.stored_as, &a.blake3).await?;

@@ -487,6 +487,11 @@ impl Particles {
         }
     }
 
+    /// The particles' shapes, in scene order.
+    pub fn shapes(&self) -> Vec<Spheroid> {
+        self.work.iter().map(|w| w.shape).collect()
+    }
+
     /// The samples of every particle.
     pub fn samples(states: &[ParticleState]) -> Vec<ParticleSample> {
         states
