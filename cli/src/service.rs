@@ -196,9 +196,9 @@ async fn up_async(args: &UpArgs, threads: Option<usize>) -> Result<ExitCode> {
         None
     };
     banner(out!(
-        "shearflow: serving {url} (data in {})\n  submit:   shearflow submit CASE --server {url}\n  \
-         API:      {url}/v1/runs\n  OpenAPI:  {url}/openapi.json\n  metrics:  {url}/metrics\n  \
-         workers:  {} (nice +{})\n",
+        "shearflow: serving {url} (data in {})\n  dashboard: {url}/\n  submit:    shearflow submit CASE --server {url}\n  \
+         API:       {url}/v1/runs\n  OpenAPI:   {url}/openapi.json\n  metrics:   {url}/metrics\n  \
+         workers:   {} (nice +{})\n",
         args.data.display(),
         args.workers,
         args.worker_nice

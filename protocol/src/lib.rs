@@ -227,6 +227,16 @@ pub struct RunView {
     pub ended_at: Option<String>,
     /// The latest progress sample.
     pub progress: Option<ProgressSample>,
+    /// The simulated time the run ends at (the case's `run.t_end`); absent only if the stored
+    /// case does not read back.
+    #[serde(default)]
+    pub t_end: Option<f64>,
+    /// Estimated wall-clock seconds to the end, while running with progress: the simulated
+    /// time left over the current attempt's rate so far (simulated time advanced since the
+    /// attempt's start, or since the checkpoint it resumed from, over the wall time since
+    /// its lease).
+    #[serde(default)]
+    pub eta_seconds: Option<f64>,
     /// Every attempt, oldest first.
     pub attempts: Vec<AttemptView>,
     /// What planning the case accepted but warns about, e.g. a fixed `dt` above the

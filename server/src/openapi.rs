@@ -18,7 +18,7 @@ use crate::routes::*;
         submit, list_runs, get_run, cancel, resume, events, artifacts, artifact, provenance,
         bundle, lease, heartbeat, started, progress, upload_artifact, upload_checkpoint,
         download_checkpoint, complete, fail, release,
-        healthz, metrics, openapi,
+        healthz, metrics, openapi, index, file,
     ),
     components(schemas(
         p::RunState, p::RunOutcome, p::ProgressSample, p::AttemptView, p::RunLinks, p::RunView,
@@ -35,6 +35,7 @@ use crate::routes::*;
         (name = "runs", description = "Submit, follow, cancel and download runs"),
         (name = "worker", description = "The worker protocol: leases and fenced writes"),
         (name = "meta", description = "Health, metrics, this document"),
+        (name = "dashboard", description = "The web dashboard (HTML, JavaScript, CSS) served at /"),
     ),
 )]
 struct ApiDoc;

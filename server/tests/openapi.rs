@@ -32,6 +32,8 @@ fn openapi_json_matches_the_committed_snapshot() {
         "/healthz",
         "/metrics",
         "/openapi.json",
+        "/",
+        "/dashboard/{file}",
     ] {
         assert!(doc["paths"][path].is_object(), "{path} is documented");
     }

@@ -5,6 +5,7 @@
 //! stream and the lease long-poll are never cut short.
 
 mod admin;
+mod dashboard;
 mod events;
 mod meta;
 mod provenance;
@@ -20,6 +21,7 @@ use tower_http::trace::TraceLayer;
 use crate::AppState;
 use crate::error::ApiError;
 
+pub(crate) use dashboard::{__path_file, __path_index};
 pub(crate) use events::__path_events;
 pub(crate) use meta::{__path_healthz, __path_metrics, __path_openapi};
 pub(crate) use provenance::{__path_bundle, __path_provenance};
@@ -60,6 +62,8 @@ pub(crate) fn router(state: AppState) -> Router {
         .route("/v1/worker/runs/{id}/complete", post(worker::complete))
         .route("/v1/worker/runs/{id}/fail", post(worker::fail))
         .route("/v1/worker/runs/{id}/release", post(worker::release))
+        .route("/", get(dashboard::index))
+        .route("/dashboard/{file}", get(dashboard::file))
         .route("/healthz", get(meta::healthz))
         .route("/metrics", get(meta::metrics))
         .route("/openapi.json", get(meta::openapi));

@@ -16,7 +16,7 @@ use utoipa::IntoParams;
 
 use crate::AppState;
 use crate::auth::Auth;
-use crate::clock::{parse_rfc3339, rfc3339};
+use crate::clock::{now_ms, parse_rfc3339, rfc3339};
 use crate::error::ApiError;
 use crate::extract::{body_bytes, require_json};
 use crate::routes::provenance::media_of;
@@ -33,7 +33,28 @@ pub(crate) async fn view(state: &AppState, row: RunRow) -> Result<RunView, ApiEr
 
 /// The view of `row` with these attempts.
 fn view_with(row: RunRow, attempts: Vec<shearflow_protocol::AttemptView>) -> RunView {
-    let warnings = warnings_of(&row);
+    let case = match ResolvedCase::from_json_str(&row.case_json) {
+        Ok(case) => Some(case),
+        Err(e) => {
+            tracing::warn!(run_id = row.id, error.message = %e, "stored case does not read back");
+            None
+        }
+    };
+    let warnings = case.as_ref().map(warnings_of).unwrap_or_default();
+    let t_end = case.as_ref().map(|c| c.t_end);
+    let eta_seconds = match (row.state, row.progress, t_end, row.started_at) {
+        (RunState::Running, Some(sample), Some(t_end), Some(started)) => {
+            // The current attempt began at the checkpoint it resumed from, or at t = 0.
+            let t0 = attempts
+                .iter()
+                .find(|a| a.attempt == row.attempt)
+                .and_then(|a| a.resumed_from.as_ref())
+                .map_or(0.0, |c| c.t);
+            let elapsed = (now_ms() - started) as f64 / 1000.0;
+            eta(sample.t, t0, t_end, elapsed)
+        }
+        _ => None,
+    };
     RunView {
         id: row.id,
         name: row.name,
@@ -48,27 +69,31 @@ fn view_with(row: RunRow, attempts: Vec<shearflow_protocol::AttemptView>) -> Run
         started_at: row.started_at.map(rfc3339),
         ended_at: row.ended_at.map(rfc3339),
         progress: row.progress,
+        t_end,
+        eta_seconds,
         attempts,
         warnings,
         links: RunLinks::of(row.id),
     }
 }
 
+/// Seconds left at the rate so far: `t` reached after `elapsed` seconds from `t0`, ending at
+/// `t_end`. `None` before any simulated time passed (no rate yet).
+fn eta(t: f64, t0: f64, t_end: f64, elapsed: f64) -> Option<f64> {
+    let done = t - t0;
+    (done > 0.0 && elapsed > 0.0 && t.is_finite() && t_end.is_finite())
+        .then(|| (t_end - t).max(0.0) * elapsed / done)
+}
+
 /// The warnings of the plan of a stored (already planned) case.
-fn warnings_of(row: &RunRow) -> Vec<FieldWarning> {
-    match ResolvedCase::from_json_str(&row.case_json) {
-        Ok(case) => shearflow_runner::plan_warnings(&case)
-            .into_iter()
-            .map(|w| FieldWarning {
-                pointer: w.pointer,
-                message: w.message,
-            })
-            .collect(),
-        Err(e) => {
-            tracing::warn!(run_id = row.id, error.message = %e, "stored case does not read back");
-            Vec::new()
-        }
-    }
+fn warnings_of(case: &ResolvedCase) -> Vec<FieldWarning> {
+    shearflow_runner::plan_warnings(case)
+        .into_iter()
+        .map(|w| FieldWarning {
+            pointer: w.pointer,
+            message: w.message,
+        })
+        .collect()
 }
 
 /// The run `raw` if it exists and `auth` may see it (404 otherwise: another user's run is
@@ -636,7 +661,21 @@ pub(crate) async fn serve_artifact(
 
 #[cfg(test)]
 mod tests {
-    use super::{byte_range, media_of};
+    use super::{byte_range, eta, media_of};
+
+    #[test]
+    fn the_eta_is_the_time_left_at_the_rate_so_far() {
+        // 2 time units in 10 s from the start: 8 more take 40 s.
+        assert_eq!(eta(2.0, 0.0, 10.0, 10.0), Some(40.0));
+        // Resumed from t = 4: 1 unit in 5 s, 5 left.
+        assert_eq!(eta(5.0, 4.0, 10.0, 5.0), Some(25.0));
+        // At the end: nothing left.
+        assert_eq!(eta(10.0, 0.0, 10.0, 3.0), Some(0.0));
+        // No rate yet.
+        assert_eq!(eta(0.0, 0.0, 10.0, 3.0), None);
+        assert_eq!(eta(4.0, 4.0, 10.0, 3.0), None);
+        assert_eq!(eta(1.0, 0.0, 10.0, 0.0), None);
+    }
 
     #[test]
     fn the_document_lists_the_type_of_every_artifact() {
