@@ -72,6 +72,12 @@ function fraction(run) {
   return Math.min(1, Math.max(0, run.progress.t / run.t_end));
 }
 
+// "0.24 %", "12 %": two significant figures below 10 %.
+function percent(f) {
+  const p = 100 * f;
+  return `${p < 10 && p > 0 ? Number(p.toPrecision(2)) : p.toFixed(0)} %`;
+}
+
 // The outcome's reason and its details (RunOutcome is tagged by `reason`).
 function outcomeText(outcome) {
   const { reason, ...rest } = outcome;
@@ -219,7 +225,7 @@ async function fetchRuns(signal) {
 function runRow(run) {
   const f = fraction(run);
   const progress = f === null ? '–' : el('span', {},
-    el('progress', { max: '1', value: f.toFixed(4) }), ` ${(100 * f).toFixed(0)} %`);
+    el('progress', { max: '1', value: f.toFixed(4) }), ` ${percent(f)}`);
   const t = run.progress ? `${fmtNum(run.progress.t)} / ${fmtNum(run.t_end)}` : `– / ${fmtNum(run.t_end)}`;
   return el('tr', { 'data-run': run.id, 'data-state': run.state },
     el('td', { class: 'num' }, el('a', { href: `#/runs/${run.id}` }, run.id)),
@@ -502,7 +508,7 @@ function runPage(main, id, signal) {
     const rows = [
       ['state', stateBadge(v)],
       ['outcome', v.outcome ? outcomeText(v.outcome) : '–'],
-      ['progress', f === null ? '–' : `${(100 * f).toFixed(1)} % (t = ${fmtNum(v.progress ? v.progress.t : v.t_end)} of ${fmtNum(v.t_end)})`],
+      ['progress', f === null ? '–' : `${percent(f)} (t = ${fmtNum(v.progress ? v.progress.t : v.t_end)} of ${fmtNum(v.t_end)})`],
       ['ETA', v.state === 'running' ? fmtDuration(v.eta_seconds) : '–'],
       ['attempt', v.attempt],
       ['owner', v.owner],
