@@ -227,11 +227,12 @@ pub struct RunView {
     pub ended_at: Option<String>,
     /// The latest progress sample.
     pub progress: Option<ProgressSample>,
-    /// The simulated time the run ends at (the case's `run.t_end`); absent only if the stored
+    /// The simulated time the run ends at (the case's `run.t_end`); null only if the stored
     /// case does not read back.
     #[serde(default)]
     pub t_end: Option<f64>,
-    /// Estimated wall-clock seconds to the end, while running with progress: the simulated
+    /// Estimated wall-clock seconds to the end, while running with progress (null
+    /// otherwise): the simulated
     /// time left over the current attempt's rate so far (simulated time advanced since the
     /// attempt's start, or since the checkpoint it resumed from, over the wall time since
     /// its lease).
