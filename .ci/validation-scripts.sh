@@ -9,3 +9,26 @@ if [ ! -x "$VENV/bin/python" ] || ! "$VENV/bin/python" -c 'import numpy' 2>/dev/
     "$VENV/bin/pip" install --quiet "$(grep '^numpy' validation/requirements.txt)"
 fi
 "$VENV/bin/python" validation/test_analyze.py
+
+# campaign.py's command line: `--help` prints the usage (status 0); too few arguments print it
+# on stderr with status 2, never a traceback. Nothing is submitted: no server is needed.
+usage_check() {
+    local want="$1" out status
+    shift
+    set +e
+    out="$("$VENV/bin/python" validation/campaign.py "$@" 2>&1)"
+    status=$?
+    set -e
+    if [ "$status" != "$want" ] || ! grep -q 'campaign.py submit SET CELLS DE' <<<"$out" \
+        || grep -q Traceback <<<"$out"; then
+        echo "validation/campaign.py $*: status $status (expected $want) or no usage:" >&2
+        echo "$out" >&2
+        exit 1
+    fi
+}
+usage_check 0 submit --help
+usage_check 2 submit
+usage_check 2 submit fig3 64
+usage_check 2 submit fig3 64 2 --t-end
+usage_check 2 case fig3
+echo "validation/campaign.py: usage checks passed"

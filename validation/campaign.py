@@ -16,7 +16,9 @@ also archives the cancelled ones, as far as they got, into validation/results/pa
 
 The sets: fig3 (mid-plane spheroid, centre fixed, p0 = (0, 0.31, 0.95); the paper's Fig. 3),
 fig3-p0 (the same from p0 = (0, 0.95, 0.31)), fig45 (free, from (0.5, 0.2, 0.5); Figs. 4-5).
-validation/run.sh takes its cases from `case` too (runs without the service).
+validation/run.sh takes its cases from `case` too (runs without the service). A command line
+that does not fit the lines above prints this text on stderr and exits with status 2; `-h` or
+`--help` prints it on stdout.
 """
 import json
 import os
@@ -76,9 +78,32 @@ motion = "{motion}"
 """
 
 
+class Usage(Exception):
+    """A command line that does not fit the usage: `main` prints why and the usage, exits 2."""
+
+
+def number(what, value, kind=float):
+    """`kind(value)`, or `Usage` naming `what`."""
+    try:
+        return kind(value)
+    except ValueError:
+        raise Usage(f"{what} must be {'an integer' if kind is int else 'a number'}, not {value!r}") from None
+
+
+def checked(set_name, cells, des):
+    """Refuses (`Usage`) an unknown set, a CELLS that is not an integer, a DE that is not a number."""
+    if set_name not in SETS:
+        raise Usage(f"unknown set {set_name!r}: one of {', '.join(SETS)}")
+    number("CELLS", cells, int)
+    for de in des:
+        number("DE", de)
+
+
 def option(args, flag, default):
     if flag in args:
         i = args.index(flag)
+        if i + 1 >= len(args):
+            raise Usage(f"{flag} needs a value")
         value = args[i + 1]
         del args[i : i + 2]
         return value
@@ -98,9 +123,15 @@ def commit():
 def submit(args, server):
     t_end = option(args, "--t-end", None)
     kernel = option(args, "--kernel", "trilinear")
-    spacing = float(option(args, "--spacing", "1"))
+    spacing = number("--spacing", option(args, "--spacing", "1"))
     dt = option(args, "--dt", None)
+    for what, value in [("--t-end", t_end), ("--dt", dt)]:
+        if value is not None:
+            number(what, value)
+    if len(args) < 3:
+        raise Usage("submit needs SET, CELLS and at least one DE")
     set_name, cells, des = args[0], args[1], args[2:]
+    checked(set_name, cells, des)
     cases = HERE / "runs" / "cases"
     cases.mkdir(parents=True, exist_ok=True)
     for de in des:
@@ -150,20 +181,35 @@ def archive_all(server, partial):
 
 
 def main(argv):
+    """Runs the command line `argv`; returns the exit status."""
     args = list(argv)
-    server = option(args, "--server", os.environ.get("SHEARFLOW_SERVER", "http://127.0.0.1:8640"))
-    if not args:
-        sys.exit(__doc__)
-    verb, rest = args[0], args[1:]
-    if verb == "case":
-        sys.stdout.write(case(*rest[:3], float(rest[3]) if len(rest) > 3 else None, *rest[4:6]))
-    elif verb == "submit":
-        submit(rest, server)
-    elif verb == "archive":
-        archive_all(server, "--partial" in rest)
-    else:
-        sys.exit(__doc__)
+    if "-h" in args or "--help" in args:
+        sys.stdout.write(__doc__)
+        return 0
+    try:
+        server = option(args, "--server", os.environ.get("SHEARFLOW_SERVER", "http://127.0.0.1:8640"))
+        if not args:
+            raise Usage("no command")
+        verb, rest = args[0], args[1:]
+        if verb == "case":
+            if not 3 <= len(rest) <= 6:
+                raise Usage("case needs SET CELLS DE [T_END [KERNEL [SPACING]]]")
+            checked(rest[0], rest[1], rest[2:3])
+            for what, value in zip(["T_END", "KERNEL", "SPACING"], rest[3:]):
+                if what != "KERNEL":
+                    number(what, value)
+            sys.stdout.write(case(*rest[:3], float(rest[3]) if len(rest) > 3 else None, *rest[4:6]))
+        elif verb == "submit":
+            submit(rest, server)
+        elif verb == "archive":
+            archive_all(server, "--partial" in rest)
+        else:
+            raise Usage(f"unknown command {verb!r}")
+    except Usage as e:
+        sys.stderr.write(f"campaign.py: {e}\n{__doc__}")
+        return 2
+    return 0
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    sys.exit(main(sys.argv[1:]))
