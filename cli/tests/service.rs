@@ -1298,3 +1298,150 @@ async fn a_killed_local_worker_is_restarted() {
         "one new worker expected, found {now:?} (the killed one was {worker})"
     );
 }
+
+/// Sends SIGTERM to `pid`.
+fn sigterm(pid: u32) {
+    let sent = Command::new("kill")
+        .args(["-TERM", &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(sent.success());
+}
+
+/// Waits for `up` to exit within `limit` (a bound that detects a hang); its exit status.
+async fn exits_within(up: &mut Up, limit: Duration) -> std::process::ExitStatus {
+    let start = Instant::now();
+    loop {
+        if let Some(status) = up.child.try_wait().unwrap() {
+            return status;
+        }
+        assert!(
+            start.elapsed() < limit,
+            "shearflow up still running {limit:?} after SIGTERM"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// Opens run `id`'s event stream and reads it on a task to its end: the task's result is the
+/// events read and whether the stream ended cleanly (not cut by an error).
+async fn follow_events(up: &Up, id: i64) -> tokio::task::JoinHandle<(Vec<SseMessage>, bool)> {
+    let response = up
+        .req(reqwest::Method::GET, &format!("/v1/runs/{id}/events"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 200);
+    tokio::spawn(async move {
+        let mut body = response.bytes_stream();
+        let mut parser = SseParser::default();
+        let mut events = Vec::new();
+        while let Some(chunk) = body.next().await {
+            match chunk {
+                Ok(chunk) => events.extend(parser.feed(&chunk)),
+                Err(_) => return (events, false),
+            }
+        }
+        (events, true)
+    })
+}
+
+/// Issue 19: an open event stream kept `shearflow up` from exiting after SIGTERM (axum's
+/// graceful shutdown waited for it, and an event stream of an unfinished run never ends).
+/// Now the shutdown ends the streams and the lease long-polls, and `up` exits at once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_ends_open_event_streams_and_lease_polls() {
+    let data = tempfile::tempdir().unwrap();
+    let mut up = spawn_up(data.path(), 0, "127.0.0.1:0", 30.0);
+    let running = up.submit(&case("held", 1.0, 0.1)).await;
+    let queued = up.submit(&case("waiting", 1.0, 0.1)).await;
+    // A worker of the test's own holds the first run; a second lease leaves the queue empty.
+    let lease = |wait_ms: u64| {
+        let request = up
+            .req(reqwest::Method::POST, "/v1/worker/lease")
+            .json(&serde_json::json!({"worker_id": "t", "host": "test", "wait_ms": wait_ms}));
+        async move { request.send().await }
+    };
+    for id in [running.id, queued.id] {
+        let grant: LeaseGrant = lease(1000).await.unwrap().json().await.unwrap();
+        assert_eq!(grant.run_id, id);
+    }
+    let streams = [
+        follow_events(&up, running.id).await,
+        follow_events(&up, queued.id).await,
+    ];
+    let poll = tokio::spawn(lease(30_000));
+    // Both streams are open (the server counts them); the long-poll was sent before this
+    // round trip.
+    let metrics = up
+        .req(reqwest::Method::GET, "/metrics")
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        metrics.lines().any(|l| l == "shearflow_sse_streams 2"),
+        "{metrics}"
+    );
+    assert!(streams.iter().all(|s| !s.is_finished()));
+    assert!(!poll.is_finished());
+    sigterm(up.child.id());
+    // Well under the 30 s long-poll and the 10 s grace for other requests.
+    let status = exits_within(&mut up, Duration::from_secs(8)).await;
+    assert!(status.success(), "{status:?}");
+    for stream in streams {
+        let (events, clean) = stream.await.unwrap();
+        assert!(clean, "the stream was cut, not ended");
+        assert!(!events.is_empty());
+        assert!(
+            events.iter().all(|e| e.event != "end"),
+            "the runs have not ended"
+        );
+    }
+    let answer = poll.await.unwrap().expect("the lease long-poll answered");
+    assert_eq!(answer.status(), 204);
+}
+
+/// Issue 19: on SIGTERM `shearflow up` first stops its local workers (it closes their stdin:
+/// each finishes its step, releases its run to the queue and exits), then stops the server,
+/// which ends the open event streams: a follower sees the release, then the end of the
+/// stream, and the run is queued for the next start.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_releases_local_workers_runs_then_ends_the_streams() {
+    let data = tempfile::tempdir().unwrap();
+    let mut up = spawn_up(data.path(), 1, "127.0.0.1:0", 30.0);
+    let run = up.submit(&case("long", 5000.0, 1.0)).await;
+    up.wait_for(run.id, "running with progress", |r| {
+        r.state == RunState::Running && r.progress.is_some()
+    })
+    .await;
+    let stream = follow_events(&up, run.id).await;
+    sigterm(up.child.id());
+    let status = exits_within(&mut up, Duration::from_secs(30)).await;
+    assert!(status.success(), "{status:?}");
+    let (events, clean) = tokio::time::timeout(Duration::from_secs(10), stream)
+        .await
+        .expect("the stream ended with the server")
+        .unwrap();
+    assert!(clean, "the stream was cut, not ended");
+    let last_state = events
+        .iter()
+        .filter_map(|e| match e.run_event() {
+            Ok(RunEvent::State(change)) => Some(change),
+            _ => None,
+        })
+        .next_back()
+        .expect("state events");
+    assert_eq!(
+        (last_state.to, last_state.reason.as_str()),
+        (RunState::Queued, "released"),
+        "{events:?}"
+    );
+    drop(up);
+    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 30.0);
+    let again = up.run(run.id).await;
+    assert_eq!(again.state, RunState::Queued);
+    assert_eq!(again.attempts[0].exit.as_deref(), Some("released"));
+}

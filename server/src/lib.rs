@@ -28,7 +28,7 @@ mod routes;
 pub mod store;
 mod watch;
 
-use std::future::Future;
+use std::future::{Future, IntoFuture};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -36,7 +36,7 @@ use std::time::Duration;
 
 use axum::Router;
 use tokio::net::TcpListener;
-use tokio::sync::Notify;
+use tokio::sync::{Notify, watch as signal};
 
 pub use auth::{create_token, hash_token};
 pub use error::ApiError;
@@ -46,6 +46,10 @@ pub use store::{Role, Store, StoreError, TokenRow};
 /// Interval of SSE keep-alive comments by default: under the 5 s default read timeout of
 /// common HTTP clients (httpx), so that an idle stream is never taken for a dead one.
 pub const DEFAULT_KEEP_ALIVE: Duration = Duration::from_secs(4);
+
+/// How long a stopping server waits for its open requests by default (event streams and lease
+/// long-polls end at once; see [`Config::shutdown_grace`]).
+pub const DEFAULT_SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
 
 /// Settings of a server.
 #[derive(Debug, Clone)]
@@ -82,11 +86,16 @@ pub struct Config {
     /// Origins whose unsafe requests (POST, PUT, PATCH, DELETE) are accepted besides the
     /// server's own (`scheme://host[:port]`; `*`: any).
     pub allowed_origins: Vec<String>,
+    /// Once the shutdown of [`Server::run_until`] begins, how long requests still open may
+    /// take to finish before the server stops anyway. Event streams and lease long-polls do
+    /// not wait for it: they end as the shutdown begins.
+    pub shutdown_grace: Duration,
 }
 
 impl Config {
     /// Defaults: 30 s leases with 10 s heartbeats, 1 s reaper, 4 s keep-alive, 1 MiB JSON
-    /// bodies, 4 GiB artifacts, 3 checkpoints kept per run. Then the environment:
+    /// bodies, 4 GiB artifacts, 3 checkpoints kept per run, 10 s shutdown grace. Then the
+    /// environment:
     /// `SHEARFLOW_FAULT_INJECTION=1` enables the artifact store's fault switch,
     /// `SHEARFLOW_KEEP_CHECKPOINTS=N` sets the checkpoints kept (at least 1),
     /// `SHEARFLOW_SSE_KEEP_ALIVE_MS=N` the keep-alive interval (at least 10 ms).
@@ -108,6 +117,7 @@ impl Config {
             fault_injection: std::env::var("SHEARFLOW_FAULT_INJECTION").is_ok_and(|v| v == "1"),
             allowed_hosts: Vec::new(),
             allowed_origins: Vec::new(),
+            shutdown_grace: DEFAULT_SHUTDOWN_GRACE,
         }
     }
 
@@ -166,11 +176,23 @@ pub(crate) struct AppState {
     pub(crate) metrics: Arc<metrics::Metrics>,
     /// The accepted `Host` values and origins.
     pub(crate) guard: Arc<guard::Guard>,
+    /// Becomes `true` when the server's shutdown begins ([`Server::run_until`]).
+    pub(crate) stopping: signal::Receiver<bool>,
 }
 
 impl AppState {
     pub(crate) fn changed(&self, run_id: i64) {
         self.watchers.changed(run_id);
+    }
+
+    /// Resolves once the server's shutdown has begun (at once if it has, or if the server is
+    /// gone): what requests that would otherwise wait on (event streams, lease long-polls)
+    /// watch, so that they end and the server can stop.
+    pub(crate) fn shutting_down(&self) -> impl Future<Output = ()> + Send + 'static {
+        let mut stopping = self.stopping.clone();
+        async move {
+            let _ = stopping.wait_for(|stop| *stop).await;
+        }
     }
 
     /// Counts the duration of run `run_id` if it has ended (after a worker finished it or
@@ -193,6 +215,8 @@ impl AppState {
 pub struct Server {
     listener: TcpListener,
     state: AppState,
+    /// Set to `true` when the shutdown begins (the handlers hold its receiver).
+    stop: signal::Sender<bool>,
 }
 
 impl Server {
@@ -218,7 +242,9 @@ impl Server {
         let local = listener
             .local_addr()
             .map_err(io(format!("reading the address bound for {}", config.bind)))?;
+        let (stop, stopping) = signal::channel(false);
         let state = AppState {
+            stopping,
             store,
             blobs,
             guard: Arc::new(guard::Guard::new(local, &config)),
@@ -227,7 +253,11 @@ impl Server {
             queued: Arc::new(Notify::new()),
             metrics: Arc::new(metrics::Metrics::default()),
         };
-        Ok(Self { listener, state })
+        Ok(Self {
+            listener,
+            state,
+            stop,
+        })
     }
 
     /// The bound address (with the real port when the config said 0).
@@ -247,17 +277,38 @@ impl Server {
         &self.state.store
     }
 
-    /// Serves until `shutdown` completes, with the reaper running beside it.
+    /// Serves until `shutdown` completes, with the reaper running beside it. Then it stops
+    /// accepting connections, ends the open event streams (their clients reconnect to the
+    /// next server with `Last-Event-ID`) and lease long-polls (answered 204), and waits for
+    /// the other open requests up to [`Config::shutdown_grace`] before it returns anyway.
     pub async fn run_until(
         self,
         shutdown: impl Future<Output = ()> + Send + 'static,
     ) -> Result<(), ServerError> {
-        let state = self.state.clone();
+        let Self {
+            listener,
+            state,
+            stop,
+        } = self;
         let reaper = tokio::spawn(reap_forever(state.clone()));
         let app = app(state.clone());
-        let served = axum::serve(self.listener, app)
-            .with_graceful_shutdown(shutdown)
-            .await;
+        let serving = axum::serve(listener, app).with_graceful_shutdown(state.shutting_down());
+        let grace = state.config.shutdown_grace;
+        let served = tokio::select! {
+            served = serving.into_future() => served,
+            () = async {
+                shutdown.await;
+                tracing::info!(grace_s = grace.as_secs_f64(), "shutting down");
+                stop.send_replace(true);
+                tokio::time::sleep(grace).await;
+            } => {
+                tracing::warn!(
+                    grace_s = grace.as_secs_f64(),
+                    "requests still open after the shutdown grace period; stopping anyway"
+                );
+                Ok(())
+            }
+        };
         reaper.abort();
         state.store.close().await;
         served.map_err(|source| ServerError::Io {

@@ -5,9 +5,14 @@
 //! bytes. The handler subscribes to the run's in-process change notification
 //! ([`crate::watch`]) *before* it reads the log, so an event appended between the read and the
 //! wait is never missed; it also re-reads the log every few seconds regardless.
+//!
+//! A stream also ends when the server's shutdown begins (an open stream would otherwise keep
+//! the server from stopping): its client reconnects to the next server with `Last-Event-ID`.
 
 use std::collections::VecDeque;
 use std::convert::Infallible;
+use std::future::Future;
+use std::pin::Pin;
 use std::time::Duration;
 
 use axum::extract::rejection::PathRejection;
@@ -37,6 +42,8 @@ struct Follow {
     buffer: VecDeque<StoredEvent>,
     changes: RunWatch,
     ended: bool,
+    /// Resolves when the server's shutdown begins.
+    stopping: Pin<Box<dyn Future<Output = ()> + Send>>,
     _guard: StreamGuard,
 }
 
@@ -49,7 +56,8 @@ struct Follow {
 /// after N. Keep-alive comments are sent every 4 s while idle (under the 5 s read timeout
 /// of common clients); the stream ends after the `end` event, and a reconnect with the `end`
 /// event's id or a later one ends at once (a resumed run's log goes on after it: reconnect
-/// with its id to follow the next attempt).
+/// with its id to follow the next attempt). The stream also ends, without an `end` event,
+/// when the server shuts down: reconnect with `Last-Event-ID` to go on.
 #[utoipa::path(
     get,
     path = "/v1/runs/{id}/events",
@@ -97,6 +105,7 @@ pub(crate) async fn events(
     let keep_alive = state.config.keep_alive;
     let guard = state.metrics.sse_stream();
     let follow = Follow {
+        stopping: Box::pin(state.shutting_down()),
         state,
         run_id: row.id,
         last,
@@ -137,7 +146,11 @@ async fn next_event(mut f: Follow) -> Option<(Result<Event, Infallible>, Follow)
                 return None;
             }
         }
-        // Wait for this run to change (or re-read after RECHECK regardless).
-        let _ = tokio::time::timeout(RECHECK, f.changes.changed()).await;
+        // Wait for this run to change (or re-read after RECHECK regardless); the server's
+        // shutdown ends the stream.
+        tokio::select! {
+            _ = tokio::time::timeout(RECHECK, f.changes.changed()) => {}
+            () = f.stopping.as_mut() => return None,
+        }
     }
 }

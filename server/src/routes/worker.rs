@@ -56,7 +56,7 @@ fn accepted(lease: LeaseState) -> Json<Accepted> {
 /// Ask for a run.
 ///
 /// Grants the oldest queued run with a fresh lease token, or waits up to `wait_ms` for one
-/// to be queued and answers 204 if none was.
+/// to be queued and answers 204 if none was (at once when the server is shutting down).
 #[utoipa::path(
     post,
     path = "/v1/worker/lease",
@@ -113,8 +113,14 @@ pub(crate) async fn lease(
             };
             return Ok(Json(grant).into_response());
         }
-        if tokio::time::timeout_at(deadline, notified).await.is_err() {
-            return Ok(StatusCode::NO_CONTENT.into_response());
+        // No run by the deadline, or the server is shutting down: no run (204).
+        tokio::select! {
+            woken = tokio::time::timeout_at(deadline, notified) => {
+                if woken.is_err() {
+                    return Ok(StatusCode::NO_CONTENT.into_response());
+                }
+            }
+            () = state.shutting_down() => return Ok(StatusCode::NO_CONTENT.into_response()),
         }
     }
 }
