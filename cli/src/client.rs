@@ -14,10 +14,10 @@ use indicatif::{ProgressBar, ProgressStyle};
 use shearflow_api::Case;
 use shearflow_protocol::{
     ArtifactList, ArtifactView, CheckpointEvent, LogEvent, ProblemDetails, RunEvent, RunList,
-    RunState, RunView, SseParser,
+    RunState, RunView, SseMessage, SseParser,
 };
 
-use crate::out::outln;
+use crate::out::{eoutln, outln};
 
 #[derive(Args, Debug)]
 pub(crate) struct ServerArgs {
@@ -167,7 +167,7 @@ async fn refused(response: reqwest::Response) -> Result<ExitCode> {
     let text = response.text().await.unwrap_or_default();
     match serde_json::from_str::<ProblemDetails>(&text) {
         Ok(p) => {
-            eprintln!(
+            eoutln!(
                 "{} {}: {}",
                 p.status,
                 printable(&p.title),
@@ -179,10 +179,10 @@ async fn refused(response: reqwest::Response) -> Result<ExitCode> {
                 } else {
                     &problem.pointer
                 };
-                eprintln!("  {}: {}", printable(at), printable(&problem.message));
+                eoutln!("  {}: {}", printable(at), printable(&problem.message));
             }
         }
-        Err(_) => eprintln!("the server answered {status}: {}", printable(&text)),
+        Err(_) => eoutln!("the server answered {status}: {}", printable(&text)),
     }
     Ok(ExitCode::from(if status.as_u16() == 422 { 2 } else { 1 }))
 }
@@ -198,7 +198,7 @@ pub(crate) fn submit(args: &SubmitArgs) -> Result<ExitCode> {
     let case = match Case::from_path(&args.case) {
         Ok(case) => case,
         Err(e) if !e.problems().is_empty() => {
-            eprintln!("{}: {e}", args.case.display());
+            eoutln!("{}: {e}", args.case.display());
             return Ok(ExitCode::from(2));
         }
         Err(e) => return Err(e).with_context(|| format!("reading {}", args.case.display())),
@@ -218,7 +218,7 @@ pub(crate) fn submit(args: &SubmitArgs) -> Result<ExitCode> {
         }
         let run: RunView = response.json().await.context("reading the answer")?;
         outln!("{}", run.id)?;
-        eprintln!(
+        eoutln!(
             "run {} {}: {}{}",
             run.id,
             run.state.as_str(),
@@ -226,7 +226,7 @@ pub(crate) fn submit(args: &SubmitArgs) -> Result<ExitCode> {
             run.links.this
         );
         for w in &run.warnings {
-            eprintln!(
+            eoutln!(
                 "  warning: {}: {}",
                 printable(&w.pointer),
                 printable(&w.message)
@@ -320,12 +320,7 @@ async fn follow(client: &Client, run_id: i64, json: bool) -> Result<ExitCode> {
                 };
                 ended = None;
                 if json {
-                    outln!(
-                        "{{\"id\":{},\"event\":\"{}\",\"data\":{}}}",
-                        message.id.as_deref().unwrap_or("null"),
-                        message.event,
-                        message.data
-                    )?;
+                    outln!("{}", json_line(&message)?)?;
                 }
                 let event = match event {
                     LogEvent::Run(e) => e,
@@ -391,11 +386,42 @@ async fn follow(client: &Client, run_id: i64, json: bool) -> Result<ExitCode> {
     }
 }
 
+/// The line `watch --json` prints for an event: `{"id", "event", "data"}`, serialised here
+/// (the server's text is never passed through), so it is one line of valid JSON whatever the
+/// server sent, with every control character escaped: serde_json escapes U+0000 to U+001F,
+/// and [`escape_controls`] the rest (DEL, the C1 controls) and the bidi overrides.
+fn json_line(message: &SseMessage) -> Result<String> {
+    let data: serde_json::Value =
+        serde_json::from_str(&message.data).context("reading an event's data")?;
+    let id = match (message.seq(), &message.id) {
+        (Some(seq), _) => serde_json::Value::from(seq),
+        (None, Some(id)) => serde_json::Value::from(id.as_str()),
+        (None, None) => serde_json::Value::Null,
+    };
+    let line = serde_json::json!({ "id": id, "event": message.event, "data": data });
+    Ok(escape_controls(&serde_json::to_string(&line)?))
+}
+
+/// `json` (serialised by serde_json) with the characters [`printable`] escapes that serde_json
+/// leaves raw written as `\uXXXX`. Outside its strings JSON is ASCII, so each one is in a
+/// string, where the escape means the same character.
+fn escape_controls(json: &str) -> String {
+    let mut out = String::with_capacity(json.len());
+    for c in json.chars() {
+        if c.is_control() || matches!(c, '\u{202a}'..='\u{202e}' | '\u{2066}'..='\u{2069}') {
+            let _ = write!(out, "\\u{:04x}", u32::from(c));
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
 /// One line of `watch` on stderr, above the bar (not in `--json` mode, which prints every
 /// event on stdout). `ProgressBar::println` would drop it when stderr is not a terminal.
 fn say(bar: &ProgressBar, json: bool, line: &str) {
     if !json {
-        bar.suspend(|| eprintln!("{line}"));
+        bar.suspend(|| eoutln!("{line}"));
     }
 }
 
@@ -510,7 +536,7 @@ pub(crate) fn fetch(args: &FetchArgs) -> Result<ExitCode> {
                     .iter()
                     .map(|a| printable(&a.name).into_owned())
                     .collect();
-                eprintln!(
+                eoutln!(
                     "run {} has no artifact named {}; it has: {}",
                     args.run,
                     missing
@@ -563,13 +589,13 @@ pub(crate) fn fetch(args: &FetchArgs) -> Result<ExitCode> {
                 .with_context(|| format!("writing {}", partial.display()))?;
             std::fs::rename(&partial, &path)
                 .with_context(|| format!("writing {}", path.display()))?;
-            eprintln!(
+            eoutln!(
                 "{} ({} bytes, {})",
                 path.display(),
                 bytes.len(),
-                artifact.blake3
+                printable(&artifact.blake3)
             );
-            println!("{}", path.display());
+            outln!("{}", path.display())?;
         }
         Ok(ExitCode::SUCCESS)
     })
@@ -621,7 +647,15 @@ pub(crate) fn runs(args: &RunsArgs) -> Result<ExitCode> {
 
 #[cfg(test)]
 mod tests {
-    use super::printable;
+    use super::{escape_controls, printable};
+
+    #[test]
+    fn escape_controls_keeps_json_valid_and_escapes_what_serde_json_leaves_raw() {
+        let text = "a\u{1b}[2J\u{7f}\u{9b}31m\u{202e}é\n";
+        let json = escape_controls(&serde_json::to_string(text).unwrap());
+        assert_eq!(json, r#""a\u001b[2J\u007f\u009b31m\u202eé\n""#);
+        assert_eq!(serde_json::from_str::<String>(&json).unwrap(), text);
+    }
 
     #[test]
     fn printable_escapes_control_characters_and_bidi_overrides_only() {

@@ -1,5 +1,8 @@
 //! `shearflow`: run, validate and benchmark simulation cases.
 
+// Every line goes through `out.rs`: a closed stdout or stderr never panics.
+#![deny(clippy::print_stdout, clippy::print_stderr)]
+
 mod bench;
 mod client;
 mod out;
@@ -13,7 +16,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
-use out::{out, outln};
+use out::{eout, eoutln, out, outln};
 use shearflow_api::{Case, CaseError, Problem};
 use shearflow_runner::{
     CHECKPOINT_DIR, CheckpointError, CheckpointInfo, CheckpointPolicy, Outcome, Resources,
@@ -106,7 +109,7 @@ fn main() -> ExitCode {
     if let Command::Worker(args) = &cli.command
         && let Err(e) = service::lower_priority(args)
     {
-        eprintln!("error: {e:#}");
+        eoutln!("error: {e:#}");
         return ExitCode::FAILURE;
     }
     init_logging(cli.log_format);
@@ -115,7 +118,7 @@ fn main() -> ExitCode {
             .num_threads(n)
             .build_global()
     {
-        eprintln!("error: setting {n} threads: {e}");
+        eoutln!("error: setting {n} threads: {e}");
         return ExitCode::from(2);
     }
     let result = match cli.command {
@@ -155,7 +158,7 @@ fn main() -> ExitCode {
         // The reader of stdout went away (`shearflow runs | head -3`): it has what it wanted.
         Err(e) if out::is_closed(&e) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eoutln!("error: {e:#}");
             ExitCode::from(1)
         }
     }
@@ -164,9 +167,12 @@ fn main() -> ExitCode {
 fn init_logging(format: LogFormat) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    // A log line that cannot be written is dropped: by default tracing-subscriber reports
+    // the failure with `eprintln!`, which panics on the same closed stderr.
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr);
+        .with_writer(std::io::stderr)
+        .log_internal_errors(false);
     match format {
         LogFormat::Text => builder.init(),
         LogFormat::Json => builder.json().init(),
@@ -196,9 +202,9 @@ fn load(path: &Path) -> Result<std::result::Result<RunPlan, Vec<Problem>>> {
 }
 
 fn print_problems(path: &Path, problems: &[Problem]) {
-    eprintln!("{}: {} problem(s):", path.display(), problems.len());
+    eoutln!("{}: {} problem(s):", path.display(), problems.len());
     for p in problems {
-        eprintln!("  {p}");
+        eoutln!("  {p}");
     }
 }
 
@@ -215,7 +221,7 @@ fn validate(path: &Path, json: bool) -> Result<ExitCode> {
         Err(problems) => {
             if json {
                 let refused = serde_json::json!({ "problems": problems });
-                println!("{}", serde_json::to_string_pretty(&refused)?);
+                outln!("{}", serde_json::to_string_pretty(&refused)?)?;
             } else {
                 print_problems(path, &problems);
             }
@@ -275,34 +281,34 @@ fn run(path: &Path, out: &Path, flags: RunFlags) -> Result<ExitCode> {
     if !flags.force
         && let Some(why) = other_case_in(out, &plan)
     {
-        eprintln!(
+        eoutln!(
             "error: {} holds the outputs of another case ({why}; this case is {}): use another --out, or --force to write over them",
             out.display(),
             plan.case_hash
         );
         return Ok(ExitCode::from(2));
     }
-    eprint!("{}", plan.describe());
-    eprintln!("  threads: {}", rayon::current_num_threads());
+    eout!("{}", plan.describe());
+    eoutln!("  threads: {}", rayon::current_num_threads());
     let checkpoint = flags.checkpoints.then(|| CheckpointPolicy {
         keep: flags.keep,
         ..CheckpointPolicy::from_plan(&plan)
     });
     match checkpoint {
-        Some(p) => eprintln!(
+        Some(p) => eoutln!(
             "  checkpoints: every {} steps (t = {}) into {}, the newest {} kept",
             p.every_steps,
             plan.case.checkpoint_every,
             out.join(CHECKPOINT_DIR).display(),
             p.keep
         ),
-        None => eprintln!("  checkpoints: none (--no-checkpoints)"),
+        None => eoutln!("  checkpoints: none (--no-checkpoints)"),
     }
     let resume_from = if flags.resume {
         let dir = out.join(CHECKPOINT_DIR);
         let (newest, skipped) = newest_valid_checkpoint(&dir, &plan);
         for s in &skipped {
-            eprintln!("skipped checkpoint {}: {}", s.path.display(), s.reason);
+            eoutln!("skipped checkpoint {}: {}", s.path.display(), s.reason);
         }
         match newest {
             Some(p) => {
@@ -313,7 +319,7 @@ fn run(path: &Path, out: &Path, flags: RunFlags) -> Result<ExitCode> {
                     .and_then(|n| n.split('.').next())
                     .and_then(|n| n.parse::<u64>().ok())
                     .unwrap_or(0);
-                eprintln!(
+                eoutln!(
                     "resuming from {} (step {step} of {}, t = {})",
                     p.display(),
                     plan.total_steps,
@@ -322,7 +328,7 @@ fn run(path: &Path, out: &Path, flags: RunFlags) -> Result<ExitCode> {
                 Some(p)
             }
             None => {
-                eprintln!(
+                eoutln!(
                     "error: nothing to resume: no valid checkpoint of this case ({}) in {}{}",
                     plan.case_hash,
                     dir.display(),
@@ -373,7 +379,7 @@ fn run(path: &Path, out: &Path, flags: RunFlags) -> Result<ExitCode> {
     };
     let report = shearflow_runner::run(&plan, out, opts)?;
     bar.finish_and_clear();
-    eprintln!(
+    eoutln!(
         "{}: {} steps, {} samples in {:.2} s ({:.1} steps/s); outputs in {}",
         report.outcome.name(),
         report.steps,
@@ -383,7 +389,7 @@ fn run(path: &Path, out: &Path, flags: RunFlags) -> Result<ExitCode> {
         out.display()
     );
     if let Some(c) = &last_checkpoint {
-        eprintln!(
+        eoutln!(
             "last checkpoint: {} (step {}, t = {}, {:.1} MiB)",
             c.path.display(),
             c.step,
@@ -401,7 +407,7 @@ fn run(path: &Path, out: &Path, flags: RunFlags) -> Result<ExitCode> {
             cell,
             value,
         } => {
-            eprintln!("diverged at t = {time}, step {step}: {field} = {value} at cell {cell:?}");
+            eoutln!("diverged at t = {time}, step {step}: {field} = {value} at cell {cell:?}");
             ExitCode::from(3)
         }
     })

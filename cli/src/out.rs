@@ -6,6 +6,12 @@
 //! quiet exit with status 0, as the reader stopped on purpose (the status a shell would show
 //! for a process killed by SIGPIPE, 141, would fail `set -o pipefail` pipelines such as
 //! `shearflow runs | head -3`, and restoring the signal's default needs `unsafe`).
+//!
+//! Messages for a person go to stderr through [`eoutln!`] and [`eout!`] (never `eprintln!`,
+//! which panics as `println!` does): a failed write to stderr is ignored, since there is
+//! nowhere left to report it, and the exit status still says how the command ended. The
+//! logs (tracing) ignore a closed stderr too (`main::init_logging`). Clippy's `print_stdout`
+//! and `print_stderr` lints, denied in `main.rs`, keep the std macros out.
 
 use std::fmt;
 use std::io::{self, Write};
@@ -49,7 +55,27 @@ macro_rules! outln {
     };
 }
 
-pub(crate) use {out, outln};
+/// Writes `args` to stderr and flushes it, ignoring a failure (a closed or full stderr).
+pub(crate) fn write_err(args: fmt::Arguments<'_>) {
+    let mut stderr = io::stderr().lock();
+    let _ = stderr.write_fmt(args).and_then(|()| stderr.flush());
+}
+
+/// `eprint!` that never panics: a failed write to stderr is ignored.
+macro_rules! eout {
+    ($($arg:tt)*) => {
+        $crate::out::write_err(format_args!($($arg)*))
+    };
+}
+
+/// `eprintln!` that never panics: a failed write to stderr is ignored.
+macro_rules! eoutln {
+    ($($arg:tt)*) => {
+        $crate::out::write_err(format_args!("{}\n", format_args!($($arg)*)))
+    };
+}
+
+pub(crate) use {eout, eoutln, out, outln};
 
 /// Whether `error` is (or wraps) a closed stdout (a broken pipe elsewhere, a socket, is not).
 pub(crate) fn is_closed(error: &anyhow::Error) -> bool {

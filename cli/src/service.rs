@@ -13,7 +13,7 @@ use shearflow_worker::WorkerConfig;
 use tokio::io::AsyncReadExt;
 use tokio::sync::watch;
 
-use crate::out::{self, out, outln};
+use crate::out::{self, eoutln, out, outln};
 
 /// Name of the worker tokens `up` mints for its own workers.
 const LOCAL_WORKER: &str = "up-local-workers";
@@ -249,7 +249,7 @@ async fn up_async(args: &UpArgs, threads: Option<usize>) -> Result<ExitCode> {
     banner(outln!("shearflow: ready"))?;
 
     terminated().await;
-    eprintln!("shearflow: stopping {} worker(s)", supervisors.len());
+    eoutln!("shearflow: stopping {} worker(s)", supervisors.len());
     // The supervisors close their workers' stdin (the workers' SIGTERM: they release their
     // runs and exit) and wait for them.
     let _ = stop_workers_tx.send(true);
@@ -390,7 +390,7 @@ pub(crate) fn token(args: &TokenArgs) -> Result<ExitCode> {
             let token = shearflow_server::create_token(&store, name, (*role).into()).await?;
             store.close().await;
             outln!("{token}")?;
-            eprintln!(
+            eoutln!(
                 "token for {name} ({}) created; it is not stored, keep it now",
                 Role::from(*role).as_str()
             );
@@ -422,10 +422,10 @@ pub(crate) fn token(args: &TokenArgs) -> Result<ExitCode> {
             let mut failed = false;
             for &id in ids {
                 match store.revoke_token(id).await {
-                    Ok(true) => eprintln!("token {id} revoked"),
-                    Ok(false) => eprintln!("token {id} was revoked already"),
+                    Ok(true) => eoutln!("token {id} revoked"),
+                    Ok(false) => eoutln!("token {id} was revoked already"),
                     Err(shearflow_server::StoreError::NotFound) => {
-                        eprintln!("error: no token {id}");
+                        eoutln!("error: no token {id}");
                         failed = true;
                     }
                     Err(e) => {

@@ -1445,3 +1445,109 @@ async fn sigterm_releases_local_workers_runs_then_ends_the_streams() {
     assert_eq!(again.state, RunState::Queued);
     assert_eq!(again.attempts[0].exit.as_deref(), Some("released"));
 }
+
+/// Whether `value` holds the string `text` anywhere.
+fn holds_string(value: &serde_json::Value, text: &str) -> bool {
+    match value {
+        serde_json::Value::String(s) => s == text,
+        serde_json::Value::Array(items) => items.iter().any(|v| holds_string(v, text)),
+        serde_json::Value::Object(map) => map.values().any(|v| holds_string(v, text)),
+        _ => false,
+    }
+}
+
+/// Issue 19: `watch --json` printed the server's text as it came; now it prints one line of
+/// valid JSON per event, serialised by the CLI, with every control character escaped: a
+/// worker's failure message with ESC, BEL, DEL, a C1 CSI and a newline reaches the terminal
+/// as `\u` escapes and reads back as the same string.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn watch_json_prints_one_escaped_json_line_per_event() {
+    let data = tempfile::tempdir().unwrap();
+    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 30.0);
+    let run = up
+        .submit(&case("evil\\u001b[2J\\u009bname", 1.0, 0.1))
+        .await;
+    let grant: LeaseGrant = up
+        .req(reqwest::Method::POST, "/v1/worker/lease")
+        .json(&serde_json::json!({"worker_id": "t", "host": "test", "wait_ms": 1000}))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(grant.run_id, run.id);
+    let message = "boom\u{1b}]0;owned\u{7}\u{7f}\u{9b}2J\u{202e}\nsecond line";
+    let failed = worker_post(
+        &up,
+        &format!("/v1/worker/runs/{}/fail", run.id),
+        &grant.lease_token,
+        serde_json::json!({"reason": "worker_error", "message": message}),
+    )
+    .await;
+    assert_eq!(failed.status(), 200);
+    let out = up.cli(&["watch", &run.id.to_string(), "--json"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(3), "{stderr}");
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(
+        !text
+            .chars()
+            .any(|c| (c.is_control() && c != '\n') || c == '\u{202e}'),
+        "{text:?}"
+    );
+    let lines: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l:?}")))
+        .collect();
+    let events = up.events(run.id, None, usize::MAX).await;
+    assert_eq!(lines.len(), events.len(), "{text}");
+    for (line, event) in lines.iter().zip(&events) {
+        assert_eq!(line["id"], serde_json::json!(event.seq().unwrap()));
+        assert_eq!(line["event"], serde_json::json!(event.event));
+    }
+    let end = lines.last().unwrap();
+    assert_eq!(end["event"], "end");
+    assert!(holds_string(&end["data"], message), "{end}");
+}
+
+/// Issue 19: `eprintln!` panics when stderr is closed (a broken pipe); every message of the
+/// CLI, and its logs, now ignore a failed write to stderr. `up` with a closed stderr serves,
+/// logs and stops on SIGTERM with status 0 (it used to panic on its "stopping" line).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_closed_stderr_never_panics() {
+    let data = tempfile::tempdir().unwrap();
+    let bad = data.path().join("bad.json");
+    std::fs::write(&bad, r#"{"numerics": {"cells": -1}}"#).unwrap();
+    // Closed before the child writes: every write to stderr fails with EPIPE.
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let out = Command::new(BIN)
+        .arg("validate")
+        .arg(&bad)
+        .stderr(writer)
+        .output()
+        .unwrap();
+    // 2: refused, with the problems written to the closed stderr (a panic exits with 101).
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let mut cmd = Command::new(BIN);
+    cmd.args(["up", "--workers", "0", "--bind", "127.0.0.1:0"])
+        .arg("--data")
+        .arg(data.path().join("service"))
+        .env("RUST_LOG", "debug");
+    let (child, url) = common::start_up_with_stderr(cmd, writer.into());
+    let mut up = Up {
+        child,
+        url,
+        http: reqwest::Client::new(),
+        token: None,
+    };
+    let run = up.submit(&case("logged", 1.0, 0.1)).await;
+    assert_eq!(up.run(run.id).await.state, RunState::Queued);
+    sigterm(up.child.id());
+    let status = exits_within(&mut up, Duration::from_secs(30)).await;
+    assert_eq!(status.code(), Some(0), "{status:?}");
+}

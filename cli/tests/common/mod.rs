@@ -7,10 +7,16 @@ use std::time::Duration;
 
 /// Spawns `cmd` (a `shearflow up …` command) with stdout piped and waits until it has printed
 /// `shearflow: serving URL …` and `shearflow: ready`; returns the child and the URL.
-pub(crate) fn start_up(mut cmd: Command) -> (Child, String) {
+pub(crate) fn start_up(cmd: Command) -> (Child, String) {
+    start_up_with_stderr(cmd, Stdio::inherit())
+}
+
+/// [`start_up`] with `stderr` as the child's stderr.
+#[allow(dead_code)] // not every test binary uses it
+pub(crate) fn start_up_with_stderr(mut cmd: Command, stderr: Stdio) -> (Child, String) {
     let mut child = cmd
         .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
+        .stderr(stderr)
         .spawn()
         .expect("starting shearflow up");
     let stdout = child.stdout.take().unwrap();
