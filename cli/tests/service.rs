@@ -1344,3 +1344,256 @@ async fn field_snapshots_and_profiles_are_uploaded_as_artifacts() {
         );
     }
 }
+
+/// Sends SIGTERM to `pid`.
+fn sigterm(pid: u32) {
+    let sent = Command::new("kill")
+        .args(["-TERM", &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(sent.success());
+}
+
+/// Waits for `up` to exit within `limit` (a bound that detects a hang); its exit status.
+async fn exits_within(up: &mut Up, limit: Duration) -> std::process::ExitStatus {
+    let start = Instant::now();
+    loop {
+        if let Some(status) = up.child.try_wait().unwrap() {
+            return status;
+        }
+        assert!(
+            start.elapsed() < limit,
+            "shearflow up still running {limit:?} after SIGTERM"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// Opens run `id`'s event stream and reads it on a task to its end: the task's result is the
+/// events read and whether the stream ended cleanly (not cut by an error).
+async fn follow_events(up: &Up, id: i64) -> tokio::task::JoinHandle<(Vec<SseMessage>, bool)> {
+    let response = up
+        .req(reqwest::Method::GET, &format!("/v1/runs/{id}/events"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 200);
+    tokio::spawn(async move {
+        let mut body = response.bytes_stream();
+        let mut parser = SseParser::default();
+        let mut events = Vec::new();
+        while let Some(chunk) = body.next().await {
+            match chunk {
+                Ok(chunk) => events.extend(parser.feed(&chunk)),
+                Err(_) => return (events, false),
+            }
+        }
+        (events, true)
+    })
+}
+
+/// Issue 19: an open event stream kept `shearflow up` from exiting after SIGTERM (axum's
+/// graceful shutdown waited for it, and an event stream of an unfinished run never ends).
+/// Now the shutdown ends the streams and the lease long-polls, and `up` exits at once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_ends_open_event_streams_and_lease_polls() {
+    let data = tempfile::tempdir().unwrap();
+    let mut up = spawn_up(data.path(), 0, "127.0.0.1:0", 30.0);
+    let running = up.submit(&case("held", 1.0, 0.1)).await;
+    let queued = up.submit(&case("waiting", 1.0, 0.1)).await;
+    // A worker of the test's own holds the first run; a second lease leaves the queue empty.
+    let lease = |wait_ms: u64| {
+        let request = up
+            .req(reqwest::Method::POST, "/v1/worker/lease")
+            .json(&serde_json::json!({"worker_id": "t", "host": "test", "wait_ms": wait_ms}));
+        async move { request.send().await }
+    };
+    for id in [running.id, queued.id] {
+        let grant: LeaseGrant = lease(1000).await.unwrap().json().await.unwrap();
+        assert_eq!(grant.run_id, id);
+    }
+    let streams = [
+        follow_events(&up, running.id).await,
+        follow_events(&up, queued.id).await,
+    ];
+    let poll = tokio::spawn(lease(30_000));
+    // Both streams are open (the server counts them); the long-poll was sent before this
+    // round trip.
+    let metrics = up
+        .req(reqwest::Method::GET, "/metrics")
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        metrics.lines().any(|l| l == "shearflow_sse_streams 2"),
+        "{metrics}"
+    );
+    assert!(streams.iter().all(|s| !s.is_finished()));
+    assert!(!poll.is_finished());
+    sigterm(up.child.id());
+    // Well under the 30 s long-poll and the 10 s grace for other requests.
+    let status = exits_within(&mut up, Duration::from_secs(8)).await;
+    assert!(status.success(), "{status:?}");
+    for stream in streams {
+        let (events, clean) = stream.await.unwrap();
+        assert!(clean, "the stream was cut, not ended");
+        assert!(!events.is_empty());
+        assert!(
+            events.iter().all(|e| e.event != "end"),
+            "the runs have not ended"
+        );
+    }
+    let answer = poll.await.unwrap().expect("the lease long-poll answered");
+    assert_eq!(answer.status(), 204);
+}
+
+/// Issue 19: on SIGTERM `shearflow up` first stops its local workers (it closes their stdin:
+/// each finishes its step, releases its run to the queue and exits), then stops the server,
+/// which ends the open event streams: a follower sees the release, then the end of the
+/// stream, and the run is queued for the next start.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_releases_local_workers_runs_then_ends_the_streams() {
+    let data = tempfile::tempdir().unwrap();
+    let mut up = spawn_up(data.path(), 1, "127.0.0.1:0", 30.0);
+    let run = up.submit(&case("long", 5000.0, 1.0)).await;
+    up.wait_for(run.id, "running with progress", |r| {
+        r.state == RunState::Running && r.progress.is_some()
+    })
+    .await;
+    let stream = follow_events(&up, run.id).await;
+    sigterm(up.child.id());
+    let status = exits_within(&mut up, Duration::from_secs(30)).await;
+    assert!(status.success(), "{status:?}");
+    let (events, clean) = tokio::time::timeout(Duration::from_secs(10), stream)
+        .await
+        .expect("the stream ended with the server")
+        .unwrap();
+    assert!(clean, "the stream was cut, not ended");
+    let last_state = events
+        .iter()
+        .filter_map(|e| match e.run_event() {
+            Ok(RunEvent::State(change)) => Some(change),
+            _ => None,
+        })
+        .next_back()
+        .expect("state events");
+    assert_eq!(
+        (last_state.to, last_state.reason.as_str()),
+        (RunState::Queued, "released"),
+        "{events:?}"
+    );
+    drop(up);
+    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 30.0);
+    let again = up.run(run.id).await;
+    assert_eq!(again.state, RunState::Queued);
+    assert_eq!(again.attempts[0].exit.as_deref(), Some("released"));
+}
+
+/// Whether `value` holds the string `text` anywhere.
+fn holds_string(value: &serde_json::Value, text: &str) -> bool {
+    match value {
+        serde_json::Value::String(s) => s == text,
+        serde_json::Value::Array(items) => items.iter().any(|v| holds_string(v, text)),
+        serde_json::Value::Object(map) => map.values().any(|v| holds_string(v, text)),
+        _ => false,
+    }
+}
+
+/// Issue 19: `watch --json` printed the server's text as it came; now it prints one line of
+/// valid JSON per event, serialised by the CLI, with every control character escaped: a
+/// worker's failure message with ESC, BEL, DEL, a C1 CSI and a newline reaches the terminal
+/// as `\u` escapes and reads back as the same string.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn watch_json_prints_one_escaped_json_line_per_event() {
+    let data = tempfile::tempdir().unwrap();
+    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 30.0);
+    let run = up
+        .submit(&case("evil\\u001b[2J\\u009bname", 1.0, 0.1))
+        .await;
+    let grant: LeaseGrant = up
+        .req(reqwest::Method::POST, "/v1/worker/lease")
+        .json(&serde_json::json!({"worker_id": "t", "host": "test", "wait_ms": 1000}))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(grant.run_id, run.id);
+    let message = "boom\u{1b}]0;owned\u{7}\u{7f}\u{9b}2J\u{202e}\nsecond line";
+    let failed = worker_post(
+        &up,
+        &format!("/v1/worker/runs/{}/fail", run.id),
+        &grant.lease_token,
+        serde_json::json!({"reason": "worker_error", "message": message}),
+    )
+    .await;
+    assert_eq!(failed.status(), 200);
+    let out = up.cli(&["watch", &run.id.to_string(), "--json"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(3), "{stderr}");
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(
+        !text
+            .chars()
+            .any(|c| (c.is_control() && c != '\n') || c == '\u{202e}'),
+        "{text:?}"
+    );
+    let lines: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l:?}")))
+        .collect();
+    let events = up.events(run.id, None, usize::MAX).await;
+    assert_eq!(lines.len(), events.len(), "{text}");
+    for (line, event) in lines.iter().zip(&events) {
+        assert_eq!(line["id"], serde_json::json!(event.seq().unwrap()));
+        assert_eq!(line["event"], serde_json::json!(event.event));
+    }
+    let end = lines.last().unwrap();
+    assert_eq!(end["event"], "end");
+    assert!(holds_string(&end["data"], message), "{end}");
+}
+
+/// Issue 19: `eprintln!` panics when stderr is closed (a broken pipe); every message of the
+/// CLI, and its logs, now ignore a failed write to stderr. `up` with a closed stderr serves,
+/// logs and stops on SIGTERM with status 0 (it used to panic on its "stopping" line).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_closed_stderr_never_panics() {
+    let data = tempfile::tempdir().unwrap();
+    let bad = data.path().join("bad.json");
+    std::fs::write(&bad, r#"{"numerics": {"cells": -1}}"#).unwrap();
+    // Closed before the child writes: every write to stderr fails with EPIPE.
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let out = Command::new(BIN)
+        .arg("validate")
+        .arg(&bad)
+        .stderr(writer)
+        .output()
+        .unwrap();
+    // 2: refused, with the problems written to the closed stderr (a panic exits with 101).
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let mut cmd = Command::new(BIN);
+    cmd.args(["up", "--workers", "0", "--bind", "127.0.0.1:0"])
+        .arg("--data")
+        .arg(data.path().join("service"))
+        .env("RUST_LOG", "debug");
+    let (child, url) = common::start_up_with_stderr(cmd, writer.into());
+    let mut up = Up {
+        child,
+        url,
+        http: reqwest::Client::new(),
+        token: None,
+    };
+    let run = up.submit(&case("logged", 1.0, 0.1)).await;
+    assert_eq!(up.run(run.id).await.state, RunState::Queued);
+    sigterm(up.child.id());
+    let status = exits_within(&mut up, Duration::from_secs(30)).await;
+    assert_eq!(status.code(), Some(0), "{status:?}");
+}
