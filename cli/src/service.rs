@@ -68,6 +68,12 @@ pub(crate) struct WorkerArgs {
     /// it starts: batch compute that yields the cores to interactive work on the machine.
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(i32).range(0..=19))]
     nice: i32,
+    /// Memory a run may use on this worker, in GiB: announced with each lease request (the
+    /// server leases only runs that fit) and checked against each granted run before it
+    /// allocates. Default: the machine's available memory at that moment; set it where the
+    /// worker gets less (a Slurm allocation, a container).
+    #[arg(long, value_name = "GIB")]
+    memory_gib: Option<f64>,
 }
 
 /// Applies `worker --nice`. Called first thing in `main`, before any thread exists: on Linux
@@ -340,6 +346,13 @@ pub(crate) fn worker(args: &WorkerArgs) -> Result<ExitCode> {
         let mut config = WorkerConfig::new(&args.server, args.token.clone());
         if let Some(dir) = &args.work_dir {
             config.work_dir = dir.clone();
+        }
+        if let Some(gib) = args.memory_gib {
+            anyhow::ensure!(
+                gib.is_finite() && gib > 0.0 && gib < 1e9,
+                "--memory-gib must be a positive number of GiB, not {gib}"
+            );
+            config.memory_limit = Some((gib * (1u64 << 30) as f64) as u64);
         }
         let (stop_tx, stop_rx) = watch::channel(false);
         let on_stdin = args.stop_on_stdin_eof;

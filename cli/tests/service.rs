@@ -259,15 +259,25 @@ fn blake3_of(bytes: &[u8]) -> String {
 async fn submit_run_stream_and_download_artifacts() {
     let data = tempfile::tempdir().unwrap();
     let up = spawn_up(data.path(), 1, "127.0.0.1:0", 3.0);
-    let health: serde_json::Value = up
-        .req(reqwest::Method::GET, "/healthz")
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    assert_eq!(health["status"], "ok");
+    // `ok` once the local worker has asked for work (`degraded`, "no live worker", before).
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let health: serde_json::Value = up
+            .req(reqwest::Method::GET, "/healthz")
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        if health["status"] == "ok" {
+            assert_eq!(health["live_workers"], 1);
+            break;
+        }
+        assert_eq!(health["warnings"][0], "no live worker", "{health}");
+        assert!(Instant::now() < deadline, "{health}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
 
     let run = up.submit(&case("one", 1.0, 0.1)).await;
     assert_eq!(run.state, RunState::Queued);

@@ -154,8 +154,13 @@ pub struct AttemptView {
     pub started_at: String,
     /// When the attempt ended, if it has.
     pub ended_at: Option<String>,
-    /// How it ended: `completed`, `failed`, `cancelled`, `released`, `lease_expired`.
+    /// How it ended: `completed`, `failed`, `cancelled`, `released`, `lease_expired`,
+    /// `refused` (the worker could not hold the run and gave the lease back before it
+    /// allocated anything).
     pub exit: Option<String>,
+    /// For exit `refused`: what the worker could not hold.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub exit_reason: Option<String>,
     /// The checkpoint this attempt resumed from (as its worker reported after verifying it);
     /// absent when it started from the initial state.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -234,6 +239,16 @@ pub struct RunView {
     /// empty for most runs.
     #[serde(default)]
     pub warnings: Vec<FieldWarning>,
+    /// The memory the run needs, in bytes, as planned at submit (absent for runs submitted
+    /// before the server recorded it). Only a worker that announces at least this much is
+    /// leased the run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub memory_bytes: Option<u64>,
+    /// Why a queued run is not leased: no live worker, none that can hold it (too little
+    /// memory), or every one that could refused it. Absent when a live worker can take it
+    /// (it then waits only for one to be free) and for runs that are not queued.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub queued_reason: Option<String>,
     /// Related resources.
     pub links: RunLinks,
 }
@@ -503,7 +518,7 @@ pub struct StateChange {
     /// The state after.
     pub to: RunState,
     /// Why: `submitted`, `leased`, `completed`, `cancel_requested`, `lease_expired`,
-    /// `released`, `failed`.
+    /// `released`, `refused` (the worker could not hold the run), `failed`.
     pub reason: String,
     /// The attempt the transition belongs to.
     pub attempt: u32,
@@ -582,13 +597,78 @@ pub struct FieldWarning {
     pub message: String,
 }
 
-/// Health of the server.
+/// Health of the server. Answered with 200 whenever the database answers, `degraded`
+/// included: the server itself is fine (it queues and serves), so a probe must not restart
+/// it or take it out of service for want of workers (docs/service.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Health {
-    /// `ok` when the database answers.
+    /// `ok` when the database answers and a worker is live; `degraded` when the database
+    /// answers but something in `warnings` keeps runs from progressing (no live worker).
     pub status: String,
     /// The server's version.
     pub version: String,
+    /// Workers live now (see `GET /v1/workers` for the window).
+    #[serde(default)]
+    pub live_workers: u64,
+    /// What makes the status `degraded`, e.g. `no live worker`; empty when `ok`.
+    #[serde(default)]
+    pub warnings: Vec<String>,
+}
+
+/// What a worker offers a run, announced with each lease request; the server leases it only
+/// runs that fit (today: by memory).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct WorkerCapacity {
+    /// Solver threads it runs a run on.
+    pub cores: u32,
+    /// Memory a run may use on it, in bytes: what the worker plans a granted run against
+    /// (its available memory when it asks, or its configured limit).
+    pub memory_bytes: u64,
+    /// Reserved for the worker's calibration figure (its measured speed, to be defined by the
+    /// accuracy work): finite and positive when present. Recorded and listed, not used for
+    /// leasing; workers of this version send none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<f64>,
+}
+
+/// A worker as the registry knows it (`GET /v1/workers`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct WorkerView {
+    /// Its id (the `worker_id` of its lease requests, unique per process).
+    pub id: String,
+    /// Its host name.
+    pub host: String,
+    /// Whether it is live: seen (lease request, heartbeat) within the liveness window, or
+    /// waiting in a lease request now.
+    pub live: bool,
+    /// The capacity announced with its latest lease request (absent: it announced none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub capacity: Option<WorkerCapacity>,
+    /// Its build and machine, as sent with its latest lease request.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub info: Option<WorkerInfo>,
+    /// The run it holds a live lease on, if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub run_id: Option<i64>,
+    /// Its first lease request (RFC 3339).
+    pub first_seen: String,
+    /// Its latest lease request or heartbeat (RFC 3339).
+    pub last_seen: String,
+}
+
+/// The workers seen within the registry's retention, live ones first, then by last seen.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct WorkerList {
+    /// At most 500 workers.
+    pub workers: Vec<WorkerView>,
+    /// Live workers (all of them, listed or not).
+    pub live: u64,
+    /// Workers in the registry (all of them, listed or not).
+    pub total: u64,
+    /// A worker is live when seen within this many milliseconds (the lease length) or
+    /// while it waits in a lease request.
+    pub liveness_window_ms: u64,
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -608,6 +688,10 @@ pub struct LeaseRequest {
     /// The worker's build and machine, recorded with each attempt it gets.
     #[serde(default)]
     pub worker_info: Option<WorkerInfo>,
+    /// What the worker offers a run: only runs that fit are leased to it. Absent (an older
+    /// worker): any run, which the worker refuses if it cannot hold it.
+    #[serde(default)]
+    pub capacity: Option<WorkerCapacity>,
 }
 
 /// The build and machine of a worker (what the platform records per attempt).
@@ -649,9 +733,11 @@ pub struct LeaseGrant {
     pub lease_ttl_ms: u64,
     /// How often to heartbeat, in milliseconds.
     pub heartbeat_interval_ms: u64,
-    /// The resolved case (`ResolvedCase` JSON).
+    /// The resolved case (`ResolvedCase`, as `shearflow_api` defines it): planned by the
+    /// server at submit for every limit that does not depend on a machine; the worker checks
+    /// the rest (memory) against its own before it allocates.
     #[schema(value_type = Object)]
-    pub case: serde_json::Value,
+    pub case: shearflow_api::ResolvedCase,
     /// The run's stored checkpoints, newest first: resume from the first that downloads
     /// with its hash and verifies, report the others skipped (`POST .../started`).
     #[serde(default)]
@@ -768,6 +854,19 @@ pub struct FailRequest {
     /// For `invalid`: every problem.
     #[serde(default)]
     pub problems: Vec<FieldProblem>,
+}
+
+/// The worker cannot hold the run it was granted (`POST /v1/worker/runs/{id}/refuse`): the
+/// run goes back to the queue without counting against it, and is not leased to this worker
+/// again.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LeaseRefusal {
+    /// Why, e.g. `the run needs 2.00 GiB but 1.00 GiB are available` (at most 1000 bytes).
+    pub message: String,
+    /// What the worker offers now; it replaces the capacity of its lease request.
+    #[serde(default)]
+    pub capacity: Option<WorkerCapacity>,
 }
 
 /// What a worker write that was accepted answers.

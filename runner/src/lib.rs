@@ -15,7 +15,8 @@ pub use checkpoint::{
     restore_checkpoint, verify_checkpoint, write_checkpoint,
 };
 pub use plan::{
-    DtChoice, MIN_CELLS_PER_SEMI_MINOR_AXIS, PlanWarning, Resources, RunPlan, plan, plan_warnings,
+    DtChoice, MIN_CELLS_PER_SEMI_MINOR_AXIS, PlanWarning, Resources, RunPlan, plan, plan_portable,
+    plan_warnings,
 };
 pub use provenance::{BuildInfo, HostInfo, OutputFile, Provenance, ResumedFrom};
 pub use run::{

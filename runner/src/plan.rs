@@ -254,6 +254,48 @@ impl RunPlan {
 
 /// Plans a run of a validated case, or lists every reason it cannot run here.
 pub fn plan(case: &ResolvedCase, resources: &Resources) -> Result<RunPlan, Vec<Problem>> {
+    plan_with(case, Some(resources))
+}
+
+/// Plans a run of a validated case checking every limit that does not depend on a machine
+/// (everything but memory), or lists every reason it cannot run anywhere: what the service
+/// checks at submit. [`RunPlan::memory_bytes`] is what it needs; [`RunPlan::check_memory`]
+/// is the check a worker makes against its own memory before it allocates.
+pub fn plan_portable(case: &ResolvedCase) -> Result<RunPlan, Vec<Problem>> {
+    plan_with(case, None)
+}
+
+/// The problem of a run that needs `need` bytes where `available` are.
+fn memory_problem(need: u64, available: u64) -> Problem {
+    Problem::new(
+        "/numerics/cells",
+        format!(
+            "the run needs {:.2} GiB but {:.2} GiB are available; use fewer cells",
+            need as f64 / (1u64 << 30) as f64,
+            available as f64 / (1u64 << 30) as f64
+        ),
+    )
+}
+
+impl RunPlan {
+    /// The memory the run needs, in bytes: its fields and solver buffers.
+    pub fn memory_bytes(&self) -> u64 {
+        self.solver.bytes() as u64
+    }
+
+    /// Whether the run fits `resources`: the one check of [`plan`] that
+    /// [`plan_portable`] leaves out.
+    pub fn check_memory(&self, resources: &Resources) -> Result<(), Problem> {
+        let need = self.memory_bytes();
+        if need > resources.memory_bytes {
+            Err(memory_problem(need, resources.memory_bytes))
+        } else {
+            Ok(())
+        }
+    }
+}
+
+fn plan_with(case: &ResolvedCase, resources: Option<&Resources>) -> Result<RunPlan, Vec<Problem>> {
     let mut problems = Vec::new();
     if case.particles.len() > 1 {
         problems.push(Problem::new(
@@ -379,15 +421,8 @@ pub fn plan(case: &ResolvedCase, resources: &Resources) -> Result<RunPlan, Vec<P
         }
     };
     let need = solver.bytes() as u64;
-    if need > resources.memory_bytes {
-        problems.push(Problem::new(
-            "/numerics/cells",
-            format!(
-                "the run needs {:.2} GiB but {:.2} GiB are available; use fewer cells",
-                need as f64 / (1u64 << 30) as f64,
-                resources.memory_bytes as f64 / (1u64 << 30) as f64
-            ),
-        ));
+    if let Some(resources) = resources.filter(|r| need > r.memory_bytes) {
+        problems.push(memory_problem(need, resources.memory_bytes));
     }
     let (true, Some(total_steps)) = (problems.is_empty(), total_steps) else {
         return Err(problems);
@@ -514,5 +549,36 @@ fn short(x: f64, decimals: usize) -> String {
         s.trim_end_matches('0').trim_end_matches('.').to_string()
     } else {
         s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_portable_plan_leaves_only_memory_to_the_machine() {
+        let case = shearflow_api::Case::from_json_str(
+            r#"{"domain":{"lx":0.5,"ly":1.0,"lz":0.5},"flow":{"re":0.5},
+                "fluid":{"model":"giesekus","de":1.0,"alpha":0.2,"eta_r":0.091},
+                "numerics":{"cells":8},"run":{"t_end":1.0,"sample_every":0.1}}"#,
+        )
+        .unwrap()
+        .validate()
+        .unwrap();
+        let portable = plan_portable(&case).unwrap();
+        let need = portable.memory_bytes();
+        assert!(need > 0);
+        let ample = Resources { memory_bytes: need };
+        let scarce = Resources {
+            memory_bytes: need - 1,
+        };
+        assert_eq!(plan(&case, &ample).unwrap().memory_bytes(), need);
+        assert_eq!(portable.check_memory(&ample), Ok(()));
+        // The same problem whichever way it is found.
+        let problem = portable.check_memory(&scarce).unwrap_err();
+        assert_eq!(plan(&case, &scarce).unwrap_err(), vec![problem.clone()]);
+        assert_eq!(problem.pointer, "/numerics/cells");
+        assert!(problem.message.contains("GiB are available"), "{problem:?}");
     }
 }

@@ -169,6 +169,12 @@ pub(crate) struct AppState {
 }
 
 impl AppState {
+    /// A worker is live while seen within this window (the lease length: a busy worker
+    /// heartbeats every third of it) or while it waits in a lease request.
+    pub(crate) fn liveness_window(&self) -> Duration {
+        self.config.lease_ttl
+    }
+
     pub(crate) fn changed(&self, run_id: i64) {
         self.watchers.changed(run_id);
     }

@@ -16,7 +16,7 @@ use axum::response::Response;
 use shearflow_protocol::RunState;
 
 use crate::AppState;
-use crate::store::WriteBatches;
+use crate::store::{WorkerCounts, WriteBatches};
 
 /// The latency of requests, by (method, route template, status).
 type HttpCounts = BTreeMap<(&'static str, String, u16), Histogram>;
@@ -106,6 +106,7 @@ pub(crate) struct Metrics {
     runs_submitted: AtomicU64,
     leases_granted: AtomicU64,
     leases_expired: AtomicU64,
+    leases_refused: AtomicU64,
     stale_lease_writes: AtomicU64,
     progress_samples: AtomicU64,
     artifact_write_failures: AtomicU64,
@@ -123,6 +124,7 @@ impl Default for Metrics {
             runs_submitted: AtomicU64::default(),
             leases_granted: AtomicU64::default(),
             leases_expired: AtomicU64::default(),
+            leases_refused: AtomicU64::default(),
             stale_lease_writes: AtomicU64::default(),
             progress_samples: AtomicU64::default(),
             artifact_write_failures: AtomicU64::default(),
@@ -157,6 +159,10 @@ impl Metrics {
     pub(crate) fn leases_expired(&self, n: u64) {
         self.leases_expired.fetch_add(n, Ordering::Relaxed);
     }
+    /// A worker gave a lease back because it cannot hold the run.
+    pub(crate) fn lease_refused(&self) {
+        self.leases_refused.fetch_add(1, Ordering::Relaxed);
+    }
     pub(crate) fn stale_lease_write(&self) {
         self.stale_lease_writes.fetch_add(1, Ordering::Relaxed);
     }
@@ -172,8 +178,13 @@ impl Metrics {
         StreamGuard(self.clone())
     }
 
-    /// The exposition text, with the run counts by state.
-    pub(crate) fn render(&self, runs: &[(RunState, i64)], writes: WriteBatches) -> String {
+    /// The exposition text, with the run counts by state and the worker registry's counts.
+    pub(crate) fn render(
+        &self,
+        runs: &[(RunState, i64)],
+        writes: WriteBatches,
+        workers: WorkerCounts,
+    ) -> String {
         let mut out = String::new();
         let counter = |out: &mut String, name: &str, help: &str, value: u64| {
             let _ = writeln!(
@@ -256,6 +267,12 @@ impl Metrics {
         );
         counter(
             &mut out,
+            "shearflow_leases_refused_total",
+            "Leases given back by workers that cannot hold the run (too little memory).",
+            self.leases_refused.load(Ordering::Relaxed),
+        );
+        counter(
+            &mut out,
             "shearflow_stale_lease_writes_total",
             "Worker writes refused with 409 (stale lease token).",
             self.stale_lease_writes.load(Ordering::Relaxed),
@@ -304,6 +321,15 @@ impl Metrics {
             "# HELP shearflow_sse_streams Open server-sent event streams.\n\
              # TYPE shearflow_sse_streams gauge\nshearflow_sse_streams {}",
             self.sse_streams.load(Ordering::Relaxed)
+        );
+        let _ = writeln!(
+            out,
+            "# HELP shearflow_workers_live Workers seen within the liveness window (the lease \
+             length) or waiting in a lease request.\n\
+             # TYPE shearflow_workers_live gauge\nshearflow_workers_live {}\n\
+             # HELP shearflow_workers_registered Workers in the registry (seen within a day).\n\
+             # TYPE shearflow_workers_registered gauge\nshearflow_workers_registered {}",
+            workers.live, workers.total
         );
         let _ = writeln!(
             out,

@@ -17,7 +17,7 @@ use crate::routes::*;
     paths(
         submit, list_runs, get_run, cancel, resume, events, artifacts, artifact, provenance,
         bundle, lease, heartbeat, started, progress, upload_artifact, upload_checkpoint,
-        download_checkpoint, complete, fail, release,
+        download_checkpoint, complete, fail, release, refuse, list_workers,
         healthz, metrics, openapi,
     ),
     components(schemas(
@@ -28,7 +28,7 @@ use crate::routes::*;
         p::FieldProblem, p::FieldWarning, p::Health, p::LeaseRequest, p::WorkerInfo, p::LeaseGrant,
         p::AttemptStarted, p::SkippedCheckpoint, p::Heartbeat, p::HeartbeatReply,
         p::ProgressBatch, p::WorkerOutcome, p::CompleteRequest, p::FailReason, p::FailRequest,
-        p::Accepted,
+        p::Accepted, p::WorkerCapacity, p::LeaseRefusal, p::WorkerView, p::WorkerList,
     )),
     modifiers(&Bearer),
     tags(

@@ -32,6 +32,9 @@ use sqlx::{Row, SqliteConnection};
 use crate::clock::{now_ms, rfc3339};
 pub use crate::group_commit::WriteBatches;
 use crate::group_commit::Writer;
+pub use workers::{LiveCapacity, WORKER_RETENTION, WorkerCounts, WorkerRow, WorkerSeen};
+
+mod workers;
 
 /// Errors of the store.
 #[derive(Debug, thiserror::Error)]
@@ -185,11 +188,13 @@ pub struct RunRow {
     pub started_at: Option<i64>,
     /// Terminal, ms.
     pub ended_at: Option<i64>,
+    /// Memory the run needs, bytes (planned at submit; absent for runs stored before 0004).
+    pub memory_bytes: Option<u64>,
 }
 
 const RUN_COLUMNS: &str = "id, owner, name, state, outcome, cancel_requested, case_json, \
     case_hash, attempt, lost_leases, lease_worker, lease_expires_at, progress, created_at, \
-    started_at, ended_at";
+    started_at, ended_at, memory_bytes";
 
 fn run_from_row(row: &SqliteRow) -> Result<RunRow> {
     let state: String = row.try_get("state")?;
@@ -217,6 +222,9 @@ fn run_from_row(row: &SqliteRow) -> Result<RunRow> {
         created_at: row.try_get("created_at")?,
         started_at: row.try_get("started_at")?,
         ended_at: row.try_get("ended_at")?,
+        memory_bytes: row
+            .try_get::<Option<i64>, _>("memory_bytes")?
+            .map(|b| b.max(0) as u64),
     })
 }
 
@@ -235,6 +243,9 @@ pub struct NewRun<'a> {
     pub request_hash: &'a str,
     /// The `Idempotency-Key` header.
     pub idempotency_key: Option<&'a str>,
+    /// Memory the run needs, bytes (`RunPlan::memory_bytes` of its portable plan): only a
+    /// worker that announces this much is leased it. `None`: any worker.
+    pub memory_bytes: Option<u64>,
 }
 
 /// A run granted to a worker.
@@ -275,6 +286,9 @@ pub enum Finish {
     Terminal(RunState, RunOutcome),
     /// Back to the queue (the worker stopped on its own, e.g. SIGTERM).
     Release,
+    /// Back to the queue because the worker cannot hold the run (the reason): the attempt
+    /// ends `refused` and the run is not leased to that worker again.
+    Refused(String),
 }
 
 /// One stored event.
@@ -611,7 +625,7 @@ impl Store {
     /// first.
     pub async fn attempt_records(&self, run_id: i64) -> Result<Vec<AttemptRecord>> {
         let rows = sqlx::query(
-            "SELECT attempt, worker, host, started_at, ended_at, exit, worker_info, \
+            "SELECT attempt, worker, host, started_at, ended_at, exit, exit_reason, worker_info, \
              resumed_from, solver_provenance FROM attempts WHERE run_id = ? ORDER BY attempt",
         )
         .bind(run_id)
@@ -630,6 +644,7 @@ impl Store {
                         started_at: rfc3339(row.try_get("started_at")?),
                         ended_at: row.try_get::<Option<i64>, _>("ended_at")?.map(rfc3339),
                         exit: row.try_get("exit")?,
+                        exit_reason: row.try_get("exit_reason")?,
                         resumed_from: resumed_from.as_deref().map(parse_json).transpose()?,
                     },
                     worker_info: worker_info.as_deref().map(parse_json).transpose()?,
@@ -787,8 +802,24 @@ impl Store {
         worker_info: Option<&WorkerInfo>,
         ttl: Duration,
     ) -> Result<Option<Claim>> {
+        self.claim_fitting(worker, host, worker_info, None, ttl)
+            .await
+    }
+
+    /// Leases to `worker` for `ttl` the oldest queued run that fits `memory_bytes` (`None`:
+    /// any run) and that this worker has not refused, if any: one `UPDATE ... RETURNING`.
+    /// A run whose need is unknown (stored before 0004) fits any worker.
+    pub async fn claim_fitting(
+        &self,
+        worker: &str,
+        host: &str,
+        worker_info: Option<&WorkerInfo>,
+        memory_bytes: Option<u64>,
+        ttl: Duration,
+    ) -> Result<Option<Claim>> {
         let (worker, host, worker_info) =
             (worker.to_owned(), host.to_owned(), worker_info.cloned());
+        let memory = memory_bytes.map(|b| b.min(i64::MAX as u64) as i64);
         self.write(move |conn| {
             Box::pin(async move {
                 let (worker, host, worker_info) =
@@ -801,6 +832,9 @@ impl Store {
                     "UPDATE runs SET state = 'running', attempt = attempt + 1, lease_token = ?1, \
                     lease_worker = ?2, lease_expires_at = ?3, started_at = ?4 \
               WHERE id = (SELECT id FROM runs WHERE state = 'queued' \
+                  AND (?5 IS NULL OR memory_bytes IS NULL OR memory_bytes <= ?5) \
+                  AND NOT EXISTS (SELECT 1 FROM attempts a WHERE a.run_id = runs.id \
+                                  AND a.worker = ?2 AND a.exit = 'refused') \
                           ORDER BY created_at, id LIMIT 1) \
              RETURNING id, attempt, case_json",
                 )
@@ -808,6 +842,7 @@ impl Store {
                 .bind(worker)
                 .bind(expires)
                 .bind(now)
+                .bind(memory)
                 .fetch_optional(&mut *tx)
                 .await?;
                 let Some(row) = row else {
@@ -878,11 +913,15 @@ impl Store {
                 .fetch_optional(&mut *conn)
                 .await?;
                 match row {
-                    Some(row) => Ok(LeaseState {
-                        state: RunState::Running,
-                        cancel_requested: row.try_get::<i64, _>(0)? != 0,
-                        lease_expires_at: row.try_get(1)?,
-                    }),
+                    Some(row) => {
+                        let lease = LeaseState {
+                            state: RunState::Running,
+                            cancel_requested: row.try_get::<i64, _>(0)? != 0,
+                            lease_expires_at: row.try_get(1)?,
+                        };
+                        workers::seen_in(conn, run_id, now).await?;
+                        Ok(lease)
+                    }
                     None => Err(stale_or_missing_in(conn, run_id).await),
                 }
             })
@@ -1135,12 +1174,15 @@ impl Store {
                 let attempt = current_attempt(tx, run_id).await?;
                 // A run released while a cancel is pending is cancelled, not queued again.
                 let finish = match finish {
-                    Finish::Release if lease.cancel_requested => Finish::Terminal(
-                        RunState::Cancelled,
-                        RunOutcome::Cancelled { by: "user".into() },
-                    ),
+                    Finish::Release | Finish::Refused(_) if lease.cancel_requested => {
+                        Finish::Terminal(
+                            RunState::Cancelled,
+                            RunOutcome::Cancelled { by: "user".into() },
+                        )
+                    }
                     other => other,
                 };
+                let mut exit_reason = None;
                 let (state, exit, reason) = match &finish {
                     Finish::Terminal(state, outcome) => {
                         sqlx::query(
@@ -1161,7 +1203,7 @@ impl Store {
                         };
                         (*state, exit, reason)
                     }
-                    Finish::Release => {
+                    Finish::Release | Finish::Refused(_) => {
                         sqlx::query(
                     "UPDATE runs SET state = 'queued', lease_token = NULL, lease_worker = NULL, \
                      lease_expires_at = NULL WHERE id = ?",
@@ -1169,10 +1211,25 @@ impl Store {
                 .bind(run_id)
                 .execute(&mut *tx)
                 .await?;
-                        (RunState::Queued, "released", "released")
+                        if let Finish::Refused(why) = &finish {
+                            exit_reason = Some(why.clone());
+                            (RunState::Queued, "refused", "refused")
+                        } else {
+                            (RunState::Queued, "released", "released")
+                        }
                     }
                 };
                 end_attempt(tx, run_id, attempt, exit, now).await?;
+                if let Some(why) = exit_reason {
+                    sqlx::query(
+                        "UPDATE attempts SET exit_reason = ? WHERE run_id = ? AND attempt = ?",
+                    )
+                    .bind(why)
+                    .bind(run_id)
+                    .bind(i64::from(attempt))
+                    .execute(&mut *tx)
+                    .await?;
+                }
                 append_state(
                     tx,
                     run_id,
@@ -1383,6 +1440,7 @@ struct OwnedNewRun {
     case_hash: String,
     request_hash: String,
     idempotency_key: Option<String>,
+    memory_bytes: Option<i64>,
 }
 
 impl From<&NewRun<'_>> for OwnedNewRun {
@@ -1394,6 +1452,7 @@ impl From<&NewRun<'_>> for OwnedNewRun {
             case_hash: new.case_hash.to_owned(),
             request_hash: new.request_hash.to_owned(),
             idempotency_key: new.idempotency_key.map(str::to_owned),
+            memory_bytes: new.memory_bytes.map(|b| b.min(i64::MAX as u64) as i64),
         }
     }
 }
@@ -1422,7 +1481,7 @@ async fn submit_in(conn: &mut SqliteConnection, new: &OwnedNewRun) -> Result<(Ru
     let now = now_ms();
     let row = sqlx::query(&format!(
         "INSERT INTO runs (owner, name, state, case_json, case_hash, created_at, \
-         idempotency_key, request_hash) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?) \
+         idempotency_key, request_hash, memory_bytes) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?) \
          RETURNING {RUN_COLUMNS}"
     ))
     .bind(&new.owner)
@@ -1432,6 +1491,7 @@ async fn submit_in(conn: &mut SqliteConnection, new: &OwnedNewRun) -> Result<(Ru
     .bind(now)
     .bind(&new.idempotency_key)
     .bind(&new.request_hash)
+    .bind(new.memory_bytes)
     .fetch_one(&mut *tx)
     .await?;
     let run = run_from_row(&row)?;

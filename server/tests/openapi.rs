@@ -29,6 +29,8 @@ fn openapi_json_matches_the_committed_snapshot() {
         "/v1/worker/runs/{id}/heartbeat",
         "/v1/worker/runs/{id}/started",
         "/v1/worker/runs/{id}/checkpoints/{name}",
+        "/v1/worker/runs/{id}/refuse",
+        "/v1/workers",
         "/healthz",
         "/metrics",
         "/openapi.json",

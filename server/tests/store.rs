@@ -23,6 +23,7 @@ async fn submit(store: &Store, n: usize) -> Vec<i64> {
             case_hash: &hash,
             request_hash: &hash,
             idempotency_key: None,
+            memory_bytes: None,
         };
         ids.push(store.submit(&new).await.unwrap().0.id);
     }
@@ -166,6 +167,7 @@ async fn concurrent_writes_share_commits_and_keep_their_own_outcomes() {
         case_hash: hash,
         request_hash: hash,
         idempotency_key: Some("k"),
+        memory_bytes: None,
     };
     let (first, created) = store.submit(&keyed("a")).await.unwrap();
     assert!(created);
@@ -207,6 +209,7 @@ async fn concurrent_writes_share_commits_and_keep_their_own_outcomes() {
                         case_hash: &hash,
                         request_hash: &hash,
                         idempotency_key: None,
+                        memory_bytes: None,
                     };
                     (i, store.submit(&new).await.map(|(r, c)| (r.id, c)))
                 }

@@ -9,8 +9,8 @@ use serde::Serialize;
 use serde::de::DeserializeOwned;
 use shearflow_protocol::{
     Accepted, ArtifactView, AttemptStarted, CONTENT_HASH_HEADER, CompleteRequest, FailRequest,
-    Heartbeat, HeartbeatReply, LEASE_TOKEN_HEADER, LeaseGrant, LeaseRequest, ProblemDetails,
-    ProgressBatch,
+    Heartbeat, HeartbeatReply, LEASE_TOKEN_HEADER, LeaseGrant, LeaseRefusal, LeaseRequest,
+    ProblemDetails, ProgressBatch,
 };
 use tokio::io::AsyncWriteExt;
 
@@ -263,6 +263,17 @@ impl Api {
         req: &FailRequest,
     ) -> Result<Accepted, WorkerError> {
         Self::send(self.write(run_id, "fail", token, req)).await
+    }
+
+    /// Gives back a lease this worker cannot hold: the run goes back to the queue and is not
+    /// leased to this worker again.
+    pub async fn refuse(
+        &self,
+        run_id: i64,
+        token: &str,
+        req: &LeaseRefusal,
+    ) -> Result<Accepted, WorkerError> {
+        Self::send(self.write(run_id, "refuse", token, req)).await
     }
 
     /// Puts the run back in the queue.

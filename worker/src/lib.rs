@@ -16,6 +16,12 @@
 //!   in order, off the solver thread (`PUT .../checkpoints/{name}`). Before the outputs are
 //!   uploaded and the run completed, every checkpoint upload has finished. A refused
 //!   checkpoint upload (a full data directory: 507) is logged and the run goes on.
+//! * Capacity: every lease request announces what the worker offers a run (solver threads,
+//!   memory: [`WorkerConfig::memory_limit`] or what the machine has available), and the
+//!   server leases only runs that fit. A granted run is planned against the worker's own
+//!   memory before anything is allocated (no folder, no download, no solver state); one that
+//!   does not fit is refused (`POST .../refuse`): it goes back to the queue, not failed, and
+//!   is not leased to this worker again.
 //! * Resume: the lease grant lists the run's checkpoints, newest first. The worker downloads
 //!   each in turn, checks the bytes against the listed hash and `verify_checkpoint`s them
 //!   against its plan, and resumes from the first that passes; it reports that one and every
@@ -29,11 +35,10 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 pub use client::Api;
-use shearflow_api::ResolvedCase;
 use shearflow_protocol::{
     AttemptStarted, CheckpointRef, CompleteRequest, FailReason, FailRequest, FieldProblem,
-    Heartbeat, LeaseGrant, LeaseRequest, ProgressBatch, ProgressSample, SkippedCheckpoint,
-    WorkerInfo, WorkerOutcome,
+    Heartbeat, LeaseGrant, LeaseRefusal, LeaseRequest, ProgressBatch, ProgressSample,
+    SkippedCheckpoint, WorkerCapacity, WorkerInfo, WorkerOutcome,
 };
 use shearflow_runner::{CheckpointInfo, CheckpointPolicy, Outcome, Resources, RunOptions, RunPlan};
 use tokio::sync::{mpsc, watch};
@@ -86,6 +91,10 @@ pub struct WorkerConfig {
     pub progress_interval: Duration,
     /// How long one lease request waits for work.
     pub lease_wait: Duration,
+    /// Memory a run may use here, in bytes: announced with each lease request and checked
+    /// against each granted run. `None`: what the machine has available at that moment
+    /// (`MemAvailable`; set a limit where the worker gets less, e.g. a Slurm allocation).
+    pub memory_limit: Option<u64>,
 }
 
 impl WorkerConfig {
@@ -102,6 +111,24 @@ impl WorkerConfig {
             host,
             progress_interval: Duration::from_millis(250),
             lease_wait: Duration::from_secs(20),
+            memory_limit: None,
+        }
+    }
+
+    /// What a run may use here now: the memory limit, or the machine's available memory.
+    pub fn resources(&self) -> Resources {
+        match self.memory_limit {
+            Some(memory_bytes) => Resources { memory_bytes },
+            None => Resources::detect(),
+        }
+    }
+
+    /// What this worker offers a run now, as announced with a lease request.
+    pub fn capacity(&self) -> WorkerCapacity {
+        WorkerCapacity {
+            cores: rayon::current_num_threads() as u32,
+            memory_bytes: self.resources().memory_bytes,
+            calibration: None,
         }
     }
 }
@@ -118,6 +145,14 @@ pub enum Executed {
     Released {
         /// The run.
         run_id: i64,
+    },
+    /// The run needs more memory than this worker has: the lease was given back before
+    /// anything was allocated.
+    Refused {
+        /// The run.
+        run_id: i64,
+        /// Why.
+        reason: String,
     },
     /// The lease was lost; nothing more was written.
     LeaseLost {
@@ -158,6 +193,7 @@ pub async fn run_until_stopped(
             host: config.host.clone(),
             wait_ms: config.lease_wait.as_millis() as u64,
             worker_info: Some(info.clone()),
+            capacity: Some(config.capacity()),
         };
         let lease = tokio::select! {
             lease = api.lease(&req, config.lease_wait) => lease,
@@ -247,9 +283,34 @@ pub async fn execute(
         renewed: Instant::now(),
     };
     tracing::info!(run_id, attempt = grant.attempt, "leased");
-    let plan = ResolvedCase::from_json_str(&grant.case.to_string())
-        .map_err(|e| e.problems())
-        .and_then(|case| shearflow_runner::plan(&case, &Resources::detect()));
+    // Plan before anything is allocated: the limits of any machine (the server checked them
+    // at submit; a failure here is a version skew and fails the run), then this worker's
+    // memory (a run that does not fit is refused, not failed: another worker may hold it).
+    let plan = shearflow_runner::plan_portable(&grant.case);
+    if let Ok(plan) = &plan {
+        let resources = config.resources();
+        if let Err(problem) = plan.check_memory(&resources) {
+            let req = LeaseRefusal {
+                message: problem.message,
+                capacity: Some(WorkerCapacity {
+                    memory_bytes: resources.memory_bytes,
+                    ..config.capacity()
+                }),
+            };
+            tracing::warn!(run_id, reason = %req.message, "refusing a run this worker cannot hold");
+            let token = lease.token.clone();
+            return retrying(&mut lease, || {
+                let (api, token, req) = (api.clone(), token.clone(), req.clone());
+                async move { api.refuse(run_id, &token, &req).await.map(|_| ()) }
+            })
+            .await
+            .map(|()| Executed::Refused {
+                run_id,
+                reason: req.message.clone(),
+            })
+            .or_else(|e| discard(run_id, e));
+        }
+    }
     let plan = match plan {
         Ok(plan) => {
             for w in &plan.warnings {

@@ -10,21 +10,38 @@ use crate::AppState;
 use crate::auth::Auth;
 use crate::error::ApiError;
 
-/// Health: 200 when the database answers.
+/// Health: 200 when the database answers, with `status` `ok`, or `degraded` and the reason
+/// in `warnings` when no worker is live (runs are queued but none progresses).
+///
+/// No live worker is not a 503: the server still accepts, stores and serves, and a probe
+/// that restarted it or took it out of service would not bring a worker back
+/// (docs/service.md).
 #[utoipa::path(
     get,
     path = "/healthz",
     tag = "meta",
     responses(
-        (status = 200, description = "Healthy", body = Health),
+        (status = 200, description = "The database answers: `ok`, or `degraded` with the reason", body = Health),
         (status = 500, description = "The database does not answer", body = ProblemDetails, content_type = "application/problem+json"),
     ),
 )]
 pub(crate) async fn healthz(State(state): State<AppState>) -> Result<Json<Health>, ApiError> {
     state.store.ping().await?;
+    let workers = state.store.worker_counts(state.liveness_window()).await?;
+    let warnings: Vec<String> = (workers.live == 0)
+        .then(|| "no live worker".to_string())
+        .into_iter()
+        .collect();
     Ok(Json(Health {
-        status: "ok".into(),
+        status: if warnings.is_empty() {
+            "ok"
+        } else {
+            "degraded"
+        }
+        .into(),
         version: env!("CARGO_PKG_VERSION").into(),
+        live_workers: workers.live,
+        warnings,
     }))
 }
 
@@ -52,7 +69,10 @@ pub(crate) async fn metrics(
         auth?;
     }
     let counts = state.store.count_by_state().await?;
-    let text = state.metrics.render(&counts, state.store.write_batches());
+    let workers = state.store.worker_counts(state.liveness_window()).await?;
+    let text = state
+        .metrics
+        .render(&counts, state.store.write_batches(), workers);
     let mut response = (StatusCode::OK, text).into_response();
     response.headers_mut().insert(
         header::CONTENT_TYPE,

@@ -10,6 +10,7 @@ mod meta;
 mod provenance;
 mod runs;
 mod worker;
+mod workers;
 
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
@@ -29,9 +30,10 @@ pub(crate) use runs::{
 };
 pub(crate) use worker::{
     __path_complete, __path_download_checkpoint, __path_fail, __path_heartbeat, __path_lease,
-    __path_progress, __path_release, __path_started, __path_upload_artifact,
+    __path_progress, __path_refuse, __path_release, __path_started, __path_upload_artifact,
     __path_upload_checkpoint,
 };
+pub(crate) use workers::__path_list_workers;
 
 pub(crate) fn router(state: AppState) -> Router {
     let uploads = Router::new()
@@ -60,6 +62,8 @@ pub(crate) fn router(state: AppState) -> Router {
         .route("/v1/worker/runs/{id}/complete", post(worker::complete))
         .route("/v1/worker/runs/{id}/fail", post(worker::fail))
         .route("/v1/worker/runs/{id}/release", post(worker::release))
+        .route("/v1/worker/runs/{id}/refuse", post(worker::refuse))
+        .route("/v1/workers", get(workers::list_workers))
         .route("/healthz", get(meta::healthz))
         .route("/metrics", get(meta::metrics))
         .route("/openapi.json", get(meta::openapi));

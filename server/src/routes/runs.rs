@@ -28,13 +28,23 @@ const MAX_IDEMPOTENCY_KEY: usize = 255;
 
 pub(crate) async fn view(state: &AppState, row: RunRow) -> Result<RunView, ApiError> {
     let attempts = state.store.attempts(row.id).await?;
-    Ok(view_with(row, attempts))
+    view_with(state, row, attempts).await
 }
 
-/// The view of `row` with these attempts.
-fn view_with(row: RunRow, attempts: Vec<shearflow_protocol::AttemptView>) -> RunView {
+/// The view of `row` with these attempts (and, for a queued run, why it is not leased).
+async fn view_with(
+    state: &AppState,
+    row: RunRow,
+    attempts: Vec<shearflow_protocol::AttemptView>,
+) -> Result<RunView, ApiError> {
     let warnings = warnings_of(&row);
-    RunView {
+    let queued_reason = if row.state == RunState::Queued {
+        let live = state.store.live_capacities(state.liveness_window()).await?;
+        crate::routes::workers::queued_reason(row.memory_bytes, &attempts, &live)
+    } else {
+        None
+    };
+    Ok(RunView {
         id: row.id,
         name: row.name,
         owner: row.owner,
@@ -50,8 +60,10 @@ fn view_with(row: RunRow, attempts: Vec<shearflow_protocol::AttemptView>) -> Run
         progress: row.progress,
         attempts,
         warnings,
+        memory_bytes: row.memory_bytes,
+        queued_reason,
         links: RunLinks::of(row.id),
-    }
+    })
 }
 
 /// The warnings of the plan of a stored (already planned) case.
@@ -92,7 +104,8 @@ pub(crate) fn path_error(e: PathRejection) -> ApiError {
 /// Submit a case.
 ///
 /// The body is a case (JSON, `docs/case-format.md`). It is parsed, validated and planned
-/// before anything is stored; every problem is listed with its JSON pointer.
+/// (every limit that does not depend on a machine: memory is checked by the worker that
+/// leases it) before anything is stored; every problem is listed with its JSON pointer.
 #[utoipa::path(
     post,
     path = "/v1/runs",
@@ -146,12 +159,10 @@ pub(crate) async fn submit(
     let resolved = case
         .validate()
         .map_err(|ps| ApiError::invalid_case(ps.into_iter().map(Into::into).collect()))?;
-    let resources = shearflow_runner::Resources::detect();
-    if let Err(ps) = shearflow_runner::plan(&resolved, &resources) {
-        return Err(ApiError::invalid_case(
-            ps.into_iter().map(Into::into).collect(),
-        ));
-    }
+    // Only the limits that hold on any machine: memory is each worker's to check, and the
+    // queue leases the run only to a worker that announces enough of it.
+    let plan = shearflow_runner::plan_portable(&resolved)
+        .map_err(|ps| ApiError::invalid_case(ps.into_iter().map(Into::into).collect()))?;
     let case_json = resolved.canonical_json();
     let case_hash = resolved.hash();
     let request_hash = case.hash();
@@ -162,6 +173,7 @@ pub(crate) async fn submit(
         case_hash: &case_hash,
         request_hash: &request_hash,
         idempotency_key: key.as_deref(),
+        memory_bytes: Some(plan.memory_bytes()),
     };
     let (row, created) = state.store.submit(&new).await?;
     if created {
@@ -172,7 +184,7 @@ pub(crate) async fn submit(
     let id = row.id;
     // A run created just now has no attempt yet: no need to ask the store.
     let body = if created {
-        view_with(row, Vec::new())
+        view_with(&state, row, Vec::new()).await?
     } else {
         view(&state, row).await?
     };

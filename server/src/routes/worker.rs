@@ -10,21 +10,23 @@ use axum::extract::{Path, Query, Request, State};
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use serde::Deserialize;
+use shearflow_api::ResolvedCase;
 use shearflow_protocol::{
     Accepted, ArtifactKind, ArtifactView, AttemptStarted, CONTENT_HASH_HEADER, CompleteRequest,
-    FailReason, FailRequest, Heartbeat, HeartbeatReply, LEASE_TOKEN_HEADER, LeaseGrant,
-    LeaseRequest, ProblemDetails, ProgressBatch, RunOutcome, RunState, WorkerOutcome,
+    FailReason, FailRequest, FieldProblem, Heartbeat, HeartbeatReply, LEASE_TOKEN_HEADER,
+    LeaseGrant, LeaseRefusal, LeaseRequest, ProblemDetails, ProgressBatch, RunOutcome, RunState,
+    WorkerCapacity, WorkerOutcome,
 };
 use utoipa::IntoParams;
 
 use crate::AppState;
 use crate::auth::Auth;
-use crate::clock::rfc3339;
+use crate::clock::{now_ms, rfc3339};
 use crate::error::ApiError;
 use crate::extract::JsonBody;
 use crate::routes::run_id;
 use crate::routes::runs::{artifact_view, path_error, serve_artifact};
-use crate::store::{ArtifactRow, Finish, LeaseState, Role};
+use crate::store::{ArtifactRow, Finish, LeaseState, Role, WorkerSeen};
 
 /// Longest lease long-poll.
 const MAX_WAIT_MS: u64 = 30_000;
@@ -32,6 +34,41 @@ const MAX_WAIT_MS: u64 = 30_000;
 const MAX_SAMPLES: usize = 10_000;
 /// Artifacts a run must have before it may complete as `succeeded`.
 const REQUIRED_ARTIFACTS: [&str; 2] = ["series.csv", "provenance.json"];
+/// Longest reason of a lease refusal, in bytes.
+const MAX_REFUSAL: usize = 1000;
+
+/// Every problem of an announced capacity, under `pointer` (`/capacity`).
+fn capacity_problems(capacity: &WorkerCapacity, pointer: &str) -> Vec<FieldProblem> {
+    let mut problems = Vec::new();
+    if capacity.cores == 0 {
+        problems.push(FieldProblem {
+            pointer: format!("{pointer}/cores"),
+            message: "cores must be at least 1".into(),
+        });
+    }
+    if let Some(c) = capacity
+        .calibration
+        .filter(|c| !(c.is_finite() && *c > 0.0))
+    {
+        problems.push(FieldProblem {
+            pointer: format!("{pointer}/calibration"),
+            message: format!("calibration must be finite and positive, not {c}"),
+        });
+    }
+    problems
+}
+
+fn refuse_body(problems: Vec<FieldProblem>) -> Result<(), ApiError> {
+    if problems.is_empty() {
+        Ok(())
+    } else {
+        Err(ApiError::Unprocessable {
+            detail: "the request body is not acceptable".into(),
+            problems,
+            kind: "invalid-body",
+        })
+    }
+}
 
 fn worker_auth(auth: &Auth) -> Result<(), ApiError> {
     auth.require(&[Role::Worker, Role::Admin])
@@ -55,8 +92,11 @@ fn accepted(lease: LeaseState) -> Json<Accepted> {
 
 /// Ask for a run.
 ///
-/// Grants the oldest queued run with a fresh lease token, or waits up to `wait_ms` for one
-/// to be queued and answers 204 if none was.
+/// Registers the worker (`GET /v1/workers`: live while it waits here) and grants the oldest
+/// queued run that fits its announced `capacity` (a run needing more memory than it offers
+/// stays queued for another worker, and a run it refused before is not offered again) with a
+/// fresh lease token, or waits up to `wait_ms` for one to be queued and answers 204 if none
+/// was.
 #[utoipa::path(
     post,
     path = "/v1/worker/lease",
@@ -85,22 +125,62 @@ pub(crate) async fn lease(
             "worker_id must be 1 to 200 characters, host at most 200".into(),
         ));
     }
-    let deadline =
-        tokio::time::Instant::now() + Duration::from_millis(req.wait_ms.min(MAX_WAIT_MS));
+    if let Some(capacity) = &req.capacity {
+        refuse_body(capacity_problems(capacity, "/capacity"))?;
+    }
+    let wait = Duration::from_millis(req.wait_ms.min(MAX_WAIT_MS));
+    let deadline = tokio::time::Instant::now() + wait;
+    state
+        .store
+        .register_worker(WorkerSeen {
+            id: req.worker_id.clone(),
+            host: req.host.clone(),
+            capacity: req.capacity.clone(),
+            info: req.worker_info.clone(),
+            polling_until: now_ms() + wait.as_millis() as i64,
+        })
+        .await?;
     let ttl = state.config.lease_ttl;
+    let memory = req.capacity.as_ref().map(|c| c.memory_bytes);
     loop {
         let notified = state.queued.notified();
         tokio::pin!(notified);
         notified.as_mut().enable();
         let claim = state
             .store
-            .claim(&req.worker_id, &req.host, req.worker_info.as_ref(), ttl)
+            .claim_fitting(
+                &req.worker_id,
+                &req.host,
+                req.worker_info.as_ref(),
+                memory,
+                ttl,
+            )
             .await?;
         if let Some(claim) = claim {
             state.metrics.lease_granted(claim.queued_ms);
             state.changed(claim.run_id);
-            let case = serde_json::from_str(&claim.case_json)
-                .map_err(|e| ApiError::Internal(format!("stored case: {e}")))?;
+            let case = match ResolvedCase::from_json_str(&claim.case_json) {
+                Ok(case) => case,
+                Err(e) => {
+                    // A stored case this server cannot read back: fail that run (naming
+                    // every problem) rather than lease it or leave it leased to nobody.
+                    tracing::error!(run_id = claim.run_id, error.message = %e, "stored case does not read back");
+                    let outcome = RunOutcome::Invalid {
+                        problems: e.problems().into_iter().map(Into::into).collect(),
+                    };
+                    state
+                        .store
+                        .finish(
+                            claim.run_id,
+                            &claim.lease_token,
+                            Finish::Terminal(RunState::Failed, outcome),
+                        )
+                        .await?;
+                    state.observe_end(claim.run_id).await;
+                    state.changed(claim.run_id);
+                    continue;
+                }
+            };
             let grant = LeaseGrant {
                 run_id: claim.run_id,
                 attempt: claim.attempt,
@@ -702,6 +782,74 @@ pub(crate) async fn release(
     let token = lease_token(&headers)?;
     let lease = state.store.finish(id, &token, Finish::Release).await?;
     state.queued.notify_waiters();
+    state.changed(id);
+    Ok(accepted(lease))
+}
+
+/// The worker cannot hold the run it was granted (it planned the case against its own
+/// memory before allocating anything): the attempt ends `refused` with the reason, the run
+/// goes back to the queue without counting as a lost lease, and it is not leased to this
+/// worker again. A capacity in the body replaces the one of the worker's lease request. With
+/// a cancel pending, the run is cancelled instead.
+#[utoipa::path(
+    post,
+    path = "/v1/worker/runs/{id}/refuse",
+    tag = "worker",
+    request_body = LeaseRefusal,
+    params(
+        ("id" = i64, Path, description = "Run id"),
+        ("lease-token" = String, Header, description = "The lease token"),
+    ),
+    responses(
+        (status = 200, description = "Back in the queue", body = Accepted),
+        (status = 400, description = "No lease token, or not JSON", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Not a worker token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 409, description = "Stale lease", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 415, description = "Not application/json", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 422, description = "Bad request body", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn refuse(
+    State(state): State<AppState>,
+    auth: Auth,
+    headers: HeaderMap,
+    path: Result<Path<String>, PathRejection>,
+    JsonBody(req): JsonBody<LeaseRefusal>,
+) -> Result<Json<Accepted>, ApiError> {
+    worker_auth(&auth)?;
+    let Path(raw) = path.map_err(path_error)?;
+    let id = run_id(&raw)?;
+    let token = lease_token(&headers)?;
+    let mut problems = Vec::new();
+    if req.message.is_empty() || req.message.len() > MAX_REFUSAL {
+        problems.push(FieldProblem {
+            pointer: "/message".into(),
+            message: format!("message must be 1 to {MAX_REFUSAL} bytes"),
+        });
+    }
+    if let Some(capacity) = &req.capacity {
+        problems.extend(capacity_problems(capacity, "/capacity"));
+    }
+    refuse_body(problems)?;
+    // The worker the lease names; `finish` fences the token, so it is this lease's.
+    let worker = state.store.run(id).await?.and_then(|r| r.lease_worker);
+    let lease = state
+        .store
+        .finish(id, &token, Finish::Refused(req.message.clone()))
+        .await?;
+    if let (Some(worker), Some(capacity)) = (&worker, req.capacity) {
+        state.store.update_capacity(worker, capacity).await?;
+    }
+    tracing::warn!(run_id = id, worker = worker.as_deref().unwrap_or(""), reason = %req.message, "lease refused");
+    state.metrics.lease_refused();
+    if lease.state.is_terminal() {
+        state.observe_end(id).await;
+    } else {
+        state.queued.notify_waiters();
+    }
     state.changed(id);
     Ok(accepted(lease))
 }
