@@ -7,6 +7,10 @@ use std::time::{Duration, Instant};
 use shearflow_protocol::{Health, LeaseGrant, RunState, RunView, WorkerList};
 use shearflow_server::{Config, Server};
 
+/// The lease length (and liveness window) of the tests that watch liveness come and go:
+/// long enough that a request or two on a loaded machine stays well inside it.
+const WINDOW: Duration = Duration::from_secs(2);
+
 /// A Giesekus case on `cells` cells across the gap: more cells, more memory.
 fn case(name: &str, cells: u32) -> String {
     format!(
@@ -104,10 +108,10 @@ impl Running {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_capacity_announcement_is_listed_with_liveness() {
-    let s = start(Duration::from_millis(600)).await;
+    let s = start(WINDOW).await;
     let empty: WorkerList = s.get("/v1/workers").await;
     assert_eq!((empty.workers.len(), empty.live, empty.total), (0, 0, 0));
-    assert_eq!(empty.liveness_window_ms, 600);
+    assert_eq!(empty.liveness_window_ms, 2000);
 
     assert!(s.lease("w-1", 3 << 30, 0).await.is_none());
     let list: WorkerList = s.get("/v1/workers").await;
@@ -137,7 +141,7 @@ async fn a_capacity_announcement_is_listed_with_liveness() {
         tokio::spawn(async move {
             http.post(format!("{url}/v1/worker/lease"))
                 .json(&serde_json::json!({
-                    "worker_id": "w-2", "host": "h2", "wait_ms": 2500,
+                    "worker_id": "w-2", "host": "h2", "wait_ms": 5000,
                     "capacity": {"cores": 1, "memory_bytes": 1 << 30},
                 }))
                 .send()
@@ -151,7 +155,7 @@ async fn a_capacity_announcement_is_listed_with_liveness() {
         let list: WorkerList = s.get("/v1/workers").await;
         if let Some(w) = list.workers.iter().find(|w| w.id == "w-2") {
             assert!(w.live, "a worker in a lease request is live");
-            if seen.elapsed() > Duration::from_millis(1500) {
+            if seen.elapsed() > WINDOW + Duration::from_millis(500) {
                 break;
             }
         }
@@ -163,7 +167,7 @@ async fn a_capacity_announcement_is_listed_with_liveness() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn healthz_and_the_live_worker_gauge_follow_the_registry() {
-    let s = start(Duration::from_millis(600)).await;
+    let s = start(WINDOW).await;
     let health: Health = s.get("/healthz").await;
     assert_eq!(health.status, "degraded");
     assert_eq!(health.warnings, ["no live worker"]);
@@ -313,4 +317,30 @@ async fn a_refused_run_is_requeued_and_not_leased_to_that_worker_again() {
         ["/message", "/capacity/cores", "/capacity/calibration"]
     );
     assert_eq!(s.run(run.id).await.state, RunState::Running);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_heartbeating_its_run_stays_live_and_lists_it() {
+    let s = start(WINDOW).await;
+    let run = s.submit(case("hb", 8)).await;
+    let grant = s.lease("busy", run.memory_bytes.unwrap(), 0).await.unwrap();
+    // Heartbeats (every third of the lease) for well over the window: live throughout.
+    let started = Instant::now();
+    while started.elapsed() < WINDOW * 2 {
+        let r = s
+            .req(
+                reqwest::Method::POST,
+                &format!("/v1/worker/runs/{}/heartbeat", run.id),
+            )
+            .header("lease-token", &grant.lease_token)
+            .json(&serde_json::json!({}))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        let list: WorkerList = s.get("/v1/workers").await;
+        assert!(list.workers[0].live, "a heartbeating worker is live");
+        assert_eq!(list.workers[0].run_id, Some(run.id));
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
 }
