@@ -20,7 +20,7 @@ pub use output::{
 };
 pub use plan::{
     DtChoice, MIN_CELLS_PER_SEMI_MINOR_AXIS, PlanWarning, Resources, RunPlan, Schedule, plan,
-    plan_warnings,
+    plan_portable, plan_warnings,
 };
 pub use provenance::{BuildInfo, HostInfo, OutputFile, Provenance, ResumedFrom};
 pub use run::{
