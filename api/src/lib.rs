@@ -54,6 +54,19 @@ pub use validate::{
 
 use std::path::Path;
 
+/// Whether `pointer` (RFC 6901) names a field of the case format: a section (`/fluid`), a
+/// field (`/fluid/de`) or a field of an explicitly placed particle (`/particles/0/a`),
+/// whether or not a given case has it. `Err` says why not. Sweeps use it to refuse a
+/// parameter that names nothing.
+///
+/// ```
+/// assert!(shearflow_api::check_case_pointer("/fluid/de").is_ok());
+/// assert!(shearflow_api::check_case_pointer("/fluid/dee").is_err());
+/// ```
+pub fn check_case_pointer(pointer: &str) -> Result<(), String> {
+    parse::case_field(pointer)
+}
+
 impl Case {
     /// Reads a case from TOML. A parse error (bad syntax, unknown field, wrong type, bad enum
     /// value) carries the JSON pointer of the field and the line and column.

@@ -209,6 +209,62 @@ fn walk(
     }
 }
 
+/// Whether `pointer` (RFC 6901) names a field of the case format: a section (`/fluid`), a
+/// field (`/fluid/de`), or a field of an element of `particles` (`/particles/0/a`). `Err` says
+/// why not, in the words serde uses for an unknown field.
+pub(crate) fn case_field(pointer: &str) -> Result<(), String> {
+    let Some(rest) = pointer.strip_prefix('/') else {
+        return Err(if pointer.is_empty() {
+            "the empty pointer is the whole case, not one field of it".into()
+        } else {
+            format!("{pointer:?} is not a JSON pointer (it must start with `/`)")
+        });
+    };
+    let tokens: Vec<String> = rest
+        .split('/')
+        .map(|t| t.replace("~1", "/").replace("~0", "~"))
+        .collect();
+    let mut fields = CASE;
+    let mut at = String::new();
+    let mut i = 0;
+    while i < tokens.len() {
+        let key = &tokens[i];
+        let Some(field) = fields.iter().find(|f| f.name == key) else {
+            return Err(if at.is_empty() {
+                unknown_field(key, fields)
+            } else {
+                format!("{at}: {}", unknown_field(key, fields))
+            });
+        };
+        at.push('/');
+        push_escaped(&mut at, key);
+        i += 1;
+        match field.kind {
+            Kind::Leaf(_) => {
+                if i < tokens.len() {
+                    return Err(format!("{at} is a value, it has no field {:?}", tokens[i]));
+                }
+            }
+            Kind::Section(inner, _) => fields = inner,
+            Kind::Array(inner, _, _) => {
+                let Some(index) = tokens.get(i) else { break };
+                let canonical = index == "0"
+                    || (!index.starts_with('0') && index.bytes().all(|b| b.is_ascii_digit()));
+                if index.is_empty() || !canonical || index.parse::<u32>().is_err() {
+                    return Err(format!(
+                        "{at} is a list: the next token must be an index (0, 1, ...), not {index:?}"
+                    ));
+                }
+                at.push('/');
+                at.push_str(index);
+                i += 1;
+                fields = inner;
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Parses TOML into `T`, reporting the JSON pointer and line/column of the first error.
 pub(crate) fn from_toml_str<T: DeserializeOwned>(text: &str) -> Result<T, CaseError> {
     let deserializer =
@@ -305,6 +361,41 @@ pub(crate) fn push_escaped(pointer: &mut String, token: &str) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn case_field_names_the_fields_of_the_format() {
+        for ok in [
+            "/fluid/de",
+            "/numerics/cells",
+            "/fluid",
+            "/name",
+            "/particles",
+            "/particles/0",
+            "/particles/12/a",
+            "/random_particles/seed",
+            "/run/t_end",
+        ] {
+            assert_eq!(case_field(ok), Ok(()), "{ok}");
+        }
+        for bad in [
+            "",
+            "fluid/de",
+            "/fluid/dee",
+            "/colour",
+            "/fluid/de/x",
+            "/particles/x/a",
+            "/particles/01/a",
+            "/particles/0/c",
+            "/run/",
+        ] {
+            assert!(case_field(bad).is_err(), "{bad}");
+        }
+        assert!(
+            case_field("/fluid/dee")
+                .unwrap_err()
+                .contains("unknown field `dee`")
+        );
+    }
 
     #[test]
     fn line_column_counts_from_one_in_characters() {

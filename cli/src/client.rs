@@ -27,7 +27,7 @@ pub(crate) struct ServerArgs {
         env = "SHEARFLOW_SERVER",
         default_value = "http://127.0.0.1:8640"
     )]
-    server: String,
+    pub(crate) server: String,
     /// Bearer token (needed once the server has tokens).
     #[arg(long, env = "SHEARFLOW_TOKEN", hide_env_values = true)]
     token: Option<String>,
@@ -103,14 +103,14 @@ pub(crate) struct RunsArgs {
     server: ServerArgs,
 }
 
-struct Client {
+pub(crate) struct Client {
     http: reqwest::Client,
-    base: String,
+    pub(crate) base: String,
     token: Option<String>,
 }
 
 impl Client {
-    fn new(args: &ServerArgs) -> Result<Self> {
+    pub(crate) fn new(args: &ServerArgs) -> Result<Self> {
         Ok(Self {
             http: reqwest::Client::builder()
                 .connect_timeout(Duration::from_secs(10))
@@ -120,7 +120,7 @@ impl Client {
         })
     }
 
-    fn req(&self, method: reqwest::Method, path: &str) -> reqwest::RequestBuilder {
+    pub(crate) fn req(&self, method: reqwest::Method, path: &str) -> reqwest::RequestBuilder {
         let r = self.http.request(method, format!("{}{path}", self.base));
         match &self.token {
             Some(t) => r.bearer_auth(t),
@@ -128,7 +128,7 @@ impl Client {
         }
     }
 
-    async fn send(&self, req: reqwest::RequestBuilder) -> Result<reqwest::Response> {
+    pub(crate) async fn send(&self, req: reqwest::RequestBuilder) -> Result<reqwest::Response> {
         req.send()
             .await
             .with_context(|| format!("cannot reach the server at {}", self.base))
@@ -162,7 +162,7 @@ pub(crate) fn printable(text: &str) -> Cow<'_, str> {
 }
 
 /// Prints a problem answer; returns the exit code for it.
-async fn refused(response: reqwest::Response) -> Result<ExitCode> {
+pub(crate) async fn refused(response: reqwest::Response) -> Result<ExitCode> {
     let status = response.status();
     let text = response.text().await.unwrap_or_default();
     match serde_json::from_str::<ProblemDetails>(&text) {
@@ -187,7 +187,7 @@ async fn refused(response: reqwest::Response) -> Result<ExitCode> {
     Ok(ExitCode::from(if status.as_u16() == 422 { 2 } else { 1 }))
 }
 
-fn runtime() -> Result<tokio::runtime::Runtime> {
+pub(crate) fn runtime() -> Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()

@@ -4,6 +4,7 @@ mod bench;
 mod client;
 mod out;
 mod service;
+mod sweep;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -96,6 +97,9 @@ enum Command {
     Runs(client::RunsArgs),
     /// Download a run's artifacts (all, or those named) into a directory, checking each hash.
     Fetch(client::FetchArgs),
+    /// Submit a parameter sweep: the case with each combination of the --set values (and
+    /// the --zip values in lockstep); prints the sweep id.
+    Sweep(sweep::SweepArgs),
     /// Manage the server's bearer tokens.
     Token(service::TokenArgs),
 }
@@ -149,6 +153,7 @@ fn main() -> ExitCode {
         Command::Runs(args) => client::runs(&args),
         Command::Fetch(args) => client::fetch(&args),
         Command::Token(args) => service::token(&args),
+        Command::Sweep(args) => sweep::sweep(&args),
     };
     match result {
         Ok(code) => code,

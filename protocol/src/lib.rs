@@ -8,6 +8,9 @@
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+mod sweep;
+pub use sweep::*;
+
 /// Header that carries the lease token on every worker write.
 pub const LEASE_TOKEN_HEADER: &str = "lease-token";
 /// Header that carries the BLAKE3 hash (`blake3:<hex>`) of an uploaded artifact.
@@ -236,6 +239,10 @@ pub struct RunView {
     pub warnings: Vec<FieldWarning>,
     /// Related resources.
     pub links: RunLinks,
+    /// The sweep this run is a member of, with the values it takes (absent for a run
+    /// submitted on its own).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sweep: Option<RunSweep>,
 }
 
 /// One page of runs, newest first.

@@ -19,6 +19,7 @@ use crate::routes::*;
         bundle, lease, heartbeat, started, progress, upload_artifact, upload_checkpoint,
         download_checkpoint, complete, fail, release,
         healthz, metrics, openapi,
+        submit_sweep, list_sweeps, get_sweep, cancel_sweep, resume_sweep, retry_failed, summary,
     ),
     components(schemas(
         p::RunState, p::RunOutcome, p::ProgressSample, p::AttemptView, p::RunLinks, p::RunView,
@@ -29,10 +30,13 @@ use crate::routes::*;
         p::AttemptStarted, p::SkippedCheckpoint, p::Heartbeat, p::HeartbeatReply,
         p::ProgressBatch, p::WorkerOutcome, p::CompleteRequest, p::FailReason, p::FailRequest,
         p::Accepted,
+        p::SweepRequest, p::Parameters, p::SweepWindow, p::SweepCounts, p::SweepMember,
+        p::SweepLinks, p::SweepView, p::SweepList, p::SweepAction, p::RunSweep,
     )),
     modifiers(&Bearer),
     tags(
         (name = "runs", description = "Submit, follow, cancel and download runs"),
+        (name = "sweeps", description = "Parameter sweeps: one run per member, acted on whole"),
         (name = "worker", description = "The worker protocol: leases and fenced writes"),
         (name = "meta", description = "Health, metrics, this document"),
     ),

@@ -31,6 +31,9 @@ use sqlx::{Row, SqliteConnection};
 
 use crate::clock::{now_ms, rfc3339};
 pub use crate::group_commit::WriteBatches;
+pub use sweeps::{NewMember, NewSweep, SweepMemberRow, SweepRequeue, SweepRow};
+
+mod sweeps;
 use crate::group_commit::Writer;
 
 /// Errors of the store.
@@ -185,11 +188,13 @@ pub struct RunRow {
     pub started_at: Option<i64>,
     /// Terminal, ms.
     pub ended_at: Option<i64>,
+    /// The sweep it is a member of, if any.
+    pub sweep: Option<shearflow_protocol::RunSweep>,
 }
 
 const RUN_COLUMNS: &str = "id, owner, name, state, outcome, cancel_requested, case_json, \
     case_hash, attempt, lost_leases, lease_worker, lease_expires_at, progress, created_at, \
-    started_at, ended_at";
+    started_at, ended_at, sweep_id, sweep_index, sweep_params";
 
 fn run_from_row(row: &SqliteRow) -> Result<RunRow> {
     let state: String = row.try_get("state")?;
@@ -217,6 +222,7 @@ fn run_from_row(row: &SqliteRow) -> Result<RunRow> {
         created_at: row.try_get("created_at")?,
         started_at: row.try_get("started_at")?,
         ended_at: row.try_get("ended_at")?,
+        sweep: sweeps::member_of(row)?,
     })
 }
 
@@ -646,46 +652,7 @@ impl Store {
         self.write(move |conn| {
             Box::pin(async move {
                 let tx = conn;
-                let row = sqlx::query("SELECT state, attempt FROM runs WHERE id = ?")
-                    .bind(id)
-                    .fetch_optional(&mut *tx)
-                    .await?
-                    .ok_or(StoreError::NotFound)?;
-                let state: String = row.try_get("state")?;
-                let state = RunState::parse(&state)
-                    .ok_or_else(|| StoreError::Corrupt(format!("state {state}")))?;
-                let attempt = row.try_get::<i64, _>("attempt")? as u32;
-                if !matches!(state, RunState::Cancelled | RunState::Failed) {
-                    return Err(StoreError::Conflict {
-                        kind: "not-resumable",
-                        detail: format!(
-                            "run {id} is {}: only a cancelled or failed run can be resumed",
-                            state.as_str()
-                        ),
-                    });
-                }
-                let newest = checkpoints_in(tx, id).await?;
-                let Some(newest) = newest.first() else {
-                    return Err(StoreError::Conflict {
-                        kind: "no-checkpoint",
-                        detail: format!(
-                            "run {id} has no checkpoint to resume from: submit its case again"
-                        ),
-                    });
-                };
-                let now = now_ms();
-                sqlx::query(
-                    "UPDATE runs SET state = 'queued', outcome = NULL, ended_at = NULL, \
-             cancel_requested = 0, lost_leases = 0 WHERE id = ?",
-                )
-                .bind(id)
-                .execute(&mut *tx)
-                .await?;
-                let reason = format!(
-                    "resumed (newest checkpoint: {}, step {})",
-                    newest.name, newest.step
-                );
-                append_state(tx, id, Some(state), RunState::Queued, &reason, attempt, now).await?;
+                requeue_in(tx, id, None).await?;
                 // Not a refusal: the run was written just now (see `StoreError::is_refusal`).
                 let row = run_in(tx, id).await?.ok_or_else(|| {
                     StoreError::Corrupt(format!("run {id} vanished inside its transaction"))
@@ -717,55 +684,7 @@ impl Store {
         self.write(move |conn| {
             Box::pin(async move {
                 let tx = conn;
-                let row =
-                    sqlx::query("SELECT state, cancel_requested, attempt FROM runs WHERE id = ?")
-                        .bind(id)
-                        .fetch_optional(&mut *tx)
-                        .await?
-                        .ok_or(StoreError::NotFound)?;
-                let state: String = row.try_get("state")?;
-                let requested = row.try_get::<i64, _>("cancel_requested")? != 0;
-                let attempt = row.try_get::<i64, _>("attempt")? as u32;
-                let now = now_ms();
-                match RunState::parse(&state) {
-                    Some(RunState::Queued) => {
-                        let outcome = RunOutcome::Cancelled { by: "user".into() };
-                        sqlx::query(
-                    "UPDATE runs SET state = 'cancelled', cancel_requested = 0, outcome = ?, \
-                     ended_at = ? WHERE id = ?",
-                )
-                .bind(json(&outcome))
-                .bind(now)
-                .bind(id)
-                .execute(&mut *tx)
-                .await?;
-                        append_state(
-                            tx,
-                            id,
-                            Some(RunState::Queued),
-                            RunState::Cancelled,
-                            "cancelled",
-                            attempt,
-                            now,
-                        )
-                        .await?;
-                        append_end(tx, id, RunState::Cancelled, outcome, now).await?;
-                    }
-                    Some(RunState::Running) if !requested => {
-                        sqlx::query("UPDATE runs SET cancel_requested = 1 WHERE id = ?")
-                            .bind(id)
-                            .execute(&mut *tx)
-                            .await?;
-                        append_event(
-                            tx,
-                            id,
-                            &RunEvent::CancelRequested(CancelRequested { at: rfc3339(now) }).into(),
-                            now,
-                        )
-                        .await?;
-                    }
-                    _ => {}
-                }
+                cancel_in(tx, id).await?;
                 // Not a refusal: the run was written just now (see `StoreError::is_refusal`).
                 let row = run_in(tx, id).await?.ok_or_else(|| {
                     StoreError::Corrupt(format!("run {id} vanished inside its transaction"))
@@ -1437,6 +1356,110 @@ async fn submit_in(conn: &mut SqliteConnection, new: &OwnedNewRun) -> Result<(Ru
     let run = run_from_row(&row)?;
     append_state(tx, run.id, None, RunState::Queued, "submitted", 0, now).await?;
     Ok((run, true))
+}
+
+/// Puts a cancelled or failed run back in the queue inside the writer's transaction, to
+/// continue from its newest checkpoint as a new attempt (409 for another state). Without a
+/// checkpoint: 409 for a run on its own (`sweep_verb` `None`); a sweep's member (`sweep_verb`
+/// the sweep's action, e.g. `retried`) starts again from t = 0 instead, as the same run.
+async fn requeue_in(tx: &mut SqliteConnection, id: i64, sweep_verb: Option<&str>) -> Result<()> {
+    let row = sqlx::query("SELECT state, attempt FROM runs WHERE id = ?")
+        .bind(id)
+        .fetch_optional(&mut *tx)
+        .await?
+        .ok_or(StoreError::NotFound)?;
+    let state: String = row.try_get("state")?;
+    let state =
+        RunState::parse(&state).ok_or_else(|| StoreError::Corrupt(format!("state {state}")))?;
+    let attempt = row.try_get::<i64, _>("attempt")? as u32;
+    if !matches!(state, RunState::Cancelled | RunState::Failed) {
+        return Err(StoreError::Conflict {
+            kind: "not-resumable",
+            detail: format!(
+                "run {id} is {}: only a cancelled or failed run can be resumed",
+                state.as_str()
+            ),
+        });
+    }
+    let checkpoints = checkpoints_in(tx, id).await?;
+    let from = match (checkpoints.first(), sweep_verb) {
+        (Some(newest), _) => format!("newest checkpoint: {}, step {}", newest.name, newest.step),
+        (None, Some(_)) => "no checkpoint: from the start".to_string(),
+        (None, None) => {
+            return Err(StoreError::Conflict {
+                kind: "no-checkpoint",
+                detail: format!("run {id} has no checkpoint to resume from: submit its case again"),
+            });
+        }
+    };
+    let now = now_ms();
+    sqlx::query(
+        "UPDATE runs SET state = 'queued', outcome = NULL, ended_at = NULL, \
+ cancel_requested = 0, lost_leases = 0 WHERE id = ?",
+    )
+    .bind(id)
+    .execute(&mut *tx)
+    .await?;
+    let reason = match sweep_verb {
+        None => format!("resumed ({from})"),
+        Some(verb) => format!("{verb} with its sweep ({from})"),
+    };
+    append_state(tx, id, Some(state), RunState::Queued, &reason, attempt, now).await?;
+    Ok(())
+}
+
+/// A cancel request inside the writer's transaction: a queued run is cancelled at once, a
+/// running one is flagged (once), a terminal one is left as it is. Whether it changed the run.
+async fn cancel_in(tx: &mut SqliteConnection, id: i64) -> Result<bool> {
+    let row = sqlx::query("SELECT state, cancel_requested, attempt FROM runs WHERE id = ?")
+        .bind(id)
+        .fetch_optional(&mut *tx)
+        .await?
+        .ok_or(StoreError::NotFound)?;
+    let state: String = row.try_get("state")?;
+    let requested = row.try_get::<i64, _>("cancel_requested")? != 0;
+    let attempt = row.try_get::<i64, _>("attempt")? as u32;
+    let now = now_ms();
+    match RunState::parse(&state) {
+        Some(RunState::Queued) => {
+            let outcome = RunOutcome::Cancelled { by: "user".into() };
+            sqlx::query(
+                "UPDATE runs SET state = 'cancelled', cancel_requested = 0, outcome = ?, \
+         ended_at = ? WHERE id = ?",
+            )
+            .bind(json(&outcome))
+            .bind(now)
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+            append_state(
+                tx,
+                id,
+                Some(RunState::Queued),
+                RunState::Cancelled,
+                "cancelled",
+                attempt,
+                now,
+            )
+            .await?;
+            append_end(tx, id, RunState::Cancelled, outcome, now).await?;
+        }
+        Some(RunState::Running) if !requested => {
+            sqlx::query("UPDATE runs SET cancel_requested = 1 WHERE id = ?")
+                .bind(id)
+                .execute(&mut *tx)
+                .await?;
+            append_event(
+                tx,
+                id,
+                &RunEvent::CancelRequested(CancelRequested { at: rfc3339(now) }).into(),
+                now,
+            )
+            .await?;
+        }
+        _ => return Ok(false),
+    }
+    Ok(true)
 }
 
 /// One run, read on `conn` (inside the writer's transaction: it sees the batch's writes).

@@ -9,6 +9,7 @@ mod events;
 mod meta;
 mod provenance;
 mod runs;
+mod sweeps;
 mod worker;
 
 use axum::Router;
@@ -26,6 +27,10 @@ pub(crate) use provenance::{__path_bundle, __path_provenance};
 pub(crate) use runs::{
     __path_artifact, __path_artifacts, __path_cancel, __path_get_run, __path_list_runs,
     __path_resume, __path_submit,
+};
+pub(crate) use sweeps::{
+    __path_cancel_sweep, __path_get_sweep, __path_list_sweeps, __path_resume_sweep,
+    __path_retry_failed, __path_submit_sweep, __path_summary,
 };
 pub(crate) use worker::{
     __path_complete, __path_download_checkpoint, __path_fail, __path_heartbeat, __path_lease,
@@ -53,6 +58,15 @@ pub(crate) fn router(state: AppState) -> Router {
         .route("/v1/runs/{id}/artifacts", get(runs::artifacts))
         .route("/v1/runs/{id}/artifacts/{name}", get(runs::artifact))
         .route("/v1/runs/{id}/provenance", get(provenance::provenance))
+        .route(
+            "/v1/sweeps",
+            post(sweeps::submit_sweep).get(sweeps::list_sweeps),
+        )
+        .route("/v1/sweeps/{id}", get(sweeps::get_sweep))
+        .route("/v1/sweeps/{id}/cancel", post(sweeps::cancel_sweep))
+        .route("/v1/sweeps/{id}/resume", post(sweeps::resume_sweep))
+        .route("/v1/sweeps/{id}/retry-failed", post(sweeps::retry_failed))
+        .route("/v1/sweeps/{id}/summary.csv", get(sweeps::summary))
         .route("/v1/worker/lease", post(worker::lease))
         .route("/v1/worker/runs/{id}/heartbeat", post(worker::heartbeat))
         .route("/v1/worker/runs/{id}/started", post(worker::started))

@@ -51,6 +51,7 @@ fn view_with(row: RunRow, attempts: Vec<shearflow_protocol::AttemptView>) -> Run
         attempts,
         warnings,
         links: RunLinks::of(row.id),
+        sweep: row.sweep,
     }
 }
 
@@ -140,27 +141,14 @@ pub(crate) async fn submit(
             }],
         });
     }
-    let case = Case::from_json_str(text).map_err(|e: CaseError| {
-        ApiError::invalid_case(e.problems().into_iter().map(Into::into).collect())
-    })?;
-    let resolved = case
-        .validate()
-        .map_err(|ps| ApiError::invalid_case(ps.into_iter().map(Into::into).collect()))?;
     let resources = shearflow_runner::Resources::detect();
-    if let Err(ps) = shearflow_runner::plan(&resolved, &resources) {
-        return Err(ApiError::invalid_case(
-            ps.into_iter().map(Into::into).collect(),
-        ));
-    }
-    let case_json = resolved.canonical_json();
-    let case_hash = resolved.hash();
-    let request_hash = case.hash();
+    let prepared = prepare_case(text, &resources).map_err(ApiError::invalid_case)?;
     let new = NewRun {
         owner: &auth.0.name,
-        name: resolved.name.as_deref(),
-        case_json: &case_json,
-        case_hash: &case_hash,
-        request_hash: &request_hash,
+        name: prepared.name.as_deref(),
+        case_json: &prepared.case_json,
+        case_hash: &prepared.case_hash,
+        request_hash: &prepared.request_hash,
         idempotency_key: key.as_deref(),
     };
     let (row, created) = state.store.submit(&new).await?;
@@ -184,7 +172,45 @@ pub(crate) async fn submit(
     Ok(response)
 }
 
-fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>, ApiError> {
+/// A case that was parsed, validated and planned: what a run stores. Every submission (a run
+/// on its own, each member of a sweep) goes through [`prepare_case`].
+#[derive(Debug, Clone)]
+pub(crate) struct PreparedCase {
+    /// The case's name.
+    pub(crate) name: Option<String>,
+    /// The resolved case, canonical JSON.
+    pub(crate) case_json: String,
+    /// Its hash: the run's identity.
+    pub(crate) case_hash: String,
+    /// Hash of the submitted document (to compare repeated idempotency keys).
+    pub(crate) request_hash: String,
+    /// The resolved `t_end`.
+    pub(crate) t_end: f64,
+}
+
+/// Parses, validates and plans a case (JSON text) as a run submission does; every problem,
+/// with its JSON pointer, when it cannot run.
+pub(crate) fn prepare_case(
+    text: &str,
+    resources: &shearflow_runner::Resources,
+) -> Result<PreparedCase, Vec<FieldProblem>> {
+    let case = Case::from_json_str(text)
+        .map_err(|e: CaseError| e.problems().into_iter().map(Into::into).collect::<Vec<_>>())?;
+    let resolved = case
+        .validate()
+        .map_err(|ps| ps.into_iter().map(Into::into).collect::<Vec<_>>())?;
+    shearflow_runner::plan(&resolved, resources)
+        .map_err(|ps| ps.into_iter().map(Into::into).collect::<Vec<_>>())?;
+    Ok(PreparedCase {
+        name: resolved.name.clone(),
+        case_json: resolved.canonical_json(),
+        case_hash: resolved.hash(),
+        request_hash: case.hash(),
+        t_end: resolved.t_end,
+    })
+}
+
+pub(crate) fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>, ApiError> {
     let Some(value) = headers.get("idempotency-key") else {
         return Ok(None);
     };

@@ -1,0 +1,171 @@
+//! `shearflow sweep CASE --set ... --watch` against a real `shearflow up` with a local worker:
+//! every member runs the solver to its end and the summary has a row of metrics for each.
+
+use std::process::{Child, Command};
+
+use shearflow_protocol::{RunState, SweepView};
+
+mod common;
+
+const BIN: &str = env!("CARGO_BIN_EXE_shearflow");
+
+/// A fluid-only case on an 8-cell grid: about 50 steps per time unit.
+const CASE: &str = r#"
+name = "swept"
+[domain]
+lx = 0.5
+ly = 1.0
+lz = 0.5
+[flow]
+re = 0.5
+[fluid]
+model = "giesekus"
+de = 1.0
+alpha = 0.2
+eta_r = 0.091
+[numerics]
+cells = 8
+[run]
+t_end = 0.4
+sample_every = 0.1
+"#;
+
+struct Up(Child, String);
+
+impl Drop for Up {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn up(data: &std::path::Path, workers: usize) -> Up {
+    let mut cmd = Command::new(BIN);
+    cmd.args([
+        "up",
+        "--workers",
+        &workers.to_string(),
+        "--bind",
+        "127.0.0.1:0",
+    ])
+    .arg("--data")
+    .arg(data)
+    .env("RUST_LOG", "warn")
+    .env("RAYON_NUM_THREADS", "1")
+    .env_remove("SHEARFLOW_TOKEN");
+    let (child, url) = common::start_up(cmd);
+    Up(child, url)
+}
+
+fn run_sweep(url: &str, dir: &std::path::Path, args: &[&str]) -> std::process::Output {
+    Command::new(BIN)
+        .current_dir(dir)
+        .arg("sweep")
+        .args(args)
+        .args(["--server", url])
+        .env_remove("SHEARFLOW_TOKEN")
+        .output()
+        .expect("running shearflow sweep")
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sweep_set_submits_the_product_and_watch_follows_it_to_the_end() {
+    let data = tempfile::tempdir().unwrap();
+    let work = tempfile::tempdir().unwrap();
+    std::fs::write(work.path().join("case.toml"), CASE).unwrap();
+    let up = up(data.path(), 1);
+    let out = run_sweep(
+        &up.1,
+        work.path(),
+        &[
+            "case.toml",
+            "--set",
+            "fluid.de=0.5,1",
+            "--set",
+            "numerics.cells=8,10",
+            "--name",
+            "cli",
+            "--window-fraction",
+            "0.5",
+            "--watch",
+        ],
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let id: i64 = String::from_utf8(out.stdout)
+        .unwrap()
+        .trim()
+        .parse()
+        .expect("the sweep id on stdout");
+    assert!(
+        stderr.contains(&format!("sweep {id}: 0 queued, 0 running, 4 succeeded")),
+        "{stderr}"
+    );
+
+    let http = reqwest::Client::new();
+    let sweep: SweepView = http
+        .get(format!("{}/v1/sweeps/{id}", up.1))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(sweep.name.as_deref(), Some("cli"));
+    assert_eq!(sweep.parameters, ["/fluid/de", "/numerics/cells"]);
+    let members = sweep.members.unwrap();
+    let values: Vec<(f64, u64)> = members
+        .iter()
+        .map(|m| {
+            assert_eq!(m.state, RunState::Succeeded);
+            (
+                m.params["/fluid/de"].as_f64().unwrap(),
+                m.params["/numerics/cells"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(values, [(0.5, 8), (0.5, 10), (1.0, 8), (1.0, 10)]);
+
+    let csv = http
+        .get(format!("{}/v1/sweeps/{id}/summary.csv", up.1))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let rows: Vec<Vec<&str>> = csv.lines().map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 5, "{csv}");
+    let col = |name: &str| rows[0].iter().position(|c| *c == name).unwrap();
+    for row in &rows[1..] {
+        assert_eq!(row[col("state")], "succeeded");
+        // Samples at t = 0.2, 0.3, 0.4: the last half of t_end = 0.4.
+        assert_eq!(row[col("t_final")].parse::<f64>().unwrap(), 0.4, "{csv}");
+        assert_eq!(row[col("window_t_from")].parse::<f64>().unwrap(), 0.2);
+        assert_eq!(row[col("window_samples")], "3", "{csv}");
+        let tau: f64 = row[col("avg_wall_shear_stress")].parse().unwrap();
+        assert!(tau.is_finite() && tau > 0.0, "{csv}");
+        assert!(row[col("final_n1")].parse::<f64>().unwrap().is_finite());
+        assert_eq!(row[col("final_mean_abs_pz")], "", "no particle, no p_z");
+    }
+    // The two De give different stresses; the same De on two grids nearly the same.
+    let tau = |r: usize| {
+        rows[r][col("final_wall_shear_stress")]
+            .parse::<f64>()
+            .unwrap()
+    };
+    assert_ne!(tau(1), tau(3));
+
+    // A bad --set is refused by the server (422: exit 2) with the pointer named; a --set
+    // without `=` by the CLI itself.
+    let out = run_sweep(&up.1, work.path(), &["case.toml", "--set", "fluid.dee=1,2"]);
+    assert_eq!(out.status.code(), Some(2));
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        said.contains("/grid/~1fluid~1dee") && said.contains("unknown field `dee`"),
+        "{said}"
+    );
+    let out = run_sweep(&up.1, work.path(), &["case.toml", "--set", "fluid.de"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("FIELD=V1,V2"));
+}
