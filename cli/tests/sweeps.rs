@@ -148,7 +148,7 @@ async fn sweep_set_submits_the_product_and_watch_follows_it_to_the_end() {
         assert!(row[col("final_n1")].parse::<f64>().unwrap().is_finite());
         assert_eq!(row[col("final_mean_abs_pz")], "", "no particle, no p_z");
     }
-    // The two De give different stresses; the same De on two grids nearly the same.
+    // The two De (on the same grid) give different wall stresses.
     let tau = |r: usize| {
         rows[r][col("final_wall_shear_stress")]
             .parse::<f64>()
