@@ -50,7 +50,7 @@ class SweepFields:
     COUNTS = "counts"  # {state: number of members}
     MEMBERS = "members"  # [{MEMBER_RUN: id, MEMBER_PARAMETERS: {...}, MEMBER_STATE: ...}]
     MEMBER_RUN = "run_id"
-    MEMBER_PARAMETERS = "parameters"
+    MEMBER_PARAMETERS = "params"
     MEMBER_STATE = "state"
     # GET /v1/sweeps/{id}/summary.csv: the state column; a parameter's column is named by
     # its pointer (`/fluid/de`).
