@@ -285,4 +285,55 @@ mod tests {
             assert!((p.tau_p_xy[j] - k * want).abs() < 1e-12);
         }
     }
+
+    #[test]
+    fn the_particle_indicator_wraps_across_the_periodic_boundaries() {
+        use crate::particles::{Motion, ParticleSpec, WallContact};
+        let indicator = |x: f64, z: f64| {
+            let scene = Scene {
+                particles: vec![ParticleSpec {
+                    a: 0.25,
+                    b: 0.125,
+                    position: [x, 0.05, z],
+                    axis: [0.8, 0.0, 0.6],
+                    motion: Motion::Fixed,
+                    density_ratio: 1.0,
+                }],
+                spacing: 1.0,
+                contact: WallContact::default(),
+                kernel: Default::default(),
+            };
+            let cfg = ModelConfig {
+                grid: Grid::new(16, 16, 16, 1.0 / 16.0),
+                fluid: Fluid {
+                    re: 0.5,
+                    eta_r: 1.0,
+                    polymer: None,
+                },
+                initial: InitialFlow::Couette,
+                dt: 1e-3,
+            };
+            let m = Model::with_scene(cfg, &scene).unwrap();
+            (*m.grid(), m.cell_fields().particle.unwrap())
+        };
+        // the centre at the box's corner in x and z: the same set of cells as at the middle,
+        // shifted by half the box (8 cells) in both, i.e. cut by both periodic boundaries
+        let (g, middle) = indicator(0.5, 0.5);
+        let (_, corner) = indicator(0.0, 0.0);
+        let inside = middle.iter().filter(|&&x| x == 1).count();
+        let volume = 4.0 / 3.0 * std::f64::consts::PI * 0.25 * 0.125 * 0.125;
+        assert!(
+            (inside as f64 * g.h.powi(3) / volume - 1.0).abs() < 0.15,
+            "{inside} cells"
+        );
+        for j in 0..g.ny {
+            for k in 0..g.nz {
+                for i in 0..g.nx {
+                    let shifted = g.idx((i + 8) % g.nx, j, (k + 8) % g.nz);
+                    assert_eq!(corner[shifted], middle[g.idx(i, j, k)], "cell {i} {j} {k}");
+                }
+            }
+        }
+        assert!(corner[g.idx(0, 8, 0)] == 1 && corner[g.idx(15, 8, 15)] == 1);
+    }
 }
