@@ -620,23 +620,30 @@ pub(crate) fn runs(args: &RunsArgs) -> Result<ExitCode> {
             return Ok(ExitCode::SUCCESS);
         }
         outln!(
-            "{:>6}  {:<10} {:>7}  {:>12}  {:<24}  NAME",
+            "{:>6}  {:<10} {:>7}  {:>12}  {:>10}  {:>9}  {:<24}  NAME",
             "ID",
             "STATE",
             "ATTEMPT",
             "T",
+            "T_END",
+            "ETA",
             "CREATED"
         )?;
         for run in &page.runs {
             let t = run
                 .progress
                 .map_or_else(|| "-".to_string(), |p| format!("{:.4}", p.t));
+            let t_end = run
+                .t_end
+                .map_or_else(|| "-".to_string(), |t| format!("{t}"));
             outln!(
-                "{:>6}  {:<10} {:>7}  {:>12}  {:<24}  {}",
+                "{:>6}  {:<10} {:>7}  {:>12}  {:>10}  {:>9}  {:<24}  {}",
                 run.id,
                 run.state.as_str(),
                 run.attempt,
                 t,
+                t_end,
+                run.eta_seconds.map_or_else(|| "-".to_string(), duration),
                 printable(&run.created_at),
                 printable(run.name.as_deref().unwrap_or(""))
             )?;
@@ -645,9 +652,33 @@ pub(crate) fn runs(args: &RunsArgs) -> Result<ExitCode> {
     })
 }
 
+/// A duration in seconds as the `ETA` column shows it: `45s`, `12m05s`, `3h07m`, `2d04h`.
+fn duration(seconds: f64) -> String {
+    if !seconds.is_finite() || seconds < 0.0 {
+        return "-".into();
+    }
+    let s = seconds.round() as u64;
+    match s {
+        0..60 => format!("{s}s"),
+        60..3600 => format!("{}m{:02}s", s / 60, s % 60),
+        3600..86400 => format!("{}h{:02}m", s / 3600, s % 3600 / 60),
+        _ => format!("{}d{:02}h", s / 86400, s % 86400 / 3600),
+    }
+}
+
 #[cfg(test)]
 mod tests {
-    use super::{escape_controls, printable};
+    use super::{duration, escape_controls, printable};
+
+    #[test]
+    fn eta_durations_read_at_a_glance() {
+        assert_eq!(duration(44.6), "45s");
+        assert_eq!(duration(725.0), "12m05s");
+        assert_eq!(duration(3.0 * 3600.0 + 7.0 * 60.0 + 20.0), "3h07m");
+        assert_eq!(duration(2.0 * 86400.0 + 4.5 * 3600.0), "2d04h");
+        assert_eq!(duration(f64::NAN), "-");
+        assert_eq!(duration(-1.0), "-");
+    }
 
     #[test]
     fn escape_controls_keeps_json_valid_and_escapes_what_serde_json_leaves_raw() {

@@ -943,6 +943,20 @@ async fn runs_escapes_control_characters_in_run_names() {
         !text.contains('\u{1b}') && !text.contains('\u{7}') && !text.contains('\u{9b}'),
         "{text:?}"
     );
+    // the run's end time and (queued: none yet) its ETA are columns of their own
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split_whitespace().collect();
+    assert_eq!(
+        header,
+        [
+            "ID", "STATE", "ATTEMPT", "T", "T_END", "ETA", "CREATED", "NAME"
+        ]
+    );
+    let row: Vec<&str> = lines.next().unwrap().split_whitespace().collect();
+    assert_eq!(
+        &row[..6],
+        [&*run.id.to_string(), "queued", "0", "-", "1", "-"]
+    );
     assert!(
         text.contains("evil\\u{1b}]0;owned\\u{7}\\u{1b}[2J\\u{9b}red"),
         "{text}"
