@@ -227,6 +227,25 @@ impl RunPlan {
         format!("{} samples, {spacing}", self.samples)
     }
 
+    /// Particles whose semi-minor axis spans fewer than two cells: there the measured
+    /// orientation dynamics is qualitatively wrong (printed by [`RunPlan::describe`]).
+    pub fn resolution_warnings(&self) -> Vec<String> {
+        self.case
+            .particles
+            .iter()
+            .enumerate()
+            .filter(|(_, p)| p.b / self.case.h < 2.0)
+            .map(|(n, p)| {
+                format!(
+                    "/particles/{n}/b: b = {} spans {:.2} cells; below 2 cells the orientation dynamics is not resolved: with the paper's spheroid, b = 1.33 h (32 cells) locks the Fig. 3 cases into lattice orientations (steady |p_z| = 0.991 or 0.939 whatever the De, docs/validation.md) and b = 1.67 h (40 cells) makes the Jeffery tumbling period 16 % short (docs/verification.md); use at least {} cells for orientations",
+                    p.b,
+                    p.b / self.case.h,
+                    (2.0 * self.case.domain.ly / p.b).ceil()
+                )
+            })
+            .collect()
+    }
+
     /// A human-readable summary (printed at the start of a run and by `shearflow validate`).
     pub fn describe(&self) -> String {
         let c = &self.case;
@@ -281,6 +300,9 @@ impl RunPlan {
             s += &format!("    limit {}{kind}: dt <= {:.4e}\n", l.limit, l.dt_max);
         }
         for w in &self.warnings {
+            s += &format!("  warning: {w}\n");
+        }
+        for w in self.resolution_warnings() {
             s += &format!("  warning: {w}\n");
         }
         s += &format!(

@@ -533,3 +533,61 @@ fn a_denser_sphere_spins_up_more_slowly_to_the_same_spin() {
         "{problems:?}"
     );
 }
+
+/// Issue 17 §2: the plan warns where a particle is too coarse for its orientation dynamics
+/// (the paper's spheroid at 32 and 40 cells), not from 48 cells on.
+#[test]
+fn the_plan_warns_below_two_cells_per_semi_minor_axis() {
+    for (cells, warned) in [(32, true), (40, true), (48, false), (64, false)] {
+        let toml = format!(
+            r#"
+[flow]
+re = 0.5
+[fluid]
+model = "giesekus"
+de = 2
+alpha = 0.2
+eta_r = 0.091
+[numerics]
+cells = {cells}
+[run]
+t_end = 1
+[[particles]]
+a = 0.16666666666666666
+b = 0.041666666666666664
+position = [0.5, 0.0, 0.5]
+orientation = [0.0, 0.31, 0.95]
+motion = "fixed-center"
+"#
+        );
+        let case = shearflow_api::Case::from_toml_str(&toml).unwrap();
+        let plan = shearflow_runner::plan(
+            &case.validate().unwrap(),
+            &shearflow_runner::Resources::detect(),
+        )
+        .unwrap();
+        let warnings = plan.resolution_warnings();
+        assert_eq!(
+            warnings.len(),
+            usize::from(warned),
+            "{cells} cells: {warnings:?}"
+        );
+        assert_eq!(
+            plan.describe().contains("lattice orientations"),
+            warned,
+            "{cells}"
+        );
+        if warned {
+            assert!(
+                warnings[0].starts_with("/particles/0/b:"),
+                "{}",
+                warnings[0]
+            );
+            assert!(
+                warnings[0].contains("use at least 48 cells"),
+                "{}",
+                warnings[0]
+            );
+        }
+    }
+}
