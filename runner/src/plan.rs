@@ -237,7 +237,7 @@ impl RunPlan {
             .filter(|(_, p)| p.b / self.case.h < 2.0)
             .map(|(n, p)| {
                 format!(
-                    "/particles/{n}/b: b = {} spans {:.2} cells; below 2 cells the orientation dynamics is not resolved: with the paper's spheroid, b = 1.33 h (32 cells) locks the Fig. 3 cases into lattice orientations (steady |p_z| = 0.991 or 0.939 whatever the De, docs/validation.md) and b = 1.67 h (40 cells) makes the Jeffery tumbling period 16 % short (docs/verification.md); use at least {} cells for orientations",
+                    "/particles/{n}/b: b = {} spans {:.2} cells; below 2 cells the orientation dynamics is not resolved: with the paper's spheroid, b = 1.33 h (32 cells) locks the Fig. 3 cases into lattice orientations (steady |p_z| = 0.991 or 0.94 at every elastic De, docs/validation.md) and b = 1.67 h (40 cells) makes the Jeffery tumbling period 16 % short (docs/verification.md); use at least {} cells for orientations",
                     p.b,
                     p.b / self.case.h,
                     (2.0 * self.case.domain.ly / p.b).ceil()
