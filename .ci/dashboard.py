@@ -8,7 +8,13 @@ only; Chromium is driven over the DevTools protocol on --remote-debugging-pipe).
    again (the page's own POSTs, through the server's Origin check); screenshots.
 2. The runs list with 200 queued runs (no worker): all 200 rows, rendered in under a second
    from navigation start (performance.now(), written into the DOM by the page); screenshot.
-3. Once a token exists the list asks for one; typed in, it is kept in sessionStorage and the
+3. A sweep of 2 De x 2 grids of a tiny case with a particle (one local worker, seconds):
+   once its members have succeeded, the sweeps list links to it and its page shows the
+   counts, the 4 member rows (parameters, state, run links) and the regime plot (the
+   time-averaged mean |p_z| of summary.csv against De, 2 lines of 2 points, the values of
+   the CSV); screenshot. A second sweep (one grid parameter, long runs) shows the table and
+   no plot, and its Cancel and Resume buttons act on its members.
+4. Once a token exists the list asks for one; typed in, it is kept in sessionStorage and the
    list appears.
 
 Usage: .ci/dashboard.py SHEARFLOW_BINARY ARTIFACT_DIR
@@ -24,6 +30,8 @@ import time
 import urllib.error
 import urllib.request
 import base64
+import csv
+import io
 
 LIVE_CASE = {
     "name": "dashboard-live",
@@ -41,6 +49,26 @@ LIST_CASE = {
     "fluid": {"model": "newtonian"},
     "numerics": {"cells": 8},
     "run": {"t_end": 1.0},
+}
+# 4 members of a few hundredths of a second each (8 and 10 cells, t_end 0.4).
+SWEEP = {
+    "name": "dashboard-sweep",
+    "base": {
+        "name": "dashboard-sweep",
+        "flow": {"re": 0.5},
+        "fluid": {"model": "giesekus", "de": 1.0, "alpha": 0.2, "eta_r": 0.091},
+        "numerics": {"cells": 8},
+        "run": {"t_end": 0.4, "sample_every": 0.1},
+        "particles": [{"a": 0.25, "b": 0.13, "position": [0.5, 0.0, 0.5],
+                       "orientation": [0.0, 0.31, 0.95], "motion": "fixed-center"}],
+    },
+    "grid": {"/fluid/de": [1.0, 2.0], "/numerics/cells": [8, 10]},
+}
+# Does not vary /fluid/de; long enough to be running when cancelled from the page.
+SLOW_SWEEP = {
+    "name": "dashboard-slow",
+    "base": dict(SWEEP["base"], run={"t_end": 2000.0, "sample_every": 0.1}),
+    "grid": {"/numerics/cells": [8, 10]},
 }
 LIST_RUNS = 200
 RENDER_BUDGET_MS = 1000.0
@@ -288,6 +316,120 @@ def live_run(binary, chromium, work):
         service.stop()
 
 
+def sweep_pages(binary, chromium, work):
+    service = Service(binary, os.path.join(work, "sweep"), workers=1)
+    browser = Browser(chromium, os.path.join(work, "profile-sweep"))
+    try:
+        status, sweep = service.request("POST", "/v1/sweeps", SWEEP)
+        if status != 202:
+            fail(f"submitting the sweep: {status} {sweep}")
+        sweep_id = sweep["id"]
+        deadline = time.monotonic() + 60
+        while sweep["counts"]["succeeded"] < 4:
+            c = sweep["counts"]
+            if c["failed"] or c["cancelled"]:
+                fail(f"sweep {sweep_id}: members did not succeed: {c}")
+            if time.monotonic() > deadline:
+                fail(f"sweep {sweep_id} did not finish in 60 s: {c}")
+            time.sleep(0.2)
+            status, sweep = service.request("GET", f"/v1/sweeps/{sweep_id}")
+        members = sweep["members"]
+        req = urllib.request.Request(f"{service.url}/v1/sweeps/{sweep_id}/summary.csv")
+        with urllib.request.urlopen(req, timeout=30) as r:
+            csv_rows = list(csv.DictReader(io.StringIO(r.read().decode())))
+        expected = {}  # cells -> {de: avg mean |p_z|}
+        for row in csv_rows:
+            expected.setdefault(row["/numerics/cells"], {})[float(row["/fluid/de"])] = float(row["avg_mean_abs_pz"])
+
+        # The list, reached from the header's link; its row links to the sweep's page.
+        page = browser.open(f"{service.url}/")
+        page.wait("document.getElementById('nav-sweeps') !== null", "the header's sweeps link")
+        page.eval("document.getElementById('nav-sweeps').click()")
+        row = f"#sweeps tr[data-sweep='{sweep_id}']"
+        page.wait(f"document.querySelector({json.dumps(row)}) !== null", "the sweep in the sweeps list")
+        listed = page.eval(f"document.querySelector({json.dumps(row + ' .counts')}).dataset.succeeded")
+        if listed != "4":
+            fail(f"the sweeps list shows {listed!r} succeeded, not 4")
+        page.eval(f"document.querySelector({json.dumps(row + ' a')}).click()")
+        page.wait(f"location.hash === '#/sweeps/{sweep_id}'", "the sweep page from the list's link")
+
+        # Counts, members, buttons.
+        page.wait("document.getElementById('sweep-counts')?.dataset.succeeded === '4'", "4 succeeded in the counts")
+        counts = page.eval("Object.assign({}, document.getElementById('sweep-counts').dataset)")
+        if counts != {"queued": "0", "running": "0", "succeeded": "4", "failed": "0", "cancelled": "0"}:
+            fail(f"the sweep page's counts: {counts}")
+        shown = page.eval("""[...document.querySelectorAll('#members tbody tr')].map((tr) => ({
+            index: tr.dataset.member, state: tr.dataset.state, href: tr.querySelector('a').getAttribute('href'),
+            de: tr.querySelector('[data-param="/fluid/de"]').textContent,
+            cells: tr.querySelector('[data-param="/numerics/cells"]').textContent}))""")
+        for r in shown:  # as numbers: JavaScript writes 1.0 as "1"
+            r["de"], r["cells"] = float(r["de"]), float(r["cells"])
+        want = [{"index": str(m["index"]), "state": "succeeded", "href": f"#/runs/{m['run_id']}",
+                 "de": float(m["params"]["/fluid/de"]), "cells": float(m["params"]["/numerics/cells"])}
+                for m in members]
+        if shown != want:
+            fail(f"the member rows: {shown}, not {want}")
+        for button in ("sweep-cancel", "sweep-resume", "sweep-retry"):
+            if not page.eval(f"document.getElementById('{button}').disabled"):
+                fail(f"#{button} is enabled for a sweep whose members all succeeded")
+
+        # The regime plot: one line per grid, one point per De, at the CSV's values.
+        page.wait("document.querySelector('#regime svg')?.dataset.lines === '2'", "the regime plot with 2 lines")
+        lines = page.eval("""[...document.querySelectorAll('#regime g.line')].map((g) => ({
+            group: g.dataset.group, points: Number(g.dataset.points),
+            polyline: g.querySelector('polyline').getAttribute('points').split(' ').length,
+            xy: [...g.querySelectorAll('circle')].map((c) => [Number(c.dataset.de), Number(c.dataset.pz)])}))""")
+        if [l["group"] for l in lines] != ["/numerics/cells = 8", "/numerics/cells = 10"]:
+            fail(f"the regime plot's lines: {[l['group'] for l in lines]}")
+        for line in lines:
+            cells = line["group"].split(" = ")[1]
+            if line["points"] != 2 or line["polyline"] != 2:
+                fail(f"the regime line {line['group']} has {line['points']} points, {line['polyline']} drawn")
+            want_xy = sorted(expected[cells].items())
+            if [x for x, _ in line["xy"]] != [x for x, _ in want_xy] or any(
+                    abs(y - w) > 1e-12 for (_, y), (_, w) in zip(line["xy"], want_xy)):
+                fail(f"the regime line {line['group']}: {line['xy']}, summary.csv has {want_xy}")
+        caption = page.eval("document.querySelector('#regime figcaption').textContent")
+        if "avg_mean_abs_pz" not in caption or "last 50 %" not in caption:
+            fail(f"the regime plot's caption does not name the column and window: {caption!r}")
+        page.screenshot("sweep.png")
+        page.save("sweep")
+        print(f"sweep {sweep_id}: 4 succeeded, 4 member rows, regime plot of 2 lines x 2 points "
+              f"at the summary.csv values")
+
+        # A sweep that does not vary De: the table only, saying why; Cancel and Resume.
+        status, slow = service.request("POST", "/v1/sweeps", SLOW_SWEEP)
+        if status != 202:
+            fail(f"submitting the second sweep: {status} {slow}")
+        slow_id = slow["id"]
+        page = browser.open(f"{service.url}/#/sweeps/{slow_id}")
+        page.wait("document.getElementById('sweep-counts')?.dataset.running === '1'", "a running member")
+        page.wait("document.getElementById('regime-note')?.textContent.includes('does not vary /fluid/de')",
+                  "the note that there is no regime plot")
+        if page.eval("document.querySelector('#regime svg') !== null"):
+            fail("a regime plot for a sweep that does not vary /fluid/de")
+        if page.eval("document.querySelectorAll('#members tbody tr').length") != 2:
+            fail("the second sweep's page does not list its 2 members")
+        page.wait("!document.getElementById('sweep-cancel').disabled", "Cancel enabled")
+        page.eval("document.getElementById('sweep-cancel').click()")
+        page.wait("document.getElementById('sweep-counts')?.dataset.cancelled === '2'", "both members cancelled", timeout=30)
+        message = page.eval("document.getElementById('sweep-action-message').textContent")
+        if "accepted" not in message:
+            fail(f"cancel from the sweep page: {message!r}")
+        page.wait("!document.getElementById('sweep-resume').disabled", "Resume enabled")
+        page.screenshot("sweep-cancelled.png")
+        page.eval("document.getElementById('sweep-resume').click()")
+        page.wait("document.getElementById('sweep-counts')?.dataset.cancelled === '0'", "the members queued again")
+        status, slow = service.request("GET", f"/v1/sweeps/{slow_id}")
+        if slow["counts"]["cancelled"] != 0 or slow["counts"]["queued"] + slow["counts"]["running"] != 2:
+            fail(f"after Resume the API shows {slow['counts']}")
+        print(f"sweep {slow_id}: no regime plot (does not vary /fluid/de); cancelled and resumed from the page")
+        service.request("POST", f"/v1/sweeps/{slow_id}/cancel")
+    finally:
+        browser.close()
+        service.stop()
+
+
 def runs_list(binary, chromium, work):
     service = Service(binary, os.path.join(work, "list"), workers=0)
     browser = Browser(chromium, os.path.join(work, "profile-list"))
@@ -355,9 +497,12 @@ def main():
         fail("no chromium on PATH")
     work = tempfile.mkdtemp(prefix="shearflow-dashboard-")
     try:
-        for d in ("live", "list"):
+        for d in ("live", "sweep", "list"):
             os.makedirs(os.path.join(work, d))
         live_run(binary, chromium, work)
+        started = time.monotonic()
+        sweep_pages(binary, chromium, work)
+        print(f"sweep pages: {time.monotonic() - started:.1f} s")
         runs_list(binary, chromium, work)
     finally:
         shutil.rmtree(work, ignore_errors=True)

@@ -2,6 +2,7 @@
 # The dashboard in headless Chromium (Debian's `chromium` package) against a live
 # `shearflow up`: the DOM of a live run (state, p_z(t) and |y_p|(t) drawn from the event
 # stream, Cancel and Resume clicked), the runs list with 200 runs rendered in under a second,
+# the sweeps list and a sweep page (counts, members, the regime plot, Cancel and Resume),
 # the token field (.ci/dashboard.py). Screenshots and page dumps go to
 # $CI_ARTIFACTS/dashboard/ (default: $CARGO_TARGET_DIR/ci-artifacts/dashboard/).
 #

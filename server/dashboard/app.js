@@ -1,6 +1,6 @@
 // The shearflow dashboard: plain JavaScript and SVG, served by the server itself (no build
 // step, no network beyond the server). Pages are hash routes: `#/` the runs list,
-// `#/runs/ID` one run. Every request carries the token kept in sessionStorage, if any; the
+// `#/runs/ID` one run, `#/sweeps` the sweeps list, `#/sweeps/ID` one sweep. Every request carries the token kept in sessionStorage, if any; the
 // event stream is read with fetch (EventSource cannot send an Authorization header).
 'use strict';
 
@@ -9,6 +9,7 @@ const TOKEN_KEY = 'shearflow.token';
 const LIST_PAGES = 10;
 const LIST_REFRESH_MS = 3000;
 const RUN_REFRESH_MS = 5000;
+const SWEEP_REFRESH_MS = 3000;
 const TERMINAL = new Set(['succeeded', 'failed', 'cancelled']);
 const SVGNS = 'http://www.w3.org/2000/svg';
 
@@ -131,10 +132,10 @@ function headers(extra) {
   return h;
 }
 
-async function api(path, { method = 'GET', signal } = {}) {
+async function api(path, { method = 'GET', signal, accept = 'application/json' } = {}) {
   const res = await fetch(path, {
     method,
-    headers: headers({ Accept: 'application/json' }),
+    headers: headers({ Accept: accept }),
     cache: 'no-store',
     signal,
   });
@@ -143,7 +144,7 @@ async function api(path, { method = 'GET', signal } = {}) {
     if (res.status === 401) askForToken(problem);
     throw new ApiError(res.status, problem);
   }
-  return res.json();
+  return accept === 'application/json' ? res.json() : res.text();
 }
 
 // ---- the token field ---------------------------------------------------------------------
@@ -192,8 +193,13 @@ function route() {
   const main = document.getElementById('main');
   main.replaceChildren();
   const m = /^#\/runs\/([1-9][0-9]*)$/.exec(location.hash);
+  const sw = /^#\/sweeps\/([1-9][0-9]*)$/.exec(location.hash);
   if (m) {
     runPage(main, Number(m[1]), signal);
+  } else if (sw) {
+    sweepPage(main, Number(sw[1]), signal);
+  } else if (location.hash === '#/sweeps') {
+    sweepsPage(main, signal);
   } else {
     listPage(main, signal);
   }
@@ -601,6 +607,259 @@ function runPage(main, id, signal) {
       if (signal.aborted) return;
       await refresh();
       if (view && !TERMINAL.has(view.state)) follow();
+    }
+  })();
+}
+
+// ---- sweeps ------------------------------------------------------------------------------
+
+const STATES = ['queued', 'running', 'succeeded', 'failed', 'cancelled'];
+const DE = '/fluid/de';
+const PZ = 'avg_mean_abs_pz';
+
+// "succeeded 3 · running 1" with a data-* attribute per state (zero counts left out of the
+// text).
+function countsNode(counts, id) {
+  const node = el('span', { class: 'counts', id });
+  for (const s of STATES) node.setAttribute(`data-${s}`, String(counts[s]));
+  const parts = STATES.filter((s) => counts[s] > 0);
+  if (!parts.length) node.append('–');
+  parts.forEach((s, i) => {
+    if (i) node.append(' · ');
+    node.append(el('span', { class: `state state-${s}`, 'data-count': s }, `${s} ${counts[s]}`));
+  });
+  return node;
+}
+
+function windowText(w) {
+  if (w.t_from !== undefined && w.t_from !== null) return `t ≥ ${fmtNum(w.t_from)}`;
+  const f = w.last_fraction ?? 0.5;
+  return `the last ${fmtNum(100 * f, 3)} % of each member's t_end`;
+}
+
+function sweepRow(s) {
+  return el('tr', { 'data-sweep': s.id },
+    el('td', { class: 'num' }, el('a', { href: `#/sweeps/${s.id}` }, s.id)),
+    el('td', {}, s.name || ''),
+    el('td', {}, s.parameters.join(', ')),
+    el('td', { class: 'num' }, s.member_count),
+    el('td', {}, countsNode(s.counts)),
+    el('td', {}, s.owner),
+    el('td', {}, fmtTime(s.created_at)));
+}
+
+async function sweepsPage(main, signal) {
+  const note = el('p', { class: 'message', id: 'sweeps-note' }, 'loading…');
+  const error = el('p', { class: 'error', id: 'sweeps-error' });
+  const table = el('table', { class: 'runs', id: 'sweeps' },
+    el('thead', {}, el('tr', {}, ...['id', 'name', 'parameters', 'members', 'counts', 'owner', 'submitted']
+      .map((h) => el('th', {}, h)))),
+    el('tbody', {}));
+  main.append(el('h1', {}, 'Sweeps'), note, error, table);
+  while (!signal.aborted) {
+    try {
+      const list = await api('/v1/sweeps?limit=100', { signal });
+      if (signal.aborted) return;
+      table.tBodies[0].replaceWith(el('tbody', {}, ...list.sweeps.map(sweepRow)));
+      table.setAttribute('data-count', list.sweeps.length);
+      note.textContent = list.sweeps.length === 0 ? 'no sweeps yet' :
+        `${list.sweeps.length} sweep${list.sweeps.length === 1 ? '' : 's'}${list.next_cursor ? ' (the newest 100)' : ''}`;
+      error.textContent = '';
+    } catch (e) {
+      if (signal.aborted) return;
+      error.textContent = e.message;
+      note.textContent = '';
+    }
+    await sleep(LIST_REFRESH_MS, signal);
+  }
+}
+
+// RFC 4180: rows of fields, quoted fields may hold commas, quotes ("") and newlines.
+function parseCsv(text) {
+  const rows = [];
+  let row = [];
+  let field = '';
+  let quoted = false;
+  for (let i = 0; i < text.length; i++) {
+    const c = text[i];
+    if (quoted) {
+      if (c === '"') {
+        if (text[i + 1] === '"') { field += '"'; i++; } else quoted = false;
+      } else field += c;
+    } else if (c === '"') quoted = true;
+    else if (c === ',') { row.push(field); field = ''; }
+    else if (c === '\n') { row.push(field); rows.push(row); row = []; field = ''; }
+    else if (c !== '\r') field += c;
+  }
+  if (field !== '' || row.length) { row.push(field); rows.push(row); }
+  const [head, ...body] = rows;
+  return (body || []).map((r) => Object.fromEntries((head || []).map((h, i) => [h, r[i] ?? ''])));
+}
+
+// The regime plot: the time-averaged mean |p_z| of each succeeded member against De, one
+// line per value of the other parameters. Returns the figure, or a note saying why none.
+function regimePlot(view, rows) {
+  const others = view.parameters.filter((p) => p !== DE);
+  if (!view.parameters.includes(DE)) {
+    return el('p', { class: 'message', id: 'regime-note' },
+      `no regime plot: this sweep does not vary ${DE} (it varies ${view.parameters.join(', ')}); the members are in the table below`);
+  }
+  const done = rows.filter((r) => r.state === 'succeeded');
+  if (rows.length && rows.every((r) => r[PZ] === '')) {
+    return el('p', { class: 'message', id: 'regime-note' },
+      'no regime plot: the members have no particle, so no mean |p_z|');
+  }
+  const groups = new Map();
+  for (const r of done) {
+    const x = Number(r[DE]);
+    const y = r[PZ] === '' ? NaN : Number(r[PZ]);
+    if (!Number.isFinite(x) || !Number.isFinite(y)) continue;
+    const key = others.map((p) => `${p} = ${r[p]}`).join(', ') || 'all members';
+    if (!groups.has(key)) groups.set(key, []);
+    groups.get(key).push([x, y]);
+  }
+  const lines = [...groups.entries()].map(([label, pts]) => ({ label, pts: pts.sort((a, b) => a[0] - b[0]) }));
+  const W = 640; const H = 260; const m = { l: 52, r: 24, t: 8, b: 36 };
+  const xs = lines.flatMap((l) => l.pts.map((p) => p[0]));
+  let x0 = xs.length ? Math.min(...xs) : 0; let x1 = xs.length ? Math.max(...xs) : 1;
+  if (!(x1 > x0)) { x0 -= 0.5; x1 += 0.5; }
+  const pad = 0.05 * (x1 - x0);
+  x0 -= pad; x1 += pad;
+  // y fitted to the points (padded, within [0, 1]: close values stay apart).
+  const ys = lines.flatMap((l) => l.pts.map((p) => p[1]));
+  let y0 = ys.length ? Math.min(...ys) : 0; let y1 = ys.length ? Math.max(...ys) : 1;
+  const ypad = Math.max(0.1 * (y1 - y0), 0.005);
+  y0 = Math.max(0, y0 - ypad); y1 = Math.min(1, y1 + ypad);
+  if (!(y1 > y0)) { y0 = 0; y1 = 1; }
+  const px = (x) => m.l + (W - m.l - m.r) * ((x - x0) / (x1 - x0));
+  const py = (y) => H - m.b - (H - m.t - m.b) * ((y - y0) / (y1 - y0));
+  const caption = `terminal mean |p_z| against De: the time average of mean |p_z| over each member's window ` +
+    `(${windowText(view.window)}; the ${PZ} column of summary.csv), ` +
+    `one line per ${others.length ? others.join(', ') : 'sweep'}; succeeded members only (${done.length} of ${rows.length})`;
+  const plot = svg('svg', { class: 'plot', viewBox: `0 0 ${W} ${H}`, role: 'img', 'aria-label': caption,
+    'data-lines': String(lines.length) });
+  plot.append(svg('rect', { class: 'frame', x: m.l, y: m.t, width: W - m.l - m.r, height: H - m.t - m.b }));
+  for (const x of ticks(x0, x1)) {
+    plot.append(svg('line', { class: 'grid', x1: px(x), x2: px(x), y1: m.t, y2: H - m.b }));
+    const t = svg('text', { x: px(x), y: H - m.b + 14, 'text-anchor': 'middle' });
+    t.textContent = fmtNum(x, 3);
+    plot.append(t);
+  }
+  const xl = svg('text', { x: (m.l + W - m.r) / 2, y: H - 4, 'text-anchor': 'middle' });
+  xl.textContent = 'De';
+  const yl = svg('text', { x: 12, y: (m.t + H - m.b) / 2, 'text-anchor': 'middle',
+    transform: `rotate(-90 12 ${(m.t + H - m.b) / 2})` });
+  yl.textContent = 'mean |p_z|';
+  plot.append(xl, yl);
+  for (const y of ticks(y0, y1)) {
+    plot.append(svg('line', { class: 'grid', x1: m.l, x2: W - m.r, y1: py(y), y2: py(y) }));
+    const t = svg('text', { x: m.l - 4, y: py(y) + 4, 'text-anchor': 'end' });
+    t.textContent = fmtNum(y, 3);
+    plot.append(t);
+  }
+  lines.forEach((l, i) => {
+    const cls = `s${i % 6}`;
+    const g = svg('g', { class: `line ${cls}`, 'data-group': l.label, 'data-points': String(l.pts.length) });
+    g.append(svg('polyline', { class: cls, points: l.pts.map(([x, y]) => `${px(x).toFixed(1)},${py(y).toFixed(1)}`).join(' ') }));
+    for (const [x, y] of l.pts) {
+      const c = svg('circle', { class: cls, cx: px(x).toFixed(1), cy: py(y).toFixed(1), r: 3, 'data-de': x, 'data-pz': y });
+      const tip = svg('title', {});
+      tip.textContent = `${l.label}: De ${fmtNum(x)}, |p_z| ${fmtNum(y)}`;
+      c.append(tip);
+      g.append(c);
+    }
+    plot.append(g);
+  });
+  const legend = el('div', { class: 'legend' }, ...lines.map((l, i) =>
+    el('span', {}, el('span', { class: `swatch s${i % 6}` }), l.label)));
+  const figure = el('figure', { class: 'chart', id: 'regime' }, el('figcaption', {}, caption), plot, legend);
+  if (!lines.length) figure.append(el('p', { class: 'message' }, 'no succeeded member with a mean |p_z| yet'));
+  return figure;
+}
+
+function paramText(v) {
+  return typeof v === 'string' ? v : JSON.stringify(v);
+}
+
+function sweepPage(main, id, signal) {
+  const title = el('h1', {}, `Sweep ${id}`);
+  const summary = el('dl', { class: 'summary', id: 'sweep-summary' });
+  const cancel = el('button', { id: 'sweep-cancel', type: 'button', disabled: true }, 'Cancel');
+  const resume = el('button', { id: 'sweep-resume', type: 'button', disabled: true }, 'Resume');
+  const retry = el('button', { id: 'sweep-retry', type: 'button', disabled: true }, 'Retry failed');
+  const actionMessage = el('span', { class: 'message', id: 'sweep-action-message' });
+  const error = el('p', { class: 'error', id: 'sweep-error' });
+  const regime = el('div', { class: 'charts', id: 'regime-box' });
+  const table = el('table', { class: 'runs', id: 'members' }, el('thead', {}), el('tbody', {}));
+  main.append(title, summary, el('div', { class: 'actions' }, cancel, resume, retry, actionMessage),
+    error, regime, el('h2', {}, 'Members'), table);
+  let plotted = null; // the counts the regime plot was drawn for
+
+  function showView(v) {
+    title.textContent = `Sweep ${v.id}${v.name ? ` · ${v.name}` : ''}`;
+    const rows = [
+      ['counts', countsNode(v.counts, 'sweep-counts')],
+      ['members', v.member_count],
+      ['parameters', v.parameters.join(', ')],
+      ['window', windowText(v.window)],
+      ['owner', v.owner],
+      ['submitted', fmtTime(v.created_at)],
+      // Text, not a link: a link would be followed without the token.
+      ['summary', el('code', {}, v.links.summary)],
+    ];
+    summary.replaceChildren(...rows.flatMap(([k, val]) => [el('dt', {}, k), el('dd', { 'data-field': k }, val)]));
+    const c = v.counts;
+    cancel.disabled = c.queued + c.running === 0;
+    resume.disabled = c.cancelled === 0;
+    retry.disabled = c.failed === 0;
+    table.tHead.replaceChildren(el('tr', {}, ...['member', 'run', ...v.parameters, 'state'].map((h) => el('th', {}, h))));
+    table.tBodies[0].replaceWith(el('tbody', {}, ...(v.members || []).map((mb) =>
+      el('tr', { 'data-member': mb.index, 'data-run': mb.run_id, 'data-state': mb.state },
+        el('td', { class: 'num' }, mb.index),
+        el('td', { class: 'num' }, el('a', { href: `#/runs/${mb.run_id}` }, mb.run_id)),
+        ...v.parameters.map((p) => el('td', { class: 'num', 'data-param': p }, p in mb.params ? paramText(mb.params[p]) : '–')),
+        el('td', {}, stateBadge(mb))))));
+    table.setAttribute('data-count', (v.members || []).length);
+  }
+
+  async function refresh() {
+    try {
+      const v = await api(`/v1/sweeps/${id}`, { signal });
+      if (signal.aborted) return null;
+      showView(v);
+      const key = JSON.stringify(v.counts);
+      if (key !== plotted) {
+        const csv = await api(v.links.summary, { signal, accept: 'text/csv' });
+        if (signal.aborted) return null;
+        regime.replaceChildren(regimePlot(v, parseCsv(csv)));
+        plotted = key;
+      }
+      error.textContent = '';
+      return v;
+    } catch (e) {
+      if (!signal.aborted) error.textContent = e.message;
+      return null;
+    }
+  }
+
+  async function act(verb, label) {
+    actionMessage.textContent = `${label}…`;
+    try {
+      const a = await api(`/v1/sweeps/${id}/${verb}`, { method: 'POST', signal });
+      actionMessage.textContent = `${label}: accepted (${a.runs.length} run${a.runs.length === 1 ? '' : 's'})`;
+      showView(a.sweep);
+    } catch (e) {
+      if (!signal.aborted) actionMessage.textContent = `${label} refused: ${e.message}`;
+    }
+  }
+  cancel.addEventListener('click', () => act('cancel', 'cancel'));
+  resume.addEventListener('click', () => act('resume', 'resume'));
+  retry.addEventListener('click', () => act('retry-failed', 'retry failed'));
+
+  (async () => {
+    while (!signal.aborted) {
+      await refresh();
+      await sleep(SWEEP_REFRESH_MS, signal);
     }
   })();
 }
