@@ -172,10 +172,16 @@ def archive_all(server, partial):
         done = run["state"] == "succeeded"
         if not archive.RUN_NAME.match(name) or not (done or (partial and run["state"] == "cancelled")):
             continue
+        names = {a["name"] for a in json.loads(get(server, f"/v1/runs/{run['id']}/artifacts"))["artifacts"]}
+        if not {"series.csv", "provenance.json"} <= names:
+            # cancelled before its first upload (no checkpoint, no series): nothing to keep
+            print(f"{name}: run {run['id']} has no series yet: skipped")
+            continue
         d = HERE / "runs" / name
         d.mkdir(parents=True, exist_ok=True)
         for artifact in ["particles.csv", "series.csv", "provenance.json"]:
-            (d / artifact).write_bytes(get(server, f"/v1/runs/{run['id']}/artifacts/{artifact}"))
+            if artifact in names:
+                (d / artifact).write_bytes(get(server, f"/v1/runs/{run['id']}/artifacts/{artifact}"))
         archive.archive(d, partial=not done)
         print(f"{name}: run {run['id']} archived{'' if done else ' (partial)'}")
 
