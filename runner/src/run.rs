@@ -450,6 +450,16 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
             outcome = diverged(e);
             break;
         }
+        // a snapshot or profile between samples is written only of a healthy state too
+        let extra_due = fields.as_ref().is_some_and(|f| f.is_due(step))
+            || profiles.as_ref().is_some_and(|p| p.is_due(step));
+        if extra_due
+            && !sampling
+            && let Err(e) = model.check_health(None)
+        {
+            outcome = diverged(e);
+            break;
+        }
         extras(&model, &mut outputs)?;
         if due {
             checkpoint(&model, &outputs)?;
