@@ -110,13 +110,20 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     // Before any thread starts (the rayon pool below, the runtime later): they inherit it.
-    if let Command::Worker(args) = &cli.command
-        && let Err(e) = service::lower_priority(args)
-    {
-        eoutln!("error: {e:#}");
-        return ExitCode::FAILURE;
-    }
+    let priority_note = match &cli.command {
+        Command::Worker(args) => match service::lower_priority(args) {
+            Ok(note) => note,
+            Err(e) => {
+                eoutln!("error: {e:#}");
+                return ExitCode::FAILURE;
+            }
+        },
+        _ => None,
+    };
     init_logging(cli.log_format);
+    if let Some(note) = priority_note {
+        tracing::warn!("{note}");
+    }
     if let Some(n) = cli.threads
         && let Err(e) = rayon::ThreadPoolBuilder::new()
             .num_threads(n)

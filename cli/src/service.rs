@@ -66,6 +66,8 @@ pub(crate) struct WorkerArgs {
     stop_on_stdin_eof: bool,
     /// Lower this worker's CPU priority by N nice levels (0 to 19, like `nice -n N`) before
     /// it starts: batch compute that yields the cores to interactive work on the machine.
+    /// Under autogroup scheduling the worker's session group is lowered too, when the worker
+    /// leads its session (`setsid shearflow worker --nice N`, or started by `shearflow up`).
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(i32).range(0..=19))]
     nice: i32,
     /// Memory a run may use on this worker, in GiB: announced with each lease request (the
@@ -78,12 +80,49 @@ pub(crate) struct WorkerArgs {
 
 /// Applies `worker --nice`. Called first thing in `main`, before any thread exists: on Linux
 /// a nice value belongs to a thread, and new threads inherit it from the thread creating them.
-pub(crate) fn lower_priority(args: &WorkerArgs) -> Result<()> {
-    if args.nice > 0 {
-        rustix::process::nice(args.nice)
-            .with_context(|| format!("lowering the worker's priority by {}", args.nice))?;
+///
+/// Where the kernel schedules by autogroup (`/proc/sys/kernel/sched_autogroup_enabled` = 1, the
+/// default of most desktop and many server kernels), a nice value orders a thread only against
+/// the threads of its own session: each session's group gets an equal share of the CPU,
+/// whatever the nice values inside it, so a worker at nice 10 still took half of the cores from
+/// a build started in another shell (measured on 2026-12-18: a `shearflow up` worker at nice 10
+/// got 5.5 % of a core beside four `nice -n 19` cargo builds of other sessions, and 94 % once
+/// autogroup was off). So the group's nice is set too: a worker that `shearflow up` starts
+/// (`--stop-on-stdin-eof`) first leaves `up`'s session for one of its own (it needs no
+/// terminal: `up` stops it through its stdin), and a worker that already leads its session
+/// (`setsid shearflow worker …`) sets its group's nice. Any other worker shares its session
+/// with its shell, whose group it must not lower: the returned note says so, for the log.
+pub(crate) fn lower_priority(args: &WorkerArgs) -> Result<Option<String>> {
+    if args.nice == 0 {
+        return Ok(None);
     }
-    Ok(())
+    rustix::process::nice(args.nice)
+        .with_context(|| format!("lowering the worker's priority by {}", args.nice))?;
+    let enabled = std::fs::read_to_string("/proc/sys/kernel/sched_autogroup_enabled")
+        .is_ok_and(|s| s.trim() == "1");
+    if !enabled {
+        return Ok(None);
+    }
+    if args.stop_on_stdin_eof {
+        // Fails only where the worker already leads a process group, which it then keeps.
+        let _ = rustix::process::setsid();
+    }
+    if rustix::process::getsid(None).ok() == Some(rustix::process::getpid()) {
+        std::fs::write("/proc/self/autogroup", args.nice.to_string()).with_context(|| {
+            format!(
+                "lowering the worker's autogroup priority by {} (/proc/self/autogroup)",
+                args.nice
+            )
+        })?;
+        Ok(None)
+    } else {
+        Ok(Some(format!(
+            "the kernel schedules by autogroup: --nice {} orders this worker only against \
+             the processes of its own session (this shell); start it as `setsid shearflow \
+             worker --nice {} ...` to yield the CPU to other sessions as well",
+            args.nice, args.nice
+        )))
+    }
 }
 
 #[derive(Args, Debug)]

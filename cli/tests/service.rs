@@ -1323,6 +1323,54 @@ async fn a_killed_local_worker_is_restarted() {
     );
 }
 
+/// `(session id, nice)` of a process, from `/proc/PID/stat` (fields 6 and 19).
+fn session_and_nice(pid: u32) -> (i64, i64) {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // the fields after the command name, which is in parentheses and may hold spaces
+    let rest: Vec<&str> = stat[stat.rfind(')').unwrap() + 2..].split(' ').collect();
+    (rest[3].parse().unwrap(), rest[16].parse().unwrap())
+}
+
+/// `up --worker-nice 10` lowers its workers for the whole machine, not only within `up`'s
+/// session: where the kernel schedules by autogroup (each session's group gets an equal
+/// share, whatever the nice values inside it), the worker leaves `up`'s session for its own
+/// and lowers that group's nice; elsewhere its threads' nice does it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn local_workers_yield_the_cpu_to_other_sessions() {
+    let data = tempfile::tempdir().unwrap();
+    let up = spawn_up(data.path(), 1, "127.0.0.1:0", 30.0);
+    let autogroup = std::fs::read_to_string("/proc/sys/kernel/sched_autogroup_enabled")
+        .is_ok_and(|s| s.trim() == "1");
+    let up_session = session_and_nice(up.child.id()).0;
+    let start = Instant::now();
+    loop {
+        // the worker lowers itself first thing in main; poll until it has
+        if let Some(&pid) = children_of(up.child.id()).first() {
+            let (session, nice) = session_and_nice(pid);
+            let group = std::fs::read_to_string(format!("/proc/{pid}/autogroup")).ok();
+            let lowered = if autogroup {
+                session != up_session
+                    && session == i64::from(pid)
+                    && group
+                        .as_deref()
+                        .is_some_and(|g| g.trim_end().ends_with("nice 10"))
+            } else {
+                nice == 10
+            };
+            if nice == 10 && lowered {
+                break;
+            }
+            assert!(
+                start.elapsed() < DEADLINE,
+                "worker {pid}: session {session} (up's {up_session}), nice {nice}, \
+                 autogroup {autogroup}: {group:?}"
+            );
+        }
+        assert!(start.elapsed() < DEADLINE, "up started no worker");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn field_snapshots_and_profiles_are_uploaded_as_artifacts() {
     let data = tempfile::tempdir().unwrap();
