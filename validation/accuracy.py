@@ -1,0 +1,383 @@
+#!/usr/bin/env python3
+"""Error against cost for each knob a user can turn (issue 17 §1): docs/accuracy.md.
+
+    python3 validation/accuracy.py run      # the cheap exact-answer runs (minutes), archived
+    python3 validation/accuracy.py table    # the table (Markdown, stdout) and the plot
+
+`run` runs, with the release binary (SHEARFLOW_BIN, default target/release/shearflow, one
+thread: THREADS), the cases whose exact answer is known and which take seconds: the Newtonian
+start-up against its series, the Giesekus start-up against the finest grid, the spin of a
+sphere at the mid-plane against ½. Each run's error, steps and measured wall time go to
+validation/results/accuracy/NAME.json (committed).
+
+`table` adds the archived long runs: the in-plane tumbling period of the paper's spheroid
+against Jeffery's (validation/results/tumbling/, per kernel and node spacing) and the first
+30 time units of Fig. 3 at De = 2 and 3 against the finest grid (validation/results/fig3-*).
+Each row states its cost twice: the wall time the run measured (on a shared machine, so
+loaded, and from several sessions), and the *calibrated* cost, cells × steps × the ns per
+cell and step that `shearflow bench` measured on a quiet machine for that model
+(validation/results/accuracy/calibration-bench.txt), which compares rows fairly. Where three
+grids refine by a constant ratio, a Richardson order and the GCI (Roache's, safety factor
+1.25) are given.
+
+The plot, docs/accuracy/error-vs-cost.svg, needs matplotlib (validation/requirements.txt).
+"""
+
+import csv
+import json
+import math
+import os
+import pathlib
+import re
+import subprocess
+import sys
+import tempfile
+
+HERE = pathlib.Path(__file__).resolve().parent
+ROOT = HERE.parent
+RESULTS = HERE / "results"
+ACC = RESULTS / "accuracy"
+CALIBRATION = ACC / "calibration-bench.txt"
+PLOT = ROOT / "docs" / "accuracy" / "error-vs-cost.svg"
+
+JEFFERY_PERIOD = 26.703538  # the paper's spheroid, a/b = 4 (docs/verification.md)
+RE_STARTUP = 0.5
+T_NEWTONIAN = 0.05
+T_GIESEKUS = 1.0
+
+
+def calibration():
+    """ns per cell and step, one thread, by (model, cells), from the stored bench output."""
+    out = {}
+    for line in CALIBRATION.read_text().splitlines():
+        m = re.match(r"(newtonian|giesekus|oldroyd-b)\s+(\d+)\^3\s+1\s+\S+\s+\S+\s+(\S+)", line)
+        if m:
+            out[(m.group(1), int(m.group(2)))] = float(m.group(3))
+    return out
+
+
+def ns_per_cell(cal, model, cells):
+    """The calibration of the nearest measured grid (64³ for up to 96 cells, else 128³)."""
+    key = 64 if cells <= 96 else 128
+    return cal[(model, key)]
+
+
+# ---------------------------------------------------------------------------------- runs
+
+
+def channel(cells, fluid, t_end, sample, dt='"auto"'):
+    lx = 4.0 / cells
+    return f"""
+[domain]
+lx = {lx}
+lz = {lx}
+[flow]
+re = {RE_STARTUP}
+[fluid]
+{fluid}
+[initial]
+flow = "rest"
+[numerics]
+cells = {cells}
+dt = {dt}
+[run]
+t_end = {t_end}
+sample_every = {sample}
+"""
+
+
+GIESEKUS = 'model = "giesekus"\nde = 1.0\nalpha = 0.2\neta_r = 0.091'
+
+
+def sphere(cells):
+    return f"""
+[flow]
+re = 0.1
+[fluid]
+model = "newtonian"
+[numerics]
+cells = {cells}
+[run]
+t_end = 2.0
+sample_every = 0.1
+[[particles]]
+a = 0.125
+b = 0.125
+position = [0.5, 0.0, 0.5]
+orientation = [1, 0, 0]
+motion = "free"
+"""
+
+
+NEWTONIAN = 'model = "newtonian"'
+# The Newtonian start-up is over by t ~ Re/(2π)² = 0.013: at the auto step (the advective
+# limit, h/2) it takes 2 steps to t = 0.05 at 16 cells, so the cells knob is measured at a
+# fixed small step (1e-4: 500 steps) and the step knob on its own at 64 cells.
+NEWTONIAN_DTS = (5e-3, 2.5e-3, 1e-3, 5e-4, 2.5e-4, 1e-4)
+CASES = (
+    [(f"startup-newtonian-{n}", "newtonian", n,
+      channel(n, NEWTONIAN, T_NEWTONIAN, 0.01, dt="1e-4")) for n in (16, 32, 64, 128)]
+    + [(f"startup-newtonian-64-dt{dt:g}", "newtonian", 64,
+        channel(64, NEWTONIAN, T_NEWTONIAN, 0.01, dt=repr(dt))) for dt in NEWTONIAN_DTS]
+    + [(f"startup-giesekus-{n}", "giesekus", n, channel(n, GIESEKUS, T_GIESEKUS, 0.05))
+       for n in (16, 32, 64, 128, 256)]
+    + [(f"sphere-spin-{n}", "newtonian", n, sphere(n)) for n in (16, 24, 32, 48)]
+)
+
+
+def rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def run_case(binary, name, model, cells, toml):
+    with tempfile.TemporaryDirectory() as tmp:
+        case = pathlib.Path(tmp) / "case.toml"
+        case.write_text(toml)
+        out = pathlib.Path(tmp) / "out"
+        env = dict(os.environ, RAYON_NUM_THREADS=os.environ.get("THREADS", "1"))
+        subprocess.run([binary, "run", str(case), "--out", str(out), "--quiet"],
+                       check=True, env=env, stdout=subprocess.DEVNULL)
+        prov = json.loads((out / "provenance.json").read_text())
+        series = rows(out / "series.csv")
+        particles = rows(out / "particles.csv") if (out / "particles.csv").exists() else None
+    last = series[-1]
+    rec = {
+        "name": name,
+        "model": model,
+        "cells": cells,
+        "steps": int(last["step"]),
+        "t": float(last["t"]),
+        "wall": prov.get("wall_seconds"),
+        "commit": prov.get("build", {}).get("git_commit"),
+        "dirty": prov.get("build", {}).get("git_dirty"),
+        "cpu": prov.get("host", {}).get("cpu_model"),
+        "simd": prov.get("host", {}).get("simd"),
+        "threads": prov.get("threads"),
+        "load": os.getloadavg()[0],
+        "total_cells": cells * cells * cells if name.startswith("sphere") else 16 * cells,
+    }
+    if name.startswith("startup"):
+        rec["wall_shear_stress"] = float(last["wall_shear_stress"])
+        rec["n1"] = float(last["n1"])
+    else:
+        rec["omega_z"] = float(particles[-1]["wz"])
+    return rec
+
+
+def run():
+    binary = os.environ.get("SHEARFLOW_BIN", str(ROOT / "target" / "release" / "shearflow"))
+    ACC.mkdir(parents=True, exist_ok=True)
+    for name, model, cells, toml in CASES:
+        rec = run_case(binary, name, model, cells, toml)
+        (ACC / f"{name}.json").write_text(json.dumps(rec, indent=1, sort_keys=True) + "\n")
+        print(name, rec.get("wall_shear_stress", rec.get("omega_z")), rec["steps"], rec["wall"])
+
+
+# --------------------------------------------------------------------------------- table
+
+
+def newtonian_wall_stress(t, re=RE_STARTUP, terms=4000):
+    """Exact wall shear stress of the Couette start-up from rest (walls at ±½ moving at ±½):
+    u = y + Σ (−1)ⁿ/(nπ) sin(2nπy) e^{−(2nπ)² t/Re}, so ∂u/∂y at y = ½ is
+    1 + 2 Σ e^{−(2nπ)² t/Re}."""
+    return 1.0 + 2.0 * sum(math.exp(-((2 * n * math.pi) ** 2) * t / re) for n in range(1, terms))
+
+
+def richardson(f_coarse, f_mid, f_fine, r):
+    """Observed order and the fine grid's GCI (safety 1.25), or None where not monotone."""
+    e21, e32 = f_fine - f_mid, f_mid - f_coarse
+    if e21 == 0 or e32 == 0 or e21 * e32 < 0:
+        return None
+    p = math.log(abs(e32 / e21)) / math.log(r)
+    gci = 1.25 * abs(e21) / (r**p - 1) / abs(f_fine)
+    return p, gci
+
+
+def load_acc(name):
+    return json.loads((ACC / f"{name}.json").read_text())
+
+
+def calibrated_seconds(cal, model, cells, total_cells, steps):
+    return total_cells * steps * ns_per_cell(cal, model, cells) * 1e-9
+
+
+def table():
+    cal = calibration()
+    points = []  # (series label, calibrated s, error) for the plot
+    lines = []
+
+    def head(title, cols):
+        lines.extend(["", f"**{title}**", "", "| " + " | ".join(cols) + " |",
+                      "|" + "---|" * len(cols)])
+
+    # 1. Newtonian start-up against the series
+    exact = newtonian_wall_stress(T_NEWTONIAN)
+    head(f"Newtonian start-up, wall shear stress at t = {T_NEWTONIAN} (exact {exact:.6f}), "
+         "Re = 0.5, Δt = 10⁻⁴",
+         ["cells", "steps", "error", "wall (measured)", "calibrated"])
+    vals = []
+    for n in (16, 32, 64, 128):
+        r = load_acc(f"startup-newtonian-{n}")
+        err = abs(r["wall_shear_stress"] - exact) / exact
+        c = calibrated_seconds(cal, "newtonian", n, r["total_cells"], r["steps"])
+        vals.append(r["wall_shear_stress"])
+        points.append(("Newtonian start-up (vs exact)", c, err))
+        lines.append(f"| {n} | {r['steps']} | {err:.2e} | {r['wall']:.2f} s | {c:.3f} s |")
+    rich = richardson(*vals[1:], 2.0)
+    if rich:
+        lines.append(f"\nRichardson on 32/64/128: observed order {rich[0]:.2f}, GCI {rich[1]:.1e}.")
+    head(f"The same at 64 cells, the step as the knob", ["Δt", "steps", "error",
+                                                        "wall (measured)", "calibrated"])
+    for dt in NEWTONIAN_DTS:
+        r = load_acc(f"startup-newtonian-64-dt{dt:g}")
+        err = abs(r["wall_shear_stress"] - exact) / exact
+        c = calibrated_seconds(cal, "newtonian", 64, r["total_cells"], r["steps"])
+        points.append(("Newtonian start-up, Δt at 64 cells", c, err))
+        lines.append(f"| {dt:g} | {r['steps']} | {err:.2e} | {r['wall']:.2f} s | {c:.3f} s |")
+
+    # 2. Giesekus start-up against the finest grid
+    fine = load_acc("startup-giesekus-256")
+    head(f"Giesekus start-up (De = 1, α = 0.2, η_r = 0.091, Re = 0.5), wall shear stress and "
+         f"N1 at t = {T_GIESEKUS} against 256 cells",
+         ["cells", "steps", "error (wall stress)", "error (N1)", "wall (measured)", "calibrated"])
+    vals_s, vals_n = [], []
+    for n in (16, 32, 64, 128):
+        r = load_acc(f"startup-giesekus-{n}")
+        es = abs(r["wall_shear_stress"] - fine["wall_shear_stress"]) / abs(fine["wall_shear_stress"])
+        en = abs(r["n1"] - fine["n1"]) / abs(fine["n1"])
+        c = calibrated_seconds(cal, "giesekus", n, r["total_cells"], r["steps"])
+        vals_s.append(r["wall_shear_stress"])
+        vals_n.append(r["n1"])
+        points.append(("Giesekus start-up (vs 256 cells)", c, max(es, en)))
+        lines.append(f"| {n} | {r['steps']} | {es:.2e} | {en:.2e} | {r['wall']:.2f} s | {c:.3f} s |")
+    for label, v in (("wall stress", vals_s + [fine["wall_shear_stress"]]),
+                     ("N1", vals_n + [fine["n1"]])):
+        rich = richardson(*v[2:], 2.0)
+        if rich:
+            lines.append(f"\nRichardson on 64/128/256 ({label}): observed order {rich[0]:.2f}, "
+                         f"GCI {rich[1]:.1e}.")
+
+    # 3. Sphere spin
+    finest = load_acc("sphere-spin-48")["omega_z"]
+    head("Sphere (a = 0.125) at the mid-plane, Newtonian, Re = 0.1: spin ω_z at t = 2 against "
+         "the unbounded −½ and against 48 cells",
+         ["cells", "a / h", "steps", "vs −½", "vs 48 cells", "wall (measured)", "calibrated"])
+    for n in (16, 24, 32, 48):
+        r = load_acc(f"sphere-spin-{n}")
+        err = abs(r["omega_z"] / -0.5 - 1.0)
+        err_fine = abs(r["omega_z"] / finest - 1.0)
+        c = calibrated_seconds(cal, "newtonian", n, r["total_cells"], r["steps"])
+        if n != 48:
+            points.append(("sphere spin (vs 48 cells)", c, err_fine))
+        lines.append(f"| {n} | {0.125 * n:.1f} | {r['steps']} | {err:.2e} | "
+                     f"{err_fine:.2e} | {r['wall']:.1f} s | {c:.2f} s |")
+    lines.append(f"\nThe spin converges to {finest:.4f}, not −½: the walls (gap 8 a) slow it by "
+                 f"{abs(finest / -0.5 - 1) * 100:.1f} %, so beyond 24 cells the error against ½ "
+                 "measures the confinement, not the grid.")
+
+    # 4. Tumbling period per kernel and node spacing
+    head("In-plane tumbling of the paper's spheroid (a/b = 4), Newtonian: period against "
+         f"Jeffery's {JEFFERY_PERIOD}", ["knob", "cells", "b / h", "steps", "error",
+                                          "wall (measured, loaded)", "calibrated"])
+    tdir = RESULTS / "tumbling"
+    for variant, label in (("", "trilinear, nodes h apart (default)"),
+                           ("-s0.5", "trilinear, nodes h/2 apart"),
+                           ("-roma3", "roma3"), ("-peskin4", "peskin4")):
+        recs = []
+        for p in sorted(tdir.glob("tumbling*.json")):
+            d = json.loads(p.read_text())
+            stem = p.stem
+            kernel = "-" + d.get("kernel", "trilinear") if d.get("kernel", "trilinear") != "trilinear" else ""
+            spacing = "-s0.5" if d.get("spacing", 1.0) == 0.5 else ""
+            if (kernel + spacing) == variant and stem.startswith("tumbling"):
+                recs.append(d)
+        for d in sorted(recs, key=lambda d: d["cells"]):
+            n = d["cells"]
+            c = calibrated_seconds(cal, "newtonian", n, n**3, d["steps"])
+            err = abs(d["vs_jeffery"])
+            points.append((f"tumbling period, {label}", c, err))
+            lines.append(f"| {label} | {n} | {d['b_in_cells']:.2f} | {d['steps']} | "
+                         f"{d['vs_jeffery'] * 100:+.1f} % | {d['wall']:.0f} s | {c:.0f} s |")
+    lines.append("\nNot monotone in h (the node lattice, docs/verification.md): no Richardson "
+                 "estimate is meaningful.")
+
+    # 5. Fig. 3, first 30 time units, against the finest grid
+    for de in ("2", "3"):
+        finest = None
+        for cand in (RESULTS / "partial" / f"fig3-96-de{de}-dt0.002.csv",):
+            if cand.exists():
+                finest = cand
+        if finest is None:
+            continue
+        ref = {round(float(r["t"]), 6): float(r["pz"]) for r in rows(finest)}
+        head(f"Fig. 3, De = {de}: |p_z(t)| over 0 ≤ t ≤ 30 against 96 cells (Δt = 0.002)",
+             ["cells", "Δt", "steps to t = 30", "max error", "mean error",
+              "wall (measured, loaded)", "calibrated"])
+        for name in (f"fig3-32-de{de}", f"fig3-48-de{de}", f"fig3-48-de{de}-dt0.002",
+                     f"fig3-64-de{de}"):
+            path = RESULTS / f"{name}.csv"
+            if not path.exists():
+                # a run archived as far as it got (partial/), when it reached t = 30
+                path = RESULTS / "partial" / f"{name}.csv"
+                if not path.exists():
+                    continue
+            meta = json.loads(path.with_suffix(".json").read_text())
+            errs = []
+            for r in rows(path):
+                t = round(float(r["t"]), 6)
+                if t <= 30.0 and t in ref:
+                    errs.append(abs(abs(float(r["pz"])) - abs(ref[t])))
+            if not errs:
+                continue
+            n = meta["cells"]
+            steps30 = round(30.0 / meta["dt"])
+            c = calibrated_seconds(cal, "giesekus", n, n**3, steps30)
+            # a whole run's wall time, scaled to its first 30 time units; a partial archive
+            # holds only its last attempt's, so none is quoted for it
+            whole = meta.get("outcome") == "completed" and not meta.get("resumed")
+            wall30 = f"{meta['wall'] * steps30 / meta['steps']:.0f} s" if whole else "–"
+            points.append((f"Fig. 3 p_z(t ≤ 30), De = {de} (vs 96 cells)", c, max(errs)))
+            lines.append(f"| {n} | {meta['dt']:.2e} | {steps30} | {max(errs):.3f} | "
+                         f"{sum(errs) / len(errs):.3f} | {wall30} | {c:.0f} s |")
+    print("\n".join(lines))
+    plot(points)
+
+
+def plot(points):
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("\n(no matplotlib: plot skipped)", file=sys.stderr)
+        return
+    PLOT.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(8, 5.5))
+    labels = []
+    for p in points:
+        if p[0] not in labels:
+            labels.append(p[0])
+    markers = "osD^v<>ph*"
+    for i, label in enumerate(labels):
+        xs = [p[1] for p in points if p[0] == label]
+        ys = [max(p[2], 1e-8) for p in points if p[0] == label]
+        ax.loglog(xs, ys, marker=markers[i % len(markers)], label=label)
+    ax.set_xlabel("calibrated cost (core-seconds on the quiet 2-vCPU EPYC, one thread)")
+    ax.set_ylabel("relative error (|p_z| error for Fig. 3)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title("shearflow: error against cost, by knob (validation/accuracy.py)")
+    fig.tight_layout()
+    fig.savefig(PLOT, metadata={"Date": None})
+    if os.environ.get("PNG"):
+        fig.savefig(os.environ["PNG"], dpi=90)
+    print(f"\nwrote {PLOT.relative_to(ROOT)}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2 or sys.argv[1] not in ("run", "table"):
+        print(__doc__, file=sys.stderr)
+        sys.exit(2)
+    run() if sys.argv[1] == "run" else table()
