@@ -9,6 +9,7 @@ if [ ! -x "$VENV/bin/python" ] || ! "$VENV/bin/python" -c 'import numpy' 2>/dev/
     "$VENV/bin/pip" install --quiet "$(grep '^numpy' validation/requirements.txt)"
 fi
 "$VENV/bin/python" validation/test_analyze.py
+"$VENV/bin/python" validation/test_accuracy.py
 
 # campaign.py's command line: `--help` prints the usage (status 0); too few arguments print it
 # on stderr with status 2, never a traceback. Nothing is submitted: no server is needed.
