@@ -48,7 +48,7 @@ pub enum ApiError {
     /// 416: the Range header names no byte of the artifact.
     #[error("range not satisfiable: {0}")]
     RangeNotSatisfiable(String),
-    /// 507: the artifact store is full or refuses writes; nothing was stored.
+    /// 507: the artifact store or the database is full, or refuses writes; nothing was stored.
     #[error("insufficient storage: {detail}")]
     InsufficientStorage {
         /// `storage-full` or `storage-unwritable`.
@@ -199,6 +199,10 @@ impl From<StoreError> for ApiError {
                 detail: "this Idempotency-Key was used before with a different body".into(),
                 problems: Vec::new(),
                 kind: "idempotency-key-reused",
+            },
+            e if e.is_disk_full() => ApiError::InsufficientStorage {
+                kind: "storage-full",
+                detail: format!("nothing was stored: {e}; retry once there is space"),
             },
             other => ApiError::Internal(other.to_string()),
         }

@@ -37,11 +37,11 @@ pub(crate) const MAX_BATCH: usize = 256;
 trait Job: Send {
     /// Whether nobody waits for the answer any more.
     fn abandoned(&self) -> bool;
-    /// Runs the write inside the batch's transaction; `true` when it failed other than by a
-    /// refusal (the batch is rolled back).
-    fn run<'a>(&'a mut self, conn: &'a mut SqliteConnection) -> BoxFuture<'a, bool>;
+    /// Runs the write inside the batch's transaction; `Some` when it failed other than by a
+    /// refusal (the batch is rolled back), `Some(true)` when because the disk is full.
+    fn run<'a>(&'a mut self, conn: &'a mut SqliteConnection) -> BoxFuture<'a, Option<bool>>;
     /// Answers the requester once the batch's `COMMIT` is done (or failed).
-    fn answer(self: Box<Self>, committed: &Result<(), String>);
+    fn answer(self: Box<Self>, committed: &Result<(), Uncommitted>);
 }
 
 struct Op<T, F> {
@@ -61,25 +61,30 @@ where
         self.reply.is_closed()
     }
 
-    fn run<'a>(&'a mut self, conn: &'a mut SqliteConnection) -> BoxFuture<'a, bool> {
+    fn run<'a>(&'a mut self, conn: &'a mut SqliteConnection) -> BoxFuture<'a, Option<bool>> {
         Box::pin(async move {
-            let Some(f) = self.f.take() else {
-                return false;
-            };
+            let f = self.f.take()?;
             let result = f(conn).await;
-            let broken = matches!(&result, Err(e) if !e.is_refusal());
+            let broken = match &result {
+                Err(e) if !e.is_refusal() => Some(e.is_disk_full()),
+                _ => None,
+            };
             self.result = Some(result);
             broken
         })
     }
 
-    fn answer(self: Box<Self>, committed: &Result<(), String>) {
+    fn answer(self: Box<Self>, committed: &Result<(), Uncommitted>) {
         let Op { result, reply, .. } = *self;
         let answer = match (result, committed) {
+            // A write that failed because the disk is full says so, whatever layer noticed.
+            (Some(Err(StoreError::Sqlx(e))), _) if crate::store::is_disk_full(&e) => {
+                Err(StoreError::Full(e.to_string()))
+            }
             // A refused write rolled back its own savepoint: its answer stands either way.
             (Some(Err(e)), _) => Err(e),
             (Some(Ok(value)), Ok(())) => Ok(value),
-            (Some(Ok(_)) | None, Err(e)) => Err(StoreError::NotCommitted(e.clone())),
+            (Some(Ok(_)) | None, Err(e)) => Err(e.to_error()),
             (None, Ok(())) => Err(StoreError::NotCommitted("the write did not run".into())),
         };
         // The requester may have gone away: nothing to answer then.
@@ -207,38 +212,75 @@ async fn run(
     }
 }
 
+/// Why a batch did not commit, for the answer of each of its writes.
+#[derive(Debug, Clone)]
+pub(crate) struct Uncommitted {
+    reason: String,
+    /// The database's disk was full: the writes get [`StoreError::Full`] (507), which a
+    /// client retries once there is space, instead of [`StoreError::NotCommitted`] (500).
+    disk_full: bool,
+}
+
+impl Uncommitted {
+    fn of(e: &sqlx::Error) -> Self {
+        Self {
+            reason: e.to_string(),
+            disk_full: crate::store::is_disk_full(e),
+        }
+    }
+
+    fn to_error(&self) -> StoreError {
+        if self.disk_full {
+            StoreError::Full(self.reason.clone())
+        } else {
+            StoreError::NotCommitted(self.reason.clone())
+        }
+    }
+}
+
+impl std::fmt::Display for Uncommitted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.reason)
+    }
+}
+
 /// Runs the batch in one transaction: how many of its writes ran (the rest go to the next
 /// batch) and whether the `COMMIT` succeeded.
 async fn commit_batch(
     pool: &SqlitePool,
     batch: &mut [Box<dyn Job>],
     stats: &BatchStats,
-) -> (usize, Result<(), String>) {
+) -> (usize, Result<(), Uncommitted>) {
     let mut conn = match pool.acquire().await {
         Ok(conn) => conn,
-        Err(e) => return (batch.len(), Err(e.to_string())),
+        Err(e) => return (batch.len(), Err(Uncommitted::of(&e))),
     };
     let mut tx = match conn.begin_with("BEGIN IMMEDIATE").await {
         Ok(tx) => tx,
         // Nothing was opened: the connection goes back as it is.
-        Err(e) => return (batch.len(), Err(e.to_string())),
+        Err(e) => return (batch.len(), Err(Uncommitted::of(&e))),
     };
     let started = std::time::Instant::now();
     let mut ran = 0;
-    let mut broken = false;
+    let mut broken = None;
     for job in batch.iter_mut() {
         ran += 1;
-        if job.run(&mut tx).await {
-            broken = true;
+        if let Some(full) = job.run(&mut tx).await {
+            broken = Some(full);
             break;
         }
     }
     let ran_at = std::time::Instant::now();
-    let committed = if broken {
-        let _ = tx.rollback().await;
-        Err("another write of the same transaction failed; nothing of it was stored".into())
-    } else {
-        tx.commit().await.map_err(|e| e.to_string())
+    let committed = match broken {
+        Some(disk_full) => {
+            let _ = tx.rollback().await;
+            Err(Uncommitted {
+                reason: "another write of the same transaction failed; nothing of it was stored"
+                    .into(),
+                disk_full,
+            })
+        }
+        None => tx.commit().await.map_err(|e| Uncommitted::of(&e)),
     };
     let micros = |d: std::time::Duration| d.as_micros() as u64;
     stats

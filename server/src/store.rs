@@ -77,6 +77,10 @@ pub enum StoreError {
     /// The batch that held this write did not commit: nothing of it was stored.
     #[error("the write was not committed: {0}")]
     NotCommitted(String),
+    /// The database's disk is full (SQLite's `SQLITE_FULL`, or `ENOSPC`): nothing of the
+    /// write was stored, and it may succeed once there is space (507).
+    #[error("the database's disk is full: {0}")]
+    Full(String),
     /// The writer task is gone (the store was closed).
     #[error("the store's writer has stopped")]
     WriterStopped,
@@ -94,6 +98,31 @@ impl StoreError {
                 | StoreError::Conflict { .. }
                 | StoreError::Invalid(_)
         )
+    }
+}
+
+/// Whether a database error means that its disk is full: SQLite's `SQLITE_FULL` (primary
+/// result code 13, also in the low byte of an extended code), or an I/O error of kind
+/// `StorageFull`.
+pub(crate) fn is_disk_full(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::Database(d) => d
+            .code()
+            .and_then(|c| c.parse::<i32>().ok())
+            .is_some_and(|c| c & 0xff == 13),
+        sqlx::Error::Io(io) => io.kind() == std::io::ErrorKind::StorageFull,
+        _ => false,
+    }
+}
+
+impl StoreError {
+    /// Whether this failure is the database's disk being full.
+    pub(crate) fn is_disk_full(&self) -> bool {
+        match self {
+            StoreError::Full(_) => true,
+            StoreError::Sqlx(e) => is_disk_full(e),
+            _ => false,
+        }
     }
 }
 

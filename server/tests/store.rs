@@ -280,3 +280,48 @@ async fn concurrent_writes_share_commits_and_keep_their_own_outcomes() {
         .unwrap();
     assert_eq!(all.len(), 62);
 }
+
+/// Issue 19: a full disk is told apart from other failures. SQLite reports `SQLITE_FULL` when
+/// the database cannot grow (here: `max_page_count` pinned at its size, as a full disk would);
+/// the store answers [`StoreError::Full`] (the API's 507), stores nothing of the refused write,
+/// keeps every earlier run, and writes again once the database may grow.
+#[tokio::test]
+async fn a_full_database_refuses_writes_as_full_and_keeps_what_it_had() {
+    let (_dir, store) = store().await;
+    let before = submit(&store, 3).await;
+    let pages = store.pragma("page_count").await.unwrap();
+    store
+        .pragma(&format!("max_page_count = {pages}"))
+        .await
+        .unwrap();
+    let big = "x".repeat(64 * 1024);
+    let mut refused = None;
+    for i in 0..64 {
+        let hash = format!("full{i}");
+        let new = NewRun {
+            owner: "u",
+            name: None,
+            case_json: &big,
+            case_hash: &hash,
+            request_hash: &hash,
+            idempotency_key: None,
+            memory_bytes: None,
+        };
+        if let Err(e) = store.submit(&new).await {
+            refused = Some(e);
+            break;
+        }
+    }
+    let e = refused.expect("the pinned database filled up");
+    assert!(matches!(e, StoreError::Full(_)), "{e:?}");
+    for id in &before {
+        assert_eq!(
+            store.run(*id).await.unwrap().unwrap().state,
+            RunState::Queued
+        );
+    }
+    // The failed batch replaced its connection, which has no page limit: like a disk with
+    // space again, the next write is stored.
+    let after = submit(&store, 1).await;
+    assert!(after[0] > *before.last().unwrap());
+}

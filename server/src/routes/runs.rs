@@ -151,6 +151,7 @@ pub(crate) fn path_error(e: PathRejection) -> ApiError {
         (status = 413, description = "Body too large", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 415, description = "Not application/json", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 422, description = "Every problem of the case", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 507, description = "The database's disk is full: nothing was stored; retry (with the same Idempotency-Key) once there is space", body = ProblemDetails, content_type = "application/problem+json"),
     ),
     security(("bearer" = []), ()),
 )]
