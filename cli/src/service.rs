@@ -74,6 +74,40 @@ pub(crate) struct WorkerArgs {
     /// worker gets less (a Slurm allocation, a container).
     #[arg(long, value_name = "GIB")]
     memory_gib: Option<f64>,
+    /// Exit (status 0) after N runs: every leased run counts, however it ended, but one
+    /// refused for its memory.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    max_runs: Option<u64>,
+    /// Exit (status 0) after SECONDS without a run, counted from the start or from the end of
+    /// the last run (0: as soon as the queue is found empty).
+    #[arg(long, value_name = "SECONDS")]
+    idle_exit: Option<f64>,
+    /// Exit (status 0) at this time: an RFC 3339 time (2026-12-18T11:00:00Z) or SECONDS from
+    /// now. A run still going then is stopped at its next step, checkpointed and released,
+    /// so another worker resumes it bit for bit; leave it the time to upload a checkpoint
+    /// before a hard limit (SIGTERM and SIGUSR1 do the same at once).
+    #[arg(long, value_name = "RFC3339|SECONDS")]
+    deadline: Option<String>,
+}
+
+/// Reads `--deadline`: an RFC 3339 time or a number of seconds from `now`, in the future.
+fn parse_deadline(arg: &str, now: std::time::SystemTime) -> Result<std::time::SystemTime> {
+    let at = match arg.parse::<f64>() {
+        Ok(secs) => {
+            anyhow::ensure!(
+                secs.is_finite() && secs > 0.0 && secs < 1e10,
+                "--deadline must be a positive number of seconds or an RFC 3339 time, not {arg}"
+            );
+            now + Duration::from_secs_f64(secs)
+        }
+        Err(_) => chrono::DateTime::parse_from_rfc3339(arg)
+            .map(std::time::SystemTime::from)
+            .with_context(|| {
+                format!("--deadline must be an RFC 3339 time or a number of seconds, not {arg:?}")
+            })?,
+    };
+    anyhow::ensure!(at > now, "--deadline {arg} is already past");
+    Ok(at)
 }
 
 /// Applies `worker --nice`. Called first thing in `main`, before any thread exists: on Linux
@@ -354,8 +388,27 @@ pub(crate) fn worker(args: &WorkerArgs) -> Result<ExitCode> {
             );
             config.memory_limit = Some((gib * (1u64 << 30) as f64) as u64);
         }
+        config.max_runs = args.max_runs;
+        if let Some(secs) = args.idle_exit {
+            anyhow::ensure!(
+                (0.0..1e10).contains(&secs),
+                "--idle-exit must be a number of seconds, not {secs}"
+            );
+            config.idle_exit = Some(Duration::from_secs_f64(secs));
+        }
+        if let Some(arg) = &args.deadline {
+            let now = std::time::SystemTime::now();
+            let at = parse_deadline(arg, now)?;
+            let left = at.duration_since(now).unwrap_or_default();
+            config.deadline = Some(std::time::Instant::now() + left);
+        }
         let (stop_tx, stop_rx) = watch::channel(false);
         let on_stdin = args.stop_on_stdin_eof;
+        // SIGUSR1 is what a Slurm job gets from `--signal=B:USR1@SECONDS` before its time
+        // limit: like SIGTERM, checkpoint and release the run, and exit 0.
+        let mut usr1 =
+            tokio::signal::unix::signal(tokio::signal::unix::SignalKind::user_defined1())
+                .context("installing the SIGUSR1 handler")?;
         tokio::spawn(async move {
             let stdin_closed = async {
                 if on_stdin {
@@ -368,13 +421,15 @@ pub(crate) fn worker(args: &WorkerArgs) -> Result<ExitCode> {
             };
             tokio::select! {
                 _ = terminated() => {}
+                _ = usr1.recv() => {}
                 _ = stdin_closed => {}
             }
             let _ = stop_tx.send(true);
         });
-        shearflow_worker::run_until_stopped(config, stop_rx)
+        let stopped = shearflow_worker::run_until_stopped(config, stop_rx)
             .await
             .context("the worker failed")?;
+        tracing::info!(?stopped, "worker exits");
         Ok(ExitCode::SUCCESS)
     })
 }
@@ -454,5 +509,43 @@ pub(crate) fn token(args: &TokenArgs) -> Result<ExitCode> {
                 ExitCode::SUCCESS
             })
         }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::{Duration, SystemTime};
+
+    use super::parse_deadline;
+
+    #[test]
+    fn a_deadline_is_seconds_from_now_or_an_rfc3339_time_in_the_future() {
+        let now = SystemTime::UNIX_EPOCH + Duration::from_secs(1_800_000_000);
+        assert_eq!(
+            parse_deadline("90", now).unwrap(),
+            now + Duration::from_secs(90)
+        );
+        assert_eq!(
+            parse_deadline("0.5", now).unwrap(),
+            now + Duration::from_millis(500)
+        );
+        // 1_800_000_000 s after the epoch is 2027-01-15T08:00:00Z.
+        assert_eq!(
+            parse_deadline("2027-01-15T09:00:30+01:00", now).unwrap(),
+            now + Duration::from_secs(30)
+        );
+        for bad in [
+            "0",
+            "-5",
+            "NaN",
+            "inf",
+            "1e30",
+            "tomorrow",
+            "2027-01-15 08:00",
+        ] {
+            assert!(parse_deadline(bad, now).is_err(), "{bad} accepted");
+        }
+        let past = parse_deadline("2027-01-15T07:59:59Z", now).unwrap_err();
+        assert!(past.to_string().contains("already past"), "{past}");
     }
 }

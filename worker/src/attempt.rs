@@ -1,0 +1,791 @@
+//! One attempt at a leased run, as a state machine: **prepare** (plan the typed case, check
+//! this worker's memory, make the attempt's folder) → **restore** (choose the checkpoint to
+//! resume from, report it) → **run** (the solver on a blocking thread, heartbeats, progress,
+//! checkpoint uploads) → **finish**. Each stage either hands the next one what it made or ends
+//! the attempt with an [`Ending`]; [`Attempt::finish`] is the one place that writes the end of
+//! an attempt (refuse, fail, release, outputs and complete; nothing once the lease is gone)
+//! and removes its folder.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use shearflow_protocol::{
+    AttemptStarted, CheckpointRef, CompleteRequest, FailReason, FailRequest, FieldProblem,
+    Heartbeat, LeaseGrant, LeaseRefusal, ProgressBatch, ProgressSample, SkippedCheckpoint,
+    WorkerCapacity, WorkerOutcome,
+};
+use shearflow_runner::{CheckpointInfo, CheckpointPolicy, Outcome, RunOptions, RunPlan};
+use tokio::sync::{mpsc, watch};
+
+use crate::{Api, Executed, WorkerConfig, WorkerError};
+
+/// The outputs uploaded before a run completes, in this order; the optional ones only when
+/// the run wrote them.
+const OUTPUTS: [(&str, bool); 4] = [
+    ("series.csv", true),
+    ("particles.csv", false),
+    ("profiles.csv", false),
+    ("provenance.json", true),
+];
+
+/// Where an attempt stands.
+enum Stage {
+    /// Just leased.
+    Prepare,
+    /// Planned and fitting; the attempt's folder exists.
+    Restore(Box<RunPlan>),
+    /// Ready to run, from this checkpoint (or from the start).
+    Run {
+        plan: Box<RunPlan>,
+        resume_from: Option<PathBuf>,
+    },
+    /// Over: what remains is to write its end.
+    Finish(Ending),
+}
+
+/// How an attempt ends: the one write that ends it.
+#[derive(Debug)]
+enum Ending {
+    /// The run does not fit this worker: give it back, not to be leased here again.
+    Refuse(LeaseRefusal),
+    /// The run fails for good.
+    Fail(FailRequest),
+    /// Stopped before its end (shutdown, deadline) with its checkpoint uploaded: back to the
+    /// queue, where another worker resumes it.
+    Release,
+    /// The solver's run ended (completed, diverged, cancelled): upload the outputs, complete.
+    Complete(CompleteRequest),
+    /// The lease is gone: write nothing more.
+    Lost,
+    /// A local failure, or the server unreachable past the lease: write nothing more; the
+    /// lease runs out on the server.
+    Abandon(WorkerError),
+}
+
+/// The lease as the worker tracks it.
+struct Lease {
+    run_id: i64,
+    token: String,
+    ttl: Duration,
+    /// Last successful renewal (local clock).
+    renewed: Instant,
+}
+
+impl Lease {
+    /// Whether the lease may still be live: renewed within 90 % of the TTL.
+    fn may_be_live(&self) -> bool {
+        self.renewed.elapsed() < self.ttl.mul_f64(0.9)
+    }
+}
+
+/// One leased run on this worker.
+struct Attempt<'a> {
+    api: &'a Api,
+    config: &'a WorkerConfig,
+    grant: LeaseGrant,
+    lease: Lease,
+    /// The attempt's folder: the run's outputs, staged uploads, downloaded checkpoints.
+    out: PathBuf,
+}
+
+/// Runs one leased run to its end, as far as this worker is concerned. With
+/// [`WorkerConfig::deadline`] set, a run still going at the deadline is stopped at its next
+/// step, checkpointed and released, as on `shutdown`.
+pub async fn execute(
+    api: &Api,
+    config: &WorkerConfig,
+    grant: LeaseGrant,
+    mut shutdown: watch::Receiver<bool>,
+) -> Result<Executed, WorkerError> {
+    let mut attempt = Attempt::new(api, config, grant);
+    let mut stage = Stage::Prepare;
+    loop {
+        stage = match stage {
+            Stage::Prepare => attempt.prepare(),
+            Stage::Restore(plan) => attempt.restore(plan).await,
+            Stage::Run { plan, resume_from } => attempt.run(plan, resume_from, &mut shutdown).await,
+            Stage::Finish(ending) => return attempt.finish(ending).await,
+        };
+    }
+}
+
+impl<'a> Attempt<'a> {
+    fn new(api: &'a Api, config: &'a WorkerConfig, grant: LeaseGrant) -> Self {
+        let run_id = grant.run_id;
+        tracing::info!(run_id, attempt = grant.attempt, "leased");
+        Self {
+            api,
+            config,
+            lease: Lease {
+                run_id,
+                token: grant.lease_token.clone(),
+                ttl: Duration::from_millis(grant.lease_ttl_ms),
+                renewed: Instant::now(),
+            },
+            out: config
+                .work_dir
+                .join(format!("run-{run_id}-{}", grant.attempt)),
+            grant,
+        }
+    }
+
+    /// Plans before anything is allocated: the limits of any machine (the server checked them
+    /// at submit; a failure here is a version skew and fails the run), then this worker's
+    /// memory (a run that does not fit is refused, not failed: another worker may hold it).
+    /// Then makes the attempt's folder.
+    fn prepare(&mut self) -> Stage {
+        let run_id = self.lease.run_id;
+        let plan = match shearflow_runner::plan_portable(&self.grant.case) {
+            Ok(plan) => plan,
+            Err(problems) => {
+                return Stage::Finish(Ending::Fail(FailRequest {
+                    reason: FailReason::Invalid,
+                    message: "the case cannot be planned on this worker".into(),
+                    problems: problems.into_iter().map(FieldProblem::from).collect(),
+                }));
+            }
+        };
+        let resources = self.config.resources();
+        if let Err(problem) = plan.check_memory(&resources) {
+            let req = LeaseRefusal {
+                message: problem.message,
+                capacity: Some(WorkerCapacity {
+                    memory_bytes: resources.memory_bytes,
+                    ..self.config.capacity()
+                }),
+            };
+            tracing::warn!(run_id, reason = %req.message, "refusing a run this worker cannot hold");
+            return Stage::Finish(Ending::Refuse(req));
+        }
+        for w in &plan.warnings {
+            tracing::warn!(run_id, pointer = %w.pointer, "{}", w.message);
+        }
+        let _ = std::fs::remove_dir_all(&self.out);
+        let staging = self.out.join("upload");
+        if let Err(source) = std::fs::create_dir_all(&staging) {
+            return Stage::Finish(Ending::Abandon(WorkerError::Io {
+                context: format!("creating {}", staging.display()),
+                source,
+            }));
+        }
+        Stage::Restore(Box::new(plan))
+    }
+
+    /// Chooses where to resume from (the newest checkpoint that downloads intact and
+    /// verifies) and reports it, with every one passed over, before the solver starts.
+    async fn restore(&mut self, plan: Box<RunPlan>) -> Stage {
+        let chosen = choose_checkpoint(
+            self.api,
+            &mut self.lease,
+            &plan,
+            &self.grant.checkpoints,
+            &self.out,
+        )
+        .await;
+        let (resume_from, started) = match chosen {
+            Ok(x) => x,
+            Err(e) => return Stage::Finish(Ending::Abandon(e)),
+        };
+        let (run_id, token) = (self.lease.run_id, self.lease.token.clone());
+        let api = self.api;
+        let reported = retrying(&mut self.lease, || {
+            let (token, started) = (token.clone(), started.clone());
+            async move { api.started(run_id, &token, &started).await.map(|_| ()) }
+        })
+        .await;
+        match reported {
+            Ok(()) => Stage::Run { plan, resume_from },
+            Err(e) => Stage::Finish(Ending::Abandon(e)),
+        }
+    }
+
+    /// Runs the solver on a blocking thread until it returns and every checkpoint it wrote
+    /// is uploaded, heartbeating and posting progress meanwhile; stops it at its next step on
+    /// a cancel, on `shutdown`, at the deadline, or when the lease is lost. Flushes the
+    /// progress, then says how the attempt ends.
+    async fn run(
+        &mut self,
+        plan: Box<RunPlan>,
+        resume_from: Option<PathBuf>,
+        shutdown: &mut watch::Receiver<bool>,
+    ) -> Stage {
+        let (api, config) = (self.api, self.config);
+        let run_id = self.lease.run_id;
+        let out = self.out.clone();
+        let staging = out.join("upload");
+        let stop = Arc::new(AtomicBool::new(false));
+        let step = Arc::new(AtomicU64::new(0));
+        let t_bits = Arc::new(AtomicU64::new(0));
+        let (samples_tx, mut samples_rx) = mpsc::unbounded_channel::<ProgressSample>();
+        let (ckpt_tx, ckpt_rx) = mpsc::unbounded_channel::<Upload>();
+        let fields_tx = ckpt_tx.clone();
+        let lost_flag = Arc::new(AtomicBool::new(false));
+        let uploader = tokio::spawn(upload_checkpoints(
+            api.clone(),
+            run_id,
+            self.lease.token.clone(),
+            ckpt_rx,
+            lost_flag.clone(),
+            stop.clone(),
+        ));
+        let solver = {
+            let (stop, step, t_bits, out) =
+                (stop.clone(), step.clone(), t_bits.clone(), out.clone());
+            let fields_staging = staging.clone();
+            let mut staged_files = 0u64;
+            tokio::task::spawn_blocking(move || {
+                let options = RunOptions {
+                    stop,
+                    on_sample: Box::new(move |s, ps| {
+                        let _ = samples_tx.send(sample(s, ps));
+                    }),
+                    on_step: Box::new(move |n, t| {
+                        step.store(n, Ordering::Relaxed);
+                        t_bits.store(t.to_bits(), Ordering::Relaxed);
+                    }),
+                    checkpoint: Some(CheckpointPolicy::from_plan(&plan)),
+                    resume_from,
+                    on_checkpoint: Box::new(move |info: &CheckpointInfo| {
+                        // The runner deletes old checkpoints as new ones come; a hard link (or
+                        // a copy) keeps this one for its upload.
+                        let name = info
+                            .path
+                            .file_name()
+                            .map(|n| n.to_string_lossy().into_owned())
+                            .unwrap_or_else(|| format!("ckpt-{:012}.sfck", info.step));
+                        let staged = staging.join(&name);
+                        let _ = std::fs::remove_file(&staged);
+                        let kept = std::fs::hard_link(&info.path, &staged)
+                            .or_else(|_| std::fs::copy(&info.path, &staged).map(|_| ()));
+                        match kept {
+                            Ok(()) => {
+                                let _ = ckpt_tx.send(Upload::Checkpoint(info.clone(), staged));
+                            }
+                            Err(e) => tracing::warn!(
+                                run_id, step = info.step, error.message = %e,
+                                "cannot keep a checkpoint for upload"
+                            ),
+                        }
+                    }),
+                    on_fields: Box::new(move |files: &[PathBuf]| {
+                        // Uploaded as written (the .pvd last, rewritten with each snapshot),
+                        // so an attempt that is released or killed keeps the snapshots it
+                        // wrote. Each file is staged under a name of its own: the .pvd of the
+                        // next snapshot must not replace this one's before it is uploaded.
+                        for path in files {
+                            let Some(name) =
+                                path.file_name().map(|n| n.to_string_lossy().into_owned())
+                            else {
+                                continue;
+                            };
+                            staged_files += 1;
+                            let staged =
+                                fields_staging.join(format!("field-{staged_files}-{name}"));
+                            let kept = std::fs::hard_link(path, &staged)
+                                .or_else(|_| std::fs::copy(path, &staged).map(|_| ()));
+                            match kept {
+                                Ok(()) => {
+                                    let _ = fields_tx.send(Upload::Artifact(name, staged));
+                                }
+                                Err(e) => tracing::warn!(
+                                    run_id, file = %name, error.message = %e,
+                                    "cannot keep a field snapshot for upload"
+                                ),
+                            }
+                        }
+                    }),
+                };
+                shearflow_runner::run(&plan, &out, options)
+            })
+        };
+        tokio::pin!(solver);
+        tokio::pin!(uploader);
+        // The deadline, as a timer that never fires when there is none.
+        let deadline = async {
+            match config.deadline {
+                Some(at) => tokio::time::sleep_until(tokio::time::Instant::from_std(at)).await,
+                None => std::future::pending().await,
+            }
+        };
+        tokio::pin!(deadline);
+
+        let lease = &mut self.lease;
+        let mut heartbeat = tokio::time::interval(Duration::from_millis(
+            self.grant.heartbeat_interval_ms.max(10),
+        ));
+        heartbeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        heartbeat.tick().await;
+        let mut flush = tokio::time::interval(config.progress_interval);
+        flush.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut pending: Vec<ProgressSample> = Vec::new();
+        let mut cancelled = false;
+        let mut stopping = *shutdown.borrow();
+        let mut lost = false;
+        if stopping {
+            stop.store(true, Ordering::Relaxed);
+        }
+        let mut result = None;
+        let mut uploads_done = false;
+        // Until the solver has returned and every checkpoint it wrote is uploaded.
+        while result.is_none() || !uploads_done {
+            tokio::select! {
+                r = &mut solver, if result.is_none() => result = Some(r),
+                _ = &mut uploader, if !uploads_done => uploads_done = true,
+                _ = heartbeat.tick() => {
+                    let beat = Heartbeat {
+                        step: Some(step.load(Ordering::Relaxed)),
+                        t: Some(f64::from_bits(t_bits.load(Ordering::Relaxed))),
+                    };
+                    match api.heartbeat(run_id, &lease.token, &beat).await {
+                        Ok(reply) => {
+                            lease.renewed = Instant::now();
+                            lease.ttl = Duration::from_millis(reply.lease_ttl_ms);
+                            if reply.cancel_requested && !cancelled {
+                                tracing::info!(run_id, "cancel requested: stopping");
+                                cancelled = true;
+                                stop.store(true, Ordering::Relaxed);
+                            }
+                        }
+                        Err(WorkerError::StaleLease) => {
+                            lost = true;
+                            stop.store(true, Ordering::Relaxed);
+                        }
+                        Err(e) => {
+                            tracing::warn!(run_id, error.message = %e, "heartbeat failed");
+                            if !lease.may_be_live() {
+                                lost = true;
+                                stop.store(true, Ordering::Relaxed);
+                            }
+                        }
+                    }
+                }
+                _ = flush.tick(), if !lost => {
+                    while let Ok(s) = samples_rx.try_recv() {
+                        pending.push(s);
+                    }
+                    match post_progress(api, run_id, &lease.token, &mut pending).await {
+                        Ok(()) => {}
+                        Err(WorkerError::StaleLease) => {
+                            lost = true;
+                            stop.store(true, Ordering::Relaxed);
+                        }
+                        Err(e) => tracing::warn!(run_id, error.message = %e, "progress post failed; kept for the next"),
+                    }
+                }
+                changed = shutdown.changed(), if !stopping => {
+                    if changed.is_err() || *shutdown.borrow() {
+                        tracing::info!(run_id, "shutting down: checkpointing and releasing the run");
+                        stopping = true;
+                        stop.store(true, Ordering::Relaxed);
+                    }
+                }
+                () = &mut deadline, if !stopping => {
+                    tracing::info!(run_id, "deadline: checkpointing and releasing the run");
+                    stopping = true;
+                    stop.store(true, Ordering::Relaxed);
+                }
+            }
+            if lost_flag.load(Ordering::Relaxed) {
+                lost = true;
+            }
+        }
+        if lost {
+            return Stage::Finish(Ending::Lost);
+        }
+        while let Ok(s) = samples_rx.try_recv() {
+            pending.push(s);
+        }
+        let token = lease.token.clone();
+        let flushed = retrying(lease, || {
+            let (token, mut batch) = (token.clone(), pending.clone());
+            async move { post_progress(api, run_id, &token, &mut batch).await }
+        })
+        .await;
+        if let Err(e) = flushed {
+            return Stage::Finish(Ending::Abandon(e));
+        }
+        let report = match result.expect("the loop ends once the solver has returned") {
+            Ok(Ok(report)) => report,
+            Ok(Err(e)) => {
+                return Stage::Finish(Ending::Fail(FailRequest {
+                    reason: FailReason::WorkerError,
+                    message: e.to_string(),
+                    problems: Vec::new(),
+                }));
+            }
+            Err(join) => {
+                return Stage::Finish(Ending::Abandon(WorkerError::Join(join.to_string())));
+            }
+        };
+        let outcome = match report.outcome {
+            Outcome::Completed => WorkerOutcome::Completed,
+            Outcome::Interrupted if cancelled => WorkerOutcome::Interrupted,
+            Outcome::Interrupted => return Stage::Finish(Ending::Release),
+            Outcome::Diverged {
+                time,
+                step,
+                field,
+                cell,
+                value,
+            } => WorkerOutcome::Diverged {
+                time,
+                step,
+                field,
+                cell: cell.map(|c| c as u64),
+                value,
+            },
+        };
+        Stage::Finish(Ending::Complete(CompleteRequest {
+            outcome,
+            steps: report.steps,
+            wall_seconds: report.wall_seconds,
+        }))
+    }
+
+    /// Writes the end of the attempt and removes its folder. The only stage that ends an
+    /// attempt; an output the server refuses to store (a full or read-only data directory,
+    /// 507) turns a completion into a failure with the server's reason (the run's checkpoints
+    /// stay, so `POST /v1/runs/{id}/resume` can continue it once the store takes writes).
+    async fn finish(mut self, mut ending: Ending) -> Result<Executed, WorkerError> {
+        let run_id = self.lease.run_id;
+        let token = self.lease.token.clone();
+        let api = self.api;
+        let ended = loop {
+            let written = match ending {
+                Ending::Lost => Err(WorkerError::StaleLease),
+                Ending::Abandon(e) => Err(e),
+                Ending::Refuse(req) => {
+                    let reason = req.message.clone();
+                    retrying(&mut self.lease, || {
+                        let (token, req) = (token.clone(), req.clone());
+                        async move { api.refuse(run_id, &token, &req).await.map(|_| ()) }
+                    })
+                    .await
+                    .map(|()| Executed::Refused { run_id, reason })
+                }
+                Ending::Fail(req) => retrying(&mut self.lease, || {
+                    let (token, req) = (token.clone(), req.clone());
+                    async move { api.fail(run_id, &token, &req).await.map(|_| ()) }
+                })
+                .await
+                .map(|()| Executed::Finished { run_id }),
+                Ending::Release => retrying(&mut self.lease, || {
+                    let token = token.clone();
+                    async move { api.release(run_id, &token).await.map(|_| ()) }
+                })
+                .await
+                .map(|()| Executed::Released { run_id }),
+                Ending::Complete(req) => {
+                    if let Err(next) = self.upload_outputs().await {
+                        ending = next;
+                        continue;
+                    }
+                    retrying(&mut self.lease, || {
+                        let (token, req) = (token.clone(), req.clone());
+                        async move { api.complete(run_id, &token, &req).await.map(|_| ()) }
+                    })
+                    .await
+                    .map(|()| Executed::Finished { run_id })
+                }
+            };
+            break written;
+        };
+        let _ = std::fs::remove_dir_all(&self.out);
+        match ended {
+            Err(WorkerError::StaleLease) => {
+                tracing::warn!(run_id, "lease lost: attempt discarded");
+                Ok(Executed::LeaseLost { run_id })
+            }
+            other => other,
+        }
+    }
+
+    /// Uploads the run's outputs; the ending instead of completion when one cannot be stored.
+    async fn upload_outputs(&mut self) -> Result<(), Ending> {
+        let (api, run_id, token) = (self.api, self.lease.run_id, self.lease.token.clone());
+        for (name, required) in OUTPUTS {
+            let path = self.out.join(name);
+            if !required && !path.exists() {
+                continue;
+            }
+            let r = retrying(&mut self.lease, || {
+                let (token, path) = (token.clone(), path.clone());
+                async move { api.upload(run_id, &token, name, &path).await.map(|_| ()) }
+            })
+            .await;
+            match r {
+                Ok(()) => {}
+                Err(WorkerError::Refused { status, detail }) => {
+                    let req = FailRequest {
+                        reason: FailReason::WorkerError,
+                        message: format!("storing {name}: the server answered {status}: {detail}"),
+                        problems: Vec::new(),
+                    };
+                    tracing::error!(run_id, message = %req.message, "output refused: failing the run");
+                    return Err(Ending::Fail(req));
+                }
+                Err(e) => return Err(Ending::Abandon(e)),
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The progress event of a sample: the numbers of its `series.csv` row, plus the single
+/// particle's `p_z` and `|y_p|` when the case has exactly one.
+fn sample(
+    s: &shearflow_solver::Sample,
+    ps: &[shearflow_solver::particles::ParticleSample],
+) -> ProgressSample {
+    let mean = |f: &dyn Fn(&shearflow_solver::particles::ParticleSample) -> f64| {
+        (!ps.is_empty()).then(|| ps.iter().map(f).sum::<f64>() / ps.len() as f64)
+    };
+    ProgressSample {
+        t: s.t,
+        step: s.step,
+        wall_shear_stress: s.wall_shear_stress,
+        n1: s.n1,
+        max_divergence: s.max_divergence,
+        min_eig_b: s.min_eig_b,
+        mean_abs_yp: mean(&|p| p.position[1].abs()),
+        mean_abs_px: mean(&|p| p.axis[0].abs()),
+        mean_abs_py: mean(&|p| p.axis[1].abs()),
+        mean_abs_pz: mean(&|p| p.axis[2].abs()),
+        pz: (ps.len() == 1).then(|| ps[0].axis[2]),
+    }
+}
+
+/// Downloads the grant's checkpoints (newest first) until one has the listed hash and
+/// verifies against `plan`; returns its path and the report for `POST .../started`.
+async fn choose_checkpoint(
+    api: &Api,
+    lease: &mut Lease,
+    plan: &RunPlan,
+    checkpoints: &[CheckpointRef],
+    out: &std::path::Path,
+) -> Result<(Option<PathBuf>, AttemptStarted), WorkerError> {
+    let mut started = AttemptStarted::default();
+    if checkpoints.is_empty() {
+        return Ok((None, started));
+    }
+    let dir = out.join("resume");
+    std::fs::create_dir_all(&dir).map_err(|source| WorkerError::Io {
+        context: format!("creating {}", dir.display()),
+        source,
+    })?;
+    let run_id = lease.run_id;
+    let token = lease.token.clone();
+    for c in checkpoints {
+        let dest = dir.join(format!("ckpt-{:012}.sfck", c.step));
+        let mut backoff = Duration::from_millis(100);
+        let downloaded = loop {
+            match api
+                .download_checkpoint(run_id, &token, &c.name, &dest)
+                .await
+            {
+                Ok(hash) => {
+                    lease.renewed = Instant::now();
+                    break Ok(hash);
+                }
+                Err(WorkerError::Transport(e)) if lease.may_be_live() => {
+                    tracing::warn!(run_id, error.message = %e, retry_in = ?backoff, "retrying a download");
+                    tokio::time::sleep(backoff).await;
+                    backoff = (backoff * 2).min(Duration::from_secs(2));
+                }
+                Err(e) => break Err(e),
+            }
+        };
+        let reason = match downloaded {
+            Ok(hash) => {
+                if hash != c.blake3 {
+                    Some(format!(
+                        "the downloaded bytes hash to {hash}, not the recorded {}",
+                        c.blake3
+                    ))
+                } else {
+                    let (path, plan) = (dest.clone(), plan.clone());
+                    match tokio::task::spawn_blocking(move || {
+                        shearflow_runner::verify_checkpoint(&path, &plan)
+                    })
+                    .await
+                    {
+                        Ok(Ok(_header)) => None,
+                        Ok(Err(e)) => Some(e.to_string()),
+                        Err(e) => Some(format!("verifying failed: {e}")),
+                    }
+                }
+            }
+            Err(WorkerError::StaleLease) => return Err(WorkerError::StaleLease),
+            Err(WorkerError::Refused { status, detail }) => {
+                Some(format!("the server answered {status}: {detail}"))
+            }
+            Err(e) => Some(e.to_string()),
+        };
+        match reason {
+            None => {
+                tracing::info!(run_id, checkpoint = %c.name, step = c.step, "resuming");
+                started.resumed_from = Some(c.name.clone());
+                return Ok((Some(dest), started));
+            }
+            Some(reason) => {
+                tracing::warn!(run_id, checkpoint = %c.name, %reason, "checkpoint skipped");
+                let _ = std::fs::remove_file(&dest);
+                started.skipped.push(SkippedCheckpoint {
+                    name: c.name.clone(),
+                    reason,
+                });
+            }
+        }
+    }
+    Ok((None, started))
+}
+
+/// A file the solver wrote, staged for upload while the run goes on.
+enum Upload {
+    /// A durable checkpoint.
+    Checkpoint(CheckpointInfo, PathBuf),
+    /// A field snapshot file (`[output] fields_every`), uploaded as an artifact of its name.
+    Artifact(String, PathBuf),
+}
+
+/// Uploads checkpoints and field snapshots in the order they were written, each once; stops
+/// (and flags the lease lost) on a stale lease. A refused upload is logged and the next one
+/// is tried.
+async fn upload_checkpoints(
+    api: Api,
+    run_id: i64,
+    token: String,
+    mut rx: mpsc::UnboundedReceiver<Upload>,
+    lost: Arc<AtomicBool>,
+    stop: Arc<AtomicBool>,
+) {
+    while let Some(item) = rx.recv().await {
+        let (info, staged) = match item {
+            Upload::Checkpoint(info, staged) => (info, staged),
+            Upload::Artifact(name, staged) => {
+                if !lost.load(Ordering::Relaxed) {
+                    upload_artifact(&api, run_id, &token, &name, &staged, &lost, &stop).await;
+                }
+                let _ = std::fs::remove_file(&staged);
+                continue;
+            }
+        };
+        if lost.load(Ordering::Relaxed) {
+            let _ = std::fs::remove_file(&staged);
+            continue;
+        }
+        let name = staged
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let mut backoff = Duration::from_millis(100);
+        let mut tries = 0;
+        loop {
+            tries += 1;
+            match api
+                .upload_checkpoint(run_id, &token, &name, info.step, info.t, &staged)
+                .await
+            {
+                Ok(_) => {
+                    tracing::debug!(run_id, step = info.step, "checkpoint uploaded");
+                    break;
+                }
+                Err(WorkerError::StaleLease) => {
+                    lost.store(true, Ordering::Relaxed);
+                    stop.store(true, Ordering::Relaxed);
+                    break;
+                }
+                Err(WorkerError::Transport(e)) if tries < 5 => {
+                    tracing::warn!(run_id, error.message = %e, "checkpoint upload failed; retrying");
+                    tokio::time::sleep(backoff).await;
+                    backoff *= 2;
+                }
+                Err(e) => {
+                    tracing::warn!(run_id, step = info.step, error.message = %e, "checkpoint not stored");
+                    break;
+                }
+            }
+        }
+        let _ = std::fs::remove_file(&staged);
+    }
+}
+
+/// Uploads one output file as the artifact `name`, retrying transport errors; flags the lease
+/// lost on a stale lease; logs a refusal (the run goes on without that file).
+async fn upload_artifact(
+    api: &Api,
+    run_id: i64,
+    token: &str,
+    name: &str,
+    staged: &Path,
+    lost: &AtomicBool,
+    stop: &AtomicBool,
+) {
+    let mut backoff = Duration::from_millis(100);
+    for tries in 1.. {
+        match api.upload(run_id, token, name, staged).await {
+            Ok(_) => {
+                tracing::debug!(run_id, file = %name, "field snapshot uploaded");
+                return;
+            }
+            Err(WorkerError::StaleLease) => {
+                lost.store(true, Ordering::Relaxed);
+                stop.store(true, Ordering::Relaxed);
+                return;
+            }
+            Err(WorkerError::Transport(e)) if tries < 5 => {
+                tracing::warn!(run_id, error.message = %e, "field snapshot upload failed; retrying");
+                tokio::time::sleep(backoff).await;
+                backoff *= 2;
+            }
+            Err(e) => {
+                tracing::warn!(run_id, file = %name, error.message = %e, "field snapshot not stored");
+                return;
+            }
+        }
+    }
+}
+
+/// Posts `pending` in batches, emptying it as the server accepts them.
+async fn post_progress(
+    api: &Api,
+    run_id: i64,
+    token: &str,
+    pending: &mut Vec<ProgressSample>,
+) -> Result<(), WorkerError> {
+    while !pending.is_empty() {
+        let n = pending.len().min(5_000);
+        let batch = ProgressBatch {
+            samples: pending[..n].to_vec(),
+        };
+        api.progress(run_id, token, &batch).await?;
+        pending.drain(..n);
+    }
+    Ok(())
+}
+
+/// Does a final write, retrying transport failures while the lease may still be live.
+async fn retrying<F, Fut>(lease: &mut Lease, mut write: F) -> Result<(), WorkerError>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<(), WorkerError>>,
+{
+    let mut backoff = Duration::from_millis(100);
+    loop {
+        match write().await {
+            Ok(()) => {
+                // Every fenced write renews the lease on the server.
+                lease.renewed = Instant::now();
+                return Ok(());
+            }
+            Err(WorkerError::Transport(e)) if lease.may_be_live() => {
+                tracing::warn!(run_id = lease.run_id, error.message = %e, retry_in = ?backoff, "retrying");
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(Duration::from_secs(2));
+            }
+            Err(e) => return Err(e),
+        }
+    }
+}
