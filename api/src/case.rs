@@ -7,13 +7,30 @@
 use serde::de::{self, Unexpected, Visitor};
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use std::fmt;
+use utoipa::ToSchema;
+use utoipa::openapi::schema::{ObjectBuilder, OneOfBuilder, SchemaType, Type};
+use utoipa::openapi::{RefOr, Schema};
 
 /// One simulation: a scene (domain, walls, fluid, particles) plus numerics and run control.
 ///
 /// `flow`, `fluid` and `run` are required sections; the others have defaults. Unknown fields
-/// are refused everywhere, so a typo never goes unnoticed.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// are refused everywhere, so a typo never goes unnoticed. All quantities are dimensionless:
+/// lengths in units of the gap H, velocities of the wall speed difference U_c, times of
+/// H/U_c, stresses of eta_0 U_c/H. Which fields a model needs, and the limits that depend on
+/// other fields (`sample_every <= t_end`, whole cells along x and z, particles inside the
+/// walls, the stability limit of `dt`), are checked by the server, which lists every problem
+/// with its JSON pointer (docs/case-format.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
+#[schema(examples(json!({
+    "name": "giesekus-couette-de1",
+    "domain": {"lx": 0.125, "ly": 1.0, "lz": 0.125},
+    "flow": {"re": 0.5},
+    "fluid": {"model": "giesekus", "de": 1.0, "alpha": 0.2, "eta_r": 0.091},
+    "initial": {"flow": "rest"},
+    "numerics": {"cells": 32, "dt": "auto"},
+    "run": {"t_end": 20.0, "sample_every": 0.1}
+})))]
 pub struct Case {
     /// Free text naming the case.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -51,17 +68,20 @@ pub struct Case {
 /// The computational box: x in `[0, lx)` periodic (flow direction), y in `[-ly/2, ly/2]`
 /// between the walls (gradient direction), z in `[0, lz)` periodic (vorticity direction).
 /// Lengths are in units of the gap H.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Domain {
-    /// Period in x. Default 1.
+    /// Period in x, in units of H: a whole number of cells `h = ly / cells`. Default 1.
     #[serde(default = "one")]
+    #[schema(default = 1.0, exclusive_minimum = 0.0)]
     pub lx: f64,
-    /// Distance between the walls. Default 1.
+    /// Distance between the walls, in units of H. Default 1.
     #[serde(default = "one")]
+    #[schema(default = 1.0, exclusive_minimum = 0.0)]
     pub ly: f64,
-    /// Period in z. Default 1.
+    /// Period in z, in units of H: a whole number of cells `h = ly / cells`. Default 1.
     #[serde(default = "one")]
+    #[schema(default = 1.0, exclusive_minimum = 0.0)]
     pub lz: f64,
 }
 
@@ -80,32 +100,38 @@ impl Default for Domain {
 }
 
 /// The imposed flow. The walls move at +1/2 (top) and -1/2 (bottom) in x: fixed by the scaling.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Flow {
-    /// Reynolds number `rho U_c H / eta_0`.
+    /// Reynolds number `rho U_c H / eta_0`, in (0, 10000].
+    #[schema(exclusive_minimum = 0.0, maximum = 10000.0)]
     pub re: f64,
 }
 
 /// The suspending fluid as written in the case; which fields are required depends on `model`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Fluid {
     /// The constitutive model.
     pub model: FluidModel,
-    /// Deborah number `lambda U_c / H`.
+    /// Deborah number `lambda U_c / H`, in [0, 1000]: required for `oldroyd-b` and
+    /// `giesekus` (0 is a Newtonian fluid), absent or 0 for `newtonian`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 0.0, maximum = 1000.0)]
     pub de: Option<f64>,
-    /// Giesekus mobility factor.
+    /// Giesekus mobility factor, in (0, 0.5] for `giesekus` (required unless `de = 0`);
+    /// absent or 0 for the other models.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 0.0, maximum = 0.5)]
     pub alpha: Option<f64>,
-    /// Solvent viscosity ratio `eta_s / eta_0`.
+    /// Solvent viscosity ratio `eta_s / eta_0`, in (0, 1]: required for `oldroyd-b` and
+    /// `giesekus` unless `de = 0`; ignored (with a note) for `newtonian`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub eta_r: Option<f64>,
 }
 
 /// The constitutive model of the fluid.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum FluidModel {
     /// A Newtonian fluid of viscosity `eta_0`.
@@ -134,7 +160,7 @@ impl fmt::Display for FluidModel {
 }
 
 /// The state at t = 0.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Initial {
     /// The initial velocity field (the conformation tensor starts at `B = I` in both cases).
@@ -143,7 +169,7 @@ pub struct Initial {
 }
 
 /// The initial velocity field.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum InitialFlow {
     /// The undisturbed Couette profile `u = y` (the default).
@@ -154,20 +180,24 @@ pub enum InitialFlow {
 }
 
 /// Grid and time step. Explicit fields override the preset named by `fidelity`.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Numerics {
     /// A preset for `cells` and `dt`; `standard` when neither it nor the fields are given.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fidelity: Option<Fidelity>,
-    /// Cells across the gap; `h = ly / cells` in all three directions.
+    /// Cells across the gap, 4 to 1024; `h = ly / cells` in all three directions.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 4, maximum = 1024)]
     pub cells: Option<u32>,
-    /// The time step: a number, or `"auto"` (the largest stable step).
+    /// The time step, in units of H/U_c: a number > 0, or `"auto"` (half the smallest
+    /// stability limit). At most 10^7 steps to `t_end`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub dt: Option<TimeStep>,
-    /// Spacing of the Lagrangian nodes on a particle surface, in units of `h`. Default 1.
+    /// Spacing of the Lagrangian nodes on a particle surface, in units of `h`, in (0.25, 2].
+    /// Default 1.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0.25, maximum = 2.0)]
     pub lagrangian_spacing: Option<f64>,
     /// The regularised delta function that couples the particles to the grid. Default
     /// `trilinear` (the paper's).
@@ -177,7 +207,7 @@ pub struct Numerics {
 
 /// The regularised delta function of the particle–grid transfer (interpolation of the velocity
 /// at the Lagrangian nodes, spreading of their forces onto the grid).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum TransferKernel {
     /// The paper's trilinear function, 2h wide: 8 grid points per node and velocity component.
@@ -213,7 +243,7 @@ impl fmt::Display for TransferKernel {
 }
 
 /// A named set of numerics: cells across the gap and time step.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum Fidelity {
     /// 32 cells across the gap, `dt = "auto"`: quick looks.
@@ -253,6 +283,9 @@ impl Fidelity {
 }
 
 /// The time step: written as the string `"auto"` or as a number.
+///
+/// Its schema is written by hand (serde reads it with its own visitor): `"auto"` or a number
+/// above 0.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum TimeStep {
     /// The largest stable step, chosen by the solver when the run is planned.
@@ -308,6 +341,31 @@ impl Visitor<'_> for TimeStepVisitor {
     }
 }
 
+impl utoipa::PartialSchema for TimeStep {
+    fn schema() -> RefOr<Schema> {
+        OneOfBuilder::new()
+            .description(Some(
+                "The time step, in units of H/U_c: \"auto\" (half the smallest stability limit, chosen when the run is planned) or a fixed step > 0",
+            ))
+            .item(
+                ObjectBuilder::new()
+                    .schema_type(SchemaType::Type(Type::String))
+                    .enum_values(Some(["auto"])),
+            )
+            .item(
+                ObjectBuilder::new()
+                    .schema_type(SchemaType::Type(Type::Number))
+                    .format(Some(utoipa::openapi::SchemaFormat::KnownFormat(
+                        utoipa::openapi::KnownFormat::Double,
+                    )))
+                    .exclusive_minimum(Some(0.0)),
+            )
+            .into()
+    }
+}
+
+impl ToSchema for TimeStep {}
+
 impl fmt::Display for TimeStep {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
@@ -318,31 +376,39 @@ impl fmt::Display for TimeStep {
 }
 
 /// Run control. Times are in units of `H / U_c`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Run {
-    /// Simulated time at which the run ends.
+    /// Simulated time at which the run ends, in (0, 10^7].
+    #[schema(exclusive_minimum = 0.0, maximum = 10_000_000.0)]
     pub t_end: f64,
-    /// Time between progress samples (series rows, SSE events). Default `min(0.1, t_end)`.
+    /// Time between progress samples (series rows, SSE events), in (0, t_end], at most
+    /// 100 000 samples. Default `min(0.1, t_end)` (or `t_end / 100000` where longer).
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0.0)]
     pub sample_every: Option<f64>,
-    /// Time between checkpoints of a service run. Default 10.
+    /// Time between checkpoints of a service run, > 0, at most 10 000 checkpoints. Default 10
+    /// (or `t_end / 10000` where longer).
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0.0)]
     pub checkpoint_every: Option<f64>,
 }
 
 /// Optional outputs: nothing is written unless asked for. Times are in units of `H / U_c`.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Output {
     /// Time between field snapshots (VTK XML files in `fields/`: the grid as ImageData, the
     /// particles as PolyData, a `.pvd` time series), the first at t = 0 and the last at
-    /// `t_end`. None by default.
+    /// `t_end`; in (0, t_end], at most 1000 snapshots. None by default.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0.0)]
     pub fields_every: Option<f64>,
     /// Time between x–z averaged profiles (`profiles.csv`: one block of rows per time), the
-    /// first at t = 0 and the last at `t_end`. None by default.
+    /// first at t = 0 and the last at `t_end`; in (0, t_end], at most 10 000 blocks. None by
+    /// default.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0.0)]
     pub profiles_every: Option<f64>,
 }
 
@@ -355,16 +421,20 @@ impl Output {
 }
 
 /// One explicitly placed rigid prolate spheroid (`a = b` is a sphere).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Particle {
-    /// Semi-major axis (along the symmetry axis).
+    /// Semi-major axis (along the symmetry axis), in units of H.
+    #[schema(exclusive_minimum = 0.0)]
     pub a: f64,
-    /// Semi-minor axis.
+    /// Semi-minor axis, in units of H, in (0, a].
+    #[schema(exclusive_minimum = 0.0)]
     pub b: f64,
-    /// Centre `[x, y, z]`.
+    /// Centre `[x, y, z]`, in units of H; clear of both walls.
+    #[schema(min_items = 3, max_items = 3)]
     pub position: [f64; 3],
-    /// Direction of the major axis; normalised by validation.
+    /// Direction of the major axis (not the zero vector); normalised by validation.
+    #[schema(min_items = 3, max_items = 3)]
     pub orientation: [f64; 3],
     /// Which motions the particle is free to make. Default free.
     #[serde(default)]
@@ -372,11 +442,12 @@ pub struct Particle {
     /// Density of the particle over that of the fluid, `ρ_p/ρ_f`. Default 1 (neutrally
     /// buoyant, the paper's cases); must be > 0.5, where the explicit coupling is stable.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0.5)]
     pub density_ratio: Option<f64>,
 }
 
 /// Which motions a particle is free to make.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum Motion {
     /// Translates and rotates with the flow (the default).
@@ -389,15 +460,20 @@ pub enum Motion {
 }
 
 /// `count` identical particles placed at random, without overlap, by the solver.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RandomParticles {
-    /// How many particles.
+    /// How many particles, 1 to 10 000 (a volume fraction below 0.3).
+    #[schema(minimum = 1, maximum = 10_000)]
     pub count: u32,
-    /// Semi-major axis.
+    /// Semi-major axis, in units of H.
+    #[schema(exclusive_minimum = 0.0)]
     pub a: f64,
-    /// Semi-minor axis.
+    /// Semi-minor axis, in units of H, in (0, a].
+    #[schema(exclusive_minimum = 0.0)]
     pub b: f64,
-    /// Seed of the placement: the same seed gives the same placement on any machine.
+    /// Seed of the placement, 0 to 2^63 - 1: the same seed gives the same placement on any
+    /// machine.
+    #[schema(maximum = 9_223_372_036_854_775_807_u64)]
     pub seed: u64,
 }

@@ -30,7 +30,8 @@
 //! # Ok::<(), shearflow_api::CaseError>(())
 //! ```
 //!
-//! This crate holds wire types only: no I/O beyond reading a case file, no async, no solver.
+//! This crate holds wire types only (serde, and the utoipa schemas of the OpenAPI document):
+//! no I/O beyond reading a case file, no async, no solver.
 
 mod canonical;
 mod case;

@@ -5,6 +5,7 @@ use crate::case::{
 };
 use crate::problem::CaseError;
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 /// A validated case with every default and preset applied, as returned by
 /// [`Case::validate`](crate::Case::validate).
@@ -12,7 +13,7 @@ use serde::{Deserialize, Serialize};
 /// Its [`canonical_json`](Self::canonical_json) is the run's identity: two documents that mean
 /// the same run (fields in another order, a default written out or left to apply, a preset or
 /// the same numbers written explicitly) resolve to the same JSON and the same [`hash`](Self::hash).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ResolvedCase {
     /// Free text naming the case.
@@ -67,7 +68,7 @@ pub struct ResolvedCase {
 
 /// The fluid of a resolved case. Serialized with the model name as the tag:
 /// `{"model": "giesekus", "de": 1.0, "alpha": 0.2, "eta_r": 0.091}`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(tag = "model", rename_all = "kebab-case", deny_unknown_fields)]
 pub enum ResolvedFluid {
     /// A Newtonian fluid of viscosity `eta_0` (also any model with `de = 0`).

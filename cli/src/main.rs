@@ -103,6 +103,14 @@ enum Command {
     /// Submit a parameter sweep: the case with each combination of the --set values (and
     /// the --zip values in lockstep); prints the sweep id.
     Sweep(sweep::SweepArgs),
+    /// List sweeps, newest first, with their members' counts by state.
+    Sweeps(sweep::SweepsArgs),
+    /// Cancel every unfinished member of a sweep; prints the runs it changed.
+    SweepCancel(sweep::SweepIdArgs),
+    /// Queue every cancelled member of a sweep again (from its newest checkpoint).
+    SweepResume(sweep::SweepIdArgs),
+    /// Queue every failed member of a sweep again (from its newest checkpoint).
+    SweepRetryFailed(sweep::SweepIdArgs),
     /// Manage the server's bearer tokens.
     Token(service::TokenArgs),
 }
@@ -157,6 +165,10 @@ fn main() -> ExitCode {
         Command::Fetch(args) => client::fetch(&args),
         Command::Token(args) => service::token(&args),
         Command::Sweep(args) => sweep::sweep(&args),
+        Command::Sweeps(args) => sweep::sweeps(&args),
+        Command::SweepCancel(args) => sweep::act(&args, sweep::SweepVerb::Cancel),
+        Command::SweepResume(args) => sweep::act(&args, sweep::SweepVerb::Resume),
+        Command::SweepRetryFailed(args) => sweep::act(&args, sweep::SweepVerb::RetryFailed),
     };
     match result {
         Ok(code) => code,

@@ -1,5 +1,7 @@
 //! `shearflow sweep CASE --set fluid.de=1.5,1.8,2 --set numerics.cells=64,96 [--watch]`: a
-//! parameter sweep submitted to a server (`POST /v1/sweeps`), followed to its end on request.
+//! parameter sweep submitted to a server (`POST /v1/sweeps`), followed to its end on request;
+//! `shearflow sweeps` lists them, and `sweep-cancel`, `sweep-resume`, `sweep-retry-failed` act
+//! on every member of one.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -9,7 +11,9 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use serde_json::Value;
 use shearflow_api::Case;
-use shearflow_protocol::{Parameters, SweepCounts, SweepRequest, SweepView, SweepWindow};
+use shearflow_protocol::{
+    Parameters, SweepAction, SweepCounts, SweepList, SweepRequest, SweepView, SweepWindow,
+};
 
 use crate::client::{Client, ServerArgs, printable, refused, runtime};
 use crate::out::{eoutln, outln};
@@ -50,6 +54,56 @@ pub(crate) struct SweepArgs {
     watch: bool,
     #[command(flatten)]
     server: ServerArgs,
+}
+
+#[derive(Args, Debug)]
+pub(crate) struct SweepsArgs {
+    /// At most this many sweeps (newest first), 1 to 100.
+    #[arg(long, default_value_t = 50)]
+    limit: u32,
+    /// Print the JSON page instead of a table.
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    server: ServerArgs,
+}
+
+#[derive(Args, Debug)]
+pub(crate) struct SweepIdArgs {
+    /// The sweep id.
+    sweep: i64,
+    #[command(flatten)]
+    server: ServerArgs,
+}
+
+/// What `sweep-cancel`, `sweep-resume` and `sweep-retry-failed` ask of the server.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum SweepVerb {
+    /// Cancel every unfinished member.
+    Cancel,
+    /// Queue every cancelled member again.
+    Resume,
+    /// Queue every failed member again.
+    RetryFailed,
+}
+
+impl SweepVerb {
+    /// The path segment of the action (`/v1/sweeps/{id}/…`).
+    fn path(self) -> &'static str {
+        match self {
+            SweepVerb::Cancel => "cancel",
+            SweepVerb::Resume => "resume",
+            SweepVerb::RetryFailed => "retry-failed",
+        }
+    }
+
+    /// What happened to the members it changed.
+    fn done(self) -> &'static str {
+        match self {
+            SweepVerb::Cancel => "cancelled (a running one stops within one heartbeat)",
+            SweepVerb::Resume | SweepVerb::RetryFailed => "queued again",
+        }
+    }
 }
 
 /// `fluid.de` (or `/fluid/de`) as a JSON pointer.
@@ -176,6 +230,81 @@ pub(crate) fn sweep(args: &SweepArgs) -> Result<ExitCode> {
             return Ok(ExitCode::SUCCESS);
         }
         watch(&client, sweep).await
+    })
+}
+
+/// `shearflow sweeps`: a page of sweeps, newest first, with their counts.
+pub(crate) fn sweeps(args: &SweepsArgs) -> Result<ExitCode> {
+    runtime()?.block_on(async {
+        let client = Client::new(&args.server)?;
+        let req = client
+            .req(reqwest::Method::GET, "/v1/sweeps")
+            .query(&[("limit", args.limit.to_string())]);
+        let response = client.send(req).await?;
+        if !response.status().is_success() {
+            return refused(response).await;
+        }
+        let page: SweepList = response.json().await.context("reading the sweeps")?;
+        if args.json {
+            outln!("{}", serde_json::to_string_pretty(&page)?)?;
+            return Ok(ExitCode::SUCCESS);
+        }
+        outln!(
+            "{:>6}  {:>7}  {:>6} {:>7} {:>9} {:>6} {:>9}  {:<24}  {:<32}  NAME",
+            "ID",
+            "MEMBERS",
+            "QUEUED",
+            "RUNNING",
+            "SUCCEEDED",
+            "FAILED",
+            "CANCELLED",
+            "CREATED",
+            "PARAMETERS"
+        )?;
+        for sweep in &page.sweeps {
+            let c = sweep.counts;
+            outln!(
+                "{:>6}  {:>7}  {:>6} {:>7} {:>9} {:>6} {:>9}  {:<24}  {:<32}  {}",
+                sweep.id,
+                sweep.member_count,
+                c.queued,
+                c.running,
+                c.succeeded,
+                c.failed,
+                c.cancelled,
+                printable(&sweep.created_at),
+                printable(&sweep.parameters.join(",")),
+                printable(sweep.name.as_deref().unwrap_or(""))
+            )?;
+        }
+        Ok(ExitCode::SUCCESS)
+    })
+}
+
+/// `shearflow sweep-cancel|sweep-resume|sweep-retry-failed ID`: the action on every member;
+/// prints the runs it changed (one id a line) on stdout, and the sweep's counts after it.
+pub(crate) fn act(args: &SweepIdArgs, verb: SweepVerb) -> Result<ExitCode> {
+    runtime()?.block_on(async {
+        let client = Client::new(&args.server)?;
+        let path = format!("/v1/sweeps/{}/{}", args.sweep, verb.path());
+        let response = client
+            .send(client.req(reqwest::Method::POST, &path))
+            .await?;
+        if !response.status().is_success() {
+            return refused(response).await;
+        }
+        let action: SweepAction = response.json().await.context("reading the answer")?;
+        for run in &action.runs {
+            outln!("{run}")?;
+        }
+        eoutln!(
+            "sweep {}: {} member(s) {}",
+            action.sweep.id,
+            action.runs.len(),
+            verb.done()
+        );
+        eoutln!("{}", counts_line(action.sweep.id, &action.sweep.counts));
+        Ok(ExitCode::SUCCESS)
     })
 }
 

@@ -169,3 +169,146 @@ async fn sweep_set_submits_the_product_and_watch_follows_it_to_the_end() {
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("FIELD=V1,V2"));
 }
+
+/// Runs `shearflow ARGS --server URL` and returns (exit code, stdout, stderr).
+fn shearflow(url: &str, dir: &std::path::Path, args: &[&str]) -> (Option<i32>, String, String) {
+    let out = Command::new(BIN)
+        .current_dir(dir)
+        .args(args)
+        .args(["--server", url])
+        .env_remove("SHEARFLOW_TOKEN")
+        .output()
+        .expect("running shearflow");
+    (
+        out.status.code(),
+        String::from_utf8(out.stdout).unwrap(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn ids(stdout: &str) -> Vec<i64> {
+    stdout.lines().map(|l| l.trim().parse().unwrap()).collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sweeps_lists_and_cancel_resume_retry_failed_act_on_every_member() {
+    let data = tempfile::tempdir().unwrap();
+    let work = tempfile::tempdir().unwrap();
+    std::fs::write(work.path().join("case.toml"), CASE).unwrap();
+    // No local worker: the test leases and fails a member itself, so every state is exact.
+    let up = up(data.path(), 0);
+    let out = run_sweep(
+        &up.1,
+        work.path(),
+        &[
+            "case.toml",
+            "--set",
+            "fluid.de=0.5,1,1.5",
+            "--name",
+            "acted",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let id: i64 = String::from_utf8(out.stdout)
+        .unwrap()
+        .trim()
+        .parse()
+        .unwrap();
+
+    let (code, table, stderr) = shearflow(&up.1, work.path(), &["sweeps"]);
+    assert_eq!(code, Some(0), "{stderr}");
+    let lines: Vec<&str> = table.lines().collect();
+    assert_eq!(lines.len(), 2, "{table}");
+    for column in ["ID", "MEMBERS", "QUEUED", "FAILED", "PARAMETERS", "NAME"] {
+        assert!(lines[0].contains(column), "{table}");
+    }
+    let row: Vec<&str> = lines[1].split_whitespace().collect();
+    assert_eq!(
+        row[..7],
+        [&id.to_string(), "3", "3", "0", "0", "0", "0"],
+        "{table}"
+    );
+    assert!(
+        lines[1].contains("/fluid/de") && lines[1].ends_with("acted"),
+        "{table}"
+    );
+
+    // Member 0 is leased and fails.
+    let http = reqwest::Client::new();
+    let grant: shearflow_protocol::LeaseGrant = http
+        .post(format!("{}/v1/worker/lease", up.1))
+        .json(&serde_json::json!({"worker_id": "test", "host": "here", "wait_ms": 5000}))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let r = http
+        .post(format!("{}/v1/worker/runs/{}/fail", up.1, grant.run_id))
+        .header("lease-token", &grant.lease_token)
+        .json(&serde_json::json!({"reason": "worker_error", "message": "the test fails it"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let sweep = |http: reqwest::Client, url: String| async move {
+        let view: SweepView = http
+            .get(format!("{url}/v1/sweeps/{id}"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        view
+    };
+    let before = sweep(http.clone(), up.1.clone()).await;
+    assert_eq!((before.counts.failed, before.counts.queued), (1, 2));
+    let runs: Vec<i64> = before.members.unwrap().iter().map(|m| m.run_id).collect();
+
+    // retry-failed queues the failed member again, and only it.
+    let (code, stdout, stderr) =
+        shearflow(&up.1, work.path(), &["sweep-retry-failed", &id.to_string()]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert_eq!(ids(&stdout), [grant.run_id]);
+    assert!(
+        stderr.contains(&format!("sweep {id}: 1 member(s) queued again")),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains(&format!(
+            "sweep {id}: 3 queued, 0 running, 0 succeeded, 0 failed"
+        )),
+        "{stderr}"
+    );
+    // Nothing failed is left: nothing changes.
+    let (code, stdout, _) = shearflow(&up.1, work.path(), &["sweep-retry-failed", &id.to_string()]);
+    assert_eq!((code, stdout.as_str()), (Some(0), ""));
+
+    // cancel takes every unfinished member; resume queues every cancelled one again.
+    let (code, stdout, stderr) = shearflow(&up.1, work.path(), &["sweep-cancel", &id.to_string()]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert_eq!(ids(&stdout), runs);
+    assert!(stderr.contains("0 failed, 3 cancelled"), "{stderr}");
+    let (code, stdout, stderr) = shearflow(&up.1, work.path(), &["sweep-resume", &id.to_string()]);
+    assert_eq!(code, Some(0), "{stderr}");
+    assert_eq!(ids(&stdout), runs);
+    assert_eq!(sweep(http.clone(), up.1.clone()).await.counts.queued, 3);
+
+    // --json prints the page as the API gives it.
+    let (code, json, _) = shearflow(&up.1, work.path(), &["sweeps", "--json"]);
+    assert_eq!(code, Some(0));
+    let page: shearflow_protocol::SweepList = serde_json::from_str(&json).unwrap();
+    assert_eq!(page.sweeps.len(), 1);
+    assert_eq!(page.sweeps[0].counts.queued, 3);
+
+    // An unknown sweep: the server's 404 problem, exit 1.
+    let (code, _, stderr) = shearflow(&up.1, work.path(), &["sweep-cancel", "999"]);
+    assert_eq!(code, Some(1));
+    assert!(stderr.contains("404"), "{stderr}");
+}

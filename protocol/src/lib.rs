@@ -8,7 +8,9 @@
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+mod provenance;
 mod sweep;
+pub use provenance::*;
 pub use sweep::*;
 
 /// Header that carries the lease token on every worker write.
@@ -754,7 +756,6 @@ pub struct LeaseGrant {
     /// The resolved case (`ResolvedCase`, as `shearflow_api` defines it): planned by the
     /// server at submit for every limit that does not depend on a machine; the worker checks
     /// the rest (memory) against its own before it allocates.
-    #[schema(value_type = Object)]
     pub case: shearflow_api::ResolvedCase,
     /// The run's stored checkpoints, newest first: resume from the first that downloads
     /// with its hash and verifies, report the others skipped (`POST .../started`).

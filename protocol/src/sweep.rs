@@ -102,8 +102,9 @@ pub struct SweepWindow {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SweepRequest {
-    /// The case every member starts from (docs/case-format.md).
-    #[schema(value_type = Object)]
+    /// The case every member starts from (docs/case-format.md); each member, the base with
+    /// its values set, is validated as a case of its own.
+    #[schema(value_type = shearflow_api::Case)]
     pub base: serde_json::Value,
     /// Pointers whose lists are combined as a product.
     #[serde(default, skip_serializing_if = "Parameters::is_empty")]

@@ -1,8 +1,14 @@
-//! The OpenAPI document, generated from the handlers' annotations. A copy is committed as
-//! `server/openapi.json` and a test fails when the two differ.
+//! The OpenAPI document, generated from the handlers' annotations and the wire types' schemas
+//! (`shearflow_api`, `shearflow_protocol`). A copy is committed as `server/openapi.json` and a
+//! test fails when the two differ; `server/tests/schemas.rs` validates real wire values (the
+//! example cases, what the server answers) against it.
+
+use std::collections::BTreeMap;
 
 use shearflow_protocol as p;
+use utoipa::openapi::schema::{Discriminator, Schema};
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::openapi::{Ref, RefOr};
 use utoipa::{Modify, OpenApi};
 
 use crate::routes::*;
@@ -32,8 +38,9 @@ use crate::routes::*;
         p::Accepted, p::WorkerCapacity, p::LeaseRefusal, p::WorkerView, p::WorkerList,
         p::SweepRequest, p::Parameters, p::SweepWindow, p::SweepCounts, p::SweepMember,
         p::SweepLinks, p::SweepView, p::SweepList, p::SweepAction, p::RunSweep,
+        shearflow_api::Case, shearflow_api::ResolvedCase, p::RunProvenance, p::SolverProvenance,
     )),
-    modifiers(&Bearer),
+    modifiers(&Bearer, &Discriminators),
     tags(
         (name = "runs", description = "Submit, follow, cancel and download runs"),
         (name = "sweeps", description = "Parameter sweeps: one run per member, acted on whole"),
@@ -53,6 +60,92 @@ impl Modify for Bearer {
             "bearer",
             SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
         );
+    }
+}
+
+/// Discriminators on the serde-tagged unions. utoipa writes a tagged enum (`#[serde(tag)]`,
+/// with or without `content`) as a `oneOf` of inline objects that each hold the tag as a
+/// one-value enum, and supports a discriminator only on untagged enums of references. This
+/// moves each variant into a component of its own (`RunOutcomeDiverged`, named by the union
+/// and the tag value) and gives the union a discriminator on the tag with their mapping, so
+/// that generated clients pick the variant by the tag.
+struct Discriminators;
+
+/// The property every variant of a `oneOf` carries as a required one-value string enum (the
+/// serde tag), with the value of each variant, in order.
+fn tag_of(items: &[RefOr<Schema>]) -> Option<(String, Vec<String>)> {
+    let objects: Vec<_> = items
+        .iter()
+        .map(|item| match item {
+            RefOr::T(Schema::Object(o)) => Some(o),
+            _ => None,
+        })
+        .collect::<Option<_>>()?;
+    let first = objects.first()?;
+    first.properties.keys().find_map(|name| {
+        let values = objects
+            .iter()
+            .map(|o| {
+                if !o.required.contains(name) {
+                    return None;
+                }
+                match o.properties.get(name)? {
+                    RefOr::T(Schema::Object(tag)) => match tag.enum_values.as_deref()? {
+                        [serde_json::Value::String(v)] => Some(v.clone()),
+                        _ => None,
+                    },
+                    _ => None,
+                }
+            })
+            .collect::<Option<Vec<_>>>()?;
+        Some((name.clone(), values))
+    })
+}
+
+/// `worker_error` or `oldroyd-b` as `WorkerError`, `OldroydB`.
+fn camel(value: &str) -> String {
+    value
+        .split(['_', '-'])
+        .map(|word| {
+            let mut chars = word.chars();
+            chars.next().map_or_else(String::new, |c| {
+                c.to_uppercase().chain(chars).collect::<String>()
+            })
+        })
+        .collect()
+}
+
+impl Modify for Discriminators {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        let Some(components) = openapi.components.as_mut() else {
+            return;
+        };
+        let mut variants = BTreeMap::new();
+        for (union, schema) in components.schemas.iter_mut() {
+            let RefOr::T(Schema::OneOf(one_of)) = schema else {
+                continue;
+            };
+            let Some((property, values)) = tag_of(&one_of.items) else {
+                continue;
+            };
+            let mut mapping = BTreeMap::new();
+            for (item, value) in one_of.items.iter_mut().zip(values) {
+                let name = format!("{union}{}", camel(&value));
+                let reference = Ref::from_schema_name(&name);
+                mapping.insert(value, reference.ref_location.clone());
+                variants.insert(name, std::mem::replace(item, RefOr::Ref(reference)));
+            }
+            let mut discriminator = Discriminator::new(property);
+            discriminator.mapping = mapping;
+            one_of.discriminator = Some(discriminator);
+        }
+        for (name, schema) in variants {
+            assert!(
+                !components.schemas.contains_key(&name),
+                "the variant schema {name} would replace a component of that name"
+            );
+            components.schemas.insert(name, schema);
+        }
     }
 }
 

@@ -67,7 +67,7 @@ struct Follow {
         ("Last-Event-ID" = Option<i64>, Header, description = "Replay only the events after this id"),
     ),
     responses(
-        (status = 200, description = "The event stream", content_type = "text/event-stream", body = String),
+        (status = 200, description = "The event stream (`text/event-stream`): each event's `id:` is its sequence number in the run's log, `event:` its `kind` and `data:` the JSON of its `data`, as the `RunEvent` and `CheckpointEvent` schemas give them (`state`, `progress`, `cancel_requested`, `artifact`, `end`; `checkpoint`, `checkpoint_skipped`, `restored`); comment lines are keep-alives. It ends after an `end` event with nothing after it.", content_type = "text/event-stream", body = String),
         (status = 400, description = "Bad Last-Event-ID", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 403, description = "Role may not read runs", body = ProblemDetails, content_type = "application/problem+json"),

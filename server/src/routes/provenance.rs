@@ -110,7 +110,7 @@ pub(crate) async fn compose(state: &AppState, row: &RunRow) -> Result<Value, Api
     tag = "runs",
     params(("id" = i64, Path, description = "Run id")),
     responses(
-        (status = 200, description = "The provenance", body = Object),
+        (status = 200, description = "The provenance", body = shearflow_protocol::RunProvenance),
         (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 403, description = "Role may not read runs", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 404, description = "No such run visible to this token", body = ProblemDetails, content_type = "application/problem+json"),

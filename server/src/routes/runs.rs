@@ -136,7 +136,7 @@ pub(crate) fn path_error(e: PathRejection) -> ApiError {
     post,
     path = "/v1/runs",
     tag = "runs",
-    request_body(content = Object, content_type = "application/json",
+    request_body(content = shearflow_api::Case, content_type = "application/json",
         description = "A case, as in docs/case-format.md"),
     params(
         ("Idempotency-Key" = Option<String>, Header,
@@ -518,7 +518,7 @@ pub(crate) async fn artifacts(
     ),
     responses(
         (status = 200, description = "The file: `text/csv` for the series, `application/json` for provenance.json, `application/octet-stream` for checkpoints",
-            content(("text/csv"), (Object = "application/json"), ("application/octet-stream")),
+            content(("text/csv"), (shearflow_protocol::SolverProvenance = "application/json"), ("application/octet-stream")),
             headers(("ETag" = String, description = "\"blake3:<hex>\""),
                 ("Accept-Ranges" = String, description = "bytes"))),
         (status = 206, description = "The requested range (same types)",
