@@ -217,7 +217,7 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
 /// streams ([`Model::streamed_bytes`]) at the triad bandwidth measured in the same run.
 fn roofline(
     st: &shearflow_solver::StageTimes,
-    streamed: &[f64; 6],
+    streamed: &[f64; shearflow_solver::STAGE_COUNT],
     cells: f64,
     gbs: f64,
 ) -> Result<()> {
@@ -249,7 +249,7 @@ fn measure(
     Timing,
     usize,
     Option<shearflow_solver::StageTimes>,
-    [f64; 6],
+    [f64; shearflow_solver::STAGE_COUNT],
 ) {
     let grid = Grid::new(n, n, n, 1.0 / n as f64);
     let cfg = ModelConfig {

@@ -336,7 +336,7 @@ impl RunPlan {
         }
         s += "  stages:\n";
         for st in &self.solver.stages {
-            s += &format!("    - {st}\n");
+            s += &format!("    - {}\n", st.description);
         }
         s += &format!(
             "  fields: {} arrays, {:.1} MiB (+ {:.1} MiB solver buffers)\n",

@@ -2,6 +2,7 @@
 
 use shearflow_api::{Case, Problem};
 use shearflow_runner::{Outcome, Resources, RunOptions, RunPlan, plan, run};
+use shearflow_solver::Stage;
 
 fn plan_of(toml: &str) -> Result<RunPlan, Vec<Problem>> {
     let case = Case::from_toml_str(toml).map_err(|e| e.problems())?;
@@ -98,11 +99,10 @@ fn a_tumbling_spheroid_has_the_jeffery_period_within_8_percent() {
         let toml = case("model = \"newtonian\"", 0.5, cells, 11.0, spheroid)
             .replace("sample_every = 0.1", "sample_every = 0.02");
         let (plan, _, rows) = run_case(&toml);
+        assert!(plan.solver.runs(Stage::RigidProjection));
         assert!(
-            plan.solver
-                .stages
-                .iter()
-                .any(|s| s.contains("rotation only, no translation"))
+            !plan.solver.runs(Stage::WallContact),
+            "fixed-center: no contact"
         );
         let half = half_turn_time(&rows);
         let period = 2.0 * half;
@@ -126,13 +126,9 @@ fn plans_model_only_what_the_scene_requires() {
     let fluid_only =
         plan_of(&case("model = \"newtonian\"", 0.5, 16, 1.0, "").replace("[[particles]]", ""))
             .unwrap();
-    assert!(
-        fluid_only
-            .solver
-            .stages
-            .iter()
-            .all(|s| !s.starts_with("particles"))
-    );
+    use Stage::*;
+    let fluid = [Explicit, Helmholtz, Pressure, Projection];
+    assert_eq!(fluid_only.solver.stage_list(), fluid);
     assert!(fluid_only.solver.particle_nodes.is_empty());
     assert!(
         fluid_only
@@ -150,22 +146,18 @@ fn plans_model_only_what_the_scene_requires() {
         "a = 0.125\nb = 0.05\nposition = [0.5, 0.0, 0.5]\norientation = [1, 0, 0]\nmotion = \"fixed-center\"",
     ))
     .unwrap();
-    let st = &fixed_center.solver.stages;
-    assert!(
-        st.iter()
-            .any(|s| s.contains("fixed-center: rotation only, no translation")),
-        "{st:?}"
-    );
-    assert!(
-        st.iter()
-            .all(|s| !s.contains("wall contact") && !s.contains("pair search")),
-        "{st:?}"
-    );
-    assert!(
-        st.iter()
-            .any(|s| s == "particles: kinematics (quaternions only)"),
-        "{st:?}"
-    );
+    // no wall contact for a particle that does not translate
+    let rigid = [
+        Spread,
+        Explicit,
+        Helmholtz,
+        Pressure,
+        Projection,
+        RigidProjection,
+        Correction,
+        Kinematics,
+    ];
+    assert_eq!(fixed_center.solver.stage_list(), rigid);
     assert_eq!(fixed_center.solver.particle_nodes.len(), 1);
 
     let free = plan_of(&case(
@@ -176,12 +168,28 @@ fn plans_model_only_what_the_scene_requires() {
         "a = 0.125\nb = 0.05\nposition = [0.5, 0.0, 0.5]\norientation = [1, 0, 0]\nmotion = \"free\"",
     ))
     .unwrap();
-    let st = &free.solver.stages;
-    assert!(st.iter().any(|s| s.contains("wall contact")), "{st:?}");
-    assert!(
-        st.iter().all(|s| !s.contains("pair search")),
-        "one particle: no pair search"
-    );
+    let with_contact = [
+        Spread,
+        Explicit,
+        Helmholtz,
+        Pressure,
+        Projection,
+        RigidProjection,
+        WallContact,
+        Correction,
+        Kinematics,
+    ];
+    assert_eq!(free.solver.stage_list(), with_contact);
+    // a polymer adds its stage after the particle correction, before the kinematics
+    let giesekus = plan_of(&case(
+        "model = \"giesekus\"\nde = 1.0\nalpha = 0.2\neta_r = 0.091",
+        0.5,
+        32,
+        1.0,
+        "a = 0.125\nb = 0.05\nposition = [0.5, 0.0, 0.5]\norientation = [1, 0, 0]\nmotion = \"free\"",
+    ))
+    .unwrap();
+    assert_eq!(giesekus.solver.stage_list(), Stage::ALL);
 }
 
 #[test]

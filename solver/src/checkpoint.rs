@@ -1,12 +1,12 @@
 //! The checkpoint state of a [`Model`] and its binary codec.
 //!
-//! A checkpoint holds everything a step reads from the previous one: the [`State`] (velocity,
-//! pressure `pⁿ⁻½`, `C = B − I`, the AB2 history `Gⁿ⁻¹`, the step count, each particle's
-//! centre, quaternion, `U`, `ω`, multipliers and the tangential springs of its wall contacts)
-//! and the `Uⁿ`, `ωⁿ` the particle kinematics keeps from the rigid-body stage. There is no
-//! other carried state: the springs are the only DEM contact history, nothing is random, and
-//! the workspace (FFT plans, buffers, stencils, the spread forcing) is overwritten
-//! before it is read in every step, so it is rebuilt on restore, never stored.
+//! A checkpoint holds the [`State`], exactly: velocity, pressure `pⁿ⁻½`, `C = B − I`, the AB2
+//! history `Gⁿ⁻¹`, the step count, and each particle's centre, quaternion, `U`, `ω`, the `Uⁿ`,
+//! `ωⁿ` of the last step ([`ParticleState::previous`]), multipliers and the tangential springs
+//! of its wall contacts. There is no other carried state: the springs are the only DEM contact
+//! history, nothing is random, and the workspace (FFT plans, buffers, stencils, the spread
+//! forcing, the motion between the rigid-body stages) is overwritten before it is read in every
+//! step, so it is rebuilt on restore, never stored.
 //!
 //! The codec is plain little-endian (`f64` as its IEEE-754 bits, so every value round-trips
 //! exactly), versioned by [`STATE_CODEC_VERSION`]:
@@ -146,9 +146,8 @@ impl Model {
             }
             None => w.write_all(&[0])?,
         }
-        let previous = self.previous_motions();
-        for (n, p) in s.particles.iter().enumerate() {
-            let prev = previous.get(n).copied().unwrap_or_default();
+        for p in &s.particles {
+            let prev = p.previous;
             let mut scalars = Vec::with_capacity(PARTICLE_SCALARS);
             scalars.extend_from_slice(&p.position);
             scalars.extend_from_slice(&p.orientation.q);
@@ -221,7 +220,6 @@ impl Model {
             )));
         }
         let mut particles = Vec::with_capacity(count as usize);
-        let mut previous = Vec::with_capacity(count as usize);
         for _ in 0..count {
             let x = r.f64s::<PARTICLE_SCALARS>("particle state")?;
             let v3 = |at: usize| [x[at], x[at + 1], x[at + 2]];
@@ -243,10 +241,10 @@ impl Model {
                 },
                 multiplier: flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
                 wall_springs: [v3(19), v3(22)],
-            });
-            previous.push(RigidMotion {
-                velocity: v3(13),
-                omega: v3(16),
+                previous: RigidMotion {
+                    velocity: v3(13),
+                    omega: v3(16),
+                },
             });
         }
         if r.at != bytes.len() {
@@ -265,7 +263,7 @@ impl Model {
             step,
             particles,
         };
-        Model::from_checkpoint(cfg, scene, state, &previous).map_err(|e| {
+        Model::from_checkpoint(cfg, scene, state).map_err(|e| {
             // a scene that builds but does not fit the stored particles
             if cfg.check().is_ok() {
                 RestoreError::Mismatch(e.problems.join("; "))

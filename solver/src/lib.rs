@@ -3,7 +3,7 @@
 //! Oldroyd-B and Giesekus fluids (the fluid half of the paper's method; `../shared/design/
 //! solver.md` has the equations and reference values).
 //!
-//! One step ([`Model::step`]): explicit terms `G = −∇·(uu) + (1 − η_r)/(Re De) ∇·C` (AB2),
+//! One step ([`Model::step`], its stages the table [`STAGES`]): explicit terms `G = −∇·(uu) + (1 − η_r)/(Re De) ∇·C` (AB2),
 //! Crank–Nicolson viscous terms solved by [`spectral::SpectralSolver`] (FFT in x, z;
 //! tridiagonal in y), an incremental-pressure projection, then the conformation update of the
 //! paper's eq. 15 with MUSCL convection ([`conformation`]).
@@ -25,6 +25,7 @@ pub mod particles;
 mod rows;
 pub mod simd;
 pub mod spectral;
+pub mod stages;
 #[cfg(test)]
 mod testing;
 
@@ -34,10 +35,12 @@ pub use error::{ConfigError, SolverError};
 pub use fields::{CellFields, Profiles};
 pub use grid::Grid;
 pub use model::{
-    FieldInfo, MIN_CELLS_Y, Model, Plan, STAGES, STARTUP_IMPLICIT_STEPS, Scene, StageTimes, State,
+    FieldInfo, MIN_CELLS_Y, Model, Plan, PlannedStage, STARTUP_IMPLICIT_STEPS, Scene, StageTimes,
+    State,
 };
 pub use params::{
     COUPLING_CRITICAL, COUPLING_DRIFT, CouplingAccuracy, CouplingDrift, Fluid, InitialFlow, Limit,
     ModelConfig, Polymer, StepLimit, auto_dt, coupling_accuracy, coupling_limit, coupling_ratio,
     step_limits,
 };
+pub use stages::{STAGE_COUNT, STAGES, Stage, StageInfo};

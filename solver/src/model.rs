@@ -1,4 +1,5 @@
-//! The model: state, workspace and the time step in the order of solver.md §2.3 (fluid only).
+//! The model: state, workspace and the time step, whose stages and their order are the table
+//! of [`crate::stages`] (solver.md §2.3).
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -11,12 +12,13 @@ use crate::momentum::{self, Coefficients, Velocity};
 use crate::params::{Fluid, InitialFlow, ModelConfig, WALL_SPEED};
 use crate::particles::{
     GeometryError, Kernel, Motion, ParticleSample, ParticleSpec, ParticleState, Particles,
-    RigidMotion, Spheroid, WallContact,
+    Spheroid, WallContact,
 };
 use crate::rows::{RowScratch, row};
 use crate::spectral::{Operator, SpectralSolver, YBoundary};
+use crate::stages::{self, STAGE_COUNT, Stage};
 
-/// Prognostic state: what a checkpoint must hold (everything else is rebuilt).
+/// Prognostic state: what a checkpoint holds, exactly (everything else is rebuilt).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct State {
     /// x-velocity on x-faces.
@@ -33,7 +35,8 @@ pub struct State {
     pub g_prev: Option<[Vec<f64>; 3]>,
     /// Steps taken.
     pub step: u64,
-    /// Particles (empty without).
+    /// Particles (empty without): centre, orientation, `Uⁿ⁺¹` and `Uⁿ`, multipliers and the
+    /// wall-contact springs of each.
     #[serde(default)]
     pub particles: Vec<ParticleState>,
 }
@@ -84,13 +87,23 @@ pub struct FieldInfo {
     pub values: usize,
 }
 
+/// One stage of a plan: which stage of [`crate::STAGES`] runs, and what it does in this model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlannedStage {
+    /// The stage.
+    pub stage: Stage,
+    /// Its description, completed by what this model and scene add (fluid terms, particle
+    /// counts, kernel, contact sub-steps).
+    pub description: String,
+}
+
 /// What a model computes and holds, printed at the start of a run and recorded in provenance.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Plan {
     /// Constitutive model.
     pub model: String,
-    /// Stages of one step, in order.
-    pub stages: Vec<String>,
+    /// The stages of one step that run, in order: exactly those [`Model::step`] runs.
+    pub stages: Vec<PlannedStage>,
     /// Allocated fields.
     pub fields: Vec<FieldInfo>,
     /// Bytes of the field arrays.
@@ -102,26 +115,85 @@ pub struct Plan {
     pub particle_nodes: Vec<usize>,
 }
 
+/// The stages a model of `cfg` and `scene` runs, with what each does there; `nodes` are the
+/// Lagrangian nodes of each particle.
+fn planned_stages(cfg: &ModelConfig, scene: &Scene, nodes: &[usize]) -> Vec<PlannedStage> {
+    let has = |m: Motion| scene.particles.iter().any(|p| p.motion == m);
+    let kinds = |free: &'static str, center: &'static str, fixed: &'static str| {
+        [
+            (Motion::Free, free),
+            (Motion::FixedCenter, center),
+            (Motion::Fixed, fixed),
+        ]
+        .into_iter()
+        .filter(|(m, _)| has(*m))
+        .map(|(_, s)| s)
+        .collect::<Vec<_>>()
+        .join("; ")
+    };
+    stages::selected(cfg.fluid.polymer.is_some(), scene)
+        .into_iter()
+        .map(|stage| {
+            let detail = match stage {
+                Stage::Spread => format!(
+                    "{} particle(s), {} Lagrangian nodes ({} kernel, {} points per node and component)",
+                    scene.particles.len(),
+                    nodes.iter().sum::<usize>(),
+                    scene.kernel,
+                    scene.kernel.points()
+                ),
+                Stage::Explicit => match cfg.fluid.polymer {
+                    None => "advection".into(),
+                    Some(_) => "advection, polymer stress divergence".into(),
+                },
+                Stage::Conformation => match cfg.fluid.polymer {
+                    Some(p) if p.alpha == 0.0 => "Oldroyd-B: no quadratic term".into(),
+                    Some(p) => format!("Giesekus term, alpha = {}", p.alpha),
+                    None => String::new(),
+                },
+                Stage::RigidProjection | Stage::Correction => kinds(
+                    "free: translation and rotation",
+                    "fixed-center: rotation only, no translation",
+                    "fixed: no motion",
+                ),
+                Stage::WallContact => {
+                    let c = &scene.contact;
+                    let substep = scene
+                        .particles
+                        .iter()
+                        .filter(|p| p.motion == Motion::Free)
+                        .filter_map(|p| {
+                            let shape = Spheroid::new(p.a, p.b).ok()?;
+                            Some(c.substep_max(&shape, p.density_ratio, cfg.grid.h))
+                        })
+                        .fold(f64::INFINITY, f64::min);
+                    format!(
+                        "mu = {}; at least {} sub-steps per step, each <= {substep:.2e}",
+                        c.friction, c.substeps
+                    )
+                }
+                Stage::Kinematics => kinds(
+                    "free: centre and quaternion",
+                    "fixed-center: quaternion only",
+                    "fixed: held, the quaternion renormalised",
+                ),
+                Stage::Helmholtz | Stage::Pressure | Stage::Projection => String::new(),
+            };
+            let base = stage.info().description;
+            PlannedStage {
+                stage,
+                description: if detail.is_empty() {
+                    base.into()
+                } else {
+                    format!("{base}: {detail}")
+                },
+            }
+        })
+        .collect()
+}
+
 impl Plan {
     fn new(cfg: &ModelConfig, fields: Vec<(&str, usize)>, solver_bytes: usize) -> Self {
-        let mut stages = vec![match cfg.fluid.polymer {
-            None => "explicit terms: advection; CN/AB2 right-hand sides".to_string(),
-            Some(_) => {
-                "explicit terms: advection, polymer stress divergence; CN/AB2 right-hand sides"
-                    .to_string()
-            }
-        }];
-        stages.push("Crank-Nicolson Helmholtz solves for u, v, w (FFT x,z + tridiagonal y)".into());
-        stages.push("pressure Poisson solve and projection".into());
-        match cfg.fluid.polymer {
-            Some(p) if p.alpha == 0.0 => stages.push(
-                "conformation: MUSCL convection, upper-convected stretching, implicit relaxation (Oldroyd-B: no quadratic term)".into(),
-            ),
-            Some(_) => stages.push(
-                "conformation: MUSCL convection, upper-convected stretching, Giesekus term, implicit relaxation".into(),
-            ),
-            None => {}
-        }
         let fields: Vec<FieldInfo> = fields
             .into_iter()
             .map(|(name, values)| FieldInfo {
@@ -131,7 +203,7 @@ impl Plan {
             .collect();
         Self {
             model: cfg.fluid.model_name().into(),
-            stages,
+            stages: planned_stages(cfg, &Scene::default(), &[]),
             field_bytes: fields.iter().map(|f| f.values * 8).sum(),
             fields,
             solver_bytes,
@@ -140,73 +212,17 @@ impl Plan {
     }
 
     /// Adds the particle stages and buffers of a scene (nothing for an empty one).
-    fn add_particles(&mut self, scene: &Scene, h: f64, nodes: Vec<usize>, forcing_values: usize) {
+    fn add_particles(
+        &mut self,
+        cfg: &ModelConfig,
+        scene: &Scene,
+        nodes: Vec<usize>,
+        forcing_values: usize,
+    ) {
         if scene.particles.is_empty() {
             return;
         }
-        let count = scene.particles.len();
-        let total: usize = nodes.iter().sum();
-        let has = |m: Motion| scene.particles.iter().any(|p| p.motion == m);
-        self.stages.insert(
-            0,
-            format!(
-                "particles: spread the multipliers of {count} particle(s), {total} Lagrangian nodes ({} kernel, {} points per node and component)",
-                scene.kernel,
-                scene.kernel.points()
-            ),
-        );
-        let mut kinds = Vec::new();
-        if has(Motion::Free) {
-            kinds.push("free: translation and rotation");
-        }
-        if has(Motion::FixedCenter) {
-            kinds.push("fixed-center: rotation only, no translation");
-        }
-        if has(Motion::Fixed) {
-            kinds.push("fixed: no motion");
-        }
-        let at = self
-            .stages
-            .iter()
-            .position(|s| s.starts_with("pressure"))
-            .map_or(self.stages.len(), |i| i + 1);
-        self.stages.insert(
-            at,
-            format!(
-                "particles: rigid-body projection of u* - dt f ({}), new multiplier (eq. 11), velocity correction (eq. 12)",
-                kinds.join("; ")
-            ),
-        );
-        if has(Motion::Free) {
-            let c = &scene.contact;
-            self.stages.insert(
-                at + 1,
-                format!(
-                    "particles: wall contact (Hertz normal force + damping, Mindlin tangential spring with Coulomb limit mu = {}; at least {} sub-steps per step, each <= {:.2e})",
-                    c.friction,
-                    c.substeps,
-                    scene
-                        .particles
-                        .iter()
-                        .filter(|p| p.motion == Motion::Free)
-                        .filter_map(|p| {
-                            let shape = Spheroid::new(p.a, p.b).ok()?;
-                            Some(c.substep_max(&shape, p.density_ratio, h))
-                        })
-                        .fold(f64::INFINITY, f64::min)
-                ),
-            );
-        }
-        if count > 1 {
-            self.stages.push("particles: pair search".into());
-        }
-        if has(Motion::Free) || has(Motion::FixedCenter) {
-            self.stages.push(if has(Motion::Free) {
-                "particles: kinematics (centres of free particles, quaternions)".into()
-            } else {
-                "particles: kinematics (quaternions only)".into()
-            });
-        }
+        self.stages = planned_stages(cfg, scene, &nodes);
         self.fields.push(FieldInfo {
             name: "particle forcing f_E (3 components)".into(),
             values: forcing_values,
@@ -214,6 +230,16 @@ impl Plan {
         self.field_bytes += forcing_values * 8;
         self.solver_bytes += Particles::estimate_bytes(&nodes, scene.kernel);
         self.particle_nodes = nodes;
+    }
+
+    /// The stages that run, in order.
+    pub fn stage_list(&self) -> Vec<Stage> {
+        self.stages.iter().map(|s| s.stage).collect()
+    }
+
+    /// Whether `stage` runs.
+    pub fn runs(&self, stage: Stage) -> bool {
+        self.stages.iter().any(|s| s.stage == stage)
     }
 
     /// Total bytes.
@@ -229,26 +255,28 @@ pub struct Model {
     scene: Scene,
     state: State,
     ws: Workspace,
+    /// The stages of [`crate::STAGES`] this model runs, in order.
+    stages: Vec<Stage>,
     profile: Option<StageTimes>,
 }
 
-/// Names of the stages timed by [`Model::enable_profiling`].
-pub const STAGES: [&str; 6] = [
-    "explicit terms + right-hand sides",
-    "Helmholtz solves (3)",
-    "divergence + Poisson solve + pressure",
-    "projection",
-    "conformation update",
-    "particle stages",
-];
-
-/// Accumulated wall time per stage, in seconds (order of [`STAGES`]).
+/// Accumulated wall time per stage, in seconds, indexed by [`Stage::index`] (the order of
+/// [`crate::STAGES`]; zero for a stage the model does not run).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StageTimes {
     /// Seconds per stage.
-    pub seconds: [f64; 6],
+    pub seconds: [f64; STAGE_COUNT],
+    /// Times each stage ran.
+    pub runs: [u64; STAGE_COUNT],
     /// Steps timed.
     pub steps: u64,
+}
+
+impl StageTimes {
+    /// Seconds spent in `stage`.
+    pub fn get(&self, stage: Stage) -> f64 {
+        self.seconds[stage.index()]
+    }
 }
 
 /// Steps at the start of a run that treat the viscous term by backward Euler (Rannacher).
@@ -300,7 +328,7 @@ impl ModelConfig {
                 nodes.push(n.len());
             }
             let g = &self.grid;
-            plan.add_particles(scene, g.h, nodes, 2 * g.cells() + g.v_len());
+            plan.add_particles(self, scene, nodes, 2 * g.cells() + g.v_len());
         }
         Ok(plan)
     }
@@ -409,6 +437,7 @@ impl Model {
             problems: vec![e.to_string()],
         })?;
         self.scene = scene.clone();
+        self.stages = stages::selected(self.cfg.fluid.polymer.is_some(), scene);
         self.ws.particles = Some(ParticleWork {
             particles,
             forcing: [vec![0.0; n], vec![0.0; grid.v_len()], vec![0.0; n]],
@@ -417,28 +446,25 @@ impl Model {
         Ok(Some(states))
     }
 
-    /// Builds the model of `scene` around a restored state whose particles keep `previous`
-    /// (`Uⁿ`, `ωⁿ` of the kinematics, one per particle). The caller checked the field lengths;
-    /// this checks the particles against the scene.
+    /// Builds the model of `scene` around a restored state. The caller checked the field
+    /// lengths; this checks the particles against the scene.
     pub(crate) fn from_checkpoint(
         cfg: ModelConfig,
         scene: &Scene,
         state: State,
-        previous: &[RigidMotion],
     ) -> Result<Self, ConfigError> {
         cfg.check()?;
         let mut model = Self::with_state(cfg, state);
         let mut problems = Vec::new();
         let count = model.state.particles.len();
-        if count != scene.particles.len() || previous.len() != count {
+        if count != scene.particles.len() {
             problems.push(format!(
-                "{count} particle state(s) and {} previous motion(s) for a scene of {} particle(s)",
-                previous.len(),
+                "{count} particle state(s) for a scene of {} particle(s)",
                 scene.particles.len()
             ));
         }
         if problems.is_empty() && model.attach_scene(scene)?.is_some() {
-            let pw = model.ws.particles.as_mut().expect("attached");
+            let pw = model.ws.particles.as_ref().expect("attached");
             for (n, (nodes, s)) in pw
                 .particles
                 .node_counts()
@@ -453,22 +479,12 @@ impl Model {
                     ));
                 }
             }
-            pw.particles.set_previous_motions(previous);
         }
         if problems.is_empty() {
             Ok(model)
         } else {
             Err(ConfigError { problems })
         }
-    }
-
-    /// `Uⁿ`, `ωⁿ` the particle kinematics kept from the last rigid-body stage, one per particle
-    /// (empty without particles).
-    pub(crate) fn previous_motions(&self) -> Vec<RigidMotion> {
-        self.ws
-            .particles
-            .as_ref()
-            .map_or_else(Vec::new, |pw| pw.particles.previous_motions())
     }
 
     /// Builds the fluid model around an existing state (a restored checkpoint).
@@ -485,6 +501,7 @@ impl Model {
             particles: None,
         };
         Self {
+            stages: stages::selected(cfg.fluid.polymer.is_some(), &Scene::default()),
             cfg,
             scene: Scene::default(),
             state,
@@ -503,13 +520,13 @@ impl Model {
         self.profile
     }
 
-    /// Bytes per cell that each stage of [`STAGES`] must move between memory and the cores in
+    /// Bytes per cell that each stage of [`crate::STAGES`] must move between memory and the cores in
     /// one step, counted from the fields it reads and writes (8 bytes per value, each field
     /// once per pass that streams it, STREAM's convention: no write-allocate reads, neighbours
     /// assumed to hit in cache). The floor of a stage is these bytes over the machine's
-    /// triad bandwidth (`shearflow bench --profile` prints both). The particle stages work per
-    /// node and are not counted (0).
-    pub fn streamed_bytes(&self) -> [f64; 6] {
+    /// triad bandwidth (`shearflow bench --profile` prints both). Indexed by [`Stage::index`];
+    /// the particle stages work per node and are not counted (0).
+    pub fn streamed_bytes(&self) -> [f64; STAGE_COUNT] {
         const F: f64 = 8.0;
         let polymer = self.state.conf.is_some();
         // rhs_u, rhs_v, rhs_w: each reads u, v, w, p and its G^{n-1} (5 fields) and, with a
@@ -526,14 +543,17 @@ impl Model {
         let projection = 3.0 * 3.0 * F;
         // Cⁿ (6) and u, v, w read, Cⁿ⁺¹ (6) written; the face fluxes stay in per-block scratch.
         let conformation = if polymer { (6.0 + 3.0 + 6.0) * F } else { 0.0 };
-        [
-            explicit,
-            3.0 * solve,
-            pressure,
-            projection,
-            conformation,
-            0.0,
-        ]
+        let mut bytes = [0.0; STAGE_COUNT];
+        for (stage, b) in [
+            (Stage::Explicit, explicit),
+            (Stage::Helmholtz, 3.0 * solve),
+            (Stage::Pressure, pressure),
+            (Stage::Projection, projection),
+            (Stage::Conformation, conformation),
+        ] {
+            bytes[stage.index()] = b;
+        }
+        bytes
     }
 
     /// The configuration.
@@ -586,19 +606,34 @@ impl Model {
         let mut plan = Plan::new(&self.cfg, fields, ws.spectral.bytes() + ws.rows.bytes());
         if let Some(pw) = &ws.particles {
             let forcing = pw.forcing.iter().map(Vec::len).sum();
-            plan.add_particles(
-                &self.scene,
-                self.cfg.grid.h,
-                pw.particles.node_counts(),
-                forcing,
-            );
+            plan.add_particles(&self.cfg, &self.scene, pw.particles.node_counts(), forcing);
         }
         plan
     }
 
-    /// Advances one step in the order of solver.md §2.3.
+    /// Advances one step: the model's stages, in the order of [`crate::STAGES`] (solver.md
+    /// §2.3), each timed when profiling is on.
     pub fn step(&mut self) {
-        let grid = self.cfg.grid;
+        let coef = self.coefficients();
+        let mut clock = self.profile.as_ref().map(|_| std::time::Instant::now());
+        for at in 0..self.stages.len() {
+            let stage = self.stages[at];
+            self.run_stage(stage, coef);
+            if let (Some(p), Some(c)) = (self.profile.as_mut(), clock.as_mut()) {
+                let now = std::time::Instant::now();
+                p.seconds[stage.index()] += (now - *c).as_secs_f64();
+                p.runs[stage.index()] += 1;
+                *c = now;
+            }
+        }
+        if let Some(p) = self.profile.as_mut() {
+            p.steps += 1;
+        }
+        self.state.step += 1;
+    }
+
+    /// The coefficients of this step's momentum equations.
+    fn coefficients(&self) -> Coefficients {
         let dt = self.cfg.dt;
         let Fluid { re, eta_r, polymer } = self.cfg.fluid;
         let first = self.state.g_prev.is_none();
@@ -607,146 +642,153 @@ impl Model {
         // along undamped (its amplification tends to −1); Crank–Nicolson afterwards.
         let startup = self.state.step < STARTUP_IMPLICIT_STEPS;
         let nu = eta_r / re;
-        let coef = Coefficients {
+        Coefficients {
             dt,
             nu_explicit: if startup { 0.0 } else { 0.5 * nu },
             beta: if startup { dt * nu } else { 0.5 * dt * nu },
             polymer: polymer.map_or(0.0, |p| (1.0 - eta_r) / (re * p.de)),
             ab_new: if first { 1.0 } else { 1.5 },
             ab_old: if first { 0.0 } else { -0.5 },
-        };
-        let beta = coef.beta;
+        }
+    }
+
+    /// Runs one stage of the step.
+    fn run_stage(&mut self, stage: Stage, coef: Coefficients) {
+        let grid = self.cfg.grid;
+        let dt = self.cfg.dt;
         let s = &mut self.state;
         let ws = &mut self.ws;
-        let profile = &mut self.profile;
-        let mut clock = profile.as_ref().map(|_| std::time::Instant::now());
-        let mut mark = |stage: usize| {
-            if let (Some(p), Some(c)) = (profile.as_mut(), clock.as_mut()) {
-                let now = std::time::Instant::now();
-                p.seconds[stage] += (now - *c).as_secs_f64();
-                *c = now;
-            }
-        };
-        // 2. Spread the multipliers fⁿ at the nodes' positions at tⁿ.
-        // The forcing is zero away from the rows the spread touches: clear the rows of the last
-        // spread only, and add it to the right-hand sides on this spread's rows only (adding
-        // the zeros elsewhere changed nothing but cost three passes over six fields).
-        if let Some(pw) = &mut ws.particles {
-            for (f, rows) in pw.forcing.iter_mut().zip(&pw.rows) {
-                for &r in rows {
-                    f[r * grid.nx..(r + 1) * grid.nx].fill(0.0);
+        match stage {
+            Stage::Spread => {
+                // The forcing is zero away from the rows the spread touches: clear the rows of
+                // the last spread only, and add it to the right-hand sides on this spread's
+                // rows only (adding the zeros elsewhere changed nothing but cost three passes
+                // over six fields).
+                if let Some(pw) = &mut ws.particles {
+                    for (f, rows) in pw.forcing.iter_mut().zip(&pw.rows) {
+                        for &r in rows {
+                            f[r * grid.nx..(r + 1) * grid.nx].fill(0.0);
+                        }
+                    }
+                    let [fu, fv, fw] = &mut pw.forcing;
+                    pw.particles
+                        .spread_multiplier(&grid, &s.particles, fu, fv, fw);
+                    pw.particles.spread_rows(grid.nx, &mut pw.rows);
                 }
             }
-            let [fu, fv, fw] = &mut pw.forcing;
-            pw.particles
-                .spread_multiplier(&grid, &s.particles, fu, fv, fw);
-            pw.particles.spread_rows(grid.nx, &mut pw.rows);
-            mark(5);
-        }
-        // 1 + 3a. Explicit terms and the Helmholtz right-hand sides.
-        {
-            let vel = Velocity {
-                u: &s.u,
-                v: &s.v,
-                w: &s.w,
-            };
-            let conf = s.conf.as_deref().map(|data| Conf { data, grid: &grid });
-            let [gu, gv, gw] = &mut ws.g;
-            let [ru, rv, rw] = &mut ws.rhs;
-            // On the first step Gⁿ⁻¹ has weight 0; the velocity stands in as a placeholder.
-            let (pu, pv, pw) = match &s.g_prev {
-                Some([a, b, c]) => (a.as_slice(), b.as_slice(), c.as_slice()),
-                None => (s.u.as_slice(), s.v.as_slice(), s.w.as_slice()),
-            };
-            momentum::rhs_u(&grid, coef, vel, &s.p, conf, pu, gu, ru);
-            momentum::rhs_v(&grid, coef, vel, &s.p, conf, pv, gv, rv);
-            momentum::rhs_w(&grid, coef, vel, &s.p, conf, pw, gw, rw);
-        }
-        if let Some(pw) = &ws.particles {
-            for ((rhs, f), rows) in ws.rhs.iter_mut().zip(&pw.forcing).zip(&pw.rows) {
-                for &r in rows {
-                    let span = r * grid.nx..(r + 1) * grid.nx;
-                    for (r, f) in rhs[span.clone()].iter_mut().zip(&f[span]) {
-                        *r += dt * f;
+            Stage::Explicit => {
+                {
+                    let vel = Velocity {
+                        u: &s.u,
+                        v: &s.v,
+                        w: &s.w,
+                    };
+                    let conf = s.conf.as_deref().map(|data| Conf { data, grid: &grid });
+                    let [gu, gv, gw] = &mut ws.g;
+                    let [ru, rv, rw] = &mut ws.rhs;
+                    // On the first step Gⁿ⁻¹ has weight 0; the velocity stands in as a
+                    // placeholder.
+                    let (pu, pv, pw) = match &s.g_prev {
+                        Some([a, b, c]) => (a.as_slice(), b.as_slice(), c.as_slice()),
+                        None => (s.u.as_slice(), s.v.as_slice(), s.w.as_slice()),
+                    };
+                    momentum::rhs_u(&grid, coef, vel, &s.p, conf, pu, gu, ru);
+                    momentum::rhs_v(&grid, coef, vel, &s.p, conf, pv, gv, rv);
+                    momentum::rhs_w(&grid, coef, vel, &s.p, conf, pw, gw, rw);
+                }
+                if let Some(pw) = &ws.particles {
+                    for ((rhs, f), rows) in ws.rhs.iter_mut().zip(&pw.forcing).zip(&pw.rows) {
+                        for &r in rows {
+                            let span = r * grid.nx..(r + 1) * grid.nx;
+                            for (r, f) in rhs[span.clone()].iter_mut().zip(&f[span]) {
+                                *r += dt * f;
+                            }
+                        }
+                    }
+                }
+                // AB2 history: Gⁿ becomes Gⁿ⁻¹ (nothing later in the step reads either).
+                match &mut s.g_prev {
+                    Some(prev) => std::mem::swap(prev, &mut ws.g),
+                    None => {
+                        let n = grid.cells();
+                        let fresh = [vec![0.0; n], vec![0.0; grid.v_len()], vec![0.0; n]];
+                        s.g_prev = Some(std::mem::replace(&mut ws.g, fresh));
                     }
                 }
             }
-        }
-        mark(0);
-        // 3b. Crank–Nicolson Helmholtz solves: ũ.
-        let helm_cell = Operator {
-            a: 1.0,
-            b: -beta,
-            ybc: YBoundary::DirichletCell,
-        };
-        let helm_face = Operator {
-            a: 1.0,
-            b: -beta,
-            ybc: YBoundary::DirichletFace,
-        };
-        let plane = grid.plane();
-        ws.spectral.solve(&mut ws.rhs[0], helm_cell);
-        ws.spectral
-            .solve(&mut ws.rhs[1][plane..grid.ny * plane], helm_face);
-        ws.spectral.solve(&mut ws.rhs[2], helm_cell);
-        mark(1);
-        // 3c. Projection: ∇²φ = ∇·ũ/Δt, u = ũ − Δt∇φ, p += φ − β∇²φ.
-        divergence(&grid, &ws.rhs, 1.0 / dt, &mut ws.phi);
-        let poisson = Operator {
-            a: 0.0,
-            b: 1.0,
-            ybc: YBoundary::Neumann,
-        };
-        // p gets −β∇²φ = −β ∇·ũ/Δt before φ overwrites its right-hand side.
-        s.p.par_iter_mut()
-            .zip(ws.phi.par_iter())
-            .for_each(|(p, d)| *p -= beta * d);
-        ws.spectral.solve(&mut ws.phi, poisson);
-        s.p.par_iter_mut()
-            .zip(ws.phi.par_iter())
-            .for_each(|(p, phi)| *p += phi);
-        mark(2);
-        project(&grid, dt, &ws.phi, &mut ws.rhs);
-        std::mem::swap(&mut s.u, &mut ws.rhs[0]);
-        std::mem::swap(&mut s.v, &mut ws.rhs[1]);
-        std::mem::swap(&mut s.w, &mut ws.rhs[2]);
-        mark(3);
-        // 4–6. Rigid-body sub-problem, new multipliers, velocity correction.
-        if let Some(pw) = &mut ws.particles {
-            pw.particles.enforce_rigid_motion(
-                &grid,
-                dt,
-                &mut s.particles,
-                &mut s.u,
-                &mut s.v,
-                &mut s.w,
-            );
-            mark(5);
-        }
-        // AB2 history: Gⁿ becomes Gⁿ⁻¹.
-        match &mut s.g_prev {
-            Some(prev) => std::mem::swap(prev, &mut ws.g),
-            None => {
-                let n = grid.cells();
-                let fresh = [vec![0.0; n], vec![0.0; grid.v_len()], vec![0.0; n]];
-                s.g_prev = Some(std::mem::replace(&mut ws.g, fresh));
+            Stage::Helmholtz => {
+                let helm = |ybc| Operator {
+                    a: 1.0,
+                    b: -coef.beta,
+                    ybc,
+                };
+                let plane = grid.plane();
+                ws.spectral
+                    .solve(&mut ws.rhs[0], helm(YBoundary::DirichletCell));
+                ws.spectral.solve(
+                    &mut ws.rhs[1][plane..grid.ny * plane],
+                    helm(YBoundary::DirichletFace),
+                );
+                ws.spectral
+                    .solve(&mut ws.rhs[2], helm(YBoundary::DirichletCell));
+            }
+            Stage::Pressure => {
+                // ∇²φ = ∇·ũ/Δt, p += φ − β∇²φ.
+                divergence(&grid, &ws.rhs, 1.0 / dt, &mut ws.phi);
+                let poisson = Operator {
+                    a: 0.0,
+                    b: 1.0,
+                    ybc: YBoundary::Neumann,
+                };
+                // p gets −β∇²φ = −β ∇·ũ/Δt before φ overwrites its right-hand side.
+                let beta = coef.beta;
+                s.p.par_iter_mut()
+                    .zip(ws.phi.par_iter())
+                    .for_each(|(p, d)| *p -= beta * d);
+                ws.spectral.solve(&mut ws.phi, poisson);
+                s.p.par_iter_mut()
+                    .zip(ws.phi.par_iter())
+                    .for_each(|(p, phi)| *p += phi);
+            }
+            Stage::Projection => {
+                // u* = ũ − Δt∇φ, into the state.
+                project(&grid, dt, &ws.phi, &mut ws.rhs);
+                std::mem::swap(&mut s.u, &mut ws.rhs[0]);
+                std::mem::swap(&mut s.v, &mut ws.rhs[1]);
+                std::mem::swap(&mut s.w, &mut ws.rhs[2]);
+            }
+            Stage::RigidProjection => {
+                if let Some(pw) = &mut ws.particles {
+                    pw.particles
+                        .project_rigid(&grid, dt, &s.particles, &s.u, &s.v, &s.w);
+                }
+            }
+            Stage::WallContact => {
+                if let Some(pw) = &mut ws.particles {
+                    pw.particles.wall_contact(&grid, dt, &mut s.particles);
+                }
+            }
+            Stage::Correction => {
+                if let Some(pw) = &mut ws.particles {
+                    pw.particles
+                        .correct(&grid, dt, &mut s.particles, &mut s.u, &mut s.v, &mut s.w);
+                }
+            }
+            Stage::Conformation => {
+                // With uⁿ⁺¹.
+                if let (Some(p), Some(old), Some(new)) =
+                    (self.cfg.fluid.polymer, &mut s.conf, &mut ws.conf_new)
+                {
+                    conformation::advance(&grid, &p, dt, &s.u, &s.v, &s.w, old, new, &ws.rows);
+                    std::mem::swap(old, new);
+                }
+            }
+            Stage::Kinematics => {
+                if let Some(pw) = &mut ws.particles {
+                    pw.particles.advance(&grid, dt, &mut s.particles);
+                }
             }
         }
-        // 7. Conformation with uⁿ⁺¹.
-        if let (Some(p), Some(old), Some(new)) = (polymer, &mut s.conf, &mut ws.conf_new) {
-            conformation::advance(&grid, &p, dt, &s.u, &s.v, &s.w, old, new, &ws.rows);
-            std::mem::swap(old, new);
-        }
-        mark(4);
-        // 8. Kinematics.
-        if let Some(pw) = &mut ws.particles {
-            pw.particles.advance(&grid, dt, &mut s.particles);
-            mark(5);
-        }
-        if let Some(p) = profile.as_mut() {
-            p.steps += 1;
-        }
-        s.step += 1;
     }
 
     /// The shapes of the particles, in scene order; `None` without particles.

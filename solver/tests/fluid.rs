@@ -2,7 +2,7 @@
 
 use shearflow_solver::conformation::{XX, XY, YY, update_point};
 use shearflow_solver::params::steady_conformation;
-use shearflow_solver::{Fluid, Grid, InitialFlow, Model, ModelConfig, Polymer};
+use shearflow_solver::{Fluid, Grid, InitialFlow, Model, ModelConfig, Polymer, Stage};
 use std::f64::consts::PI;
 
 /// A thin channel: `nxz × ny × nxz` cells of size 1/ny (the flow is one-dimensional).
@@ -347,12 +347,17 @@ fn plans_allocate_only_what_the_fluid_needs() {
         );
         assert_eq!(plan.model, name);
         assert_eq!(plan.field_bytes, (fields * n + extra_v) * 8, "{name}");
-        let conf_stage = plan.stages.iter().any(|s| s.starts_with("conformation"));
-        assert_eq!(conf_stage, name != "newtonian", "{name}: {:?}", plan.stages);
+        let mut stages = vec![
+            Stage::Explicit,
+            Stage::Helmholtz,
+            Stage::Pressure,
+            Stage::Projection,
+        ];
+        if name != "newtonian" {
+            stages.push(Stage::Conformation);
+        }
+        assert_eq!(plan.stage_list(), stages, "{name}");
         let has_conf = model.state().conf.is_some();
         assert_eq!(has_conf, name != "newtonian");
-        if name == "oldroyd-b" {
-            assert!(plan.stages.iter().any(|s| s.contains("no quadratic term")));
-        }
     }
 }

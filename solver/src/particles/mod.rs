@@ -1,6 +1,7 @@
 //! Rigid prolate spheroids for the direct-forcing fictitious-domain (DF/FD) method of
 //! Yu & Shao (2007) as the paper uses it (solver.md §§2, 5.2, 6): the pure building blocks of
-//! the particle stages, and [`coupling`], the stages [`crate::Model`] runs with them.
+//! the particle stages, and [`coupling`] and [`contact`], the stages [`crate::Model`] runs with
+//! them.
 //!
 //! * [`quaternion`]: orientation with the corrected convention of solver.md §6 and a
 //!   second-order integrator.
@@ -13,11 +14,14 @@
 //!   warm start and a certified distance bracket.
 //! * [`rigid`]: the rigid-body sub-problem and the new multiplier (§2.3 steps 4–5, paper
 //!   eqs. 9–11).
+//! * [`contact`]: the DEM wall contact of the free particles (§5.3–5.4), the stage between the
+//!   rigid-body projection and the correction.
 //!
 //! Vectors are plain `[f64; 3]`, matrices row-major `[[f64; 3]; 3]` (`closest` computes with
 //! nalgebra inside and speaks these types at its boundary).
 
 pub mod closest;
+pub mod contact;
 pub mod coupling;
 pub mod ellipsoid;
 mod linalg;
@@ -33,7 +37,8 @@ pub type Mat3 = [[f64; 3]; 3];
 pub use closest::{
     Closest, ClosestError, ClosestOptions, Placed, Proximity, WarmStart, closest_points,
 };
-pub use coupling::{Motion, ParticleSample, ParticleSpec, ParticleState, Particles, WallContact};
+pub use contact::WallContact;
+pub use coupling::{Motion, ParticleSample, ParticleSpec, ParticleState, Particles};
 pub use ellipsoid::{GeometryError, NodeSet, Spheroid, WallGaps};
 pub use quaternion::Quaternion;
 pub use rigid::{Impulse, RigidBody, RigidError, RigidMotion, update_multiplier};
