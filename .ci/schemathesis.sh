@@ -29,10 +29,13 @@ for _ in $(seq 300); do
 done
 URL="$(sed -n 's/^shearflow: serving \(http:[^ ]*\).*/\1/p' "$LOG")"
 echo "schemathesis against $URL"
-# positive_data_acceptance is left out: a case's rules (ranges that depend on the model,
-# stability limits of dt, particles inside the walls) are not expressible in JSON Schema, so
-# the document says `object` and the server answers 422 with every problem; what is checked is
-# that nothing answers 5xx and every answer (status, content type, headers, body) matches it.
+# positive_data_acceptance is left out: the document gives the case its real schema (fields,
+# enums, the bounds that hold whatever the other fields are), but a case's rules across
+# fields (what each model needs, sample_every <= t_end, whole cells along x and z, particles
+# inside the walls, the stability limit of dt) are not expressible in JSON Schema, so a case
+# the schema accepts may still get 422 with every problem; what is checked is that nothing
+# answers 5xx, that what the schema refuses the server refuses, and that every answer
+# (status, content type, headers, body) matches the document.
 # The SSE route streams until a run ends and the lease route long-polls: both are excluded
 # from generated traffic (their behaviour is covered by cli/tests/service.rs).
 "$VENV/bin/schemathesis" run "$URL/openapi.json" \
