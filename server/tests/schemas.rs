@@ -107,9 +107,9 @@ fn example_cases() -> Vec<(String, Value)> {
         ));
     }
     let docs = std::fs::read_to_string(repo().join("docs/case-format.md")).unwrap();
-    let mut blocks = docs.split("```").skip(1).step_by(2);
+    let blocks = docs.split("```").skip(1).step_by(2);
     let mut n = 0;
-    while let Some(block) = blocks.next() {
+    for block in blocks {
         n += 1;
         let (lang, body) = block.split_once('\n').unwrap_or((block, ""));
         let doc = match lang.trim() {
