@@ -259,18 +259,15 @@ fn exit_for(state: RunState) -> ExitCode {
 /// Follows a run's events to its end, reconnecting with Last-Event-ID when the stream drops.
 async fn follow(client: &Client, run_id: i64, json: bool) -> Result<ExitCode> {
     let response = client
-        .send(client.req(
-            reqwest::Method::GET,
-            &format!("/v1/runs/{run_id}/provenance"),
-        ))
+        .send(client.req(reqwest::Method::GET, &format!("/v1/runs/{run_id}")))
         .await?;
     if !response.status().is_success() {
         return refused(response).await;
     }
-    let provenance: serde_json::Value = response.json().await?;
-    let t_end = provenance["platform"]["case"]["t_end"]
-        .as_f64()
-        .unwrap_or(1.0);
+    let run: RunView = response.json().await.context("reading the answer")?;
+    // The case's `run.t_end`; absent only where the stored case does not read back, and then
+    // the bar shows the simulated time against 1.
+    let t_end = run.t_end.filter(|t| *t > 0.0).unwrap_or(1.0);
     let bar = if json {
         ProgressBar::hidden()
     } else {
