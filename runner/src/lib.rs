@@ -3,6 +3,7 @@
 //! contract (`series.csv`, `provenance.json`, and on request field snapshots and `profiles.csv`). Used by the `shearflow` CLI and, later, by the
 //! worker; it is the one place where `shearflow_api` types become `shearflow_solver` types.
 
+mod accuracy;
 mod checkpoint;
 mod output;
 mod plan;

@@ -100,6 +100,10 @@ pub struct RunPlan {
     /// What the plan accepts but warns about (a fixed step above an accuracy limit).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub warnings: Vec<PlanWarning>,
+    /// The measured error class of the case's numerics: the rows of docs/accuracy.md that
+    /// apply to its grid, fluid and particles, quoted with their numbers.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub accuracy: Vec<String>,
     /// Steps to `t_end`.
     pub total_steps: u64,
     /// Samples the run writes, the one at t = 0 included: at step 0, at the step nearest each
@@ -227,10 +231,27 @@ impl RunPlan {
         format!("{} samples, {spacing}", self.samples)
     }
 
-    /// Particles whose semi-minor axis spans fewer than two cells: there the measured
-    /// orientation dynamics is qualitatively wrong (printed by [`RunPlan::describe`]).
+    /// Particles too coarse for their measured orientation dynamics to be qualitatively right
+    /// (printed by [`RunPlan::describe`]): a semi-minor axis below two cells in any fluid, and
+    /// below [`FIG3_RESOLVED_B_CELLS`](crate::accuracy::FIG3_RESOLVED_B_CELLS) in an elastic
+    /// one, where the Fig. 3 orientation's first swing differs from 96 cells' by 0.21–0.41 in
+    /// |p_z| (docs/accuracy.md).
     pub fn resolution_warnings(&self) -> Vec<String> {
-        self.case
+        let elastic = !matches!(self.case.fluid, ResolvedFluid::Newtonian);
+        let fig3 = crate::accuracy::FIG3_RESOLVED_B_CELLS;
+        let coarse = self.case.particles.iter().enumerate().filter_map(|(n, p)| {
+            let cells = p.b / self.case.h;
+            (elastic && (2.0..fig3).contains(&cells)).then(|| {
+                format!(
+                    "/particles/{n}/b: b = {} spans {:.2} cells; in an elastic fluid the orientation needs more: with the paper's spheroid, 48 and 64 cells (b = 2 h and 2.67 h) get the first swing of the Fig. 3 cases qualitatively wrong (|p_z(t)| over t <= 30 differs from 96 cells by up to 0.21-0.41, docs/accuracy.md), and 96 cells (b = 4 h) is not yet shown converged; use at least {} cells for elastic orientations",
+                    p.b,
+                    cells,
+                    (fig3 * self.case.domain.ly / p.b).ceil()
+                )
+            })
+        });
+        let unresolved = self
+            .case
             .particles
             .iter()
             .enumerate()
@@ -242,8 +263,8 @@ impl RunPlan {
                     p.b / self.case.h,
                     (2.0 * self.case.domain.ly / p.b).ceil()
                 )
-            })
-            .collect()
+            });
+        unresolved.chain(coarse).collect()
     }
 
     /// A human-readable summary (printed at the start of a run and by `shearflow validate`).
@@ -304,6 +325,9 @@ impl RunPlan {
         }
         for w in self.resolution_warnings() {
             s += &format!("  warning: {w}\n");
+        }
+        for a in &self.accuracy {
+            s += &format!("  accuracy: {a}\n");
         }
         s += &format!(
             "  steps: {} to t_end = {}; {}\n",
@@ -533,6 +557,7 @@ fn plan_with(case: &ResolvedCase, resources: Option<&Resources>) -> Result<RunPl
         scene,
         dt_choice,
         warnings: warnings_of(case, &grid, &fluid, &limits),
+        accuracy: crate::accuracy::error_class(case),
         limits,
         total_steps,
         samples: 0,

@@ -542,20 +542,14 @@ fn a_denser_sphere_spins_up_more_slowly_to_the_same_spin() {
     );
 }
 
-/// Issue 17 §2: the plan warns where a particle is too coarse for its orientation dynamics
-/// (the paper's spheroid at 32 and 40 cells), not from 48 cells on.
-#[test]
-fn the_plan_warns_below_two_cells_per_semi_minor_axis() {
-    for (cells, warned) in [(32, true), (40, true), (48, false), (64, false)] {
-        let toml = format!(
-            r#"
+/// The paper's spheroid (b = H/24) at `cells`, centre fixed at the mid-plane, in `fluid`.
+fn paper_spheroid_plan(fluid: &str, cells: u32) -> shearflow_runner::RunPlan {
+    let toml = format!(
+        r#"
 [flow]
 re = 0.5
 [fluid]
-model = "giesekus"
-de = 2
-alpha = 0.2
-eta_r = 0.091
+{fluid}
 [numerics]
 cells = {cells}
 [run]
@@ -567,35 +561,102 @@ position = [0.5, 0.0, 0.5]
 orientation = [0.0, 0.31, 0.95]
 motion = "fixed-center"
 "#
-        );
-        let case = shearflow_api::Case::from_toml_str(&toml).unwrap();
-        let plan = shearflow_runner::plan(
-            &case.validate().unwrap(),
-            &shearflow_runner::Resources::detect(),
-        )
-        .unwrap();
+    );
+    let case = shearflow_api::Case::from_toml_str(&toml).unwrap();
+    shearflow_runner::plan(
+        &case.validate().unwrap(),
+        &shearflow_runner::Resources::detect(),
+    )
+    .unwrap()
+}
+
+const GIESEKUS: &str = "model = \"giesekus\"\nde = 2\nalpha = 0.2\neta_r = 0.091";
+
+/// Issue 17 §2: the plan warns where a particle is too coarse for its measured orientation
+/// dynamics to be qualitatively right: below 2 cells per semi-minor axis in any fluid (the
+/// lattice orientations at 32 and 40 cells), and below 4 in an elastic fluid (the first swing
+/// of Fig. 3 at 48 and 64 cells against 96); from 96 cells on, and from 48 cells on in a
+/// Newtonian fluid, not.
+#[test]
+fn the_plan_warns_where_the_measured_orientation_is_qualitatively_wrong() {
+    // (fluid, cells, lattice warning, Fig. 3 warning)
+    for (fluid, cells, lattice, swing) in [
+        (GIESEKUS, 32, true, false),
+        (GIESEKUS, 40, true, false),
+        (GIESEKUS, 48, false, true),
+        (GIESEKUS, 64, false, true),
+        (GIESEKUS, 96, false, false),
+        (GIESEKUS, 128, false, false),
+        ("model = \"newtonian\"", 32, true, false),
+        ("model = \"newtonian\"", 48, false, false),
+        ("model = \"newtonian\"", 64, false, false),
+    ] {
+        let plan = paper_spheroid_plan(fluid, cells);
         let warnings = plan.resolution_warnings();
+        let what = format!("{fluid}, {cells} cells: {warnings:?}");
+        assert_eq!(warnings.len(), usize::from(lattice || swing), "{what}");
+        let described = plan.describe();
         assert_eq!(
-            warnings.len(),
-            usize::from(warned),
-            "{cells} cells: {warnings:?}"
+            described.contains("lattice orientations"),
+            lattice,
+            "{what}"
         );
         assert_eq!(
-            plan.describe().contains("lattice orientations"),
-            warned,
-            "{cells}"
+            described.contains("first swing of the Fig. 3 cases"),
+            swing,
+            "{what}"
         );
-        if warned {
-            assert!(
-                warnings[0].starts_with("/particles/0/b:"),
-                "{}",
-                warnings[0]
-            );
-            assert!(
-                warnings[0].contains("use at least 48 cells"),
-                "{}",
-                warnings[0]
-            );
+        if let Some(w) = warnings.first() {
+            assert!(w.starts_with("/particles/0/b:"), "{w}");
+            let least = if lattice { 48 } else { 96 };
+            assert!(w.contains(&format!("use at least {least} cells")), "{w}");
         }
     }
+}
+
+/// Issue 17 §2: the plan states the measured error class of its numerics, the rows of
+/// docs/accuracy.md that apply, for the fluid and for the particle.
+#[test]
+fn the_plan_states_the_measured_error_class() {
+    let plan = paper_spheroid_plan(GIESEKUS, 64);
+    assert_eq!(plan.accuracy.len(), 2, "{:?}", plan.accuracy);
+    assert!(
+        plan.accuracy[0].contains("Giesekus start-up")
+            && plan.accuracy[0].ends_with("2.81e-4 / 2.82e-3 (measured at cells = 64)"),
+        "{}",
+        plan.accuracy[0]
+    );
+    assert!(
+        plan.accuracy[1].contains("Fig. 3")
+            && plan.accuracy[1].ends_with("0.210 / 0.287 (measured at b/h = 2.67)"),
+        "{}",
+        plan.accuracy[1]
+    );
+    assert!(
+        plan.describe()
+            .contains("  accuracy: fluid alone: the Giesekus start-up")
+    );
+    let json = serde_json::to_value(&plan).unwrap();
+    assert_eq!(
+        json["accuracy"].as_array().map(Vec::len),
+        Some(2),
+        "the plan in provenance.json carries it"
+    );
+
+    let newtonian = paper_spheroid_plan("model = \"newtonian\"", 56);
+    assert!(newtonian.accuracy[0].ends_with("between the measured rows 4.78e-4 at cells = 32 and 1.22e-4 at cells = 64 (cells = 56 is not measured)"), "{}", newtonian.accuracy[0]);
+    assert!(
+        newtonian.accuracy[1].contains("tumbling")
+            && newtonian.accuracy[1].ends_with("-3.2 % (measured at b/h = 2.33)"),
+        "{}",
+        newtonian.accuracy[1]
+    );
+
+    // 96 cells in the elastic fluid is the reference grid itself.
+    let fine = paper_spheroid_plan(GIESEKUS, 96);
+    assert!(
+        fine.accuracy[1].contains("the reference grid"),
+        "{}",
+        fine.accuracy[1]
+    );
 }
