@@ -26,7 +26,7 @@ ARCHIVE_COLUMNS = ["t", "x", "y", "z", "px", "py", "pz"]
 # (`fig3-48-de2-s0.5`), and a fixed time step instead of "auto" as `-dt<dt>` last
 # (`fig3-48-de2-dt0.0005`); the runs of the defaults keep the names they always had.
 KERNELS = ("trilinear", "roma3", "peskin4")
-RUN_NAME = re.compile(r"(fig3-p0|fig3|fig45)-(\d+)-de([0-9.]+)(?:-(roma3|peskin4))?(?:-s([0-9.]+))?(?:-dt([0-9.e-]+))?$")
+RUN_NAME = re.compile(r"(fig3-p0|fig3|fig45-p0|fig45)-(\d+)-de([0-9.]+)(?:-(roma3|peskin4))?(?:-s([0-9.]+))?(?:-dt([0-9.e-]+))?$")
 
 
 def run_name(d):

@@ -15,7 +15,8 @@ metadata into validation/results/ (validation/archive.py): commit those. With --
 also archives the cancelled ones, as far as they got, into validation/results/partial/.
 
 The sets: fig3 (mid-plane spheroid, centre fixed, p0 = (0, 0.31, 0.95); the paper's Fig. 3),
-fig3-p0 (the same from p0 = (0, 0.95, 0.31)), fig45 (free, from (0.5, 0.2, 0.5); Figs. 4-5).
+fig3-p0 (the same from p0 = (0, 0.95, 0.31)), fig45 (free, from (0.5, 0.2, 0.5); Figs. 4-5; the axis 0.1 pi from z), fig45-p0 (the same
+with the axis 0.4 pi from z, p0 = (0, 0.95, 0.31)).
 validation/run.sh takes its cases from `case` too (runs without the service). A command line
 that does not fit the lines above prints this text on stderr and exits with status 2; `-h` or
 `--help` prints it on stdout.
@@ -35,6 +36,7 @@ SETS = {
     "fig3": ([0.0, 0.31, 0.95], [0.5, 0.0, 0.5], "fixed-center", 200),
     "fig3-p0": ([0.0, 0.95, 0.31], [0.5, 0.0, 0.5], "fixed-center", 200),
     "fig45": ([0.0, 0.31, 0.95], [0.5, 0.2, 0.5], "free", 100),
+    "fig45-p0": ([0.0, 0.95, 0.31], [0.5, 0.2, 0.5], "free", 100),
 }
 
 
