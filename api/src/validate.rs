@@ -27,6 +27,10 @@ pub const MAX_ALPHA: f64 = 0.5;
 pub const MAX_T_END: f64 = 1e7;
 /// Most randomly placed particles.
 pub const MAX_RANDOM_PARTICLES: u32 = 10_000;
+/// Most particles, explicit and random together, that a case may hold: the solver has no
+/// pair collisions yet (issue 15 §3), so the planner runs at most this many, and validation
+/// refuses what it would not run.
+pub const MAX_PARTICLES: usize = 1;
 /// The total particle volume fraction must stay below this.
 pub const MAX_VOLUME_FRACTION: f64 = 0.3;
 /// Relative tolerance for `lx / h` and `lz / h` being whole numbers.
@@ -162,8 +166,24 @@ impl Case {
         }
 
         let random = self.random_particles;
+        let mut random_count_ok = true;
         if let Some(random) = &random {
-            shapes_ok &= c.random_particles(random, &domain, ly_ok);
+            let (count_ok, shape_ok) = c.random_particles(random, &domain, ly_ok);
+            shapes_ok &= count_ok && shape_ok;
+            random_count_ok = count_ok;
+        }
+        if random_count_ok {
+            let count = self.particles.len() + random.map_or(0, |r| r.count as usize);
+            let pointer = if random.is_some() {
+                "/random_particles/count"
+            } else {
+                "/particles"
+            };
+            c.check(pointer, count <= MAX_PARTICLES, || {
+                format!(
+                    "{count} particles: pair collisions (Lin-Han distance + DEM) are not implemented yet, so a case holds at most {MAX_PARTICLES} particle"
+                )
+            });
         }
 
         if domain_ok && shapes_ok {
@@ -806,7 +826,7 @@ impl Checker {
         random: &RandomParticles,
         domain: &crate::case::Domain,
         ly_ok: bool,
-    ) -> bool {
+    ) -> (bool, bool) {
         let base = "/random_particles";
         let count = random.count;
         let count_ok = self.check(
@@ -832,7 +852,7 @@ impl Checker {
             i64::try_from(seed).is_ok(),
             || format!("seed must be between 0 and {}; got {seed}", i64::MAX),
         );
-        count_ok && shape_ok
+        (count_ok, shape_ok)
     }
 
     fn volume_fraction(

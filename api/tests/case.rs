@@ -110,19 +110,28 @@ b = 0.041667
 position = [0.5, 0.0, 0.25]
 orientation = [0.0, 0.31, 0.95]
 motion = "fixed-center"
+"#;
 
-[[particles]]
-a = 0.1
-b = 0.1
-position = [0.2, -0.2, 0.1]
-orientation = [1.0, 0.0, 0.0]
-
+/// A case of one randomly placed particle, in both formats.
+const RANDOM_TOML: &str = r#"
+[flow]
+re = 0.5
+[fluid]
+model = "newtonian"
+[numerics]
+cells = 16
+[run]
+t_end = 1.0
 [random_particles]
-count = 5
+count = 1
 a = 0.1
-b = 0.05
+b = 0.07
 seed = 7
 "#;
+
+const RANDOM_JSON: &str = r#"{"flow": {"re": 0.5}, "fluid": {"model": "newtonian"},
+  "numerics": {"cells": 16}, "run": {"t_end": 1.0},
+  "random_particles": {"count": 1, "a": 0.1, "b": 0.07, "seed": 7}}"#;
 
 const FULL_JSON: &str = r#"{
   "name": "full",
@@ -134,10 +143,8 @@ const FULL_JSON: &str = r#"{
   "run": {"t_end": 20.0, "sample_every": 0.05, "checkpoint_every": 5.0},
   "particles": [
     {"a": 0.16667, "b": 0.041667, "position": [0.5, 0.0, 0.25],
-     "orientation": [0.0, 0.31, 0.95], "motion": "fixed-center"},
-    {"a": 0.1, "b": 0.1, "position": [0.2, -0.2, 0.1], "orientation": [1, 0, 0]}
-  ],
-  "random_particles": {"count": 5, "a": 0.1, "b": 0.05, "seed": 7}
+     "orientation": [0.0, 0.31, 0.95], "motion": "fixed-center"}
+  ]
 }"#;
 
 // ---- round trips ----------------------------------------------------------------------------
@@ -156,12 +163,21 @@ fn toml_and_json_of_the_same_case_are_equal_and_hash_equal() {
     assert_eq!(resolved_toml.hash(), resolved_json.hash());
 
     // What was parsed is what was written.
-    assert_eq!(from_toml.particles.len(), 2);
+    assert_eq!(from_toml.particles.len(), 1);
     assert_eq!(from_toml.particles[0].motion, Motion::FixedCenter);
-    assert_eq!(from_toml.particles[1].motion, Motion::Free);
     assert_eq!(from_toml.initial.flow, InitialFlow::Rest);
     assert_eq!(from_toml.numerics.fidelity, Some(Fidelity::Draft));
-    assert_eq!(from_toml.random_particles.unwrap().seed, 7);
+
+    let (toml, json) = (
+        Case::from_toml_str(RANDOM_TOML).unwrap(),
+        Case::from_json_str(RANDOM_JSON).unwrap(),
+    );
+    assert_eq!(toml, json);
+    assert_eq!(
+        toml.validate().unwrap().hash(),
+        json.validate().unwrap().hash()
+    );
+    assert_eq!(toml.random_particles.unwrap().seed, 7);
 }
 
 #[test]
@@ -960,14 +976,31 @@ fn random_particles_ranges_and_volume_fraction() {
     let random = |count: u32, a: f64, b: f64| {
         format!("{BASE}\n[random_particles]\ncount = {count}\na = {a:?}\nb = {b:?}\nseed = 1\n")
     };
-    resolve(&random(18, 0.16667, 0.041667));
+    resolve(&random(1, 0.16667, 0.041667));
     single_problem(&random(0, 0.1, 0.05), "/random_particles/count");
     single_problem(&random(10_001, 0.01, 0.01), "/random_particles/count");
-    single_problem(&random(5, 0.05, 0.1), "/random_particles/b");
+    single_problem(&random(1, 0.05, 0.1), "/random_particles/b");
+    // What the planner would not run (no pair collisions yet) is refused here too.
+    let message = single_problem(&random(18, 0.16667, 0.041667), "/random_particles/count");
+    assert!(message.contains("at most 1 particle"), "{message}");
+    let explicit =
+        "\n[[particles]]\na = 0.1\nb = 0.05\nposition = [0.5, 0.0, 0.5]\norientation = [1, 0, 0]\n";
+    let message = single_problem(
+        &format!("{}{explicit}", random(1, 0.1, 0.05)),
+        "/random_particles/count",
+    );
+    assert!(message.contains("2 particles"), "{message}");
+    let message = single_problem(&format!("{BASE}{explicit}{explicit}"), "/particles");
+    assert!(message.contains("2 particles"), "{message}");
 
     // 100 spheres of radius 0.1 fill 100 * 4.19e-3 = 0.42 of the unit box.
-    let message = single_problem(&random(100, 0.1, 0.1), "/random_particles/count");
-    assert!(message.contains("volume fraction"), "{message}");
+    let full = problems(&random(100, 0.1, 0.1));
+    assert_eq!(pointers(&full), BTreeSet::from(["/random_particles/count"]));
+    let message = &full
+        .iter()
+        .find(|p| p.message.contains("volume fraction"))
+        .expect("a volume-fraction problem")
+        .message;
     assert!(message.contains("0.4189"), "{message}");
 
     // Explicit particles count towards the volume fraction too.

@@ -162,7 +162,8 @@ fn particle(domain: Domain) -> impl Strategy<Value = Particle> {
 fn random_particles(ly: f64) -> impl Strategy<Value = Option<RandomParticles>> {
     prop::option::of(
         (
-            1_u32..=50,
+            // a valid case holds at most MAX_PARTICLES (1) particle, explicit and random together
+            1_u32..=shearflow_api::MAX_PARTICLES as u32,
             0.01_f64..=0.02,
             1.0_f64..=3.0,
             0..=i64::MAX as u64,
@@ -188,7 +189,7 @@ fn case() -> impl Strategy<Value = Case> {
             prop_oneof![Just(InitialFlow::Couette), Just(InitialFlow::Rest)],
             numerics(cells),
             run(),
-            prop::collection::vec(particle(domain), 0..=3),
+            prop::collection::vec(particle(domain), 0..=shearflow_api::MAX_PARTICLES),
             random_particles(domain.ly),
         )
             .prop_map(
@@ -201,8 +202,8 @@ fn case() -> impl Strategy<Value = Case> {
                         initial: Initial { flow: initial },
                         run: run_for(&numerics, run),
                         numerics,
+                        random_particles: random_particles.filter(|_| particles.is_empty()),
                         particles,
-                        random_particles,
                         output: Default::default(),
                     }
                 },

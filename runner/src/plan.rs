@@ -3,10 +3,14 @@
 
 use serde::{Deserialize, Serialize};
 use shearflow_api::{
-    MAX_SAMPLES, MAX_STEPS, Problem, ResolvedCase, ResolvedFluid, TimeStep, intervals,
+    MAX_PARTICLES, MAX_SAMPLES, MAX_STEPS, Problem, ResolvedCase, ResolvedFluid, TimeStep,
+    intervals,
 };
 use shearflow_solver::params::{AUTO_SAFETY, InitialFlow as SolverInitial};
-use shearflow_solver::particles::{Kernel, Motion, ParticleSpec, WallContact};
+use shearflow_solver::particles::{
+    Kernel, Motion, ParticleSpec, Placed, Quaternion, RandomPlacement, Spheroid, WallContact,
+    place_random,
+};
 use shearflow_solver::{
     COUPLING_CRITICAL, Fluid, Grid, Limit, ModelConfig, Plan, Polymer, Scene, StepLimit,
     coupling_accuracy, coupling_limit, coupling_ratio, step_limits,
@@ -230,17 +234,25 @@ impl RunPlan {
     /// Particles whose semi-minor axis spans fewer than two cells: there the measured
     /// orientation dynamics is qualitatively wrong (printed by [`RunPlan::describe`]).
     pub fn resolution_warnings(&self) -> Vec<String> {
-        self.case
+        let explicit = self
+            .case
             .particles
             .iter()
             .enumerate()
-            .filter(|(_, p)| p.b / self.case.h < 2.0)
-            .map(|(n, p)| {
+            .map(|(n, p)| (format!("/particles/{n}/b"), p.b));
+        let random = self
+            .case
+            .random_particles
+            .iter()
+            .map(|r| ("/random_particles/b".to_string(), r.b));
+        explicit
+            .chain(random)
+            .filter(|(_, b)| b / self.case.h < 2.0)
+            .map(|(pointer, b)| {
                 format!(
-                    "/particles/{n}/b: b = {} spans {:.2} cells; below 2 cells the orientation dynamics is not resolved: with the paper's spheroid, b = 1.33 h (32 cells) locks the Fig. 3 cases into lattice orientations (steady |p_z| = 0.991 or 0.94 at every elastic De, docs/validation.md) and b = 1.67 h (40 cells) makes the Jeffery tumbling period 16 % short (docs/verification.md); use at least {} cells for orientations",
-                    p.b,
-                    p.b / self.case.h,
-                    (2.0 * self.case.domain.ly / p.b).ceil()
+                    "{pointer}: b = {b} spans {:.2} cells; below 2 cells the orientation dynamics is not resolved: with the paper's spheroid, b = 1.33 h (32 cells) locks the Fig. 3 cases into lattice orientations (steady |p_z| = 0.991 or 0.94 at every elastic De, docs/validation.md) and b = 1.67 h (40 cells) makes the Jeffery tumbling period 16 % short (docs/verification.md); use at least {} cells for orientations",
+                    b / self.case.h,
+                    (2.0 * self.case.domain.ly / b).ceil()
                 )
             })
             .collect()
@@ -351,6 +363,55 @@ impl RunPlan {
     }
 }
 
+/// The message of a case with more particles than the solver runs.
+fn too_many_particles(count: usize) -> String {
+    format!(
+        "{count} particles: pair collisions (Lin-Han distance + DEM) are not implemented yet, so a case holds at most {MAX_PARTICLES} particle"
+    )
+}
+
+/// The `[random_particles]` of a case, placed around its explicit particles `explicit` with
+/// the wall contact's activation gap `d_c` (solver `particles::placement`): free, neutrally
+/// buoyant, reproducible from the seed.
+fn place(
+    case: &ResolvedCase,
+    explicit: &[ParticleSpec],
+) -> Result<Vec<ParticleSpec>, shearflow_solver::particles::PlacementError> {
+    let Some(r) = case.random_particles else {
+        return Ok(Vec::new());
+    };
+    let d = &case.domain;
+    let gap = WallContact::default().activation_cells * case.h;
+    let existing: Vec<Placed> = explicit
+        .iter()
+        .filter_map(|p| {
+            Some(Placed {
+                shape: Spheroid::new(p.a, p.b).ok()?,
+                centre: p.position,
+                orientation: Quaternion::from_axis(p.axis)?,
+            })
+        })
+        .collect();
+    let request = RandomPlacement {
+        count: r.count as usize,
+        a: r.a,
+        b: r.b,
+        seed: r.seed,
+        gap,
+    };
+    Ok(place_random([d.lx, d.ly, d.lz], &existing, &request)?
+        .into_iter()
+        .map(|p| ParticleSpec {
+            a: r.a,
+            b: r.b,
+            position: p.position,
+            axis: p.axis,
+            motion: Motion::Free,
+            density_ratio: 1.0,
+        })
+        .collect())
+}
+
 /// Plans a run of a validated case, or lists every reason it cannot run here.
 pub fn plan(case: &ResolvedCase, resources: &Resources) -> Result<RunPlan, Vec<Problem>> {
     plan_with(case, Some(resources))
@@ -396,19 +457,18 @@ impl RunPlan {
 
 fn plan_with(case: &ResolvedCase, resources: Option<&Resources>) -> Result<RunPlan, Vec<Problem>> {
     let mut problems = Vec::new();
-    if case.particles.len() > 1 {
+    // validation refuses these already (shearflow_api::MAX_PARTICLES); kept for a resolved case
+    // built by hand
+    let random_count = case.random_particles.map_or(0, |r| r.count as usize);
+    let count = case.particles.len() + random_count;
+    if count > MAX_PARTICLES {
         problems.push(Problem::new(
-            "/particles",
-            format!(
-                "{} particles: pair collisions (Lin-Han distance + DEM) are not implemented yet, so a case holds at most one particle",
-                case.particles.len()
-            ),
-        ));
-    }
-    if case.random_particles.is_some() {
-        problems.push(Problem::new(
-            "/random_particles",
-            "random particle placement is not implemented yet (it needs the pair collisions); list the particle explicitly",
+            if random_count > 0 {
+                "/random_particles/count"
+            } else {
+                "/particles"
+            },
+            too_many_particles(count),
         ));
     }
     let mut specs = Vec::new();
@@ -436,6 +496,26 @@ fn plan_with(case: &ResolvedCase, resources: Option<&Resources>) -> Result<RunPl
             },
             density_ratio: p.density_ratio.unwrap_or(1.0),
         });
+    }
+    if let Some(r) = &case.random_particles {
+        let cells = r.b / case.h;
+        if cells < MIN_CELLS_PER_SEMI_MINOR_AXIS {
+            problems.push(Problem::new(
+                "/random_particles/b",
+                format!(
+                    "b = {} is {cells:.2} cells on this grid; the solver needs at least {MIN_CELLS_PER_SEMI_MINOR_AXIS} cell per semi-minor axis; use at least {} cells",
+                    r.b,
+                    (MIN_CELLS_PER_SEMI_MINOR_AXIS * case.domain.ly / r.b).ceil()
+                ),
+            ));
+        }
+        // placed only when the case can run: the placement of many particles is work
+        if count <= MAX_PARTICLES {
+            match place(case, &specs) {
+                Ok(placed) => specs.extend(placed),
+                Err(e) => problems.push(Problem::new("/random_particles", e.to_string())),
+            }
+        }
     }
     let scene = Scene {
         particles: specs,
@@ -582,7 +662,7 @@ fn numerics(case: &ResolvedCase) -> (Grid, Fluid, Vec<StepLimit>) {
         },
     };
     let mut limits = step_limits(&grid, &fluid);
-    if !case.particles.is_empty() {
+    if !case.particles.is_empty() || case.random_particles.is_some() {
         limits.push(coupling_limit(&grid, &fluid));
     }
     limits.sort_by(|a, b| a.dt_max.total_cmp(&b.dt_max));

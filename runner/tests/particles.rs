@@ -599,3 +599,40 @@ motion = "fixed-center"
         }
     }
 }
+
+/// `[random_particles]` of one particle: placed by the seed (the same seed, the same place;
+/// another seed, another), free, clear of the walls by d_c = h, and planned with the wall
+/// contact; a particle that cannot keep d_c from the walls is refused with the reason.
+#[test]
+fn a_random_particle_is_placed_from_its_seed() {
+    let random = |seed: u64, a: f64, b: f64| {
+        case("model = \"newtonian\"", 0.5, 16, 1.0, "").replace(
+            "[[particles]]",
+            &format!("[random_particles]\ncount = 1\na = {a}\nb = {b}\nseed = {seed}"),
+        )
+    };
+    let a = plan_of(&random(11, 0.125, 0.07)).unwrap();
+    assert_eq!(a.scene, plan_of(&random(11, 0.125, 0.07)).unwrap().scene);
+    assert_ne!(a.scene, plan_of(&random(12, 0.125, 0.07)).unwrap().scene);
+    let p = a.scene.particles[0];
+    assert_eq!(a.scene.particles.len(), 1);
+    assert_eq!(p.motion, shearflow_solver::particles::Motion::Free);
+    let shape = shearflow_solver::particles::Spheroid::new(p.a, p.b).unwrap();
+    assert!(shape.wall_gaps(p.position[1], p.axis, 1.0).min() >= 1.0 / 16.0);
+    assert!(a.solver.runs(Stage::WallContact));
+    assert!(
+        a.limits
+            .iter()
+            .any(|l| l.limit == shearflow_solver::Limit::ParticleCoupling)
+    );
+    // a sphere of radius 0.44 in a 2 x 1 x 2 box passes validation (2b < ly, 9 % of the
+    // volume), but no centre keeps h = 1/16 from both walls
+    let wide = format!("[domain]\nlx = 2.0\nlz = 2.0\n{}", random(11, 0.44, 0.44));
+    let problems = plan_of(&wide).unwrap_err();
+    assert!(
+        problems
+            .iter()
+            .any(|p| p.pointer == "/random_particles" && p.message.contains("found no centre")),
+        "{problems:?}"
+    );
+}

@@ -14,6 +14,7 @@
 //!   warm start and a certified distance bracket.
 //! * [`rigid`]: the rigid-body sub-problem and the new multiplier (§2.3 steps 4–5, paper
 //!   eqs. 9–11).
+//! * [`placement`]: seeded random placement without overlap (`[random_particles]`).
 //! * [`contact`]: the DEM wall contact of the free particles (§5.3–5.4), the stage between the
 //!   rigid-body projection and the correction.
 //!
@@ -25,6 +26,7 @@ pub mod contact;
 pub mod coupling;
 pub mod ellipsoid;
 mod linalg;
+pub mod placement;
 pub mod quaternion;
 pub mod rigid;
 pub mod transfer;
@@ -40,6 +42,7 @@ pub use closest::{
 pub use contact::WallContact;
 pub use coupling::{Motion, ParticleSample, ParticleSpec, ParticleState, Particles};
 pub use ellipsoid::{GeometryError, NodeSet, Spheroid, WallGaps};
+pub use placement::{MAX_ATTEMPTS, PlacedParticle, PlacementError, RandomPlacement, place_random};
 pub use quaternion::Quaternion;
 pub use rigid::{Impulse, RigidBody, RigidError, RigidMotion, update_multiplier};
 pub use transfer::{Component, Kernel, Stencil, StencilView, Stencils};
