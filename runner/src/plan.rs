@@ -104,6 +104,10 @@ pub struct RunPlan {
     /// What the plan accepts but warns about (a fixed step above an accuracy limit).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub warnings: Vec<PlanWarning>,
+    /// The measured error class of the case's numerics: the rows of docs/accuracy.md that
+    /// apply to its grid, fluid and particles, quoted with their numbers.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub accuracy: Vec<String>,
     /// Steps to `t_end`.
     pub total_steps: u64,
     /// Samples the run writes, the one at t = 0 included: at step 0, at the step nearest each
@@ -231,8 +235,11 @@ impl RunPlan {
         format!("{} samples, {spacing}", self.samples)
     }
 
-    /// Particles whose semi-minor axis spans fewer than two cells: there the measured
-    /// orientation dynamics is qualitatively wrong (printed by [`RunPlan::describe`]).
+    /// Particles too coarse for their measured orientation dynamics to be qualitatively right
+    /// (printed by [`RunPlan::describe`]): a semi-minor axis below two cells in any fluid, and
+    /// below [`FIG3_RESOLVED_B_CELLS`](crate::accuracy::FIG3_RESOLVED_B_CELLS) in an elastic
+    /// one, where the Fig. 3 orientation's first swing differs from 96 cells' by 0.21–0.41 in
+    /// |p_z| (docs/accuracy.md).
     pub fn resolution_warnings(&self) -> Vec<String> {
         let explicit = self
             .case
@@ -245,17 +252,29 @@ impl RunPlan {
             .random_particles
             .iter()
             .map(|r| ("/random_particles/b".to_string(), r.b));
-        explicit
-            .chain(random)
-            .filter(|(_, b)| b / self.case.h < 2.0)
+        let sizes: Vec<(String, f64)> = explicit.chain(random).collect();
+        let h = self.case.h;
+        let ly = self.case.domain.ly;
+        let unresolved = sizes.iter().filter(|(_, b)| b / h < 2.0).map(|(pointer, b)| {
+            format!(
+                "{pointer}: b = {b} spans {:.2} cells; below 2 cells the orientation dynamics is not resolved: with the paper's spheroid, b = 1.33 h (32 cells) locks the Fig. 3 cases into lattice orientations (steady |p_z| = 0.991 or 0.94 at every elastic De, docs/validation.md) and b = 1.67 h (40 cells) makes the Jeffery tumbling period 16 % short (docs/verification.md); use at least {} cells for orientations",
+                b / h,
+                (2.0 * ly / b).ceil()
+            )
+        });
+        let elastic = !matches!(self.case.fluid, ResolvedFluid::Newtonian);
+        let fig3 = crate::accuracy::FIG3_RESOLVED_B_CELLS;
+        let coarse = sizes
+            .iter()
+            .filter(|(_, b)| elastic && (2.0..fig3).contains(&(b / h)))
             .map(|(pointer, b)| {
                 format!(
-                    "{pointer}: b = {b} spans {:.2} cells; below 2 cells the orientation dynamics is not resolved: with the paper's spheroid, b = 1.33 h (32 cells) locks the Fig. 3 cases into lattice orientations (steady |p_z| = 0.991 or 0.94 at every elastic De, docs/validation.md) and b = 1.67 h (40 cells) makes the Jeffery tumbling period 16 % short (docs/verification.md); use at least {} cells for orientations",
-                    b / self.case.h,
-                    (2.0 * self.case.domain.ly / b).ceil()
+                    "{pointer}: b = {b} spans {:.2} cells; in an elastic fluid the orientation needs more: with the paper's spheroid, 48 and 64 cells (b = 2 h and 2.67 h) get the first swing of the Fig. 3 cases qualitatively wrong (|p_z(t)| over t <= 30 differs from 96 cells by up to 0.21-0.41, docs/accuracy.md), and 96 cells (b = 4 h) is not yet shown converged; use at least {} cells for elastic orientations",
+                    b / h,
+                    (fig3 * ly / b).ceil()
                 )
-            })
-            .collect()
+            });
+        unresolved.chain(coarse).collect()
     }
 
     /// A human-readable summary (printed at the start of a run and by `shearflow validate`).
@@ -316,6 +335,9 @@ impl RunPlan {
         }
         for w in self.resolution_warnings() {
             s += &format!("  warning: {w}\n");
+        }
+        for a in &self.accuracy {
+            s += &format!("  accuracy: {a}\n");
         }
         s += &format!(
             "  steps: {} to t_end = {}; {}\n",
@@ -613,6 +635,7 @@ fn plan_with(case: &ResolvedCase, resources: Option<&Resources>) -> Result<RunPl
         scene,
         dt_choice,
         warnings: warnings_of(case, &grid, &fluid, &limits),
+        accuracy: crate::accuracy::error_class(case),
         limits,
         total_steps,
         samples: 0,

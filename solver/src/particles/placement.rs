@@ -1,26 +1,29 @@
 //! Seeded random placement of identical spheroids without overlap (the case's
 //! `[random_particles]`; issue 15 §4).
 //!
-//! Random sequential addition: the particles are placed one after the other; each draws a
-//! candidate centre and axis and keeps the first candidate whose gaps are at least `gap` (the
+//! Random sequential addition: the particles are placed one after the other; each draws an
+//! axis, then candidate centres, and keeps the first centre whose gaps are at least `gap` (the
 //! contact's activation distance `d_c`) from both walls and from every particle already placed
 //! (the explicit particles of the case first), periodic images in x and z included. A particle
 //! that finds no place in [`MAX_ATTEMPTS`] candidates refuses the whole placement
 //! ([`PlacementError::Jammed`]).
 //!
-//! * Centres: uniform in the box (`x ∈ [0, lx)`, `z ∈ [0, lz)`, `y` uniform over the band
-//!   where a centre can keep `gap` from the walls, `|y| ≤ ly/2 − b − gap`), then rejected
-//!   unless the wall gaps of the drawn orientation are ≥ `gap`: uniform over the admissible
-//!   centres.
 //! * Axes: `p = (sin θ cos φ, sin θ sin φ, cos θ)` in (x, y, z) with `θ ∈ (0, π)`,
 //!   `φ ∈ (0, 2π)` as the paper states, drawn **uniformly on the unit sphere**: `cos θ`
 //!   uniform in (−1, 1) and `φ` uniform (θ itself uniform would crowd the axes at the poles).
+//!   Each particle draws its axis once, first, and keeps it for all its candidate centres, so
+//!   the placed axes are uniform too: a candidate rejected as a whole near a wall would take
+//!   its axis with it, and the axes along y would be thinned out there (measured: the mean
+//!   |p_x| of the paper's 18-particle suspension came out 0.519 instead of 0.5 that way).
+//! * Centres: uniform in the box for that axis (`x ∈ [0, lx)`, `z ∈ [0, lz)`, `y` uniform over
+//!   the band where the spheroid keeps `gap` from both walls, `|y| ≤ ly/2 − w(p) − gap` with
+//!   `w(p)` its half-width along y), redrawn until one keeps `gap` from every particle.
 //! * Gaps: between two spheroids by Lin & Han's closest points ([`super::closest_points`],
 //!   the certified lower bound of the distance), after a bounding-sphere test (`|Δc| ≥ 2a +
 //!   gap` needs no closer look); to the walls by the closed form of [`Spheroid::wall_gaps`].
 //! * Reproducible: the candidates come from ChaCha8 (`rand_chacha`, a portable stream
-//!   generator) seeded with `seed` by `rand_core`'s `seed_from_u64`, five draws per candidate
-//!   in a fixed order (x, y, z, cos θ, φ), each 52 bits made into a float in (0, 1) by exact
+//!   generator) seeded with `seed` by `rand_core`'s `seed_from_u64`, two draws per particle
+//!   (cos θ, φ) and three per candidate centre (x, y, z), in that order, each 52 bits made into a float in (0, 1) by exact
 //!   arithmetic: the same seed gives the same particles on any machine.
 //!
 //! A cell list of side ≥ `2a + gap` finds the candidates' neighbours, so each candidate costs a
@@ -230,15 +233,22 @@ pub fn place_random(
     let mut out = Vec::with_capacity(request.count);
     let mut near = Vec::new();
     for n in 0..request.count {
+        // The axis first, uniform on the sphere, kept for every candidate centre of this
+        // particle: so the axes stay uniform (rejecting whole candidates near the walls would
+        // thin out the axes along y there, by about 4 % in the mean |p_i| of the paper's
+        // suspension).
+        let cos_t = 1.0 - 2.0 * open_unit(&mut rng);
+        let phi = 2.0 * std::f64::consts::PI * open_unit(&mut rng);
+        let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
+        let axis = [sin_t * phi.cos(), sin_t * phi.sin(), cos_t];
+        // the centres that keep `gap` from both walls with this axis
+        let band = 0.5 * ly - shape.half_width(axis, [0.0, 1.0, 0.0]) - gap;
         let mut found = None;
-        for _ in 0..MAX_ATTEMPTS {
+        for _ in 0..if band < 0.0 { 0 } else { MAX_ATTEMPTS } {
             let x = open_unit(&mut rng) * lx;
             let y = (2.0 * open_unit(&mut rng) - 1.0) * band;
             let z = open_unit(&mut rng) * lz;
-            let cos_t = 1.0 - 2.0 * open_unit(&mut rng);
-            let phi = 2.0 * std::f64::consts::PI * open_unit(&mut rng);
-            let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
-            let axis = [sin_t * phi.cos(), sin_t * phi.sin(), cos_t];
+            // rounding only: the band keeps the gap
             if shape.wall_gaps(y, axis, ly).min() < gap {
                 continue;
             }
@@ -383,17 +393,17 @@ mod tests {
     }
 
     /// The first particle of seed 7 (18 paper spheroids, unit box, d_c = 1/64): centre
-    /// (0.15779609702061947, -0.29396775171220196, 0.7042761280364566), axis
-    /// (-0.7168819620041361, -0.5295599966125167, -0.4534825934265301), as bits.
+    /// (0.7042761280364566, 0.1695303109134401, 0.6012590152842842), axis
+    /// (0.3592896189876405, 0.6344264534447086, 0.684407805958761), as bits.
     const PINNED_POSITION: [u64; 3] = [
-        4594853223840476068,
-        13822339309000961789,
         4604518774960858259,
+        4595275993450997609,
+        4603590879299651323,
     ];
     const PINNED_AXIS: [u64; 3] = [
-        13828004355073953139,
-        13826317108806881127,
-        13825212872927780636,
+        4600144006294669221,
+        4603889625023931566,
+        4604339817025047086,
     ];
 
     /// Explicit particles are kept clear of too.
