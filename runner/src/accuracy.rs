@@ -270,8 +270,10 @@ pub(crate) fn error_class(case: &ResolvedCase) -> Vec<String> {
         lines.push(NEWTONIAN_STARTUP.quote(cells));
     }
     let mut seen: Vec<f64> = Vec::new();
-    for p in &case.particles {
-        let b_cells = p.b / case.h;
+    let explicit = case.particles.iter().map(|p| (p.a, p.b));
+    let random = case.random_particles.iter().map(|r| (r.a, r.b));
+    for (a, b) in explicit.chain(random) {
+        let b_cells = b / case.h;
         if seen.iter().any(|s| (s - b_cells).abs() <= SAME_ROW * s) {
             continue;
         }
@@ -281,7 +283,7 @@ pub(crate) fn error_class(case: &ResolvedCase) -> Vec<String> {
         } else {
             tumbling_table(case)
         };
-        let shape = if (p.a / p.b - 4.0).abs() <= SAME_ROW * 4.0 {
+        let shape = if (a / b - 4.0).abs() <= SAME_ROW * 4.0 {
             ""
         } else {
             " (measured with a/b = 4; this particle has another shape)"
