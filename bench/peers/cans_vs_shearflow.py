@@ -241,14 +241,17 @@ def main():
                     help="which of shearflow, cans-mpi, cans-omp to run")
     ap.add_argument("--out", help="also write the table to FILE and the raw records (JSON lines, "
                                   "one a run) to FILE.jsonl")
-    ap.add_argument("--table", metavar="JSONL",
-                    help="run nothing: print the table of the records stored in JSONL")
+    ap.add_argument("--table", metavar="JSONL", nargs="+",
+                    help="run nothing: print one table of the records stored in these files")
     if "--table" in sys.argv:
         args = ap.parse_args()
-        records = [json.loads(line) for line in open(args.table) if line.strip()]
-        meta = records[0].get("meta", {}) if records else {}
-        print(render([r for r in records if "meta" not in r], exact_wall_stress(),
-                     meta.get("started", "?"), records[-1].get("at", "?"), meta))
+        records = [json.loads(line) for f in args.table for line in open(f) if line.strip()]
+        metas = [r["meta"] for r in records if "meta" in r]
+        records = [r for r in records if "meta" not in r]
+        meta = dict(metas[0]) if metas else {}
+        ends = sorted(r["at"] for r in records)
+        print(render(records, exact_wall_stress(), f"the runs ended between {ends[0]}",
+                     f"{ends[-1]} UTC (stored records)", meta))
         return
     args = ap.parse_args()
     if not (args.cans and args.shearflow):
@@ -272,7 +275,7 @@ def main():
     exact = exact_wall_stress()
     records = []
     raw = open(args.out + ".jsonl", "w") if args.out else None
-    started = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+    started = time.strftime("started %Y-%m-%d %H:%M:%S UTC", time.gmtime())
     meta = {"started": started, "cores": args.cores, "repeats": args.repeats,
             "host": os.uname().nodename, "cpus": os.cpu_count(), "cpu": cpu_model(),
             "cans_source": source_commit(args.cans), "mpirun": first_line(["mpirun", "--version"]),
@@ -299,7 +302,7 @@ def main():
             if raw:
                 raw.write(line + "\n")
                 raw.flush()
-    finished = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+    finished = time.strftime("finished %H:%M:%S UTC", time.gmtime())
     table = render(records, exact, started, finished, meta)
     print(table)
     if args.out:
@@ -335,9 +338,11 @@ def render(records, exact, started, finished, meta):
     for r in records:
         key = (r["n"], r["code"], r["dt"])
         best.setdefault(key, []).append(r)
+    counts = sorted({len(rs) for rs in best.values()})
+    repeats = str(counts[0]) if len(counts) == 1 else f"{counts[0]}–{counts[-1]} (per row: the loads)"
     lines = [f"Newtonian plane-Couette start-up, Re = {RE}, t = {T_END}: wall shear stress against "
-             f"the exact {exact:.7f}; {meta.get('cores')} cores; {meta.get('repeats')} "
-             f"interleaved repeats, minimum reported; {started} to {finished}; host "
+             f"the exact {exact:.7f}; {meta.get('cores', '?')} cores; {repeats} "
+             f"interleaved repeats, minimum reported; {started} and {finished}; host "
              f"{meta.get('host')}, {meta.get('cpus')} logical CPUs ({meta.get('cpu', '?')}); "
              f"CaNS source {meta.get('cans_source', '?')}; {meta.get('mpirun', '?')}",
              "",
