@@ -33,3 +33,7 @@ usage_check 2 submit fig3 64
 usage_check 2 submit fig3 64 2 --t-end
 usage_check 2 case fig3
 echo "validation/campaign.py: usage checks passed"
+
+# bench/peers (the CaNS side by side): its estimator, inputs and equal-error logic, without
+# CaNS or shearflow; the comparison itself is never run here.
+"$VENV/bin/python" bench/peers/test_cans_vs_shearflow.py
