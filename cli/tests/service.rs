@@ -1341,7 +1341,9 @@ async fn local_workers_yield_the_cpu_to_other_sessions() {
     let up = spawn_up(data.path(), 1, "127.0.0.1:0", 30.0);
     let autogroup = std::fs::read_to_string("/proc/sys/kernel/sched_autogroup_enabled")
         .is_ok_and(|s| s.trim() == "1");
-    let up_session = session_and_nice(up.child.id()).0;
+    let (up_session, up_nice) = session_and_nice(up.child.id());
+    // nice values add up: under `nice -n 5 cargo test` the worker ends at 15
+    let want = (up_nice + 10).min(19);
     let start = Instant::now();
     loop {
         // the worker lowers itself first thing in main; poll until it has
@@ -1355,9 +1357,9 @@ async fn local_workers_yield_the_cpu_to_other_sessions() {
                         .as_deref()
                         .is_some_and(|g| g.trim_end().ends_with("nice 10"))
             } else {
-                nice == 10
+                nice == want
             };
-            if nice == 10 && lowered {
+            if nice == want && lowered {
                 break;
             }
             assert!(
