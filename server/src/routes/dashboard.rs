@@ -63,9 +63,12 @@ fn serve(content_type: &'static str, body: &'static str) -> Response {
     response
 }
 
-/// The dashboard (an HTML page): the runs list with state, progress and ETA, and a page per
-/// run with its live p_z(t) and |y_p|(t) and cancel and resume buttons. It reads the API
-/// with the token typed into it when the server needs one.
+/// The dashboard (an HTML page): the runs list with state, progress and ETA; a page per run
+/// with its live p_z(t), |y_p|(t) and mean |p_i|, and cancel and resume buttons; the sweeps
+/// list; and a page per sweep with its counts by state, its members, cancel, resume and
+/// retry-failed, and the regime plot (the time-averaged mean |p_z| against De, one line per
+/// other parameter's value). It reads the API with the token typed into it when the server
+/// needs one.
 #[utoipa::path(
     get,
     path = "/",
