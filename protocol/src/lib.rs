@@ -8,7 +8,9 @@
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+mod estimate;
 mod sweep;
+pub use estimate::*;
 pub use sweep::*;
 
 /// Header that carries the lease token on every worker write.
@@ -643,11 +645,11 @@ pub struct WorkerCapacity {
     /// Memory a run may use on it, in bytes: what the worker plans a granted run against
     /// (its available memory when it asks, or its configured limit).
     pub memory_bytes: u64,
-    /// Reserved for the worker's calibration figure (its measured speed, to be defined by the
-    /// accuracy work): finite and positive when present. Recorded and listed, not used for
-    /// leasing; workers of this version send none.
+    /// The worker's calibration (`shearflow bench --calibrate`): its measured speed per
+    /// fluid model and grid, from which `POST /v1/estimates` answers. Recorded and listed,
+    /// not used for leasing; absent where the worker has none.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub calibration: Option<f64>,
+    pub calibration: Option<Calibration>,
 }
 
 /// A worker as the registry knows it (`GET /v1/workers`).

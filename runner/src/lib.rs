@@ -1,9 +1,11 @@
 //! From a validated case to a finished run: the plan (grid, fluid, time step and which
 //! stability limit binds it, memory), the time loop with health checks, and the outputs of the
-//! contract (`series.csv`, `provenance.json`, and on request field snapshots and `profiles.csv`). Used by the `shearflow` CLI and, later, by the
+//! contract (`series.csv`, `provenance.json`, and on request field snapshots and `profiles.csv`),
+//! and the estimate of a run before it starts (`estimate`). Used by the `shearflow` CLI and, later, by the
 //! worker; it is the one place where `shearflow_api` types become `shearflow_solver` types.
 
 mod checkpoint;
+mod estimate;
 mod output;
 mod plan;
 mod provenance;
@@ -14,6 +16,11 @@ pub use checkpoint::{
     CheckpointError, CheckpointHeader, CheckpointInfo, CheckpointPolicy, DEFAULT_KEEP, Restored,
     RunOutputs, SkippedCheckpoint, checkpoint_path, list_checkpoints, newest_valid_checkpoint,
     restore_checkpoint, verify_checkpoint, write_checkpoint,
+};
+pub use estimate::{
+    COARSE_CELLS_PER_SEMI_MINOR_AXIS, FLUID_RESOLVED_CELLS, RESOLVED_CELLS_PER_SEMI_MINOR_AXIS,
+    checkpoint_file_bytes, describe as describe_estimate, error_class, estimate, model_name,
+    stale_here,
 };
 pub use output::{
     FIELDS_DIR, PROFILES_HEADER, PVD_NAME, fields_name, particles_name, snapshot_bytes,

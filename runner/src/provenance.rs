@@ -146,6 +146,12 @@ pub struct Provenance {
     /// Checkpoints this attempt wrote.
     #[serde(default)]
     pub checkpoints_written: u64,
+    /// The estimate of the whole run from step 0 (`shearflow_runner::estimate`) on the
+    /// calibration the run was given, beside the actual `wall_seconds` of this attempt; its
+    /// `wall_seconds` is absent where the run had no calibration. Absent in provenance
+    /// written before it was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimate: Option<shearflow_protocol::Estimate>,
 }
 
 /// The checkpoint a run resumed from.

@@ -110,6 +110,9 @@ pub struct RunOptions<'a> {
     /// Called after each field snapshot with the files written (in `OUT/fields/`, the `.pvd`
     /// last).
     pub on_fields: FieldsHook<'a>,
+    /// This machine's calibration (`shearflow bench --calibrate`): the estimate recorded in
+    /// `provenance.json` is for it (`None`: the estimate has no wall time).
+    pub calibration: Option<shearflow_protocol::Calibration>,
 }
 
 impl std::fmt::Debug for RunOptions<'_> {
@@ -132,6 +135,7 @@ impl Default for RunOptions<'_> {
             resume_from: None,
             on_checkpoint: Box::new(|_| {}),
             on_fields: Box::new(|_| {}),
+            calibration: None,
         }
     }
 }
@@ -386,6 +390,11 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
         }
         Ok(())
     };
+    let mut estimate = crate::estimate::estimate(plan, opts.checkpoint, opts.calibration.as_ref());
+    if let (Some(b), Some(c)) = (estimate.basis.as_mut(), opts.calibration.as_ref()) {
+        b.source = "local".into();
+        b.stale = crate::estimate::stale_here(c);
+    }
     let ckpt_dir = out.join(CHECKPOINT_DIR);
     let policy = opts.checkpoint.map(|p| CheckpointPolicy {
         every_steps: p.every_steps.max(1),
@@ -533,6 +542,7 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
         outputs: files,
         resumed_from,
         checkpoints_written: checkpoints,
+        estimate: Some(estimate),
     };
     let prov_path = out.join("provenance.json");
     let tmp = out.join("provenance.json.tmp");

@@ -27,6 +27,7 @@
 use std::io::{self, Write};
 
 use crate::error::ConfigError;
+use crate::grid::Grid;
 use crate::model::{Model, Scene, State};
 use crate::params::ModelConfig;
 use crate::particles::{ParticleState, Quaternion, RigidMotion};
@@ -94,6 +95,23 @@ fn array_len(values: usize) -> u64 {
 /// Fixed `f64`s per particle besides its multipliers: position, quaternion, U, ω, Uⁿ, ωⁿ and
 /// the two wall springs.
 const PARTICLE_SCALARS: usize = 3 + 4 + 3 + 3 + 3 + 3 + 6;
+
+/// Bytes [`Model::encode_state`] writes for a model of `grid` (with the conformation tensor
+/// when `polymer`) and particles of these node counts, once it has stepped (the AB2 history
+/// is stored from step 1 on): what a run's checkpoints hold, known before anything is
+/// allocated. Equal to [`Model::encoded_state_len`] of such a model (unit test).
+pub fn encoded_state_len_of(grid: &Grid, polymer: bool, particle_nodes: &[usize]) -> u64 {
+    let n = grid.cells();
+    let mut len = 4 + 8 + 3 * 8 + 8;
+    len += 3 * array_len(n) + array_len(grid.v_len());
+    len += 1 + if polymer { array_len(6 * n) } else { 0 };
+    len += 1 + 2 * array_len(n) + array_len(grid.v_len());
+    len += particle_nodes
+        .iter()
+        .map(|&nodes| 8 * PARTICLE_SCALARS as u64 + array_len(3 * nodes))
+        .sum::<u64>();
+    len
+}
 
 impl Model {
     /// Bytes [`Model::encode_state`] writes.
@@ -390,6 +408,29 @@ mod tests {
         m.encode_state(&mut out).unwrap();
         assert_eq!(out.len() as u64, m.encoded_state_len());
         out
+    }
+
+    /// The length known from the plan is the length written, with and without a polymer and
+    /// a particle, on a grid that is not a cube.
+    #[test]
+    fn the_planned_state_length_is_the_encoded_one() {
+        for (polymer, with_particle) in [(true, true), (true, false), (false, true), (false, false)] {
+            let mut cfg = giesekus(8);
+            cfg.grid = Grid::new(10, 8, 12, 1.0 / 8.0);
+            if !polymer {
+                cfg.fluid = Fluid::newtonian(0.5);
+            }
+            let scene = if with_particle { scene() } else { Scene::default() };
+            let mut m = Model::with_scene(cfg, &scene).unwrap();
+            m.step();
+            let nodes = m.plan().particle_nodes.clone();
+            assert_eq!(nodes.len(), usize::from(with_particle));
+            assert_eq!(
+                encoded_state_len_of(&cfg.grid, polymer, &nodes),
+                encode(&m).len() as u64,
+                "polymer {polymer}, particle {with_particle}"
+            );
+        }
     }
 
     /// Stepping a restored model gives the same bits as stepping the original, at every

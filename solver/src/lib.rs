@@ -28,7 +28,7 @@ pub mod spectral;
 #[cfg(test)]
 mod testing;
 
-pub use checkpoint::{RestoreError, STATE_CODEC_VERSION};
+pub use checkpoint::{RestoreError, STATE_CODEC_VERSION, encoded_state_len_of};
 pub use diagnostics::Sample;
 pub use error::{ConfigError, SolverError};
 pub use fields::{CellFields, Profiles};
