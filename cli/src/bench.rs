@@ -53,6 +53,17 @@ pub(crate) struct BenchArgs {
     /// bit-identical either way.
     #[arg(long, value_delimiter = ',', default_value = "auto")]
     simd: Vec<SimdChoice>,
+    /// Calibrate this machine for estimates instead (about 30 s on 2 cores): ns per cell and
+    /// step, per sample and for the set-up of each model (Newtonian, Oldroyd-B, Giesekus) at
+    /// 16, 32, 64 and 96 cells (`--sizes` overrides), the extra cost per step of one free
+    /// particle (the paper's spheroid) and the checkpoint write speed, with the solver
+    /// threads of `--threads`; written as JSON to `--calibration`.
+    #[arg(long)]
+    calibrate: bool,
+    /// Where `--calibrate` writes (default: $SHEARFLOW_CALIBRATION, else
+    /// $XDG_STATE_HOME/shearflow/calibration.json, else ~/.local/state/shearflow/calibration.json).
+    #[arg(long, value_name = "PATH")]
+    calibration: Option<std::path::PathBuf>,
 }
 
 /// `--simd`: which copy of the row kernels runs.
@@ -90,6 +101,9 @@ fn fluid(name: &str) -> Result<Fluid> {
 pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
     if args.checkpoint {
         return bench_checkpoint(args);
+    }
+    if args.calibrate {
+        return calibrate(args);
     }
     let cpu = shearflow_runner::HostInfo::current().cpu_model;
     outln!(
@@ -259,19 +273,7 @@ fn measure(
         dt: 5e-4,
     };
     let scene = if args.particle {
-        Scene {
-            particles: vec![ParticleSpec {
-                a: 1.0 / 6.0,
-                b: 1.0 / 24.0,
-                position: [0.5, 0.0, 0.5],
-                axis: [0.0, 0.31, 0.95],
-                motion: Motion::Free,
-                density_ratio: 1.0,
-            }],
-            spacing: 1.0,
-            contact: WallContact::default(),
-            kernel: Default::default(),
-        }
+        paper_particle()
     } else {
         Scene::default()
     };
@@ -431,6 +433,189 @@ fn bench_checkpoint(args: &BenchArgs) -> Result<()> {
     }
     let _ = std::fs::remove_dir_all(&base);
     Ok(())
+}
+
+/// The paper's spheroid (a = 1/6, b = 1/24) at the centre, p0 = (0, 0.31, 0.95), free.
+fn paper_particle() -> Scene {
+    Scene {
+        particles: vec![ParticleSpec {
+            a: 1.0 / 6.0,
+            b: 1.0 / 24.0,
+            position: [0.5, 0.0, 0.5],
+            axis: [0.0, 0.31, 0.95],
+            motion: Motion::Free,
+            density_ratio: 1.0,
+        }],
+        spacing: 1.0,
+        contact: WallContact::default(),
+        kernel: Default::default(),
+    }
+}
+
+/// Timed blocks per calibration point (the minimum is kept).
+const CALIBRATION_REPEATS: usize = 3;
+/// Wall time of one timed block of a calibration point, seconds.
+const CALIBRATION_BLOCK_S: f64 = 0.2;
+
+/// One model on one grid: (seconds per step, per sample, of set-up, particle nodes), the
+/// minimum over [`CALIBRATION_REPEATS`].
+fn calibration_timing(fluid: Fluid, n: usize, scene: &Scene) -> Result<(f64, f64, f64, usize)> {
+    let cfg = ModelConfig {
+        grid: Grid::new(n, n, n, 1.0 / n as f64),
+        fluid,
+        initial: InitialFlow::Couette,
+        dt: 5e-4,
+    };
+    let t = Instant::now();
+    let mut model = Model::with_scene(cfg, scene)?;
+    model.step();
+    let first = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    model.step();
+    let one = t.elapsed().as_secs_f64();
+    let steps = ((CALIBRATION_BLOCK_S / one.max(1e-6)) as usize).clamp(2, 200);
+    let step = min_step_seconds(&mut model, Some(steps), CALIBRATION_REPEATS)
+        .0
+        .wall_min;
+    let mut sample = f64::INFINITY;
+    for _ in 0..CALIBRATION_REPEATS {
+        let t = Instant::now();
+        let s = model.sample();
+        model.check_health(Some(&s))?;
+        std::hint::black_box(model.particle_samples());
+        sample = sample.min(t.elapsed().as_secs_f64());
+    }
+    let nodes = model.plan().particle_nodes.iter().sum();
+    // the first step's share beyond a steady one is set-up (the AB2 history it allocates)
+    Ok((step, sample, (first - step).max(0.0), nodes))
+}
+
+/// `shearflow bench --calibrate`: the calibration of this machine (see [`BenchArgs`]).
+fn calibrate(args: &BenchArgs) -> Result<()> {
+    use shearflow_protocol::{CALIBRATION_FORMAT, Calibration, CalibrationPoint};
+    let sizes: Vec<usize> = if args.sizes == [32, 64, 128] {
+        vec![16, 32, 64, 96]
+    } else {
+        args.sizes.clone()
+    };
+    let path = match &args.calibration {
+        Some(p) => p.clone(),
+        None => crate::estimate::default_calibration_path()?,
+    };
+    let build = shearflow_runner::BuildInfo::current();
+    let host = shearflow_runner::HostInfo::current();
+    let threads = rayon::current_num_threads();
+    outln!(
+        "# shearflow bench --calibrate: {} (row kernels: {}), {threads} thread(s); min of {CALIBRATION_REPEATS} blocks of ~{CALIBRATION_BLOCK_S} s",
+        host.cpu_model,
+        host.simd
+    )?;
+    outln!(
+        "{:<10} {:>5} {:>13} {:>13} {:>12} {:>7} {:>16}",
+        "model",
+        "grid",
+        "ns/cell/step",
+        "sample ns/c",
+        "setup ns/c",
+        "nodes",
+        "particle ns/step"
+    )?;
+    let started = Instant::now();
+    // once-per-process work (thread pool, FFT planner, page faults) before the first point
+    calibration_timing(fluid("giesekus")?, 16, &Scene::default())?;
+    let mut points = Vec::new();
+    for name in ["newtonian", "oldroyd-b", "giesekus"] {
+        let fluid = fluid(name)?;
+        for &n in &sizes {
+            let cells = (n * n * n) as f64;
+            let (step, sample, setup, _) = calibration_timing(fluid, n, &Scene::default())?;
+            // The particle needs b >= 1 h (24 cells) to be planned at all.
+            let particle = if n >= 24 {
+                let (with, _, _, nodes) = calibration_timing(fluid, n, &paper_particle())?;
+                Some((nodes, (with - step).max(0.0) * 1e9))
+            } else {
+                None
+            };
+            let point = CalibrationPoint {
+                model: name.into(),
+                cells: u32::try_from(n)?,
+                ns_per_cell_step: step * 1e9 / cells,
+                sample_ns_per_cell: sample * 1e9 / cells,
+                setup_ns_per_cell: setup * 1e9 / cells,
+                particle_nodes: particle.map(|p| u32::try_from(p.0)).transpose()?,
+                particle_ns_per_step: particle.map(|p| p.1),
+            };
+            outln!(
+                "{name:<10} {:>5} {:>13.1} {:>13.1} {:>12.1} {:>7} {:>16}",
+                format!("{n}^3"),
+                point.ns_per_cell_step,
+                point.sample_ns_per_cell,
+                point.setup_ns_per_cell,
+                particle.map_or("-".into(), |p| p.0.to_string()),
+                particle.map_or("-".into(), |p| format!("{:.0}", p.1))
+            )?;
+            points.push(point);
+        }
+    }
+    let checkpoint_bytes_per_second = checkpoint_speed(&path)?;
+    outln!(
+        "checkpoint writes: {:.0} MB/s; {:.1} s in all",
+        checkpoint_bytes_per_second / 1e6,
+        started.elapsed().as_secs_f64()
+    )?;
+    let calibration = Calibration {
+        format: CALIBRATION_FORMAT.into(),
+        version: build.version,
+        git_commit: build.git_commit,
+        cpu_model: host.cpu_model,
+        logical_cpus: u32::try_from(host.logical_cpus)?,
+        simd: host.simd,
+        threads: u32::try_from(threads)?,
+        measured_at: chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Secs, true),
+        checkpoint_bytes_per_second,
+        points,
+    };
+    crate::estimate::save_calibration(&path, &calibration)?;
+    outln!("calibration written to {}", path.display())?;
+    Ok(())
+}
+
+/// Bytes per second of a checkpoint write (temporary file, fsync, rename, directory fsync):
+/// the best of two writes of the 48-cell Giesekus case with the paper's spheroid, into the
+/// directory the calibration goes to.
+fn checkpoint_speed(calibration: &std::path::Path) -> Result<f64> {
+    use shearflow_runner::{RunOutputs, write_checkpoint};
+    let dir = calibration
+        .parent()
+        .map_or_else(std::env::temp_dir, std::path::Path::to_path_buf)
+        .join(format!("calibration-checkpoints-{}", std::process::id()));
+    let plan = checkpoint_case(48)?;
+    let mut model = Model::with_scene(plan.model, &plan.scene)?;
+    model.step();
+    let outputs = RunOutputs {
+        samples: 0,
+        series_csv: Vec::new(),
+        particles_csv: Some(Vec::new()),
+        profiles_csv: None,
+    };
+    let mut best = 0.0_f64;
+    for _ in 0..2 {
+        let t = Instant::now();
+        let info = write_checkpoint(&dir, &plan, &model, &outputs);
+        let elapsed = t.elapsed().as_secs_f64();
+        match info {
+            Ok(info) => {
+                best = best.max(info.bytes as f64 / elapsed.max(1e-9));
+                let _ = std::fs::remove_file(&info.path);
+            }
+            Err(e) => {
+                let _ = std::fs::remove_dir_all(&dir);
+                return Err(e.into());
+            }
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(best)
 }
 
 /// Seconds per step: one timed step sizes blocks of ≈ 0.5 s (`steps` overrides, 2..=200

@@ -30,7 +30,7 @@ pub(crate) struct ServerArgs {
     pub(crate) server: String,
     /// Bearer token (needed once the server has tokens).
     #[arg(long, env = "SHEARFLOW_TOKEN", hide_env_values = true)]
-    token: Option<String>,
+    pub(crate) token: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -231,6 +231,25 @@ pub(crate) fn submit(args: &SubmitArgs) -> Result<ExitCode> {
                 printable(&w.pointer),
                 printable(&w.message)
             );
+        }
+        // The estimate is for the server's fastest calibrated worker; a server that cannot
+        // give one does not fail the submit.
+        match crate::estimate::ask_server(&client, &case).await {
+            Ok(Ok(view)) => {
+                for line in shearflow_runner::describe_estimate(&view.estimate).lines() {
+                    eoutln!("  {}", printable(line));
+                }
+                if let Some(note) = &view.note {
+                    eoutln!("  note: {}", printable(note));
+                }
+            }
+            Ok(Err(response)) => {
+                eoutln!(
+                    "  estimate: none (the server answered {})",
+                    response.status()
+                )
+            }
+            Err(e) => eoutln!("  estimate: none ({e:#})"),
         }
         if args.watch {
             follow(&client, run.id, false).await

@@ -5,6 +5,7 @@
 
 mod bench;
 mod client;
+mod estimate;
 mod out;
 mod service;
 mod sweep;
@@ -82,8 +83,12 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Measure the solver: ns per cell per step for each grid, model and thread count.
+    /// Measure the solver: ns per cell per step for each grid, model and thread count
+    /// (`--calibrate`: this machine's calibration for estimates).
     Bench(bench::BenchArgs),
+    /// Estimate a case before running it: wall time on a calibrated machine, steps, memory,
+    /// checkpoint disk use and the expected error class.
+    Estimate(estimate::EstimateArgs),
     /// Start the service: the server (SQLite and artifacts under --data) and N local workers.
     Up(service::UpArgs),
     /// Run a worker: lease runs from a server and run them.
@@ -147,6 +152,7 @@ fn main() -> ExitCode {
         ),
         Command::Validate { case, json } => validate(&case, json),
         Command::Bench(args) => bench::bench(&args).map(|()| ExitCode::SUCCESS),
+        Command::Estimate(args) => estimate::estimate(&args),
         Command::Up(args) => service::up(&args, cli.threads),
         Command::Worker(args) => service::worker(&args),
         Command::Submit(args) => client::submit(&args),
@@ -220,6 +226,13 @@ fn validate(path: &Path, json: bool) -> Result<ExitCode> {
                 outln!("{}", serde_json::to_string_pretty(&plan)?)?;
             } else {
                 out!("{}", plan.describe())?;
+                let calibration = estimate::local_calibration(None)?;
+                let e = estimate::local_estimate(
+                    &plan,
+                    shearflow_runner::DEFAULT_KEEP,
+                    calibration.as_ref(),
+                );
+                out!("{}", shearflow_runner::describe_estimate(&e))?;
             }
             Ok(ExitCode::SUCCESS)
         }
@@ -295,6 +308,9 @@ fn run(path: &Path, out: &Path, flags: RunFlags) -> Result<ExitCode> {
     }
     eout!("{}", plan.describe());
     eoutln!("  threads: {}", rayon::current_num_threads());
+    let calibration = estimate::local_calibration(None)?;
+    let estimated = estimate::local_estimate(&plan, flags.keep, calibration.as_ref());
+    eout!("{}", shearflow_runner::describe_estimate(&estimated));
     let checkpoint = flags.checkpoints.then(|| CheckpointPolicy {
         keep: flags.keep,
         ..CheckpointPolicy::from_plan(&plan)
@@ -381,17 +397,21 @@ fn run(path: &Path, out: &Path, flags: RunFlags) -> Result<ExitCode> {
         checkpoint,
         resume_from,
         on_checkpoint: Box::new(|info| last_checkpoint = Some(info.clone())),
+        calibration,
         ..RunOptions::default()
     };
     let report = shearflow_runner::run(&plan, out, opts)?;
     bar.finish_and_clear();
     eoutln!(
-        "{}: {} steps, {} samples in {:.2} s ({:.1} steps/s); outputs in {}",
+        "{}: {} steps, {} samples in {:.2} s ({:.1} steps/s{}); outputs in {}",
         report.outcome.name(),
         report.steps,
         report.samples,
         report.wall_seconds,
         report.steps as f64 / report.wall_seconds.max(1e-9),
+        estimated
+            .wall_seconds
+            .map_or(String::new(), |w| format!("; estimated {w:.2} s")),
         out.display()
     );
     if let Some(c) = &last_checkpoint {

@@ -74,6 +74,12 @@ pub(crate) struct WorkerArgs {
     /// worker gets less (a Slurm allocation, a container).
     #[arg(long, value_name = "GIB")]
     memory_gib: Option<f64>,
+    /// This machine's calibration (`shearflow bench --calibrate`), announced with each lease
+    /// request so that the server estimates runs for this worker. Default: the file `bench
+    /// --calibrate` writes, if there is one; a stale one (another CPU, core count, row
+    /// kernels or version) is not announced.
+    #[arg(long, value_name = "PATH")]
+    calibration: Option<PathBuf>,
 }
 
 /// Applies `worker --nice`. Called first thing in `main`, before any thread exists: on Linux
@@ -187,6 +193,8 @@ async fn up_async(args: &UpArgs, threads: Option<usize>) -> Result<ExitCode> {
         .with_lease_ttl(Duration::from_secs_f64(args.lease_ttl));
     config.allowed_hosts.clone_from(&args.allowed_hosts);
     config.allowed_origins.clone_from(&args.allowed_origins);
+    // POST /v1/estimates answers for this machine while no worker announced a calibration
+    config.calibration = crate::estimate::local_calibration(None)?;
     let server = Server::build(config)
         .await
         .with_context(|| format!("starting the server in {}", args.data.display()))?;
@@ -354,6 +362,12 @@ pub(crate) fn worker(args: &WorkerArgs) -> Result<ExitCode> {
             );
             config.memory_limit = Some((gib * (1u64 << 30) as f64) as u64);
         }
+        config.calibration = crate::estimate::local_calibration(args.calibration.as_deref())?
+            .filter(|c| shearflow_runner::stale_here(c).is_empty());
+        tracing::info!(
+            calibrated = config.calibration.is_some(),
+            "worker calibration"
+        );
         let (stop_tx, stop_rx) = watch::channel(false);
         let on_stdin = args.stop_on_stdin_eof;
         tokio::spawn(async move {

@@ -61,21 +61,23 @@ pub struct CalibrationPoint {
     /// Wall time of building the model and its first step (allocation, FFT plans, the AB2
     /// history) per cell, ns.
     pub setup_ns_per_cell: f64,
-    /// Extra wall time per Lagrangian node and step of one free particle (the paper's
-    /// spheroid, a = 1/6, b = 1/24), ns; absent where the grid resolves no such particle.
+    /// Lagrangian nodes of one free particle (the paper's spheroid, a = 1/6, b = 1/24) on
+    /// this grid; absent where the grid does not resolve it (under 24 cells).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub particle_ns_per_node_step: Option<f64>,
+    pub particle_nodes: Option<u32>,
+    /// Extra wall time per step that particle costs, ns (absent with `particle_nodes`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub particle_ns_per_step: Option<f64>,
 }
 
 impl Calibration {
     /// What differs between the calibration and a machine (`cpu_model`, `logical_cpus`,
-    /// `simd`) and build (`version`, `git_commit`): each difference is one line; empty when
-    /// it is fresh. A dirty tree's commit says little, so only `version` and a different
-    /// known commit count.
+    /// `simd`) and build (`version`): each difference is one line; empty when it is fresh.
+    /// The commit is recorded but not compared: every commit would make every calibration
+    /// stale, and a version bump is what marks a change of speed worth measuring again.
     pub fn stale_for(
         &self,
         version: &str,
-        git_commit: &str,
         cpu_model: &str,
         logical_cpus: u32,
         simd: &str,
@@ -88,9 +90,6 @@ impl Calibration {
         };
         differs("the format", &self.format, CALIBRATION_FORMAT);
         differs("the version", &self.version, version);
-        if self.git_commit != "unknown" && git_commit != "unknown" {
-            differs("the commit", &self.git_commit, git_commit);
-        }
         differs("the CPU", &self.cpu_model, cpu_model);
         differs(
             "the logical CPUs",
@@ -144,6 +143,12 @@ impl Calibration {
             );
         }
         for (n, p) in self.points.iter().enumerate() {
+            if p.particle_nodes.is_some() != p.particle_ns_per_step.is_some() {
+                bad(
+                    format!("/points/{n}/particle_ns_per_step"),
+                    "particle_nodes and particle_ns_per_step come together".into(),
+                );
+            }
             if !CALIBRATED_MODELS.contains(&p.model.as_str()) {
                 bad(
                     format!("/points/{n}/model"),
@@ -166,12 +171,10 @@ impl Calibration {
                 ("setup_ns_per_cell", p.setup_ns_per_cell),
             ]
             .into_iter()
-            .chain(
-                p.particle_ns_per_node_step
-                    .map(|x| ("particle_ns_per_node_step", x)),
-            ) {
+            .chain(p.particle_ns_per_step.map(|x| ("particle_ns_per_step", x)))
+            {
                 // A particle's extra time may be measured as zero within the noise.
-                let ok = if name == "particle_ns_per_node_step" {
+                let ok = if name == "particle_ns_per_step" {
                     x.is_finite() && x >= 0.0
                 } else {
                     positive(x)

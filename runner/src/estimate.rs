@@ -7,14 +7,16 @@
 //! interpolated to the case's grid:
 //!
 //! ```text
-//! wall = cells · setup + steps · (cells · step + nodes · node)
+//! wall = cells · setup + steps · (cells · step + Σ particle(nodes))
 //!      + (samples + steps / 100) · cells · sample + checkpoints · file bytes / write speed
 //! ```
 //!
 //! `step`, `sample` and `setup` are the calibration's ns per cell of the case's fluid model,
-//! `node` its ns per Lagrangian node and step of a particle, each linear in ln(cells) between
-//! the calibrated grids and held at the nearest one outside them; `steps / 100` counts the
-//! health checks between samples (at most the cost of a sample each).
+//! each linear in ln(cells) between the calibrated grids and held at the nearest one outside
+//! them; `particle(nodes)` the extra ns per step of the particles, `a + b · nodes` fitted by
+//! least squares to the calibrated particle (its cost per step against its node count on each
+//! grid, both a and b at least 0); `steps / 100` counts the health checks between samples (at
+//! most the cost of a sample each).
 
 use shearflow_api::{ResolvedCase, ResolvedFluid};
 use shearflow_protocol::{Calibration, CalibrationPoint, ErrorClass, Estimate, EstimateBasis};
@@ -93,7 +95,6 @@ pub fn stale_here(calibration: &Calibration) -> Vec<String> {
     let host = HostInfo::current();
     calibration.stale_for(
         &build.version,
-        &build.git_commit,
         &host.cpu_model,
         host.logical_cpus as u32,
         &host.simd,
@@ -196,6 +197,40 @@ fn interpolate(
     })
 }
 
+/// `(a, b)` of a particle's extra ns per step `a + b · nodes`: least squares over the points
+/// with a particle, both at least 0 (one point, or a fit that would make one negative: the
+/// best fit with that one at 0).
+fn particle_fit(points: &[&CalibrationPoint]) -> (f64, f64) {
+    let data: Vec<(f64, f64)> = points
+        .iter()
+        .filter_map(|p| Some((f64::from(p.particle_nodes?), p.particle_ns_per_step?)))
+        .collect();
+    let n = data.len() as f64;
+    let (sx, sy) = data
+        .iter()
+        .fold((0.0, 0.0), |(sx, sy), (x, y)| (sx + x, sy + y));
+    let (sxx, sxy) = data
+        .iter()
+        .fold((0.0, 0.0), |(a, b), (x, y)| (a + x * x, b + x * y));
+    let proportional = || (0.0, if sxx > 0.0 { sxy / sxx } else { 0.0 });
+    if data.len() < 2 {
+        return proportional();
+    }
+    let det = n * sxx - sx * sx;
+    if det <= 0.0 {
+        return (sy / n, 0.0);
+    }
+    let b = (n * sxy - sx * sy) / det;
+    let a = (sy - b * sx) / n;
+    if b < 0.0 {
+        (sy / n, 0.0)
+    } else if a < 0.0 {
+        proportional()
+    } else {
+        (a, b)
+    }
+}
+
 /// Wall seconds of the run on the calibrated machine (formula in the module documentation).
 fn wall_seconds(
     plan: &RunPlan,
@@ -208,15 +243,19 @@ fn wall_seconds(
     let step = interpolate(&points, cells, |p| Some(p.ns_per_cell_step))?;
     let sample = interpolate(&points, cells, |p| Some(p.sample_ns_per_cell))?;
     let setup = interpolate(&points, cells, |p| Some(p.setup_ns_per_cell))?;
-    let nodes: usize = plan.solver.particle_nodes.iter().sum();
-    let node = if nodes > 0 {
-        interpolate(&points, cells, |p| p.particle_ns_per_node_step).unwrap_or(0.0)
-    } else {
+    let particles = if plan.solver.particle_nodes.is_empty() {
         0.0
+    } else {
+        let (a, b) = particle_fit(&points);
+        plan.solver
+            .particle_nodes
+            .iter()
+            .map(|&n| a + b * n as f64)
+            .sum()
     };
     let steps = plan.total_steps as f64;
     let samples = plan.samples as f64 + (plan.total_steps / HEALTH_EVERY) as f64;
-    let ns = cells * setup + steps * (cells * step + nodes as f64 * node) + samples * cells * sample;
+    let ns = cells * setup + steps * (cells * step + particles) + samples * cells * sample;
     let write = checkpoints as f64 * file_bytes as f64 / calibration.checkpoint_bytes_per_second;
     Some(ns * 1e-9 + write)
 }
@@ -369,7 +408,8 @@ mod tests {
             ns_per_cell_step: ns,
             sample_ns_per_cell: 10.0,
             setup_ns_per_cell: 1000.0,
-            particle_ns_per_node_step: Some(500.0),
+            particle_nodes: Some(cells * 2),
+            particle_ns_per_step: Some(1000.0 + 500.0 * f64::from(cells * 2)),
         };
         Calibration {
             format: CALIBRATION_FORMAT.into(),
@@ -415,7 +455,7 @@ mod tests {
         assert_eq!(estimate(&plan, None, None).checkpoint_bytes, 0);
     }
 
-    /// A particle adds its nodes' cost to every step.
+    /// A particle adds its cost to every step: the fitted fixed part and its nodes'.
     #[test]
     fn a_particle_costs_its_nodes() {
         let c = calibration();
@@ -427,7 +467,8 @@ mod tests {
             estimate(&fluid, None, Some(&c)).wall_seconds.unwrap(),
             estimate(&with, None, Some(&c)).wall_seconds.unwrap(),
         );
-        let extra = with.total_steps as f64 * nodes as f64 * 500e-9;
+        assert_eq!(particle_fit(&points_for(&c, "giesekus")), (1000.0, 500.0));
+        let extra = with.total_steps as f64 * (1000.0 + nodes as f64 * 500.0) * 1e-9;
         // the particle plan also takes its own step (the coupling limit), so compare per step
         let per_step = |w: f64, p: &RunPlan| w / p.total_steps as f64;
         let want = per_step(a, &fluid) + extra / with.total_steps as f64;

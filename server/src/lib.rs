@@ -90,6 +90,10 @@ pub struct Config {
     /// take to finish before the server stops anyway. Event streams and lease long-polls do
     /// not wait for it: they end as the shutdown begins.
     pub shutdown_grace: Duration,
+    /// The calibration of the server's own machine (`shearflow bench --calibrate`; `shearflow
+    /// up` reads it): `POST /v1/estimates` answers for it when no registered worker announced
+    /// one. `None`: none.
+    pub calibration: Option<shearflow_protocol::Calibration>,
 }
 
 impl Config {
@@ -118,6 +122,7 @@ impl Config {
             allowed_hosts: Vec::new(),
             allowed_origins: Vec::new(),
             shutdown_grace: DEFAULT_SHUTDOWN_GRACE,
+            calibration: None,
         }
     }
 

@@ -15,7 +15,7 @@ use crate::routes::*;
         license(name = "MIT OR Apache-2.0"),
     ),
     paths(
-        submit, list_runs, get_run, cancel, resume, events, artifacts, artifact, provenance,
+        submit, estimate, list_runs, get_run, cancel, resume, events, artifacts, artifact, provenance,
         bundle, lease, heartbeat, started, progress, upload_artifact, upload_checkpoint,
         download_checkpoint, complete, fail, release, refuse, list_workers,
         healthz, metrics, openapi, index, file,
@@ -32,6 +32,8 @@ use crate::routes::*;
         p::Accepted, p::WorkerCapacity, p::LeaseRefusal, p::WorkerView, p::WorkerList,
         p::SweepRequest, p::Parameters, p::SweepWindow, p::SweepCounts, p::SweepMember,
         p::SweepLinks, p::SweepView, p::SweepList, p::SweepAction, p::RunSweep,
+        p::Calibration, p::CalibrationPoint, p::Estimate, p::EstimateBasis, p::EstimateView,
+        p::ErrorClass,
     )),
     modifiers(&Bearer),
     tags(

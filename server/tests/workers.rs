@@ -300,7 +300,12 @@ async fn a_refused_run_is_requeued_and_not_leased_to_that_worker_again() {
         .header("lease-token", &again.lease_token)
         .json(&serde_json::json!({
             "message": "",
-            "capacity": {"cores": 0, "memory_bytes": 1, "calibration": -1.0},
+            "capacity": {"cores": 0, "memory_bytes": 1, "calibration": {
+                "format": "x", "version": "0", "git_commit": "unknown", "cpu_model": "c",
+                "logical_cpus": 2, "simd": "generic", "threads": 1,
+                "measured_at": "2026-12-18T00:00:00Z", "checkpoint_bytes_per_second": -1.0,
+                "points": [],
+            }},
         }))
         .send()
         .await
@@ -314,7 +319,13 @@ async fn a_refused_run_is_requeued_and_not_leased_to_that_worker_again() {
         .collect();
     assert_eq!(
         pointers,
-        ["/message", "/capacity/cores", "/capacity/calibration"]
+        [
+            "/message",
+            "/capacity/cores",
+            "/capacity/calibration/format",
+            "/capacity/calibration/checkpoint_bytes_per_second",
+            "/capacity/calibration/points"
+        ]
     );
     assert_eq!(s.run(run.id).await.state, RunState::Running);
 }

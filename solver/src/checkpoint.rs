@@ -414,13 +414,18 @@ mod tests {
     /// a particle, on a grid that is not a cube.
     #[test]
     fn the_planned_state_length_is_the_encoded_one() {
-        for (polymer, with_particle) in [(true, true), (true, false), (false, true), (false, false)] {
+        for (polymer, with_particle) in [(true, true), (true, false), (false, true), (false, false)]
+        {
             let mut cfg = giesekus(8);
             cfg.grid = Grid::new(10, 8, 12, 1.0 / 8.0);
             if !polymer {
                 cfg.fluid = Fluid::newtonian(0.5);
             }
-            let scene = if with_particle { scene() } else { Scene::default() };
+            let scene = if with_particle {
+                scene()
+            } else {
+                Scene::default()
+            };
             let mut m = Model::with_scene(cfg, &scene).unwrap();
             m.step();
             let nodes = m.plan().particle_nodes.clone();

@@ -95,6 +95,9 @@ pub struct WorkerConfig {
     /// against each granted run. `None`: what the machine has available at that moment
     /// (`MemAvailable`; set a limit where the worker gets less, e.g. a Slurm allocation).
     pub memory_limit: Option<u64>,
+    /// This machine's calibration (`shearflow bench --calibrate`), announced with each lease
+    /// request and given to each run (its provenance records the estimate); `None`: none.
+    pub calibration: Option<shearflow_protocol::Calibration>,
 }
 
 impl WorkerConfig {
@@ -112,6 +115,7 @@ impl WorkerConfig {
             progress_interval: Duration::from_millis(250),
             lease_wait: Duration::from_secs(20),
             memory_limit: None,
+            calibration: None,
         }
     }
 
@@ -128,7 +132,7 @@ impl WorkerConfig {
         WorkerCapacity {
             cores: rayon::current_num_threads() as u32,
             memory_bytes: self.resources().memory_bytes,
-            calibration: None,
+            calibration: self.calibration.clone(),
         }
     }
 }
@@ -385,6 +389,7 @@ pub async fn execute(
         let (stop, step, t_bits, out) = (stop.clone(), step.clone(), t_bits.clone(), out.clone());
         let staging = staging.clone();
         let fields_staging = staging.clone();
+        let calibration = config.calibration.clone();
         let mut staged_files = 0u64;
         tokio::task::spawn_blocking(move || {
             let options = RunOptions {
@@ -445,6 +450,7 @@ pub async fn execute(
                         }
                     }
                 }),
+                calibration,
             };
             shearflow_runner::run(&plan, &out, options)
         })

@@ -6,6 +6,7 @@
 
 mod admin;
 mod dashboard;
+mod estimates;
 mod events;
 mod meta;
 mod provenance;
@@ -24,6 +25,7 @@ use crate::AppState;
 use crate::error::ApiError;
 
 pub(crate) use dashboard::{__path_file, __path_index};
+pub(crate) use estimates::__path_estimate;
 pub(crate) use events::__path_events;
 pub(crate) use meta::{__path_healthz, __path_metrics, __path_openapi};
 pub(crate) use provenance::{__path_bundle, __path_provenance};
@@ -55,6 +57,7 @@ pub(crate) fn router(state: AppState) -> Router {
     let api = Router::new()
         .route("/v1/runs", post(runs::submit).get(runs::list_runs))
         .route("/v1/runs/{id}", get(runs::get_run))
+        .route("/v1/estimates", post(estimates::estimate))
         .route("/v1/runs/{id}/cancel", post(runs::cancel))
         .route("/v1/runs/{id}/resume", post(runs::resume))
         .route("/v1/runs/{id}/bundle", get(provenance::bundle))

@@ -163,22 +163,7 @@ pub(crate) async fn submit(
     let key = idempotency_key(req.headers())?;
     require_json(req.headers())?;
     let bytes = body_bytes(req, state.config.max_body_bytes).await?;
-    let text = std::str::from_utf8(&bytes).map_err(|e| ApiError::BadRequest {
-        detail: "the request body is not UTF-8".into(),
-        problems: vec![FieldProblem {
-            pointer: String::new(),
-            message: e.to_string(),
-        }],
-    })?;
-    if let Err(e) = serde_json::from_str::<serde::de::IgnoredAny>(text) {
-        return Err(ApiError::BadRequest {
-            detail: "the request body is not valid JSON".into(),
-            problems: vec![FieldProblem {
-                pointer: String::new(),
-                message: e.to_string(),
-            }],
-        });
-    }
+    let text = json_text(&bytes)?;
     let prepared = prepare_case(text).map_err(ApiError::invalid_case)?;
     let new = NewRun {
         owner: &auth.0.name,
@@ -230,6 +215,27 @@ pub(crate) struct PreparedCase {
 
 /// Parses, validates and plans a case (JSON text) as a run submission does; every problem,
 /// with its JSON pointer, when it cannot run.
+/// A request body as JSON text: 400 where it is not UTF-8 or not JSON.
+pub(crate) fn json_text(bytes: &[u8]) -> Result<&str, ApiError> {
+    let text = std::str::from_utf8(bytes).map_err(|e| ApiError::BadRequest {
+        detail: "the request body is not UTF-8".into(),
+        problems: vec![FieldProblem {
+            pointer: String::new(),
+            message: e.to_string(),
+        }],
+    })?;
+    if let Err(e) = serde_json::from_str::<serde::de::IgnoredAny>(text) {
+        return Err(ApiError::BadRequest {
+            detail: "the request body is not valid JSON".into(),
+            problems: vec![FieldProblem {
+                pointer: String::new(),
+                message: e.to_string(),
+            }],
+        });
+    }
+    Ok(text)
+}
+
 pub(crate) fn prepare_case(text: &str) -> Result<PreparedCase, Vec<FieldProblem>> {
     let case = Case::from_json_str(text)
         .map_err(|e: CaseError| e.problems().into_iter().map(Into::into).collect::<Vec<_>>())?;

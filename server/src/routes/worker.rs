@@ -46,14 +46,8 @@ fn capacity_problems(capacity: &WorkerCapacity, pointer: &str) -> Vec<FieldProbl
             message: "cores must be at least 1".into(),
         });
     }
-    if let Some(c) = capacity
-        .calibration
-        .filter(|c| !(c.is_finite() && *c > 0.0))
-    {
-        problems.push(FieldProblem {
-            pointer: format!("{pointer}/calibration"),
-            message: format!("calibration must be finite and positive, not {c}"),
-        });
+    if let Some(c) = &capacity.calibration {
+        problems.extend(c.problems(&format!("{pointer}/calibration")));
     }
     problems
 }

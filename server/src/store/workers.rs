@@ -72,7 +72,7 @@ pub struct LiveCapacity {
 }
 
 const WORKER_COLUMNS: &str =
-    "id, host, cores, memory_bytes, calibration, worker_info, first_seen, last_seen";
+    "id, host, cores, memory_bytes, calibration_json, worker_info, first_seen, last_seen";
 
 /// The SQL condition of liveness, with `?1` the oldest live `last_seen` and `?2` now.
 const LIVE: &str = "(last_seen > ?1 OR polling_until > ?2)";
@@ -85,11 +85,12 @@ fn worker_from_row(row: &SqliteRow, live: bool, run_id: Option<i64>) -> Result<W
     let cores: Option<i64> = row.try_get("cores")?;
     let memory: Option<i64> = row.try_get("memory_bytes")?;
     let info: Option<String> = row.try_get("worker_info")?;
+    let calibration: Option<String> = row.try_get("calibration_json")?;
     let capacity = match (cores, memory) {
         (Some(cores), Some(memory)) => Some(WorkerCapacity {
             cores: cores.clamp(0, i64::from(u32::MAX)) as u32,
             memory_bytes: memory.max(0) as u64,
-            calibration: row.try_get("calibration")?,
+            calibration: calibration.as_deref().map(parse_json).transpose()?,
         }),
         _ => None,
     };
@@ -114,19 +115,20 @@ impl Store {
                 let now = now_ms();
                 let capacity = seen.capacity.as_ref();
                 sqlx::query(
-                    "INSERT INTO workers (id, host, cores, memory_bytes, calibration, \
+                    "INSERT INTO workers (id, host, cores, memory_bytes, calibration_json, \
                      worker_info, first_seen, last_seen, polling_until) \
                      VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?7, ?8) \
                      ON CONFLICT (id) DO UPDATE SET host = excluded.host, \
                      cores = excluded.cores, memory_bytes = excluded.memory_bytes, \
-                     calibration = excluded.calibration, worker_info = excluded.worker_info, \
+                     calibration_json = excluded.calibration_json, \
+                     worker_info = excluded.worker_info, \
                      last_seen = excluded.last_seen, polling_until = excluded.polling_until",
                 )
                 .bind(&seen.id)
                 .bind(&seen.host)
                 .bind(capacity.map(|c| i64::from(c.cores)))
                 .bind(capacity.map(|c| bytes(c.memory_bytes)))
-                .bind(capacity.and_then(|c| c.calibration))
+                .bind(capacity.and_then(|c| c.calibration.as_ref()).map(json))
                 .bind(seen.info.as_ref().map(json))
                 .bind(now)
                 .bind(seen.polling_until)
@@ -148,12 +150,12 @@ impl Store {
         self.write(move |conn| {
             Box::pin(async move {
                 sqlx::query(
-                    "UPDATE workers SET cores = ?, memory_bytes = ?, calibration = ?, \
+                    "UPDATE workers SET cores = ?, memory_bytes = ?, calibration_json = ?, \
                      last_seen = ? WHERE id = ?",
                 )
                 .bind(i64::from(capacity.cores))
                 .bind(bytes(capacity.memory_bytes))
-                .bind(capacity.calibration)
+                .bind(capacity.calibration.as_ref().map(json))
                 .bind(now_ms())
                 .bind(&worker)
                 .execute(&mut *conn)
