@@ -109,6 +109,8 @@ def main():
         prov = json.loads((run_dir / "provenance.json").read_text())
         est = prov["estimate"]
         actual, estimated = prov["wall_seconds"], est["wall_seconds"]
+        if estimated is None:
+            sys.exit(f"{name}: the run had no calibration (is {calibration} usable?)")
         rows.append((name, model, cells, particle or "-",
                      sum(prov["plan"]["solver"].get("particle_nodes", [])), prov["steps"],
                      est["samples"], est["checkpoints"], estimated, actual, actual / estimated,

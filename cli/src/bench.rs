@@ -453,13 +453,13 @@ fn paper_particle() -> Scene {
 }
 
 /// Timed blocks per calibration point (the minimum is kept).
-const CALIBRATION_REPEATS: usize = 3;
+const CALIBRATION_REPEATS: usize = 5;
 /// Wall time of one timed block of a calibration point, seconds.
 const CALIBRATION_BLOCK_S: f64 = 0.2;
 
-/// One model on one grid: (seconds per step, per sample, of set-up, particle nodes), the
-/// minimum over [`CALIBRATION_REPEATS`].
-fn calibration_timing(fluid: Fluid, n: usize, scene: &Scene) -> Result<(f64, f64, f64, usize)> {
+/// One model on one grid: (seconds per step, per sample, of set-up), the minimum over
+/// [`CALIBRATION_REPEATS`].
+fn calibration_timing(fluid: Fluid, n: usize) -> Result<(f64, f64, f64)> {
     let cfg = ModelConfig {
         grid: Grid::new(n, n, n, 1.0 / n as f64),
         fluid,
@@ -467,7 +467,9 @@ fn calibration_timing(fluid: Fluid, n: usize, scene: &Scene) -> Result<(f64, f64
         dt: 5e-4,
     };
     let t = Instant::now();
-    let mut model = Model::with_scene(cfg, scene)?;
+    let mut model = Model::with_scene(cfg, &Scene::default())?;
+    let built = t.elapsed().as_secs_f64();
+    let t = Instant::now();
     model.step();
     let first = t.elapsed().as_secs_f64();
     let t = Instant::now();
@@ -485,9 +487,38 @@ fn calibration_timing(fluid: Fluid, n: usize, scene: &Scene) -> Result<(f64, f64
         std::hint::black_box(model.particle_samples());
         sample = sample.min(t.elapsed().as_secs_f64());
     }
-    let nodes = model.plan().particle_nodes.iter().sum();
-    // the first step's share beyond a steady one is set-up (the AB2 history it allocates)
-    Ok((step, sample, (first - step).max(0.0), nodes))
+    // set-up: building the model, and the first step's time beyond a steady one (the AB2
+    // history it allocates; zero where the noise hides it)
+    Ok((step, sample, built + (first - step).max(0.0)))
+}
+
+/// The paper's spheroid in `fluid` on `n` cells: (its nodes, seconds per step of the
+/// particle stages), the minimum over [`CALIBRATION_REPEATS`] profiled blocks (the stage
+/// clock of `Model::enable_profiling`, not a difference of two noisy step times).
+fn particle_timing(fluid: Fluid, n: usize) -> Result<(usize, f64)> {
+    let cfg = ModelConfig {
+        grid: Grid::new(n, n, n, 1.0 / n as f64),
+        fluid,
+        initial: InitialFlow::Couette,
+        dt: 5e-4,
+    };
+    let mut model = Model::with_scene(cfg, &paper_particle())?;
+    model.step();
+    let t = Instant::now();
+    model.step();
+    let steps = ((CALIBRATION_BLOCK_S / t.elapsed().as_secs_f64().max(1e-6)) as u64).clamp(2, 200);
+    model.enable_profiling();
+    let mut best = f64::INFINITY;
+    let mut before = 0.0;
+    for _ in 0..CALIBRATION_REPEATS {
+        for _ in 0..steps {
+            model.step();
+        }
+        let total = model.stage_times().map_or(0.0, |s| s.seconds[5]);
+        best = best.min((total - before) / steps as f64);
+        before = total;
+    }
+    Ok((model.plan().particle_nodes.iter().sum(), best.max(0.0)))
 }
 
 /// `shearflow bench --calibrate`: the calibration of this machine (see [`BenchArgs`]).
@@ -522,17 +553,17 @@ fn calibrate(args: &BenchArgs) -> Result<()> {
     )?;
     let started = Instant::now();
     // once-per-process work (thread pool, FFT planner, page faults) before the first point
-    calibration_timing(fluid("giesekus")?, 16, &Scene::default())?;
+    calibration_timing(fluid("giesekus")?, 16)?;
     let mut points = Vec::new();
     for name in ["newtonian", "oldroyd-b", "giesekus"] {
         let fluid = fluid(name)?;
         for &n in &sizes {
             let cells = (n * n * n) as f64;
-            let (step, sample, setup, _) = calibration_timing(fluid, n, &Scene::default())?;
+            let (step, sample, setup) = calibration_timing(fluid, n)?;
             // The particle needs b >= 1 h (24 cells) to be planned at all.
             let particle = if n >= 24 {
-                let (with, _, _, nodes) = calibration_timing(fluid, n, &paper_particle())?;
-                Some((nodes, (with - step).max(0.0) * 1e9))
+                let (nodes, seconds) = particle_timing(fluid, n)?;
+                Some((nodes, seconds * 1e9))
             } else {
                 None
             };
