@@ -108,6 +108,14 @@ enum Command {
     /// Submit a parameter sweep: the case with each combination of the --set values (and
     /// the --zip values in lockstep); prints the sweep id.
     Sweep(sweep::SweepArgs),
+    /// List sweeps, newest first, with their members' counts by state.
+    Sweeps(sweep::SweepsArgs),
+    /// Cancel every unfinished member of a sweep; prints the runs it changed.
+    SweepCancel(sweep::SweepIdArgs),
+    /// Queue every cancelled member of a sweep again (from its newest checkpoint).
+    SweepResume(sweep::SweepIdArgs),
+    /// Queue every failed member of a sweep again (from its newest checkpoint).
+    SweepRetryFailed(sweep::SweepIdArgs),
     /// Manage the server's bearer tokens.
     Token(service::TokenArgs),
 }
@@ -115,13 +123,20 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     // Before any thread starts (the rayon pool below, the runtime later): they inherit it.
-    if let Command::Worker(args) = &cli.command
-        && let Err(e) = service::lower_priority(args)
-    {
-        eoutln!("error: {e:#}");
-        return ExitCode::FAILURE;
-    }
+    let priority_note = match &cli.command {
+        Command::Worker(args) => match service::lower_priority(args) {
+            Ok(note) => note,
+            Err(e) => {
+                eoutln!("error: {e:#}");
+                return ExitCode::FAILURE;
+            }
+        },
+        _ => None,
+    };
     init_logging(cli.log_format);
+    if let Some(note) = priority_note {
+        tracing::warn!("{note}");
+    }
     if let Some(n) = cli.threads
         && let Err(e) = rayon::ThreadPoolBuilder::new()
             .num_threads(n)
@@ -163,6 +178,10 @@ fn main() -> ExitCode {
         Command::Fetch(args) => client::fetch(&args),
         Command::Token(args) => service::token(&args),
         Command::Sweep(args) => sweep::sweep(&args),
+        Command::Sweeps(args) => sweep::sweeps(&args),
+        Command::SweepCancel(args) => sweep::act(&args, sweep::SweepVerb::Cancel),
+        Command::SweepResume(args) => sweep::act(&args, sweep::SweepVerb::Resume),
+        Command::SweepRetryFailed(args) => sweep::act(&args, sweep::SweepVerb::RetryFailed),
     };
     match result {
         Ok(code) => code,

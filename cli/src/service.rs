@@ -66,6 +66,8 @@ pub(crate) struct WorkerArgs {
     stop_on_stdin_eof: bool,
     /// Lower this worker's CPU priority by N nice levels (0 to 19, like `nice -n N`) before
     /// it starts: batch compute that yields the cores to interactive work on the machine.
+    /// Under autogroup scheduling the worker's session group is lowered too, when the worker
+    /// leads its session (`setsid shearflow worker --nice N`, or started by `shearflow up`).
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(i32).range(0..=19))]
     nice: i32,
     /// Memory a run may use on this worker, in GiB: announced with each lease request (the
@@ -80,16 +82,87 @@ pub(crate) struct WorkerArgs {
     /// kernels or version) is not announced.
     #[arg(long, value_name = "PATH")]
     calibration: Option<PathBuf>,
+    /// Exit (status 0) after N runs: every leased run counts, however it ended, but one
+    /// refused for its memory.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    max_runs: Option<u64>,
+    /// Exit (status 0) after SECONDS without a run, counted from the start or from the end of
+    /// the last run (0: as soon as the queue is found empty).
+    #[arg(long, value_name = "SECONDS")]
+    idle_exit: Option<f64>,
+    /// Exit (status 0) at this time: an RFC 3339 time (2026-12-18T11:00:00Z) or SECONDS from
+    /// now. A run still going then is stopped at its next step, checkpointed and released,
+    /// so another worker resumes it bit for bit; leave it the time to upload a checkpoint
+    /// before a hard limit (SIGTERM and SIGUSR1 do the same at once).
+    #[arg(long, value_name = "RFC3339|SECONDS")]
+    deadline: Option<String>,
+}
+
+/// Reads `--deadline`: an RFC 3339 time or a number of seconds from `now`, in the future.
+fn parse_deadline(arg: &str, now: std::time::SystemTime) -> Result<std::time::SystemTime> {
+    let at = match arg.parse::<f64>() {
+        Ok(secs) => {
+            anyhow::ensure!(
+                secs.is_finite() && secs > 0.0 && secs < 1e10,
+                "--deadline must be a positive number of seconds or an RFC 3339 time, not {arg}"
+            );
+            now + Duration::from_secs_f64(secs)
+        }
+        Err(_) => chrono::DateTime::parse_from_rfc3339(arg)
+            .map(std::time::SystemTime::from)
+            .with_context(|| {
+                format!("--deadline must be an RFC 3339 time or a number of seconds, not {arg:?}")
+            })?,
+    };
+    anyhow::ensure!(at > now, "--deadline {arg} is already past");
+    Ok(at)
 }
 
 /// Applies `worker --nice`. Called first thing in `main`, before any thread exists: on Linux
 /// a nice value belongs to a thread, and new threads inherit it from the thread creating them.
-pub(crate) fn lower_priority(args: &WorkerArgs) -> Result<()> {
-    if args.nice > 0 {
-        rustix::process::nice(args.nice)
-            .with_context(|| format!("lowering the worker's priority by {}", args.nice))?;
+///
+/// Where the kernel schedules by autogroup (`/proc/sys/kernel/sched_autogroup_enabled` = 1, the
+/// default of most desktop and many server kernels), a nice value orders a thread only against
+/// the threads of its own session: each session's group gets an equal share of the CPU,
+/// whatever the nice values inside it, so a worker at nice 10 still took half of the cores from
+/// a build started in another shell (measured on 2026-12-18: a `shearflow up` worker at nice 10
+/// got 5.5 % of a core beside four `nice -n 19` cargo builds of other sessions, and 94 % once
+/// autogroup was off). So the group's nice is set too: a worker that `shearflow up` starts
+/// (`--stop-on-stdin-eof`) first leaves `up`'s session for one of its own (it needs no
+/// terminal: `up` stops it through its stdin), and a worker that already leads its session
+/// (`setsid shearflow worker …`) sets its group's nice. Any other worker shares its session
+/// with its shell, whose group it must not lower: the returned note says so, for the log.
+pub(crate) fn lower_priority(args: &WorkerArgs) -> Result<Option<String>> {
+    if args.nice == 0 {
+        return Ok(None);
     }
-    Ok(())
+    rustix::process::nice(args.nice)
+        .with_context(|| format!("lowering the worker's priority by {}", args.nice))?;
+    let enabled = std::fs::read_to_string("/proc/sys/kernel/sched_autogroup_enabled")
+        .is_ok_and(|s| s.trim() == "1");
+    if !enabled {
+        return Ok(None);
+    }
+    if args.stop_on_stdin_eof {
+        // Fails only where the worker already leads a process group, which it then keeps.
+        let _ = rustix::process::setsid();
+    }
+    if rustix::process::getsid(None).ok() == Some(rustix::process::getpid()) {
+        std::fs::write("/proc/self/autogroup", args.nice.to_string()).with_context(|| {
+            format!(
+                "lowering the worker's autogroup priority by {} (/proc/self/autogroup)",
+                args.nice
+            )
+        })?;
+        Ok(None)
+    } else {
+        Ok(Some(format!(
+            "the kernel schedules by autogroup: --nice {} orders this worker only against \
+             the processes of its own session (this shell); start it as `setsid shearflow \
+             worker --nice {} ...` to yield the CPU to other sessions as well",
+            args.nice, args.nice
+        )))
+    }
 }
 
 #[derive(Args, Debug)]
@@ -368,8 +441,27 @@ pub(crate) fn worker(args: &WorkerArgs) -> Result<ExitCode> {
             calibrated = config.calibration.is_some(),
             "worker calibration"
         );
+        config.max_runs = args.max_runs;
+        if let Some(secs) = args.idle_exit {
+            anyhow::ensure!(
+                (0.0..1e10).contains(&secs),
+                "--idle-exit must be a number of seconds, not {secs}"
+            );
+            config.idle_exit = Some(Duration::from_secs_f64(secs));
+        }
+        if let Some(arg) = &args.deadline {
+            let now = std::time::SystemTime::now();
+            let at = parse_deadline(arg, now)?;
+            let left = at.duration_since(now).unwrap_or_default();
+            config.deadline = Some(std::time::Instant::now() + left);
+        }
         let (stop_tx, stop_rx) = watch::channel(false);
         let on_stdin = args.stop_on_stdin_eof;
+        // SIGUSR1 is what a Slurm job gets from `--signal=B:USR1@SECONDS` before its time
+        // limit: like SIGTERM, checkpoint and release the run, and exit 0.
+        let mut usr1 =
+            tokio::signal::unix::signal(tokio::signal::unix::SignalKind::user_defined1())
+                .context("installing the SIGUSR1 handler")?;
         tokio::spawn(async move {
             let stdin_closed = async {
                 if on_stdin {
@@ -382,13 +474,15 @@ pub(crate) fn worker(args: &WorkerArgs) -> Result<ExitCode> {
             };
             tokio::select! {
                 _ = terminated() => {}
+                _ = usr1.recv() => {}
                 _ = stdin_closed => {}
             }
             let _ = stop_tx.send(true);
         });
-        shearflow_worker::run_until_stopped(config, stop_rx)
+        let stopped = shearflow_worker::run_until_stopped(config, stop_rx)
             .await
             .context("the worker failed")?;
+        tracing::info!(?stopped, "worker exits");
         Ok(ExitCode::SUCCESS)
     })
 }
@@ -468,5 +562,43 @@ pub(crate) fn token(args: &TokenArgs) -> Result<ExitCode> {
                 ExitCode::SUCCESS
             })
         }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::{Duration, SystemTime};
+
+    use super::parse_deadline;
+
+    #[test]
+    fn a_deadline_is_seconds_from_now_or_an_rfc3339_time_in_the_future() {
+        let now = SystemTime::UNIX_EPOCH + Duration::from_secs(1_800_000_000);
+        assert_eq!(
+            parse_deadline("90", now).unwrap(),
+            now + Duration::from_secs(90)
+        );
+        assert_eq!(
+            parse_deadline("0.5", now).unwrap(),
+            now + Duration::from_millis(500)
+        );
+        // 1_800_000_000 s after the epoch is 2027-01-15T08:00:00Z.
+        assert_eq!(
+            parse_deadline("2027-01-15T09:00:30+01:00", now).unwrap(),
+            now + Duration::from_secs(30)
+        );
+        for bad in [
+            "0",
+            "-5",
+            "NaN",
+            "inf",
+            "1e30",
+            "tomorrow",
+            "2027-01-15 08:00",
+        ] {
+            assert!(parse_deadline(bad, now).is_err(), "{bad} accepted");
+        }
+        let past = parse_deadline("2027-01-15T07:59:59Z", now).unwrap_err();
+        assert!(past.to_string().contains("already past"), "{past}");
     }
 }
