@@ -181,3 +181,45 @@ async fn the_server_answers_for_its_own_machine_then_for_the_fastest_worker() {
         Some(calibration(100.0))
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_wall_time_is_the_fastest_workers_calibrated_cost_of_every_step_sample_and_checkpoint()
+{
+    let s = start(None).await;
+    assert_eq!(
+        s.lease("w-slow", Some(&calibration(200.0))).await.status(),
+        204
+    );
+    assert_eq!(
+        s.lease("w-fast", Some(&calibration(100.0))).await.status(),
+        204
+    );
+    // CASE without its particle: 8 × 16 × 8 cells, under the calibrated 16³, so the costs of
+    // the 16-cell point hold (docs/case-format.md, "The estimate of a run").
+    let fluid: serde_json::Value = {
+        let mut v: serde_json::Value = serde_json::from_str(CASE).unwrap();
+        v.as_object_mut().unwrap().remove("particles");
+        v
+    };
+    let v = s.ok(&fluid.to_string()).await;
+    let e = &v.estimate;
+    assert_eq!(
+        e.basis.as_ref().unwrap().worker_id.as_deref(),
+        Some("w-fast")
+    );
+    assert_eq!(
+        (e.cells, e.steps, e.samples, e.checkpoints),
+        (1024, 500, 6, 2)
+    );
+    // The server keeps 3 checkpoints per run by default; the run writes only 2.
+    assert_eq!(e.checkpoints_kept, 2);
+    // set-up 100 ns, step 100 ns, sample 10 ns per cell; 6 samples and 5 health checks;
+    // 2 checkpoint files at 1e8 bytes/s
+    let ns = 1024.0 * 100.0 + 500.0 * 1024.0 * 100.0 + (6.0 + 5.0) * 1024.0 * 10.0;
+    let want = ns * 1e-9 + 2.0 * e.checkpoint_file_bytes as f64 / 1e8;
+    let got = e.wall_seconds.unwrap();
+    assert!(
+        (got - want).abs() <= 1e-12 * want,
+        "estimated {got} s, the calibration gives {want} s"
+    );
+}

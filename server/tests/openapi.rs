@@ -25,6 +25,7 @@ fn openapi_json_matches_the_committed_snapshot() {
         "/v1/runs/{id}/provenance",
         "/v1/runs/{id}/resume",
         "/v1/runs/{id}/bundle",
+        "/v1/estimates",
         "/v1/sweeps",
         "/v1/sweeps/{id}",
         "/v1/sweeps/{id}/cancel",

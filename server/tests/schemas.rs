@@ -478,6 +478,17 @@ impl Running {
         (r.status().as_u16(), r.json().await.unwrap())
     }
 
+    async fn estimate(&self, case: &Value) -> (u16, Value) {
+        let r = self
+            .req(reqwest::Method::POST, "/v1/estimates")
+            .header("content-type", "application/json")
+            .body(case.to_string())
+            .send()
+            .await
+            .unwrap();
+        (r.status().as_u16(), r.json().await.unwrap())
+    }
+
     async fn get(&self, path: &str) -> Value {
         let r = self.req(reqwest::Method::GET, path).send().await.unwrap();
         assert_eq!(r.status(), 200, "GET {path}");
@@ -517,6 +528,19 @@ impl Running {
             .unwrap();
         assert_eq!(r.status(), 200, "upload {name}");
     }
+}
+
+/// A calibration of the Giesekus model on 4 and 8 cells, as `shearflow bench --calibrate`
+/// writes one (numbers made up: the schema is what is checked).
+fn calibration() -> Value {
+    let point = |cells: u32, ns: f64| {
+        json!({"model": "giesekus", "cells": cells, "ns_per_cell_step": ns,
+            "sample_ns_per_cell": 10.0, "setup_ns_per_cell": 100.0})
+    };
+    json!({"format": shearflow_protocol::CALIBRATION_FORMAT, "version": "0.0.0",
+        "git_commit": "unknown", "cpu_model": "Test CPU", "logical_cpus": 2, "simd": "sse2",
+        "threads": 1, "measured_at": "2026-12-18T00:00:00+00:00",
+        "checkpoint_bytes_per_second": 1e8, "points": [point(4, 300.0), point(8, 250.0)]})
 }
 
 /// A fluid-only case on a 4-cell grid: a few steps.
@@ -563,7 +587,13 @@ async fn every_answer_of_a_run_and_a_sweep_matches_the_document() {
     let plan = shearflow_runner::plan_portable(&g.case).unwrap();
     let report = tokio::task::spawn_blocking({
         let dir = out.path().to_path_buf();
-        move || shearflow_runner::run(&plan, &dir, shearflow_runner::RunOptions::default())
+        move || {
+            let options = shearflow_runner::RunOptions {
+                calibration: Some(serde_json::from_value(calibration()).unwrap()),
+                ..Default::default()
+            };
+            shearflow_runner::run(&plan, &dir, options)
+        }
     })
     .await
     .unwrap()
@@ -571,6 +601,10 @@ async fn every_answer_of_a_run_and_a_sweep_matches_the_document() {
     let series = std::fs::read(out.path().join("series.csv")).unwrap();
     let solver = std::fs::read(out.path().join("provenance.json")).unwrap();
     let solver_json: Value = serde_json::from_slice(&solver).unwrap();
+    assert!(
+        solver_json["estimate"]["wall_seconds"].is_number(),
+        "{solver_json}"
+    );
     schemas.assert_valid("SolverProvenance", &solver_json);
     let batch = json!({"samples": [{"t": 0.01, "step": 1, "wall_shear_stress": 1.0, "n1": 0.1,
         "max_divergence": 1e-14, "min_eig_b": 1.0}]});
@@ -664,6 +698,34 @@ async fn every_answer_of_a_run_and_a_sweep_matches_the_document() {
     let workers = s.get("/v1/workers").await;
     assert_eq!(workers["total"], 1);
     schemas.assert_valid("WorkerList", &workers);
+
+    // Estimates: without a calibration, for a calibrated worker, and a case that cannot run.
+    let (status, view) = s.estimate(&small_case()).await;
+    assert_eq!(status, 200, "{view}");
+    assert!(view["estimate"]["wall_seconds"].is_null(), "{view}");
+    schemas.assert_valid("EstimateView", &view);
+    let lease = json!({"worker_id": "w-2", "host": "node-2", "wait_ms": 0,
+        "capacity": {"cores": 1, "memory_bytes": 1u64 << 32, "calibration": calibration()}});
+    schemas.assert_valid("LeaseRequest", &lease);
+    let r = s
+        .req(reqwest::Method::POST, "/v1/worker/lease")
+        .json(&lease)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 204);
+    let (status, view) = s.estimate(&small_case()).await;
+    assert_eq!(status, 200, "{view}");
+    assert_eq!(view["estimate"]["basis"]["worker_id"], "w-2", "{view}");
+    schemas.assert_valid("EstimateView", &view);
+    schemas.assert_valid("WorkerList", &s.get("/v1/workers").await);
+    let mut bad = small_case();
+    bad["numerics"]["cells"] = json!(2);
+    bad["flow"]["re"] = json!(-1.0);
+    let (status, body) = s.estimate(&bad).await;
+    assert_eq!(status, 422, "{body}");
+    assert_eq!(body["problems"].as_array().unwrap().len(), 2, "{body}");
+    schemas.assert_valid("ProblemDetails", &body);
     schemas.assert_valid("Health", &s.get("/healthz").await);
     let r = s
         .req(reqwest::Method::GET, "/v1/runs/999")
