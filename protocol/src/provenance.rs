@@ -56,6 +56,11 @@ pub struct SolverProvenance {
     /// Checkpoints this attempt wrote.
     #[serde(default)]
     pub checkpoints_written: u64,
+    /// The estimate of the whole run from step 0 on the calibration the run was given,
+    /// beside the actual `wall_seconds` of this attempt; its `wall_seconds` is absent where
+    /// the run had no calibration. Absent in provenance written before it was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimate: Option<crate::Estimate>,
 }
 
 /// The build that ran the case.

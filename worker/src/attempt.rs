@@ -234,6 +234,7 @@ impl<'a> Attempt<'a> {
             let (stop, step, t_bits, out) =
                 (stop.clone(), step.clone(), t_bits.clone(), out.clone());
             let fields_staging = staging.clone();
+            let calibration = config.calibration.clone();
             let mut staged_files = 0u64;
             tokio::task::spawn_blocking(move || {
                 let options = RunOptions {
@@ -296,6 +297,7 @@ impl<'a> Attempt<'a> {
                             }
                         }
                     }),
+                    calibration,
                 };
                 shearflow_runner::run(&plan, &out, options)
             })

@@ -99,6 +99,9 @@ pub struct WorkerConfig {
     /// against each granted run. `None`: what the machine has available at that moment
     /// (`MemAvailable`; set a limit where the worker gets less, e.g. a Slurm allocation).
     pub memory_limit: Option<u64>,
+    /// This machine's calibration (`shearflow bench --calibrate`), announced with each lease
+    /// request and given to each run (its provenance records the estimate); `None`: none.
+    pub calibration: Option<shearflow_protocol::Calibration>,
     /// Stop leasing after this many runs (every leased run counts but one refused for its
     /// memory, however it ended). `None`: no limit.
     pub max_runs: Option<u64>,
@@ -126,6 +129,7 @@ impl WorkerConfig {
             progress_interval: Duration::from_millis(250),
             lease_wait: Duration::from_secs(20),
             memory_limit: None,
+            calibration: None,
             max_runs: None,
             idle_exit: None,
             deadline: None,
@@ -145,7 +149,7 @@ impl WorkerConfig {
         WorkerCapacity {
             cores: rayon::current_num_threads() as u32,
             memory_bytes: self.resources().memory_bytes,
-            calibration: None,
+            calibration: self.calibration.clone(),
         }
     }
 }
