@@ -1040,7 +1040,7 @@ def net_cut(binary, trials, seed, cut_s=8.0):
                 la.flush()
                 with open(la.name) as f:
                     text = f.read()
-                if "lease is no longer held" in text or "abandon" in text.lower():
+                if "lease lost" in text or "abandon" in text.lower():
                     gave_up = time.monotonic() - cut_at
                     break
                 time.sleep(0.2)

@@ -333,7 +333,9 @@ impl<'a> Attempt<'a> {
             tokio::select! {
                 r = &mut solver, if result.is_none() => result = Some(r),
                 _ = &mut uploader, if !uploads_done => uploads_done = true,
-                _ = heartbeat.tick() => {
+                // Once the lease is lost nothing more is written: no heartbeat, no progress,
+                // and the uploader skips what is still queued.
+                _ = heartbeat.tick(), if !lost => {
                     let beat = Heartbeat {
                         step: Some(step.load(Ordering::Relaxed)),
                         t: Some(f64::from_bits(t_bits.load(Ordering::Relaxed))),
@@ -387,7 +389,9 @@ impl<'a> Attempt<'a> {
                     stop.store(true, Ordering::Relaxed);
                 }
             }
-            if lost_flag.load(Ordering::Relaxed) {
+            if lost {
+                lost_flag.store(true, Ordering::Relaxed);
+            } else if lost_flag.load(Ordering::Relaxed) {
                 lost = true;
             }
         }
