@@ -469,6 +469,9 @@ def soak(binary, minutes, interval=1.0, every=10.0, warmup=300.0):
     pid = server.proc.pid
     ids, errors, samples = [], [], []
     warmup = min(warmup, minutes * 10.0)  # the first 5 minutes, or the first sixth
+    if minutes * 60.0 - warmup < 3 * every:
+        print(f"soak: {minutes} min leaves too few samples after the warm-up", file=sys.stderr)
+        return 1
     failures = 0
     print(f"soak: {minutes} min, one 8-cell Newtonian run submitted every {interval} s, one "
           f"worker; server RSS every {every} s; load {loadavg()}", flush=True)
@@ -506,6 +509,8 @@ def soak(binary, minutes, interval=1.0, every=10.0, warmup=300.0):
         ts, ys = [t for t, _ in samples], [y for _, y in samples]
         slope, _, se = fit_line(ts, ys)
         late = [(t, y) for t, y in samples if t >= warmup]
+        if len(late) < 3:
+            raise RuntimeError(f"soak: {len(late)} samples after the warm-up: run it longer")
         lslope, _, lse = fit_line([t for t, _ in late], [y for _, y in late])
         flat = abs(lslope) <= 2 * lse
         print(f"soak: {len(ids)} submitted, {len(errors)} submissions failed {errors[:3]}, "
