@@ -463,15 +463,15 @@ def metric(url, name, labels=""):
 
 
 def soak(binary, minutes, interval=1.0, every=10.0, warmup=300.0):
+    warmup = min(warmup, minutes * 10.0)  # the first 5 minutes, or the first sixth
+    if minutes * 60.0 - warmup < 3 * every:
+        print(f"soak: {minutes} min leaves too few samples after the warm-up", file=sys.stderr)
+        return 1
     data = tempfile.mkdtemp(prefix="faults-")
     server = Server(binary, data, free_port(), lease_ttl=10)
     w = worker(binary, server.url)
     pid = server.proc.pid
     ids, errors, samples = [], [], []
-    warmup = min(warmup, minutes * 10.0)  # the first 5 minutes, or the first sixth
-    if minutes * 60.0 - warmup < 3 * every:
-        print(f"soak: {minutes} min leaves too few samples after the warm-up", file=sys.stderr)
-        return 1
     failures = 0
     print(f"soak: {minutes} min, one 8-cell Newtonian run submitted every {interval} s, one "
           f"worker; server RSS every {every} s; load {loadavg()}", flush=True)
