@@ -281,7 +281,7 @@ struct RunFlags {
 /// `provenance.json` names another case hash, one of its checkpoints is of another case, or it
 /// has a `series.csv` and nothing that says whose it is.
 fn other_case_in(out: &Path, plan: &RunPlan) -> Option<String> {
-    let provenance = out.join("provenance.json");
+    let provenance = out.join(shearflow_runner::PROVENANCE_NAME);
     if let Ok(text) = std::fs::read_to_string(&provenance) {
         let hash = serde_json::from_str::<serde_json::Value>(&text)
             .ok()
@@ -298,7 +298,7 @@ fn other_case_in(out: &Path, plan: &RunPlan) -> Option<String> {
             return Some(format!("{} is of case {found}", path.display()));
         }
     }
-    let series = out.join("series.csv");
+    let series = out.join(shearflow_runner::SERIES_NAME);
     (checkpoints.is_empty() && series.exists()).then(|| {
         format!(
             "{} is there with no provenance.json or checkpoint to say whose it is",

@@ -24,7 +24,8 @@ pub use estimate::{
     stale_here,
 };
 pub use output::{
-    FIELDS_DIR, PROFILES_HEADER, PVD_NAME, fields_name, particles_name, snapshot_bytes,
+    FIELDS_DIR, PARTICLES_NAME, PROFILES_HEADER, PROFILES_NAME, PROVENANCE_NAME, PVD_NAME,
+    SERIES_NAME, fields_name, particles_name, snapshot_bytes,
 };
 pub use plan::{
     DtChoice, MIN_CELLS_PER_SEMI_MINOR_AXIS, PlanWarning, Resources, RunPlan, Schedule, plan,

@@ -24,6 +24,14 @@ use shearflow_solver::{CellFields, Model, Profiles};
 use crate::plan::Schedule;
 use crate::run::{RunError, fmt_float, fmt_time};
 
+/// The time series of a run (docs/case-format.md): one row per sample.
+pub const SERIES_NAME: &str = "series.csv";
+/// The particles' state per sample, written when the case has particles.
+pub const PARTICLES_NAME: &str = "particles.csv";
+/// The x–z averaged profiles, written when the case asks for them (`[output]`).
+pub const PROFILES_NAME: &str = "profiles.csv";
+/// The solver's provenance record of an attempt.
+pub const PROVENANCE_NAME: &str = "provenance.json";
 /// Sub-directory of a run's output directory holding the field snapshots.
 pub const FIELDS_DIR: &str = "fields";
 /// The time series of the snapshots, in [`FIELDS_DIR`].

@@ -255,9 +255,9 @@ impl Outputs {
         with_profiles: bool,
         from: Option<RunOutputs>,
     ) -> Result<Self, RunError> {
-        let series_path = out.join("series.csv");
-        let particles_path = out.join("particles.csv");
-        let profiles_path = out.join("profiles.csv");
+        let series_path = out.join(crate::SERIES_NAME);
+        let particles_path = out.join(crate::PARTICLES_NAME);
+        let profiles_path = out.join(crate::PROFILES_NAME);
         let record = from.unwrap_or_else(|| {
             let mut series = SERIES_HEADER.to_string();
             if with_particles {
@@ -491,18 +491,18 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
     let wall_seconds = clock.elapsed().as_secs_f64();
     let mut files = BTreeMap::new();
     files.insert(
-        "series.csv".to_string(),
+        crate::SERIES_NAME.to_string(),
         OutputFile::of(&series_path).map_err(io_err(&series_path))?,
     );
     if with_particles {
         files.insert(
-            "particles.csv".to_string(),
+            crate::PARTICLES_NAME.to_string(),
             OutputFile::of(&particles_path).map_err(io_err(&particles_path))?,
         );
     }
     if profiles.is_some() {
         files.insert(
-            "profiles.csv".to_string(),
+            crate::PROFILES_NAME.to_string(),
             OutputFile::of(&profiles_path).map_err(io_err(&profiles_path))?,
         );
     }
@@ -544,7 +544,7 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
         checkpoints_written: checkpoints,
         estimate: Some(estimate),
     };
-    let prov_path = out.join("provenance.json");
+    let prov_path = out.join(crate::PROVENANCE_NAME);
     let tmp = out.join("provenance.json.tmp");
     let text = serde_json::to_string_pretty(&provenance).expect("provenance serialises");
     std::fs::write(&tmp, text).map_err(io_err(&tmp))?;

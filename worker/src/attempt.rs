@@ -24,10 +24,10 @@ use crate::{Api, Executed, WorkerConfig, WorkerError};
 /// The outputs uploaded before a run completes, in this order; the optional ones only when
 /// the run wrote them.
 const OUTPUTS: [(&str, bool); 4] = [
-    ("series.csv", true),
-    ("particles.csv", false),
-    ("profiles.csv", false),
-    ("provenance.json", true),
+    (shearflow_runner::SERIES_NAME, true),
+    (shearflow_runner::PARTICLES_NAME, false),
+    (shearflow_runner::PROFILES_NAME, false),
+    (shearflow_runner::PROVENANCE_NAME, true),
 ];
 
 /// Where an attempt stands.

@@ -155,13 +155,21 @@ pub(crate) fn media_of(name: &str) -> &'static str {
 
 fn describe(name: &str) -> String {
     match name {
-        "series.csv" => "Time series of the run: one row per sample (docs/case-format.md)".into(),
-        "particles.csv" => "Particle state per sample (docs/case-format.md)".into(),
-        "provenance.json" => "The solver's provenance record of the final attempt".into(),
-        "profiles.csv" => {
+        shearflow_runner::SERIES_NAME => {
+            "Time series of the run: one row per sample (docs/case-format.md)".into()
+        }
+        shearflow_runner::PARTICLES_NAME => {
+            "Particle state per sample (docs/case-format.md)".into()
+        }
+        shearflow_runner::PROVENANCE_NAME => {
+            "The solver's provenance record of the final attempt".into()
+        }
+        shearflow_runner::PROFILES_NAME => {
             "x-z averaged profiles across the gap, one block per time (docs/case-format.md)".into()
         }
-        "fields.pvd" => "ParaView time series of the field snapshots (docs/case-format.md)".into(),
+        shearflow_runner::PVD_NAME => {
+            "ParaView time series of the field snapshots (docs/case-format.md)".into()
+        }
         other if other.ends_with(".vti") => {
             format!("Field snapshot {other}: VTK ImageData, cell data")
         }

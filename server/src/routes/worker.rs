@@ -33,7 +33,10 @@ const MAX_WAIT_MS: u64 = 30_000;
 /// Most samples in one progress batch.
 const MAX_SAMPLES: usize = 10_000;
 /// Artifacts a run must have before it may complete as `succeeded`.
-const REQUIRED_ARTIFACTS: [&str; 2] = ["series.csv", "provenance.json"];
+const REQUIRED_ARTIFACTS: [&str; 2] = [
+    shearflow_runner::SERIES_NAME,
+    shearflow_runner::PROVENANCE_NAME,
+];
 /// Longest reason of a lease refusal, in bytes.
 const MAX_REFUSAL: usize = 1000;
 
@@ -455,15 +458,16 @@ async fn store_upload(
         }
     };
     // The solver's provenance.json is also kept in the attempt's record.
-    let solver_provenance = if kind == ArtifactKind::Output && name == "provenance.json" {
-        let path = state.blobs.path_of(&blob.stored_as)?;
-        tokio::fs::read_to_string(&path)
-            .await
-            .ok()
-            .filter(|text| serde_json::from_str::<serde_json::Value>(text).is_ok())
-    } else {
-        None
-    };
+    let solver_provenance =
+        if kind == ArtifactKind::Output && name == shearflow_runner::PROVENANCE_NAME {
+            let path = state.blobs.path_of(&blob.stored_as)?;
+            tokio::fs::read_to_string(&path)
+                .await
+                .ok()
+                .filter(|text| serde_json::from_str::<serde_json::Value>(text).is_ok())
+        } else {
+            None
+        };
     let row = ArtifactRow {
         name,
         kind,
