@@ -358,11 +358,21 @@ def disk_full(binary, seed):
                     f.flush()
             except OSError:
                 pass
-        try:
-            status = request("POST", server.url + "/v1/runs", tiny_case("while-full"),
-                             {"Content-Type": "application/json"})[0]
-        except urllib.error.HTTPError as e:
-            status = e.code
+        # A submission may still fit in space SQLite holds already (free pages, the WAL file's
+        # room after a checkpoint): it is stored, 202. Submit until one needs new space; that
+        # one must be a clear 507 (never a 500), and every one accepted before it must survive.
+        accepted = []
+        status = None
+        for i in range(5000):
+            try:
+                answer = request("POST", server.url + "/v1/runs", tiny_case(f"while-full-{i}"),
+                                 {"Content-Type": "application/json"})
+                status = answer[0]
+            except urllib.error.HTTPError as e:
+                status = e.code
+            if status != 202:
+                break
+            accepted.append(json.loads(answer[1])["id"])
         # let the run meet the full disk (its checkpoints, its final outputs), then free it
         time.sleep(8.0)  # the reference run takes ~3 s: long enough to meet the full disk
         full = get_json(f"{server.url}/v1/runs/{run_id}")
@@ -378,11 +388,13 @@ def disk_full(binary, seed):
             if resumed == 202:
                 run = wait_run(server.url, run_id)
         early_ok = artifact(server.url, early, "series.csv") == early_series
+        kept = sum(1 for a in accepted if get_json(f"{server.url}/v1/runs/{a}")["id"] == a)
         w.kill()
         w.wait()
-        ok = status == 507 and early_ok and run["state"] == "succeeded"
+        ok = status == 507 and early_ok and run["state"] == "succeeded" and kept == len(accepted)
         failures += not ok
-        print(f"disk-full: a submission while full answered {status} (want 507); the run "
+        print(f"disk-full: a submission while full answered {status} (want 507) after "
+              f"{len(accepted)} that still fitted in SQLite's space ({kept} of them kept); the run "
               f"stored before is {'intact' if early_ok else 'LOST'}; the running run was "
               f"{state_when_full} while full (t = {(full.get('progress') or {}).get('t')}) and "
               f"ended {run['state']} after space was freed (resume answered {resumed})"
