@@ -250,8 +250,7 @@ impl Table {
 
 /// `x` with at most two decimals and no trailing zeros (`2.67`, `64`).
 fn short(x: f64) -> String {
-    let s = format!("{x:.2}");
-    s.trim_end_matches('0').trim_end_matches('.').to_string()
+    crate::plan::short(x, 2)
 }
 
 /// The measured error class of this case's numerics (docs/accuracy.md): one line for the

@@ -745,7 +745,7 @@ fn warnings_of(
 }
 
 /// `x` with at most `decimals` decimals and no trailing zeros (`16.384`, `2`, `0.182`).
-fn short(x: f64, decimals: usize) -> String {
+pub(crate) fn short(x: f64, decimals: usize) -> String {
     let s = format!("{x:.decimals$}");
     if s.contains('.') {
         s.trim_end_matches('0').trim_end_matches('.').to_string()
