@@ -203,6 +203,46 @@ pub struct Numerics {
     /// `trilinear` (the paper's).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub transfer_kernel: Option<TransferKernel>,
+    /// The arithmetic of the conformation update: `f64` (the default) or `f32` (the fluxes,
+    /// the velocity gradient and the rate in single precision, the tensor itself kept in
+    /// double; faster, with the error docs/accuracy.md states). Viscoelastic fluids only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub conformation_arithmetic: Option<ConformationArithmetic>,
+}
+
+/// The floating-point arithmetic of the conformation update (docs/accuracy.md, "Conformation
+/// arithmetic").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum ConformationArithmetic {
+    /// Double precision throughout (the default).
+    #[default]
+    F64,
+    /// The fluxes, the velocity gradient and the rate in single precision, on rounded copies of
+    /// the tensor and the velocity; the tensor is accumulated and stored in double precision.
+    F32,
+}
+
+impl ConformationArithmetic {
+    /// The name as written in a case (`"f32"`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::F64 => "f64",
+            Self::F32 => "f32",
+        }
+    }
+
+    /// Whether this is the default, `f64` (left out of the resolved case's canonical form, so
+    /// that the hash of a case that does not name it is what it always was).
+    pub fn is_default(&self) -> bool {
+        *self == Self::F64
+    }
+}
+
+impl fmt::Display for ConformationArithmetic {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
 }
 
 /// The regularised delta function of the particle–grid transfer (interpolation of the velocity

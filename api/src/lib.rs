@@ -41,8 +41,8 @@ mod resolved;
 mod validate;
 
 pub use case::{
-    Case, Domain, Fidelity, Flow, Fluid, FluidModel, Initial, InitialFlow, Motion, Numerics,
-    Output, Particle, RandomParticles, Run, TimeStep, TransferKernel,
+    Case, ConformationArithmetic, Domain, Fidelity, Flow, Fluid, FluidModel, Initial, InitialFlow,
+    Motion, Numerics, Output, Particle, RandomParticles, Run, TimeStep, TransferKernel,
 };
 pub use problem::{CaseError, Problem};
 pub use resolved::{ResolvedCase, ResolvedFluid};

@@ -1,8 +1,8 @@
 //! Reading a document (TOML or JSON) with the location of any error as a JSON pointer.
 
 use crate::case::{
-    Case, Domain, Fidelity, Flow, Fluid, FluidModel, Initial, InitialFlow, Motion, Numerics,
-    Output, Particle, RandomParticles, Run, TimeStep, TransferKernel,
+    Case, ConformationArithmetic, Domain, Fidelity, Flow, Fluid, FluidModel, Initial, InitialFlow,
+    Motion, Numerics, Output, Particle, RandomParticles, Run, TimeStep, TransferKernel,
 };
 use crate::problem::{CaseError, Problem};
 use serde::de::DeserializeOwned;
@@ -129,6 +129,11 @@ const NUMERICS: &[Field] = &[
         "transfer_kernel",
         false,
         Kind::Leaf(leaf::<Option<TransferKernel>>),
+    ),
+    field(
+        "conformation_arithmetic",
+        false,
+        Kind::Leaf(leaf::<Option<ConformationArithmetic>>),
     ),
 ];
 const RUN: &[Field] = &[

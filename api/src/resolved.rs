@@ -1,7 +1,8 @@
 //! The case with every default and preset applied: what the solver runs and what is hashed.
 
 use crate::case::{
-    Domain, InitialFlow, Output, Particle, RandomParticles, TimeStep, TransferKernel,
+    ConformationArithmetic, Domain, InitialFlow, Output, Particle, RandomParticles, TimeStep,
+    TransferKernel,
 };
 use crate::problem::CaseError;
 use serde::{Deserialize, Serialize};
@@ -46,6 +47,10 @@ pub struct ResolvedCase {
     /// another kernel is another run (and another checkpoint identity).
     #[serde(default, skip_serializing_if = "TransferKernel::is_default")]
     pub transfer_kernel: TransferKernel,
+    /// The arithmetic of the conformation update. Left out of the canonical form when it is
+    /// the default `f64`, so the hash of every case that does not name it is unchanged.
+    #[serde(default, skip_serializing_if = "ConformationArithmetic::is_default")]
+    pub conformation_arithmetic: ConformationArithmetic,
     /// Simulated time at which the run ends.
     pub t_end: f64,
     /// Time between progress samples.

@@ -94,6 +94,17 @@ impl Case {
         }
 
         let fluid = c.fluid(&self.fluid);
+        if let Some(arithmetic) = self.numerics.conformation_arithmetic {
+            c.check(
+                "/numerics/conformation_arithmetic",
+                self.fluid.model != FluidModel::Newtonian || arithmetic.is_default(),
+                || {
+                    format!(
+                        "conformation_arithmetic = \"{arithmetic}\" applies to a viscoelastic fluid; a newtonian fluid has no conformation tensor: leave it out, or use model = \"oldroyd-b\" or \"giesekus\""
+                    )
+                },
+            );
+        }
 
         // Numerics: explicit fields override the preset.
         let preset = self.numerics.fidelity.unwrap_or(DEFAULT_FIDELITY);
@@ -214,6 +225,7 @@ impl Case {
             dt,
             lagrangian_spacing: spacing,
             transfer_kernel: self.numerics.transfer_kernel.unwrap_or_default(),
+            conformation_arithmetic: self.numerics.conformation_arithmetic.unwrap_or_default(),
             t_end,
             sample_every,
             checkpoint_every,

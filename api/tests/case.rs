@@ -1,8 +1,8 @@
 //! The case format: parsing, error locations, validation, presets, canonical form and hash.
 
 use shearflow_api::{
-    Case, CaseError, Fidelity, FluidModel, InitialFlow, Motion, Problem, ResolvedCase,
-    ResolvedFluid, TimeStep, TransferKernel,
+    Case, CaseError, ConformationArithmetic, Fidelity, FluidModel, InitialFlow, Motion, Problem,
+    ResolvedCase, ResolvedFluid, TimeStep, TransferKernel,
 };
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -718,6 +718,50 @@ fn transfer_kernel_defaults_to_trilinear_and_enters_the_hash_only_when_another()
     assert_eq!(pointer, "/numerics/transfer_kernel");
     assert!(line.is_some());
     for name in ["trilinear", "roma3", "peskin4"] {
+        assert!(message.contains(name), "{message}");
+    }
+}
+
+/// `numerics.conformation_arithmetic`: f64 by default and left out of the canonical form (the
+/// hash of a case that does not name it is unchanged); f32 is another hash and round-trips; a
+/// Newtonian fluid, which has no conformation tensor, refuses f32 at the field's pointer (and
+/// accepts the default written out); an unknown name is refused with the allowed ones.
+#[test]
+fn conformation_arithmetic_defaults_to_f64_and_is_refused_without_a_polymer() {
+    let arithmetic = |a: &str| {
+        base_with(
+            "cells = 32",
+            &format!("cells = 32\nconformation_arithmetic = \"{a}\""),
+        )
+    };
+    let default = resolve(BASE);
+    assert_eq!(default.conformation_arithmetic, ConformationArithmetic::F64);
+    assert!(!default.canonical_json().contains("conformation_arithmetic"));
+    assert_eq!(resolve(&arithmetic("f64")).hash(), default.hash());
+    let f32 = resolve(&arithmetic("f32"));
+    assert_eq!(f32.conformation_arithmetic, ConformationArithmetic::F32);
+    assert!(
+        f32.canonical_json()
+            .contains("\"conformation_arithmetic\":\"f32\"")
+    );
+    assert_ne!(f32.hash(), default.hash());
+    let back = ResolvedCase::from_json_str(&f32.canonical_json()).unwrap();
+    assert_eq!(back.conformation_arithmetic, ConformationArithmetic::F32);
+    let newtonian = |a: &str| {
+        arithmetic(a).replace(
+            "model = \"giesekus\"\nde = 1.0\nalpha = 0.2\neta_r = 0.091",
+            "model = \"newtonian\"",
+        )
+    };
+    let message = single_problem(&newtonian("f32"), "/numerics/conformation_arithmetic");
+    assert!(message.contains("newtonian"), "{message}");
+    assert_eq!(
+        resolve(&newtonian("f64")).conformation_arithmetic,
+        ConformationArithmetic::F64
+    );
+    let (pointer, message, _) = parse_error(&arithmetic("f16"));
+    assert_eq!(pointer, "/numerics/conformation_arithmetic");
+    for name in ["f64", "f32"] {
         assert!(message.contains(name), "{message}");
     }
 }

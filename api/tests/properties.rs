@@ -87,6 +87,7 @@ fn numerics(cells: u32) -> impl Strategy<Value = Numerics> {
             dt,
             lagrangian_spacing,
             transfer_kernel,
+            conformation_arithmetic: None,
         },
     )
 }

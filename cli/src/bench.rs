@@ -10,7 +10,9 @@ use anyhow::{Result, bail};
 use crate::out::outln;
 use clap::Args;
 use shearflow_solver::particles::{Motion, ParticleSpec, WallContact};
-use shearflow_solver::{Fluid, Grid, InitialFlow, Model, ModelConfig, Polymer, Scene};
+use shearflow_solver::{
+    ConformationArithmetic, Fluid, Grid, InitialFlow, Model, ModelConfig, Polymer, Scene,
+};
 
 #[derive(Args, Debug)]
 pub(crate) struct BenchArgs {
@@ -53,6 +55,11 @@ pub(crate) struct BenchArgs {
     /// bit-identical either way.
     #[arg(long, value_delimiter = ',', default_value = "auto")]
     simd: Vec<SimdChoice>,
+    /// Arithmetic of the conformation update to measure, one table row each (viscoelastic
+    /// models only): `f64` (the default) and/or `f32` (the case option
+    /// `numerics.conformation_arithmetic`). `f64,f32` measures both, interleaved per grid.
+    #[arg(long, value_delimiter = ',', default_value = "f64")]
+    conformation: Vec<ArithmeticChoice>,
     /// Calibrate this machine for estimates instead (about 30 s on 2 cores): ns per cell and
     /// step, per sample and for the set-up of each model (Newtonian, Oldroyd-B, Giesekus) at
     /// 16, 32, 64 and 96 cells (`--sizes` overrides), the extra cost per step of one free
@@ -64,6 +71,24 @@ pub(crate) struct BenchArgs {
     /// $XDG_STATE_HOME/shearflow/calibration.json, else ~/.local/state/shearflow/calibration.json).
     #[arg(long, value_name = "PATH")]
     calibration: Option<std::path::PathBuf>,
+}
+
+/// `--conformation`: the arithmetic of the conformation update.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum ArithmeticChoice {
+    /// Double precision throughout.
+    F64,
+    /// Fluxes, velocity gradient and rate in single precision.
+    F32,
+}
+
+impl ArithmeticChoice {
+    fn solver(self) -> ConformationArithmetic {
+        match self {
+            Self::F64 => ConformationArithmetic::F64,
+            Self::F32 => ConformationArithmetic::F32,
+        }
+    }
 }
 
 /// `--simd`: which copy of the row kernels runs.
@@ -116,7 +141,9 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
             ""
         }
     )?;
-    let simd_col = args.simd.len() > 1 || args.simd != [SimdChoice::Auto];
+    let simd_col = args.simd.len() > 1
+        || args.simd != [SimdChoice::Auto]
+        || args.conformation != [ArithmeticChoice::F64];
     if args.markdown {
         outln!(
             "| model | grid | threads |{} ms/step | ns/cell/step (min) | max | CPU ns/cell/step | steps/s | bytes/cell |",
@@ -155,14 +182,22 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
                 let pool = rayon::ThreadPoolBuilder::new()
                     .num_threads(threads)
                     .build()?;
-                for &choice in &args.simd {
+                let runs = args.simd.iter().flat_map(|&s| {
+                    args.conformation
+                        .iter()
+                        .filter(|&&a| a == ArithmeticChoice::F64 || fluid.polymer.is_some())
+                        .map(move |&a| (s, a))
+                });
+                for (choice, arithmetic) in runs {
                     shearflow_solver::simd::set_enabled(choice == SimdChoice::Auto);
-                    let kernels = match choice {
-                        SimdChoice::Auto => "auto",
-                        SimdChoice::Generic => "generic",
+                    let kernels = match (choice, arithmetic) {
+                        (SimdChoice::Auto, ArithmeticChoice::F64) => "auto",
+                        (SimdChoice::Generic, ArithmeticChoice::F64) => "generic",
+                        (SimdChoice::Auto, ArithmeticChoice::F32) => "auto/f32",
+                        (SimdChoice::Generic, ArithmeticChoice::F32) => "gen/f32",
                     };
                     let (timing, bytes, stages, streamed) =
-                        pool.install(|| measure(fluid, n, args));
+                        pool.install(|| measure(fluid, n, arithmetic.solver(), args));
                     shearflow_solver::simd::set_enabled(true);
                     let cells = (n * n * n) as f64;
                     let per_cell = |s: f64| s * 1e9 / cells;
@@ -258,6 +293,7 @@ fn roofline(
 fn measure(
     fluid: Fluid,
     n: usize,
+    conformation: ConformationArithmetic,
     args: &BenchArgs,
 ) -> (
     Timing,
@@ -271,6 +307,7 @@ fn measure(
         fluid,
         initial: InitialFlow::Couette,
         dt: 5e-4,
+        conformation,
     };
     let scene = if args.particle {
         paper_particle()
@@ -465,6 +502,7 @@ fn calibration_timing(fluid: Fluid, n: usize) -> Result<(f64, f64, f64)> {
         fluid,
         initial: InitialFlow::Couette,
         dt: 5e-4,
+        conformation: Default::default(),
     };
     let t = Instant::now();
     let mut model = Model::with_scene(cfg, &Scene::default())?;
@@ -501,6 +539,7 @@ fn particle_timing(fluid: Fluid, n: usize) -> Result<(usize, f64)> {
         fluid,
         initial: InitialFlow::Couette,
         dt: 5e-4,
+        conformation: Default::default(),
     };
     let mut model = Model::with_scene(cfg, &paper_particle())?;
     model.step();

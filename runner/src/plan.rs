@@ -12,8 +12,8 @@ use shearflow_solver::particles::{
     place_random,
 };
 use shearflow_solver::{
-    COUPLING_CRITICAL, Fluid, Grid, Limit, ModelConfig, Plan, Polymer, Scene, StepLimit,
-    coupling_accuracy, coupling_limit, coupling_ratio, step_limits,
+    COUPLING_CRITICAL, ConformationArithmetic, Fluid, Grid, Limit, ModelConfig, Plan, Polymer,
+    Scene, StepLimit, coupling_accuracy, coupling_limit, coupling_ratio, step_limits,
 };
 
 /// Smallest semi-minor axis, in cells, that the solver resolves: with nodes spaced h, a
@@ -606,6 +606,10 @@ fn plan_with(case: &ResolvedCase, resources: Option<&Resources>) -> Result<RunPl
             shearflow_api::InitialFlow::Rest => SolverInitial::Rest,
         },
         dt,
+        conformation: match case.conformation_arithmetic {
+            shearflow_api::ConformationArithmetic::F64 => ConformationArithmetic::F64,
+            shearflow_api::ConformationArithmetic::F32 => ConformationArithmetic::F32,
+        },
     };
     if let Err(e) = model.check() {
         for p in e.problems {

@@ -36,6 +36,7 @@ fn step(c: &mut Criterion) {
                 fluid,
                 initial: InitialFlow::Couette,
                 dt: 5e-4,
+                conformation: Default::default(),
             })
             .unwrap();
             model.step();

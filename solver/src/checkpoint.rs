@@ -382,6 +382,7 @@ mod tests {
             },
             initial: InitialFlow::Rest,
             dt: 2e-3,
+            conformation: Default::default(),
         }
     }
 

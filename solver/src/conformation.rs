@@ -20,6 +20,7 @@ use rayon::prelude::*;
 
 use crate::grid::{Grid, dec, inc};
 use crate::params::{Polymer, WALL_SPEED};
+use crate::real::Real;
 use crate::rows::{RowScratch, row};
 use crate::simd;
 
@@ -110,7 +111,7 @@ impl Conf<'_> {
 /// `a < b ? a : b`: the `minpd` instruction, and `f64::min` for non-NaN arguments (the limiter
 /// only compares magnitudes, so signed zeros do not matter).
 #[inline(always)]
-fn min(a: f64, b: f64) -> f64 {
+fn min<T: Real>(a: T, b: T) -> T {
     if a < b { a } else { b }
 }
 
@@ -125,8 +126,8 @@ const BACKWARD: u8 = 2;
 /// of a shear flow in x, and wherever v or w vanish), [`flux_in`] needs no per-face select: the
 /// same formula, fewer instructions.
 #[inline(always)]
-fn direction(vel: &[f64]) -> u8 {
-    let forward = vel.iter().filter(|&&v| v >= 0.0).count();
+fn direction<T: Real>(vel: &[T]) -> u8 {
+    let forward = vel.iter().filter(|&&v| v >= T::ZERO).count();
     if forward == vel.len() {
         FORWARD
     } else if forward == 0 {
@@ -145,11 +146,11 @@ fn direction(vel: &[f64]) -> u8 {
 /// `D` is the sign pattern of the face velocities of the row ([`direction`]): with `FORWARD` or
 /// `BACKWARD` the select is known at compile time.
 #[inline(always)]
-fn flux_in<const D: u8>(cm: f64, c0: f64, c1: f64, c2: f64, vel: f64) -> f64 {
+fn flux_in<T: Real, const D: u8>(cm: T, c0: T, c1: T, c2: T, vel: T) -> T {
     let pos = match D {
         FORWARD => true,
         BACKWARD => false,
-        _ => vel >= 0.0,
+        _ => vel >= T::ZERO,
     };
     let far = if pos { cm } else { c2 };
     let up = if pos { c0 } else { c1 };
@@ -163,19 +164,24 @@ fn flux_in<const D: u8>(cm: f64, c0: f64, c1: f64, c2: f64, vel: f64) -> f64 {
 /// loops vectorise; bit for bit the branching form (`koren_branching` in the tests) for every
 /// non-NaN input.
 #[inline(always)]
-fn koren(d_up: f64, d_down: f64) -> f64 {
+fn koren<T: Real>(d_up: T, d_down: T) -> T {
     let (a, b) = (d_up.abs(), d_down.abs());
-    let lim = (0.5 * min(min(2.0 * b, (a + 2.0 * b) / 3.0), 2.0 * a)).copysign(d_up);
-    if d_up * d_down <= 0.0 { 0.0 } else { lim }
+    let lim =
+        (T::HALF * min(min(T::TWO * b, (a + T::TWO * b) / T::THREE), T::TWO * a)).copysign(d_up);
+    if d_up * d_down <= T::ZERO {
+        T::ZERO
+    } else {
+        lim
+    }
 }
 
 /// Fluxes of a row of faces: `out[i] = flux_in(cm[i], c0[i], c1[i], c2[i], vel[i])`, `dir` the
 /// sign pattern of `vel`.
-fn flux_row(out: &mut [f64], cm: &[f64], c0: &[f64], c1: &[f64], c2: &[f64], vel: &[f64], dir: u8) {
+fn flux_row<T: Real>(out: &mut [T], cm: &[T], c0: &[T], c1: &[T], c2: &[T], vel: &[T], dir: u8) {
     match dir {
-        FORWARD => flux_row_in::<FORWARD>(out, cm, c0, c1, c2, vel),
-        BACKWARD => flux_row_in::<BACKWARD>(out, cm, c0, c1, c2, vel),
-        _ => flux_row_in::<MIXED>(out, cm, c0, c1, c2, vel),
+        FORWARD => flux_row_in::<T, FORWARD>(out, cm, c0, c1, c2, vel),
+        BACKWARD => flux_row_in::<T, BACKWARD>(out, cm, c0, c1, c2, vel),
+        _ => flux_row_in::<T, MIXED>(out, cm, c0, c1, c2, vel),
     }
 }
 
@@ -183,33 +189,33 @@ fn flux_row(out: &mut [f64], cm: &[f64], c0: &[f64], c1: &[f64], c2: &[f64], vel
 /// argument and the loop vectorises without run-time overlap checks; compiled for the widest
 /// instruction set the CPU has ([`simd::vectorized`]).
 #[inline(never)]
-fn flux_row_in<const D: u8>(
-    out: &mut [f64],
-    cm: &[f64],
-    c0: &[f64],
-    c1: &[f64],
-    c2: &[f64],
-    vel: &[f64],
+fn flux_row_in<T: Real, const D: u8>(
+    out: &mut [T],
+    cm: &[T],
+    c0: &[T],
+    c1: &[T],
+    c2: &[T],
+    vel: &[T],
 ) {
     simd::vectorized(
         #[inline(always)]
-        || flux_row_body::<D>(out, cm, c0, c1, c2, vel),
+        || flux_row_body::<T, D>(out, cm, c0, c1, c2, vel),
     );
 }
 
 #[inline(always)]
-fn flux_row_body<const D: u8>(
-    out: &mut [f64],
-    cm: &[f64],
-    c0: &[f64],
-    c1: &[f64],
-    c2: &[f64],
-    vel: &[f64],
+fn flux_row_body<T: Real, const D: u8>(
+    out: &mut [T],
+    cm: &[T],
+    c0: &[T],
+    c1: &[T],
+    c2: &[T],
+    vel: &[T],
 ) {
     let n = out.len();
     let (cm, c0, c1, c2, vel) = (&cm[..n], &c0[..n], &c1[..n], &c2[..n], &vel[..n]);
     for i in 0..n {
-        out[i] = flux_in::<D>(cm[i], c0[i], c1[i], c2[i], vel[i]);
+        out[i] = flux_in::<T, D>(cm[i], c0[i], c1[i], c2[i], vel[i]);
     }
 }
 
@@ -219,34 +225,34 @@ fn flux_row_body<const D: u8>(
 /// the faces above (the y-face only below the upper wall, `NORTH`) and leaves them in `ys` and
 /// `zb` for the next rows. `DY`, `DZ`: the sign patterns of `vn` and `wt` ([`direction`]).
 #[inline(never)]
-fn divergence_row<const NORTH: bool, const DY: u8, const DZ: u8>(
-    adv: &mut [f64],
-    ys: &mut [f64],
-    zb: &mut [f64],
-    xf: &[f64],
-    c0: &[f64],
-    yrows: (&[f64], &[f64], &[f64], &[f64]),
-    zrows: (&[f64], &[f64], &[f64], &[f64]),
-    ih: f64,
+fn divergence_row<T: Real, const NORTH: bool, const DY: u8, const DZ: u8>(
+    adv: &mut [T],
+    ys: &mut [T],
+    zb: &mut [T],
+    xf: &[T],
+    c0: &[T],
+    yrows: (&[T], &[T], &[T], &[T]),
+    zrows: (&[T], &[T], &[T], &[T]),
+    ih: T,
 ) {
     simd::vectorized(
         #[inline(always)]
         || {
-            divergence_row_body::<NORTH, DY, DZ>(adv, ys, zb, xf, c0, yrows, zrows, ih);
+            divergence_row_body::<T, NORTH, DY, DZ>(adv, ys, zb, xf, c0, yrows, zrows, ih);
         },
     );
 }
 
 #[inline(always)]
-fn divergence_row_body<const NORTH: bool, const DY: u8, const DZ: u8>(
-    adv: &mut [f64],
-    ys: &mut [f64],
-    zb: &mut [f64],
-    xf: &[f64],
-    c0: &[f64],
-    (cym, cyp, cypp, vn): (&[f64], &[f64], &[f64], &[f64]),
-    (czm, czp, czpp, wt): (&[f64], &[f64], &[f64], &[f64]),
-    ih: f64,
+fn divergence_row_body<T: Real, const NORTH: bool, const DY: u8, const DZ: u8>(
+    adv: &mut [T],
+    ys: &mut [T],
+    zb: &mut [T],
+    xf: &[T],
+    c0: &[T],
+    (cym, cyp, cypp, vn): (&[T], &[T], &[T], &[T]),
+    (czm, czp, czpp, wt): (&[T], &[T], &[T], &[T]),
+    ih: T,
 ) {
     let n = adv.len();
     let (ys, zb, xf, c0) = (&mut ys[..n], &mut zb[..n], &xf[..n + 1], &c0[..n]);
@@ -255,11 +261,11 @@ fn divergence_row_body<const NORTH: bool, const DY: u8, const DZ: u8>(
     for i in 0..n {
         let fx = xf[i + 1] - xf[i];
         let fyn = if NORTH {
-            flux_in::<DY>(cym[i], c0[i], cyp[i], cypp[i], vn[i])
+            flux_in::<T, DY>(cym[i], c0[i], cyp[i], cypp[i], vn[i])
         } else {
-            0.0
+            T::ZERO
         };
-        let top = flux_in::<DZ>(czm[i], c0[i], czp[i], czpp[i], wt[i]);
+        let top = flux_in::<T, DZ>(czm[i], c0[i], czp[i], czpp[i], wt[i]);
         let fz = top - zb[i];
         adv[i] = (fx + fyn - ys[i] + fz) * ih;
         ys[i] = fyn;
@@ -269,27 +275,27 @@ fn divergence_row_body<const NORTH: bool, const DY: u8, const DZ: u8>(
 
 /// Calls [`divergence_row`] with the wall switch and the sign patterns known at compile time.
 #[inline(always)]
-fn divergence_dispatch(
+fn divergence_dispatch<T: Real>(
     north: bool,
     dy: u8,
     dz: u8,
-    (adv, ys, zb): (&mut [f64], &mut [f64], &mut [f64]),
-    xf: &[f64],
-    c0: &[f64],
-    yrows: (&[f64], &[f64], &[f64], &[f64]),
-    zrows: (&[f64], &[f64], &[f64], &[f64]),
-    ih: f64,
+    (adv, ys, zb): (&mut [T], &mut [T], &mut [T]),
+    xf: &[T],
+    c0: &[T],
+    yrows: (&[T], &[T], &[T], &[T]),
+    zrows: (&[T], &[T], &[T], &[T]),
+    ih: T,
 ) {
     macro_rules! go {
         ($n:expr, $dy:expr) => {
             match dz {
                 FORWARD => {
-                    divergence_row::<$n, $dy, FORWARD>(adv, ys, zb, xf, c0, yrows, zrows, ih)
+                    divergence_row::<T, $n, $dy, FORWARD>(adv, ys, zb, xf, c0, yrows, zrows, ih)
                 }
                 BACKWARD => {
-                    divergence_row::<$n, $dy, BACKWARD>(adv, ys, zb, xf, c0, yrows, zrows, ih)
+                    divergence_row::<T, $n, $dy, BACKWARD>(adv, ys, zb, xf, c0, yrows, zrows, ih)
                 }
-                _ => divergence_row::<$n, $dy, MIXED>(adv, ys, zb, xf, c0, yrows, zrows, ih),
+                _ => divergence_row::<T, $n, $dy, MIXED>(adv, ys, zb, xf, c0, yrows, zrows, ih),
             }
         };
     }
@@ -309,10 +315,13 @@ fn divergence_dispatch(
 #[inline]
 pub fn update_point(c: &mut [f64; 6], l: &[[f64; 3]; 3], adv: &[f64; 6], dt: f64, p: &Polymer) {
     let k = PointCoefficients::new(dt, p);
-    if p.alpha != 0.0 {
-        update_point_with::<true>(c, l, adv, &k);
+    let inc = if p.alpha != 0.0 {
+        increments::<f64, true>(c, l, adv, k.q)
     } else {
-        update_point_with::<false>(c, l, adv, &k);
+        increments::<f64, false>(c, l, adv, k.q)
+    };
+    for n in 0..6 {
+        c[n] = (c[n] + k.dt * inc[n]) * k.relax;
     }
 }
 
@@ -336,17 +345,19 @@ impl PointCoefficients {
     }
 }
 
-/// [`update_point`] with the Giesekus term present (`GIESEKUS`, α ≠ 0) or absent (Oldroyd-B).
+/// The rate of the update without its relaxation, `L C + C Lᵀ + L + Lᵀ − q C² − u·∇C`, with
+/// the Giesekus term present (`GIESEKUS`, α ≠ 0, `q = α/De`) or absent (Oldroyd-B): the update
+/// is then `Cⁿ⁺¹ = (Cⁿ + Δt·rate) / (1 + Δt/De)`, always accumulated in `f64`.
 #[inline(always)]
-fn update_point_with<const GIESEKUS: bool>(
-    c: &mut [f64; 6],
-    l: &[[f64; 3]; 3],
-    adv: &[f64; 6],
-    k: &PointCoefficients,
-) {
-    let m = |a: usize, b: usize| -> f64 {
+fn increments<T: Real, const GIESEKUS: bool>(
+    c: &[T; 6],
+    l: &[[T; 3]; 3],
+    adv: &[T; 6],
+    q: T,
+) -> [T; 6] {
+    let m = |a: usize, b: usize| -> T {
         // (L C)_ab with C symmetric
-        let col = |k: usize| -> f64 {
+        let col = |k: usize| -> T {
             match (k, b) {
                 (0, 0) => c[XX],
                 (1, 1) => c[YY],
@@ -358,118 +369,233 @@ fn update_point_with<const GIESEKUS: bool>(
         };
         l[a][0] * col(0) + l[a][1] * col(1) + l[a][2] * col(2)
     };
+    let two = T::TWO;
     let mut rate = [
-        2.0 * m(0, 0) + 2.0 * l[0][0],
-        2.0 * m(1, 1) + 2.0 * l[1][1],
-        2.0 * m(2, 2) + 2.0 * l[2][2],
+        two * m(0, 0) + two * l[0][0],
+        two * m(1, 1) + two * l[1][1],
+        two * m(2, 2) + two * l[2][2],
         m(0, 1) + m(1, 0) + l[0][1] + l[1][0],
         m(0, 2) + m(2, 0) + l[0][2] + l[2][0],
         m(1, 2) + m(2, 1) + l[1][2] + l[2][1],
     ];
     if GIESEKUS {
-        let q = k.q;
         let (xx, yy, zz, xy, xz, yz) = (c[XX], c[YY], c[ZZ], c[XY], c[XZ], c[YZ]);
-        rate[XX] -= q * (xx * xx + xy * xy + xz * xz);
-        rate[YY] -= q * (xy * xy + yy * yy + yz * yz);
-        rate[ZZ] -= q * (xz * xz + yz * yz + zz * zz);
-        rate[XY] -= q * (xx * xy + xy * yy + xz * yz);
-        rate[XZ] -= q * (xx * xz + xy * yz + xz * zz);
-        rate[YZ] -= q * (xy * xz + yy * yz + yz * zz);
+        rate[XX] = rate[XX] - q * (xx * xx + xy * xy + xz * xz);
+        rate[YY] = rate[YY] - q * (xy * xy + yy * yy + yz * yz);
+        rate[ZZ] = rate[ZZ] - q * (xz * xz + yz * yz + zz * zz);
+        rate[XY] = rate[XY] - q * (xx * xy + xy * yy + xz * yz);
+        rate[XZ] = rate[XZ] - q * (xx * xz + xy * yz + xz * zz);
+        rate[YZ] = rate[YZ] - q * (xy * xz + yy * yz + yz * zz);
     }
     // u·∇C = ∇·(u C) − C ∇·u, with ∇·u the discrete divergence of the cell's own face
     // velocities (the trace of the compact diagonal of L): the same faces the fluxes use, so a
     // uniform C is transported exactly (to rounding) by any velocity, divergence-free or not.
     let div = l[0][0] + l[1][1] + l[2][2];
-    for n in 0..6 {
-        c[n] = (c[n] + k.dt * (rate[n] - (adv[n] - c[n] * div))) * k.relax;
-    }
+    std::array::from_fn(|n| rate[n] - (adv[n] - c[n] * div))
 }
 
 /// The velocity rows around cell row `(j, k)` that the velocity gradient needs; the rows
 /// across a wall are absent (`None`) and replaced by the wall ghosts of solver.md §4.1.
-struct GradientRows<'a> {
-    ue: &'a [f64],
-    u_up: Option<&'a [f64]>,
-    u_dn: Option<&'a [f64]>,
-    u_zp: &'a [f64],
-    u_zm: &'a [f64],
-    vs: &'a [f64],
-    vn: &'a [f64],
-    vs_zp: &'a [f64],
-    vn_zp: &'a [f64],
-    vs_zm: &'a [f64],
-    vn_zm: &'a [f64],
-    wb: &'a [f64],
-    wt: &'a [f64],
-    w_up: Option<(&'a [f64], &'a [f64])>,
-    w_dn: Option<(&'a [f64], &'a [f64])>,
+struct GradientRows<'a, T> {
+    ue: &'a [T],
+    u_up: Option<&'a [T]>,
+    u_dn: Option<&'a [T]>,
+    u_zp: &'a [T],
+    u_zm: &'a [T],
+    vs: &'a [T],
+    vn: &'a [T],
+    vs_zp: &'a [T],
+    vn_zp: &'a [T],
+    vs_zm: &'a [T],
+    vn_zm: &'a [T],
+    wb: &'a [T],
+    wt: &'a [T],
+    w_up: Option<(&'a [T], &'a [T])>,
+    w_dn: Option<(&'a [T], &'a [T])>,
 }
 
-/// The rows [`update_row`] reads, cut to the row length.
-struct UpdateRows<'a> {
-    c: [&'a [f64]; 6],
-    adv: [&'a [f64]; 6],
-    ue: &'a [f64],
-    u_up: &'a [f64],
-    u_dn: &'a [f64],
-    u_zp: &'a [f64],
-    u_zm: &'a [f64],
-    vs: &'a [f64],
-    vn: &'a [f64],
-    vs_zp: &'a [f64],
-    vn_zp: &'a [f64],
-    vs_zm: &'a [f64],
-    vn_zm: &'a [f64],
-    wb: &'a [f64],
-    wt: &'a [f64],
-    w_up0: &'a [f64],
-    w_up1: &'a [f64],
-    w_dn0: &'a [f64],
-    w_dn1: &'a [f64],
+/// The velocity rows of [`GradientRows`] cut to the row length, those across a wall empty.
+struct VelRows<'a, T> {
+    ue: &'a [T],
+    u_up: &'a [T],
+    u_dn: &'a [T],
+    u_zp: &'a [T],
+    u_zm: &'a [T],
+    vs: &'a [T],
+    vn: &'a [T],
+    vs_zp: &'a [T],
+    vn_zp: &'a [T],
+    vs_zm: &'a [T],
+    vn_zm: &'a [T],
+    wb: &'a [T],
+    wt: &'a [T],
+    w_up0: &'a [T],
+    w_up1: &'a [T],
+    w_dn0: &'a [T],
+    w_dn1: &'a [T],
 }
 
-/// Velocity gradient (solver.md §4.1) and the pointwise update of one x-row: `o*` receive
-/// `Cⁿ⁺¹` from the rows `c` of `Cⁿ` and the advective divergences `adv` (six rows of `nx`).
-/// `NORTH`/`SOUTH`: whether a cell row lies above/below (otherwise the wall ghosts apply).
+impl<'a, T: Real> VelRows<'a, T> {
+    /// The rows of `r` cut to `nx` (so that the loops need no bounds checks).
+    #[inline(always)]
+    fn cut<const NORTH: bool, const SOUTH: bool>(r: &GradientRows<'a, T>, nx: usize) -> Self {
+        let empty: &[T] = &[];
+        let cut = |a: &'a [T]| &a[..nx];
+        let (w_up0, w_up1) = match r.w_up {
+            Some((a, b)) if NORTH => (cut(a), cut(b)),
+            _ => (empty, empty),
+        };
+        let (w_dn0, w_dn1) = match r.w_dn {
+            Some((a, b)) if SOUTH => (cut(a), cut(b)),
+            _ => (empty, empty),
+        };
+        Self {
+            ue: cut(r.ue),
+            u_up: if NORTH {
+                cut(r.u_up.unwrap_or(empty))
+            } else {
+                empty
+            },
+            u_dn: if SOUTH {
+                cut(r.u_dn.unwrap_or(empty))
+            } else {
+                empty
+            },
+            u_zp: cut(r.u_zp),
+            u_zm: cut(r.u_zm),
+            vs: cut(r.vs),
+            vn: cut(r.vn),
+            vs_zp: cut(r.vs_zp),
+            vn_zp: cut(r.vn_zp),
+            vs_zm: cut(r.vs_zm),
+            vn_zm: cut(r.vn_zm),
+            wb: cut(r.wb),
+            wt: cut(r.wt),
+            w_up0,
+            w_up1,
+            w_dn0,
+            w_dn1,
+        }
+    }
+}
+
+/// `L_ab = ∂u_a/∂x_b` at the centre of cell `i` of a row (solver.md §4.1), with its periodic
+/// x-neighbours `im`, `ip`; the wall ghosts where `NORTH`/`SOUTH` is false.
+#[inline(always)]
+fn gradient<T: Real, const NORTH: bool, const SOUTH: bool>(
+    r: &VelRows<'_, T>,
+    i: usize,
+    im: usize,
+    ip: usize,
+    ih: T,
+) -> [[T; 3]; 3] {
+    let half = T::HALF * ih;
+    let wall = T::TWO * T::narrow(WALL_SPEED);
+    let (ue, vs, vn, wb, wt) = (r.ue, r.vs, r.vn, r.wb, r.wt);
+    let ub = T::HALF * (ue[i] + ue[ip]);
+    let uy_p = if NORTH {
+        T::HALF * (r.u_up[i] + r.u_up[ip])
+    } else {
+        wall - ub
+    };
+    let uy_m = if SOUTH {
+        T::HALF * (r.u_dn[i] + r.u_dn[ip])
+    } else {
+        -wall - ub
+    };
+    let wbar = T::HALF * (wb[i] + wt[i]);
+    let wy_p = if NORTH {
+        T::HALF * (r.w_up0[i] + r.w_up1[i])
+    } else {
+        -wbar
+    };
+    let wy_m = if SOUTH {
+        T::HALF * (r.w_dn0[i] + r.w_dn1[i])
+    } else {
+        -wbar
+    };
+    [
+        [
+            (ue[ip] - ue[i]) * ih,
+            (uy_p - uy_m) * half,
+            T::HALF * (r.u_zp[i] + r.u_zp[ip] - r.u_zm[i] - r.u_zm[ip]) * half,
+        ],
+        [
+            T::HALF * (vs[ip] + vn[ip] - vs[im] - vn[im]) * half,
+            (vn[i] - vs[i]) * ih,
+            T::HALF * (r.vs_zp[i] + r.vn_zp[i] - r.vs_zm[i] - r.vn_zm[i]) * half,
+        ],
+        [
+            T::HALF * (wb[ip] + wt[ip] - wb[im] - wt[im]) * half,
+            (wy_p - wy_m) * half,
+            (wt[i] - wb[i]) * ih,
+        ],
+    ]
+}
+
+/// Calls `$at!(i, im, ip)` for every cell of a row of `$nx`, with its periodic neighbours: the
+/// two ends apart, so that the interior loop vectorises.
+macro_rules! for_each_cell {
+    ($nx:expr, $at:ident) => {{
+        let nx = $nx;
+        if nx < 3 {
+            for i in 0..nx {
+                $at!(i, (i + nx - 1) % nx, (i + 1) % nx);
+            }
+        } else {
+            $at!(0, nx - 1, 1);
+            for i in 1..nx - 1 {
+                $at!(i, i - 1, i + 1);
+            }
+            $at!(nx - 1, nx - 2, 0);
+        }
+    }};
+}
+
+/// Velocity gradient (solver.md §4.1) and the pointwise update of one x-row, fused: `o*`
+/// receive `Cⁿ⁺¹` from the rows `c` of `Cⁿ` and the advective divergences `adv` (six rows of
+/// `nx`). `NORTH`/`SOUTH`: whether a cell row lies above/below (otherwise the wall ghosts
+/// apply). The `f64` path; the `f32` one splits the row in [`increment_row`] and
+/// [`accumulate_row`].
 ///
 /// The six output rows are separate `&mut` parameters (not an array of them) so that each is a
 /// `noalias` argument: only then does the loop vectorise. Compiled for the widest instruction
 /// set the CPU has ([`simd::vectorized`]).
 #[inline(never)]
-fn update_row<const NORTH: bool, const SOUTH: bool, const GIESEKUS: bool>(
+fn update_row<T: Real, const NORTH: bool, const SOUTH: bool, const GIESEKUS: bool>(
     o0: &mut [f64],
     o1: &mut [f64],
     o2: &mut [f64],
     o3: &mut [f64],
     o4: &mut [f64],
     o5: &mut [f64],
-    c: &[&[f64]; 6],
-    adv: &[f64],
-    r: &GradientRows<'_>,
+    c: &[&[T]; 6],
+    adv: &[T],
+    r: &GradientRows<'_, T>,
     k: &PointCoefficients,
-    ih: f64,
+    ih: T,
 ) {
     simd::vectorized(
         #[inline(always)]
         || {
-            update_row_body::<NORTH, SOUTH, GIESEKUS>(o0, o1, o2, o3, o4, o5, c, adv, r, k, ih);
+            update_row_body::<T, NORTH, SOUTH, GIESEKUS>(o0, o1, o2, o3, o4, o5, c, adv, r, k, ih);
         },
     );
 }
 
 #[inline(always)]
-fn update_row_body<const NORTH: bool, const SOUTH: bool, const GIESEKUS: bool>(
+fn update_row_body<T: Real, const NORTH: bool, const SOUTH: bool, const GIESEKUS: bool>(
     o0: &mut [f64],
     o1: &mut [f64],
     o2: &mut [f64],
     o3: &mut [f64],
     o4: &mut [f64],
     o5: &mut [f64],
-    c: &[&[f64]; 6],
-    adv: &[f64],
-    r: &GradientRows<'_>,
+    c: &[&[T]; 6],
+    adv: &[T],
+    r: &GradientRows<'_, T>,
     k: &PointCoefficients,
-    ih: f64,
+    ih: T,
 ) {
     let nx = o0.len();
     let (o1, o2, o3, o4, o5) = (
@@ -479,133 +605,132 @@ fn update_row_body<const NORTH: bool, const SOUTH: bool, const GIESEKUS: bool>(
         &mut o4[..nx],
         &mut o5[..nx],
     );
-    let empty: &[f64] = &[];
-    fn prefix(a: &[f64], n: usize) -> &[f64] {
-        &a[..n]
-    }
-    let cut = |a| prefix(a, nx);
-    let (w_up0, w_up1) = match r.w_up {
-        Some((a, b)) if NORTH => (cut(a), cut(b)),
-        _ => (empty, empty),
-    };
-    let (w_dn0, w_dn1) = match r.w_dn {
-        Some((a, b)) if SOUTH => (cut(a), cut(b)),
-        _ => (empty, empty),
-    };
-    let rows = UpdateRows {
-        c: std::array::from_fn(|n| cut(c[n])),
-        adv: std::array::from_fn(|n| &adv[n * nx..(n + 1) * nx]),
-        ue: cut(r.ue),
-        u_up: if NORTH {
-            cut(r.u_up.unwrap_or(empty))
-        } else {
-            empty
-        },
-        u_dn: if SOUTH {
-            cut(r.u_dn.unwrap_or(empty))
-        } else {
-            empty
-        },
-        u_zp: cut(r.u_zp),
-        u_zm: cut(r.u_zm),
-        vs: cut(r.vs),
-        vn: cut(r.vn),
-        vs_zp: cut(r.vs_zp),
-        vn_zp: cut(r.vn_zp),
-        vs_zm: cut(r.vs_zm),
-        vn_zm: cut(r.vn_zm),
-        wb: cut(r.wb),
-        wt: cut(r.wt),
-        w_up0,
-        w_up1,
-        w_dn0,
-        w_dn1,
-    };
+    let vel = VelRows::cut::<NORTH, SOUTH>(r, nx);
+    let c: [&[T]; 6] = std::array::from_fn(|n| &c[n][..nx]);
+    let adv: [&[T]; 6] = std::array::from_fn(|n| &adv[n * nx..(n + 1) * nx]);
+    let q = T::narrow(k.q);
     macro_rules! at {
         ($i:expr, $im:expr, $ip:expr) => {{
             let i = $i;
-            let cc = update_cell::<NORTH, SOUTH, GIESEKUS>(&rows, i, $im, $ip, k, ih);
-            o0[i] = cc[0];
-            o1[i] = cc[1];
-            o2[i] = cc[2];
-            o3[i] = cc[3];
-            o4[i] = cc[4];
-            o5[i] = cc[5];
+            let l = gradient::<T, NORTH, SOUTH>(&vel, i, $im, $ip, ih);
+            let cc: [T; 6] = std::array::from_fn(|n| c[n][i]);
+            let a: [T; 6] = std::array::from_fn(|n| adv[n][i]);
+            let inc = increments::<T, GIESEKUS>(&cc, &l, &a, q);
+            let new = |n: usize| (cc[n].widen() + k.dt * inc[n].widen()) * k.relax;
+            o0[i] = new(0);
+            o1[i] = new(1);
+            o2[i] = new(2);
+            o3[i] = new(3);
+            o4[i] = new(4);
+            o5[i] = new(5);
         }};
     }
-    if nx < 3 {
-        for i in 0..nx {
-            at!(i, (i + nx - 1) % nx, (i + 1) % nx);
-        }
-        return;
-    }
-    at!(0, nx - 1, 1);
-    for i in 1..nx - 1 {
-        at!(i, i - 1, i + 1);
-    }
-    at!(nx - 1, nx - 2, 0);
+    for_each_cell!(nx, at);
 }
 
-/// `Cⁿ⁺¹` of cell `i` of a row, with its periodic x-neighbours `im`, `ip`.
+/// The first half of the split pointwise update (the `f32` path): the velocity gradient and
+/// the rate ([`increments`]) of one x-row in `T` alone, so that the loop runs at `T`'s vector
+/// width. `a*` hold the advective divergences on entry and the rates on return.
+#[inline(never)]
+fn increment_row<T: Real, const NORTH: bool, const SOUTH: bool, const GIESEKUS: bool>(
+    [a0, a1, a2, a3, a4, a5]: [&mut [T]; 6],
+    c: &[&[T]; 6],
+    r: &GradientRows<'_, T>,
+    q: T,
+    ih: T,
+) {
+    simd::vectorized(
+        #[inline(always)]
+        || {
+            increment_row_body::<T, NORTH, SOUTH, GIESEKUS>(a0, a1, a2, a3, a4, a5, c, r, q, ih);
+        },
+    );
+}
+
 #[inline(always)]
-fn update_cell<const NORTH: bool, const SOUTH: bool, const GIESEKUS: bool>(
-    r: &UpdateRows<'_>,
-    i: usize,
-    im: usize,
-    ip: usize,
+fn increment_row_body<T: Real, const NORTH: bool, const SOUTH: bool, const GIESEKUS: bool>(
+    a0: &mut [T],
+    a1: &mut [T],
+    a2: &mut [T],
+    a3: &mut [T],
+    a4: &mut [T],
+    a5: &mut [T],
+    c: &[&[T]; 6],
+    r: &GradientRows<'_, T>,
+    q: T,
+    ih: T,
+) {
+    let nx = a0.len();
+    let (a1, a2, a3, a4, a5) = (
+        &mut a1[..nx],
+        &mut a2[..nx],
+        &mut a3[..nx],
+        &mut a4[..nx],
+        &mut a5[..nx],
+    );
+    let vel = VelRows::cut::<NORTH, SOUTH>(r, nx);
+    let c: [&[T]; 6] = std::array::from_fn(|n| &c[n][..nx]);
+    macro_rules! at {
+        ($i:expr, $im:expr, $ip:expr) => {{
+            let i = $i;
+            let l = gradient::<T, NORTH, SOUTH>(&vel, i, $im, $ip, ih);
+            let cc: [T; 6] = std::array::from_fn(|n| c[n][i]);
+            let a = [a0[i], a1[i], a2[i], a3[i], a4[i], a5[i]];
+            let inc = increments::<T, GIESEKUS>(&cc, &l, &a, q);
+            a0[i] = inc[0];
+            a1[i] = inc[1];
+            a2[i] = inc[2];
+            a3[i] = inc[3];
+            a4[i] = inc[4];
+            a5[i] = inc[5];
+        }};
+    }
+    for_each_cell!(nx, at);
+}
+
+/// The second half of the split update: `o_n = (Cⁿ_n + Δt·rate_n)/(1 + Δt/De)` in `f64`, from
+/// the `f64` rows `c64` of `Cⁿ` and the rates `inc` (six rows of `nx`) of [`increment_row`].
+/// `o32` receives `Cⁿ⁺¹` rounded to `T`: the next step's input, so that it need not be rounded
+/// from the whole field again.
+#[inline(never)]
+fn accumulate_row<T: Real>(
+    o: [&mut [f64]; 6],
+    o32: [&mut [T]; 6],
+    c64: &[&[f64]; 6],
+    inc: &[T],
     k: &PointCoefficients,
-    ih: f64,
-) -> [f64; 6] {
-    let half = 0.5 * ih;
-    let (ue, vs, vn, wb, wt) = (r.ue, r.vs, r.vn, r.wb, r.wt);
-    let ub = 0.5 * (ue[i] + ue[ip]);
-    let uy_p = if NORTH {
-        0.5 * (r.u_up[i] + r.u_up[ip])
-    } else {
-        2.0 * WALL_SPEED - ub
-    };
-    let uy_m = if SOUTH {
-        0.5 * (r.u_dn[i] + r.u_dn[ip])
-    } else {
-        -2.0 * WALL_SPEED - ub
-    };
-    let wbar = 0.5 * (wb[i] + wt[i]);
-    let wy_p = if NORTH {
-        0.5 * (r.w_up0[i] + r.w_up1[i])
-    } else {
-        -wbar
-    };
-    let wy_m = if SOUTH {
-        0.5 * (r.w_dn0[i] + r.w_dn1[i])
-    } else {
-        -wbar
-    };
-    let l = [
-        [
-            (ue[ip] - ue[i]) * ih,
-            (uy_p - uy_m) * half,
-            0.5 * (r.u_zp[i] + r.u_zp[ip] - r.u_zm[i] - r.u_zm[ip]) * half,
-        ],
-        [
-            0.5 * (vs[ip] + vn[ip] - vs[im] - vn[im]) * half,
-            (vn[i] - vs[i]) * ih,
-            0.5 * (r.vs_zp[i] + r.vn_zp[i] - r.vs_zm[i] - r.vn_zm[i]) * half,
-        ],
-        [
-            0.5 * (wb[ip] + wt[ip] - wb[im] - wt[im]) * half,
-            (wy_p - wy_m) * half,
-            (wt[i] - wb[i]) * ih,
-        ],
-    ];
-    let mut cc: [f64; 6] = std::array::from_fn(|n| r.c[n][i]);
-    let a: [f64; 6] = std::array::from_fn(|n| r.adv[n][i]);
-    update_point_with::<GIESEKUS>(&mut cc, &l, &a, k);
-    cc
+) {
+    simd::vectorized(
+        #[inline(always)]
+        || {
+            for (n, (o, o32)) in o.into_iter().zip(o32).enumerate() {
+                let nx = o.len();
+                accumulate_one(o, o32, c64[n], &inc[n * nx..(n + 1) * nx], k);
+            }
+        },
+    );
+}
+
+#[inline(always)]
+fn accumulate_one<T: Real>(
+    o: &mut [f64],
+    o32: &mut [T],
+    c: &[f64],
+    inc: &[T],
+    k: &PointCoefficients,
+) {
+    let n = o.len();
+    let (o32, c, inc) = (&mut o32[..n], &c[..n], &inc[..n]);
+    for i in 0..n {
+        let x = (c[i] + k.dt * inc[i].widen()) * k.relax;
+        o[i] = x;
+        o32[i] = T::narrow(x);
+    }
 }
 
 /// `ext[q] = c[(q − 2) mod n]` for `q` in `0..n + 3`.
 #[inline(always)]
-fn periodic_extension(ext: &mut [f64], c: &[f64]) {
+fn periodic_extension<T: Real>(ext: &mut [T], c: &[T]) {
     let n = c.len();
     if n >= 2 {
         ext[..2].copy_from_slice(&c[n - 2..]);
@@ -636,188 +761,247 @@ fn block_scratch_len(nx: usize, block: usize) -> usize {
     (nx + 3) + (nx + 1) + 12 * nx + 6 * nx * block
 }
 
+/// The inputs of [`advance`] in the arithmetic `T`: the velocity components and `Cⁿ`, either
+/// the state's own `f64` fields or their `f32` copies ([`crate::real::narrow_into`]).
+pub(crate) struct Inputs<'a, T> {
+    /// `u`, `v`, `w` at `tⁿ⁺¹`.
+    pub(crate) vel: [&'a [T]; 3],
+    /// `Cⁿ` in `T`.
+    pub(crate) conf: &'a [T],
+}
+
 /// Advances the conformation field `old` into `new` with the velocity `(u, v, w)` at `tⁿ⁺¹`.
 ///
 /// Parallel over blocks of y-planes ([`block_planes`]); within a block, z-rows outside and the
 /// block's planes inside. Per cell row two passes: the six advective divergences into a row
 /// buffer (each face flux computed once: x-faces per row, z-faces carried along z per plane,
 /// y-faces carried along y), then the velocity gradient and the pointwise update.
-pub(crate) fn advance(
+///
+/// The arithmetic is `T`'s: with `f64` the inputs are the state's fields (`input.conf` is
+/// `old`); with `f32` they are its rounded copies, the fluxes, the velocity gradient and the
+/// rate are computed in `f32` (eight lanes per AVX2 instruction), and only the final
+/// `Cⁿ⁺¹ = (Cⁿ + Δt·rate)/(1 + Δt/De)` is accumulated in `f64`, on the `f64` `old`, so the
+/// state keeps its precision and only the increment carries `f32` rounding. Then `new32`
+/// (required) receives `Cⁿ⁺¹` rounded to `f32`, the next step's `input.conf`; with `f64` it is
+/// not used (pass `None`).
+pub(crate) fn advance<T: Real>(
     grid: &Grid,
     polymer: &Polymer,
     dt: f64,
-    u: &[f64],
-    v: &[f64],
-    w: &[f64],
+    input: Inputs<'_, T>,
     old: &[f64],
-    new: &mut [f64],
-    scratch: &RowScratch,
+    (new, new32): (&mut [f64], Option<&mut [T]>),
+    scratch: &RowScratch<T>,
 ) {
     let block = block_planes(grid.ny);
-    advance_in_blocks(grid, polymer, dt, u, v, w, old, new, scratch, block);
+    advance_in_blocks(grid, polymer, dt, input, old, (new, new32), scratch, block);
 }
 
 /// [`advance`] with `block` planes per task (the result does not depend on it).
-fn advance_in_blocks(
+fn advance_in_blocks<T: Real>(
     grid: &Grid,
     polymer: &Polymer,
     dt: f64,
-    u: &[f64],
-    v: &[f64],
-    w: &[f64],
+    input: Inputs<'_, T>,
     old: &[f64],
-    new: &mut [f64],
-    scratch: &RowScratch,
+    (new, new32): (&mut [f64], Option<&mut [T]>),
+    scratch: &RowScratch<T>,
     block: usize,
 ) {
+    assert_eq!(
+        new32.is_none(),
+        T::IS_F64,
+        "the rounded copy of Cⁿ⁺¹ is written exactly when the arithmetic is narrower than f64"
+    );
     let Grid { nx, ny, nz, h } = *grid;
-    let ih = 1.0 / h;
+    let ih = T::narrow(1.0 / h);
     let plane = grid.plane();
     let coef = PointCoefficients::new(dt, polymer);
     let giesekus = polymer.alpha != 0.0;
+    let [u, v, w] = input.vel;
+    let conf = input.conf;
     let crow = |n: usize, j: usize, k: usize| {
+        let start = ((6 * j + n) * nz + k) * nx;
+        &conf[start..start + nx]
+    };
+    let crow64 = |n: usize, j: usize, k: usize| {
         let start = ((6 * j + n) * nz + k) * nx;
         &old[start..start + nx]
     };
-    new.par_chunks_mut(6 * plane * block)
-        .enumerate()
-        .for_each(|(b, out)| {
-            let j0 = b * block;
-            let planes = out.len() / (6 * plane);
-            scratch.with(|buf| {
-                let (ext, rest) = buf.split_at_mut(nx + 3);
-                let (xf, rest) = rest.split_at_mut(nx + 1);
-                let (adv, rest) = rest.split_at_mut(6 * nx);
-                let (ys, rest) = rest.split_at_mut(6 * nx);
-                let zb = &mut rest[..6 * nx * planes];
-                for k in 0..nz {
-                    let km = dec(k, nz);
-                    let kmm = dec(km, nz);
-                    let kp = inc(k, nz);
-                    let kpp = inc(kp, nz);
-                    // y-faces below the block's first plane (none at the wall)
-                    if j0 == 0 {
-                        ys.fill(0.0);
-                    } else {
-                        let j = j0;
-                        let vs = row(v, nx, nz, j, k);
-                        let dir = direction(vs);
-                        for n in 0..6 {
-                            flux_row(
-                                &mut ys[n * nx..(n + 1) * nx],
-                                crow(n, j.saturating_sub(2), k),
-                                crow(n, j - 1, k),
-                                crow(n, j, k),
-                                crow(n, (j + 1).min(ny - 1), k),
-                                vs,
-                                dir,
-                            );
-                        }
-                    }
-                    for jl in 0..planes {
-                        let j = j0 + jl;
-                        let jm = j.saturating_sub(1);
-                        let jp = (j + 1).min(ny - 1);
-                        let jpp = (j + 2).min(ny - 1);
-                        let (north, south) = (j + 1 < ny, j > 0);
-                        let ue = row(u, nx, nz, j, k);
-                        let vn = row(v, nx, nz, j + 1, k);
-                        let wb = row(w, nx, nz, j, k);
-                        let wt = row(w, nx, nz, j, kp);
-                        let zb = &mut zb[6 * nx * jl..6 * nx * (jl + 1)];
-                        let (dx, dy, dz) = (direction(ue), direction(vn), direction(wt));
-                        let db = if k == 0 { direction(wb) } else { MIXED };
-                        // pass 1: ∇·(u C) for each component
-                        for n in 0..6 {
-                            let c0 = crow(n, j, k);
-                            // x-faces: face i between cells i − 1 and i, from the periodic
-                            // extension ext[q] = c0[q − 2]
-                            periodic_extension(ext, c0);
-                            flux_row(&mut xf[..nx], ext, &ext[1..], &ext[2..], &ext[3..], ue, dx);
-                            xf[nx] = xf[0];
-                            let zb = &mut zb[n * nx..(n + 1) * nx];
-                            if k == 0 {
-                                flux_row(
-                                    zb,
-                                    crow(n, j, kmm),
-                                    crow(n, j, km),
-                                    c0,
-                                    crow(n, j, kp),
-                                    wb,
-                                    db,
-                                );
-                            }
-                            let yrows = (crow(n, jm, k), crow(n, jp, k), crow(n, jpp, k), vn);
-                            let zrows = (crow(n, j, km), crow(n, j, kp), crow(n, j, kpp), wt);
-                            let (adv, ys) = (
-                                &mut adv[n * nx..(n + 1) * nx],
-                                &mut ys[n * nx..(n + 1) * nx],
-                            );
-                            divergence_dispatch(
-                                north,
-                                dy,
-                                dz,
-                                (adv, ys, zb),
-                                xf,
-                                c0,
-                                yrows,
-                                zrows,
-                                ih,
-                            );
-                        }
-                        // pass 2: velocity gradient and the pointwise update
-                        let rows = GradientRows {
-                            ue,
-                            u_up: north.then(|| row(u, nx, nz, j + 1, k)),
-                            u_dn: south.then(|| row(u, nx, nz, j - 1, k)),
-                            u_zp: row(u, nx, nz, j, kp),
-                            u_zm: row(u, nx, nz, j, km),
-                            vs: row(v, nx, nz, j, k),
-                            vn,
-                            vs_zp: row(v, nx, nz, j, kp),
-                            vn_zp: row(v, nx, nz, j + 1, kp),
-                            vs_zm: row(v, nx, nz, j, km),
-                            vn_zm: row(v, nx, nz, j + 1, km),
-                            wb,
-                            wt,
-                            w_up: north
-                                .then(|| (row(w, nx, nz, j + 1, k), row(w, nx, nz, j + 1, kp))),
-                            w_dn: south
-                                .then(|| (row(w, nx, nz, j - 1, k), row(w, nx, nz, j - 1, kp))),
-                        };
-                        let c: [&[f64]; 6] = std::array::from_fn(|n| crow(n, j, k));
-                        let mut planes_out = out[6 * plane * jl..6 * plane * (jl + 1)]
-                            .chunks_exact_mut(plane)
-                            .map(|p| &mut p[k * nx..(k + 1) * nx]);
-                        let mut next = || planes_out.next().expect("six components");
-                        let (o0, o1, o2, o3, o4, o5) =
-                            (next(), next(), next(), next(), next(), next());
-                        let adv = &*adv;
-                        match (north, south, giesekus) {
-                            (true, true, true) => update_row::<true, true, true>(
-                                o0, o1, o2, o3, o4, o5, &c, adv, &rows, &coef, ih,
-                            ),
-                            (true, false, true) => update_row::<true, false, true>(
-                                o0, o1, o2, o3, o4, o5, &c, adv, &rows, &coef, ih,
-                            ),
-                            (false, true, true) => update_row::<false, true, true>(
-                                o0, o1, o2, o3, o4, o5, &c, adv, &rows, &coef, ih,
-                            ),
-                            (true, true, false) => update_row::<true, true, false>(
-                                o0, o1, o2, o3, o4, o5, &c, adv, &rows, &coef, ih,
-                            ),
-                            (true, false, false) => update_row::<true, false, false>(
-                                o0, o1, o2, o3, o4, o5, &c, adv, &rows, &coef, ih,
-                            ),
-                            (false, true, false) => update_row::<false, true, false>(
-                                o0, o1, o2, o3, o4, o5, &c, adv, &rows, &coef, ih,
-                            ),
-                            (false, false, _) => unreachable!("ny ≥ 2 cells between the walls"),
-                        }
+    let chunk = 6 * plane * block;
+    let body = |b: usize, out: &mut [f64], out32: &mut [T]| {
+        let j0 = b * block;
+        let planes = out.len() / (6 * plane);
+        scratch.with(|buf| {
+            let (ext, rest) = buf.split_at_mut(nx + 3);
+            let (xf, rest) = rest.split_at_mut(nx + 1);
+            let (adv, rest) = rest.split_at_mut(6 * nx);
+            let (ys, rest) = rest.split_at_mut(6 * nx);
+            let zb = &mut rest[..6 * nx * planes];
+            for k in 0..nz {
+                let km = dec(k, nz);
+                let kmm = dec(km, nz);
+                let kp = inc(k, nz);
+                let kpp = inc(kp, nz);
+                // y-faces below the block's first plane (none at the wall)
+                if j0 == 0 {
+                    ys.fill(T::ZERO);
+                } else {
+                    let j = j0;
+                    let vs = row(v, nx, nz, j, k);
+                    let dir = direction(vs);
+                    for n in 0..6 {
+                        flux_row(
+                            &mut ys[n * nx..(n + 1) * nx],
+                            crow(n, j.saturating_sub(2), k),
+                            crow(n, j - 1, k),
+                            crow(n, j, k),
+                            crow(n, (j + 1).min(ny - 1), k),
+                            vs,
+                            dir,
+                        );
                     }
                 }
-            })
-        });
+                for jl in 0..planes {
+                    let j = j0 + jl;
+                    let jm = j.saturating_sub(1);
+                    let jp = (j + 1).min(ny - 1);
+                    let jpp = (j + 2).min(ny - 1);
+                    let (north, south) = (j + 1 < ny, j > 0);
+                    let ue = row(u, nx, nz, j, k);
+                    let vn = row(v, nx, nz, j + 1, k);
+                    let wb = row(w, nx, nz, j, k);
+                    let wt = row(w, nx, nz, j, kp);
+                    let zb = &mut zb[6 * nx * jl..6 * nx * (jl + 1)];
+                    let (dx, dy, dz) = (direction(ue), direction(vn), direction(wt));
+                    let db = if k == 0 { direction(wb) } else { MIXED };
+                    // pass 1: ∇·(u C) for each component
+                    for n in 0..6 {
+                        let c0 = crow(n, j, k);
+                        // x-faces: face i between cells i − 1 and i, from the periodic
+                        // extension ext[q] = c0[q − 2]
+                        periodic_extension(ext, c0);
+                        flux_row(&mut xf[..nx], ext, &ext[1..], &ext[2..], &ext[3..], ue, dx);
+                        xf[nx] = xf[0];
+                        let zb = &mut zb[n * nx..(n + 1) * nx];
+                        if k == 0 {
+                            flux_row(
+                                zb,
+                                crow(n, j, kmm),
+                                crow(n, j, km),
+                                c0,
+                                crow(n, j, kp),
+                                wb,
+                                db,
+                            );
+                        }
+                        let yrows = (crow(n, jm, k), crow(n, jp, k), crow(n, jpp, k), vn);
+                        let zrows = (crow(n, j, km), crow(n, j, kp), crow(n, j, kpp), wt);
+                        let (adv, ys) = (
+                            &mut adv[n * nx..(n + 1) * nx],
+                            &mut ys[n * nx..(n + 1) * nx],
+                        );
+                        divergence_dispatch(north, dy, dz, (adv, ys, zb), xf, c0, yrows, zrows, ih);
+                    }
+                    // pass 2: velocity gradient and the pointwise update
+                    let rows = GradientRows {
+                        ue,
+                        u_up: north.then(|| row(u, nx, nz, j + 1, k)),
+                        u_dn: south.then(|| row(u, nx, nz, j - 1, k)),
+                        u_zp: row(u, nx, nz, j, kp),
+                        u_zm: row(u, nx, nz, j, km),
+                        vs: row(v, nx, nz, j, k),
+                        vn,
+                        vs_zp: row(v, nx, nz, j, kp),
+                        vn_zp: row(v, nx, nz, j + 1, kp),
+                        vs_zm: row(v, nx, nz, j, km),
+                        vn_zm: row(v, nx, nz, j + 1, km),
+                        wb,
+                        wt,
+                        w_up: north.then(|| (row(w, nx, nz, j + 1, k), row(w, nx, nz, j + 1, kp))),
+                        w_dn: south.then(|| (row(w, nx, nz, j - 1, k), row(w, nx, nz, j - 1, kp))),
+                    };
+                    let c: [&[T]; 6] = std::array::from_fn(|n| crow(n, j, k));
+                    let mut planes_out = out[6 * plane * jl..6 * plane * (jl + 1)]
+                        .chunks_exact_mut(plane)
+                        .map(|p| &mut p[k * nx..(k + 1) * nx]);
+                    let mut next = || planes_out.next().expect("six components");
+                    let (o0, o1, o2, o3, o4, o5) = (next(), next(), next(), next(), next(), next());
+                    if !T::IS_F64 {
+                        // split: the rate at T's width, then the f64 accumulation
+                        let mut a = adv.chunks_exact_mut(nx);
+                        let a: [&mut [T]; 6] = std::array::from_fn(|_| a.next().expect("six rows"));
+                        let q = T::narrow(coef.q);
+                        match (north, south, giesekus) {
+                            (true, true, true) => {
+                                increment_row::<T, true, true, true>(a, &c, &rows, q, ih)
+                            }
+                            (true, false, true) => {
+                                increment_row::<T, true, false, true>(a, &c, &rows, q, ih)
+                            }
+                            (false, true, true) => {
+                                increment_row::<T, false, true, true>(a, &c, &rows, q, ih)
+                            }
+                            (true, true, false) => {
+                                increment_row::<T, true, true, false>(a, &c, &rows, q, ih)
+                            }
+                            (true, false, false) => {
+                                increment_row::<T, true, false, false>(a, &c, &rows, q, ih)
+                            }
+                            (false, true, false) => {
+                                increment_row::<T, false, true, false>(a, &c, &rows, q, ih)
+                            }
+                            (false, false, _) => {
+                                unreachable!("ny ≥ 2 cells between the walls")
+                            }
+                        }
+                        let c64: [&[f64]; 6] = std::array::from_fn(|n| crow64(n, j, k));
+                        let mut planes32 = out32[6 * plane * jl..6 * plane * (jl + 1)]
+                            .chunks_exact_mut(plane)
+                            .map(|p| &mut p[k * nx..(k + 1) * nx]);
+                        let o32: [&mut [T]; 6] =
+                            std::array::from_fn(|_| planes32.next().expect("six components"));
+                        accumulate_row([o0, o1, o2, o3, o4, o5], o32, &c64, adv, &coef);
+                        continue;
+                    }
+                    let cs = &c;
+                    let adv = &*adv;
+                    match (north, south, giesekus) {
+                        (true, true, true) => update_row::<T, true, true, true>(
+                            o0, o1, o2, o3, o4, o5, cs, adv, &rows, &coef, ih,
+                        ),
+                        (true, false, true) => update_row::<T, true, false, true>(
+                            o0, o1, o2, o3, o4, o5, cs, adv, &rows, &coef, ih,
+                        ),
+                        (false, true, true) => update_row::<T, false, true, true>(
+                            o0, o1, o2, o3, o4, o5, cs, adv, &rows, &coef, ih,
+                        ),
+                        (true, true, false) => update_row::<T, true, true, false>(
+                            o0, o1, o2, o3, o4, o5, cs, adv, &rows, &coef, ih,
+                        ),
+                        (true, false, false) => update_row::<T, true, false, false>(
+                            o0, o1, o2, o3, o4, o5, cs, adv, &rows, &coef, ih,
+                        ),
+                        (false, true, false) => update_row::<T, false, true, false>(
+                            o0, o1, o2, o3, o4, o5, cs, adv, &rows, &coef, ih,
+                        ),
+                        (false, false, _) => unreachable!("ny ≥ 2 cells between the walls"),
+                    }
+                }
+            }
+        })
+    };
+    match new32 {
+        Some(new32) => new
+            .par_chunks_mut(chunk)
+            .zip(new32.par_chunks_mut(chunk))
+            .enumerate()
+            .for_each(|(b, (out, out32))| body(b, out, out32)),
+        None => new
+            .par_chunks_mut(chunk)
+            .enumerate()
+            .for_each(|(b, out)| body(b, out, &mut [])),
+    }
 }
 
 #[cfg(test)]
@@ -826,6 +1010,59 @@ mod tests {
     //! random three-dimensional fields (the physics tests only exercise one-dimensional flows).
     use super::*;
     use crate::testing::noise;
+
+    /// [`advance`] in `f64` on the state's own fields.
+    fn advance64(
+        grid: &Grid,
+        polymer: &Polymer,
+        dt: f64,
+        vel: [&[f64]; 3],
+        old: &[f64],
+        new: &mut [f64],
+        scratch: &RowScratch,
+    ) {
+        let input = Inputs { vel, conf: old };
+        advance(grid, polymer, dt, input, old, (new, None), scratch);
+    }
+
+    /// `v` rounded to `f32`.
+    fn narrow(v: &[f64]) -> Vec<f32> {
+        let mut out = vec![0.0; v.len()];
+        crate::real::narrow_into(&mut out, v);
+        out
+    }
+
+    /// [`advance`] in `f32` arithmetic on rounded copies of the fields, with `block` planes
+    /// per task: `Cⁿ⁺¹` and its `f32` copy.
+    fn advance32(
+        grid: &Grid,
+        polymer: &Polymer,
+        dt: f64,
+        vel: [&[f64]; 3],
+        old: &[f64],
+        block: usize,
+    ) -> (Vec<f64>, Vec<f32>) {
+        let vel32 = vel.map(narrow);
+        let old32 = narrow(old);
+        let input = Inputs {
+            vel: [&vel32[0], &vel32[1], &vel32[2]],
+            conf: &old32,
+        };
+        let scratch = RowScratch::<f32>::new(block_scratch_len(grid.nx, block));
+        let mut new = vec![0.0; old.len()];
+        let mut new32 = vec![0.0_f32; old.len()];
+        advance_in_blocks(
+            grid,
+            polymer,
+            dt,
+            input,
+            old,
+            (&mut new, Some(&mut new32)),
+            &scratch,
+            block,
+        );
+        (new, new32)
+    }
 
     /// The limiter as first written, with branches: the definition the kernel must reproduce.
     fn koren_branching(d_up: f64, d_down: f64) -> f64 {
@@ -1015,6 +1252,7 @@ mod tests {
             },
             initial: InitialFlow::Couette,
             dt,
+            conformation: Default::default(),
         };
         let scene = Scene {
             particles: vec![ParticleSpec {
@@ -1043,8 +1281,14 @@ mod tests {
             let divergence = crate::diagnostics::max_divergence(&grid, &s.u, &s.v, &s.w);
             assert!(divergence > 0.05, "max |div u| {divergence}: not a test");
             let mut new = vec![0.0; 6 * cells];
-            advance(
-                &grid, &polymer, dt, &s.u, &s.v, &s.w, &old, &mut new, &scratch,
+            advance64(
+                &grid,
+                &polymer,
+                dt,
+                [&s.u, &s.v, &s.w],
+                &old,
+                &mut new,
+                &scratch,
             );
             let conf = Conf {
                 data: &new,
@@ -1064,6 +1308,34 @@ mod tests {
                 }
             }
             assert!(worst < 1e-13, "step {}: {worst:e}", s.step);
+            // The f32 arithmetic: the same, to its rounding (the conservative form alone would
+            // miss by Δt C ∇·u ≈ 3e-5 here).
+            let (new, _) = advance32(
+                &grid,
+                &polymer,
+                dt,
+                [&s.u, &s.v, &s.w],
+                &old,
+                block_planes(n),
+            );
+            let conf = Conf {
+                data: &new,
+                grid: &grid,
+            };
+            let mut worst32 = 0.0_f64;
+            for j in 0..n {
+                for k in 0..n {
+                    for i in 0..n {
+                        let l = velocity_gradient(&grid, &s.u, &s.v, &s.w, i, j, k);
+                        let rate = pointwise_rate(&uniform, &l, &polymer);
+                        for c in 0..6 {
+                            let expected = (uniform[c] + dt * rate[c]) / (1.0 + dt / polymer.de);
+                            worst32 = worst32.max((conf.get(c, i, j, k) - expected).abs());
+                        }
+                    }
+                }
+            }
+            assert!(worst32 < 1e-8, "f32, step {}: {worst32:e}", s.step);
         }
     }
 
@@ -1081,7 +1353,7 @@ mod tests {
     /// The residual of the whole constitutive update, `[(1 + Δt/De)Cⁿ⁺¹ − Cⁿ]/Δt`, against
     /// the exact `−u·∇C + L C + C Lᵀ + L + Lᵀ − (α/De) C²` of a manufactured field on an
     /// `n³` grid: root mean square and maximum over all cells and components.
-    fn manufactured_residual(n: usize) -> (f64, f64) {
+    fn manufactured_residual(n: usize, f32_arithmetic: bool) -> (f64, f64) {
         use std::f64::consts::PI;
         let grid = Grid::new(n, n, n, 1.0 / n as f64);
         let h = grid.h;
@@ -1141,9 +1413,14 @@ mod tests {
             alpha: 0.2,
         };
         let dt = 1e-3;
-        let mut new = vec![0.0; 6 * grid.cells()];
-        let scratch = RowScratch::new(scratch_len(&grid));
-        advance(&grid, &polymer, dt, &u, &v, &w, &old, &mut new, &scratch);
+        let new = if f32_arithmetic {
+            advance32(&grid, &polymer, dt, [&u, &v, &w], &old, block_planes(ny)).0
+        } else {
+            let mut new = vec![0.0; 6 * grid.cells()];
+            let scratch = RowScratch::new(scratch_len(&grid));
+            advance64(&grid, &polymer, dt, [&u, &v, &w], &old, &mut new, &scratch);
+            new
+        };
         let (mut sum, mut max) = (0.0_f64, 0.0_f64);
         for j in 0..ny {
             for k in 0..nz {
@@ -1175,7 +1452,15 @@ mod tests {
     /// The residual converges at second order on 16/32/64 cells.
     #[test]
     fn the_constitutive_update_converges_at_second_order_on_a_manufactured_solution() {
-        let errors: Vec<(f64, f64)> = [16, 32, 64].map(manufactured_residual).to_vec();
+        for f32_arithmetic in [false, true] {
+            let errors: Vec<(f64, f64)> = [16, 32, 64]
+                .map(|n| manufactured_residual(n, f32_arithmetic))
+                .to_vec();
+            assert_second_order(&errors, f32_arithmetic);
+        }
+    }
+
+    fn assert_second_order(errors: &[(f64, f64)], f32_arithmetic: bool) {
         for pair in errors.windows(2) {
             let rms_order = (pair[0].0 / pair[1].0).log2();
             let max_order = (pair[0].1 / pair[1].1).log2();
@@ -1183,7 +1468,7 @@ mod tests {
                 "rms {:.3e} -> {:.3e} (order {rms_order:.2}), max {:.3e} -> {:.3e} (order {max_order:.2})",
                 pair[0].0, pair[1].0, pair[0].1, pair[1].1
             );
-            assert!(rms_order >= 1.8, "{errors:?}");
+            assert!(rms_order >= 1.8, "f32 {f32_arithmetic}: {errors:?}");
         }
     }
 
@@ -1208,7 +1493,7 @@ mod tests {
             let mut b = vec![0.0; 6 * n];
             advance_reference(&grid, &p, 1e-2, &u, &v, &w, &old, &mut a);
             let scratch = RowScratch::new(scratch_len(&grid));
-            advance(&grid, &p, 1e-2, &u, &v, &w, &old, &mut b, &scratch);
+            advance64(&grid, &p, 1e-2, [&u, &v, &w], &old, &mut b, &scratch);
             for (x, y) in a.iter().zip(&b) {
                 assert!((x - y).abs() <= 1e-14 * x.abs().max(1.0), "{x} vs {y}");
             }
@@ -1236,12 +1521,12 @@ mod tests {
         for [cm, c0, c1, c2, vel] in cases {
             let y = flux_branching(cm, c0, c1, c2, vel);
             let known = if vel >= 0.0 {
-                flux_in::<FORWARD>(cm, c0, c1, c2, vel)
+                flux_in::<f64, FORWARD>(cm, c0, c1, c2, vel)
             } else {
-                flux_in::<BACKWARD>(cm, c0, c1, c2, vel)
+                flux_in::<f64, BACKWARD>(cm, c0, c1, c2, vel)
             };
             assert_eq!(known.to_bits(), y.to_bits());
-            let x = flux_in::<MIXED>(cm, c0, c1, c2, vel);
+            let x = flux_in::<f64, MIXED>(cm, c0, c1, c2, vel);
             assert_eq!(
                 x.to_bits(),
                 y.to_bits(),
@@ -1268,6 +1553,7 @@ mod tests {
                 let mut reference = vec![0.0; 6 * n];
                 advance_reference(&grid, &p, 1e-2, &u, &v, &w, &old, &mut reference);
                 let mut first: Option<Vec<f64>> = None;
+                let mut first32: Option<Vec<f64>> = None;
                 for threads in [1, 2, 3] {
                     let pool = rayon::ThreadPoolBuilder::new()
                         .num_threads(threads)
@@ -1277,13 +1563,46 @@ mod tests {
                         let b = pool.install(|| {
                             let scratch = RowScratch::new(block_scratch_len(nx, block));
                             let mut b = vec![0.0; 6 * n];
+                            let input = Inputs {
+                                vel: [&u, &v, &w],
+                                conf: &old,
+                            };
                             advance_in_blocks(
-                                &grid, &p, 1e-2, &u, &v, &w, &old, &mut b, &scratch, block,
+                                &grid,
+                                &p,
+                                1e-2,
+                                input,
+                                &old,
+                                (&mut b, None),
+                                &scratch,
+                                block,
                             );
                             b
                         });
                         for (x, y) in reference.iter().zip(&b) {
                             assert!((x - y).abs() <= 1e-14 * x.abs().max(1.0), "{x} vs {y}");
+                        }
+                        let (b32, copy) =
+                            pool.install(|| advance32(&grid, &p, 1e-2, [&u, &v, &w], &old, block));
+                        for (x, y) in b.iter().zip(&b32) {
+                            // the increments Δt·rate of these noise fields reach ~0.1; f32
+                            // carries ~1e-7 of them (a wrong row would miss by ~1e-2)
+                            assert!((x - y).abs() <= 1e-6, "f32: {x} vs {y}");
+                        }
+                        for (x, y) in b32.iter().zip(&copy) {
+                            assert_eq!((*x as f32).to_bits(), y.to_bits(), "the f32 copy");
+                        }
+                        match &first32 {
+                            None => first32 = Some(b32),
+                            Some(a) => {
+                                for (x, y) in a.iter().zip(&b32) {
+                                    assert_eq!(
+                                        x.to_bits(),
+                                        y.to_bits(),
+                                        "f32 {nx}x{ny}x{nz}: {threads} threads, blocks of {block}"
+                                    );
+                                }
+                            }
                         }
                         match &first {
                             None => first = Some(b),
@@ -1301,5 +1620,78 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// A model in `f32` arithmetic resumed from its encoded state steps on bit for bit: the
+    /// `f32` copy of `Cⁿ` that the update writes is the one a restored model rounds afresh.
+    /// And it is another computation than the `f64` one (else the test would prove nothing).
+    #[test]
+    fn a_restored_model_in_f32_arithmetic_steps_bit_identically() {
+        use crate::params::ConformationArithmetic;
+        use crate::particles::{Motion, ParticleSpec, WallContact};
+        use crate::{Fluid, InitialFlow, Model, ModelConfig, Scene};
+        let n = 8;
+        let cfg = |conformation| ModelConfig {
+            grid: Grid::new(n, n, n, 1.0 / n as f64),
+            fluid: Fluid {
+                re: 0.5,
+                eta_r: 0.091,
+                polymer: Some(Polymer {
+                    de: 1.0,
+                    alpha: 0.2,
+                }),
+            },
+            initial: InitialFlow::Couette,
+            dt: 2e-3,
+            conformation,
+        };
+        let scene = Scene {
+            particles: vec![ParticleSpec {
+                a: 0.25,
+                b: 0.125,
+                position: [0.5, 0.05, 0.5],
+                axis: [0.0, 0.31, 0.95],
+                motion: Motion::Free,
+                density_ratio: 1.0,
+            }],
+            spacing: 1.0,
+            contact: WallContact::default(),
+            kernel: Default::default(),
+        };
+        let encode = |m: &Model| {
+            let mut out = Vec::new();
+            m.encode_state(&mut out).unwrap();
+            out
+        };
+        let f32_cfg = cfg(ConformationArithmetic::F32);
+        let mut a = Model::with_scene(f32_cfg, &scene).unwrap();
+        let mut reference = Model::with_scene(cfg(ConformationArithmetic::F64), &scene).unwrap();
+        for _ in 0..6 {
+            a.step();
+            reference.step();
+        }
+        assert_ne!(
+            encode(&a),
+            encode(&reference),
+            "f32 arithmetic changed nothing"
+        );
+        let mut b = Model::restore(f32_cfg, &scene, &encode(&a)).unwrap();
+        for _ in 0..4 {
+            a.step();
+            b.step();
+        }
+        assert_eq!(encode(&a), encode(&b));
+        // Changing the state from outside rebuilds the copy as well.
+        let mut c = Model::restore(f32_cfg, &scene, &encode(&a)).unwrap();
+        for _ in 0..2 {
+            a.step();
+        }
+        let conf = c.state().conf.clone();
+        c.state_mut().conf = conf;
+        a.state_mut();
+        for _ in 0..2 {
+            c.step();
+        }
+        assert_eq!(encode(&a), encode(&c));
     }
 }

@@ -206,6 +206,7 @@ mod tests {
                 },
                 initial: InitialFlow::Couette,
                 dt: 1e-3,
+                conformation: Default::default(),
             },
             &Scene::default(),
         )
@@ -312,6 +313,7 @@ mod tests {
                 },
                 initial: InitialFlow::Couette,
                 dt: 1e-3,
+                conformation: Default::default(),
             };
             let m = Model::with_scene(cfg, &scene).unwrap();
             (*m.grid(), m.cell_fields().particle.unwrap())

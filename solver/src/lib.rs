@@ -22,6 +22,7 @@ mod model;
 mod momentum;
 pub mod params;
 pub mod particles;
+mod real;
 mod rows;
 pub mod simd;
 pub mod spectral;
@@ -39,8 +40,8 @@ pub use model::{
     State,
 };
 pub use params::{
-    COUPLING_CRITICAL, COUPLING_DRIFT, CouplingAccuracy, CouplingDrift, Fluid, InitialFlow, Limit,
-    ModelConfig, Polymer, StepLimit, auto_dt, coupling_accuracy, coupling_limit, coupling_ratio,
-    step_limits,
+    COUPLING_CRITICAL, COUPLING_DRIFT, ConformationArithmetic, CouplingAccuracy, CouplingDrift,
+    Fluid, InitialFlow, Limit, ModelConfig, Polymer, StepLimit, auto_dt, coupling_accuracy,
+    coupling_limit, coupling_ratio, step_limits,
 };
 pub use stages::{STAGE_COUNT, STAGES, Stage, StageInfo};

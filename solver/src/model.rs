@@ -9,11 +9,12 @@ use crate::diagnostics::{self, Sample};
 use crate::error::{ConfigError, SolverError};
 use crate::grid::{Grid, inc};
 use crate::momentum::{self, Coefficients, Velocity};
-use crate::params::{Fluid, InitialFlow, ModelConfig, WALL_SPEED};
+use crate::params::{ConformationArithmetic, Fluid, InitialFlow, ModelConfig, Polymer, WALL_SPEED};
 use crate::particles::{
     GeometryError, Kernel, Motion, ParticleSample, ParticleSpec, ParticleState, Particles,
     Spheroid, WallContact,
 };
+use crate::real::narrow_into;
 use crate::rows::{RowScratch, row};
 use crate::spectral::{Operator, SpectralSolver, YBoundary};
 use crate::stages::{self, STAGE_COUNT, Stage};
@@ -56,6 +57,85 @@ pub struct Scene {
     pub kernel: Kernel,
 }
 
+/// The buffers of the `f32` conformation arithmetic ([`ConformationArithmetic::F32`]):
+/// `f32` copies of `Cⁿ` and `Cⁿ⁺¹` (the update writes the next step's copy as it writes
+/// `Cⁿ⁺¹`) and of the velocity, and `f32` scratch rows.
+#[derive(Debug)]
+struct F32Work {
+    conf: [Vec<f32>; 2],
+    vel: [Vec<f32>; 3],
+    rows: RowScratch<f32>,
+    /// Whether `conf[0]` is `Cⁿ` rounded: false until the first update, and after any change
+    /// of the state from outside ([`Model::state_mut`]); it is then rounded from `Cⁿ` again,
+    /// which gives the same bits the update would have written (so a resumed run continues
+    /// bit for bit).
+    valid: bool,
+}
+
+impl F32Work {
+    fn new(grid: &Grid) -> Self {
+        let n = grid.cells();
+        Self {
+            conf: [vec![0.0; 6 * n], vec![0.0; 6 * n]],
+            vel: [vec![0.0; n], vec![0.0; grid.v_len()], vec![0.0; n]],
+            rows: RowScratch::new(conformation::scratch_len(grid)),
+            valid: false,
+        }
+    }
+
+    /// Bytes of a grid's buffers, as [`F32Work::new`] allocates them.
+    fn estimate_bytes(grid: &Grid) -> usize {
+        let n = grid.cells();
+        let threads = rayon::current_num_threads().max(1);
+        4 * (12 * n + 2 * n + grid.v_len() + threads * conformation::scratch_len(grid))
+    }
+
+    fn bytes(&self) -> usize {
+        let len = self
+            .conf
+            .iter()
+            .chain(&self.vel)
+            .map(Vec::len)
+            .sum::<usize>();
+        4 * len + self.rows.bytes()
+    }
+
+    /// [`conformation::advance`] in `f32` arithmetic: `old` (`Cⁿ`) into `new`.
+    fn advance(
+        &mut self,
+        grid: &Grid,
+        polymer: &Polymer,
+        dt: f64,
+        vel: [&[f64]; 3],
+        old: &[f64],
+        new: &mut [f64],
+    ) {
+        if !self.valid {
+            narrow_into(&mut self.conf[0], old);
+        }
+        for (copy, v) in self.vel.iter_mut().zip(vel) {
+            narrow_into(copy, v);
+        }
+        let [c32, next32] = &mut self.conf;
+        let [u, v, w] = &self.vel;
+        let input = conformation::Inputs {
+            vel: [u, v, w],
+            conf: c32,
+        };
+        conformation::advance(
+            grid,
+            polymer,
+            dt,
+            input,
+            old,
+            (new, Some(next32)),
+            &self.rows,
+        );
+        self.conf.swap(0, 1);
+        self.valid = true;
+    }
+}
+
 /// Particle scratch: the particles' own buffers and the spread multiplier `f_E`.
 #[derive(Debug)]
 struct ParticleWork {
@@ -73,6 +153,7 @@ struct Workspace {
     rhs: [Vec<f64>; 3],
     phi: Vec<f64>,
     conf_new: Option<Vec<f64>>,
+    f32: Option<F32Work>,
     spectral: SpectralSolver,
     rows: RowScratch,
     particles: Option<ParticleWork>,
@@ -146,11 +227,20 @@ fn planned_stages(cfg: &ModelConfig, scene: &Scene, nodes: &[usize]) -> Vec<Plan
                     None => "advection".into(),
                     Some(_) => "advection, polymer stress divergence".into(),
                 },
-                Stage::Conformation => match cfg.fluid.polymer {
-                    Some(p) if p.alpha == 0.0 => "Oldroyd-B: no quadratic term".into(),
-                    Some(p) => format!("Giesekus term, alpha = {}", p.alpha),
-                    None => String::new(),
-                },
+                Stage::Conformation => {
+                    let term = match cfg.fluid.polymer {
+                        Some(p) if p.alpha == 0.0 => "Oldroyd-B: no quadratic term".into(),
+                        Some(p) => format!("Giesekus term, alpha = {}", p.alpha),
+                        None => String::new(),
+                    };
+                    if uses_f32(cfg) {
+                        format!(
+                            "{term}; f32 arithmetic (fluxes, velocity gradient and rate in f32, C accumulated and kept in f64)"
+                        )
+                    } else {
+                        term
+                    }
+                }
                 Stage::RigidProjection | Stage::Correction => kinds(
                     "free: translation and rotation",
                     "fixed-center: rotation only, no translation",
@@ -287,6 +377,12 @@ fn row_scratch_len(grid: &Grid) -> usize {
     conformation::scratch_len(grid)
 }
 
+/// Whether a model of `cfg` runs the `f32` conformation arithmetic (a polymer and
+/// [`ConformationArithmetic::F32`]).
+fn uses_f32(cfg: &ModelConfig) -> bool {
+    cfg.fluid.polymer.is_some() && cfg.conformation == ConformationArithmetic::F32
+}
+
 /// Minimum cells between the walls: the wall stencils need two interior rows.
 pub const MIN_CELLS_Y: usize = 4;
 
@@ -310,7 +406,12 @@ impl ModelConfig {
             self,
             fields,
             SpectralSolver::estimate_bytes(g.nx, g.ny, g.nz)
-                + rayon::current_num_threads().max(1) * row_scratch_len(g) * 8,
+                + rayon::current_num_threads().max(1) * row_scratch_len(g) * 8
+                + if uses_f32(self) {
+                    F32Work::estimate_bytes(g)
+                } else {
+                    0
+                },
         )
     }
 
@@ -496,6 +597,7 @@ impl Model {
             rhs: [vec![0.0; n], vec![0.0; grid.v_len()], vec![0.0; n]],
             phi: vec![0.0; n],
             conf_new: cfg.fluid.polymer.map(|_| vec![0.0; 6 * n]),
+            f32: uses_f32(&cfg).then(|| F32Work::new(&grid)),
             spectral: SpectralSolver::new(grid.nx, grid.ny, grid.nz, grid.h),
             rows: RowScratch::new(row_scratch_len(&grid)),
             particles: None,
@@ -573,6 +675,9 @@ impl Model {
 
     /// Mutable access to the prognostic state (tests and initial conditions).
     pub fn state_mut(&mut self) -> &mut State {
+        if let Some(w32) = &mut self.ws.f32 {
+            w32.valid = false;
+        }
         &mut self.state
     }
 
@@ -603,7 +708,12 @@ impl Model {
         if let Some(c) = &ws.conf_new {
             fields.push(("conformation next step (6 components)", c.len()));
         }
-        let mut plan = Plan::new(&self.cfg, fields, ws.spectral.bytes() + ws.rows.bytes());
+        let f32_bytes = ws.f32.as_ref().map_or(0, F32Work::bytes);
+        let mut plan = Plan::new(
+            &self.cfg,
+            fields,
+            ws.spectral.bytes() + ws.rows.bytes() + f32_bytes,
+        );
         if let Some(pw) = &ws.particles {
             let forcing = pw.forcing.iter().map(Vec::len).sum();
             plan.add_particles(&self.cfg, &self.scene, pw.particles.node_counts(), forcing);
@@ -779,7 +889,15 @@ impl Model {
                 if let (Some(p), Some(old), Some(new)) =
                     (self.cfg.fluid.polymer, &mut s.conf, &mut ws.conf_new)
                 {
-                    conformation::advance(&grid, &p, dt, &s.u, &s.v, &s.w, old, new, &ws.rows);
+                    if let Some(w32) = &mut ws.f32 {
+                        w32.advance(&grid, &p, dt, [&s.u, &s.v, &s.w], old, new);
+                    } else {
+                        let input = conformation::Inputs {
+                            vel: [&s.u, &s.v, &s.w],
+                            conf: old,
+                        };
+                        conformation::advance(&grid, &p, dt, input, old, (new, None), &ws.rows);
+                    }
                     std::mem::swap(old, new);
                 }
             }

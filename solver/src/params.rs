@@ -68,6 +68,22 @@ pub struct ModelConfig {
     pub initial: InitialFlow,
     /// Time step.
     pub dt: f64,
+    /// The arithmetic of the conformation update (not used without a polymer).
+    #[serde(default)]
+    pub conformation: ConformationArithmetic,
+}
+
+/// The arithmetic of the conformation update (docs/accuracy.md, "Conformation arithmetic").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ConformationArithmetic {
+    /// Everything in `f64` (the default).
+    #[default]
+    F64,
+    /// The fluxes, the velocity gradient and the rate in `f32`, on `f32` copies of `Cⁿ` and of
+    /// the velocity (eight AVX2 lanes instead of four); `C` itself is accumulated and stored in
+    /// `f64`, so only each step's increment carries `f32` rounding.
+    F32,
 }
 
 /// Which constraint sets the largest time step (all are stability limits but the particle

@@ -9,38 +9,40 @@ use std::sync::Mutex;
 
 /// The x-row `(j, k)` of a field with `nz` rows per plane.
 #[inline(always)]
-pub(crate) fn row(a: &[f64], nx: usize, nz: usize, j: usize, k: usize) -> &[f64] {
+pub(crate) fn row<T>(a: &[T], nx: usize, nz: usize, j: usize, k: usize) -> &[T] {
     let start = (j * nz + k) * nx;
     &a[start..start + nx]
 }
 
 /// Per-thread scratch rows, made once (no allocation inside a step).
 #[derive(Debug)]
-pub(crate) struct RowScratch {
-    slots: Vec<Mutex<Vec<f64>>>,
+pub(crate) struct RowScratch<T = f64> {
+    slots: Vec<Mutex<Vec<T>>>,
     len: usize,
 }
 
-impl RowScratch {
+impl<T: Copy + Default> RowScratch<T> {
     /// `len` values for each thread of the current pool.
     pub(crate) fn new(len: usize) -> Self {
         let threads = rayon::current_num_threads().max(1);
         Self {
-            slots: (0..threads).map(|_| Mutex::new(vec![0.0; len])).collect(),
+            slots: (0..threads)
+                .map(|_| Mutex::new(vec![T::default(); len]))
+                .collect(),
             len,
         }
     }
 
     /// Bytes held.
     pub(crate) fn bytes(&self) -> usize {
-        self.slots.len() * self.len * 8
+        self.slots.len() * self.len * std::mem::size_of::<T>()
     }
 
     /// Runs `f` with this thread's rows (a fresh buffer on a foreign thread pool).
-    pub(crate) fn with<R>(&self, f: impl FnOnce(&mut [f64]) -> R) -> R {
+    pub(crate) fn with<R>(&self, f: impl FnOnce(&mut [T]) -> R) -> R {
         match rayon::current_thread_index().and_then(|i| self.slots.get(i)) {
             Some(slot) => f(&mut slot.lock().expect("scratch lock poisoned")),
-            None => f(&mut vec![0.0; self.len]),
+            None => f(&mut vec![T::default(); self.len]),
         }
     }
 }

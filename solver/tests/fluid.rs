@@ -60,6 +60,7 @@ fn newtonian_startup_converges_at_second_order_in_space() {
             fluid: Fluid::newtonian(re),
             initial: InitialFlow::Rest,
             dt: 1e-5,
+            conformation: Default::default(),
         })
         .unwrap();
         run_to(&mut m, t);
@@ -89,6 +90,7 @@ fn projection_leaves_a_discretely_divergence_free_velocity() {
         fluid: Fluid::newtonian(5.0),
         initial: InitialFlow::Couette,
         dt: 1e-3,
+        conformation: Default::default(),
     })
     .unwrap();
     // perturb every component with a non-solenoidal field
@@ -135,6 +137,7 @@ fn viscoelastic_startup(alpha: f64) -> (Grid, Model) {
         },
         initial: InitialFlow::Rest,
         dt: 1e-4,
+        conformation: Default::default(),
     })
     .unwrap();
     (grid, model)
@@ -278,6 +281,7 @@ fn giesekus_couette_reaches_the_steady_viscometric_functions() {
             fluid,
             initial: InitialFlow::Rest,
             dt,
+            conformation: Default::default(),
         })
         .unwrap();
         run_to(&mut m, t_end);
@@ -336,6 +340,7 @@ fn plans_allocate_only_what_the_fluid_needs() {
             fluid,
             initial: InitialFlow::Couette,
             dt: 1e-3,
+            conformation: Default::default(),
         };
         let mut model = Model::new(cfg).unwrap();
         model.step(); // allocates G previous

@@ -3,11 +3,14 @@
 //! test binary, so that switching the process-wide choice touches no other test.
 
 use shearflow_solver::particles::{Motion, ParticleSpec, WallContact};
-use shearflow_solver::{Fluid, Grid, InitialFlow, Model, ModelConfig, Polymer, Scene, State, simd};
+use shearflow_solver::{
+    ConformationArithmetic, Fluid, Grid, InitialFlow, Model, ModelConfig, Polymer, Scene, State,
+    simd,
+};
 
 /// A model of `n³` cells with the paper's spheroid, free and tilted, so that after a few steps
 /// every velocity row has mixed signs and the upwind selects of every kernel variant run.
-fn model(n: usize, polymer: Option<Polymer>) -> Model {
+fn model(n: usize, polymer: Option<Polymer>, conformation: ConformationArithmetic) -> Model {
     let cfg = ModelConfig {
         grid: Grid::new(n, n, n, 1.0 / n as f64),
         fluid: Fluid {
@@ -17,6 +20,7 @@ fn model(n: usize, polymer: Option<Polymer>) -> Model {
         },
         initial: InitialFlow::Couette,
         dt: 2e-3,
+        conformation,
     };
     let scene = Scene {
         particles: vec![ParticleSpec {
@@ -64,9 +68,14 @@ fn state_bits(s: &State) -> Vec<(String, Vec<u64>)> {
     out
 }
 
-fn run(enabled: bool, n: usize, polymer: Option<Polymer>, steps: usize) -> Vec<(String, Vec<u64>)> {
+fn run(
+    enabled: bool,
+    n: usize,
+    (polymer, conformation): (Option<Polymer>, ConformationArithmetic),
+    steps: usize,
+) -> Vec<(String, Vec<u64>)> {
     simd::set_enabled(enabled);
-    let mut m = model(n, polymer);
+    let mut m = model(n, polymer, conformation);
     for _ in 0..steps {
         m.step();
     }
@@ -82,13 +91,16 @@ fn the_vector_paths_are_bit_identical() {
     let wide = simd::level();
     // On a CPU without AVX2 both runs take the generic path and the comparison is trivial: say so.
     eprintln!("comparing {generic:?} with {wide:?}");
+    let giesekus = Some(Polymer {
+        de: 1.0,
+        alpha: 0.2,
+    });
     let fluids = [
+        ("Giesekus", giesekus, ConformationArithmetic::F64),
         (
-            "Giesekus",
-            Some(Polymer {
-                de: 1.0,
-                alpha: 0.2,
-            }),
+            "Giesekus in f32 arithmetic",
+            giesekus,
+            ConformationArithmetic::F32,
         ),
         (
             "Oldroyd-B",
@@ -96,15 +108,16 @@ fn the_vector_paths_are_bit_identical() {
                 de: 1.0,
                 alpha: 0.0,
             }),
+            ConformationArithmetic::F64,
         ),
-        ("Newtonian", None),
+        ("Newtonian", None, ConformationArithmetic::F64),
     ];
-    // 24 cells: rows whose length is not a multiple of the vector width (4) leave a tail; 25
-    // leaves an odd one.
-    for (name, polymer) in fluids {
+    // 24 cells: rows whose length is not a multiple of the vector width (4 doubles, 8 floats)
+    // leave a tail; 25 leaves an odd one.
+    for (name, polymer, conformation) in fluids {
         for n in [24, 25] {
-            let a = run(false, n, polymer, 8);
-            let b = run(true, n, polymer, 8);
+            let a = run(false, n, (polymer, conformation), 8);
+            let b = run(true, n, (polymer, conformation), 8);
             for ((field, x), (_, y)) in a.iter().zip(&b) {
                 let differ = x.iter().zip(y).filter(|(p, q)| p != q).count();
                 assert_eq!(
