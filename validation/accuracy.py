@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """Error against cost for each knob a user can turn (issue 17 §1): docs/accuracy.md.
 
-    python3 validation/accuracy.py run      # the cheap exact-answer runs (minutes), archived
-    python3 validation/accuracy.py table    # the table (Markdown, stdout) and the plot
+    python3 validation/accuracy.py run         # the cheap exact-answer runs (minutes), archived
+    python3 validation/accuracy.py arithmetic  # Fig. 3 at 64 cells, f64 and f32 (~12 min)
+    python3 validation/accuracy.py table       # the table (Markdown, stdout) and the plot
 
 `run` runs, with the release binary (SHEARFLOW_BIN, default target/release/shearflow, one
 thread: THREADS), the cases whose exact answer is known and which take seconds: the Newtonian
@@ -65,7 +66,7 @@ def ns_per_cell(cal, model, cells):
 # ---------------------------------------------------------------------------------- runs
 
 
-def channel(cells, fluid, t_end, sample, dt='"auto"'):
+def channel(cells, fluid, t_end, sample, dt='"auto"', extra=""):
     lx = 4.0 / cells
     return f"""
 [domain]
@@ -80,6 +81,7 @@ flow = "rest"
 [numerics]
 cells = {cells}
 dt = {dt}
+{extra}
 [run]
 t_end = {t_end}
 sample_every = {sample}
@@ -122,7 +124,38 @@ CASES = (
     + [(f"startup-giesekus-{n}", "giesekus", n, channel(n, GIESEKUS, T_GIESEKUS, 0.05))
        for n in (16, 32, 64, 128, 256)]
     + [(f"sphere-spin-{n}", "newtonian", n, sphere(n)) for n in (16, 24, 32, 48)]
+    # the conformation arithmetic as the knob: the same start-ups in f32
+    + [(f"startup-giesekus-{n}-f32", "giesekus", n,
+        channel(n, GIESEKUS, T_GIESEKUS, 0.05, extra='conformation_arithmetic = "f32"'))
+       for n in (32, 64, 128)]
 )
+ARITHMETICS = ("f64", "f32")
+
+
+def fig3_case(cells, de, t_end, arithmetic):
+    """The Fig. 3 case (the paper's spheroid, centre fixed, p0 = (0, 0.31, 0.95)) at dt = auto."""
+    return f"""
+name = "fig3-{cells}-de{de}-t{t_end}-{arithmetic}"
+[flow]
+re = 0.5
+[fluid]
+model = "giesekus"
+de = {de}
+alpha = 0.2
+eta_r = 0.091
+[numerics]
+cells = {cells}
+conformation_arithmetic = "{arithmetic}"
+[run]
+t_end = {t_end}
+sample_every = 0.25
+[[particles]]
+a = 0.16666666666666666
+b = 0.041666666666666664
+position = [0.5, 0.0, 0.5]
+orientation = [0.0, 0.31, 0.95]
+motion = "fixed-center"
+"""
 
 
 def rows(path):
@@ -163,6 +196,44 @@ def run_case(binary, name, model, cells, toml):
     else:
         rec["omega_z"] = float(particles[-1]["wz"])
     return rec
+
+
+def arithmetic():
+    """Fig. 3 at De = 3 on 64 cells to t = 30 in each arithmetic, one after the other on the
+    same thread (pin it: `taskset -c 1`), archived with the p_z series."""
+    binary = os.environ.get("SHEARFLOW_BIN", str(ROOT / "target" / "release" / "shearflow"))
+    ACC.mkdir(parents=True, exist_ok=True)
+    for a in ARITHMETICS:
+        name = f"fig3-64-de3-t30-{a}"
+        with tempfile.TemporaryDirectory() as tmp:
+            case = pathlib.Path(tmp) / "case.toml"
+            case.write_text(fig3_case(64, 3, 30, a))
+            out = pathlib.Path(tmp) / "out"
+            env = dict(os.environ, RAYON_NUM_THREADS=os.environ.get("THREADS", "1"))
+            subprocess.run([binary, "run", str(case), "--out", str(out), "--quiet"],
+                           check=True, env=env, stdout=subprocess.DEVNULL)
+            rec = fig3_record(name, out)
+        (ACC / f"{name}.json").write_text(json.dumps(rec, indent=1, sort_keys=True) + "\n")
+        print(name, rec["steps"], rec["wall"])
+
+
+def fig3_record(name, out):
+    """The archive record of a Fig. 3 run's output directory: provenance and p(t)."""
+    prov = json.loads((out / "provenance.json").read_text())
+    parts = rows(out / "particles.csv")
+    series = rows(out / "series.csv")
+    return {
+        "name": name,
+        "steps": int(series[-1]["step"]),
+        "t": float(series[-1]["t"]),
+        "wall": prov.get("wall_seconds"),
+        "commit": prov.get("build", {}).get("git_commit"),
+        "dirty": prov.get("build", {}).get("git_dirty"),
+        "cpu": prov.get("host", {}).get("cpu_model"),
+        "threads": prov.get("threads"),
+        "load": os.getloadavg()[0],
+        "p": [[float(r["t"]), float(r["px"]), float(r["py"]), float(r["pz"])] for r in parts],
+    }
 
 
 def run():
@@ -340,6 +411,30 @@ def table():
             points.append((f"Fig. 3 p_z(t ≤ 30), De = {de} (vs 96 cells)", c, max(errs)))
             lines.append(f"| {n} | {meta['dt']:.2e} | {steps30} | {max(errs):.3f} | "
                          f"{sum(errs) / len(errs):.3f} | {wall30} | {c:.0f} s |")
+    # 6. The conformation arithmetic
+    head("Conformation arithmetic: `f32` against `f64` (the same grid and step), Giesekus "
+         f"start-up at t = {T_GIESEKUS}", ["cells", "Δ wall stress (f32 − f64)", "Δ N1",
+                                           "discretisation error (vs 256, wall stress / N1)"])
+    for n in (32, 64, 128):
+        a, b = load_acc(f"startup-giesekus-{n}"), load_acc(f"startup-giesekus-{n}-f32")
+        ds = abs(b["wall_shear_stress"] - a["wall_shear_stress"]) / abs(a["wall_shear_stress"])
+        dn = abs(b["n1"] - a["n1"]) / abs(a["n1"])
+        es = abs(a["wall_shear_stress"] - fine["wall_shear_stress"]) / abs(fine["wall_shear_stress"])
+        en = abs(a["n1"] - fine["n1"]) / abs(fine["n1"])
+        lines.append(f"| {n} | {ds:.1e} | {dn:.1e} | {es:.2e} / {en:.2e} |")
+    pair = [ACC / f"fig3-64-de3-t30-{a}.json" for a in ARITHMETICS]
+    if all(p.exists() for p in pair):
+        f64, f32 = (json.loads(p.read_text()) for p in pair)
+        assert [r[0] for r in f64["p"]] == [r[0] for r in f32["p"]]
+        dz = [abs(abs(x[3]) - abs(y[3])) for x, y in zip(f64["p"], f32["p"])]
+        dp = [math.dist(x[1:], y[1:]) for x, y in zip(f64["p"], f32["p"])]
+        head("Conformation arithmetic: Fig. 3, De = 3, 64 cells, dt = \"auto\", 0 ≤ t ≤ 30: "
+             "`f32` against `f64`", ["arithmetic", "steps", "wall (measured, one thread)",
+                                     "max Δ\\|p_z\\|", "max \\|Δp\\|", "\\|p_z\\| at t = 30"])
+        for name, rec in (("f64", f64), ("f32", f32)):
+            lines.append(f"| {name} | {rec['steps']} | {rec['wall']:.0f} s | "
+                         + (f"{max(dz):.1e} | {max(dp):.1e}" if name == "f32" else "– | –")
+                         + f" | {abs(rec['p'][-1][3]):.4f} |")
     print("\n".join(lines))
     plot(points)
 
@@ -377,7 +472,7 @@ def plot(points):
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2 or sys.argv[1] not in ("run", "table"):
+    if len(sys.argv) != 2 or sys.argv[1] not in ("run", "arithmetic", "table"):
         print(__doc__, file=sys.stderr)
         sys.exit(2)
-    run() if sys.argv[1] == "run" else table()
+    {"run": run, "arithmetic": arithmetic, "table": table}[sys.argv[1]]()

@@ -120,7 +120,27 @@ enum Command {
     Token(service::TokenArgs),
 }
 
+/// Makes glibc serve the solver's fields from its heap rather than one `mmap` each.
+///
+/// glibc gives every block above its `mmap` threshold (128 KiB at start) its own mapping,
+/// page-aligned; so every field of a grid (u, v, w, p, the explicit terms, ...) starts at the
+/// same offset in a page, and the rows a stencil kernel streams side by side from several
+/// fields fall into the same cache sets. Measured (`shearflow bench --sizes 128
+/// --thread-counts 2 --particle`, docs/performance.md, "Where the fields sit"): the first
+/// model of a process ran 61 ns/cell/step, a second one, allocated after the first had been
+/// freed, 51. The difference is glibc's documented dynamic threshold (mallopt(3),
+/// M_MMAP_THRESHOLD): freeing a block that was mapped raises the threshold to that block's
+/// size, up to 32 MiB. So one block just under 32 MiB, allocated and freed before anything
+/// else, puts every later block up to that size in the heap, at staggered addresses. Other
+/// allocators ignore it; the results are the same bits either way (only addresses change).
+fn stagger_fields_in_the_heap() {
+    const BLOCK: usize = (32 << 20) - (8 << 10);
+    let block: Vec<u8> = Vec::with_capacity(BLOCK);
+    drop(std::hint::black_box(block));
+}
+
 fn main() -> ExitCode {
+    stagger_fields_in_the_heap();
     let cli = Cli::parse();
     // Before any thread starts (the rayon pool below, the runtime later): they inherit it.
     let priority_note = match &cli.command {

@@ -8,7 +8,13 @@
 //! `the_tables_are_those_of_the_accuracy_page` checks that every number quoted here appears
 //! on that page.
 
-use shearflow_api::{ResolvedCase, ResolvedFluid, TimeStep, TransferKernel};
+use shearflow_api::{
+    ConformationArithmetic, ResolvedCase, ResolvedFluid, TimeStep, TransferKernel,
+};
+
+/// What the `f32` conformation arithmetic was measured to change (docs/accuracy.md,
+/// "Conformation arithmetic"); every number here is on that page.
+const F32_ARITHMETIC: &str = "conformation arithmetic f32: against f64 on the same grid and step, the Giesekus start-up moved by <= 9.2e-09 (relative; 32-128 cells) and the 64-cell Fig. 3 case at De = 3 by <= 6.4e-09 in |p_z| over t <= 30: far below the grid errors quoted here";
 
 /// One measured row: the value of the knob it was measured at, and what was measured.
 struct Row {
@@ -268,6 +274,9 @@ pub(crate) fn error_class(case: &ResolvedCase) -> Vec<String> {
     } else {
         lines.push(NEWTONIAN_STARTUP.quote(cells));
     }
+    if elastic && case.conformation_arithmetic == ConformationArithmetic::F32 {
+        lines.push(F32_ARITHMETIC.into());
+    }
     let mut seen: Vec<f64> = Vec::new();
     let explicit = case.particles.iter().map(|p| (p.a, p.b));
     let random = case.random_particles.iter().map(|r| (r.a, r.b));
@@ -353,6 +362,14 @@ mod tests {
                 t.rows.windows(2).all(|w| w[0].at < w[1].at),
                 "{}: rows out of order",
                 t.measures
+            );
+        }
+        let f32_line = F32_ARITHMETIC.replace("e-0", "e-");
+        for n in ["9.2e-9", "6.4e-9"] {
+            assert!(f32_line.contains(n), "{n} is not in the f32 line");
+            assert!(
+                page.contains(n),
+                "{n} (the f32 line) is not on docs/accuracy.md"
             );
         }
     }

@@ -15,6 +15,13 @@
 //! flux crosses them. The conservative `∇·(u C)` alone would add `−Δt C ∇·u` where `uⁿ⁺¹` is
 //! not divergence-free: in the shell about the particle that the rigid-body correction
 //! (eq. 12) leaves (docs/verification.md, "Conformation transport").
+//!
+//! The kernels are generic over the arithmetic ([`Real`]): `f64` (the default) or `f32`
+//! (`ConformationArithmetic::F32`), where the fluxes, the velocity gradient and the rate run
+//! in single precision on `f32` copies of `Cⁿ` and of the velocity, eight lanes per AVX2
+//! instruction, and only the final `Cⁿ⁺¹ = (Cⁿ + Δt·rate)/(1 + Δt/De)` is accumulated in
+//! `f64` on the stored `Cⁿ` (it also writes the `f32` copy of `Cⁿ⁺¹` for the next step).
+//! Instantiated for `f64` the kernels perform exactly the operations they always did.
 
 use rayon::prelude::*;
 
