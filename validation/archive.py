@@ -5,9 +5,12 @@
 
 validation/runs/ (ignored by git) holds each run's full outputs and checkpoints, hundreds of
 MB, and does not outlive the machine. The archive keeps what the tables and plots need:
-<run>.csv, the particle's t, x, y, z and axis p at every sample (7 significant digits), and
-<run>.json, the run's metadata (outcome, steps, dt and what bound it, threads, CPU, commit,
-wall time, the checkpoint it was resumed from). run.sh calls this after every run;
+<run>.csv, the particle's t, x, y, z and axis p at every sample (7 significant digits);
+<run>.fluid.csv, the fluid's series at the same samples (t, step, wall shear stress, N1, max
+|div u|, min eig B; 7 significant digits); <run>.json, the run's metadata (outcome, steps, dt
+and what bound it, threads, CPU, commit, wall time, the checkpoint it was resumed from); and
+<run>.provenance.json, the run's whole provenance.json (the resolved case, the plan, the
+build, the host). run.sh calls this after every run;
 analyze.py calls it for every run it finds and then works from the archive only.
 """
 import csv
@@ -21,6 +24,7 @@ HERE = pathlib.Path(__file__).resolve().parent
 RUNS = HERE / "runs"
 ARCHIVE = HERE / "results"
 ARCHIVE_COLUMNS = ["t", "x", "y", "z", "px", "py", "pz"]
+FLUID_COLUMNS = ["t", "step", "wall_shear_stress", "n1", "max_divergence", "min_eig_b"]
 # A run of a transfer kernel other than the paper's trilinear one carries it as a suffix
 # (`fig3-48-de2-roma3`), and a node spacing other than h as `-s<spacing>` after it
 # (`fig3-48-de2-s0.5`), and a fixed time step instead of "auto" as `-dt<dt>` last
@@ -93,19 +97,30 @@ def archive(run, partial=False):
         old = json.loads(before.read_text())
         if old.get("transport", transport(old.get("commit", ""))) != m["transport"]:
             SUPERSEDED.mkdir(exist_ok=True)
-            for ext in (".csv", ".json"):
-                (ARCHIVE / f"{name}{ext}").rename(SUPERSEDED / f"{name}{ext}")
+            for ext in (".csv", ".json", ".fluid.csv", ".provenance.json"):
+                if (ARCHIVE / f"{name}{ext}").exists():
+                    (ARCHIVE / f"{name}{ext}").rename(SUPERSEDED / f"{name}{ext}")
     write(ARCHIVE, name, run, m)
 
 
 def write(folder, name, run, m):
-    """The archive's two files of a run: the particle series and the metadata."""
+    """The archive's files of a run: the particle series, the fluid series, the metadata and
+    the provenance."""
     with open(folder / f"{name}.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(ARCHIVE_COLUMNS)
         for row in load(run / "particles.csv"):
             w.writerow([f"{row[k]:.7g}" for k in ARCHIVE_COLUMNS])
+    if (run / "series.csv").exists():
+        with open(folder / f"{name}.fluid.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(FLUID_COLUMNS)
+            for row in load(run / "series.csv"):
+                w.writerow([f"{int(row[k])}" if k == "step" else f"{row[k]:.7g}"
+                            for k in FLUID_COLUMNS])
     (folder / f"{name}.json").write_text(json.dumps(m, indent=1, sort_keys=True) + "\n")
+    prov = json.loads((run / "provenance.json").read_text())
+    (folder / f"{name}.provenance.json").write_text(json.dumps(prov, indent=1, sort_keys=True) + "\n")
 
 
 def meta(run):

@@ -177,6 +177,39 @@ def test_the_fit_uncertainty_is_the_least_squares_one():
     assert abs(sk - math.sqrt(cov[0, 0] * np.sum(resid ** 2) / (n - 2))) < 1e-12
 
 
+def test_archive_keeps_the_fluid_series_and_the_provenance():
+    """archive.write: the particle series, the fluid series (step as an integer, the rest to 7
+    significant digits) and the whole provenance next to the metadata."""
+    import csv
+    import json
+    import tempfile
+
+    import archive
+
+    with tempfile.TemporaryDirectory() as tmp:
+        run, folder = pathlib.Path(tmp) / "fig3-96-de3", pathlib.Path(tmp) / "out"
+        run.mkdir()
+        folder.mkdir()
+        (run / "particles.csv").write_text(
+            "t,id,x,y,z,px,py,pz,ux,uy,uz,wx,wy,wz\n0,0,0.5,0,0.5,0,0.31,0.95,0,0,0,0,0,0\n"
+            "0.25,0,0.5,0,0.5,0.0728648412,0.3088,0.9483,0,0,0,0,0,0\n")
+        (run / "series.csv").write_text(
+            "t,step,wall_shear_stress,n1,max_divergence,min_eig_b,mean_abs_yp\n"
+            "0,0,1.0,0,0,1,0\n0.25,125,0.9123456789,0.123456789,3.2e-14,0.98765432101,0\n")
+        prov = {"plan": {"model": {"dt": 0.002}}, "build": {"git_commit": "abc"}}
+        (run / "provenance.json").write_text(json.dumps(prov))
+        archive.write(folder, "fig3-96-de3", run, {"set": "fig3"})
+        with open(folder / "fig3-96-de3.fluid.csv") as f:
+            rows = list(csv.reader(f))
+        assert rows[0] == archive.FLUID_COLUMNS, rows[0]
+        assert rows[2] == ["0.25", "125", "0.9123457", "0.1234568", "3.2e-14", "0.9876543"], rows[2]
+        assert json.loads((folder / "fig3-96-de3.provenance.json").read_text()) == prov
+        with open(folder / "fig3-96-de3.csv") as f:
+            assert list(csv.reader(f))[2][4] == "0.07286484"
+        # the metadata files are all analyze.py reads: the provenance is not taken for a run
+        assert not analyze.RUN_NAME.match("fig3-96-de3.provenance")
+
+
 if __name__ == "__main__":
     tests = [(name, f) for name, f in sorted(globals().items()) if name.startswith("test_") and callable(f)]
     failed = 0
