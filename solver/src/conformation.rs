@@ -1297,27 +1297,33 @@ mod tests {
                 &mut new,
                 &scratch,
             );
-            let conf = Conf {
-                data: &new,
-                grid: &grid,
-            };
-            let mut worst = 0.0_f64;
-            for j in 0..n {
-                for k in 0..n {
-                    for i in 0..n {
-                        let l = velocity_gradient(&grid, &s.u, &s.v, &s.w, i, j, k);
-                        let rate = pointwise_rate(&uniform, &l, &polymer);
-                        for c in 0..6 {
-                            let expected = (uniform[c] + dt * rate[c]) / (1.0 + dt / polymer.de);
-                            worst = worst.max((conf.get(c, i, j, k) - expected).abs());
+            // the largest distance of an updated field from the exact update of the uniform C
+            let worst = |new: &[f64]| {
+                let conf = Conf {
+                    data: new,
+                    grid: &grid,
+                };
+                let mut worst = 0.0_f64;
+                for j in 0..n {
+                    for k in 0..n {
+                        for i in 0..n {
+                            let l = velocity_gradient(&grid, &s.u, &s.v, &s.w, i, j, k);
+                            let rate = pointwise_rate(&uniform, &l, &polymer);
+                            for c in 0..6 {
+                                let expected =
+                                    (uniform[c] + dt * rate[c]) / (1.0 + dt / polymer.de);
+                                worst = worst.max((conf.get(c, i, j, k) - expected).abs());
+                            }
                         }
                     }
                 }
-            }
-            assert!(worst < 1e-13, "step {}: {worst:e}", s.step);
+                worst
+            };
+            let worst64 = worst(&new);
+            assert!(worst64 < 1e-13, "step {}: {worst64:e}", s.step);
             // The f32 arithmetic: the same, to its rounding (the conservative form alone would
             // miss by Δt C ∇·u ≈ 3e-5 here).
-            let (new, _) = advance32(
+            let (new32, _) = advance32(
                 &grid,
                 &polymer,
                 dt,
@@ -1325,23 +1331,7 @@ mod tests {
                 &old,
                 block_planes(n),
             );
-            let conf = Conf {
-                data: &new,
-                grid: &grid,
-            };
-            let mut worst32 = 0.0_f64;
-            for j in 0..n {
-                for k in 0..n {
-                    for i in 0..n {
-                        let l = velocity_gradient(&grid, &s.u, &s.v, &s.w, i, j, k);
-                        let rate = pointwise_rate(&uniform, &l, &polymer);
-                        for c in 0..6 {
-                            let expected = (uniform[c] + dt * rate[c]) / (1.0 + dt / polymer.de);
-                            worst32 = worst32.max((conf.get(c, i, j, k) - expected).abs());
-                        }
-                    }
-                }
-            }
+            let worst32 = worst(&new32);
             assert!(worst32 < 1e-8, "f32, step {}: {worst32:e}", s.step);
         }
     }

@@ -43,53 +43,37 @@ pub(crate) trait Real:
     fn copysign(self, sign: Self) -> Self;
 }
 
-impl Real for f64 {
-    const IS_F64: bool = true;
-    const ZERO: Self = 0.0;
-    const HALF: Self = 0.5;
-    const TWO: Self = 2.0;
-    const THREE: Self = 3.0;
-    #[inline(always)]
-    fn narrow(x: f64) -> Self {
-        x
-    }
-    #[inline(always)]
-    fn widen(self) -> f64 {
-        self
-    }
-    #[inline(always)]
-    fn abs(self) -> Self {
-        f64::abs(self)
-    }
-    #[inline(always)]
-    fn copysign(self, sign: Self) -> Self {
-        f64::copysign(self, sign)
-    }
+/// `Real` for a primitive float: `$narrow`/`$widen` convert from/to `f64`.
+macro_rules! impl_real {
+    ($t:ty, $is_f64:expr, $narrow:expr, $widen:expr) => {
+        impl Real for $t {
+            const IS_F64: bool = $is_f64;
+            const ZERO: Self = 0.0;
+            const HALF: Self = 0.5;
+            const TWO: Self = 2.0;
+            const THREE: Self = 3.0;
+            #[inline(always)]
+            fn narrow(x: f64) -> Self {
+                $narrow(x)
+            }
+            #[inline(always)]
+            fn widen(self) -> f64 {
+                $widen(self)
+            }
+            #[inline(always)]
+            fn abs(self) -> Self {
+                <$t>::abs(self)
+            }
+            #[inline(always)]
+            fn copysign(self, sign: Self) -> Self {
+                <$t>::copysign(self, sign)
+            }
+        }
+    };
 }
 
-impl Real for f32 {
-    const IS_F64: bool = false;
-    const ZERO: Self = 0.0;
-    const HALF: Self = 0.5;
-    const TWO: Self = 2.0;
-    const THREE: Self = 3.0;
-    #[inline(always)]
-    fn narrow(x: f64) -> Self {
-        x as f32
-    }
-    #[inline(always)]
-    fn widen(self) -> f64 {
-        f64::from(self)
-    }
-    #[inline(always)]
-    fn abs(self) -> Self {
-        f32::abs(self)
-    }
-    #[inline(always)]
-    fn copysign(self, sign: Self) -> Self {
-        f32::copysign(self, sign)
-    }
-}
+impl_real!(f64, true, |x: f64| x, |x: f64| x);
+impl_real!(f32, false, |x: f64| x as f32, f64::from);
 
 /// `dst[i] = src[i]` rounded to the nearest `f32`, in parallel chunks (element-wise: the
 /// result does not depend on the split).
