@@ -6,7 +6,8 @@
 //! an attempt (refuse, fail, release, outputs and complete; nothing once the lease is gone)
 //! and removes its folder.
 
-use std::path::{Path, PathBuf};
+use std::collections::VecDeque;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
@@ -52,10 +53,12 @@ enum Ending {
     Refuse(LeaseRefusal),
     /// The run fails for good.
     Fail(FailRequest),
-    /// Stopped before its end (shutdown, deadline) with its checkpoint uploaded: back to the
-    /// queue, where another worker resumes it.
+    /// Stopped before its end (shutdown, deadline) with its checkpoint uploaded, or stopped
+    /// while the server could not store what the attempt had (507): back to the queue, where
+    /// another worker resumes it from the newest checkpoint the server holds.
     Release,
-    /// The solver's run ended (completed, diverged, cancelled): upload the outputs, complete.
+    /// The solver's run ended (completed, diverged, cancelled) and its outputs are stored:
+    /// complete.
     Complete(CompleteRequest),
     /// The lease is gone: write nothing more.
     Lost,
@@ -202,9 +205,10 @@ impl<'a> Attempt<'a> {
     }
 
     /// Runs the solver on a blocking thread until it returns and every checkpoint it wrote
-    /// is uploaded, heartbeating and posting progress meanwhile; stops it at its next step on
-    /// a cancel, on `shutdown`, at the deadline, or when the lease is lost. Flushes the
-    /// progress, then says how the attempt ends.
+    /// and, when it ended with outputs, every output is stored, heartbeating and posting
+    /// progress meanwhile (so a full store, 507, keeps the lease while the uploads wait for
+    /// space); stops it at its next step on a cancel, on `shutdown`, at the deadline, or when
+    /// the lease is lost. Flushes the progress, then says how the attempt ends.
     async fn run(
         &mut self,
         plan: Box<RunPlan>,
@@ -221,14 +225,18 @@ impl<'a> Attempt<'a> {
         let (samples_tx, mut samples_rx) = mpsc::unbounded_channel::<ProgressSample>();
         let (ckpt_tx, ckpt_rx) = mpsc::unbounded_channel::<Upload>();
         let fields_tx = ckpt_tx.clone();
+        // The outputs go through the same queue, after everything the solver wrote.
+        let mut outputs_tx = Some(ckpt_tx.clone());
         let lost_flag = Arc::new(AtomicBool::new(false));
-        let uploader = tokio::spawn(upload_checkpoints(
+        let (stopping_tx, stopping_rx) = watch::channel(false);
+        let uploader = tokio::spawn(upload_queue(
             api.clone(),
             run_id,
             self.lease.token.clone(),
             ckpt_rx,
             lost_flag.clone(),
             stop.clone(),
+            stopping_rx,
         ));
         let solver = {
             let (stop, step, t_bits, out) =
@@ -327,14 +335,34 @@ impl<'a> Attempt<'a> {
         let mut lost = false;
         if stopping {
             stop.store(true, Ordering::Relaxed);
+            let _ = stopping_tx.send(true);
         }
         let mut result = None;
-        let mut uploads_done = false;
-        // Until the solver has returned and every checkpoint it wrote is uploaded.
-        while result.is_none() || !uploads_done {
+        // Whether a cancel had come when the solver returned (what its outcome means).
+        let mut cancelled_at_end = false;
+        let mut uploaded = None;
+        // Until the solver has returned and every upload is stored (or given up).
+        while result.is_none() || uploaded.is_none() {
             tokio::select! {
-                r = &mut solver, if result.is_none() => result = Some(r),
-                _ = &mut uploader, if !uploads_done => uploads_done = true,
+                r = &mut solver, if result.is_none() => {
+                    cancelled_at_end = cancelled;
+                    let with_outputs = matches!(
+                        &r,
+                        Ok(Ok(report)) if cancelled || !matches!(report.outcome, Outcome::Interrupted)
+                    );
+                    if let Some(tx) = outputs_tx.take().filter(|_| with_outputs) {
+                        for (name, required) in OUTPUTS {
+                            let path = out.join(name);
+                            if required || path.exists() {
+                                let _ = tx.send(Upload::Output(name, path));
+                            }
+                        }
+                    }
+                    result = Some(r);
+                }
+                u = &mut uploader, if uploaded.is_none() => {
+                    uploaded = Some(u.map_err(|e| e.to_string()));
+                }
                 // Once the lease is lost nothing more is written: no heartbeat, no progress,
                 // and the uploader skips what is still queued.
                 _ = heartbeat.tick(), if !lost => {
@@ -383,16 +411,20 @@ impl<'a> Attempt<'a> {
                         tracing::info!(run_id, "shutting down: checkpointing and releasing the run");
                         stopping = true;
                         stop.store(true, Ordering::Relaxed);
+                        let _ = stopping_tx.send(true);
                     }
                 }
                 () = &mut deadline, if !stopping => {
                     tracing::info!(run_id, "deadline: checkpointing and releasing the run");
                     stopping = true;
                     stop.store(true, Ordering::Relaxed);
+                    let _ = stopping_tx.send(true);
                 }
             }
             if lost {
                 lost_flag.store(true, Ordering::Relaxed);
+                // Nothing more is written: an upload waiting for space or in flight is dropped.
+                uploader.abort();
             } else if lost_flag.load(Ordering::Relaxed) {
                 lost = true;
             }
@@ -425,9 +457,16 @@ impl<'a> Attempt<'a> {
                 return Stage::Finish(Ending::Abandon(WorkerError::Join(join.to_string())));
             }
         };
+        match uploaded.expect("the loop ends once the uploads have ended") {
+            Ok(Uploaded::Stored) => {}
+            Ok(Uploaded::Lost) => return Stage::Finish(Ending::Lost),
+            Ok(Uploaded::GaveUp) => return Stage::Finish(Ending::Release),
+            Ok(Uploaded::OutputRefused(req)) => return Stage::Finish(Ending::Fail(req)),
+            Err(join) => return Stage::Finish(Ending::Abandon(WorkerError::Join(join))),
+        }
         let outcome = match report.outcome {
             Outcome::Completed => WorkerOutcome::Completed,
-            Outcome::Interrupted if cancelled => WorkerOutcome::Interrupted,
+            Outcome::Interrupted if cancelled_at_end => WorkerOutcome::Interrupted,
             Outcome::Interrupted => return Stage::Finish(Ending::Release),
             Outcome::Diverged {
                 time,
@@ -451,15 +490,13 @@ impl<'a> Attempt<'a> {
     }
 
     /// Writes the end of the attempt and removes its folder. The only stage that ends an
-    /// attempt; an output the server refuses to store (a full or read-only data directory,
-    /// 507) turns a completion into a failure with the server's reason (the run's checkpoints
-    /// stay, so `POST /v1/runs/{id}/resume` can continue it once the store takes writes).
-    async fn finish(mut self, mut ending: Ending) -> Result<Executed, WorkerError> {
+    /// attempt (its outputs were stored by [`Attempt::run`], waiting for space on a 507).
+    async fn finish(mut self, ending: Ending) -> Result<Executed, WorkerError> {
         let run_id = self.lease.run_id;
         let token = self.lease.token.clone();
         let api = self.api;
-        let ended = loop {
-            let written = match ending {
+        let ended = {
+            match ending {
                 Ending::Lost => Err(WorkerError::StaleLease),
                 Ending::Abandon(e) => Err(e),
                 Ending::Refuse(req) => {
@@ -483,20 +520,13 @@ impl<'a> Attempt<'a> {
                 })
                 .await
                 .map(|()| Executed::Released { run_id }),
-                Ending::Complete(req) => {
-                    if let Err(next) = self.upload_outputs().await {
-                        ending = next;
-                        continue;
-                    }
-                    retrying(&mut self.lease, || {
-                        let (token, req) = (token.clone(), req.clone());
-                        async move { api.complete(run_id, &token, &req).await.map(|_| ()) }
-                    })
-                    .await
-                    .map(|()| Executed::Finished { run_id })
-                }
-            };
-            break written;
+                Ending::Complete(req) => retrying(&mut self.lease, || {
+                    let (token, req) = (token.clone(), req.clone());
+                    async move { api.complete(run_id, &token, &req).await.map(|_| ()) }
+                })
+                .await
+                .map(|()| Executed::Finished { run_id }),
+            }
         };
         let _ = std::fs::remove_dir_all(&self.out);
         match ended {
@@ -506,36 +536,6 @@ impl<'a> Attempt<'a> {
             }
             other => other,
         }
-    }
-
-    /// Uploads the run's outputs; the ending instead of completion when one cannot be stored.
-    async fn upload_outputs(&mut self) -> Result<(), Ending> {
-        let (api, run_id, token) = (self.api, self.lease.run_id, self.lease.token.clone());
-        for (name, required) in OUTPUTS {
-            let path = self.out.join(name);
-            if !required && !path.exists() {
-                continue;
-            }
-            let r = retrying(&mut self.lease, || {
-                let (token, path) = (token.clone(), path.clone());
-                async move { api.upload(run_id, &token, name, &path).await.map(|_| ()) }
-            })
-            .await;
-            match r {
-                Ok(()) => {}
-                Err(WorkerError::Refused { status, detail }) => {
-                    let req = FailRequest {
-                        reason: FailReason::WorkerError,
-                        message: format!("storing {name}: the server answered {status}: {detail}"),
-                        problems: Vec::new(),
-                    };
-                    tracing::error!(run_id, message = %req.message, "output refused: failing the run");
-                    return Err(Ending::Fail(req));
-                }
-                Err(e) => return Err(Ending::Abandon(e)),
-            }
-        }
-        Ok(())
     }
 }
 
@@ -648,109 +648,224 @@ async fn choose_checkpoint(
     Ok((None, started))
 }
 
-/// A file the solver wrote, staged for upload while the run goes on.
+/// Least and greatest wait between two tries of an upload the server did not store (it was
+/// unreachable, or answered 507: its data directory full or unwritable).
+const RETRY_FIRST: Duration = Duration::from_millis(100);
+const RETRY_MAX: Duration = Duration::from_secs(15);
+/// Once the attempt is stopping (shutdown, deadline), an upload the server cannot store is
+/// tried this many more times, `RETRY_STOPPING` apart, before the attempt gives up and
+/// releases the run.
+const STOPPING_TRIES: u32 = 5;
+const RETRY_STOPPING: Duration = Duration::from_millis(500);
+
+/// A file to store on the server, in the order of the upload queue.
 enum Upload {
-    /// A durable checkpoint.
+    /// A durable checkpoint, staged (a hard link the runner's pruning does not remove).
     Checkpoint(CheckpointInfo, PathBuf),
-    /// A field snapshot file (`[output] fields_every`), uploaded as an artifact of its name.
+    /// A field snapshot file (`[output] fields_every`), staged, uploaded as an artifact of its
+    /// name.
     Artifact(String, PathBuf),
+    /// An output of the finished run (`OUTPUTS`), from the attempt's folder.
+    Output(&'static str, PathBuf),
 }
 
-/// Uploads checkpoints and field snapshots in the order they were written, each once; stops
-/// (and flags the lease lost) on a stale lease. A refused upload is logged and the next one
-/// is tried.
-async fn upload_checkpoints(
+impl Upload {
+    fn name(&self) -> &str {
+        match self {
+            Upload::Checkpoint(info, _) => info
+                .path
+                .file_name()
+                .and_then(|n| n.to_str())
+                .unwrap_or("checkpoint"),
+            Upload::Artifact(name, _) => name,
+            Upload::Output(name, _) => name,
+        }
+    }
+
+    /// Removes the staged copy (outputs are not staged: the attempt's folder goes at its end).
+    fn discard(&self) {
+        match self {
+            Upload::Checkpoint(_, staged) | Upload::Artifact(_, staged) => {
+                let _ = std::fs::remove_file(staged);
+            }
+            Upload::Output(..) => {}
+        }
+    }
+
+    async fn send(&self, api: &Api, run_id: i64, token: &str) -> Result<(), WorkerError> {
+        let stored = match self {
+            Upload::Checkpoint(info, staged) => {
+                let name = staged
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default();
+                api.upload_checkpoint(run_id, token, &name, info.step, info.t, staged)
+                    .await
+            }
+            Upload::Artifact(name, staged) => api.upload(run_id, token, name, staged).await,
+            Upload::Output(name, path) => api.upload(run_id, token, name, path).await,
+        };
+        stored.map(|_| ())
+    }
+}
+
+/// How the upload queue ended.
+#[derive(Debug)]
+enum Uploaded {
+    /// Every item was stored, or (a checkpoint, a field snapshot) refused for good and logged.
+    Stored,
+    /// The lease is gone (409, 404): nothing more was sent.
+    Lost,
+    /// The attempt is stopping and the server still could not store an upload: the rest is
+    /// not sent; the run is released and resumes from the newest checkpoint the server holds.
+    GaveUp,
+    /// The server refused an output for good (not a 507): the run fails with this.
+    OutputRefused(FailRequest),
+}
+
+/// Whether the server may store the upload later: it was not reached, or its store was full
+/// or unwritable (507).
+fn may_store_later(e: &WorkerError) -> bool {
+    matches!(
+        e,
+        WorkerError::Transport(_) | WorkerError::Refused { status: 507, .. }
+    )
+}
+
+/// Keeps only the newest checkpoint of `queue` (a newer one holds everything an older one
+/// does), removing the staged copies of the others, so that a server that stores nothing for
+/// a while costs this worker one staged checkpoint, not one per `checkpoint_every`.
+fn keep_newest_checkpoint(queue: &mut VecDeque<Upload>) {
+    let Some(newest) = queue
+        .iter()
+        .rposition(|u| matches!(u, Upload::Checkpoint(..)))
+    else {
+        return;
+    };
+    let mut i = 0;
+    queue.retain(|u| {
+        let keep = i == newest || !matches!(u, Upload::Checkpoint(..));
+        if !keep {
+            u.discard();
+        }
+        i += 1;
+        keep
+    });
+}
+
+/// Stores the checkpoints and field snapshots in the order they were written, then the outputs
+/// the run loop queues at the end, each until the server acknowledges it. An upload the server
+/// cannot store now (unreachable, or 507) is kept and tried again with backoff
+/// (`RETRY_FIRST` doubling to `RETRY_MAX`, a warning at each try) while the solver goes on; a
+/// checkpoint waiting for space is dropped as soon as a newer one is written. Once the attempt
+/// is stopping, `STOPPING_TRIES` more tries, then it gives up. A stale lease stops everything
+/// (and the solver).
+async fn upload_queue(
     api: Api,
     run_id: i64,
     token: String,
     mut rx: mpsc::UnboundedReceiver<Upload>,
     lost: Arc<AtomicBool>,
     stop: Arc<AtomicBool>,
-) {
-    while let Some(item) = rx.recv().await {
-        let (info, staged) = match item {
-            Upload::Checkpoint(info, staged) => (info, staged),
-            Upload::Artifact(name, staged) => {
-                if !lost.load(Ordering::Relaxed) {
-                    upload_artifact(&api, run_id, &token, &name, &staged, &lost, &stop).await;
-                }
-                let _ = std::fs::remove_file(&staged);
-                continue;
-            }
+    mut stopping: watch::Receiver<bool>,
+) -> Uploaded {
+    let mut queue = VecDeque::new();
+    let mut open = true;
+    let mut stopping_open = true;
+    loop {
+        let item = match queue.pop_front() {
+            Some(item) => item,
+            None if open => match rx.recv().await {
+                Some(item) => item,
+                None => return Uploaded::Stored,
+            },
+            None => return Uploaded::Stored,
         };
-        if lost.load(Ordering::Relaxed) {
-            let _ = std::fs::remove_file(&staged);
-            continue;
-        }
-        let name = staged
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let mut backoff = Duration::from_millis(100);
-        let mut tries = 0;
+        let mut backoff = RETRY_FIRST;
+        let mut tries = 0u32;
+        let mut tries_stopping = 0u32;
         loop {
             tries += 1;
-            match api
-                .upload_checkpoint(run_id, &token, &name, info.step, info.t, &staged)
-                .await
-            {
-                Ok(_) => {
-                    tracing::debug!(run_id, step = info.step, "checkpoint uploaded");
+            let e = match item.send(&api, run_id, &token).await {
+                Ok(()) => {
+                    if tries > 1 {
+                        tracing::info!(run_id, file = %item.name(), tries, "stored after retries");
+                    } else {
+                        tracing::debug!(run_id, file = %item.name(), "stored");
+                    }
                     break;
                 }
                 Err(WorkerError::StaleLease) => {
                     lost.store(true, Ordering::Relaxed);
                     stop.store(true, Ordering::Relaxed);
-                    break;
+                    return Uploaded::Lost;
                 }
-                Err(WorkerError::Transport(e)) if tries < 5 => {
-                    tracing::warn!(run_id, error.message = %e, "checkpoint upload failed; retrying");
-                    tokio::time::sleep(backoff).await;
-                    backoff *= 2;
+                Err(e) if may_store_later(&e) => e,
+                Err(e) => match &item {
+                    Upload::Output(name, _) => {
+                        let req = FailRequest {
+                            reason: FailReason::WorkerError,
+                            message: format!("storing {name}: {e}"),
+                            problems: Vec::new(),
+                        };
+                        tracing::error!(run_id, message = %req.message, "output refused: failing the run");
+                        return Uploaded::OutputRefused(req);
+                    }
+                    _ => {
+                        tracing::warn!(run_id, file = %item.name(), error.message = %e, "not stored");
+                        break;
+                    }
+                },
+            };
+            if *stopping.borrow() {
+                tries_stopping += 1;
+                if tries_stopping > STOPPING_TRIES {
+                    tracing::warn!(
+                        run_id, file = %item.name(), error.message = %e,
+                        "stopping and the server cannot store it: giving up"
+                    );
+                    item.discard();
+                    return Uploaded::GaveUp;
                 }
-                Err(e) => {
-                    tracing::warn!(run_id, step = info.step, error.message = %e, "checkpoint not stored");
-                    break;
-                }
+                backoff = RETRY_STOPPING;
             }
+            tracing::warn!(
+                run_id, file = %item.name(), tries, retry_in = ?backoff, error.message = %e,
+                "not stored; kept here and retried"
+            );
+            // Wait, taking in what the solver writes meanwhile: a newer checkpoint replaces
+            // this one; a stop shortens the wait.
+            let until = tokio::time::Instant::now() + backoff;
+            let superseded = loop {
+                tokio::select! {
+                    () = tokio::time::sleep_until(until) => break false,
+                    next = rx.recv(), if open => match next {
+                        Some(next) => {
+                            queue.push_back(next);
+                            keep_newest_checkpoint(&mut queue);
+                            if matches!(item, Upload::Checkpoint(..))
+                                && queue.iter().any(|u| matches!(u, Upload::Checkpoint(..)))
+                            {
+                                break true;
+                            }
+                        }
+                        None => open = false,
+                    },
+                    changed = stopping.changed(), if stopping_open => {
+                        if changed.is_err() {
+                            stopping_open = false;
+                        }
+                        break false;
+                    }
+                }
+            };
+            if superseded {
+                tracing::info!(run_id, file = %item.name(), "superseded by a newer checkpoint before it was stored");
+                break;
+            }
+            backoff = (backoff * 2).min(RETRY_MAX);
         }
-        let _ = std::fs::remove_file(&staged);
-    }
-}
-
-/// Uploads one output file as the artifact `name`, retrying transport errors; flags the lease
-/// lost on a stale lease; logs a refusal (the run goes on without that file).
-async fn upload_artifact(
-    api: &Api,
-    run_id: i64,
-    token: &str,
-    name: &str,
-    staged: &Path,
-    lost: &AtomicBool,
-    stop: &AtomicBool,
-) {
-    let mut backoff = Duration::from_millis(100);
-    for tries in 1.. {
-        match api.upload(run_id, token, name, staged).await {
-            Ok(_) => {
-                tracing::debug!(run_id, file = %name, "field snapshot uploaded");
-                return;
-            }
-            Err(WorkerError::StaleLease) => {
-                lost.store(true, Ordering::Relaxed);
-                stop.store(true, Ordering::Relaxed);
-                return;
-            }
-            Err(WorkerError::Transport(e)) if tries < 5 => {
-                tracing::warn!(run_id, error.message = %e, "field snapshot upload failed; retrying");
-                tokio::time::sleep(backoff).await;
-                backoff *= 2;
-            }
-            Err(e) => {
-                tracing::warn!(run_id, file = %name, error.message = %e, "field snapshot not stored");
-                return;
-            }
-        }
+        item.discard();
     }
 }
 
@@ -772,7 +887,8 @@ async fn post_progress(
     Ok(())
 }
 
-/// Does a final write, retrying transport failures while the lease may still be live.
+/// Does a final write, retrying while the lease may still be live when the server was not
+/// reached or could not store it (507).
 async fn retrying<F, Fut>(lease: &mut Lease, mut write: F) -> Result<(), WorkerError>
 where
     F: FnMut() -> Fut,
@@ -786,7 +902,7 @@ where
                 lease.renewed = Instant::now();
                 return Ok(());
             }
-            Err(WorkerError::Transport(e)) if lease.may_be_live() => {
+            Err(e) if may_store_later(&e) && lease.may_be_live() => {
                 tracing::warn!(run_id = lease.run_id, error.message = %e, retry_in = ?backoff, "retrying");
                 tokio::time::sleep(backoff).await;
                 backoff = (backoff * 2).min(Duration::from_secs(2));

@@ -22,8 +22,15 @@
 //! * Checkpoints: the run writes them every `run.checkpoint_every` (and when it is stopped on
 //!   request); each one, once durable, is hard-linked aside and uploaded by a task of its own,
 //!   in order, off the solver thread (`PUT .../checkpoints/{name}`). Before the outputs are
-//!   uploaded and the run completed, every checkpoint upload has finished. A refused
-//!   checkpoint upload (a full data directory: 507) is logged and the run goes on.
+//!   uploaded and the run completed, every checkpoint upload has finished.
+//! * A full (or unwritable) data directory on the server (507): nothing is lost. An upload the
+//!   server did not store stays here and is retried with backoff (100 ms doubling to 15 s, a
+//!   warning at each try) while the solver goes on and heartbeats keep the lease; a checkpoint
+//!   still waiting when a newer one is written is dropped for it, so at most one is kept
+//!   aside. The outputs wait likewise at the end of the run, and the run completes once they
+//!   are stored. Told to stop (shutdown, deadline) while the server still cannot store, the
+//!   worker tries 5 more times and releases the run, which resumes from the newest checkpoint
+//!   the server holds.
 //! * Capacity: every lease request announces what the worker offers a run (solver threads,
 //!   memory: [`WorkerConfig::memory_limit`] or what the machine has available), and the
 //!   server leases only runs that fit. A granted run is planned against the worker's own
@@ -163,7 +170,8 @@ pub enum Executed {
         run_id: i64,
     },
     /// The lease was released (shutdown, deadline) after the checkpoint of the step it
-    /// stopped at was uploaded: the run is queued again.
+    /// stopped at was uploaded, or while the server could not store it (507): the run is
+    /// queued again.
     Released {
         /// The run.
         run_id: i64,
