@@ -30,7 +30,9 @@ under DIR.
   have made two runs.
 - disk-full: the data directory is a small tmpfs; a run's checkpoints fill it; the check is
   that submissions then fail with 507, that nothing stored earlier is lost, and that the run
-  resumes and succeeds once space is freed.
+  resumes and succeeds once space is freed. Then a second trial: the disk is full from before
+  the run's first step to well past its end (every checkpoint and output refused), then freed;
+  the run must succeed, byte-identical to the first, without anyone resuming it.
 - clock-skew: the worker-kill case on a worker whose wall clock is off by +30 s (or -30 s,
   alternately; libfaketime, the monotonic clock left alone); it must keep its lease while it
   runs; it is then SIGSTOPped past the lease TTL, a worker skewed the other way takes the run
@@ -340,6 +342,7 @@ def disk_full(binary, seed):
     subprocess.run(["mount", "-t", "tmpfs", "-o", "size=24m", "tmpfs", mount], check=True)
     server = None
     failures = 0
+    reference = None
     try:
         data = os.path.join(mount, "data")
         server = Server(binary, data, free_port())
@@ -347,17 +350,11 @@ def disk_full(binary, seed):
         w = worker(binary, server.url)
         wait_run(server.url, early)
         early_series = artifact(server.url, early, "series.csv")
+        filler = os.path.join(mount, "filler")
         # a run in the middle of its work when the disk fills up completely
         run_id = submit(server.url, kill_case("disk-full"), "disk-full")
         wait_run(server.url, run_id, lambda r: (r.get("progress") or {}).get("t", 0) > 0.5)
-        filler = os.path.join(mount, "filler")
-        with open(filler, "wb") as f:
-            try:
-                while True:
-                    f.write(b"\0" * (1 << 20))
-                    f.flush()
-            except OSError:
-                pass
+        fill(filler)
         # A submission may still fit in space SQLite holds already (free pages, the WAL file's
         # room after a checkpoint): it is stored, 202. Submit until one needs new space; that
         # one must be a clear 507 (never a 500), and every one accepted before it must survive.
@@ -389,8 +386,6 @@ def disk_full(binary, seed):
                 run = wait_run(server.url, run_id)
         early_ok = artifact(server.url, early, "series.csv") == early_series
         kept = sum(1 for a in accepted if get_json(f"{server.url}/v1/runs/{a}")["id"] == a)
-        w.kill()
-        w.wait()
         ok = status == 507 and early_ok and run["state"] == "succeeded" and kept == len(accepted)
         failures += not ok
         print(f"disk-full: a submission while full answered {status} (want 507) after "
@@ -398,13 +393,98 @@ def disk_full(binary, seed):
               f"stored before is {'intact' if early_ok else 'LOST'}; the running run was "
               f"{state_when_full} while full (t = {(full.get('progress') or {}).get('t')}) and "
               f"ended {run['state']} after space was freed (resume answered {resumed})"
-              f"{'' if ok else '  <-- FAILED'}")
+              f"{'' if ok else '  <-- FAILED'}", flush=True)
+        reference = artifact(server.url, run_id, "series.csv") if ok else None
+        failures += full_whole_run(server, w, filler, reference, "the data directory", 6.0)
+        w.kill()
+        w.wait()
     finally:
         if server:
             server.stop()
         subprocess.run(["umount", mount], check=False)
         shutil.rmtree(mount, ignore_errors=True)
+    if reference is not None:
+        failures += artifacts_full_whole_run(binary, reference)
     return failures
+
+
+def artifacts_full_whole_run(binary, reference):
+    """The artifact store on a volume of its own (a second tmpfs at DATA/artifacts), full for
+    the whole run while the database takes writes: the worker keeps the run under its lease
+    and completes it once space is freed, in one attempt."""
+    mount = tempfile.mkdtemp(prefix="faults-tmpfs-")
+    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=24m", "tmpfs", mount], check=True)
+    blobs = os.path.join(mount, "data", "artifacts")
+    server = None
+    try:
+        os.makedirs(blobs)
+        subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", blobs], check=True)
+        server = Server(binary, os.path.join(mount, "data"), free_port())
+        w = worker(binary, server.url)
+        try:
+            return full_whole_run(server, w, os.path.join(blobs, "filler"), reference,
+                                  "the artifact volume", None)
+        finally:
+            w.kill()
+            w.wait()
+    finally:
+        if server:
+            server.stop()
+        subprocess.run(["umount", blobs], check=False)
+        subprocess.run(["umount", mount], check=False)
+        shutil.rmtree(mount, ignore_errors=True)
+
+
+def fill(path):
+    """Writes `path` until the disk is full."""
+    with open(path, "wb") as f:
+        try:
+            while True:
+                f.write(b"\0" * (1 << 20))
+                f.flush()
+        except OSError:
+            pass
+
+
+def full_whole_run(server, w, filler, reference, what, hold):
+    """`what` full from before the run's first step to past its end, then freed: the run must
+    succeed once there is space, byte-identical to `reference`, with no resume. `hold`: seconds
+    full; None: until the run's progress reaches t_end (the solver ran the whole run while
+    nothing could be stored), and 2 s more."""
+    # The worker is held while the run is leased to it and the disk is filled, so that the run
+    # computes nothing before the disk is full.
+    w.send_signal(signal.SIGSTOP)
+    try:
+        run_id = submit(server.url, kill_case("disk-full"), "full-whole-run")
+        time.sleep(0.5)
+        fill(filler)
+    finally:
+        w.send_signal(signal.SIGCONT)
+    t0 = time.monotonic()
+    if hold is None:
+        wait_run(server.url, run_id, lambda r: r["state"] in ("succeeded", "failed", "cancelled")
+                 or (r.get("progress") or {}).get("t", 0) >= 4.0 - 1e-9)
+        time.sleep(2.0)
+    else:
+        time.sleep(hold)
+    full = get_json(f"{server.url}/v1/runs/{run_id}")
+    held = time.monotonic() - t0
+    stored = [a["name"] for a in get_json(f"{server.url}/v1/runs/{run_id}/artifacts")["artifacts"]]
+    os.remove(filler)
+    run = wait_run(server.url, run_id)
+    took = time.monotonic() - t0 - held
+    same = (run["state"] == "succeeded" and reference is not None
+            and artifact(server.url, run_id, "series.csv") == reference)
+    attempts = [a.get("exit") for a in run.get("attempts", [])]
+    # With the database still taking writes, the first lease holds to the end.
+    ok = same and (hold is not None or (full["state"] == "running"
+                                        and attempts == ["completed"]))
+    print(f"disk-full: {what} full for the whole run ({held:.1f} s): {full['state']} while "
+          f"full (t = {(full.get('progress') or {}).get('t')}, {len(stored)} artifacts stored), "
+          f"then {run['state']} {took:.1f} s after space was freed, with no resume; attempts "
+          f"{attempts}; series.csv {'byte-identical' if same else 'DIFFERENT or missing'}"
+          f"{'' if ok else '  <-- FAILED'}", flush=True)
+    return 0 if ok else 1
 
 
 # ---------------------------------------------------------------------------------------------
