@@ -3,7 +3,8 @@
 # 5 worker SIGKILLs in the middle of runs (each run byte-identical to an uninterrupted one),
 # 5 server SIGKILLs under 50 concurrent submitters (nothing acknowledged lost or duplicated),
 # and, where the user may mount a tmpfs (root), a full data directory (507, nothing lost, the
-# run finishes once space is freed), and where Debian's libfaketime is installed (as root, installed when missing), 2 takeovers
+# run finishes once space is freed; then the data directory and the artifact volume each full
+# for a whole run and freed: the run succeeds byte-identical with no resume; ~30 s), and where Debian's libfaketime is installed (as root, installed when missing), 2 takeovers
 # between workers whose clocks are off by +30 s and -30 s (late writes refused, byte-identical;
 # ~20 s). The long kinds (net-cut, sse-hold, queue-10k, soak) are not run here.
 # Standard-library Python only; about a minute and a half.
