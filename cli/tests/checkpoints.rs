@@ -531,7 +531,7 @@ async fn a_cancelled_run_resumes_from_its_checkpoint_with_provenance_and_bundle(
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_data_directory_that_refuses_writes_fails_clearly_and_loses_nothing() {
+async fn a_data_directory_that_refuses_writes_keeps_the_run_waiting_and_loses_nothing() {
     let reference = reference_series();
     let data = tempfile::tempdir().unwrap();
     let mut up = spawn_up(data.path());
@@ -553,14 +553,21 @@ async fn a_data_directory_that_refuses_writes_fails_clearly_and_loses_nothing() 
         200
     );
     let kept = up.checkpoints(id).await;
-    let failed = up.wait_for(id, "failed", |v| v.state.is_terminal()).await;
-    assert_eq!(failed.state, RunState::Failed, "{failed:?}");
-    let Some(RunOutcome::WorkerError { message }) = &failed.outcome else {
-        panic!("{failed:?}");
-    };
-    assert!(
-        message.contains("507") && message.contains("No space left on device"),
-        "{message}"
+    // The solver runs to its end while nothing can be stored; the run waits for space, still
+    // running under its first lease (heartbeats go on), instead of failing.
+    let ended = up
+        .wait_for(id, "at its end", |v| {
+            v.state.is_terminal() || v.progress.as_ref().is_some_and(|p| p.t >= 40.0 - 1e-9)
+        })
+        .await;
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let waiting = up.run(id).await;
+    assert_eq!(ended.state, RunState::Running, "{ended:?}");
+    assert_eq!(waiting.state, RunState::Running, "{waiting:?}");
+    assert_eq!(
+        (waiting.attempt, waiting.lost_leases),
+        (1, 0),
+        "{waiting:?}"
     );
     // Everything stored before the fault is listed, served and intact.
     let after = up.checkpoints(id).await;
@@ -576,18 +583,12 @@ async fn a_data_directory_that_refuses_writes_fails_clearly_and_loses_nothing() 
             .status(),
         200
     );
-    // Space again: resume finishes the run, byte for byte.
+    // Space again: the worker stores what it kept and completes the run, byte for byte, with
+    // no resume.
     assert_eq!(fault(serde_json::Value::Null).await.unwrap().status(), 200);
-    let r = up
-        .req(reqwest::Method::POST, &format!("/v1/runs/{id}/resume"))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 202);
-    let done = up
-        .wait_for(id, "finished", |v| v.state.is_terminal() && v.attempt == 2)
-        .await;
+    let done = up.wait_for(id, "finished", |v| v.state.is_terminal()).await;
     assert_eq!(done.state, RunState::Succeeded, "{done:?}");
+    assert_eq!(done.attempt, 1, "{done:?}");
     assert_eq!(up.series(id).await, reference);
     up.kill_worker(w);
 }
