@@ -27,10 +27,10 @@ pub const MAX_ALPHA: f64 = 0.5;
 pub const MAX_T_END: f64 = 1e7;
 /// Most randomly placed particles.
 pub const MAX_RANDOM_PARTICLES: u32 = 10_000;
-/// Most particles, explicit and random together, that a case may hold: the solver has no
-/// pair collisions yet (issue 15 §3), so the planner runs at most this many, and validation
-/// refuses what it would not run.
-pub const MAX_PARTICLES: usize = 1;
+/// Most particles, explicit and random together, that a case may hold (the paper's
+/// suspensions have 18 and 54): the planner runs at most this many, and validation refuses
+/// what it would not run.
+pub const MAX_PARTICLES: usize = 64;
 /// The total particle volume fraction must stay below this.
 pub const MAX_VOLUME_FRACTION: f64 = 0.3;
 /// Relative tolerance for `lx / h` and `lz / h` being whole numbers.
@@ -181,7 +181,7 @@ impl Case {
             };
             c.check(pointer, count <= MAX_PARTICLES, || {
                 format!(
-                    "{count} particles: pair collisions (Lin-Han distance + DEM) are not implemented yet, so a case holds at most {MAX_PARTICLES} particle"
+                    "{count} particles: a case holds at most {MAX_PARTICLES} particles, explicit and random together"
                 )
             });
         }

@@ -980,18 +980,21 @@ fn random_particles_ranges_and_volume_fraction() {
     single_problem(&random(0, 0.1, 0.05), "/random_particles/count");
     single_problem(&random(10_001, 0.01, 0.01), "/random_particles/count");
     single_problem(&random(1, 0.05, 0.1), "/random_particles/b");
-    // What the planner would not run (no pair collisions yet) is refused here too.
-    let message = single_problem(&random(18, 0.16667, 0.041667), "/random_particles/count");
-    assert!(message.contains("at most 1 particle"), "{message}");
+    // More particles than the planner runs are refused here too.
+    let message = single_problem(&random(65, 0.02, 0.01), "/random_particles/count");
+    assert!(message.contains("at most 64 particles"), "{message}");
+    resolve(&random(54, 0.16667, 0.041667));
     let explicit =
         "\n[[particles]]\na = 0.1\nb = 0.05\nposition = [0.5, 0.0, 0.5]\norientation = [1, 0, 0]\n";
     let message = single_problem(
-        &format!("{}{explicit}", random(1, 0.1, 0.05)),
+        &format!("{}{explicit}", random(64, 0.02, 0.01)),
         "/random_particles/count",
     );
-    assert!(message.contains("2 particles"), "{message}");
-    let message = single_problem(&format!("{BASE}{explicit}{explicit}"), "/particles");
-    assert!(message.contains("2 particles"), "{message}");
+    assert!(message.contains("65 particles"), "{message}");
+    resolve(&format!("{}{explicit}", random(63, 0.02, 0.01)));
+    let many: String = std::iter::repeat_n(explicit, 65).collect();
+    let message = single_problem(&format!("{BASE}{many}"), "/particles");
+    assert!(message.contains("65 particles"), "{message}");
 
     // 100 spheres of radius 0.1 fill 100 * 4.19e-3 = 0.42 of the unit box.
     let full = problems(&random(100, 0.1, 0.1));

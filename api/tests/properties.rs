@@ -159,11 +159,15 @@ fn particle(domain: Domain) -> impl Strategy<Value = Particle> {
         })
 }
 
+/// Most explicit particles of a generated case (so that their volume fraction stays valid).
+const EXPLICIT_PARTICLES: usize = 4;
+
 fn random_particles(ly: f64) -> impl Strategy<Value = Option<RandomParticles>> {
     prop::option::of(
         (
-            // a valid case holds at most MAX_PARTICLES (1) particle, explicit and random together
-            1_u32..=shearflow_api::MAX_PARTICLES as u32,
+            // a valid case holds at most MAX_PARTICLES particles, explicit (up to
+            // EXPLICIT_PARTICLES) and random together
+            1_u32..=(shearflow_api::MAX_PARTICLES - EXPLICIT_PARTICLES) as u32,
             0.01_f64..=0.02,
             1.0_f64..=3.0,
             0..=i64::MAX as u64,
@@ -189,7 +193,7 @@ fn case() -> impl Strategy<Value = Case> {
             prop_oneof![Just(InitialFlow::Couette), Just(InitialFlow::Rest)],
             numerics(cells),
             run(),
-            prop::collection::vec(particle(domain), 0..=shearflow_api::MAX_PARTICLES),
+            prop::collection::vec(particle(domain), 0..=EXPLICIT_PARTICLES),
             random_particles(domain.ly),
         )
             .prop_map(

@@ -8,8 +8,8 @@ use shearflow_api::{
 };
 use shearflow_solver::params::{AUTO_SAFETY, InitialFlow as SolverInitial};
 use shearflow_solver::particles::{
-    Kernel, Motion, ParticleSpec, Placed, Quaternion, RandomPlacement, Spheroid, WallContact,
-    place_random,
+    ClosestOptions, Kernel, Motion, ParticleSpec, Placed, Proximity, Quaternion, RandomPlacement,
+    Spheroid, WallContact, closest_points, place_random,
 };
 use shearflow_solver::{
     COUPLING_CRITICAL, Fluid, Grid, Limit, ModelConfig, Plan, Polymer, Scene, StepLimit,
@@ -385,11 +385,56 @@ impl RunPlan {
     }
 }
 
-/// The message of a case with more particles than the solver runs.
+/// The message of a case with more particles than the solver runs (validation's).
 fn too_many_particles(count: usize) -> String {
     format!(
-        "{count} particles: pair collisions (Lin-Han distance + DEM) are not implemented yet, so a case holds at most {MAX_PARTICLES} particle"
+        "{count} particles: a case holds at most {MAX_PARTICLES} particles, explicit and random together"
     )
+}
+
+/// The problems of explicit particles that overlap each other at `t = 0` (periodic images in
+/// x and z included; Lin & Han's closest points, a pair that touches within their tolerance
+/// counts as apart): one per pair, at the later particle.
+fn overlapping_particles(case: &ResolvedCase, specs: &[ParticleSpec]) -> Vec<Problem> {
+    let placed: Vec<Option<Placed>> = specs
+        .iter()
+        .map(|p| {
+            Some(Placed {
+                shape: Spheroid::new(p.a, p.b).ok()?,
+                centre: p.position,
+                orientation: Quaternion::from_axis(p.axis)?,
+            })
+        })
+        .collect();
+    let (lx, lz) = (case.domain.lx, case.domain.lz);
+    let mut problems = Vec::new();
+    for (j, q) in placed.iter().enumerate() {
+        let Some(q) = q else { continue };
+        for (i, p) in placed[..j].iter().enumerate() {
+            let Some(p) = p else { continue };
+            let overlaps = [-1.0, 0.0, 1.0].into_iter().any(|sx| {
+                [-1.0, 0.0, 1.0].into_iter().any(|sz| {
+                    let image = Placed {
+                        centre: [q.centre[0] + sx * lx, q.centre[1], q.centre[2] + sz * lz],
+                        ..*q
+                    };
+                    !matches!(
+                        closest_points(p, &image, None, &ClosestOptions::default()),
+                        Ok(Proximity::Separated(_))
+                    )
+                })
+            });
+            if overlaps {
+                problems.push(Problem::new(
+                    format!("/particles/{j}"),
+                    format!(
+                        "particle {j} overlaps particle {i} at t = 0 (periodic images in x and z included); move them apart"
+                    ),
+                ));
+            }
+        }
+    }
+    problems
 }
 
 /// The `[random_particles]` of a case, placed around its explicit particles `explicit` with
@@ -519,6 +564,7 @@ fn plan_with(case: &ResolvedCase, resources: Option<&Resources>) -> Result<RunPl
             density_ratio: p.density_ratio.unwrap_or(1.0),
         });
     }
+    problems.extend(overlapping_particles(case, &specs));
     if let Some(r) = &case.random_particles {
         let cells = r.b / case.h;
         if cells < MIN_CELLS_PER_SEMI_MINOR_AXIS {

@@ -192,14 +192,14 @@ fn table() -> Vec<(&'static str, String, Expect)> {
             },
         ),
         (
-            "two particles touching",
+            "two particles overlapping",
             with_particles(&format!(
-                "[[particles]]\n{SPHERE}\nposition = [0.35, 0.0, 0.5]\n\
-                 [[particles]]\n{SPHERE}\nposition = [0.65, 0.0, 0.5]"
+                "[[particles]]\n{SPHERE}\nposition = [0.36, 0.0, 0.5]\n\
+                 [[particles]]\n{SPHERE}\nposition = [0.64, 0.0, 0.5]"
             )),
             Refused {
-                pointer: "/particles",
-                says: "pair collisions",
+                pointer: "/particles/1",
+                says: "overlaps particle 0",
             },
         ),
     ]

@@ -3,10 +3,12 @@
 //! A checkpoint holds the [`State`], exactly: velocity, pressure `pⁿ⁻½`, `C = B − I`, the AB2
 //! history `Gⁿ⁻¹`, the step count, and each particle's centre, quaternion, `U`, `ω`, the `Uⁿ`,
 //! `ωⁿ` of the last step ([`ParticleState::previous`]), multipliers and the tangential springs
-//! of its wall contacts. There is no other carried state: the springs are the only DEM contact
-//! history, nothing is random, and the workspace (FFT plans, buffers, stencils, the spread
-//! forcing, the motion between the rigid-body stages) is overwritten before it is read in every
-//! step, so it is rebuilt on restore, never stored.
+//! of its wall contacts, and the history of each candidate pair ([`PairState`]: tangential
+//! spring, last normal, Lin–Han warm start). There is no other carried state: the springs and
+//! the pair histories are the only DEM contact history, nothing is random, and the workspace
+//! (FFT plans, buffers, stencils, the spread forcing, the motion between the rigid-body stages,
+//! the pair search's candidates) is overwritten before it is read in every step, so it is
+//! rebuilt on restore, never stored.
 //!
 //! The codec is plain little-endian (`f64` as its IEEE-754 bits, so every value round-trips
 //! exactly), versioned by [`STATE_CODEC_VERSION`]:
@@ -18,6 +20,9 @@
 //! u8 has G^{n-1}, [3 f64 arrays]
 //! per particle: position (3), quaternion (4), U (3), ω (3), Uⁿ (3), ωⁿ (3), bottom- and
 //!               top-wall tangential springs (3 + 3), f64 array of the multipliers (3 per node)
+//! u64 pairs
+//! per pair:     u64 i, u64 j, i64 image x, i64 image z, spring (3), normal (3), warm-start
+//!               points in the frames of i and j (3 + 3)
 //! ```
 //!
 //! The solver does no I/O of its own: [`Model::encode_state`] writes into any [`Write`] the
@@ -30,11 +35,11 @@ use crate::error::ConfigError;
 use crate::grid::Grid;
 use crate::model::{Model, Scene, State};
 use crate::params::ModelConfig;
-use crate::particles::{ParticleState, Quaternion, RigidMotion};
+use crate::particles::{PairKey, PairState, ParticleState, Quaternion, RigidMotion};
 
 /// Version of the state codec; bumped whenever the layout above changes (2: the wall
-/// contacts' tangential springs).
-pub const STATE_CODEC_VERSION: u32 = 2;
+/// contacts' tangential springs; 3: the pair histories).
+pub const STATE_CODEC_VERSION: u32 = 3;
 
 /// Why a state could not be restored.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -96,10 +101,18 @@ fn array_len(values: usize) -> u64 {
 /// the two wall springs.
 const PARTICLE_SCALARS: usize = 3 + 4 + 3 + 3 + 3 + 3 + 6;
 
+/// `f64`s per pair history besides its key: spring, normal, two warm-start points.
+const PAIR_SCALARS: usize = 3 + 3 + 6;
+
+/// Bytes of one pair history in the state: the key (4 × 8) and [`PAIR_SCALARS`] values.
+pub const PAIR_STATE_BYTES: u64 = 4 * 8 + 8 * PAIR_SCALARS as u64;
+
 /// Bytes [`Model::encode_state`] writes for a model of `grid` (with the conformation tensor
 /// when `polymer`) and particles of these node counts, once it has stepped (the AB2 history
 /// is stored from step 1 on): what a run's checkpoints hold, known before anything is
-/// allocated. Equal to [`Model::encoded_state_len`] of such a model (unit test).
+/// allocated, with no pair history held (each candidate pair of a scene of two particles or
+/// more adds [`PAIR_STATE_BYTES`]). Equal to [`Model::encoded_state_len`] of such a model
+/// (unit test).
 pub fn encoded_state_len_of(grid: &Grid, polymer: bool, particle_nodes: &[usize]) -> u64 {
     let n = grid.cells();
     let mut len = 4 + 8 + 3 * 8 + 8;
@@ -110,7 +123,7 @@ pub fn encoded_state_len_of(grid: &Grid, polymer: bool, particle_nodes: &[usize]
         .iter()
         .map(|&nodes| 8 * PARTICLE_SCALARS as u64 + array_len(3 * nodes))
         .sum::<u64>();
-    len
+    len + 8
 }
 
 impl Model {
@@ -132,7 +145,7 @@ impl Model {
             .iter()
             .map(|p| 8 * PARTICLE_SCALARS as u64 + array_len(3 * p.multiplier.len()))
             .sum::<u64>();
-        n
+        n + 8 + PAIR_STATE_BYTES * s.pairs.len() as u64
     }
 
     /// Writes the checkpoint state (layout in the module documentation) into `w`.
@@ -177,6 +190,19 @@ impl Model {
             put_f64s(w, &scalars)?;
             let flat: Vec<f64> = p.multiplier.iter().flatten().copied().collect();
             put_array(w, &flat)?;
+        }
+        put_u64(w, s.pairs.len() as u64)?;
+        for p in &s.pairs {
+            put_u64(w, p.key.i as u64)?;
+            put_u64(w, p.key.j as u64)?;
+            for shift in p.key.image {
+                w.write_all(&shift.to_le_bytes())?;
+            }
+            let mut scalars = Vec::with_capacity(PAIR_SCALARS);
+            scalars.extend_from_slice(&p.spring);
+            scalars.extend_from_slice(&p.normal);
+            scalars.extend(p.warm.iter().flatten());
+            put_f64s(w, &scalars)?;
         }
         Ok(())
     }
@@ -265,6 +291,44 @@ impl Model {
                 },
             });
         }
+        let pair_count = r.u64("pair count")?;
+        // every pair history takes PAIR_STATE_BYTES: a count beyond the bytes left is refused
+        // before anything is reserved
+        let left = (bytes.len() - r.at) as u64;
+        if pair_count > left / PAIR_STATE_BYTES {
+            return Err(RestoreError::Truncated {
+                what: "pair histories",
+                at: r.at,
+                needed: usize::try_from(pair_count.saturating_mul(PAIR_STATE_BYTES))
+                    .unwrap_or(usize::MAX),
+                left: left as usize,
+            });
+        }
+        let mut pairs = Vec::with_capacity(pair_count as usize);
+        for _ in 0..pair_count {
+            let i = r.u64("pair i")?;
+            let j = r.u64("pair j")?;
+            let image = [
+                i64::from_le_bytes(r.take::<8>("pair image x")?),
+                i64::from_le_bytes(r.take::<8>("pair image z")?),
+            ];
+            let x = r.f64s::<PAIR_SCALARS>("pair history")?;
+            let v3 = |at: usize| [x[at], x[at + 1], x[at + 2]];
+            let index = |n: u64| {
+                usize::try_from(n)
+                    .map_err(|_| RestoreError::Mismatch(format!("pair index {n} out of range")))
+            };
+            pairs.push(PairState {
+                key: PairKey {
+                    i: index(i)?,
+                    j: index(j)?,
+                    image,
+                },
+                spring: v3(0),
+                normal: v3(3),
+                warm: [v3(6), v3(9)],
+            });
+        }
         if r.at != bytes.len() {
             return Err(RestoreError::Mismatch(format!(
                 "{} bytes after the end of the state",
@@ -280,6 +344,7 @@ impl Model {
             g_prev,
             step,
             particles,
+            pairs,
         };
         Model::from_checkpoint(cfg, scene, state).map_err(|e| {
             // a scene that builds but does not fit the stored particles
@@ -487,6 +552,59 @@ mod tests {
             b.step();
         }
         assert_eq!(encode(&a), encode(&b));
+    }
+
+    /// The pair histories are state: two spheroids brought within d_c of each other by the
+    /// shear load their pair's tangential spring and carry a Lin–Han warm start; a model
+    /// restored in the middle of that contact steps on bit-identically, and a history that
+    /// names a particle the scene lacks is refused.
+    #[test]
+    fn a_restored_model_in_pair_contact_steps_bit_identically() {
+        let cfg = ModelConfig {
+            initial: InitialFlow::Couette,
+            ..giesekus(8)
+        };
+        let mut scene = scene();
+        scene.particles[0].position = [0.6, -0.14, 0.5];
+        scene.particles[0].axis = [1.0, 0.0, 0.0];
+        scene.particles.push(ParticleSpec {
+            position: [0.4, 0.14, 0.5],
+            axis: [0.95, 0.31, 0.0],
+            ..scene.particles[0]
+        });
+        let mut a = Model::with_scene(cfg, &scene).unwrap();
+        for _ in 0..6 {
+            a.step();
+        }
+        let pairs = &a.state().pairs;
+        assert!(
+            pairs
+                .iter()
+                .any(|p| p.spring != [0.0; 3] && p.warm != [[0.0; 3]; 2]),
+            "no pair in contact: {pairs:?}"
+        );
+        let n_pairs = pairs.len();
+        let bytes = encode(&a);
+        let mut b = Model::restore(cfg, &scene, &bytes).unwrap();
+        assert_eq!(b.state(), a.state());
+        assert_eq!(encode(&b), bytes);
+        for _ in 0..4 {
+            a.step();
+            b.step();
+        }
+        assert_eq!(encode(&a), encode(&b));
+        // a pair history (i = 0, j = 1) for a scene of one particle fewer does not fit
+        let mut one = scene.clone();
+        one.particles.pop();
+        assert!(Model::restore(cfg, &one, &bytes).is_err());
+        // nor does a count of pair histories beyond the bytes
+        let mut cut = bytes.clone();
+        let at = cut.len() - n_pairs * PAIR_STATE_BYTES as usize - 8;
+        cut[at..at + 8].copy_from_slice(&u64::MAX.to_le_bytes());
+        assert!(matches!(
+            Model::restore(cfg, &scene, &cut).unwrap_err(),
+            RestoreError::Truncated { .. }
+        ));
     }
 
     #[test]

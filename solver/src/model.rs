@@ -11,8 +11,8 @@ use crate::grid::{Grid, inc};
 use crate::momentum::{self, Coefficients, Velocity};
 use crate::params::{Fluid, InitialFlow, ModelConfig, WALL_SPEED};
 use crate::particles::{
-    GeometryError, Kernel, Motion, ParticleSample, ParticleSpec, ParticleState, Particles,
-    Spheroid, WallContact,
+    GeometryError, Kernel, Motion, PairState, ParticleSample, ParticleSpec, ParticleState,
+    Particles, Spheroid, WallContact,
 };
 use crate::rows::{RowScratch, row};
 use crate::spectral::{Operator, SpectralSolver, YBoundary};
@@ -39,6 +39,10 @@ pub struct State {
     /// wall-contact springs of each.
     #[serde(default)]
     pub particles: Vec<ParticleState>,
+    /// The contact history of each candidate pair of the last step (tangential spring, normal,
+    /// Lin–Han warm start), sorted by key; empty with fewer than two particles.
+    #[serde(default)]
+    pub pairs: Vec<PairState>,
 }
 
 /// The particles of a scene and how they are resolved; empty for a fluid-only model.
@@ -156,7 +160,14 @@ fn planned_stages(cfg: &ModelConfig, scene: &Scene, nodes: &[usize]) -> Vec<Plan
                     "fixed-center: rotation only, no translation",
                     "fixed: no motion",
                 ),
-                Stage::WallContact => {
+                Stage::PairSearch => {
+                    let d_c = scene.contact.activation_cells * cfg.grid.h;
+                    format!(
+                        "{} particles, reach a_i + a_j + 2 d_c (d_c = {d_c:.4e}) + the step's travel",
+                        scene.particles.len()
+                    )
+                }
+                Stage::Contact => {
                     let c = &scene.contact;
                     let substep = scene
                         .particles
@@ -167,8 +178,16 @@ fn planned_stages(cfg: &ModelConfig, scene: &Scene, nodes: &[usize]) -> Vec<Plan
                             Some(c.substep_max(&shape, p.density_ratio, cfg.grid.h))
                         })
                         .fold(f64::INFINITY, f64::min);
+                    let pairs = if stages::Needs::Pairs.met(cfg.fluid.polymer.is_some(), scene) {
+                        format!(
+                            "; pairs: mu = {}, Lin-Han closest points, sub-steps shortened to the dampers of each cluster",
+                            c.pair_friction
+                        )
+                    } else {
+                        String::new()
+                    };
                     format!(
-                        "mu = {}; at least {} sub-steps per step, each <= {substep:.2e}",
+                        "walls: mu = {}; at least {} sub-steps per step, each <= {substep:.2e}{pairs}",
                         c.friction, c.substeps
                     )
                 }
@@ -410,6 +429,7 @@ impl Model {
             g_prev: None,
             step: 0,
             particles: Vec::new(),
+            pairs: Vec::new(),
         };
         let mut model = Self::with_state(cfg, state);
         if let Some(states) = model.attach_scene(scene)? {
@@ -461,6 +481,17 @@ impl Model {
             problems.push(format!(
                 "{count} particle state(s) for a scene of {} particle(s)",
                 scene.particles.len()
+            ));
+        }
+        let sorted = model.state.pairs.windows(2).all(|w| w[0].key < w[1].key);
+        let known = model
+            .state
+            .pairs
+            .iter()
+            .all(|p| p.key.i < p.key.j && p.key.j < count);
+        if !(sorted && known) {
+            problems.push(format!(
+                "the pair histories are not sorted pairs i < j of the {count} particle(s)"
             ));
         }
         if problems.is_empty() && model.attach_scene(scene)?.is_some() {
@@ -763,9 +794,15 @@ impl Model {
                         .project_rigid(&grid, dt, &s.particles, &s.u, &s.v, &s.w);
                 }
             }
-            Stage::WallContact => {
+            Stage::PairSearch => {
                 if let Some(pw) = &mut ws.particles {
-                    pw.particles.wall_contact(&grid, dt, &mut s.particles);
+                    pw.particles.pair_search(&grid, dt, &s.particles);
+                }
+            }
+            Stage::Contact => {
+                if let Some(pw) = &mut ws.particles {
+                    pw.particles
+                        .contact(&grid, dt, &mut s.particles, &mut s.pairs);
                 }
             }
             Stage::Correction => {

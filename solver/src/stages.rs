@@ -27,9 +27,13 @@ pub enum Stage {
     /// Step 4 without collisions: interpolate `u*` at the nodes and project `u* − Δt fⁿ` onto
     /// rigid motions (eqs. 9–10).
     RigidProjection,
-    /// Step 4's collision impulse `Δt F_c`, `Δt T_c`: the DEM wall contact of the free
-    /// particles, sub-stepped (solver.md §5.3–5.4; `particles/contact.rs`).
-    WallContact,
+    /// The pairs of particles that may come within the contact's reach over the step: a cell
+    /// list, periodic images in x and z (`particles/pairs.rs`).
+    PairSearch,
+    /// Step 4's collision impulse `Δt F_c`, `Δt T_c`: the DEM contact of the free particles
+    /// with the walls and with each other, sub-stepped (solver.md §5.3–5.4;
+    /// `particles/contact.rs`).
+    Contact,
     /// Steps 5–6: the new multiplier (eq. 11) and the velocity correction (eq. 12).
     Correction,
     /// Step 7: the conformation tensor with `uⁿ⁺¹` (eq. 15).
@@ -50,6 +54,8 @@ pub enum Needs {
     Particles,
     /// At least one free particle (one that translates).
     FreeParticle,
+    /// At least two particles, one of them free.
+    Pairs,
 }
 
 /// One row of [`STAGES`].
@@ -66,7 +72,7 @@ pub struct StageInfo {
 }
 
 /// Number of stages.
-pub const STAGE_COUNT: usize = 10;
+pub const STAGE_COUNT: usize = 11;
 
 /// Every stage, in step order; `STAGES[s.index()].stage == s`.
 pub const STAGES: [StageInfo; STAGE_COUNT] = [
@@ -107,9 +113,15 @@ pub const STAGES: [StageInfo; STAGE_COUNT] = [
         needs: Needs::Particles,
     },
     StageInfo {
-        stage: Stage::WallContact,
-        name: "wall contact",
-        description: "particles: wall contact of the free particles (Hertz normal force + damping, Mindlin tangential spring with a Coulomb limit), sub-stepped",
+        stage: Stage::PairSearch,
+        name: "pair search",
+        description: "particles: pair search (cell list, periodic images in x and z) for the pairs within reach over the step",
+        needs: Needs::Pairs,
+    },
+    StageInfo {
+        stage: Stage::Contact,
+        name: "contact",
+        description: "particles: DEM contact of the free particles with the walls and each other (Hertz normal force + damping, Mindlin tangential spring with a Coulomb limit), sub-stepped",
         needs: Needs::FreeParticle,
     },
     StageInfo {
@@ -141,7 +153,8 @@ impl Stage {
         Stage::Pressure,
         Stage::Projection,
         Stage::RigidProjection,
-        Stage::WallContact,
+        Stage::PairSearch,
+        Stage::Contact,
         Stage::Correction,
         Stage::Conformation,
         Stage::Kinematics,
@@ -184,6 +197,10 @@ impl Needs {
             Needs::Polymer => polymer,
             Needs::Particles => !scene.particles.is_empty(),
             Needs::FreeParticle => scene.particles.iter().any(|p| p.motion == Motion::Free),
+            Needs::Pairs => {
+                scene.particles.len() > 1
+                    && scene.particles.iter().any(|p| p.motion == Motion::Free)
+            }
         }
     }
 }
@@ -257,7 +274,11 @@ mod tests {
         ];
         for motion in [Motion::Fixed, Motion::FixedCenter] {
             assert_eq!(selected(false, &scene(&[motion])), particle);
+            // two held particles never meet: no pair search, no contact
+            assert_eq!(selected(false, &scene(&[motion, motion])), particle);
         }
+        let one_free = selected(true, &scene(&[Motion::Free]));
+        assert!(one_free.contains(&Contact) && !one_free.contains(&PairSearch));
         assert_eq!(
             selected(true, &scene(&[Motion::Fixed, Motion::Free])),
             Stage::ALL
@@ -289,8 +310,20 @@ mod tests {
         fixed_center.particles[0].a = 0.25;
         let mut free = fixed_center.clone();
         free.particles[0].motion = Motion::Free;
+        // two free particles on a collision course: the pair search runs and finds them
+        let mut pair = free.clone();
+        pair.particles[0].position = [0.5, -0.13, 0.5];
+        pair.particles.push(ParticleSpec {
+            position: [0.5, 0.13, 0.5],
+            ..pair.particles[0]
+        });
         for polymer in [false, true] {
-            for scene in [Scene::default(), fixed_center.clone(), free.clone()] {
+            for scene in [
+                Scene::default(),
+                fixed_center.clone(),
+                free.clone(),
+                pair.clone(),
+            ] {
                 let mut model = Model::with_scene(cfg(polymer), &scene).unwrap();
                 let planned = cfg(polymer).plan_scene(&scene).unwrap().stage_list();
                 assert_eq!(model.plan().stage_list(), planned);

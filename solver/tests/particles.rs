@@ -1113,7 +1113,15 @@ fn rigid_projection_through_every_kernel() {
             rigid_field(Component::W),
         );
         let (mut u, mut v, mut w) = (u0.clone(), v0.clone(), w0.clone());
-        particles.enforce_rigid_motion(&grid, dt, &mut states, &mut u, &mut v, &mut w);
+        particles.enforce_rigid_motion(
+            &grid,
+            dt,
+            &mut states,
+            &mut Vec::new(),
+            &mut u,
+            &mut v,
+            &mut w,
+        );
         let m = states[0].motion;
         let e = dist(m.velocity, rigid.velocity).max(dist(m.omega, rigid.omega));
         println!("{kernel}: rigid motion recovered to {e:.1e}");
@@ -1145,7 +1153,15 @@ fn rigid_projection_through_every_kernel() {
             random_field(&mut rng, grid.cells()),
         );
         let (mut u, mut v, mut w) = (u0.clone(), v0.clone(), w0.clone());
-        particles.enforce_rigid_motion(&grid, dt, &mut states, &mut u, &mut v, &mut w);
+        particles.enforce_rigid_motion(
+            &grid,
+            dt,
+            &mut states,
+            &mut Vec::new(),
+            &mut u,
+            &mut v,
+            &mut w,
+        );
         // net force and torque (about the centre) of the correction on the grid
         let (mut force, mut torque, mut size) = ([0.0; 3], [0.0; 3], 0.0);
         let h = grid.h;
@@ -1469,7 +1485,15 @@ fn the_spread_writes_only_the_rows_it_names() {
             let [fu, fv, fw] = &mut f;
             particles.spread_multiplier(&grid, &states, fu, fv, fw);
         }
-        particles.enforce_rigid_motion(&grid, 1e-3, &mut states, &mut u, &mut v, &mut w);
+        particles.enforce_rigid_motion(
+            &grid,
+            1e-3,
+            &mut states,
+            &mut Vec::new(),
+            &mut u,
+            &mut v,
+            &mut w,
+        );
         assert!(states[0].multiplier.iter().any(|f| norm(*f) > 1e-6));
         {
             let [fu, fv, fw] = &mut f;

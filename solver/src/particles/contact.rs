@@ -1,16 +1,27 @@
-//! The wall-contact stage ([`crate::Stage::WallContact`]): the paper's DEM contact of a free
-//! particle with the moving walls (solver.md §5.3–5.4), its law ([`WallContact`]) and the
-//! sub-stepped impulse it adds to the rigid-body motion of the step.
+//! The contact stage ([`crate::Stage::Contact`]): the paper's DEM contact of the free
+//! particles with the moving walls and with each other (solver.md §5.3–5.4, the paper's §2.2),
+//! its law ([`WallContact`]) and the sub-stepped impulse it adds to the rigid-body motion of
+//! the step.
 //!
-//! The stage runs between the rigid-body projection and the correction
-//! ([`super::Particles::enforce_rigid_motion`] runs all three): it takes the hydrodynamic
-//! motion `Uⁿ⁺¹`, `ωⁿ⁺¹` of the projection and adds the impulse `Δt F_c`, `Δt T_c` of the
-//! contacts over the step, so that the new multiplier and the velocity correction see the
-//! motion with the collision.
+//! The stage runs between the rigid-body projection (and the pair search,
+//! [`super::pairs`]) and the correction: it takes the hydrodynamic motion `Uⁿ⁺¹`, `ωⁿ⁺¹` of
+//! the projection and adds the impulse `Δt F_c`, `Δt T_c` of the contacts over the step, so
+//! that the new multiplier and the velocity correction see the motion with the collision.
+//!
+//! A free particle that is in no candidate pair meets only the walls ([`wall_impulse`], the
+//! single-particle contact). The particles linked by candidate pairs form clusters; each
+//! cluster is sub-stepped as one ([`cluster_impulse`]): at each sub-step every wall and pair
+//! force is evaluated at the sub-stepped centres and orientations, the pair forces act on both
+//! particles equal and opposite at the contact point (torques about each centre), and then
+//! every member's motion is updated. A held particle (`fixed`, `fixed-center`) in a pair is an
+//! obstacle that moves as the projection left it and takes no impulse, as a wall. Clusters
+//! run in the order of their first particle, pairs in key order: the result does not depend on
+//! the thread count.
 
 use serde::{Deserialize, Serialize};
 
-use super::linalg::{add, cross, dot, scale, solve_spd, sub};
+use super::linalg::{add, cross, dot, norm, scale, solve_spd, sub};
+use super::pairs::{PairKey, PairState, Reach, image_offset, pair_gap, placed};
 use super::{
     Impulse, Motion, ParticleState, Particles, Quaternion, RigidBody, RigidMotion, Spheroid, Vec3,
 };
@@ -23,6 +34,14 @@ use crate::params::WALL_SPEED;
 /// tangential spring `k_t = 8 G* √R* δ^{1/2}` with damping `η_t = 2√(M k_t)` on the slip of
 /// the contact point against the moving wall, capped by Coulomb `|F_t| ≤ μ F_n`; radius
 /// `r_c = (a + 2b)/3`, `E = 3·10⁴`, `σ = 0.33`, `μ = 0.2`.
+///
+/// Between two particles the same law with the pair's constants ([`WallContact::pair_stiffness`],
+/// [`WallContact::pair_shear_coefficient`]: `R* = r_c,i r_c,j/(r_c,i + r_c,j)`, both of the
+/// same material), `M = 2 M_i M_j/(M_i + M_j)` in the dampers (the particle's mass `M` for a
+/// pair of equal particles, as the paper's `2√(M k_n)`; `M` of the free one against a held
+/// particle), the normal along the connector of the Lin–Han witness points from `i` to `j`,
+/// the slip of `j` against `i` at their midpoint, and Coulomb `μ = 0.3`
+/// ([`WallContact::pair_friction`]).
 ///
 /// Sub-stepping: at least [`WallContact::substeps`] (the paper's 10) DEM sub-steps per fluid
 /// step, and more when the fluid step is longer, so that a sub-step never exceeds
@@ -47,10 +66,17 @@ pub struct WallContact {
     /// Coulomb friction coefficient particle–wall.
     #[serde(default = "default_wall_friction")]
     pub friction: f64,
+    /// Coulomb friction coefficient particle–particle.
+    #[serde(default = "default_pair_friction")]
+    pub pair_friction: f64,
 }
 
 fn default_wall_friction() -> f64 {
     0.2
+}
+
+fn default_pair_friction() -> f64 {
+    0.3
 }
 
 impl Default for WallContact {
@@ -61,6 +87,7 @@ impl Default for WallContact {
             activation_cells: 1.0,
             substeps: 10,
             friction: default_wall_friction(),
+            pair_friction: default_pair_friction(),
         }
     }
 }
@@ -119,6 +146,49 @@ impl WallContact {
             .max(need.min(f64::from(u32::MAX)) as u32)
     }
 
+    /// `E* = [2(1 − σ²)/E]⁻¹` (two bodies of this material).
+    fn e_star(&self) -> f64 {
+        1.0 / (2.0 * (1.0 - self.poisson * self.poisson) / self.young)
+    }
+
+    /// `G* = [2(2 − σ)/G]⁻¹`, `G = E/(2(1 + σ))`.
+    fn g_star(&self) -> f64 {
+        let g = self.young / (2.0 * (1.0 + self.poisson));
+        1.0 / (2.0 * (2.0 - self.poisson) / g)
+    }
+
+    /// Hertz stiffness of a pair, `k_n = (4/3) E* √R*` with `R* = r_i r_j/(r_i + r_j)`.
+    pub fn pair_stiffness(&self, first: &Spheroid, second: &Spheroid) -> f64 {
+        4.0 / 3.0 * self.e_star() * pair_radius(first, second).sqrt()
+    }
+
+    /// Mindlin coefficient `8 G* √R*` of a pair (`k_t = 8 G* √R* δ^{1/2}`).
+    pub fn pair_shear_coefficient(&self, first: &Spheroid, second: &Spheroid) -> f64 {
+        8.0 * self.g_star() * pair_radius(first, second).sqrt()
+    }
+
+    /// The law of a pair; `masses` are `ρ_r V` of each, `None` for a held particle (at most
+    /// one of the two).
+    fn pair_law(
+        &self,
+        (first, second): (&Spheroid, &Spheroid),
+        masses: (Option<f64>, Option<f64>),
+        h: f64,
+    ) -> ContactLaw {
+        let mass = match masses {
+            (Some(m1), Some(m2)) => 2.0 * m1 * m2 / (m1 + m2),
+            (Some(m), None) | (None, Some(m)) => m,
+            (None, None) => f64::NAN,
+        };
+        ContactLaw {
+            k_n: self.pair_stiffness(first, second),
+            c_t: self.pair_shear_coefficient(first, second),
+            mass,
+            mu: self.pair_friction,
+            d_c: self.activation_cells * h,
+        }
+    }
+
     fn law(&self, shape: &Spheroid, rho: f64, h: f64) -> ContactLaw {
         ContactLaw {
             k_n: self.stiffness(shape),
@@ -130,7 +200,14 @@ impl WallContact {
     }
 }
 
-/// The contact law of one particle against a plane, with its constants evaluated.
+/// `R* = r_i r_j/(r_i + r_j)` of two contact radii.
+fn pair_radius(first: &Spheroid, second: &Spheroid) -> f64 {
+    let (r1, r2) = (contact_radius(first), contact_radius(second));
+    r1 * r2 / (r1 + r2)
+}
+
+/// The contact law of one particle against a plane (or of a pair), with its constants
+/// evaluated.
 #[derive(Debug, Clone, Copy)]
 struct ContactLaw {
     k_n: f64,
@@ -141,6 +218,15 @@ struct ContactLaw {
 }
 
 impl ContactLaw {
+    /// The fastest damping rate of this contact, `max(η_n, η_t(δ = d_c))/m` for the mass `m`
+    /// that the contact point carries: a sub-step of at most half the explicit-Euler limit
+    /// `2/rate` of every damper a particle meets keeps the sub-stepping stable.
+    fn damping_rate(&self, carried: f64) -> f64 {
+        let eta_n = 2.0 * (self.mass * self.k_n).sqrt();
+        let eta_t = 2.0 * (self.mass * self.c_t * self.d_c.sqrt()).sqrt();
+        eta_n.max(eta_t) / carried
+    }
+
     /// Force on the particle at gap `gap` from a plane with unit normal `n` (into the fluid)
     /// for the contact-point velocity `v_rel` relative to the wall, over a sub-step `ds`;
     /// updates the tangential spring `spring` (reset when the contact is open).
@@ -174,14 +260,87 @@ impl ContactLaw {
 }
 
 impl Particles {
-    /// The wall-contact stage: for each free particle, the impulse of its contacts with the
-    /// walls over the step (sub-stepped from the centre and orientation at `tⁿ`, the motion of
-    /// the rigid-body projection frozen as the hydrodynamic part) is added to that motion
-    /// with the particle's own inertia `ρ_r V`, `ρ_r J`; the tangential springs in `states`
-    /// carry the history. Other particles are left as the projection left them.
-    pub fn wall_contact(&mut self, grid: &Grid, dt: f64, states: &mut [ParticleState]) {
+    /// The pair-search stage: the candidate pairs of the step (module [`super::pairs`]), from
+    /// the centres at `tⁿ` and the motions of the rigid-body projection and of the last step.
+    pub fn pair_search(&mut self, grid: &Grid, dt: f64, states: &[ParticleState]) {
+        self.reach.clear();
+        for ((work, s), spec) in self.work.iter().zip(states).zip(&self.specs) {
+            let a = work.shape.a;
+            let speed = |m: &RigidMotion| norm(m.velocity) + a * norm(m.omega);
+            self.reach.push(Reach {
+                centre: s.position,
+                a,
+                travel: dt * speed(&work.next).max(speed(&s.motion)),
+                held: spec.motion != Motion::Free,
+            });
+        }
+        let size = [grid.nx as f64 * grid.h, grid.ly(), grid.nz as f64 * grid.h];
+        let d_c = self.contact.activation_cells * grid.h;
+        self.search.search(&self.reach, size, d_c);
+    }
+
+    /// The candidate pairs of the last pair search, in key order.
+    pub fn candidate_pairs(&self) -> &[PairKey] {
+        &self.search.candidates
+    }
+
+    /// Pair gaps that fell back to the support planes (an overlap, or closest points that did
+    /// not converge) since the particles were built.
+    pub fn contact_fallbacks(&self) -> u64 {
+        self.fallbacks
+    }
+
+    /// The contact stage: for each free particle, the impulse of its contacts with the walls
+    /// and with the other particles over the step (sub-stepped from the centres and
+    /// orientations at `tⁿ`, the motion of the rigid-body projection frozen as the
+    /// hydrodynamic part) is added to that motion with the particle's own inertia `ρ_r V`,
+    /// `ρ_r J`. The wall springs in `states` and the pair histories in `pairs` (sorted by
+    /// key; replaced by those of this step's candidates) carry the history. Held particles are
+    /// left as the projection left them.
+    pub fn contact(
+        &mut self,
+        grid: &Grid,
+        dt: f64,
+        states: &mut [ParticleState],
+        pairs: &mut Vec<PairState>,
+    ) {
         let ly = grid.ly();
-        for ((work, s), spec) in self.work.iter_mut().zip(states.iter_mut()).zip(&self.specs) {
+        let (lx, lz) = (grid.nx as f64 * grid.h, grid.nz as f64 * grid.h);
+        // this step's histories: the stored one of each candidate, or a fresh one
+        self.history.clear();
+        for key in &self.search.candidates {
+            let old = pairs.binary_search_by(|p| p.key.cmp(key)).ok();
+            self.history
+                .push(old.map_or_else(|| PairState::new(*key), |at| pairs[at]));
+        }
+        std::mem::swap(pairs, &mut self.history);
+        // clusters: the particles linked by candidate pairs (union by the smaller root)
+        let count = self.work.len();
+        self.root.clear();
+        self.root.extend(0..count);
+        for key in &self.search.candidates {
+            let (a, b) = (find(&mut self.root, key.i), find(&mut self.root, key.j));
+            let (lo, hi) = (a.min(b), a.max(b));
+            self.root[hi] = lo;
+        }
+        self.linked.clear();
+        self.linked.resize(count, false);
+        for key in &self.search.candidates {
+            self.linked[key.i] = true;
+            self.linked[key.j] = true;
+        }
+        for p in 0..count {
+            let r = find(&mut self.root, p);
+            self.root[p] = r;
+        }
+        for p in 0..count {
+            if self.linked[p] {
+                if self.root[p] == p {
+                    self.cluster(grid, dt, p, states, pairs, (lx, lz));
+                }
+                continue;
+            }
+            let (work, s, spec) = (&mut self.work[p], &mut states[p], &self.specs[p]);
             if spec.motion != Motion::Free {
                 continue;
             }
@@ -190,11 +349,7 @@ impl Particles {
                 continue;
             };
             let rho = spec.density_ratio;
-            // the particle's own inertia ρ_r V, ρ_r J takes the contact impulse
-            let inertial = RigidBody {
-                volume: rho * body.volume,
-                inertia: body.inertia.map(|row| row.map(|x| rho * x)),
-            };
+            let inertial = inertial(&body, rho);
             let impulse = wall_impulse(
                 &self.contact,
                 &work.shape,
@@ -209,6 +364,257 @@ impl Particles {
             work.next = add_impulse(&inertial, work.next, impulse);
         }
     }
+
+    /// Sub-steps the cluster whose first particle is `first` ([`cluster_impulse`]) and adds
+    /// each free member's impulse to its motion.
+    fn cluster(
+        &mut self,
+        grid: &Grid,
+        dt: f64,
+        first: usize,
+        states: &mut [ParticleState],
+        pairs: &mut [PairState],
+        (lx, lz): (f64, f64),
+    ) {
+        self.members.clear();
+        for (p, s) in states.iter().enumerate() {
+            if self.root[p] != first {
+                continue;
+            }
+            let (work, spec) = (&self.work[p], &self.specs[p]);
+            let rho = spec.density_ratio;
+            let body = match (spec.motion, work.body) {
+                (Motion::Free, Some(body)) => Some(inertial(&body, rho)),
+                _ => None,
+            };
+            self.members.push(Member {
+                index: p,
+                shape: work.shape,
+                rho,
+                body,
+                position: s.position,
+                orientation: s.orientation,
+                motion: work.next,
+                wall_springs: s.wall_springs,
+                impulse: Impulse::default(),
+            });
+        }
+        self.links.clear();
+        for (at, key) in self.search.candidates.iter().enumerate() {
+            if self.root[key.i] != first {
+                continue;
+            }
+            let slot = |p: usize| {
+                self.members
+                    .binary_search_by(|m| m.index.cmp(&p))
+                    .expect("both particles of a pair are in its cluster")
+            };
+            self.links.push(Link {
+                members: [slot(key.i), slot(key.j)],
+                offset: image_offset(key, states[key.i].position, states[key.j].position, lx, lz),
+                history: at,
+            });
+        }
+        cluster_impulse(
+            &self.contact,
+            &mut self.members,
+            &self.links,
+            pairs,
+            (dt, grid.h, grid.ly()),
+            &mut self.fallbacks,
+        );
+        for m in &self.members {
+            states[m.index].wall_springs = m.wall_springs;
+            if let Some(body) = &m.body {
+                let work = &mut self.work[m.index];
+                work.next = add_impulse(body, work.next, m.impulse);
+            }
+        }
+    }
+}
+
+/// The root of `p` in the union–find forest `root`.
+fn find(root: &mut [usize], mut p: usize) -> usize {
+    while root[p] != p {
+        root[p] = root[root[p]];
+        p = root[p];
+    }
+    p
+}
+
+/// The inertia `ρ_r V`, `ρ_r J` that takes a contact impulse.
+fn inertial(body: &RigidBody, rho: f64) -> RigidBody {
+    RigidBody {
+        volume: rho * body.volume,
+        inertia: body.inertia.map(|row| row.map(|x| rho * x)),
+    }
+}
+
+/// One particle of a cluster, sub-stepped by [`cluster_impulse`].
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Member {
+    /// Scene index.
+    pub(super) index: usize,
+    pub(super) shape: Spheroid,
+    pub(super) rho: f64,
+    /// `ρ_r V`, `ρ_r J` of a free particle; `None` for a held one (it takes no impulse).
+    pub(super) body: Option<RigidBody>,
+    /// Sub-stepped centre, orientation and motion (from `tⁿ` and the projection's motion).
+    pub(super) position: Vec3,
+    pub(super) orientation: Quaternion,
+    pub(super) motion: RigidMotion,
+    /// Bottom and top wall springs.
+    pub(super) wall_springs: [Vec3; 2],
+    /// The contact impulse summed over the sub-steps.
+    pub(super) impulse: Impulse,
+}
+
+/// One candidate pair of a cluster: its members (slots, in key order `i`, `j`), the shift of
+/// `j`'s centre to the image that meets `i`, and its history's index.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Link {
+    pub(super) members: [usize; 2],
+    pub(super) offset: Vec3,
+    pub(super) history: usize,
+}
+
+/// The contact impulses of a cluster over one fluid step `dt` (solver.md §5.4): `n` sub-steps,
+/// at least [`WallContact::substeps`] and enough that each is at most half the explicit limit
+/// of the dampers a particle meets (the rates of its walls within reach and of its pairs
+/// summed); at each, every wall force of the free members and every pair force at the
+/// sub-stepped positions, then every free member's motion, centre and orientation (held ones
+/// turn with their own ω). Returns `n`.
+pub(super) fn cluster_impulse(
+    contact: &WallContact,
+    members: &mut [Member],
+    links: &[Link],
+    pairs: &mut [PairState],
+    (dt, h, ly): (f64, f64, f64),
+    fallbacks: &mut u64,
+) -> u32 {
+    let mass = |m: &Member| m.body.map(|_| m.rho * m.shape.volume());
+    let carried = |m: &Member| WallContact::effective_mass(&m.shape, m.rho);
+    let walls = [
+        ([0.0, 1.0, 0.0], -0.5 * ly, [-WALL_SPEED, 0.0, 0.0]),
+        ([0.0, -1.0, 0.0], 0.5 * ly, [WALL_SPEED, 0.0, 0.0]),
+    ];
+    let wall_laws: Vec<ContactLaw> = members
+        .iter()
+        .map(|m| contact.law(&m.shape, m.rho, h))
+        .collect();
+    let pair_laws: Vec<ContactLaw> = links
+        .iter()
+        .map(|l| {
+            let [a, b] = l.members.map(|k| &members[k]);
+            contact.pair_law((&a.shape, &b.shape), (mass(a), mass(b)), h)
+        })
+        .collect();
+    // the damping rate each free member sees: its walls within reach, its pairs
+    let mut rate = vec![0.0; members.len()];
+    for ((m, r), law) in members.iter().zip(rate.iter_mut()).zip(&wall_laws) {
+        if m.body.is_none() {
+            continue;
+        }
+        let gaps = m.shape.wall_gaps(m.position[1], m.orientation.axis(), ly);
+        let travel = dt * (norm(m.motion.velocity) + m.shape.a * norm(m.motion.omega));
+        for gap in [gaps.bottom, gaps.top] {
+            if gap < 2.0 * law.d_c + travel {
+                *r += law.damping_rate(carried(m));
+            }
+        }
+    }
+    for (l, law) in links.iter().zip(&pair_laws) {
+        let [a, b] = l.members.map(|k| &members[k]);
+        let carried = match (a.body, b.body) {
+            (Some(_), Some(_)) => {
+                let (ca, cb) = (carried(a), carried(b));
+                ca * cb / (ca + cb)
+            }
+            (Some(_), None) => carried(a),
+            _ => carried(b),
+        };
+        let r = law.damping_rate(carried);
+        for k in l.members {
+            if members[k].body.is_some() {
+                rate[k] += r;
+            }
+        }
+    }
+    let fastest = rate.iter().copied().fold(0.0, f64::max);
+    // a fluid step is far below 2³² sub-steps; saturate rather than wrap
+    let n_sub = contact
+        .substeps
+        .max(1)
+        .max((dt * fastest).ceil().min(f64::from(u32::MAX)) as u32);
+    let ds = dt / f64::from(n_sub);
+    let mut force = vec![[0.0; 3]; members.len()];
+    let mut torque = vec![[0.0; 3]; members.len()];
+    for _ in 0..n_sub {
+        for (((m, f), t), law) in members
+            .iter_mut()
+            .zip(force.iter_mut())
+            .zip(torque.iter_mut())
+            .zip(&wall_laws)
+        {
+            *f = [0.0; 3];
+            *t = [0.0; 3];
+            if m.body.is_none() {
+                continue;
+            }
+            let (x, p) = (m.position, m.orientation.axis());
+            for ((n, y_w, u_w), spring) in walls.iter().zip(m.wall_springs.iter_mut()) {
+                let (gap, closest) = m.shape.plane_gap(x, p, *n, [0.0, *y_w, 0.0]);
+                let r = sub(closest, x);
+                let v_rel = sub(add(m.motion.velocity, cross(m.motion.omega, r)), *u_w);
+                let fw = law.force(gap, *n, v_rel, spring, ds);
+                *f = add(*f, fw);
+                *t = add(*t, cross(r, fw));
+            }
+        }
+        for (l, law) in links.iter().zip(&pair_laws) {
+            let [ka, kb] = l.members;
+            let (a, b) = (&members[ka], &members[kb]);
+            let xb = add(b.position, l.offset);
+            let history = &mut pairs[l.history];
+            let Some(g) = pair_gap(
+                &placed(a.shape, a.position, a.orientation),
+                &placed(b.shape, xb, b.orientation),
+                law.d_c,
+                history,
+                fallbacks,
+            ) else {
+                history.spring = [0.0; 3];
+                continue;
+            };
+            let (ra, rb) = (sub(g.point, a.position), sub(g.point, xb));
+            let v_rel = sub(b.motion.at(rb), a.motion.at(ra));
+            // the force on j; i takes its opposite
+            let fb = law.force(g.gap, g.normal, v_rel, &mut history.spring, ds);
+            let fa = scale(-1.0, fb);
+            if a.body.is_some() {
+                force[ka] = add(force[ka], fa);
+                torque[ka] = add(torque[ka], cross(ra, fa));
+            }
+            if b.body.is_some() {
+                force[kb] = add(force[kb], fb);
+                torque[kb] = add(torque[kb], cross(rb, fb));
+            }
+        }
+        for ((m, f), t) in members.iter_mut().zip(&force).zip(&torque) {
+            if let Some(body) = &m.body {
+                let kick = Impulse {
+                    force: scale(ds, *f),
+                    torque: scale(ds, *t),
+                };
+                m.impulse.force = add(m.impulse.force, kick.force);
+                m.impulse.torque = add(m.impulse.torque, kick.torque);
+                m.motion = add_impulse(body, m.motion, kick);
+            }
+            m.position = add(m.position, scale(ds, m.motion.velocity));
+            m.orientation = m.orientation.rotated_space(m.motion.omega, ds);
+        }
+    }
+    n_sub
 }
 
 fn add_impulse(body: &RigidBody, m: RigidMotion, impulse: Impulse) -> RigidMotion {
@@ -501,6 +907,233 @@ mod tests {
 
     fn law() -> ContactLaw {
         WallContact::default().law(&paper_spheroid(), 1.0, H)
+    }
+
+    /// A free member of a dry cluster (no fluid: the "hydrodynamic" motion is its own).
+    fn member(
+        index: usize,
+        shape: Spheroid,
+        position: Vec3,
+        axis: Vec3,
+        motion: RigidMotion,
+    ) -> Member {
+        let orientation = Quaternion::from_axis(axis).unwrap();
+        Member {
+            index,
+            shape,
+            rho: 1.0,
+            body: Some(RigidBody::analytic(&shape, &orientation).unwrap()),
+            position,
+            orientation,
+            motion,
+            wall_springs: [[0.0; 3]; 2],
+            impulse: Impulse::default(),
+        }
+    }
+
+    fn pair_link() -> (Vec<Link>, Vec<PairState>) {
+        let key = PairKey {
+            i: 0,
+            j: 1,
+            image: [0, 0],
+        };
+        (
+            vec![Link {
+                members: [0, 1],
+                offset: [0.0; 3],
+                history: 0,
+            }],
+            vec![PairState::new(key)],
+        )
+    }
+
+    /// The surface gap of two members now (negative: they overlap, by the support planes
+    /// along the last normal).
+    fn gap_of(a: &Member, b: &Member, history: &mut PairState) -> f64 {
+        let mut fallbacks = 0;
+        pair_gap(
+            &placed(a.shape, a.position, a.orientation),
+            &placed(b.shape, b.position, b.orientation),
+            f64::INFINITY,
+            history,
+            &mut fallbacks,
+        )
+        .map_or(f64::INFINITY, |g| g.gap)
+    }
+
+    /// Two members driven through fluid steps of `dt` by the contact alone, each step
+    /// starting from the centres, orientations and motions the last one ended with (the
+    /// contact's own sub-stepped trajectory). Returns the smallest gap seen and the members.
+    fn dry_collision(mut members: [Member; 2], dt: f64, steps: usize) -> (f64, [Member; 2], u64) {
+        let (links, mut pairs) = pair_link();
+        let contact = WallContact::default();
+        let mut fallbacks = 0;
+        let mut min_gap = f64::INFINITY;
+        for _ in 0..steps {
+            for m in &mut members {
+                m.body = Some(RigidBody::analytic(&m.shape, &m.orientation).unwrap());
+                m.impulse = Impulse::default();
+            }
+            cluster_impulse(
+                &contact,
+                &mut members,
+                &links,
+                &mut pairs,
+                (dt, H, 1.0),
+                &mut fallbacks,
+            );
+            let [a, b] = &members;
+            let mut probe = pairs[0];
+            min_gap = min_gap.min(gap_of(a, b, &mut probe));
+        }
+        (min_gap, members, fallbacks)
+    }
+
+    /// Head-on pairs of the paper's spheroid (tip to tip, side by side, crossed) at closing
+    /// speeds up to 0.4, far above the suspension's: the contact, acting from a gap of
+    /// `d_c = h`, stops them before they touch (a peak overlap below 0.05 h would pass; none
+    /// happens), sends them apart along the line of centres, and leaves no spring behind.
+    #[test]
+    fn a_head_on_pair_never_overlaps_by_5_percent_of_h() {
+        let shape = paper_spheroid();
+        for (axes, speed) in [
+            (([1.0, 0.0, 0.0], [1.0, 0.0, 0.0]), 0.2),
+            (([0.0, 0.0, 1.0], [0.0, 0.0, 1.0]), 0.2),
+            (([0.0, 1.0, 0.0], [0.0, 0.0, 1.0]), 0.05),
+            (([1.0, 0.0, 0.0], [1.0, 0.0, 0.0]), 0.01),
+        ] {
+            let half = shape.half_width(axes.0, [1.0, 0.0, 0.0]);
+            let other = shape.half_width(axes.1, [1.0, 0.0, 0.0]);
+            let at = |x: f64, axis: Vec3, u: f64| {
+                member(
+                    0,
+                    shape,
+                    [x, 0.0, 0.5],
+                    axis,
+                    RigidMotion {
+                        velocity: [u, 0.0, 0.0],
+                        omega: [0.0; 3],
+                    },
+                )
+            };
+            let start = [
+                at(0.5 - half - 1.5 * H, axes.0, speed),
+                at(0.5 + other + 1.5 * H, axes.1, -speed),
+            ];
+            let steps = (6.0 * H / (speed * 1e-3)) as usize + 400;
+            let (min_gap, end, fallbacks) = dry_collision(start, 1e-3, steps);
+            println!(
+                "head-on {axes:?} at ±{speed}: smallest gap {:.4} h, peak overlap {:.4} h",
+                min_gap / H,
+                (-min_gap / H).max(0.0)
+            );
+            assert_eq!(fallbacks, 0);
+            assert!(
+                min_gap > -0.05 * H,
+                "{axes:?} at {speed}: overlap {:.3e} h",
+                -min_gap / H
+            );
+            assert!(
+                min_gap > 0.0,
+                "{axes:?} at {speed}: touched, gap {:.3e} h",
+                min_gap / H
+            );
+            let [a, b] = end;
+            assert!(
+                a.motion.velocity[0] < 0.0 && b.motion.velocity[0] > 0.0,
+                "{axes:?}: not sent apart: {:?} {:?}",
+                a.motion,
+                b.motion
+            );
+            assert!(a.motion.velocity[0] > -speed, "{:?}", a.motion);
+        }
+    }
+
+    /// In a dry oblique collision of two spinning, tilted spheroids with friction, every
+    /// fluid step of the contact conserves the linear momentum `Σ M U` and the angular
+    /// momentum about the origin `Σ (M X × U + J ω)` to round-off (the pair force acts on
+    /// both, equal and opposite, at one contact point), while the collision changes each
+    /// particle's momentum by far more.
+    #[test]
+    fn a_dry_collision_conserves_linear_and_angular_momentum() {
+        let shape = paper_spheroid();
+        let (links, mut pairs) = pair_link();
+        let contact = WallContact::default();
+        let mut fallbacks = 0;
+        let mut members = [
+            member(
+                0,
+                shape,
+                [0.30, 0.02, 0.48],
+                unit([0.9, 0.3, 0.2]),
+                RigidMotion {
+                    velocity: [0.1, 0.01, 0.0],
+                    omega: [0.0, 0.5, 1.0],
+                },
+            ),
+            member(
+                1,
+                shape,
+                [0.62, -0.01, 0.52],
+                unit([0.2, 0.4, 0.9]),
+                RigidMotion {
+                    velocity: [-0.1, 0.0, 0.02],
+                    omega: [-1.0, 0.0, 0.3],
+                },
+            ),
+        ];
+        let momenta = |ms: &[Member; 2]| {
+            let mut p = [0.0; 3];
+            let mut l = [0.0; 3];
+            for m in ms {
+                let body = m.body.unwrap();
+                p = add(p, scale(body.volume, m.motion.velocity));
+                l = add(l, cross(m.position, scale(body.volume, m.motion.velocity)));
+                l = add(
+                    l,
+                    super::super::linalg::mat_vec(&body.inertia, m.motion.omega),
+                );
+            }
+            (p, l)
+        };
+        let start_p = momenta(&members).0;
+        let first_u = members[0].motion.velocity;
+        let mut touched = 0;
+        for _ in 0..2000 {
+            for m in &mut members {
+                m.body = Some(RigidBody::analytic(&m.shape, &m.orientation).unwrap());
+                m.impulse = Impulse::default();
+            }
+            let (p0, l0) = momenta(&members);
+            cluster_impulse(
+                &contact,
+                &mut members,
+                &links,
+                &mut pairs,
+                (1e-3, H, 1.0),
+                &mut fallbacks,
+            );
+            let (p1, l1) = momenta(&members);
+            for k in 0..3 {
+                assert!((p1[k] - p0[k]).abs() < 1e-15, "linear: {p0:?} -> {p1:?}");
+                assert!((l1[k] - l0[k]).abs() < 1e-15, "angular: {l0:?} -> {l1:?}");
+            }
+            if pairs[0].spring != [0.0; 3] {
+                touched += 1;
+            }
+        }
+        assert_eq!(fallbacks, 0);
+        assert!(touched > 10, "the pair was in contact for {touched} steps");
+        let end_p = momenta(&members).0;
+        for k in 0..3 {
+            assert!(
+                (end_p[k] - start_p[k]).abs() < 1e-14,
+                "{start_p:?} -> {end_p:?}"
+            );
+        }
+        // the collision changed the first particle's velocity by much more than round-off
+        let change = norm(sub(members[0].motion.velocity, first_u));
+        assert!(change > 1e-2, "velocity changed by {change:.3e}");
     }
 
     proptest! {

@@ -7,20 +7,27 @@
 //!    added by the model to the fluid predictor.
 //! 2. after the projection, [`Particles::project_rigid`] (`RigidProjection`): interpolate `u*`
 //!    at the nodes and project `u* − Δt fⁿ` onto rigid motions;
-//!    [`Particles::wall_contact`] (`WallContact`) adds the wall-contact impulse, sub-stepped
-//!    at Δt/10 or finer; [`Particles::correct`] (`Correction`): the new multiplier (eq. 11) and
-//!    the velocity correction (eq. 12). [`Particles::enforce_rigid_motion`] runs the three.
+//!    [`Particles::pair_search`] (`PairSearch`, with two particles or more) finds the pairs
+//!    that may meet over the step; [`Particles::contact`] (`Contact`) adds the impulse of the
+//!    wall and pair contacts, sub-stepped at Δt/10 or finer; [`Particles::correct`]
+//!    (`Correction`): the new multiplier (eq. 11) and the velocity correction (eq. 12).
+//!    [`Particles::enforce_rigid_motion`] runs the four.
 //! 3. [`Particles::advance`] (`Kinematics`): `Xⁿ⁺¹ = Xⁿ + Δt(Uⁿ + Uⁿ⁺¹)/2` (wrapped in x and
 //!    z) and the orientation rotated by the mean angular velocity (an exact quaternion
 //!    increment); `Uⁿ` is [`ParticleState::previous`], kept in the state by the correction.
 //!
 //! `fixed-center` particles keep `U = 0` (no translation is integrated); `fixed` ones keep
-//! `U = ω = 0`. Pair collisions are not implemented yet (there is no pair-search stage), so the
-//! planner refuses scenes with more than one particle.
+//! `U = ω = 0`; both are obstacles to the free particles in the contact stage.
+//!
+//! Every particle stage walks the particles one after the other in scene order (spreading
+//! adds each particle's nodes into the forcing in that order; interpolation, projection and
+//! correction are per particle): the results do not depend on the thread count.
 
 use serde::{Deserialize, Serialize};
 
+use super::contact::{Link, Member};
 use super::linalg::{add, scale, sub};
+use super::pairs::{PairSearch, PairState, Reach};
 use super::{
     Component, Kernel, NodeSet, Quaternion, RigidBody, RigidMotion, Spheroid, Stencils, Vec3,
     WallContact,
@@ -108,6 +115,18 @@ pub struct Particles {
     pub(super) specs: Vec<ParticleSpec>,
     pub(super) contact: WallContact,
     pub(super) work: Vec<Work>,
+    /// The pair search's reach of each particle and its cell list and candidates.
+    pub(super) reach: Vec<Reach>,
+    pub(super) search: PairSearch,
+    /// Scratch of the contact stage: the histories being built, the clusters (union–find
+    /// roots, whether each particle is in a pair), one cluster's members and pairs.
+    pub(super) history: Vec<PairState>,
+    pub(super) root: Vec<usize>,
+    pub(super) linked: Vec<bool>,
+    pub(super) members: Vec<Member>,
+    pub(super) links: Vec<Link>,
+    /// Pair gaps that fell back to the support planes.
+    pub(super) fallbacks: u64,
 }
 
 /// One particle's sample: the columns of `particles.csv`.
@@ -171,6 +190,14 @@ impl Particles {
                 specs: specs.to_vec(),
                 contact,
                 work,
+                reach: Vec::with_capacity(specs.len()),
+                search: PairSearch::default(),
+                history: Vec::new(),
+                root: Vec::with_capacity(specs.len()),
+                linked: Vec::with_capacity(specs.len()),
+                members: Vec::with_capacity(specs.len()),
+                links: Vec::new(),
+                fallbacks: 0,
             },
             states,
         ))
@@ -241,19 +268,25 @@ impl Particles {
     }
 
     /// Steps 4–6 as [`crate::Model::step`] runs them: [`Self::project_rigid`],
-    /// [`Self::wall_contact`] and [`Self::correct`], on `u*` in `u, v, w`, which end as
-    /// `uⁿ⁺¹`.
+    /// [`Self::pair_search`] (with two particles or more), [`Self::contact`] and
+    /// [`Self::correct`], on `u*` in `u, v, w`, which end as `uⁿ⁺¹`; `pairs` are the pair
+    /// histories ([`crate::State::pairs`]).
+    #[allow(clippy::too_many_arguments)]
     pub fn enforce_rigid_motion(
         &mut self,
         grid: &Grid,
         dt: f64,
         states: &mut [ParticleState],
+        pairs: &mut Vec<PairState>,
         u: &mut [f64],
         v: &mut [f64],
         w: &mut [f64],
     ) {
         self.project_rigid(grid, dt, states, u, v, w);
-        self.wall_contact(grid, dt, states);
+        if self.len() > 1 {
+            self.pair_search(grid, dt, states);
+        }
+        self.contact(grid, dt, states, pairs);
         self.correct(grid, dt, states, u, v, w);
     }
 

@@ -15,8 +15,11 @@
 //! * [`rigid`]: the rigid-body sub-problem and the new multiplier (§2.3 steps 4–5, paper
 //!   eqs. 9–11).
 //! * [`placement`]: seeded random placement without overlap (`[random_particles]`).
-//! * [`contact`]: the DEM wall contact of the free particles (§5.3–5.4), the stage between the
-//!   rigid-body projection and the correction.
+//! * [`pairs`]: the pair search (a cell list, periodic images in x and z) and the contact
+//!   history of each pair.
+//! * [`contact`]: the DEM contact of the free particles with the walls and with each other
+//!   (§5.3–5.4), the stage between the rigid-body projection (and pair search) and the
+//!   correction.
 //!
 //! Vectors are plain `[f64; 3]`, matrices row-major `[[f64; 3]; 3]` (`closest` computes with
 //! nalgebra inside and speaks these types at its boundary).
@@ -26,6 +29,7 @@ pub mod contact;
 pub mod coupling;
 pub mod ellipsoid;
 mod linalg;
+pub mod pairs;
 pub mod placement;
 pub mod quaternion;
 pub mod rigid;
@@ -42,6 +46,7 @@ pub use closest::{
 pub use contact::WallContact;
 pub use coupling::{Motion, ParticleSample, ParticleSpec, ParticleState, Particles};
 pub use ellipsoid::{GeometryError, NodeSet, Spheroid, WallGaps};
+pub use pairs::{PairKey, PairState};
 pub use placement::{MAX_ATTEMPTS, PlacedParticle, PlacementError, RandomPlacement, place_random};
 pub use quaternion::Quaternion;
 pub use rigid::{Impulse, RigidBody, RigidError, RigidMotion, update_multiplier};
