@@ -201,7 +201,7 @@ fn a_dense_54_particle_suspension_never_overlaps_by_a_tenth_of_h() {
     let started = std::time::Instant::now();
     while m.time() < 20.0 - 0.5 * dt {
         m.step();
-        if m.state().step % 10 == 0 {
+        if m.state().step.is_multiple_of(10) {
             smallest = smallest.min(smallest_gap(&m, &shapes));
             assert!(
                 smallest > -0.1 * h,
@@ -210,7 +210,7 @@ fn a_dense_54_particle_suspension_never_overlaps_by_a_tenth_of_h() {
                 -smallest / h
             );
         }
-        if m.state().step % steps_per_unit == 0 {
+        if m.state().step.is_multiple_of(steps_per_unit) {
             m.check_health(None).unwrap();
             let open = m.state().pairs.len();
             let loaded = m
