@@ -11,7 +11,8 @@
 //! rebuilt on restore, never stored.
 //!
 //! The codec is plain little-endian (`f64` as its IEEE-754 bits, so every value round-trips
-//! exactly), versioned by [`STATE_CODEC_VERSION`]:
+//! exactly), versioned by [`STATE_CODEC_VERSION`] (version 2, without the pair section, is
+//! still read: [`OLDEST_STATE_CODEC_VERSION`]):
 //!
 //! ```text
 //! u32 codec version | u64 step | u64 nx, ny, nz | u64 particles
@@ -41,6 +42,11 @@ use crate::particles::{PairKey, PairState, ParticleState, Quaternion, RigidMotio
 /// contacts' tangential springs; 3: the pair histories).
 pub const STATE_CODEC_VERSION: u32 = 3;
 
+/// The oldest codec version [`Model::restore`] still reads: version 2 is version 3 without
+/// the pair section (a case of that time held at most one particle, so no pair history), and
+/// resumes bit-identically.
+pub const OLDEST_STATE_CODEC_VERSION: u32 = 2;
+
 /// Why a state could not be restored.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum RestoreError {
@@ -57,7 +63,9 @@ pub enum RestoreError {
         left: usize,
     },
     /// Written by another codec version.
-    #[error("state codec version {found}; this build reads version {STATE_CODEC_VERSION}")]
+    #[error(
+        "state codec version {found}; this build reads versions {OLDEST_STATE_CODEC_VERSION} to {STATE_CODEC_VERSION}"
+    )]
     Codec {
         /// Version found.
         found: u32,
@@ -213,7 +221,7 @@ impl Model {
     pub fn restore(cfg: ModelConfig, scene: &Scene, bytes: &[u8]) -> Result<Self, RestoreError> {
         let mut r = Reader { bytes, at: 0 };
         let version = u32::from_le_bytes(r.take::<4>("codec version")?);
-        if version != STATE_CODEC_VERSION {
+        if !(OLDEST_STATE_CODEC_VERSION..=STATE_CODEC_VERSION).contains(&version) {
             return Err(RestoreError::Codec { found: version });
         }
         let step = r.u64("step")?;
@@ -291,7 +299,11 @@ impl Model {
                 },
             });
         }
-        let pair_count = r.u64("pair count")?;
+        let pair_count = if version >= 3 {
+            r.u64("pair count")?
+        } else {
+            0
+        };
         // every pair history takes PAIR_STATE_BYTES: a count beyond the bytes left is refused
         // before anything is reserved
         let left = (bytes.len() - r.at) as u64;
@@ -604,6 +616,35 @@ mod tests {
         assert!(matches!(
             Model::restore(cfg, &scene, &cut).unwrap_err(),
             RestoreError::Truncated { .. }
+        ));
+    }
+
+    /// A state of codec version 2 (before the pair histories: version 3 without the pair
+    /// count) restores and steps on bit-identically.
+    #[test]
+    fn a_version_2_state_restores_and_steps_on_bit_identically() {
+        let cfg = giesekus(8);
+        let scene = scene();
+        let mut a = Model::with_scene(cfg, &scene).unwrap();
+        for _ in 0..3 {
+            a.step();
+        }
+        let bytes = encode(&a);
+        let mut v2 = bytes[..bytes.len() - 8].to_vec();
+        v2[..4].copy_from_slice(&2u32.to_le_bytes());
+        let mut b = Model::restore(cfg, &scene, &v2).unwrap();
+        assert_eq!(b.state(), a.state());
+        for _ in 0..3 {
+            a.step();
+            b.step();
+        }
+        assert_eq!(encode(&a), encode(&b));
+        // version 2 had no pair count: left there, it is 8 bytes too many
+        let mut extra = bytes.clone();
+        extra[..4].copy_from_slice(&2u32.to_le_bytes());
+        assert!(matches!(
+            Model::restore(cfg, &scene, &extra).unwrap_err(),
+            RestoreError::Mismatch(_)
         ));
     }
 

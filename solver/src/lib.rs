@@ -29,7 +29,10 @@ pub mod stages;
 #[cfg(test)]
 mod testing;
 
-pub use checkpoint::{PAIR_STATE_BYTES, RestoreError, STATE_CODEC_VERSION, encoded_state_len_of};
+pub use checkpoint::{
+    OLDEST_STATE_CODEC_VERSION, PAIR_STATE_BYTES, RestoreError, STATE_CODEC_VERSION,
+    encoded_state_len_of,
+};
 pub use diagnostics::Sample;
 pub use error::{ConfigError, SolverError};
 pub use fields::{CellFields, Profiles};
