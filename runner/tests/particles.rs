@@ -101,7 +101,7 @@ fn a_tumbling_spheroid_has_the_jeffery_period_within_8_percent() {
         let (plan, _, rows) = run_case(&toml);
         assert!(plan.solver.runs(Stage::RigidProjection));
         assert!(
-            !plan.solver.runs(Stage::WallContact),
+            !plan.solver.runs(Stage::Contact),
             "fixed-center: no contact"
         );
         let half = half_turn_time(&rows);
@@ -175,7 +175,7 @@ fn plans_model_only_what_the_scene_requires() {
         Pressure,
         Projection,
         RigidProjection,
-        WallContact,
+        Contact,
         Correction,
         Kinematics,
     ];
@@ -189,11 +189,15 @@ fn plans_model_only_what_the_scene_requires() {
         "a = 0.125\nb = 0.05\nposition = [0.5, 0.0, 0.5]\norientation = [1, 0, 0]\nmotion = \"free\"",
     ))
     .unwrap();
-    assert_eq!(giesekus.solver.stage_list(), Stage::ALL);
+    let all_but_pairs: Vec<Stage> = Stage::ALL
+        .into_iter()
+        .filter(|&s| s != PairSearch)
+        .collect();
+    assert_eq!(giesekus.solver.stage_list(), all_but_pairs);
 }
 
 #[test]
-fn particles_the_grid_cannot_carry_or_that_need_collisions_are_refused() {
+fn particles_the_grid_cannot_carry_or_that_overlap_are_refused() {
     let thin = "a = 0.1\nb = 0.02\nposition = [0.5, 0.0, 0.5]\norientation = [1, 0, 0]";
     let problems = plan_of(&case("model = \"newtonian\"", 0.5, 32, 1.0, thin)).unwrap_err();
     assert!(
@@ -202,20 +206,35 @@ fn particles_the_grid_cannot_carry_or_that_need_collisions_are_refused() {
         ),
         "{problems:?}"
     );
-    let two = case(
-        "model = \"newtonian\"",
-        0.5,
-        32,
-        1.0,
-        "a = 0.1\nb = 0.05\nposition = [0.3, 0.0, 0.5]\norientation = [1, 0, 0]",
-    ) + "\n[[particles]]\na = 0.1\nb = 0.05\nposition = [0.7, 0.0, 0.5]\norientation = [1, 0, 0]\n";
-    let problems = plan_of(&two).unwrap_err();
-    assert!(
-        problems
-            .iter()
-            .any(|p| p.pointer == "/particles" && p.message.contains("pair collisions")),
-        "{problems:?}"
-    );
+    let pair = |x0: f64, x1: f64| {
+        case(
+            "model = \"newtonian\"",
+            0.5,
+            32,
+            1.0,
+            &format!(
+                "a = 0.1\nb = 0.05\nposition = [{x0}, 0.0, 0.5]\norientation = [1, 0, 0]\nmotion = \"free\""
+            ),
+        ) + &format!(
+            "\n[[particles]]\na = 0.1\nb = 0.05\nposition = [{x1}, 0.0, 0.5]\norientation = [1, 0, 0]\nmotion = \"free\"\n"
+        )
+    };
+    // apart: planned, and the pair search runs before the contact
+    let plan = plan_of(&pair(0.3, 0.7)).unwrap();
+    let stages = plan.solver.stage_list();
+    let at = |s: Stage| stages.iter().position(|&x| x == s).unwrap();
+    assert!(at(Stage::RigidProjection) < at(Stage::PairSearch));
+    assert!(at(Stage::PairSearch) < at(Stage::Contact));
+    // overlapping (tip over tip), also through the periodic image in x
+    for (x0, x1) in [(0.3, 0.45), (0.05, 0.9)] {
+        let problems = plan_of(&pair(x0, x1)).unwrap_err();
+        assert!(
+            problems
+                .iter()
+                .any(|p| p.pointer == "/particles/1" && p.message.contains("overlaps particle 0")),
+            "x = {x0}, {x1}: {problems:?}"
+        );
+    }
 }
 
 /// Giesekus De = 1: a free spheroid started off-centre (y = 0.2) migrates toward the nearer
@@ -633,7 +652,8 @@ fn a_random_particle_is_placed_from_its_seed() {
     assert_eq!(p.motion, shearflow_solver::particles::Motion::Free);
     let shape = shearflow_solver::particles::Spheroid::new(p.a, p.b).unwrap();
     assert!(shape.wall_gaps(p.position[1], p.axis, 1.0).min() >= 1.0 / 16.0);
-    assert!(a.solver.runs(Stage::WallContact));
+    assert!(a.solver.runs(Stage::Contact));
+    assert!(!a.solver.runs(Stage::PairSearch), "one particle: no pairs");
     assert!(
         a.limits
             .iter()
