@@ -21,6 +21,7 @@ fn giesekus(n: usize, dt: f64) -> ModelConfig {
         },
         initial: InitialFlow::Couette,
         dt,
+        conformation: Default::default(),
     }
 }
 
