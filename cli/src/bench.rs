@@ -553,11 +553,22 @@ fn particle_timing(fluid: Fluid, n: usize) -> Result<(usize, f64)> {
         for _ in 0..steps {
             model.step();
         }
-        let total = model.stage_times().map_or(0.0, |s| s.seconds[5]);
+        let total = model.stage_times().map_or(0.0, |s| particle_seconds(&s));
         best = best.min((total - before) / steps as f64);
         before = total;
     }
     Ok((model.plan().particle_nodes.iter().sum(), best.max(0.0)))
+}
+
+/// Seconds in the stages that only a scene with particles runs (spreading, the rigid-body
+/// projection, pair search, contact, correction, kinematics), from a stage profile.
+fn particle_seconds(times: &shearflow_solver::StageTimes) -> f64 {
+    use shearflow_solver::stages::Needs;
+    shearflow_solver::STAGES
+        .iter()
+        .filter(|s| matches!(s.needs, Needs::Particles | Needs::FreeParticle | Needs::Pairs))
+        .map(|s| times.get(s.stage))
+        .sum()
 }
 
 /// `shearflow bench --calibrate`: the calibration of this machine (see [`BenchArgs`]).
