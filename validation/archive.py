@@ -85,6 +85,12 @@ def archive(run, partial=False):
     m = meta(run)
     if partial:
         PARTIAL.mkdir(parents=True, exist_ok=True)
+        kept = PARTIAL / f"{run_name(m)}.json"
+        if kept.exists() and json.loads(kept.read_text())["t"] > m["t"]:
+            # an earlier run of the same case got further: keep it
+            print(f"kept {kept.name}: it reaches t = {json.loads(kept.read_text())['t']:g}, "
+                  f"this run only t = {m['t']:g}")
+            return
         write(PARTIAL, run_name(m), run, m)
         return
     if m["outcome"] != "completed":
