@@ -566,7 +566,12 @@ fn particle_seconds(times: &shearflow_solver::StageTimes) -> f64 {
     use shearflow_solver::stages::Needs;
     shearflow_solver::STAGES
         .iter()
-        .filter(|s| matches!(s.needs, Needs::Particles | Needs::FreeParticle | Needs::Pairs))
+        .filter(|s| {
+            matches!(
+                s.needs,
+                Needs::Particles | Needs::FreeParticle | Needs::Pairs
+            )
+        })
         .map(|s| times.get(s.stage))
         .sum()
 }
