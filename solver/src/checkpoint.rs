@@ -32,6 +32,7 @@
 
 use std::io::{self, Write};
 
+use crate::conformation::ConfLayout;
 use crate::error::ConfigError;
 use crate::grid::Grid;
 use crate::model::{Model, Scene, State};
@@ -143,7 +144,10 @@ impl Model {
             .iter()
             .map(|a| array_len(a.len()))
             .sum::<u64>();
-        n += 1 + s.conf.as_ref().map_or(0, |c| array_len(c.len()));
+        n += 1 + s
+            .conf
+            .as_ref()
+            .map_or(0, |_| array_len(ConfLayout::of(self.grid()).values()));
         n += 1 + s
             .g_prev
             .as_ref()
@@ -171,8 +175,13 @@ impl Model {
         }
         match &s.conf {
             Some(c) => {
+                // the values without the layout's padding, plane by plane
                 w.write_all(&[1])?;
-                put_array(w, c)?;
+                let layout = ConfLayout::of(g);
+                put_u64(w, layout.values() as u64)?;
+                for range in layout.component_planes() {
+                    put_f64s(w, &c[range])?;
+                }
             }
             None => w.write_all(&[0])?,
         }
@@ -246,7 +255,10 @@ impl Model {
         let w = r.array("w", Some(n))?;
         let p = r.array("p", Some(n))?;
         let conf = match (r.flag("conformation flag")?, cfg.fluid.polymer.is_some()) {
-            (true, true) => Some(r.array("conformation", Some(6 * n))?),
+            (true, true) => {
+                let layout = ConfLayout::of(&grid);
+                Some(layout.pad(&r.array("conformation", Some(layout.values()))?))
+            }
             (false, false) => None,
             (stored, _) => {
                 return Err(RestoreError::Mismatch(format!(
@@ -512,6 +524,34 @@ mod tests {
                 "polymer {polymer}, particle {with_particle}"
             );
         }
+    }
+
+    /// On a grid whose conformation planes are padded in memory ([`ConfLayout`]), the
+    /// checkpoint holds the `6·nx·ny·nz` values in storage order without the padding (the
+    /// bytes of an unpadded layout, so checkpoints of either layout restore in the other),
+    /// and restores them into the padded layout.
+    #[test]
+    fn the_conformation_is_stored_without_the_layout_padding() {
+        let mut cfg = giesekus(8);
+        cfg.grid = Grid::new(32, 4, 16, 0.25);
+        let mut m = Model::with_scene(cfg, &Scene::default()).unwrap();
+        let layout = ConfLayout::of(&cfg.grid);
+        assert!(
+            layout.field_len() > layout.values(),
+            "not a test: no padding"
+        );
+        let values: Vec<f64> = (0..layout.values()).map(|r| r as f64 * 1e-3).collect();
+        *m.state_mut().conf.as_mut().unwrap() = layout.pad(&values);
+        let bytes = encode(&m);
+        let (n, nv) = (cfg.grid.cells(), cfg.grid.v_len());
+        let at = (4 + 8 + 3 * 8 + 8 + 3 * array_len(n) + array_len(nv) + 1) as usize;
+        let mut want = (values.len() as u64).to_le_bytes().to_vec();
+        for x in &values {
+            want.extend_from_slice(&x.to_le_bytes());
+        }
+        assert_eq!(&bytes[at..at + want.len()], &want[..]);
+        let back = Model::restore(cfg, &Scene::default(), &bytes).unwrap();
+        assert_eq!(back.state(), m.state());
     }
 
     /// Stepping a restored model gives the same bits as stepping the original, at every

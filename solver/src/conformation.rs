@@ -4,8 +4,12 @@
 //! We store `C = B − I` (six components at cell centres) rather than `B`: the update is the same
 //! scheme, `C` is small where the polymer is near equilibrium, and `∇·B = ∇·C`. Storage is one
 //! `Vec<f64>` with the six components of a y-plane side by side: component `c` of cell
-//! `(i, j, k)` sits at `(6j + c)·nx·nz + k·nx + i`, so one y-plane of all components is one
-//! contiguous chunk (the unit of parallel work).
+//! `(i, j, k)` sits at `(6j + c)·stride + k·nx + i` ([`ConfLayout`]), so one y-plane of all
+//! components is one contiguous chunk (the unit of parallel work). `stride` is the plane's
+//! `nx·nz` values, padded by [`PLANE_PAD`] zeros where the plane is a multiple of 4 KiB (every
+//! grid of 32, 64, 96 or 128 cells), so that the rows the kernel streams side by side (six
+//! components, planes `j − 2..=j + 2`) do not all fall into the same cache sets; the padding
+//! is never read into a result, and the checkpoint stores the values without it.
 //!
 //! Update (paper eq. 15 in terms of `C`), with `L_ab = ∂u_a/∂x_b` at the cell centre:
 //! `Cⁿ⁺¹ = {Cⁿ + Δt[−u·∇Cⁿ + L Cⁿ + Cⁿ Lᵀ + L + Lᵀ − (α/De)(Cⁿ)²]} / (1 + Δt/De)`.
@@ -44,18 +48,124 @@ pub const XZ: usize = 4;
 /// `C_yz`.
 pub const YZ: usize = 5;
 
+/// Zeros appended to each component plane whose size is a multiple of [`PAD_PERIOD`] values.
+/// 64 `f64`s (512 bytes): consecutive component planes then start eight cache lines apart in
+/// the 4 KiB set period, as they do unpadded at 120 or 136 cells, where the conformation
+/// update runs 10–15 % faster per cell than at 128 (docs/performance.md).
+pub const PLANE_PAD: usize = 64;
+
+/// Planes of a multiple of this many `f64`s (4 KiB) are padded by [`PLANE_PAD`].
+const PAD_PERIOD: usize = 512;
+
+/// Where a conformation field's values sit: component `c` of cell `(i, j, k)` at
+/// `(6j + c)·stride + k·nx + i`. The `stride − nx·nz` values after each component plane are
+/// padding: zero, never written by the update and never read into a result.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConfLayout {
+    nx: usize,
+    ny: usize,
+    nz: usize,
+    stride: usize,
+}
+
+impl ConfLayout {
+    /// The layout the model uses on `grid`: planes padded by [`PLANE_PAD`] where their size
+    /// is a multiple of 4 KiB.
+    pub fn of(grid: &Grid) -> Self {
+        let plane = grid.plane();
+        let pad = if plane.is_multiple_of(PAD_PERIOD) {
+            PLANE_PAD
+        } else {
+            0
+        };
+        Self::with_pad(grid, pad)
+    }
+
+    /// A layout with `pad` values after each component plane (the kernels' tests compare
+    /// layouts).
+    pub(crate) fn with_pad(grid: &Grid, pad: usize) -> Self {
+        Self {
+            nx: grid.nx,
+            ny: grid.ny,
+            nz: grid.nz,
+            stride: grid.plane() + pad,
+        }
+    }
+
+    /// Values from one component plane to the next.
+    pub fn stride(&self) -> usize {
+        self.stride
+    }
+
+    /// Length of the field's vector, padding included.
+    pub fn field_len(&self) -> usize {
+        6 * self.ny * self.stride
+    }
+
+    /// Index of component `c` of cell `(i, j, k)`.
+    #[inline(always)]
+    pub fn index(&self, c: usize, i: usize, j: usize, k: usize) -> usize {
+        (6 * j + c) * self.stride + k * self.nx + i
+    }
+
+    /// The `nx·nz` values of component `c` in cell plane `j` (without the padding).
+    #[inline]
+    pub fn component_plane(&self, c: usize, j: usize) -> std::ops::Range<usize> {
+        let start = (6 * j + c) * self.stride;
+        start..start + self.nx * self.nz
+    }
+
+    /// Every component plane in storage order (plane `j` outer, component inner): the order
+    /// in which the checkpoint stores the values.
+    pub fn component_planes(&self) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
+        (0..self.ny).flat_map(move |j| (0..6).map(move |c| self.component_plane(c, j)))
+    }
+
+    /// Values without the padding (`6·nx·ny·nz`).
+    pub fn values(&self) -> usize {
+        6 * self.nx * self.ny * self.nz
+    }
+
+    /// `values` in storage order without padding, placed in a padded vector.
+    pub fn pad(&self, values: &[f64]) -> Vec<f64> {
+        assert_eq!(values.len(), self.values(), "6·nx·ny·nz values");
+        let mut out = vec![0.0; self.field_len()];
+        let plane = self.nx * self.nz;
+        for (range, src) in self.component_planes().zip(values.chunks_exact(plane)) {
+            out[range].copy_from_slice(src);
+        }
+        out
+    }
+}
+
 /// A read-only view of a conformation field.
 #[derive(Clone, Copy)]
 pub(crate) struct Conf<'a> {
     pub data: &'a [f64],
     pub grid: &'a Grid,
+    pub layout: ConfLayout,
 }
 
-impl Conf<'_> {
+impl<'a> Conf<'a> {
+    /// The field `data`, in the model's layout on `grid`.
+    pub(crate) fn new(data: &'a [f64], grid: &'a Grid) -> Self {
+        Self {
+            data,
+            grid,
+            layout: ConfLayout::of(grid),
+        }
+    }
+
     #[inline]
     pub(crate) fn get(&self, c: usize, i: usize, j: usize, k: usize) -> f64 {
-        let g = self.grid;
-        self.data[(6 * j + c) * g.plane() + k * g.nx + i]
+        self.data[self.layout.index(c, i, j, k)]
+    }
+
+    /// Row `k` of component `c` in plane `j`.
+    #[inline(always)]
+    pub(crate) fn row(&self, c: usize, j: usize, k: usize) -> &'a [f64] {
+        let start = self.layout.index(c, 0, j, k);
+        &self.data[start..start + self.grid.nx]
     }
 }
 
@@ -801,12 +911,26 @@ pub(crate) fn advance<T: Real>(
     scratch: &RowScratch<T>,
 ) {
     let block = block_planes(grid.ny);
-    advance_in_blocks(grid, polymer, dt, input, old, (new, new32), scratch, block);
+    let layout = ConfLayout::of(grid);
+    advance_in_blocks(
+        grid,
+        layout,
+        polymer,
+        dt,
+        input,
+        old,
+        (new, new32),
+        scratch,
+        block,
+    );
 }
 
-/// [`advance`] with `block` planes per task (the result does not depend on it).
+/// [`advance`] with `block` planes per task and the fields in `layout` (the result depends on
+/// neither).
+#[allow(clippy::too_many_arguments)]
 fn advance_in_blocks<T: Real>(
     grid: &Grid,
+    layout: ConfLayout,
     polymer: &Polymer,
     dt: f64,
     input: Inputs<'_, T>,
@@ -822,23 +946,30 @@ fn advance_in_blocks<T: Real>(
     );
     let Grid { nx, ny, nz, h } = *grid;
     let ih = T::narrow(1.0 / h);
-    let plane = grid.plane();
+    let stride = layout.stride();
+    for field in [old.len(), new.len(), input.conf.len()] {
+        assert_eq!(
+            field,
+            layout.field_len(),
+            "conformation fields in the layout"
+        );
+    }
     let coef = PointCoefficients::new(dt, polymer);
     let giesekus = polymer.alpha != 0.0;
     let [u, v, w] = input.vel;
     let conf = input.conf;
     let crow = |n: usize, j: usize, k: usize| {
-        let start = ((6 * j + n) * nz + k) * nx;
+        let start = layout.index(n, 0, j, k);
         &conf[start..start + nx]
     };
     let crow64 = |n: usize, j: usize, k: usize| {
-        let start = ((6 * j + n) * nz + k) * nx;
+        let start = layout.index(n, 0, j, k);
         &old[start..start + nx]
     };
-    let chunk = 6 * plane * block;
+    let chunk = 6 * stride * block;
     let body = |b: usize, out: &mut [f64], out32: &mut [T]| {
         let j0 = b * block;
-        let planes = out.len() / (6 * plane);
+        let planes = out.len() / (6 * stride);
         scratch.with(|buf| {
             let (ext, rest) = buf.split_at_mut(nx + 3);
             let (xf, rest) = rest.split_at_mut(nx + 1);
@@ -929,8 +1060,8 @@ fn advance_in_blocks<T: Real>(
                         w_dn: south.then(|| (row(w, nx, nz, j - 1, k), row(w, nx, nz, j - 1, kp))),
                     };
                     let c: [&[T]; 6] = std::array::from_fn(|n| crow(n, j, k));
-                    let mut planes_out = out[6 * plane * jl..6 * plane * (jl + 1)]
-                        .chunks_exact_mut(plane)
+                    let mut planes_out = out[6 * stride * jl..6 * stride * (jl + 1)]
+                        .chunks_exact_mut(stride)
                         .map(|p| &mut p[k * nx..(k + 1) * nx]);
                     let mut next = || planes_out.next().expect("six components");
                     let (o0, o1, o2, o3, o4, o5) = (next(), next(), next(), next(), next(), next());
@@ -963,8 +1094,8 @@ fn advance_in_blocks<T: Real>(
                             }
                         }
                         let c64: [&[f64]; 6] = std::array::from_fn(|n| crow64(n, j, k));
-                        let mut planes32 = out32[6 * plane * jl..6 * plane * (jl + 1)]
-                            .chunks_exact_mut(plane)
+                        let mut planes32 = out32[6 * stride * jl..6 * stride * (jl + 1)]
+                            .chunks_exact_mut(stride)
                             .map(|p| &mut p[k * nx..(k + 1) * nx]);
                         let o32: [&mut [T]; 6] =
                             std::array::from_fn(|_| planes32.next().expect("six components"));
@@ -1060,6 +1191,7 @@ mod tests {
         let mut new32 = vec![0.0_f32; old.len()];
         advance_in_blocks(
             grid,
+            ConfLayout::of(grid),
             polymer,
             dt,
             input,
@@ -1102,9 +1234,9 @@ mod tests {
     ) {
         let Grid { nx, ny, nz, h } = *grid;
         let ih = 1.0 / h;
-        let conf = Conf { data: old, grid };
-        let plane = grid.plane();
-        new.chunks_mut(6 * plane).enumerate().for_each(|(j, out)| {
+        let conf = Conf::new(old, grid);
+        let stride = conf.layout.stride();
+        new.chunks_mut(6 * stride).enumerate().for_each(|(j, out)| {
             let at = |a: &[f64], i: usize, j: usize, k: usize| a[grid.idx(i, j, k)];
             let jm = j.saturating_sub(1);
             let jmm = j.saturating_sub(2);
@@ -1151,7 +1283,7 @@ mod tests {
                     let l = velocity_gradient(grid, u, v, w, i, j, k);
                     update_point(&mut cc, &l, &adv, dt, polymer);
                     for n in 0..6 {
-                        out[n * plane + k * nx + i] = cc[n];
+                        out[n * stride + k * nx + i] = cc[n];
                     }
                 }
             }
@@ -1276,10 +1408,10 @@ mod tests {
         };
         let mut model = Model::with_scene(cfg, &scene).unwrap();
         let uniform = [0.3, 0.2, 0.1, 0.15, -0.05, 0.07];
-        let cells = grid.cells();
-        let mut old = vec![0.0; 6 * cells];
-        for (q, component) in old.chunks_mut(grid.plane()).enumerate() {
-            component.fill(uniform[q % 6]);
+        let layout = ConfLayout::of(&grid);
+        let mut old = vec![0.0; layout.field_len()];
+        for (q, component) in layout.component_planes().enumerate() {
+            old[component].fill(uniform[q % 6]);
         }
         let scratch = RowScratch::new(scratch_len(&grid));
         for _ in 0..5 {
@@ -1287,7 +1419,7 @@ mod tests {
             let s = model.state();
             let divergence = crate::diagnostics::max_divergence(&grid, &s.u, &s.v, &s.w);
             assert!(divergence > 0.05, "max |div u| {divergence}: not a test");
-            let mut new = vec![0.0; 6 * cells];
+            let mut new = vec![0.0; layout.field_len()];
             advance64(
                 &grid,
                 &polymer,
@@ -1299,10 +1431,7 @@ mod tests {
             );
             // the largest distance of an updated field from the exact update of the uniform C
             let worst = |new: &[f64]| {
-                let conf = Conf {
-                    data: new,
-                    grid: &grid,
-                };
+                let conf = Conf::new(new, &grid);
                 let mut worst = 0.0_f64;
                 for j in 0..n {
                     for k in 0..n {
@@ -1382,7 +1511,8 @@ mod tests {
         let mut u = vec![0.0; grid.cells()];
         let mut v = vec![0.0; grid.v_len()];
         let mut w = vec![0.0; grid.cells()];
-        let mut old = vec![0.0; 6 * grid.cells()];
+        let layout = ConfLayout::of(&grid);
+        let mut old = vec![0.0; layout.field_len()];
         let centre =
             |i: usize, j: usize, k: usize| [(i as f64 + 0.5) * h, grid.yc(j), (k as f64 + 0.5) * h];
         for j in 0..ny {
@@ -1392,7 +1522,7 @@ mod tests {
                     u[grid.idx(i, j, k)] = vel[0]([i as f64 * h, y, z]);
                     w[grid.idx(i, j, k)] = vel[2]([x, y, k as f64 * h]);
                     for c in 0..6 {
-                        old[(6 * j + c) * grid.plane() + k * nx + i] = conf(c, [x, y, z]);
+                        old[layout.index(c, i, j, k)] = conf(c, [x, y, z]);
                     }
                 }
             }
@@ -1413,7 +1543,7 @@ mod tests {
         let new = if f32_arithmetic {
             advance32(&grid, &polymer, dt, [&u, &v, &w], &old, block_planes(ny)).0
         } else {
-            let mut new = vec![0.0; 6 * grid.cells()];
+            let mut new = vec![0.0; layout.field_len()];
             let scratch = RowScratch::new(scratch_len(&grid));
             advance64(&grid, &polymer, dt, [&u, &v, &w], &old, &mut new, &scratch);
             new
@@ -1431,7 +1561,7 @@ mod tests {
                     for c in 0..6 {
                         let f = |p: [f64; 3]| conf(c, p);
                         let transport: f64 = (0..3).map(|b| vel[b](x) * derivative(&f, x, b)).sum();
-                        let got = new[(6 * j + c) * grid.plane() + k * nx + i];
+                        let got = new[layout.index(c, i, j, k)];
                         let residual = ((1.0 + dt / polymer.de) * got - c_exact[c]) / dt;
                         let e = (residual - (rate[c] - transport)).abs();
                         sum += e * e;
@@ -1471,9 +1601,12 @@ mod tests {
 
     #[test]
     fn row_kernel_equals_the_per_cell_formulas() {
-        for (nx, ny, nz) in [(7, 6, 5), (3, 4, 2), (16, 8, 9)] {
+        // (32, 5, 16): a padded layout (noise in the padding of `old`, which nothing reads)
+        for (nx, ny, nz) in [(7, 6, 5), (3, 4, 2), (16, 8, 9), (32, 5, 16)] {
             let grid = Grid::new(nx, ny, nz, 0.1);
             let n = grid.cells();
+            let len = ConfLayout::of(&grid).field_len();
+            assert_eq!(len > 6 * n, nx == 32);
             let u = noise(n, 1, 0.5);
             let mut v = noise(grid.v_len(), 2, 0.5);
             let plane = grid.plane();
@@ -1481,19 +1614,114 @@ mod tests {
             let nv = v.len();
             v[nv - plane..].fill(0.0);
             let w = noise(n, 3, 0.5);
-            let old = noise(6 * n, 4, 0.3);
+            let old = noise(len, 4, 0.3);
             let p = Polymer {
                 de: 0.7,
                 alpha: 0.2,
             };
-            let mut a = vec![0.0; 6 * n];
-            let mut b = vec![0.0; 6 * n];
+            let mut a = vec![0.0; len];
+            let mut b = vec![0.0; len];
             advance_reference(&grid, &p, 1e-2, &u, &v, &w, &old, &mut a);
             let scratch = RowScratch::new(scratch_len(&grid));
             advance64(&grid, &p, 1e-2, [&u, &v, &w], &old, &mut b, &scratch);
             for (x, y) in a.iter().zip(&b) {
                 assert!((x - y).abs() <= 1e-14 * x.abs().max(1.0), "{x} vs {y}");
             }
+        }
+    }
+
+    /// The padding between component planes changes no bit of the update, in either
+    /// arithmetic, and the update never writes it.
+    #[test]
+    fn the_update_is_bit_identical_for_every_plane_padding() {
+        let grid = Grid::new(8, 6, 4, 0.1);
+        let n = grid.cells();
+        let u = noise(n, 21, 0.5);
+        let mut v = noise(grid.v_len(), 22, 0.5);
+        let plane = grid.plane();
+        v[..plane].fill(0.0);
+        let nv = v.len();
+        v[nv - plane..].fill(0.0);
+        let w = noise(n, 23, 0.5);
+        let values = noise(6 * n, 24, 0.3);
+        let p = Polymer {
+            de: 0.7,
+            alpha: 0.2,
+        };
+        let vel32 = [&u, &v, &w].map(|f| narrow(f));
+        // (cells in storage order, the padding after the update) of a layout
+        let run = |pad: usize, f32_arithmetic: bool| {
+            let layout = ConfLayout::with_pad(&grid, pad);
+            let old = layout.pad(&values);
+            let mut new = vec![f64::NAN; layout.field_len()];
+            for range in layout.component_planes() {
+                new[range].fill(0.0);
+            }
+            let block = block_planes(grid.ny);
+            let scratch64 = RowScratch::<f64>::new(block_scratch_len(grid.nx, block));
+            let scratch32 = RowScratch::<f32>::new(block_scratch_len(grid.nx, block));
+            if f32_arithmetic {
+                let old32 = narrow(&old);
+                let mut new32 = vec![0.0_f32; layout.field_len()];
+                let input = Inputs {
+                    vel: [&vel32[0], &vel32[1], &vel32[2]],
+                    conf: &old32,
+                };
+                let out = (&mut new[..], Some(&mut new32[..]));
+                advance_in_blocks(&grid, layout, &p, 1e-2, input, &old, out, &scratch32, block);
+            } else {
+                let input = Inputs {
+                    vel: [&u, &v, &w],
+                    conf: &old,
+                };
+                let out = (&mut new[..], None);
+                advance_in_blocks(&grid, layout, &p, 1e-2, input, &old, out, &scratch64, block);
+            }
+            let cells: Vec<u64> = layout
+                .component_planes()
+                .flat_map(|r| new[r].iter().map(|x| x.to_bits()).collect::<Vec<_>>())
+                .collect();
+            let untouched = new.iter().filter(|x| x.is_nan()).count();
+            (cells, untouched)
+        };
+        for f32_arithmetic in [false, true] {
+            let (reference, none) = run(0, f32_arithmetic);
+            assert_eq!(none, 0);
+            for pad in [1, 3, PLANE_PAD] {
+                let (cells, untouched) = run(pad, f32_arithmetic);
+                assert!(cells == reference, "pad {pad}, f32 {f32_arithmetic}");
+                assert_eq!(untouched, 6 * grid.ny * pad, "the padding is never written");
+            }
+        }
+    }
+
+    #[test]
+    fn the_layout_pads_planes_of_a_multiple_of_4_kib() {
+        for (nx, nz, padded) in [
+            (32, 16, true),
+            (64, 64, true),
+            (96, 96, true),
+            (128, 128, true),
+        ]
+        .into_iter()
+        .chain([
+            (48, 48, false),
+            (16, 16, false),
+            (120, 120, false),
+            (8, 8, false),
+        ]) {
+            let grid = Grid::new(nx, 4, nz, 0.1);
+            let layout = ConfLayout::of(&grid);
+            let pad = layout.stride() - grid.plane();
+            assert_eq!(pad, if padded { PLANE_PAD } else { 0 }, "{nx} x {nz}");
+            assert_eq!(layout.field_len(), 6 * 4 * layout.stride());
+            assert_eq!(layout.values(), 6 * grid.cells());
+            let last = layout.component_plane(5, 3);
+            assert_eq!(last.end + pad, layout.field_len());
+            assert_eq!(
+                layout.index(2, 1, 3, 1),
+                layout.component_plane(2, 3).start + nx + 1
+            );
         }
     }
 
@@ -1548,6 +1776,7 @@ mod tests {
             for alpha in [0.2, 0.0] {
                 let p = Polymer { de: 0.7, alpha };
                 let mut reference = vec![0.0; 6 * n];
+                assert_eq!(ConfLayout::of(&grid).field_len(), 6 * n, "unpadded grids");
                 advance_reference(&grid, &p, 1e-2, &u, &v, &w, &old, &mut reference);
                 let mut first: Option<Vec<f64>> = None;
                 let mut first32: Option<Vec<f64>> = None;
@@ -1566,6 +1795,7 @@ mod tests {
                             };
                             advance_in_blocks(
                                 &grid,
+                                ConfLayout::of(&grid),
                                 &p,
                                 1e-2,
                                 input,

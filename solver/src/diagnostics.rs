@@ -92,7 +92,7 @@ pub(crate) fn wall_velocity_gradient(grid: &Grid, u: &[f64]) -> f64 {
 /// eigenvalue of `B`.
 pub(crate) fn polymer_stats(grid: &Grid, data: &[f64]) -> (f64, f64, f64) {
     let Grid { nx, ny, nz, .. } = *grid;
-    let conf = Conf { data, grid };
+    let conf = Conf::new(data, grid);
     let per_plane: Vec<(f64, f64)> = (0..ny)
         .into_par_iter()
         .map(|j| {

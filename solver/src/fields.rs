@@ -6,7 +6,7 @@
 
 use rayon::prelude::*;
 
-use crate::conformation::{XX, XY, XZ, YY, YZ, ZZ};
+use crate::conformation::{ConfLayout, XX, XY, XZ, YY, YZ, ZZ};
 use crate::diagnostics::min_eigenvalue;
 use crate::grid::{Grid, inc};
 use crate::model::Model;
@@ -80,12 +80,13 @@ impl Model {
             Some(c) => {
                 let n = grid.cells();
                 // C is stored plane by plane, the six components of a plane one after another
-                // ((6 j + q) · plane + k · nx + i, see `conformation`).
+                // (`ConfLayout`).
+                let layout = ConfLayout::of(&grid);
                 let b: [Vec<f64>; 6] = std::array::from_fn(|m| {
                     let (q, unit) = (COMPONENTS[m], if m < 3 { 1.0 } else { 0.0 });
                     let mut out = vec![0.0; n];
                     out.par_chunks_mut(plane).enumerate().for_each(|(j, row)| {
-                        let src = &c[(6 * j + q) * plane..(6 * j + q + 1) * plane];
+                        let src = &c[layout.component_plane(q, j)];
                         for (o, x) in row.iter_mut().zip(src) {
                             *o = unit + x;
                         }
@@ -153,11 +154,10 @@ impl Model {
         let b: [Vec<f64>; 6] = std::array::from_fn(|m| {
             (0..ny)
                 .map(|j| {
-                    // plane j of component q starts at (6 j + q) · plane
                     let q = COMPONENTS[m];
                     let c = s.conf.as_ref().map_or(0.0, |c| {
-                        let at = (6 * j + q) * plane;
-                        c[at..at + plane].iter().sum::<f64>() / plane as f64
+                        let values = &c[ConfLayout::of(&grid).component_plane(q, j)];
+                        values.iter().sum::<f64>() / plane as f64
                     });
                     if m < 3 { 1.0 + c } else { c }
                 })
@@ -191,14 +191,19 @@ impl Model {
 
 #[cfg(test)]
 mod tests {
+    use crate::conformation::ConfLayout;
     use crate::model::Model;
     use crate::params::{Fluid, InitialFlow, ModelConfig, Polymer};
     use crate::{Grid, Scene};
 
     fn couette(polymer: Option<Polymer>, eta_r: f64) -> Model {
+        couette_on(Grid::new(6, 8, 5, 1.0 / 8.0), polymer, eta_r)
+    }
+
+    fn couette_on(grid: Grid, polymer: Option<Polymer>, eta_r: f64) -> Model {
         Model::with_scene(
             ModelConfig {
-                grid: Grid::new(6, 8, 5, 1.0 / 8.0),
+                grid,
                 fluid: Fluid {
                     re: 0.5,
                     eta_r,
@@ -246,44 +251,49 @@ mod tests {
             de: 1.0,
             alpha: 0.2,
         };
-        let mut m = couette(Some(polymer), 0.091);
-        let g = *m.grid();
-        let plane = g.plane();
-        // C_q of cell (i, j, k) = q + 10 j + 0.01 (k nx + i): every value says where it is
-        let c = m.state_mut().conf.as_mut().unwrap();
-        for j in 0..g.ny {
-            for q in 0..6 {
-                for r in 0..plane {
-                    c[(6 * j + q) * plane + r] = q as f64 + 10.0 * j as f64 + 0.01 * r as f64;
-                }
-            }
-        }
-        let f = m.cell_fields();
-        let b = f.b.as_ref().unwrap();
-        let order = [
-            super::XX,
-            super::YY,
-            super::ZZ,
-            super::XY,
-            super::XZ,
-            super::YZ,
-        ];
-        for (m_, &q) in order.iter().enumerate() {
-            let unit = if m_ < 3 { 1.0 } else { 0.0 };
+        // the second grid's planes are padded in the conformation's layout
+        for grid in [Grid::new(6, 8, 5, 1.0 / 8.0), Grid::new(32, 4, 16, 0.25)] {
+            let mut m = couette_on(grid, Some(polymer), 0.091);
+            let g = *m.grid();
+            let plane = g.plane();
+            // C_q of cell (i, j, k) = q + 10 j + 0.01 (k nx + i): every value says where it is
+            let layout = ConfLayout::of(&g);
+            assert_eq!(layout.stride() > plane, g.nx == 32);
+            let c = m.state_mut().conf.as_mut().unwrap();
             for j in 0..g.ny {
-                for r in 0..plane {
-                    let want = unit + (q as f64 + 10.0 * j as f64 + 0.01 * r as f64);
-                    assert_eq!(b[m_][j * plane + r], want);
+                for q in 0..6 {
+                    for (r, x) in c[layout.component_plane(q, j)].iter_mut().enumerate() {
+                        *x = q as f64 + 10.0 * j as f64 + 0.01 * r as f64;
+                    }
                 }
             }
-        }
-        let p = m.profiles();
-        let k = (1.0 - 0.091) / polymer.de;
-        for j in 0..g.ny {
-            let mean_r = 0.01 * (plane - 1) as f64 / 2.0;
-            let want = super::XY as f64 + 10.0 * j as f64 + mean_r;
-            assert!((p.b[3][j] - want).abs() < 1e-12);
-            assert!((p.tau_p_xy[j] - k * want).abs() < 1e-12);
+            let f = m.cell_fields();
+            let b = f.b.as_ref().unwrap();
+            let order = [
+                super::XX,
+                super::YY,
+                super::ZZ,
+                super::XY,
+                super::XZ,
+                super::YZ,
+            ];
+            for (m_, &q) in order.iter().enumerate() {
+                let unit = if m_ < 3 { 1.0 } else { 0.0 };
+                for j in 0..g.ny {
+                    for r in 0..plane {
+                        let want = unit + (q as f64 + 10.0 * j as f64 + 0.01 * r as f64);
+                        assert_eq!(b[m_][j * plane + r], want);
+                    }
+                }
+            }
+            let p = m.profiles();
+            let k = (1.0 - 0.091) / polymer.de;
+            for j in 0..g.ny {
+                let mean_r = 0.01 * (plane - 1) as f64 / 2.0;
+                let want = super::XY as f64 + 10.0 * j as f64 + mean_r;
+                assert!((p.b[3][j] - want).abs() < 1e-12);
+                assert!((p.tau_p_xy[j] - k * want).abs() < 1e-12);
+            }
         }
     }
 

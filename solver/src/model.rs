@@ -4,7 +4,7 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::conformation::{self, Conf};
+use crate::conformation::{self, Conf, ConfLayout};
 use crate::diagnostics::{self, Sample};
 use crate::error::{ConfigError, SolverError};
 use crate::grid::{Grid, inc};
@@ -30,7 +30,8 @@ pub struct State {
     pub w: Vec<f64>,
     /// Pressure `pⁿ⁻½` at cell centres.
     pub p: Vec<f64>,
-    /// `C = B − I` (see [`crate::conformation`]); `None` for a Newtonian fluid.
+    /// `C = B − I`, in the layout [`ConfLayout::of`] the grid (padded planes, see
+    /// [`crate::conformation`]); `None` for a Newtonian fluid.
     pub conf: Option<Vec<f64>>,
     /// `Gⁿ⁻¹` of the three components (AB2); `None` before the first step.
     pub g_prev: Option<[Vec<f64>; 3]>,
@@ -79,8 +80,9 @@ struct F32Work {
 impl F32Work {
     fn new(grid: &Grid) -> Self {
         let n = grid.cells();
+        let len = ConfLayout::of(grid).field_len();
         Self {
-            conf: [vec![0.0; 6 * n], vec![0.0; 6 * n]],
+            conf: [vec![0.0; len], vec![0.0; len]],
             vel: [vec![0.0; n], vec![0.0; grid.v_len()], vec![0.0; n]],
             rows: RowScratch::new(conformation::scratch_len(grid)),
             valid: false,
@@ -91,7 +93,8 @@ impl F32Work {
     fn estimate_bytes(grid: &Grid) -> usize {
         let n = grid.cells();
         let threads = rayon::current_num_threads().max(1);
-        4 * (12 * n + 2 * n + grid.v_len() + threads * conformation::scratch_len(grid))
+        let conf = 2 * ConfLayout::of(grid).field_len();
+        4 * (conf + 2 * n + grid.v_len() + threads * conformation::scratch_len(grid))
     }
 
     fn bytes(&self) -> usize {
@@ -411,15 +414,16 @@ impl ModelConfig {
         let g = &self.grid;
         let (n, nv) = (g.cells(), g.v_len());
         let mut fields = vec![("u", n), ("v", nv), ("w", n), ("p", n)];
+        let conf = ConfLayout::of(g).field_len();
         if self.fluid.polymer.is_some() {
-            fields.push(("conformation C = B - I (6 components)", 6 * n));
+            fields.push(("conformation C = B - I (6 components)", conf));
         }
         fields.push(("explicit terms G previous (3 components)", 2 * n + nv));
         fields.push(("explicit terms G (3 components)", 2 * n + nv));
         fields.push(("Helmholtz right-hand sides (3 components)", 2 * n + nv));
         fields.push(("pressure correction phi", n));
         if self.fluid.polymer.is_some() {
-            fields.push(("conformation next step (6 components)", 6 * n));
+            fields.push(("conformation next step (6 components)", conf));
         }
         Plan::new(
             self,
@@ -520,7 +524,10 @@ impl Model {
                 u[j * grid.plane()..(j + 1) * grid.plane()].fill(shear * y);
             }
         }
-        let conf = cfg.fluid.polymer.map(|_| vec![0.0; 6 * n]);
+        let conf = cfg
+            .fluid
+            .polymer
+            .map(|_| vec![0.0; ConfLayout::of(&grid).field_len()]);
         let state = State {
             u,
             v: vec![0.0; grid.v_len()],
@@ -627,7 +634,10 @@ impl Model {
             g: [vec![0.0; n], vec![0.0; grid.v_len()], vec![0.0; n]],
             rhs: [vec![0.0; n], vec![0.0; grid.v_len()], vec![0.0; n]],
             phi: vec![0.0; n],
-            conf_new: cfg.fluid.polymer.map(|_| vec![0.0; 6 * n]),
+            conf_new: cfg
+                .fluid
+                .polymer
+                .map(|_| vec![0.0; ConfLayout::of(&grid).field_len()]),
             f32: uses_f32(&cfg).then(|| F32Work::new(&grid)),
             spectral: SpectralSolver::new(grid.nx, grid.ny, grid.nz, grid.h),
             rows: RowScratch::new(row_scratch_len(&grid)),
@@ -824,7 +834,7 @@ impl Model {
                         v: &s.v,
                         w: &s.w,
                     };
-                    let conf = s.conf.as_deref().map(|data| Conf { data, grid: &grid });
+                    let conf = s.conf.as_deref().map(|data| Conf::new(data, &grid));
                     let [gu, gv, gw] = &mut ws.g;
                     let [ru, rv, rw] = &mut ws.rhs;
                     // On the first step Gⁿ⁻¹ has weight 0; the velocity stands in as a
@@ -985,12 +995,13 @@ impl Model {
     pub fn check_health(&self, sample: Option<&Sample>) -> Result<(), SolverError> {
         let grid = &self.cfg.grid;
         let s = &self.state;
-        let bad = |field: &'static str, data: &[f64], stride_planes: usize| {
-            let plane = grid.plane();
+        // `data` in planes of `planes` chunks of `stride` values, the first `nx·nz` of each a
+        // cell plane (padding, always 0, after them)
+        let bad = |field: &'static str, data: &[f64], planes: usize, stride: usize| {
             data.par_iter()
                 .position_first(|x| !x.is_finite() || x.abs() > BLOW_UP)
                 .map(|at| {
-                    let (j, rest) = (at / (plane * stride_planes), at % plane);
+                    let (j, rest) = (at / (stride * planes), at % stride);
                     let value = data[at];
                     SolverError::Diverged {
                         time: self.time(),
@@ -1001,11 +1012,12 @@ impl Model {
                     }
                 })
         };
+        let plane = grid.plane();
         let checks = [
-            bad("u", &s.u, 1),
-            bad("v", &s.v, 1),
-            bad("w", &s.w, 1),
-            bad("p", &s.p, 1),
+            bad("u", &s.u, 1, plane),
+            bad("v", &s.v, 1, plane),
+            bad("w", &s.w, 1, plane),
+            bad("p", &s.p, 1, plane),
         ];
         if let Some(e) = checks.into_iter().flatten().next() {
             return Err(e);
@@ -1037,7 +1049,7 @@ impl Model {
             }
         }
         if let Some(c) = &s.conf {
-            if let Some(e) = bad("conformation", c, 6) {
+            if let Some(e) = bad("conformation", c, 6, ConfLayout::of(grid).stride()) {
                 return Err(e);
             }
             let lmin = match sample {
@@ -1062,7 +1074,7 @@ impl Model {
 const BLOW_UP: f64 = 1e8;
 
 fn first_non_spd(grid: &Grid, data: &[f64]) -> [usize; 3] {
-    let conf = Conf { data, grid };
+    let conf = Conf::new(data, grid);
     for j in 0..grid.ny {
         for k in 0..grid.nz {
             for i in 0..grid.nx {

@@ -41,9 +41,7 @@ pub(crate) struct Velocity<'a> {
 /// A component row of the conformation at `(j, k)`.
 #[inline(always)]
 fn crow<'a>(c: &Conf<'a>, n: usize, j: usize, k: usize) -> &'a [f64] {
-    let g = c.grid;
-    let start = ((6 * j + n) * g.nz + k) * g.nx;
-    &c.data[start..start + g.nx]
+    c.row(n, j, k)
 }
 
 /// The rows of `C_n` on the two sides of y-face `jf` at z-row `k`: cell rows `jf − 1` and
@@ -665,6 +663,7 @@ mod tests {
     //! The row-wise kernels against the plain per-cell transcription of the same formulas, on
     //! random three-dimensional fields.
     use super::*;
+    use crate::conformation::ConfLayout;
     use crate::testing::noise;
 
     /// Computes `Gⁿ` of the u-component into `g` and the Helmholtz right-hand side into `rhs`.
@@ -882,7 +881,8 @@ mod tests {
 
     #[test]
     fn row_kernels_equal_the_per_cell_formulas() {
-        for (nx, ny, nz) in [(7, 6, 5), (3, 4, 2), (16, 8, 9)] {
+        // (32, 5, 16): the conformation in a padded layout
+        for (nx, ny, nz) in [(7, 6, 5), (3, 4, 2), (16, 8, 9), (32, 5, 16)] {
             let grid = Grid::new(nx, ny, nz, 0.1);
             let n = grid.cells();
             let nv = grid.v_len();
@@ -891,7 +891,7 @@ mod tests {
             let mut v = noise(nv, 2, 1.0);
             v[..plane].fill(0.0);
             v[nv - plane..].fill(0.0);
-            let conf = noise(6 * n, 4, 1.0);
+            let conf = noise(ConfLayout::of(&grid).field_len(), 4, 1.0);
             let vel = Velocity {
                 u: &u,
                 v: &v,
@@ -922,10 +922,7 @@ mod tests {
             ];
             for (fast, reference, len) in pairs {
                 for with_polymer in [false, true] {
-                    let c = with_polymer.then_some(Conf {
-                        data: &conf,
-                        grid: &grid,
-                    });
+                    let c = with_polymer.then_some(Conf::new(&conf, &grid));
                     let gp = noise(len, 6, 1.0);
                     let (mut g1, mut r1) = (vec![0.0; len], vec![0.0; len]);
                     let (mut g2, mut r2) = (vec![0.0; len], vec![0.0; len]);

@@ -147,10 +147,8 @@ fn viscoelastic_startup(alpha: f64) -> (Grid, Model) {
 fn conf_row_mean(grid: &Grid, s: &shearflow_solver::State, c: usize, j: usize) -> f64 {
     let plane = grid.plane();
     let conf = s.conf.as_ref().expect("a viscoelastic model");
-    conf[(6 * j + c) * plane..(6 * j + c + 1) * plane]
-        .iter()
-        .sum::<f64>()
-        / plane as f64
+    let layout = shearflow_solver::conformation::ConfLayout::of(grid);
+    conf[layout.component_plane(c, j)].iter().sum::<f64>() / plane as f64
 }
 
 #[test]
