@@ -17,6 +17,7 @@ import csv
 import json
 import pathlib
 import re
+import struct
 import subprocess
 import sys
 
@@ -148,16 +149,75 @@ def meta(run):
     }
 
 
+# A checkpoint file (runner/src/checkpoint.rs): magic, u32 format version, u32 header length H,
+# the header (u32 length + case hash, u64 step, f64 t, u64 payload length P), the payload (u64
+# samples, u64 length + series.csv, u8 flags, [u64 length + particles.csv], [u64 length +
+# profiles.csv], the solver state), then a 32-byte BLAKE3 of everything before it.
+CHECKPOINT_MAGIC = b"SHFLCKPT"
+CHECKPOINT_FORMAT = 1
+
+
+def checkpoint_outputs(data):
+    """The outputs a checkpoint file (its bytes) carries: a dict of case_hash, step, t,
+    samples, series (the bytes of series.csv up to the checkpoint) and particles (those of
+    particles.csv, None without particles). A run's newest checkpoint is thus its series so
+    far, without stopping it. ValueError on anything that is not such a file (the BLAKE3
+    trailer is not checked: the standard library has no BLAKE3, and the server checked it on
+    upload)."""
+    def fail(why):
+        raise ValueError(f"not a shearflow checkpoint: {why}")
+    if len(data) < 16 or data[:8] != CHECKPOINT_MAGIC:
+        fail("no magic")
+    version, hlen = struct.unpack_from("<II", data, 8)
+    if version != CHECKPOINT_FORMAT:
+        fail(f"format version {version}, this script reads {CHECKPOINT_FORMAT}")
+    header = data[16:16 + hlen]
+    if len(header) != hlen or hlen < 4:
+        fail("truncated header")
+    (n,) = struct.unpack_from("<I", header, 0)
+    if 4 + n + 24 != hlen:
+        fail(f"header of {hlen} bytes for a case hash of {n}")
+    case_hash = header[4:4 + n].decode()
+    step, t, plen = struct.unpack_from("<QdQ", header, 4 + n)
+    if len(data) != 16 + hlen + plen + 32:
+        fail(f"{len(data)} bytes, the header says {16 + hlen + plen + 32}")
+    payload = data[16 + hlen:16 + hlen + plen]
+    at = 0
+
+    def take(k):
+        nonlocal at
+        if at + k > len(payload):
+            fail("payload ends inside the embedded outputs")
+        at += k
+        return payload[at - k:at]
+
+    (samples,) = struct.unpack("<Q", take(8))
+    (slen,) = struct.unpack("<Q", take(8))
+    series = take(slen)
+    flags = take(1)[0]
+    if flags > 3:
+        fail(f"output flags {flags}")
+    particles = None
+    if flags & 1:
+        (plen2,) = struct.unpack("<Q", take(8))
+        particles = take(plen2)
+    return {"case_hash": case_hash, "step": step, "t": t, "samples": samples, "series": series,
+            "particles": particles}
+
+
 def provenance_meta(run):
     """What every archived run records from its provenance.json: outcome, steps, dt and what
     bound it, threads, CPU, commit, and the wall time (DIR/wall_seconds, the caller's clock,
     where the caller wrote one)."""
     prov = json.loads((run / "provenance.json").read_text())
     wall = float((run / "wall_seconds").read_text()) if (run / "wall_seconds").exists() else prov["wall_seconds"]
+    # a run still going, archived from its newest checkpoint (campaign.py archive --live):
+    # DIR/live holds where that checkpoint stands; the provenance is the last ended attempt's
+    live = json.loads((run / "live").read_text()) if (run / "live").exists() else None
     return {
-        "outcome": prov["outcome"]["outcome"],
-        "t": prov["t"],
-        "steps": prov["steps"],
+        "outcome": "running" if live else prov["outcome"]["outcome"],
+        "t": live["t"] if live else prov["t"],
+        "steps": live["step"] if live else prov["steps"],
         "dt": prov["plan"]["model"]["dt"],
         "binding": prov["plan"]["dt_choice"].get("binding", "fixed"),
         "threads": prov["threads"],

@@ -3,7 +3,7 @@
 
     python3 validation/campaign.py case SET CELLS DE [T_END [KERNEL [SPACING]]]     print the case (TOML)
     python3 validation/campaign.py submit SET CELLS DE... [--t-end T] [--kernel K] [--spacing S] [--dt DT] [--server URL]
-    python3 validation/campaign.py archive [--partial] [--server URL]
+    python3 validation/campaign.py archive [--partial | --live] [--server URL]
 
 Start the service first (`shearflow up --workers N --data DIR`); its workers lease the runs,
 checkpoint them, and resume them after a restart of the machine or of the service (start the
@@ -12,7 +12,9 @@ case per De with the case name as Idempotency-Key plus the commit, so submitting
 again never queues a run twice. `archive` downloads every succeeded run whose name is a
 validation case (`fig3-64-de2`, ...) into validation/runs/NAME/ and archives its series and
 metadata into validation/results/ (validation/archive.py): commit those. With --partial it
-also archives the cancelled ones, as far as they got, into validation/results/partial/.
+also archives the cancelled ones, as far as they got, into validation/results/partial/; with
+--live also the queued and running ones, from their newest checkpoint (which carries the
+series so far), without stopping them.
 
 The sets: fig3 (mid-plane spheroid, centre fixed, p0 = (0, 0.31, 0.95); the paper's Fig. 3),
 fig3-p0 (the same from p0 = (0, 0.95, 0.31)), fig45 (free, from (0.5, 0.2, 0.5); Figs. 4-5; the axis 0.1 pi from z), fig45-p0 (the same
@@ -165,22 +167,47 @@ def runs(server):
             return out
 
 
-def archive_all(server, partial):
+def archive_all(server, partial, live=False):
     """Archives every succeeded validation run; with `partial`, also every cancelled one (its
     series so far, into validation/results/partial/: cancel the runs that a session cannot
-    finish, archive them, and resume them later with `POST /v1/runs/{id}/resume`)."""
+    finish, archive them, and resume them later with `POST /v1/runs/{id}/resume`); with
+    `live`, also every queued or running one, from the series its newest checkpoint carries
+    (the run goes on; the metadata are those of its last ended attempt's provenance.json,
+    with the checkpoint's t and step)."""
     for run in runs(server):
         name = run.get("name") or ""
         done = run["state"] == "succeeded"
-        if not archive.RUN_NAME.match(name) or not (done or (partial and run["state"] == "cancelled")):
+        going = live and run["state"] in ("queued", "running")
+        if not archive.RUN_NAME.match(name) or not (
+                done or going or ((partial or live) and run["state"] == "cancelled")):
             continue
-        names = {a["name"] for a in json.loads(get(server, f"/v1/runs/{run['id']}/artifacts"))["artifacts"]}
+        listed = json.loads(get(server, f"/v1/runs/{run['id']}/artifacts"))["artifacts"]
+        names = {a["name"] for a in listed}
+        d = HERE / "runs" / name
+        if going:
+            checkpoints = [a for a in listed if a.get("kind") == "checkpoint"]
+            if not checkpoints or "provenance.json" not in names:
+                print(f"{name}: run {run['id']} has no checkpoint or no ended attempt yet: skipped")
+                continue
+            newest = max(checkpoints, key=lambda a: a["step"])
+            out = archive.checkpoint_outputs(get(server, newest["href"]))
+            if out["particles"] is None:
+                print(f"{name}: run {run['id']}: its checkpoint carries no particle series: skipped")
+                continue
+            d.mkdir(parents=True, exist_ok=True)
+            (d / "series.csv").write_bytes(out["series"])
+            (d / "particles.csv").write_bytes(out["particles"])
+            (d / "provenance.json").write_bytes(get(server, f"/v1/runs/{run['id']}/artifacts/provenance.json"))
+            (d / "live").write_text(json.dumps({"t": out["t"], "step": out["step"], "checkpoint": newest["name"]}))
+            archive.archive(d, partial=True)
+            print(f"{name}: run {run['id']} archived live from {newest['name']} (t = {out['t']:g})")
+            continue
         if not {"series.csv", "provenance.json"} <= names:
             # cancelled before its first upload (no checkpoint, no series): nothing to keep
             print(f"{name}: run {run['id']} has no series yet: skipped")
             continue
-        d = HERE / "runs" / name
         d.mkdir(parents=True, exist_ok=True)
+        (d / "live").unlink(missing_ok=True)
         for artifact in ["particles.csv", "series.csv", "provenance.json"]:
             if artifact in names:
                 (d / artifact).write_bytes(get(server, f"/v1/runs/{run['id']}/artifacts/{artifact}"))
@@ -210,7 +237,7 @@ def main(argv):
         elif verb == "submit":
             submit(rest, server)
         elif verb == "archive":
-            archive_all(server, "--partial" in rest)
+            archive_all(server, "--partial" in rest, "--live" in rest)
         else:
             raise Usage(f"unknown command {verb!r}")
     except Usage as e:

@@ -210,6 +210,59 @@ def test_archive_keeps_the_fluid_series_and_the_provenance():
         assert not analyze.RUN_NAME.match("fig3-96-de3.provenance")
 
 
+def checkpoint_bytes(case_hash, step, t, series, particles, state=b"STATE"):
+    """A checkpoint file as runner/src/checkpoint.rs lays it out (the trailer is 32 zero bytes:
+    checkpoint_outputs does not check it)."""
+    import struct
+    payload = struct.pack("<QQ", 3, len(series)) + series + bytes([1 if particles is not None else 0])
+    if particles is not None:
+        payload += struct.pack("<Q", len(particles)) + particles
+    payload += state
+    h = case_hash.encode()
+    header = struct.pack("<I", len(h)) + h + struct.pack("<QdQ", step, t, len(payload))
+    return b"SHFLCKPT" + struct.pack("<II", 1, len(header)) + header + payload + bytes(32)
+
+
+def test_a_checkpoint_gives_the_series_so_far():
+    """archive.checkpoint_outputs reads the outputs a checkpoint embeds, and refuses what is not
+    one (campaign.py archive --live archives a running run from them)."""
+    import archive
+
+    series, particles = b"t,step\n0,0\n0.25,125\n", b"t,id,x\n0,0,0.5\n"
+    data = checkpoint_bytes("blake3:abc", 125, 0.25, series, particles)
+    out = archive.checkpoint_outputs(data)
+    assert out == {"case_hash": "blake3:abc", "step": 125, "t": 0.25, "samples": 3,
+                   "series": series, "particles": particles}, out
+    assert archive.checkpoint_outputs(checkpoint_bytes("h", 1, 0.5, series, None))["particles"] is None
+    for bad in [data[:-1], b"NOTACKPT" + data[8:], data[:40]]:
+        try:
+            archive.checkpoint_outputs(bad)
+        except ValueError:
+            continue
+        raise AssertionError(f"accepted {bad[:12]!r}... ({len(bad)} bytes)")
+
+
+def test_a_live_archive_takes_t_and_step_from_its_checkpoint():
+    """A run archived live (DIR/live written by campaign.py) is a running one at the
+    checkpoint's t and step, whatever its last ended attempt's provenance says."""
+    import json
+    import tempfile
+
+    import archive
+
+    with tempfile.TemporaryDirectory() as tmp:
+        run = pathlib.Path(tmp) / "fig3-96-de2-dt0.002"
+        run.mkdir()
+        prov = {"outcome": {"outcome": "cancelled"}, "t": 2.0, "steps": 1000, "wall_seconds": 60.0,
+                "threads": 1, "host": {"cpu_model": "AMD EPYC"}, "build": {"git_commit": ""},
+                "plan": {"model": {"dt": 0.002}, "dt_choice": {}, "case": {"dt": 0.002}}}
+        (run / "provenance.json").write_text(json.dumps(prov))
+        assert archive.provenance_meta(run)["t"] == 2.0
+        (run / "live").write_text(json.dumps({"t": 25.5, "step": 12750, "checkpoint": "ckpt-000000012750.sfck"}))
+        m = archive.provenance_meta(run)
+        assert (m["outcome"], m["t"], m["steps"]) == ("running", 25.5, 12750), m
+
+
 if __name__ == "__main__":
     tests = [(name, f) for name, f in sorted(globals().items()) if name.startswith("test_") and callable(f)]
     failed = 0
