@@ -1,7 +1,8 @@
 //! Numerics of shearflow: the incompressible Navier–Stokes equations on a uniform MAC grid,
 //! periodic in x (flow) and z (vorticity), between walls in y moving at ±½, for Newtonian,
-//! Oldroyd-B and Giesekus fluids (the fluid half of the paper's method; `../shared/design/
-//! solver.md` has the equations and reference values).
+//! Oldroyd-B and Giesekus fluids, with rigid spheroids by the direct-forcing fictitious
+//! domain method and DEM contact ([`particles`]; `../shared/design/solver.md` has the
+//! equations and reference values).
 //!
 //! One step ([`Model::step`], its stages the table [`STAGES`]): explicit terms `G = −∇·(uu) + (1 − η_r)/(Re De) ∇·C` (AB2),
 //! Crank–Nicolson viscous terms solved by [`spectral::SpectralSolver`] (FFT in x, z;
