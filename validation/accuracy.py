@@ -3,13 +3,17 @@
 
     python3 validation/accuracy.py run         # the cheap exact-answer runs (minutes), archived
     python3 validation/accuracy.py arithmetic  # Fig. 3 at 64 cells, f64 and f32 (~12 min)
+    python3 validation/accuracy.py orbit       # the orbit constant per knob (13 runs, minutes)
     python3 validation/accuracy.py table       # the table (Markdown, stdout) and the plot
 
 `run` runs, with the release binary (SHEARFLOW_BIN, default target/release/shearflow, one
 thread: THREADS), the cases whose exact answer is known and which take seconds: the Newtonian
 start-up against its series, the Giesekus start-up against the finest grid, the spin of a
 sphere at the mid-plane against ½. Each run's error, steps and measured wall time go to
-validation/results/accuracy/NAME.json (committed).
+validation/results/accuracy/NAME.json (committed). `orbit` runs the spheroid whose Jeffery
+orbit leaves the flow–gradient plane, whose orbit constant C is conserved in Stokes flow,
+once per knob (cells, Δt as ν_s Δt/h², nodes h/2 apart, the transfer kernel) and archives C
+after one orbit (validation/orbit_constant.py's arithmetic) in the same folder.
 
 `table` adds the archived long runs: the in-plane tumbling period of the paper's spheroid
 against Jeffery's (validation/results/tumbling/, per kernel and node spacing) and the first
@@ -131,6 +135,50 @@ CASES = (
 )
 ARITHMETICS = ("f64", "f32")
 
+# The orbit out of the flow–gradient plane (docs/verification.md): a = 0.125, b = 0.05
+# (r = 2.5), centre fixed, p0 = (0, 0.31, 0.95), Newtonian at Re = 0.5, in the half box
+# 0.5 × 1 × 0.5 (the full box gives the same drift at 32 cells, 0.3434 against 0.3433); the
+# orbit constant C after one turn of φ against its start, the knobs one at a time.
+R_ORBIT = 2.5
+NU_ORBIT = 1.0 / 0.5  # ν_s = η_r / Re
+
+
+def orbit_case(cells, dt='"auto"', extra=""):
+    return f"""
+[domain]
+lx = 0.5
+lz = 0.5
+[flow]
+re = 0.5
+[fluid]
+model = "newtonian"
+[numerics]
+cells = {cells}
+dt = {dt}{extra}
+[run]
+t_end = 21.0
+sample_every = 0.02
+[[particles]]
+a = 0.125
+b = 0.05
+position = [0.25, 0.0, 0.25]
+orientation = [0.0, 0.31, 0.95]
+motion = "fixed-center"
+"""
+
+
+# ν_s Δt/h² at 32 cells (the auto step sits at 4.55; 16.384 is the paper's 128-cell ratio)
+ORBIT_RATIOS = (2.5, 5.0, 10.0, 16.384, 20.0)
+ORBIT_CASES = (
+    [(f"orbit-{n}", n, "grid", orbit_case(n)) for n in (32, 48, 56, 64)]
+    + [(f"orbit-32-ratio{q:g}", 32, "dt", orbit_case(32, dt=repr(q / (NU_ORBIT * 32 ** 2))))
+       for q in ORBIT_RATIOS]
+    + [(f"orbit-{n}-s0.5", n, "spacing", orbit_case(n, extra="\nlagrangian_spacing = 0.5"))
+       for n in (32, 48)]
+    + [(f"orbit-32-{k}", 32, "kernel", orbit_case(32, extra=f'\ntransfer_kernel = "{k}"'))
+       for k in ("roma3", "peskin4")]
+)
+
 
 def fig3_case(cells, de, t_end, arithmetic):
     """The Fig. 3 case (the paper's spheroid, centre fixed, p0 = (0, 0.31, 0.95)) at dt = auto."""
@@ -234,6 +282,45 @@ def fig3_record(name, out):
         "load": os.getloadavg()[0],
         "p": [[float(r["t"]), float(r["px"]), float(r["py"]), float(r["pz"])] for r in parts],
     }
+
+
+def orbit():
+    """The orbit-constant knob table's runs (ORBIT_CASES), archived with C, the period and
+    the drift (the arithmetic of validation/orbit_constant.py)."""
+    import orbit_constant
+
+    binary = os.environ.get("SHEARFLOW_BIN", str(ROOT / "target" / "release" / "shearflow"))
+    ACC.mkdir(parents=True, exist_ok=True)
+    for name, cells, knob, toml in ORBIT_CASES:
+        with tempfile.TemporaryDirectory() as tmp:
+            case = pathlib.Path(tmp) / "case.toml"
+            case.write_text(toml)
+            out = pathlib.Path(tmp) / "out"
+            env = dict(os.environ, RAYON_NUM_THREADS=os.environ.get("THREADS", "1"))
+            subprocess.run([binary, "run", str(case), "--out", str(out), "--quiet"],
+                           check=True, env=env, stdout=subprocess.DEVNULL)
+            prov = json.loads((out / "provenance.json").read_text())
+            series = rows(out / "series.csv")
+            parts = orbit_constant.rows_of(out / "particles.csv")
+        c0 = orbit_constant.c_of(parts[0][5:8], R_ORBIT)
+        after = orbit_constant.turn(parts, 2 * math.pi)
+        rec = {
+            "name": name, "cells": cells, "knob": knob,
+            "dt": prov["plan"]["model"]["dt"],
+            "steps": int(series[-1]["step"]),
+            "wall": prov.get("wall_seconds"),
+            "commit": prov.get("build", {}).get("git_commit"),
+            "dirty": prov.get("build", {}).get("git_dirty"),
+            "cpu": prov.get("host", {}).get("cpu_model"),
+            "threads": prov.get("threads"),
+            "load": os.getloadavg()[0],
+            "total_cells": (cells // 2) * cells * (cells // 2),
+            "c0": c0,
+            "period": after[0] if after else None,
+            "c1": orbit_constant.c_of(after[1], R_ORBIT) if after else None,
+        }
+        (ACC / f"{name}.json").write_text(json.dumps(rec, indent=1, sort_keys=True) + "\n")
+        print(name, rec["dt"], rec["period"], rec["c1"], rec["wall"])
 
 
 def run():
@@ -435,6 +522,31 @@ def table():
             lines.append(f"| {name} | {rec['steps']} | {rec['wall']:.0f} s | "
                          + (f"{max(dz):.1e} | {max(dp):.1e}" if name == "f32" else "– | –")
                          + f" | {abs(rec['p'][-1][3]):.4f} |")
+    # 7. The orbit constant out of the flow–gradient plane
+    if (ACC / "orbit-32.json").exists():
+        head("Orbit constant C after one orbit out of the flow–gradient plane (a = 0.125, "
+             "b = 0.05, p0 = (0, 0.31, 0.95), centre fixed, Newtonian, Re = 0.5, box 0.5 × 1 × "
+             "0.5; Jeffery: C conserved)",
+             ["knob", "cells", "b / h", "ν_s Δt/h²", "Δt", "period", "C: start → one orbit",
+              "drift", "wall (measured)", "calibrated"])
+        for name, cells, knob, _ in ORBIT_CASES:
+            if not (ACC / f"{name}.json").exists():
+                continue
+            r = load_acc(name)
+            h = 1.0 / cells
+            ratio = NU_ORBIT * r["dt"] / h ** 2
+            label = {"grid": "cells (auto Δt)", "dt": "Δt", "spacing": "nodes h/2 apart",
+                     "kernel": name.rsplit("-", 1)[1]}[knob]
+            c = calibrated_seconds(cal, "newtonian", cells, r["total_cells"], r["steps"])
+            if r["c1"] is None:
+                lines.append(f"| {label} | {cells} | {0.05 / h:.2f} | {ratio:.3g} | {r['dt']:.3g} | "
+                             f"– | {r['c0']:.4f} → (no full orbit) | – | {r['wall']:.0f} s | {c:.1f} s |")
+                continue
+            drift = r["c1"] / r["c0"] - 1.0
+            points.append(("orbit constant drift per orbit (vs Jeffery: 0)", c, abs(drift)))
+            lines.append(f"| {label} | {cells} | {0.05 / h:.2f} | {ratio:.3g} | {r['dt']:.3g} | "
+                         f"{r['period']:.2f} | {r['c0']:.4f} → {r['c1']:.4f} | {100 * drift:+.1f} % | "
+                         f"{r['wall']:.0f} s | {c:.1f} s |")
     print("\n".join(lines))
     plot(points)
 
@@ -472,7 +584,7 @@ def plot(points):
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2 or sys.argv[1] not in ("run", "arithmetic", "table"):
+    if len(sys.argv) != 2 or sys.argv[1] not in ("run", "arithmetic", "orbit", "table"):
         print(__doc__, file=sys.stderr)
         sys.exit(2)
-    {"run": run, "arithmetic": arithmetic, "table": table}[sys.argv[1]]()
+    {"run": run, "arithmetic": arithmetic, "orbit": orbit, "table": table}[sys.argv[1]]()
