@@ -70,6 +70,10 @@ pub(crate) struct CancelArgs {
 pub(crate) struct ResumeArgs {
     /// The run id (cancelled or failed, with a checkpoint).
     run: i64,
+    /// Start the run again from t = 0 when it stored no checkpoint (e.g. cancelled while
+    /// still queued), instead of refusing.
+    #[arg(long)]
+    or_start: bool,
     #[command(flatten)]
     server: ServerArgs,
 }
@@ -498,7 +502,15 @@ pub(crate) fn resume(args: &ResumeArgs) -> Result<ExitCode> {
         let response = client
             .send(client.req(
                 reqwest::Method::POST,
-                &format!("/v1/runs/{}/resume", args.run),
+                &format!(
+                    "/v1/runs/{}/resume{}",
+                    args.run,
+                    if args.or_start {
+                        "?from=checkpoint-or-start"
+                    } else {
+                        ""
+                    }
+                ),
             ))
             .await?;
         if !response.status().is_success() {

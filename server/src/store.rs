@@ -690,13 +690,19 @@ impl Store {
     }
 
     /// Puts a cancelled or failed run back in the queue, to continue from its newest
-    /// checkpoint as a new attempt. Refused (409) for a queued, running or succeeded run and
-    /// for a run without a checkpoint.
-    pub async fn resume(&self, id: i64) -> Result<RunRow> {
+    /// checkpoint as a new attempt. Refused (409) for a queued, running or succeeded run, and
+    /// for a run without a checkpoint unless `or_start` (then it starts again from t = 0, as
+    /// the same run).
+    pub async fn resume(&self, id: i64, or_start: bool) -> Result<RunRow> {
         self.write(move |conn| {
             Box::pin(async move {
                 let tx = conn;
-                requeue_in(tx, id, None).await?;
+                let without = if or_start {
+                    WithoutCheckpoint::Start("resumed")
+                } else {
+                    WithoutCheckpoint::Refuse
+                };
+                requeue_in(tx, id, without).await?;
                 // Not a refusal: the run was written just now (see `StoreError::is_refusal`).
                 let row = run_in(tx, id).await?.ok_or_else(|| {
                     StoreError::Corrupt(format!("run {id} vanished inside its transaction"))
@@ -1447,11 +1453,26 @@ async fn submit_in(conn: &mut SqliteConnection, new: &OwnedNewRun) -> Result<(Ru
     Ok((run, true))
 }
 
+/// What [`requeue_in`] does with a run that stored no checkpoint.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum WithoutCheckpoint<'a> {
+    /// 409 `no-checkpoint` (a plain resume).
+    Refuse,
+    /// Start again from t = 0 as the same run; the verb names the action in the state
+    /// event's reason (`resumed`, or a sweep's `retried`…).
+    Start(&'a str),
+    /// The same, for a member of a sweep: the reason says `… with its sweep`.
+    SweepStart(&'a str),
+}
+
 /// Puts a cancelled or failed run back in the queue inside the writer's transaction, to
 /// continue from its newest checkpoint as a new attempt (409 for another state). Without a
-/// checkpoint: 409 for a run on its own (`sweep_verb` `None`); a sweep's member (`sweep_verb`
-/// the sweep's action, e.g. `retried`) starts again from t = 0 instead, as the same run.
-async fn requeue_in(tx: &mut SqliteConnection, id: i64, sweep_verb: Option<&str>) -> Result<()> {
+/// checkpoint, as `without` says: 409, or from t = 0 as the same run.
+async fn requeue_in(
+    tx: &mut SqliteConnection,
+    id: i64,
+    without: WithoutCheckpoint<'_>,
+) -> Result<()> {
     let row = sqlx::query("SELECT state, attempt FROM runs WHERE id = ?")
         .bind(id)
         .fetch_optional(&mut *tx)
@@ -1471,10 +1492,12 @@ async fn requeue_in(tx: &mut SqliteConnection, id: i64, sweep_verb: Option<&str>
         });
     }
     let checkpoints = checkpoints_in(tx, id).await?;
-    let from = match (checkpoints.first(), sweep_verb) {
+    let from = match (checkpoints.first(), without) {
         (Some(newest), _) => format!("newest checkpoint: {}, step {}", newest.name, newest.step),
-        (None, Some(_)) => "no checkpoint: from the start".to_string(),
-        (None, None) => {
+        (None, WithoutCheckpoint::Start(_) | WithoutCheckpoint::SweepStart(_)) => {
+            "no checkpoint: from the start".to_string()
+        }
+        (None, WithoutCheckpoint::Refuse) => {
             return Err(StoreError::Conflict {
                 kind: "no-checkpoint",
                 detail: format!("run {id} has no checkpoint to resume from: submit its case again"),
@@ -1489,9 +1512,10 @@ async fn requeue_in(tx: &mut SqliteConnection, id: i64, sweep_verb: Option<&str>
     .bind(id)
     .execute(&mut *tx)
     .await?;
-    let reason = match sweep_verb {
-        None => format!("resumed ({from})"),
-        Some(verb) => format!("{verb} with its sweep ({from})"),
+    let reason = match without {
+        WithoutCheckpoint::Refuse => format!("resumed ({from})"),
+        WithoutCheckpoint::Start(verb) => format!("{verb} ({from})"),
+        WithoutCheckpoint::SweepStart(verb) => format!("{verb} with its sweep ({from})"),
     };
     append_state(tx, id, Some(state), RunState::Queued, &reason, attempt, now).await?;
     Ok(())

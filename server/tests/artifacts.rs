@@ -857,6 +857,43 @@ async fn provenance_and_bundle_describe_every_artifact() {
     assert_eq!(r.status(), 409);
     let p: ProblemDetails = r.json().await.unwrap();
     assert_eq!(p.kind, "/problems/no-checkpoint");
+    // ... unless told to start again: a bad `from` is refused by name, a good one queues it
+    let r = s
+        .req(
+            reqwest::Method::POST,
+            &format!("/v1/runs/{id}/resume?from=scratch"),
+        )
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    let p: ProblemDetails = r.json().await.unwrap();
+    assert_eq!(p.problems[0].pointer, "/from", "{p:?}");
+    let r = s
+        .req(
+            reqwest::Method::POST,
+            &format!("/v1/runs/{id}/resume?from=checkpoint-or-start"),
+        )
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let v: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(v["state"], "queued", "{v}");
+    // queued again: a second request is refused, so it never queues twice
+    let r = s
+        .req(
+            reqwest::Method::POST,
+            &format!("/v1/runs/{id}/resume?from=checkpoint-or-start"),
+        )
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 409);
+    s.req(reqwest::Method::POST, &format!("/v1/runs/{id}/cancel"))
+        .send()
+        .await
+        .unwrap();
 
     let run = s.submit().await;
     let id = run.id;

@@ -288,6 +288,9 @@ def test_wait_times_out_then_cancel_ends_the_run(idle_client):
     with pytest.raises(shearflow.ApiError) as caught:
         run.resume()
     assert caught.value.status == 409 and caught.value.kind == "no-checkpoint"
+    # told to start again instead, it is queued again as the same run
+    assert run.resume(or_start=True).info["state"] == "queued"
+    assert run.cancel().info["state"] == "cancelled"
 
 
 def test_a_resumed_run_is_followed_past_its_first_end(binary, tmp_path):

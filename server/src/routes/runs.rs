@@ -447,19 +447,32 @@ pub(crate) fn artifact_view(run_id: i64, a: &crate::store::ArtifactRow) -> Artif
     }
 }
 
+/// Where a resumed run starts.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct ResumeQuery {
+    /// `checkpoint` (the default): from the run's newest checkpoint, 409 `no-checkpoint` when
+    /// it stored none; `checkpoint-or-start`: the same, or from t = 0 (as the same run) when
+    /// it stored none, e.g. a run cancelled while still queued.
+    from: Option<String>,
+}
+
 /// Resume a cancelled or failed run from its newest checkpoint, as a new attempt.
 ///
 /// The run goes back to the queue (`resumed` transition) and the worker that leases it gets
 /// the run's checkpoints, newest first. A queued, running or succeeded run answers 409
 /// (`not-resumable`), so repeating the request never queues it twice; a run without a
-/// checkpoint answers 409 (`no-checkpoint`).
+/// checkpoint answers 409 (`no-checkpoint`), unless `from=checkpoint-or-start`: then it starts
+/// again from t = 0.
 #[utoipa::path(
     post,
     path = "/v1/runs/{id}/resume",
     tag = "runs",
-    params(("id" = i64, Path, description = "Run id")),
+    params(("id" = i64, Path, description = "Run id"), ResumeQuery),
     responses(
         (status = 202, description = "Queued again", body = RunView),
+        (status = 400, description = "Bad `from`", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 403, description = "Role may not resume", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 404, description = "No such run visible to this token", body = ProblemDetails, content_type = "application/problem+json"),
@@ -471,11 +484,23 @@ pub(crate) async fn resume(
     State(state): State<AppState>,
     auth: Auth,
     path: Result<Path<String>, PathRejection>,
+    query: Result<Query<ResumeQuery>, QueryRejection>,
 ) -> Result<Response, ApiError> {
     auth.require(&[Role::User, Role::Admin])?;
     let Path(raw) = path.map_err(path_error)?;
+    let Query(q) = query.map_err(|e| ApiError::bad_request(e.body_text()))?;
+    let or_start = match q.from.as_deref() {
+        None | Some("checkpoint") => false,
+        Some("checkpoint-or-start") => true,
+        Some(other) => {
+            return Err(query_problem(
+                "from",
+                format!("{other:?} is not `checkpoint` or `checkpoint-or-start`"),
+            ));
+        }
+    };
     let row = visible_run(&state, &auth, &raw).await?;
-    let row = state.store.resume(row.id).await?;
+    let row = state.store.resume(row.id, or_start).await?;
     state.queued.notify_waiters();
     state.changed(row.id);
     Ok((StatusCode::ACCEPTED, Json(view(&state, row).await?)).into_response())

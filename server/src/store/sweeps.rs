@@ -6,8 +6,8 @@ use sqlx::Row;
 use sqlx::sqlite::SqliteRow;
 
 use super::{
-    OwnedNewRun, RUN_COLUMNS, Result, RunRow, Store, StoreError, cancel_in, now_ms, parse_json,
-    requeue_in, run_from_row, submit_in,
+    OwnedNewRun, RUN_COLUMNS, Result, RunRow, Store, StoreError, WithoutCheckpoint, cancel_in,
+    now_ms, parse_json, requeue_in, run_from_row, submit_in,
 };
 
 /// A sweep as stored.
@@ -295,7 +295,7 @@ impl Store {
                 .fetch_all(&mut *tx)
                 .await?;
                 for id in &ids {
-                    requeue_in(tx, *id, Some(verb)).await?;
+                    requeue_in(tx, *id, WithoutCheckpoint::SweepStart(verb)).await?;
                 }
                 Ok(ids)
             })

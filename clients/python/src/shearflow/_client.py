@@ -300,10 +300,12 @@ class Run:
         self.info = self.client._json("POST", self._p(wire.RUN_CANCEL))
         return self
 
-    def resume(self) -> "Run":
+    def resume(self, or_start: bool = False) -> "Run":
         """Queue a cancelled or failed run again from its newest checkpoint (`ApiError` 409
-        `not-resumable` or `no-checkpoint` otherwise)."""
-        self.info = self.client._json("POST", self._p(wire.RUN_RESUME))
+        `not-resumable` or `no-checkpoint` otherwise); with `or_start`, a run that stored no
+        checkpoint starts again from t = 0 instead of being refused."""
+        path = self._p(wire.RUN_RESUME) + ("?from=checkpoint-or-start" if or_start else "")
+        self.info = self.client._json("POST", path)
         return self
 
     # -- events -------------------------------------------------------------------------
