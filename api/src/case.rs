@@ -50,8 +50,8 @@ pub struct Case {
     pub numerics: Numerics,
     /// Run control: end time and output intervals.
     pub run: Run,
-    /// Optional outputs beyond the series: field snapshots for ParaView and x–z averaged
-    /// profiles.
+    /// Optional outputs beyond the series: field snapshots for ParaView, x–z averaged
+    /// profiles and the suspension statistics over time windows.
     #[serde(default, skip_serializing_if = "Output::is_empty")]
     pub output: Output,
     /// Explicitly placed particles.
@@ -435,7 +435,7 @@ pub struct Run {
 }
 
 /// Optional outputs: nothing is written unless asked for. Times are in units of `H / U_c`.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Output {
     /// Time between field snapshots (VTK XML files in `fields/`: the grid as ImageData, the
@@ -450,13 +450,29 @@ pub struct Output {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schema(exclusive_minimum = 0.0)]
     pub profiles_every: Option<f64>,
+    /// Time windows `[t_start, t_end]` of the suspension statistics of the paper's §3.2
+    /// (`alpha_pdf.csv`, `phi_profile.csv`, `window_particles.csv`): each over every sample
+    /// with `t_start <= t <= t_end`. With particles only; `0 <= t_start < t_end <= run.t_end`,
+    /// in increasing order, each starting at or after the end of the one before, at most 100.
+    /// None by default.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    #[schema(max_items = 100)]
+    pub particle_windows: Vec<[f64; 2]>,
+    /// Bins of the volume-fraction profile φ(y) across the gap (`phi_profile.csv`), 1 to
+    /// 1024; with `particle_windows` only. Default: one bin per cell across the gap.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 1, maximum = 1024)]
+    pub phi_bins: Option<u32>,
 }
 
 impl Output {
     /// Whether nothing beyond the series is asked for (the section is then left out of the
     /// canonical form, so the hash of a case without it does not change).
     pub fn is_empty(&self) -> bool {
-        self.fields_every.is_none() && self.profiles_every.is_none()
+        self.fields_every.is_none()
+            && self.profiles_every.is_none()
+            && self.particle_windows.is_empty()
+            && self.phi_bins.is_none()
     }
 }
 

@@ -144,6 +144,8 @@ const RUN: &[Field] = &[
 const OUTPUT: &[Field] = &[
     field("fields_every", false, Kind::Leaf(leaf::<Option<f64>>)),
     field("profiles_every", false, Kind::Leaf(leaf::<Option<f64>>)),
+    field("particle_windows", false, Kind::Leaf(leaf::<Vec<[f64; 2]>>)),
+    field("phi_bins", false, Kind::Leaf(leaf::<Option<u32>>)),
 ];
 const PARTICLE: &[Field] = &[
     field("a", true, Kind::Leaf(leaf::<f64>)),

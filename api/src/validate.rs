@@ -61,6 +61,10 @@ pub const MAX_CHECKPOINTS: u64 = 10_000;
 pub const MAX_FIELD_SNAPSHOTS: u64 = 1_000;
 /// Most profile blocks of a run after the one at t = 0, `t_end / profiles_every` rounded up.
 pub const MAX_PROFILES: u64 = 10_000;
+/// Most time windows of the suspension statistics (`[output] particle_windows`).
+pub const MAX_PARTICLE_WINDOWS: usize = 100;
+/// Most bins of the volume-fraction profile φ(y) (`[output] phi_bins`).
+pub const MAX_PHI_BINS: u32 = 1024;
 
 /// How many intervals of `every` fit in `t_end`, counting a last partial one (the count of
 /// samples after t = 0 when `every` is `sample_every`, of steps when it is `dt`); `f64::INFINITY`
@@ -165,7 +169,15 @@ impl Case {
         }
 
         let run = c.run(&self.run);
-        let output = run.map(|(t_end, _, _)| c.output(&self.output, t_end));
+        let with_particles = !self.particles.is_empty() || self.random_particles.is_some();
+        let output = run.map(|(t_end, _, _)| {
+            c.output(
+                &self.output,
+                t_end,
+                cells_ok.then_some(cells),
+                with_particles,
+            )
+        });
 
         let mut particles = Vec::with_capacity(self.particles.len());
         // The volume fraction needs every semi-axis to be usable.
@@ -592,8 +604,110 @@ impl Checker {
     }
 
     /// Checks `[output]` against the (valid) `t_end`: each interval in `(0, t_end]` and at most
-    /// its limit of outputs.
-    fn output(&mut self, output: &Output, t_end: f64) -> Output {
+    /// its limit of outputs; the windows of the suspension statistics (with particles only,
+    /// inside `[0, t_end]`, in order, not overlapping, at most [`MAX_PARTICLE_WINDOWS`]) and
+    /// `phi_bins` (with windows only, default `cells`, when they are valid).
+    fn output(
+        &mut self,
+        output: &Output,
+        t_end: f64,
+        cells: Option<u32>,
+        with_particles: bool,
+    ) -> Output {
+        let windows = self.particle_windows(&output.particle_windows, t_end, with_particles);
+        let phi_bins = match output.phi_bins {
+            Some(bins) => {
+                let in_range = self.check(
+                    "/output/phi_bins",
+                    (1..=MAX_PHI_BINS).contains(&bins),
+                    || format!("phi_bins must be between 1 and {MAX_PHI_BINS}; got {bins}"),
+                );
+                let used = self.check(
+                    "/output/phi_bins",
+                    !in_range || !output.particle_windows.is_empty(),
+                    || {
+                        "phi_bins applies to particle_windows, which this case does not set: add particle_windows = [[t_start, t_end]] or leave phi_bins out".into()
+                    },
+                );
+                (in_range && used).then_some(bins)
+            }
+            None => (!windows.is_empty()).then_some(cells).flatten(),
+        };
+        let mut output = self.output_intervals(output, t_end);
+        output.particle_windows = windows;
+        output.phi_bins = phi_bins;
+        output
+    }
+
+    /// Checks `particle_windows`: every bound finite, `0 <= t_start < t_end <= run.t_end`,
+    /// each window starting at or after the end of the one before (windows may touch: a
+    /// sample at a shared bound counts in both), at most [`MAX_PARTICLE_WINDOWS`], and a
+    /// case with particles. Returns the windows when all of them are valid, else none.
+    fn particle_windows(
+        &mut self,
+        windows: &[[f64; 2]],
+        t_end: f64,
+        with_particles: bool,
+    ) -> Vec<[f64; 2]> {
+        const POINTER: &str = "/output/particle_windows";
+        if windows.is_empty() {
+            return Vec::new();
+        }
+        let mut ok = self.check(POINTER, with_particles, || {
+            "particle_windows are statistics of the particles, and this case has none: add [[particles]] or [random_particles], or leave particle_windows out".into()
+        });
+        ok &= self.check(POINTER, windows.len() <= MAX_PARTICLE_WINDOWS, || {
+            format!(
+                "{} particle_windows: at most {MAX_PARTICLE_WINDOWS} are allowed",
+                windows.len()
+            )
+        });
+        let mut previous_end: Option<f64> = None;
+        for (n, &[start, end]) in windows.iter().enumerate() {
+            let at = format!("{POINTER}/{n}");
+            let start_ok = self.finite(&format!("{at}/0"), "t_start", start);
+            let end_ok = self.finite(&format!("{at}/1"), "t_end", end);
+            if !(start_ok && end_ok) {
+                ok = false;
+                previous_end = None;
+                continue;
+            }
+            let inside = self.check(&at, 0.0 <= start && end <= t_end, || {
+                format!(
+                    "window [{}, {}] must lie inside the run, [0, t_end = {}]",
+                    num(start),
+                    num(end),
+                    num(t_end)
+                )
+            });
+            let ordered = self.check(&at, start < end, || {
+                format!(
+                    "window [{}, {}] must start before it ends (t_start < t_end)",
+                    num(start),
+                    num(end)
+                )
+            });
+            let apart = match previous_end {
+                Some(prev) => self.check(&at, start >= prev, || {
+                    format!(
+                        "window [{}, {}] starts before the end of window {} (t_end = {}): windows must be in increasing time order and must not overlap",
+                        num(start),
+                        num(end),
+                        n - 1,
+                        num(prev)
+                    )
+                }),
+                None => true,
+            };
+            ok &= inside && ordered && apart;
+            previous_end = Some(end);
+        }
+        if ok { windows.to_vec() } else { Vec::new() }
+    }
+
+    /// Checks the intervals of `[output]` against the (valid) `t_end`: each in `(0, t_end]`
+    /// and at most its limit of outputs.
+    fn output_intervals(&mut self, output: &Output, t_end: f64) -> Output {
         let mut every = |pointer: &str, name: &str, value: Option<f64>, most: u64, what: &str| {
             let e = value?;
             let ok = self.finite(pointer, name, e)
@@ -630,6 +744,7 @@ impl Checker {
                 MAX_PROFILES,
                 "profile blocks",
             ),
+            ..Output::default()
         }
     }
 

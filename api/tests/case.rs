@@ -1345,3 +1345,96 @@ fn bad_output_intervals_are_refused_together_with_their_pointers_and_limits() {
     let unknown = parse_error(&format!("{BASE}\n[output]\nfield_every = 1.0\n"));
     assert_eq!(unknown.0, "/output/field_every");
 }
+
+/// BASE with one particle and `lines` in `[output]`.
+fn with_windows(lines: &str) -> String {
+    format!(
+        "{}\n[output]\n{lines}\n",
+        with_particle(0.1, 0.05, [0.5, 0.0, 0.5], [1.0, 0.0, 0.0])
+    )
+}
+
+#[test]
+fn particle_windows_resolve_with_one_phi_bin_per_cell_by_default() {
+    let plain = resolve(&with_particle(0.1, 0.05, [0.5, 0.0, 0.5], [1.0, 0.0, 0.0]));
+    let with = resolve(&with_windows("particle_windows = [[0.5, 1.0], [1.0, 2.0]]"));
+    assert_eq!(with.output.particle_windows, vec![[0.5, 1.0], [1.0, 2.0]]);
+    assert_eq!(
+        with.output.phi_bins,
+        Some(32),
+        "one bin per cell across the gap"
+    );
+    assert_ne!(with.hash(), plain.hash());
+    let explicit = resolve(&with_windows(
+        "particle_windows = [[0.5, 1.0], [1.0, 2.0]]\nphi_bins = 32",
+    ));
+    assert_eq!(explicit.hash(), with.hash(), "the default written out");
+    let other = resolve(&with_windows(
+        "particle_windows = [[0.5, 1.0]]\nphi_bins = 8",
+    ));
+    assert_eq!(other.output.phi_bins, Some(8));
+    // an empty list asks for nothing
+    let empty = resolve(&with_windows("particle_windows = []"));
+    assert_eq!(empty.hash(), plain.hash());
+    assert!(empty.output.is_empty());
+}
+
+#[test]
+fn bad_particle_windows_are_refused_naming_each_window() {
+    // outside the run, reversed, overlapping the one before, a NaN bound: all reported
+    let p = problems(&with_windows(
+        "particle_windows = [[-0.5, 0.5], [0.4, 0.8], [1.2, 1.0], [1.5, 2.5], [nan, 2.0]]",
+    ));
+    let message = |pointer: &str| {
+        p.iter()
+            .find(|p| p.pointer == pointer)
+            .unwrap_or_else(|| panic!("no problem at {pointer}: {p:#?}"))
+            .message
+            .clone()
+    };
+    assert_eq!(
+        pointers(&p),
+        BTreeSet::from([
+            "/output/particle_windows/0",
+            "/output/particle_windows/1",
+            "/output/particle_windows/2",
+            "/output/particle_windows/3",
+            "/output/particle_windows/4/0",
+        ]),
+        "{p:#?}"
+    );
+    assert!(message("/output/particle_windows/0").contains("inside the run, [0, t_end = 2.0]"));
+    assert!(message("/output/particle_windows/1").contains("must not overlap"));
+    assert!(message("/output/particle_windows/2").contains("t_start < t_end"));
+    assert!(message("/output/particle_windows/3").contains("inside the run"));
+    assert!(message("/output/particle_windows/4/0").contains("finite"));
+    // touching windows are fine; too many are not
+    resolve(&with_windows("particle_windows = [[0.0, 1.0], [1.0, 2.0]]"));
+    let many: Vec<String> = (0..101)
+        .map(|k| format!("[{:?}, {:?}]", k as f64 * 0.01, (k + 1) as f64 * 0.01))
+        .collect();
+    let too_many = single_problem(
+        &with_windows(&format!("particle_windows = [{}]", many.join(", "))),
+        "/output/particle_windows",
+    );
+    assert!(
+        too_many.contains("101 particle_windows: at most 100"),
+        "{too_many}"
+    );
+    // statistics of particles need particles
+    let none = single_problem(
+        &format!("{BASE}\n[output]\nparticle_windows = [[0.0, 1.0]]\n"),
+        "/output/particle_windows",
+    );
+    assert!(none.contains("this case has none"), "{none}");
+    // phi_bins: in range, and with windows only
+    let bins = single_problem(
+        &with_windows("particle_windows = [[0.0, 1.0]]\nphi_bins = 0"),
+        "/output/phi_bins",
+    );
+    assert!(bins.contains("between 1 and 1024"), "{bins}");
+    let alone = single_problem(&with_windows("phi_bins = 16"), "/output/phi_bins");
+    assert!(alone.contains("applies to particle_windows"), "{alone}");
+    let unknown = parse_error(&with_windows("particle_window = [[0.0, 1.0]]"));
+    assert_eq!(unknown.0, "/output/particle_window");
+}

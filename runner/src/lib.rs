@@ -11,6 +11,7 @@ mod output;
 mod plan;
 mod provenance;
 mod run;
+mod suspension;
 
 pub use checkpoint::{
     CHECKPOINT_DIR, CHECKPOINT_EXTENSION, CHECKPOINT_FORMAT_VERSION, CHECKPOINT_MAGIC,
@@ -28,11 +29,15 @@ pub use output::{
     SERIES_NAME, fields_name, particles_name, snapshot_bytes,
 };
 pub use plan::{
-    DtChoice, MIN_CELLS_PER_SEMI_MINOR_AXIS, PlanWarning, Resources, RunPlan, Schedule, plan,
-    plan_portable, plan_warnings,
+    DtChoice, MIN_CELLS_PER_SEMI_MINOR_AXIS, PlanWarning, Resources, RunPlan, Schedule,
+    WindowSteps, plan, plan_portable, plan_warnings,
 };
 pub use provenance::{BuildInfo, HostInfo, OutputFile, Provenance, ResumedFrom};
 pub use run::{
     CheckpointHook, FieldsHook, Outcome, PARTICLE_COLUMNS, PARTICLES_HEADER, RunError, RunOptions,
     RunReport, SERIES_HEADER, SampleHook, run,
+};
+pub use suspension::{
+    ALPHA_BINS, ALPHA_PDF_HEADER, ALPHA_PDF_NAME, PHI_PROFILE_HEADER, PHI_PROFILE_NAME, Sections,
+    WINDOW_PARTICLES_HEADER, WINDOW_PARTICLES_NAME, alpha_bin, alpha_degrees,
 };

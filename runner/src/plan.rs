@@ -178,7 +178,81 @@ impl Schedule {
     }
 }
 
+/// One window of `[output] particle_windows` in steps: the samples at steps
+/// `first..=last`, the steps nearest its bounds (the last step for a window that ends at
+/// `t_end`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WindowSteps {
+    /// The window's start, as the case gives it.
+    pub t_start: f64,
+    /// The window's end, as the case gives it.
+    pub t_end: f64,
+    /// The step nearest `t_start`.
+    pub first: u64,
+    /// The step nearest `t_end` (the last step where `t_end` is the run's).
+    pub last: u64,
+}
+
 impl RunPlan {
+    /// The windows of the suspension statistics (`[output] particle_windows`), in order.
+    pub fn particle_windows(&self) -> Vec<WindowSteps> {
+        let nearest = |t: f64| {
+            if t >= self.case.t_end {
+                self.total_steps
+            } else {
+                ((t / self.model.dt).round() as u64).min(self.total_steps)
+            }
+        };
+        self.case
+            .output
+            .particle_windows
+            .iter()
+            .map(|&[t_start, t_end]| WindowSteps {
+                t_start,
+                t_end,
+                first: nearest(t_start),
+                last: nearest(t_end),
+            })
+            .collect()
+    }
+
+    /// A problem for each window that holds no sample step.
+    fn windows_without_samples(&self) -> Vec<Problem> {
+        let windows = self.particle_windows();
+        let mut sampled = vec![false; windows.len()];
+        let mut w = 0;
+        for step in self.sample_schedule().steps() {
+            while w < windows.len() && windows[w].last < step {
+                w += 1;
+            }
+            // windows may touch: a step can be the last of one and the first of the next
+            for (v, window) in windows.iter().enumerate().skip(w) {
+                if window.first > step {
+                    break;
+                }
+                sampled[v] = true;
+            }
+            if w == windows.len() {
+                break;
+            }
+        }
+        windows
+            .iter()
+            .zip(sampled)
+            .enumerate()
+            .filter(|(_, (_, sampled))| !sampled)
+            .map(|(n, (window, _))| {
+                Problem::new(
+                    format!("/output/particle_windows/{n}"),
+                    format!(
+                        "window [{}, {}] holds no sample (samples every {} in t); widen it or sample more often",
+                        window.t_start, window.t_end, self.case.sample_every
+                    ),
+                )
+            })
+            .collect()
+    }
+
     /// When samples are taken.
     pub fn sample_schedule(&self) -> Schedule {
         self.schedule(self.case.sample_every)
@@ -678,7 +752,7 @@ fn plan_with(case: &ResolvedCase, resources: Option<&Resources>) -> Result<RunPl
     let (true, Some(total_steps)) = (problems.is_empty(), total_steps) else {
         return Err(problems);
     };
-    Ok(RunPlan {
+    let plan = RunPlan {
         case_hash: case.hash(),
         case: case.clone(),
         model,
@@ -691,7 +765,13 @@ fn plan_with(case: &ResolvedCase, resources: Option<&Resources>) -> Result<RunPl
         samples: 0,
         solver,
     }
-    .with_sample_count())
+    .with_sample_count();
+    let empty = plan.windows_without_samples();
+    if empty.is_empty() {
+        Ok(plan)
+    } else {
+        Err(empty)
+    }
 }
 
 impl RunPlan {

@@ -19,6 +19,7 @@ use crate::checkpoint::{
 use crate::output::{PROFILES_HEADER, profile_rows, write_snapshot};
 use crate::plan::RunPlan;
 use crate::provenance::{BuildInfo, HostInfo, OutputFile, Provenance, ResumedFrom};
+use crate::suspension::Windows;
 
 /// Header of `series.csv` (the particle columns follow when the scene has particles).
 pub const SERIES_HEADER: &str = "t,step,wall_shear_stress,n1,max_divergence,min_eig_b";
@@ -335,8 +336,9 @@ impl Outputs {
 }
 
 /// Runs the plan (or resumes it from `opts.resume_from`), writing `series.csv`,
-/// `particles.csv` (with particles), `provenance.json` and, with `opts.checkpoint`, the
-/// checkpoints into `out`.
+/// `particles.csv` (with particles), the outputs `[output]` asks for (field snapshots,
+/// `profiles.csv`, the suspension statistics of `particle_windows`), `provenance.json` and,
+/// with `opts.checkpoint`, the checkpoints into `out`.
 pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunReport, RunError> {
     std::fs::create_dir_all(out).map_err(io_err(out))?;
     let started_at = chrono::Utc::now();
@@ -378,6 +380,15 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
     };
     let resuming = resumed_from.is_some();
     let mut outputs = Outputs::create(out, with_particles, profiles.is_some(), restored_outputs)?;
+    // The suspension statistics: written afresh, from the samples of the checkpoint on resume.
+    let mut windows = Windows::create(plan, out)?;
+    if let (Some(w), Some(path), Some(from)) = (
+        windows.as_mut(),
+        opts.resume_from.as_ref(),
+        resumed_from.as_ref(),
+    ) {
+        w.replay(&outputs.record, from.step, path)?;
+    }
     // Field snapshots and profiles of the current step, when due (after its sample).
     let mut extras = |model: &Model, outputs: &mut Outputs| -> Result<(), RunError> {
         let step = model.state().step;
@@ -417,8 +428,13 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
         let first = model.sample();
         match model.check_health(Some(&first)) {
             Ok(()) => {
-                outputs.append(&first, &model.particle_samples())?;
-                (opts.on_sample)(&first, &model.particle_samples());
+                let ps = model.particle_samples();
+                outputs.append(&first, &ps)?;
+                if let Some(w) = windows.as_mut() {
+                    w.observe(0, &ps);
+                    w.finish_through(0)?;
+                }
+                (opts.on_sample)(&first, &ps);
                 extras(&model, &mut outputs)?;
                 last = Some(first);
             }
@@ -450,8 +466,12 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
                 outcome = diverged(e);
                 break;
             }
-            outputs.append(&s, &model.particle_samples())?;
-            (opts.on_sample)(&s, &model.particle_samples());
+            let ps = model.particle_samples();
+            outputs.append(&s, &ps)?;
+            if let Some(w) = windows.as_mut() {
+                w.observe(step, &ps);
+            }
+            (opts.on_sample)(&s, &ps);
             last = Some(s);
         } else if (step % HEALTH_EVERY == 0 || due)
             && let Err(e) = model.check_health(None)
@@ -470,6 +490,10 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
             break;
         }
         extras(&model, &mut outputs)?;
+        // a window ends at its last step, sampled or not (its samples are all healthy)
+        if let Some(w) = windows.as_mut() {
+            w.finish_through(step)?;
+        }
         if due {
             checkpoint(&model, &outputs)?;
             checkpointed = Some(step);
@@ -506,6 +530,15 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
             OutputFile::of(&profiles_path).map_err(io_err(&profiles_path))?,
         );
     }
+    if let Some(w) = &windows {
+        for (name, path) in w.paths() {
+            files.insert(
+                name.to_string(),
+                OutputFile::of(path).map_err(io_err(path))?,
+            );
+        }
+    }
+    drop(windows);
     // The snapshots in OUT/fields/ (those of earlier attempts too, where they are there).
     let fields_dir = out.join(crate::output::FIELDS_DIR);
     if fields.is_some()
