@@ -24,10 +24,13 @@ use crate::{Api, Executed, WorkerConfig, WorkerError};
 
 /// The outputs uploaded before a run completes, in this order; the optional ones only when
 /// the run wrote them.
-const OUTPUTS: [(&str, bool); 4] = [
+const OUTPUTS: [(&str, bool); 7] = [
     (shearflow_runner::SERIES_NAME, true),
     (shearflow_runner::PARTICLES_NAME, false),
     (shearflow_runner::PROFILES_NAME, false),
+    (shearflow_runner::ALPHA_PDF_NAME, false),
+    (shearflow_runner::PHI_PROFILE_NAME, false),
+    (shearflow_runner::WINDOW_PARTICLES_NAME, false),
     (shearflow_runner::PROVENANCE_NAME, true),
 ];
 

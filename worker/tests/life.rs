@@ -345,3 +345,34 @@ async fn max_runs_idle_exit_and_the_deadline_end_the_worker_as_stated() {
     assert_eq!(stopped, Stopped::Shutdown);
     assert!(asked.elapsed() < Duration::from_secs(5));
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_suspension_statistics_of_a_run_are_uploaded_as_artifacts() {
+    let h = Harness::start().await;
+    let worker = Worker::new(h.worker("stats")).unwrap();
+    let (_keep, shutdown) = no_shutdown();
+    let case = r#"{"name":"stats","domain":{"lx":0.5,"ly":1.0,"lz":0.5},"flow":{"re":0.5},
+        "fluid":{"model":"newtonian"},"numerics":{"cells":16,"dt":0.01},
+        "run":{"t_end":0.1,"sample_every":0.02},
+        "output":{"particle_windows":[[0.0,0.04],[0.06,0.1]],"phi_bins":4},
+        "particles":[{"a":0.2,"b":0.1,"position":[0.25,0.0,0.25],"orientation":[1,0.5,0]}]}"#;
+    let id = h.submit(case).await;
+    let tried = worker
+        .try_execute_one(Duration::from_secs(5), shutdown)
+        .await
+        .unwrap();
+    assert_eq!(tried, Tried::Ran(Executed::Finished { run_id: id }));
+    let artifacts = h.artifacts(id).await;
+    for (name, rows) in [
+        (shearflow_runner::ALPHA_PDF_NAME, 2 * 9),
+        (shearflow_runner::PHI_PROFILE_NAME, 2 * 4),
+        (shearflow_runner::WINDOW_PARTICLES_NAME, 2),
+    ] {
+        let a = artifacts
+            .iter()
+            .find(|a| a.name == name)
+            .unwrap_or_else(|| panic!("{name} in {artifacts:?}"));
+        let text = String::from_utf8(h.download(a).await).unwrap();
+        assert_eq!(text.lines().count(), 1 + rows, "{name}: {text}");
+    }
+}

@@ -167,6 +167,16 @@ fn describe(name: &str) -> String {
         shearflow_runner::PROFILES_NAME => {
             "x-z averaged profiles across the gap, one block per time (docs/case-format.md)".into()
         }
+        shearflow_runner::ALPHA_PDF_NAME => {
+            "PDF of the particle axis angle to the flow, per time window (docs/case-format.md)"
+                .into()
+        }
+        shearflow_runner::PHI_PROFILE_NAME => {
+            "Particle volume fraction across the gap, per time window (docs/case-format.md)".into()
+        }
+        shearflow_runner::WINDOW_PARTICLES_NAME => {
+            "Particles at the last sample of each time window (docs/case-format.md)".into()
+        }
         shearflow_runner::PVD_NAME => {
             "ParaView time series of the field snapshots (docs/case-format.md)".into()
         }
