@@ -267,12 +267,33 @@ pub struct RunView {
     /// (it then waits only for one to be free) and for runs that are not queued.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub queued_reason: Option<String>,
+    /// While running: what the worker could not store yet (the server's store full or
+    /// unwritable, 507, or not reached) and keeps retrying, as its latest heartbeat reported
+    /// it. Absent when every upload was stored and for runs that are not running.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub storage: Option<RunStorage>,
     /// Related resources.
     pub links: RunLinks,
     /// The sweep this run is a member of, with the values it takes (absent for a run
     /// submitted on its own).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sweep: Option<RunSweep>,
+}
+
+/// A running run waiting for storage: uploads its worker keeps (in the attempt's folder) and
+/// retries with backoff because the server could not store them (docs/artifacts.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct RunStorage {
+    /// Uploads waiting: the newest checkpoint (older ones waiting are dropped), field
+    /// snapshots, and at the end the outputs.
+    pub pending_uploads: u32,
+    /// The worker's latest failed try, e.g. the server's 507 `storage-full` problem.
+    pub last_error: String,
+    /// When the first of these tries failed (server clock: the heartbeat's arrival less the
+    /// time the worker says it has been waiting).
+    pub since: String,
+    /// When the worker last reported it (server clock).
+    pub reported_at: String,
 }
 
 /// One page of runs, newest first.
@@ -798,6 +819,23 @@ pub struct Heartbeat {
     /// Simulated time reached.
     #[serde(default)]
     pub t: Option<f64>,
+    /// Uploads the server could not store yet (507, or not reached) that the worker keeps and
+    /// retries; absent once every upload is stored (which clears the run's `storage`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub storage: Option<StorageWait>,
+}
+
+/// What a worker is waiting to store (`Heartbeat::storage`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct StorageWait {
+    /// Uploads waiting.
+    pub pending_uploads: u32,
+    /// The latest failed try (the server keeps its first 500 characters).
+    pub last_error: String,
+    /// Milliseconds since the first failed try of this wait (the worker's monotonic clock:
+    /// the server dates it on its own).
+    pub waiting_ms: u64,
 }
 
 /// The answer to a heartbeat: the lease's new expiry, and whether to stop.

@@ -224,11 +224,43 @@ pub struct RunRow {
     pub memory_bytes: Option<u64>,
     /// The sweep it is a member of, if any.
     pub sweep: Option<shearflow_protocol::RunSweep>,
+    /// What its worker could not store yet, as the latest heartbeat reported it.
+    pub storage: Option<StorageWait>,
+}
+
+/// A worker's wait for storage as the server records it (`runs.storage_json`): the
+/// heartbeat's `shearflow_protocol::StorageWait` dated on the server's clock.
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+pub struct StorageWait {
+    /// Uploads waiting.
+    pub pending_uploads: u32,
+    /// The latest failed try, at most [`MAX_STORAGE_ERROR`] characters.
+    pub last_error: String,
+    /// First failed try, ms (the heartbeat's arrival less the worker's waiting time).
+    pub since_ms: i64,
+    /// The heartbeat that reported it, ms.
+    pub reported_ms: i64,
+}
+
+/// Characters of a worker's storage error kept.
+pub const MAX_STORAGE_ERROR: usize = 500;
+
+impl StorageWait {
+    /// The record of `report` received at `now` (ms).
+    pub fn received(report: &shearflow_protocol::StorageWait, now: i64) -> Self {
+        let waited = i64::try_from(report.waiting_ms).unwrap_or(i64::MAX);
+        Self {
+            pending_uploads: report.pending_uploads,
+            last_error: report.last_error.chars().take(MAX_STORAGE_ERROR).collect(),
+            since_ms: now.saturating_sub(waited).max(0),
+            reported_ms: now,
+        }
+    }
 }
 
 const RUN_COLUMNS: &str = "id, owner, name, state, outcome, cancel_requested, case_json, \
     case_hash, attempt, lost_leases, lease_worker, lease_expires_at, progress, created_at, \
-    started_at, ended_at, memory_bytes, sweep_id, sweep_index, sweep_params";
+    started_at, ended_at, memory_bytes, sweep_id, sweep_index, sweep_params, storage_json";
 
 fn run_from_row(row: &SqliteRow) -> Result<RunRow> {
     let state: String = row.try_get("state")?;
@@ -260,6 +292,10 @@ fn run_from_row(row: &SqliteRow) -> Result<RunRow> {
             .try_get::<Option<i64>, _>("memory_bytes")?
             .map(|b| b.max(0) as u64),
         sweep: sweeps::member_of(row)?,
+        storage: row
+            .try_get::<Option<String>, _>("storage_json")?
+            .map(|s| serde_json::from_str(&s).map_err(|e| StoreError::Corrupt(e.to_string())))
+            .transpose()?,
     })
 }
 
@@ -778,7 +814,7 @@ impl Store {
                 let token = crate::auth::random_hex(16);
                 let row = sqlx::query(
                     "UPDATE runs SET state = 'running', attempt = attempt + 1, lease_token = ?1, \
-                    lease_worker = ?2, lease_expires_at = ?3, started_at = ?4 \
+                    lease_worker = ?2, lease_expires_at = ?3, started_at = ?4, storage_json = NULL \
               WHERE id = (SELECT id FROM runs WHERE state = 'queued' \
                   AND (?5 IS NULL OR memory_bytes IS NULL OR memory_bytes <= ?5) \
                   AND NOT EXISTS (SELECT 1 FROM attempts a WHERE a.run_id = runs.id \
@@ -842,15 +878,44 @@ impl Store {
         .await
     }
 
-    /// Renews a lease by `ttl`.
+    /// Renews a lease by `ttl` (a fenced write does this first), leaving its storage wait as
+    /// it is.
     pub async fn heartbeat(&self, run_id: i64, token: &str, ttl: Duration) -> Result<LeaseState> {
+        self.renew(run_id, token, ttl, None).await
+    }
+
+    /// A worker's heartbeat: renews the lease by `ttl` and records what the worker could not
+    /// store yet (`None`: nothing, which clears an earlier wait).
+    pub async fn worker_heartbeat(
+        &self,
+        run_id: i64,
+        token: &str,
+        ttl: Duration,
+        storage: Option<&shearflow_protocol::StorageWait>,
+    ) -> Result<LeaseState> {
+        self.renew(run_id, token, ttl, Some(storage.cloned())).await
+    }
+
+    /// Renews a lease; `storage`: `None` leaves the run's storage wait alone, `Some` sets it.
+    async fn renew(
+        &self,
+        run_id: i64,
+        token: &str,
+        ttl: Duration,
+        storage: Option<Option<shearflow_protocol::StorageWait>>,
+    ) -> Result<LeaseState> {
         let token = token.to_owned();
         self.write(move |conn| {
             Box::pin(async move {
                 let token = token.as_str();
                 let now = now_ms();
+                let set = storage.is_some();
+                let wait = storage
+                    .flatten()
+                    .map(|report| json(&StorageWait::received(&report, now)));
                 let row = sqlx::query(
-                    "UPDATE runs SET lease_expires_at = ?1 \
+                    "UPDATE runs SET lease_expires_at = ?1, \
+                     storage_json = CASE WHEN ?5 THEN ?6 ELSE storage_json END \
               WHERE id = ?2 AND lease_token = ?3 AND state = 'running' AND lease_expires_at > ?4 \
              RETURNING cancel_requested, lease_expires_at",
                 )
@@ -858,6 +923,8 @@ impl Store {
                 .bind(run_id)
                 .bind(token)
                 .bind(now)
+                .bind(set)
+                .bind(wait)
                 .fetch_optional(&mut *conn)
                 .await?;
                 match row {

@@ -3,8 +3,16 @@
 
 use std::time::Duration;
 
-use shearflow_protocol::{LogEvent, ProgressSample, RunEvent, RunOutcome, RunState};
+use shearflow_protocol::{LogEvent, ProgressSample, RunEvent, RunOutcome, RunState, StorageWait};
 use shearflow_server::store::{Finish, NewRun, Store, StoreError};
+
+/// Now, in ms since the Unix epoch.
+fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_millis() as i64
+}
 
 async fn store() -> (tempfile::TempDir, Store) {
     let dir = tempfile::tempdir().unwrap();
@@ -148,6 +156,67 @@ async fn expired_leases_are_requeued_then_failed_and_stale_tokens_change_nothing
         store.heartbeat(999, "x", ttl).await,
         Err(StoreError::NotFound)
     ));
+}
+
+/// A worker's wait for storage (issue 19): recorded by a heartbeat that reports it (dated on
+/// the server's clock, the error cut to its first 500 characters), left alone by the renewal
+/// of a fenced write, cleared by a heartbeat without it and by a new lease.
+#[tokio::test]
+async fn a_storage_wait_is_recorded_by_heartbeats_and_cleared() {
+    let (_dir, store) = store().await;
+    let id = submit(&store, 1).await[0];
+    let ttl = Duration::from_secs(30);
+    let claim = store.claim("w", "h", None, ttl).await.unwrap().unwrap();
+    let token = claim.lease_token.as_str();
+    assert!(store.run(id).await.unwrap().unwrap().storage.is_none());
+
+    let report = StorageWait {
+        pending_uploads: 2,
+        last_error: format!("507 storage-full {}", "x".repeat(1000)),
+        waiting_ms: 60_000,
+    };
+    let before = now_ms();
+    store
+        .worker_heartbeat(id, token, ttl, Some(&report))
+        .await
+        .unwrap();
+    let after = now_ms();
+    let wait = store.run(id).await.unwrap().unwrap().storage.unwrap();
+    assert_eq!(wait.pending_uploads, 2);
+    assert_eq!(wait.last_error.chars().count(), 500);
+    assert!(wait.last_error.starts_with("507 storage-full x"));
+    assert!(before <= wait.reported_ms && wait.reported_ms <= after);
+    assert_eq!(wait.since_ms, wait.reported_ms - 60_000);
+
+    // A fenced write's renewal (an upload, a completion) leaves it as it is.
+    store.heartbeat(id, token, ttl).await.unwrap();
+    assert_eq!(store.run(id).await.unwrap().unwrap().storage, Some(wait));
+
+    // An absurd wait is dated at the epoch at the earliest, never a panic.
+    let absurd = StorageWait {
+        waiting_ms: u64::MAX,
+        ..report.clone()
+    };
+    store
+        .worker_heartbeat(id, token, ttl, Some(&absurd))
+        .await
+        .unwrap();
+    let wait = store.run(id).await.unwrap().unwrap().storage.unwrap();
+    assert_eq!(wait.since_ms, 0);
+
+    store.worker_heartbeat(id, token, ttl, None).await.unwrap();
+    assert!(store.run(id).await.unwrap().unwrap().storage.is_none());
+
+    // Still waiting when the lease is lost: the next lease starts without it.
+    let short = Duration::from_millis(50);
+    store
+        .worker_heartbeat(id, token, short, Some(&report))
+        .await
+        .unwrap();
+    reap_when_expired(&store, id).await;
+    assert!(store.run(id).await.unwrap().unwrap().storage.is_some());
+    store.claim("w2", "h", None, ttl).await.unwrap().unwrap();
+    assert!(store.run(id).await.unwrap().unwrap().storage.is_none());
 }
 
 /// Group commit: many concurrent writes share transactions, yet each gets its own answer (new

@@ -8,14 +8,14 @@
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use shearflow_protocol::{
     AttemptStarted, CheckpointRef, CompleteRequest, FailReason, FailRequest, FieldProblem,
     Heartbeat, LeaseGrant, LeaseRefusal, ProgressBatch, ProgressSample, SkippedCheckpoint,
-    WorkerCapacity, WorkerOutcome,
+    StorageWait, WorkerCapacity, WorkerOutcome,
 };
 use shearflow_runner::{CheckpointInfo, CheckpointPolicy, Outcome, RunOptions, RunPlan};
 use tokio::sync::{mpsc, watch};
@@ -229,14 +229,18 @@ impl<'a> Attempt<'a> {
         let mut outputs_tx = Some(ckpt_tx.clone());
         let lost_flag = Arc::new(AtomicBool::new(false));
         let (stopping_tx, stopping_rx) = watch::channel(false);
+        let waiting = Waiting::default();
         let uploader = tokio::spawn(upload_queue(
             api.clone(),
             run_id,
             self.lease.token.clone(),
             ckpt_rx,
-            lost_flag.clone(),
-            stop.clone(),
-            stopping_rx,
+            Signals {
+                lost: lost_flag.clone(),
+                stop: stop.clone(),
+                stopping: stopping_rx,
+                waiting: waiting.clone(),
+            },
         ));
         let solver = {
             let (stop, step, t_bits, out) =
@@ -369,6 +373,7 @@ impl<'a> Attempt<'a> {
                     let beat = Heartbeat {
                         step: Some(step.load(Ordering::Relaxed)),
                         t: Some(f64::from_bits(t_bits.load(Ordering::Relaxed))),
+                        storage: waiting.report(),
                     };
                     match api.heartbeat(run_id, &lease.token, &beat).await {
                         Ok(reply) => {
@@ -658,6 +663,66 @@ const RETRY_MAX: Duration = Duration::from_secs(15);
 const STOPPING_TRIES: u32 = 5;
 const RETRY_STOPPING: Duration = Duration::from_millis(500);
 
+/// What the upload queue could not store yet, as the heartbeats report it
+/// (`Heartbeat::storage`): set at a failed try that will be retried, cleared by the next
+/// upload the server stores.
+#[derive(Debug, Clone, Default)]
+struct Waiting(Arc<Mutex<Option<Wait>>>);
+
+#[derive(Debug)]
+struct Wait {
+    pending: usize,
+    last_error: String,
+    since: Instant,
+}
+
+impl Waiting {
+    /// A try failed with `error` and `pending` uploads wait (this one included).
+    fn failed(&self, pending: usize, error: &WorkerError) {
+        let mut wait = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        let since = wait.as_ref().map_or_else(Instant::now, |w| w.since);
+        *wait = Some(Wait {
+            pending,
+            last_error: error.to_string(),
+            since,
+        });
+    }
+
+    /// `pending` uploads wait now (more were queued, or some superseded).
+    fn pending(&self, pending: usize) {
+        if let Some(wait) = self.0.lock().unwrap_or_else(|e| e.into_inner()).as_mut() {
+            wait.pending = pending;
+        }
+    }
+
+    /// An upload was stored: the store has space again.
+    fn stored(&self) {
+        *self.0.lock().unwrap_or_else(|e| e.into_inner()) = None;
+    }
+
+    /// What the next heartbeat says.
+    fn report(&self) -> Option<StorageWait> {
+        let wait = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        wait.as_ref().map(|w| StorageWait {
+            pending_uploads: u32::try_from(w.pending).unwrap_or(u32::MAX),
+            last_error: w.last_error.chars().take(500).collect(),
+            waiting_ms: u64::try_from(w.since.elapsed().as_millis()).unwrap_or(u64::MAX),
+        })
+    }
+}
+
+/// How the upload queue and the run loop tell each other what happens.
+struct Signals {
+    /// Set by the queue on a stale lease (and read by it: the run loop saw one).
+    lost: Arc<AtomicBool>,
+    /// Set by the queue on a stale lease: stops the solver.
+    stop: Arc<AtomicBool>,
+    /// The attempt is stopping (shutdown, deadline).
+    stopping: watch::Receiver<bool>,
+    /// What cannot be stored yet, for the heartbeats.
+    waiting: Waiting,
+}
+
 /// A file to store on the server, in the order of the upload queue.
 enum Upload {
     /// A durable checkpoint, staged (a hard link the runner's pruning does not remove).
@@ -759,16 +824,21 @@ fn keep_newest_checkpoint(queue: &mut VecDeque<Upload>) {
 /// (`RETRY_FIRST` doubling to `RETRY_MAX`, a warning at each try) while the solver goes on; a
 /// checkpoint waiting for space is dropped as soon as a newer one is written. Once the attempt
 /// is stopping, `STOPPING_TRIES` more tries, then it gives up. A stale lease stops everything
-/// (and the solver).
+/// (and the solver). While a try has failed and none has been stored since, `waiting` says so
+/// (how many wait, the error, since when) for the heartbeats.
 async fn upload_queue(
     api: Api,
     run_id: i64,
     token: String,
     mut rx: mpsc::UnboundedReceiver<Upload>,
-    lost: Arc<AtomicBool>,
-    stop: Arc<AtomicBool>,
-    mut stopping: watch::Receiver<bool>,
+    signals: Signals,
 ) -> Uploaded {
+    let Signals {
+        lost,
+        stop,
+        mut stopping,
+        waiting,
+    } = signals;
     let mut queue = VecDeque::new();
     let mut open = true;
     let mut stopping_open = true;
@@ -788,6 +858,7 @@ async fn upload_queue(
             tries += 1;
             let e = match item.send(&api, run_id, &token).await {
                 Ok(()) => {
+                    waiting.stored();
                     if tries > 1 {
                         tracing::info!(run_id, file = %item.name(), tries, "stored after retries");
                     } else {
@@ -833,6 +904,7 @@ async fn upload_queue(
                 run_id, file = %item.name(), tries, retry_in = ?backoff, error.message = %e,
                 "not stored; kept here and retried"
             );
+            waiting.failed(queue.len() + 1, &e);
             // Wait, taking in what the solver writes meanwhile: a newer checkpoint replaces
             // this one; a stop shortens the wait.
             let until = tokio::time::Instant::now() + backoff;
@@ -843,6 +915,7 @@ async fn upload_queue(
                         Some(next) => {
                             queue.push_back(next);
                             keep_newest_checkpoint(&mut queue);
+                            waiting.pending(queue.len() + 1);
                             if matches!(item, Upload::Checkpoint(..))
                                 && queue.iter().any(|u| matches!(u, Upload::Checkpoint(..)))
                             {

@@ -3,6 +3,9 @@
 //! keep its lease, and stores what it has once there is space; told to stop while the store
 //! is still full, it releases the run, which another worker finishes.
 //!
+//! While it waits, the run's view says so (`storage`: uploads waiting, the last error, since
+//! when), from the worker's heartbeats, until an upload is stored.
+//!
 //! A proxy between the worker and a real server answers 507 `storage-full` (the server's own
 //! problem) to every checkpoint and artifact upload while its switch is on, and forwards
 //! everything else.
@@ -26,6 +29,13 @@ const CASE: &str = r#"{"name":"full","domain":{"lx":0.5,"ly":1.0,"lz":0.5},"flow
     "numerics":{"cells":8},
     "run":{"t_end":10.0,"sample_every":0.05,"checkpoint_every":0.5}}"#;
 const T_END: f64 = 10.0;
+
+/// The same case run 6 times longer (about 2 700 steps), so that the store can be freed while
+/// the solver still runs.
+const LONG_CASE: &str = r#"{"name":"full-long","domain":{"lx":0.5,"ly":1.0,"lz":0.5},"flow":{"re":0.5},
+    "fluid":{"model":"giesekus","de":1.0,"alpha":0.2,"eta_r":0.091},
+    "numerics":{"cells":8},
+    "run":{"t_end":60.0,"sample_every":0.05,"checkpoint_every":0.5}}"#;
 
 const DEADLINE: Duration = Duration::from_secs(120);
 
@@ -193,11 +203,15 @@ impl Harness {
     }
 
     async fn submit(&self) -> i64 {
+        self.submit_case(CASE).await
+    }
+
+    async fn submit_case(&self, case: &'static str) -> i64 {
         let r = self
             .http
             .post(format!("{}/v1/runs", self.upstream))
             .header("content-type", "application/json")
-            .body(CASE)
+            .body(case)
             .send()
             .await
             .unwrap();
@@ -296,6 +310,13 @@ async fn a_store_full_for_the_whole_run_delays_the_run_and_loses_nothing() {
         .await;
     tokio::time::sleep(Duration::from_secs(3)).await;
     assert!(!running.is_finished(), "the worker gave up while full");
+    // The user sees why the run does not end: the outputs wait for space.
+    let view = h.run(id).await;
+    assert_eq!(view.state, RunState::Running, "{view:?}");
+    let wait = view.storage.expect("the run shows its wait for storage");
+    assert!(wait.pending_uploads >= 1, "{wait:?}");
+    assert!(wait.last_error.contains("507"), "{wait:?}");
+    assert!(wait.since < wait.reported_at, "{wait:?}");
     h.seen.lock().unwrap().full = false;
     let tried = tokio::time::timeout(DEADLINE, running)
         .await
@@ -305,6 +326,7 @@ async fn a_store_full_for_the_whole_run_delays_the_run_and_loses_nothing() {
 
     let view = h.run(id).await;
     assert_eq!(view.state, RunState::Succeeded, "{view:?}");
+    assert_eq!(view.storage, None);
     assert_eq!(view.attempts.len(), 1, "the lease was kept: {view:?}");
     assert_eq!(view.lost_leases, 0);
     let (series, checkpoint) = h.outputs(id).await;
@@ -377,4 +399,81 @@ async fn a_worker_stopped_while_the_store_is_full_releases_the_run() {
     let view = h.run(id).await;
     assert_eq!(view.state, RunState::Succeeded, "{view:?}");
     assert_eq!(h.outputs(id).await.0, ref_series);
+}
+
+/// `GET /v1/runs/{id}` shows a run waiting for storage while the store is full (reported with
+/// the heartbeats: uploads waiting, the server's 507, since when, renewed at each heartbeat),
+/// and no longer once an upload is stored, while the run goes on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_wait_for_storage_is_shown_in_the_run_until_an_upload_is_stored() {
+    let h = Harness::start().await;
+    let (_keep, shutdown) = watch::channel(false);
+    h.seen.lock().unwrap().full = true;
+    let id = h.submit_case(LONG_CASE).await;
+    let worker = h.worker(false);
+    let running = tokio::spawn(async move {
+        worker
+            .try_execute_one(Duration::from_secs(5), shutdown)
+            .await
+            .unwrap()
+    });
+    let start = Instant::now();
+    let first = loop {
+        let view = h.run(id).await;
+        if let Some(wait) = view.storage {
+            assert_eq!(view.state, RunState::Running, "{wait:?}");
+            break wait;
+        }
+        assert!(
+            start.elapsed() < DEADLINE,
+            "no storage wait shown: {view:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    assert!(first.pending_uploads >= 1, "{first:?}");
+    assert!(first.last_error.contains("507"), "{first:?}");
+    assert!(first.since <= first.reported_at, "{first:?}");
+    // Renewed by the next heartbeats: the same wait, reported later.
+    let renewed = loop {
+        let view = h.run(id).await;
+        let wait = view.storage.expect("still waiting while full");
+        if wait.reported_at > first.reported_at {
+            break wait;
+        }
+        assert!(start.elapsed() < DEADLINE, "not renewed: {wait:?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    assert!(
+        renewed.since <= first.reported_at,
+        "{first:?} then {renewed:?}"
+    );
+
+    h.seen.lock().unwrap().full = false;
+    loop {
+        let view = h.run(id).await;
+        if view.storage.is_none() {
+            assert_eq!(
+                view.state,
+                RunState::Running,
+                "the wait must clear with the store's space, not with the run's end: {view:?}"
+            );
+            let t = view.progress.map_or(0.0, |p| p.t);
+            assert!(t < 60.0, "{view:?}");
+            break;
+        }
+        assert!(
+            start.elapsed() < DEADLINE,
+            "the wait never cleared: {view:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let tried = tokio::time::timeout(DEADLINE, running)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(tried, Tried::Ran(Executed::Finished { run_id: id }));
+    let view = h.run(id).await;
+    assert_eq!(view.state, RunState::Succeeded, "{view:?}");
+    assert_eq!(view.storage, None);
+    assert_eq!(view.lost_leases, 0);
 }

@@ -10,7 +10,7 @@ use serde::Deserialize;
 use shearflow_api::{Case, CaseError, ResolvedCase};
 use shearflow_protocol::{
     ArtifactList, ArtifactView, FieldProblem, FieldWarning, ProblemDetails, RunLinks, RunList,
-    RunState, RunView,
+    RunState, RunStorage, RunView,
 };
 use utoipa::IntoParams;
 
@@ -85,6 +85,15 @@ async fn view_with(
         warnings,
         memory_bytes: row.memory_bytes,
         queued_reason,
+        storage: row
+            .storage
+            .filter(|_| row.state == RunState::Running)
+            .map(|wait| RunStorage {
+                pending_uploads: wait.pending_uploads,
+                last_error: wait.last_error,
+                since: rfc3339(wait.since_ms),
+                reported_at: rfc3339(wait.reported_ms),
+            }),
         links: RunLinks::of(row.id),
         sweep: row.sweep,
     })

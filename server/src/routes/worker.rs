@@ -202,7 +202,9 @@ pub(crate) async fn lease(
     }
 }
 
-/// Renew a lease; the answer says whether a cancel was requested.
+/// Renew a lease; the answer says whether a cancel was requested. A `storage` in the body
+/// (uploads the worker could not store yet) is shown in the run's view until a heartbeat
+/// without it.
 #[utoipa::path(
     post,
     path = "/v1/worker/runs/{id}/heartbeat",
@@ -229,14 +231,17 @@ pub(crate) async fn heartbeat(
     auth: Auth,
     headers: HeaderMap,
     path: Result<Path<String>, PathRejection>,
-    JsonBody(_beat): JsonBody<Heartbeat>,
+    JsonBody(beat): JsonBody<Heartbeat>,
 ) -> Result<Json<HeartbeatReply>, ApiError> {
     worker_auth(&auth)?;
     let Path(raw) = path.map_err(path_error)?;
     let id = run_id(&raw)?;
     let token = lease_token(&headers)?;
     let ttl = state.config.lease_ttl;
-    let lease = state.store.heartbeat(id, &token, ttl).await?;
+    let lease = state
+        .store
+        .worker_heartbeat(id, &token, ttl, beat.storage.as_ref())
+        .await?;
     Ok(Json(HeartbeatReply {
         cancel_requested: lease.cancel_requested,
         lease_expires_at: rfc3339(lease.lease_expires_at.unwrap_or_default()),
