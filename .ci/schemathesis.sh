@@ -1,8 +1,12 @@
 #!/usr/bin/env bash
 # Property-based API test: schemathesis (from PyPI, in a venv outside the clone) against the
-# /openapi.json of a running `shearflow up` (fresh data dir, loopback, no tokens, no
-# workers, so every generated case is checked by the server alone). Fails on any 5xx and on
-# any response that does not match the document.
+# /openapi.json of a running `shearflow up` (fresh data dir, loopback, no tokens, one local
+# worker with one solver thread). Before schemathesis starts, two tiny runs are submitted and
+# finished by that worker (.ci/schemathesis_seed.py), and their ids and artifact names are
+# added to the document as examples of the run routes' path parameters, so that real
+# artifacts (text/csv, application/json, application/octet-stream), provenance and bundles
+# are among the answers checked. Fails on any 5xx and on any response that does not match
+# the document.
 #
 # Usage: .ci/schemathesis.sh [path to the shearflow binary]
 #   (default: $CARGO_TARGET_DIR/release/shearflow, built if missing)
@@ -19,7 +23,7 @@ fi
 
 DATA="$(mktemp -d)"
 LOG="$DATA/up.log"
-"$BIN" up --workers 0 --data "$DATA/data" --bind 127.0.0.1:0 > "$LOG" 2>&1 &
+"$BIN" up --workers 1 --threads 1 --data "$DATA/data" --bind 127.0.0.1:0 > "$LOG" 2>&1 &
 UP=$!
 trap 'kill "$UP" 2>/dev/null || true; wait "$UP" 2>/dev/null || true; rm -rf "$DATA"' EXIT
 for _ in $(seq 300); do
@@ -28,6 +32,7 @@ for _ in $(seq 300); do
     sleep 0.1
 done
 URL="$(sed -n 's/^shearflow: serving \(http:[^ ]*\).*/\1/p' "$LOG")"
+python3 .ci/schemathesis_seed.py "$URL" "$DATA/openapi.json" || { cat "$LOG"; exit 1; }
 echo "schemathesis against $URL"
 # positive_data_acceptance is left out: the document gives the case its real schema (fields,
 # enums, the bounds that hold whatever the other fields are), but a case's rules across
@@ -38,7 +43,7 @@ echo "schemathesis against $URL"
 # (status, content type, headers, body) matches the document.
 # The SSE route streams until a run ends and the lease route long-polls: both are excluded
 # from generated traffic (their behaviour is covered by cli/tests/service.rs).
-"$VENV/bin/schemathesis" run "$URL/openapi.json" \
+"$VENV/bin/schemathesis" run "$DATA/openapi.json" --url "$URL" \
     --checks all \
     --exclude-checks positive_data_acceptance \
     --exclude-path '/v1/runs/{id}/events' \
