@@ -501,6 +501,25 @@ def rss_kib(pid):
     raise RuntimeError(f"no VmRSS for {pid}")
 
 
+def rss_parts_kib(pid):
+    """(RssAnon, RssFile, RssShmem, Threads) of `pid`: the heap and stacks, pages of mapped
+    files (the binary), shared memory (SQLite's WAL index, `-shm`)."""
+    want = {"RssAnon:": 0, "RssFile:": 1, "RssShmem:": 2, "Threads:": 3}
+    parts = [0, 0, 0, 0]
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            key = line.split(maxsplit=1)[0] if line.strip() else ""
+            if key in want:
+                parts[want[key]] = int(line.split()[1])
+    return tuple(parts)
+
+
+def db_kib(data):
+    """The database's files (shearflow.db, its WAL and WAL index) in `data`, in KiB."""
+    return sum(os.path.getsize(os.path.join(data, f)) for f in os.listdir(data)
+               if f.startswith("shearflow.db")) // 1024
+
+
 def cpu_seconds(pid):
     """User + system CPU time of `pid` so far, in seconds."""
     with open(f"/proc/{pid}/stat") as f:
@@ -563,7 +582,7 @@ def soak(binary, minutes, interval=1.0, every=10.0, warmup=300.0):
     server = Server(binary, data, free_port(), lease_ttl=10)
     w = worker(binary, server.url)
     pid = server.proc.pid
-    ids, errors, samples = [], [], []
+    ids, errors, samples, anon = [], [], [], []
     failures = 0
     print(f"soak: {minutes} min, one 8-cell Newtonian run submitted every {interval} s, one "
           f"worker; server RSS every {every} s; load {loadavg()}", flush=True)
@@ -576,9 +595,13 @@ def soak(binary, minutes, interval=1.0, every=10.0, warmup=300.0):
             if now >= next_sample:
                 queued = len(get_json(server.url + "/v1/runs?state=queued&limit=100")["runs"])
                 rss, cpu = rss_kib(pid), cpu_seconds(pid)
+                a, fl, sh, threads = rss_parts_kib(pid)
                 samples.append((now - start, rss))
-                print(f"soak t = {now - start:7.1f} s: server RSS {rss} KiB, CPU {cpu:.1f} s, "
-                      f"{len(ids)} submitted, {queued} queued, load {loadavg()}", flush=True)
+                anon.append((now - start, a))
+                print(f"soak t = {now - start:7.1f} s: server RSS {rss} KiB (anon {a}, file {fl}, "
+                      f"shmem {sh}), {threads} threads, database {db_kib(data)} KiB, CPU "
+                      f"{cpu:.1f} s, {len(ids)} submitted, {queued} queued, load {loadavg()}",
+                      flush=True)
                 next_sample += every
             if now >= next_submit:
                 try:
@@ -605,6 +628,8 @@ def soak(binary, minutes, interval=1.0, every=10.0, warmup=300.0):
             raise RuntimeError(f"soak: {len(late)} samples after the warm-up: run it longer")
         lslope, _, lse = fit_line([t for t, _ in late], [y for _, y in late])
         flat = abs(lslope) <= 2 * lse
+        aslope, _, ase = fit_line([t for t, _ in anon if t >= warmup],
+                                  [y for t, y in anon if t >= warmup])
         print(f"soak: {len(ids)} submitted, {len(errors)} submissions failed {errors[:3]}, "
               f"stored {len(runs)}: {states}")
         print(f"soak: server RSS {ys[0]} KiB at the start, {ys[-1]} KiB at the end, "
@@ -614,6 +639,8 @@ def soak(binary, minutes, interval=1.0, every=10.0, warmup=300.0):
               f"({len(late)} samples) {lslope * 60:+.2f} KiB/min (standard error "
               f"{lse * 60:.2f}), i.e. {lslope * 86400 / 1024:+.1f} MiB/day: "
               f"{'flat (within two standard errors of zero)' if flat else 'NOT flat'}")
+        print(f"soak: of which anonymous memory (heap, stacks) after the warm-up "
+              f"{aslope * 60:+.2f} KiB/min (standard error {ase * 60:.2f})")
         ok = not errors and states.get("succeeded", 0) == len(ids) == len(runs)
         failures += not ok
     finally:
