@@ -133,6 +133,12 @@ enum Command {
 /// size, up to 32 MiB. So one block just under 32 MiB, allocated and freed before anything
 /// else, puts every later block up to that size in the heap, at staggered addresses. Other
 /// allocators ignore it; the results are the same bits either way (only addresses change).
+///
+/// Only the commands that step the solver do it (`run`, `bench`, `worker`): glibc also raises
+/// its trim threshold to twice the new mmap threshold (64 MiB), so a process that did it keeps
+/// up to 64 MiB of freed heap instead of returning it; the long-lived server of `up` (whose
+/// local workers are `worker` processes of their own) rose +139 KiB/min in the 30-minute soak
+/// with it and +60 KiB/min with the trim threshold held at 128 KiB (docs/reliability.md).
 fn stagger_fields_in_the_heap() {
     const BLOCK: usize = (32 << 20) - (8 << 10);
     let block: Vec<u8> = Vec::with_capacity(BLOCK);
@@ -140,8 +146,13 @@ fn stagger_fields_in_the_heap() {
 }
 
 fn main() -> ExitCode {
-    stagger_fields_in_the_heap();
     let cli = Cli::parse();
+    if matches!(
+        cli.command,
+        Command::Run { .. } | Command::Bench(_) | Command::Worker(_)
+    ) {
+        stagger_fields_in_the_heap();
+    }
     // Before any thread starts (the rayon pool below, the runtime later): they inherit it.
     let priority_note = match &cli.command {
         Command::Worker(args) => match service::lower_priority(args) {
