@@ -9,7 +9,9 @@ use anyhow::{Result, bail};
 
 use crate::out::outln;
 use clap::Args;
-use shearflow_solver::particles::{Motion, ParticleSpec, WallContact};
+use shearflow_solver::particles::{
+    Motion, ParticleSpec, RandomPlacement, Spheroid, WallContact, place_random,
+};
 use shearflow_solver::{
     ConformationArithmetic, Fluid, Grid, InitialFlow, Model, ModelConfig, Polymer, Scene,
 };
@@ -41,6 +43,12 @@ pub(crate) struct BenchArgs {
     /// 0.95), free.
     #[arg(long)]
     particle: bool,
+    /// Add N of the paper's spheroids (a = 1/6, b = 1/24) instead, free, placed as
+    /// `[random_particles]` places them (seeded, non-overlapping, gaps >= d_c = h; seed
+    /// [`PARTICLES_SEED`]), and print the share of the step that the particle stages take
+    /// (from an extra profiled block).
+    #[arg(long, value_name = "N", conflicts_with = "particle")]
+    particles: Option<usize>,
     /// Measure checkpoints instead: write (with fsync) and restore time and file size for the
     /// Giesekus case with the paper's spheroid at each size (`--sizes`, default 64,128 here),
     /// and their cost against the run at `checkpoint_every = 10` with `dt = "auto"`.
@@ -135,10 +143,12 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
         "# shearflow bench: {cpu} (row kernels: {}); min of {} blocks{}",
         shearflow_solver::simd::level(),
         args.repeats,
-        if args.particle {
-            "; one free particle (a = 1/6, b = 1/24)"
-        } else {
-            ""
+        match (args.particle, args.particles) {
+            (true, _) => "; one free particle (a = 1/6, b = 1/24)".to_string(),
+            (false, Some(count)) => format!(
+                "; {count} free particles (a = 1/6, b = 1/24), random placement, seed {PARTICLES_SEED}"
+            ),
+            (false, None) => String::new(),
         }
     )?;
     let simd_col = args.simd.len() > 1
@@ -197,7 +207,7 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
                         (SimdChoice::Generic, ArithmeticChoice::F32) => "gen/f32",
                     };
                     let (timing, bytes, stages, streamed) =
-                        pool.install(|| measure(fluid, n, arithmetic.solver(), args));
+                        pool.install(|| measure(fluid, n, arithmetic.solver(), args))?;
                     shearflow_solver::simd::set_enabled(true);
                     let cells = (n * n * n) as f64;
                     let per_cell = |s: f64| s * 1e9 / cells;
@@ -227,7 +237,10 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
                             bytes as f64 / cells
                         )?;
                     }
-                    if let Some(st) = stages {
+                    if let (Some(st), Some(count)) = (&stages, args.particles) {
+                        particle_share(st, count, cells, timing.wall_min)?;
+                    }
+                    if let Some(st) = stages.filter(|_| args.profile) {
                         let total: f64 = st.seconds.iter().sum();
                         let parts: Vec<String> = shearflow_solver::STAGES
                             .iter()
@@ -288,19 +301,19 @@ fn roofline(
     Ok(())
 }
 
-/// Seconds per step over the timed blocks, the model's bytes, (if asked) stage times of one
-/// more block, and the bytes per cell each stage streams.
+/// Seconds per step over the timed blocks, the model's bytes, (if asked, or with `--particles`)
+/// stage times of one more block, and the bytes per cell each stage streams.
 fn measure(
     fluid: Fluid,
     n: usize,
     conformation: ConformationArithmetic,
     args: &BenchArgs,
-) -> (
+) -> Result<(
     Timing,
     usize,
     Option<shearflow_solver::StageTimes>,
     [f64; shearflow_solver::STAGE_COUNT],
-) {
+)> {
     let grid = Grid::new(n, n, n, 1.0 / n as f64);
     let cfg = ModelConfig {
         grid,
@@ -309,23 +322,92 @@ fn measure(
         dt: 5e-4,
         conformation,
     };
-    let scene = if args.particle {
-        paper_particle()
-    } else {
-        Scene::default()
+    let scene = match (args.particle, args.particles) {
+        (true, _) => paper_particle(),
+        (false, Some(count)) => random_particles(&grid, count)?,
+        (false, None) => Scene::default(),
     };
-    let mut model = Model::with_scene(cfg, &scene).expect("benchmark configuration is valid");
+    let mut model = Model::with_scene(cfg, &scene)?;
     // Warm-up: the first step allocates the AB2 history; then time one step to size blocks.
     model.step();
     let (timing, steps) = min_step_seconds(&mut model, args.steps, args.repeats);
-    let stages = args.profile.then(|| {
+    let stages = (args.profile || args.particles.is_some()).then(|| {
         model.enable_profiling();
         for _ in 0..steps {
             model.step();
         }
         model.stage_times().expect("profiling enabled")
     });
-    (timing, model.plan().bytes(), stages, model.streamed_bytes())
+    Ok((timing, model.plan().bytes(), stages, model.streamed_bytes()))
+}
+
+/// The seed of `--particles`' placement.
+const PARTICLES_SEED: u64 = 54;
+
+/// `count` of the paper's spheroids (a = 1/6, b = 1/24) on `grid`, free and neutrally buoyant,
+/// placed as the planner places `[random_particles]`: seeded random sequential addition with
+/// gaps of at least the contact's activation distance d_c from the walls and each other.
+fn random_particles(grid: &Grid, count: usize) -> Result<Scene> {
+    let shape = Spheroid::new(1.0 / 6.0, 1.0 / 24.0)?;
+    let contact = WallContact::default();
+    let size = [grid.nx as f64 * grid.h, grid.ly(), grid.nz as f64 * grid.h];
+    let request = RandomPlacement {
+        count,
+        a: shape.a,
+        b: shape.b,
+        seed: PARTICLES_SEED,
+        gap: contact.activation_cells * grid.h,
+    };
+    let particles = place_random(size, &[], &request)?
+        .into_iter()
+        .map(|p| ParticleSpec {
+            a: shape.a,
+            b: shape.b,
+            position: p.position,
+            axis: p.axis,
+            motion: Motion::Free,
+            density_ratio: 1.0,
+        })
+        .collect();
+    Ok(Scene {
+        particles,
+        spacing: 1.0,
+        contact,
+        kernel: Default::default(),
+    })
+}
+
+/// The line of `--particles`: the particle stages' share of the profiled block (spreading,
+/// rigid-body projection with its interpolation, pair search, contact, correction with its
+/// spreading, kinematics), each stage's time per step, and ns/cell/step of the timed blocks.
+fn particle_share(
+    st: &shearflow_solver::StageTimes,
+    count: usize,
+    cells: f64,
+    step_seconds: f64,
+) -> Result<()> {
+    use shearflow_solver::stages::Needs;
+    let total: f64 = st.seconds.iter().sum();
+    let particles = particle_seconds(st);
+    let steps = st.steps.max(1) as f64;
+    let parts: Vec<String> = shearflow_solver::STAGES
+        .iter()
+        .filter(|s| {
+            matches!(
+                s.needs,
+                Needs::Particles | Needs::FreeParticle | Needs::Pairs
+            )
+        })
+        .map(|s| format!("{} {:.2}", s.stage, st.get(s.stage) * 1e3 / steps))
+        .collect();
+    outln!(
+        "    particles: {count}; particle stages {:.2} ms/step = {:.1} % of the step ({} ms/step); step {:.1} ns/cell",
+        particles * 1e3 / steps,
+        100.0 * particles / total,
+        parts.join(", "),
+        step_seconds * 1e9 / cells
+    )?;
+    Ok(())
 }
 
 /// The case of the checkpoint benchmark: Giesekus (De = 1, alpha = 0.2, eta_r = 0.091,
