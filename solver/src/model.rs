@@ -824,7 +824,7 @@ impl Model {
                     let [fu, fv, fw] = &mut pw.forcing;
                     pw.particles
                         .spread_multiplier(&grid, &s.particles, fu, fv, fw);
-                    pw.particles.spread_rows(grid.nx, &mut pw.rows);
+                    pw.particles.spread_rows(&mut pw.rows);
                 }
             }
             Stage::Explicit => {
@@ -954,6 +954,12 @@ impl Model {
                 }
             }
         }
+    }
+
+    /// The particles' stages and scratch, for the tests of `particles::coupling`.
+    #[cfg(test)]
+    pub(crate) fn particles_mut(&mut self) -> Option<&mut Particles> {
+        self.ws.particles.as_mut().map(|pw| &mut pw.particles)
     }
 
     /// The shapes of the particles, in scene order; `None` without particles.

@@ -1500,7 +1500,7 @@ fn the_spread_writes_only_the_rows_it_names() {
             particles.spread_multiplier(&grid, &states, fu, fv, fw);
         }
         let mut rows: [Vec<usize>; 3] = Default::default();
-        particles.spread_rows(grid.nx, &mut rows);
+        particles.spread_rows(&mut rows);
         for (c, (f, rows)) in f.iter().zip(&rows).enumerate() {
             assert!(
                 rows.windows(2).all(|p| p[0] < p[1]),

@@ -19,18 +19,25 @@
 //! `fixed-center` particles keep `U = 0` (no translation is integrated); `fixed` ones keep
 //! `U = ω = 0`; both are obstacles to the free particles in the contact stage.
 //!
-//! Every particle stage walks the particles one after the other in scene order (spreading
-//! adds each particle's nodes into the forcing in that order; interpolation, projection and
-//! correction are per particle): the results do not depend on the thread count.
+//! The particle stages run in parallel and give the same bits on any number of threads as
+//! the serial walk over the particles in scene order did (`tests` keeps that walk as the
+//! reference): what is per particle (node positions, stencils, interpolation of the read-only
+//! fields, the rigid-body projection, the new multiplier) runs in parallel over the particles;
+//! spreading, where the stencils of neighbouring particles overlap, runs in parallel over the
+//! y-planes of each field ([`spread_all`]): each plane adds the contributions that fall in it
+//! particle by particle in scene order, and within a particle in node and stencil-point
+//! order ([`super::Stencils::spread_plane`]), so every field value receives the same products
+//! in the same order, starting from the same value, as in the serial walk.
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::contact::{Link, Member};
 use super::linalg::{add, scale, sub};
 use super::pairs::{PairSearch, PairState, Reach};
 use super::{
-    Component, Kernel, NodeSet, Quaternion, RigidBody, RigidMotion, Spheroid, Stencils, Vec3,
-    WallContact,
+    Component, Kernel, NodeSet, PlaneOrder, Quaternion, RigidBody, RigidMotion, Spheroid, Stencils,
+    Vec3, WallContact,
 };
 use crate::grid::Grid;
 
@@ -98,6 +105,8 @@ pub(super) struct Work {
     offsets: Vec<Vec3>,
     positions: Vec<Vec3>,
     stencils: Stencils,
+    /// The stencils' rows by y-plane, for spreading plane by plane.
+    order: PlaneOrder,
     u_tilde: Vec<Vec3>,
     g: Vec<Vec3>,
     delta: Vec<Vec3>,
@@ -127,6 +136,11 @@ pub struct Particles {
     pub(super) links: Vec<Link>,
     /// Pair gaps that fell back to the support planes.
     pub(super) fallbacks: u64,
+    /// Per component, the x-rows the last [`Particles::spread_multiplier`] wrote to.
+    touched: [Vec<bool>; 3],
+    /// Run the serial reference of the particle stages instead (`tests`).
+    #[cfg(test)]
+    pub(crate) serial: bool,
 }
 
 /// One particle's sample: the columns of `particles.csv`.
@@ -178,6 +192,7 @@ impl Particles {
                 offsets: Vec::with_capacity(n),
                 positions: Vec::with_capacity(n),
                 stencils: Stencils::empty(kernel),
+                order: PlaneOrder::default(),
                 u_tilde: vec![[0.0; 3]; n],
                 g: vec![[0.0; 3]; n],
                 delta: vec![[0.0; 3]; n],
@@ -198,6 +213,9 @@ impl Particles {
                 members: Vec::with_capacity(specs.len()),
                 links: Vec::new(),
                 fallbacks: 0,
+                touched: Default::default(),
+                #[cfg(test)]
+                serial: false,
             },
             states,
         ))
@@ -219,15 +237,16 @@ impl Particles {
     }
 
     /// Bytes of the particle buffers for these node counts: per node the offset, the
-    /// multiplier, five scratch vectors, the weight and three stencils of `kernel` (8, 27 or
-    /// 64 points).
+    /// multiplier, five scratch vectors, the weight, three stencils of `kernel` (8, 27 or
+    /// 64 points) and their rows' plane order (one index per row group and component).
     pub fn estimate_bytes(nodes: &[usize], kernel: Kernel) -> usize {
-        let per_node = 7 * 24 + 8 + 3 * kernel.stencil_bytes();
+        let per_node = 7 * 24 + 8 + 3 * kernel.stencil_bytes() + 3 * kernel.width() * 8;
         nodes.iter().map(|n| n * per_node).sum()
     }
 
-    /// Step 2: recomputes the stencils at the current node positions and spreads the
-    /// multipliers into `(fu, fv, fw)` (which the caller zeroed).
+    /// Step 2: recomputes the stencils at the current node positions (in parallel over the
+    /// particles) and spreads the multipliers into `(fu, fv, fw)` (which the caller zeroed;
+    /// in parallel over y-planes, [`spread_all`]).
     pub fn spread_multiplier(
         &mut self,
         grid: &Grid,
@@ -236,34 +255,47 @@ impl Particles {
         fv: &mut [f64],
         fw: &mut [f64],
     ) {
-        for (w, s) in self.work.iter_mut().zip(states) {
-            w.nodes.offsets_space(&s.orientation, &mut w.offsets);
-            w.positions.clear();
-            w.positions
-                .extend(w.offsets.iter().map(|&r| add(s.position, r)));
-            w.stencils.update(grid, &w.positions);
-            w.stencils.spread(grid, &s.multiplier, &w.dv, fu, fv, fw);
+        #[cfg(test)]
+        if self.serial {
+            return self.spread_multiplier_serial(grid, states, fu, fv, fw);
         }
+        self.work
+            .par_iter_mut()
+            .zip(states.par_iter())
+            .for_each(|(w, s)| {
+                w.nodes.offsets_space(&s.orientation, &mut w.offsets);
+                w.positions.clear();
+                w.positions
+                    .extend(w.offsets.iter().map(|&r| add(s.position, r)));
+                w.stencils.update(grid, &w.positions);
+                w.stencils.order_by_plane(grid, &mut w.order);
+            });
+        for (comp, rows) in Component::ALL.into_iter().zip(&mut self.touched) {
+            rows.clear();
+            rows.resize(comp.field_len(grid) / grid.nx, false);
+        }
+        spread_all(
+            grid,
+            &self.work,
+            |i| &states[i].multiplier,
+            [fu, fv, fw],
+            Some(&mut self.touched),
+        );
     }
 
     /// The x-rows (`j · nz + k`, index divided by `nx`) that the last [`Self::spread_multiplier`]
     /// wrote to, per component `u, v, w`, sorted and without repeats, into `rows`: everywhere
     /// else the spread forcing is exactly zero, so the step clears and adds it on these rows
     /// only instead of on the whole fields.
-    pub fn spread_rows(&self, nx: usize, rows: &mut [Vec<usize>; 3]) {
-        for (c, comp) in [Component::U, Component::V, Component::W]
-            .into_iter()
-            .enumerate()
-        {
-            let out = &mut rows[c];
+    pub fn spread_rows(&self, rows: &mut [Vec<usize>; 3]) {
+        for (out, touched) in rows.iter_mut().zip(&self.touched) {
             out.clear();
-            for w in &self.work {
-                for l in 0..w.stencils.len() {
-                    out.extend(w.stencils.get(l, comp).idx.iter().map(|&i| i / nx));
-                }
-            }
-            out.sort_unstable();
-            out.dedup();
+            out.extend(
+                touched
+                    .iter()
+                    .enumerate()
+                    .filter_map(|(r, &t)| t.then_some(r)),
+            );
         }
     }
 
@@ -293,7 +325,7 @@ impl Particles {
     /// Step 4 without collisions: interpolates `u*` (in `u, v, w`) at the nodes and projects
     /// `u* − Δt fⁿ` onto the rigid motions each particle may take (eqs. 9–10; none for a
     /// `fixed` particle, no translation for a `fixed-center` one), for the wall contact and
-    /// the correction.
+    /// the correction; in parallel over the particles.
     pub fn project_rigid(
         &mut self,
         grid: &Grid,
@@ -303,37 +335,18 @@ impl Particles {
         v: &[f64],
         w: &[f64],
     ) {
-        for ((work, s), spec) in self.work.iter_mut().zip(states).zip(&self.specs) {
-            work.stencils.interpolate(grid, u, v, w, &mut work.u_tilde);
-            super::rigid::forcing_target(&work.u_tilde, &s.multiplier, dt, &mut work.g);
-            work.body = None;
-            work.next = match spec.motion {
-                Motion::Fixed => RigidMotion::default(),
-                Motion::Free | Motion::FixedCenter => {
-                    let body = RigidBody::discrete(&work.offsets, &work.dv)
-                        .expect("node sets have positive volume and inertia");
-                    let rho = spec.density_ratio;
-                    let mut m = if rho == 1.0 {
-                        body.project(&work.offsets, &work.dv, &work.g, super::Impulse::default())
-                    } else {
-                        body.advance(
-                            rho,
-                            &s.motion,
-                            dt,
-                            &work.offsets,
-                            &work.dv,
-                            &work.g,
-                            super::Impulse::default(),
-                        )
-                    };
-                    if spec.motion == Motion::FixedCenter {
-                        m.velocity = [0.0; 3];
-                    }
-                    work.body = Some(body);
-                    m
-                }
-            };
+        #[cfg(test)]
+        if self.serial {
+            for ((work, s), spec) in self.work.iter_mut().zip(states).zip(&self.specs) {
+                project_one(grid, dt, (work, s, spec), (u, v, w));
+            }
+            return;
         }
+        self.work
+            .par_iter_mut()
+            .zip(states.par_iter())
+            .zip(self.specs.par_iter())
+            .for_each(|((work, s), spec)| project_one(grid, dt, (work, s, spec), (u, v, w)));
     }
 
     /// Steps 5–6: the new multiplier `f ← f + (U + ω×r − ũ)/Δt` (eq. 11) of the motion the
@@ -349,18 +362,18 @@ impl Particles {
         v: &mut [f64],
         w: &mut [f64],
     ) {
-        for (work, s) in self.work.iter_mut().zip(states.iter_mut()) {
-            let motion = work.next;
-            for ((d, &r), &ut) in work.delta.iter_mut().zip(&work.offsets).zip(&work.u_tilde) {
-                *d = sub(motion.at(r), ut);
-            }
-            for (f, d) in s.multiplier.iter_mut().zip(&work.delta) {
-                *f = add(*f, scale(1.0 / dt, *d));
-            }
-            work.stencils.spread(grid, &work.delta, &work.dv, u, v, w);
-            s.previous = s.motion;
-            s.motion = motion;
+        #[cfg(test)]
+        if self.serial {
+            return self.correct_serial(grid, dt, states, u, v, w);
         }
+        self.work
+            .par_iter_mut()
+            .zip(states.par_iter_mut())
+            .for_each(|(work, s)| {
+                correct_one(dt, work, s);
+            });
+        let work = &self.work;
+        spread_all(grid, work, |i| &work[i].delta, [u, v, w], None);
     }
 
     /// Step 8: positions and orientations to `tⁿ⁺¹` with the mean of `Uⁿ` and `Uⁿ⁺¹`.
@@ -394,5 +407,343 @@ impl Particles {
                 omega: s.motion.omega,
             })
             .collect()
+    }
+}
+
+/// The rigid-body projection of one particle (see [`Particles::project_rigid`]).
+fn project_one(
+    grid: &Grid,
+    dt: f64,
+    (work, s, spec): (&mut Work, &ParticleState, &ParticleSpec),
+    (u, v, w): (&[f64], &[f64], &[f64]),
+) {
+    work.stencils.interpolate(grid, u, v, w, &mut work.u_tilde);
+    super::rigid::forcing_target(&work.u_tilde, &s.multiplier, dt, &mut work.g);
+    work.body = None;
+    work.next = match spec.motion {
+        Motion::Fixed => RigidMotion::default(),
+        Motion::Free | Motion::FixedCenter => {
+            let body = RigidBody::discrete(&work.offsets, &work.dv)
+                .expect("node sets have positive volume and inertia");
+            let rho = spec.density_ratio;
+            let mut m = if rho == 1.0 {
+                body.project(&work.offsets, &work.dv, &work.g, super::Impulse::default())
+            } else {
+                body.advance(
+                    rho,
+                    &s.motion,
+                    dt,
+                    &work.offsets,
+                    &work.dv,
+                    &work.g,
+                    super::Impulse::default(),
+                )
+            };
+            if spec.motion == Motion::FixedCenter {
+                m.velocity = [0.0; 3];
+            }
+            work.body = Some(body);
+            m
+        }
+    };
+}
+
+/// The correction of one particle without its spreading (see [`Particles::correct`]): the
+/// node increments `δ = U + ω×r − ũ` into `work.delta`, the new multiplier, the motion.
+fn correct_one(dt: f64, work: &mut Work, s: &mut ParticleState) {
+    let motion = work.next;
+    for ((d, &r), &ut) in work.delta.iter_mut().zip(&work.offsets).zip(&work.u_tilde) {
+        *d = sub(motion.at(r), ut);
+    }
+    for (f, d) in s.multiplier.iter_mut().zip(&work.delta) {
+        *f = add(*f, scale(1.0 / dt, *d));
+    }
+    s.previous = s.motion;
+    s.motion = motion;
+}
+
+/// Spreads `forces(i)` of every particle `i` into the three fields `u, v, w`, in parallel
+/// over the y-planes of each: a plane adds what falls in it particle by particle in scene
+/// order ([`Stencils::spread_plane`]), so each value receives the products of the serial
+/// spread (particle, node, stencil point) in that order, whatever the thread count. Marks the
+/// x-rows it writes to in `rows`, if given (one flag per row of each component, cleared by the
+/// caller).
+fn spread_all<'a>(
+    grid: &Grid,
+    work: &'a [Work],
+    forces: impl Fn(usize) -> &'a [Vec3] + Sync,
+    fields: [&mut [f64]; 3],
+    mut rows: Option<&mut [Vec<bool>; 3]>,
+) {
+    let plane = grid.plane();
+    for (comp, field) in Component::ALL.into_iter().zip(fields) {
+        assert_eq!(field.len(), comp.field_len(grid), "{comp:?} field length");
+        let one = |j: usize, out: &mut [f64], mut rows: Option<&mut [bool]>| {
+            for (i, w) in work.iter().enumerate() {
+                w.stencils.spread_plane(
+                    grid,
+                    &w.order,
+                    comp,
+                    j,
+                    (forces(i), &w.dv),
+                    out,
+                    rows.as_deref_mut(),
+                );
+            }
+        };
+        match rows.as_deref_mut() {
+            Some(rows) => {
+                let rows = &mut rows[comp as usize];
+                assert_eq!(rows.len(), field.len() / grid.nx, "one flag per x-row");
+                field
+                    .par_chunks_mut(plane)
+                    .zip(rows.par_chunks_mut(grid.nz))
+                    .enumerate()
+                    .for_each(|(j, (out, rows))| one(j, out, Some(rows)));
+            }
+            None => field
+                .par_chunks_mut(plane)
+                .enumerate()
+                .for_each(|(j, out)| one(j, out, None)),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{Fluid, InitialFlow, Model, ModelConfig, Polymer, Scene};
+
+    /// The particle stages as they were before they ran in parallel, kept as the reference:
+    /// each walks the particles one after the other in scene order and spreads each
+    /// particle's nodes into the whole fields ([`Stencils::spread`]).
+    impl Particles {
+        pub(super) fn spread_multiplier_serial(
+            &mut self,
+            grid: &Grid,
+            states: &[ParticleState],
+            fu: &mut [f64],
+            fv: &mut [f64],
+            fw: &mut [f64],
+        ) {
+            for (w, s) in self.work.iter_mut().zip(states) {
+                w.nodes.offsets_space(&s.orientation, &mut w.offsets);
+                w.positions.clear();
+                w.positions
+                    .extend(w.offsets.iter().map(|&r| add(s.position, r)));
+                w.stencils.update(grid, &w.positions);
+                w.stencils.spread(grid, &s.multiplier, &w.dv, fu, fv, fw);
+            }
+            // the rows as the serial spread_rows named them: those of every stencil point
+            for (comp, touched) in Component::ALL.into_iter().zip(&mut self.touched) {
+                touched.clear();
+                touched.resize(comp.field_len(grid) / grid.nx, false);
+                for w in &self.work {
+                    for l in 0..w.stencils.len() {
+                        for &i in w.stencils.get(l, comp).idx {
+                            touched[i / grid.nx] = true;
+                        }
+                    }
+                }
+            }
+        }
+
+        pub(super) fn correct_serial(
+            &mut self,
+            grid: &Grid,
+            dt: f64,
+            states: &mut [ParticleState],
+            u: &mut [f64],
+            v: &mut [f64],
+            w: &mut [f64],
+        ) {
+            for (work, s) in self.work.iter_mut().zip(states.iter_mut()) {
+                let motion = work.next;
+                for ((d, &r), &ut) in work.delta.iter_mut().zip(&work.offsets).zip(&work.u_tilde) {
+                    *d = sub(motion.at(r), ut);
+                }
+                for (f, d) in s.multiplier.iter_mut().zip(&work.delta) {
+                    *f = add(*f, scale(1.0 / dt, *d));
+                }
+                work.stencils.spread(grid, &work.delta, &work.dv, u, v, w);
+                s.previous = s.motion;
+                s.motion = motion;
+            }
+        }
+    }
+
+    const N: usize = 20;
+
+    /// 15 spheroids (a = 0.2, b = 0.09 = 1.8 h) on 20³ cells in three rows along z, each row
+    /// of five with surface gaps of 0.01 < h, so that the stencils of neighbours overlap
+    /// (and the pairs are in contact); the lowest row 0.02 from the wall (the mirror fold);
+    /// free, fixed-center and one fixed, one heavier than the fluid.
+    fn crowd(kernel: Kernel) -> Scene {
+        let particles = (0..15)
+            .map(|i| {
+                let (r, k) = ((i / 5) as f64, (i % 5) as f64);
+                let axis = [1.0, 0.1 * r, 0.0];
+                let norm = (axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2]).sqrt();
+                ParticleSpec {
+                    a: 0.2,
+                    b: 0.09,
+                    position: [0.3 + 0.2 * r, [-0.39, 0.0, 0.38][i / 5], 0.05 + 0.19 * k],
+                    axis: axis.map(|x| x / norm),
+                    motion: match i {
+                        4 => Motion::Fixed,
+                        _ if i % 3 == 1 => Motion::FixedCenter,
+                        _ => Motion::Free,
+                    },
+                    density_ratio: if i == 2 { 1.5 } else { 1.0 },
+                }
+            })
+            .collect();
+        Scene {
+            particles,
+            spacing: 1.0,
+            contact: WallContact::default(),
+            kernel,
+        }
+    }
+
+    fn config() -> ModelConfig {
+        ModelConfig {
+            grid: Grid::new(N, N, N, 1.0 / N as f64),
+            fluid: Fluid {
+                re: 0.5,
+                eta_r: 0.091,
+                polymer: Some(Polymer {
+                    de: 1.0,
+                    alpha: 0.2,
+                }),
+            },
+            initial: InitialFlow::Couette,
+            dt: 2e-3,
+            conformation: Default::default(),
+        }
+    }
+
+    /// Field values of `u` that the stencils of two particles or more share.
+    fn shared_values(m: &mut Model) -> usize {
+        let p = m.particles_mut().unwrap();
+        let mut owner = vec![usize::MAX; N * N * N];
+        let mut shared = vec![false; N * N * N];
+        for (i, w) in p.work.iter().enumerate() {
+            for l in 0..w.stencils.len() {
+                for &k in w.stencils.get(l, Component::U).idx {
+                    if owner[k] != usize::MAX && owner[k] != i {
+                        shared[k] = true;
+                    }
+                    owner[k] = i;
+                }
+            }
+        }
+        shared.iter().filter(|&&s| s).count()
+    }
+
+    /// The state after `steps` steps, on `threads` threads, by the parallel stages or the
+    /// serial reference; and the values two particles' stencils shared after the first.
+    fn run(kernel: Kernel, threads: usize, serial: bool, steps: usize) -> (Vec<u8>, usize) {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut m = Model::with_scene(config(), &crowd(kernel)).unwrap();
+            m.particles_mut().unwrap().serial = serial;
+            m.step();
+            let shared = shared_values(&mut m);
+            for _ in 1..steps {
+                m.step();
+            }
+            let mut out = Vec::new();
+            m.encode_state(&mut out).unwrap();
+            (out, shared)
+        })
+    }
+
+    /// Many particles with overlapping stencils, free, fixed-center and fixed, one heavier:
+    /// four steps of the parallel particle stages on 1, 2 and 3 threads give the state of the
+    /// serial reference bit for bit (velocity, pressure, conformation, every particle's
+    /// centre, orientation, motion and node multipliers), for each transfer kernel.
+    #[test]
+    fn many_particles_give_the_serial_bits_on_any_thread_count() {
+        for kernel in Kernel::ALL {
+            let (reference, shared) = run(kernel, 1, true, 4);
+            assert!(shared > 0, "{kernel}: no stencils overlap");
+            println!("{kernel}: {shared} values of u shared by two particles' stencils or more");
+            for threads in [1, 2, 3] {
+                let (parallel, _) = run(kernel, threads, false, 4);
+                assert!(
+                    parallel == reference,
+                    "{kernel}, {threads} thread(s): the state differs from the serial reference"
+                );
+            }
+        }
+    }
+
+    /// Spreading plane by plane ([`Stencils::spread_plane`] over every y-plane) is the
+    /// whole-field spread bit for bit, for each kernel, with nodes beside both walls (the
+    /// mirror fold) and across the periodic seams, onto non-zero fields; and it marks exactly
+    /// the rows of the stencil points.
+    #[test]
+    fn spreading_plane_by_plane_is_the_whole_field_spread() {
+        let grid = Grid::new(8, 10, 6, 0.1);
+        let positions: Vec<Vec3> = (0..40)
+            .map(|l| {
+                let t = l as f64;
+                [
+                    (0.37 * t).rem_euclid(0.8) - 0.02,
+                    -0.5 + (0.61 * t).rem_euclid(1.0),
+                    (0.23 * t).rem_euclid(0.6) + 0.01,
+                ]
+            })
+            .collect();
+        let forces: Vec<Vec3> = (0..40)
+            .map(|l| {
+                let t = l as f64;
+                [(1.3 * t).sin(), (0.7 * t).cos() - 0.2, 0.1 * t - 1.9]
+            })
+            .collect();
+        let dv: Vec<f64> = (0..40).map(|l| 1e-3 * (1.0 + 0.1 * l as f64)).collect();
+        for kernel in Kernel::ALL {
+            let stencils = Stencils::with_kernel(&grid, kernel, &positions);
+            let mut order = PlaneOrder::default();
+            stencils.order_by_plane(&grid, &mut order);
+            let start = |len: usize| (0..len).map(|i| 0.01 * i as f64 - 1.0).collect::<Vec<_>>();
+            let mut whole = [
+                start(grid.cells()),
+                start(grid.v_len()),
+                start(grid.cells()),
+            ];
+            let mut planes = whole.clone();
+            {
+                let [u, v, w] = &mut whole;
+                stencils.spread(&grid, &forces, &dv, u, v, w);
+            }
+            for (comp, field) in Component::ALL.into_iter().zip(&mut planes) {
+                let mut rows = vec![false; field.len() / grid.nx];
+                for (j, (out, rows)) in field
+                    .chunks_mut(grid.plane())
+                    .zip(rows.chunks_mut(grid.nz))
+                    .enumerate()
+                {
+                    stencils.spread_plane(&grid, &order, comp, j, (&forces, &dv), out, Some(rows));
+                }
+                let mut expected = vec![false; rows.len()];
+                for l in 0..stencils.len() {
+                    for &i in stencils.get(l, comp).idx {
+                        expected[i / grid.nx] = true;
+                    }
+                }
+                assert_eq!(rows, expected, "{kernel}, {comp:?}: rows");
+            }
+            for (c, (a, b)) in whole.iter().zip(&planes).enumerate() {
+                assert!(
+                    a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()),
+                    "{kernel}, component {c}: plane by plane differs"
+                );
+            }
+        }
     }
 }

@@ -526,6 +526,87 @@ fn spread_nodes<const N: usize>(
     }
 }
 
+/// Where the stencil rows of each node fall, per component: the points of a stencil are
+/// stored row group by row group (the y offset slowest, then z, then x; see
+/// [`Stencil::new`]), so the `width²` points of one group lie in one y-plane. `entries` lists
+/// each `(node l, group a)` as `l · width + a`, stably sorted by that plane (in node order, then
+/// group order, within a plane); plane `j`'s are `entries[starts[j]..starts[j + 1]]`.
+/// [`Stencils::order_by_plane`] builds it, [`Stencils::spread_plane`] reads it.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PlaneOrder {
+    entries: [Vec<usize>; 3],
+    starts: [Vec<usize>; 3],
+}
+
+fn order_nodes<const N: usize>(
+    per_node: &[[Stencil<N>; 3]],
+    width: usize,
+    grid: &Grid,
+    out: &mut PlaneOrder,
+) {
+    let plane = grid.plane();
+    let group = width * width;
+    for comp in Component::ALL {
+        let c = comp as usize;
+        let planes = comp.field_len(grid) / plane;
+        let starts = &mut out.starts[c];
+        starts.clear();
+        starts.resize(planes + 1, 0);
+        for s in per_node {
+            for a in 0..width {
+                starts[s[c].idx[a * group] / plane + 1] += 1;
+            }
+        }
+        for j in 0..planes {
+            starts[j + 1] += starts[j];
+        }
+        // A counting sort, stable: each plane's cursor starts at its first entry and ends at
+        // the next plane's first; shifted back afterwards.
+        let entries = &mut out.entries[c];
+        entries.clear();
+        entries.resize(starts[planes], 0);
+        for (l, s) in per_node.iter().enumerate() {
+            for a in 0..width {
+                let j = s[c].idx[a * group] / plane;
+                entries[starts[j]] = l * width + a;
+                starts[j] += 1;
+            }
+        }
+        starts.copy_within(0..planes, 1);
+        starts[0] = 0;
+    }
+}
+
+/// The part of [`spread_nodes`] for one component that falls in one y-plane (see
+/// [`Stencils::spread_plane`]).
+#[allow(clippy::too_many_arguments)]
+fn spread_plane_nodes<const N: usize>(
+    per_node: &[[Stencil<N>; 3]],
+    width: usize,
+    c: usize,
+    entries: &[usize],
+    (base, nx): (usize, usize),
+    (forces, dv, inv_h3): (&[Vec3], &[f64], f64),
+    out: &mut [f64],
+    mut rows: Option<&mut [bool]>,
+) {
+    let group = width * width;
+    for &e in entries {
+        let (l, a) = (e / width, e % width);
+        let s = &per_node[l][c];
+        // the same product as spread_nodes and Stencil::spread, added in the same order
+        let value = forces[l][c] * (dv[l] * inv_h3);
+        for n in a * group..(a + 1) * group {
+            out[s.idx[n] - base] += s.wt[n] * value;
+        }
+        if let Some(rows) = rows.as_deref_mut() {
+            for b in 0..width {
+                rows[(s.idx[a * group + b * width] - base) / nx] = true;
+            }
+        }
+    }
+}
+
 /// The stencils of a set of nodes for the three components, with one [`Kernel`], rebuilt in
 /// place when the nodes move (no allocation once the capacity is there).
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -651,5 +732,51 @@ impl Stencils {
         assert_eq!(dv.len(), self.len(), "one weight per node");
         let inv_h3 = 1.0 / (grid.h * grid.h * grid.h);
         with_nodes!(&self.per_node, p => spread_nodes(p, (forces, dv, inv_h3), (u, v, w)));
+    }
+
+    /// Sorts the stencil rows of the nodes by the y-plane they fall in, into `out`, for
+    /// [`Stencils::spread_plane`]; after every [`Stencils::update`].
+    pub fn order_by_plane(&self, grid: &Grid, out: &mut PlaneOrder) {
+        let width = self.kernel().width();
+        with_nodes!(&self.per_node, p => order_nodes(p, width, grid, out));
+    }
+
+    /// The part of [`Stencils::spread`] of `forces` that falls in the y-plane `j` of the
+    /// field of `comp`, added to `out` (that plane's `nx · nz` values): the same products,
+    /// added to each value in the same order (node, then stencil point), so spreading plane by
+    /// plane gives the whole-field spread bit for bit, and planes can be spread in parallel.
+    /// `order` is [`Stencils::order_by_plane`] of these stencils. Marks in `rows` (the plane's
+    /// `nz` x-rows), if given, every row that it adds to, zero weights included.
+    #[allow(clippy::too_many_arguments)]
+    pub fn spread_plane(
+        &self,
+        grid: &Grid,
+        order: &PlaneOrder,
+        comp: Component,
+        j: usize,
+        (forces, dv): (&[Vec3], &[f64]),
+        out: &mut [f64],
+        rows: Option<&mut [bool]>,
+    ) {
+        let plane = grid.plane();
+        assert_eq!(out.len(), plane, "one y-plane of the field");
+        assert_eq!(forces.len(), self.len(), "one force per node");
+        assert_eq!(dv.len(), self.len(), "one weight per node");
+        let c = comp as usize;
+        let starts = &order.starts[c];
+        assert!(j + 1 < starts.len(), "the order of these stencils' field");
+        let entries = &order.entries[c][starts[j]..starts[j + 1]];
+        let width = self.kernel().width();
+        let inv_h3 = 1.0 / (grid.h * grid.h * grid.h);
+        with_nodes!(&self.per_node, p => spread_plane_nodes(
+            p,
+            width,
+            c,
+            entries,
+            (j * plane, grid.nx),
+            (forces, dv, inv_h3),
+            out,
+            rows,
+        ));
     }
 }
