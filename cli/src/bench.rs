@@ -46,7 +46,7 @@ pub(crate) struct BenchArgs {
     /// Add N of the paper's spheroids (a = 1/6, b = 1/24) instead, free, placed as
     /// `[random_particles]` places them (seeded, non-overlapping, gaps >= d_c = h; seed
     /// [`PARTICLES_SEED`]), and print the share of the step that the particle stages take
-    /// (from an extra profiled block).
+    /// (from `--repeats` more profiled blocks, each stage's minimum over them).
     #[arg(long, value_name = "N", conflicts_with = "particle")]
     particles: Option<usize>,
     /// Measure checkpoints instead: write (with fsync) and restore time and file size for the
@@ -331,12 +331,39 @@ fn measure(
     // Warm-up: the first step allocates the AB2 history; then time one step to size blocks.
     model.step();
     let (timing, steps) = min_step_seconds(&mut model, args.steps, args.repeats);
+    // One profiled block; with --particles `repeats` of them, each stage's minimum kept (on a
+    // shared machine the minimum of each is the least disturbed).
+    let blocks = if args.particles.is_some() {
+        args.repeats.max(1)
+    } else {
+        1
+    };
     let stages = (args.profile || args.particles.is_some()).then(|| {
         model.enable_profiling();
-        for _ in 0..steps {
-            model.step();
+        let mut best: Option<shearflow_solver::StageTimes> = None;
+        let mut before = [0.0; shearflow_solver::STAGE_COUNT];
+        for _ in 0..blocks {
+            for _ in 0..steps {
+                model.step();
+            }
+            let total = model.stage_times().expect("profiling enabled");
+            let mut block = total;
+            for ((b, t), prev) in block.seconds.iter_mut().zip(total.seconds).zip(&mut before) {
+                *b = t - *prev;
+                *prev = t;
+            }
+            block.steps = steps as u64;
+            best = Some(match best {
+                None => block,
+                Some(mut m) => {
+                    for (m, b) in m.seconds.iter_mut().zip(block.seconds) {
+                        *m = m.min(b);
+                    }
+                    m
+                }
+            });
         }
-        model.stage_times().expect("profiling enabled")
+        best.expect("at least one block")
     });
     Ok((timing, model.plan().bytes(), stages, model.streamed_bytes()))
 }
@@ -377,7 +404,8 @@ fn random_particles(grid: &Grid, count: usize) -> Result<Scene> {
     })
 }
 
-/// The line of `--particles`: the particle stages' share of the profiled block (spreading,
+/// The line of `--particles`: the particle stages' share of the profiled blocks (each stage's
+/// minimum over them; spreading,
 /// rigid-body projection with its interpolation, pair search, contact, correction with its
 /// spreading, kinematics), each stage's time per step, and ns/cell/step of the timed blocks.
 fn particle_share(
