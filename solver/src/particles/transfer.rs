@@ -578,30 +578,28 @@ fn order_nodes<const N: usize>(
 }
 
 /// The part of [`spread_nodes`] for one component that falls in one y-plane (see
-/// [`Stencils::spread_plane`]).
-#[allow(clippy::too_many_arguments)]
-fn spread_plane_nodes<const N: usize>(
+/// [`Stencils::spread_plane`]); `W` points per direction, `N = W³`.
+fn spread_plane_nodes<const N: usize, const W: usize>(
     per_node: &[[Stencil<N>; 3]],
-    width: usize,
-    c: usize,
-    entries: &[usize],
+    (c, entries): (usize, &[usize]),
     (base, nx): (usize, usize),
     (forces, dv, inv_h3): (&[Vec3], &[f64], f64),
     out: &mut [f64],
     mut rows: Option<&mut [bool]>,
 ) {
-    let group = width * width;
+    let group = W * W;
     for &e in entries {
-        let (l, a) = (e / width, e % width);
+        let (l, a) = (e / W, e % W);
         let s = &per_node[l][c];
         // the same product as spread_nodes and Stencil::spread, added in the same order
         let value = forces[l][c] * (dv[l] * inv_h3);
-        for n in a * group..(a + 1) * group {
-            out[s.idx[n] - base] += s.wt[n] * value;
+        let points = a * group..(a + 1) * group;
+        for (&i, &wt) in s.idx[points.clone()].iter().zip(&s.wt[points]) {
+            out[i - base] += wt * value;
         }
         if let Some(rows) = rows.as_deref_mut() {
-            for b in 0..width {
-                rows[(s.idx[a * group + b * width] - base) / nx] = true;
+            for b in 0..W {
+                rows[(s.idx[a * group + b * W] - base) / nx] = true;
             }
         }
     }
@@ -766,17 +764,19 @@ impl Stencils {
         let starts = &order.starts[c];
         assert!(j + 1 < starts.len(), "the order of these stencils' field");
         let entries = &order.entries[c][starts[j]..starts[j + 1]];
-        let width = self.kernel().width();
         let inv_h3 = 1.0 / (grid.h * grid.h * grid.h);
-        with_nodes!(&self.per_node, p => spread_plane_nodes(
-            p,
-            width,
-            c,
-            entries,
-            (j * plane, grid.nx),
-            (forces, dv, inv_h3),
-            out,
-            rows,
-        ));
+        let at = (j * plane, grid.nx);
+        let spread = (forces, dv, inv_h3);
+        match &self.per_node {
+            PerNode::Trilinear(p) => {
+                spread_plane_nodes::<8, 2>(p, (c, entries), at, spread, out, rows);
+            }
+            PerNode::Roma3(p) => {
+                spread_plane_nodes::<27, 3>(p, (c, entries), at, spread, out, rows);
+            }
+            PerNode::Peskin4(p) => {
+                spread_plane_nodes::<64, 4>(p, (c, entries), at, spread, out, rows);
+            }
+        }
     }
 }
