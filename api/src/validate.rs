@@ -25,6 +25,10 @@ pub const MAX_DE: f64 = 1e3;
 pub const MAX_ALPHA: f64 = 0.5;
 /// Longest run, in units of `H / U_c`.
 pub const MAX_T_END: f64 = 1e7;
+/// Shortest `t_end`: one millionth of the time unit 1/γ̇. Shorter ones make the auto step,
+/// which whole steps must fit into `t_end`, small enough that `1/Δt` overflows (a fuzzed
+/// `t_end = 5e-324` ran one step of Δt = 5e-324 and diverged with NaN velocities).
+pub const MIN_T_END: f64 = 1e-6;
 /// Most randomly placed particles.
 pub const MAX_RANDOM_PARTICLES: u32 = 10_000;
 /// Most particles, explicit and random together, that a case may hold (the paper's
@@ -509,7 +513,7 @@ impl Checker {
     /// A fixed `dt` must reach `t_end` in at most [`MAX_STEPS`] steps (checked only where
     /// `t_end` itself is usable; its own problem is reported by [`Checker::run`]).
     fn steps(&mut self, dt: f64, t_end: f64) {
-        if !(t_end.is_finite() && t_end > 0.0 && t_end <= MAX_T_END) {
+        if !(t_end.is_finite() && (MIN_T_END..=MAX_T_END).contains(&t_end)) {
             return;
         }
         let steps = intervals(t_end, dt);
@@ -528,9 +532,16 @@ impl Checker {
     fn run(&mut self, run: &Run) -> Option<(f64, f64, f64)> {
         let t_end = run.t_end;
         let t_end_ok = self.finite("/run/t_end", "t_end", t_end)
-            && self.check("/run/t_end", t_end > 0.0 && t_end <= MAX_T_END, || {
-                format!("t_end must satisfy 0 < t_end <= 1e7; got {}", num(t_end))
-            });
+            && self.check(
+                "/run/t_end",
+                (MIN_T_END..=MAX_T_END).contains(&t_end),
+                || {
+                    format!(
+                        "t_end must satisfy 1e-6 <= t_end <= 1e7; got {}",
+                        num(t_end)
+                    )
+                },
+            );
 
         let sample_every = match run.sample_every {
             // Never more than MAX_SAMPLES by default: a long run samples less often.

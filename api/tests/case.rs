@@ -573,7 +573,7 @@ orientation = [1.0, 0.0, 0.0]
     assert!(message("/fluid/alpha").contains("0 < alpha <= 0.5"));
     assert!(message("/fluid/alpha").contains("0.7"));
     assert!(message("/numerics/cells").contains("between 4 and 1024"));
-    assert!(message("/run/t_end").contains("0 < t_end"));
+    assert!(message("/run/t_end").contains("1e-6 <= t_end"));
     assert!(message("/particles/0/b").contains("b <= a"));
 
     // The same, through CaseError.
@@ -1437,4 +1437,25 @@ fn bad_particle_windows_are_refused_naming_each_window() {
     assert!(alone.contains("applies to particle_windows"), "{alone}");
     let unknown = parse_error(&with_windows("particle_window = [[0.0, 1.0]]"));
     assert_eq!(unknown.0, "/output/particle_window");
+}
+
+/// A `t_end` so short that the auto step cannot fit whole steps into it without `1/Δt`
+/// overflowing is refused up front (schemathesis found `t_end = 5e-324` running one step of
+/// Δt = 5e-324 to a NaN divergence); the shortest allowed one validates.
+#[test]
+fn a_vanishing_t_end_is_refused_and_the_shortest_allowed_one_validates() {
+    for tiny in ["5e-324", "1e-300", "9e-7"] {
+        let text = base_with("t_end = 2.0", &format!("t_end = {tiny}"));
+        let message = problems(&text)
+            .into_iter()
+            .find(|p| p.pointer == "/run/t_end")
+            .unwrap_or_else(|| panic!("t_end = {tiny} accepted"))
+            .message;
+        assert!(message.contains("1e-6 <= t_end"), "{message}");
+    }
+    let shortest = format!(
+        "t_end = {:e}\nsample_every = 1e-6",
+        shearflow_api::MIN_T_END
+    );
+    resolve(&base_with("t_end = 2.0", &shortest));
 }

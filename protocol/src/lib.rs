@@ -96,8 +96,9 @@ pub enum RunOutcome {
         field: String,
         /// Cell `(i, j, k)`.
         cell: [u64; 3],
-        /// The offending value.
-        value: f64,
+        /// The offending value; `null` when it is not finite (NaN or ±∞, which JSON cannot
+        /// hold).
+        value: Option<f64>,
     },
     /// The worker could not plan the case (e.g. less memory than the server assumed).
     Invalid {
@@ -875,8 +876,9 @@ pub enum WorkerOutcome {
         field: String,
         /// Cell `(i, j, k)`.
         cell: [u64; 3],
-        /// The offending value.
-        value: f64,
+        /// The offending value; `null` when it is not finite (NaN or ±∞, which JSON cannot
+        /// hold).
+        value: Option<f64>,
     },
 }
 

@@ -113,8 +113,9 @@ pub enum SolverOutcome {
         field: String,
         /// Cell `(i, j, k)`.
         cell: [u64; 3],
-        /// The offending value.
-        value: f64,
+        /// The offending value; `null` when it is not finite (NaN or ±∞, which JSON cannot
+        /// hold).
+        value: Option<f64>,
     },
 }
 

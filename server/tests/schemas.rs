@@ -270,7 +270,15 @@ fn every_variant_of_the_tagged_unions_matches_its_schema_and_the_tag_is_the_disc
             step: 300,
             field: "min_eig_b".into(),
             cell: [1, 2, 3],
-            value: -0.5,
+            value: Some(-0.5),
+        },
+        // a NaN or infinite value is reported as null
+        RunOutcome::Diverged {
+            time: 1.5,
+            step: 300,
+            field: "u".into(),
+            cell: [1, 2, 3],
+            value: None,
         },
         RunOutcome::Invalid {
             problems: vec![problem.clone()],
@@ -291,7 +299,14 @@ fn every_variant_of_the_tagged_unions_matches_its_schema_and_the_tag_is_the_disc
             step: 2,
             field: "u".into(),
             cell: [0, 0, 0],
-            value: 1e300,
+            value: Some(1e300),
+        },
+        WorkerOutcome::Diverged {
+            time: 1.0,
+            step: 2,
+            field: "u".into(),
+            cell: [0, 0, 0],
+            value: None,
         },
     ] {
         schemas.assert_valid_as("WorkerOutcome", &o);
@@ -304,7 +319,14 @@ fn every_variant_of_the_tagged_unions_matches_its_schema_and_the_tag_is_the_disc
             step: 2,
             field: "u".into(),
             cell: [0, 0, 0],
-            value: 1e300,
+            value: Some(1e300),
+        },
+        SolverOutcome::Diverged {
+            time: 5e-324,
+            step: 1,
+            field: "u".into(),
+            cell: [0, 0, 0],
+            value: None,
         },
     ] {
         schemas.assert_valid_as("SolverOutcome", &o);

@@ -487,7 +487,7 @@ impl<'a> Attempt<'a> {
                 step,
                 field,
                 cell: cell.map(|c| c as u64),
-                value,
+                value: value.is_finite().then_some(value),
             },
         };
         Stage::Finish(Ending::Complete(CompleteRequest {
