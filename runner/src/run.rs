@@ -214,6 +214,21 @@ fn series_row(s: &Sample, particles: &[ParticleSample]) -> String {
     row
 }
 
+/// Appends `,x` for each of a particle's position, axis, velocity and angular velocity, the
+/// columns after `id` in `particles.csv` (and in the suspension snapshots).
+pub(crate) fn push_particle_values(out: &mut String, p: &ParticleSample) {
+    for x in p
+        .position
+        .iter()
+        .chain(&p.axis)
+        .chain(&p.velocity)
+        .chain(&p.omega)
+    {
+        out.push(',');
+        out.push_str(&fmt_float(*x));
+    }
+}
+
 /// The `particles.csv` rows of one sample.
 fn particle_rows(t: f64, particles: &[ParticleSample]) -> String {
     let mut out = String::new();
@@ -221,16 +236,7 @@ fn particle_rows(t: f64, particles: &[ParticleSample]) -> String {
         out.push_str(&fmt_time(t));
         out.push(',');
         out.push_str(&id.to_string());
-        for x in p
-            .position
-            .iter()
-            .chain(&p.axis)
-            .chain(&p.velocity)
-            .chain(&p.omega)
-        {
-            out.push(',');
-            out.push_str(&fmt_float(*x));
-        }
+        push_particle_values(&mut out, p);
         out.push('\n');
     }
     out

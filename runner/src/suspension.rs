@@ -21,7 +21,7 @@ use shearflow_solver::particles::ParticleSample;
 
 use crate::checkpoint::RunOutputs;
 use crate::plan::{RunPlan, WindowSteps};
-use crate::run::{RunError, fmt_float, fmt_time};
+use crate::run::{RunError, fmt_float, fmt_time, push_particle_values};
 
 /// The PDF of the axis angle α to the flow direction, per window.
 pub const ALPHA_PDF_NAME: &str = "alpha_pdf.csv";
@@ -269,16 +269,7 @@ impl Windows {
             let t = fmt_time(*step as f64 * self.dt);
             for (id, p) in samples.iter().enumerate() {
                 particles.push_str(&format!("{w},{t},{step},{id}"));
-                for x in p
-                    .position
-                    .iter()
-                    .chain(&p.axis)
-                    .chain(&p.velocity)
-                    .chain(&p.omega)
-                {
-                    particles.push(',');
-                    particles.push_str(&fmt_float(*x));
-                }
+                push_particle_values(&mut particles, p);
                 particles.push('\n');
             }
         }
@@ -472,16 +463,7 @@ mod tests {
             omega: [f64::MIN_POSITIVE, 0.0, -1.0],
         };
         let mut row = String::from("0.5,0");
-        for x in p
-            .position
-            .iter()
-            .chain(&p.axis)
-            .chain(&p.velocity)
-            .chain(&p.omega)
-        {
-            row.push(',');
-            row.push_str(&fmt_float(*x));
-        }
+        crate::run::push_particle_values(&mut row, &p);
         let back = parse_particle(&row).unwrap();
         let bits = |s: &ParticleSample| -> Vec<u64> {
             s.position
