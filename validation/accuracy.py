@@ -211,14 +211,21 @@ def rows(path):
         return list(csv.DictReader(f))
 
 
+def run_in(binary, toml, tmp):
+    """Runs the case `toml` with `binary` (THREADS threads, default 1) in the folder `tmp`;
+    returns the output directory."""
+    case = pathlib.Path(tmp) / "case.toml"
+    case.write_text(toml)
+    out = pathlib.Path(tmp) / "out"
+    env = dict(os.environ, RAYON_NUM_THREADS=os.environ.get("THREADS", "1"))
+    subprocess.run([binary, "run", str(case), "--out", str(out), "--quiet"],
+                   check=True, env=env, stdout=subprocess.DEVNULL)
+    return out
+
+
 def run_case(binary, name, model, cells, toml):
     with tempfile.TemporaryDirectory() as tmp:
-        case = pathlib.Path(tmp) / "case.toml"
-        case.write_text(toml)
-        out = pathlib.Path(tmp) / "out"
-        env = dict(os.environ, RAYON_NUM_THREADS=os.environ.get("THREADS", "1"))
-        subprocess.run([binary, "run", str(case), "--out", str(out), "--quiet"],
-                       check=True, env=env, stdout=subprocess.DEVNULL)
+        out = run_in(binary, toml, tmp)
         prov = json.loads((out / "provenance.json").read_text())
         series = rows(out / "series.csv")
         particles = rows(out / "particles.csv") if (out / "particles.csv").exists() else None
@@ -254,12 +261,7 @@ def arithmetic():
     for a in ARITHMETICS:
         name = f"fig3-64-de3-t30-{a}"
         with tempfile.TemporaryDirectory() as tmp:
-            case = pathlib.Path(tmp) / "case.toml"
-            case.write_text(fig3_case(64, 3, 30, a))
-            out = pathlib.Path(tmp) / "out"
-            env = dict(os.environ, RAYON_NUM_THREADS=os.environ.get("THREADS", "1"))
-            subprocess.run([binary, "run", str(case), "--out", str(out), "--quiet"],
-                           check=True, env=env, stdout=subprocess.DEVNULL)
+            out = run_in(binary, fig3_case(64, 3, 30, a), tmp)
             rec = fig3_record(name, out)
         (ACC / f"{name}.json").write_text(json.dumps(rec, indent=1, sort_keys=True) + "\n")
         print(name, rec["steps"], rec["wall"])
@@ -293,12 +295,7 @@ def orbit():
     ACC.mkdir(parents=True, exist_ok=True)
     for name, cells, knob, toml in ORBIT_CASES:
         with tempfile.TemporaryDirectory() as tmp:
-            case = pathlib.Path(tmp) / "case.toml"
-            case.write_text(toml)
-            out = pathlib.Path(tmp) / "out"
-            env = dict(os.environ, RAYON_NUM_THREADS=os.environ.get("THREADS", "1"))
-            subprocess.run([binary, "run", str(case), "--out", str(out), "--quiet"],
-                           check=True, env=env, stdout=subprocess.DEVNULL)
+            out = run_in(binary, toml, tmp)
             prov = json.loads((out / "provenance.json").read_text())
             series = rows(out / "series.csv")
             parts = orbit_constant.rows_of(out / "particles.csv")
