@@ -484,8 +484,18 @@ async fn metrics_labels_are_bounded_and_times_are_histograms() {
     assert_eq!(status, 200);
     let text = String::from_utf8(body).unwrap();
     assert!(!text.contains("FOO"), "{text}");
+    // Only the label sets: a sample's value (a duration sum such as 0.000777) may hold any digits.
+    let labels: Vec<&str> = text
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .filter_map(|l| Some(l.split_once('{')?.1.rsplit_once('}')?.0))
+        .collect();
+    assert!(!labels.is_empty(), "{text}");
     for raw in ["12345", "777", "/no/such/path"] {
-        assert!(!text.contains(raw), "{raw} is a label: {text}");
+        assert!(
+            labels.iter().all(|l| !l.contains(raw)),
+            "{raw} is a label: {text}"
+        );
     }
     let other = r#"method="other",route="/healthz",status="405""#;
     assert_eq!(
