@@ -32,6 +32,7 @@ usage_check 2 submit
 usage_check 2 submit fig3 64
 usage_check 2 submit fig3 64 2 --t-end
 usage_check 2 case fig3
+usage_check 2 submit susp18 64 3 --kernel roma3
 echo "validation/campaign.py: usage checks passed"
 
 # bench/peers (the CaNS side by side): its estimator, inputs and equal-error logic, without

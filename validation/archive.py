@@ -34,6 +34,20 @@ KERNELS = ("trilinear", "roma3", "peskin4")
 RUN_NAME = re.compile(r"(fig3-p0|fig3|fig45-p0|fig45)-(\d+)-de([0-9.]+)(?:-(roma3|peskin4))?(?:-s([0-9.]+))?(?:-dt([0-9.e-]+))?$")
 
 
+# The suspensions of the paper's §3.2 (campaign.py's sets susp18 and susp54: that many random
+# spheroids from a fixed seed, 64 cells): archived apart, under validation/results/suspension/,
+# since their particle series holds every particle and analyze.py's Fig. 3 tables take one.
+SUSP_NAME = re.compile(r"(susp18|susp54)-(\d+)-de([0-9.]+)$")
+SUSPENSION = ARCHIVE / "suspension"
+SUSP_COLUMNS = ["t", "id", "x", "y", "z", "px", "py", "pz"]
+SUSP_SERIES_COLUMNS = FLUID_COLUMNS + ["mean_abs_yp", "mean_abs_px", "mean_abs_py", "mean_abs_pz"]
+# The runner's §3.2 statistics (docs/case-format.md, "Suspension statistics"), kept verbatim.
+SUSPENSION_FILES = ("alpha_pdf.csv", "phi_profile.csv", "window_particles.csv")
+# The archived particle series keeps every SUSP_EVERY-th sample (and the last): 54 particles
+# every 0.25 to t = 600 would be 10 MB; every 1.0 it is a quarter of that.
+SUSP_EVERY = 4
+
+
 def run_name(d):
     """The canonical name of a case (`fig3-32-de2` whether run.sh was given 2 or 2.0)."""
     kernel, spacing, dt = d.get("kernel", "trilinear"), d.get("spacing", 1.0), d.get("fixed_dt")
@@ -108,6 +122,54 @@ def archive(run, partial=False):
                 if (ARCHIVE / f"{name}{ext}").exists():
                     (ARCHIVE / f"{name}{ext}").rename(SUPERSEDED / f"{name}{ext}")
     write(ARCHIVE, name, run, m)
+
+
+def archive_suspension(run, partial=False):
+    """Archives a suspension run (its folder is named like `susp18-64-de3`) into
+    validation/results/suspension/ (with `partial`, an unfinished one into its partial/,
+    unless a run of the same case there got further): `<name>.series.csv`, the run's series
+    (fluid and particle means) at every sample; `<name>.particles.csv`, every particle at
+    every SUSP_EVERY-th sample and at the last; the runner's window statistics verbatim
+    (`<name>.alpha_pdf.csv`, ...; a run archived live from its checkpoint has none yet); the
+    metadata and the provenance."""
+    if not (run / "provenance.json").exists():
+        print(f"skipped {run.name}: no provenance.json (refused or still running)")
+        return
+    m = SUSP_NAME.match(run.name)
+    meta_ = {"set": m.group(1), "cells": int(m.group(2)), "de": float(m.group(3)), **provenance_meta(run)}
+    if not partial and meta_["outcome"] != "completed":
+        print(f"skipped {run.name}: {meta_['outcome']} at t = {meta_['t']:g}")
+        return
+    folder = SUSPENSION / "partial" if partial else SUSPENSION
+    kept = folder / f"{run.name}.json"
+    if partial and kept.exists() and json.loads(kept.read_text())["t"] > meta_["t"]:
+        print(f"kept {kept.name}: it reaches t = {json.loads(kept.read_text())['t']:g}, "
+              f"this run only t = {meta_['t']:g}")
+        return
+    folder.mkdir(parents=True, exist_ok=True)
+    rows = load(run / "particles.csv")
+    times = sorted({r["t"] for r in rows})
+    keep = set(times[::SUSP_EVERY]) | set(times[-1:])
+    with open(folder / f"{run.name}.particles.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(SUSP_COLUMNS)
+        for r in rows:
+            if r["t"] in keep:
+                w.writerow([f"{int(r[k])}" if k == "id" else f"{r[k]:.7g}" for k in SUSP_COLUMNS])
+    with open(folder / f"{run.name}.series.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(SUSP_SERIES_COLUMNS)
+        for r in load(run / "series.csv"):
+            w.writerow([f"{int(r[k])}" if k == "step" else f"{r[k]:.7g}" for k in SUSP_SERIES_COLUMNS])
+    for stat in SUSPENSION_FILES:
+        target = folder / f"{run.name}.{stat}"
+        if (run / stat).exists():
+            target.write_bytes((run / stat).read_bytes())
+        else:
+            target.unlink(missing_ok=True)
+    (folder / f"{run.name}.json").write_text(json.dumps(meta_, indent=1, sort_keys=True) + "\n")
+    prov = json.loads((run / "provenance.json").read_text())
+    (folder / f"{run.name}.provenance.json").write_text(json.dumps(prov, indent=1, sort_keys=True) + "\n")
 
 
 def write(folder, name, run, m):
@@ -236,4 +298,5 @@ def provenance_meta(run):
 
 if __name__ == "__main__":
     for arg in sys.argv[1:]:
-        archive(pathlib.Path(arg))
+        path = pathlib.Path(arg)
+        (archive_suspension if SUSP_NAME.match(path.name) else archive)(path)

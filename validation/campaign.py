@@ -18,7 +18,9 @@ series so far), without stopping them.
 
 The sets: fig3 (mid-plane spheroid, centre fixed, p0 = (0, 0.31, 0.95); the paper's Fig. 3),
 fig3-p0 (the same from p0 = (0, 0.95, 0.31)), fig45 (free, from (0.5, 0.2, 0.5); Figs. 4-5; the axis 0.1 pi from z), fig45-p0 (the same
-with the axis 0.4 pi from z, p0 = (0, 0.95, 0.31)).
+with the axis 0.4 pi from z, p0 = (0, 0.95, 0.31)), susp18 and susp54 (the paper's §3.2: 18 or 54
+spheroids placed at random from one seed, t = 600 unless told, statistics over every 50 time
+units; archived apart, in validation/results/suspension/).
 validation/run.sh takes its cases from `case` too (runs without the service). A command line
 that does not fit the lines above prints this text on stderr and exits with status 2; `-h` or
 `--help` prints it on stdout.
@@ -40,13 +42,61 @@ SETS = {
     "fig45": ([0.0, 0.31, 0.95], [0.5, 0.2, 0.5], "free", 100),
     "fig45-p0": ([0.0, 0.95, 0.31], [0.5, 0.2, 0.5], "free", 100),
 }
+# The suspensions of §3.2 (Figs. 7-18): that many of the paper's spheroids placed at random
+# (`[random_particles]`, seed SUSPENSION_SEED: the same placement at every De), t = 600 unless
+# told, with the runner's §3.2 statistics over every 50 time units.
+SUSPENSIONS = {"susp18": 18, "susp54": 54}
+SUSPENSION_SEED = 1
+SUSPENSION_END = 600
+WINDOW = 50.0
+
+
+def windows(t_end):
+    """`[output] particle_windows`: [0, 50], [50, 100], ... up to t_end (the last one shorter
+    where t_end is not a multiple of 50)."""
+    out, t0 = [], 0.0
+    while t0 < t_end:
+        out.append([t0, min(t0 + WINDOW, t_end)])
+        t0 += WINDOW
+    return out
+
+
+def suspension_case(set_name, cells, de, t_end=None):
+    """The case of a suspension run, as TOML: SUSPENSIONS[set_name] random spheroids of the
+    paper's size in its Couette flow (Newtonian at De = 0, else Giesekus α = 0.2, η_r = 0.091)."""
+    de, t_end = float(de), float(t_end or SUSPENSION_END)
+    fluid = 'model = "newtonian"' if de == 0 else f'model = "giesekus"\nde = {de:g}\nalpha = 0.2\neta_r = 0.091'
+    return f"""name = "{set_name}-{int(cells)}-de{de:g}"
+[flow]
+re = 0.5
+[fluid]
+{fluid}
+[numerics]
+cells = {int(cells)}
+dt = "auto"
+[run]
+t_end = {t_end:g}
+sample_every = 0.25
+[output]
+particle_windows = {json.dumps(windows(t_end))}
+[random_particles]
+count = {SUSPENSIONS[set_name]}
+a = 0.16666666666666666
+b = 0.041666666666666664
+seed = {SUSPENSION_SEED}
+"""
 
 
 def case(set_name, cells, de, t_end=None, kernel="trilinear", spacing=1.0, dt=None):
     """The case of a validation run, as TOML: the paper's spheroid (a = 1/6, b = 1/24) in
     Couette flow at Re = 0.5, Newtonian at De = 0, else Giesekus with α = 0.2, η_r = 0.091;
     `kernel` is `numerics.transfer_kernel` (the paper's trilinear one unless told), `spacing`
-    `numerics.lagrangian_spacing` (h unless told), `dt` a fixed time step (`"auto"` unless told)."""
+    `numerics.lagrangian_spacing` (h unless told), `dt` a fixed time step (`"auto"` unless told).
+    A suspension set (SUSPENSIONS) takes none of those three."""
+    if set_name in SUSPENSIONS:
+        if kernel != "trilinear" or float(spacing) != 1.0 or dt is not None:
+            raise Usage(f"{set_name} takes no --kernel, --spacing or --dt")
+        return suspension_case(set_name, cells, de, t_end)
     p0, pos, motion, default_end = SETS[set_name]
     de = float(de)
     if kernel not in archive.KERNELS:
@@ -96,8 +146,8 @@ def number(what, value, kind=float):
 
 def checked(set_name, cells, des):
     """Refuses (`Usage`) an unknown set, a CELLS that is not an integer, a DE that is not a number."""
-    if set_name not in SETS:
-        raise Usage(f"unknown set {set_name!r}: one of {', '.join(SETS)}")
+    if set_name not in SETS and set_name not in SUSPENSIONS:
+        raise Usage(f"unknown set {set_name!r}: one of {', '.join([*SETS, *SUSPENSIONS])}")
     number("CELLS", cells, int)
     for de in des:
         number("DE", de)
@@ -143,7 +193,8 @@ def submit(args, server):
         name = text.split('"')[1]
         path = cases / f"{name}.toml"
         path.write_text(text)
-        key = f"{name}-t{t_end or SETS[set_name][3]}-{commit()}"
+        default_end = SUSPENSION_END if set_name in SUSPENSIONS else SETS[set_name][3]
+        key = f"{name}-t{t_end or default_end}-{commit()}"
         out = subprocess.run(
             [binary(), "submit", "--server", server, "--idempotency-key", key, str(path)],
             capture_output=True,
@@ -178,7 +229,9 @@ def archive_all(server, partial, live=False):
         name = run.get("name") or ""
         done = run["state"] == "succeeded"
         going = live and run["state"] in ("queued", "running")
-        if not archive.RUN_NAME.match(name) or not (
+        suspension = bool(archive.SUSP_NAME.match(name))
+        store = archive.archive_suspension if suspension else archive.archive
+        if not (archive.RUN_NAME.match(name) or suspension) or not (
                 done or going or ((partial or live) and run["state"] == "cancelled")):
             continue
         listed = json.loads(get(server, f"/v1/runs/{run['id']}/artifacts"))["artifacts"]
@@ -199,7 +252,9 @@ def archive_all(server, partial, live=False):
             (d / "particles.csv").write_bytes(out["particles"])
             (d / "provenance.json").write_bytes(get(server, f"/v1/runs/{run['id']}/artifacts/provenance.json"))
             (d / "live").write_text(json.dumps({"t": out["t"], "step": out["step"], "checkpoint": newest["name"]}))
-            archive.archive(d, partial=True)
+            for stat in archive.SUSPENSION_FILES:
+                (d / stat).unlink(missing_ok=True)  # a checkpoint carries no window statistics
+            store(d, partial=True)
             print(f"{name}: run {run['id']} archived live from {newest['name']} (t = {out['t']:g})")
             continue
         if not {"series.csv", "provenance.json"} <= names:
@@ -208,10 +263,10 @@ def archive_all(server, partial, live=False):
             continue
         d.mkdir(parents=True, exist_ok=True)
         (d / "live").unlink(missing_ok=True)
-        for artifact in ["particles.csv", "series.csv", "provenance.json"]:
+        for artifact in ["particles.csv", "series.csv", "provenance.json", *archive.SUSPENSION_FILES]:
             if artifact in names:
                 (d / artifact).write_bytes(get(server, f"/v1/runs/{run['id']}/artifacts/{artifact}"))
-        archive.archive(d, partial=not done)
+        store(d, partial=not done)
         print(f"{name}: run {run['id']} archived{'' if done else ' (partial)'}")
 
 

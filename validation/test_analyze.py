@@ -210,6 +210,82 @@ def test_archive_keeps_the_fluid_series_and_the_provenance():
         assert not analyze.RUN_NAME.match("fig3-96-de3.provenance")
 
 
+def test_a_suspension_archive_keeps_every_particle_subsampled_and_the_window_statistics():
+    """archive.archive_suspension: all particles at every SUSP_EVERY-th sample and the last,
+    the series with the particle means, the runner's window files verbatim, apart from the
+    single-particle archive (whose RUN_NAME a suspension's name does not match)."""
+    import csv
+    import json
+    import tempfile
+
+    import archive
+
+    with tempfile.TemporaryDirectory() as tmp:
+        run = pathlib.Path(tmp) / "susp18-64-de3"
+        run.mkdir()
+        times = [0.25 * k for k in range(10)]  # samples 0..9: kept 0, 4, 8 and the last, 9
+        lines = ["t,id,x,y,z,px,py,pz,ux,uy,uz,wx,wy,wz"]
+        for t in times:
+            for i in range(2):
+                lines.append(f"{t},{i},0.5,{0.1 * i},0.5,0,0.6,0.8,0,0,0,0,0,0")
+        (run / "particles.csv").write_text("\n".join(lines) + "\n")
+        cols = archive.SUSP_SERIES_COLUMNS
+        (run / "series.csv").write_text(",".join(cols) + "\n" + "\n".join(
+            ",".join("7" if c == "step" else str(t) for c in cols) for t in times) + "\n")
+        (run / "alpha_pdf.csv").write_text("window,t_start,t_end,samples,alpha_lo,alpha_hi,count,fraction\n")
+        prov = {"outcome": {"outcome": "completed"}, "t": 2.25, "steps": 9, "wall_seconds": 1.0,
+                "threads": 1, "host": {"cpu_model": "AMD EPYC"}, "build": {"git_commit": ""},
+                "plan": {"model": {"dt": 0.25}, "dt_choice": {}, "case": {"dt": "auto"}}}
+        (run / "provenance.json").write_text(json.dumps(prov))
+        saved = archive.SUSPENSION
+        archive.SUSPENSION = pathlib.Path(tmp) / "suspension"
+        try:
+            archive.archive_suspension(run)
+            out = archive.SUSPENSION
+            with open(out / "susp18-64-de3.particles.csv") as f:
+                rows = list(csv.DictReader(f))
+            assert [(r["t"], r["id"]) for r in rows] == [
+                (t, i) for t in ("0", "1", "2", "2.25") for i in ("0", "1")], rows
+            assert rows[-1]["y"] == "0.1", rows[-1]
+            with open(out / "susp18-64-de3.series.csv") as f:
+                series = list(csv.reader(f))
+            assert series[0] == cols and len(series) == 11 and series[1][1] == "7", series[:2]
+            assert (out / "susp18-64-de3.alpha_pdf.csv").read_bytes() == (run / "alpha_pdf.csv").read_bytes()
+            assert not (out / "susp18-64-de3.phi_profile.csv").exists()
+            m = json.loads((out / "susp18-64-de3.json").read_text())
+            assert (m["set"], m["cells"], m["de"], m["outcome"]) == ("susp18", 64, 3.0, "completed"), m
+            # a shorter partial never replaces a longer one
+            prov["t"], prov["outcome"]["outcome"] = 1.0, "cancelled"
+            (run / "provenance.json").write_text(json.dumps(prov))
+            archive.archive_suspension(run, partial=True)
+            archive.archive_suspension(run, partial=True)
+            assert json.loads((out / "partial" / "susp18-64-de3.json").read_text())["t"] == 1.0
+        finally:
+            archive.SUSPENSION = saved
+        assert not analyze.RUN_NAME.match("susp18-64-de3") and archive.SUSP_NAME.match("susp54-64-de0")
+
+
+def test_a_suspension_case_has_its_count_seed_and_windows():
+    """campaign.case of a suspension set: TOML with the count, the fixed seed, no explicit
+    particle, and 50-unit windows that tile [0, t_end]; the single-particle options refused."""
+    import tomllib
+
+    import campaign
+
+    c = tomllib.loads(campaign.case("susp54", 64, 0, 120.0))
+    assert c["name"] == "susp54-64-de0" and c["fluid"] == {"model": "newtonian"}, c
+    assert c["random_particles"]["count"] == 54 and c["random_particles"]["seed"] == campaign.SUSPENSION_SEED
+    assert "particles" not in c and c["run"]["t_end"] == 120
+    assert c["output"]["particle_windows"] == [[0, 50], [50, 100], [100, 120]], c["output"]
+    assert tomllib.loads(campaign.case("susp18", 64, 3))["run"]["t_end"] == campaign.SUSPENSION_END
+    try:
+        campaign.case("susp18", 64, 3, None, "roma3")
+    except campaign.Usage:
+        pass
+    else:
+        raise AssertionError("a suspension took a kernel")
+
+
 def checkpoint_bytes(case_hash, step, t, series, particles, state=b"STATE"):
     """A checkpoint file as runner/src/checkpoint.rs lays it out (the trailer is 32 zero bytes:
     checkpoint_outputs does not check it)."""
