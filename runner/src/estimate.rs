@@ -267,29 +267,30 @@ pub fn error_class(plan: &RunPlan) -> (ErrorClass, Vec<String>) {
     // the reasons that lower the class, then the measurements behind a good one
     let mut lowered: Vec<(ErrorClass, String)> = Vec::new();
     let mut fine = Vec::new();
-    for (n, p) in case.particles.iter().enumerate() {
-        let across = p.b / case.h;
+    let sizes = plan.semi_minor_axes();
+    for (at, b) in &sizes {
+        let across = b / case.h;
         if across < COARSE_CELLS_PER_SEMI_MINOR_AXIS {
             lowered.push((
                 ErrorClass::Unresolved,
                 format!(
-                    "/particles/{n}/b: b = {across:.2} h, under {COARSE_CELLS_PER_SEMI_MINOR_AXIS} cells: orientation dynamics qualitatively wrong (b = 1.33 h locks the Fig. 3 cases into lattice orientations, docs/validation.md; b = 1.67 h makes the Jeffery period 16 % short, docs/verification.md)"
+                    "{at}: b = {across:.2} h, under {COARSE_CELLS_PER_SEMI_MINOR_AXIS} cells: orientation dynamics qualitatively wrong (b = 1.33 h locks the Fig. 3 cases into lattice orientations, docs/validation.md; b = 1.67 h makes the Jeffery period 16 % short, docs/verification.md)"
                 ),
             ));
         } else if across < RESOLVED_CELLS_PER_SEMI_MINOR_AXIS {
             lowered.push((
                 ErrorClass::Coarse,
                 format!(
-                    "/particles/{n}/b: b = {across:.2} h, {COARSE_CELLS_PER_SEMI_MINOR_AXIS} to {RESOLVED_CELLS_PER_SEMI_MINOR_AXIS} cells: Jeffery period 3 to 15 % short at b = 2 to 2.67 h (docs/verification.md)"
+                    "{at}: b = {across:.2} h, {COARSE_CELLS_PER_SEMI_MINOR_AXIS} to {RESOLVED_CELLS_PER_SEMI_MINOR_AXIS} cells: Jeffery period 3 to 15 % short at b = 2 to 2.67 h (docs/verification.md)"
                 ),
             ));
         } else {
             fine.push(format!(
-                "/particles/{n}/b: b = {across:.2} h, at least {RESOLVED_CELLS_PER_SEMI_MINOR_AXIS} cells: Jeffery period within 1.6 % at b = 3 h (docs/verification.md)"
+                "{at}: b = {across:.2} h, at least {RESOLVED_CELLS_PER_SEMI_MINOR_AXIS} cells: Jeffery period within 1.6 % at b = 3 h (docs/verification.md)"
             ));
         }
     }
-    if case.particles.is_empty() {
+    if sizes.is_empty() {
         if case.ny < FLUID_RESOLVED_CELLS {
             lowered.push((
                 ErrorClass::Coarse,
@@ -514,5 +515,27 @@ mod tests {
         let (c, notes) = error_class(&giesekus(32, Some(0.05)));
         assert_eq!(c, ErrorClass::Unresolved);
         assert!(notes[0].starts_with("/particles/0/b"), "{notes:?}");
+    }
+
+    /// Random particles count like explicit ones (they were left out, and a suspension of the
+    /// paper's spheroid at 64 cells, b = 2.67 h, was called resolved).
+    #[test]
+    fn random_particles_set_the_error_class_too() {
+        let random = |cells, b| {
+            plan_of(&format!(
+                r#"{{"flow":{{"re":0.5}},"fluid":{{"model":"giesekus","de":1.0,"alpha":0.2,"eta_r":0.091}},
+                "numerics":{{"cells":{cells},"dt":0.001}},"run":{{"t_end":1.0,"sample_every":0.1,"checkpoint_every":0.25}},
+                "random_particles":{{"count":2,"a":0.2,"b":{b},"seed":1}}}}"#
+            ))
+        };
+        let (c, notes) = error_class(&random(32, 0.07)); // 2.24 h
+        assert_eq!(c, ErrorClass::Coarse, "{notes:?}");
+        assert!(
+            notes[0].starts_with("/random_particles/b: b = 2.24 h"),
+            "{notes:?}"
+        );
+        assert_eq!(notes.len(), 1, "the random ones are one set: {notes:?}");
+        assert_eq!(error_class(&random(32, 0.05)).0, ErrorClass::Unresolved);
+        assert_eq!(error_class(&random(32, 0.1)).0, ErrorClass::Resolved);
     }
 }

@@ -309,24 +309,23 @@ impl RunPlan {
         format!("{} samples, {spacing}", self.samples)
     }
 
+    /// Every particle's semi-minor axis b with the pointer the case gives it at: each explicit
+    /// particle (`/particles/{n}/b`), then the random ones once (`/random_particles/b`).
+    pub(crate) fn semi_minor_axes(&self) -> Vec<(String, f64)> {
+        let explicit = (self.case.particles.iter().enumerate())
+            .map(|(n, p)| (format!("/particles/{n}/b"), p.b));
+        let random =
+            (self.case.random_particles.iter()).map(|r| ("/random_particles/b".to_string(), r.b));
+        explicit.chain(random).collect()
+    }
+
     /// Particles too coarse for their measured orientation dynamics to be qualitatively right
     /// (printed by [`RunPlan::describe`]): a semi-minor axis below two cells in any fluid, and
     /// below [`FIG3_RESOLVED_B_CELLS`](crate::accuracy::FIG3_RESOLVED_B_CELLS) in an elastic
     /// one, where the Fig. 3 orientation's first swing differs from 96 cells' by 0.21–0.41 in
     /// |p_z| (docs/accuracy.md).
     pub fn resolution_warnings(&self) -> Vec<String> {
-        let explicit = self
-            .case
-            .particles
-            .iter()
-            .enumerate()
-            .map(|(n, p)| (format!("/particles/{n}/b"), p.b));
-        let random = self
-            .case
-            .random_particles
-            .iter()
-            .map(|r| ("/random_particles/b".to_string(), r.b));
-        let sizes: Vec<(String, f64)> = explicit.chain(random).collect();
+        let sizes = self.semi_minor_axes();
         let h = self.case.h;
         let ly = self.case.domain.ly;
         let unresolved = sizes.iter().filter(|(_, b)| b / h < 2.0).map(|(pointer, b)| {
