@@ -23,6 +23,14 @@ pub const MAX_RE: f64 = 1e4;
 pub const MAX_DE: f64 = 1e3;
 /// Largest Giesekus mobility factor.
 pub const MAX_ALPHA: f64 = 0.5;
+/// Largest Deborah number of a viscoelastic case with particles. Above it the conformation
+/// tensor loses positive definiteness near a particle within a few time units (measured with a
+/// free spheroid a = 0.3, b = 0.15 at the centre, auto dt: De 6 at 32 cells by t = 4.3, De 8 at
+/// 16 and 32 cells by t = 5.5 and 2.9, De 16 and 100 at 16 cells by t = 2.6 and 2.2; De 5 at
+/// 32 cells came within 0.017 of it, and finer grids lose it sooner), so such a case is
+/// refused up front instead of diverging part-way (docs/case-format.md, "The extremes").
+/// De ≤ 4 is the paper's range and the largest run stably on every grid (16–64 cells).
+pub const MAX_DE_WITH_PARTICLES: f64 = 4.0;
 /// Longest run, in units of `H / U_c`.
 pub const MAX_T_END: f64 = 1e7;
 /// Shortest `t_end`: one millionth of the time unit 1/γ̇. Shorter ones make the auto step,
@@ -174,6 +182,20 @@ impl Case {
 
         let run = c.run(&self.run);
         let with_particles = !self.particles.is_empty() || self.random_particles.is_some();
+        if let (true, Some(de)) = (with_particles, self.fluid.de) {
+            let viscoelastic = self.fluid.model != FluidModel::Newtonian;
+            c.check(
+                "/fluid/de",
+                // a de that is not finite has its own problem
+                !viscoelastic || !de.is_finite() || de <= MAX_DE_WITH_PARTICLES,
+                || {
+                    format!(
+                        "de = {} with particles: above de = {MAX_DE_WITH_PARTICLES} the conformation tensor loses positive definiteness near a particle within a few time units (de = 6 by t = 4.3 at 32 cells, de = 8 by t = 2.9; docs/case-format.md, \"The extremes\"), so it is refused rather than left to diverge: use de <= {MAX_DE_WITH_PARTICLES} with particles (a fluid without particles runs up to de = {MAX_DE})",
+                        num(de)
+                    )
+                },
+            );
+        }
         let output = run.map(|(t_end, _, _)| {
             c.output(
                 &self.output,

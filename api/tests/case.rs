@@ -1459,3 +1459,27 @@ fn a_vanishing_t_end_is_refused_and_the_shortest_allowed_one_validates() {
     );
     resolve(&base_with("t_end = 2.0", &shortest));
 }
+
+/// Above MAX_DE_WITH_PARTICLES a viscoelastic case with particles, explicit or random, is
+/// refused at /fluid/de (the conformation form loses positive definiteness near a particle:
+/// docs/case-format.md, "The extremes"); without particles, or at the limit, it is not.
+#[test]
+fn high_deborah_numbers_with_particles_are_refused() {
+    use shearflow_api::MAX_DE_WITH_PARTICLES;
+    let particle = "\n[[particles]]\na = 0.16\nb = 0.04\nposition = [0.5, 0.0, 0.5]\norientation = [1, 0, 0]\n";
+    let random = "\n[random_particles]\ncount = 3\na = 0.16\nb = 0.04\nseed = 1\n";
+    let de = |fluid: &str, de: f64, extra: &str| {
+        with_fluid(&fluid.replace("DE", &format!("{de}"))) + extra
+    };
+    let giesekus = "model = \"giesekus\"\nde = DE\nalpha = 0.2\neta_r = 0.091";
+    let oldroyd = "model = \"oldroyd-b\"\nde = DE\neta_r = 0.091";
+    for fluid in [giesekus, oldroyd] {
+        for extra in [particle, random] {
+            let message = single_problem(&de(fluid, 4.5, extra), "/fluid/de");
+            assert!(message.contains("loses positive definiteness"), "{message}");
+            assert!(message.contains("de <= 4"), "{message}");
+            resolve(&de(fluid, MAX_DE_WITH_PARTICLES, extra));
+        }
+        resolve(&de(fluid, 100.0, ""));
+    }
+}

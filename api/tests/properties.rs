@@ -199,6 +199,16 @@ fn case() -> impl Strategy<Value = Case> {
         )
             .prop_map(
                 move |(name, re, fluid, initial, numerics, run, particles, random_particles)| {
+                    let random_particles = random_particles.filter(|_| particles.is_empty());
+                    // with particles a valid de is at most MAX_DE_WITH_PARTICLES: scale it there
+                    let with_particles = !particles.is_empty() || random_particles.is_some();
+                    let scale = shearflow_api::MAX_DE_WITH_PARTICLES / shearflow_api::MAX_DE;
+                    let fluid = Fluid {
+                        de: fluid
+                            .de
+                            .map(|de| if with_particles { de * scale } else { de }),
+                        ..fluid
+                    };
                     Case {
                         name,
                         domain,
@@ -207,7 +217,7 @@ fn case() -> impl Strategy<Value = Case> {
                         initial: Initial { flow: initial },
                         run: run_for(&numerics, run),
                         numerics,
-                        random_particles: random_particles.filter(|_| particles.is_empty()),
+                        random_particles,
                         particles,
                         output: Default::default(),
                     }

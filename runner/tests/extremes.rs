@@ -61,6 +61,20 @@ fn with_particles(particles: &str) -> String {
 
 const SPHERE: &str = "a = 0.15\nb = 0.15\norientation = [1, 0, 0]\nmotion = \"free\"";
 
+/// A free spheroid a = 0.3, b = 0.15 (2.4 cells) at the centre of a 16³ box of Giesekus fluid
+/// (α = 0.2, η_r = 0.091) at `de`, from Couette flow, to `t_end`: the polymer is stretched by
+/// the particle's disturbance, which is where the conformation form loses positive
+/// definiteness at high De (a 1-D channel never does: its B is exact).
+fn spheroid_at(de: f64, t_end: f64) -> String {
+    format!(
+        "[flow]\nre = 0.5\n[fluid]\n{}\n[numerics]\ncells = 16\n[run]\nt_end = {t_end}\n\
+         sample_every = {}\n[[particles]]\na = 0.3\nb = 0.15\nposition = [0.5, 0.0, 0.5]\n\
+         orientation = [0.0, 0.31, 0.95]\nmotion = \"free\"\n",
+        giesekus(de, 0.2, 0.091),
+        t_end / 20.0
+    )
+}
+
 /// The table: label, case, expected outcome.
 fn table() -> Vec<(&'static str, String, Expect)> {
     use Expect::{Refused, Runs};
@@ -92,6 +106,30 @@ fn table() -> Vec<(&'static str, String, Expect)> {
             Refused {
                 pointer: "/fluid/de",
                 says: "de",
+            },
+        ),
+        // with a particle: stable up to the largest De measured stable on every grid, refused
+        // above it (shearflow_api::MAX_DE_WITH_PARTICLES; unrefused, De = 8 lost positive
+        // definiteness at t = 5.5 here and De = 100 at t = 2.2)
+        (
+            "De = 4, a free spheroid (the largest with particles)",
+            spheroid_at(4.0, 20.0),
+            Runs { max_stress: 10.0 },
+        ),
+        (
+            "De = 8, a free spheroid",
+            spheroid_at(8.0, 20.0),
+            Refused {
+                pointer: "/fluid/de",
+                says: "loses positive definiteness near a particle",
+            },
+        ),
+        (
+            "De = 100, a free spheroid",
+            spheroid_at(100.0, 20.0),
+            Refused {
+                pointer: "/fluid/de",
+                says: "loses positive definiteness near a particle",
             },
         ),
         (
@@ -190,6 +228,15 @@ fn table() -> Vec<(&'static str, String, Expect)> {
                 pointer: "/particles/0/position",
                 says: "crosses the top wall",
             },
+        ),
+        (
+            "two particles h/5 apart",
+            with_particles(&format!(
+                "[[particles]]\n{SPHERE}\nposition = [0.35, 0.0, 0.5]\n\
+                 [[particles]]\n{SPHERE}\nposition = [{}, 0.0, 0.5]",
+                0.35 + 0.3 + 0.2 * h
+            )),
+            Runs { max_stress: 10.0 },
         ),
         (
             "two particles overlapping",
