@@ -286,6 +286,40 @@ def test_a_suspension_case_has_its_count_seed_and_windows():
         raise AssertionError("a suspension took a kernel")
 
 
+def test_the_suspension_tables_take_the_last_50_time_units():
+    """suspension.summary: the particle means and the alpha-PDF over the last 50 time units
+    (from the archived particles when the runner wrote no window ending there), mean |y_p|
+    every 50; alpha is folded into [0, 90] (p and -p are one axis)."""
+    import tempfile
+
+    import suspension
+
+    assert abs(suspension.alpha_deg(-1.0, 0.0, 0.0)) < 1e-12
+    assert abs(suspension.alpha_deg(0.0, 0.0, -1.0) - 90.0) < 1e-12
+    assert abs(suspension.alpha_deg(-math.cos(math.radians(15)), math.sin(math.radians(15)), 0.0) - 15.0) < 1e-9
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = pathlib.Path(tmp)
+        cols = ["t", "step", "mean_abs_yp", "mean_abs_px", "mean_abs_py", "mean_abs_pz"]
+        with open(folder / "susp18-64-de0.series.csv", "w") as f:
+            f.write(",".join(cols) + "\n")
+            for k in range(121):  # t = 0 .. 120 every 1: px 0.5 before t = 70, 0.8 from it
+                t = float(k)
+                f.write(f"{t},{k},{0.2 + 0.001 * t},{0.8 if t >= 70 else 0.5},0.1,0.3\n")
+        with open(folder / "susp18-64-de0.particles.csv", "w") as f:
+            f.write("t,id,x,y,z,px,py,pz\n")
+            for k in range(121):  # particle 0 at 15 degrees, particle 1 at 85 until t = 69
+                c, s15 = math.cos(math.radians(15)), math.sin(math.radians(15))
+                f.write(f"{k},0,0,0,0,{c},{s15},0\n")
+                a = math.radians(85 if k < 70 else 5)
+                f.write(f"{k},1,0,0,0,{math.cos(a)},0,{math.sin(a)}\n")
+        s = suspension.summary(folder, "susp18-64-de0", {"de": 0.0})
+        assert s["t"] == 120 and s["window"] == (70, 120), s
+        assert abs(s["means"]["mean_abs_px"] - 0.8) < 1e-12, s["means"]
+        assert [t for t, _ in s["yp"]] == [0, 50, 100] and abs(s["yp"][2][1] - 0.3) < 1e-12, s["yp"]
+        assert s["pdf_from"] == "archive" and s["pdf"] == [0.5, 0.5, 0, 0, 0, 0, 0, 0, 0], s["pdf"]
+        assert "phi" not in s
+
+
 def checkpoint_bytes(case_hash, step, t, series, particles, state=b"STATE"):
     """A checkpoint file as runner/src/checkpoint.rs lays it out (the trailer is 32 zero bytes:
     checkpoint_outputs does not check it)."""
