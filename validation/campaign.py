@@ -12,7 +12,7 @@ case per De with the case name as Idempotency-Key plus the commit, so submitting
 again never queues a run twice. `archive` downloads every succeeded run whose name is a
 validation case (`fig3-64-de2`, ...) into validation/runs/NAME/ and archives its series and
 metadata into validation/results/ (validation/archive.py): commit those. With --partial it
-also archives the cancelled ones, as far as they got, into validation/results/partial/; with
+also archives the cancelled and failed ones, as far as they got, into validation/results/partial/; with
 --live also the queued and running ones, from their newest checkpoint (which carries the
 series so far), without stopping them.
 
@@ -219,8 +219,9 @@ def runs(server):
 
 
 def archive_all(server, partial, live=False):
-    """Archives every succeeded validation run; with `partial`, also every cancelled one (its
-    series so far, into validation/results/partial/: cancel the runs that a session cannot
+    """Archives every succeeded validation run; with `partial`, also every cancelled or failed
+    one (its series so far, or up to its divergence, into validation/results/partial/, the
+    outcome in its metadata: cancel the runs that a session cannot
     finish, archive them, and resume them later with `POST /v1/runs/{id}/resume`); with
     `live`, also every queued or running one, from the series its newest checkpoint carries
     (the run goes on; the metadata are those of its last ended attempt's provenance.json,
@@ -232,7 +233,7 @@ def archive_all(server, partial, live=False):
         suspension = bool(archive.SUSP_NAME.match(name))
         store = archive.archive_suspension if suspension else archive.archive
         if not (archive.RUN_NAME.match(name) or suspension) or not (
-                done or going or ((partial or live) and run["state"] == "cancelled")):
+                done or going or ((partial or live) and run["state"] in ("cancelled", "failed"))):
             continue
         listed = json.loads(get(server, f"/v1/runs/{run['id']}/artifacts"))["artifacts"]
         names = {a["name"] for a in listed}
