@@ -14,10 +14,17 @@
 //! force is evaluated at the sub-stepped centres and orientations, the pair forces act on both
 //! particles equal and opposite at the contact point (torques about each centre), and then
 //! every member's motion is updated. A held particle (`fixed`, `fixed-center`) in a pair is an
-//! obstacle that moves as the projection left it and takes no impulse, as a wall. Clusters
-//! run in the order of their first particle, pairs in key order: the result does not depend on
-//! the thread count.
+//! obstacle that moves as the projection left it and takes no impulse, as a wall.
+//!
+//! In parallel, bit for bit the serial walk (`tests` keeps that walk as the reference): the
+//! clusters and the lone particles' wall contacts are independent (each touches only its own
+//! particles and pairs), so they run in parallel and are written back in the order of their
+//! first particle; within a cluster's sub-step every pair's gap and force is evaluated in
+//! parallel (each writes only its own history) and the forces are added to the members in key
+//! order, after the walls', as the serial walk added them. The result does not depend on the
+//! thread count.
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::linalg::{add, cross, dot, norm, scale, solve_spd, sub};
@@ -304,6 +311,10 @@ impl Particles {
         states: &mut [ParticleState],
         pairs: &mut Vec<PairState>,
     ) {
+        #[cfg(test)]
+        if self.serial {
+            return self.contact_serial(grid, dt, states, pairs);
+        }
         let ly = grid.ly();
         let (lx, lz) = (grid.nx as f64 * grid.h, grid.nz as f64 * grid.h);
         // this step's histories: the stored one of each candidate, or a fresh one
@@ -333,61 +344,33 @@ impl Particles {
             let r = find(&mut self.root, p);
             self.root[p] = r;
         }
+        // the clusters, in the order of their first particle (the root: union by the smaller
+        // root), their members in scene order, their links in key order
+        let clusters = &mut self.clusters;
+        self.slot.clear();
+        self.slot.resize(count, usize::MAX);
+        let mut used = 0;
         for p in 0..count {
-            if self.linked[p] {
-                if self.root[p] == p {
-                    self.cluster(grid, dt, p, states, pairs, (lx, lz));
+            if self.linked[p] && self.root[p] == p {
+                if clusters.len() == used {
+                    clusters.push(Cluster::default());
                 }
-                continue;
+                clusters[used].clear();
+                self.slot[p] = used;
+                used += 1;
             }
-            let (work, s, spec) = (&mut self.work[p], &mut states[p], &self.specs[p]);
-            if spec.motion != Motion::Free {
-                continue;
-            }
-            let Some(body) = work.body else {
-                debug_assert!(false, "the rigid-body projection runs first");
-                continue;
-            };
-            let rho = spec.density_ratio;
-            let inertial = inertial(&body, rho);
-            let impulse = wall_impulse(
-                &self.contact,
-                &work.shape,
-                (&inertial, rho),
-                (s.position, s.orientation),
-                &mut s.wall_springs,
-                work.next,
-                dt,
-                grid.h,
-                ly,
-            );
-            work.next = add_impulse(&inertial, work.next, impulse);
         }
-    }
-
-    /// Sub-steps the cluster whose first particle is `first` ([`cluster_impulse`]) and adds
-    /// each free member's impulse to its motion.
-    fn cluster(
-        &mut self,
-        grid: &Grid,
-        dt: f64,
-        first: usize,
-        states: &mut [ParticleState],
-        pairs: &mut [PairState],
-        (lx, lz): (f64, f64),
-    ) {
-        self.members.clear();
-        for (p, s) in states.iter().enumerate() {
-            if self.root[p] != first {
+        for p in 0..count {
+            if !self.linked[p] {
                 continue;
             }
-            let (work, spec) = (&self.work[p], &self.specs[p]);
+            let (work, spec, s) = (&self.work[p], &self.specs[p], &states[p]);
             let rho = spec.density_ratio;
             let body = match (spec.motion, work.body) {
                 (Motion::Free, Some(body)) => Some(inertial(&body, rho)),
                 _ => None,
             };
-            self.members.push(Member {
+            clusters[self.slot[self.root[p]]].members.push(Member {
                 index: p,
                 shape: work.shape,
                 rho,
@@ -399,36 +382,83 @@ impl Particles {
                 impulse: Impulse::default(),
             });
         }
-        self.links.clear();
         for (at, key) in self.search.candidates.iter().enumerate() {
-            if self.root[key.i] != first {
-                continue;
-            }
+            let cluster = &mut clusters[self.slot[self.root[key.i]]];
             let slot = |p: usize| {
-                self.members
+                cluster
+                    .members
                     .binary_search_by(|m| m.index.cmp(&p))
                     .expect("both particles of a pair are in its cluster")
             };
-            self.links.push(Link {
+            let link = Link {
                 members: [slot(key.i), slot(key.j)],
                 offset: image_offset(key, states[key.i].position, states[key.j].position, lx, lz),
-                history: at,
-            });
+            };
+            cluster.links.push(link);
+            cluster.histories.push(pairs[at]);
+            cluster.at.push(at);
         }
-        cluster_impulse(
-            &self.contact,
-            &mut self.members,
-            &self.links,
-            pairs,
-            (dt, grid.h, grid.ly()),
-            &mut self.fallbacks,
+        // Every cluster and every lone free particle touches only its own particles and pairs:
+        // they run in parallel, each as the serial walk ran it, and are written back in order.
+        let contact = &self.contact;
+        let h = grid.h;
+        rayon::join(
+            || {
+                clusters[..used].par_iter_mut().for_each(|c| {
+                    c.fallbacks = 0;
+                    cluster_impulse(
+                        contact,
+                        &mut c.members,
+                        &c.links,
+                        &mut c.histories,
+                        (dt, h, ly),
+                        (&mut c.scratch, &mut c.fallbacks),
+                    );
+                })
+            },
+            || {
+                self.work
+                    .par_iter_mut()
+                    .zip(states.par_iter_mut())
+                    .zip(self.specs.par_iter())
+                    .zip(self.linked.par_iter())
+                    .for_each(|(((work, s), spec), &linked)| {
+                        if linked || spec.motion != Motion::Free {
+                            return;
+                        }
+                        let Some(body) = work.body else {
+                            debug_assert!(false, "the rigid-body projection runs first");
+                            return;
+                        };
+                        let rho = spec.density_ratio;
+                        let inertial = inertial(&body, rho);
+                        let impulse = wall_impulse(
+                            contact,
+                            &work.shape,
+                            (&inertial, rho),
+                            (s.position, s.orientation),
+                            &mut s.wall_springs,
+                            work.next,
+                            dt,
+                            h,
+                            ly,
+                        );
+                        work.next = add_impulse(&inertial, work.next, impulse);
+                    })
+            },
         );
-        for m in &self.members {
-            states[m.index].wall_springs = m.wall_springs;
-            if let Some(body) = &m.body {
-                let work = &mut self.work[m.index];
-                work.next = add_impulse(body, work.next, m.impulse);
+        for c in &clusters[..used] {
+            for m in &c.members {
+                states[m.index].wall_springs = m.wall_springs;
+                if let Some(body) = &m.body {
+                    let work = &mut self.work[m.index];
+                    work.next = add_impulse(body, work.next, m.impulse);
+                }
             }
+            for (history, &at) in c.histories.iter().zip(&c.at) {
+                pairs[at] = *history;
+            }
+            self.fallbacks += c.fallbacks;
         }
     }
 }
@@ -469,49 +499,105 @@ pub(super) struct Member {
     pub(super) impulse: Impulse,
 }
 
-/// One candidate pair of a cluster: its members (slots, in key order `i`, `j`), the shift of
-/// `j`'s centre to the image that meets `i`, and its history's index.
+/// One candidate pair of a cluster: its members (slots, in key order `i`, `j`) and the shift
+/// of `j`'s centre to the image that meets `i`.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct Link {
     pub(super) members: [usize; 2],
     pub(super) offset: Vec3,
-    pub(super) history: usize,
 }
+
+/// One cluster of the contact stage, kept from step to step so that its vectors are reused:
+/// its members, its links with their histories (in link order) and where each history lives in
+/// the step's pair states, the sub-stepping's scratch and the fallbacks it counted.
+#[derive(Debug, Clone, Default)]
+pub(super) struct Cluster {
+    members: Vec<Member>,
+    links: Vec<Link>,
+    histories: Vec<PairState>,
+    at: Vec<usize>,
+    scratch: ClusterScratch,
+    fallbacks: u64,
+}
+
+impl Cluster {
+    fn clear(&mut self) {
+        self.members.clear();
+        self.links.clear();
+        self.histories.clear();
+        self.at.clear();
+    }
+}
+
+/// The vectors of [`cluster_impulse`]: the laws, the damping rate of each member, the force
+/// and torque on each, and each link's contribution of the sub-step.
+#[derive(Debug, Clone, Default)]
+pub(super) struct ClusterScratch {
+    wall_laws: Vec<ContactLaw>,
+    pair_laws: Vec<ContactLaw>,
+    rate: Vec<f64>,
+    force: Vec<Vec3>,
+    torque: Vec<Vec3>,
+    pushes: Vec<Push>,
+}
+
+/// What one link adds in a sub-step: the force and torque on `i` and on `j` (zero where the
+/// pair is apart) and whether its gap fell back to the support planes.
+#[derive(Debug, Clone, Copy, Default)]
+struct Push {
+    touching: bool,
+    fallback: bool,
+    force: [Vec3; 2],
+    torque: [Vec3; 2],
+}
+
+/// Links evaluated one task each below this many (rayon's split costs more than a few gaps).
+pub(super) const LINKS_PER_TASK: usize = 4;
 
 /// The contact impulses of a cluster over one fluid step `dt` (solver.md §5.4): `n` sub-steps,
 /// at least [`WallContact::substeps`] and enough that each is at most half the explicit limit
 /// of the dampers a particle meets (the rates of its walls within reach and of its pairs
 /// summed); at each, every wall force of the free members and every pair force at the
 /// sub-stepped positions, then every free member's motion, centre and orientation (held ones
-/// turn with their own ω). Returns `n`.
+/// turn with their own ω). `histories` are the links' pair states, in link order. The pair
+/// forces of a sub-step are evaluated in parallel over the links (each writes only its own
+/// history) and added to the members in link order, so the result is that of the serial walk,
+/// bit for bit, on any number of threads. Returns `n`; `fallbacks` counts the gaps that fell
+/// back to the support planes.
 pub(super) fn cluster_impulse(
     contact: &WallContact,
     members: &mut [Member],
     links: &[Link],
-    pairs: &mut [PairState],
+    histories: &mut [PairState],
     (dt, h, ly): (f64, f64, f64),
-    fallbacks: &mut u64,
+    (scratch, fallbacks): (&mut ClusterScratch, &mut u64),
 ) -> u32 {
+    assert_eq!(histories.len(), links.len(), "one history per link");
     let mass = |m: &Member| m.body.map(|_| m.rho * m.shape.volume());
     let carried = |m: &Member| WallContact::effective_mass(&m.shape, m.rho);
     let walls = [
         ([0.0, 1.0, 0.0], -0.5 * ly, [-WALL_SPEED, 0.0, 0.0]),
         ([0.0, -1.0, 0.0], 0.5 * ly, [WALL_SPEED, 0.0, 0.0]),
     ];
-    let wall_laws: Vec<ContactLaw> = members
-        .iter()
-        .map(|m| contact.law(&m.shape, m.rho, h))
-        .collect();
-    let pair_laws: Vec<ContactLaw> = links
-        .iter()
-        .map(|l| {
-            let [a, b] = l.members.map(|k| &members[k]);
-            contact.pair_law((&a.shape, &b.shape), (mass(a), mass(b)), h)
-        })
-        .collect();
+    let ClusterScratch {
+        wall_laws,
+        pair_laws,
+        rate,
+        force,
+        torque,
+        pushes,
+    } = scratch;
+    wall_laws.clear();
+    wall_laws.extend(members.iter().map(|m| contact.law(&m.shape, m.rho, h)));
+    pair_laws.clear();
+    pair_laws.extend(links.iter().map(|l| {
+        let [a, b] = l.members.map(|k| &members[k]);
+        contact.pair_law((&a.shape, &b.shape), (mass(a), mass(b)), h)
+    }));
     // the damping rate each free member sees: its walls within reach, its pairs
-    let mut rate = vec![0.0; members.len()];
-    for ((m, r), law) in members.iter().zip(rate.iter_mut()).zip(&wall_laws) {
+    rate.clear();
+    rate.resize(members.len(), 0.0);
+    for ((m, r), law) in members.iter().zip(rate.iter_mut()).zip(wall_laws.iter()) {
         if m.body.is_none() {
             continue;
         }
@@ -523,7 +609,7 @@ pub(super) fn cluster_impulse(
             }
         }
     }
-    for (l, law) in links.iter().zip(&pair_laws) {
+    for (l, law) in links.iter().zip(pair_laws.iter()) {
         let [a, b] = l.members.map(|k| &members[k]);
         let carried = match (a.body, b.body) {
             (Some(_), Some(_)) => {
@@ -547,14 +633,18 @@ pub(super) fn cluster_impulse(
         .max(1)
         .max((dt * fastest).ceil().min(f64::from(u32::MAX)) as u32);
     let ds = dt / f64::from(n_sub);
-    let mut force = vec![[0.0; 3]; members.len()];
-    let mut torque = vec![[0.0; 3]; members.len()];
+    force.clear();
+    force.resize(members.len(), [0.0; 3]);
+    torque.clear();
+    torque.resize(members.len(), [0.0; 3]);
+    pushes.clear();
+    pushes.resize(links.len(), Push::default());
     for _ in 0..n_sub {
         for (((m, f), t), law) in members
             .iter_mut()
             .zip(force.iter_mut())
             .zip(torque.iter_mut())
-            .zip(&wall_laws)
+            .zip(wall_laws.iter())
         {
             *f = [0.0; 3];
             *t = [0.0; 3];
@@ -571,36 +661,34 @@ pub(super) fn cluster_impulse(
                 *t = add(*t, cross(r, fw));
             }
         }
-        for (l, law) in links.iter().zip(&pair_laws) {
-            let [ka, kb] = l.members;
-            let (a, b) = (&members[ka], &members[kb]);
-            let xb = add(b.position, l.offset);
-            let history = &mut pairs[l.history];
-            let Some(g) = pair_gap(
-                &placed(a.shape, a.position, a.orientation),
-                &placed(b.shape, xb, b.orientation),
-                law.d_c,
-                history,
-                fallbacks,
-            ) else {
-                history.spring = [0.0; 3];
-                continue;
-            };
-            let (ra, rb) = (sub(g.point, a.position), sub(g.point, xb));
-            let v_rel = sub(b.motion.at(rb), a.motion.at(ra));
-            // the force on j; i takes its opposite
-            let fb = law.force(g.gap, g.normal, v_rel, &mut history.spring, ds);
-            let fa = scale(-1.0, fb);
-            if a.body.is_some() {
-                force[ka] = add(force[ka], fa);
-                torque[ka] = add(torque[ka], cross(ra, fa));
+        let members_now: &[Member] = members;
+        pushes
+            .par_iter_mut()
+            .zip(histories.par_iter_mut())
+            .zip(links.par_iter().zip(pair_laws.par_iter()))
+            .with_min_len(LINKS_PER_TASK)
+            .for_each(|((push, history), (l, law))| {
+                *push = pair_push(members_now, l, law, history, ds);
+            });
+        for (l, push) in links.iter().zip(pushes.iter()) {
+            if push.fallback {
+                *fallbacks += 1;
             }
-            if b.body.is_some() {
-                force[kb] = add(force[kb], fb);
-                torque[kb] = add(torque[kb], cross(rb, fb));
+            if !push.touching {
+                continue;
+            }
+            for (k, (f, t)) in l
+                .members
+                .into_iter()
+                .zip(push.force.iter().zip(&push.torque))
+            {
+                if members[k].body.is_some() {
+                    force[k] = add(force[k], *f);
+                    torque[k] = add(torque[k], *t);
+                }
             }
         }
-        for ((m, f), t) in members.iter_mut().zip(&force).zip(&torque) {
+        for ((m, f), t) in members.iter_mut().zip(force.iter()).zip(torque.iter()) {
             if let Some(body) = &m.body {
                 let kick = Impulse {
                     force: scale(ds, *f),
@@ -615,6 +703,48 @@ pub(super) fn cluster_impulse(
         }
     }
     n_sub
+}
+
+/// The pair force of one link at the members' sub-stepped positions over a sub-step `ds`
+/// (equal and opposite at the midpoint of the witness points; torques about each centre),
+/// updating the link's `history`.
+fn pair_push(
+    members: &[Member],
+    l: &Link,
+    law: &ContactLaw,
+    history: &mut PairState,
+    ds: f64,
+) -> Push {
+    let [ka, kb] = l.members;
+    let (a, b) = (&members[ka], &members[kb]);
+    let xb = add(b.position, l.offset);
+    let mut fallbacks = 0;
+    let gap = pair_gap(
+        &placed(a.shape, a.position, a.orientation),
+        &placed(b.shape, xb, b.orientation),
+        law.d_c,
+        history,
+        &mut fallbacks,
+    );
+    let fallback = fallbacks > 0;
+    let Some(g) = gap else {
+        history.spring = [0.0; 3];
+        return Push {
+            fallback,
+            ..Push::default()
+        };
+    };
+    let (ra, rb) = (sub(g.point, a.position), sub(g.point, xb));
+    let v_rel = sub(b.motion.at(rb), a.motion.at(ra));
+    // the force on j; i takes its opposite
+    let fb = law.force(g.gap, g.normal, v_rel, &mut history.spring, ds);
+    let fa = scale(-1.0, fb);
+    Push {
+        touching: true,
+        fallback,
+        force: [fa, fb],
+        torque: [cross(ra, fa), cross(rb, fb)],
+    }
 }
 
 fn add_impulse(body: &RigidBody, m: RigidMotion, impulse: Impulse) -> RigidMotion {
@@ -687,6 +817,301 @@ fn wall_impulse(
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    /// The contact stage as it was before it ran in parallel, kept as the reference: the
+    /// clusters one after the other in the order of their first particle, the lone free
+    /// particles in scene order between them, and within a cluster's sub-step the pairs one
+    /// after the other, each added to its members as it is evaluated.
+    mod serial {
+        use super::super::*;
+
+        /// A link of the serial walk, with its history's index in the step's pair states.
+        #[derive(Debug, Clone, Copy)]
+        pub(super) struct SerialLink {
+            members: [usize; 2],
+            offset: Vec3,
+            history: usize,
+        }
+
+        impl Particles {
+            pub(crate) fn contact_serial(
+                &mut self,
+                grid: &Grid,
+                dt: f64,
+                states: &mut [ParticleState],
+                pairs: &mut Vec<PairState>,
+            ) {
+                let ly = grid.ly();
+                let (lx, lz) = (grid.nx as f64 * grid.h, grid.nz as f64 * grid.h);
+                // this step's histories: the stored one of each candidate, or a fresh one
+                self.history.clear();
+                for key in &self.search.candidates {
+                    let old = pairs.binary_search_by(|p| p.key.cmp(key)).ok();
+                    self.history
+                        .push(old.map_or_else(|| PairState::new(*key), |at| pairs[at]));
+                }
+                std::mem::swap(pairs, &mut self.history);
+                // clusters: the particles linked by candidate pairs (union by the smaller root)
+                let count = self.work.len();
+                self.root.clear();
+                self.root.extend(0..count);
+                for key in &self.search.candidates {
+                    let (a, b) = (find(&mut self.root, key.i), find(&mut self.root, key.j));
+                    let (lo, hi) = (a.min(b), a.max(b));
+                    self.root[hi] = lo;
+                }
+                self.linked.clear();
+                self.linked.resize(count, false);
+                for key in &self.search.candidates {
+                    self.linked[key.i] = true;
+                    self.linked[key.j] = true;
+                }
+                for p in 0..count {
+                    let r = find(&mut self.root, p);
+                    self.root[p] = r;
+                }
+                let mut members = Vec::new();
+                for p in 0..count {
+                    if self.linked[p] {
+                        if self.root[p] == p {
+                            self.cluster_serial(grid, dt, p, states, pairs, (lx, lz), &mut members);
+                        }
+                        continue;
+                    }
+                    let (work, s, spec) = (&mut self.work[p], &mut states[p], &self.specs[p]);
+                    if spec.motion != Motion::Free {
+                        continue;
+                    }
+                    let Some(body) = work.body else {
+                        debug_assert!(false, "the rigid-body projection runs first");
+                        continue;
+                    };
+                    let rho = spec.density_ratio;
+                    let inertial = inertial(&body, rho);
+                    let impulse = wall_impulse(
+                        &self.contact,
+                        &work.shape,
+                        (&inertial, rho),
+                        (s.position, s.orientation),
+                        &mut s.wall_springs,
+                        work.next,
+                        dt,
+                        grid.h,
+                        ly,
+                    );
+                    work.next = add_impulse(&inertial, work.next, impulse);
+                }
+            }
+
+            /// Sub-steps the cluster whose first particle is `first` ([`cluster_impulse`]) and adds
+            /// each free member's impulse to its motion.
+            #[allow(clippy::too_many_arguments)]
+            fn cluster_serial(
+                &mut self,
+                grid: &Grid,
+                dt: f64,
+                first: usize,
+                states: &mut [ParticleState],
+                pairs: &mut [PairState],
+                (lx, lz): (f64, f64),
+                members: &mut Vec<Member>,
+            ) {
+                members.clear();
+                for (p, s) in states.iter().enumerate() {
+                    if self.root[p] != first {
+                        continue;
+                    }
+                    let (work, spec) = (&self.work[p], &self.specs[p]);
+                    let rho = spec.density_ratio;
+                    let body = match (spec.motion, work.body) {
+                        (Motion::Free, Some(body)) => Some(inertial(&body, rho)),
+                        _ => None,
+                    };
+                    members.push(Member {
+                        index: p,
+                        shape: work.shape,
+                        rho,
+                        body,
+                        position: s.position,
+                        orientation: s.orientation,
+                        motion: work.next,
+                        wall_springs: s.wall_springs,
+                        impulse: Impulse::default(),
+                    });
+                }
+                let mut links = Vec::new();
+                for (at, key) in self.search.candidates.iter().enumerate() {
+                    if self.root[key.i] != first {
+                        continue;
+                    }
+                    let slot = |p: usize| {
+                        members
+                            .binary_search_by(|m| m.index.cmp(&p))
+                            .expect("both particles of a pair are in its cluster")
+                    };
+                    links.push(SerialLink {
+                        members: [slot(key.i), slot(key.j)],
+                        offset: image_offset(
+                            key,
+                            states[key.i].position,
+                            states[key.j].position,
+                            lx,
+                            lz,
+                        ),
+                        history: at,
+                    });
+                }
+                cluster_impulse_serial(
+                    &self.contact,
+                    members,
+                    &links,
+                    pairs,
+                    (dt, grid.h, grid.ly()),
+                    &mut self.fallbacks,
+                );
+                for m in members.iter() {
+                    states[m.index].wall_springs = m.wall_springs;
+                    if let Some(body) = &m.body {
+                        let work = &mut self.work[m.index];
+                        work.next = add_impulse(body, work.next, m.impulse);
+                    }
+                }
+            }
+        }
+
+        fn cluster_impulse_serial(
+            contact: &WallContact,
+            members: &mut [Member],
+            links: &[SerialLink],
+            pairs: &mut [PairState],
+            (dt, h, ly): (f64, f64, f64),
+            fallbacks: &mut u64,
+        ) -> u32 {
+            let mass = |m: &Member| m.body.map(|_| m.rho * m.shape.volume());
+            let carried = |m: &Member| WallContact::effective_mass(&m.shape, m.rho);
+            let walls = [
+                ([0.0, 1.0, 0.0], -0.5 * ly, [-WALL_SPEED, 0.0, 0.0]),
+                ([0.0, -1.0, 0.0], 0.5 * ly, [WALL_SPEED, 0.0, 0.0]),
+            ];
+            let wall_laws: Vec<ContactLaw> = members
+                .iter()
+                .map(|m| contact.law(&m.shape, m.rho, h))
+                .collect();
+            let pair_laws: Vec<ContactLaw> = links
+                .iter()
+                .map(|l| {
+                    let [a, b] = l.members.map(|k| &members[k]);
+                    contact.pair_law((&a.shape, &b.shape), (mass(a), mass(b)), h)
+                })
+                .collect();
+            // the damping rate each free member sees: its walls within reach, its pairs
+            let mut rate = vec![0.0; members.len()];
+            for ((m, r), law) in members.iter().zip(rate.iter_mut()).zip(&wall_laws) {
+                if m.body.is_none() {
+                    continue;
+                }
+                let gaps = m.shape.wall_gaps(m.position[1], m.orientation.axis(), ly);
+                let travel = dt * (norm(m.motion.velocity) + m.shape.a * norm(m.motion.omega));
+                for gap in [gaps.bottom, gaps.top] {
+                    if gap < 2.0 * law.d_c + travel {
+                        *r += law.damping_rate(carried(m));
+                    }
+                }
+            }
+            for (l, law) in links.iter().zip(&pair_laws) {
+                let [a, b] = l.members.map(|k| &members[k]);
+                let carried = match (a.body, b.body) {
+                    (Some(_), Some(_)) => {
+                        let (ca, cb) = (carried(a), carried(b));
+                        ca * cb / (ca + cb)
+                    }
+                    (Some(_), None) => carried(a),
+                    _ => carried(b),
+                };
+                let r = law.damping_rate(carried);
+                for k in l.members {
+                    if members[k].body.is_some() {
+                        rate[k] += r;
+                    }
+                }
+            }
+            let fastest = rate.iter().copied().fold(0.0, f64::max);
+            // a fluid step is far below 2³² sub-steps; saturate rather than wrap
+            let n_sub = contact
+                .substeps
+                .max(1)
+                .max((dt * fastest).ceil().min(f64::from(u32::MAX)) as u32);
+            let ds = dt / f64::from(n_sub);
+            let mut force = vec![[0.0; 3]; members.len()];
+            let mut torque = vec![[0.0; 3]; members.len()];
+            for _ in 0..n_sub {
+                for (((m, f), t), law) in members
+                    .iter_mut()
+                    .zip(force.iter_mut())
+                    .zip(torque.iter_mut())
+                    .zip(&wall_laws)
+                {
+                    *f = [0.0; 3];
+                    *t = [0.0; 3];
+                    if m.body.is_none() {
+                        continue;
+                    }
+                    let (x, p) = (m.position, m.orientation.axis());
+                    for ((n, y_w, u_w), spring) in walls.iter().zip(m.wall_springs.iter_mut()) {
+                        let (gap, closest) = m.shape.plane_gap(x, p, *n, [0.0, *y_w, 0.0]);
+                        let r = sub(closest, x);
+                        let v_rel = sub(add(m.motion.velocity, cross(m.motion.omega, r)), *u_w);
+                        let fw = law.force(gap, *n, v_rel, spring, ds);
+                        *f = add(*f, fw);
+                        *t = add(*t, cross(r, fw));
+                    }
+                }
+                for (l, law) in links.iter().zip(&pair_laws) {
+                    let [ka, kb] = l.members;
+                    let (a, b) = (&members[ka], &members[kb]);
+                    let xb = add(b.position, l.offset);
+                    let history = &mut pairs[l.history];
+                    let Some(g) = pair_gap(
+                        &placed(a.shape, a.position, a.orientation),
+                        &placed(b.shape, xb, b.orientation),
+                        law.d_c,
+                        history,
+                        fallbacks,
+                    ) else {
+                        history.spring = [0.0; 3];
+                        continue;
+                    };
+                    let (ra, rb) = (sub(g.point, a.position), sub(g.point, xb));
+                    let v_rel = sub(b.motion.at(rb), a.motion.at(ra));
+                    // the force on j; i takes its opposite
+                    let fb = law.force(g.gap, g.normal, v_rel, &mut history.spring, ds);
+                    let fa = scale(-1.0, fb);
+                    if a.body.is_some() {
+                        force[ka] = add(force[ka], fa);
+                        torque[ka] = add(torque[ka], cross(ra, fa));
+                    }
+                    if b.body.is_some() {
+                        force[kb] = add(force[kb], fb);
+                        torque[kb] = add(torque[kb], cross(rb, fb));
+                    }
+                }
+                for ((m, f), t) in members.iter_mut().zip(&force).zip(&torque) {
+                    if let Some(body) = &m.body {
+                        let kick = Impulse {
+                            force: scale(ds, *f),
+                            torque: scale(ds, *t),
+                        };
+                        m.impulse.force = add(m.impulse.force, kick.force);
+                        m.impulse.torque = add(m.impulse.torque, kick.torque);
+                        m.motion = add_impulse(body, m.motion, kick);
+                    }
+                    m.position = add(m.position, scale(ds, m.motion.velocity));
+                    m.orientation = m.orientation.rotated_space(m.motion.omega, ds);
+                }
+            }
+            n_sub
+        }
+    }
 
     const H: f64 = 1.0 / 32.0;
 
@@ -941,7 +1366,6 @@ mod tests {
             vec![Link {
                 members: [0, 1],
                 offset: [0.0; 3],
-                history: 0,
             }],
             vec![PairState::new(key)],
         )
@@ -980,7 +1404,7 @@ mod tests {
                 &links,
                 &mut pairs,
                 (dt, H, 1.0),
-                &mut fallbacks,
+                (&mut ClusterScratch::default(), &mut fallbacks),
             );
             let [a, b] = &members;
             let mut probe = pairs[0];
@@ -1111,7 +1535,7 @@ mod tests {
                 &links,
                 &mut pairs,
                 (1e-3, H, 1.0),
-                &mut fallbacks,
+                (&mut ClusterScratch::default(), &mut fallbacks),
             );
             let (p1, l1) = momenta(&members);
             for k in 0..3 {

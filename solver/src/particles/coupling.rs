@@ -23,21 +23,22 @@
 //! the serial walk over the particles in scene order did (`tests` keeps that walk as the
 //! reference): what is per particle (node positions, stencils, interpolation of the read-only
 //! fields, the rigid-body projection, the new multiplier) runs in parallel over the particles;
-//! spreading, where the stencils of neighbouring particles overlap, runs in parallel over the
-//! y-planes of each field ([`spread_all`]): each plane adds the contributions that fall in it
-//! particle by particle in scene order, and within a particle in node and stencil-point
-//! order ([`super::Stencils::spread_plane`]), so every field value receives the same products
-//! in the same order, starting from the same value, as in the serial walk.
+//! spreading, where the stencils of neighbouring particles overlap, runs in parallel over
+//! blocks of y-planes, one per thread ([`spread_all`]): each block adds the contributions that
+//! fall in its planes particle by particle in scene order, and within a particle in node and
+//! stencil-point order ([`super::Stencils::spread_block`]), so every field value receives the
+//! same products in the same order, starting from the same value, as in the serial walk. The
+//! contact stage's clusters and pairs run in parallel too ([`super::contact`]).
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::contact::{Link, Member};
+use super::contact::Cluster;
 use super::linalg::{add, scale, sub};
 use super::pairs::{PairSearch, PairState, Reach};
 use super::{
-    Component, Kernel, NodeSet, PlaneOrder, Quaternion, RigidBody, RigidMotion, Spheroid, Stencils,
-    Vec3, WallContact,
+    Component, Kernel, NodeSet, Quaternion, RigidBody, RigidMotion, Spheroid, Stencils, Vec3,
+    WallContact,
 };
 use crate::grid::Grid;
 
@@ -105,8 +106,9 @@ pub(super) struct Work {
     offsets: Vec<Vec3>,
     positions: Vec<Vec3>,
     stencils: Stencils,
-    /// The stencils' rows by y-plane, for spreading plane by plane.
-    order: PlaneOrder,
+    /// The lowest and highest y-plane each component's stencils add to, for spreading block
+    /// by block.
+    spans: [Option<(usize, usize)>; 3],
     u_tilde: Vec<Vec3>,
     g: Vec<Vec3>,
     delta: Vec<Vec3>,
@@ -128,12 +130,13 @@ pub struct Particles {
     pub(super) reach: Vec<Reach>,
     pub(super) search: PairSearch,
     /// Scratch of the contact stage: the histories being built, the clusters (union–find
-    /// roots, whether each particle is in a pair), one cluster's members and pairs.
+    /// roots, whether each particle is in a pair, each root's cluster) and each cluster's
+    /// members, links and sub-stepping vectors, kept from step to step.
     pub(super) history: Vec<PairState>,
     pub(super) root: Vec<usize>,
     pub(super) linked: Vec<bool>,
-    pub(super) members: Vec<Member>,
-    pub(super) links: Vec<Link>,
+    pub(super) slot: Vec<usize>,
+    pub(super) clusters: Vec<Cluster>,
     /// Pair gaps that fell back to the support planes.
     pub(super) fallbacks: u64,
     /// Per component, the x-rows the last [`Particles::spread_multiplier`] wrote to.
@@ -192,7 +195,7 @@ impl Particles {
                 offsets: Vec::with_capacity(n),
                 positions: Vec::with_capacity(n),
                 stencils: Stencils::empty(kernel),
-                order: PlaneOrder::default(),
+                spans: [None; 3],
                 u_tilde: vec![[0.0; 3]; n],
                 g: vec![[0.0; 3]; n],
                 delta: vec![[0.0; 3]; n],
@@ -210,8 +213,8 @@ impl Particles {
                 history: Vec::new(),
                 root: Vec::with_capacity(specs.len()),
                 linked: Vec::with_capacity(specs.len()),
-                members: Vec::with_capacity(specs.len()),
-                links: Vec::new(),
+                slot: Vec::with_capacity(specs.len()),
+                clusters: Vec::new(),
                 fallbacks: 0,
                 touched: Default::default(),
                 #[cfg(test)]
@@ -237,10 +240,10 @@ impl Particles {
     }
 
     /// Bytes of the particle buffers for these node counts: per node the offset, the
-    /// multiplier, five scratch vectors, the weight, three stencils of `kernel` (8, 27 or
-    /// 64 points) and their rows' plane order (one index per row group and component).
+    /// multiplier, five scratch vectors, the weight and three stencils of `kernel` (8, 27 or
+    /// 64 points).
     pub fn estimate_bytes(nodes: &[usize], kernel: Kernel) -> usize {
-        let per_node = 7 * 24 + 8 + 3 * kernel.stencil_bytes() + 3 * kernel.width() * 8;
+        let per_node = 7 * 24 + 8 + 3 * kernel.stencil_bytes();
         nodes.iter().map(|n| n * per_node).sum()
     }
 
@@ -268,7 +271,7 @@ impl Particles {
                 w.positions
                     .extend(w.offsets.iter().map(|&r| add(s.position, r)));
                 w.stencils.update(grid, &w.positions);
-                w.stencils.order_by_plane(grid, &mut w.order);
+                w.spans = Component::ALL.map(|c| w.stencils.plane_span(grid, c));
             });
         for (comp, rows) in Component::ALL.into_iter().zip(&mut self.touched) {
             rows.clear();
@@ -463,50 +466,104 @@ fn correct_one(dt: f64, work: &mut Work, s: &mut ParticleState) {
 }
 
 /// Spreads `forces(i)` of every particle `i` into the three fields `u, v, w`, in parallel
-/// over the y-planes of each: a plane adds what falls in it particle by particle in scene
-/// order ([`Stencils::spread_plane`]), so each value receives the products of the serial
-/// spread (particle, node, stencil point) in that order, whatever the thread count. Marks the
-/// x-rows it writes to in `rows`, if given (one flag per row of each component, cleared by the
-/// caller).
+/// over blocks of y-planes, one block per thread ([`spread_blocks`]): each block walks the
+/// particles in scene order and adds what falls in its planes ([`Stencils::spread_block`]), so
+/// each value receives the products of the serial spread (particle, node, stencil point) in
+/// that order, whatever the thread count and the blocks. Marks the x-rows it writes to in
+/// `rows`, if given (one flag per row of each component, cleared by the caller).
 fn spread_all<'a>(
     grid: &Grid,
     work: &'a [Work],
     forces: impl Fn(usize) -> &'a [Vec3] + Sync,
     fields: [&mut [f64]; 3],
-    mut rows: Option<&mut [Vec<bool>; 3]>,
+    rows: Option<&mut [Vec<bool>; 3]>,
+) {
+    for (comp, field) in Component::ALL.into_iter().zip(&fields) {
+        assert_eq!(field.len(), comp.field_len(grid), "{comp:?} field length");
+    }
+    let rows = rows.map(|r| {
+        let [u, v, w] = r;
+        for (r, f) in [&*u, &*v, &*w].into_iter().zip(&fields) {
+            assert_eq!(r.len(), f.len() / grid.nx, "one flag per x-row");
+        }
+        [u.as_mut_slice(), v.as_mut_slice(), w.as_mut_slice()]
+    });
+    let blocks = rayon::current_num_threads().clamp(1, grid.ny);
+    spread_blocks(grid, (work, &forces), [0; 3], fields, rows, blocks);
+}
+
+/// Spreads into the planes `first[c]..` of each field that `out[c]` holds (and marks `rows`),
+/// split into `blocks` blocks of whole planes, the halves in parallel (`rayon::join`: no
+/// allocation); one block walks every particle whose planes it holds in scene order.
+fn spread_blocks<'a, F: Fn(usize) -> &'a [Vec3] + Sync>(
+    grid: &Grid,
+    (work, forces): (&'a [Work], &F),
+    first: [usize; 3],
+    out: [&mut [f64]; 3],
+    rows: Option<[&mut [bool]; 3]>,
+    blocks: usize,
 ) {
     let plane = grid.plane();
-    for (comp, field) in Component::ALL.into_iter().zip(fields) {
-        assert_eq!(field.len(), comp.field_len(grid), "{comp:?} field length");
-        let one = |j: usize, out: &mut [f64], mut rows: Option<&mut [bool]>| {
-            for (i, w) in work.iter().enumerate() {
-                w.stencils.spread_plane(
-                    grid,
-                    &w.order,
-                    comp,
-                    j,
-                    (forces(i), &w.dv),
-                    out,
-                    rows.as_deref_mut(),
-                );
+    if blocks <= 1 {
+        let (mut out, mut rows) = (out, rows);
+        for (i, w) in work.iter().enumerate() {
+            let inside = (0..3).any(|c| {
+                let planes = first[c]..first[c] + out[c].len() / plane;
+                w.spans[c].is_some_and(|(lo, hi)| lo < planes.end && hi >= planes.start)
+            });
+            if !inside {
+                continue;
             }
-        };
-        match rows.as_deref_mut() {
-            Some(rows) => {
-                let rows = &mut rows[comp as usize];
-                assert_eq!(rows.len(), field.len() / grid.nx, "one flag per x-row");
-                field
-                    .par_chunks_mut(plane)
-                    .zip(rows.par_chunks_mut(grid.nz))
-                    .enumerate()
-                    .for_each(|(j, (out, rows))| one(j, out, Some(rows)));
-            }
-            None => field
-                .par_chunks_mut(plane)
-                .enumerate()
-                .for_each(|(j, out)| one(j, out, None)),
+            let [fu, fv, fw] = &mut out;
+            let rows = rows
+                .as_mut()
+                .map(|[a, b, c]| [&mut **a, &mut **b, &mut **c]);
+            w.stencils.spread_block(
+                grid,
+                (forces(i), &w.dv),
+                first,
+                [&mut **fu, &mut **fv, &mut **fw],
+                rows,
+            );
         }
+        return;
     }
+    // every field is split at the same plane: u's and w's ny planes, v's ny + 1 (the last
+    // block holds the top wall plane)
+    let half = blocks / 2;
+    let mid = first[0] + out[0].len() / plane * half / blocks;
+    let cut = |c: usize| (mid - first[c]) * plane;
+    let [u, v, w] = out;
+    let ((u0, u1), (v0, v1), (w0, w1)) = (
+        u.split_at_mut(cut(0)),
+        v.split_at_mut(cut(1)),
+        w.split_at_mut(cut(2)),
+    );
+    let (rows0, rows1) = match rows {
+        Some([ru, rv, rw]) => {
+            let at = |c: usize| cut(c) / grid.nx;
+            let ((ru0, ru1), (rv0, rv1), (rw0, rw1)) = (
+                ru.split_at_mut(at(0)),
+                rv.split_at_mut(at(1)),
+                rw.split_at_mut(at(2)),
+            );
+            (Some([ru0, rv0, rw0]), Some([ru1, rv1, rw1]))
+        }
+        None => (None, None),
+    };
+    rayon::join(
+        || spread_blocks(grid, (work, forces), first, [u0, v0, w0], rows0, half),
+        || {
+            spread_blocks(
+                grid,
+                (work, forces),
+                [mid; 3],
+                [u1, v1, w1],
+                rows1,
+                blocks - half,
+            )
+        },
+    );
 }
 
 #[cfg(test)]
@@ -577,7 +634,10 @@ mod tests {
     /// 15 spheroids (a = 0.2, b = 0.09 = 1.8 h) on 20³ cells in three rows along z, each row
     /// of five with surface gaps of 0.01 < h, so that the stencils of neighbours overlap
     /// (and the pairs are in contact); the lowest row 0.02 from the wall (the mirror fold);
-    /// free, fixed-center and one fixed, one heavier than the fluid.
+    /// free, fixed-center and one fixed, one heavier than the fluid. The rows are beyond each
+    /// other's pair search (centres 0.52 apart or more, the search reaches 0.5 and the step's
+    /// travel): three contact clusters, each with more pairs than one task of the contact
+    /// stage takes.
     fn crowd(kernel: Kernel) -> Scene {
         let particles = (0..15)
             .map(|i| {
@@ -587,7 +647,7 @@ mod tests {
                 ParticleSpec {
                     a: 0.2,
                     b: 0.09,
-                    position: [0.3 + 0.2 * r, [-0.39, 0.0, 0.38][i / 5], 0.05 + 0.19 * k],
+                    position: [0.1 + 0.35 * r, [-0.39, 0.0, 0.38][i / 5], 0.05 + 0.19 * k],
                     axis: axis.map(|x| x / norm),
                     motion: match i {
                         4 => Motion::Fixed,
@@ -641,9 +701,39 @@ mod tests {
         shared.iter().filter(|&&s| s).count()
     }
 
-    /// The state after `steps` steps, on `threads` threads, by the parallel stages or the
-    /// serial reference; and the values two particles' stencils shared after the first.
-    fn run(kernel: Kernel, threads: usize, serial: bool, steps: usize) -> (Vec<u8>, usize) {
+    /// The contact clusters of the last step: the candidate pairs of each, by first particle.
+    fn clusters(m: &Model) -> std::collections::BTreeMap<usize, usize> {
+        fn find(root: &[usize], mut p: usize) -> usize {
+            while root[p] != p {
+                p = root[p];
+            }
+            p
+        }
+        let mut root: Vec<usize> = (0..15).collect();
+        for pair in &m.state().pairs {
+            let (a, b) = (find(&root, pair.key.i), find(&root, pair.key.j));
+            root[a.max(b)] = a.min(b);
+        }
+        let mut links = std::collections::BTreeMap::new();
+        for pair in &m.state().pairs {
+            *links.entry(find(&root, pair.key.i)).or_insert(0) += 1;
+        }
+        links
+    }
+
+    /// What a run of the crowd gives: the state's bytes, the values two particles' stencils
+    /// shared after the first step, the candidate pairs of each contact cluster then, and
+    /// the pairs whose tangential spring is stretched at the end (the contact acted).
+    struct Crowd {
+        state: Vec<u8>,
+        shared: usize,
+        clusters: std::collections::BTreeMap<usize, usize>,
+        springs: usize,
+    }
+
+    /// The crowd after `steps` steps, on `threads` threads, by the parallel stages or the
+    /// serial reference.
+    fn run(kernel: Kernel, threads: usize, serial: bool, steps: usize) -> Crowd {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()
@@ -653,41 +743,77 @@ mod tests {
             m.particles_mut().unwrap().serial = serial;
             m.step();
             let shared = shared_values(&mut m);
+            let clusters = clusters(&m);
             for _ in 1..steps {
                 m.step();
             }
-            let mut out = Vec::new();
-            m.encode_state(&mut out).unwrap();
-            (out, shared)
+            let springs = m
+                .state()
+                .pairs
+                .iter()
+                .filter(|p| p.spring != [0.0; 3])
+                .count();
+            let mut state = Vec::new();
+            m.encode_state(&mut state).unwrap();
+            Crowd {
+                state,
+                shared,
+                clusters,
+                springs,
+            }
         })
     }
 
-    /// Many particles with overlapping stencils, free, fixed-center and fixed, one heavier:
-    /// four steps of the parallel particle stages on 1, 2 and 3 threads give the state of the
-    /// serial reference bit for bit (velocity, pressure, conformation, every particle's
-    /// centre, orientation, motion and node multipliers), for each transfer kernel.
+    /// Many particles with overlapping stencils, free, fixed-center and fixed, one heavier, in
+    /// three clusters of pairs in contact: four steps of the parallel particle stages on 1, 2
+    /// and 3 threads give the state of the serial reference bit for bit (velocity, pressure,
+    /// conformation, every particle's centre, orientation, motion and node multipliers, every
+    /// pair's history), for each transfer kernel. The reference spreads particle by particle
+    /// into the whole fields, and runs the contact clusters one after the other, each pair of
+    /// a sub-step added as it is evaluated.
     #[test]
     fn many_particles_give_the_serial_bits_on_any_thread_count() {
         for kernel in Kernel::ALL {
-            let (reference, shared) = run(kernel, 1, true, 4);
-            assert!(shared > 0, "{kernel}: no stencils overlap");
-            println!("{kernel}: {shared} values of u shared by two particles' stencils or more");
+            let reference = run(kernel, 1, true, 4);
+            assert!(reference.shared > 0, "{kernel}: no stencils overlap");
+            println!(
+                "{kernel}: {} values of u shared by two particles' stencils or more; clusters \
+                 (first particle: pairs) {:?}; {} springs stretched",
+                reference.shared, reference.clusters, reference.springs
+            );
+            assert_eq!(
+                reference.clusters.len(),
+                3,
+                "{kernel}: clusters {:?}",
+                reference.clusters
+            );
+            assert!(
+                reference
+                    .clusters
+                    .values()
+                    .all(|&n| n >= 2 * super::super::contact::LINKS_PER_TASK),
+                "{kernel}: a cluster fits in one task: {:?}",
+                reference.clusters
+            );
+            assert!(reference.springs > 0, "{kernel}: no contact acted");
             for threads in [1, 2, 3] {
-                let (parallel, _) = run(kernel, threads, false, 4);
+                let parallel = run(kernel, threads, false, 4);
                 assert!(
-                    parallel == reference,
+                    parallel.state == reference.state,
                     "{kernel}, {threads} thread(s): the state differs from the serial reference"
                 );
             }
         }
     }
 
-    /// Spreading plane by plane ([`Stencils::spread_plane`] over every y-plane) is the
-    /// whole-field spread bit for bit, for each kernel, with nodes beside both walls (the
-    /// mirror fold) and across the periodic seams, onto non-zero fields; and it marks exactly
-    /// the rows of the stencil points.
+    /// Spreading block by block ([`Stencils::spread_block`] over blocks of y-planes that
+    /// cover the fields: single planes, uneven blocks, the whole field) is the whole-field
+    /// spread bit for bit, for each kernel, with nodes beside both walls (the mirror fold)
+    /// and across the periodic seams, onto non-zero fields; and it marks exactly the rows of
+    /// the stencil points. The nodes are in no plane order, so that a block that walked them
+    /// out of order would add to a value in another order.
     #[test]
-    fn spreading_plane_by_plane_is_the_whole_field_spread() {
+    fn spreading_block_by_block_is_the_whole_field_spread() {
         let grid = Grid::new(8, 10, 6, 0.1);
         let positions: Vec<Vec3> = (0..40)
             .map(|l| {
@@ -706,43 +832,86 @@ mod tests {
             })
             .collect();
         let dv: Vec<f64> = (0..40).map(|l| 1e-3 * (1.0 + 0.1 * l as f64)).collect();
+        let plane = grid.plane();
+        // the first plane of each block (the last block holds v's top wall plane too)
+        let splits: [&[usize]; 4] = [
+            &[0],
+            &[0, 1, 2, 3, 4, 5, 6, 7, 8, 9],
+            &[0, 3, 4, 9],
+            &[0, 7],
+        ];
         for kernel in Kernel::ALL {
             let stencils = Stencils::with_kernel(&grid, kernel, &positions);
-            let mut order = PlaneOrder::default();
-            stencils.order_by_plane(&grid, &mut order);
             let start = |len: usize| (0..len).map(|i| 0.01 * i as f64 - 1.0).collect::<Vec<_>>();
             let mut whole = [
                 start(grid.cells()),
                 start(grid.v_len()),
                 start(grid.cells()),
             ];
-            let mut planes = whole.clone();
             {
                 let [u, v, w] = &mut whole;
                 stencils.spread(&grid, &forces, &dv, u, v, w);
             }
-            for (comp, field) in Component::ALL.into_iter().zip(&mut planes) {
-                let mut rows = vec![false; field.len() / grid.nx];
-                for (j, (out, rows)) in field
-                    .chunks_mut(grid.plane())
-                    .zip(rows.chunks_mut(grid.nz))
-                    .enumerate()
-                {
-                    stencils.spread_plane(&grid, &order, comp, j, (&forces, &dv), out, Some(rows));
-                }
-                let mut expected = vec![false; rows.len()];
+            let mut expected: Vec<Vec<bool>> = Component::ALL
+                .iter()
+                .map(|c| vec![false; c.field_len(&grid) / grid.nx])
+                .collect();
+            for (comp, rows) in Component::ALL.into_iter().zip(&mut expected) {
                 for l in 0..stencils.len() {
                     for &i in stencils.get(l, comp).idx {
-                        expected[i / grid.nx] = true;
+                        rows[i / grid.nx] = true;
                     }
                 }
-                assert_eq!(rows, expected, "{kernel}, {comp:?}: rows");
-            }
-            for (c, (a, b)) in whole.iter().zip(&planes).enumerate() {
-                assert!(
-                    a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()),
-                    "{kernel}, component {c}: plane by plane differs"
+                let span = stencils.plane_span(&grid, comp).unwrap();
+                let planes: Vec<usize> = (0..rows.len() / grid.nz)
+                    .filter(|j| rows[j * grid.nz..(j + 1) * grid.nz].iter().any(|&r| r))
+                    .collect();
+                assert_eq!(
+                    (planes[0], *planes.last().unwrap()),
+                    span,
+                    "{kernel}, {comp:?}: planes"
                 );
+            }
+            for split in splits {
+                let mut blocks = [
+                    start(grid.cells()),
+                    start(grid.v_len()),
+                    start(grid.cells()),
+                ];
+                let mut rows: Vec<Vec<bool>> =
+                    expected.iter().map(|r| vec![false; r.len()]).collect();
+                for (b, &j0) in split.iter().enumerate() {
+                    let end = |c: usize| match split.get(b + 1) {
+                        Some(&j1) => j1,
+                        None => Component::ALL[c].field_len(&grid) / plane,
+                    };
+                    let [u, v, w] = &mut blocks;
+                    let [ru, rv, rw] = &mut rows[..] else {
+                        unreachable!()
+                    };
+                    stencils.spread_block(
+                        &grid,
+                        (&forces, &dv),
+                        [j0; 3],
+                        [
+                            &mut u[j0 * plane..end(0) * plane],
+                            &mut v[j0 * plane..end(1) * plane],
+                            &mut w[j0 * plane..end(2) * plane],
+                        ],
+                        Some([
+                            &mut ru[j0 * grid.nz..end(0) * grid.nz],
+                            &mut rv[j0 * grid.nz..end(1) * grid.nz],
+                            &mut rw[j0 * grid.nz..end(2) * grid.nz],
+                        ]),
+                    );
+                }
+                assert_eq!(rows, expected, "{kernel}, blocks at {split:?}: rows");
+                for (c, (a, b)) in whole.iter().zip(&blocks).enumerate() {
+                    assert!(
+                        a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()),
+                        "{kernel}, blocks at {split:?}, component {c}: differs"
+                    );
+                }
             }
         }
     }

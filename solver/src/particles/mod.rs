@@ -50,4 +50,4 @@ pub use pairs::{PairKey, PairState};
 pub use placement::{MAX_ATTEMPTS, PlacedParticle, PlacementError, RandomPlacement, place_random};
 pub use quaternion::Quaternion;
 pub use rigid::{Impulse, RigidBody, RigidError, RigidMotion, update_multiplier};
-pub use transfer::{Component, Kernel, PlaneOrder, Stencil, StencilView, Stencils};
+pub use transfer::{Component, Kernel, Stencil, StencilView, Stencils};

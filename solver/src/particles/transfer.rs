@@ -526,80 +526,61 @@ fn spread_nodes<const N: usize>(
     }
 }
 
-/// Where the stencil rows of each node fall, per component: the points of a stencil are
-/// stored row group by row group (the y offset slowest, then z, then x; see
-/// [`Stencil::new`]), so the `width²` points of one group lie in one y-plane. `entries` lists
-/// each `(node l, group a)` as `l · width + a`, stably sorted by that plane (in node order, then
-/// group order, within a plane); plane `j`'s are `entries[starts[j]..starts[j + 1]]`.
-/// [`Stencils::order_by_plane`] builds it, [`Stencils::spread_plane`] reads it.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct PlaneOrder {
-    entries: [Vec<usize>; 3],
-    starts: [Vec<usize>; 3],
-}
-
-fn order_nodes<const N: usize>(
+/// The lowest and highest y-plane (of the component's field) that the stencils of `c` add
+/// to; `None` without nodes.
+fn span_nodes<const N: usize>(
     per_node: &[[Stencil<N>; 3]],
+    c: usize,
     width: usize,
-    grid: &Grid,
-    out: &mut PlaneOrder,
-) {
-    let plane = grid.plane();
+    plane: usize,
+) -> Option<(usize, usize)> {
     let group = width * width;
-    for comp in Component::ALL {
-        let c = comp as usize;
-        let planes = comp.field_len(grid) / plane;
-        let starts = &mut out.starts[c];
-        starts.clear();
-        starts.resize(planes + 1, 0);
-        for s in per_node {
-            for a in 0..width {
-                starts[s[c].idx[a * group] / plane + 1] += 1;
-            }
+    let mut lo = usize::MAX;
+    let mut hi = 0;
+    for s in per_node {
+        for a in 0..width {
+            let i = s[c].idx[a * group];
+            lo = lo.min(i);
+            hi = hi.max(i);
         }
-        for j in 0..planes {
-            starts[j + 1] += starts[j];
-        }
-        // A counting sort, stable: each plane's cursor starts at its first entry and ends at
-        // the next plane's first; shifted back afterwards.
-        let entries = &mut out.entries[c];
-        entries.clear();
-        entries.resize(starts[planes], 0);
-        for (l, s) in per_node.iter().enumerate() {
-            for a in 0..width {
-                let j = s[c].idx[a * group] / plane;
-                entries[starts[j]] = l * width + a;
-                starts[j] += 1;
-            }
-        }
-        starts.copy_within(0..planes, 1);
-        starts[0] = 0;
     }
+    (!per_node.is_empty()).then(|| (lo / plane, hi / plane))
 }
 
-/// The part of [`spread_nodes`] for one component that falls in one y-plane (see
-/// [`Stencils::spread_plane`]); `W` points per direction, `N = W³`.
-fn spread_plane_nodes<const N: usize, const W: usize>(
+/// The part of [`spread_nodes`] that falls in one block of y-planes of each field (see
+/// [`Stencils::spread_block`]); `W` points per direction, `N = W³`. The points of a stencil
+/// are stored row group by row group (the y offset slowest, then z, then x; see
+/// [`Stencil::new`]), so the `W²` points of group `a` lie in one y-plane: a group is added
+/// whole where its first point lies in the block, and skipped otherwise.
+fn spread_block_nodes<const N: usize, const W: usize>(
     per_node: &[[Stencil<N>; 3]],
-    (c, entries): (usize, &[usize]),
-    (base, nx): (usize, usize),
     (forces, dv, inv_h3): (&[Vec3], &[f64], f64),
-    out: &mut [f64],
-    mut rows: Option<&mut [bool]>,
+    (bounds, nx): ([(usize, usize); 3], usize),
+    out: [&mut [f64]; 3],
+    mut rows: Option<[&mut [bool]; 3]>,
 ) {
     let group = W * W;
-    for &e in entries {
-        let (l, a) = (e / W, e % W);
-        let s = &per_node[l][c];
-        // the same product as spread_nodes and Stencil::spread, added in the same order
-        let value = forces[l][c] * (dv[l] * inv_h3);
-        let points = a * group..(a + 1) * group;
-        for (&i, &wt) in s.idx[points.clone()].iter().zip(&s.wt[points]) {
-            out[i - base] += wt * value;
-        }
-        if let Some(rows) = rows.as_deref_mut() {
-            for b in 0..W {
-                rows[(s.idx[a * group + b * W] - base) / nx] = true;
+    for ((s, f), &d) in per_node.iter().zip(forces).zip(dv) {
+        for c in 0..3 {
+            let (lo, hi) = bounds[c];
+            let s = &s[c];
+            // the same product as spread_nodes and Stencil::spread, added in the same order
+            let value = f[c] * (d * inv_h3);
+            let out = &mut *out[c];
+            for a in 0..W {
+                let first = s.idx[a * group];
+                if first < lo || first >= hi {
+                    continue;
+                }
+                let points = a * group..(a + 1) * group;
+                for (&i, &wt) in s.idx[points.clone()].iter().zip(&s.wt[points]) {
+                    out[i - lo] += wt * value;
+                }
+                if let Some(rows) = rows.as_mut() {
+                    for b in 0..W {
+                        rows[c][(s.idx[a * group + b * W] - lo) / nx] = true;
+                    }
+                }
             }
         }
     }
@@ -732,51 +713,54 @@ impl Stencils {
         with_nodes!(&self.per_node, p => spread_nodes(p, (forces, dv, inv_h3), (u, v, w)));
     }
 
-    /// Sorts the stencil rows of the nodes by the y-plane they fall in, into `out`, for
-    /// [`Stencils::spread_plane`]; after every [`Stencils::update`].
-    pub fn order_by_plane(&self, grid: &Grid, out: &mut PlaneOrder) {
+    /// The lowest and highest y-plane of the field of `comp` that [`Stencils::spread`] adds
+    /// to (zero weights included); `None` without nodes.
+    pub fn plane_span(&self, grid: &Grid, comp: Component) -> Option<(usize, usize)> {
         let width = self.kernel().width();
-        with_nodes!(&self.per_node, p => order_nodes(p, width, grid, out));
+        let plane = grid.plane();
+        with_nodes!(&self.per_node, p => span_nodes(p, comp as usize, width, plane))
     }
 
-    /// The part of [`Stencils::spread`] of `forces` that falls in the y-plane `j` of the
-    /// field of `comp`, added to `out` (that plane's `nx · nz` values): the same products,
-    /// added to each value in the same order (node, then stencil point), so spreading plane by
-    /// plane gives the whole-field spread bit for bit, and planes can be spread in parallel.
-    /// `order` is [`Stencils::order_by_plane`] of these stencils. Marks in `rows` (the plane's
-    /// `nz` x-rows), if given, every row that it adds to, zero weights included.
-    #[allow(clippy::too_many_arguments)]
-    pub fn spread_plane(
+    /// The part of [`Stencils::spread`] of `forces` that falls in a block of y-planes of each
+    /// field, added to `out`: `out[c]` holds the planes `first[c]..` of component `c`'s field,
+    /// as many as its length says. The same products, added to each value in the same order
+    /// (node, then stencil point), so spreading block by block gives the whole-field spread bit
+    /// for bit, however the planes are split, and blocks can be spread in parallel. Marks in
+    /// `rows` (the blocks' x-rows, `nz` per plane), if given, every row that it adds to, zero
+    /// weights included.
+    pub fn spread_block(
         &self,
         grid: &Grid,
-        order: &PlaneOrder,
-        comp: Component,
-        j: usize,
         (forces, dv): (&[Vec3], &[f64]),
-        out: &mut [f64],
-        rows: Option<&mut [bool]>,
+        first: [usize; 3],
+        out: [&mut [f64]; 3],
+        rows: Option<[&mut [bool]; 3]>,
     ) {
         let plane = grid.plane();
-        assert_eq!(out.len(), plane, "one y-plane of the field");
         assert_eq!(forces.len(), self.len(), "one force per node");
         assert_eq!(dv.len(), self.len(), "one weight per node");
-        let c = comp as usize;
-        let starts = &order.starts[c];
-        assert!(j + 1 < starts.len(), "the order of these stencils' field");
-        let entries = &order.entries[c][starts[j]..starts[j + 1]];
+        let mut bounds = [(0, 0); 3];
+        for (c, (b, o)) in bounds.iter_mut().zip(&out).enumerate() {
+            assert_eq!(o.len() % plane, 0, "whole y-planes of field {c}");
+            let end = first[c] * plane + o.len();
+            assert!(
+                end <= Component::ALL[c].field_len(grid),
+                "the planes of field {c}"
+            );
+            *b = (first[c] * plane, end);
+        }
+        if let Some(rows) = &rows {
+            for (r, o) in rows.iter().zip(&out) {
+                assert_eq!(r.len() * grid.nx, o.len(), "one flag per x-row");
+            }
+        }
         let inv_h3 = 1.0 / (grid.h * grid.h * grid.h);
-        let at = (j * plane, grid.nx);
         let spread = (forces, dv, inv_h3);
+        let at = (bounds, grid.nx);
         match &self.per_node {
-            PerNode::Trilinear(p) => {
-                spread_plane_nodes::<8, 2>(p, (c, entries), at, spread, out, rows);
-            }
-            PerNode::Roma3(p) => {
-                spread_plane_nodes::<27, 3>(p, (c, entries), at, spread, out, rows);
-            }
-            PerNode::Peskin4(p) => {
-                spread_plane_nodes::<64, 4>(p, (c, entries), at, spread, out, rows);
-            }
+            PerNode::Trilinear(p) => spread_block_nodes::<8, 2>(p, spread, at, out, rows),
+            PerNode::Roma3(p) => spread_block_nodes::<27, 3>(p, spread, at, out, rows),
+            PerNode::Peskin4(p) => spread_block_nodes::<64, 4>(p, spread, at, out, rows),
         }
     }
 }
