@@ -191,6 +191,20 @@ pub struct WindowSteps {
     pub first: u64,
     /// The step nearest `t_end` (the last step where `t_end` is the run's).
     pub last: u64,
+    /// The sample steps in `first..=last`: the samples the window's statistics take (the
+    /// planner refuses a window with none).
+    pub samples: u64,
+}
+
+impl std::fmt::Display for WindowSteps {
+    /// `t in [t_start, t_end]: steps first..=last, N samples`, as the plan prints it.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "t in [{}, {}]: steps {}..={}, {} samples",
+            self.t_start, self.t_end, self.first, self.last, self.samples
+        )
+    }
 }
 
 impl RunPlan {
@@ -203,7 +217,8 @@ impl RunPlan {
                 ((t / self.model.dt).round() as u64).min(self.total_steps)
             }
         };
-        self.case
+        let mut windows: Vec<WindowSteps> = self
+            .case
             .output
             .particle_windows
             .iter()
@@ -212,36 +227,35 @@ impl RunPlan {
                 t_end,
                 first: nearest(t_start),
                 last: nearest(t_end),
+                samples: 0,
             })
-            .collect()
-    }
-
-    /// A problem for each window that holds no sample step.
-    fn windows_without_samples(&self) -> Vec<Problem> {
-        let windows = self.particle_windows();
-        let mut sampled = vec![false; windows.len()];
+            .collect();
         let mut w = 0;
         for step in self.sample_schedule().steps() {
             while w < windows.len() && windows[w].last < step {
                 w += 1;
             }
             // windows may touch: a step can be the last of one and the first of the next
-            for (v, window) in windows.iter().enumerate().skip(w) {
+            for window in windows.iter_mut().skip(w) {
                 if window.first > step {
                     break;
                 }
-                sampled[v] = true;
+                window.samples += 1;
             }
             if w == windows.len() {
                 break;
             }
         }
         windows
+    }
+
+    /// A problem for each window that holds no sample step.
+    fn windows_without_samples(&self) -> Vec<Problem> {
+        self.particle_windows()
             .iter()
-            .zip(sampled)
             .enumerate()
-            .filter(|(_, (_, sampled))| !sampled)
-            .map(|(n, (window, _))| {
+            .filter(|(_, window)| window.samples == 0)
+            .map(|(n, window)| {
                 Problem::new(
                     format!("/output/particle_windows/{n}"),
                     format!(
@@ -441,6 +455,20 @@ impl RunPlan {
                 g.ny,
                 p.every
             );
+        }
+        let windows = self.particle_windows();
+        if !windows.is_empty() {
+            s += &format!(
+                "  particle windows: {} (phi_bins = {}) into {}, {}, {}\n",
+                windows.len(),
+                c.output.phi_bins.unwrap_or(g.ny as u32),
+                crate::ALPHA_PDF_NAME,
+                crate::PHI_PROFILE_NAME,
+                crate::WINDOW_PARTICLES_NAME
+            );
+            for (n, w) in windows.iter().enumerate() {
+                s += &format!("    - window {n}: {w}\n");
+            }
         }
         s += "  stages:\n";
         for st in &self.solver.stages {

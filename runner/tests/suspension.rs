@@ -13,7 +13,7 @@ use shearflow_api::{Case, Problem};
 use shearflow_runner::{
     ALPHA_PDF_HEADER, ALPHA_PDF_NAME, CHECKPOINT_DIR, CheckpointPolicy, Outcome,
     PHI_PROFILE_HEADER, PHI_PROFILE_NAME, Provenance, Resources, RunOptions, RunPlan,
-    WINDOW_PARTICLES_HEADER, WINDOW_PARTICLES_NAME, plan, run,
+    WINDOW_PARTICLES_HEADER, WINDOW_PARTICLES_NAME, WindowSteps, plan, run,
 };
 
 /// A Newtonian case on 16³ cells (unit box), dt = 0.01, from the Couette profile, with
@@ -230,6 +230,51 @@ fn plan_two_free() -> RunPlan {
     .unwrap();
     assert_eq!(plan.total_steps, 20);
     plan
+}
+
+/// The plan's windows in steps with their sample counts (a sample every 2 steps: steps 0–6
+/// hold 4, steps 6–20 hold 8, step 6 in both), and the printed plan lists each of them.
+#[test]
+fn the_plan_lists_the_windows_in_steps_with_their_samples() {
+    let plan = plan_two_free();
+    let windows = plan.particle_windows();
+    assert_eq!(
+        windows,
+        [
+            WindowSteps {
+                t_start: 0.0,
+                t_end: 0.06,
+                first: 0,
+                last: 6,
+                samples: 4,
+            },
+            WindowSteps {
+                t_start: 0.06,
+                t_end: 0.2,
+                first: 6,
+                last: 20,
+                samples: 8,
+            },
+        ]
+    );
+    let printed = plan.describe();
+    for (n, w) in windows.iter().enumerate() {
+        let line = format!("    - window {n}: {w}");
+        assert_eq!(
+            printed.lines().filter(|l| *l == line).count(),
+            1,
+            "{line:?} in\n{printed}"
+        );
+    }
+    // the same case without windows: no windows, and the plan is three lines shorter
+    let particles = [
+        particle([0.25, 0.1, 0.25], [1.0, 0.3, 0.2], "free"),
+        particle([0.75, -0.15, 0.75], [0.2, 1.0, 0.4], "free"),
+    ]
+    .concat();
+    let none = plan_of(&case(0.2, 0.02, "", &particles)).unwrap();
+    assert!(none.particle_windows().is_empty());
+    assert_eq!(none.describe().lines().count() + 3, printed.lines().count());
 }
 
 fn run_to(plan: &RunPlan, out: &Path, resume_from: Option<PathBuf>, stop_at: Option<u64>) {
