@@ -22,7 +22,6 @@ pub const CALIBRATED_MODELS: [&str; 3] = ["newtonian", "oldroyd-b", "giesekus"];
 /// of building the model, with the machine and build it was measured on (so that a stale one
 /// is noticed: [`Calibration::stale_for`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
 pub struct Calibration {
     /// [`CALIBRATION_FORMAT`].
     pub format: String,
@@ -48,7 +47,6 @@ pub struct Calibration {
 
 /// The cost of one fluid model on one cubic grid.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
 pub struct CalibrationPoint {
     /// `newtonian`, `oldroyd-b` or `giesekus`.
     pub model: String,

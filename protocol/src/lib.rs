@@ -4,6 +4,21 @@
 //! JSON is snake_case; states and reasons are lowercase strings; times are RFC 3339 (UTC).
 //! The worker protocol carries the lease token in the [`LEASE_TOKEN_HEADER`] header of every
 //! write.
+//!
+//! # How the worker protocol evolves
+//!
+//! Workers and the server are upgraded apart (a Slurm array keeps its binary for days), so
+//! the worker protocol changes only by adding fields that may be absent, and each side
+//! ignores the fields it does not know: no worker→server body (nor the checkpoint upload's
+//! query) denies unknown fields, at any depth ([`LeaseRequest`], [`WorkerCapacity`],
+//! [`Calibration`], [`WorkerInfo`], [`AttemptStarted`], [`Heartbeat`], [`StorageWait`],
+//! [`ProgressBatch`], [`CompleteRequest`], [`FailRequest`], [`LeaseRefusal`]), and the
+//! server's answers to workers ([`LeaseGrant`], [`HeartbeatReply`], [`Accepted`],
+//! [`ArtifactView`]) deny none either. A new variant or enum value (a [`WorkerOutcome`] the
+//! server does not know) is refused: a server cannot act on an ending it does not know.
+//! What a user writes keeps refusing unknown fields, so that a typo is caught: the case
+//! ([`shearflow_api::Case`]) and [`SweepRequest`], and the resolved case inside a grant (a
+//! field an older worker does not know is a feature it would not run).
 
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
@@ -662,7 +677,6 @@ pub struct Health {
 /// What a worker offers a run, announced with each lease request; the server leases it only
 /// runs that fit (today: by memory).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
 pub struct WorkerCapacity {
     /// Solver threads it runs a run on.
     pub cores: u32,
@@ -720,7 +734,6 @@ pub struct WorkerList {
 
 /// A worker asks for a run (`POST /v1/worker/lease`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
 pub struct LeaseRequest {
     /// The worker's id (unique per process).
     pub worker_id: String,
@@ -740,7 +753,6 @@ pub struct LeaseRequest {
 
 /// The build and machine of a worker (what the platform records per attempt).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
 pub struct WorkerInfo {
     /// Solver version (crate version).
     pub version: String,
@@ -790,7 +802,6 @@ pub struct LeaseGrant {
 /// What an attempt starts from (`POST /v1/worker/runs/{id}/started`), sent once the worker
 /// has chosen and verified its checkpoint.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
 pub struct AttemptStarted {
     /// Name of the checkpoint it resumes from (one of the grant's); absent: from the start.
     #[serde(default)]
@@ -802,7 +813,6 @@ pub struct AttemptStarted {
 
 /// A checkpoint a worker passed over, as it reports it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
 pub struct SkippedCheckpoint {
     /// Artifact name (one of the grant's).
     pub name: String,
@@ -812,7 +822,6 @@ pub struct SkippedCheckpoint {
 
 /// A heartbeat: renews the lease and reports how far the run is.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
 pub struct Heartbeat {
     /// Steps taken so far.
     #[serde(default)]
@@ -828,7 +837,6 @@ pub struct Heartbeat {
 
 /// What a worker is waiting to store (`Heartbeat::storage`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
 pub struct StorageWait {
     /// Uploads waiting.
     pub pending_uploads: u32,
@@ -852,7 +860,6 @@ pub struct HeartbeatReply {
 
 /// Progress samples, in order.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
 pub struct ProgressBatch {
     /// At most 10 000 samples.
     pub samples: Vec<ProgressSample>,
@@ -860,7 +867,7 @@ pub struct ProgressBatch {
 
 /// How the solver's run ended, as the worker reports it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(tag = "outcome", rename_all = "snake_case", deny_unknown_fields)]
+#[serde(tag = "outcome", rename_all = "snake_case")]
 pub enum WorkerOutcome {
     /// Reached `t_end`.
     Completed,
@@ -884,7 +891,6 @@ pub enum WorkerOutcome {
 
 /// The worker's run ended (`POST /v1/worker/runs/{id}/complete`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
 pub struct CompleteRequest {
     /// How it ended.
     pub outcome: WorkerOutcome,
@@ -906,7 +912,6 @@ pub enum FailReason {
 
 /// The worker cannot run the run (`POST /v1/worker/runs/{id}/fail`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
 pub struct FailRequest {
     /// Why.
     pub reason: FailReason,
@@ -921,7 +926,6 @@ pub struct FailRequest {
 /// run goes back to the queue without counting against it, and is not leased to this worker
 /// again.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
 pub struct LeaseRefusal {
     /// Why, e.g. `the run needs 2.00 GiB but 1.00 GiB are available` (at most 1000 bytes).
     pub message: String,
@@ -1045,6 +1049,161 @@ mod tests {
         assert_eq!(events[1].event, "message");
         assert_eq!(events[1].data, "x\ny");
         assert_eq!(p.comments, 1);
+    }
+
+    /// Adds `"x_newer": true` to every object of `v`, at any depth.
+    fn with_unknown_fields(v: &mut serde_json::Value) {
+        match v {
+            serde_json::Value::Object(map) => {
+                map.values_mut().for_each(with_unknown_fields);
+                map.insert("x_newer".into(), serde_json::Value::Bool(true));
+            }
+            serde_json::Value::Array(items) => items.iter_mut().for_each(with_unknown_fields),
+            _ => {}
+        }
+    }
+
+    /// Parses `value` as `T` with an unknown field added to every object, and checks that it
+    /// reads as the value itself.
+    fn reads_past_unknown_fields<T>(value: &T)
+    where
+        T: Serialize + serde::de::DeserializeOwned + PartialEq + std::fmt::Debug,
+    {
+        let mut json = serde_json::to_value(value).unwrap();
+        with_unknown_fields(&mut json);
+        let back: T = serde_json::from_value(json.clone())
+            .unwrap_or_else(|e| panic!("{json} is refused: {e}"));
+        assert_eq!(&back, value, "{json}");
+    }
+
+    /// The rule of the worker protocol's evolution (module doc): every worker→server body,
+    /// at any depth, and every answer to a worker reads past fields it does not know; a
+    /// sweep (user input) keeps refusing them.
+    #[test]
+    fn worker_bodies_ignore_unknown_fields_and_user_input_refuses_them() {
+        let calibration = Calibration {
+            format: CALIBRATION_FORMAT.into(),
+            version: "1".into(),
+            git_commit: "abc".into(),
+            cpu_model: "c".into(),
+            logical_cpus: 2,
+            simd: "generic".into(),
+            threads: 1,
+            measured_at: "2026-12-24T00:00:00Z".into(),
+            checkpoint_bytes_per_second: 1e9,
+            points: vec![CalibrationPoint {
+                model: "giesekus".into(),
+                cells: 16,
+                ns_per_cell_step: 50.0,
+                sample_ns_per_cell: 5.0,
+                setup_ns_per_cell: 100.0,
+                particle_nodes: None,
+                particle_ns_per_step: None,
+            }],
+        };
+        let capacity = WorkerCapacity {
+            cores: 2,
+            memory_bytes: 1 << 30,
+            calibration: Some(calibration),
+        };
+        reads_past_unknown_fields(&LeaseRequest {
+            worker_id: "w".into(),
+            host: "h".into(),
+            wait_ms: 10,
+            worker_info: Some(WorkerInfo {
+                version: "1".into(),
+                git_commit: "abc".into(),
+                git_dirty: false,
+                profile: "release".into(),
+                arch: "x86_64".into(),
+                target_features: vec!["sse2".into()],
+                cpu_model: "c".into(),
+                logical_cpus: 2,
+                threads: 1,
+            }),
+            capacity: Some(capacity.clone()),
+        });
+        reads_past_unknown_fields(&AttemptStarted {
+            resumed_from: Some("ckpt-000000000010.sfck".into()),
+            skipped: vec![SkippedCheckpoint {
+                name: "ckpt-000000000020.sfck".into(),
+                reason: "hash".into(),
+            }],
+        });
+        reads_past_unknown_fields(&Heartbeat {
+            step: Some(3),
+            t: Some(0.5),
+            storage: Some(StorageWait {
+                pending_uploads: 2,
+                last_error: "507".into(),
+                waiting_ms: 1000,
+            }),
+        });
+        reads_past_unknown_fields(&ProgressBatch {
+            samples: vec![ProgressSample {
+                t: 0.5,
+                step: 10,
+                mean_abs_yp: Some(0.1),
+                ..Default::default()
+            }],
+        });
+        for outcome in [
+            WorkerOutcome::Completed,
+            WorkerOutcome::Interrupted,
+            WorkerOutcome::Diverged {
+                time: 1.0,
+                step: 2,
+                field: "u".into(),
+                cell: [1, 2, 3],
+                value: None,
+            },
+        ] {
+            reads_past_unknown_fields(&CompleteRequest {
+                outcome,
+                steps: 2,
+                wall_seconds: 0.5,
+            });
+        }
+        reads_past_unknown_fields(&FailRequest {
+            reason: FailReason::Invalid,
+            message: "m".into(),
+            problems: vec![FieldProblem {
+                pointer: "/numerics/cells".into(),
+                message: "too many".into(),
+            }],
+        });
+        reads_past_unknown_fields(&LeaseRefusal {
+            message: "m".into(),
+            capacity: Some(capacity),
+        });
+        reads_past_unknown_fields(&HeartbeatReply {
+            cancel_requested: true,
+            lease_expires_at: "2026-12-24T00:00:00Z".into(),
+            lease_ttl_ms: 30_000,
+        });
+        reads_past_unknown_fields(&Accepted {
+            state: RunState::Running,
+            cancel_requested: false,
+        });
+
+        // A new ending is not a new field: a server cannot act on one it does not know.
+        let unknown: Result<CompleteRequest, _> = serde_json::from_value(serde_json::json!({
+            "outcome": {"outcome": "exploded"}, "steps": 1, "wall_seconds": 0.0,
+        }));
+        assert!(unknown.is_err());
+
+        // What a user writes still names a typo.
+        let typo = serde_json::from_value::<SweepRequest>(serde_json::json!({
+            "base": {}, "seed": [1],
+        }))
+        .unwrap_err();
+        assert!(typo.to_string().contains("unknown field `seed`"), "{typo}");
+        let typo =
+            serde_json::from_value::<SweepWindow>(serde_json::json!({"t_form": 1.0})).unwrap_err();
+        assert!(
+            typo.to_string().contains("unknown field `t_form`"),
+            "{typo}"
+        );
     }
 
     #[test]

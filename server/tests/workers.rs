@@ -355,3 +355,114 @@ async fn a_worker_heartbeating_its_run_stays_live_and_lists_it() {
         tokio::time::sleep(Duration::from_millis(300)).await;
     }
 }
+
+/// The worker protocol's evolution (docs/service.md): a newer worker's fields that this
+/// server does not know are ignored in every worker body (a lease request, a heartbeat with
+/// its `storage`, progress, started, complete), while a case with an unknown field is still
+/// refused with problem+json naming it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_newer_workers_unknown_fields_are_ignored_but_a_cases_are_refused() {
+    let s = start(Duration::from_secs(30)).await;
+    let run = s.submit(case("newer", 8)).await;
+    let r = s
+        .req(reqwest::Method::POST, "/v1/worker/lease")
+        .json(&serde_json::json!({
+            "worker_id": "newer", "host": "h", "wait_ms": 0, "gpus": 1,
+            "capacity": {"cores": 2, "memory_bytes": run.memory_bytes.unwrap(), "gpu_memory": 0},
+        }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
+    let grant: LeaseGrant = r.json().await.unwrap();
+    let write = |what: &str, body: serde_json::Value| {
+        s.req(
+            reqwest::Method::POST,
+            &format!("/v1/worker/runs/{}/{what}", run.id),
+        )
+        .header("lease-token", &grant.lease_token)
+        .json(&body)
+        .send()
+    };
+    let r = write(
+        "started",
+        serde_json::json!({"resumed_from": null, "skipped": [], "restore_ms": 3}),
+    )
+    .await
+    .unwrap();
+    assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
+    let r = write(
+        "heartbeat",
+        serde_json::json!({
+            "step": 4, "t": 0.1, "gpu_util": 0.5,
+            "storage": {"pending_uploads": 2, "last_error": "507 storage-full",
+                        "waiting_ms": 1500, "bytes_pending": 1024},
+        }),
+    )
+    .await
+    .unwrap();
+    assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
+    let storage = s
+        .run(run.id)
+        .await
+        .storage
+        .expect("the storage wait is shown");
+    assert_eq!(
+        (storage.pending_uploads, storage.last_error.as_str()),
+        (2, "507 storage-full")
+    );
+    let r = write(
+        "progress",
+        serde_json::json!({"samples": [{
+            "t": 0.1, "step": 4, "wall_shear_stress": 1.0, "n1": 0.0,
+            "max_divergence": 0.0, "min_eig_b": 1.0, "kinetic_energy": 0.5,
+        }], "compressed": false}),
+    )
+    .await
+    .unwrap();
+    assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
+    let r = write(
+        "complete",
+        serde_json::json!({
+            "outcome": {"outcome": "diverged", "time": 0.1, "step": 4, "field": "u",
+                        "cell": [1, 2, 3], "value": null, "residual": 1e3},
+            "steps": 4, "wall_seconds": 0.5, "peak_rss": 1,
+        }),
+    )
+    .await
+    .unwrap();
+    assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
+    let ended = s.run(run.id).await;
+    assert_eq!(ended.state, RunState::Failed);
+    assert!(
+        matches!(
+            ended.outcome,
+            Some(shearflow_protocol::RunOutcome::Diverged { step: 4, .. })
+        ),
+        "{:?}",
+        ended.outcome
+    );
+
+    // What a user writes is not the worker protocol: a typo is named.
+    let mut typo: serde_json::Value = serde_json::from_str(&case("typo", 8)).unwrap();
+    typo["fluid"]["dee"] = serde_json::json!(1.0);
+    let r = s
+        .req(reqwest::Method::POST, "/v1/runs")
+        .json(&typo)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422);
+    assert_eq!(
+        r.headers()["content-type"],
+        shearflow_protocol::PROBLEM_JSON
+    );
+    let problem: shearflow_protocol::ProblemDetails = r.json().await.unwrap();
+    assert!(
+        problem
+            .problems
+            .iter()
+            .any(|p| p.pointer == "/fluid/dee" && p.message.contains("unknown field `dee`")),
+        "{problem:?}"
+    );
+}

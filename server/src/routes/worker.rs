@@ -351,7 +351,6 @@ pub(crate) async fn upload_artifact(
 /// Step and simulated time of an uploaded checkpoint.
 #[derive(Debug, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
-#[serde(deny_unknown_fields)]
 pub(crate) struct CheckpointQuery {
     /// The step the checkpoint holds the state after.
     step: String,
