@@ -16,6 +16,9 @@ only; Chromium is driven over the DevTools protocol on --remote-debugging-pipe).
    no plot, and its Cancel and Resume buttons act on its members.
 4. Once a token exists the list asks for one; typed in, it is kept in sessionStorage and the
    list appears.
+5. A running run whose worker waits for storage (a heartbeat with `storage`, played by the
+   test) shows "waiting for storage: 2 uploads pending since …: …" in its list row and on its
+   page.
 
 Usage: .ci/dashboard.py SHEARFLOW_BINARY ARTIFACT_DIR
 """
@@ -82,13 +85,13 @@ def fail(message):
 class Service:
     """`shearflow up` on a free loopback port, in its own data directory."""
 
-    def __init__(self, binary, data, workers):
+    def __init__(self, binary, data, workers, lease_ttl=3):
         self.binary = binary
         self.data = data
         self.log = open(os.path.join(data, "up.log"), "w+")
         self.proc = subprocess.Popen(
             [binary, "up", "--workers", str(workers), "--data", os.path.join(data, "data"),
-             "--bind", "127.0.0.1:0", "--lease-ttl", "3"],
+             "--bind", "127.0.0.1:0", "--lease-ttl", str(lease_ttl)],
             stdout=self.log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + 60
         self.url = None
@@ -486,6 +489,48 @@ def runs_list(binary, chromium, work):
         service.stop()
 
 
+def storage_wait(binary, chromium, work):
+    """A running run whose worker waits for storage (played here: a lease and a heartbeat
+    with `storage`, as a worker sends it after a 507) shows the wait in the list and on its
+    page."""
+    service = Service(binary, os.path.join(work, "storage"), workers=0, lease_ttl=120)
+    browser = Browser(chromium, os.path.join(work, "profile-storage"))
+    try:
+        status, run = service.request("POST", "/v1/runs", dict(LIST_CASE, name="storage-wait"))
+        if status != 202:
+            fail(f"submitting the storage run: {status} {run}")
+        status, grant = service.request("POST", "/v1/worker/lease",
+                                        {"worker_id": "ci", "host": "ci", "wait_ms": 1000})
+        if status != 200 or grant["run_id"] != run["id"]:
+            fail(f"leasing the storage run: {status} {grant}")
+        req = urllib.request.Request(
+            f"{service.url}/v1/worker/runs/{run['id']}/heartbeat", method="POST",
+            data=json.dumps({"step": 3, "t": 0.1, "storage": {
+                "pending_uploads": 2, "last_error": "507 storage-full: no space",
+                "waiting_ms": 5000}}).encode(),
+            headers={"Content-Type": "application/json", "lease-token": grant["lease_token"]})
+        with urllib.request.urlopen(req, timeout=30) as r:
+            if r.status != 200:
+                fail(f"the storage heartbeat: {r.status}")
+        want = "waiting for storage: 2 uploads pending since"
+        page = browser.open(f"{service.url}/")
+        page.wait(f"(document.querySelector('#runs tr[data-run=\"{run['id']}\"] .storage') "
+                  f"|| {{}}).textContent?.startsWith({json.dumps(want)})",
+                  "the list row to show the storage wait")
+        row = page.eval(f"document.querySelector('#runs tr[data-run=\"{run['id']}\"] .storage')"
+                        ".textContent")
+        if not row.endswith(": 507 storage-full: no space"):
+            fail(f"the list row's storage wait: {row!r}")
+        page = browser.open(f"{service.url}/#/runs/{run['id']}")
+        page.wait("(document.querySelector('dd[data-field=storage]') || {}).textContent"
+                  f"?.startsWith({json.dumps(want)})", "the run page to show the storage wait")
+        page.screenshot("storage-wait.png")
+        print(f"storage wait shown in the list and on the run page: {row}")
+    finally:
+        browser.close()
+        service.stop()
+
+
 def main():
     global ARTIFACTS
     if len(sys.argv) != 3:
@@ -497,8 +542,9 @@ def main():
         fail("no chromium on PATH")
     work = tempfile.mkdtemp(prefix="shearflow-dashboard-")
     try:
-        for d in ("live", "sweep", "list"):
+        for d in ("live", "sweep", "list", "storage"):
             os.makedirs(os.path.join(work, d))
+        storage_wait(binary, chromium, work)
         live_run(binary, chromium, work)
         started = time.monotonic()
         sweep_pages(binary, chromium, work)

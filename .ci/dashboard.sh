@@ -3,7 +3,8 @@
 # `shearflow up`: the DOM of a live run (state, p_z(t) and |y_p|(t) drawn from the event
 # stream, Cancel and Resume clicked), the runs list with 200 runs rendered in under a second,
 # the sweeps list and a sweep page (counts, members, the regime plot, Cancel and Resume),
-# the token field (.ci/dashboard.py). Screenshots and page dumps go to
+# the token field, a running run's wait for storage in its list row and on its page
+# (.ci/dashboard.py). Screenshots and page dumps go to
 # $CI_ARTIFACTS/dashboard/ (default: $CARGO_TARGET_DIR/ci-artifacts/dashboard/).
 #
 # Usage: .ci/dashboard.sh [path to the shearflow binary]

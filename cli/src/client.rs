@@ -14,7 +14,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use shearflow_api::Case;
 use shearflow_protocol::{
     ArtifactList, ArtifactView, CheckpointEvent, LogEvent, ProblemDetails, RunEvent, RunList,
-    RunState, RunView, SseMessage, SseParser,
+    RunState, RunStorage, RunView, SseMessage, SseParser,
 };
 
 use crate::out::{eoutln, outln};
@@ -301,6 +301,13 @@ async fn follow(client: &Client, run_id: i64, json: bool) -> Result<ExitCode> {
             .expect("valid template"),
     );
     bar.set_message(format!("run {run_id}"));
+    if let Some(storage) = &run.storage {
+        say(
+            &bar,
+            json,
+            &format!("run {run_id}: {}", storage_line(storage)),
+        );
+    }
     let mut last: Option<i64> = None;
     let mut failures = 0u32;
     // The state of the `end` event last received, if nothing came after it.
@@ -675,9 +682,24 @@ pub(crate) fn runs(args: &RunsArgs) -> Result<ExitCode> {
                 printable(&run.created_at),
                 printable(run.name.as_deref().unwrap_or(""))
             )?;
+            if let Some(storage) = &run.storage {
+                outln!("{:>6}  {}", "", storage_line(storage))?;
+            }
         }
         Ok(ExitCode::SUCCESS)
     })
+}
+
+/// What a running run waits for (`RunView::storage`), as `runs` and `watch` print it:
+/// `waiting for storage: 2 uploads pending since T: last error`, the server's text escaped.
+fn storage_line(storage: &RunStorage) -> String {
+    let n = storage.pending_uploads;
+    format!(
+        "waiting for storage: {n} upload{} pending since {}: {}",
+        if n == 1 { "" } else { "s" },
+        printable(&storage.since),
+        printable(&storage.last_error)
+    )
 }
 
 /// A duration in seconds as the `ETA` column shows it: `45s`, `12m05s`, `3h07m`, `2d04h`.
@@ -696,7 +718,25 @@ fn duration(seconds: f64) -> String {
 
 #[cfg(test)]
 mod tests {
-    use super::{duration, escape_controls, printable};
+    use super::{duration, escape_controls, printable, storage_line};
+    use shearflow_protocol::RunStorage;
+
+    #[test]
+    fn a_storage_wait_reads_as_one_line_with_the_error_escaped() {
+        let mut storage = RunStorage {
+            pending_uploads: 2,
+            last_error: "507 storage-full: the artifact store is full\u{1b}[2J".into(),
+            since: "2026-12-24T13:00:00Z".into(),
+            reported_at: "2026-12-24T13:00:10Z".into(),
+        };
+        assert_eq!(
+            storage_line(&storage),
+            "waiting for storage: 2 uploads pending since 2026-12-24T13:00:00Z: \
+             507 storage-full: the artifact store is full\\u{1b}[2J"
+        );
+        storage.pending_uploads = 1;
+        assert!(storage_line(&storage).starts_with("waiting for storage: 1 upload pending since"));
+    }
 
     #[test]
     fn eta_durations_read_at_a_glance() {

@@ -1671,3 +1671,112 @@ async fn a_closed_stderr_never_panics() {
     let status = exits_within(&mut up, Duration::from_secs(30)).await;
     assert_eq!(status.code(), Some(0), "{status:?}");
 }
+
+/// Issue 19: a running run whose worker waits for storage (its heartbeat's `storage`, played
+/// here as a worker sends it after a 507) is shown by `runs`, under its row, and by `watch`
+/// when it starts: "waiting for storage: N uploads pending since T: last error".
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn runs_and_watch_show_a_wait_for_storage() {
+    let data = tempfile::tempdir().unwrap();
+    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 60.0);
+    let run = up.submit(&case("stored-later", 1.0, 0.1)).await;
+    let other = up.submit(&case("queued", 1.0, 0.1)).await;
+    let grant: LeaseGrant = up
+        .req(reqwest::Method::POST, "/v1/worker/lease")
+        .json(&serde_json::json!({"worker_id": "t", "host": "test", "wait_ms": 1000}))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(grant.run_id, run.id);
+    let beat = worker_post(
+        &up,
+        &format!("/v1/worker/runs/{}/heartbeat", run.id),
+        &grant.lease_token,
+        serde_json::json!({"step": 5, "t": 0.1, "storage": {
+            "pending_uploads": 2, "last_error": "507 storage-full: no space\u{1b}[2J",
+            "waiting_ms": 4000}}),
+    )
+    .await;
+    assert_eq!(beat.status(), 200);
+    let since = up
+        .run(run.id)
+        .await
+        .storage
+        .expect("the wait is in the view")
+        .since;
+    let want = format!(
+        "waiting for storage: 2 uploads pending since {since}: 507 storage-full: no space\\u{{1b}}[2J"
+    );
+
+    let out = up.cli(&["runs"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    // Newest first: the queued run, then the running one with its wait on the next line.
+    assert_eq!(lines.len(), 4, "{text}");
+    assert!(
+        lines[1].trim_start().starts_with(&other.id.to_string()),
+        "{text}"
+    );
+    let row: Vec<&str> = lines[2].split_whitespace().collect();
+    assert_eq!(&row[..2], [&*run.id.to_string(), "running"], "{text}");
+    assert_eq!(lines[3].trim(), want, "{text}");
+
+    // `watch` says it as it starts (read from its stderr before the run ends); the run then
+    // fails and `watch` ends with 3.
+    let mut watch = Command::new(BIN)
+        .args(["watch", &run.id.to_string(), "--server", &up.url])
+        .env_remove("SHEARFLOW_TOKEN")
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = watch.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        use std::io::BufRead;
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    let first = rx.recv_timeout(DEADLINE).expect("watch says something");
+    assert_eq!(first, format!("run {}: {want}", run.id));
+    let failed = worker_post(
+        &up,
+        &format!("/v1/worker/runs/{}/fail", run.id),
+        &grant.lease_token,
+        serde_json::json!({"reason": "worker_error", "message": "gave up"}),
+    )
+    .await;
+    assert_eq!(failed.status(), 200);
+    let status = exits_within_child(&mut watch, DEADLINE).await;
+    assert_eq!(status.code(), Some(3));
+    // Once the run is not running, its view has no wait and `runs` prints none.
+    assert_eq!(up.run(run.id).await.storage, None);
+    let out = up.cli(&["runs"]);
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(!text.contains("waiting for storage"), "{text}");
+}
+
+/// Waits for `child` to exit, at most `limit`.
+async fn exits_within_child(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
+    let started = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        assert!(started.elapsed() < limit, "still running after {limit:?}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}

@@ -93,6 +93,12 @@ function stateBadge(run) {
   return badge;
 }
 
+// A running run's wait for storage (RunView.storage: uploads its worker keeps and retries).
+function storageText(storage) {
+  const n = storage.pending_uploads;
+  return `waiting for storage: ${n} upload${n === 1 ? '' : 's'} pending since ${fmtTime(storage.since)}: ${storage.last_error}`;
+}
+
 // ---- the API -----------------------------------------------------------------------------
 
 class ApiError extends Error {
@@ -236,7 +242,8 @@ function runRow(run) {
   return el('tr', { 'data-run': run.id, 'data-state': run.state },
     el('td', { class: 'num' }, el('a', { href: `#/runs/${run.id}` }, run.id)),
     el('td', {}, run.name || ''),
-    el('td', {}, stateBadge(run)),
+    el('td', {}, stateBadge(run),
+      run.storage ? el('div', { class: 'storage', 'data-storage': run.storage.pending_uploads }, storageText(run.storage)) : null),
     el('td', {}, progress),
     el('td', { class: 'num' }, t),
     el('td', { class: 'num eta' }, run.state === 'running' ? fmtDuration(run.eta_seconds) : '–'),
@@ -523,6 +530,7 @@ function runPage(main, id, signal) {
       ['ended', fmtTime(v.ended_at)],
       ['case', v.case_hash],
     ];
+    if (v.storage) rows.push(['storage', storageText(v.storage)]);
     for (const w of v.warnings || []) rows.push(['warning', `${w.pointer}: ${w.message}`]);
     summary.replaceChildren(...rows.flatMap(([k, val]) => [el('dt', {}, k), el('dd', { 'data-field': k }, val)]));
     summary.setAttribute('data-state', v.state);
