@@ -153,12 +153,23 @@ echo "1. 4 array tasks drained 8 runs ($hosts workers ran them) in $(($(date +%s
 
 # 2. A time limit in the middle of a run, then SIGUSR1, then the end elsewhere.
 T2=$(date +%s)
-LONG=$(case_json long 8 30.0 1.0)
-echo "$LONG" > "$S/cases/long.json"
-started=$(date +%s%N)
-RAYON_NUM_THREADS=1 "$BIN" run "$S/cases/long.json" --out "$S/reference" > /dev/null 2>&1 ||
-    fail "shearflow run of the reference"
-took_ms=$((($(date +%s%N) - started) / 1000000))
+# The run must outlast the task's deadline (at least 3 s into the job) by a good margin on
+# any machine: an idle one runs the 8-cell case to t = 30 in about a second, a loaded one in
+# 30 s or more. So the reference is timed first at t_end = 30 and, when it took under 10 s,
+# run again with t_end scaled to about 12 s of this machine's time (at most twice).
+t_end=30
+for try in 1 2 3; do
+    LONG=$(case_json long 8 "$t_end.0" 1.0)
+    echo "$LONG" > "$S/cases/long.json"
+    rm -rf "$S/reference"
+    started=$(date +%s%N)
+    RAYON_NUM_THREADS=1 "$BIN" run "$S/cases/long.json" --out "$S/reference" > /dev/null 2>&1 ||
+        fail "shearflow run of the reference (t_end = $t_end)"
+    took_ms=$((($(date +%s%N) - started) / 1000000))
+    { [ "$took_ms" -ge 10000 ] || [ "$try" = 3 ]; } && break
+    t_end=$((t_end * 12000 / (took_ms > 100 ? took_ms : 100) + 1))
+    [ "$t_end" -le 1000 ] || t_end=1000
+done
 # The task's deadline halfway through the run (at least 3 s, at most 45 s into the job).
 half=$((took_ms / 2000))
 [ "$half" -ge 3 ] || half=3
@@ -201,7 +212,7 @@ assert get(ckpt["href"]) == ref_ckpt.read_bytes(), "the final checkpoint differs
 print(f"2. released at steps {stops[1]} (time limit) and {stops[2]} (SIGUSR1), finished by a "
       f"third task; series.csv and {ref_ckpt.name} byte-identical to the run never stopped")
 EOF
-echo "   (reference run ${took_ms} ms, whole check $(($(date +%s) - T2)) s)"
+echo "   (reference run to t = $t_end: ${took_ms} ms, whole check $(($(date +%s) - T2)) s)"
 
 # 3. scancel of a running array leaves no run leased.
 T3=$(date +%s)
