@@ -37,6 +37,7 @@ fn step(c: &mut Criterion) {
                 initial: InitialFlow::Couette,
                 dt: 5e-4,
                 conformation: Default::default(),
+                formulation: Default::default(),
             })
             .unwrap();
             model.step();

@@ -1,6 +1,8 @@
 //! The checkpoint state of a [`Model`] and its binary codec.
 //!
-//! A checkpoint holds the [`State`], exactly: velocity, pressure `pⁿ⁻½`, `C = B − I`, the AB2
+//! A checkpoint holds the [`State`], exactly: velocity, pressure `pⁿ⁻½`, the polymer's
+//! prognostic field (`C = B − I`, or `Ψ = log B` in the log formulation, from which `C` is
+//! recovered on restore by the same pointwise function the step uses, so bit for bit), the AB2
 //! history `Gⁿ⁻¹`, the step count, and each particle's centre, quaternion, `U`, `ω`, the `Uⁿ`,
 //! `ωⁿ` of the last step ([`ParticleState::previous`]), multipliers and the tangential springs
 //! of its wall contacts, and the history of each candidate pair ([`PairState`]: tangential
@@ -11,13 +13,13 @@
 //! rebuilt on restore, never stored.
 //!
 //! The codec is plain little-endian (`f64` as its IEEE-754 bits, so every value round-trips
-//! exactly), versioned by [`STATE_CODEC_VERSION`] (version 2, without the pair section, is
-//! still read: [`OLDEST_STATE_CODEC_VERSION`]):
+//! exactly), versioned by [`STATE_CODEC_VERSION`] (versions 2, without the pair section, and
+//! 3, without the formulation byte, are still read: [`OLDEST_STATE_CODEC_VERSION`]):
 //!
 //! ```text
 //! u32 codec version | u64 step | u64 nx, ny, nz | u64 particles
 //! f64 array u, v, w, p            (each: u64 length, then the values)
-//! u8 has C, [f64 array C]
+//! u8 has a polymer, [u8 formulation (0: C = B − I follows, 1: Ψ = log B), f64 array]
 //! u8 has G^{n-1}, [3 f64 arrays]
 //! per particle: position (3), quaternion (4), U (3), ω (3), Uⁿ (3), ωⁿ (3), bottom- and
 //!               top-wall tangential springs (3 + 3), f64 array of the multipliers (3 per node)
@@ -36,16 +38,18 @@ use crate::conformation::ConfLayout;
 use crate::error::ConfigError;
 use crate::grid::Grid;
 use crate::model::{Model, Scene, State};
-use crate::params::ModelConfig;
+use crate::params::{Formulation, ModelConfig};
 use crate::particles::{PairKey, PairState, ParticleState, Quaternion, RigidMotion};
 
 /// Version of the state codec; bumped whenever the layout above changes (2: the wall
-/// contacts' tangential springs; 3: the pair histories).
-pub const STATE_CODEC_VERSION: u32 = 3;
+/// contacts' tangential springs; 3: the pair histories; 4: the formulation byte before the
+/// polymer's field).
+pub const STATE_CODEC_VERSION: u32 = 4;
 
-/// The oldest codec version [`Model::restore`] still reads: version 2 is version 3 without
-/// the pair section (a case of that time held at most one particle, so no pair history), and
-/// resumes bit-identically.
+/// The oldest codec version [`Model::restore`] still reads: version 3 is version 4 without
+/// the formulation byte (every polymer field of that time was `C`), version 2 is version 3
+/// without the pair section (a case of that time held at most one particle, so no pair
+/// history); both resume bit-identically.
 pub const OLDEST_STATE_CODEC_VERSION: u32 = 2;
 
 /// Why a state could not be restored.
@@ -78,6 +82,11 @@ pub enum RestoreError {
     #[error(transparent)]
     Config(#[from] ConfigError),
 }
+
+/// The formulation byte of a polymer's field: `C = B − I`.
+const FORMULATION_CONFORMATION: u8 = 0;
+/// The formulation byte of a polymer's field: `Ψ = log B`.
+const FORMULATION_LOG: u8 = 1;
 
 /// Values converted per write call.
 const CHUNK: usize = 8192;
@@ -126,7 +135,7 @@ pub fn encoded_state_len_of(grid: &Grid, polymer: bool, particle_nodes: &[usize]
     let n = grid.cells();
     let mut len = 4 + 8 + 3 * 8 + 8;
     len += 3 * array_len(n) + array_len(grid.v_len());
-    len += 1 + if polymer { array_len(6 * n) } else { 0 };
+    len += 1 + if polymer { 1 + array_len(6 * n) } else { 0 };
     len += 1 + 2 * array_len(n) + array_len(grid.v_len());
     len += particle_nodes
         .iter()
@@ -147,7 +156,7 @@ impl Model {
         n += 1 + s
             .conf
             .as_ref()
-            .map_or(0, |_| array_len(ConfLayout::of(self.grid()).values()));
+            .map_or(0, |_| 1 + array_len(ConfLayout::of(self.grid()).values()));
         n += 1 + s
             .g_prev
             .as_ref()
@@ -173,17 +182,22 @@ impl Model {
         for a in [&s.u, &s.v, &s.w, &s.p] {
             put_array(w, a)?;
         }
-        match &s.conf {
-            Some(c) => {
+        match (&s.conf, &s.log_conf) {
+            (Some(c), psi) => {
                 // the values without the layout's padding, plane by plane
                 w.write_all(&[1])?;
+                let (tag, c) = match psi {
+                    Some(psi) => (FORMULATION_LOG, psi),
+                    None => (FORMULATION_CONFORMATION, c),
+                };
+                w.write_all(&[tag])?;
                 let layout = ConfLayout::of(g);
                 put_u64(w, layout.values() as u64)?;
                 for range in layout.component_planes() {
                     put_f64s(w, &c[range])?;
                 }
             }
-            None => w.write_all(&[0])?,
+            (None, _) => w.write_all(&[0])?,
         }
         match &s.g_prev {
             Some(gp) => {
@@ -254,12 +268,40 @@ impl Model {
         let v = r.array("v", Some(nv))?;
         let w = r.array("w", Some(n))?;
         let p = r.array("p", Some(n))?;
-        let conf = match (r.flag("conformation flag")?, cfg.fluid.polymer.is_some()) {
+        let (conf, log_conf) = match (r.flag("conformation flag")?, cfg.fluid.polymer.is_some()) {
             (true, true) => {
+                let tag = if version >= 4 {
+                    u8::from_le_bytes(r.take::<1>("formulation")?)
+                } else {
+                    FORMULATION_CONFORMATION
+                };
+                let stored = match tag {
+                    FORMULATION_CONFORMATION => Formulation::Conformation,
+                    FORMULATION_LOG => Formulation::Log,
+                    other => {
+                        return Err(RestoreError::Mismatch(format!(
+                            "formulation byte {other} (0: conformation, 1: log)"
+                        )));
+                    }
+                };
+                if stored != cfg.formulation {
+                    return Err(RestoreError::Mismatch(format!(
+                        "the {stored} formulation stored, the {} configured",
+                        cfg.formulation
+                    )));
+                }
                 let layout = ConfLayout::of(&grid);
-                Some(layout.pad(&r.array("conformation", Some(layout.values()))?))
+                let field = layout.pad(&r.array("conformation", Some(layout.values()))?);
+                match stored {
+                    Formulation::Conformation => (Some(field), None),
+                    Formulation::Log => {
+                        let mut c = vec![0.0; layout.field_len()];
+                        crate::logconf::recover(&grid, &field, &mut c);
+                        (Some(c), Some(field))
+                    }
+                }
             }
-            (false, false) => None,
+            (false, false) => (None, None),
             (stored, _) => {
                 return Err(RestoreError::Mismatch(format!(
                     "conformation {} but the fluid is {}",
@@ -365,6 +407,7 @@ impl Model {
             w,
             p,
             conf,
+            log_conf,
             g_prev,
             step,
             particles,
@@ -472,6 +515,7 @@ mod tests {
             initial: InitialFlow::Rest,
             dt: 2e-3,
             conformation: Default::default(),
+            formulation: Default::default(),
         }
     }
 
@@ -544,7 +588,10 @@ mod tests {
         *m.state_mut().conf.as_mut().unwrap() = layout.pad(&values);
         let bytes = encode(&m);
         let (n, nv) = (cfg.grid.cells(), cfg.grid.v_len());
+        // after the polymer flag and the formulation byte
         let at = (4 + 8 + 3 * 8 + 8 + 3 * array_len(n) + array_len(nv) + 1) as usize;
+        assert_eq!(bytes[at], FORMULATION_CONFORMATION);
+        let at = at + 1;
         let mut want = (values.len() as u64).to_le_bytes().to_vec();
         for x in &values {
             want.extend_from_slice(&x.to_le_bytes());
@@ -660,6 +707,66 @@ mod tests {
         ));
     }
 
+    /// `bytes` (version 4, with a polymer) as version 3 wrote them: without the formulation
+    /// byte after the polymer flag.
+    fn as_version_3(m: &Model, bytes: &[u8]) -> Vec<u8> {
+        let s = m.state();
+        let at = 4
+            + 8
+            + 3 * 8
+            + 8
+            + [&s.u, &s.v, &s.w, &s.p]
+                .iter()
+                .map(|a| array_len(a.len()) as usize)
+                .sum::<usize>()
+            + 1;
+        assert_eq!(bytes[at], FORMULATION_CONFORMATION);
+        let mut v3 = bytes[..at].to_vec();
+        v3.extend_from_slice(&bytes[at + 1..]);
+        v3[..4].copy_from_slice(&3u32.to_le_bytes());
+        v3
+    }
+
+    /// A state of codec version 3 (before the formulation byte) restores and steps on
+    /// bit-identically; a formulation byte other than the two is refused.
+    #[test]
+    fn a_version_3_state_restores_and_steps_on_bit_identically() {
+        let cfg = giesekus(8);
+        let scene = scene();
+        let mut a = Model::with_scene(cfg, &scene).unwrap();
+        for _ in 0..3 {
+            a.step();
+        }
+        let bytes = encode(&a);
+        let v3 = as_version_3(&a, &bytes);
+        let mut b = Model::restore(cfg, &scene, &v3).unwrap();
+        assert_eq!(b.state(), a.state());
+        for _ in 0..3 {
+            a.step();
+            b.step();
+        }
+        assert_eq!(encode(&a), encode(&b));
+        // the formulation byte sits where version 3 had the first byte of the C array
+        let at = bytes.len() - v3.len();
+        assert_eq!(at, 1);
+        let mut bad = bytes.clone();
+        let s = a.state();
+        let tag = 4
+            + 8
+            + 3 * 8
+            + 8
+            + [&s.u, &s.v, &s.w, &s.p]
+                .iter()
+                .map(|x| array_len(x.len()) as usize)
+                .sum::<usize>()
+            + 1;
+        bad[tag] = 7;
+        assert!(matches!(
+            Model::restore(cfg, &scene, &bad).unwrap_err(),
+            RestoreError::Mismatch(_)
+        ));
+    }
+
     /// A state of codec version 2 (before the pair histories: version 3 without the pair
     /// count) restores and steps on bit-identically.
     #[test]
@@ -670,7 +777,7 @@ mod tests {
         for _ in 0..3 {
             a.step();
         }
-        let bytes = encode(&a);
+        let bytes = as_version_3(&a, &encode(&a));
         let mut v2 = bytes[..bytes.len() - 8].to_vec();
         v2[..4].copy_from_slice(&2u32.to_le_bytes());
         let mut b = Model::restore(cfg, &scene, &v2).unwrap();

@@ -513,7 +513,7 @@ fn increments<T: Real, const GIESEKUS: bool>(
 
 /// The velocity rows around cell row `(j, k)` that the velocity gradient needs; the rows
 /// across a wall are absent (`None`) and replaced by the wall ghosts of solver.md §4.1.
-struct GradientRows<'a, T> {
+pub(crate) struct GradientRows<'a, T> {
     ue: &'a [T],
     u_up: Option<&'a [T]>,
     u_dn: Option<&'a [T]>,
@@ -532,7 +532,7 @@ struct GradientRows<'a, T> {
 }
 
 /// The velocity rows of [`GradientRows`] cut to the row length, those across a wall empty.
-struct VelRows<'a, T> {
+pub(crate) struct VelRows<'a, T> {
     ue: &'a [T],
     u_up: &'a [T],
     u_dn: &'a [T],
@@ -555,7 +555,10 @@ struct VelRows<'a, T> {
 impl<'a, T: Real> VelRows<'a, T> {
     /// The rows of `r` cut to `nx` (so that the loops need no bounds checks).
     #[inline(always)]
-    fn cut<const NORTH: bool, const SOUTH: bool>(r: &GradientRows<'a, T>, nx: usize) -> Self {
+    pub(crate) fn cut<const NORTH: bool, const SOUTH: bool>(
+        r: &GradientRows<'a, T>,
+        nx: usize,
+    ) -> Self {
         let empty: &[T] = &[];
         let cut = |a: &'a [T]| &a[..nx];
         let (w_up0, w_up1) = match r.w_up {
@@ -599,7 +602,7 @@ impl<'a, T: Real> VelRows<'a, T> {
 /// `L_ab = ∂u_a/∂x_b` at the centre of cell `i` of a row (solver.md §4.1), with its periodic
 /// x-neighbours `im`, `ip`; the wall ghosts where `NORTH`/`SOUTH` is false.
 #[inline(always)]
-fn gradient<T: Real, const NORTH: bool, const SOUTH: bool>(
+pub(crate) fn gradient<T: Real, const NORTH: bool, const SOUTH: bool>(
     r: &VelRows<'_, T>,
     i: usize,
     im: usize,
@@ -668,6 +671,7 @@ macro_rules! for_each_cell {
         }
     }};
 }
+pub(crate) use for_each_cell;
 
 /// Velocity gradient (solver.md §4.1) and the pointwise update of one x-row, fused: `o*`
 /// receive `Cⁿ⁺¹` from the rows `c` of `Cⁿ` and the advective divergences `adv` (six rows of
@@ -887,12 +891,8 @@ pub(crate) struct Inputs<'a, T> {
     pub(crate) conf: &'a [T],
 }
 
-/// Advances the conformation field `old` into `new` with the velocity `(u, v, w)` at `tⁿ⁺¹`.
-///
-/// Parallel over blocks of y-planes ([`block_planes`]); within a block, z-rows outside and the
-/// block's planes inside. Per cell row two passes: the six advective divergences into a row
-/// buffer (each face flux computed once: x-faces per row, z-faces carried along z per plane,
-/// y-faces carried along y), then the velocity gradient and the pointwise update.
+/// Advances the conformation field `old` into `new` with the velocity `(u, v, w)` at `tⁿ⁺¹`:
+/// [`convect`] with the conformation form's pointwise update ([`UpperConvected`]).
 ///
 /// The arithmetic is `T`'s: with `f64` the inputs are the state's fields (`input.conf` is
 /// `old`); with `f32` they are its rounded copies, the fluxes, the velocity gradient and the
@@ -910,13 +910,30 @@ pub(crate) fn advance<T: Real>(
     (new, new32): (&mut [f64], Option<&mut [T]>),
     scratch: &RowScratch<T>,
 ) {
-    let block = block_planes(grid.ny);
-    let layout = ConfLayout::of(grid);
-    advance_in_blocks(
+    let update = UpperConvected::new(dt, polymer);
+    convect(grid, &update, input, old, (new, new32), scratch);
+}
+
+/// [`advance`] with `block` planes per task and the fields in `layout` (the result depends on
+/// neither).
+#[cfg(test)]
+#[allow(clippy::too_many_arguments)]
+fn advance_in_blocks<T: Real>(
+    grid: &Grid,
+    layout: ConfLayout,
+    polymer: &Polymer,
+    dt: f64,
+    input: Inputs<'_, T>,
+    old: &[f64],
+    (new, new32): (&mut [f64], Option<&mut [T]>),
+    scratch: &RowScratch<T>,
+    block: usize,
+) {
+    let update = UpperConvected::new(dt, polymer);
+    convect_in_blocks(
         grid,
         layout,
-        polymer,
-        dt,
+        &update,
         input,
         old,
         (new, new32),
@@ -925,14 +942,149 @@ pub(crate) fn advance<T: Real>(
     );
 }
 
-/// [`advance`] with `block` planes per task and the fields in `layout` (the result depends on
+/// The pointwise part of a tensor field's update, applied by [`convect`] to each cell row once
+/// its advective divergences are known: the constitutive model's seam. The conformation form
+/// ([`UpperConvected`]) and the log form (`crate::logconf`) implement it.
+pub(crate) trait RowUpdate<T: Real>: Sync {
+    /// Writes the new values of one cell row into `row.out` (and `row.out32`).
+    fn row(&self, row: PointRow<'_, T>);
+}
+
+/// One cell row `(j, k)` handed to a [`RowUpdate`].
+pub(crate) struct PointRow<'a, T> {
+    /// Whether a cell row lies above (otherwise the upper wall's ghosts apply).
+    pub(crate) north: bool,
+    /// Whether a cell row lies below.
+    pub(crate) south: bool,
+    /// The six components of the new field on this row.
+    pub(crate) out: [&'a mut [f64]; 6],
+    /// Their copy rounded to `T`, where `T` is narrower than `f64` (`None` for `f64`).
+    pub(crate) out32: Option<[&'a mut [T]; 6]>,
+    /// The six components of the old field in `T`.
+    pub(crate) c: [&'a [T]; 6],
+    /// The six components of the old field in `f64`.
+    pub(crate) c64: [&'a [f64]; 6],
+    /// `∇·(u X)` of the six components (six rows of `nx`); scratch the update may overwrite.
+    pub(crate) adv: &'a mut [T],
+    /// The velocity rows of the velocity gradient.
+    pub(crate) rows: GradientRows<'a, T>,
+    /// `1/h`.
+    pub(crate) ih: T,
+}
+
+/// The conformation form's pointwise update (paper eq. 15): [`update_point`] row by row.
+pub(crate) struct UpperConvected {
+    coef: PointCoefficients,
+    giesekus: bool,
+}
+
+impl UpperConvected {
+    fn new(dt: f64, polymer: &Polymer) -> Self {
+        Self {
+            coef: PointCoefficients::new(dt, polymer),
+            giesekus: polymer.alpha != 0.0,
+        }
+    }
+}
+
+impl<T: Real> RowUpdate<T> for UpperConvected {
+    #[inline(always)]
+    fn row(&self, r: PointRow<'_, T>) {
+        let PointRow {
+            north,
+            south,
+            out: [o0, o1, o2, o3, o4, o5],
+            out32,
+            c,
+            c64,
+            adv,
+            rows,
+            ih,
+        } = r;
+        let (coef, giesekus) = (&self.coef, self.giesekus);
+        if let Some(o32) = out32 {
+            // split: the rate at T's width, then the f64 accumulation
+            let mut a = adv.chunks_exact_mut(c[0].len());
+            let a: [&mut [T]; 6] = std::array::from_fn(|_| a.next().expect("six rows"));
+            let q = T::narrow(coef.q);
+            match (north, south, giesekus) {
+                (true, true, true) => increment_row::<T, true, true, true>(a, &c, &rows, q, ih),
+                (true, false, true) => increment_row::<T, true, false, true>(a, &c, &rows, q, ih),
+                (false, true, true) => increment_row::<T, false, true, true>(a, &c, &rows, q, ih),
+                (true, true, false) => increment_row::<T, true, true, false>(a, &c, &rows, q, ih),
+                (true, false, false) => increment_row::<T, true, false, false>(a, &c, &rows, q, ih),
+                (false, true, false) => increment_row::<T, false, true, false>(a, &c, &rows, q, ih),
+                (false, false, _) => unreachable!("ny ≥ 2 cells between the walls"),
+            }
+            accumulate_row([o0, o1, o2, o3, o4, o5], o32, &c64, adv, coef);
+            return;
+        }
+        let cs = &c;
+        let adv = &*adv;
+        match (north, south, giesekus) {
+            (true, true, true) => {
+                update_row::<T, true, true, true>(o0, o1, o2, o3, o4, o5, cs, adv, &rows, coef, ih)
+            }
+            (true, false, true) => {
+                update_row::<T, true, false, true>(o0, o1, o2, o3, o4, o5, cs, adv, &rows, coef, ih)
+            }
+            (false, true, true) => {
+                update_row::<T, false, true, true>(o0, o1, o2, o3, o4, o5, cs, adv, &rows, coef, ih)
+            }
+            (true, true, false) => {
+                update_row::<T, true, true, false>(o0, o1, o2, o3, o4, o5, cs, adv, &rows, coef, ih)
+            }
+            (true, false, false) => update_row::<T, true, false, false>(
+                o0, o1, o2, o3, o4, o5, cs, adv, &rows, coef, ih,
+            ),
+            (false, true, false) => update_row::<T, false, true, false>(
+                o0, o1, o2, o3, o4, o5, cs, adv, &rows, coef, ih,
+            ),
+            (false, false, _) => unreachable!("ny ≥ 2 cells between the walls"),
+        }
+    }
+}
+
+/// MUSCL convection of a symmetric tensor field `old` (six components in [`ConfLayout`]) into
+/// `new` with the velocity `(u, v, w)` at `tⁿ⁺¹`, the pointwise part of the update being
+/// `update`'s: the conformation `C` ([`advance`]) and the log-conformation `Ψ`
+/// (`crate::logconf::advance`) share it.
+///
+/// Parallel over blocks of y-planes ([`block_planes`]); within a block, z-rows outside and the
+/// block's planes inside. Per cell row two passes: the six advective divergences into a row
+/// buffer (each face flux computed once: x-faces per row, z-faces carried along z per plane,
+/// y-faces carried along y), then [`RowUpdate::row`] (the velocity gradient and the pointwise
+/// update). `input` holds the fields in `T` (see [`advance`]); `new32` is `Some` exactly
+/// when `T` is narrower than `f64`.
+pub(crate) fn convect<T: Real, U: RowUpdate<T>>(
+    grid: &Grid,
+    update: &U,
+    input: Inputs<'_, T>,
+    old: &[f64],
+    (new, new32): (&mut [f64], Option<&mut [T]>),
+    scratch: &RowScratch<T>,
+) {
+    let block = block_planes(grid.ny);
+    let layout = ConfLayout::of(grid);
+    convect_in_blocks(
+        grid,
+        layout,
+        update,
+        input,
+        old,
+        (new, new32),
+        scratch,
+        block,
+    );
+}
+
+/// [`convect`] with `block` planes per task and the fields in `layout` (the result depends on
 /// neither).
 #[allow(clippy::too_many_arguments)]
-fn advance_in_blocks<T: Real>(
+fn convect_in_blocks<T: Real, U: RowUpdate<T>>(
     grid: &Grid,
     layout: ConfLayout,
-    polymer: &Polymer,
-    dt: f64,
+    update: &U,
     input: Inputs<'_, T>,
     old: &[f64],
     (new, new32): (&mut [f64], Option<&mut [T]>),
@@ -954,8 +1106,6 @@ fn advance_in_blocks<T: Real>(
             "conformation fields in the layout"
         );
     }
-    let coef = PointCoefficients::new(dt, polymer);
-    let giesekus = polymer.alpha != 0.0;
     let [u, v, w] = input.vel;
     let conf = input.conf;
     let crow = |n: usize, j: usize, k: usize| {
@@ -1063,68 +1213,25 @@ fn advance_in_blocks<T: Real>(
                     let mut planes_out = out[6 * stride * jl..6 * stride * (jl + 1)]
                         .chunks_exact_mut(stride)
                         .map(|p| &mut p[k * nx..(k + 1) * nx]);
-                    let mut next = || planes_out.next().expect("six components");
-                    let (o0, o1, o2, o3, o4, o5) = (next(), next(), next(), next(), next(), next());
-                    if !T::IS_F64 {
-                        // split: the rate at T's width, then the f64 accumulation
-                        let mut a = adv.chunks_exact_mut(nx);
-                        let a: [&mut [T]; 6] = std::array::from_fn(|_| a.next().expect("six rows"));
-                        let q = T::narrow(coef.q);
-                        match (north, south, giesekus) {
-                            (true, true, true) => {
-                                increment_row::<T, true, true, true>(a, &c, &rows, q, ih)
-                            }
-                            (true, false, true) => {
-                                increment_row::<T, true, false, true>(a, &c, &rows, q, ih)
-                            }
-                            (false, true, true) => {
-                                increment_row::<T, false, true, true>(a, &c, &rows, q, ih)
-                            }
-                            (true, true, false) => {
-                                increment_row::<T, true, true, false>(a, &c, &rows, q, ih)
-                            }
-                            (true, false, false) => {
-                                increment_row::<T, true, false, false>(a, &c, &rows, q, ih)
-                            }
-                            (false, true, false) => {
-                                increment_row::<T, false, true, false>(a, &c, &rows, q, ih)
-                            }
-                            (false, false, _) => {
-                                unreachable!("ny ≥ 2 cells between the walls")
-                            }
-                        }
-                        let c64: [&[f64]; 6] = std::array::from_fn(|n| crow64(n, j, k));
+                    let out: [&mut [f64]; 6] =
+                        std::array::from_fn(|_| planes_out.next().expect("six components"));
+                    let out32 = (!T::IS_F64).then(|| {
                         let mut planes32 = out32[6 * stride * jl..6 * stride * (jl + 1)]
                             .chunks_exact_mut(stride)
                             .map(|p| &mut p[k * nx..(k + 1) * nx]);
-                        let o32: [&mut [T]; 6] =
-                            std::array::from_fn(|_| planes32.next().expect("six components"));
-                        accumulate_row([o0, o1, o2, o3, o4, o5], o32, &c64, adv, &coef);
-                        continue;
-                    }
-                    let cs = &c;
-                    let adv = &*adv;
-                    match (north, south, giesekus) {
-                        (true, true, true) => update_row::<T, true, true, true>(
-                            o0, o1, o2, o3, o4, o5, cs, adv, &rows, &coef, ih,
-                        ),
-                        (true, false, true) => update_row::<T, true, false, true>(
-                            o0, o1, o2, o3, o4, o5, cs, adv, &rows, &coef, ih,
-                        ),
-                        (false, true, true) => update_row::<T, false, true, true>(
-                            o0, o1, o2, o3, o4, o5, cs, adv, &rows, &coef, ih,
-                        ),
-                        (true, true, false) => update_row::<T, true, true, false>(
-                            o0, o1, o2, o3, o4, o5, cs, adv, &rows, &coef, ih,
-                        ),
-                        (true, false, false) => update_row::<T, true, false, false>(
-                            o0, o1, o2, o3, o4, o5, cs, adv, &rows, &coef, ih,
-                        ),
-                        (false, true, false) => update_row::<T, false, true, false>(
-                            o0, o1, o2, o3, o4, o5, cs, adv, &rows, &coef, ih,
-                        ),
-                        (false, false, _) => unreachable!("ny ≥ 2 cells between the walls"),
-                    }
+                        std::array::from_fn(|_| planes32.next().expect("six components"))
+                    });
+                    update.row(PointRow {
+                        north,
+                        south,
+                        out,
+                        out32,
+                        c,
+                        c64: std::array::from_fn(|n| crow64(n, j, k)),
+                        adv,
+                        rows,
+                        ih,
+                    });
                 }
             }
         })
@@ -1392,6 +1499,7 @@ mod tests {
             initial: InitialFlow::Couette,
             dt,
             conformation: Default::default(),
+            formulation: Default::default(),
         };
         let scene = Scene {
             particles: vec![ParticleSpec {
@@ -1871,6 +1979,7 @@ mod tests {
             initial: InitialFlow::Couette,
             dt: 2e-3,
             conformation,
+            formulation: Default::default(),
         };
         let scene = Scene {
             particles: vec![ParticleSpec {

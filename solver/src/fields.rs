@@ -212,6 +212,7 @@ mod tests {
                 initial: InitialFlow::Couette,
                 dt: 1e-3,
                 conformation: Default::default(),
+                formulation: Default::default(),
             },
             &Scene::default(),
         )
@@ -324,6 +325,7 @@ mod tests {
                 initial: InitialFlow::Couette,
                 dt: 1e-3,
                 conformation: Default::default(),
+                formulation: Default::default(),
             };
             let m = Model::with_scene(cfg, &scene).unwrap();
             (*m.grid(), m.cell_fields().particle.unwrap())

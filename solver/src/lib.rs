@@ -16,9 +16,11 @@
 pub mod checkpoint;
 pub mod conformation;
 pub mod diagnostics;
+pub mod eigen;
 mod error;
 pub mod fields;
 pub mod grid;
+pub mod logconf;
 mod model;
 mod momentum;
 pub mod params;
@@ -45,7 +47,7 @@ pub use model::{
 };
 pub use params::{
     COUPLING_CRITICAL, COUPLING_DRIFT, ConformationArithmetic, CouplingAccuracy, CouplingDrift,
-    Fluid, InitialFlow, Limit, ModelConfig, Polymer, StepLimit, auto_dt, coupling_accuracy,
-    coupling_limit, coupling_ratio, step_limits,
+    Fluid, Formulation, InitialFlow, Limit, ModelConfig, Polymer, StepLimit, auto_dt,
+    coupling_accuracy, coupling_limit, coupling_ratio, step_limits,
 };
 pub use stages::{STAGE_COUNT, STAGES, Stage, StageInfo};

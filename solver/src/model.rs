@@ -8,8 +8,11 @@ use crate::conformation::{self, Conf, ConfLayout};
 use crate::diagnostics::{self, Sample};
 use crate::error::{ConfigError, SolverError};
 use crate::grid::{Grid, inc};
+use crate::logconf;
 use crate::momentum::{self, Coefficients, Velocity};
-use crate::params::{ConformationArithmetic, Fluid, InitialFlow, ModelConfig, Polymer, WALL_SPEED};
+use crate::params::{
+    ConformationArithmetic, Fluid, Formulation, InitialFlow, ModelConfig, Polymer, WALL_SPEED,
+};
 use crate::particles::{
     GeometryError, Kernel, Motion, PairState, ParticleSample, ParticleSpec, ParticleState,
     Particles, Spheroid, WallContact,
@@ -31,8 +34,15 @@ pub struct State {
     /// Pressure `pⁿ⁻½` at cell centres.
     pub p: Vec<f64>,
     /// `C = B − I`, in the layout [`ConfLayout::of`] the grid (padded planes, see
-    /// [`crate::conformation`]); `None` for a Newtonian fluid.
+    /// [`crate::conformation`]); `None` for a Newtonian fluid. The one buffer the polymer
+    /// stress is read from (momentum, diagnostics, health check, outputs) in either
+    /// formulation: prognostic in the conformation form, recovered from [`State::log_conf`]
+    /// after every update in the log form.
     pub conf: Option<Vec<f64>>,
+    /// `Ψ = log B` in the same layout: the prognostic field of the log formulation
+    /// ([`crate::Formulation::Log`], [`crate::logconf`]); `None` otherwise.
+    #[serde(default)]
+    pub log_conf: Option<Vec<f64>>,
     /// `Gⁿ⁻¹` of the three components (AB2); `None` before the first step.
     pub g_prev: Option<[Vec<f64>; 3]>,
     /// Steps taken.
@@ -240,7 +250,11 @@ fn planned_stages(cfg: &ModelConfig, scene: &Scene, nodes: &[usize]) -> Vec<Plan
                         Some(p) => format!("Giesekus term, alpha = {}", p.alpha),
                         None => String::new(),
                     };
-                    if uses_f32(cfg) {
+                    if uses_log(cfg) {
+                        format!(
+                            "{term}; log-conformation: Psi = log B transported by the same MUSCL scheme, deformation explicit in the eigenbasis of B, relaxation exact per eigenvalue, C = exp(Psi) - I recovered for the stress"
+                        )
+                    } else if uses_f32(cfg) {
                         format!(
                             "{term}; f32 arithmetic (fluxes, velocity gradient and rate in f32, C accumulated and kept in f64)"
                         )
@@ -405,6 +419,14 @@ fn uses_f32(cfg: &ModelConfig) -> bool {
     cfg.fluid.polymer.is_some() && cfg.conformation == ConformationArithmetic::F32
 }
 
+/// Whether a model of `cfg` solves for `Ψ = log B` (a polymer and [`Formulation::Log`]).
+fn uses_log(cfg: &ModelConfig) -> bool {
+    cfg.fluid.polymer.is_some() && cfg.formulation == Formulation::Log
+}
+
+/// The plan's name of the log-conformation field.
+const LOG_FIELD: &str = "log-conformation Psi = log B (6 components)";
+
 /// Minimum cells between the walls: the wall stencils need two interior rows.
 pub const MIN_CELLS_Y: usize = 4;
 
@@ -417,6 +439,9 @@ impl ModelConfig {
         let conf = ConfLayout::of(g).field_len();
         if self.fluid.polymer.is_some() {
             fields.push(("conformation C = B - I (6 components)", conf));
+        }
+        if uses_log(self) {
+            fields.push((LOG_FIELD, conf));
         }
         fields.push(("explicit terms G previous (3 components)", 2 * n + nv));
         fields.push(("explicit terms G (3 components)", 2 * n + nv));
@@ -494,6 +519,13 @@ impl ModelConfig {
                 if !(0.0..=0.5).contains(&p.alpha) {
                     problems.push(format!("alpha = {} must be in [0, 0.5]", p.alpha));
                 }
+                if self.formulation == Formulation::Log
+                    && self.conformation == ConformationArithmetic::F32
+                {
+                    problems.push(
+                        "the log formulation runs in f64 arithmetic only (conformation arithmetic f32 is the conformation form's)".into(),
+                    );
+                }
             }
             None => {}
         }
@@ -528,12 +560,15 @@ impl Model {
             .fluid
             .polymer
             .map(|_| vec![0.0; ConfLayout::of(&grid).field_len()]);
+        // B = I: Ψ = 0
+        let log_conf = uses_log(&cfg).then(|| vec![0.0; ConfLayout::of(&grid).field_len()]);
         let state = State {
             u,
             v: vec![0.0; grid.v_len()],
             w: vec![0.0; n],
             p: vec![0.0; n],
             conf,
+            log_conf,
             g_prev: None,
             step: 0,
             particles: Vec::new(),
@@ -685,7 +720,12 @@ impl Model {
         // u, v, w −= Δt ∇φ: three passes reading the component and φ, writing the component.
         let projection = 3.0 * 3.0 * F;
         // Cⁿ (6) and u, v, w read, Cⁿ⁺¹ (6) written; the face fluxes stay in per-block scratch.
-        let conformation = if polymer { (6.0 + 3.0 + 6.0) * F } else { 0.0 };
+        // The log form adds the recovery of C: Ψⁿ⁺¹ (6) read, C (6) written.
+        let conformation = match (polymer, self.state.log_conf.is_some()) {
+            (false, _) => 0.0,
+            (true, false) => (6.0 + 3.0 + 6.0) * F,
+            (true, true) => (6.0 + 3.0 + 6.0 + 6.0 + 6.0) * F,
+        };
         let mut bytes = [0.0; STAGE_COUNT];
         for (stage, b) in [
             (Stage::Explicit, explicit),
@@ -740,6 +780,9 @@ impl Model {
         ];
         if let Some(c) = &s.conf {
             fields.push(("conformation C = B - I (6 components)", c.len()));
+        }
+        if let Some(c) = &s.log_conf {
+            fields.push((LOG_FIELD, c.len()));
         }
         // Gⁿ⁻¹ is allocated by the first step; count it as the plan does.
         fields.push(("explicit terms G previous (3 components)", sum(&ws.g)));
@@ -933,7 +976,17 @@ impl Model {
             }
             Stage::Conformation => {
                 // With uⁿ⁺¹.
-                if let (Some(p), Some(old), Some(new)) =
+                if let (Some(p), Some(psi), Some(new), Some(conf)) = (
+                    self.cfg.fluid.polymer,
+                    &mut s.log_conf,
+                    &mut ws.conf_new,
+                    &mut s.conf,
+                ) {
+                    // the log form: Ψⁿ⁺¹, then C = exp Ψⁿ⁺¹ − I for the stress
+                    logconf::advance(&grid, &p, dt, [&s.u, &s.v, &s.w], psi, new, &ws.rows);
+                    std::mem::swap(psi, new);
+                    logconf::recover(&grid, psi, conf);
+                } else if let (Some(p), Some(old), Some(new)) =
                     (self.cfg.fluid.polymer, &mut s.conf, &mut ws.conf_new)
                 {
                     if let Some(w32) = &mut ws.f32 {
@@ -984,7 +1037,10 @@ impl Model {
             let k = (1.0 - fluid.eta_r) / p.de;
             wall += k * cxy_wall;
             n1 = k * dn;
-            min_eig_b = lmin;
+            min_eig_b = match &s.log_conf {
+                Some(psi) => logconf::min_eig_b(grid, psi),
+                None => lmin,
+            };
         }
         Sample {
             t: self.time(),
@@ -1054,13 +1110,21 @@ impl Model {
                 });
             }
         }
+        if let Some(psi) = &s.log_conf {
+            if let Some(e) = bad("log-conformation", psi, 6, ConfLayout::of(grid).stride()) {
+                return Err(e);
+            }
+        }
         if let Some(c) = &s.conf {
             if let Some(e) = bad("conformation", c, 6, ConfLayout::of(grid).stride()) {
                 return Err(e);
             }
             let lmin = match sample {
                 Some(smp) => smp.min_eig_b,
-                None => diagnostics::polymer_stats(grid, c).2,
+                None => match &s.log_conf {
+                    Some(psi) => logconf::min_eig_b(grid, psi),
+                    None => diagnostics::polymer_stats(grid, c).2,
+                },
             };
             if lmin <= 0.0 {
                 return Err(SolverError::Diverged {

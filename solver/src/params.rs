@@ -71,6 +71,44 @@ pub struct ModelConfig {
     /// The arithmetic of the conformation update (not used without a polymer).
     #[serde(default)]
     pub conformation: ConformationArithmetic,
+    /// The variable the polymer's constitutive equation is solved for (not used without a
+    /// polymer). Left out of the serialized form when it is the default.
+    #[serde(default, skip_serializing_if = "Formulation::is_default")]
+    pub formulation: Formulation,
+}
+
+/// The variable the constitutive equation is solved for (docs/accuracy.md,
+/// "Log-conformation"). Oldroyd-B is Giesekus with `α = 0` in either.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Formulation {
+    /// `C = B − I`, the paper's semi-implicit eq. 15 ([`crate::conformation`]; the default).
+    #[default]
+    Conformation,
+    /// `Ψ = log B` (Fattal & Kupferman): `B = exp Ψ` is positive definite by construction;
+    /// `C = B − I` is recovered from it for the stress ([`crate::logconf`]). `f64` only.
+    Log,
+}
+
+impl Formulation {
+    /// The name as written in a case (`"log"`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Conformation => "conformation",
+            Self::Log => "log",
+        }
+    }
+
+    /// Whether this is the default, [`Formulation::Conformation`].
+    pub fn is_default(&self) -> bool {
+        *self == Self::Conformation
+    }
+}
+
+impl std::fmt::Display for Formulation {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
 }
 
 /// The arithmetic of the conformation update (docs/accuracy.md, "Conformation arithmetic").

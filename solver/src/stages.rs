@@ -305,6 +305,7 @@ mod tests {
             initial: InitialFlow::Couette,
             dt: 1e-3,
             conformation: Default::default(),
+            formulation: Default::default(),
         };
         let mut fixed_center = scene(&[Motion::FixedCenter]);
         fixed_center.particles[0].b = 0.125;

@@ -61,6 +61,7 @@ fn newtonian_startup_converges_at_second_order_in_space() {
             initial: InitialFlow::Rest,
             dt: 1e-5,
             conformation: Default::default(),
+            formulation: Default::default(),
         })
         .unwrap();
         run_to(&mut m, t);
@@ -91,6 +92,7 @@ fn projection_leaves_a_discretely_divergence_free_velocity() {
         initial: InitialFlow::Couette,
         dt: 1e-3,
         conformation: Default::default(),
+        formulation: Default::default(),
     })
     .unwrap();
     // perturb every component with a non-solenoidal field
@@ -138,6 +140,7 @@ fn viscoelastic_startup(alpha: f64) -> (Grid, Model) {
         initial: InitialFlow::Rest,
         dt: 1e-4,
         conformation: Default::default(),
+        formulation: Default::default(),
     })
     .unwrap();
     (grid, model)
@@ -280,6 +283,7 @@ fn giesekus_couette_reaches_the_steady_viscometric_functions() {
             initial: InitialFlow::Rest,
             dt,
             conformation: Default::default(),
+            formulation: Default::default(),
         })
         .unwrap();
         run_to(&mut m, t_end);
@@ -339,6 +343,7 @@ fn plans_allocate_only_what_the_fluid_needs() {
             initial: InitialFlow::Couette,
             dt: 1e-3,
             conformation: Default::default(),
+            formulation: Default::default(),
         };
         let mut model = Model::new(cfg).unwrap();
         model.step(); // allocates G previous

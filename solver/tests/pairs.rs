@@ -22,6 +22,7 @@ fn giesekus(n: usize, dt: f64) -> ModelConfig {
         initial: InitialFlow::Couette,
         dt,
         conformation: Default::default(),
+        formulation: Default::default(),
     }
 }
 

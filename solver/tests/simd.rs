@@ -21,6 +21,7 @@ fn model(n: usize, polymer: Option<Polymer>, conformation: ConformationArithmeti
         initial: InitialFlow::Couette,
         dt: 2e-3,
         conformation,
+        formulation: Default::default(),
     };
     let scene = Scene {
         particles: vec![ParticleSpec {

@@ -620,6 +620,7 @@ mod tests {
             initial: InitialFlow::Couette,
             dt: 2e-3,
             conformation: Default::default(),
+            formulation: Default::default(),
         }
     }
 
