@@ -128,6 +128,47 @@ pub struct Fluid {
     /// `giesekus` unless `de = 0`; ignored (with a note) for `newtonian`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub eta_r: Option<f64>,
+    /// The variable the constitutive equation is solved for: `conformation` (the default,
+    /// `C = B - I`) or `log` (`log B`, positive definite by construction at any `de`).
+    /// Viscoelastic fluids only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub formulation: Option<Formulation>,
+}
+
+/// The variable the polymer's constitutive equation is solved for (docs/accuracy.md,
+/// "Log-conformation").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum Formulation {
+    /// The conformation tensor `C = B - I`, the paper's update (the default).
+    #[default]
+    Conformation,
+    /// Its matrix logarithm `log B` (Fattal & Kupferman): `B` stays positive definite by
+    /// construction; `B` is recovered from it for the stress. Double precision only.
+    Log,
+}
+
+impl Formulation {
+    /// The name as written in a case (`"log"`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Conformation => "conformation",
+            Self::Log => "log",
+        }
+    }
+
+    /// Whether this is the default, `conformation` (left out of the resolved case's
+    /// canonical form, so that the hash of a case that does not name it is what it always
+    /// was).
+    pub fn is_default(&self) -> bool {
+        *self == Self::Conformation
+    }
+}
+
+impl fmt::Display for Formulation {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
 }
 
 /// The constitutive model of the fluid.

@@ -41,8 +41,9 @@ mod resolved;
 mod validate;
 
 pub use case::{
-    Case, ConformationArithmetic, Domain, Fidelity, Flow, Fluid, FluidModel, Initial, InitialFlow,
-    Motion, Numerics, Output, Particle, RandomParticles, Run, TimeStep, TransferKernel,
+    Case, ConformationArithmetic, Domain, Fidelity, Flow, Fluid, FluidModel, Formulation, Initial,
+    InitialFlow, Motion, Numerics, Output, Particle, RandomParticles, Run, TimeStep,
+    TransferKernel,
 };
 pub use problem::{CaseError, Problem};
 pub use resolved::{ResolvedCase, ResolvedFluid};

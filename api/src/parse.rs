@@ -1,8 +1,9 @@
 //! Reading a document (TOML or JSON) with the location of any error as a JSON pointer.
 
 use crate::case::{
-    Case, ConformationArithmetic, Domain, Fidelity, Flow, Fluid, FluidModel, Initial, InitialFlow,
-    Motion, Numerics, Output, Particle, RandomParticles, Run, TimeStep, TransferKernel,
+    Case, ConformationArithmetic, Domain, Fidelity, Flow, Fluid, FluidModel, Formulation, Initial,
+    InitialFlow, Motion, Numerics, Output, Particle, RandomParticles, Run, TimeStep,
+    TransferKernel,
 };
 use crate::problem::{CaseError, Problem};
 use serde::de::DeserializeOwned;
@@ -118,6 +119,11 @@ const FLUID: &[Field] = &[
     field("de", false, Kind::Leaf(leaf::<Option<f64>>)),
     field("alpha", false, Kind::Leaf(leaf::<Option<f64>>)),
     field("eta_r", false, Kind::Leaf(leaf::<Option<f64>>)),
+    field(
+        "formulation",
+        false,
+        Kind::Leaf(leaf::<Option<Formulation>>),
+    ),
 ];
 const INITIAL: &[Field] = &[field("flow", false, Kind::Leaf(leaf::<InitialFlow>))];
 const NUMERICS: &[Field] = &[

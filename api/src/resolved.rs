@@ -1,8 +1,8 @@
 //! The case with every default and preset applied: what the solver runs and what is hashed.
 
 use crate::case::{
-    ConformationArithmetic, Domain, InitialFlow, Output, Particle, RandomParticles, TimeStep,
-    TransferKernel,
+    ConformationArithmetic, Domain, Formulation, InitialFlow, Output, Particle, RandomParticles,
+    TimeStep, TransferKernel,
 };
 use crate::problem::CaseError;
 use serde::{Deserialize, Serialize};
@@ -51,6 +51,11 @@ pub struct ResolvedCase {
     /// the default `f64`, so the hash of every case that does not name it is unchanged.
     #[serde(default, skip_serializing_if = "ConformationArithmetic::is_default")]
     pub conformation_arithmetic: ConformationArithmetic,
+    /// The formulation of the constitutive equation (`fluid.formulation`). Left out of the
+    /// canonical form when it is the default `conformation`, so the hash of every case that
+    /// does not name it is unchanged; `log` is another run (and another checkpoint identity).
+    #[serde(default, skip_serializing_if = "Formulation::is_default")]
+    pub formulation: Formulation,
     /// Simulated time at which the run ends.
     pub t_end: f64,
     /// Time between progress samples.

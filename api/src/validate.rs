@@ -5,7 +5,8 @@
 //! the grid resolution of a particle) are checked when the run is planned.
 
 use crate::case::{
-    Case, Fidelity, Fluid, FluidModel, Output, Particle, RandomParticles, Run, TimeStep,
+    Case, Fidelity, Fluid, FluidModel, Formulation, Output, Particle, RandomParticles, Run,
+    TimeStep,
 };
 use crate::problem::Problem;
 use crate::resolved::{ResolvedCase, ResolvedFluid};
@@ -102,6 +103,34 @@ impl Case {
         }
 
         let fluid = c.fluid(&self.fluid);
+        let formulation = match (self.fluid.formulation, fluid) {
+            (None | Some(Formulation::Conformation), _) => Formulation::Conformation,
+            (Some(Formulation::Log), _) if self.fluid.model == FluidModel::Newtonian => {
+                c.push(
+                    "/fluid/formulation",
+                    "formulation = \"log\" applies to a viscoelastic fluid; a newtonian fluid has no conformation tensor: leave it out, or use model = \"oldroyd-b\" or \"giesekus\"",
+                );
+                Formulation::Conformation
+            }
+            (Some(Formulation::Log), Some(ResolvedFluid::Newtonian)) => {
+                c.notes.push(
+                    "formulation = \"log\" is ignored: de = 0 is run as a Newtonian fluid, which has no conformation tensor".into(),
+                );
+                Formulation::Conformation
+            }
+            (Some(Formulation::Log), _) => {
+                c.check(
+                    "/numerics/conformation_arithmetic",
+                    self.numerics
+                        .conformation_arithmetic
+                        .is_none_or(|a| a.is_default()),
+                    || {
+                        "conformation_arithmetic = \"f32\" is the conformation form's: formulation = \"log\" runs in f64 only; leave conformation_arithmetic out, or use formulation = \"conformation\"".to_string()
+                    },
+                );
+                Formulation::Log
+            }
+        };
         if let Some(arithmetic) = self.numerics.conformation_arithmetic {
             c.check(
                 "/numerics/conformation_arithmetic",
@@ -242,6 +271,7 @@ impl Case {
             lagrangian_spacing: spacing,
             transfer_kernel: self.numerics.transfer_kernel.unwrap_or_default(),
             conformation_arithmetic: self.numerics.conformation_arithmetic.unwrap_or_default(),
+            formulation,
             t_end,
             sample_every,
             checkpoint_every,

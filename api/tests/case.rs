@@ -1,8 +1,8 @@
 //! The case format: parsing, error locations, validation, presets, canonical form and hash.
 
 use shearflow_api::{
-    Case, CaseError, ConformationArithmetic, Fidelity, FluidModel, InitialFlow, Motion, Problem,
-    ResolvedCase, ResolvedFluid, TimeStep, TransferKernel,
+    Case, CaseError, ConformationArithmetic, Fidelity, FluidModel, Formulation, InitialFlow,
+    Motion, Problem, ResolvedCase, ResolvedFluid, TimeStep, TransferKernel,
 };
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -762,6 +762,55 @@ fn conformation_arithmetic_defaults_to_f64_and_is_refused_without_a_polymer() {
     let (pointer, message, _) = parse_error(&arithmetic("f16"));
     assert_eq!(pointer, "/numerics/conformation_arithmetic");
     for name in ["f64", "f32"] {
+        assert!(message.contains(name), "{message}");
+    }
+}
+
+/// `fluid.formulation`: `conformation` by default and left out of the canonical form (the hash
+/// of a case that does not name it is unchanged); `log` is another hash and round-trips; a
+/// Newtonian fluid refuses `log` at the field's pointer, `de = 0` ignores it with a note, and
+/// `log` with the f32 arithmetic is refused at that field's pointer; an unknown name is
+/// refused with the allowed ones.
+#[test]
+fn formulation_defaults_to_conformation_and_log_is_refused_where_it_does_not_apply() {
+    let with = |f: &str| {
+        base_with(
+            "eta_r = 0.091",
+            &format!("eta_r = 0.091\nformulation = \"{f}\""),
+        )
+    };
+    let default = resolve(BASE);
+    assert_eq!(default.formulation, Formulation::Conformation);
+    assert!(!default.canonical_json().contains("formulation"));
+    assert_eq!(resolve(&with("conformation")).hash(), default.hash());
+    let log = resolve(&with("log"));
+    assert_eq!(log.formulation, Formulation::Log);
+    assert!(log.canonical_json().contains("\"formulation\":\"log\""));
+    assert_ne!(log.hash(), default.hash());
+    let back = ResolvedCase::from_json_str(&log.canonical_json()).unwrap();
+    assert_eq!(back.formulation, Formulation::Log);
+    let newtonian = base_with(
+        "model = \"giesekus\"\nde = 1.0\nalpha = 0.2\neta_r = 0.091",
+        "model = \"newtonian\"\nformulation = \"log\"",
+    );
+    let message = single_problem(&newtonian, "/fluid/formulation");
+    assert!(message.contains("newtonian"), "{message}");
+    let de0 = resolve(&with("log").replace("de = 1.0", "de = 0.0"));
+    assert_eq!(de0.formulation, Formulation::Conformation);
+    assert!(
+        de0.notes
+            .iter()
+            .any(|n| n.contains("formulation = \"log\" is ignored"))
+    );
+    let f32 = with("log").replace(
+        "cells = 32",
+        "cells = 32\nconformation_arithmetic = \"f32\"",
+    );
+    let message = single_problem(&f32, "/numerics/conformation_arithmetic");
+    assert!(message.contains("f64 only"), "{message}");
+    let (pointer, message, _) = parse_error(&with("exp"));
+    assert_eq!(pointer, "/fluid/formulation");
+    for name in ["conformation", "log"] {
         assert!(message.contains(name), "{message}");
     }
 }

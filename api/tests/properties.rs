@@ -41,6 +41,7 @@ fn fluid() -> impl Strategy<Value = Fluid> {
                 de,
                 alpha: None,
                 eta_r,
+                formulation: None,
             }),
         (
             0.0_f64..=1000.0,
@@ -52,6 +53,7 @@ fn fluid() -> impl Strategy<Value = Fluid> {
                 de: Some(de),
                 alpha,
                 eta_r: Some(eta_r),
+                formulation: None,
             }),
         (0.0_f64..=1000.0, 0.001_f64..=0.5, 0.001_f64..=1.0).prop_map(|(de, alpha, eta_r)| {
             Fluid {
@@ -59,6 +61,7 @@ fn fluid() -> impl Strategy<Value = Fluid> {
                 de: Some(de),
                 alpha: Some(alpha),
                 eta_r: Some(eta_r),
+                formulation: None,
             }
         }),
     ]

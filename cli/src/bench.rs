@@ -13,7 +13,8 @@ use shearflow_solver::particles::{
     Motion, ParticleSpec, RandomPlacement, Spheroid, WallContact, place_random,
 };
 use shearflow_solver::{
-    ConformationArithmetic, Fluid, Grid, InitialFlow, Model, ModelConfig, Polymer, Scene,
+    ConformationArithmetic, Fluid, Formulation, Grid, InitialFlow, Model, ModelConfig, Polymer,
+    Scene,
 };
 
 #[derive(Args, Debug)]
@@ -68,6 +69,11 @@ pub(crate) struct BenchArgs {
     /// `numerics.conformation_arithmetic`). `f64,f32` measures both, interleaved per grid.
     #[arg(long, value_delimiter = ',', default_value = "f64")]
     conformation: Vec<ArithmeticChoice>,
+    /// Formulation of the constitutive equation to measure, one table row each (viscoelastic
+    /// models, f64 arithmetic only): `conformation` (the default) and/or `log` (the case
+    /// option `fluid.formulation`). `conformation,log` measures both, interleaved per grid.
+    #[arg(long, value_delimiter = ',', default_value = "conformation")]
+    formulation: Vec<FormulationChoice>,
     /// Calibrate this machine for estimates instead (about 30 s on 2 cores): ns per cell and
     /// step, per sample and for the set-up of each model (Newtonian, Oldroyd-B, Giesekus) at
     /// 16, 32, 64 and 96 cells (`--sizes` overrides), the extra cost per step of one free
@@ -95,6 +101,24 @@ impl ArithmeticChoice {
         match self {
             Self::F64 => ConformationArithmetic::F64,
             Self::F32 => ConformationArithmetic::F32,
+        }
+    }
+}
+
+/// `--formulation`: the variable the constitutive equation is solved for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum FormulationChoice {
+    /// `C = B - I` (the paper's update).
+    Conformation,
+    /// `log B` (Fattal & Kupferman).
+    Log,
+}
+
+impl FormulationChoice {
+    fn solver(self) -> Formulation {
+        match self {
+            Self::Conformation => Formulation::Conformation,
+            Self::Log => Formulation::Log,
         }
     }
 }
@@ -153,7 +177,8 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
     )?;
     let simd_col = args.simd.len() > 1
         || args.simd != [SimdChoice::Auto]
-        || args.conformation != [ArithmeticChoice::F64];
+        || args.conformation != [ArithmeticChoice::F64]
+        || args.formulation != [FormulationChoice::Conformation];
     if args.markdown {
         outln!(
             "| model | grid | threads |{} ms/step | ns/cell/step (min) | max | CPU ns/cell/step | steps/s | bytes/cell |",
@@ -192,22 +217,34 @@ pub(crate) fn bench(args: &BenchArgs) -> Result<()> {
                 let pool = rayon::ThreadPoolBuilder::new()
                     .num_threads(threads)
                     .build()?;
+                let polymer = fluid.polymer.is_some();
                 let runs = args.simd.iter().flat_map(|&s| {
                     args.conformation
                         .iter()
-                        .filter(|&&a| a == ArithmeticChoice::F64 || fluid.polymer.is_some())
-                        .map(move |&a| (s, a))
+                        .filter(move |&&a| a == ArithmeticChoice::F64 || polymer)
+                        .flat_map(move |&a| {
+                            args.formulation
+                                .iter()
+                                .filter(move |&&f| {
+                                    f == FormulationChoice::Conformation
+                                        || (polymer && a == ArithmeticChoice::F64)
+                                })
+                                .map(move |&f| (s, a, f))
+                        })
                 });
-                for (choice, arithmetic) in runs {
+                for (choice, arithmetic, formulation) in runs {
                     shearflow_solver::simd::set_enabled(choice == SimdChoice::Auto);
-                    let kernels = match (choice, arithmetic) {
-                        (SimdChoice::Auto, ArithmeticChoice::F64) => "auto",
-                        (SimdChoice::Generic, ArithmeticChoice::F64) => "generic",
-                        (SimdChoice::Auto, ArithmeticChoice::F32) => "auto/f32",
-                        (SimdChoice::Generic, ArithmeticChoice::F32) => "gen/f32",
+                    let kernels = match (choice, arithmetic, formulation) {
+                        (SimdChoice::Auto, _, FormulationChoice::Log) => "auto/log",
+                        (SimdChoice::Generic, _, FormulationChoice::Log) => "gen/log",
+                        (SimdChoice::Auto, ArithmeticChoice::F64, _) => "auto",
+                        (SimdChoice::Generic, ArithmeticChoice::F64, _) => "generic",
+                        (SimdChoice::Auto, ArithmeticChoice::F32, _) => "auto/f32",
+                        (SimdChoice::Generic, ArithmeticChoice::F32, _) => "gen/f32",
                     };
-                    let (timing, bytes, stages, streamed) =
-                        pool.install(|| measure(fluid, n, arithmetic.solver(), args))?;
+                    let (timing, bytes, stages, streamed) = pool.install(|| {
+                        measure(fluid, n, arithmetic.solver(), formulation.solver(), args)
+                    })?;
                     shearflow_solver::simd::set_enabled(true);
                     let cells = (n * n * n) as f64;
                     let per_cell = |s: f64| s * 1e9 / cells;
@@ -307,6 +344,7 @@ fn measure(
     fluid: Fluid,
     n: usize,
     conformation: ConformationArithmetic,
+    formulation: Formulation,
     args: &BenchArgs,
 ) -> Result<(
     Timing,
@@ -321,6 +359,7 @@ fn measure(
         initial: InitialFlow::Couette,
         dt: 5e-4,
         conformation,
+        formulation,
     };
     let scene = match (args.particle, args.particles) {
         (true, _) => paper_particle(),
@@ -613,6 +652,7 @@ fn calibration_timing(fluid: Fluid, n: usize) -> Result<(f64, f64, f64)> {
         initial: InitialFlow::Couette,
         dt: 5e-4,
         conformation: Default::default(),
+        formulation: Default::default(),
     };
     let t = Instant::now();
     let mut model = Model::with_scene(cfg, &Scene::default())?;
@@ -650,6 +690,7 @@ fn particle_timing(fluid: Fluid, n: usize) -> Result<(usize, f64)> {
         initial: InitialFlow::Couette,
         dt: 5e-4,
         conformation: Default::default(),
+        formulation: Default::default(),
     };
     let mut model = Model::with_scene(cfg, &paper_particle())?;
     model.step();

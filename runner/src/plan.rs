@@ -730,6 +730,10 @@ fn plan_with(case: &ResolvedCase, resources: Option<&Resources>) -> Result<RunPl
             shearflow_api::ConformationArithmetic::F64 => ConformationArithmetic::F64,
             shearflow_api::ConformationArithmetic::F32 => ConformationArithmetic::F32,
         },
+        formulation: match case.formulation {
+            shearflow_api::Formulation::Conformation => shearflow_solver::Formulation::Conformation,
+            shearflow_api::Formulation::Log => shearflow_solver::Formulation::Log,
+        },
     };
     if let Err(e) = model.check() {
         for p in e.problems {
