@@ -30,7 +30,9 @@ pub const MAX_ALPHA: f64 = 0.5;
 /// 16 and 32 cells by t = 5.5 and 2.9, De 16 and 100 at 16 cells by t = 2.6 and 2.2; De 5 at
 /// 32 cells came within 0.017 of it, and finer grids lose it sooner), so such a case is
 /// refused up front instead of diverging part-way (docs/case-format.md, "The extremes").
-/// De ≤ 4 is the paper's range and the largest run stably on every grid (16–64 cells).
+/// De ≤ 4 is the paper's range and the largest run stably on every grid (16–64 cells) with one
+/// particle; it is a limit, not a guarantee: an 18-spheroid suspension at De 3 (64 cells)
+/// lost positive definiteness at t = 101. `formulation = "log"` is not limited by it.
 pub const MAX_DE_WITH_PARTICLES: f64 = 4.0;
 /// Longest run, in units of `H / U_c`.
 pub const MAX_T_END: f64 = 1e7;
@@ -211,7 +213,10 @@ impl Case {
 
         let run = c.run(&self.run);
         let with_particles = !self.particles.is_empty() || self.random_particles.is_some();
-        if let (true, Some(de)) = (with_particles, self.fluid.de) {
+        // the log form keeps B positive definite by construction: the limit is the
+        // conformation form's
+        let conformation = formulation == Formulation::Conformation;
+        if let (true, true, Some(de)) = (with_particles, conformation, self.fluid.de) {
             let viscoelastic = self.fluid.model != FluidModel::Newtonian;
             c.check(
                 "/fluid/de",
@@ -219,7 +224,7 @@ impl Case {
                 !viscoelastic || !de.is_finite() || de <= MAX_DE_WITH_PARTICLES,
                 || {
                     format!(
-                        "de = {} with particles: above de = {MAX_DE_WITH_PARTICLES} the conformation tensor loses positive definiteness near a particle within a few time units (de = 6 by t = 4.3 at 32 cells, de = 8 by t = 2.9; docs/case-format.md, \"The extremes\"), so it is refused rather than left to diverge: use de <= {MAX_DE_WITH_PARTICLES} with particles (a fluid without particles runs up to de = {MAX_DE})",
+                        "de = {} with particles: above de = {MAX_DE_WITH_PARTICLES} the conformation tensor loses positive definiteness near a particle within a few time units (de = 6 by t = 4.3 at 32 cells, de = 8 by t = 2.9; docs/case-format.md, \"The extremes\"), so it is refused rather than left to diverge: use de <= {MAX_DE_WITH_PARTICLES} with particles, or formulation = \"log\", which keeps B positive definite by construction (a fluid without particles runs up to de = {MAX_DE})",
                         num(de)
                     )
                 },

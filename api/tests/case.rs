@@ -1527,8 +1527,12 @@ fn high_deborah_numbers_with_particles_are_refused() {
             let message = single_problem(&de(fluid, 4.5, extra), "/fluid/de");
             assert!(message.contains("loses positive definiteness"), "{message}");
             assert!(message.contains("de <= 4"), "{message}");
+            assert!(message.contains("formulation = \"log\""), "{message}");
             resolve(&de(fluid, MAX_DE_WITH_PARTICLES, extra));
         }
         resolve(&de(fluid, 100.0, ""));
+        // the log form keeps B positive definite: the limit is not its
+        let log = format!("{fluid}\nformulation = \"log\"");
+        resolve(&de(&log, 100.0, particle));
     }
 }

@@ -66,11 +66,22 @@ const SPHERE: &str = "a = 0.15\nb = 0.15\norientation = [1, 0, 0]\nmotion = \"fr
 /// the particle's disturbance, which is where the conformation form loses positive
 /// definiteness at high De (a 1-D channel never does: its B is exact).
 fn spheroid_at(de: f64, t_end: f64) -> String {
+    spheroid_in(&giesekus(de, 0.2, 0.091), t_end)
+}
+
+/// The same in the log-conformation formulation.
+fn spheroid_log(de: f64, t_end: f64) -> String {
+    spheroid_in(
+        &format!("{}\nformulation = \"log\"", giesekus(de, 0.2, 0.091)),
+        t_end,
+    )
+}
+
+fn spheroid_in(fluid: &str, t_end: f64) -> String {
     format!(
-        "[flow]\nre = 0.5\n[fluid]\n{}\n[numerics]\ncells = 16\n[run]\nt_end = {t_end}\n\
+        "[flow]\nre = 0.5\n[fluid]\n{fluid}\n[numerics]\ncells = 16\n[run]\nt_end = {t_end}\n\
          sample_every = {}\n[[particles]]\na = 0.3\nb = 0.15\nposition = [0.5, 0.0, 0.5]\n\
          orientation = [0.0, 0.31, 0.95]\nmotion = \"free\"\n",
-        giesekus(de, 0.2, 0.091),
         t_end / 20.0
     )
 }
@@ -131,6 +142,17 @@ fn table() -> Vec<(&'static str, String, Expect)> {
                 pointer: "/fluid/de",
                 says: "loses positive definiteness near a particle",
             },
+        ),
+        // the log form keeps B positive definite by construction: the same cases run
+        (
+            "De = 8, a free spheroid, formulation = log",
+            spheroid_log(8.0, 20.0),
+            Runs { max_stress: 10.0 },
+        ),
+        (
+            "De = 100, a free spheroid, formulation = log",
+            spheroid_log(100.0, 20.0),
+            Runs { max_stress: 10.0 },
         ),
         (
             "alpha = 0 (Oldroyd-B)",
