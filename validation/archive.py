@@ -31,13 +31,15 @@ FLUID_COLUMNS = ["t", "step", "wall_shear_stress", "n1", "max_divergence", "min_
 # (`fig3-48-de2-s0.5`), and a fixed time step instead of "auto" as `-dt<dt>` last
 # (`fig3-48-de2-dt0.0005`); the runs of the defaults keep the names they always had.
 KERNELS = ("trilinear", "roma3", "peskin4")
-RUN_NAME = re.compile(r"(fig3-p0|fig3|fig45-p0|fig45)-(\d+)-de([0-9.]+)(?:-(roma3|peskin4))?(?:-s([0-9.]+))?(?:-dt([0-9.e-]+))?$")
+FORMULATIONS = ("conformation", "log")
+# The log-conformation formulation (`fluid.formulation = "log"`) adds `-log` last.
+RUN_NAME = re.compile(r"(fig3-p0|fig3|fig45-p0|fig45)-(\d+)-de([0-9.]+)(?:-(roma3|peskin4))?(?:-s([0-9.]+))?(?:-dt([0-9.e-]+?))?(-log)?$")
 
 
 # The suspensions of the paper's §3.2 (campaign.py's sets susp18 and susp54: that many random
 # spheroids from a fixed seed, 64 cells): archived apart, under validation/results/suspension/,
 # since their particle series holds every particle and analyze.py's Fig. 3 tables take one.
-SUSP_NAME = re.compile(r"(susp18|susp54)-(\d+)-de([0-9.]+)$")
+SUSP_NAME = re.compile(r"(susp18|susp54)-(\d+)-de([0-9.]+)(-log)?$")
 SUSPENSION = ARCHIVE / "suspension"
 SUSP_COLUMNS = ["t", "id", "x", "y", "z", "px", "py", "pz"]
 SUSP_SERIES_COLUMNS = FLUID_COLUMNS + ["mean_abs_yp", "mean_abs_px", "mean_abs_py", "mean_abs_pz"]
@@ -52,7 +54,8 @@ def run_name(d):
     """The canonical name of a case (`fig3-32-de2` whether run.sh was given 2 or 2.0)."""
     kernel, spacing, dt = d.get("kernel", "trilinear"), d.get("spacing", 1.0), d.get("fixed_dt")
     return (f"{d['set']}-{d['cells']}-de{d['de']:g}" + ("" if kernel == "trilinear" else f"-{kernel}")
-            + ("" if spacing == 1.0 else f"-s{spacing:g}") + ("" if dt is None else f"-dt{dt:g}"))
+            + ("" if spacing == 1.0 else f"-s{spacing:g}") + ("" if dt is None else f"-dt{dt:g}")
+            + ("-log" if d.get("formulation", "conformation") == "log" else ""))
 
 
 def load(path):
@@ -137,6 +140,8 @@ def archive_suspension(run, partial=False):
         return
     m = SUSP_NAME.match(run.name)
     meta_ = {"set": m.group(1), "cells": int(m.group(2)), "de": float(m.group(3)), **provenance_meta(run)}
+    if meta_["formulation"] != ("log" if m.group(4) else "conformation"):
+        raise SystemExit(f"{run}: the name and the run's formulation ({meta_['formulation']}) differ")
     if not partial and meta_["outcome"] != "completed":
         print(f"skipped {run.name}: {meta_['outcome']} at t = {meta_['t']:g}")
         return
@@ -201,6 +206,8 @@ def meta(run):
         raise SystemExit(f"{run}: the name says dt {m.group(6) or 'auto'}, the run used {prov['fixed_dt'] or 'auto'}")
     if prov["spacing"] != float(m.group(5) or 1.0):
         raise SystemExit(f"{run}: the name says node spacing {m.group(5) or 1}, the run used {prov['spacing']:g}")
+    if prov["formulation"] != ("log" if m.group(7) else "conformation"):
+        raise SystemExit(f"{run}: the name says the {'log' if m.group(7) else 'conformation'} form, the run used {prov['formulation']}")
     return {
         "set": m.group(1),
         "cells": int(m.group(2)),
@@ -291,6 +298,8 @@ def provenance_meta(run):
         # the runs before the option (ebd64e0) all used the trilinear kernel
         "kernel": prov["plan"]["case"].get("transfer_kernel", "trilinear"),
         "spacing": prov["plan"]["case"].get("lagrangian_spacing", 1.0),
+        # the runs before the option (the log form, 2026-12-24) all used the conformation form
+        "formulation": prov["plan"]["case"].get("formulation", "conformation"),
         # a number when the case fixed the step, None for "auto"
         "fixed_dt": prov["plan"]["case"]["dt"] if isinstance(prov["plan"]["case"].get("dt"), (int, float)) else None,
     }

@@ -2,7 +2,7 @@
 """Validation campaigns through the service (standard library only).
 
     python3 validation/campaign.py case SET CELLS DE [T_END [KERNEL [SPACING]]]     print the case (TOML)
-    python3 validation/campaign.py submit SET CELLS DE... [--t-end T] [--kernel K] [--spacing S] [--dt DT] [--server URL]
+    python3 validation/campaign.py submit SET CELLS DE... [--t-end T] [--kernel K] [--spacing S] [--dt DT] [--formulation log] [--server URL]
     python3 validation/campaign.py archive [--partial | --live] [--server URL]
 
 Start the service first (`shearflow up --workers N --data DIR`); its workers lease the runs,
@@ -61,12 +61,23 @@ def windows(t_end):
     return out
 
 
-def suspension_case(set_name, cells, de, t_end=None):
+def formulation_line(de, formulation):
+    """The `[fluid]` line of the formulation: none for the default, nor for a Newtonian De = 0."""
+    if formulation not in archive.FORMULATIONS:
+        raise Usage(f"unknown formulation {formulation!r}: one of {', '.join(archive.FORMULATIONS)}")
+    if formulation == "log" and float(de) == 0:
+        raise Usage("De = 0 is Newtonian: it has no conformation tensor to take the log of")
+    return '\nformulation = "log"' if formulation == "log" else ""
+
+
+def suspension_case(set_name, cells, de, t_end=None, formulation="conformation"):
     """The case of a suspension run, as TOML: SUSPENSIONS[set_name] random spheroids of the
     paper's size in its Couette flow (Newtonian at De = 0, else Giesekus α = 0.2, η_r = 0.091)."""
     de, t_end = float(de), float(t_end or SUSPENSION_END)
     fluid = 'model = "newtonian"' if de == 0 else f'model = "giesekus"\nde = {de:g}\nalpha = 0.2\neta_r = 0.091'
-    return f"""name = "{set_name}-{int(cells)}-de{de:g}"
+    fluid += formulation_line(de, formulation)
+    suffix = "-log" if formulation == "log" else ""
+    return f"""name = "{set_name}-{int(cells)}-de{de:g}{suffix}"
 [flow]
 re = 0.5
 [fluid]
@@ -87,16 +98,17 @@ seed = {SUSPENSION_SEED}
 """
 
 
-def case(set_name, cells, de, t_end=None, kernel="trilinear", spacing=1.0, dt=None):
+def case(set_name, cells, de, t_end=None, kernel="trilinear", spacing=1.0, dt=None, formulation="conformation"):
     """The case of a validation run, as TOML: the paper's spheroid (a = 1/6, b = 1/24) in
     Couette flow at Re = 0.5, Newtonian at De = 0, else Giesekus with α = 0.2, η_r = 0.091;
     `kernel` is `numerics.transfer_kernel` (the paper's trilinear one unless told), `spacing`
     `numerics.lagrangian_spacing` (h unless told), `dt` a fixed time step (`"auto"` unless told).
-    A suspension set (SUSPENSIONS) takes none of those three."""
+    A suspension set (SUSPENSIONS) takes none of those three. `formulation` is
+    `fluid.formulation` ("conformation" unless told; "log" adds `-log` to the name)."""
     if set_name in SUSPENSIONS:
         if kernel != "trilinear" or float(spacing) != 1.0 or dt is not None:
             raise Usage(f"{set_name} takes no --kernel, --spacing or --dt")
-        return suspension_case(set_name, cells, de, t_end)
+        return suspension_case(set_name, cells, de, t_end, formulation)
     p0, pos, motion, default_end = SETS[set_name]
     de = float(de)
     if kernel not in archive.KERNELS:
@@ -104,11 +116,12 @@ def case(set_name, cells, de, t_end=None, kernel="trilinear", spacing=1.0, dt=No
     spacing = float(spacing)
     dt = None if dt is None else float(dt)
     name = archive.run_name({"set": set_name, "cells": int(cells), "de": de, "kernel": kernel, "spacing": spacing,
-                             "fixed_dt": dt})
+                             "fixed_dt": dt, "formulation": formulation})
     if de == 0:
         fluid = 'model = "newtonian"'
     else:
         fluid = f'model = "giesekus"\nde = {de:g}\nalpha = 0.2\neta_r = 0.091'
+    fluid += formulation_line(de, formulation)
     kernel_line = "" if kernel == "trilinear" else f'\ntransfer_kernel = "{kernel}"'
     if spacing != 1.0:
         kernel_line += f"\nlagrangian_spacing = {spacing:g}"
@@ -179,6 +192,7 @@ def submit(args, server):
     kernel = option(args, "--kernel", "trilinear")
     spacing = number("--spacing", option(args, "--spacing", "1"))
     dt = option(args, "--dt", None)
+    formulation = option(args, "--formulation", "conformation")
     for what, value in [("--t-end", t_end), ("--dt", dt)]:
         if value is not None:
             number(what, value)
@@ -189,7 +203,7 @@ def submit(args, server):
     cases = HERE / "runs" / "cases"
     cases.mkdir(parents=True, exist_ok=True)
     for de in des:
-        text = case(set_name, cells, de, t_end and float(t_end), kernel, spacing, dt)
+        text = case(set_name, cells, de, t_end and float(t_end), kernel, spacing, dt, formulation)
         name = text.split('"')[1]
         path = cases / f"{name}.toml"
         path.write_text(text)

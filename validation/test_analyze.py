@@ -320,6 +320,31 @@ def test_the_suspension_tables_take_the_last_50_time_units():
         assert "phi" not in s
 
 
+def test_the_log_formulation_names_its_runs():
+    """campaign.case with formulation "log": the fluid line, `-log` last in the name, which
+    RUN_NAME/SUSP_NAME and run_name agree on; De = 0 (Newtonian) refused."""
+    import tomllib
+
+    import archive
+    import campaign
+
+    c = tomllib.loads(campaign.case("fig3", 96, 2, 300.0, "trilinear", 1.0, 0.002, "log"))
+    assert c["name"] == "fig3-96-de2-dt0.002-log" and c["fluid"]["formulation"] == "log", c
+    m = archive.RUN_NAME.match(c["name"])
+    assert m.group(6) == "0.002" and m.group(7) == "-log", m.groups()
+    assert archive.RUN_NAME.match("fig3-96-de2-dt0.002").group(7) is None
+    assert archive.run_name({"set": "fig3", "cells": 96, "de": 2.0, "fixed_dt": 0.002, "formulation": "log"}) == c["name"]
+    assert "formulation" not in tomllib.loads(campaign.case("fig3", 64, 2))["fluid"]
+    s = tomllib.loads(campaign.case("susp18", 64, 3, None, formulation="log"))
+    assert s["name"] == "susp18-64-de3-log" and archive.SUSP_NAME.match(s["name"]).group(4) == "-log"
+    for bad in [("fig3", 64, 0), ("susp18", 64, 0)]:
+        try:
+            campaign.case(*bad, formulation="log")
+        except campaign.Usage:
+            continue
+        raise AssertionError(f"{bad}: log at De = 0 accepted")
+
+
 def checkpoint_bytes(case_hash, step, t, series, particles, state=b"STATE"):
     """A checkpoint file as runner/src/checkpoint.rs lays it out (the trailer is 32 zero bytes:
     checkpoint_outputs does not check it)."""
