@@ -1110,10 +1110,10 @@ impl Model {
                 });
             }
         }
-        if let Some(psi) = &s.log_conf {
-            if let Some(e) = bad("log-conformation", psi, 6, ConfLayout::of(grid).stride()) {
-                return Err(e);
-            }
+        if let Some(psi) = &s.log_conf
+            && let Some(e) = bad("log-conformation", psi, 6, ConfLayout::of(grid).stride())
+        {
+            return Err(e);
         }
         if let Some(c) = &s.conf {
             if let Some(e) = bad("conformation", c, 6, ConfLayout::of(grid).stride()) {
