@@ -132,7 +132,8 @@ pub enum RunOutcome {
     },
 }
 
-/// One progress sample: the numbers of one `series.csv` row.
+/// One progress sample: the numbers of one `series.csv` row (made by
+/// `shearflow_runner::progress_sample`, from which the row is written too).
 #[derive(Default, Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct ProgressSample {
     /// Simulated time.

@@ -35,7 +35,7 @@ pub use plan::{
 pub use provenance::{BuildInfo, HostInfo, OutputFile, Provenance, ResumedFrom};
 pub use run::{
     CheckpointHook, FieldsHook, Outcome, PARTICLE_COLUMNS, PARTICLES_HEADER, RunError, RunOptions,
-    RunReport, SERIES_HEADER, SampleHook, run,
+    RunReport, SERIES_HEADER, SampleHook, progress_sample, run,
 };
 pub use suspension::{
     ALPHA_BINS, ALPHA_PDF_HEADER, ALPHA_PDF_NAME, PHI_PROFILE_HEADER, PHI_PROFILE_NAME, Sections,

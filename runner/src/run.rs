@@ -9,6 +9,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
+use shearflow_protocol::ProgressSample;
 use shearflow_solver::particles::ParticleSample;
 use shearflow_solver::{Model, Sample, SolverError};
 
@@ -185,30 +186,49 @@ pub(crate) fn fmt_time(t: f64) -> String {
     fmt_float((t * scale).round() / scale)
 }
 
+/// The numbers of one `series.csv` row as the service's progress record: the sample's, the
+/// particle means when there are particles (each the plain sum in scene order over the
+/// count), and the single particle's `p_z` when there is exactly one. The one place the
+/// means are computed: `series.csv` is written from this record and the worker posts it.
+pub fn progress_sample(s: &Sample, particles: &[ParticleSample]) -> ProgressSample {
+    let mean = |f: &dyn Fn(&ParticleSample) -> f64| {
+        (!particles.is_empty())
+            .then(|| particles.iter().map(f).sum::<f64>() / particles.len() as f64)
+    };
+    ProgressSample {
+        t: s.t,
+        step: s.step,
+        wall_shear_stress: s.wall_shear_stress,
+        n1: s.n1,
+        max_divergence: s.max_divergence,
+        min_eig_b: s.min_eig_b,
+        mean_abs_yp: mean(&|p| p.position[1].abs()),
+        mean_abs_px: mean(&|p| p.axis[0].abs()),
+        mean_abs_py: mean(&|p| p.axis[1].abs()),
+        mean_abs_pz: mean(&|p| p.axis[2].abs()),
+        pz: (particles.len() == 1).then(|| particles[0].axis[2]),
+    }
+}
+
 /// One `series.csv` row (with the particle means when there are particles).
 fn series_row(s: &Sample, particles: &[ParticleSample]) -> String {
+    let p = progress_sample(s, particles);
     let mut row = format!(
         "{},{},{},{},{},{}",
-        fmt_time(s.t),
-        s.step,
-        fmt_float(s.wall_shear_stress),
-        fmt_float(s.n1),
-        fmt_float(s.max_divergence),
-        fmt_float(s.min_eig_b)
+        fmt_time(p.t),
+        p.step,
+        fmt_float(p.wall_shear_stress),
+        fmt_float(p.n1),
+        fmt_float(p.max_divergence),
+        fmt_float(p.min_eig_b)
     );
-    if !particles.is_empty() {
-        let n = particles.len() as f64;
-        let mean = |f: &dyn Fn(&ParticleSample) -> f64| particles.iter().map(f).sum::<f64>() / n;
-        let cols = [
-            mean(&|p| p.position[1].abs()),
-            mean(&|p| p.axis[0].abs()),
-            mean(&|p| p.axis[1].abs()),
-            mean(&|p| p.axis[2].abs()),
-        ];
-        for c in cols {
-            row.push(',');
-            row.push_str(&fmt_float(c));
-        }
+    // All four or none (PARTICLE_COLUMNS).
+    for c in [p.mean_abs_yp, p.mean_abs_px, p.mean_abs_py, p.mean_abs_pz]
+        .into_iter()
+        .flatten()
+    {
+        row.push(',');
+        row.push_str(&fmt_float(c));
     }
     row.push('\n');
     row
@@ -612,5 +632,66 @@ fn diverged(e: SolverError) -> Outcome {
             cell,
             value,
         },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn particle(y: f64, axis: [f64; 3]) -> ParticleSample {
+        ParticleSample {
+            position: [0.5, y, 0.25],
+            axis,
+            velocity: [0.0; 3],
+            omega: [0.0; 3],
+        }
+    }
+
+    /// The progress record holds the particle means (exact here: dyadic values), the single
+    /// particle's `p_z` only with one particle, and `series.csv`'s row is written from it.
+    #[test]
+    fn the_progress_record_and_the_series_row_share_the_particle_means() {
+        let s = Sample {
+            t: 0.5,
+            step: 10,
+            wall_shear_stress: 1.25,
+            n1: -0.5,
+            max_divergence: 1e-12,
+            min_eig_b: 1.0,
+        };
+        let two = [
+            particle(-0.25, [-0.5, 0.75, -0.125]),
+            particle(0.125, [0.25, -0.25, 0.625]),
+        ];
+        let p = progress_sample(&s, &two);
+        assert_eq!(
+            (p.t, p.step, p.wall_shear_stress, p.n1, p.min_eig_b),
+            (0.5, 10, 1.25, -0.5, 1.0)
+        );
+        assert_eq!(
+            [p.mean_abs_yp, p.mean_abs_px, p.mean_abs_py, p.mean_abs_pz],
+            [Some(0.1875), Some(0.375), Some(0.5), Some(0.375)]
+        );
+        assert_eq!(p.pz, None);
+        let row = series_row(&s, &two);
+        let cells: Vec<&str> = row.trim_end().split(',').collect();
+        assert_eq!(cells.len(), 10, "{row}");
+        assert_eq!(
+            cells[6..]
+                .iter()
+                .map(|c| c.parse::<f64>().unwrap())
+                .collect::<Vec<_>>(),
+            [0.1875, 0.375, 0.5, 0.375]
+        );
+
+        let one = progress_sample(&s, &two[..1]);
+        assert_eq!((one.pz, one.mean_abs_pz), (Some(-0.125), Some(0.125)));
+        let none = progress_sample(&s, &[]);
+        assert_eq!(
+            [none.mean_abs_yp, none.mean_abs_px, none.pz],
+            [None, None, None]
+        );
+        assert_eq!(series_row(&s, &[]).trim_end().split(',').count(), 6);
     }
 }

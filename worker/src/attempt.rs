@@ -255,7 +255,7 @@ impl<'a> Attempt<'a> {
                 let options = RunOptions {
                     stop,
                     on_sample: Box::new(move |s, ps| {
-                        let _ = samples_tx.send(sample(s, ps));
+                        let _ = samples_tx.send(shearflow_runner::progress_sample(s, ps));
                     }),
                     on_step: Box::new(move |n, t| {
                         step.store(n, Ordering::Relaxed);
@@ -544,30 +544,6 @@ impl<'a> Attempt<'a> {
             }
             other => other,
         }
-    }
-}
-
-/// The progress event of a sample: the numbers of its `series.csv` row, plus the single
-/// particle's `p_z` and `|y_p|` when the case has exactly one.
-fn sample(
-    s: &shearflow_solver::Sample,
-    ps: &[shearflow_solver::particles::ParticleSample],
-) -> ProgressSample {
-    let mean = |f: &dyn Fn(&shearflow_solver::particles::ParticleSample) -> f64| {
-        (!ps.is_empty()).then(|| ps.iter().map(f).sum::<f64>() / ps.len() as f64)
-    };
-    ProgressSample {
-        t: s.t,
-        step: s.step,
-        wall_shear_stress: s.wall_shear_stress,
-        n1: s.n1,
-        max_divergence: s.max_divergence,
-        min_eig_b: s.min_eig_b,
-        mean_abs_yp: mean(&|p| p.position[1].abs()),
-        mean_abs_px: mean(&|p| p.axis[0].abs()),
-        mean_abs_py: mean(&|p| p.axis[1].abs()),
-        mean_abs_pz: mean(&|p| p.axis[2].abs()),
-        pz: (ps.len() == 1).then(|| ps[0].axis[2]),
     }
 }
 
