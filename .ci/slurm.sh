@@ -214,9 +214,11 @@ print(f"2. released at steps {stops[1]} (time limit) and {stops[2]} (SIGUSR1), f
 EOF
 echo "   (reference run to t = $t_end: ${took_ms} ms, whole check $(($(date +%s) - T2)) s)"
 
-# 3. scancel of a running array leaves no run leased.
+# 3. scancel of a running array leaves no run leased. The runs are as long as check 2's
+# reference (t_end scaled to >= 10 s of this machine's time): at t_end = 30 a quiet machine
+# finished them in 0.4 s, before they could be seen running.
 T3=$(date +%s)
-cancelled=("$(submit "$(case_json cancel-1 8 30.0 1.0)")" "$(submit "$(case_json cancel-2 8 30.0 1.0)")")
+cancelled=("$(submit "$(case_json cancel-1 8 "$t_end.0" 1.0)")" "$(submit "$(case_json cancel-2 8 "$t_end.0" 1.0)")")
 array=$(SHEARFLOW_IDLE_EXIT=30 workers --job-name=cancelled --array=0-1)
 both_running() {
     for id in "${cancelled[@]}"; do
