@@ -173,7 +173,7 @@ def worker(binary, url):
                             env=dict(os.environ, RUST_LOG="warn", RAYON_NUM_THREADS="1"))
 
 
-def kill_case(name):
+def kill_case(name, t_end=4.0):
     """A run of several seconds with a checkpoint every 0.25 time units (~60 steps): Giesekus,
     24 cells, a free spheroid (b = 3 h) off the mid-plane."""
     return json.dumps({
@@ -181,7 +181,7 @@ def kill_case(name):
         "flow": {"re": 0.5},
         "fluid": {"model": "giesekus", "de": 1.0, "alpha": 0.2, "eta_r": 0.091},
         "numerics": {"cells": 24},
-        "run": {"t_end": 4.0, "sample_every": 0.05, "checkpoint_every": 0.25},
+        "run": {"t_end": t_end, "sample_every": 0.05, "checkpoint_every": 0.25},
         "particles": [{"a": 0.25, "b": 0.125, "position": [0.5, 0.1, 0.5],
                        "orientation": [0.0, 0.31, 0.95], "motion": "free"}],
     })
@@ -193,17 +193,24 @@ def worker_kill(binary, trials, seed):
     server = Server(binary, data, free_port())
     failures = 0
     try:
-        case = kill_case("worker-kill")
-        ref_id = submit(server.url, case, "reference")
-        w = worker(binary, server.url)
-        t0 = time.monotonic()
-        ref = wait_run(server.url, ref_id)
-        print(f"worker-kill: the reference run took {time.monotonic() - t0:.1f} s", flush=True)
-        w.kill()
-        w.wait()
-        assert ref["state"] == "succeeded", ref
-        want = {n: artifact(server.url, ref_id, n) for n in ("series.csv", "particles.csv")}
+        # a quiet machine ran t_end = 4 in 0.9 s, and a kill drawn late in the run came after
+        # its end: the run is made long enough for about 5 s of this machine's time
         t_end = 4.0
+        for _ in range(2):
+            case = kill_case("worker-kill", t_end)
+            ref_id = submit(server.url, case, f"reference-{t_end:g}")
+            w = worker(binary, server.url)
+            t0 = time.monotonic()
+            ref = wait_run(server.url, ref_id)
+            took = time.monotonic() - t0
+            print(f"worker-kill: the reference run to t = {t_end:g} took {took:.1f} s", flush=True)
+            w.kill()
+            w.wait()
+            assert ref["state"] == "succeeded", ref
+            if took >= 3.0:
+                break
+            t_end = min(40.0, round(t_end * 5.0 / max(took, 0.1)))
+        want = {n: artifact(server.url, ref_id, n) for n in ("series.csv", "particles.csv")}
         for trial in range(trials):
             at = rng.uniform(0.1, 0.9) * t_end
             run_id = submit(server.url, case, f"trial-{trial}")
