@@ -19,7 +19,8 @@ under DIR.
 - worker-kill: a reference run of a small case (Giesekus, 24 cells, a free spheroid,
   checkpoints every few dozen steps) runs uninterrupted; then each trial submits the same case,
   SIGKILLs its worker at a random time in the middle of the run (drawn from the seed, between
-  10 % and 90 % of t_end), starts a new worker, and checks that the run succeeds with an
+  10 % and 90 % of t_end; t_end = 4, lengthened to about 5 s of the machine's time when the
+  reference runs in under 3 s), starts a new worker, and checks that the run succeeds with an
   attempt restored from a checkpoint and that its series.csv and particles.csv are
   byte-identical to the reference's.
 - server-kill: 50 submitter threads each submit runs with their own Idempotency-Keys (a
