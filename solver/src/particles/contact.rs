@@ -297,6 +297,40 @@ impl Particles {
         self.fallbacks
     }
 
+    /// The start of the contact stage, shared by the parallel and the serial (reference) walk:
+    /// this step's pair histories (the stored one of each candidate, or a fresh one) replace
+    /// `pairs`, and the candidates link the particles into clusters (union by the smaller
+    /// root: `root[p]` is its cluster's first particle, `linked[p]` whether it has a
+    /// candidate). Returns the particle count.
+    fn link_candidates(&mut self, pairs: &mut Vec<PairState>) -> usize {
+        self.history.clear();
+        for key in &self.search.candidates {
+            let old = pairs.binary_search_by(|p| p.key.cmp(key)).ok();
+            self.history
+                .push(old.map_or_else(|| PairState::new(*key), |at| pairs[at]));
+        }
+        std::mem::swap(pairs, &mut self.history);
+        let count = self.work.len();
+        self.root.clear();
+        self.root.extend(0..count);
+        for key in &self.search.candidates {
+            let (a, b) = (find(&mut self.root, key.i), find(&mut self.root, key.j));
+            let (lo, hi) = (a.min(b), a.max(b));
+            self.root[hi] = lo;
+        }
+        self.linked.clear();
+        self.linked.resize(count, false);
+        for key in &self.search.candidates {
+            self.linked[key.i] = true;
+            self.linked[key.j] = true;
+        }
+        for p in 0..count {
+            let r = find(&mut self.root, p);
+            self.root[p] = r;
+        }
+        count
+    }
+
     /// The contact stage: for each free particle, the impulse of its contacts with the walls
     /// and with the other particles over the step (sub-stepped from the centres and
     /// orientations at `tⁿ`, the motion of the rigid-body projection frozen as the
@@ -317,33 +351,7 @@ impl Particles {
         }
         let ly = grid.ly();
         let (lx, lz) = (grid.nx as f64 * grid.h, grid.nz as f64 * grid.h);
-        // this step's histories: the stored one of each candidate, or a fresh one
-        self.history.clear();
-        for key in &self.search.candidates {
-            let old = pairs.binary_search_by(|p| p.key.cmp(key)).ok();
-            self.history
-                .push(old.map_or_else(|| PairState::new(*key), |at| pairs[at]));
-        }
-        std::mem::swap(pairs, &mut self.history);
-        // clusters: the particles linked by candidate pairs (union by the smaller root)
-        let count = self.work.len();
-        self.root.clear();
-        self.root.extend(0..count);
-        for key in &self.search.candidates {
-            let (a, b) = (find(&mut self.root, key.i), find(&mut self.root, key.j));
-            let (lo, hi) = (a.min(b), a.max(b));
-            self.root[hi] = lo;
-        }
-        self.linked.clear();
-        self.linked.resize(count, false);
-        for key in &self.search.candidates {
-            self.linked[key.i] = true;
-            self.linked[key.j] = true;
-        }
-        for p in 0..count {
-            let r = find(&mut self.root, p);
-            self.root[p] = r;
-        }
+        let count = self.link_candidates(pairs);
         // the clusters, in the order of their first particle (the root: union by the smaller
         // root), their members in scene order, their links in key order
         let clusters = &mut self.clusters;
@@ -843,33 +851,7 @@ mod tests {
             ) {
                 let ly = grid.ly();
                 let (lx, lz) = (grid.nx as f64 * grid.h, grid.nz as f64 * grid.h);
-                // this step's histories: the stored one of each candidate, or a fresh one
-                self.history.clear();
-                for key in &self.search.candidates {
-                    let old = pairs.binary_search_by(|p| p.key.cmp(key)).ok();
-                    self.history
-                        .push(old.map_or_else(|| PairState::new(*key), |at| pairs[at]));
-                }
-                std::mem::swap(pairs, &mut self.history);
-                // clusters: the particles linked by candidate pairs (union by the smaller root)
-                let count = self.work.len();
-                self.root.clear();
-                self.root.extend(0..count);
-                for key in &self.search.candidates {
-                    let (a, b) = (find(&mut self.root, key.i), find(&mut self.root, key.j));
-                    let (lo, hi) = (a.min(b), a.max(b));
-                    self.root[hi] = lo;
-                }
-                self.linked.clear();
-                self.linked.resize(count, false);
-                for key in &self.search.candidates {
-                    self.linked[key.i] = true;
-                    self.linked[key.j] = true;
-                }
-                for p in 0..count {
-                    let r = find(&mut self.root, p);
-                    self.root[p] = r;
-                }
+                let count = self.link_candidates(pairs);
                 let mut members = Vec::new();
                 for p in 0..count {
                     if self.linked[p] {
