@@ -25,6 +25,7 @@ validation/run.sh takes its cases from `case` too (runs without the service). A 
 that does not fit the lines above prints this text on stderr and exits with status 2; `-h` or
 `--help` prints it on stdout.
 """
+import datetime
 import json
 import os
 import pathlib
@@ -232,6 +233,44 @@ def runs(server):
             return out
 
 
+def live_provenance(server, run):
+    """The provenance of a run none of whose attempts has ended with outputs (each was released
+    by a stop, which uploads checkpoints only): built from the server's record of the run
+    (`GET /v1/runs/{id}/provenance`: the case hash, each attempt's worker and its build) and the
+    plan that this machine's binary makes of the case file `submit` wrote
+    (validation/runs/cases/NAME.toml), which must hash to the run's case. The wall time is the
+    sum of the attempts' lease times so far (queue waits excluded). Marked
+    `"synthesized": true`. None, with a line on stdout, where that case file is missing or
+    plans another case."""
+    name, record = run["name"], json.loads(get(server, f"/v1/runs/{run['id']}/provenance"))
+    path = HERE / "runs" / "cases" / f"{name}.toml"
+    if not path.exists():
+        print(f"{name}: run {run['id']}: no ended attempt and no case file {path}: skipped")
+        return None
+    out = subprocess.run([binary(), "validate", "--json", str(path)], capture_output=True, text=True)
+    plan = json.loads(out.stdout or "{}")
+    if plan.get("case_hash") != record["case_hash"]:
+        print(f"{name}: run {run['id']}: {path} plans {plan.get('case_hash')}, the run is {record['case_hash']}: skipped")
+        return None
+    attempts = record["attempts"]
+    info = attempts[-1]["worker_info"]
+    now = datetime.datetime.now(datetime.timezone.utc)
+
+    def at(stamp):
+        return datetime.datetime.fromisoformat(stamp.replace("Z", "+00:00")) if stamp else now
+    wall = sum((at(a["ended_at"]) - at(a["started_at"])).total_seconds() for a in attempts)
+    return json.dumps({
+        "synthesized": True,
+        "plan": plan,
+        "build": {"git_commit": info["git_commit"], "git_dirty": info["git_dirty"]},
+        "host": {"cpu_model": info["cpu_model"]},
+        "threads": info["threads"],
+        "wall_seconds": wall,
+        "outcome": {"outcome": "running"},
+        "attempts": attempts,
+    }, indent=1).encode()
+
+
 def archive_all(server, partial, live=False):
     """Archives every succeeded validation run; with `partial`, also every cancelled or failed
     one (its series so far, or up to its divergence, into validation/results/partial/, the
@@ -239,7 +278,7 @@ def archive_all(server, partial, live=False):
     finish, archive them, and resume them later with `POST /v1/runs/{id}/resume`); with
     `live`, also every queued or running one, from the series its newest checkpoint carries
     (the run goes on; the metadata are those of its last ended attempt's provenance.json,
-    with the checkpoint's t and step)."""
+    with the checkpoint's t and step, or `live_provenance` where no attempt has ended yet)."""
     for run in runs(server):
         name = run.get("name") or ""
         done = run["state"] == "succeeded"
@@ -254,9 +293,16 @@ def archive_all(server, partial, live=False):
         d = HERE / "runs" / name
         if going:
             checkpoints = [a for a in listed if a.get("kind") == "checkpoint"]
-            if not checkpoints or "provenance.json" not in names:
-                print(f"{name}: run {run['id']} has no checkpoint or no ended attempt yet: skipped")
+            if not checkpoints:
+                print(f"{name}: run {run['id']} has no checkpoint yet: skipped")
                 continue
+            if "provenance.json" in names:
+                provenance = get(server, f"/v1/runs/{run['id']}/artifacts/provenance.json")
+            else:
+                # no attempt has ended with outputs yet (the first ones were released by stops)
+                provenance = live_provenance(server, run)
+                if provenance is None:
+                    continue
             newest = max(checkpoints, key=lambda a: a["step"])
             out = archive.checkpoint_outputs(get(server, newest["href"]))
             if out["particles"] is None:
@@ -265,7 +311,7 @@ def archive_all(server, partial, live=False):
             d.mkdir(parents=True, exist_ok=True)
             (d / "series.csv").write_bytes(out["series"])
             (d / "particles.csv").write_bytes(out["particles"])
-            (d / "provenance.json").write_bytes(get(server, f"/v1/runs/{run['id']}/artifacts/provenance.json"))
+            (d / "provenance.json").write_bytes(provenance)
             (d / "live").write_text(json.dumps({"t": out["t"], "step": out["step"], "checkpoint": newest["name"]}))
             for stat in archive.SUSPENSION_FILES:
                 (d / stat).unlink(missing_ok=True)  # a checkpoint carries no window statistics

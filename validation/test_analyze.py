@@ -345,6 +345,60 @@ def test_the_log_formulation_names_its_runs():
         raise AssertionError(f"{bad}: log at De = 0 accepted")
 
 
+def test_a_run_with_no_ended_attempt_gets_a_synthesized_provenance():
+    """campaign.live_provenance: the plan of the local case file (a fake binary's `validate
+    --json`), the last attempt's worker build, the attempts' lease time so far; skipped
+    (None) when the case file plans another case or is missing. archive.provenance_meta reads
+    what it writes."""
+    import json
+    import os
+    import stat
+    import tempfile
+
+    import archive
+    import campaign
+
+    record = {"case_hash": "blake3:abc", "attempts": [
+        {"started_at": "2026-12-24T16:00:00Z", "ended_at": "2026-12-24T16:10:00Z",
+         "worker_info": {"git_commit": "old", "git_dirty": True, "cpu_model": "X", "threads": 1}},
+        {"started_at": "2026-12-24T16:20:00.5Z", "ended_at": "2026-12-24T16:30:00.5Z",
+         "worker_info": {"git_commit": "047dbd9", "git_dirty": False, "cpu_model": "AMD EPYC", "threads": 2}}]}
+    plan = {"case_hash": "blake3:abc", "model": {"dt": 0.0015}, "dt_choice": {"binding": "elastic-wave"},
+            "case": {"dt": "auto"}}
+    saved = (campaign.HERE, campaign.get, os.environ.get("SHEARFLOW_BIN"))
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            campaign.HERE = pathlib.Path(tmp)
+            campaign.get = lambda server, path: json.dumps(record).encode()
+            fake = pathlib.Path(tmp) / "shearflow"
+            fake.write_text(f"#!/bin/sh\ncat <<'EOF'\n{json.dumps(plan)}\nEOF\n")
+            fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
+            os.environ["SHEARFLOW_BIN"] = str(fake)
+            run = {"id": 15, "name": "fig3-128-de3"}
+            assert campaign.live_provenance("http://x", run) is None  # no case file
+            (pathlib.Path(tmp) / "runs" / "cases").mkdir(parents=True)
+            (pathlib.Path(tmp) / "runs" / "cases" / "fig3-128-de3.toml").write_text("name = 'x'\n")
+            prov = json.loads(campaign.live_provenance("http://x", run))
+            assert prov["synthesized"] and prov["threads"] == 2 and prov["wall_seconds"] == 1200.0, prov
+            assert prov["build"] == {"git_commit": "047dbd9", "git_dirty": False}, prov
+            d = pathlib.Path(tmp) / "fig3-128-de3"
+            d.mkdir()
+            (d / "provenance.json").write_text(json.dumps(prov))
+            (d / "live").write_text(json.dumps({"t": 10.0, "step": 6302, "checkpoint": "c"}))
+            m = archive.provenance_meta(d)
+            assert (m["outcome"], m["dt"], m["binding"], m["commit"], m["fixed_dt"]) == (
+                "running", 0.0015, "elastic-wave", "047dbd9", None), m
+            plan["case_hash"] = "blake3:other"
+            fake.write_text(f"#!/bin/sh\ncat <<'EOF'\n{json.dumps(plan)}\nEOF\n")
+            assert campaign.live_provenance("http://x", run) is None  # plans another case
+        finally:
+            campaign.HERE, campaign.get = saved[0], saved[1]
+            if saved[2] is None:
+                os.environ.pop("SHEARFLOW_BIN", None)
+            else:
+                os.environ["SHEARFLOW_BIN"] = saved[2]
+
+
 def checkpoint_bytes(case_hash, step, t, series, particles, state=b"STATE"):
     """A checkpoint file as runner/src/checkpoint.rs lays it out (the trailer is 32 zero bytes:
     checkpoint_outputs does not check it)."""
