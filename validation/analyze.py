@@ -228,6 +228,42 @@ def classify(t, px, py, pz, window=TERMINAL_WINDOW):
     return out
 
 
+def first_swing(t, pz):
+    """The start-up swing of a Fig. 3 run, where the grids differ most: from p0 = (0, 0.31,
+    0.95) |p_z| first falls (the axis swings toward the flow), then comes back toward the
+    vorticity axis, then falls again. Returns (t, |p_z|) of the first minimum, of the maximum
+    after it and of the second minimum, each refined by `extremum_values` (None where the run
+    ends before it)."""
+    t = np.asarray(t, float)
+    y = np.abs(np.asarray(pz, float))
+    ext = turning_points(t, y)
+    values = extremum_values(t, y, ext)
+    # the series starts by falling: the first turning point is a minimum
+    while ext and values and len(values) >= 2 and values[0][1] > values[1][1]:
+        ext, values = ext[1:], values[1:]
+    out = [values[k] if k < len(values) else None for k in range(3)]
+    return {"first_min": out[0], "first_max": out[1], "second_min": out[2]}
+
+
+def grid_runs(data):
+    """The default-numerics Fig. 3 runs for the grid comparison: the archived ones, and the
+    partial archives (validation/results/partial/, runs stopped or still going) of the names
+    that have no complete run."""
+    runs = {run_name(d): d for d in data if d["set"] == "fig3" and default_numerics(d)}
+    partial = ARCHIVE / "partial"
+    for js in sorted(partial.glob("*.json")) if partial.exists() else []:
+        if not RUN_NAME.match(js.stem) or js.stem in runs or not js.with_suffix(".csv").exists():
+            continue
+        m = json.loads(js.read_text())
+        m.setdefault("kernel", "trilinear")
+        m.setdefault("spacing", 1.0)
+        if m["set"] != "fig3" or not default_numerics(m):
+            continue
+        m["rows"] = load(js.with_suffix(".csv"))
+        runs[js.stem] = m
+    return sorted(runs.values(), key=lambda d: (d["de"], d["cells"]))
+
+
 def last_third_period(t, az):
     """The orbit period over the last third, as before the classifier changed: from the upward
     crossings of the mean of |p_z| (two per orbit); nan where |p_z| swings by less than
@@ -418,6 +454,25 @@ def main():
         fig.savefig(OUT / f"fig3-numerics-{cells}-de{de:g}.png", dpi=110)
         plt.close(fig)
 
+    # ---- the start-up swing against the grid (issue 13 §5): every De run on two grids or more
+    swings = grid_runs(data)
+    for de in sorted({d["de"] for d in swings}):
+        ds = [d for d in swings if d["de"] == de]
+        if len({d["cells"] for d in ds}) < 2:
+            continue
+        fig, ax = plt.subplots(figsize=(8, 3.4))
+        for d in ds:
+            rows = [r for r in d["rows"] if r["t"] <= 150.0]
+            ax.plot([r["t"] for r in rows], [abs(r["pz"]) for r in rows], lw=0.9,
+                    label=f"{d['cells']} cells (to t = {d['rows'][-1]['t']:g})")
+        ax.set_xlabel("t (1/shear rate)")
+        ax.set_ylabel("|p_z|")
+        ax.set_title(f"Fig. 3 case at De = {de:g}: the start-up swing on each grid")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(OUT / f"fig3-grids-de{de:g}.png", dpi=110)
+        plt.close(fig)
+
     # ---- tables (every run: archived and lost-series rows)
     with open(OUT / "summary.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -440,6 +495,16 @@ def main():
                   f"{d['dt']:.3g} ({d['binding']}) | {d['steps']} | {wall_cell(d)} |")
         for cells in grids:
             print(f"\n{cells} cells: {bracket(sorted((d for d in f3all if d['cells'] == cells), key=lambda d: d['de']))}")
+    if swings:
+        print("\n| De | cells | archived to t | dt | first min of \\|p_z\\| (t) | max after it (t) | second min (t) |")
+        print("|---|---|---|---|---|---|---|")
+
+        def cell(x):
+            return f"{x[1]:.3f} ({x[0]:.1f})" if x else "–"
+        for d in swings:
+            sw = first_swing([r["t"] for r in d["rows"]], [r["pz"] for r in d["rows"]])
+            print(f"| {d['de']:g} | {d['cells']} | {d['rows'][-1]['t']:g} | {d['dt']:.3g} | {cell(sw['first_min'])} | "
+                  f"{cell(sw['first_max'])} | {cell(sw['second_min'])} |")
     f45all = [d for d in everything if d["set"] == "fig45"]
     if f45all:
         print("\n| cells | De | y_p at end | max \\|y_p\\| | p at end | dt (binding) | steps | wall s (threads) |")

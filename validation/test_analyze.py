@@ -399,6 +399,26 @@ def test_a_run_with_no_ended_attempt_gets_a_synthesized_provenance():
                 os.environ["SHEARFLOW_BIN"] = saved[2]
 
 
+def test_the_first_swing_finds_the_start_up_minimum_and_the_return():
+    """analyze.first_swing on a damped swing that starts by falling: |p_z| = 0.95 (1 - A
+    e^{-t/tau} sin^2(pi t / T)) has its minima near t = T/2, 3T/2 and its maximum (0.95) at
+    t = T; with noise
+    the refined values stay within 0.01; a run that ends before the return gives None there."""
+    import analyze
+
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 200.0, 0.25)
+    period, amp, tau = 60.0, 0.5, 150.0
+    pz = 0.95 * (1.0 - amp * np.exp(-t / tau) * np.sin(np.pi * t / period) ** 2)  # from 0.95
+    sw = analyze.first_swing(t, pz + rng.normal(0, 0.002, t.size))
+    (t1, v1), (t2, v2), (t3, v3) = sw["first_min"], sw["first_max"], sw["second_min"]
+    assert abs(t1 - 30.0) < 3 and abs(t2 - 60.0) < 3 and abs(t3 - 90.0) < 3, sw
+    expect = 0.95 * (1 - amp * np.exp(-30.0 / tau))
+    assert abs(v1 - expect) < 0.01 and abs(v2 - 0.95) < 0.01, (sw, expect)
+    short = analyze.first_swing(t[t < 50], pz[t < 50])
+    assert short["first_min"] is not None and short["first_max"] is None and short["second_min"] is None, short
+
+
 def checkpoint_bytes(case_hash, step, t, series, particles, state=b"STATE"):
     """A checkpoint file as runner/src/checkpoint.rs lays it out (the trailer is 32 zero bytes:
     checkpoint_outputs does not check it)."""
