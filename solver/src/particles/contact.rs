@@ -277,6 +277,8 @@ impl Particles {
             self.reach.push(Reach {
                 centre: s.position,
                 a,
+                b: work.shape.b,
+                axis: s.orientation.axis(),
                 travel: dt * speed(&work.next).max(speed(&s.motion)),
                 held: spec.motion != Motion::Free,
             });

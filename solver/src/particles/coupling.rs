@@ -631,23 +631,24 @@ mod tests {
 
     const N: usize = 20;
 
-    /// 15 spheroids (a = 0.2, b = 0.09 = 1.8 h) on 20³ cells in three rows along z, each row
-    /// of five with surface gaps of 0.01 < h, so that the stencils of neighbours overlap
-    /// (and the pairs are in contact); the lowest row 0.02 from the wall (the mirror fold);
-    /// free, fixed-center and one fixed, one heavier than the fluid. The rows are beyond each
-    /// other's pair search (centres 0.52 apart or more, the search reaches 0.5 and the step's
-    /// travel): three contact clusters, each with more pairs than one task of the contact
-    /// stage takes.
+    /// 24 spheroids (a = 0.2, b = 0.055 = 1.1 h) on 20³ cells in three rings along z (periodic),
+    /// each of eight with surface gaps of 0.015 < h, so that the stencils of neighbours overlap
+    /// (and the pairs are in contact); the lowest ring 0.02 from the wall (the mirror fold);
+    /// free, fixed-center and one fixed, one heavier than the fluid. The rings are beyond each
+    /// other's pair search (centres 0.52 apart or more, the spheres' search reaches 0.5 and
+    /// the step's travel), and in a ring only neighbours are candidates (the next but one are
+    /// 0.25 apart, the capsules' search reaches 0.21 and the travel): three contact clusters
+    /// of eight pairs, i.e. two tasks of the contact stage each.
     fn crowd(kernel: Kernel) -> Scene {
-        let particles = (0..15)
+        let particles = (0..24)
             .map(|i| {
-                let (r, k) = ((i / 5) as f64, (i % 5) as f64);
+                let (r, k) = ((i / 8) as f64, (i % 8) as f64);
                 let axis = [1.0, 0.1 * r, 0.0];
                 let norm = (axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2]).sqrt();
                 ParticleSpec {
                     a: 0.2,
-                    b: 0.09,
-                    position: [0.1 + 0.35 * r, [-0.39, 0.0, 0.38][i / 5], 0.05 + 0.19 * k],
+                    b: 0.055,
+                    position: [0.1 + 0.35 * r, [-0.425, 0.0, 0.38][i / 8], 0.05 + 0.125 * k],
                     axis: axis.map(|x| x / norm),
                     motion: match i {
                         4 => Motion::Fixed,
@@ -710,7 +711,7 @@ mod tests {
             }
             p
         }
-        let mut root: Vec<usize> = (0..15).collect();
+        let mut root: Vec<usize> = (0..24).collect();
         for pair in &m.state().pairs {
             let (a, b) = (find(&root, pair.key.i), find(&root, pair.key.j));
             root[a.max(b)] = a.min(b);

@@ -6,9 +6,14 @@
 //! periodic in x and z, one fewer pass when a direction holds fewer than three cells) finds,
 //! for each particle, the others whose bounding spheres come within
 //! `a_i + a_j + 2 d_c + Δt (s_i + s_j)` of it, `s = |U| + a|ω|` the fastest surface speed of
-//! the step's hydrodynamic motion (and of the last step's): a pair that is not found cannot
+//! the step's hydrodynamic motion (and of the last step's), and keeps those whose bounding
+//! capsules (radius `b` about the axis segment of half-length `a - b`, which holds the
+//! spheroid) come within `b_i + b_j + 2 d_c + Δt (s_i + s_j)`: a pair that is not found cannot
 //! come within `d_c` over the step, with a margin of `d_c` for what the contacts themselves
-//! add to the speed. Each particle looks at the particles of the 27 cells around its own, so
+//! add to the speed. The capsules matter for slender bodies: the paper's spheroids
+//! (a = 4 b) side by side or crossed are candidates by their spheres far more often than by
+//! their capsules, and every candidate links a contact cluster and adds to the damping rate
+//! that sets its sub-steps. Each particle looks at the particles of the 27 cells around its own, so
 //! the work grows linearly with the count at a given volume fraction. Every periodic image of
 //! the partner within reach is its own pair (`PairKey::image`): in a box wider than twice
 //! the search radius there is at most one. A particle never meets its own images (only
@@ -81,6 +86,10 @@ pub(super) struct Reach {
     pub(super) centre: Vec3,
     /// Semi-major axis (the bounding sphere's radius).
     pub(super) a: f64,
+    /// Semi-minor axis (the bounding capsule's radius).
+    pub(super) b: f64,
+    /// Unit symmetry axis.
+    pub(super) axis: Vec3,
     /// How far its surface may move over the step.
     pub(super) travel: f64,
     /// Whether it is held (`fixed` or `fixed-center`).
@@ -173,7 +182,9 @@ impl PairSearch {
                         for sz in -kz..=kz {
                             let dx = d[0] + sx as f64 * lx;
                             let dz = d[2] + sz as f64 * lz;
-                            if (dx * dx + d[1] * d[1] + dz * dz).sqrt() < reach {
+                            if (dx * dx + d[1] * d[1] + dz * dz).sqrt() < reach
+                                && capsules_within(body, other, [dx, d[1], dz], d_c)
+                            {
                                 self.candidates.push(PairKey {
                                     i: p,
                                     j: q,
@@ -187,6 +198,46 @@ impl PairSearch {
         }
         self.candidates.sort_unstable();
     }
+}
+
+/// Whether two bodies, the second's centre `d` from the first's, may come within `d_c` over
+/// the step by their bounding capsules: a prolate spheroid lies inside the capsule of radius
+/// `b` about its axis segment of half-length `a - b` (the squared distance of a surface point
+/// from the segment, less `b²`, is a convex quadratic in the axial coordinate that is negative
+/// at both ends of that stretch), and over the step no point of the segment moves further
+/// than the body's `travel`. The margin is the bounding-sphere test's: `2 d_c + travel_i +
+/// travel_j` beyond the radii. A sphere's capsule is its bounding sphere.
+fn capsules_within(first: &Reach, second: &Reach, d: Vec3, d_c: f64) -> bool {
+    let reach = first.b + second.b + 2.0 * d_c + first.travel + second.travel;
+    segment_distance(
+        ([0.0; 3], first.axis, first.a - first.b),
+        (d, second.axis, second.a - second.b),
+    ) < reach
+}
+
+/// The distance between the segments `c + s u`, `|s| <= e` (`u` a unit vector, `e >= 0`):
+/// the minimiser of the convex `|c1 + s u1 - c2 - t u2|²` over the rectangle, found as
+/// Ericson's Real-Time Collision Detection (§5.1.9) does: the unconstrained `s` clamped, `t`
+/// from it, and where `t` had to be clamped, `s` again from the clamped `t`. Parallel
+/// segments (`1 - (u1·u2)² <= 1e-12`) take `s = 0` first.
+pub(super) fn segment_distance(
+    (c1, u1, e1): (Vec3, Vec3, f64),
+    (c2, u2, e2): (Vec3, Vec3, f64),
+) -> f64 {
+    let r = sub(c1, c2);
+    let (b, c, f) = (dot(u1, u2), dot(u1, r), dot(u2, r));
+    let denom = 1.0 - b * b;
+    let mut s = if denom > 1e-12 {
+        ((b * f - c) / denom).clamp(-e1, e1)
+    } else {
+        0.0
+    };
+    let mut t = b * s + f;
+    if t.abs() > e2 {
+        t = t.clamp(-e2, e2);
+        s = (b * t - c).clamp(-e1, e1);
+    }
+    norm(sub(add(r, scale(s, u1)), scale(t, u2)))
 }
 
 /// A centre with x and z wrapped into `[0, lx)`, `[0, lz)`.
@@ -291,6 +342,8 @@ mod tests {
         Reach {
             centre,
             a: 0.1,
+            b: 0.1,
+            axis: [0.0, 0.0, 1.0],
             travel: 0.0,
             held: false,
         }
@@ -311,6 +364,7 @@ mod tests {
         .enumerate()
         {
             let xs = noise(3 * count, 17 + case as u64, 1.0);
+            let axes = noise(3 * count, 31 + case as u64, 1.0);
             let bodies: Vec<Reach> = (0..count)
                 .map(|p| {
                     let mut b = reach([
@@ -320,12 +374,17 @@ mod tests {
                     ]);
                     b.travel = 0.01 * (p % 3) as f64;
                     b.held = p % 7 == 3;
+                    // every other one a prolate spheroid with a random axis (b = a / 4)
+                    if p % 2 == 1 {
+                        b.b = 0.025;
+                        b.axis = unit([axes[3 * p], axes[3 * p + 1], axes[3 * p + 2] + 1e-3]);
+                    }
                     b
                 })
                 .collect();
             let mut search = PairSearch::default();
             search.search(&bodies, size, d_c);
-            let mut all = Vec::new();
+            let (mut all, mut spheres) = (Vec::new(), 0);
             for p in 0..count {
                 for q in p + 1..count {
                     if bodies[p].held && bodies[q].held {
@@ -337,7 +396,10 @@ mod tests {
                         for sz in -3..=3i64 {
                             let d = sub(bodies[q].centre, bodies[p].centre);
                             let (dx, dz) = (d[0] + sx as f64 * size[0], d[2] + sz as f64 * size[2]);
-                            if (dx * dx + d[1] * d[1] + dz * dz).sqrt() < r {
+                            let near = (dx * dx + d[1] * d[1] + dz * dz).sqrt() < r;
+                            spheres += usize::from(near);
+                            if near && capsules_within(&bodies[p], &bodies[q], [dx, d[1], dz], d_c)
+                            {
                                 all.push(PairKey {
                                     i: p,
                                     j: q,
@@ -351,6 +413,137 @@ mod tests {
             all.sort_unstable();
             assert_eq!(search.candidates, all, "box {size:?}");
             assert!(!all.is_empty(), "box {size:?}: no pair to find");
+            if case == 0 {
+                assert!(
+                    spheres > all.len(),
+                    "box {size:?}: the capsules pruned nothing"
+                );
+            }
+        }
+    }
+
+    fn unit(v: Vec3) -> Vec3 {
+        scale(1.0 / norm(v), v)
+    }
+
+    /// The distance of two segments against a dense sampling of both (a grid of 401 x 401
+    /// parameter pairs, then a finer grid about its best pair): never above the sampled
+    /// minimum, and within the sampling's resolution of it, for random segments in general
+    /// position, parallel and anti-parallel ones, crossing ones, and points (`e = 0`).
+    #[test]
+    fn the_segment_distance_is_the_sampled_minimum() {
+        let xs = noise(12 * 300, 5, 1.0);
+        let sampled = |(c1, u1, e1): (Vec3, Vec3, f64), (c2, u2, e2): (Vec3, Vec3, f64)| {
+            let at = |c: Vec3, u: Vec3, s: f64| add(c, scale(s, u));
+            let grid = |s0: f64, t0: f64, w1: f64, w2: f64| {
+                let mut best = (f64::INFINITY, s0, t0);
+                for i in 0..=400 {
+                    let s = (s0 + w1 * (i as f64 / 200.0 - 1.0)).clamp(-e1, e1);
+                    for j in 0..=400 {
+                        let t = (t0 + w2 * (j as f64 / 200.0 - 1.0)).clamp(-e2, e2);
+                        let d = norm(sub(at(c1, u1, s), at(c2, u2, t)));
+                        if d < best.0 {
+                            best = (d, s, t);
+                        }
+                    }
+                }
+                best
+            };
+            let (_, s, t) = grid(0.0, 0.0, e1, e2);
+            grid(s, t, e1 / 100.0, e2 / 100.0).0
+        };
+        for k in 0..300 {
+            let x = &xs[12 * k..12 * k + 12];
+            let u1 = unit([x[0], x[1], x[2] + 1e-3]);
+            let mut u2 = unit([x[3], x[4], x[5] + 1e-3]);
+            let c1 = [x[6], x[7], x[8]];
+            let mut c2 = [x[9], x[10], x[11]];
+            let (e1, mut e2) = (0.5 * (x[0].abs() + 0.1), 0.5 * (x[5].abs() + 0.1));
+            match k % 5 {
+                1 => u2 = u1,
+                2 => u2 = scale(-1.0, u1),
+                3 => c2 = add(c1, scale(0.3 * x[3], u1)), // crossing: c2 on the first line
+                4 => e2 = 0.0,
+                _ => {}
+            }
+            let d = segment_distance((c1, u1, e1), (c2, u2, e2));
+            let m = sampled((c1, u1, e1), (c2, u2, e2));
+            assert!(d <= m + 1e-12, "case {k}: {d} above the sampled {m}");
+            assert!(
+                m - d < 2e-4 * (e1 + e2),
+                "case {k}: {d} far below the sampled {m}"
+            );
+            let swapped = segment_distance((c2, u2, e2), (c1, u1, e1));
+            assert!(
+                (swapped - d).abs() < 1e-12,
+                "case {k}: {d} against {swapped} swapped"
+            );
+        }
+    }
+
+    /// The bounding capsule holds the spheroid: every surface point of the paper's spheroid
+    /// (and of flatter and rounder ones) lies within `b` of the axis segment of half-length
+    /// `a - b`; and two spheroids are never closer than their capsules, by Lin & Han's
+    /// closest points, over random placements, near-touching ones included.
+    #[test]
+    fn the_capsule_holds_the_spheroid_and_never_overstates_the_gap() {
+        for (a, b) in [
+            (1.0 / 6.0, 1.0 / 24.0),
+            (0.3, 0.05),
+            (0.2, 0.15),
+            (0.1, 0.1),
+        ] {
+            let axis = unit([0.3, -0.5, 0.8]);
+            let shape = Spheroid::new(a, b).unwrap();
+            let xs = noise(2 * 2000, 9, 1.0);
+            for k in 0..2000 {
+                // a surface point: axial coordinate x, radius b sqrt(1 - x²/a²), any azimuth
+                let x = a * xs[2 * k];
+                let phi = std::f64::consts::PI * xs[2 * k + 1];
+                let r = b * (1.0 - x * x / (a * a)).max(0.0).sqrt();
+                let e1 = unit([axis[1], -axis[0], 0.0]);
+                let e2 = [
+                    axis[1] * e1[2] - axis[2] * e1[1],
+                    axis[2] * e1[0] - axis[0] * e1[2],
+                    axis[0] * e1[1] - axis[1] * e1[0],
+                ];
+                let point = add(
+                    scale(x, axis),
+                    add(scale(r * phi.cos(), e1), scale(r * phi.sin(), e2)),
+                );
+                let d = segment_distance(([0.0; 3], axis, a - b), (point, axis, 0.0));
+                assert!(
+                    d <= b * (1.0 + 1e-12),
+                    "a = {a}, b = {b}: surface point {d} from the segment"
+                );
+            }
+            let xs = noise(9 * 200, 21, 1.0);
+            for k in 0..200 {
+                let x = &xs[9 * k..9 * k + 9];
+                let (p1, p2) = (
+                    unit([x[0], x[1], x[2] + 1e-3]),
+                    unit([x[3], x[4], x[5] + 1e-3]),
+                );
+                let dir = unit([x[6], x[7], x[8] + 1e-3]);
+                // centres from just touching (bounding spheres) outward
+                let dist = 2.0 * a * (0.3 + 0.8 * (k as f64 / 200.0));
+                let c2 = scale(dist, dir);
+                let (s1, s2) = (
+                    placed(shape, [0.0; 3], Quaternion::from_axis(p1).unwrap()),
+                    placed(shape, c2, Quaternion::from_axis(p2).unwrap()),
+                );
+                let capsule_gap =
+                    segment_distance(([0.0; 3], p1, a - b), (c2, p2, a - b)) - 2.0 * b;
+                if let Ok(Proximity::Separated(c)) =
+                    closest_points(&s1, &s2, None, &ClosestOptions::default())
+                {
+                    assert!(
+                        c.distance >= capsule_gap - 1e-9,
+                        "a = {a}, b = {b}, case {k}: gap {} below the capsules' {capsule_gap}",
+                        c.distance
+                    );
+                }
+            }
         }
     }
 
