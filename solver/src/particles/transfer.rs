@@ -349,6 +349,7 @@ impl Stencil {
     /// The trilinear stencil of `comp` at the point `x` (space frame; x and z may lie outside the box,
     /// they are wrapped). A `y` beyond a wall is clamped onto the wall (a node outside the fluid
     /// is excluded by the wall contact force, §5.3; the clamp only keeps the indices valid).
+    #[inline]
     pub fn new(grid: &Grid, comp: Component, x: Vec3) -> Self {
         let (nx, ny, nz, h) = (grid.nx, grid.ny, grid.nz, grid.h);
         assert!(nx > 0 && ny > 0 && nz > 0, "empty grid");
@@ -390,6 +391,7 @@ impl<const N: usize> Stencil<N> {
     ///
     /// # Panics
     /// If `kernel` is the trilinear one (use [`Stencil::new`]) or `N` is not its point count.
+    #[inline]
     pub fn regularised(grid: &Grid, comp: Component, x: Vec3, kernel: Kernel) -> Self {
         assert!(
             kernel != Kernel::Trilinear && kernel.points() == N,
@@ -626,29 +628,35 @@ impl Stencils {
         }
     }
 
-    /// Recomputes the stencils for the nodes at `positions`.
+    /// Recomputes the stencils for the nodes at `positions`, each written in its slot (an
+    /// iterator of `[Stencil; 3]` values built them on the stack and copied them, 408 bytes a
+    /// node for the trilinear kernel: 5 % of a 54-spheroid step's CPU in `memmove`).
     pub fn update(&mut self, grid: &Grid, positions: &[Vec3]) {
+        fn fill<const N: usize>(
+            p: &mut Vec<[Stencil<N>; 3]>,
+            positions: &[Vec3],
+            build: impl Fn(Component, Vec3) -> Stencil<N>,
+        ) {
+            let empty = Stencil {
+                idx: [0; N],
+                wt: [0.0; N],
+                wall: 0.0,
+            };
+            p.resize(positions.len(), [empty; 3]);
+            for (slot, &x) in p.iter_mut().zip(positions) {
+                for (s, c) in slot.iter_mut().zip(Component::ALL) {
+                    *s = build(c, x);
+                }
+            }
+        }
         match &mut self.per_node {
-            PerNode::Trilinear(p) => {
-                p.clear();
-                p.extend(
-                    positions
-                        .iter()
-                        .map(|&x| Component::ALL.map(|c| Stencil::new(grid, c, x))),
-                );
-            }
-            PerNode::Roma3(p) => {
-                p.clear();
-                p.extend(positions.iter().map(|&x| {
-                    Component::ALL.map(|c| Stencil::regularised(grid, c, x, Kernel::Roma3))
-                }));
-            }
-            PerNode::Peskin4(p) => {
-                p.clear();
-                p.extend(positions.iter().map(|&x| {
-                    Component::ALL.map(|c| Stencil::regularised(grid, c, x, Kernel::Peskin4))
-                }));
-            }
+            PerNode::Trilinear(p) => fill(p, positions, |c, x| Stencil::new(grid, c, x)),
+            PerNode::Roma3(p) => fill(p, positions, |c, x| {
+                Stencil::regularised(grid, c, x, Kernel::Roma3)
+            }),
+            PerNode::Peskin4(p) => fill(p, positions, |c, x| {
+                Stencil::regularised(grid, c, x, Kernel::Peskin4)
+            }),
         }
     }
 
