@@ -228,16 +228,35 @@ def classify(t, px, py, pz, window=TERMINAL_WINDOW):
     return out
 
 
-def first_swing(t, pz):
+# the half-width (time units) of the parabola that values a turning point of the start-up swing
+SWING_FIT = 1.0
+
+
+def first_swing(t, pz, half_width=SWING_FIT):
     """The start-up swing of a Fig. 3 run, where the grids differ most: from p0 = (0, 0.31,
     0.95) |p_z| first falls (the axis swings toward the flow), then comes back toward the
     vorticity axis, then falls again. Returns (t, |p_z|) of the first minimum, of the maximum
-    after it and of the second minimum, each refined by `extremum_values` (None where the run
-    ends before it)."""
+    after it and of the second minimum (None where the run ends before it), each the vertex of
+    a least-squares parabola through the samples within `half_width` of the turning point (the
+    sample itself where fewer than five are that close or the parabola bends the wrong way).
+    Not `extremum_values`, whose window scales with the distance to the neighbouring turning
+    points: the start-up's first minimum has one neighbour, tens of time units away, and a
+    parabola over such a stretch of a flat-bottomed swing puts its vertex below every sample."""
     t = np.asarray(t, float)
     y = np.abs(np.asarray(pz, float))
     ext = turning_points(t, y)
-    values = extremum_values(t, y, ext)
+    values = []
+    for j, i in enumerate(ext):
+        near = np.abs(t - t[i]) <= half_width
+        te, ye = float(t[i]), float(y[i])
+        if np.count_nonzero(near) >= 5:
+            x = t[near] - t[i]
+            c2, c1, c0 = np.polyfit(x, y[near], 2)
+            is_max = (j + 1 < len(ext) and y[i] > y[ext[j + 1]]) or (j > 0 and y[i] > y[ext[j - 1]])
+            if (c2 < 0) == is_max and c2 != 0.0:
+                xv = min(max(-c1 / (2.0 * c2), -half_width), half_width)
+                te, ye = float(t[i] + xv), float(c0 + c1 * xv + c2 * xv * xv)
+        values.append((te, ye))
     # the series starts by falling: the first turning point is a minimum
     while ext and values and len(values) >= 2 and values[0][1] > values[1][1]:
         ext, values = ext[1:], values[1:]

@@ -417,6 +417,15 @@ def test_the_first_swing_finds_the_start_up_minimum_and_the_return():
     assert abs(v1 - expect) < 0.01 and abs(v2 - 0.95) < 0.01, (sw, expect)
     short = analyze.first_swing(t[t < 50], pz[t < 50])
     assert short["first_min"] is not None and short["first_max"] is None and short["second_min"] is None, short
+    # a fast fall into a lopsided bottom and a slow return (like the 96-cell De 3 run): the
+    # vertex stays at the lowest samples, where a parabola over the tens of time units to the
+    # next turning point puts it well off them
+    slow = 0.95 - 0.45 * (1.0 - np.exp(-t / 3.0)) * np.exp(-t / 25.0) * np.cos(np.pi * t / 110.0)
+    (t1, v1) = analyze.first_swing(t, slow)["first_min"]
+    lowest = float(slow[t < 100].min())
+    assert lowest - 1e-4 <= v1 <= lowest + 1e-3, (v1, lowest)
+    naive = analyze.extremum_values(t, slow, analyze.turning_points(t, slow))[0][1]
+    assert abs(naive - lowest) > 5e-3, (naive, lowest)  # the failure this guards against
 
 
 def checkpoint_bytes(case_hash, step, t, series, particles, state=b"STATE"):
