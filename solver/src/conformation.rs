@@ -673,11 +673,12 @@ macro_rules! for_each_cell {
 }
 pub(crate) use for_each_cell;
 
-/// Velocity gradient (solver.md §4.1) and the pointwise update of one x-row, fused: `o*`
-/// receive `Cⁿ⁺¹` from the rows `c` of `Cⁿ` and the advective divergences `adv` (six rows of
-/// `nx`). `NORTH`/`SOUTH`: whether a cell row lies above/below (otherwise the wall ghosts
-/// apply). The `f64` path; the `f32` one splits the row in [`increment_row`] and
-/// [`accumulate_row`].
+/// Velocity gradient (solver.md §4.1) and the pointwise update of one x-row: `o*` receive
+/// `Cⁿ⁺¹` from the rows `c` of `Cⁿ` and the advective divergences `adv` (six rows of `nx`).
+/// `NORTH`/`SOUTH`: whether a cell row lies above/below (otherwise the wall ghosts apply). A
+/// tile of [`TILE`] cells at a time: the gradient into `tile`, then the update reading it (the
+/// same operations as the fused per-cell form, so the same bits). The `f64` path; the `f32`
+/// one splits the row in [`increment_row`] and [`accumulate_row`].
 ///
 /// The six output rows are separate `&mut` parameters (not an array of them) so that each is a
 /// `noalias` argument: only then does the loop vectorise. Compiled for the widest instruction
@@ -693,13 +694,15 @@ fn update_row<T: Real, const NORTH: bool, const SOUTH: bool, const GIESEKUS: boo
     c: &[&[T]; 6],
     adv: &[T],
     r: &GradientRows<'_, T>,
-    k: &PointCoefficients,
+    (k, tile): (&PointCoefficients, &mut GradientTile<T>),
     ih: T,
 ) {
     simd::vectorized(
         #[inline(always)]
         || {
-            update_row_body::<T, NORTH, SOUTH, GIESEKUS>(o0, o1, o2, o3, o4, o5, c, adv, r, k, ih);
+            update_row_body::<T, NORTH, SOUTH, GIESEKUS>(
+                o0, o1, o2, o3, o4, o5, c, adv, r, k, tile, ih,
+            );
         },
     );
 }
@@ -716,37 +719,106 @@ fn update_row_body<T: Real, const NORTH: bool, const SOUTH: bool, const GIESEKUS
     adv: &[T],
     r: &GradientRows<'_, T>,
     k: &PointCoefficients,
+    l: &mut GradientTile<T>,
     ih: T,
 ) {
     let nx = o0.len();
-    let (o1, o2, o3, o4, o5) = (
-        &mut o1[..nx],
-        &mut o2[..nx],
-        &mut o3[..nx],
-        &mut o4[..nx],
-        &mut o5[..nx],
-    );
     let vel = VelRows::cut::<NORTH, SOUTH>(r, nx);
-    let c: [&[T]; 6] = std::array::from_fn(|n| &c[n][..nx]);
-    let adv: [&[T]; 6] = std::array::from_fn(|n| &adv[n * nx..(n + 1) * nx]);
     let q = T::narrow(k.q);
-    macro_rules! at {
+    let mut t0 = 0;
+    while t0 < nx {
+        let len = (nx - t0).min(TILE);
+        gradient_tile::<T, NORTH, SOUTH>(l, &vel, t0, len, ih);
+        let t = t0..t0 + len;
+        let (o0, o1, o2, o3, o4, o5) = (
+            &mut o0[t.clone()],
+            &mut o1[t.clone()],
+            &mut o2[t.clone()],
+            &mut o3[t.clone()],
+            &mut o4[t.clone()],
+            &mut o5[t.clone()],
+        );
+        let c: [&[T]; 6] = std::array::from_fn(|n| &c[n][t.clone()]);
+        let adv: [&[T]; 6] = std::array::from_fn(|n| &adv[n * nx + t0..n * nx + t0 + len]);
+        for ii in 0..len {
+            let g = tile_gradient(l, ii);
+            let cc: [T; 6] = std::array::from_fn(|n| c[n][ii]);
+            let a: [T; 6] = std::array::from_fn(|n| adv[n][ii]);
+            let inc = increments::<T, GIESEKUS>(&cc, &g, &a, q);
+            let new = |n: usize| (cc[n].widen() + k.dt * inc[n].widen()) * k.relax;
+            o0[ii] = new(0);
+            o1[ii] = new(1);
+            o2[ii] = new(2);
+            o3[ii] = new(3);
+            o4[ii] = new(4);
+            o5[ii] = new(5);
+        }
+        t0 += len;
+    }
+}
+
+/// Cells per tile of the split pointwise update ([`update_row`], [`increment_row`]): a row is
+/// done a tile at a time, first the nine components of the velocity gradient of the tile's
+/// cells into a [`GradientTile`] (4.5 KiB in `f64`, which stays in L1), then the pointwise
+/// update reading them. Each loop streams fewer rows than the fused one did (17 velocity rows
+/// in the first; `Cⁿ`, the divergences and the outputs in the second), so fewer pointers and
+/// live values than registers; the tile's rows sit at fixed offsets from one stack address.
+const TILE: usize = 64;
+
+/// The velocity gradient of a tile of [`TILE`] cells: `L_ab` of cell `t0 + ii` at
+/// `(3a + b)·TILE + ii`. Part of the per-thread scratch ([`block_scratch_len`]), so that it is
+/// neither allocated nor cleared per row.
+pub(crate) type GradientTile<T> = [T; 9 * TILE];
+
+/// Fills `l` with the velocity gradient ([`gradient`]) of cells `t0..t0 + len` of a row of
+/// `vel.ue.len()` cells (`len ≤ TILE`), with the periodic x-neighbours; the two ends of the row
+/// apart, so that the interior loop vectorises.
+#[inline(always)]
+fn gradient_tile<T: Real, const NORTH: bool, const SOUTH: bool>(
+    l: &mut GradientTile<T>,
+    vel: &VelRows<'_, T>,
+    t0: usize,
+    len: usize,
+    ih: T,
+) {
+    let nx = vel.ue.len();
+    let end = t0 + len;
+    assert!(len <= TILE && end <= nx, "a tile of the row");
+    macro_rules! put {
         ($i:expr, $im:expr, $ip:expr) => {{
             let i = $i;
-            let l = gradient::<T, NORTH, SOUTH>(&vel, i, $im, $ip, ih);
-            let cc: [T; 6] = std::array::from_fn(|n| c[n][i]);
-            let a: [T; 6] = std::array::from_fn(|n| adv[n][i]);
-            let inc = increments::<T, GIESEKUS>(&cc, &l, &a, q);
-            let new = |n: usize| (cc[n].widen() + k.dt * inc[n].widen()) * k.relax;
-            o0[i] = new(0);
-            o1[i] = new(1);
-            o2[i] = new(2);
-            o3[i] = new(3);
-            o4[i] = new(4);
-            o5[i] = new(5);
+            let g = gradient::<T, NORTH, SOUTH>(vel, i, $im, $ip, ih);
+            let ii = i - t0;
+            for a in 0..3 {
+                for b in 0..3 {
+                    l[(3 * a + b) * TILE + ii] = g[a][b];
+                }
+            }
         }};
     }
-    for_each_cell!(nx, at);
+    if nx < 3 {
+        for i in t0..end {
+            put!(i, (i + nx - 1) % nx, (i + 1) % nx);
+        }
+        return;
+    }
+    let lo = if t0 == 0 { 1 } else { t0 };
+    let hi = if end == nx { nx - 1 } else { end };
+    if t0 == 0 {
+        put!(0, nx - 1, 1);
+    }
+    for i in lo..hi {
+        put!(i, i - 1, i + 1);
+    }
+    if end == nx {
+        put!(nx - 1, nx - 2, 0);
+    }
+}
+
+/// `L` of cell `ii` of a tile.
+#[inline(always)]
+fn tile_gradient<T: Real>(l: &GradientTile<T>, ii: usize) -> [[T; 3]; 3] {
+    std::array::from_fn(|a| std::array::from_fn(|b| l[(3 * a + b) * TILE + ii]))
 }
 
 /// The first half of the split pointwise update (the `f32` path): the velocity gradient and
@@ -757,13 +829,15 @@ fn increment_row<T: Real, const NORTH: bool, const SOUTH: bool, const GIESEKUS: 
     [a0, a1, a2, a3, a4, a5]: [&mut [T]; 6],
     c: &[&[T]; 6],
     r: &GradientRows<'_, T>,
-    q: T,
+    (q, tile): (T, &mut GradientTile<T>),
     ih: T,
 ) {
     simd::vectorized(
         #[inline(always)]
         || {
-            increment_row_body::<T, NORTH, SOUTH, GIESEKUS>(a0, a1, a2, a3, a4, a5, c, r, q, ih);
+            increment_row_body::<T, NORTH, SOUTH, GIESEKUS>(
+                a0, a1, a2, a3, a4, a5, c, r, q, tile, ih,
+            );
         },
     );
 }
@@ -779,34 +853,39 @@ fn increment_row_body<T: Real, const NORTH: bool, const SOUTH: bool, const GIESE
     c: &[&[T]; 6],
     r: &GradientRows<'_, T>,
     q: T,
+    l: &mut GradientTile<T>,
     ih: T,
 ) {
     let nx = a0.len();
-    let (a1, a2, a3, a4, a5) = (
-        &mut a1[..nx],
-        &mut a2[..nx],
-        &mut a3[..nx],
-        &mut a4[..nx],
-        &mut a5[..nx],
-    );
     let vel = VelRows::cut::<NORTH, SOUTH>(r, nx);
-    let c: [&[T]; 6] = std::array::from_fn(|n| &c[n][..nx]);
-    macro_rules! at {
-        ($i:expr, $im:expr, $ip:expr) => {{
-            let i = $i;
-            let l = gradient::<T, NORTH, SOUTH>(&vel, i, $im, $ip, ih);
-            let cc: [T; 6] = std::array::from_fn(|n| c[n][i]);
-            let a = [a0[i], a1[i], a2[i], a3[i], a4[i], a5[i]];
-            let inc = increments::<T, GIESEKUS>(&cc, &l, &a, q);
-            a0[i] = inc[0];
-            a1[i] = inc[1];
-            a2[i] = inc[2];
-            a3[i] = inc[3];
-            a4[i] = inc[4];
-            a5[i] = inc[5];
-        }};
+    let mut t0 = 0;
+    while t0 < nx {
+        let len = (nx - t0).min(TILE);
+        gradient_tile::<T, NORTH, SOUTH>(l, &vel, t0, len, ih);
+        let t = t0..t0 + len;
+        let (a0, a1, a2, a3, a4, a5) = (
+            &mut a0[t.clone()],
+            &mut a1[t.clone()],
+            &mut a2[t.clone()],
+            &mut a3[t.clone()],
+            &mut a4[t.clone()],
+            &mut a5[t.clone()],
+        );
+        let c: [&[T]; 6] = std::array::from_fn(|n| &c[n][t.clone()]);
+        for ii in 0..len {
+            let g = tile_gradient(l, ii);
+            let cc: [T; 6] = std::array::from_fn(|n| c[n][ii]);
+            let a = [a0[ii], a1[ii], a2[ii], a3[ii], a4[ii], a5[ii]];
+            let inc = increments::<T, GIESEKUS>(&cc, &g, &a, q);
+            a0[ii] = inc[0];
+            a1[ii] = inc[1];
+            a2[ii] = inc[2];
+            a3[ii] = inc[3];
+            a4[ii] = inc[4];
+            a5[ii] = inc[5];
+        }
+        t0 += len;
     }
-    for_each_cell!(nx, at);
 }
 
 /// The second half of the split update: `o_n = (Cⁿ_n + Δt·rate_n)/(1 + Δt/De)` in `f64`, from
@@ -876,10 +955,11 @@ pub(crate) fn scratch_len(grid: &Grid) -> usize {
 }
 
 /// Scratch values of a task of `block` planes of rows of `nx` cells: the periodic extension
-/// of a row, its x-face fluxes, six rows of divergences, the six y-face rows carried upwards
-/// and the six z-face rows carried along z for each plane.
+/// of a row, its x-face fluxes, six rows of divergences, the six y-face rows carried upwards,
+/// the velocity gradient of a tile ([`GradientTile`]) and the six z-face rows carried along z
+/// for each plane.
 fn block_scratch_len(nx: usize, block: usize) -> usize {
-    (nx + 3) + (nx + 1) + 12 * nx + 6 * nx * block
+    (nx + 3) + (nx + 1) + 12 * nx + 9 * TILE + 6 * nx * block
 }
 
 /// The inputs of [`advance`] in the arithmetic `T`: the velocity components and `Cⁿ`, either
@@ -968,6 +1048,8 @@ pub(crate) struct PointRow<'a, T> {
     pub(crate) adv: &'a mut [T],
     /// The velocity rows of the velocity gradient.
     pub(crate) rows: GradientRows<'a, T>,
+    /// Scratch for the velocity gradient of a tile of the row ([`TILE`]).
+    pub(crate) tile: &'a mut GradientTile<T>,
     /// `1/h`.
     pub(crate) ih: T,
 }
@@ -999,6 +1081,7 @@ impl<T: Real> RowUpdate<T> for UpperConvected {
             c64,
             adv,
             rows,
+            tile,
             ih,
         } = r;
         let (coef, giesekus) = (&self.coef, self.giesekus);
@@ -1006,7 +1089,7 @@ impl<T: Real> RowUpdate<T> for UpperConvected {
             // split: the rate at T's width, then the f64 accumulation
             let mut a = adv.chunks_exact_mut(c[0].len());
             let a: [&mut [T]; 6] = std::array::from_fn(|_| a.next().expect("six rows"));
-            let q = T::narrow(coef.q);
+            let q = (T::narrow(coef.q), tile);
             match (north, south, giesekus) {
                 (true, true, true) => increment_row::<T, true, true, true>(a, &c, &rows, q, ih),
                 (true, false, true) => increment_row::<T, true, false, true>(a, &c, &rows, q, ih),
@@ -1021,6 +1104,7 @@ impl<T: Real> RowUpdate<T> for UpperConvected {
         }
         let cs = &c;
         let adv = &*adv;
+        let coef = (coef, tile);
         match (north, south, giesekus) {
             (true, true, true) => {
                 update_row::<T, true, true, true>(o0, o1, o2, o3, o4, o5, cs, adv, &rows, coef, ih)
@@ -1125,6 +1209,8 @@ fn convect_in_blocks<T: Real, U: RowUpdate<T>>(
             let (xf, rest) = rest.split_at_mut(nx + 1);
             let (adv, rest) = rest.split_at_mut(6 * nx);
             let (ys, rest) = rest.split_at_mut(6 * nx);
+            let (tile, rest) = rest.split_at_mut(9 * TILE);
+            let tile: &mut GradientTile<T> = tile.try_into().expect("9·TILE values");
             let zb = &mut rest[..6 * nx * planes];
             for k in 0..nz {
                 let km = dec(k, nz);
@@ -1230,6 +1316,7 @@ fn convect_in_blocks<T: Real, U: RowUpdate<T>>(
                         c64: std::array::from_fn(|n| crow64(n, j, k)),
                         adv,
                         rows,
+                        tile: &mut *tile,
                         ih,
                     });
                 }
@@ -1704,6 +1791,149 @@ mod tests {
                 pair[0].0, pair[1].0, pair[0].1, pair[1].1
             );
             assert!(rms_order >= 1.8, "f32 {f32_arithmetic}: {errors:?}");
+        }
+    }
+
+    /// The velocity gradient and the rate of one row as first written, fused per cell: the
+    /// definition that the tiled kernels ([`update_row`], [`increment_row`]) must reproduce.
+    fn fused_rates<T: Real, const NORTH: bool, const SOUTH: bool, const GIESEKUS: bool>(
+        c: &[&[T]; 6],
+        adv: &[T],
+        r: &GradientRows<'_, T>,
+        q: T,
+        ih: T,
+    ) -> Vec<[T; 6]> {
+        let nx = c[0].len();
+        let vel = VelRows::cut::<NORTH, SOUTH>(r, nx);
+        let mut out = vec![[T::ZERO; 6]; nx];
+        macro_rules! at {
+            ($i:expr, $im:expr, $ip:expr) => {{
+                let i = $i;
+                let l = gradient::<T, NORTH, SOUTH>(&vel, i, $im, $ip, ih);
+                let cc: [T; 6] = std::array::from_fn(|n| c[n][i]);
+                let a: [T; 6] = std::array::from_fn(|n| adv[n * nx + i]);
+                out[i] = increments::<T, GIESEKUS>(&cc, &l, &a, q);
+            }};
+        }
+        for_each_cell!(nx, at);
+        out
+    }
+
+    /// One row variant of the tiled kernels against [`fused_rates`], bit for bit: the `f64`
+    /// update ([`update_row`]) where `T` is `f64`, the rate ([`increment_row`]) in any `T`.
+    fn check_tiled_row<T: Real, const NORTH: bool, const SOUTH: bool, const GIESEKUS: bool>(
+        nx: usize,
+        seed: u64,
+    ) {
+        let rows: Vec<Vec<T>> = (0..30)
+            .map(|s| {
+                noise(nx, seed + s, 0.5)
+                    .into_iter()
+                    .map(T::narrow)
+                    .collect()
+            })
+            .collect();
+        let adv: Vec<T> = noise(6 * nx, seed + 40, 3.0)
+            .into_iter()
+            .map(T::narrow)
+            .collect();
+        let r = GradientRows {
+            ue: &rows[0],
+            u_up: NORTH.then_some(&rows[1][..]),
+            u_dn: SOUTH.then_some(&rows[2][..]),
+            u_zp: &rows[3],
+            u_zm: &rows[4],
+            vs: &rows[5],
+            vn: &rows[6],
+            vs_zp: &rows[7],
+            vn_zp: &rows[8],
+            vs_zm: &rows[9],
+            vn_zm: &rows[10],
+            wb: &rows[11],
+            wt: &rows[12],
+            w_up: NORTH.then_some((&rows[13][..], &rows[14][..])),
+            w_dn: SOUTH.then_some((&rows[15][..], &rows[16][..])),
+        };
+        let c: [&[T]; 6] = std::array::from_fn(|n| &rows[20 + n][..]);
+        let p = Polymer {
+            de: 0.7,
+            alpha: 0.2,
+        };
+        let k = PointCoefficients::new(1e-2, &p);
+        let (q, ih) = (T::narrow(k.q), T::narrow(1.0 / 0.1));
+        let want = fused_rates::<T, NORTH, SOUTH, GIESEKUS>(&c, &adv, &r, q, ih);
+        // a tile left over from another row must not matter
+        let mut tile: GradientTile<T> = [T::narrow(7.0); 9 * TILE];
+        let mut rates = adv.clone();
+        {
+            let mut a = rates.chunks_exact_mut(nx);
+            let a: [&mut [T]; 6] = std::array::from_fn(|_| a.next().unwrap());
+            increment_row::<T, NORTH, SOUTH, GIESEKUS>(a, &c, &r, (q, &mut tile), ih);
+        }
+        for i in 0..nx {
+            for n in 0..6 {
+                assert_eq!(
+                    rates[n * nx + i].widen().to_bits(),
+                    want[i][n].widen().to_bits(),
+                    "rate, nx {nx}, cell {i}, component {n}"
+                );
+            }
+        }
+        if T::IS_F64 {
+            let mut o = vec![vec![0.0; nx]; 6];
+            let [o0, o1, o2, o3, o4, o5] = &mut o[..] else {
+                unreachable!()
+            };
+            update_row::<T, NORTH, SOUTH, GIESEKUS>(
+                o0,
+                o1,
+                o2,
+                o3,
+                o4,
+                o5,
+                &c,
+                &adv,
+                &r,
+                (&k, &mut tile),
+                ih,
+            );
+            for i in 0..nx {
+                for n in 0..6 {
+                    let x = (c[n][i].widen() + k.dt * want[i][n].widen()) * k.relax;
+                    assert_eq!(o[n][i].to_bits(), x.to_bits(), "nx {nx}, cell {i}, {n}");
+                }
+            }
+        }
+    }
+
+    /// The tiled row kernels compute what the fused per-cell form computes, bit for bit, for
+    /// rows shorter than a tile, of one tile, and crossing tiles (with a short last tile), in
+    /// every wall variant, with and without the Giesekus term, in both arithmetics.
+    #[test]
+    fn the_tiled_row_update_is_bit_identical_to_the_fused_form() {
+        fn all<T: Real>(nx: usize) {
+            let s = nx as u64 * 100;
+            check_tiled_row::<T, true, true, true>(nx, s);
+            check_tiled_row::<T, true, false, true>(nx, s + 1);
+            check_tiled_row::<T, false, true, true>(nx, s + 2);
+            check_tiled_row::<T, true, true, false>(nx, s + 3);
+            check_tiled_row::<T, true, false, false>(nx, s + 4);
+            check_tiled_row::<T, false, true, false>(nx, s + 5);
+        }
+        for nx in [
+            1,
+            2,
+            3,
+            5,
+            TILE - 1,
+            TILE,
+            TILE + 1,
+            2 * TILE,
+            2 * TILE + 3,
+            200,
+        ] {
+            all::<f64>(nx);
+            all::<f32>(nx);
         }
     }
 
