@@ -956,6 +956,9 @@ pub(crate) struct PointRow<'a, T> {
     pub(crate) north: bool,
     /// Whether a cell row lies below.
     pub(crate) south: bool,
+    /// The row's plane `j` and its index `k` along z.
+    pub(crate) j: usize,
+    pub(crate) k: usize,
     /// The six components of the new field on this row.
     pub(crate) out: [&'a mut [f64]; 6],
     /// Their copy rounded to `T`, where `T` is narrower than `f64` (`None` for `f64`).
@@ -993,6 +996,8 @@ impl<T: Real> RowUpdate<T> for UpperConvected {
         let PointRow {
             north,
             south,
+            j: _,
+            k: _,
             out: [o0, o1, o2, o3, o4, o5],
             out32,
             c,
@@ -1224,6 +1229,8 @@ fn convect_in_blocks<T: Real, U: RowUpdate<T>>(
                     update.row(PointRow {
                         north,
                         south,
+                        j,
+                        k,
                         out,
                         out32,
                         c,

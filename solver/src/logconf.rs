@@ -82,9 +82,55 @@ pub fn update_point(psi: &mut [f64; 6], l: &[[f64; 3]; 3], adv: &[f64; 6], dt: f
 
 #[inline(always)]
 fn point(psi: &[f64; 6], l: &[[f64; 3]; 3], adv: &[f64; 6], k: &LogCoefficients) -> [f64; 6] {
+    let (eig, _) = decompose(psi);
+    point_with(&eig, psi, l, adv, k)
+}
+
+/// Values per cell of a kept decomposition ([`decompose`]): the eigenvalues `s` of `Ψ`,
+/// `y = exp s − 1`, and the three eigenvectors.
+pub(crate) const EIG_VALUES: usize = 15;
+
+/// The eigen-decomposition of `Ψ` that the update needs, `[s (3), exp s − 1 (3), e_0, e_1,
+/// e_2]`, and `C = exp Ψ − I` from it: the recovery computes both at once and keeps the first
+/// for the next step's update ([`LogWork`]).
+#[inline(always)]
+fn decompose(psi: &[f64; 6]) -> ([f64; EIG_VALUES], [f64; 6]) {
     let eig = sym_eigen(psi);
     let s = eig.values;
+    let y = s.map(f64::exp_m1);
     let r = eig.vectors;
+    let at = |a: usize, b: usize| {
+        r[0][a] * r[0][b] * y[0] + r[1][a] * r[1][b] * y[1] + r[2][a] * r[2][b] * y[2]
+    };
+    let mut c = [0.0; 6];
+    c[XX] = at(0, 0);
+    c[YY] = at(1, 1);
+    c[ZZ] = at(2, 2);
+    c[XY] = at(0, 1);
+    c[XZ] = at(0, 2);
+    c[YZ] = at(1, 2);
+    let mut e = [0.0; EIG_VALUES];
+    e[..3].copy_from_slice(&s);
+    e[3..6].copy_from_slice(&y);
+    for (i, v) in r.iter().enumerate() {
+        e[6 + 3 * i..9 + 3 * i].copy_from_slice(v);
+    }
+    (e, c)
+}
+
+/// The log update of one cell from its kept decomposition `eig` of `Ψⁿ = psi` ([`decompose`]).
+#[inline(always)]
+fn point_with(
+    eig: &[f64; EIG_VALUES],
+    psi: &[f64; 6],
+    l: &[[f64; 3]; 3],
+    adv: &[f64; 6],
+    k: &LogCoefficients,
+) -> [f64; 6] {
+    let s = [eig[0], eig[1], eig[2]];
+    let y0s = [eig[3], eig[4], eig[5]];
+    let r: [[f64; 3]; 3] =
+        std::array::from_fn(|i| [eig[6 + 3 * i], eig[7 + 3 * i], eig[8 + 3 * i]]);
     let lam = s.map(f64::exp);
     // L e_j, then m_ij = e_i · L e_j
     let le: [[f64; 3]; 3] = std::array::from_fn(|j| {
@@ -95,7 +141,7 @@ fn point(psi: &[f64; 6], l: &[[f64; 3]; 3], adv: &[f64; 6], k: &LogCoefficients)
     let (dt, alpha) = (k.dt, k.alpha);
     // the eigenbasis matrix: exact relaxation, then Δt times the deformation rate
     let diag: [f64; 3] = std::array::from_fn(|i| {
-        let y0 = s[i].exp_m1();
+        let y0 = y0s[i];
         let y = y0 * k.e / (1.0 + alpha * y0 * k.one_minus_e);
         y.ln_1p() + 2.0 * dt * m(i, i)
     });
@@ -128,42 +174,39 @@ fn point(psi: &[f64; 6], l: &[[f64; 3]; 3], adv: &[f64; 6], k: &LogCoefficients)
 /// `C = exp Ψ − I` of one cell: `R diag(exp s − 1) Rᵀ` (exactly 0 at `Ψ = 0`).
 #[inline]
 pub fn conformation_of(psi: &[f64; 6]) -> [f64; 6] {
-    let eig = sym_eigen(psi);
-    let y = eig.values.map(f64::exp_m1);
-    let r = eig.vectors;
-    let at = |a: usize, b: usize| {
-        r[0][a] * r[0][b] * y[0] + r[1][a] * r[1][b] * y[1] + r[2][a] * r[2][b] * y[2]
-    };
-    let mut c = [0.0; 6];
-    c[XX] = at(0, 0);
-    c[YY] = at(1, 1);
-    c[ZZ] = at(2, 2);
-    c[XY] = at(0, 1);
-    c[XZ] = at(0, 2);
-    c[YZ] = at(1, 2);
-    c
+    decompose(psi).1
 }
 
-/// The pointwise part of the log update for [`conformation::convect`].
-struct LogUpdate {
+/// The pointwise part of the log update for [`conformation::convect`]: the kept
+/// decompositions `eig` of `Ψⁿ` ([`EIG_VALUES`] per cell, cell `(j·nz + k)·nx + i`).
+struct LogUpdate<'a> {
     coef: LogCoefficients,
+    eig: &'a [f64],
+    nx: usize,
+    nz: usize,
 }
 
-impl RowUpdate<f64> for LogUpdate {
+impl RowUpdate<f64> for LogUpdate<'_> {
     fn row(&self, r: PointRow<'_, f64>) {
+        let start = (r.j * self.nz + r.k) * self.nx * EIG_VALUES;
+        let eig = &self.eig[start..start + self.nx * EIG_VALUES];
         match (r.north, r.south) {
-            (true, true) => log_row::<true, true>(r, &self.coef),
-            (true, false) => log_row::<true, false>(r, &self.coef),
-            (false, true) => log_row::<false, true>(r, &self.coef),
+            (true, true) => log_row::<true, true>(r, eig, &self.coef),
+            (true, false) => log_row::<true, false>(r, eig, &self.coef),
+            (false, true) => log_row::<false, true>(r, eig, &self.coef),
             (false, false) => unreachable!("ny ≥ 2 cells between the walls"),
         }
     }
 }
 
-/// The velocity gradient and the log update of one x-row. Scalar code: the eigen-solver's
-/// `acos`, `cos`, `exp` and `ln_1p` are library calls.
+/// The velocity gradient and the log update of one x-row, from the row's kept
+/// decompositions `eig`. Scalar code: `exp` and `ln_1p` are library calls.
 #[inline(never)]
-fn log_row<const NORTH: bool, const SOUTH: bool>(r: PointRow<'_, f64>, k: &LogCoefficients) {
+fn log_row<const NORTH: bool, const SOUTH: bool>(
+    r: PointRow<'_, f64>,
+    eig: &[f64],
+    k: &LogCoefficients,
+) {
     let PointRow {
         out,
         c,
@@ -181,7 +224,10 @@ fn log_row<const NORTH: bool, const SOUTH: bool>(r: PointRow<'_, f64>, k: &LogCo
             let l = conformation::gradient::<f64, NORTH, SOUTH>(&vel, i, $im, $ip, ih);
             let psi: [f64; 6] = std::array::from_fn(|n| c[n][i]);
             let a: [f64; 6] = std::array::from_fn(|n| adv[n * nx + i]);
-            let new = point(&psi, &l, &a, k);
+            let e: &[f64; EIG_VALUES] = eig[i * EIG_VALUES..(i + 1) * EIG_VALUES]
+                .try_into()
+                .expect("EIG_VALUES per cell");
+            let new = point_with(e, &psi, &l, &a, k);
             o0[i] = new[0];
             o1[i] = new[1];
             o2[i] = new[2];
@@ -193,22 +239,106 @@ fn log_row<const NORTH: bool, const SOUTH: bool>(r: PointRow<'_, f64>, k: &LogCo
     conformation::for_each_cell!(nx, at);
 }
 
-/// Advances `Ψ` from `old` into `new` with the velocity `vel` at `tⁿ⁺¹` (the conformation
-/// form's MUSCL transport and its parallel blocks; the log update per cell).
-pub(crate) fn advance(
-    grid: &Grid,
-    polymer: &Polymer,
-    dt: f64,
-    vel: [&[f64]; 3],
-    old: &[f64],
-    new: &mut [f64],
-    scratch: &RowScratch,
-) {
-    let update = LogUpdate {
-        coef: LogCoefficients::new(dt, polymer),
+/// The log form's workspace: the decomposition of every cell's `Ψⁿ`, which the recovery of
+/// `C` from `Ψⁿ` computed at the end of the previous step and the update of `Ψⁿ` reuses, so
+/// each cell is decomposed once per step (not twice: in the update and in the recovery).
+#[derive(Debug)]
+pub(crate) struct LogWork {
+    eig: Vec<f64>,
+    /// Whether `eig` is the decomposition of the state's `Ψ`: false until the first update,
+    /// and after any change of the state from outside (`Model::state_mut`, a restore); it is
+    /// then computed from `Ψ` by the same function, so the bits are those it would have kept
+    /// (a resumed run continues bit for bit).
+    pub(crate) valid: bool,
+}
+
+impl LogWork {
+    pub(crate) fn new(grid: &Grid) -> Self {
+        Self {
+            eig: vec![0.0; Self::estimate_bytes(grid) / 8],
+            valid: false,
+        }
+    }
+
+    /// Bytes of a grid's buffer, as [`LogWork::new`] allocates it.
+    pub(crate) fn estimate_bytes(grid: &Grid) -> usize {
+        8 * EIG_VALUES * grid.cells()
+    }
+
+    pub(crate) fn bytes(&self) -> usize {
+        8 * self.eig.len()
+    }
+
+    /// Advances `Ψ` (`psi`, swapped with `new`) with the velocity `vel` at `tⁿ⁺¹` (the
+    /// conformation form's MUSCL transport and its parallel blocks; the log update per cell),
+    /// then recovers `C = exp Ψⁿ⁺¹ − I` into `conf` and keeps the decomposition of `Ψⁿ⁺¹`.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn advance(
+        &mut self,
+        grid: &Grid,
+        polymer: &Polymer,
+        dt: f64,
+        vel: [&[f64]; 3],
+        psi: &mut Vec<f64>,
+        new: &mut Vec<f64>,
+        conf: &mut [f64],
+        scratch: &RowScratch,
+    ) {
+        if !self.valid {
+            each_cell(grid, psi, &mut self.eig, None);
+        }
+        let update = LogUpdate {
+            coef: LogCoefficients::new(dt, polymer),
+            eig: &self.eig,
+            nx: grid.nx,
+            nz: grid.nz,
+        };
+        let input = Inputs {
+            vel,
+            conf: psi.as_slice(),
+        };
+        conformation::convect(
+            grid,
+            &update,
+            input,
+            psi.as_slice(),
+            (new.as_mut_slice(), None),
+            scratch,
+        );
+        std::mem::swap(psi, new);
+        each_cell(grid, psi, &mut self.eig, Some(conf));
+        self.valid = true;
+    }
+}
+
+/// The decomposition of every cell's `Ψ` into `eig`, and `C = exp Ψ − I` into `conf` where
+/// given. Parallel over y-planes, pointwise: the result does not depend on the split.
+fn each_cell(grid: &Grid, psi: &[f64], eig: &mut [f64], conf: Option<&mut [f64]>) {
+    let stride = ConfLayout::of(grid).stride();
+    let plane = grid.plane();
+    let one = |(inp, e): (&[f64], &mut [f64]), out: Option<&mut [f64]>| {
+        let mut out = out;
+        for q in 0..plane {
+            let p: [f64; 6] = std::array::from_fn(|n| inp[n * stride + q]);
+            let (d, c) = decompose(&p);
+            e[q * EIG_VALUES..(q + 1) * EIG_VALUES].copy_from_slice(&d);
+            if let Some(out) = out.as_deref_mut() {
+                for n in 0..6 {
+                    out[n * stride + q] = c[n];
+                }
+            }
+        }
     };
-    let input = Inputs { vel, conf: old };
-    conformation::convect(grid, &update, input, old, (new, None), scratch);
+    let planes = psi
+        .par_chunks(6 * stride)
+        .zip(eig.par_chunks_mut(plane * EIG_VALUES));
+    match conf {
+        Some(conf) => conf
+            .par_chunks_mut(6 * stride)
+            .zip(planes)
+            .for_each(|(out, pe)| one(pe, Some(out))),
+        None => planes.for_each(|pe| one(pe, None)),
+    }
 }
 
 /// `C = exp Ψ − I` of every cell, into `conf` (the same layout; the padding is left as it is,

@@ -171,6 +171,8 @@ struct Workspace {
     phi: Vec<f64>,
     conf_new: Option<Vec<f64>>,
     f32: Option<F32Work>,
+    /// The log form's kept decompositions ([`logconf::LogWork`]).
+    log: Option<logconf::LogWork>,
     spectral: SpectralSolver,
     rows: RowScratch,
     particles: Option<ParticleWork>,
@@ -459,6 +461,11 @@ impl ModelConfig {
                     F32Work::estimate_bytes(g)
                 } else {
                     0
+                }
+                + if uses_log(self) {
+                    logconf::LogWork::estimate_bytes(g)
+                } else {
+                    0
                 },
         )
     }
@@ -674,6 +681,7 @@ impl Model {
                 .polymer
                 .map(|_| vec![0.0; ConfLayout::of(&grid).field_len()]),
             f32: uses_f32(&cfg).then(|| F32Work::new(&grid)),
+            log: uses_log(&cfg).then(|| logconf::LogWork::new(&grid)),
             spectral: SpectralSolver::new(grid.nx, grid.ny, grid.nz, grid.h),
             rows: RowScratch::new(row_scratch_len(&grid)),
             particles: None,
@@ -759,6 +767,9 @@ impl Model {
         if let Some(w32) = &mut self.ws.f32 {
             w32.valid = false;
         }
+        if let Some(log) = &mut self.ws.log {
+            log.valid = false;
+        }
         &mut self.state
     }
 
@@ -793,10 +804,11 @@ impl Model {
             fields.push(("conformation next step (6 components)", c.len()));
         }
         let f32_bytes = ws.f32.as_ref().map_or(0, F32Work::bytes);
+        let log_bytes = ws.log.as_ref().map_or(0, logconf::LogWork::bytes);
         let mut plan = Plan::new(
             &self.cfg,
             fields,
-            ws.spectral.bytes() + ws.rows.bytes() + f32_bytes,
+            ws.spectral.bytes() + ws.rows.bytes() + f32_bytes + log_bytes,
         );
         if let Some(pw) = &ws.particles {
             let forcing = pw.forcing.iter().map(Vec::len).sum();
@@ -983,9 +995,9 @@ impl Model {
                     &mut s.conf,
                 ) {
                     // the log form: Ψⁿ⁺¹, then C = exp Ψⁿ⁺¹ − I for the stress
-                    logconf::advance(&grid, &p, dt, [&s.u, &s.v, &s.w], psi, new, &ws.rows);
-                    std::mem::swap(psi, new);
-                    logconf::recover(&grid, psi, conf);
+                    let vel = [s.u.as_slice(), &s.v, &s.w];
+                    let work = ws.log.as_mut().expect("the log form's workspace");
+                    work.advance(&grid, &p, dt, vel, psi, new, conf, &ws.rows);
                 } else if let (Some(p), Some(old), Some(new)) =
                     (self.cfg.fluid.polymer, &mut s.conf, &mut ws.conf_new)
                 {
