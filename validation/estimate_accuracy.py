@@ -1,14 +1,15 @@
 #!/usr/bin/env python3
-"""Accuracy of `shearflow estimate`: actual / estimated wall time on ten short cases.
+"""Accuracy of `shearflow estimate`: actual / estimated wall time on twelve short cases.
 
-The cases span the three fluid models, 16 to 96 cells and 0 or 1 particle (issue 17 §3).
+The cases span the three fluid models, 16 to 96 cells and 0 or 1 particle (issue 17 §3), and
+two use the log-conformation formulation (`fluid.formulation = "log"`).
 The script calibrates this machine once (`shearflow bench --calibrate`, into OUT), then runs
 each case with `shearflow run` and reads its `provenance.json`, which records the estimate
 (for that calibration) beside the actual wall time. It prints a Markdown table with the load
 (`uptime`) before and after.
 
     python3 validation/estimate_accuracy.py [--bin target/release/shearflow] [--out DIR]
-        [--threads 1] [--calibration FILE]
+        [--threads 1] [--calibration FILE] [--only NAME,NAME]
 
 Each case is short: a few hundred steps on the small grids, a few on 96 cells. The target
 (docs/performance.md) is 0.75 <= actual / estimate <= 1.33 for every case.
@@ -35,6 +36,9 @@ CASES = [
     ("newtonian-64-particle", "newtonian", 64, "paper", 40),
     ("giesekus-96-particle", "giesekus", 96, "paper", 6),
     ("newtonian-96", "newtonian", 96, None, 6),
+    # the log-conformation formulation (its own calibration points, `log_points`)
+    ("giesekus-log-32", "giesekus-log", 32, None, 100),
+    ("oldroyd-b-log-48-particle", "oldroyd-b-log", 48, "paper", 30),
 ]
 
 PARTICLES = {
@@ -48,6 +52,8 @@ def case_toml(name, model, cells, particle, t_end):
         "newtonian": 'model = "newtonian"',
         "oldroyd-b": 'model = "oldroyd-b"\nde = 1.0\neta_r = 0.091',
         "giesekus": 'model = "giesekus"\nde = 1.0\nalpha = 0.2\neta_r = 0.091',
+        "oldroyd-b-log": 'model = "oldroyd-b"\nde = 1.0\neta_r = 0.091\nformulation = "log"',
+        "giesekus-log": 'model = "giesekus"\nde = 1.0\nalpha = 0.2\neta_r = 0.091\nformulation = "log"',
     }[model]
     text = f"""name = "{name}"
 [flow]
@@ -84,7 +90,12 @@ def main():
     ap.add_argument("--out", default=None)
     ap.add_argument("--threads", default="1")
     ap.add_argument("--calibration", default=None, help="use this calibration, do not measure")
+    ap.add_argument("--only", default=None, help="comma-separated case names (default: all)")
     args = ap.parse_args()
+    only = set(args.only.split(",")) if args.only else None
+    unknown = (only or set()) - {c[0] for c in CASES}
+    if unknown:
+        sys.exit(f"unknown cases: {sorted(unknown)}")
     out = Path(args.out or tempfile.mkdtemp(prefix="estimate-accuracy-"))
     out.mkdir(parents=True, exist_ok=True)
     exe = [args.bin, "--threads", args.threads]
@@ -96,6 +107,8 @@ def main():
                        check=True, env=env, stdout=sys.stderr)
     rows = []
     for name, model, cells, particle, steps in CASES:
+        if only is not None and name not in only:
+            continue
         path = out / f"{name}.toml"
         # the step of this grid: estimate a unit t_end, then scale to the wanted steps
         path.write_text(case_toml(name, model, cells, particle, 1.0))

@@ -74,11 +74,12 @@ pub(crate) struct BenchArgs {
     /// option `fluid.formulation`). `conformation,log` measures both, interleaved per grid.
     #[arg(long, value_delimiter = ',', default_value = "conformation")]
     formulation: Vec<FormulationChoice>,
-    /// Calibrate this machine for estimates instead (about 30 s on 2 cores): ns per cell and
+    /// Calibrate this machine for estimates instead (about 40 s on 2 cores): ns per cell and
     /// step, per sample and for the set-up of each model (Newtonian, Oldroyd-B, Giesekus) at
-    /// 16, 32, 64 and 96 cells (`--sizes` overrides), the extra cost per step of one free
-    /// particle (the paper's spheroid) and the checkpoint write speed, with the solver
-    /// threads of `--threads`; written as JSON to `--calibration`.
+    /// 16, 32, 64 and 96 cells (`--sizes` overrides), the same for Giesekus in the log
+    /// formulation (`log_points`, which Oldroyd-B's log cases use too), the extra cost per
+    /// step of one free particle (the paper's spheroid) and the checkpoint write speed, with
+    /// the solver threads of `--threads`; written as JSON to `--calibration`.
     #[arg(long)]
     calibrate: bool,
     /// Where `--calibrate` writes (default: $SHEARFLOW_CALIBRATION, else
@@ -645,14 +646,14 @@ const CALIBRATION_BLOCK_S: f64 = 0.2;
 
 /// One model on one grid: (seconds per step, per sample, of set-up), the minimum over
 /// [`CALIBRATION_REPEATS`].
-fn calibration_timing(fluid: Fluid, n: usize) -> Result<(f64, f64, f64)> {
+fn calibration_timing(fluid: Fluid, n: usize, formulation: Formulation) -> Result<(f64, f64, f64)> {
     let cfg = ModelConfig {
         grid: Grid::new(n, n, n, 1.0 / n as f64),
         fluid,
         initial: InitialFlow::Couette,
         dt: 5e-4,
         conformation: Default::default(),
-        formulation: Default::default(),
+        formulation,
     };
     let t = Instant::now();
     let mut model = Model::with_scene(cfg, &Scene::default())?;
@@ -759,13 +760,13 @@ fn calibrate(args: &BenchArgs) -> Result<()> {
     )?;
     let started = Instant::now();
     // once-per-process work (thread pool, FFT planner, page faults) before the first point
-    calibration_timing(fluid("giesekus")?, 16)?;
+    calibration_timing(fluid("giesekus")?, 16, Formulation::Conformation)?;
     let mut points = Vec::new();
     for name in ["newtonian", "oldroyd-b", "giesekus"] {
         let fluid = fluid(name)?;
         for &n in &sizes {
             let cells = (n * n * n) as f64;
-            let (step, sample, setup) = calibration_timing(fluid, n)?;
+            let (step, sample, setup) = calibration_timing(fluid, n, Formulation::Conformation)?;
             // The particle needs b >= 1 h (24 cells) to be planned at all.
             let particle = if n >= 24 {
                 let (nodes, seconds) = particle_timing(fluid, n)?;
@@ -794,6 +795,34 @@ fn calibrate(args: &BenchArgs) -> Result<()> {
             points.push(point);
         }
     }
+    // The log form (`fluid.formulation = "log"`): Giesekus stands for Oldroyd-B too (the
+    // estimate falls back on it; α = 0 changes one product of the update), and a particle
+    // costs what it costs in the conformation form (its stages do not touch the polymer).
+    let mut log_points = Vec::new();
+    for &n in &sizes {
+        let cells = (n * n * n) as f64;
+        let (step, sample, setup) = calibration_timing(fluid("giesekus")?, n, Formulation::Log)?;
+        let point = CalibrationPoint {
+            model: "giesekus".into(),
+            cells: u32::try_from(n)?,
+            ns_per_cell_step: step * 1e9 / cells,
+            sample_ns_per_cell: sample * 1e9 / cells,
+            setup_ns_per_cell: setup * 1e9 / cells,
+            particle_nodes: None,
+            particle_ns_per_step: None,
+        };
+        outln!(
+            "{:<10} {:>5} {:>13.1} {:>13.1} {:>12.1} {:>7} {:>16}",
+            "giesekus, log",
+            format!("{n}^3"),
+            point.ns_per_cell_step,
+            point.sample_ns_per_cell,
+            point.setup_ns_per_cell,
+            "-",
+            "-"
+        )?;
+        log_points.push(point);
+    }
     let checkpoint_bytes_per_second = checkpoint_speed(&path)?;
     outln!(
         "checkpoint writes: {:.0} MB/s; {:.1} s in all",
@@ -811,6 +840,7 @@ fn calibrate(args: &BenchArgs) -> Result<()> {
         measured_at: chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Secs, true),
         checkpoint_bytes_per_second,
         points,
+        log_points,
     };
     crate::estimate::save_calibration(&path, &calibration)?;
     outln!("calibration written to {}", path.display())?;

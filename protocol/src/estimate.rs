@@ -43,6 +43,12 @@ pub struct Calibration {
     pub checkpoint_bytes_per_second: f64,
     /// One point per fluid model and grid.
     pub points: Vec<CalibrationPoint>,
+    /// The same for the log-conformation formulation (`fluid.formulation = "log"`): its
+    /// step, sample and set-up costs per grid, without a particle (a particle costs what it
+    /// costs in the conformation form: `points`). Absent in calibrations measured before it
+    /// existed, which estimate a log case at the conformation form's cost.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub log_points: Vec<CalibrationPoint>,
 }
 
 /// The cost of one fluid model on one cubic grid.
@@ -140,16 +146,36 @@ impl Calibration {
                 ),
             );
         }
-        for (n, p) in self.points.iter().enumerate() {
+        if self.log_points.len() > MAX_CALIBRATION_POINTS {
+            bad(
+                "/log_points".into(),
+                format!(
+                    "{} points; a calibration has at most {MAX_CALIBRATION_POINTS} log points",
+                    self.log_points.len()
+                ),
+            );
+        }
+        for (list, n, p) in self
+            .points
+            .iter()
+            .enumerate()
+            .map(|(n, p)| ("points", n, p))
+            .chain(
+                self.log_points
+                    .iter()
+                    .enumerate()
+                    .map(|(n, p)| ("log_points", n, p)),
+            )
+        {
             if p.particle_nodes.is_some() != p.particle_ns_per_step.is_some() {
                 bad(
-                    format!("/points/{n}/particle_ns_per_step"),
+                    format!("/{list}/{n}/particle_ns_per_step"),
                     "particle_nodes and particle_ns_per_step come together".into(),
                 );
             }
             if !CALIBRATED_MODELS.contains(&p.model.as_str()) {
                 bad(
-                    format!("/points/{n}/model"),
+                    format!("/{list}/{n}/model"),
                     format!(
                         "{:?} is not a model ({})",
                         p.model,
@@ -159,7 +185,7 @@ impl Calibration {
             }
             if p.cells == 0 {
                 bad(
-                    format!("/points/{n}/cells"),
+                    format!("/{list}/{n}/cells"),
                     "cells must be at least 1".into(),
                 );
             }
@@ -179,7 +205,7 @@ impl Calibration {
                 };
                 if !ok {
                     bad(
-                        format!("/points/{n}/{name}"),
+                        format!("/{list}/{n}/{name}"),
                         format!("must be finite and positive, not {x}"),
                     );
                 }

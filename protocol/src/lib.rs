@@ -1101,6 +1101,7 @@ mod tests {
                 particle_nodes: None,
                 particle_ns_per_step: None,
             }],
+            log_points: Vec::new(),
         };
         let capacity = WorkerCapacity {
             cores: 2,

@@ -9,12 +9,16 @@
 //! on that page.
 
 use shearflow_api::{
-    ConformationArithmetic, ResolvedCase, ResolvedFluid, TimeStep, TransferKernel,
+    ConformationArithmetic, Formulation, ResolvedCase, ResolvedFluid, TimeStep, TransferKernel,
 };
 
 /// What the `f32` conformation arithmetic was measured to change (docs/accuracy.md,
 /// "Conformation arithmetic"); every number here is on that page.
 const F32_ARITHMETIC: &str = "conformation arithmetic f32: against f64 on the same grid and step, the Giesekus start-up moved by <= 9.2e-09 (relative; 32-128 cells) and the 64-cell Fig. 3 case at De = 3 by <= 6.4e-09 in |p_z| over t <= 30: far below the grid errors quoted here";
+
+/// What the log-conformation formulation was measured to change (docs/accuracy.md,
+/// "Log-conformation"); every number here is on that page.
+const LOG_FORMULATION: &str = "formulation log: against the conformation form, the free spheroid in Giesekus De = 1 (t <= 1) differed by 5.3e-3 / 9.3e-3 in wall stress / N1 at 16 cells and 2.6e-3 / 4.6e-3 at 32 (halving with h: a discretisation error, not a bias); its steady states carry an O(dt/De) error (5e-4 relative at De = 1, dt = 1e-3) that the conformation form's do not; B stays positive definite by construction";
 
 /// One measured row: the value of the knob it was measured at, and what was measured.
 struct Row {
@@ -277,6 +281,9 @@ pub(crate) fn error_class(case: &ResolvedCase) -> Vec<String> {
     if elastic && case.conformation_arithmetic == ConformationArithmetic::F32 {
         lines.push(F32_ARITHMETIC.into());
     }
+    if elastic && case.formulation == Formulation::Log {
+        lines.push(LOG_FORMULATION.into());
+    }
     let mut seen: Vec<f64> = Vec::new();
     let explicit = case.particles.iter().map(|p| (p.a, p.b));
     let random = case.random_particles.iter().map(|r| (r.a, r.b));
@@ -364,6 +371,13 @@ mod tests {
                 t.measures
             );
         }
+        for n in ["5.3e-3", "9.3e-3", "2.6e-3", "4.6e-3", "5e-4", "1e-3"] {
+            assert!(LOG_FORMULATION.contains(n), "{n} is not in the log line");
+            assert!(
+                page.contains(n),
+                "{n} (the log line) is not on docs/accuracy.md"
+            );
+        }
         let f32_line = F32_ARITHMETIC.replace("e-0", "e-");
         for n in ["9.2e-9", "6.4e-9"] {
             assert!(f32_line.contains(n), "{n} is not in the f32 line");
@@ -372,6 +386,35 @@ mod tests {
                 "{n} (the f32 line) is not on docs/accuracy.md"
             );
         }
+    }
+
+    /// A log-conformation case's accuracy lines say what the formulation changes; the
+    /// conformation form's and a Newtonian case's do not.
+    #[test]
+    fn the_log_form_has_its_accuracy_line() {
+        let lines = |fluid: &str| {
+            let case = shearflow_api::Case::from_json_str(&format!(
+                r#"{{"flow":{{"re":0.5}},"fluid":{fluid},"numerics":{{"cells":32}},"run":{{"t_end":1.0}}}}"#
+            ))
+            .unwrap()
+            .validate()
+            .unwrap();
+            error_class(&case)
+        };
+        let giesekus = r#"{"model":"giesekus","de":1.0,"alpha":0.2,"eta_r":0.091"#;
+        let log = lines(&format!(r#"{giesekus},"formulation":"log"}}"#));
+        assert_eq!(log.len(), 2, "{log:?}");
+        assert_eq!(log[1], LOG_FORMULATION);
+        assert!(
+            !lines(&format!("{giesekus}}}"))
+                .iter()
+                .any(|l| l.contains("formulation log"))
+        );
+        assert!(
+            !lines(r#"{"model":"newtonian"}"#)
+                .iter()
+                .any(|l| l.contains("formulation log"))
+        );
     }
 
     #[test]

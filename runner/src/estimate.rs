@@ -11,9 +11,10 @@
 //!      + (samples + steps / 100) · cells · sample + checkpoints · file bytes / write speed
 //! ```
 //!
-//! `step`, `sample` and `setup` are the calibration's ns per cell of the case's fluid model,
-//! each linear in ln(cells) between the calibrated grids and held at the nearest one outside
-//! them; `particle(nodes)` the extra ns per step of the particles, `a + b · nodes` fitted by
+//! `step`, `sample` and `setup` are the calibration's ns per cell of the case's fluid model
+//! (for `fluid.formulation = "log"`, its log points: the log form costs several times the
+//! conformation form's step, docs/performance.md), each linear in ln(cells) between the
+//! calibrated grids and held at the nearest one outside them; `particle(nodes)` the extra ns per step of the particles, `a + b · nodes` fitted by
 //! least squares to the calibrated particle (its cost per step against its node count on each
 //! grid, both a and b at least 0); `steps / 100` counts the health checks between samples (at
 //! most the cost of a sample each).
@@ -149,8 +150,13 @@ pub fn checkpoint_file_bytes(plan: &RunPlan) -> u64 {
 /// The calibration points of `model`, by grid; where it has none, those of the nearest
 /// model measured (Oldroyd-B and Giesekus stand for each other, then any).
 fn points_for<'a>(calibration: &'a Calibration, model: &str) -> Vec<&'a CalibrationPoint> {
+    points_among(&calibration.points, model)
+}
+
+/// [`points_for`] among `points`.
+fn points_among<'a>(points: &'a [CalibrationPoint], model: &str) -> Vec<&'a CalibrationPoint> {
     let of = |m: &str| -> Vec<&CalibrationPoint> {
-        let mut ps: Vec<_> = calibration.points.iter().filter(|p| p.model == m).collect();
+        let mut ps: Vec<_> = points.iter().filter(|p| p.model == m).collect();
         ps.sort_by_key(|p| p.cells);
         ps
     };
@@ -231,6 +237,12 @@ fn particle_fit(points: &[&CalibrationPoint]) -> (f64, f64) {
     }
 }
 
+/// Whether the plan solves for log B (a viscoelastic fluid and `fluid.formulation = "log"`).
+fn uses_log(plan: &RunPlan) -> bool {
+    plan.model.fluid.polymer.is_some()
+        && plan.model.formulation == shearflow_solver::Formulation::Log
+}
+
 /// Wall seconds of the run on the calibrated machine (formula in the module documentation).
 fn wall_seconds(
     plan: &RunPlan,
@@ -239,10 +251,16 @@ fn wall_seconds(
     calibration: &Calibration,
 ) -> Option<f64> {
     let points = points_for(calibration, model_name(&plan.case));
+    // the fluid's costs: the log form's own where the case uses it and they were measured
+    // (the Newtonian model has no log points: its formulation is always the conformation's)
+    let log = uses_log(plan)
+        .then(|| points_among(&calibration.log_points, model_name(&plan.case)))
+        .filter(|ps| !ps.is_empty());
+    let fluid = log.as_ref().unwrap_or(&points);
     let cells = plan.model.grid.cells() as f64;
-    let step = interpolate(&points, cells, |p| Some(p.ns_per_cell_step))?;
-    let sample = interpolate(&points, cells, |p| Some(p.sample_ns_per_cell))?;
-    let setup = interpolate(&points, cells, |p| Some(p.setup_ns_per_cell))?;
+    let step = interpolate(fluid, cells, |p| Some(p.ns_per_cell_step))?;
+    let sample = interpolate(fluid, cells, |p| Some(p.sample_ns_per_cell))?;
+    let setup = interpolate(fluid, cells, |p| Some(p.setup_ns_per_cell))?;
     let particles = if plan.solver.particle_nodes.is_empty() {
         0.0
     } else {
@@ -427,6 +445,7 @@ mod tests {
                 point("giesekus", 32, 200.0),
                 point("newtonian", 16, 50.0),
             ],
+            log_points: Vec::new(),
         }
     }
 
@@ -454,6 +473,77 @@ mod tests {
         assert_eq!(points_for(&c, "oldroyd-b").len(), 2);
         assert_eq!(estimate(&plan, None, None).wall_seconds, None);
         assert_eq!(estimate(&plan, None, None).checkpoint_bytes, 0);
+    }
+
+    /// A log-conformation case takes the step, sample and set-up costs of the log points
+    /// (Oldroyd-B falling back on Giesekus's), its particle the conformation points' fit; a
+    /// calibration without log points estimates it at the conformation form's cost.
+    #[test]
+    fn a_log_case_costs_its_log_points() {
+        let log_plan = |cells: u32, model: &str, particle: &str| {
+            let alpha = if model == "giesekus" {
+                r#","alpha":0.2"#
+            } else {
+                ""
+            };
+            plan_of(&format!(
+                r#"{{"flow":{{"re":0.5}},"fluid":{{"model":"{model}","de":1.0{alpha},"eta_r":0.091,"formulation":"log"}},
+                "numerics":{{"cells":{cells},"dt":0.001}},"run":{{"t_end":1.0,"sample_every":0.1}}{particle}}}"#
+            ))
+        };
+        let mut c = calibration();
+        let conformation = estimate(&giesekus(16, None), None, Some(&c))
+            .wall_seconds
+            .unwrap();
+        let plan = log_plan(16, "giesekus", "");
+        // no log points: the conformation form's cost
+        assert_eq!(
+            estimate(&plan, None, Some(&c)).wall_seconds,
+            Some(conformation)
+        );
+        let log_point = |cells, ns| CalibrationPoint {
+            model: "giesekus".into(),
+            cells,
+            ns_per_cell_step: ns,
+            sample_ns_per_cell: 40.0,
+            setup_ns_per_cell: 3000.0,
+            particle_nodes: None,
+            particle_ns_per_step: None,
+        };
+        c.log_points = vec![log_point(16, 500.0), log_point(32, 700.0)];
+        let cells = 16.0 * 16.0 * 16.0;
+        let want = 1e-9 * (cells * 3000.0 + 1000.0 * cells * 500.0 + (11.0 + 10.0) * cells * 40.0);
+        for model in ["giesekus", "oldroyd-b"] {
+            let got = estimate(&log_plan(16, model, ""), None, Some(&c))
+                .wall_seconds
+                .unwrap();
+            assert!(
+                (got - want).abs() < 1e-12 * want,
+                "{model}: {got} vs {want}"
+            );
+        }
+        // the conformation form and the Newtonian model keep their own points
+        assert_eq!(
+            estimate(&giesekus(16, None), None, Some(&c)).wall_seconds,
+            Some(conformation)
+        );
+        // a particle: the log fluid plus the conformation points' particle fit
+        let particle = r#","particles":[{"a":0.25,"b":0.125,"position":[0.5,0.0,0.5],"orientation":[0.0,0.31,0.95]}]"#;
+        let (with, without) = (
+            log_plan(32, "giesekus", particle),
+            log_plan(32, "giesekus", ""),
+        );
+        let nodes: usize = with.solver.particle_nodes.iter().sum();
+        let per_step =
+            |p: &RunPlan| estimate(p, None, Some(&c)).wall_seconds.unwrap() / p.total_steps as f64;
+        let extra = (1000.0 + 500.0 * nodes as f64) * 1e-9;
+        let (got, want) = (per_step(&with), per_step(&without) + extra);
+        assert!((got - want).abs() < 0.05 * want, "{got} vs {want}");
+        // a calibration with log points is checked like its points
+        c.log_points[0].ns_per_cell_step = f64::NAN;
+        let problems = c.problems("");
+        assert_eq!(problems.len(), 1, "{problems:?}");
+        assert_eq!(problems[0].pointer, "/log_points/0/ns_per_cell_step");
     }
 
     /// A particle adds its cost to every step: the fitted fixed part and its nodes'.

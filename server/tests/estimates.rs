@@ -34,6 +34,7 @@ fn calibration(ns: f64) -> Calibration {
             particle_nodes: Some(24),
             particle_ns_per_step: Some(1e5),
         }],
+        log_points: Vec::new(),
     }
 }
 
