@@ -728,11 +728,12 @@ impl Model {
         // u, v, w −= Δt ∇φ: three passes reading the component and φ, writing the component.
         let projection = 3.0 * 3.0 * F;
         // Cⁿ (6) and u, v, w read, Cⁿ⁺¹ (6) written; the face fluxes stay in per-block scratch.
-        // The log form adds the recovery of C: Ψⁿ⁺¹ (6) read, C (6) written.
+        // The log form adds the kept decomposition of Ψⁿ read by the update (15), and the
+        // recovery of C: Ψⁿ⁺¹ (6) read, C (6) and the decomposition of Ψⁿ⁺¹ (15) written.
         let conformation = match (polymer, self.state.log_conf.is_some()) {
             (false, _) => 0.0,
             (true, false) => (6.0 + 3.0 + 6.0) * F,
-            (true, true) => (6.0 + 3.0 + 6.0 + 6.0 + 6.0) * F,
+            (true, true) => (6.0 + 3.0 + 6.0 + 15.0 + 6.0 + 6.0 + 15.0) * F,
         };
         let mut bytes = [0.0; STAGE_COUNT];
         for (stage, b) in [

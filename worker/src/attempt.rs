@@ -52,8 +52,9 @@ enum Stage {
 /// How an attempt ends: the one write that ends it.
 #[derive(Debug)]
 enum Ending {
-    /// The run does not fit this worker: give it back, not to be leased here again.
-    Refuse(LeaseRefusal),
+    /// The run does not fit this worker: give it back, not to be leased here again (boxed:
+    /// the refusal carries the worker's capacity and calibration, the largest variant).
+    Refuse(Box<LeaseRefusal>),
     /// The run fails for good.
     Fail(FailRequest),
     /// Stopped before its end (shutdown, deadline) with its checkpoint uploaded, or stopped
@@ -163,7 +164,7 @@ impl<'a> Attempt<'a> {
                 }),
             };
             tracing::warn!(run_id, reason = %req.message, "refusing a run this worker cannot hold");
-            return Stage::Finish(Ending::Refuse(req));
+            return Stage::Finish(Ending::Refuse(Box::new(req)));
         }
         for w in &plan.warnings {
             tracing::warn!(run_id, pointer = %w.pointer, "{}", w.message);
