@@ -171,6 +171,8 @@ struct Workspace {
     phi: Vec<f64>,
     conf_new: Option<Vec<f64>>,
     f32: Option<F32Work>,
+    /// The log form's kept decompositions ([`logconf::LogWork`]).
+    log: Option<logconf::LogWork>,
     spectral: SpectralSolver,
     rows: RowScratch,
     particles: Option<ParticleWork>,
@@ -459,6 +461,11 @@ impl ModelConfig {
                     F32Work::estimate_bytes(g)
                 } else {
                     0
+                }
+                + if uses_log(self) {
+                    logconf::LogWork::estimate_bytes(g)
+                } else {
+                    0
                 },
         )
     }
@@ -674,6 +681,7 @@ impl Model {
                 .polymer
                 .map(|_| vec![0.0; ConfLayout::of(&grid).field_len()]),
             f32: uses_f32(&cfg).then(|| F32Work::new(&grid)),
+            log: uses_log(&cfg).then(|| logconf::LogWork::new(&grid)),
             spectral: SpectralSolver::new(grid.nx, grid.ny, grid.nz, grid.h),
             rows: RowScratch::new(row_scratch_len(&grid)),
             particles: None,
@@ -720,11 +728,12 @@ impl Model {
         // u, v, w −= Δt ∇φ: three passes reading the component and φ, writing the component.
         let projection = 3.0 * 3.0 * F;
         // Cⁿ (6) and u, v, w read, Cⁿ⁺¹ (6) written; the face fluxes stay in per-block scratch.
-        // The log form adds the recovery of C: Ψⁿ⁺¹ (6) read, C (6) written.
+        // The log form adds the kept decomposition of Ψⁿ read by the update (15), and the
+        // recovery of C: Ψⁿ⁺¹ (6) read, C (6) and the decomposition of Ψⁿ⁺¹ (15) written.
         let conformation = match (polymer, self.state.log_conf.is_some()) {
             (false, _) => 0.0,
             (true, false) => (6.0 + 3.0 + 6.0) * F,
-            (true, true) => (6.0 + 3.0 + 6.0 + 6.0 + 6.0) * F,
+            (true, true) => (6.0 + 3.0 + 6.0 + 15.0 + 6.0 + 6.0 + 15.0) * F,
         };
         let mut bytes = [0.0; STAGE_COUNT];
         for (stage, b) in [
@@ -758,6 +767,9 @@ impl Model {
     pub fn state_mut(&mut self) -> &mut State {
         if let Some(w32) = &mut self.ws.f32 {
             w32.valid = false;
+        }
+        if let Some(log) = &mut self.ws.log {
+            log.valid = false;
         }
         &mut self.state
     }
@@ -793,10 +805,11 @@ impl Model {
             fields.push(("conformation next step (6 components)", c.len()));
         }
         let f32_bytes = ws.f32.as_ref().map_or(0, F32Work::bytes);
+        let log_bytes = ws.log.as_ref().map_or(0, logconf::LogWork::bytes);
         let mut plan = Plan::new(
             &self.cfg,
             fields,
-            ws.spectral.bytes() + ws.rows.bytes() + f32_bytes,
+            ws.spectral.bytes() + ws.rows.bytes() + f32_bytes + log_bytes,
         );
         if let Some(pw) = &ws.particles {
             let forcing = pw.forcing.iter().map(Vec::len).sum();
@@ -983,9 +996,9 @@ impl Model {
                     &mut s.conf,
                 ) {
                     // the log form: Ψⁿ⁺¹, then C = exp Ψⁿ⁺¹ − I for the stress
-                    logconf::advance(&grid, &p, dt, [&s.u, &s.v, &s.w], psi, new, &ws.rows);
-                    std::mem::swap(psi, new);
-                    logconf::recover(&grid, psi, conf);
+                    let vel = [s.u.as_slice(), &s.v, &s.w];
+                    let work = ws.log.as_mut().expect("the log form's workspace");
+                    work.advance(&grid, &p, dt, vel, psi, new, conf, &ws.rows);
                 } else if let (Some(p), Some(old), Some(new)) =
                     (self.cfg.fluid.polymer, &mut s.conf, &mut ws.conf_new)
                 {
