@@ -386,9 +386,7 @@ fn run(path: &Path, out: &Path, flags: RunFlags) -> Result<ExitCode> {
                 let step = p
                     .file_name()
                     .and_then(|n| n.to_str())
-                    .and_then(|n| n.strip_prefix("ckpt-"))
-                    .and_then(|n| n.split('.').next())
-                    .and_then(|n| n.parse::<u64>().ok())
+                    .and_then(shearflow_runner::checkpoint_step)
                     .unwrap_or(0);
                 eoutln!(
                     "resuming from {} (step {step} of {}, t = {})",
@@ -476,14 +474,8 @@ fn run(path: &Path, out: &Path, flags: RunFlags) -> Result<ExitCode> {
     Ok(match report.outcome {
         Outcome::Completed => ExitCode::SUCCESS,
         Outcome::Interrupted => ExitCode::from(130),
-        Outcome::Diverged {
-            time,
-            step,
-            field,
-            cell,
-            value,
-        } => {
-            eoutln!("diverged at t = {time}, step {step}: {field} = {value} at cell {cell:?}");
+        Outcome::Diverged(d) => {
+            eoutln!("{d}");
             ExitCode::from(3)
         }
     })

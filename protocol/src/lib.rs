@@ -18,7 +18,8 @@
 //! server does not know) is refused: a server cannot act on an ending it does not know.
 //! What a user writes keeps refusing unknown fields, so that a typo is caught: the case
 //! ([`shearflow_api::Case`]) and [`SweepRequest`], and the resolved case inside a grant (a
-//! field an older worker does not know is a feature it would not run).
+//! field an older worker does not know is a feature it would not run: the worker refuses
+//! such a grant, `POST .../refuse`, so that the run is requeued without a lost lease).
 
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
@@ -28,6 +29,9 @@ mod provenance;
 mod sweep;
 pub use estimate::*;
 pub use provenance::*;
+/// The record of a blow-up, defined once by the solver that detects it and carried as it is
+/// by [`WorkerOutcome::Diverged`], [`RunOutcome::Diverged`] and [`SolverOutcome::Diverged`].
+pub use shearflow_solver::Divergence;
 pub use sweep::*;
 
 /// Header that carries the lease token on every worker write.
@@ -102,19 +106,7 @@ pub enum RunOutcome {
         by: String,
     },
     /// A field blew up.
-    Diverged {
-        /// Simulated time of detection.
-        time: f64,
-        /// Step of detection.
-        step: u64,
-        /// The quantity that blew up.
-        field: String,
-        /// Cell `(i, j, k)`.
-        cell: [u64; 3],
-        /// The offending value; `null` when it is not finite (NaN or ±∞, which JSON cannot
-        /// hold).
-        value: Option<f64>,
-    },
+    Diverged(#[schema(inline)] Divergence),
     /// The worker could not plan the case (e.g. less memory than the server assumed).
     Invalid {
         /// Every problem, with its JSON pointer.
@@ -875,19 +867,7 @@ pub enum WorkerOutcome {
     /// Stopped on a cancel request (the worker's own stops use `release`).
     Interrupted,
     /// A field blew up.
-    Diverged {
-        /// Simulated time of detection.
-        time: f64,
-        /// Step of detection.
-        step: u64,
-        /// The quantity that blew up.
-        field: String,
-        /// Cell `(i, j, k)`.
-        cell: [u64; 3],
-        /// The offending value; `null` when it is not finite (NaN or ±∞, which JSON cannot
-        /// hold).
-        value: Option<f64>,
-    },
+    Diverged(#[schema(inline)] Divergence),
 }
 
 /// The worker's run ended (`POST /v1/worker/runs/{id}/complete`).
@@ -1035,6 +1015,59 @@ impl SseParser {
 mod tests {
     use super::*;
 
+    /// The one `Divergence` is written inside each union exactly as the fields each used to
+    /// declare: the tag, then time, step, field, cell, and `value` as `null` when not finite;
+    /// read back from `null` or its absence as NaN.
+    #[test]
+    fn a_divergence_reads_and_writes_as_the_wire_has_it() {
+        let d = |value| Divergence {
+            time: 1.5,
+            step: 7,
+            field: "u".into(),
+            cell: [1, 2, 3],
+            value,
+        };
+        let body = r#""time":1.5,"step":7,"field":"u","cell":[1,2,3]"#;
+        for (value, written) in [
+            (-0.25, "-0.25"),
+            (f64::NAN, "null"),
+            (f64::INFINITY, "null"),
+        ] {
+            let end = format!(r#"{body},"value":{written}}}"#);
+            assert_eq!(
+                serde_json::to_string(&WorkerOutcome::Diverged(d(value))).unwrap(),
+                format!(r#"{{"outcome":"diverged",{end}"#)
+            );
+            assert_eq!(
+                serde_json::to_string(&RunOutcome::Diverged(d(value))).unwrap(),
+                format!(r#"{{"reason":"diverged",{end}"#)
+            );
+            assert_eq!(
+                serde_json::to_string(&SolverOutcome::Diverged(d(value))).unwrap(),
+                format!(r#"{{"outcome":"diverged",{end}"#)
+            );
+        }
+        let read = |json: &str| match serde_json::from_str::<RunOutcome>(json).unwrap() {
+            RunOutcome::Diverged(d) => d,
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(
+            read(&format!(r#"{{"reason":"diverged",{body},"value":-0.25}}"#)),
+            d(-0.25)
+        );
+        assert!(
+            read(&format!(r#"{{"reason":"diverged",{body},"value":null}}"#))
+                .value
+                .is_nan()
+        );
+        assert!(
+            read(&format!(r#"{{"reason":"diverged",{body}}}"#))
+                .value
+                .is_nan()
+        );
+        assert!(serde_json::from_str::<RunOutcome>(r#"{"reason":"diverged","time":1.5}"#).is_err());
+    }
+
     #[test]
     fn sse_parser_splits_events_across_chunks() {
         let mut p = SseParser::default();
@@ -1151,13 +1184,13 @@ mod tests {
         for outcome in [
             WorkerOutcome::Completed,
             WorkerOutcome::Interrupted,
-            WorkerOutcome::Diverged {
+            WorkerOutcome::Diverged(Divergence {
                 time: 1.0,
                 step: 2,
                 field: "u".into(),
                 cell: [1, 2, 3],
-                value: None,
-            },
+                value: 0.5,
+            }),
         ] {
             reads_past_unknown_fields(&CompleteRequest {
                 outcome,

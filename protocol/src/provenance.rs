@@ -13,7 +13,8 @@ use shearflow_api::ResolvedCase;
 use utoipa::ToSchema;
 
 use crate::{
-    ArtifactView, CheckpointEvent, CheckpointRef, RunOutcome, RunState, StateChange, WorkerInfo,
+    ArtifactView, CheckpointEvent, CheckpointRef, Divergence, RunOutcome, RunState, StateChange,
+    WorkerInfo,
 };
 
 /// The solver's `provenance.json`: how one attempt's outputs were made.
@@ -104,19 +105,7 @@ pub enum SolverOutcome {
     /// Stopped on request (Ctrl-C, cancel); the outputs hold every sample up to the stop.
     Interrupted,
     /// A field blew up; nothing after the last healthy sample was written.
-    Diverged {
-        /// Simulated time of detection.
-        time: f64,
-        /// Step of detection.
-        step: u64,
-        /// The quantity that blew up.
-        field: String,
-        /// Cell `(i, j, k)`.
-        cell: [u64; 3],
-        /// The offending value; `null` when it is not finite (NaN or ±∞, which JSON cannot
-        /// hold).
-        value: Option<f64>,
-    },
+    Diverged(#[schema(inline)] Divergence),
 }
 
 /// One output file with its size and hash.

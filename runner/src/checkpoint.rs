@@ -231,13 +231,19 @@ pub struct Restored {
     pub outputs: RunOutputs,
 }
 
-/// `dir/ckpt-{step:012}.sfck`.
-pub fn checkpoint_path(dir: &Path, step: u64) -> PathBuf {
-    dir.join(format!("ckpt-{step:012}.{CHECKPOINT_EXTENSION}"))
+/// `ckpt-{step:012}.sfck`: the name of the checkpoint of `step`, as the runner writes it, the
+/// worker stages and downloads it and the service stores it.
+pub fn checkpoint_name(step: u64) -> String {
+    format!("ckpt-{step:012}.{CHECKPOINT_EXTENSION}")
 }
 
-/// The step of a checkpoint file name, `None` for any other name.
-fn step_of(name: &str) -> Option<u64> {
+/// `dir/ckpt-{step:012}.sfck`.
+pub fn checkpoint_path(dir: &Path, step: u64) -> PathBuf {
+    dir.join(checkpoint_name(step))
+}
+
+/// The step of a checkpoint file name ([`checkpoint_name`]), `None` for any other name.
+pub fn checkpoint_step(name: &str) -> Option<u64> {
     let digits = name
         .strip_prefix("ckpt-")?
         .strip_suffix(CHECKPOINT_EXTENSION)?
@@ -257,7 +263,7 @@ pub fn list_checkpoints(dir: &Path) -> Result<Vec<(u64, PathBuf)>, CheckpointErr
     let mut out = Vec::new();
     for entry in entries {
         let entry = entry.map_err(CheckpointError::io(dir))?;
-        if let Some(step) = entry.file_name().to_str().and_then(step_of) {
+        if let Some(step) = entry.file_name().to_str().and_then(checkpoint_step) {
             out.push((step, entry.path()));
         }
     }
@@ -607,7 +613,7 @@ pub(crate) fn prune(dir: &Path, step: u64, keep: usize) -> Result<(), Checkpoint
             let stale = name
                 .to_str()
                 .and_then(|n| n.strip_suffix(".tmp"))
-                .and_then(step_of)
+                .and_then(checkpoint_step)
                 .is_some_and(|s| s < step);
             if stale {
                 let _ = std::fs::remove_file(entry.path());

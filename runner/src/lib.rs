@@ -16,8 +16,9 @@ mod suspension;
 pub use checkpoint::{
     CHECKPOINT_DIR, CHECKPOINT_EXTENSION, CHECKPOINT_FORMAT_VERSION, CHECKPOINT_MAGIC,
     CheckpointError, CheckpointHeader, CheckpointInfo, CheckpointPolicy, DEFAULT_KEEP, Restored,
-    RunOutputs, SkippedCheckpoint, checkpoint_path, list_checkpoints, newest_valid_checkpoint,
-    restore_checkpoint, verify_checkpoint, write_checkpoint,
+    RunOutputs, SkippedCheckpoint, checkpoint_name, checkpoint_path, checkpoint_step,
+    list_checkpoints, newest_valid_checkpoint, restore_checkpoint, verify_checkpoint,
+    write_checkpoint,
 };
 pub use estimate::{
     COARSE_CELLS_PER_SEMI_MINOR_AXIS, FLUID_RESOLVED_CELLS, RESOLVED_CELLS_PER_SEMI_MINOR_AXIS,
@@ -25,8 +26,9 @@ pub use estimate::{
     stale_here,
 };
 pub use output::{
-    FIELDS_DIR, PARTICLES_NAME, PROFILES_HEADER, PROFILES_NAME, PROVENANCE_NAME, PVD_NAME,
-    SERIES_NAME, fields_name, particles_name, snapshot_bytes,
+    FIELDS_DIR, FIELDS_EXTENSION, PARTICLE_SNAPSHOT_EXTENSION, PARTICLES_NAME, PROFILES_HEADER,
+    PROFILES_NAME, PROVENANCE_NAME, PVD_NAME, SERIES_NAME, fields_name, is_snapshot_output,
+    particles_name, snapshot_bytes,
 };
 pub use plan::{
     DtChoice, MIN_CELLS_PER_SEMI_MINOR_AXIS, PlanWarning, Resources, RunPlan, Schedule,
@@ -37,6 +39,8 @@ pub use run::{
     CheckpointHook, FieldsHook, Outcome, PARTICLE_COLUMNS, PARTICLES_HEADER, RunError, RunOptions,
     RunReport, SERIES_HEADER, SampleHook, progress_sample, run,
 };
+/// The record of a blow-up, as the solver defines it ([`Outcome::Diverged`]).
+pub use shearflow_solver::Divergence;
 pub use suspension::{
     ALPHA_BINS, ALPHA_PDF_HEADER, ALPHA_PDF_NAME, PHI_PROFILE_HEADER, PHI_PROFILE_NAME, Sections,
     WINDOW_PARTICLES_HEADER, WINDOW_PARTICLES_NAME, alpha_bin, alpha_degrees,

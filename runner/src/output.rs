@@ -39,14 +39,28 @@ pub const PVD_NAME: &str = "fields.pvd";
 /// Header of `profiles.csv`: one row per cell plane per profile time.
 pub const PROFILES_HEADER: &str = "t,y,u,b_xx,b_yy,b_zz,b_xy,b_xz,b_yz,tau_p_xy,tau_xy";
 
+/// Extension of a field snapshot (VTK ImageData, [`fields_name`]).
+pub const FIELDS_EXTENSION: &str = "vti";
+/// Extension of a particle snapshot (VTK PolyData, [`particles_name`]).
+pub const PARTICLE_SNAPSHOT_EXTENSION: &str = "vtp";
+
 /// The ImageData snapshot of `step`.
 pub fn fields_name(step: u64) -> String {
-    format!("fields-{step:012}.vti")
+    format!("fields-{step:012}.{FIELDS_EXTENSION}")
 }
 
 /// The particle snapshot of `step`.
 pub fn particles_name(step: u64) -> String {
-    format!("particles-{step:012}.vtp")
+    format!("particles-{step:012}.{PARTICLE_SNAPSHOT_EXTENSION}")
+}
+
+/// Whether `name` (an output's file name) is a file of the field snapshots: a field or
+/// particle snapshot, or their time series [`PVD_NAME`].
+pub fn is_snapshot_output(name: &str) -> bool {
+    name == PVD_NAME
+        || name
+            .rsplit_once('.')
+            .is_some_and(|(_, ext)| ext == FIELDS_EXTENSION || ext == PARTICLE_SNAPSHOT_EXTENSION)
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> RunError + '_ {
@@ -404,4 +418,26 @@ pub(crate) fn profile_rows(t: f64, p: &Profiles) -> String {
         out.push('\n');
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_snapshot_outputs_are_told_from_the_others_by_their_names() {
+        for name in [fields_name(12), particles_name(0), PVD_NAME.to_owned()] {
+            assert!(is_snapshot_output(&name), "{name}");
+        }
+        for name in [
+            SERIES_NAME,
+            PARTICLES_NAME,
+            PROFILES_NAME,
+            PROVENANCE_NAME,
+            "ckpt-000000000010.sfck",
+            "vti",
+        ] {
+            assert!(!is_snapshot_output(name), "{name}");
+        }
+    }
 }

@@ -449,10 +449,11 @@ impl RunPlan {
         }
         if let Some(p) = self.profiles_schedule() {
             s += &format!(
-                "  profiles: {} blocks of {} rows (profiles_every = {}) into profiles.csv\n",
+                "  profiles: {} blocks of {} rows (profiles_every = {}) into {}\n",
                 p.count(),
                 g.ny,
-                p.every
+                p.every,
+                crate::output::PROFILES_NAME
             );
         }
         let windows = self.particle_windows();

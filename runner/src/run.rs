@@ -11,13 +11,13 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 use shearflow_protocol::ProgressSample;
 use shearflow_solver::particles::ParticleSample;
-use shearflow_solver::{Model, Sample, SolverError};
+use shearflow_solver::{Divergence, Model, Sample, SolverError};
 
 use crate::checkpoint::{
     CHECKPOINT_DIR, CheckpointError, CheckpointInfo, CheckpointPolicy, RunOutputs, prune,
     restore_checkpoint, write_checkpoint,
 };
-use crate::output::{PROFILES_HEADER, profile_rows, write_snapshot};
+use crate::output::{PARTICLES_NAME, PROFILES_HEADER, PROFILES_NAME, profile_rows, write_snapshot};
 use crate::plan::RunPlan;
 use crate::provenance::{BuildInfo, HostInfo, OutputFile, Provenance, ResumedFrom};
 use crate::suspension::Windows;
@@ -41,18 +41,7 @@ pub enum Outcome {
     /// Stopped on request (Ctrl-C, cancel); the outputs hold every sample up to the stop.
     Interrupted,
     /// A field blew up; nothing after the last healthy sample was written.
-    Diverged {
-        /// Simulated time of detection.
-        time: f64,
-        /// Step of detection.
-        step: u64,
-        /// Field.
-        field: String,
-        /// Cell `(i, j, k)`.
-        cell: [usize; 3],
-        /// Offending value.
-        value: f64,
-    },
+    Diverged(Divergence),
 }
 
 impl Outcome {
@@ -378,16 +367,16 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
             if r.outputs.particles_csv.is_some() != with_particles {
                 return Err(CheckpointError::Malformed {
                     path: path.clone(),
-                    reason: "particles.csv embedded for a scene without particles, or missing for one with".into(),
+                    reason: format!("{PARTICLES_NAME} embedded for a scene without particles, or missing for one with"),
                 }
                 .into());
             }
             if r.outputs.profiles_csv.is_some() != profiles.is_some() {
                 return Err(CheckpointError::Malformed {
                     path: path.clone(),
-                    reason:
-                        "profiles.csv embedded for a case without profiles, or missing for one with"
-                            .into(),
+                    reason: format!(
+                        "{PROFILES_NAME} embedded for a case without profiles, or missing for one with"
+                    ),
                 }
                 .into());
             }
@@ -604,7 +593,7 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
         estimate: Some(estimate),
     };
     let prov_path = out.join(crate::PROVENANCE_NAME);
-    let tmp = out.join("provenance.json.tmp");
+    let tmp = out.join(format!("{}.tmp", crate::PROVENANCE_NAME));
     let text = serde_json::to_string_pretty(&provenance).expect("provenance serialises");
     std::fs::write(&tmp, text).map_err(io_err(&tmp))?;
     std::fs::rename(&tmp, &prov_path).map_err(io_err(&prov_path))?;
@@ -619,19 +608,7 @@ pub fn run(plan: &RunPlan, out: &Path, mut opts: RunOptions<'_>) -> Result<RunRe
 
 fn diverged(e: SolverError) -> Outcome {
     match e {
-        SolverError::Diverged {
-            time,
-            step,
-            field,
-            cell,
-            value,
-        } => Outcome::Diverged {
-            time,
-            step,
-            field,
-            cell,
-            value,
-        },
+        SolverError::Diverged(d) => Outcome::Diverged(d),
     }
 }
 

@@ -294,14 +294,14 @@ impl Windows {
             .into()
         };
         let series = std::str::from_utf8(&record.series_csv)
-            .map_err(|_| malformed("series.csv is not UTF-8".into()))?;
+            .map_err(|_| malformed(format!("{} is not UTF-8", crate::SERIES_NAME)))?;
         let particles = record
             .particles_csv
             .as_deref()
             .map(std::str::from_utf8)
             .transpose()
-            .map_err(|_| malformed("particles.csv is not UTF-8".into()))?
-            .ok_or_else(|| malformed("particles.csv is missing".into()))?;
+            .map_err(|_| malformed(format!("{} is not UTF-8", crate::PARTICLES_NAME)))?
+            .ok_or_else(|| malformed(format!("{} is missing", crate::PARTICLES_NAME)))?;
         let mut rows = particles.lines().skip(1);
         let n = self.shapes.len();
         let mut samples = Vec::with_capacity(n);
@@ -310,19 +310,20 @@ impl Windows {
                 .split(',')
                 .nth(1)
                 .and_then(|s| s.parse().ok())
-                .ok_or_else(|| malformed(format!("series.csv row {} has no step", k + 1)))?;
+                .ok_or_else(|| {
+                    malformed(format!("{} row {} has no step", crate::SERIES_NAME, k + 1))
+                })?;
             samples.clear();
             for id in 0..n {
                 let row = rows.next().ok_or_else(|| {
                     malformed(format!(
-                        "particles.csv ends before sample {k}, particle {id}"
+                        "{} ends before sample {k}, particle {id}",
+                        crate::PARTICLES_NAME
                     ))
                 })?;
-                samples.push(
-                    parse_particle(row).ok_or_else(|| {
-                        malformed(format!("particles.csv: unreadable row {row:?}"))
-                    })?,
-                );
+                samples.push(parse_particle(row).ok_or_else(|| {
+                    malformed(format!("{}: unreadable row {row:?}", crate::PARTICLES_NAME))
+                })?);
             }
             self.finish_through(sample_step.saturating_sub(1))?;
             self.observe(sample_step, &samples);

@@ -4,7 +4,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use shearflow_api::{Case, Problem};
-use shearflow_runner::{Outcome, Provenance, Resources, RunOptions, RunPlan, plan, run};
+use shearflow_runner::{
+    Divergence, Outcome, Provenance, Resources, RunOptions, RunPlan, plan, run,
+};
 
 fn plan_of(toml: &str) -> Result<RunPlan, Vec<Problem>> {
     let case = Case::from_toml_str(toml).map_err(|e| e.problems())?;
@@ -82,9 +84,9 @@ fn a_diverging_run_stops_naming_time_step_field_and_cell_and_writes_no_bad_rows(
     let dir = tempfile::tempdir().unwrap();
     let report = run(&plan, dir.path(), RunOptions::default()).unwrap();
     match &report.outcome {
-        Outcome::Diverged {
+        Outcome::Diverged(Divergence {
             time, step, field, ..
-        } => {
+        }) => {
             println!("diverged: {:?}", report.outcome);
             assert!(*time > 0.0 && *step > 0 && !field.is_empty());
         }

@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 
 use shearflow_protocol as p;
-use utoipa::openapi::schema::{Discriminator, Schema};
+use utoipa::openapi::schema::{AllOf, Discriminator, Schema};
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::openapi::{Ref, RefOr};
 use utoipa::{Modify, OpenApi};
@@ -117,6 +117,32 @@ fn camel(value: &str) -> String {
         .collect()
 }
 
+/// A variant that holds a record of its own (`Diverged(Divergence)`, the record inlined) is
+/// written by utoipa as an `allOf` of the record's object (wrapped in a one-item `oneOf` that
+/// carries the variant's description) and the object of the tag; this is the one object they
+/// make together (the record's properties and the tag, the record's required fields then the
+/// tag, the variant's description), as the wire has it: the same schema as a variant that
+/// lists the record's fields itself. `None` when an item is not an inline object.
+fn merged(all: &AllOf) -> Option<Schema> {
+    let mut objects = all.items.iter().map(|item| match item {
+        RefOr::T(Schema::Object(o)) => Some(o),
+        RefOr::T(Schema::OneOf(one)) => match one.items.as_slice() {
+            [RefOr::T(Schema::Object(o))] => Some(o),
+            _ => None,
+        },
+        _ => None,
+    });
+    let mut out = objects.next()??.clone();
+    for o in objects {
+        let o = o?;
+        out.properties
+            .extend(o.properties.iter().map(|(k, v)| (k.clone(), v.clone())));
+        out.required.extend(o.required.iter().cloned());
+    }
+    out.description = all.description.clone();
+    Some(Schema::Object(out))
+}
+
 impl Modify for Discriminators {
     fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
         let Some(components) = openapi.components.as_mut() else {
@@ -127,6 +153,13 @@ impl Modify for Discriminators {
             let RefOr::T(Schema::OneOf(one_of)) = schema else {
                 continue;
             };
+            for item in one_of.items.iter_mut() {
+                if let RefOr::T(Schema::AllOf(all)) = item
+                    && let Some(object) = merged(all)
+                {
+                    *item = RefOr::T(object);
+                }
+            }
             let Some((property, values)) = tag_of(&one_of.items) else {
                 continue;
             };

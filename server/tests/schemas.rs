@@ -14,9 +14,9 @@ use futures_util::StreamExt;
 use serde_json::{Value, json};
 use shearflow_api::{Case, ResolvedFluid, TimeStep};
 use shearflow_protocol::{
-    CheckpointEvent, CheckpointRef, CheckpointSkipped, FieldProblem, LeaseGrant, ProgressSample,
-    Restored, RunEnded, RunEvent, RunOutcome, RunState, SolverOutcome, SseParser, StateChange,
-    WorkerOutcome,
+    CheckpointEvent, CheckpointRef, CheckpointSkipped, Divergence, FieldProblem, LeaseGrant,
+    ProgressSample, Restored, RunEnded, RunEvent, RunOutcome, RunState, SolverOutcome, SseParser,
+    StateChange, WorkerOutcome,
 };
 use shearflow_server::{Config, Server};
 
@@ -265,21 +265,21 @@ fn every_variant_of_the_tagged_unions_matches_its_schema_and_the_tag_is_the_disc
     let outcomes = [
         RunOutcome::Completed,
         RunOutcome::Cancelled { by: "user".into() },
-        RunOutcome::Diverged {
+        RunOutcome::Diverged(Divergence {
             time: 1.5,
             step: 300,
             field: "min_eig_b".into(),
             cell: [1, 2, 3],
-            value: Some(-0.5),
-        },
+            value: -0.5,
+        }),
         // a NaN or infinite value is reported as null
-        RunOutcome::Diverged {
+        RunOutcome::Diverged(Divergence {
             time: 1.5,
             step: 300,
             field: "u".into(),
             cell: [1, 2, 3],
-            value: None,
-        },
+            value: f64::NAN,
+        }),
         RunOutcome::Invalid {
             problems: vec![problem.clone()],
         },
@@ -294,40 +294,40 @@ fn every_variant_of_the_tagged_unions_matches_its_schema_and_the_tag_is_the_disc
     for o in [
         WorkerOutcome::Completed,
         WorkerOutcome::Interrupted,
-        WorkerOutcome::Diverged {
+        WorkerOutcome::Diverged(Divergence {
             time: 1.0,
             step: 2,
             field: "u".into(),
             cell: [0, 0, 0],
-            value: Some(1e300),
-        },
-        WorkerOutcome::Diverged {
+            value: 1e300,
+        }),
+        WorkerOutcome::Diverged(Divergence {
             time: 1.0,
             step: 2,
             field: "u".into(),
             cell: [0, 0, 0],
-            value: None,
-        },
+            value: f64::NAN,
+        }),
     ] {
         schemas.assert_valid_as("WorkerOutcome", &o);
     }
     for o in [
         SolverOutcome::Completed,
         SolverOutcome::Interrupted,
-        SolverOutcome::Diverged {
+        SolverOutcome::Diverged(Divergence {
             time: 1.0,
             step: 2,
             field: "u".into(),
             cell: [0, 0, 0],
-            value: Some(1e300),
-        },
-        SolverOutcome::Diverged {
+            value: 1e300,
+        }),
+        SolverOutcome::Diverged(Divergence {
             time: 5e-324,
             step: 1,
             field: "u".into(),
             cell: [0, 0, 0],
-            value: None,
-        },
+            value: f64::NAN,
+        }),
     ] {
         schemas.assert_valid_as("SolverOutcome", &o);
     }

@@ -437,7 +437,9 @@ async fn a_newer_workers_unknown_fields_are_ignored_but_a_cases_are_refused() {
     assert!(
         matches!(
             ended.outcome,
-            Some(shearflow_protocol::RunOutcome::Diverged { step: 4, .. })
+            Some(shearflow_protocol::RunOutcome::Diverged(
+                shearflow_protocol::Divergence { step: 4, .. }
+            ))
         ),
         "{:?}",
         ended.outcome

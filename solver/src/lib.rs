@@ -38,7 +38,7 @@ pub use checkpoint::{
     encoded_state_len_of,
 };
 pub use diagnostics::Sample;
-pub use error::{ConfigError, SolverError};
+pub use error::{ConfigError, Divergence, SolverError};
 pub use fields::{CellFields, Profiles};
 pub use grid::Grid;
 pub use model::{

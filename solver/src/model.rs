@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::conformation::{self, Conf, ConfLayout};
 use crate::diagnostics::{self, Sample};
-use crate::error::{ConfigError, SolverError};
+use crate::error::{ConfigError, Divergence, SolverError};
 use crate::grid::{Grid, inc};
 use crate::logconf;
 use crate::momentum::{self, Coefficients, Velocity};
@@ -1065,13 +1065,13 @@ impl Model {
                 .map(|at| {
                     let (j, rest) = (at / (stride * planes), at % stride);
                     let value = data[at];
-                    SolverError::Diverged {
+                    SolverError::Diverged(Divergence {
                         time: self.time(),
                         step: s.step,
                         field: field.into(),
                         cell: [rest % grid.nx, j, rest / grid.nx],
                         value,
-                    }
+                    })
                 })
         };
         let plane = grid.plane();
@@ -1097,7 +1097,7 @@ impl Model {
             {
                 let cell = |x: f64, n: usize| ((x / grid.h).floor().max(0.0) as usize).min(n - 1);
                 let y = p.position[1] + 0.5 * grid.ly();
-                return Err(SolverError::Diverged {
+                return Err(SolverError::Diverged(Divergence {
                     time: self.time(),
                     step: s.step,
                     field: format!("particle {n}"),
@@ -1107,7 +1107,7 @@ impl Model {
                         cell(p.position[2], grid.nz),
                     ],
                     value,
-                });
+                }));
             }
         }
         if let Some(psi) = &s.log_conf
@@ -1127,13 +1127,13 @@ impl Model {
                 },
             };
             if lmin <= 0.0 {
-                return Err(SolverError::Diverged {
+                return Err(SolverError::Diverged(Divergence {
                     time: self.time(),
                     step: s.step,
                     field: "conformation (lost positive definiteness)".into(),
                     cell: first_non_spd(grid, c),
                     value: lmin,
-                });
+                }));
             }
         }
         Ok(())

@@ -270,7 +270,7 @@ impl<'a> Attempt<'a> {
                             .path
                             .file_name()
                             .map(|n| n.to_string_lossy().into_owned())
-                            .unwrap_or_else(|| format!("ckpt-{:012}.sfck", info.step));
+                            .unwrap_or_else(|| shearflow_runner::checkpoint_name(info.step));
                         let staged = staging.join(&name);
                         let _ = std::fs::remove_file(&staged);
                         let kept = std::fs::hard_link(&info.path, &staged)
@@ -476,19 +476,7 @@ impl<'a> Attempt<'a> {
             Outcome::Completed => WorkerOutcome::Completed,
             Outcome::Interrupted if cancelled_at_end => WorkerOutcome::Interrupted,
             Outcome::Interrupted => return Stage::Finish(Ending::Release),
-            Outcome::Diverged {
-                time,
-                step,
-                field,
-                cell,
-                value,
-            } => WorkerOutcome::Diverged {
-                time,
-                step,
-                field,
-                cell: cell.map(|c| c as u64),
-                value: value.is_finite().then_some(value),
-            },
+            Outcome::Diverged(d) => WorkerOutcome::Diverged(d),
         };
         Stage::Finish(Ending::Complete(CompleteRequest {
             outcome,
@@ -568,7 +556,7 @@ async fn choose_checkpoint(
     let run_id = lease.run_id;
     let token = lease.token.clone();
     for c in checkpoints {
-        let dest = dir.join(format!("ckpt-{:012}.sfck", c.step));
+        let dest = dir.join(shearflow_runner::checkpoint_name(c.step));
         let mut backoff = Duration::from_millis(100);
         let downloaded = loop {
             match api

@@ -19,6 +19,71 @@ use crate::WorkerError;
 /// Time allowed for one request other than the lease long-poll.
 const REQUEST_TIMEOUT: Duration = Duration::from_secs(30);
 
+/// The answer to a lease request that granted a run.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Leased {
+    /// A grant this worker reads whole.
+    Grant(Box<LeaseGrant>),
+    /// A grant whose lease this worker can name (run and token) but whose rest it cannot read:
+    /// a newer server's resolved case with a field this worker predates (a feature it would
+    /// not run), or another part of the grant it cannot parse. The worker refuses it
+    /// (`POST .../refuse`), so that the run goes back to the queue at once without a lost
+    /// lease and is not offered to this worker again.
+    Unreadable {
+        /// The run.
+        run_id: i64,
+        /// The lease token, for the refusal.
+        lease_token: String,
+        /// What could not be read, with the JSON pointer into the case where that is where.
+        reason: String,
+    },
+}
+
+/// The part of a grant every version of the protocol has: enough to refuse it.
+#[derive(serde::Deserialize)]
+struct GrantHead {
+    run_id: i64,
+    lease_token: String,
+    case: serde_json::Value,
+}
+
+/// Reads the body of a lease grant: the whole [`LeaseGrant`], or [`Leased::Unreadable`] when
+/// only its run and token can be read; an error when not even those can.
+pub fn read_grant(body: &[u8]) -> Result<Leased, WorkerError> {
+    let whole = match serde_json::from_slice::<LeaseGrant>(body) {
+        Ok(grant) => return Ok(Leased::Grant(Box::new(grant))),
+        Err(e) => e,
+    };
+    let head: GrantHead = serde_json::from_slice(body).map_err(|_| WorkerError::Refused {
+        status: 200,
+        detail: format!("the lease grant is unreadable: {whole}"),
+    })?;
+    let what = match shearflow_api::ResolvedCase::from_json_str(&head.case.to_string()) {
+        Err(e) => format!("its resolved case: {e}"),
+        Ok(_) => format!("the grant: {whole}"),
+    };
+    let mut reason = format!(
+        "this worker (shearflow {}) cannot read {what}; a newer worker can run it",
+        env!("CARGO_PKG_VERSION")
+    );
+    if reason.len() > MAX_REFUSAL {
+        let mut end = MAX_REFUSAL - 3;
+        while !reason.is_char_boundary(end) {
+            end -= 1;
+        }
+        reason.truncate(end);
+        reason.push_str("...");
+    }
+    Ok(Leased::Unreadable {
+        run_id: head.run_id,
+        lease_token: head.lease_token,
+        reason,
+    })
+}
+
+/// The longest refusal message the server takes (bytes).
+const MAX_REFUSAL: usize = 1000;
+
 /// A client of one server.
 #[derive(Debug, Clone)]
 pub struct Api {
@@ -93,7 +158,7 @@ impl Api {
         &self,
         req: &LeaseRequest,
         wait: Duration,
-    ) -> Result<Option<LeaseGrant>, WorkerError> {
+    ) -> Result<Option<Leased>, WorkerError> {
         let response = self
             .request(reqwest::Method::POST, "/v1/worker/lease")
             .timeout(wait + REQUEST_TIMEOUT)
@@ -103,11 +168,10 @@ impl Api {
             .map_err(WorkerError::Transport)?;
         match response.status() {
             StatusCode::NO_CONTENT => Ok(None),
-            s if s.is_success() => response
-                .json()
-                .await
-                .map(Some)
-                .map_err(WorkerError::Transport),
+            s if s.is_success() => {
+                let body = response.bytes().await.map_err(WorkerError::Transport)?;
+                read_grant(&body).map(Some)
+            }
             s => Err(Self::refusal(s, response).await),
         }
     }

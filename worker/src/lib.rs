@@ -49,8 +49,8 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 pub use attempt::execute;
-pub use client::Api;
-use shearflow_protocol::{LeaseRequest, WorkerCapacity, WorkerInfo};
+pub use client::{Api, Leased, read_grant};
+use shearflow_protocol::{LeaseRefusal, LeaseRequest, WorkerCapacity, WorkerInfo};
 use shearflow_runner::Resources;
 use tokio::sync::watch;
 
@@ -176,8 +176,9 @@ pub enum Executed {
         /// The run.
         run_id: i64,
     },
-    /// The run needs more memory than this worker has: the lease was given back before
-    /// anything was allocated.
+    /// The run needs more memory than this worker has, or its grant holds what this worker
+    /// cannot read (a newer server's case, [`Leased::Unreadable`]): the lease was given back
+    /// (`refuse`) before anything was allocated.
     Refused {
         /// The run.
         run_id: i64,
@@ -249,6 +250,36 @@ pub struct Worker {
 }
 
 impl Worker {
+    /// Refuses a grant this worker cannot read (a transport failure is tried 3 times, 100 ms
+    /// apart, doubling): `Refused` once the server took it, `LeaseLost` when the lease is
+    /// already gone, `Abandoned` when the server could not be told (the lease then runs out).
+    async fn refuse_unreadable(&self, run_id: i64, token: &str, reason: String) -> Executed {
+        tracing::warn!(run_id, %reason, "refusing a grant this worker cannot read");
+        let req = LeaseRefusal {
+            message: reason.clone(),
+            capacity: None,
+        };
+        let mut backoff = Duration::from_millis(100);
+        let mut tries = 0;
+        loop {
+            tries += 1;
+            match self.api.refuse(run_id, token, &req).await {
+                Ok(_) => return Executed::Refused { run_id, reason },
+                Err(WorkerError::StaleLease) => return Executed::LeaseLost { run_id },
+                Err(WorkerError::Transport(_)) if tries < 3 => {
+                    tokio::time::sleep(backoff).await;
+                    backoff *= 2;
+                }
+                Err(e) => {
+                    return Executed::Abandoned {
+                        run_id,
+                        reason: format!("refusing the unreadable grant ({reason}): {e}"),
+                    };
+                }
+            }
+        }
+    }
+
     /// A worker of `config` (no request is made yet).
     pub fn new(config: WorkerConfig) -> Result<Self, WorkerError> {
         Ok(Self {
@@ -283,8 +314,18 @@ impl Worker {
             lease = self.api.lease(&req, wait) => lease?,
             _ = stopped.changed() => None,
         };
-        let Some(grant) = grant else {
-            return Ok(Tried::EmptyQueue);
+        let grant = match grant {
+            None => return Ok(Tried::EmptyQueue),
+            Some(Leased::Grant(grant)) => *grant,
+            Some(Leased::Unreadable {
+                run_id,
+                lease_token,
+                reason,
+            }) => {
+                return Ok(Tried::Ran(
+                    self.refuse_unreadable(run_id, &lease_token, reason).await,
+                ));
+            }
         };
         let run_id = grant.run_id;
         let done = match execute(&self.api, &self.config, grant, shutdown).await {

@@ -136,10 +136,10 @@ struct Entry {
     description: String,
 }
 
-/// Whether an artifact is a file of the field snapshots (`[output] fields_every`).
-fn is_field_snapshot(name: &str) -> bool {
-    [".vti", ".vtp", ".pvd"].iter().any(|e| name.ends_with(e))
-}
+/// The bundle's copy of the canonical case.
+const CASE_NAME: &str = "case.json";
+/// The bundle's copy of the platform's provenance record.
+const RUN_PROVENANCE_NAME: &str = "run-provenance.json";
 
 /// The media type of an artifact, by its name: what it is served as and what the bundle
 /// says it is.
@@ -180,10 +180,17 @@ fn describe(name: &str) -> String {
         shearflow_runner::PVD_NAME => {
             "ParaView time series of the field snapshots (docs/case-format.md)".into()
         }
-        other if other.ends_with(".vti") => {
+        other if other.ends_with(&format!(".{}", shearflow_runner::FIELDS_EXTENSION)) => {
             format!("Field snapshot {other}: VTK ImageData, cell data")
         }
-        other if other.ends_with(".vtp") => format!("Particle snapshot {other}: VTK PolyData"),
+        other
+            if other.ends_with(&format!(
+                ".{}",
+                shearflow_runner::PARTICLE_SNAPSHOT_EXTENSION
+            )) =>
+        {
+            format!("Particle snapshot {other}: VTK PolyData")
+        }
         other => format!("Output {other}"),
     }
 }
@@ -256,7 +263,7 @@ fn ro_crate(row: &RunRow, provenance: &Value, files: &[Entry]) -> Value {
         .unwrap_or_else(|| rfc3339(crate::clock::now_ms()));
     let outputs: Vec<Value> = files
         .iter()
-        .filter(|f| f.name != "case.json" && f.name != "run-provenance.json")
+        .filter(|f| f.name != CASE_NAME && f.name != RUN_PROVENANCE_NAME)
         .map(|f| json!({"@id": f.name}))
         .collect();
     let status = match row.state {
@@ -276,7 +283,7 @@ fn ro_crate(row: &RunRow, provenance: &Value, files: &[Entry]) -> Value {
         "name": format!("Simulation of case {} (run {id}, {} attempt(s))", row.case_hash, row.attempt),
         "instrument": {"@id": "#shearflow"},
         "agent": {"@id": owner},
-        "object": [{"@id": "case.json"}],
+        "object": [{"@id": CASE_NAME}],
         "result": outputs,
         "actionStatus": {"@id": status},
     });
@@ -361,7 +368,7 @@ pub(crate) async fn bundle(
     let row = visible_run(&state, &auth, &raw).await?;
     let provenance = compose(&state, &row).await?;
     let mut files = vec![Entry {
-        name: "case.json".into(),
+        name: CASE_NAME.into(),
         data: row.case_json.clone().into_bytes(),
         media: "application/json",
         description: "The canonical case (every default applied) the run was made from".into(),
@@ -369,7 +376,7 @@ pub(crate) async fn bundle(
     for a in state.store.artifacts(row.id).await? {
         // The bundle is built in memory: field snapshots (up to 1 000 of up to hundreds of MiB
         // each) stay out of it; `shearflow fetch` downloads them.
-        if a.kind != ArtifactKind::Output || is_field_snapshot(&a.name) {
+        if a.kind != ArtifactKind::Output || shearflow_runner::is_snapshot_output(&a.name) {
             continue;
         }
         let path = state.blobs.verify(&a.stored_as, &a.blake3).await?;
@@ -384,7 +391,7 @@ pub(crate) async fn bundle(
         });
     }
     files.push(Entry {
-        name: "run-provenance.json".into(),
+        name: RUN_PROVENANCE_NAME.into(),
         data: serde_json::to_vec_pretty(&provenance).expect("serialises"),
         media: "application/json",
         description: "The platform's provenance record: attempts, workers, builds, hosts, \

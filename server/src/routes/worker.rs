@@ -681,22 +681,7 @@ pub(crate) async fn complete(
             RunOutcome::Cancelled { by: "user".into() },
         ),
         WorkerOutcome::Interrupted => Finish::Release,
-        WorkerOutcome::Diverged {
-            time,
-            step,
-            field,
-            cell,
-            value,
-        } => Finish::Terminal(
-            RunState::Failed,
-            RunOutcome::Diverged {
-                time,
-                step,
-                field,
-                cell,
-                value,
-            },
-        ),
+        WorkerOutcome::Diverged(d) => Finish::Terminal(RunState::Failed, RunOutcome::Diverged(d)),
     };
     let released = finish == Finish::Release;
     let lease = state.store.finish(id, &token, finish).await?;
