@@ -42,7 +42,7 @@ echo "schemathesis against $URL"
 # answers 5xx, that what the schema refuses the server refuses, and that every answer
 # (status, content type, headers, body) matches the document.
 # The SSE route streams until a run ends and the lease route long-polls: both are excluded
-# from generated traffic (their behaviour is covered by cli/tests/service.rs).
+# from generated traffic (their behaviour is covered by tests/tests/service.rs).
 "$VENV/bin/schemathesis" run "$DATA/openapi.json" --url "$URL" \
     --checks all \
     --exclude-checks positive_data_acceptance \

@@ -1,7 +1,7 @@
 //! Parameter sweeps over HTTP against a server in this process (port 0, a real SQLite file in
 //! a temp dir): expansion, refusals, idempotency, whole-sweep actions and the summary. The
 //! worker is played by the test, so the samples behind the summary's numbers are known
-//! exactly; `cli/tests/sweeps.rs` runs a sweep with the real worker and solver.
+//! exactly; `tests/tests/sweeps.rs` runs a sweep with the real worker and solver.
 
 use serde_json::{Value, json};
 use shearflow_protocol::{

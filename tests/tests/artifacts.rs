@@ -2,17 +2,17 @@
 //! canonical run ids, the Host and Origin checks and /metrics, over HTTP
 //! against a server in this process (port 0, a real SQLite file in a temp dir). The worker is
 //! played by the test, so every case (a corrupt blob, a full disk) is reached exactly; the
-//! end-to-end runs with the real worker are in `cli/tests/checkpoints.rs`.
+//! end-to-end runs with the real worker are in `checkpoints.rs` beside this file.
 
 use std::io::Read;
 use std::time::{Duration, Instant};
 
 use futures_util::StreamExt;
 use shearflow_protocol::{
-    ArtifactKind, ArtifactList, ArtifactView, LeaseGrant, LogEvent, ProblemDetails, RunState,
-    RunView, SseMessage, SseParser,
+    ArtifactKind, LeaseGrant, LogEvent, ProblemDetails, RunState, RunView, SseMessage, SseParser,
 };
 use shearflow_server::{Config, Server};
+use shearflow_tests::{TestApp, blake3_of};
 
 fn case() -> String {
     r#"{"name":"ckpt","domain":{"lx":0.5,"ly":1.0,"lz":0.5},"flow":{"re":0.5},
@@ -21,51 +21,36 @@ fn case() -> String {
         .to_string()
 }
 
-fn blake3_of(data: &[u8]) -> String {
-    format!("blake3:{}", blake3::hash(data).to_hex())
+/// A server in this process (the harness's [`TestApp::in_process`]).
+async fn start(configure: impl FnOnce(&mut Config)) -> TestApp {
+    TestApp::in_process(configure).await
 }
 
-struct Running {
-    url: String,
-    http: reqwest::Client,
-    data: tempfile::TempDir,
-    _task: tokio::task::JoinHandle<()>,
+/// What these tests do beyond the harness: play the worker, read the raw log and streams.
+trait Played {
+    async fn lease(&self) -> LeaseGrant;
+
+    async fn put(&self, path: &str, token: &str, data: &[u8], hash: &str) -> reqwest::Response;
+
+    async fn checkpoint(&self, g: &LeaseGrant, step: u64, data: &[u8]) -> reqwest::Response;
+
+    async fn post(&self, path: &str, token: &str, body: serde_json::Value) -> reqwest::Response;
+
+    async fn get_bytes(&self, path: &str) -> (u16, reqwest::header::HeaderMap, Vec<u8>);
+
+    /// Every event of the run's log so far (a replay that stops when nothing new comes).
+    async fn raw_log(&self, id: i64) -> Vec<(String, String)>;
+
+    /// Every event of run `id` after `last` (all without it) up to the end of the stream,
+    /// which must end within `DEADLINE`.
+    async fn stream_to_end(&self, id: i64, last: Option<i64>) -> Vec<SseMessage>;
+
+    /// `POST /v1/runs` with a body that is not JSON, with extra headers: 400 if the request
+    /// got past the Host and Origin checks, 403 if not; nothing is stored either way.
+    async fn post_with(&self, headers: &[(&str, &str)]) -> (u16, ProblemDetails);
 }
 
-async fn start(configure: impl FnOnce(&mut Config)) -> Running {
-    let data = tempfile::tempdir().unwrap();
-    let mut config = Config::new(data.path().to_path_buf(), "127.0.0.1:0".parse().unwrap());
-    configure(&mut config);
-    let server = Server::build(config).await.unwrap();
-    let url = server.url();
-    let task = tokio::spawn(async move {
-        server.run_until(std::future::pending()).await.unwrap();
-    });
-    Running {
-        url,
-        http: reqwest::Client::new(),
-        data,
-        _task: task,
-    }
-}
-
-impl Running {
-    fn req(&self, method: reqwest::Method, path: &str) -> reqwest::RequestBuilder {
-        self.http.request(method, format!("{}{path}", self.url))
-    }
-
-    async fn submit(&self) -> RunView {
-        let r = self
-            .req(reqwest::Method::POST, "/v1/runs")
-            .header("content-type", "application/json")
-            .body(case())
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(r.status(), 202);
-        r.json().await.unwrap()
-    }
-
+impl Played for TestApp {
     async fn lease(&self) -> LeaseGrant {
         let r = self
             .req(reqwest::Method::POST, "/v1/worker/lease")
@@ -106,18 +91,6 @@ impl Running {
             .unwrap()
     }
 
-    async fn artifacts(&self, id: i64) -> Vec<ArtifactView> {
-        let list: ArtifactList = self
-            .req(reqwest::Method::GET, &format!("/v1/runs/{id}/artifacts"))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        list.artifacts
-    }
-
     async fn get_bytes(&self, path: &str) -> (u16, reqwest::header::HeaderMap, Vec<u8>) {
         let r = self.req(reqwest::Method::GET, path).send().await.unwrap();
         let status = r.status().as_u16();
@@ -126,7 +99,7 @@ impl Running {
     }
 
     /// Every event of the run's log so far (a replay that stops when nothing new comes).
-    async fn log(&self, id: i64) -> Vec<(String, String)> {
+    async fn raw_log(&self, id: i64) -> Vec<(String, String)> {
         let r = self
             .req(reqwest::Method::GET, &format!("/v1/runs/{id}/events"))
             .send()
@@ -145,9 +118,7 @@ impl Running {
         }
         out
     }
-}
 
-impl Running {
     /// Every event of run `id` after `last` (all without it) up to the end of the stream,
     /// which must end within `DEADLINE`.
     async fn stream_to_end(&self, id: i64, last: Option<i64>) -> Vec<SseMessage> {
@@ -176,14 +147,20 @@ impl Running {
         out
     }
 
-    /// Cancels run `id`.
-    async fn cancel(&self, id: i64) {
-        let r = self
-            .req(reqwest::Method::POST, &format!("/v1/runs/{id}/cancel"))
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(r.status(), 202);
+    /// `POST /v1/runs` with a body that is not JSON, with extra headers: 400 if the request
+    /// got past the Host and Origin checks, 403 if not; nothing is stored either way.
+    async fn post_with(&self, headers: &[(&str, &str)]) -> (u16, ProblemDetails) {
+        let mut req = self
+            .req(reqwest::Method::POST, "/v1/runs")
+            .header("content-type", "application/json")
+            .body("{");
+        for (name, value) in headers {
+            req = req.header(*name, *value);
+        }
+        let r = req.send().await.unwrap();
+        let status = r.status().as_u16();
+        assert_eq!(r.headers()["content-type"], "application/problem+json");
+        (status, r.json().await.unwrap())
     }
 }
 
@@ -199,7 +176,7 @@ fn checkpoint_bytes(step: u64) -> Vec<u8> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sse_sends_keep_alive_comments() {
     let s = start(|c| c.keep_alive = Duration::from_millis(50)).await;
-    let run = s.submit().await;
+    let run = s.submit(&case()).await;
     let r = s
         .req(reqwest::Method::GET, &format!("/v1/runs/{}/events", run.id))
         .send()
@@ -242,7 +219,7 @@ fn the_default_keep_alive_is_shorter_than_httpx_read_timeout() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sse_reconnect_at_or_past_the_end_ends_at_once() {
     let s = start(|c| c.keep_alive = Duration::from_millis(20)).await;
-    let run = s.submit().await;
+    let run = s.submit(&case()).await;
     s.cancel(run.id).await;
     let log = s.stream_to_end(run.id, None).await;
     let end = log.last().unwrap();
@@ -267,7 +244,7 @@ async fn sse_reconnect_at_or_past_the_end_ends_at_once() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn only_the_canonical_decimal_id_names_a_run() {
     let s = start(|_| {}).await;
-    let run = s.submit().await;
+    let run = s.submit(&case()).await;
     assert_eq!(run.id, 1);
     assert_eq!(s.get_bytes("/v1/runs/1").await.0, 200);
     for raw in ["01", "+1", "%201", "1.0", "0x1"] {
@@ -298,24 +275,6 @@ async fn only_the_canonical_decimal_id_names_a_run() {
     assert_eq!(view.state, RunState::Queued, "no alias cancelled run 1");
 }
 
-impl Running {
-    /// `POST /v1/runs` with a body that is not JSON, with extra headers: 400 if the request
-    /// got past the Host and Origin checks, 403 if not; nothing is stored either way.
-    async fn post_with(&self, headers: &[(&str, &str)]) -> (u16, ProblemDetails) {
-        let mut req = self
-            .req(reqwest::Method::POST, "/v1/runs")
-            .header("content-type", "application/json")
-            .body("{");
-        for (name, value) in headers {
-            req = req.header(*name, *value);
-        }
-        let r = req.send().await.unwrap();
-        let status = r.status().as_u16();
-        assert_eq!(r.headers()["content-type"], "application/problem+json");
-        (status, r.json().await.unwrap())
-    }
-}
-
 fn pointers(p: &ProblemDetails) -> Vec<&str> {
     p.problems.iter().map(|x| x.pointer.as_str()).collect()
 }
@@ -324,7 +283,7 @@ fn pointers(p: &ProblemDetails) -> Vec<&str> {
 async fn cross_site_requests_and_foreign_hosts_are_refused() {
     let s = start(|_| {}).await;
     let port = s.url.rsplit(':').next().unwrap().to_string();
-    let run = s.submit().await;
+    let run = s.submit(&case()).await;
     let own = s.url.clone();
     // The issue's attack: a text/plain cancel from another site.
     let r = s
@@ -454,7 +413,7 @@ fn metric(text: &str, series: &str) -> Option<f64> {
 async fn metrics_labels_are_bounded_and_times_are_histograms() {
     let s = start(|_| {}).await;
     // One run leased and failed by its worker, one cancelled while queued (never leased).
-    let leased = s.submit().await;
+    let leased = s.submit(&case()).await;
     let g = s.lease().await;
     assert_eq!(g.run_id, leased.id);
     let fail = serde_json::json!({"reason": "worker_error", "message": "test"});
@@ -466,7 +425,7 @@ async fn metrics_labels_are_bounded_and_times_are_histograms() {
         )
         .await;
     assert_eq!(r.status(), 200);
-    let queued = s.submit().await;
+    let queued = s.submit(&case()).await;
     s.cancel(queued.id).await;
     for i in 0..20 {
         let method = reqwest::Method::from_bytes(format!("FOO{i}").as_bytes()).unwrap();
@@ -596,7 +555,7 @@ async fn checkpoints_are_registered_pruned_served_and_checked() {
         c.keep_checkpoints = 3;
     })
     .await;
-    let run = s.submit().await;
+    let run = s.submit(&case()).await;
     let g = s.lease().await;
     assert_eq!(g.run_id, run.id);
     assert!(g.checkpoints.is_empty());
@@ -630,9 +589,9 @@ async fn checkpoints_are_registered_pruned_served_and_checked() {
     let steps: Vec<_> = list.iter().filter_map(|a| a.step).collect();
     assert_eq!(steps, [30, 40, 50]);
     assert!(list.iter().all(|a| a.kind == ArtifactKind::Checkpoint));
-    let blobs = walk(&s.data.path().join("artifacts/blobs"));
+    let blobs = walk(&s.data.as_path().join("artifacts/blobs"));
     assert_eq!(blobs.len(), 3, "{blobs:?}");
-    let events = s.log(id).await;
+    let events = s.raw_log(id).await;
     let announced: Vec<_> = events.iter().filter(|(k, _)| k == "checkpoint").collect();
     assert_eq!(announced.len(), 5);
     assert!(announced[4].1.contains("\"step\":50"), "{:?}", announced[4]);
@@ -719,12 +678,12 @@ async fn checkpoints_are_registered_pruned_served_and_checked() {
         assert_eq!(status, 200);
         assert_eq!(blake3_of(&body), a.blake3);
     }
-    assert!(walk(&s.data.path().join("artifacts/tmp")).is_empty());
+    assert!(walk(&s.data.as_path().join("artifacts/tmp")).is_empty());
 
     // A flipped byte in the newest blob: never served, neither to users nor to workers.
     let blob = s
         .data
-        .path()
+        .as_path()
         .join("artifacts/blobs")
         .join(&newest.blake3[7..9])
         .join(&newest.blake3[7..]);
@@ -794,7 +753,7 @@ async fn checkpoints_are_registered_pruned_served_and_checked() {
         )
         .await;
     assert_eq!(r.status(), 200);
-    let events = s.log(id).await;
+    let events = s.raw_log(id).await;
     let kinds: Vec<_> = events.iter().map(|(k, _)| k.as_str()).collect();
     let skipped = kinds
         .iter()
@@ -852,7 +811,7 @@ async fn checkpoints_are_registered_pruned_served_and_checked() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn provenance_and_bundle_describe_every_artifact() {
     let s = start(|_| {}).await;
-    let run = s.submit().await;
+    let run = s.submit(&case()).await;
     let id = run.id;
     // No checkpoint yet: cancelled, then resume is refused with the reason.
     s.req(reqwest::Method::POST, &format!("/v1/runs/{id}/cancel"))
@@ -905,7 +864,7 @@ async fn provenance_and_bundle_describe_every_artifact() {
         .await
         .unwrap();
 
-    let run = s.submit().await;
+    let run = s.submit(&case()).await;
     let id = run.id;
     let r = s
         .req(reqwest::Method::POST, "/v1/worker/lease")
@@ -1050,14 +1009,14 @@ async fn a_read_only_artifact_folder_fails_the_write_and_keeps_the_rest() {
     }
     use std::os::unix::fs::PermissionsExt;
     let s = start(|_| {}).await;
-    let run = s.submit().await;
+    let run = s.submit(&case()).await;
     let g = s.lease().await;
     assert_eq!(
         s.checkpoint(&g, 1, &checkpoint_bytes(1)).await.status(),
         200
     );
     let before = s.artifacts(run.id).await;
-    let dirs = ["artifacts/tmp", "artifacts/blobs"].map(|d| s.data.path().join(d));
+    let dirs = ["artifacts/tmp", "artifacts/blobs"].map(|d| s.data.as_path().join(d));
     for d in &dirs {
         std::fs::set_permissions(d, std::fs::Permissions::from_mode(0o555)).unwrap();
     }

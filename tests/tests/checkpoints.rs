@@ -4,19 +4,13 @@
 //! Every finished run's `series.csv`, downloaded from the server, is compared byte for byte
 //! with `shearflow run` of the same case, never interrupted.
 
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use futures_util::StreamExt;
-use shearflow_protocol::{
-    ArtifactKind, ArtifactList, ArtifactView, LogEvent, ProblemDetails, RunEvent, RunOutcome,
-    RunState, RunView, SseParser,
-};
+use shearflow_protocol::{ArtifactView, LogEvent, ProblemDetails, RunEvent, RunOutcome, RunState};
+use shearflow_tests::{TestApp, Up, bin, blake3_of};
 
-mod common;
-
-const BIN: &str = env!("CARGO_BIN_EXE_shearflow");
 const DEADLINE: Duration = Duration::from_secs(120);
 /// Lease length of these tests: a killed worker's run is back in the queue within it.
 const LEASE_TTL: f64 = 1.5;
@@ -41,7 +35,7 @@ fn reference_series() -> &'static [u8] {
         std::fs::write(&case_path, case("reference")).unwrap();
         let out = dir.path().join("out");
         let started = Instant::now();
-        let status = Command::new(BIN)
+        let status = Command::new(bin())
             .arg("run")
             .arg(&case_path)
             .arg("--out")
@@ -74,180 +68,15 @@ impl Rng {
     }
 }
 
-struct Up {
-    child: Child,
-    url: String,
-    data: PathBuf,
-    http: reqwest::Client,
-    workers: Vec<Child>,
-    work: tempfile::TempDir,
-}
-
-impl Drop for Up {
-    fn drop(&mut self) {
-        for w in &mut self.workers {
-            let _ = w.kill();
-            let _ = w.wait();
-        }
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn spawn_up(data: &Path) -> Up {
-    let mut cmd = Command::new(BIN);
-    cmd.args(["up", "--workers", "0", "--bind", "127.0.0.1:0"])
-        .arg("--data")
-        .arg(data)
-        .args(["--lease-ttl", &LEASE_TTL.to_string()])
-        .env("RUST_LOG", "warn")
-        .env("SHEARFLOW_FAULT_INJECTION", "1");
-    let (child, url) = common::start_up(cmd);
-    Up {
-        child,
-        url,
-        data: data.to_path_buf(),
-        http: reqwest::Client::new(),
-        workers: Vec::new(),
-        work: tempfile::tempdir().unwrap(),
-    }
-}
-
-impl Up {
-    /// Starts a worker process (one solver thread); returns its index.
-    fn start_worker(&mut self) -> usize {
-        let n = self.workers.len();
-        let child = Command::new(BIN)
-            .args(["worker", "--server", &self.url])
-            .arg("--work-dir")
-            .arg(self.work.path().join(format!("w{n}")))
-            .env("RUST_LOG", "warn")
-            .env("RAYON_NUM_THREADS", "1")
-            .env_remove("SHEARFLOW_TOKEN")
-            .spawn()
-            .expect("starting shearflow worker");
-        self.workers.push(child);
-        n
-    }
-
-    fn kill_worker(&mut self, n: usize) {
-        // SIGKILL: no release, no last upload; only the lease's expiry frees the run.
-        self.workers[n].kill().unwrap();
-        self.workers[n].wait().unwrap();
-    }
-
-    fn req(&self, method: reqwest::Method, path: &str) -> reqwest::RequestBuilder {
-        self.http.request(method, format!("{}{path}", self.url))
-    }
-
-    async fn submit(&self, body: &str) -> RunView {
-        let r = self
-            .req(reqwest::Method::POST, "/v1/runs")
-            .header("content-type", "application/json")
-            .body(body.to_string())
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(r.status(), 202, "{}", r.text().await.unwrap());
-        r.json().await.unwrap()
-    }
-
-    async fn run(&self, id: i64) -> RunView {
-        let r = self
-            .req(reqwest::Method::GET, &format!("/v1/runs/{id}"))
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(r.status(), 200);
-        r.json().await.unwrap()
-    }
-
-    async fn wait_for(&self, id: i64, what: &str, done: impl Fn(&RunView) -> bool) -> RunView {
-        let start = Instant::now();
-        loop {
-            let run = self.run(id).await;
-            if done(&run) {
-                return run;
-            }
-            assert!(
-                start.elapsed() < DEADLINE,
-                "run {id} never became {what}: {run:?}"
-            );
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
-    }
-
-    async fn artifacts(&self, id: i64) -> Vec<ArtifactView> {
-        let list: ArtifactList = self
-            .req(reqwest::Method::GET, &format!("/v1/runs/{id}/artifacts"))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        list.artifacts
-    }
-
-    async fn checkpoints(&self, id: i64) -> Vec<ArtifactView> {
-        let mut c: Vec<_> = self
-            .artifacts(id)
-            .await
-            .into_iter()
-            .filter(|a| a.kind == ArtifactKind::Checkpoint)
-            .collect();
-        c.sort_by_key(|a| std::cmp::Reverse(a.step));
-        c
-    }
-
-    async fn download(&self, href: &str) -> Vec<u8> {
-        let r = self.req(reqwest::Method::GET, href).send().await.unwrap();
-        assert_eq!(r.status(), 200, "{href}");
-        r.bytes().await.unwrap().to_vec()
-    }
-
-    /// `series.csv` as the server serves it, checked against its listed hash.
-    async fn series(&self, id: i64) -> Vec<u8> {
-        let a = self
-            .artifacts(id)
-            .await
-            .into_iter()
-            .find(|a| a.name == "series.csv")
-            .expect("series.csv stored");
-        let data = self.download(&a.href).await;
-        assert_eq!(blake3_of(&data), a.blake3);
-        data
-    }
-
-    /// The run's whole log, read from the SSE route up to the last `end` event.
-    async fn log(&self, id: i64) -> Vec<LogEvent> {
-        let r = self
-            .req(reqwest::Method::GET, &format!("/v1/runs/{id}/events"))
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(r.status(), 200);
-        let mut body = r.bytes_stream();
-        let mut parser = SseParser::default();
-        let mut out = Vec::new();
-        while let Ok(Some(Ok(chunk))) =
-            tokio::time::timeout(Duration::from_secs(2), body.next()).await
-        {
-            for m in parser.feed(&chunk) {
-                out.push(LogEvent::from_parts(&m.event, &m.data).unwrap());
-            }
-        }
-        out
-    }
-
-    fn blob_path(&self, blake3: &str) -> PathBuf {
-        let hex = blake3.strip_prefix("blake3:").unwrap();
-        self.data.join("artifacts/blobs").join(&hex[..2]).join(hex)
-    }
-}
-
-fn blake3_of(data: &[u8]) -> String {
-    format!("blake3:{}", blake3::hash(data).to_hex())
+/// `shearflow up` without local workers, leases of [`LEASE_TTL`], fault injection on (the
+/// tests corrupt checkpoints), the deadline of these longer runs.
+fn spawn_up(data: &Path) -> TestApp {
+    let mut up = Up::new(data)
+        .lease_ttl(LEASE_TTL)
+        .env("SHEARFLOW_FAULT_INJECTION", "1")
+        .start();
+    up.deadline = DEADLINE;
+    up
 }
 
 fn steps_of(series: &[u8]) -> u64 {
@@ -301,7 +130,12 @@ async fn workers_killed_at_random_moments_resume_bit_for_bit() {
             let from = a.resumed_from.as_ref().expect("resumed from a checkpoint");
             eprintln!("  attempt {} resumed from step {}", a.attempt, from.step);
         }
-        assert_eq!(up.series(run.id).await, reference, "run {}", run.id);
+        assert_eq!(
+            up.output(run.id, "series.csv").await,
+            reference,
+            "run {}",
+            run.id
+        );
         up.kill_worker(worker);
     }
     eprintln!("4 kills in {:?}", started.elapsed());
@@ -355,7 +189,7 @@ async fn a_corrupt_newest_checkpoint_is_skipped_for_the_one_before() {
     assert_eq!(done.state, RunState::Succeeded, "{done:?}");
     let resumed = done.attempts[1].resumed_from.as_ref().unwrap();
     assert_eq!(resumed.name, older.name);
-    let log = up.log(id).await;
+    let log = up.log(id, Duration::from_secs(2)).await;
     let skipped = log
         .iter()
         .find_map(|e| match e {
@@ -370,7 +204,7 @@ async fn a_corrupt_newest_checkpoint_is_skipped_for_the_one_before() {
         (newest.name.as_str(), 2)
     );
     assert!(skipped.reason.contains("500"), "{skipped:?}");
-    assert_eq!(up.series(id).await, reference);
+    assert_eq!(up.output(id, "series.csv").await, reference);
     up.kill_worker(w);
 }
 
@@ -401,7 +235,7 @@ async fn a_cancelled_run_resumes_from_its_checkpoint_with_provenance_and_bundle(
     let newest = up.checkpoints(id).await[0].clone();
     let stopped_at = newest.step.unwrap();
     assert!(stopped_at < total);
-    let log_before = up.log(id).await.len();
+    let log_before = up.log(id, Duration::from_secs(2)).await.len();
 
     let r = up
         .req(reqwest::Method::POST, &format!("/v1/runs/{id}/resume"))
@@ -424,7 +258,7 @@ async fn a_cancelled_run_resumes_from_its_checkpoint_with_provenance_and_bundle(
     assert_eq!(resumed.step, stopped_at);
 
     // Continued, not restarted: the new attempt's first sample is after the checkpoint.
-    let log = up.log(id).await;
+    let log = up.log(id, Duration::from_secs(2)).await;
     let first = log[log_before..]
         .iter()
         .find_map(|e| match e {
@@ -436,12 +270,12 @@ async fn a_cancelled_run_resumes_from_its_checkpoint_with_provenance_and_bundle(
         first > stopped_at,
         "first step {first} after resuming at {stopped_at}"
     );
-    assert_eq!(up.series(id).await, reference);
+    assert_eq!(up.output(id, "series.csv").await, reference);
 
     // `shearflow watch` replays the whole log of a finished run, checkpoints included, in
     // both modes, and exits with the run's outcome (0: succeeded).
     let watch = |json: bool| {
-        let mut cmd = Command::new(BIN);
+        let mut cmd = Command::new(bin());
         cmd.args(["watch", &id.to_string(), "--server", &up.url])
             .env_remove("SHEARFLOW_TOKEN");
         if json {
@@ -589,7 +423,7 @@ async fn a_data_directory_that_refuses_writes_keeps_the_run_waiting_and_loses_no
     let done = up.wait_for(id, "finished", |v| v.state.is_terminal()).await;
     assert_eq!(done.state, RunState::Succeeded, "{done:?}");
     assert_eq!(done.attempt, 1, "{done:?}");
-    assert_eq!(up.series(id).await, reference);
+    assert_eq!(up.output(id, "series.csv").await, reference);
     up.kill_worker(w);
 }
 

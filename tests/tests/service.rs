@@ -8,13 +8,12 @@ use std::time::{Duration, Instant};
 
 use futures_util::StreamExt;
 use shearflow_protocol::{
-    ArtifactKind, ArtifactList, LeaseGrant, ProblemDetails, RunEvent, RunList, RunState, RunView,
-    SseMessage, SseParser,
+    ArtifactKind, LeaseGrant, ProblemDetails, RunEvent, RunList, RunState, RunView, SseMessage,
+    SseParser,
 };
 
-mod common;
+use shearflow_tests::{TestApp, Up, bin, blake3_of, create_token, spawn_worker};
 
-const BIN: &str = env!("CARGO_BIN_EXE_shearflow");
 const DEADLINE: Duration = Duration::from_secs(60);
 
 /// A fluid-only case on an 8-cell grid: about 50 steps per time unit.
@@ -26,239 +25,14 @@ fn case(name: &str, t_end: f64, sample_every: f64) -> String {
     )
 }
 
-/// A running `shearflow up`.
-struct Up {
-    child: Child,
-    url: String,
-    http: reqwest::Client,
-    token: Option<String>,
-}
-
-impl Drop for Up {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn spawn_up(data: &Path, workers: usize, bind: &str, lease_ttl: f64) -> Up {
-    spawn_up_with(data, workers, bind, lease_ttl, &[])
-}
-
-/// `spawn_up` with more arguments to `up`.
-fn spawn_up_with(data: &Path, workers: usize, bind: &str, lease_ttl: f64, more: &[&str]) -> Up {
-    let mut cmd = Command::new(BIN);
-    cmd.args(["up", "--workers", &workers.to_string(), "--bind", bind])
-        .arg("--data")
-        .arg(data)
-        .args(["--lease-ttl", &lease_ttl.to_string()])
-        .args(more)
-        .env("RUST_LOG", "warn");
-    let (child, url) = common::start_up(cmd);
-    Up {
-        child,
-        url,
-        http: reqwest::Client::new(),
-        token: None,
-    }
-}
-
-fn spawn_worker(url: &str, token: Option<&str>) -> Child {
-    let mut cmd = Command::new(BIN);
-    cmd.args(["worker", "--server", url])
-        .env("RUST_LOG", "warn")
-        .env("RAYON_NUM_THREADS", "1");
-    match token {
-        Some(t) => cmd.env("SHEARFLOW_TOKEN", t),
-        None => cmd.env_remove("SHEARFLOW_TOKEN"),
-    };
-    cmd.spawn().expect("starting shearflow worker")
-}
-
-fn create_token(data: &Path, name: &str, role: &str) -> String {
-    let out = Command::new(BIN)
-        .args(["token", "create", "--name", name, "--role", role])
-        .arg("--data")
-        .arg(data)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap().trim().to_string()
-}
-
-impl Up {
-    /// The artifacts of run `id`.
-    async fn artifacts(&self, id: i64) -> ArtifactList {
-        self.req(reqwest::Method::GET, &format!("/v1/runs/{id}/artifacts"))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap()
-    }
-
-    /// Submits a case that must be refused: asserts the 422 problem+json answer, returns it.
-    async fn refused(&self, body: &str) -> ProblemDetails {
-        let response = self.post_case(body).await;
-        assert_eq!(response.status(), 422);
-        assert_eq!(
-            response.headers()["content-type"],
-            "application/problem+json"
-        );
-        response.json().await.unwrap()
-    }
-
-    /// Runs `shearflow ARGS --server URL` (with the token, where there is one) as a client.
-    fn cli(&self, args: &[&str]) -> std::process::Output {
-        self.cli_in(Path::new("."), args)
-    }
-
-    /// [`Up::cli`] in the working directory `dir`.
-    fn cli_in(&self, dir: &Path, args: &[&str]) -> std::process::Output {
-        let mut cmd = Command::new(BIN);
-        cmd.current_dir(dir)
-            .args(args)
-            .args(["--server", &self.url]);
-        match &self.token {
-            Some(t) => cmd.env("SHEARFLOW_TOKEN", t),
-            None => cmd.env_remove("SHEARFLOW_TOKEN"),
-        };
-        cmd.output().expect("running shearflow")
-    }
-
-    fn req(&self, method: reqwest::Method, path: &str) -> reqwest::RequestBuilder {
-        let r = self.http.request(method, format!("{}{path}", self.url));
-        match &self.token {
-            Some(t) => r.bearer_auth(t),
-            None => r,
-        }
-    }
-
-    /// Posts a case (JSON) to `/v1/runs`.
-    async fn post_case(&self, body: &str) -> reqwest::Response {
-        self.req(reqwest::Method::POST, "/v1/runs")
-            .header("content-type", "application/json")
-            .body(body.to_string())
-            .send()
-            .await
-            .unwrap()
-    }
-
-    async fn submit(&self, body: &str) -> RunView {
-        let response = self.post_case(body).await;
-        assert_eq!(response.status(), 202, "{}", response.text().await.unwrap());
-        let location = response.headers()["location"].to_str().unwrap().to_string();
-        let run: RunView = response.json().await.unwrap();
-        assert_eq!(location, format!("/v1/runs/{}", run.id));
-        run
-    }
-
-    async fn run(&self, id: i64) -> RunView {
-        let response = self
-            .req(reqwest::Method::GET, &format!("/v1/runs/{id}"))
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(response.status(), 200);
-        response.json().await.unwrap()
-    }
-
-    async fn cancel(&self, id: i64) -> RunView {
-        let response = self
-            .req(reqwest::Method::POST, &format!("/v1/runs/{id}/cancel"))
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(response.status(), 202);
-        response.json().await.unwrap()
-    }
-
-    /// The status of a request with these extra headers (and `body`, as JSON, if given).
-    async fn status(
-        &self,
-        method: reqwest::Method,
-        path: &str,
-        headers: &[(&str, &str)],
-        body: Option<&str>,
-    ) -> u16 {
-        let mut req = self.req(method, path);
-        for (name, value) in headers {
-            req = req.header(*name, *value);
-        }
-        if let Some(body) = body {
-            req = req
-                .header("content-type", "application/json")
-                .body(body.to_string());
-        }
-        req.send().await.unwrap().status().as_u16()
-    }
-
-    /// Polls run `id` until `done` holds, or panics at the deadline.
-    async fn wait_for(&self, id: i64, what: &str, done: impl Fn(&RunView) -> bool) -> RunView {
-        let start = Instant::now();
-        loop {
-            let run = self.run(id).await;
-            if done(&run) {
-                return run;
-            }
-            assert!(
-                start.elapsed() < DEADLINE,
-                "run {id} never became {what}: {run:?}"
-            );
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
-    }
-
-    /// Reads run `id`'s events after `last`, up to `max` events or the end of the stream.
-    async fn events(&self, id: i64, last: Option<i64>, max: usize) -> Vec<SseMessage> {
-        let mut req = self.req(reqwest::Method::GET, &format!("/v1/runs/{id}/events"));
-        if let Some(last) = last {
-            req = req.header("last-event-id", last.to_string());
-        }
-        let response = req.send().await.unwrap();
-        assert_eq!(response.status(), 200);
-        assert!(
-            response.headers()["content-type"]
-                .to_str()
-                .unwrap()
-                .starts_with("text/event-stream")
-        );
-        let mut body = response.bytes_stream();
-        let mut parser = SseParser::default();
-        let mut out = Vec::new();
-        let read = async {
-            while let Some(chunk) = body.next().await {
-                out.extend(parser.feed(&chunk.unwrap()));
-                if out.len() >= max {
-                    out.truncate(max);
-                    break;
-                }
-            }
-        };
-        tokio::time::timeout(DEADLINE, read)
-            .await
-            .expect("events within the deadline");
-        out
-    }
-}
-
 fn seqs(events: &[SseMessage]) -> Vec<i64> {
     events.iter().map(|e| e.seq().unwrap()).collect()
-}
-
-fn blake3_of(bytes: &[u8]) -> String {
-    format!("blake3:{}", blake3::hash(bytes).to_hex())
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn submit_run_stream_and_download_artifacts() {
     let data = tempfile::tempdir().unwrap();
-    let up = spawn_up(data.path(), 1, "127.0.0.1:0", 3.0);
+    let up = TestApp::up(data.path(), 1, "127.0.0.1:0", 3.0);
     // `ok` once the local worker has asked for work (`degraded`, "no live worker", before).
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
@@ -308,7 +82,7 @@ async fn submit_run_stream_and_download_artifacts() {
         other => panic!("the last event is {other:?}"),
     }
 
-    let list = up.artifacts(run.id).await;
+    let list = up.artifact_list(run.id).await;
     let names: Vec<_> = list.artifacts.iter().map(|a| a.name.as_str()).collect();
     assert_eq!(names, ["provenance.json", "series.csv"]);
     for artifact in &list.artifacts {
@@ -389,7 +163,7 @@ async fn submit_run_stream_and_download_artifacts() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sse_reconnect_with_last_event_id_misses_and_repeats_nothing() {
     let data = tempfile::tempdir().unwrap();
-    let up = spawn_up(data.path(), 1, "127.0.0.1:0", 3.0);
+    let up = TestApp::up(data.path(), 1, "127.0.0.1:0", 3.0);
     let run = up.submit(&case("reconnect", 30.0, 0.05)).await;
     let mut seen = up.events(run.id, None, 5).await;
     assert_eq!(seqs(&seen), [1, 2, 3, 4, 5]);
@@ -423,7 +197,7 @@ async fn cancel_a_queued_and_a_running_run() {
     let data = tempfile::tempdir().unwrap();
     let lease_ttl = 1.5;
     let heartbeat = Duration::from_secs_f64(lease_ttl / 3.0);
-    let up = spawn_up(data.path(), 1, "127.0.0.1:0", lease_ttl);
+    let up = TestApp::up(data.path(), 1, "127.0.0.1:0", lease_ttl);
     let long = up.submit(&case("long", 5000.0, 1.0)).await;
     let queued = up.submit(&case("behind", 1.0, 0.1)).await;
     up.wait_for(long.id, "running with progress", |r| {
@@ -455,7 +229,7 @@ async fn cancel_a_queued_and_a_running_run() {
     let t = done.progress.unwrap().t;
     assert!(t < 5000.0);
     // What was written up to the stop is kept.
-    let list = up.artifacts(long.id).await;
+    let list = up.artifact_list(long.id).await;
     let outputs: Vec<_> = list
         .artifacts
         .iter()
@@ -482,7 +256,7 @@ async fn cancel_a_queued_and_a_running_run() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn two_workers_twenty_runs_each_run_once() {
     let data = tempfile::tempdir().unwrap();
-    let up = spawn_up(data.path(), 2, "127.0.0.1:0", 3.0);
+    let up = TestApp::up(data.path(), 2, "127.0.0.1:0", 3.0);
     let started = Instant::now();
     let mut ids = Vec::new();
     for i in 0..20 {
@@ -543,7 +317,7 @@ async fn two_workers_twenty_runs_each_run_once() {
 }
 
 async fn worker_post(
-    up: &Up,
+    up: &TestApp,
     path: &str,
     token: &str,
     body: serde_json::Value,
@@ -559,7 +333,7 @@ async fn worker_post(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stale_lease_token_gets_409_and_changes_nothing() {
     let data = tempfile::tempdir().unwrap();
-    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 1.0);
+    let up = TestApp::up(data.path(), 0, "127.0.0.1:0", 1.0);
     let run = up.submit(&case("stolen", 1.0, 0.1)).await;
     let lease = |worker: &'static str| {
         let up = &up;
@@ -642,14 +416,14 @@ async fn a_stale_lease_token_gets_409_and_changes_nothing() {
     )
     .await;
     assert_eq!(response.status(), 200);
-    let artifacts = up.artifacts(id).await;
+    let artifacts = up.artifact_list(id).await;
     assert!(artifacts.artifacts.is_empty());
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_input_gets_problem_json_and_stores_nothing() {
     let data = tempfile::tempdir().unwrap();
-    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 3.0);
+    let up = TestApp::up(data.path(), 0, "127.0.0.1:0", 3.0);
     let post = |body: Vec<u8>, content_type: &'static str| {
         let up = &up;
         async move {
@@ -784,7 +558,7 @@ async fn bad_input_gets_problem_json_and_stores_nothing() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cost_limits_are_refused_with_422_naming_each_field() {
     let data = tempfile::tempdir().unwrap();
-    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 3.0);
+    let up = TestApp::up(data.path(), 0, "127.0.0.1:0", 3.0);
     let p = up
         .refused(
             &case("costly", 1.0, 1e-7)
@@ -812,7 +586,7 @@ async fn cost_limits_are_refused_with_422_naming_each_field() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn several_structural_errors_are_listed_together_in_the_422() {
     let data = tempfile::tempdir().unwrap();
-    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 3.0);
+    let up = TestApp::up(data.path(), 0, "127.0.0.1:0", 3.0);
     let body = r#"{"domain": {"lx": 1.0, "colour": "red"}, "flow": {"re": "low"},
         "fluid": {"model": "newtonian"}}"#;
     let p = up.refused(body).await;
@@ -833,7 +607,7 @@ async fn several_structural_errors_are_listed_together_in_the_422() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn resume_and_fetch_through_the_cli() {
     let data = tempfile::tempdir().unwrap();
-    let up = spawn_up(data.path(), 1, "127.0.0.1:0", 3.0);
+    let up = TestApp::up(data.path(), 1, "127.0.0.1:0", 3.0);
     // 16 cells, about 4000 steps: a few seconds, a checkpoint every time unit.
     let body = case("fetched", 40.0, 0.05)
         .replace("\"cells\":8", "\"cells\":16")
@@ -872,7 +646,7 @@ async fn resume_and_fetch_through_the_cli() {
         .await;
     assert_eq!(done.state, RunState::Succeeded, "{done:?}");
 
-    let list = up.artifacts(id).await;
+    let list = up.artifact_list(id).await;
     let names: Vec<&str> = list.artifacts.iter().map(|a| a.name.as_str()).collect();
     assert!(names.contains(&"series.csv") && names.iter().any(|n| n.ends_with(".sfck")));
     let work = tempfile::tempdir().unwrap();
@@ -925,7 +699,7 @@ async fn resume_and_fetch_through_the_cli() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn runs_escapes_control_characters_in_run_names() {
     let data = tempfile::tempdir().unwrap();
-    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 3.0);
+    let up = TestApp::up(data.path(), 0, "127.0.0.1:0", 3.0);
     let name = "evil\\u001b]0;owned\\u0007\\u001b[2J\\u009bred";
     let run = up.submit(&case(name, 1.0, 0.1)).await;
     assert_eq!(
@@ -967,7 +741,7 @@ async fn runs_escapes_control_characters_in_run_names() {
 async fn tokens_roles_and_ownership() {
     let data = tempfile::tempdir().unwrap();
     // Bound beyond loopback without tokens: refused.
-    let out = Command::new(BIN)
+    let out = Command::new(bin())
         .args(["up", "--workers", "0", "--bind", "0.0.0.0:0"])
         .arg("--data")
         .arg(data.path())
@@ -985,7 +759,7 @@ async fn tokens_roles_and_ownership() {
     let db = std::fs::read(data.path().join("shearflow.db")).unwrap();
     assert!(!db.windows(alice.len()).any(|w| w == alice.as_bytes()));
 
-    let mut up = spawn_up(data.path(), 1, "127.0.0.1:0", 3.0);
+    let mut up = TestApp::up(data.path(), 1, "127.0.0.1:0", 3.0);
     let status = |r: reqwest::Response| r.status().as_u16();
     let anonymous = up
         .http
@@ -1069,7 +843,7 @@ async fn tokens_roles_and_ownership() {
 
 /// `shearflow token ARGS… --data DATA`: (success, stdout, stderr).
 fn token_command(data: &Path, args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(BIN)
+    let out = Command::new(bin())
         .arg("token")
         .args(args)
         .arg("--data")
@@ -1115,18 +889,15 @@ async fn tokens_are_listed_and_revoked_and_up_takes_allowed_hosts_and_origins() 
     assert!(rows.iter().all(|r| r[4] == "-"), "{rows:?}");
     let alice_id = rows[0][0].clone();
 
-    let mut up = spawn_up_with(
-        data.path(),
-        0,
-        "127.0.0.1:0",
-        3.0,
-        &[
+    let mut up = Up::new(data.path())
+        .lease_ttl(3.0)
+        .args(&[
             "--allowed-host",
             "lab.example",
             "--allowed-origin",
             "https://ui.example",
-        ],
-    );
+        ])
+        .start();
     up.token = Some(alice);
     let get = reqwest::Method::GET;
     assert_eq!(up.status(get.clone(), "/v1/runs", &[], None).await, 200);
@@ -1179,14 +950,14 @@ async fn tokens_are_listed_and_revoked_and_up_takes_allowed_hosts_and_origins() 
 async fn runs_into_a_closed_pipe_exits_quietly() {
     use std::io::{BufRead, BufReader};
     let dir = tempfile::tempdir().unwrap();
-    let up = spawn_up(dir.path(), 0, "127.0.0.1:0", 1.0);
+    let up = TestApp::up(dir.path(), 0, "127.0.0.1:0", 1.0);
     for i in 0..3 {
         up.submit(&case(&format!("queued-{i}"), 0.1, 0.05)).await;
     }
     // Closed before the child writes: deterministic, every line meets the closed pipe.
     let (reader, writer) = std::io::pipe().unwrap();
     drop(reader);
-    let out = Command::new(BIN)
+    let out = Command::new(bin())
         .args(["runs", "--server", &up.url])
         .stdout(writer)
         .stderr(std::process::Stdio::piped())
@@ -1196,7 +967,7 @@ async fn runs_into_a_closed_pipe_exits_quietly() {
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert_eq!(out.status.code(), Some(0), "{stderr}");
     // Closed after the first line, as `head -1` does.
-    let mut child = Command::new(BIN)
+    let mut child = Command::new(bin())
         .args(["runs", "--server", &up.url])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
@@ -1216,7 +987,7 @@ async fn runs_into_a_closed_pipe_exits_quietly() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn worker_sigterm_releases_its_run() {
     let data = tempfile::tempdir().unwrap();
-    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 30.0);
+    let up = TestApp::up(data.path(), 0, "127.0.0.1:0", 30.0);
     let mut worker = spawn_worker(&up.url, None);
     let run = up.submit(&case("term", 5000.0, 1.0)).await;
     up.wait_for(run.id, "running with progress", |r| {
@@ -1243,7 +1014,7 @@ async fn worker_sigterm_releases_its_run() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn server_killed_and_restarted_loses_nothing() {
     let data = tempfile::tempdir().unwrap();
-    let mut up = spawn_up(data.path(), 0, "127.0.0.1:0", 4.0);
+    let mut up = TestApp::up(data.path(), 0, "127.0.0.1:0", 4.0);
     let bind = up.url.trim_start_matches("http://").to_string();
     let mut worker = spawn_worker(&up.url, None);
     let mut ids = Vec::new();
@@ -1254,10 +1025,10 @@ async fn server_killed_and_restarted_loses_nothing() {
         r.state == RunState::Running && r.progress.is_some()
     })
     .await;
-    up.child.kill().unwrap();
-    up.child.wait().unwrap();
+    up.child().kill().unwrap();
+    up.child().wait().unwrap();
     drop(up);
-    let up = spawn_up(data.path(), 0, &bind, 4.0);
+    let up = TestApp::up(data.path(), 0, &bind, 4.0);
     for id in &ids {
         let run = up
             .wait_for(*id, "finished", |r| r.state.is_terminal())
@@ -1295,11 +1066,11 @@ fn children_of(pid: u32) -> Vec<u32> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_killed_local_worker_is_restarted() {
     let data = tempfile::tempdir().unwrap();
-    let up = spawn_up(data.path(), 1, "127.0.0.1:0", 30.0);
+    let up = TestApp::up(data.path(), 1, "127.0.0.1:0", 30.0);
     // the worker child appears once `up` has started it
     let start = Instant::now();
     let worker = loop {
-        if let Some(&pid) = children_of(up.child.id()).first() {
+        if let Some(&pid) = children_of(up.pid()).first() {
             break pid;
         }
         assert!(start.elapsed() < DEADLINE, "up started no worker");
@@ -1316,7 +1087,7 @@ async fn a_killed_local_worker_is_restarted() {
         .wait_for(run.id, "succeeded", |r| r.state == RunState::Succeeded)
         .await;
     assert_eq!(done.state, RunState::Succeeded);
-    let now = children_of(up.child.id());
+    let now = children_of(up.pid());
     assert!(
         now.len() == 1 && now[0] != worker,
         "one new worker expected, found {now:?} (the killed one was {worker})"
@@ -1338,16 +1109,16 @@ fn session_and_nice(pid: u32) -> (i64, i64) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn local_workers_yield_the_cpu_to_other_sessions() {
     let data = tempfile::tempdir().unwrap();
-    let up = spawn_up(data.path(), 1, "127.0.0.1:0", 30.0);
+    let up = TestApp::up(data.path(), 1, "127.0.0.1:0", 30.0);
     let autogroup = std::fs::read_to_string("/proc/sys/kernel/sched_autogroup_enabled")
         .is_ok_and(|s| s.trim() == "1");
-    let (up_session, up_nice) = session_and_nice(up.child.id());
+    let (up_session, up_nice) = session_and_nice(up.pid());
     // nice values add up: under `nice -n 5 cargo test` the worker ends at 15
     let want = (up_nice + 10).min(19);
     let start = Instant::now();
     loop {
         // the worker lowers itself first thing in main; poll until it has
-        if let Some(&pid) = children_of(up.child.id()).first() {
+        if let Some(&pid) = children_of(up.pid()).first() {
             let (session, nice) = session_and_nice(pid);
             let group = std::fs::read_to_string(format!("/proc/{pid}/autogroup")).ok();
             let lowered = if autogroup {
@@ -1376,7 +1147,7 @@ async fn local_workers_yield_the_cpu_to_other_sessions() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn field_snapshots_and_profiles_are_uploaded_as_artifacts() {
     let data = tempfile::tempdir().unwrap();
-    let up = spawn_up(data.path(), 1, "127.0.0.1:0", 3.0);
+    let up = TestApp::up(data.path(), 1, "127.0.0.1:0", 3.0);
     let body = case("fields", 0.2, 0.1).replace(
         r#""run":{"t_end":0.2,"sample_every":0.1}"#,
         r#""run":{"t_end":0.2,"sample_every":0.1},"output":{"fields_every":0.1,"profiles_every":0.1}"#,
@@ -1385,7 +1156,7 @@ async fn field_snapshots_and_profiles_are_uploaded_as_artifacts() {
     let run = up.submit(&body).await;
     up.wait_for(run.id, "succeeded", |r| r.state == RunState::Succeeded)
         .await;
-    let list = up.artifacts(run.id).await;
+    let list = up.artifact_list(run.id).await;
     let names: Vec<&str> = list.artifacts.iter().map(|a| a.name.as_str()).collect();
     for name in [
         "profiles.csv",
@@ -1429,10 +1200,10 @@ fn sigterm(pid: u32) {
 }
 
 /// Waits for `up` to exit within `limit` (a bound that detects a hang); its exit status.
-async fn exits_within(up: &mut Up, limit: Duration) -> std::process::ExitStatus {
+async fn exits_within(up: &mut TestApp, limit: Duration) -> std::process::ExitStatus {
     let start = Instant::now();
     loop {
-        if let Some(status) = up.child.try_wait().unwrap() {
+        if let Some(status) = up.child().try_wait().unwrap() {
             return status;
         }
         assert!(
@@ -1445,7 +1216,7 @@ async fn exits_within(up: &mut Up, limit: Duration) -> std::process::ExitStatus 
 
 /// Opens run `id`'s event stream and reads it on a task to its end: the task's result is the
 /// events read and whether the stream ended cleanly (not cut by an error).
-async fn follow_events(up: &Up, id: i64) -> tokio::task::JoinHandle<(Vec<SseMessage>, bool)> {
+async fn follow_events(up: &TestApp, id: i64) -> tokio::task::JoinHandle<(Vec<SseMessage>, bool)> {
     let response = up
         .req(reqwest::Method::GET, &format!("/v1/runs/{id}/events"))
         .send()
@@ -1472,7 +1243,7 @@ async fn follow_events(up: &Up, id: i64) -> tokio::task::JoinHandle<(Vec<SseMess
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_ends_open_event_streams_and_lease_polls() {
     let data = tempfile::tempdir().unwrap();
-    let mut up = spawn_up(data.path(), 0, "127.0.0.1:0", 30.0);
+    let mut up = TestApp::up(data.path(), 0, "127.0.0.1:0", 30.0);
     let running = up.submit(&case("held", 1.0, 0.1)).await;
     let queued = up.submit(&case("waiting", 1.0, 0.1)).await;
     // A worker of the test's own holds the first run; a second lease leaves the queue empty.
@@ -1507,7 +1278,7 @@ async fn sigterm_ends_open_event_streams_and_lease_polls() {
     );
     assert!(streams.iter().all(|s| !s.is_finished()));
     assert!(!poll.is_finished());
-    sigterm(up.child.id());
+    sigterm(up.pid());
     // Well under the 30 s long-poll and the 10 s grace for other requests.
     let status = exits_within(&mut up, Duration::from_secs(8)).await;
     assert!(status.success(), "{status:?}");
@@ -1531,14 +1302,14 @@ async fn sigterm_ends_open_event_streams_and_lease_polls() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_releases_local_workers_runs_then_ends_the_streams() {
     let data = tempfile::tempdir().unwrap();
-    let mut up = spawn_up(data.path(), 1, "127.0.0.1:0", 30.0);
+    let mut up = TestApp::up(data.path(), 1, "127.0.0.1:0", 30.0);
     let run = up.submit(&case("long", 5000.0, 1.0)).await;
     up.wait_for(run.id, "running with progress", |r| {
         r.state == RunState::Running && r.progress.is_some()
     })
     .await;
     let stream = follow_events(&up, run.id).await;
-    sigterm(up.child.id());
+    sigterm(up.pid());
     let status = exits_within(&mut up, Duration::from_secs(30)).await;
     assert!(status.success(), "{status:?}");
     let (events, clean) = tokio::time::timeout(Duration::from_secs(10), stream)
@@ -1560,7 +1331,7 @@ async fn sigterm_releases_local_workers_runs_then_ends_the_streams() {
         "{events:?}"
     );
     drop(up);
-    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 30.0);
+    let up = TestApp::up(data.path(), 0, "127.0.0.1:0", 30.0);
     let again = up.run(run.id).await;
     assert_eq!(again.state, RunState::Queued);
     assert_eq!(again.attempts[0].exit.as_deref(), Some("released"));
@@ -1583,7 +1354,7 @@ fn holds_string(value: &serde_json::Value, text: &str) -> bool {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn watch_json_prints_one_escaped_json_line_per_event() {
     let data = tempfile::tempdir().unwrap();
-    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 30.0);
+    let up = TestApp::up(data.path(), 0, "127.0.0.1:0", 30.0);
     let run = up
         .submit(&case("evil\\u001b[2J\\u009bname", 1.0, 0.1))
         .await;
@@ -1642,7 +1413,7 @@ async fn a_closed_stderr_never_panics() {
     // Closed before the child writes: every write to stderr fails with EPIPE.
     let (reader, writer) = std::io::pipe().unwrap();
     drop(reader);
-    let out = Command::new(BIN)
+    let out = Command::new(bin())
         .arg("validate")
         .arg(&bad)
         .stderr(writer)
@@ -1653,21 +1424,13 @@ async fn a_closed_stderr_never_panics() {
 
     let (reader, writer) = std::io::pipe().unwrap();
     drop(reader);
-    let mut cmd = Command::new(BIN);
-    cmd.args(["up", "--workers", "0", "--bind", "127.0.0.1:0"])
-        .arg("--data")
-        .arg(data.path().join("service"))
-        .env("RUST_LOG", "debug");
-    let (child, url) = common::start_up_with_stderr(cmd, writer.into());
-    let mut up = Up {
-        child,
-        url,
-        http: reqwest::Client::new(),
-        token: None,
-    };
+    let mut up = Up::new(&data.path().join("service"))
+        .env("RUST_LOG", "debug")
+        .stderr(writer.into())
+        .start();
     let run = up.submit(&case("logged", 1.0, 0.1)).await;
     assert_eq!(up.run(run.id).await.state, RunState::Queued);
-    sigterm(up.child.id());
+    sigterm(up.pid());
     let status = exits_within(&mut up, Duration::from_secs(30)).await;
     assert_eq!(status.code(), Some(0), "{status:?}");
 }
@@ -1678,7 +1441,7 @@ async fn a_closed_stderr_never_panics() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn runs_and_watch_show_a_wait_for_storage() {
     let data = tempfile::tempdir().unwrap();
-    let up = spawn_up(data.path(), 0, "127.0.0.1:0", 60.0);
+    let up = TestApp::up(data.path(), 0, "127.0.0.1:0", 60.0);
     let run = up.submit(&case("stored-later", 1.0, 0.1)).await;
     let other = up.submit(&case("queued", 1.0, 0.1)).await;
     let grant: LeaseGrant = up
@@ -1731,7 +1494,7 @@ async fn runs_and_watch_show_a_wait_for_storage() {
 
     // `watch` says it as it starts (read from its stderr before the run ends); the run then
     // fails and `watch` ends with 3.
-    let mut watch = Command::new(BIN)
+    let mut watch = Command::new(bin())
         .args(["watch", &run.id.to_string(), "--server", &up.url])
         .env_remove("SHEARFLOW_TOKEN")
         .stderr(std::process::Stdio::piped())

@@ -1,13 +1,10 @@
 //! `shearflow sweep CASE --set ... --watch` against a real `shearflow up` with a local worker:
 //! every member runs the solver to its end and the summary has a row of metrics for each.
 
-use std::process::{Child, Command};
+use std::process::Command;
 
 use shearflow_protocol::{RunState, SweepView};
-
-mod common;
-
-const BIN: &str = env!("CARGO_BIN_EXE_shearflow");
+use shearflow_tests::{TestApp, Up, bin};
 
 /// A fluid-only case on an 8-cell grid: about 50 steps per time unit.
 const CASE: &str = r#"
@@ -30,35 +27,16 @@ t_end = 0.4
 sample_every = 0.1
 "#;
 
-struct Up(Child, String);
-
-impl Drop for Up {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn up(data: &std::path::Path, workers: usize) -> Up {
-    let mut cmd = Command::new(BIN);
-    cmd.args([
-        "up",
-        "--workers",
-        &workers.to_string(),
-        "--bind",
-        "127.0.0.1:0",
-    ])
-    .arg("--data")
-    .arg(data)
-    .env("RUST_LOG", "warn")
-    .env("RAYON_NUM_THREADS", "1")
-    .env_remove("SHEARFLOW_TOKEN");
-    let (child, url) = common::start_up(cmd);
-    Up(child, url)
+/// `shearflow up` with `workers` local workers of one solver thread each.
+fn up(data: &std::path::Path, workers: usize) -> TestApp {
+    Up::new(data)
+        .workers(workers)
+        .env("RAYON_NUM_THREADS", "1")
+        .start()
 }
 
 fn run_sweep(url: &str, dir: &std::path::Path, args: &[&str]) -> std::process::Output {
-    Command::new(BIN)
+    Command::new(bin())
         .current_dir(dir)
         .arg("sweep")
         .args(args)
@@ -75,7 +53,7 @@ async fn sweep_set_submits_the_product_and_watch_follows_it_to_the_end() {
     std::fs::write(work.path().join("case.toml"), CASE).unwrap();
     let up = up(data.path(), 1);
     let out = run_sweep(
-        &up.1,
+        &up.url,
         work.path(),
         &[
             "case.toml",
@@ -104,7 +82,7 @@ async fn sweep_set_submits_the_product_and_watch_follows_it_to_the_end() {
 
     let http = reqwest::Client::new();
     let sweep: SweepView = http
-        .get(format!("{}/v1/sweeps/{id}", up.1))
+        .get(format!("{}/v1/sweeps/{id}", up.url))
         .send()
         .await
         .unwrap()
@@ -127,7 +105,7 @@ async fn sweep_set_submits_the_product_and_watch_follows_it_to_the_end() {
     assert_eq!(values, [(0.5, 8), (0.5, 10), (1.0, 8), (1.0, 10)]);
 
     let csv = http
-        .get(format!("{}/v1/sweeps/{id}/summary.csv", up.1))
+        .get(format!("{}/v1/sweeps/{id}/summary.csv", up.url))
         .send()
         .await
         .unwrap()
@@ -158,21 +136,25 @@ async fn sweep_set_submits_the_product_and_watch_follows_it_to_the_end() {
 
     // A bad --set is refused by the server (422: exit 2) with the pointer named; a --set
     // without `=` by the CLI itself.
-    let out = run_sweep(&up.1, work.path(), &["case.toml", "--set", "fluid.dee=1,2"]);
+    let out = run_sweep(
+        &up.url,
+        work.path(),
+        &["case.toml", "--set", "fluid.dee=1,2"],
+    );
     assert_eq!(out.status.code(), Some(2));
     let said = String::from_utf8_lossy(&out.stderr);
     assert!(
         said.contains("/grid/~1fluid~1dee") && said.contains("unknown field `dee`"),
         "{said}"
     );
-    let out = run_sweep(&up.1, work.path(), &["case.toml", "--set", "fluid.de"]);
+    let out = run_sweep(&up.url, work.path(), &["case.toml", "--set", "fluid.de"]);
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("FIELD=V1,V2"));
 }
 
 /// Runs `shearflow ARGS --server URL` and returns (exit code, stdout, stderr).
 fn shearflow(url: &str, dir: &std::path::Path, args: &[&str]) -> (Option<i32>, String, String) {
-    let out = Command::new(BIN)
+    let out = Command::new(bin())
         .current_dir(dir)
         .args(args)
         .args(["--server", url])
@@ -198,7 +180,7 @@ async fn sweeps_lists_and_cancel_resume_retry_failed_act_on_every_member() {
     // No local worker: the test leases and fails a member itself, so every state is exact.
     let up = up(data.path(), 0);
     let out = run_sweep(
-        &up.1,
+        &up.url,
         work.path(),
         &[
             "case.toml",
@@ -219,7 +201,7 @@ async fn sweeps_lists_and_cancel_resume_retry_failed_act_on_every_member() {
         .parse()
         .unwrap();
 
-    let (code, table, stderr) = shearflow(&up.1, work.path(), &["sweeps"]);
+    let (code, table, stderr) = shearflow(&up.url, work.path(), &["sweeps"]);
     assert_eq!(code, Some(0), "{stderr}");
     let lines: Vec<&str> = table.lines().collect();
     assert_eq!(lines.len(), 2, "{table}");
@@ -240,7 +222,7 @@ async fn sweeps_lists_and_cancel_resume_retry_failed_act_on_every_member() {
     // Member 0 is leased and fails.
     let http = reqwest::Client::new();
     let grant: shearflow_protocol::LeaseGrant = http
-        .post(format!("{}/v1/worker/lease", up.1))
+        .post(format!("{}/v1/worker/lease", up.url))
         .json(&serde_json::json!({"worker_id": "test", "host": "here", "wait_ms": 5000}))
         .send()
         .await
@@ -249,7 +231,7 @@ async fn sweeps_lists_and_cancel_resume_retry_failed_act_on_every_member() {
         .await
         .unwrap();
     let r = http
-        .post(format!("{}/v1/worker/runs/{}/fail", up.1, grant.run_id))
+        .post(format!("{}/v1/worker/runs/{}/fail", up.url, grant.run_id))
         .header("lease-token", &grant.lease_token)
         .json(&serde_json::json!({"reason": "worker_error", "message": "the test fails it"}))
         .send()
@@ -267,13 +249,16 @@ async fn sweeps_lists_and_cancel_resume_retry_failed_act_on_every_member() {
             .unwrap();
         view
     };
-    let before = sweep(http.clone(), up.1.clone()).await;
+    let before = sweep(http.clone(), up.url.clone()).await;
     assert_eq!((before.counts.failed, before.counts.queued), (1, 2));
     let runs: Vec<i64> = before.members.unwrap().iter().map(|m| m.run_id).collect();
 
     // retry-failed queues the failed member again, and only it.
-    let (code, stdout, stderr) =
-        shearflow(&up.1, work.path(), &["sweep-retry-failed", &id.to_string()]);
+    let (code, stdout, stderr) = shearflow(
+        &up.url,
+        work.path(),
+        &["sweep-retry-failed", &id.to_string()],
+    );
     assert_eq!(code, Some(0), "{stderr}");
     assert_eq!(ids(&stdout), [grant.run_id]);
     assert!(
@@ -287,28 +272,34 @@ async fn sweeps_lists_and_cancel_resume_retry_failed_act_on_every_member() {
         "{stderr}"
     );
     // Nothing failed is left: nothing changes.
-    let (code, stdout, _) = shearflow(&up.1, work.path(), &["sweep-retry-failed", &id.to_string()]);
+    let (code, stdout, _) = shearflow(
+        &up.url,
+        work.path(),
+        &["sweep-retry-failed", &id.to_string()],
+    );
     assert_eq!((code, stdout.as_str()), (Some(0), ""));
 
     // cancel takes every unfinished member; resume queues every cancelled one again.
-    let (code, stdout, stderr) = shearflow(&up.1, work.path(), &["sweep-cancel", &id.to_string()]);
+    let (code, stdout, stderr) =
+        shearflow(&up.url, work.path(), &["sweep-cancel", &id.to_string()]);
     assert_eq!(code, Some(0), "{stderr}");
     assert_eq!(ids(&stdout), runs);
     assert!(stderr.contains("0 failed, 3 cancelled"), "{stderr}");
-    let (code, stdout, stderr) = shearflow(&up.1, work.path(), &["sweep-resume", &id.to_string()]);
+    let (code, stdout, stderr) =
+        shearflow(&up.url, work.path(), &["sweep-resume", &id.to_string()]);
     assert_eq!(code, Some(0), "{stderr}");
     assert_eq!(ids(&stdout), runs);
-    assert_eq!(sweep(http.clone(), up.1.clone()).await.counts.queued, 3);
+    assert_eq!(sweep(http.clone(), up.url.clone()).await.counts.queued, 3);
 
     // --json prints the page as the API gives it.
-    let (code, json, _) = shearflow(&up.1, work.path(), &["sweeps", "--json"]);
+    let (code, json, _) = shearflow(&up.url, work.path(), &["sweeps", "--json"]);
     assert_eq!(code, Some(0));
     let page: shearflow_protocol::SweepList = serde_json::from_str(&json).unwrap();
     assert_eq!(page.sweeps.len(), 1);
     assert_eq!(page.sweeps[0].counts.queued, 3);
 
     // An unknown sweep: the server's 404 problem, exit 1.
-    let (code, _, stderr) = shearflow(&up.1, work.path(), &["sweep-cancel", "999"]);
+    let (code, _, stderr) = shearflow(&up.url, work.path(), &["sweep-cancel", "999"]);
     assert_eq!(code, Some(1));
     assert!(stderr.contains("404"), "{stderr}");
 }
