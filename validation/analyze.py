@@ -124,19 +124,20 @@ def turning_points(t, y, swing_min=SWING_MIN, min_separation=MIN_SEPARATION):
     return ext
 
 
-def extremum_values(t, y, ext, fraction=REFINE_FRACTION):
+def extremum_values(t, y, ext, fraction=REFINE_FRACTION, half_width=None):
     """Time and value of each turning point from a least-squares parabola through the samples
     within `fraction` of the distance to its nearer neighbouring turning point: the largest
     sample of a noisy maximum is biased upward by the noise (the smallest of a minimum
     downward), which would add a constant to every swing and slow the fitted decay as the swing
     shrinks; the parabola's vertex is not biased so. Falls back to the sample itself where fewer
-    than five samples are that close or the parabola does not bend the right way."""
+    than five samples are that close or the parabola does not bend the right way. A fixed
+    `half_width` (time units) replaces the fraction where given (`first_swing`)."""
     t = np.asarray(t, float)
     y = np.asarray(y, float)
     out = []
     for j, i in enumerate(ext):
         gaps = [abs(t[i] - t[ext[j + d]]) for d in (-1, 1) if 0 <= j + d < len(ext)]
-        h = fraction * min(gaps) if gaps else 0.0
+        h = half_width if half_width is not None else (fraction * min(gaps) if gaps else 0.0)
         near = np.abs(t - t[i]) <= h
         te, ye = float(t[i]), float(y[i])
         if np.count_nonzero(near) >= 5:
@@ -239,24 +240,13 @@ def first_swing(t, pz, half_width=SWING_FIT):
     after it and of the second minimum (None where the run ends before it), each the vertex of
     a least-squares parabola through the samples within `half_width` of the turning point (the
     sample itself where fewer than five are that close or the parabola bends the wrong way).
-    Not `extremum_values`, whose window scales with the distance to the neighbouring turning
-    points: the start-up's first minimum has one neighbour, tens of time units away, and a
-    parabola over such a stretch of a flat-bottomed swing puts its vertex below every sample."""
+    (`extremum_values` with a fixed `half_width`: its default window scales with the distance
+    to the neighbouring turning points, and the start-up's first minimum has one neighbour,
+    tens of time units away; a parabola over such a stretch misplaces its vertex)."""
     t = np.asarray(t, float)
     y = np.abs(np.asarray(pz, float))
     ext = turning_points(t, y)
-    values = []
-    for j, i in enumerate(ext):
-        near = np.abs(t - t[i]) <= half_width
-        te, ye = float(t[i]), float(y[i])
-        if np.count_nonzero(near) >= 5:
-            x = t[near] - t[i]
-            c2, c1, c0 = np.polyfit(x, y[near], 2)
-            is_max = (j + 1 < len(ext) and y[i] > y[ext[j + 1]]) or (j > 0 and y[i] > y[ext[j - 1]])
-            if (c2 < 0) == is_max and c2 != 0.0:
-                xv = min(max(-c1 / (2.0 * c2), -half_width), half_width)
-                te, ye = float(t[i] + xv), float(c0 + c1 * xv + c2 * xv * xv)
-        values.append((te, ye))
+    values = extremum_values(t, y, ext, half_width=half_width)
     # the series starts by falling: the first turning point is a minimum
     while ext and values and len(values) >= 2 and values[0][1] > values[1][1]:
         ext, values = ext[1:], values[1:]
