@@ -254,6 +254,25 @@ def first_swing(t, pz, half_width=SWING_FIT):
     return {"first_min": out[0], "first_max": out[1], "second_min": out[2]}
 
 
+def return_time_fit(points):
+    """The start-up swing's return time against the grid: a least-squares line through
+    1/t = a/N + b for `points` = [(cells N, return time t)], three or more grids. Returns a, b,
+    the residuals in 1/t, the predicted t for a grid (None where the line says the axis never
+    comes back there) and N at which t diverges (None where b >= 0: a return on every grid,
+    t -> 1/b as N -> infinity)."""
+    if len(points) < 3:
+        raise ValueError("the fit needs three grids or more")
+    n = np.array([p[0] for p in points], float)
+    t = np.array([p[1] for p in points], float)
+    (a, b), *_ = np.linalg.lstsq(np.vstack([1.0 / n, np.ones_like(n)]).T, 1.0 / t, rcond=None)
+
+    def predict(cells):
+        y = a / cells + b
+        return 1.0 / y if y > 0 else None
+    return {"a": float(a), "b": float(b), "residuals": (1.0 / t - (a / n + b)).tolist(),
+            "predict": predict, "diverges_at": float(-a / b) if b < 0 else None}
+
+
 def grid_runs(data):
     """The default-numerics Fig. 3 runs for the grid comparison: the archived ones, and the
     partial archives (validation/results/partial/, runs stopped or still going) of the names
@@ -514,6 +533,22 @@ def main():
             sw = first_swing([r["t"] for r in d["rows"]], [r["pz"] for r in d["rows"]])
             print(f"| {d['de']:g} | {d['cells']} | {d['rows'][-1]['t']:g} | {d['dt']:.3g} | {cell(sw['first_min'])} | "
                   f"{cell(sw['first_max'])} | {cell(sw['second_min'])} |")
+        # the return time against 1/N per De, from one run per grid (the auto-dt run where a
+        # grid has several), fitted on the grids that have come back and tested on the others
+        for de in sorted({d["de"] for d in swings}):
+            back = {}
+            for d in sorted((d for d in swings if d["de"] == de), key=lambda d: -d["dt"]):
+                sw = first_swing([r["t"] for r in d["rows"]], [r["pz"] for r in d["rows"]])
+                if sw["first_max"] and d["cells"] >= 48:  # 32 cells: lattice-locked (b = 1.3 h)
+                    back.setdefault(d["cells"], sw["first_max"][0])
+            if len(back) >= 3:
+                fit = return_time_fit(sorted(back.items()))
+                others = sorted({d["cells"] for d in swings if d["de"] == de} - set(back) - {32})
+                where = "; ".join(f"{c} cells: t = {fmt(fit['predict'](c))}" for c in others)
+                div = f"diverges at N = {fit['diverges_at']:.0f}" if fit["diverges_at"] else f"t -> {1 / fit['b']:.0f} as N -> inf"
+                print(f"\nDe {de:g}: back at the vorticity axis, 1/t = a/N + b over {sorted(back)} cells: a = {fit['a']:.3f}, "
+                      f"b = {fit['b']:.5f} (residuals {max(abs(r) for r in fit['residuals']):.1e}); {div}"
+                      + (f"; predicted {where}" if where else ""))
     f45all = [d for d in everything if d["set"] == "fig45"]
     if f45all:
         print("\n| cells | De | y_p at end | max \\|y_p\\| | p at end | dt (binding) | steps | wall s (threads) |")

@@ -493,3 +493,27 @@ if __name__ == "__main__":
             print(f"FAILED  {name}: {e!r}")
     print(f"{len(tests) - failed} passed, {failed} failed")
     sys.exit(1 if failed else 0)
+
+
+def test_the_return_time_fit_recovers_a_line_in_one_over_n():
+    """analyze.return_time_fit on return times made from 1/t = a/N + b: with b < 0 it gives a
+    and b back, predicts the time on a fourth grid, and puts the divergence at N = -a/b; with
+    b > 0 it has no divergence and predicts every grid; two grids are refused."""
+    import analyze
+
+    a, b = 2.65, -0.0094
+    pts = [(n, 1.0 / (a / n + b)) for n in (48, 64, 96)]
+    fit = analyze.return_time_fit(pts)
+    assert abs(fit["a"] - a) < 1e-9 and abs(fit["b"] - b) < 1e-12, fit
+    assert max(abs(r) for r in fit["residuals"]) < 1e-12
+    assert abs(fit["predict"](128) - 1.0 / (a / 128 + b)) < 1e-6
+    assert abs(fit["diverges_at"] - a / -b) < 1e-6
+    assert fit["predict"](400) is None  # past the divergence the line says: never back
+    up = analyze.return_time_fit([(n, 1.0 / (2.0 / n + 0.01)) for n in (48, 64, 96)])
+    assert up["diverges_at"] is None and up["predict"](1000) is not None
+    try:
+        analyze.return_time_fit(pts[:2])
+    except ValueError:
+        pass
+    else:
+        raise AssertionError("two grids must be refused")
