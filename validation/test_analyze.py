@@ -481,20 +481,6 @@ def test_a_live_archive_takes_t_and_step_from_its_checkpoint():
         assert (m["outcome"], m["t"], m["steps"]) == ("running", 25.5, 12750), m
 
 
-if __name__ == "__main__":
-    tests = [(name, f) for name, f in sorted(globals().items()) if name.startswith("test_") and callable(f)]
-    failed = 0
-    for name, f in tests:
-        try:
-            f()
-            print(f"ok      {name}")
-        except Exception as e:  # noqa: BLE001
-            failed += 1
-            print(f"FAILED  {name}: {e!r}")
-    print(f"{len(tests) - failed} passed, {failed} failed")
-    sys.exit(1 if failed else 0)
-
-
 def test_the_return_time_fit_recovers_a_line_in_one_over_n():
     """analyze.return_time_fit on return times made from 1/t = a/N + b: with b < 0 it gives a
     and b back, predicts the time on a fourth grid, and puts the divergence at N = -a/b; with
@@ -517,3 +503,17 @@ def test_the_return_time_fit_recovers_a_line_in_one_over_n():
         pass
     else:
         raise AssertionError("two grids must be refused")
+
+
+if __name__ == "__main__":
+    tests = [(name, f) for name, f in sorted(globals().items()) if name.startswith("test_") and callable(f)]
+    failed = 0
+    for name, f in tests:
+        try:
+            f()
+            print(f"ok      {name}")
+        except Exception as e:  # noqa: BLE001
+            failed += 1
+            print(f"FAILED  {name}: {e!r}")
+    print(f"{len(tests) - failed} passed, {failed} failed")
+    sys.exit(1 if failed else 0)
