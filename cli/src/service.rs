@@ -23,9 +23,15 @@ pub(crate) struct UpArgs {
     /// Local worker processes to start (each uses cores / N solver threads).
     #[arg(long, default_value_t = 1)]
     workers: usize,
-    /// Data directory: holds shearflow.db and artifacts/.
+    /// Data directory: holds shearflow.db (unless --database names another) and artifacts/.
     #[arg(long, default_value = "shearflow-data")]
     data: PathBuf,
+    /// The database instead of DATA/shearflow.db: `postgres://USER@HOST/DB` (or
+    /// `postgresql:///DB?host=/run/postgresql` on a unix socket), which several servers may
+    /// share as one queue, each with the same artifact folder (DATA/artifacts on a shared file
+    /// system); or `sqlite://PATH` (docs/service.md, "Several servers on PostgreSQL").
+    #[arg(long, env = "SHEARFLOW_DATABASE", hide_env_values = true)]
+    database: Option<String>,
     /// Address to listen on. Anything but loopback needs tokens (`shearflow token create`).
     #[arg(long, default_value = "127.0.0.1:8640")]
     bind: SocketAddr,
@@ -178,6 +184,9 @@ enum TokenCommand {
         /// Data directory of the server.
         #[arg(long, default_value = "shearflow-data")]
         data: PathBuf,
+        /// The server's database, when it is not DATA/shearflow.db (`up --database`).
+        #[arg(long, env = "SHEARFLOW_DATABASE", hide_env_values = true)]
+        database: Option<String>,
         /// Who the token speaks for: runs submitted with it belong to this name.
         #[arg(long)]
         name: String,
@@ -190,6 +199,9 @@ enum TokenCommand {
         /// Data directory of the server.
         #[arg(long, default_value = "shearflow-data")]
         data: PathBuf,
+        /// The server's database, when it is not DATA/shearflow.db (`up --database`).
+        #[arg(long, env = "SHEARFLOW_DATABASE", hide_env_values = true)]
+        database: Option<String>,
         /// Revoked tokens too (with the time of revocation).
         #[arg(long)]
         all: bool,
@@ -200,6 +212,9 @@ enum TokenCommand {
         /// Data directory of the server.
         #[arg(long, default_value = "shearflow-data")]
         data: PathBuf,
+        /// The server's database, when it is not DATA/shearflow.db (`up --database`).
+        #[arg(long, env = "SHEARFLOW_DATABASE", hide_env_values = true)]
+        database: Option<String>,
         /// The ids to revoke.
         #[arg(required = true)]
         ids: Vec<i64>,
@@ -264,6 +279,7 @@ async fn up_async(args: &UpArgs, threads: Option<usize>) -> Result<ExitCode> {
     );
     let mut config = Config::new(args.data.clone(), args.bind)
         .with_lease_ttl(Duration::from_secs_f64(args.lease_ttl));
+    config.database.clone_from(&args.database);
     config.allowed_hosts.clone_from(&args.allowed_hosts);
     config.allowed_origins.clone_from(&args.allowed_origins);
     // POST /v1/estimates answers for this machine while no worker announced a calibration
@@ -487,8 +503,14 @@ pub(crate) fn worker(args: &WorkerArgs) -> Result<ExitCode> {
     })
 }
 
-/// Opens the store of the data directory `data` (creating both when `create`).
-async fn open_store(data: &std::path::Path, create: bool) -> Result<Store> {
+/// Opens the store of the data directory `data` (creating both when `create`), or the
+/// database `database` names.
+async fn open_store(data: &std::path::Path, database: Option<&str>, create: bool) -> Result<Store> {
+    if let Some(url) = database {
+        return Store::open_url(url)
+            .await
+            .context("opening the database --database names");
+    }
     let path = data.join("shearflow.db");
     if create {
         std::fs::create_dir_all(data).with_context(|| format!("creating {}", data.display()))?;
@@ -502,12 +524,17 @@ async fn open_store(data: &std::path::Path, create: bool) -> Result<Store> {
 
 pub(crate) fn token(args: &TokenArgs) -> Result<ExitCode> {
     match &args.command {
-        TokenCommand::Create { data, name, role } => runtime()?.block_on(async {
+        TokenCommand::Create {
+            data,
+            database,
+            name,
+            role,
+        } => runtime()?.block_on(async {
             anyhow::ensure!(
                 !name.is_empty() && name.len() <= 100,
                 "--name must be 1 to 100 characters"
             );
-            let store = open_store(data, true).await?;
+            let store = open_store(data, database.as_deref(), true).await?;
             let token = shearflow_server::create_token(&store, name, (*role).into()).await?;
             store.close().await;
             outln!("{token}")?;
@@ -517,8 +544,12 @@ pub(crate) fn token(args: &TokenArgs) -> Result<ExitCode> {
             );
             Ok(ExitCode::SUCCESS)
         }),
-        TokenCommand::List { data, all } => runtime()?.block_on(async {
-            let store = open_store(data, false).await?;
+        TokenCommand::List {
+            data,
+            database,
+            all,
+        } => runtime()?.block_on(async {
+            let store = open_store(data, database.as_deref(), false).await?;
             let tokens = store.tokens().await;
             store.close().await;
             let mut out = String::from("id\tname\trole\tcreated\trevoked\n");
@@ -538,8 +569,12 @@ pub(crate) fn token(args: &TokenArgs) -> Result<ExitCode> {
             out!("{out}")?;
             Ok(ExitCode::SUCCESS)
         }),
-        TokenCommand::Revoke { data, ids } => runtime()?.block_on(async {
-            let store = open_store(data, false).await?;
+        TokenCommand::Revoke {
+            data,
+            database,
+            ids,
+        } => runtime()?.block_on(async {
+            let store = open_store(data, database.as_deref(), false).await?;
             let mut failed = false;
             for &id in ids {
                 match store.revoke_token(id).await {

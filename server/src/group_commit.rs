@@ -10,7 +10,7 @@
 //!
 //! A batch is stored whole or not at all. A write that refuses (stale lease, conflict, not
 //! found, reused idempotency key, invalid: [`StoreError::is_refusal`]) does so *before* it
-//! changes anything (the rule every write in `store.rs` keeps), so the batch goes on without
+//! changes anything (the rule every write in `store/` keeps), so the batch goes on without
 //! it. Any other failure (the database's, or a stored value that cannot be read) rolls the
 //! whole batch back: that write gets its error, the writes before it in the batch get
 //! [`StoreError::NotCommitted`] (nothing of them was stored: a 500, which a client may retry,

@@ -1,6 +1,8 @@
-//! The shearflow service: an axum HTTP API over one SQLite database (runs, attempts, leases,
-//! cancel requests, idempotency keys, the per-run event log, artifact records, tokens), with
-//! server-sent progress events and a reaper that returns expired leases to the queue.
+//! The shearflow service: an axum HTTP API over one database (runs, attempts, leases, cancel
+//! requests, idempotency keys, the per-run event log, artifact records, tokens): an embedded
+//! SQLite file by default, or a PostgreSQL database that several servers share
+//! ([`Config::database`], [`store`]), with server-sent progress events and a reaper that
+//! returns expired leases to the queue.
 //!
 //! The server never runs the solver: workers (`shearflow-worker`) lease runs over HTTP and
 //! write back only under their lease token. The protocol is in `design/service.md`; the wire
@@ -54,8 +56,14 @@ pub const DEFAULT_SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
 /// Settings of a server.
 #[derive(Debug, Clone)]
 pub struct Config {
-    /// Holds `shearflow.db` and `artifacts/`.
+    /// Holds `shearflow.db` (unless [`Config::database`] names another database) and
+    /// `artifacts/`.
     pub data_dir: PathBuf,
+    /// The database: `None` for the SQLite file `DATA/shearflow.db`, or a URL
+    /// (`postgres://…`, `postgresql://…`, `sqlite://PATH`; [`Store::open_url`]). Servers that
+    /// share a PostgreSQL database share its queue; they must also share the artifact folder
+    /// (the same `data_dir/artifacts` path, e.g. on a shared file system).
+    pub database: Option<String>,
     /// Address to listen on (port 0: any free port).
     pub bind: SocketAddr,
     /// Length of a lease; a heartbeat renews it by this much.
@@ -107,6 +115,7 @@ impl Config {
         let env_u64 = |name: &str| std::env::var(name).ok().and_then(|v| v.parse::<u64>().ok());
         Self {
             data_dir,
+            database: None,
             bind,
             lease_ttl: Duration::from_secs(30),
             heartbeat_interval: Duration::from_secs(10),
@@ -135,7 +144,7 @@ impl Config {
         self
     }
 
-    /// The database file.
+    /// The SQLite database file (when [`Config::database`] is `None`).
     pub fn database_path(&self) -> PathBuf {
         self.data_dir.join("shearflow.db")
     }
@@ -226,6 +235,8 @@ impl AppState {
 pub struct Server {
     listener: TcpListener,
     state: AppState,
+    /// The task that hears of other servers' writes to a shared database (PostgreSQL).
+    changes: Option<tokio::task::JoinHandle<()>>,
     /// Set to `true` when the shutdown begins (the handlers hold its receiver).
     stop: signal::Sender<bool>,
 }
@@ -236,7 +247,10 @@ impl Server {
         let io = |context: String| move |source| ServerError::Io { context, source };
         std::fs::create_dir_all(config.artifacts_dir())
             .map_err(io(format!("creating {}", config.artifacts_dir().display())))?;
-        let store = Store::open(&config.database_path()).await?;
+        let store = match &config.database {
+            Some(url) => Store::open_url(url).await?,
+            None => Store::open(&config.database_path()).await?,
+        };
         if !config.bind.ip().is_loopback() {
             config.require_tokens = true;
             if !store.any_active_token().await? {
@@ -264,10 +278,28 @@ impl Server {
             queued: Arc::new(Notify::new()),
             metrics: Arc::new(metrics::Metrics::default()),
         };
+        let changes = state.store.listen(store::ChangeSink {
+            on_event: {
+                let watchers = state.watchers.clone();
+                Arc::new(move |run_id| watchers.changed(run_id))
+            },
+            on_queued: {
+                let queued = state.queued.clone();
+                Arc::new(move || queued.notify_waiters())
+            },
+            on_lost: {
+                let (watchers, queued) = (state.watchers.clone(), state.queued.clone());
+                Arc::new(move || {
+                    watchers.changed_all();
+                    queued.notify_waiters();
+                })
+            },
+        });
         Ok(Self {
             listener,
             state,
             stop,
+            changes,
         })
     }
 
@@ -300,6 +332,7 @@ impl Server {
             listener,
             state,
             stop,
+            changes,
         } = self;
         let reaper = tokio::spawn(reap_forever(state.clone()));
         let app = app(state.clone());
@@ -321,6 +354,9 @@ impl Server {
             }
         };
         reaper.abort();
+        if let Some(changes) = changes {
+            changes.abort();
+        }
         state.store.close().await;
         served.map_err(|source| ServerError::Io {
             context: "serving".into(),

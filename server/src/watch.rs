@@ -31,6 +31,14 @@ impl RunWatchers {
         }
     }
 
+    /// Every followed run may have changed (notifications from other servers were lost):
+    /// wakes every follower, which reads its run's log again.
+    pub(crate) fn changed_all(&self) {
+        for (tx, _) in self.runs.lock().expect("watchers lock").values() {
+            tx.send_replace(());
+        }
+    }
+
     /// The log of `run_id` grew: wakes its followers (none: nothing to do).
     pub(crate) fn changed(&self, run_id: i64) {
         if let Some((tx, _)) = self.runs.lock().expect("watchers lock").get(&run_id) {
@@ -89,6 +97,10 @@ mod tests {
                 .await
                 .is_err()
         );
+        watchers.changed_all();
+        tokio::time::timeout(std::time::Duration::from_secs(1), b.changed())
+            .await
+            .expect("every follower woken");
         drop((a, b));
         assert!(
             watchers.runs.lock().unwrap().is_empty(),

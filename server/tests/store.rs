@@ -1,10 +1,29 @@
-//! The store on a real SQLite file: pragmas on every connection, one claim per run under
-//! contention, fenced writes, the reaper.
+//! The store's test suite, run against both backends (`sqlite::NAME` on a real SQLite file,
+//! `postgres::NAME` in a fresh database of the PostgreSQL that `SHEARFLOW_TEST_POSTGRES`
+//! names; `support/mod.rs`): one claim per run under contention, also from two stores on one
+//! database, fenced writes, the reaper (two at once reap a lease once), idempotency keys, the
+//! storage wait. Then the SQLite-only checks: pragmas on every connection, group commit's
+//! shared transactions, a full database.
+
+mod support;
 
 use std::time::Duration;
 
 use shearflow_protocol::{LogEvent, ProgressSample, RunEvent, RunOutcome, RunState, StorageWait};
 use shearflow_server::store::{Finish, NewRun, Store, StoreError};
+use support::TestStore;
+
+on_both_backends!(
+    concurrent_claims_take_each_run_once,
+    two_stores_on_one_database_claim_each_run_once,
+    a_cancel_pending_when_the_lease_expires_is_the_users,
+    expired_leases_are_requeued_then_failed_and_stale_tokens_change_nothing,
+    fencing_holds_across_stores_on_one_database,
+    two_reapers_reap_a_lease_once,
+    a_storage_wait_is_recorded_by_heartbeats_and_cleared,
+    concurrent_writes_keep_their_own_outcomes,
+    checkpoints_are_kept_newest_first_and_artifacts_listed_by_name,
+);
 
 /// Now, in ms since the Unix epoch.
 fn now_ms() -> i64 {
@@ -18,6 +37,15 @@ async fn store() -> (tempfile::TempDir, Store) {
     let dir = tempfile::tempdir().unwrap();
     let store = Store::open(&dir.path().join("t.db")).await.unwrap();
     (dir, store)
+}
+
+fn sample(step: u64) -> ProgressSample {
+    ProgressSample {
+        t: step as f64 * 0.1,
+        step,
+        min_eig_b: 1.0,
+        ..Default::default()
+    }
 }
 
 async fn submit(store: &Store, n: usize) -> Vec<i64> {
@@ -47,10 +75,9 @@ async fn pragmas_are_set_on_the_connections() {
     assert_eq!(store.pragma("busy_timeout").await.unwrap(), "10000");
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn concurrent_claims_take_each_run_once() {
-    let (_dir, store) = store().await;
-    let ids = submit(&store, 30).await;
+async fn concurrent_claims_take_each_run_once(t: &TestStore) {
+    let store = &t.store;
+    let ids = submit(store, 30).await;
     let mut tasks = Vec::new();
     for w in 0..6 {
         let store = store.clone();
@@ -89,15 +116,14 @@ async fn reap_when_expired(store: &Store, id: i64) {
 
 /// The user's cancel of a running run whose worker then vanished is the user's (it was
 /// recorded as `by: lease_expired`): the reaper only ends the attempt.
-#[tokio::test]
-async fn a_cancel_pending_when_the_lease_expires_is_the_users() {
-    let (_dir, store) = store().await;
-    let id = submit(&store, 1).await[0];
+async fn a_cancel_pending_when_the_lease_expires_is_the_users(t: &TestStore) {
+    let store = &t.store;
+    let id = submit(store, 1).await[0];
     let ttl = Duration::from_millis(50);
     store.claim("w", "h", None, ttl).await.unwrap().unwrap();
     let flagged = store.cancel(id).await.unwrap();
     assert!(flagged.cancel_requested && flagged.state == RunState::Running);
-    reap_when_expired(&store, id).await;
+    reap_when_expired(store, id).await;
     let run = store.run(id).await.unwrap().unwrap();
     assert_eq!(run.state, RunState::Cancelled);
     let by_user = RunOutcome::Cancelled { by: "user".into() };
@@ -113,17 +139,16 @@ async fn a_cancel_pending_when_the_lease_expires_is_the_users() {
     assert_eq!(attempts[0].exit.as_deref(), Some("lease_expired"));
 }
 
-#[tokio::test]
-async fn expired_leases_are_requeued_then_failed_and_stale_tokens_change_nothing() {
-    let (_dir, store) = store().await;
-    let id = submit(&store, 1).await[0];
+async fn expired_leases_are_requeued_then_failed_and_stale_tokens_change_nothing(t: &TestStore) {
+    let store = &t.store;
+    let id = submit(store, 1).await[0];
     let ttl = Duration::from_millis(50);
     let mut tokens = Vec::new();
     for attempt in 1..=3 {
         let claim = store.claim("w", "h", None, ttl).await.unwrap().unwrap();
         assert_eq!((claim.run_id, claim.attempt), (id, attempt));
         tokens.push(claim.lease_token);
-        reap_when_expired(&store, id).await;
+        reap_when_expired(store, id).await;
     }
     let run = store.run(id).await.unwrap().unwrap();
     assert_eq!(run.state, RunState::Failed);
@@ -161,10 +186,9 @@ async fn expired_leases_are_requeued_then_failed_and_stale_tokens_change_nothing
 /// A worker's wait for storage (issue 19): recorded by a heartbeat that reports it (dated on
 /// the server's clock, the error cut to its first 500 characters), left alone by the renewal
 /// of a fenced write, cleared by a heartbeat without it and by a new lease.
-#[tokio::test]
-async fn a_storage_wait_is_recorded_by_heartbeats_and_cleared() {
-    let (_dir, store) = store().await;
-    let id = submit(&store, 1).await[0];
+async fn a_storage_wait_is_recorded_by_heartbeats_and_cleared(t: &TestStore) {
+    let store = &t.store;
+    let id = submit(store, 1).await[0];
     let ttl = Duration::from_secs(30);
     let claim = store.claim("w", "h", None, ttl).await.unwrap().unwrap();
     let token = claim.lease_token.as_str();
@@ -213,22 +237,20 @@ async fn a_storage_wait_is_recorded_by_heartbeats_and_cleared() {
         .worker_heartbeat(id, token, short, Some(&report))
         .await
         .unwrap();
-    reap_when_expired(&store, id).await;
+    reap_when_expired(store, id).await;
     assert!(store.run(id).await.unwrap().unwrap().storage.is_some());
     store.claim("w2", "h", None, ttl).await.unwrap().unwrap();
     assert!(store.run(id).await.unwrap().unwrap().storage.is_none());
 }
 
-/// Group commit: many concurrent writes share transactions, yet each gets its own answer (new
-/// run, the same run again for a repeated idempotency key, a refusal for a reused key with
-/// another body or a stale lease), a refusal changes nothing, the event log of every run is
-/// numbered from 1 without gaps, and everything acknowledged is in the file when it is opened
-/// again.
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn concurrent_writes_share_commits_and_keep_their_own_outcomes() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("t.db");
-    let store = Store::open(&path).await.unwrap();
+/// Many concurrent writes each get their own answer (new run, the same run again for a
+/// repeated idempotency key, a refusal for a reused key with another body or a stale lease),
+/// a refusal changes nothing, the event log of every run is numbered from 1 without gaps, and
+/// everything acknowledged is in the database when it is opened again. In SQLite the writes
+/// share transactions (group commit: fewer transactions than writes, none failed); in
+/// PostgreSQL each is its own.
+async fn concurrent_writes_keep_their_own_outcomes(t: &TestStore) {
+    let store = &t.store;
     let keyed = |hash: &'static str| NewRun {
         owner: "u",
         name: None,
@@ -240,7 +262,7 @@ async fn concurrent_writes_share_commits_and_keep_their_own_outcomes() {
     };
     let (first, created) = store.submit(&keyed("a")).await.unwrap();
     assert!(created);
-    let queued = submit(&store, 1).await[0];
+    let queued = submit(store, 1).await[0];
     let claim = store
         .claim("w", "h", None, Duration::from_secs(30))
         .await
@@ -306,13 +328,15 @@ async fn concurrent_writes_share_commits_and_keep_their_own_outcomes() {
         }
     }
     let after = store.write_batches();
-    assert_eq!(after.writes - before.writes, 150);
-    assert!(
-        after.batches - before.batches < 150,
-        "150 concurrent writes in {} transactions",
-        after.batches - before.batches
-    );
-    assert_eq!(after.failed, 0);
+    if store.backend_name() == "sqlite" {
+        assert_eq!(after.writes - before.writes, 150);
+        assert!(
+            after.batches - before.batches < 150,
+            "150 concurrent writes in {} transactions",
+            after.batches - before.batches
+        );
+        assert_eq!(after.failed, 0);
+    }
     new_ids.sort();
     new_ids.dedup();
     assert_eq!(new_ids.len(), 60, "every new run has its own id");
@@ -336,7 +360,7 @@ async fn concurrent_writes_share_commits_and_keep_their_own_outcomes() {
     );
     store.close().await;
 
-    let reopened = Store::open(&path).await.unwrap();
+    let reopened = t.reopen().await;
     for id in new_ids.iter().chain([&first.id, &queued]) {
         assert!(reopened.run(*id).await.unwrap().is_some(), "run {id}");
     }
@@ -348,6 +372,7 @@ async fn concurrent_writes_share_commits_and_keep_their_own_outcomes() {
         .await
         .unwrap();
     assert_eq!(all.len(), 62);
+    reopened.close().await;
 }
 
 /// Issue 19: a full disk is told apart from other failures. SQLite reports `SQLITE_FULL` when
@@ -393,4 +418,244 @@ async fn a_full_database_refuses_writes_as_full_and_keeps_what_it_had() {
     // space again, the next write is stored.
     let after = submit(&store, 1).await;
     assert!(after[0] > *before.last().unwrap());
+}
+
+/// Two stores on one database (two servers, or a server and the CLI) and six claimers on
+/// each: every run is leased exactly once.
+async fn two_stores_on_one_database_claim_each_run_once(t: &TestStore) {
+    let other = t.reopen().await;
+    let ids = submit(&t.store, 24).await;
+    let mut tasks = Vec::new();
+    for w in 0..12 {
+        let store = if w % 2 == 0 {
+            t.store.clone()
+        } else {
+            other.clone()
+        };
+        tasks.push(tokio::spawn(async move {
+            let mut got = Vec::new();
+            while let Some(claim) = store
+                .claim(&format!("w{w}"), "h", None, Duration::from_secs(30))
+                .await
+                .unwrap()
+            {
+                got.push(claim.run_id);
+            }
+            got
+        }));
+    }
+    let mut all = Vec::new();
+    for task in tasks {
+        all.extend(task.await.unwrap());
+    }
+    all.sort();
+    assert_eq!(all, ids, "each run once");
+    for id in &ids {
+        let attempts = t.store.attempts(*id).await.unwrap();
+        assert_eq!(attempts.len(), 1, "run {id}: one attempt");
+    }
+    other.close().await;
+}
+
+/// Fencing across stores: a lease granted through one store and reaped through the other is
+/// stale on both, every worker write of its token is refused and changes nothing, and the
+/// new lease (granted through the second) is honoured by the first.
+async fn fencing_holds_across_stores_on_one_database(t: &TestStore) {
+    let (a, b) = (&t.store, &t.reopen().await);
+    let id = submit(a, 1).await[0];
+    let short = Duration::from_millis(50);
+    let old = a.claim("w1", "h", None, short).await.unwrap().unwrap();
+    reap_when_expired(b, id).await;
+    let new = b
+        .claim("w2", "h", None, Duration::from_secs(30))
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!((new.run_id, new.attempt), (id, 2));
+    let log_before = a.events_after(id, 0, 1000).await.unwrap().len();
+    for store in [a, b] {
+        let token = old.lease_token.as_str();
+        let ttl = Duration::from_secs(30);
+        assert!(matches!(
+            store.heartbeat(id, token, ttl).await,
+            Err(StoreError::StaleLease { .. })
+        ));
+        assert!(matches!(
+            store.progress(id, token, &[sample(1)]).await,
+            Err(StoreError::StaleLease { .. })
+        ));
+        assert!(matches!(
+            store.finish(id, token, Finish::Release).await,
+            Err(StoreError::StaleLease { .. })
+        ));
+    }
+    assert_eq!(
+        a.events_after(id, 0, 1000).await.unwrap().len(),
+        log_before,
+        "the refused writes appended nothing"
+    );
+    let run = b.run(id).await.unwrap().unwrap();
+    assert_eq!(run.state, RunState::Running);
+    assert_eq!(run.lease_worker.as_deref(), Some("w2"));
+    assert!(run.progress.is_none());
+    // The live lease is the database's, not a server's: the first store accepts it.
+    a.progress(id, &new.lease_token, &[sample(2)])
+        .await
+        .unwrap();
+    let lease = a
+        .finish(
+            id,
+            &new.lease_token,
+            Finish::Terminal(RunState::Succeeded, RunOutcome::Completed),
+        )
+        .await
+        .unwrap();
+    assert_eq!(lease.state, RunState::Succeeded);
+    assert_eq!(b.run(id).await.unwrap().unwrap().state, RunState::Succeeded);
+    b.close().await;
+}
+
+/// Two reapers at once (two servers) over the same expired leases: each lease is reaped once
+/// (one lost lease, one `lease_expired` event per run), and the event logs stay dense.
+async fn two_reapers_reap_a_lease_once(t: &TestStore) {
+    let other = t.reopen().await;
+    let ids = submit(&t.store, 8).await;
+    for _ in &ids {
+        t.store
+            .claim("w", "h", None, Duration::from_millis(1))
+            .await
+            .unwrap()
+            .unwrap();
+    }
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    let (ra, rb) = tokio::join!(t.store.reap(), other.reap());
+    let (ra, rb) = (ra.unwrap(), rb.unwrap());
+    let mut reaped: Vec<i64> = ra.runs.iter().chain(&rb.runs).copied().collect();
+    reaped.sort();
+    assert_eq!(reaped, ids, "each lease reaped once: {ra:?} {rb:?}");
+    for id in &ids {
+        let run = t.store.run(*id).await.unwrap().unwrap();
+        assert_eq!((run.state, run.lost_leases), (RunState::Queued, 1));
+        let seqs: Vec<i64> = t
+            .store
+            .events_after(*id, 0, 100)
+            .await
+            .unwrap()
+            .iter()
+            .map(|e| e.seq)
+            .collect();
+        assert_eq!(seqs, [1, 2, 3], "submitted, leased, lease_expired");
+    }
+    other.close().await;
+}
+
+/// Checkpoints are kept newest (highest step) first, only the newest few; artifacts are listed
+/// by name, bytewise; a blob another record still names is not reported unreferenced.
+async fn checkpoints_are_kept_newest_first_and_artifacts_listed_by_name(t: &TestStore) {
+    use shearflow_protocol::ArtifactKind;
+    use shearflow_server::store::ArtifactRow;
+    let store = &t.store;
+    let id = submit(store, 1).await[0];
+    let claim = store
+        .claim("w", "h", None, Duration::from_secs(30))
+        .await
+        .unwrap()
+        .unwrap();
+    let token = claim.lease_token.as_str();
+    let artifact = |name: &str, kind: ArtifactKind, step: Option<u64>| ArtifactRow {
+        name: name.into(),
+        kind,
+        step,
+        t: step.map(|s| s as f64 * 0.5),
+        attempt: 1,
+        bytes: 3,
+        blake3: format!("b3-{name}"),
+        stored_as: format!("blobs/{name}"),
+    };
+    let mut unreferenced = Vec::new();
+    for step in [10u64, 30, 20, 40] {
+        let a = artifact(
+            &format!("ckpt-{step:012}.sfck"),
+            ArtifactKind::Checkpoint,
+            Some(step),
+        );
+        unreferenced.extend(
+            store
+                .register_artifact(id, token, &a, 2, None)
+                .await
+                .unwrap()
+                .unreferenced,
+        );
+    }
+    let kept: Vec<u64> = store
+        .checkpoints(id)
+        .await
+        .unwrap()
+        .iter()
+        .map(|c| c.step)
+        .collect();
+    assert_eq!(kept, [40, 30]);
+    assert_eq!(
+        unreferenced,
+        [
+            "blobs/ckpt-000000000010.sfck",
+            "blobs/ckpt-000000000020.sfck"
+        ]
+    );
+    for name in ["series.csv", "Zeta.csv", "provenance.json", "_x"] {
+        store
+            .register_artifact(
+                id,
+                token,
+                &artifact(name, ArtifactKind::Output, None),
+                2,
+                None,
+            )
+            .await
+            .unwrap();
+    }
+    let names: Vec<String> = store
+        .artifacts(id)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|a| a.name)
+        .collect();
+    assert_eq!(
+        names,
+        [
+            "Zeta.csv",
+            "_x",
+            "ckpt-000000000030.sfck",
+            "ckpt-000000000040.sfck",
+            "provenance.json",
+            "series.csv"
+        ],
+        "bytewise order"
+    );
+    assert!(store.blob_referenced("blobs/series.csv").await.unwrap());
+    assert!(
+        !store
+            .blob_referenced("blobs/ckpt-000000000010.sfck")
+            .await
+            .unwrap()
+    );
+}
+
+/// A URL names the backend; anything else is refused by name, with no password shown.
+#[tokio::test]
+async fn a_database_url_names_its_backend() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("u.db");
+    let store = Store::open_url(&format!("sqlite://{}", path.display()))
+        .await
+        .unwrap();
+    assert_eq!(store.backend_name(), "sqlite");
+    assert_eq!(store.pragma("journal_mode").await.unwrap(), "wal");
+    store.close().await;
+    let e = Store::open_url("mysql://me:hunter2@db/x")
+        .await
+        .unwrap_err();
+    assert!(matches!(e, StoreError::Unsupported(_)), "{e:?}");
+    assert!(!e.to_string().contains("hunter2"), "{e}");
 }

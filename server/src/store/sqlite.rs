@@ -1,0 +1,135 @@
+//! The SQLite backend: one file, its pragmas on every connection, one writer connection owned
+//! by the group-commit task, a pool of readers. The SQL of `store/sql/` is compiled here
+//! against SQLite's types; the clauses where the dialects differ are the constants and
+//! functions below (SQLite has no row locks: its single writer serialises every write).
+
+use std::path::Path;
+use std::str::FromStr;
+use std::time::Duration;
+
+use futures_util::future::BoxFuture;
+use sqlx::Row;
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
+};
+
+use super::{Result, StoreError};
+use crate::group_commit::{WriteBatches, Writer};
+
+/// The database of this backend.
+pub(crate) type Conn = sqlx::SqliteConnection;
+/// A row of it.
+pub(crate) type DbRow = sqlx::sqlite::SqliteRow;
+/// Its pool.
+pub(crate) type Pool = SqlitePool;
+
+/// A row lock taken by a read that a write of the same transaction depends on: none here,
+/// the writer connection holds the database's one write lock (`BEGIN IMMEDIATE`).
+pub(crate) const FOR_UPDATE: &str = "";
+/// The same for the claim, skipping rows other transactions hold: none here.
+pub(crate) const FOR_UPDATE_SKIP_LOCKED: &str = "";
+
+/// Announces that run `run_id`'s log grew (and, with `queued`, that it is queued now) to
+/// other servers: there are none on a SQLite file, and this process wakes its own followers.
+pub(crate) async fn notify(_tx: &mut Conn, _run_id: i64, _queued: bool) -> Result<()> {
+    Ok(())
+}
+
+#[path = "sql/artifacts.rs"]
+pub(crate) mod artifacts;
+#[path = "sql/events.rs"]
+pub(crate) mod events;
+#[path = "sql/queue.rs"]
+pub(crate) mod queue;
+#[path = "sql/sweeps.rs"]
+pub(crate) mod sweeps;
+#[path = "sql/tokens.rs"]
+pub(crate) mod tokens;
+#[path = "sql/workers.rs"]
+pub(crate) mod workers;
+
+/// A SQLite store's connections.
+#[derive(Debug, Clone)]
+pub(crate) struct SqliteBackend {
+    /// The group-commit task every write goes through.
+    writer: Writer,
+    /// The writer's pool of one connection (the task takes it per batch).
+    writer_pool: SqlitePool,
+    reader: SqlitePool,
+}
+
+impl SqliteBackend {
+    /// Opens (creating if needed) the database at `path`, applies the migrations and starts
+    /// the writer task.
+    pub(crate) async fn open(path: &Path) -> Result<Self> {
+        let options = SqliteConnectOptions::from_str("sqlite://")?
+            .filename(path)
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Full)
+            .foreign_keys(true)
+            .busy_timeout(Duration::from_secs(10));
+        let writer = SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(options.clone())
+            .await?;
+        sqlx::migrate!("../migrations").run(&writer).await?;
+        let reader = SqlitePoolOptions::new()
+            .max_connections(4)
+            .connect_with(options)
+            .await?;
+        Ok(Self {
+            writer: Writer::start(writer.clone()),
+            writer_pool: writer,
+            reader,
+        })
+    }
+
+    /// Runs `f` on the writer connection in the next batch; answers once it has committed.
+    pub(crate) async fn write<T, F>(&self, f: F) -> Result<T>
+    where
+        T: Send + 'static,
+        F: for<'c> FnOnce(&'c mut Conn) -> BoxFuture<'c, Result<T>> + Send + 'static,
+    {
+        self.writer.write(f).await
+    }
+
+    /// The pool reads go to.
+    pub(crate) fn reader(&self) -> &SqlitePool {
+        &self.reader
+    }
+
+    /// The writer's pool: a read there waits for the batch in progress, so it sees every
+    /// write acknowledged before it (the blob store's check before it removes a blob).
+    pub(crate) fn writer_pool(&self) -> &SqlitePool {
+        &self.writer_pool
+    }
+
+    /// The group-commit counters.
+    pub(crate) fn batches(&self) -> WriteBatches {
+        self.writer.batches()
+    }
+
+    /// Closes both pools.
+    pub(crate) async fn close(&self) {
+        self.writer_pool.close().await;
+        self.reader.close().await;
+    }
+
+    /// A pragma's value as a connection of the writer pool sees it.
+    pub(crate) async fn pragma(&self, name: &str) -> Result<String> {
+        let row = sqlx::query(&format!("PRAGMA {name}"))
+            .fetch_one(&self.writer_pool)
+            .await?;
+        let value: sqlx::sqlite::SqliteValueRef<'_> = row.try_get_raw(0)?;
+        use sqlx::{TypeInfo, ValueRef};
+        if value.type_info().name() == "TEXT" {
+            Ok(row.try_get::<String, _>(0)?)
+        } else {
+            Ok(row
+                .try_get::<i64, _>(0)
+                .map_err(StoreError::from)?
+                .to_string())
+        }
+    }
+}
