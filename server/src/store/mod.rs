@@ -282,10 +282,15 @@ impl Store {
 
     /// Whether the database answers.
     pub async fn ping(&self) -> Result<()> {
-        read!(self, |pool, _sql| {
-            sqlx::query("SELECT 1").execute(pool).await?;
-            Ok(())
-        })
+        match &self.backend {
+            Backend::Sqlite(db) => {
+                sqlx::query("SELECT 1").execute(db.reader()).await?;
+            }
+            Backend::Postgres(db) => {
+                sqlx::query("SELECT 1").execute(db.pool()).await?;
+            }
+        }
+        Ok(())
     }
 
     /// Follows the changes other servers make to a shared database: `on_event(run_id)` when

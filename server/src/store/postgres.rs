@@ -2,6 +2,11 @@
 //! a write depends on what it read, and `LISTEN`/`NOTIFY` so that every server sharing the
 //! database hears of the events and queued runs the others write. The SQL of `store/sql/` is
 //! compiled here against PostgreSQL's types.
+//!
+//! Each `store/sql/` file is a module here and in the other backend's file, on purpose: the same
+//! SQL compiled against each driver's types (hence `clippy::duplicate_mod` is allowed).
+
+#![allow(clippy::duplicate_mod)]
 
 use std::str::FromStr;
 use std::time::Duration;

@@ -2,6 +2,11 @@
 //! by the group-commit task, a pool of readers. The SQL of `store/sql/` is compiled here
 //! against SQLite's types; the clauses where the dialects differ are the constants and
 //! functions below (SQLite has no row locks: its single writer serialises every write).
+//!
+//! Each `store/sql/` file is a module here and in the other backend's file, on purpose: the same
+//! SQL compiled against each driver's types (hence `clippy::duplicate_mod` is allowed).
+
+#![allow(clippy::duplicate_mod)]
 
 use std::path::Path;
 use std::str::FromStr;
