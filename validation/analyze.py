@@ -544,7 +544,9 @@ def main():
             if len(back) >= 3:
                 fit = return_time_fit(sorted(back.items()))
                 others = sorted({d["cells"] for d in swings if d["de"] == de} - set(back) - {32})
-                where = "; ".join(f"{c} cells: t = {fmt(fit['predict'](c))}" for c in others)
+                ends = {d["cells"]: d["rows"][-1]["t"] for d in swings if d["de"] == de}
+                where = "; ".join(f"{c} cells: t = {fmt(fit['predict'](c))} (not back by t = {ends[c]:g}, the end of its archive)"
+                                  for c in others)
                 div = f"diverges at N = {fit['diverges_at']:.0f}" if fit["diverges_at"] else f"t -> {1 / fit['b']:.0f} as N -> inf"
                 print(f"\nDe {de:g}: back at the vorticity axis, 1/t = a/N + b over {sorted(back)} cells: a = {fit['a']:.3f}, "
                       f"b = {fit['b']:.5f} (residuals {max(abs(r) for r in fit['residuals']):.1e}); {div}"
