@@ -273,6 +273,36 @@ def return_time_fit(points):
             "predict": predict, "diverges_at": float(-a / b) if b < 0 else None}
 
 
+# a reversal of signed p_x smaller than this is not a turning point of the swing (the spin's
+# wobble of a log-rolling axis is ~1e-3), and consecutive turning points closer than this
+# (time units) are noise: a half-swing of the Fig. 3 runs lasts 20-90
+CENTRE_SWING_MIN = 0.02
+CENTRE_SEPARATION = 10.0
+
+
+def swing_centre(t, px, pz, half_width=SWING_FIT):
+    """About what does the axis swing in the flow-vorticity plane? The turning points of the
+    signed p_x (the axis oriented by p_z > 0: p and -p are one axis, and the mirror z -> -z of
+    the Couette flow maps a tilt +p_x onto -p_x), each valued by a parabola within
+    `half_width`, and for every three consecutive extrema A1, A2, A3 the centre c and the ratio
+    r of a swing that shrinks geometrically about c: (A2 - c) = r (A1 - c) and
+    (A3 - c) = r (A2 - c), i.e. c = (A1 A3 - A2^2) / (A1 + A3 - 2 A2). r is negative for a swing
+    through c; c = 0 is a swing about the vorticity axis (a kayak orbit enclosing both mirror
+    tilts), c != 0 one about a tilt toward the flow. Returns {"extrema": [(t, p_x)], "centres":
+    [(t of A3, c, r)]}."""
+    t = np.asarray(t, float)
+    sx = np.asarray(px, float) * np.where(np.asarray(pz, float) < 0, -1.0, 1.0)
+    ext = turning_points(t, sx, swing_min=CENTRE_SWING_MIN, min_separation=CENTRE_SEPARATION)
+    values = extremum_values(t, sx, ext, half_width=half_width)
+    centres = []
+    for (_, a1), (_, a2), (t3, a3) in zip(values, values[1:], values[2:]):
+        den = a1 + a3 - 2.0 * a2
+        if den != 0.0:
+            c = (a1 * a3 - a2 * a2) / den
+            centres.append((t3, c, (a2 - c) / (a1 - c)))
+    return {"extrema": values, "centres": centres}
+
+
 def grid_runs(data):
     """The default-numerics Fig. 3 runs for the grid comparison: the archived ones, and the
     partial archives (validation/results/partial/, runs stopped or still going) of the names
@@ -551,6 +581,14 @@ def main():
                 print(f"\nDe {de:g}: back at the vorticity axis, 1/t = a/N + b over {sorted(back)} cells: a = {fit['a']:.3f}, "
                       f"b = {fit['b']:.5f} (residuals {max(abs(r) for r in fit['residuals']):.1e}); {div}"
                       + (f"; predicted {where}" if where else ""))
+        # the centre of the swing in the flow-vorticity plane per run (swing_centre)
+        print("\n| De | cells | archived to t | extrema of p_x (t) | centre c, ratio r of the last three |")
+        print("|---|---|---|---|---|")
+        for d in swings:
+            sc = swing_centre([r["t"] for r in d["rows"]], [r["px"] for r in d["rows"]], [r["pz"] for r in d["rows"]])
+            ex = ", ".join(f"{v:+.3f} ({tt:.1f})" for tt, v in sc["extrema"])
+            last = f"{sc['centres'][-1][1]:+.3f}, {sc['centres'][-1][2]:+.3f}" if sc["centres"] else "–"
+            print(f"| {d['de']:g} | {d['cells']} | {d['rows'][-1]['t']:g} | {ex} | {last} |")
     f45all = [d for d in everything if d["set"] == "fig45"]
     if f45all:
         print("\n| cells | De | y_p at end | max \\|y_p\\| | p at end | dt (binding) | steps | wall s (threads) |")

@@ -505,6 +505,30 @@ def test_the_return_time_fit_recovers_a_line_in_one_over_n():
         raise AssertionError("two grids must be refused")
 
 
+def test_swing_centre_finds_the_centre_and_ratio_of_a_shrinking_swing():
+    """analyze.swing_centre on p_x = c + A e^(-t/tau) cos(w t) with noise and the spin's wobble:
+    about c = 0.37 (a tilt toward the flow) it gives c and r = -exp(-pi/(w tau)) back within
+    0.01; about c = 0 (a kayak through the vorticity axis) c within 0.01; the sign of p_x is
+    taken with p_z > 0 (the same axis given as -p counts the same); a flat series has no
+    extrema."""
+    import analyze
+
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 400.0, 0.25)
+    tau, w = 110.0, math.pi / 60.0
+    for c in (0.37, 0.0):
+        px = c + 0.5 * np.exp(-t / tau) * np.cos(w * t) + 1e-3 * np.sin(2.1 * t) + 2e-4 * rng.standard_normal(t.size)
+        pz = np.sqrt(np.clip(1.0 - px * px, 0.0, 1.0))
+        flip = (np.arange(t.size) % 7) == 0  # some samples give the axis as -p
+        sc = analyze.swing_centre(t, np.where(flip, -px, px), np.where(flip, -pz, pz))
+        assert len(sc["extrema"]) >= 5, sc["extrema"]
+        for _, cc, r in sc["centres"]:
+            assert abs(cc - c) < 0.01, (c, sc["centres"])
+            assert abs(r + math.exp(-math.pi / (w * tau))) < 0.01, (r, sc["centres"])
+    flat = analyze.swing_centre(t, np.full(t.size, 0.2), np.full(t.size, 0.98))
+    assert flat == {"extrema": [], "centres": []}, flat
+
+
 if __name__ == "__main__":
     tests = [(name, f) for name, f in sorted(globals().items()) if name.startswith("test_") and callable(f)]
     failed = 0
