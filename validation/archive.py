@@ -281,10 +281,11 @@ def provenance_meta(run):
     prov = json.loads((run / "provenance.json").read_text())
     wall = float((run / "wall_seconds").read_text()) if (run / "wall_seconds").exists() else prov["wall_seconds"]
     # a run still going, archived from its newest checkpoint (campaign.py archive --live):
-    # DIR/live holds where that checkpoint stands; the provenance is the last ended attempt's
+    # DIR/live holds where that checkpoint stands (and, for a cancelled or failed run archived
+    # so, its state); the provenance is the last ended attempt's
     live = json.loads((run / "live").read_text()) if (run / "live").exists() else None
     return {
-        "outcome": "running" if live else prov["outcome"]["outcome"],
+        "outcome": live.get("outcome", "running") if live else prov["outcome"]["outcome"],
         "t": live["t"] if live else prov["t"],
         "steps": live["step"] if live else prov["steps"],
         "dt": prov["plan"]["model"]["dt"],

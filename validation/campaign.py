@@ -277,6 +277,7 @@ def archive_all(server, partial, live=False):
     outcome in its metadata: cancel the runs that a session cannot
     finish, archive them, and resume them later with `POST /v1/runs/{id}/resume`); with
     `live`, also every queued or running one, from the series its newest checkpoint carries
+    (as a cancelled or failed one whose attempts were all released, which uploaded no series)
     (the run goes on; the metadata are those of its last ended attempt's provenance.json,
     with the checkpoint's t and step, or `live_provenance` where no attempt has ended yet)."""
     for run in runs(server):
@@ -291,7 +292,10 @@ def archive_all(server, partial, live=False):
         listed = json.loads(get(server, f"/v1/runs/{run['id']}/artifacts"))["artifacts"]
         names = {a["name"] for a in listed}
         d = HERE / "runs" / name
-        if going:
+        # a run cancelled (or failed) after stops that released it has checkpoints but no
+        # uploaded series: archive it from its newest checkpoint, as a live one
+        stopped = run["state"] in ("cancelled", "failed") and "series.csv" not in names
+        if going or stopped:
             checkpoints = [a for a in listed if a.get("kind") == "checkpoint"]
             if not checkpoints:
                 print(f"{name}: run {run['id']} has no checkpoint yet: skipped")
@@ -312,11 +316,13 @@ def archive_all(server, partial, live=False):
             (d / "series.csv").write_bytes(out["series"])
             (d / "particles.csv").write_bytes(out["particles"])
             (d / "provenance.json").write_bytes(provenance)
-            (d / "live").write_text(json.dumps({"t": out["t"], "step": out["step"], "checkpoint": newest["name"]}))
+            (d / "live").write_text(json.dumps({"t": out["t"], "step": out["step"], "checkpoint": newest["name"],
+                                                "outcome": "running" if going else run["state"]}))
             for stat in archive.SUSPENSION_FILES:
                 (d / stat).unlink(missing_ok=True)  # a checkpoint carries no window statistics
             store(d, partial=True)
-            print(f"{name}: run {run['id']} archived live from {newest['name']} (t = {out['t']:g})")
+            how = "live" if going else f"({run['state']})"
+            print(f"{name}: run {run['id']} archived {how} from {newest['name']} (t = {out['t']:g})")
             continue
         if not {"series.csv", "provenance.json"} <= names:
             # cancelled before its first upload (no checkpoint, no series): nothing to keep

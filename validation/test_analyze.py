@@ -462,7 +462,8 @@ def test_a_checkpoint_gives_the_series_so_far():
 
 def test_a_live_archive_takes_t_and_step_from_its_checkpoint():
     """A run archived live (DIR/live written by campaign.py) is a running one at the
-    checkpoint's t and step, whatever its last ended attempt's provenance says."""
+    checkpoint's t and step, whatever its last ended attempt's provenance says; one archived
+    from its checkpoint after a cancel is a cancelled one there."""
     import json
     import tempfile
 
@@ -479,6 +480,12 @@ def test_a_live_archive_takes_t_and_step_from_its_checkpoint():
         (run / "live").write_text(json.dumps({"t": 25.5, "step": 12750, "checkpoint": "ckpt-000000012750.sfck"}))
         m = archive.provenance_meta(run)
         assert (m["outcome"], m["t"], m["steps"]) == ("running", 25.5, 12750), m
+        # a cancelled run whose attempts were all released is archived from its checkpoint
+        # too, and keeps its state
+        (run / "live").write_text(json.dumps({"t": 30.0, "step": 15000, "checkpoint": "ckpt-000000015000.sfck",
+                                              "outcome": "cancelled"}))
+        m = archive.provenance_meta(run)
+        assert (m["outcome"], m["t"], m["steps"]) == ("cancelled", 30.0, 15000), m
 
 
 def test_the_return_time_fit_recovers_a_line_in_one_over_n():
