@@ -159,7 +159,7 @@ fn to_vtk_order<T: Copy + Default>(grid: &shearflow_solver::Grid, values: &[T]) 
     for k in 0..nz {
         for j in 0..ny {
             let dst = (k * ny + j) * nx;
-            let src = grid.idx(0, j, k);
+            let src = (j * nz + k) * nx;
             out[dst..dst + nx].copy_from_slice(&values[src..src + nx]);
         }
     }

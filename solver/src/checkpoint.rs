@@ -18,7 +18,8 @@
 //!
 //! ```text
 //! u32 codec version | u64 step | u64 nx, ny, nz | u64 particles
-//! f64 array u, v, w, p            (each: u64 length, then the values)
+//! f64 array u, v, w, p            (each: u64 length, then the values, plane by plane without
+//!                                  the padding of the memory layout, `Grid::stride`)
 //! u8 has a polymer, [u8 formulation (0: C = B − I follows, 1: Ψ = log B), f64 array]
 //! u8 has G^{n-1}, [3 f64 arrays]
 //! per particle: position (3), quaternion (4), U (3), ω (3), Uⁿ (3), ωⁿ (3), bottom- and
@@ -111,6 +112,17 @@ fn put_array<W: Write>(w: &mut W, xs: &[f64]) -> io::Result<()> {
     put_f64s(w, xs)
 }
 
+/// A cell or face field in its memory layout ([`Grid::stride`]), written as [`put_array`]
+/// writes its values without the plane padding: the bytes do not depend on the padding.
+fn put_field<W: Write>(w: &mut W, grid: &Grid, xs: &[f64]) -> io::Result<()> {
+    let planes = xs.len() / grid.stride();
+    put_u64(w, (planes * grid.plane()) as u64)?;
+    for j in 0..planes {
+        put_f64s(w, &xs[grid.plane_range(j)])?;
+    }
+    Ok(())
+}
+
 fn array_len(values: usize) -> u64 {
     8 + 8 * values as u64
 }
@@ -132,11 +144,11 @@ pub const PAIR_STATE_BYTES: u64 = 4 * 8 + 8 * PAIR_SCALARS as u64;
 /// more adds [`PAIR_STATE_BYTES`]). Equal to [`Model::encoded_state_len`] of such a model
 /// (unit test).
 pub fn encoded_state_len_of(grid: &Grid, polymer: bool, particle_nodes: &[usize]) -> u64 {
-    let n = grid.cells();
+    let (n, nv) = (grid.cells(), grid.v_values());
     let mut len = 4 + 8 + 3 * 8 + 8;
-    len += 3 * array_len(n) + array_len(grid.v_len());
+    len += 3 * array_len(n) + array_len(nv);
     len += 1 + if polymer { 1 + array_len(6 * n) } else { 0 };
-    len += 1 + 2 * array_len(n) + array_len(grid.v_len());
+    len += 1 + 2 * array_len(n) + array_len(nv);
     len += particle_nodes
         .iter()
         .map(|&nodes| 8 * PARTICLE_SCALARS as u64 + array_len(3 * nodes))
@@ -148,10 +160,13 @@ impl Model {
     /// Bytes [`Model::encode_state`] writes.
     pub fn encoded_state_len(&self) -> u64 {
         let s = self.state();
+        let g = self.grid();
+        // the values without the plane padding
+        let values = |a: &[f64]| array_len(a.len() / g.stride() * g.plane());
         let mut n = 4 + 8 + 3 * 8 + 8;
         n += [&s.u, &s.v, &s.w, &s.p]
             .iter()
-            .map(|a| array_len(a.len()))
+            .map(|a| values(a))
             .sum::<u64>();
         n += 1 + s
             .conf
@@ -160,7 +175,7 @@ impl Model {
         n += 1 + s
             .g_prev
             .as_ref()
-            .map_or(0, |g| g.iter().map(|a| array_len(a.len())).sum());
+            .map_or(0, |gp| gp.iter().map(|a| values(a)).sum());
         n += s
             .particles
             .iter()
@@ -180,7 +195,7 @@ impl Model {
         }
         put_u64(w, s.particles.len() as u64)?;
         for a in [&s.u, &s.v, &s.w, &s.p] {
-            put_array(w, a)?;
+            put_field(w, g, a)?;
         }
         match (&s.conf, &s.log_conf) {
             (Some(c), psi) => {
@@ -203,7 +218,7 @@ impl Model {
             Some(gp) => {
                 w.write_all(&[1])?;
                 for a in gp {
-                    put_array(w, a)?;
+                    put_field(w, g, a)?;
                 }
             }
             None => w.write_all(&[0])?,
@@ -263,11 +278,13 @@ impl Model {
                 scene.particles.len()
             )));
         }
-        let (n, nv) = (grid.cells(), grid.v_len());
-        let u = r.array("u", Some(n))?;
-        let v = r.array("v", Some(nv))?;
-        let w = r.array("w", Some(n))?;
-        let p = r.array("p", Some(n))?;
+        // stored without the plane padding, placed in the layout's planes
+        let (n, nv) = (grid.cells(), grid.v_values());
+        let mut field = |what, len| r.array(what, Some(len)).map(|a| grid.pad_planes(&a));
+        let u = field("u", n)?;
+        let v = field("v", nv)?;
+        let w = field("w", n)?;
+        let p = field("p", n)?;
         let (conf, log_conf) = match (r.flag("conformation flag")?, cfg.fluid.polymer.is_some()) {
             (true, true) => {
                 let tag = if version >= 4 {
@@ -311,10 +328,11 @@ impl Model {
             }
         };
         let g_prev = if r.flag("AB2 history flag")? {
+            let mut field = |what, len| r.array(what, Some(len)).map(|a| grid.pad_planes(&a));
             Some([
-                r.array("G previous (u)", Some(n))?,
-                r.array("G previous (v)", Some(nv))?,
-                r.array("G previous (w)", Some(n))?,
+                field("G previous (u)", n)?,
+                field("G previous (v)", nv)?,
+                field("G previous (w)", n)?,
             ])
         } else {
             None
@@ -599,6 +617,98 @@ mod tests {
         assert_eq!(&bytes[at..at + want.len()], &want[..]);
         let back = Model::restore(cfg, &Scene::default(), &bytes).unwrap();
         assert_eq!(back.state(), m.state());
+    }
+
+    /// The plane padding of the cell and face fields ([`Grid::stride`]) changes no bit: a
+    /// Giesekus model with a free spheroid (conformation form in `f64` and in `f32`
+    /// arithmetic, log form), stepped with unpadded planes and with planes padded by 3, 11
+    /// (more than a row) and the rule's [`crate::grid::VELOCITY_PLANE_PAD`] values, on 1 and 2
+    /// threads, writes byte-identical checkpoints (of the planned length) and the same
+    /// samples, particle samples, cell fields and profiles, and its padding stays zero; the
+    /// unpadded model's checkpoint restores into a padded one, which steps on bit for bit.
+    #[test]
+    fn the_plane_padding_changes_no_bit() {
+        use crate::ConformationArithmetic;
+        let scene = scene();
+        let variants = [
+            (ConformationArithmetic::F64, Formulation::Conformation),
+            (ConformationArithmetic::F32, Formulation::Conformation),
+            (ConformationArithmetic::F64, Formulation::Log),
+        ];
+        for (conformation, formulation) in variants {
+            let cfg_of = |pad: usize| ModelConfig {
+                grid: Grid::new(10, 8, 12, 1.0 / 8.0).with_plane_pad(pad),
+                initial: InitialFlow::Couette,
+                conformation,
+                formulation,
+                ..giesekus(8)
+            };
+            let pool = |threads: usize| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap()
+            };
+            let run = |pad: usize, threads: usize, steps: u64| {
+                pool(threads).install(|| {
+                    let mut m = Model::with_scene(cfg_of(pad), &scene).unwrap();
+                    while m.state().step < steps {
+                        m.step();
+                    }
+                    m
+                })
+            };
+            let observe = |m: &Model| {
+                let (g, s) = (*m.grid(), m.state());
+                let mut fields = vec![&s.u, &s.v, &s.w, &s.p];
+                fields.extend(s.g_prev.iter().flatten());
+                assert_eq!(fields.len(), 7, "with the AB2 history");
+                for f in fields {
+                    assert_eq!(f.len() % g.stride(), 0);
+                    for p in f.chunks_exact(g.stride()) {
+                        assert!(p[g.plane()..].iter().all(|&x| x == 0.0), "padding not zero");
+                    }
+                }
+                let nodes = m.plan().particle_nodes.clone();
+                let bytes = encode(m);
+                assert_eq!(encoded_state_len_of(&g, true, &nodes), bytes.len() as u64);
+                (
+                    bytes,
+                    m.sample(),
+                    m.particle_samples(),
+                    m.cell_fields(),
+                    m.profiles(),
+                )
+            };
+            let what = format!("{conformation:?}, {formulation:?}");
+            let reference = observe(&run(0, 1, 4));
+            for pad in [3, 11, crate::grid::VELOCITY_PLANE_PAD] {
+                for threads in [1, 2] {
+                    let got = observe(&run(pad, threads, 4));
+                    let at = format!("{what}, pad {pad}, {threads} threads");
+                    assert!(got.0 == reference.0, "{at}: checkpoint");
+                    assert_eq!(got.1, reference.1, "{at}: sample");
+                    assert_eq!(got.2, reference.2, "{at}: particle samples");
+                    assert!(got.3 == reference.3, "{at}: cell fields");
+                    assert!(got.4 == reference.4, "{at}: profiles");
+                }
+            }
+            let resumed = pool(2).install(|| {
+                let mut m = Model::restore(
+                    cfg_of(crate::grid::VELOCITY_PLANE_PAD),
+                    &scene,
+                    &reference.0,
+                )
+                .unwrap();
+                m.step();
+                m.step();
+                encode(&m)
+            });
+            assert!(
+                resumed == encode(&run(0, 1, 6)),
+                "{what}: resumed across paddings"
+            );
+        }
     }
 
     /// Stepping a restored model gives the same bits as stepping the original, at every

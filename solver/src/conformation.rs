@@ -1185,9 +1185,11 @@ fn convect_in_blocks<T: Real, U: RowUpdate<T>>(
         T::IS_F64,
         "the rounded copy of Cⁿ⁺¹ is written exactly when the arithmetic is narrower than f64"
     );
-    let Grid { nx, ny, nz, h } = *grid;
+    let Grid { nx, ny, nz, h, .. } = *grid;
     let ih = T::narrow(1.0 / h);
     let stride = layout.stride();
+    // the velocity fields' plane stride (`Grid::stride`), not the conformation's
+    let vstride = grid.stride();
     for field in [old.len(), new.len(), input.conf.len()] {
         assert_eq!(
             field,
@@ -1227,7 +1229,7 @@ fn convect_in_blocks<T: Real, U: RowUpdate<T>>(
                     ys.fill(T::ZERO);
                 } else {
                     let j = j0;
-                    let vs = row(v, nx, nz, j, k);
+                    let vs = row(v, nx, vstride, j, k);
                     let dir = direction(vs);
                     for n in 0..6 {
                         flux_row(
@@ -1247,10 +1249,10 @@ fn convect_in_blocks<T: Real, U: RowUpdate<T>>(
                     let jp = (j + 1).min(ny - 1);
                     let jpp = (j + 2).min(ny - 1);
                     let (north, south) = (j + 1 < ny, j > 0);
-                    let ue = row(u, nx, nz, j, k);
-                    let vn = row(v, nx, nz, j + 1, k);
-                    let wb = row(w, nx, nz, j, k);
-                    let wt = row(w, nx, nz, j, kp);
+                    let ue = row(u, nx, vstride, j, k);
+                    let vn = row(v, nx, vstride, j + 1, k);
+                    let wb = row(w, nx, vstride, j, k);
+                    let wt = row(w, nx, vstride, j, kp);
                     let zb = &mut zb[6 * nx * jl..6 * nx * (jl + 1)];
                     let (dx, dy, dz) = (direction(ue), direction(vn), direction(wt));
                     let db = if k == 0 { direction(wb) } else { MIXED };
@@ -1285,20 +1287,30 @@ fn convect_in_blocks<T: Real, U: RowUpdate<T>>(
                     // pass 2: velocity gradient and the pointwise update
                     let rows = GradientRows {
                         ue,
-                        u_up: north.then(|| row(u, nx, nz, j + 1, k)),
-                        u_dn: south.then(|| row(u, nx, nz, j - 1, k)),
-                        u_zp: row(u, nx, nz, j, kp),
-                        u_zm: row(u, nx, nz, j, km),
-                        vs: row(v, nx, nz, j, k),
+                        u_up: north.then(|| row(u, nx, vstride, j + 1, k)),
+                        u_dn: south.then(|| row(u, nx, vstride, j - 1, k)),
+                        u_zp: row(u, nx, vstride, j, kp),
+                        u_zm: row(u, nx, vstride, j, km),
+                        vs: row(v, nx, vstride, j, k),
                         vn,
-                        vs_zp: row(v, nx, nz, j, kp),
-                        vn_zp: row(v, nx, nz, j + 1, kp),
-                        vs_zm: row(v, nx, nz, j, km),
-                        vn_zm: row(v, nx, nz, j + 1, km),
+                        vs_zp: row(v, nx, vstride, j, kp),
+                        vn_zp: row(v, nx, vstride, j + 1, kp),
+                        vs_zm: row(v, nx, vstride, j, km),
+                        vn_zm: row(v, nx, vstride, j + 1, km),
                         wb,
                         wt,
-                        w_up: north.then(|| (row(w, nx, nz, j + 1, k), row(w, nx, nz, j + 1, kp))),
-                        w_dn: south.then(|| (row(w, nx, nz, j - 1, k), row(w, nx, nz, j - 1, kp))),
+                        w_up: north.then(|| {
+                            (
+                                row(w, nx, vstride, j + 1, k),
+                                row(w, nx, vstride, j + 1, kp),
+                            )
+                        }),
+                        w_dn: south.then(|| {
+                            (
+                                row(w, nx, vstride, j - 1, k),
+                                row(w, nx, vstride, j - 1, kp),
+                            )
+                        }),
                     };
                     let c: [&[T]; 6] = std::array::from_fn(|n| crow(n, j, k));
                     let mut planes_out = out[6 * stride * jl..6 * stride * (jl + 1)]
@@ -1433,7 +1445,7 @@ mod tests {
         old: &[f64],
         new: &mut [f64],
     ) {
-        let Grid { nx, ny, nz, h } = *grid;
+        let Grid { nx, ny, nz, h, .. } = *grid;
         let ih = 1.0 / h;
         let conf = Conf::new(old, grid);
         let stride = conf.layout.stride();
@@ -1504,7 +1516,7 @@ mod tests {
         j: usize,
         k: usize,
     ) -> [[f64; 3]; 3] {
-        let Grid { nx, ny, nz, h } = *grid;
+        let Grid { nx, ny, nz, h, .. } = *grid;
         let ih = 1.0 / h;
         let at = |a: &[f64], i: usize, j: usize, k: usize| a[grid.idx(i, j, k)];
         let (im, ip) = (dec(i, nx), inc(i, nx));
@@ -1946,15 +1958,19 @@ mod tests {
 
     #[test]
     fn row_kernel_equals_the_per_cell_formulas() {
-        // (32, 5, 16): a padded layout (noise in the padding of `old`, which nothing reads)
-        for (nx, ny, nz) in [(7, 6, 5), (3, 4, 2), (16, 8, 9), (32, 5, 16)] {
-            let grid = Grid::new(nx, ny, nz, 0.1);
-            let n = grid.cells();
+        // (32, 5, 16): a padded layout (noise in the padding of `old`, which nothing reads);
+        // velocity planes padded by 5 (noise in their padding too)
+        for ((nx, ny, nz), vpad) in [(7, 6, 5), (3, 4, 2), (16, 8, 9), (32, 5, 16)]
+            .into_iter()
+            .flat_map(|dims| [(dims, 0), (dims, 5)])
+        {
+            let grid = Grid::new(nx, ny, nz, 0.1).with_plane_pad(vpad);
+            let n = grid.cell_len();
             let len = ConfLayout::of(&grid).field_len();
-            assert_eq!(len > 6 * n, nx == 32);
+            assert_eq!(len > 6 * grid.cells(), nx == 32);
             let u = noise(n, 1, 0.5);
             let mut v = noise(grid.v_len(), 2, 0.5);
-            let plane = grid.plane();
+            let plane = grid.stride();
             v[..plane].fill(0.0);
             let nv = v.len();
             v[nv - plane..].fill(0.0);

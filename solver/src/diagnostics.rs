@@ -49,7 +49,7 @@ pub fn min_eigenvalue(a: f64, b: f64, c: f64, d: f64, e: f64, f: f64) -> f64 {
 
 /// Largest `|∇·u|` over the cells.
 pub(crate) fn max_divergence(grid: &Grid, u: &[f64], v: &[f64], w: &[f64]) -> f64 {
-    let Grid { nx, ny, nz, h } = *grid;
+    let Grid { nx, ny, nz, h, .. } = *grid;
     let ih = 1.0 / h;
     let per_plane: Vec<f64> = (0..ny)
         .into_par_iter()
@@ -74,13 +74,13 @@ pub(crate) fn max_divergence(grid: &Grid, u: &[f64], v: &[f64], w: &[f64]) -> f6
 
 /// Mean over both walls of `∂u/∂y` (one-sided, from the first cell to the wall).
 pub(crate) fn wall_velocity_gradient(grid: &Grid, u: &[f64]) -> f64 {
-    let Grid { nx, ny, nz, h } = *grid;
+    let Grid { nx, ny, nz, h, .. } = *grid;
     let plane = grid.plane();
-    let bottom: f64 = u[..plane]
+    let bottom: f64 = u[grid.plane_range(0)]
         .iter()
         .map(|&u0| (u0 + WALL_SPEED) * 2.0 / h)
         .sum();
-    let top: f64 = u[(ny - 1) * plane..ny * plane]
+    let top: f64 = u[grid.plane_range(ny - 1)]
         .iter()
         .map(|&un| (WALL_SPEED - un) * 2.0 / h)
         .sum();

@@ -1,8 +1,8 @@
 //! Cell-centred copies of the fields and their x–z averages, for output (VTK snapshots and
 //! `profiles.csv`). Nothing here feeds back into the step.
 //!
-//! Every array is indexed like the solver's fields, `(j · nz + k) · nx + i` ([`Grid::idx`]);
-//! a writer that needs another order permutes.
+//! Every array is indexed `(j · nz + k) · nx + i`: the solver's fields without their plane
+//! padding ([`Grid::idx`] of a grid with none); a writer that needs another order permutes.
 
 use rayon::prelude::*;
 
@@ -75,7 +75,7 @@ impl Model {
         let v = per_plane(&|i, j, k| 0.5 * (s.v[grid.idx(i, j, k)] + s.v[grid.idx(i, j + 1, k)]));
         let w =
             per_plane(&|i, j, k| 0.5 * (s.w[grid.idx(i, j, k)] + s.w[grid.idx(i, j, inc(k, nz))]));
-        let p = s.p.clone();
+        let p = grid.unpad(&s.p);
         let (b, min_eig_b) = match &s.conf {
             Some(c) => {
                 let n = grid.cells();
@@ -147,7 +147,7 @@ impl Model {
         let fluid = self.config().fluid;
         let (plane, ny, h) = (grid.plane(), grid.ny, grid.h);
         let mean = |data: &[f64], j: usize| -> f64 {
-            data[j * plane..(j + 1) * plane].iter().sum::<f64>() / plane as f64
+            data[grid.plane_range(j)].iter().sum::<f64>() / plane as f64
         };
         let y: Vec<f64> = (0..ny).map(|j| grid.yc(j)).collect();
         let u: Vec<f64> = (0..ny).map(|j| mean(&s.u, j)).collect();

@@ -89,7 +89,7 @@ struct F32Work {
 
 impl F32Work {
     fn new(grid: &Grid) -> Self {
-        let n = grid.cells();
+        let n = grid.cell_len();
         let len = ConfLayout::of(grid).field_len();
         Self {
             conf: [vec![0.0; len], vec![0.0; len]],
@@ -101,7 +101,7 @@ impl F32Work {
 
     /// Bytes of a grid's buffers, as [`F32Work::new`] allocates them.
     fn estimate_bytes(grid: &Grid) -> usize {
-        let n = grid.cells();
+        let n = grid.cell_len();
         let threads = rayon::current_num_threads().max(1);
         let conf = 2 * ConfLayout::of(grid).field_len();
         4 * (conf + 2 * n + grid.v_len() + threads * conformation::scratch_len(grid))
@@ -436,7 +436,7 @@ impl ModelConfig {
     /// The plan of a model with this configuration, computed without allocating it.
     pub fn plan(&self) -> Plan {
         let g = &self.grid;
-        let (n, nv) = (g.cells(), g.v_len());
+        let (n, nv) = (g.cell_len(), g.v_len());
         let mut fields = vec![("u", n), ("v", nv), ("w", n), ("p", n)];
         let conf = ConfLayout::of(g).field_len();
         if self.fluid.polymer.is_some() {
@@ -484,7 +484,7 @@ impl ModelConfig {
                 nodes.push(n.len());
             }
             let g = &self.grid;
-            plan.add_particles(self, scene, nodes, 2 * g.cells() + g.v_len());
+            plan.add_particles(self, scene, nodes, 2 * g.cell_len() + g.v_len());
         }
         Ok(plan)
     }
@@ -554,13 +554,13 @@ impl Model {
     pub fn with_scene(cfg: ModelConfig, scene: &Scene) -> Result<Self, ConfigError> {
         cfg.check()?;
         let grid = cfg.grid;
-        let n = grid.cells();
+        let n = grid.cell_len();
         let mut u = vec![0.0; n];
         if cfg.initial == InitialFlow::Couette {
             let shear = 2.0 * WALL_SPEED / grid.ly();
             for j in 0..grid.ny {
                 let y = grid.yc(j);
-                u[j * grid.plane()..(j + 1) * grid.plane()].fill(shear * y);
+                u[grid.plane_range(j)].fill(shear * y);
             }
         }
         let conf = cfg
@@ -595,7 +595,7 @@ impl Model {
             return Ok(None);
         }
         let grid = self.cfg.grid;
-        let n = grid.cells();
+        let n = grid.cell_len();
         let (particles, states) = Particles::new(
             &grid,
             &scene.particles,
@@ -671,7 +671,7 @@ impl Model {
     /// Builds the fluid model around an existing state (a restored checkpoint).
     pub fn with_state(cfg: ModelConfig, state: State) -> Self {
         let grid = cfg.grid;
-        let n = grid.cells();
+        let n = grid.cell_len();
         let ws = Workspace {
             g: [vec![0.0; n], vec![0.0; grid.v_len()], vec![0.0; n]],
             rhs: [vec![0.0; n], vec![0.0; grid.v_len()], vec![0.0; n]],
@@ -874,7 +874,9 @@ impl Model {
                 if let Some(pw) = &mut ws.particles {
                     for (f, rows) in pw.forcing.iter_mut().zip(&pw.rows) {
                         for &r in rows {
-                            f[r * grid.nx..(r + 1) * grid.nx].fill(0.0);
+                            // row r = j · nz + k
+                            let start = grid.idx(0, r / grid.nz, r % grid.nz);
+                            f[start..start + grid.nx].fill(0.0);
                         }
                     }
                     let [fu, fv, fw] = &mut pw.forcing;
@@ -906,7 +908,9 @@ impl Model {
                 if let Some(pw) = &ws.particles {
                     for ((rhs, f), rows) in ws.rhs.iter_mut().zip(&pw.forcing).zip(&pw.rows) {
                         for &r in rows {
-                            let span = r * grid.nx..(r + 1) * grid.nx;
+                            // row r = j · nz + k
+                            let start = grid.idx(0, r / grid.nz, r % grid.nz);
+                            let span = start..start + grid.nx;
                             for (r, f) in rhs[span.clone()].iter_mut().zip(&f[span]) {
                                 *r += dt * f;
                             }
@@ -917,7 +921,7 @@ impl Model {
                 match &mut s.g_prev {
                     Some(prev) => std::mem::swap(prev, &mut ws.g),
                     None => {
-                        let n = grid.cells();
+                        let n = grid.cell_len();
                         let fresh = [vec![0.0; n], vec![0.0; grid.v_len()], vec![0.0; n]];
                         s.g_prev = Some(std::mem::replace(&mut ws.g, fresh));
                     }
@@ -929,15 +933,16 @@ impl Model {
                     b: -coef.beta,
                     ybc,
                 };
-                let plane = grid.plane();
+                let stride = grid.stride();
                 ws.spectral
-                    .solve(&mut ws.rhs[0], helm(YBoundary::DirichletCell));
-                ws.spectral.solve(
-                    &mut ws.rhs[1][plane..grid.ny * plane],
+                    .solve_strided(&mut ws.rhs[0], stride, helm(YBoundary::DirichletCell));
+                ws.spectral.solve_strided(
+                    &mut ws.rhs[1][stride..grid.ny * stride],
+                    stride,
                     helm(YBoundary::DirichletFace),
                 );
                 ws.spectral
-                    .solve(&mut ws.rhs[2], helm(YBoundary::DirichletCell));
+                    .solve_strided(&mut ws.rhs[2], stride, helm(YBoundary::DirichletCell));
             }
             Stage::Pressure => {
                 // ∇²φ = ∇·ũ/Δt, p += φ − β∇²φ.
@@ -952,7 +957,8 @@ impl Model {
                 s.p.par_iter_mut()
                     .zip(ws.phi.par_iter())
                     .for_each(|(p, d)| *p -= beta * d);
-                ws.spectral.solve(&mut ws.phi, poisson);
+                ws.spectral
+                    .solve_strided(&mut ws.phi, grid.stride(), poisson);
                 s.p.par_iter_mut()
                     .zip(ws.phi.par_iter())
                     .for_each(|(p, phi)| *p += phi);
@@ -1087,12 +1093,13 @@ impl Model {
                     })
                 })
         };
-        let plane = grid.plane();
+        // the padding after each plane is zero, so `at % stride` lies inside the plane
+        let stride = grid.stride();
         let checks = [
-            bad("u", &s.u, 1, plane),
-            bad("v", &s.v, 1, plane),
-            bad("w", &s.w, 1, plane),
-            bad("p", &s.p, 1, plane),
+            bad("u", &s.u, 1, stride),
+            bad("v", &s.v, 1, stride),
+            bad("w", &s.w, 1, stride),
+            bad("p", &s.p, 1, stride),
         ];
         if let Some(e) = checks.into_iter().flatten().next() {
             return Err(e);
@@ -1185,20 +1192,19 @@ fn divergence(grid: &Grid, vel: &[Vec<f64>; 3], scale: f64, out: &mut [f64]) {
     let Grid { nx, nz, h, .. } = *grid;
     let [u, v, w] = vel;
     let c = scale / h;
-    out.par_chunks_mut(grid.plane())
-        .enumerate()
-        .for_each(|(j, out)| {
-            for (k, out) in out.chunks_exact_mut(nx).enumerate() {
-                let kp = inc(k, nz);
-                divergence_row(
-                    out,
-                    row(u, nx, nz, j, k),
-                    (row(v, nx, nz, j, k), row(v, nx, nz, j + 1, k)),
-                    (row(w, nx, nz, j, k), row(w, nx, nz, j, kp)),
-                    c,
-                );
-            }
-        });
+    let (plane, stride) = (grid.plane(), grid.stride());
+    out.par_chunks_mut(stride).enumerate().for_each(|(j, out)| {
+        for (k, out) in out[..plane].chunks_exact_mut(nx).enumerate() {
+            let kp = inc(k, nz);
+            divergence_row(
+                out,
+                row(u, nx, stride, j, k),
+                (row(v, nx, stride, j, k), row(v, nx, stride, j + 1, k)),
+                (row(w, nx, stride, j, k), row(w, nx, stride, j, kp)),
+                c,
+            );
+        }
+    });
 }
 
 /// One x-row of [`divergence`] (`out` is `noalias`, so the loop vectorises).
@@ -1231,30 +1237,40 @@ fn project_row(a: &mut [f64], phi1: &[f64], phi0: &[f64], c: f64) {
 
 /// `u −= Δt ∇φ` on every interior face (the wall faces of v stay 0).
 fn project(grid: &Grid, dt: f64, phi: &[f64], vel: &mut [Vec<f64>; 3]) {
-    let Grid { nx, ny, nz, h } = *grid;
+    let Grid { nx, ny, nz, h, .. } = *grid;
     let c = dt / h;
-    let plane = grid.plane();
+    let (plane, stride) = (grid.plane(), grid.stride());
     let [u, v, w] = vel;
-    u.par_chunks_mut(plane).enumerate().for_each(|(j, u)| {
-        for (k, u) in u.chunks_exact_mut(nx).enumerate() {
-            let p = row(phi, nx, nz, j, k);
+    u.par_chunks_mut(stride).enumerate().for_each(|(j, u)| {
+        for (k, u) in u[..plane].chunks_exact_mut(nx).enumerate() {
+            let p = row(phi, nx, stride, j, k);
             // x-face i lies between cells i − 1 and i (periodic)
             u[0] -= c * (p[0] - p[nx - 1]);
             project_row(&mut u[1..], &p[1..], &p[..nx - 1], c);
         }
     });
-    v.par_chunks_mut(plane).enumerate().for_each(|(j, v)| {
+    v.par_chunks_mut(stride).enumerate().for_each(|(j, v)| {
         if j == 0 || j == ny {
             return;
         }
-        for (k, v) in v.chunks_exact_mut(nx).enumerate() {
-            project_row(v, row(phi, nx, nz, j, k), row(phi, nx, nz, j - 1, k), c);
+        for (k, v) in v[..plane].chunks_exact_mut(nx).enumerate() {
+            project_row(
+                v,
+                row(phi, nx, stride, j, k),
+                row(phi, nx, stride, j - 1, k),
+                c,
+            );
         }
     });
-    w.par_chunks_mut(plane).enumerate().for_each(|(j, w)| {
-        for (k, w) in w.chunks_exact_mut(nx).enumerate() {
+    w.par_chunks_mut(stride).enumerate().for_each(|(j, w)| {
+        for (k, w) in w[..plane].chunks_exact_mut(nx).enumerate() {
             let km = crate::grid::dec(k, nz);
-            project_row(w, row(phi, nx, nz, j, k), row(phi, nx, nz, j, km), c);
+            project_row(
+                w,
+                row(phi, nx, stride, j, k),
+                row(phi, nx, stride, j, km),
+                c,
+            );
         }
     });
 }

@@ -253,12 +253,12 @@ pub(crate) fn rhs_u(
     g: &mut [f64],
     rhs: &mut [f64],
 ) {
-    let Grid { nx, ny, nz, h } = *grid;
+    let Grid { nx, ny, nz, h, .. } = *grid;
     let (u, v, w) = (vel.u, vel.v, vel.w);
     let ih = 1.0 / h;
     let ih2 = ih * ih;
     let (ub, ut) = (-WALL_SPEED, WALL_SPEED);
-    let plane = grid.plane();
+    let plane = grid.stride();
     g.par_chunks_mut(plane)
         .zip(rhs.par_chunks_mut(plane))
         .enumerate()
@@ -273,19 +273,27 @@ pub(crate) fn rhs_u(
             for kk in 0..nz {
                 let km = dec(kk, nz);
                 let kp = inc(kk, nz);
-                let ph = row(u, nx, nz, j, kk);
+                let ph = row(u, nx, plane, j, kk);
                 let mut r = URows {
-                    uc: row(u, nx, nz, j, kk),
-                    u_up: if north { row(u, nx, nz, j + 1, kk) } else { ph },
-                    u_dn: if south { row(u, nx, nz, j - 1, kk) } else { ph },
-                    u_zp: row(u, nx, nz, j, kp),
-                    u_zm: row(u, nx, nz, j, km),
-                    vt: row(v, nx, nz, j + 1, kk),
-                    vb: row(v, nx, nz, j, kk),
-                    wt: row(w, nx, nz, j, kp),
-                    wb: row(w, nx, nz, j, kk),
-                    pc: row(p, nx, nz, j, kk),
-                    gp: row(g_prev, nx, nz, j, kk),
+                    uc: row(u, nx, plane, j, kk),
+                    u_up: if north {
+                        row(u, nx, plane, j + 1, kk)
+                    } else {
+                        ph
+                    },
+                    u_dn: if south {
+                        row(u, nx, plane, j - 1, kk)
+                    } else {
+                        ph
+                    },
+                    u_zp: row(u, nx, plane, j, kp),
+                    u_zm: row(u, nx, plane, j, km),
+                    vt: row(v, nx, plane, j + 1, kk),
+                    vb: row(v, nx, plane, j, kk),
+                    wt: row(w, nx, plane, j, kp),
+                    wb: row(w, nx, plane, j, kk),
+                    pc: row(p, nx, plane, j, kk),
+                    gp: row(g_prev, nx, plane, j, kk),
                     xx: ph,
                     top: (ph, ph),
                     bot: (ph, ph),
@@ -426,10 +434,10 @@ pub(crate) fn rhs_v(
     g: &mut [f64],
     rhs: &mut [f64],
 ) {
-    let Grid { nx, ny, nz, h } = *grid;
+    let Grid { nx, ny, nz, h, .. } = *grid;
     let (u, v, w) = (vel.u, vel.v, vel.w);
     let ih = 1.0 / h;
-    let plane = grid.plane();
+    let plane = grid.stride();
     g.par_chunks_mut(plane)
         .zip(rhs.par_chunks_mut(plane))
         .enumerate()
@@ -442,22 +450,22 @@ pub(crate) fn rhs_v(
             for kk in 0..nz {
                 let km = dec(kk, nz);
                 let kp = inc(kk, nz);
-                let ph = row(v, nx, nz, j, kk);
+                let ph = row(v, nx, plane, j, kk);
                 let mut r = VRows {
-                    vc: row(v, nx, nz, j, kk),
-                    v_yp: row(v, nx, nz, j + 1, kk),
-                    v_ym: row(v, nx, nz, j - 1, kk),
-                    v_zp: row(v, nx, nz, j, kp),
-                    v_zm: row(v, nx, nz, j, km),
-                    u_lo: row(u, nx, nz, j - 1, kk),
-                    u_hi: row(u, nx, nz, j, kk),
-                    wt_lo: row(w, nx, nz, j - 1, kp),
-                    wt_hi: row(w, nx, nz, j, kp),
-                    wb_lo: row(w, nx, nz, j - 1, kk),
-                    wb_hi: row(w, nx, nz, j, kk),
-                    p_hi: row(p, nx, nz, j, kk),
-                    p_lo: row(p, nx, nz, j - 1, kk),
-                    gp: row(g_prev, nx, nz, j, kk),
+                    vc: row(v, nx, plane, j, kk),
+                    v_yp: row(v, nx, plane, j + 1, kk),
+                    v_ym: row(v, nx, plane, j - 1, kk),
+                    v_zp: row(v, nx, plane, j, kp),
+                    v_zm: row(v, nx, plane, j, km),
+                    u_lo: row(u, nx, plane, j - 1, kk),
+                    u_hi: row(u, nx, plane, j, kk),
+                    wt_lo: row(w, nx, plane, j - 1, kp),
+                    wt_hi: row(w, nx, plane, j, kp),
+                    wb_lo: row(w, nx, plane, j - 1, kk),
+                    wb_hi: row(w, nx, plane, j, kk),
+                    p_hi: row(p, nx, plane, j, kk),
+                    p_lo: row(p, nx, plane, j - 1, kk),
+                    gp: row(g_prev, nx, plane, j, kk),
                     xy: (ph, ph),
                     yy: (ph, ph),
                     yz_m: (ph, ph),
@@ -602,10 +610,10 @@ pub(crate) fn rhs_w(
     g: &mut [f64],
     rhs: &mut [f64],
 ) {
-    let Grid { nx, ny, nz, h } = *grid;
+    let Grid { nx, ny, nz, h, .. } = *grid;
     let (u, v, w) = (vel.u, vel.v, vel.w);
     let ih = 1.0 / h;
-    let plane = grid.plane();
+    let plane = grid.stride();
     g.par_chunks_mut(plane)
         .zip(rhs.par_chunks_mut(plane))
         .enumerate()
@@ -614,22 +622,30 @@ pub(crate) fn rhs_w(
             for kk in 0..nz {
                 let km = dec(kk, nz);
                 let kp = inc(kk, nz);
-                let ph = row(w, nx, nz, j, kk);
+                let ph = row(w, nx, plane, j, kk);
                 let mut r = WRows {
-                    wc: row(w, nx, nz, j, kk),
-                    w_up: if north { row(w, nx, nz, j + 1, kk) } else { ph },
-                    w_dn: if south { row(w, nx, nz, j - 1, kk) } else { ph },
-                    w_zp: row(w, nx, nz, j, kp),
-                    w_zm: row(w, nx, nz, j, km),
-                    u_lo: row(u, nx, nz, j, km),
-                    u_hi: row(u, nx, nz, j, kk),
-                    vt_lo: row(v, nx, nz, j + 1, km),
-                    vt_hi: row(v, nx, nz, j + 1, kk),
-                    vb_lo: row(v, nx, nz, j, km),
-                    vb_hi: row(v, nx, nz, j, kk),
-                    p_hi: row(p, nx, nz, j, kk),
-                    p_lo: row(p, nx, nz, j, km),
-                    gp: row(g_prev, nx, nz, j, kk),
+                    wc: row(w, nx, plane, j, kk),
+                    w_up: if north {
+                        row(w, nx, plane, j + 1, kk)
+                    } else {
+                        ph
+                    },
+                    w_dn: if south {
+                        row(w, nx, plane, j - 1, kk)
+                    } else {
+                        ph
+                    },
+                    w_zp: row(w, nx, plane, j, kp),
+                    w_zm: row(w, nx, plane, j, km),
+                    u_lo: row(u, nx, plane, j, km),
+                    u_hi: row(u, nx, plane, j, kk),
+                    vt_lo: row(v, nx, plane, j + 1, km),
+                    vt_hi: row(v, nx, plane, j + 1, kk),
+                    vb_lo: row(v, nx, plane, j, km),
+                    vb_hi: row(v, nx, plane, j, kk),
+                    p_hi: row(p, nx, plane, j, kk),
+                    p_lo: row(p, nx, plane, j, km),
+                    gp: row(g_prev, nx, plane, j, kk),
                     xz: (ph, ph),
                     yt_m: (ph, ph),
                     yt_0: (ph, ph),
@@ -677,13 +693,13 @@ mod tests {
         g: &mut [f64],
         rhs: &mut [f64],
     ) {
-        let Grid { nx, ny, nz, h } = *grid;
+        let Grid { nx, ny, nz, h, .. } = *grid;
         let (u, v, w) = (vel.u, vel.v, vel.w);
         let ih = 1.0 / h;
         let ih2 = ih * ih;
         let (ub, ut) = (-WALL_SPEED, WALL_SPEED);
         let beta = k.beta;
-        let plane = grid.plane();
+        let plane = grid.stride();
         g.chunks_mut(plane)
             .zip(rhs.chunks_mut(plane))
             .enumerate()
@@ -759,11 +775,11 @@ mod tests {
         g: &mut [f64],
         rhs: &mut [f64],
     ) {
-        let Grid { nx, ny, nz, h } = *grid;
+        let Grid { nx, ny, nz, h, .. } = *grid;
         let (u, v, w) = (vel.u, vel.v, vel.w);
         let ih = 1.0 / h;
         let ih2 = ih * ih;
-        let plane = grid.plane();
+        let plane = grid.stride();
         g.chunks_mut(plane)
             .zip(rhs.chunks_mut(plane))
             .enumerate()
@@ -827,11 +843,11 @@ mod tests {
         g: &mut [f64],
         rhs: &mut [f64],
     ) {
-        let Grid { nx, ny, nz, h } = *grid;
+        let Grid { nx, ny, nz, h, .. } = *grid;
         let (u, v, w) = (vel.u, vel.v, vel.w);
         let ih = 1.0 / h;
         let ih2 = ih * ih;
-        let plane = grid.plane();
+        let plane = grid.stride();
         g.chunks_mut(plane)
             .zip(rhs.chunks_mut(plane))
             .enumerate()
@@ -882,11 +898,15 @@ mod tests {
     #[test]
     fn row_kernels_equal_the_per_cell_formulas() {
         // (32, 5, 16): the conformation in a padded layout
-        for (nx, ny, nz) in [(7, 6, 5), (3, 4, 2), (16, 8, 9), (32, 5, 16)] {
-            let grid = Grid::new(nx, ny, nz, 0.1);
-            let n = grid.cells();
+        // pad 5: padded planes (noise in the inputs' padding, which nothing reads)
+        for ((nx, ny, nz), pad) in [(7, 6, 5), (3, 4, 2), (16, 8, 9), (32, 5, 16)]
+            .into_iter()
+            .flat_map(|dims| [(dims, 0), (dims, 5)])
+        {
+            let grid = Grid::new(nx, ny, nz, 0.1).with_plane_pad(pad);
+            let n = grid.cell_len();
             let nv = grid.v_len();
-            let plane = grid.plane();
+            let plane = grid.stride();
             let (u, w, p) = (noise(n, 1, 1.0), noise(n, 3, 1.0), noise(n, 5, 1.0));
             let mut v = noise(nv, 2, 1.0);
             v[..plane].fill(0.0);

@@ -7,10 +7,12 @@
 
 use std::sync::Mutex;
 
-/// The x-row `(j, k)` of a field with `nz` rows per plane.
+/// The x-row `(j, k)` of a field whose planes are `stride` values apart ([`Grid::stride`]).
+///
+/// [`Grid::stride`]: crate::grid::Grid::stride
 #[inline(always)]
-pub(crate) fn row<T>(a: &[T], nx: usize, nz: usize, j: usize, k: usize) -> &[T] {
-    let start = (j * nz + k) * nx;
+pub(crate) fn row<T>(a: &[T], nx: usize, stride: usize, j: usize, k: usize) -> &[T] {
+    let start = j * stride + k * nx;
     &a[start..start + nx]
 }
 

@@ -253,12 +253,22 @@ impl SpectralSolver {
     }
 
     /// Solves `op · x = rhs` in place: `data` holds the right-hand side on entry and the
-    /// solution on return. Its length fixes the number of planes in y (at most the planned `ny`).
+    /// solution on return, its y-planes of `nx · nz` values one after another. Its length fixes
+    /// the number of planes in y (at most the planned `ny`).
     pub fn solve(&mut self, data: &mut [f64], op: Operator) {
+        let plane = self.nx * self.nz;
+        self.solve_strided(data, plane, op);
+    }
+
+    /// [`SpectralSolver::solve`] on a field whose y-planes are `stride` values apart (`nx · nz` values, then padding
+    /// that is neither read nor written: [`crate::Grid::stride`]). Its length fixes the number
+    /// of planes in y (at most the planned `ny`).
+    pub fn solve_strided(&mut self, data: &mut [f64], stride: usize, op: Operator) {
         let (nx, nz, nkx) = (self.nx, self.nz, self.nkx);
-        let ny = data.len() / (nx * nz);
+        let plane = nx * nz;
+        let ny = data.len() / stride.max(1);
         assert!(
-            ny >= 1 && ny <= self.ny && ny * nx * nz == data.len(),
+            stride >= plane && ny >= 1 && ny <= self.ny && ny * stride == data.len(),
             "field size does not match the solver"
         );
         let slot = self.factor_slot(op, ny);
@@ -270,12 +280,14 @@ impl SpectralSolver {
         // A. Per y-plane: r2c along x, transpose [z][kx] -> [kx][z] inside the plane, FFT along z.
         {
             let (r2c, fz) = (&self.r2c, &self.fz);
-            data.par_chunks_mut(nx * nz)
+            data.par_chunks_mut(stride)
                 .zip(half_buf.par_chunks_mut(plane_c))
-                .for_each(|(plane, half)| {
+                .for_each(|(values, half)| {
                     with_scratch(scratch, ny, nz, nkx, |s| {
                         let rows = &mut s.plane[..plane_c];
-                        for (row, out) in plane.chunks_exact_mut(nx).zip(rows.chunks_exact_mut(nkx))
+                        for (row, out) in values[..plane]
+                            .chunks_exact_mut(nx)
+                            .zip(rows.chunks_exact_mut(nkx))
                         {
                             r2c.process_with_scratch(row, out, &mut s.real_fft)
                                 .expect("buffer lengths match the plan");
@@ -333,17 +345,18 @@ impl SpectralSolver {
             let slab = &*slab_buf;
             let c2r = &self.c2r;
             let even = nx % 2 == 0;
-            data.par_chunks_mut(nx * nz)
+            data.par_chunks_mut(stride)
                 .enumerate()
-                .for_each(|(j, plane)| {
+                .for_each(|(j, values)| {
                     with_scratch(scratch, ny, nz, nkx, |s| {
                         let rows = &mut s.plane[..plane_c];
                         gather_columns(rows, nkx, |kx| {
                             let at = (kx * ny + j) * nz;
                             &slab[at..at + nz]
                         });
-                        for (row, spec) in
-                            plane.chunks_exact_mut(nx).zip(rows.chunks_exact_mut(nkx))
+                        for (row, spec) in values[..plane]
+                            .chunks_exact_mut(nx)
+                            .zip(rows.chunks_exact_mut(nkx))
                         {
                             // The mean and Nyquist coefficients of a real row are real; drop the
                             // round-off the z-transforms left in their imaginary parts.
@@ -804,6 +817,33 @@ mod tests {
                             y.to_bits(),
                             "{nx}x{ny}x{nz}, {op:?}, {threads} threads, value {i}"
                         );
+                    }
+                    // planes padded by `pad` values of noise (more than a row: 2·nx + 1),
+                    // which the solve neither reads nor writes
+                    let pad = 2 * nx + 1;
+                    let stride = nx * nz + pad;
+                    let mut x = noise(stride * planes, 99, 1.0);
+                    let before = x.clone();
+                    for (dst, src) in x.chunks_exact_mut(stride).zip(rhs.chunks_exact(nx * nz)) {
+                        dst[..nx * nz].copy_from_slice(src);
+                    }
+                    pool.install(|| {
+                        SpectralSolver::new(nx, ny, nz, h).solve_strided(&mut x, stride, op)
+                    });
+                    for (j, (p, b)) in x
+                        .chunks_exact(stride)
+                        .zip(before.chunks_exact(stride))
+                        .enumerate()
+                    {
+                        let w = &want[j * nx * nz..(j + 1) * nx * nz];
+                        assert!(
+                            p[..nx * nz]
+                                .iter()
+                                .zip(w)
+                                .all(|(x, y)| x.to_bits() == y.to_bits()),
+                            "{nx}x{ny}x{nz}, {op:?}, {threads} threads, padded plane {j}"
+                        );
+                        assert_eq!(&p[nx * nz..], &b[nx * nz..], "the padding is untouched");
                     }
                 }
             }

@@ -275,7 +275,7 @@ impl Particles {
             });
         for (comp, rows) in Component::ALL.into_iter().zip(&mut self.touched) {
             rows.clear();
-            rows.resize(comp.field_len(grid) / grid.nx, false);
+            rows.resize(grid.rows_in(comp.field_len(grid)), false);
         }
         spread_all(
             grid,
@@ -286,7 +286,7 @@ impl Particles {
         );
     }
 
-    /// The x-rows (`j · nz + k`, index divided by `nx`) that the last [`Self::spread_multiplier`]
+    /// The x-rows (`j · nz + k`, [`Grid::row_of`] the index) that the last [`Self::spread_multiplier`]
     /// wrote to, per component `u, v, w`, sorted and without repeats, into `rows`: everywhere
     /// else the spread forcing is exactly zero, so the step clears and adds it on these rows
     /// only instead of on the whole fields.
@@ -484,7 +484,7 @@ fn spread_all<'a>(
     let rows = rows.map(|r| {
         let [u, v, w] = r;
         for (r, f) in [&*u, &*v, &*w].into_iter().zip(&fields) {
-            assert_eq!(r.len(), f.len() / grid.nx, "one flag per x-row");
+            assert_eq!(r.len(), grid.rows_in(f.len()), "one flag per x-row");
         }
         [u.as_mut_slice(), v.as_mut_slice(), w.as_mut_slice()]
     });
@@ -503,7 +503,7 @@ fn spread_blocks<'a, F: Fn(usize) -> &'a [Vec3] + Sync>(
     rows: Option<[&mut [bool]; 3]>,
     blocks: usize,
 ) {
-    let plane = grid.plane();
+    let plane = grid.stride();
     if blocks <= 1 {
         let (mut out, mut rows) = (out, rows);
         for (i, w) in work.iter().enumerate() {
@@ -541,7 +541,7 @@ fn spread_blocks<'a, F: Fn(usize) -> &'a [Vec3] + Sync>(
     );
     let (rows0, rows1) = match rows {
         Some([ru, rv, rw]) => {
-            let at = |c: usize| cut(c) / grid.nx;
+            let at = |c: usize| grid.rows_in(cut(c));
             let ((ru0, ru1), (rv0, rv1), (rw0, rw1)) = (
                 ru.split_at_mut(at(0)),
                 rv.split_at_mut(at(1)),
@@ -594,11 +594,11 @@ mod tests {
             // the rows as the serial spread_rows named them: those of every stencil point
             for (comp, touched) in Component::ALL.into_iter().zip(&mut self.touched) {
                 touched.clear();
-                touched.resize(comp.field_len(grid) / grid.nx, false);
+                touched.resize(grid.rows_in(comp.field_len(grid)), false);
                 for w in &self.work {
                     for l in 0..w.stencils.len() {
                         for &i in w.stencils.get(l, comp).idx {
-                            touched[i / grid.nx] = true;
+                            touched[grid.row_of(i)] = true;
                         }
                     }
                 }

@@ -179,7 +179,7 @@ impl Component {
     pub fn field_len(self, grid: &Grid) -> usize {
         match self {
             Self::V => grid.v_len(),
-            Self::U | Self::W => grid.cells(),
+            Self::U | Self::W => grid.cell_len(),
         }
     }
 }
@@ -189,7 +189,7 @@ impl Component {
 /// 8 for the trilinear kernel (the default), 27 for `roma3`, 64 for `peskin4`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Stencil<const N: usize = 8> {
-    /// Field indices `(j · nz + k) · nx + i`.
+    /// Field indices [`Grid::idx`] (`j · stride + k · nx + i`).
     pub idx: [usize; N],
     /// Weights `φφφ` of the linear part (ghost weights folded with sign −1).
     pub wt: [f64; N],
@@ -374,7 +374,7 @@ impl Stencil {
         for a in 0..2 {
             for b in 0..2 {
                 for c in 0..2 {
-                    idx[n] = (jy[a] * nz + kz[b]) * nx + ix[c];
+                    idx[n] = grid.idx(ix[c], jy[a], kz[b]);
                     wt[n] = wy[a] * wz[b] * wx[c];
                     n += 1;
                 }
@@ -419,7 +419,7 @@ impl<const N: usize> Stencil<N> {
         for a in 0..width {
             for b in 0..width {
                 for c in 0..width {
-                    idx[n] = (jy[a] * nz + kz[b]) * nx + ix[c];
+                    idx[n] = grid.idx(ix[c], jy[a], kz[b]);
                     wt[n] = wy[a] * wz[b] * wx[c];
                     n += 1;
                 }
@@ -534,7 +534,7 @@ fn span_nodes<const N: usize>(
     per_node: &[[Stencil<N>; 3]],
     c: usize,
     width: usize,
-    plane: usize,
+    stride: usize,
 ) -> Option<(usize, usize)> {
     let group = width * width;
     let mut lo = usize::MAX;
@@ -546,7 +546,7 @@ fn span_nodes<const N: usize>(
             hi = hi.max(i);
         }
     }
-    (!per_node.is_empty()).then(|| (lo / plane, hi / plane))
+    (!per_node.is_empty()).then(|| (lo / stride, hi / stride))
 }
 
 /// The part of [`spread_nodes`] that falls in one block of y-planes of each field (see
@@ -557,7 +557,7 @@ fn span_nodes<const N: usize>(
 fn spread_block_nodes<const N: usize, const W: usize>(
     per_node: &[[Stencil<N>; 3]],
     (forces, dv, inv_h3): (&[Vec3], &[f64], f64),
-    (bounds, nx): ([(usize, usize); 3], usize),
+    (bounds, grid): ([(usize, usize); 3], &Grid),
     out: [&mut [f64]; 3],
     mut rows: Option<[&mut [bool]; 3]>,
 ) {
@@ -580,7 +580,7 @@ fn spread_block_nodes<const N: usize, const W: usize>(
                 }
                 if let Some(rows) = rows.as_mut() {
                     for b in 0..W {
-                        rows[c][(s.idx[a * group + b * W] - lo) / nx] = true;
+                        rows[c][grid.row_of(s.idx[a * group + b * W] - lo)] = true;
                     }
                 }
             }
@@ -676,9 +676,9 @@ impl Stencils {
     }
 
     fn check(&self, grid: &Grid, u: usize, v: usize, w: usize) {
-        assert_eq!(u, grid.cells(), "u field length");
+        assert_eq!(u, grid.cell_len(), "u field length");
         assert_eq!(v, grid.v_len(), "v field length");
-        assert_eq!(w, grid.cells(), "w field length");
+        assert_eq!(w, grid.cell_len(), "w field length");
     }
 
     /// `out[l] = (u, v, w)(X_l)`, with the wall terms (the velocity the particle sees).
@@ -725,8 +725,8 @@ impl Stencils {
     /// to (zero weights included); `None` without nodes.
     pub fn plane_span(&self, grid: &Grid, comp: Component) -> Option<(usize, usize)> {
         let width = self.kernel().width();
-        let plane = grid.plane();
-        with_nodes!(&self.per_node, p => span_nodes(p, comp as usize, width, plane))
+        let stride = grid.stride();
+        with_nodes!(&self.per_node, p => span_nodes(p, comp as usize, width, stride))
     }
 
     /// The part of [`Stencils::spread`] of `forces` that falls in a block of y-planes of each
@@ -744,7 +744,7 @@ impl Stencils {
         out: [&mut [f64]; 3],
         rows: Option<[&mut [bool]; 3]>,
     ) {
-        let plane = grid.plane();
+        let plane = grid.stride();
         assert_eq!(forces.len(), self.len(), "one force per node");
         assert_eq!(dv.len(), self.len(), "one weight per node");
         let mut bounds = [(0, 0); 3];
@@ -759,12 +759,12 @@ impl Stencils {
         }
         if let Some(rows) = &rows {
             for (r, o) in rows.iter().zip(&out) {
-                assert_eq!(r.len() * grid.nx, o.len(), "one flag per x-row");
+                assert_eq!(r.len(), grid.rows_in(o.len()), "one flag per x-row");
             }
         }
         let inv_h3 = 1.0 / (grid.h * grid.h * grid.h);
         let spread = (forces, dv, inv_h3);
-        let at = (bounds, grid.nx);
+        let at = (bounds, grid);
         match &self.per_node {
             PerNode::Trilinear(p) => spread_block_nodes::<8, 2>(p, spread, at, out, rows),
             PerNode::Roma3(p) => spread_block_nodes::<27, 3>(p, spread, at, out, rows),
