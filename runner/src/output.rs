@@ -151,8 +151,8 @@ fn time_field_data(t: f64, step: u64) -> String {
     )
 }
 
-/// The cell data of a snapshot in VTK's order (x fastest, then y, then z), from the solver's
-/// `(j · nz + k) · nx + i`.
+/// The cell data of a snapshot in VTK's order (x fastest, then y, then z), from
+/// [`CellFields`]' `(j · nz + k) · nx + i` (the solver's fields without their plane padding).
 fn to_vtk_order<T: Copy + Default>(grid: &shearflow_solver::Grid, values: &[T]) -> Vec<T> {
     let (nx, ny, nz) = (grid.nx, grid.ny, grid.nz);
     let mut out = vec![T::default(); values.len()];

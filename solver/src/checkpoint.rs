@@ -166,7 +166,7 @@ impl Model {
         let mut n = 4 + 8 + 3 * 8 + 8;
         n += [&s.u, &s.v, &s.w, &s.p]
             .iter()
-            .map(|a| values(a))
+            .map(|a| values(a.as_slice()))
             .sum::<u64>();
         n += 1 + s
             .conf
@@ -175,7 +175,7 @@ impl Model {
         n += 1 + s
             .g_prev
             .as_ref()
-            .map_or(0, |gp| gp.iter().map(|a| values(a)).sum());
+            .map_or(0, |gp| gp.iter().map(|a| values(a.as_slice())).sum());
         n += s
             .particles
             .iter()

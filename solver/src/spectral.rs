@@ -13,7 +13,9 @@
 //! `λ_m h² = −4 sin²(π m / N)`, solved by the Thomas algorithm. The Neumann Poisson problem
 //! (`a = 0`) is singular in the mode (0, 0); it is pinned and the solution returned with zero mean.
 //!
-//! Data layout of the physical field: index `(j · nz + k) · nx + i` (x fastest). The solve works in
+//! Data layout of the physical field: index `j · stride + k · nx + i` (x fastest; `stride ≥
+//! nx · nz`, the padding after each plane neither read nor written: [`crate::Grid::stride`],
+//! [`SpectralSolver::solve_strided`]; [`SpectralSolver::solve`] takes unpadded planes). The solve works in
 //! three passes, each parallel over independent, contiguous blocks (the result does not depend
 //! on the thread count): per y-plane, r2c along x, an in-plane transpose to `[kx][z]` and the
 //! FFT along z; per kx, the Thomas algorithm in y vectorised across kz, whose forward sweep reads
