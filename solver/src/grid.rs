@@ -22,7 +22,9 @@ const SET_PERIOD: usize = 8192;
 /// start 4160 B apart in the period, further than the few rows (1 KiB each at 128 cells) that a
 /// kernel reads around one `z`, so the rows of a block spread over the sets. Planes of other
 /// sizes already spread (96 × 96: 72 KiB) or meet only a few times (64 × 64: 32 KiB, two
-/// positions) and are not padded.
+/// positions) and are not padded. The model's gain was not resolved in wall time (the 128³
+/// step within 1 % either way: docs/performance.md, "Padding the velocity planes"); set this
+/// rule to 0 to turn the padding off, no result changes.
 pub const VELOCITY_PLANE_PAD: usize = SET_PERIOD / 16 + 8;
 
 /// Grid dimensions and spacing.
