@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # PostgreSQL for the store's tests (issue 18 §4): a throw-away cluster from Debian's package on
 # a unix socket in a temp dir (no TCP port), started before `cargo test` so that the store
-# suite (server/tests/store.rs) and the two-servers test (server/tests/postgres.rs) run
-# against it as well as against SQLite.
+# suite (server/tests/store.rs), the two-servers test (server/tests/postgres.rs) and the
+# end-to-end test of `shearflow up --database` (tests/tests/postgres.rs) run against it as
+# well as against SQLite.
 #
 # Usage (what .ci/run does):
 #   eval "$(bash .ci/postgres.sh start)"   # installs postgresql when missing (as root),

@@ -1,12 +1,15 @@
 //! The store's test suite, run against both backends (`sqlite::NAME` on a real SQLite file,
 //! `postgres::NAME` in a fresh database of the PostgreSQL that `SHEARFLOW_TEST_POSTGRES`
 //! names; `support/mod.rs`): one claim per run under contention, also from two stores on one
-//! database, fenced writes, the reaper (two at once reap a lease once), idempotency keys, the
-//! storage wait. Then the SQLite-only checks: pragmas on every connection, group commit's
+//! database, fenced writes (also concurrent, under one lease, while the reaper ends it), the
+//! reaper (two at once reap a lease once), idempotency keys, the storage wait. Which of these
+//! fail when PostgreSQL's row locks are removed: docs/service.md, "The PostgreSQL store's
+//! tests". Then the SQLite-only checks: pragmas on every connection, group commit's
 //! shared transactions, a full database.
 
 mod support;
 
+use std::sync::Arc;
 use std::time::Duration;
 
 use shearflow_protocol::{LogEvent, ProgressSample, RunEvent, RunOutcome, RunState, StorageWait};
@@ -16,9 +19,11 @@ use support::TestStore;
 on_both_backends!(
     concurrent_claims_take_each_run_once,
     two_stores_on_one_database_claim_each_run_once,
+    simultaneous_claims_each_get_a_run,
     a_cancel_pending_when_the_lease_expires_is_the_users,
     expired_leases_are_requeued_then_failed_and_stale_tokens_change_nothing,
     fencing_holds_across_stores_on_one_database,
+    concurrent_fenced_writes_and_the_reaper_keep_the_fence,
     two_reapers_reap_a_lease_once,
     a_storage_wait_is_recorded_by_heartbeats_and_cleared,
     concurrent_writes_keep_their_own_outcomes,
@@ -78,9 +83,16 @@ async fn pragmas_are_set_on_the_connections() {
 async fn concurrent_claims_take_each_run_once(t: &TestStore) {
     let store = &t.store;
     let ids = submit(store, 30).await;
+    assert_eq!(drain(std::slice::from_ref(store), 6).await, ids);
+}
+
+/// `claimers` tasks claim at once until the queue is empty, claimer `w` through
+/// `stores[w % stores.len()]`: every run id claimed, sorted (a run claimed twice is there
+/// twice).
+async fn drain(stores: &[Store], claimers: usize) -> Vec<i64> {
     let mut tasks = Vec::new();
-    for w in 0..6 {
-        let store = store.clone();
+    for w in 0..claimers {
+        let store = stores[w % stores.len()].clone();
         tasks.push(tokio::spawn(async move {
             let mut got = Vec::new();
             while let Some(claim) = store
@@ -94,11 +106,56 @@ async fn concurrent_claims_take_each_run_once(t: &TestStore) {
         }));
     }
     let mut all = Vec::new();
-    for t in tasks {
-        all.extend(t.await.unwrap());
+    for task in tasks {
+        all.extend(task.await.unwrap());
     }
     all.sort();
-    assert_eq!(all, ids);
+    all
+}
+
+/// As many claimers as queued runs, released at once by a barrier, through two stores on one
+/// database, in 12 rounds: every claim gets a run. A claim never answers "the queue is empty"
+/// while runs wait just because another claim holds the row it looked at. In PostgreSQL that
+/// is the claim's `FOR UPDATE SKIP LOCKED`: without it, two claims read the same oldest run,
+/// the loser's `UPDATE` waits for the winner's row lock, re-checks `state = 'queued'`, finds
+/// the run taken and returns nothing (the run is still leased once, by the outer condition,
+/// but a worker is told to wait on a non-empty queue).
+async fn simultaneous_claims_each_get_a_run(t: &TestStore) {
+    const CLAIMERS: usize = 6;
+    let other = t.reopen().await;
+    for round in 0..12 {
+        let ids = submit(&t.store, CLAIMERS).await;
+        let barrier = Arc::new(tokio::sync::Barrier::new(CLAIMERS));
+        let mut tasks = Vec::new();
+        for w in 0..CLAIMERS {
+            let store = if w % 2 == 0 {
+                t.store.clone()
+            } else {
+                other.clone()
+            };
+            let barrier = barrier.clone();
+            tasks.push(tokio::spawn(async move {
+                barrier.wait().await;
+                store
+                    .claim(&format!("r{round}w{w}"), "h", None, Duration::from_secs(30))
+                    .await
+                    .unwrap()
+                    .map(|claim| claim.run_id)
+            }));
+        }
+        let mut got = Vec::new();
+        for task in tasks {
+            got.push(task.await.unwrap());
+        }
+        assert!(
+            got.iter().all(Option::is_some),
+            "round {round}: a claim found no run while {CLAIMERS} were queued: {got:?}"
+        );
+        let mut got: Vec<i64> = got.into_iter().flatten().collect();
+        got.sort_unstable();
+        assert_eq!(got, ids, "round {round}: each run once");
+    }
+    other.close().await;
 }
 
 /// Polls the reaper until it reaps run `id` (its lease is past its expiry).
@@ -425,30 +482,7 @@ async fn a_full_database_refuses_writes_as_full_and_keeps_what_it_had() {
 async fn two_stores_on_one_database_claim_each_run_once(t: &TestStore) {
     let other = t.reopen().await;
     let ids = submit(&t.store, 24).await;
-    let mut tasks = Vec::new();
-    for w in 0..12 {
-        let store = if w % 2 == 0 {
-            t.store.clone()
-        } else {
-            other.clone()
-        };
-        tasks.push(tokio::spawn(async move {
-            let mut got = Vec::new();
-            while let Some(claim) = store
-                .claim(&format!("w{w}"), "h", None, Duration::from_secs(30))
-                .await
-                .unwrap()
-            {
-                got.push(claim.run_id);
-            }
-            got
-        }));
-    }
-    let mut all = Vec::new();
-    for task in tasks {
-        all.extend(task.await.unwrap());
-    }
-    all.sort();
+    let all = drain(&[t.store.clone(), other.clone()], 12).await;
     assert_eq!(all, ids, "each run once");
     for id in &ids {
         let attempts = t.store.attempts(*id).await.unwrap();
@@ -513,6 +547,96 @@ async fn fencing_holds_across_stores_on_one_database(t: &TestStore) {
     assert_eq!(lease.state, RunState::Succeeded);
     assert_eq!(b.run(id).await.unwrap().unwrap().state, RunState::Succeeded);
     b.close().await;
+}
+
+/// Fenced writes under one live lease from two stores at once (a worker's progress posts
+/// and uploads through two servers), while a reaper waits for the lease to expire: every
+/// write is answered `Ok` or `StaleLease`, never another error; each acknowledged write is in
+/// the log once and before the reaper's `lease_expired`, nothing of the lease after it, and
+/// the log stays dense. In PostgreSQL this is the fence's `FOR UPDATE` (without it, two
+/// writes read the same `MAX(seq)` and one fails on the duplicate key, and a write that read
+/// the lease live just before the reaper ended it appends after the `lease_expired`).
+async fn concurrent_fenced_writes_and_the_reaper_keep_the_fence(t: &TestStore) {
+    let other = t.reopen().await;
+    let id = submit(&t.store, 1).await[0];
+    let claim = t
+        .store
+        .claim("w", "h", None, Duration::from_millis(300))
+        .await
+        .unwrap()
+        .unwrap();
+    let mut writers = Vec::new();
+    for w in 0..8u64 {
+        let store = if w % 2 == 0 {
+            t.store.clone()
+        } else {
+            other.clone()
+        };
+        let token = claim.lease_token.clone();
+        writers.push(tokio::spawn(async move {
+            let started = std::time::Instant::now();
+            let mut acked = Vec::new();
+            // Each write's step names it: writer w's k-th is w·10⁶ + k.
+            for k in 1.. {
+                let step = w * 1_000_000 + k;
+                match store.progress(id, &token, &[sample(step)]).await {
+                    Ok(_) => acked.push(step),
+                    Err(StoreError::StaleLease { .. }) => break,
+                    Err(e) => panic!("writer {w}, write {k}: {e:?}"),
+                }
+                assert!(
+                    started.elapsed() < Duration::from_secs(20),
+                    "the lease never ended"
+                );
+            }
+            acked
+        }));
+    }
+    reap_when_expired(&other, id).await;
+    let mut acked = Vec::new();
+    for w in writers {
+        acked.extend(w.await.unwrap());
+    }
+    assert!(!acked.is_empty(), "some writes were made under the lease");
+
+    let log = t.store.events_after(id, 0, u32::MAX).await.unwrap();
+    let seqs: Vec<i64> = log.iter().map(|e| e.seq).collect();
+    assert_eq!(seqs, (1..=log.len() as i64).collect::<Vec<_>>(), "dense");
+    let expired = log
+        .iter()
+        .position(|e| {
+            matches!(&e.event, LogEvent::Run(RunEvent::State(s)) if s.reason == "lease_expired")
+        })
+        .expect("the reaper's state change");
+    let steps = |events: &[shearflow_server::store::StoredEvent]| -> Vec<u64> {
+        events
+            .iter()
+            .filter_map(|e| match &e.event {
+                LogEvent::Run(RunEvent::Progress(s)) => Some(s.step),
+                _ => None,
+            })
+            .collect()
+    };
+    assert_eq!(
+        steps(&log[expired..]),
+        Vec::<u64>::new(),
+        "progress after the lease_expired"
+    );
+    let mut stored = steps(&log[..expired]);
+    stored.sort_unstable();
+    acked.sort_unstable();
+    assert_eq!(
+        stored, acked,
+        "each acknowledged write stored once, no other"
+    );
+    let run = t.store.run(id).await.unwrap().unwrap();
+    assert_eq!((run.state, run.lost_leases), (RunState::Queued, 1));
+    eprintln!(
+        "{} fenced writes acknowledged before the lease expired ({})",
+        acked.len(),
+        t.store.backend_name()
+    );
+    other.close().await;
 }
 
 /// Two reapers at once (two servers) over the same expired leases: each lease is reaped once
