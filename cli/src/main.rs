@@ -120,39 +120,23 @@ enum Command {
     Token(service::TokenArgs),
 }
 
-/// Makes glibc serve the solver's fields from its heap rather than one `mmap` each.
+/// mimalloc rather than glibc's malloc, for both halves of the binary.
 ///
-/// glibc gives every block above its `mmap` threshold (128 KiB at start) its own mapping,
-/// page-aligned; so every field of a grid (u, v, w, p, the explicit terms, ...) starts at the
-/// same offset in a page, and the rows a stencil kernel streams side by side from several
-/// fields fall into the same cache sets. Measured (`shearflow bench --sizes 128
-/// --thread-counts 2 --particle`, docs/performance.md, "Where the fields sit"): the first
-/// model of a process ran 61 ns/cell/step, a second one, allocated after the first had been
-/// freed, 51. The difference is glibc's documented dynamic threshold (mallopt(3),
-/// M_MMAP_THRESHOLD): freeing a block that was mapped raises the threshold to that block's
-/// size, up to 32 MiB. So one block just under 32 MiB, allocated and freed before anything
-/// else, puts every later block up to that size in the heap, at staggered addresses. Other
-/// allocators ignore it; the results are the same bits either way (only addresses change).
+/// The server: a 30-minute soak of `shearflow up` (one run a second) showed its live heap flat
+/// under heaptrack while glibc kept the freed memory of its per-thread arenas, so its RSS rose
+/// 62 KiB/min and more (docs/reliability.md, "The soak's slope, looked into").
 ///
-/// Only the commands that step the solver do it (`run`, `bench`, `worker`): glibc also raises
-/// its trim threshold to twice the new mmap threshold (64 MiB), so a process that did it keeps
-/// up to 64 MiB of freed heap instead of returning it; the long-lived server of `up` (whose
-/// local workers are `worker` processes of their own) rose +139 KiB/min in the 30-minute soak
-/// with it and +60 KiB/min with the trim threshold held at 128 KiB (docs/reliability.md).
-fn stagger_fields_in_the_heap() {
-    const BLOCK: usize = (32 << 20) - (8 << 10);
-    let block: Vec<u8> = Vec::with_capacity(BLOCK);
-    drop(std::hint::black_box(block));
-}
+/// The solver: glibc gave every field above its `mmap` threshold a page-aligned mapping of its
+/// own, so the rows a stencil streams side by side from several fields fell into the same cache
+/// sets, and the first model of a process ran 15-20 % slower than a second one unless the
+/// threshold was raised first (docs/performance.md, "Where the fields sit"). mimalloc needs no
+/// such trick. The bits of every result are the same under either allocator: only addresses
+/// change.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    if matches!(
-        cli.command,
-        Command::Run { .. } | Command::Bench(_) | Command::Worker(_)
-    ) {
-        stagger_fields_in_the_heap();
-    }
     // Before any thread starts (the rayon pool below, the runtime later): they inherit it.
     let priority_note = match &cli.command {
         Command::Worker(args) => match service::lower_priority(args) {
