@@ -2,7 +2,8 @@
 //! `postgres::NAME` in a fresh database of the PostgreSQL that `SHEARFLOW_TEST_POSTGRES`
 //! names; `support/mod.rs`): one claim per run under contention, also from two stores on one
 //! database, fenced writes (also concurrent, under one lease, while the reaper ends it), the
-//! reaper (two at once reap a lease once), idempotency keys, the storage wait. Which of these
+//! reaper (two at once reap a lease once), idempotency keys, the storage wait, and the other
+//! aggregates: tokens, sweeps, the worker registry (with a calibration round trip). Which of these
 //! fail when PostgreSQL's row locks are removed: docs/service.md, "The PostgreSQL store's
 //! tests". Then the SQLite-only checks: pragmas on every connection, group commit's
 //! shared transactions, a full database.
@@ -12,8 +13,14 @@ mod support;
 use std::sync::Arc;
 use std::time::Duration;
 
-use shearflow_protocol::{LogEvent, ProgressSample, RunEvent, RunOutcome, RunState, StorageWait};
-use shearflow_server::store::{Finish, NewRun, Store, StoreError};
+use shearflow_protocol::{
+    CALIBRATION_FORMAT, Calibration, CalibrationPoint, LogEvent, ProgressSample, RunEvent,
+    RunOutcome, RunState, StorageWait, SweepWindow, WorkerCapacity,
+};
+use shearflow_server::store::{
+    Finish, NewMember, NewRun, NewSweep, Principal, Role, Store, StoreError, SweepRequeue,
+    WorkerCounts, WorkerSeen,
+};
 use support::TestStore;
 
 on_both_backends!(
@@ -28,6 +35,9 @@ on_both_backends!(
     a_storage_wait_is_recorded_by_heartbeats_and_cleared,
     concurrent_writes_keep_their_own_outcomes,
     checkpoints_are_kept_newest_first_and_artifacts_listed_by_name,
+    tokens_are_found_by_hash_listed_and_revoked,
+    a_sweep_is_stored_whole_once_per_key_then_cancelled_and_resumed_whole,
+    workers_are_live_while_seen_or_polling_with_their_capacity_and_lease,
 );
 
 /// Now, in ms since the Unix epoch.
@@ -782,4 +792,338 @@ async fn a_database_url_names_its_backend() {
         .unwrap_err();
     assert!(matches!(e, StoreError::Unsupported(_)), "{e:?}");
     assert!(!e.to_string().contains("hunter2"), "{e}");
+}
+
+/// Tokens by their hash: found while active, listed oldest first, revoked one by one or all of
+/// a principal's role at once; a revoked token speaks for nobody.
+async fn tokens_are_found_by_hash_listed_and_revoked(t: &TestStore) {
+    let store = &t.store;
+    assert!(!store.any_active_token().await.unwrap());
+    store
+        .insert_token("alice", Role::User, "hash-a")
+        .await
+        .unwrap();
+    store
+        .insert_token("bob", Role::Worker, "hash-b1")
+        .await
+        .unwrap();
+    store
+        .insert_token("bob", Role::Worker, "hash-b2")
+        .await
+        .unwrap();
+    store
+        .insert_token("bob", Role::Admin, "hash-b3")
+        .await
+        .unwrap();
+    assert!(store.any_active_token().await.unwrap());
+    let alice = Principal {
+        name: "alice".into(),
+        role: Role::User,
+    };
+    assert_eq!(store.principal_for("hash-a").await.unwrap(), Some(alice));
+    assert_eq!(store.principal_for("hash-none").await.unwrap(), None);
+
+    let tokens = store.tokens().await.unwrap();
+    let listed: Vec<_> = tokens
+        .iter()
+        .map(|t| (t.principal.as_str(), t.role, t.revoked_at.is_some()))
+        .collect();
+    assert_eq!(
+        listed,
+        [
+            ("alice", Role::User, false),
+            ("bob", Role::Worker, false),
+            ("bob", Role::Worker, false),
+            ("bob", Role::Admin, false),
+        ]
+    );
+    assert!(tokens.windows(2).all(|w| w[0].id < w[1].id), "oldest first");
+
+    assert!(store.revoke_token(tokens[0].id).await.unwrap());
+    assert!(
+        !store.revoke_token(tokens[0].id).await.unwrap(),
+        "revoked already"
+    );
+    assert!(matches!(
+        store.revoke_token(tokens[3].id + 1000).await,
+        Err(StoreError::NotFound)
+    ));
+    assert_eq!(store.principal_for("hash-a").await.unwrap(), None);
+    assert!(store.tokens().await.unwrap()[0].revoked_at.is_some());
+
+    // Both of bob's worker tokens, not his admin token.
+    assert_eq!(store.revoke_tokens("bob", Role::Worker).await.unwrap(), 2);
+    assert_eq!(store.principal_for("hash-b1").await.unwrap(), None);
+    assert_eq!(store.principal_for("hash-b2").await.unwrap(), None);
+    assert_eq!(
+        store
+            .principal_for("hash-b3")
+            .await
+            .unwrap()
+            .map(|p| p.role),
+        Some(Role::Admin)
+    );
+    assert!(store.any_active_token().await.unwrap());
+    assert_eq!(store.revoke_tokens("bob", Role::Admin).await.unwrap(), 1);
+    assert!(!store.any_active_token().await.unwrap());
+}
+
+fn new_sweep(owner: &str, key: Option<&str>, request_hash: &str, members: usize) -> NewSweep {
+    NewSweep {
+        owner: owner.into(),
+        name: Some("de-scan".into()),
+        request_json: "{}".into(),
+        request_hash: request_hash.into(),
+        parameters_json: r#"["/fluid/deborah"]"#.into(),
+        window_json: r#"{"last_fraction":0.5}"#.into(),
+        idempotency_key: key.map(Into::into),
+        members: (0..members)
+            .map(|i| NewMember {
+                name: Some(format!("de-scan-{i}")),
+                case_json: "{}".into(),
+                case_hash: format!("{request_hash}-case{i}"),
+                request_hash: format!("{request_hash}-member{i}"),
+                memory_bytes: 1 << 20,
+                params_json: format!(r#"{{"/fluid/deborah":{i}}}"#),
+            })
+            .collect(),
+    }
+}
+
+/// A sweep and its members are stored in one transaction; the same idempotency key gives the
+/// same sweep back without new members (another request under it is refused); its members
+/// are ordinary runs, by index, cancelled and put back in the queue together.
+async fn a_sweep_is_stored_whole_once_per_key_then_cancelled_and_resumed_whole(t: &TestStore) {
+    let store = &t.store;
+    let (sweep, created) = store
+        .submit_sweep(new_sweep("u", Some("k1"), "req1", 3))
+        .await
+        .unwrap();
+    assert!(created);
+    assert_eq!(sweep.member_count, 3);
+    assert_eq!(sweep.parameters, ["/fluid/deborah"]);
+    assert_eq!(
+        sweep.window,
+        SweepWindow {
+            t_from: None,
+            last_fraction: Some(0.5)
+        }
+    );
+    let (again, created) = store
+        .submit_sweep(new_sweep("u", Some("k1"), "req1", 3))
+        .await
+        .unwrap();
+    assert!(!created);
+    assert_eq!(again, sweep);
+    assert!(matches!(
+        store
+            .submit_sweep(new_sweep("u", Some("k1"), "req2", 3))
+            .await,
+        Err(StoreError::IdempotencyMismatch)
+    ));
+    // The same key of another owner is another sweep.
+    let (other, created) = store
+        .submit_sweep(new_sweep("v", Some("k1"), "req1", 1))
+        .await
+        .unwrap();
+    assert!(created && other.id != sweep.id);
+
+    let members = store.sweep_members(sweep.id).await.unwrap();
+    assert_eq!(
+        members.iter().map(|m| m.index).collect::<Vec<_>>(),
+        [0, 1, 2]
+    );
+    for m in &members {
+        let s = m.run.sweep.as_ref().expect("a member names its sweep");
+        assert_eq!((s.id, s.index), (sweep.id, m.index));
+        assert_eq!(s.params["/fluid/deborah"], m.index);
+        assert_eq!(m.run.state, RunState::Queued);
+        assert_eq!(m.run.owner, "u");
+    }
+    assert_eq!(
+        store.sweep_counts(sweep.id).await.unwrap(),
+        [(RunState::Queued, 3)]
+    );
+    let mine: Vec<_> = store.sweeps(Some("u"), None, 10).await.unwrap();
+    assert_eq!(mine, [sweep.clone()]);
+    let all: Vec<_> = store.sweeps(None, None, 10).await.unwrap();
+    assert_eq!(
+        all.iter().map(|s| s.id).collect::<Vec<_>>(),
+        [other.id, sweep.id]
+    );
+    assert_eq!(
+        store.sweeps(None, Some(other.id), 10).await.unwrap(),
+        [sweep.clone()]
+    );
+
+    // One member running: the cancel asks its worker to stop, the queued ones end at once.
+    let claim = store
+        .claim("w", "h", None, Duration::from_secs(30))
+        .await
+        .unwrap()
+        .expect("a member is claimed");
+    assert_eq!(claim.run_id, members[0].run.id);
+    let ids: Vec<i64> = members.iter().map(|m| m.run.id).collect();
+    assert_eq!(store.cancel_sweep(sweep.id).await.unwrap(), ids);
+    let counts = store.sweep_counts(sweep.id).await.unwrap();
+    assert!(
+        counts.contains(&(RunState::Cancelled, 2)) && counts.contains(&(RunState::Running, 1)),
+        "{counts:?}"
+    );
+    assert!(
+        store.sweep_members(sweep.id).await.unwrap()[0]
+            .run
+            .cancel_requested
+    );
+    assert_eq!(
+        store.cancel_sweep(sweep.id).await.unwrap(),
+        Vec::<i64>::new()
+    );
+    // Nothing failed; the cancelled members go back to the queue, from t = 0 (no checkpoint).
+    assert_eq!(
+        store
+            .requeue_sweep(sweep.id, SweepRequeue::RetryFailed)
+            .await
+            .unwrap(),
+        Vec::<i64>::new()
+    );
+    assert_eq!(
+        store
+            .requeue_sweep(sweep.id, SweepRequeue::Resume)
+            .await
+            .unwrap(),
+        ids[1..]
+    );
+    let counts = store.sweep_counts(sweep.id).await.unwrap();
+    assert!(counts.contains(&(RunState::Queued, 2)), "{counts:?}");
+    assert_eq!(store.sweep(sweep.id).await.unwrap(), Some(sweep));
+    assert_eq!(store.sweep(other.id + 1000).await.unwrap(), None);
+}
+
+fn capacity(cores: u32, gib: u64, calibrated: bool) -> WorkerCapacity {
+    WorkerCapacity {
+        cores,
+        memory_bytes: gib << 30,
+        calibration: calibrated.then(|| Calibration {
+            format: CALIBRATION_FORMAT.into(),
+            version: "0.0.0".into(),
+            git_commit: "unknown".into(),
+            cpu_model: "test cpu".into(),
+            logical_cpus: 2,
+            simd: "generic".into(),
+            threads: cores,
+            measured_at: "2026-12-25T00:00:00+00:00".into(),
+            checkpoint_bytes_per_second: 1e8,
+            points: vec![CalibrationPoint {
+                model: "giesekus".into(),
+                cells: 64,
+                ns_per_cell_step: 47.1,
+                sample_ns_per_cell: 10.0,
+                setup_ns_per_cell: 100.0,
+                particle_nodes: Some(24),
+                particle_ns_per_step: Some(1e5),
+            }],
+            log_points: Vec::new(),
+        }),
+    }
+}
+
+/// The worker registry: a worker is live while seen within the window or while its long poll
+/// is open; its capacity (with the calibration it announced) is stored as sent and replaced by
+/// a later request or an update; a live lease shows as its run.
+async fn workers_are_live_while_seen_or_polling_with_their_capacity_and_lease(t: &TestStore) {
+    let store = &t.store;
+    let short = Duration::from_millis(100);
+    let long = Duration::from_secs(600);
+    store
+        .register_worker(WorkerSeen {
+            id: "w1".into(),
+            host: "h1".into(),
+            capacity: Some(capacity(2, 4, true)),
+            info: None,
+            polling_until: now_ms() + 60_000,
+        })
+        .await
+        .unwrap();
+    store
+        .register_worker(WorkerSeen {
+            id: "w2".into(),
+            host: "h2".into(),
+            capacity: None,
+            info: None,
+            polling_until: 0,
+        })
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+
+    // w1 polls, w2 was seen longer ago than the short window.
+    let rows = store.workers(short, 10).await.unwrap();
+    let live: Vec<_> = rows.iter().map(|w| (w.id.as_str(), w.live)).collect();
+    assert_eq!(live, [("w1", true), ("w2", false)]);
+    assert_eq!(rows[0].capacity, Some(capacity(2, 4, true)), "round trip");
+    assert_eq!(rows[1].capacity, None);
+    assert_eq!(
+        store.worker_counts(short).await.unwrap(),
+        WorkerCounts { live: 1, total: 2 }
+    );
+    assert_eq!(
+        store.worker_counts(long).await.unwrap(),
+        WorkerCounts { live: 2, total: 2 }
+    );
+    let caps = store.live_capacities(long).await.unwrap();
+    let caps: Vec<_> = caps
+        .iter()
+        .map(|c| (c.id.as_str(), c.memory_bytes))
+        .collect();
+    assert_eq!(caps, [("w1", Some(4 << 30)), ("w2", None)]);
+    assert_eq!(store.workers(long, 1).await.unwrap().len(), 1, "the limit");
+
+    // An update replaces w2's capacity and counts as seen; a new request replaces w1's.
+    store
+        .update_capacity("w2", capacity(1, 1, false))
+        .await
+        .unwrap();
+    let first_seen = rows[0].first_seen;
+    store
+        .register_worker(WorkerSeen {
+            id: "w1".into(),
+            host: "h1b".into(),
+            capacity: Some(capacity(2, 3, false)),
+            info: None,
+            polling_until: 0,
+        })
+        .await
+        .unwrap();
+    let caps = store.live_capacities(short).await.unwrap();
+    let caps: Vec<_> = caps
+        .iter()
+        .map(|c| (c.id.as_str(), c.memory_bytes))
+        .collect();
+    assert_eq!(caps, [("w1", Some(3 << 30)), ("w2", Some(1 << 30))]);
+    let w1 = store
+        .workers(long, 10)
+        .await
+        .unwrap()
+        .into_iter()
+        .find(|w| w.id == "w1")
+        .unwrap();
+    assert_eq!((w1.host.as_str(), w1.first_seen), ("h1b", first_seen));
+    assert_eq!(w1.capacity, Some(capacity(2, 3, false)));
+    assert_eq!(w1.run_id, None);
+
+    // A live lease is shown as the worker's run.
+    let id = submit(store, 1).await[0];
+    let claim = store
+        .claim("w1", "h1b", None, Duration::from_secs(30))
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(claim.run_id, id);
+    let rows = store.workers(long, 10).await.unwrap();
+    let runs: Vec<_> = rows.iter().map(|w| (w.id.as_str(), w.run_id)).collect();
+    assert!(
+        runs.contains(&("w1", Some(id))) && runs.contains(&("w2", None)),
+        "{runs:?}"
+    );
 }
