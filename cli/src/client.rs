@@ -357,7 +357,8 @@ async fn follow(client: &Client, run_id: i64, json: bool) -> Result<ExitCode> {
                     }
                 };
                 match event {
-                    RunEvent::Progress(s) => {
+                    RunEvent::Progress(p) => {
+                        let s = &p.sample;
                         bar.set_position(((s.t / t_end).clamp(0.0, 1.0) * 1000.0) as u64);
                         bar.set_message(format!(
                             "run {run_id}: t = {:.4}/{t_end}, step {}, wall stress {:.5}, N1 {:.5}",
@@ -667,7 +668,7 @@ pub(crate) fn runs(args: &RunsArgs) -> Result<ExitCode> {
         for run in &page.runs {
             let t = run
                 .progress
-                .map_or_else(|| "-".to_string(), |p| format!("{:.4}", p.t));
+                .map_or_else(|| "-".to_string(), |p| format!("{:.4}", p.sample.t));
             let t_end = run
                 .t_end
                 .map_or_else(|| "-".to_string(), |t| format!("{t}"));

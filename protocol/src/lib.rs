@@ -32,6 +32,8 @@ pub use provenance::*;
 /// The record of a blow-up, defined once by the solver that detects it and carried as it is
 /// by [`WorkerOutcome::Diverged`], [`RunOutcome::Diverged`] and [`SolverOutcome::Diverged`].
 pub use shearflow_solver::Divergence;
+/// The solver's sample of a run, defined once and carried by [`ProgressSample`].
+pub use shearflow_solver::Sample;
 pub use sweep::*;
 
 /// Header that carries the lease token on every worker write.
@@ -125,21 +127,14 @@ pub enum RunOutcome {
 }
 
 /// One progress sample: the numbers of one `series.csv` row (made by
-/// `shearflow_runner::progress_sample`, from which the row is written too).
+/// `shearflow_runner::progress_sample`, from which the row is written too): the solver's
+/// [`Sample`] as it is (its fields sit at the top level of the JSON object), and the particle
+/// means.
 #[derive(Default, Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct ProgressSample {
-    /// Simulated time.
-    pub t: f64,
-    /// Steps taken.
-    pub step: u64,
-    /// Mean over both walls of the total x-y stress (units of eta_0 U_c / H).
-    pub wall_shear_stress: f64,
-    /// Domain-mean first normal stress difference of the polymer stress.
-    pub n1: f64,
-    /// Largest |div u| over the cells.
-    pub max_divergence: f64,
-    /// Smallest eigenvalue of the conformation tensor B over the cells.
-    pub min_eig_b: f64,
+    /// Time, steps and the fluid's diagnostics.
+    #[serde(flatten)]
+    pub sample: Sample,
     /// Mean over the particles of |y_p| (absent without particles).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mean_abs_yp: Option<f64>,
@@ -1176,8 +1171,11 @@ mod tests {
         });
         reads_past_unknown_fields(&ProgressBatch {
             samples: vec![ProgressSample {
-                t: 0.5,
-                step: 10,
+                sample: Sample {
+                    t: 0.5,
+                    step: 10,
+                    ..Default::default()
+                },
                 mean_abs_yp: Some(0.1),
                 ..Default::default()
             }],
@@ -1244,12 +1242,14 @@ mod tests {
     #[test]
     fn run_events_round_trip_through_kind_and_data() {
         let event = RunEvent::Progress(ProgressSample {
-            t: 0.5,
-            step: 10,
-            wall_shear_stress: 1.0,
-            n1: 0.25,
-            max_divergence: 1e-12,
-            min_eig_b: 1.0,
+            sample: Sample {
+                t: 0.5,
+                step: 10,
+                wall_shear_stress: 1.0,
+                n1: 0.25,
+                max_divergence: 1e-12,
+                min_eig_b: 1.0,
+            },
             ..Default::default()
         });
         let back = RunEvent::from_parts(event.kind(), &event.data_json()).unwrap();

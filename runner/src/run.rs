@@ -185,12 +185,7 @@ pub fn progress_sample(s: &Sample, particles: &[ParticleSample]) -> ProgressSamp
             .then(|| particles.iter().map(f).sum::<f64>() / particles.len() as f64)
     };
     ProgressSample {
-        t: s.t,
-        step: s.step,
-        wall_shear_stress: s.wall_shear_stress,
-        n1: s.n1,
-        max_divergence: s.max_divergence,
-        min_eig_b: s.min_eig_b,
+        sample: *s,
         mean_abs_yp: mean(&|p| p.position[1].abs()),
         mean_abs_px: mean(&|p| p.axis[0].abs()),
         mean_abs_py: mean(&|p| p.axis[1].abs()),
@@ -204,12 +199,12 @@ fn series_row(s: &Sample, particles: &[ParticleSample]) -> String {
     let p = progress_sample(s, particles);
     let mut row = format!(
         "{},{},{},{},{},{}",
-        fmt_time(p.t),
-        p.step,
-        fmt_float(p.wall_shear_stress),
-        fmt_float(p.n1),
-        fmt_float(p.max_divergence),
-        fmt_float(p.min_eig_b)
+        fmt_time(p.sample.t),
+        p.sample.step,
+        fmt_float(p.sample.wall_shear_stress),
+        fmt_float(p.sample.n1),
+        fmt_float(p.sample.max_divergence),
+        fmt_float(p.sample.min_eig_b)
     );
     // All four or none (PARTICLE_COLUMNS).
     for c in [p.mean_abs_yp, p.mean_abs_px, p.mean_abs_py, p.mean_abs_pz]
@@ -642,10 +637,7 @@ mod tests {
             particle(0.125, [0.25, -0.25, 0.625]),
         ];
         let p = progress_sample(&s, &two);
-        assert_eq!(
-            (p.t, p.step, p.wall_shear_stress, p.n1, p.min_eig_b),
-            (0.5, 10, 1.25, -0.5, 1.0)
-        );
+        assert_eq!(p.sample, s, "the solver's sample as it is");
         assert_eq!(
             [p.mean_abs_yp, p.mean_abs_px, p.mean_abs_py, p.mean_abs_pz],
             [Some(0.1875), Some(0.375), Some(0.5), Some(0.375)]

@@ -31,17 +31,61 @@ struct Schemas {
 
 /// Sets `additionalProperties: false` on every object schema that names properties and says
 /// nothing of others, at any depth: a value with a field the document does not name fails.
-fn close(schema: &mut Value) {
-    match schema {
-        Value::Object(map) => {
-            if map.contains_key("properties") && !map.contains_key("additionalProperties") {
-                map.insert("additionalProperties".into(), Value::Bool(false));
-            }
-            for value in map.values_mut() {
-                close(value);
+/// A composition (`allOf`, the schema of a `#[serde(flatten)]` field) is closed as a whole
+/// with `unevaluatedProperties: false` instead, since each part names only its own fields;
+/// so are the parts it names by reference (`Sample` in `ProgressSample`): closed alone they
+/// would refuse the other parts' fields.
+fn close(components: &mut Value) {
+    let mut parts = Vec::new();
+    composed_refs(components, &mut parts);
+    if let Some(schemas) = components["schemas"].as_object_mut() {
+        for (name, schema) in schemas.iter_mut() {
+            if !parts.contains(name) {
+                close_schema(schema, false);
             }
         }
-        Value::Array(items) => items.iter_mut().for_each(close),
+    }
+}
+
+/// The component names that an `allOf` refers to, anywhere.
+fn composed_refs(schema: &Value, out: &mut Vec<String>) {
+    match schema {
+        Value::Object(map) => {
+            for part in map.get("allOf").and_then(Value::as_array).into_iter().flatten() {
+                if let Some(name) = part["$ref"].as_str().and_then(|r| r.rsplit('/').next()) {
+                    out.push(name.to_owned());
+                }
+            }
+            map.values().for_each(|v| composed_refs(v, out));
+        }
+        Value::Array(items) => items.iter().for_each(|v| composed_refs(v, out)),
+        _ => {}
+    }
+}
+
+fn close_schema(schema: &mut Value, part_of_composition: bool) {
+    match schema {
+        Value::Object(map) => {
+            let composed = map.contains_key("allOf");
+            if composed && !map.contains_key("unevaluatedProperties") {
+                map.insert("unevaluatedProperties".into(), Value::Bool(false));
+            }
+            if !part_of_composition
+                && map.contains_key("properties")
+                && !map.contains_key("additionalProperties")
+            {
+                map.insert("additionalProperties".into(), Value::Bool(false));
+            }
+            for (key, value) in map.iter_mut() {
+                match (key.as_str(), value) {
+                    ("allOf", Value::Array(parts)) => {
+                        parts.iter_mut().for_each(|p| close_schema(p, true))
+                    }
+                    (_, value) => close_schema(value, false),
+                }
+            }
+        }
+        Value::Array(items) => items.iter_mut().for_each(|v| close_schema(v, false)),
         _ => {}
     }
 }
@@ -253,6 +297,28 @@ async fn mutated_cases_are_refused_by_the_schema_the_parser_and_the_server() {
         );
         schemas.assert_valid("ProblemDetails", &body);
     }
+}
+
+/// The closed document still refuses a field it does not name, inside a composition too: a
+/// progress sample (the solver's `Sample` flattened beside the particle means) with a stray
+/// field, or without a field of either part.
+#[test]
+fn a_closed_composition_refuses_unnamed_and_missing_fields() {
+    let schemas = Schemas::of_document();
+    let mut sample = serde_json::to_value(ProgressSample {
+        mean_abs_pz: Some(0.5),
+        ..ProgressSample::default()
+    })
+    .unwrap();
+    schemas.assert_valid("ProgressSample", &sample);
+    sample["bogus"] = json!(1);
+    assert!(!schemas.errors("ProgressSample", &sample).is_empty());
+    sample.as_object_mut().unwrap().remove("bogus");
+    sample.as_object_mut().unwrap().remove("n1");
+    assert!(!schemas.errors("ProgressSample", &sample).is_empty());
+    sample["n1"] = json!(0.0);
+    sample["mean_abs_pz"] = json!("half");
+    assert!(!schemas.errors("ProgressSample", &sample).is_empty());
 }
 
 #[test]

@@ -56,9 +56,12 @@ async fn store() -> (tempfile::TempDir, Store) {
 
 fn sample(step: u64) -> ProgressSample {
     ProgressSample {
-        t: step as f64 * 0.1,
-        step,
-        min_eig_b: 1.0,
+        sample: shearflow_protocol::Sample {
+            t: step as f64 * 0.1,
+            step,
+            min_eig_b: 1.0,
+            ..Default::default()
+        },
         ..Default::default()
     }
 }
@@ -221,12 +224,14 @@ async fn expired_leases_are_requeued_then_failed_and_stale_tokens_change_nothing
     assert_eq!(run.state, RunState::Failed);
     assert_eq!(run.lost_leases, 3);
     let sample = ProgressSample {
-        t: 1.0,
-        step: 1,
-        wall_shear_stress: 0.0,
-        n1: 0.0,
-        max_divergence: 0.0,
-        min_eig_b: 1.0,
+        sample: shearflow_protocol::Sample {
+            t: 1.0,
+            step: 1,
+            wall_shear_stress: 0.0,
+            n1: 0.0,
+            max_divergence: 0.0,
+            min_eig_b: 1.0,
+        },
         ..Default::default()
     };
     for token in &tokens {
@@ -622,7 +627,7 @@ async fn concurrent_fenced_writes_and_the_reaper_keep_the_fence(t: &TestStore) {
         events
             .iter()
             .filter_map(|e| match &e.event {
-                LogEvent::Run(RunEvent::Progress(s)) => Some(s.step),
+                LogEvent::Run(RunEvent::Progress(s)) => Some(s.sample.step),
                 _ => None,
             })
             .collect()

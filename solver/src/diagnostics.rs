@@ -11,8 +11,10 @@ use crate::grid::{Grid, inc};
 use crate::params::WALL_SPEED;
 
 /// One sample of a run. Stresses are in units of `η₀ γ̇` (γ̇ = 1, the shear rate of the
-/// undisturbed flow).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+/// undisturbed flow). Defined once: the service's progress record
+/// (`shearflow_protocol::ProgressSample`) carries it as it is, beside the particle means.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct Sample {
     /// Simulated time.
     pub t: f64,

@@ -105,12 +105,12 @@ async fn workers_killed_at_random_moments_resume_bit_for_bit() {
                 .wait_for(run.id, &format!("past step {target}"), |v| {
                     v.state.is_terminal()
                         || (v.state == RunState::Running
-                            && v.progress.is_some_and(|p| p.step >= target))
+                            && v.progress.is_some_and(|p| p.sample.step >= target))
                 })
                 .await;
             assert_eq!(seen.state, RunState::Running, "finished before the kill");
             up.kill_worker(worker);
-            kills.push(seen.progress.unwrap().step);
+            kills.push(seen.progress.unwrap().sample.step);
             // The next worker waits for the lease to expire, then resumes.
             worker = up.start_worker();
         }
@@ -218,7 +218,7 @@ async fn a_cancelled_run_resumes_from_its_checkpoint_with_provenance_and_bundle(
     let id = run.id;
     let w = up.start_worker();
     up.wait_for(id, "a third done", |v| {
-        v.progress.is_some_and(|p| p.step >= total / 3)
+        v.progress.is_some_and(|p| p.sample.step >= total / 3)
     })
     .await;
     let r = up
@@ -262,7 +262,7 @@ async fn a_cancelled_run_resumes_from_its_checkpoint_with_provenance_and_bundle(
     let first = log[log_before..]
         .iter()
         .find_map(|e| match e {
-            LogEvent::Run(RunEvent::Progress(p)) => Some(p.step),
+            LogEvent::Run(RunEvent::Progress(p)) => Some(p.sample.step),
             _ => None,
         })
         .unwrap();
@@ -391,7 +391,10 @@ async fn a_data_directory_that_refuses_writes_keeps_the_run_waiting_and_loses_no
     // running under its first lease (heartbeats go on), instead of failing.
     let ended = up
         .wait_for(id, "at its end", |v| {
-            v.state.is_terminal() || v.progress.as_ref().is_some_and(|p| p.t >= 40.0 - 1e-9)
+            v.state.is_terminal()
+                || v.progress
+                    .as_ref()
+                    .is_some_and(|p| p.sample.t >= 40.0 - 1e-9)
         })
         .await;
     tokio::time::sleep(Duration::from_secs(3)).await;

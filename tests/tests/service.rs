@@ -114,18 +114,18 @@ async fn submit_run_stream_and_download_artifacts() {
                 .collect();
             assert_eq!(rows.len(), samples.len());
             for (row, s) in rows.iter().zip(&samples) {
-                assert!((row[0] - s.t).abs() < 1e-9);
-                assert_eq!(row[1], s.step as f64);
-                assert_eq!(row[2], s.wall_shear_stress);
-                assert_eq!(row[3], s.n1);
-                assert_eq!(row[5], s.min_eig_b);
+                assert!((row[0] - s.sample.t).abs() < 1e-9);
+                assert_eq!(row[1], s.sample.step as f64);
+                assert_eq!(row[2], s.sample.wall_shear_stress);
+                assert_eq!(row[3], s.sample.n1);
+                assert_eq!(row[5], s.sample.min_eig_b);
             }
         }
     }
     let done = up.run(run.id).await;
     assert_eq!(done.state, RunState::Succeeded);
     assert_eq!(done.attempts.len(), 1);
-    assert_eq!(done.progress.unwrap().t, 1.0);
+    assert_eq!(done.progress.unwrap().sample.t, 1.0);
     let provenance: serde_json::Value = up
         .req(
             reqwest::Method::GET,
@@ -188,7 +188,7 @@ async fn sse_reconnect_with_last_event_id_misses_and_repeats_nothing() {
         "{} events; reconnected while the run was {:?} at t = {:?}",
         seen.len(),
         mid.state,
-        mid.progress.map(|p| p.t)
+        mid.progress.map(|p| p.sample.t)
     );
 }
 
@@ -201,7 +201,7 @@ async fn cancel_a_queued_and_a_running_run() {
     let long = up.submit(&case("long", 5000.0, 1.0)).await;
     let queued = up.submit(&case("behind", 1.0, 0.1)).await;
     up.wait_for(long.id, "running with progress", |r| {
-        r.state == RunState::Running && r.progress.is_some_and(|p| p.t >= 1.0)
+        r.state == RunState::Running && r.progress.is_some_and(|p| p.sample.t >= 1.0)
     })
     .await;
 
@@ -226,7 +226,7 @@ async fn cancel_a_queued_and_a_running_run() {
     );
     eprintln!("running run cancelled {took:?} after the request (heartbeat {heartbeat:?})");
     assert_eq!(up.cancel(long.id).await.state, RunState::Cancelled);
-    let t = done.progress.unwrap().t;
+    let t = done.progress.unwrap().sample.t;
     assert!(t < 5000.0);
     // What was written up to the stop is kept.
     let list = up.artifact_list(long.id).await;
@@ -246,7 +246,7 @@ async fn cancel_a_queued_and_a_running_run() {
         .filter_map(|a| a.step)
         .max()
         .expect("a checkpoint of the stop");
-    assert!(newest >= done.progress.unwrap().step, "{list:?}");
+    assert!(newest >= done.progress.unwrap().sample.step, "{list:?}");
     // The worker goes on to the next run.
     let next = up.submit(&case("after", 0.5, 0.1)).await;
     up.wait_for(next.id, "succeeded", |r| r.state == RunState::Succeeded)
@@ -618,7 +618,7 @@ async fn resume_and_fetch_through_the_cli() {
     let id = up.submit(&body).await.id;
     let ids = id.to_string();
     up.wait_for(id, "past a checkpoint", |v| {
-        v.progress.is_some_and(|p| p.t >= 2.0)
+        v.progress.is_some_and(|p| p.sample.t >= 2.0)
     })
     .await;
     assert!(up.cli(&["cancel", &ids]).status.success());

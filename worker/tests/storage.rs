@@ -457,7 +457,7 @@ async fn a_wait_for_storage_is_shown_in_the_run_until_an_upload_is_stored() {
                 RunState::Running,
                 "the wait must clear with the store's space, not with the run's end: {view:?}"
             );
-            let t = view.progress.map_or(0.0, |p| p.t);
+            let t = view.progress.map_or(0.0, |p| p.sample.t);
             assert!(t < 60.0, "{view:?}");
             break;
         }

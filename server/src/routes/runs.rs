@@ -55,7 +55,7 @@ async fn view_with(
                 .and_then(|a| a.resumed_from.as_ref())
                 .map_or(0.0, |c| c.t);
             let elapsed = (now_ms() - started) as f64 / 1000.0;
-            eta(sample.t, t0, t_end, elapsed)
+            eta(sample.sample.t, t0, t_end, elapsed)
         }
         _ => None,
     };

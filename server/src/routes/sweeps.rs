@@ -842,7 +842,7 @@ pub(crate) struct Metrics {
 pub(crate) fn trajectory(samples: Vec<ProgressSample>) -> Vec<ProgressSample> {
     let mut out: Vec<ProgressSample> = Vec::with_capacity(samples.len());
     for s in samples {
-        while out.last().is_some_and(|last| last.t >= s.t) {
+        while out.last().is_some_and(|last| last.sample.t >= s.sample.t) {
             out.pop();
         }
         out.push(s);
@@ -857,16 +857,16 @@ pub(crate) fn metrics(samples: &[ProgressSample], t_from: f64) -> Metrics {
         [
             s.mean_abs_pz,
             s.mean_abs_yp,
-            Some(s.wall_shear_stress),
-            Some(s.n1),
+            Some(s.sample.wall_shear_stress),
+            Some(s.sample.n1),
         ]
     };
-    let window: Vec<&ProgressSample> = samples.iter().filter(|s| s.t >= t_from).collect();
+    let window: Vec<&ProgressSample> = samples.iter().filter(|s| s.sample.t >= t_from).collect();
     let mut averages = [None; 4];
     for (q, avg) in averages.iter_mut().enumerate() {
         let points: Vec<(f64, f64)> = window
             .iter()
-            .filter_map(|s| pick(s)[q].map(|v| (s.t, v)))
+            .filter_map(|s| pick(s)[q].map(|v| (s.sample.t, v)))
             .collect();
         *avg = match points.as_slice() {
             [] => None,
@@ -881,7 +881,7 @@ pub(crate) fn metrics(samples: &[ProgressSample], t_from: f64) -> Metrics {
         };
     }
     Metrics {
-        t_final: samples.last().map(|s| s.t),
+        t_final: samples.last().map(|s| s.sample.t),
         t_from,
         samples: window.len(),
         final_values: samples.last().map_or([None; 4], pick),
@@ -1045,9 +1045,12 @@ mod tests {
 
     fn sample(t: f64, pz: Option<f64>, tau: f64) -> ProgressSample {
         ProgressSample {
-            t,
-            wall_shear_stress: tau,
-            n1: 2.0 * tau,
+            sample: shearflow_protocol::Sample {
+                t,
+                wall_shear_stress: tau,
+                n1: 2.0 * tau,
+                ..Default::default()
+            },
             mean_abs_pz: pz,
             ..Default::default()
         }
@@ -1084,7 +1087,10 @@ mod tests {
             sample(1.0, None, 20.0),
             sample(2.0, None, 30.0),
         ];
-        let t: Vec<f64> = trajectory(s).iter().map(|s| s.wall_shear_stress).collect();
+        let t: Vec<f64> = trajectory(s)
+            .iter()
+            .map(|s| s.sample.wall_shear_stress)
+            .collect();
         assert_eq!(t, [1.0, 20.0, 30.0]);
     }
 
