@@ -51,7 +51,12 @@ fn close(components: &mut Value) {
 fn composed_refs(schema: &Value, out: &mut Vec<String>) {
     match schema {
         Value::Object(map) => {
-            for part in map.get("allOf").and_then(Value::as_array).into_iter().flatten() {
+            for part in map
+                .get("allOf")
+                .and_then(Value::as_array)
+                .into_iter()
+                .flatten()
+            {
                 if let Some(name) = part["$ref"].as_str().and_then(|r| r.rsplit('/').next()) {
                     out.push(name.to_owned());
                 }
