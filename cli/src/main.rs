@@ -120,18 +120,18 @@ enum Command {
     Token(service::TokenArgs),
 }
 
-/// mimalloc rather than glibc's malloc, for both halves of the binary.
-///
-/// The server: a 30-minute soak of `shearflow up` (one run a second) showed its live heap flat
-/// under heaptrack while glibc kept the freed memory of its per-thread arenas, so its RSS rose
-/// 62 KiB/min and more (docs/reliability.md, "The soak's slope, looked into").
+/// mimalloc rather than glibc's malloc.
 ///
 /// The solver: glibc gave every field above its `mmap` threshold a page-aligned mapping of its
 /// own, so the rows a stencil streams side by side from several fields fell into the same cache
 /// sets, and the first model of a process ran 15-20 % slower than a second one unless the
-/// threshold was raised first (docs/performance.md, "Where the fields sit"). mimalloc needs no
-/// such trick. The bits of every result are the same under either allocator: only addresses
-/// change.
+/// threshold was raised first, which in turn made glibc keep up to 64 MiB of freed heap in the
+/// server. Under mimalloc the first model is as fast as the second and about 5 % faster than
+/// glibc's best (docs/performance.md, "Where the fields sit"). The bits of every result are the
+/// same under either allocator: only addresses change.
+///
+/// The server: its RSS in a 30-minute soak still rises (docs/reliability.md, "The soak's
+/// slope, looked into", soak D), as it did under glibc.
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
