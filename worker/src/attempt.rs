@@ -228,7 +228,6 @@ impl<'a> Attempt<'a> {
         let t_bits = Arc::new(AtomicU64::new(0));
         let (samples_tx, mut samples_rx) = mpsc::unbounded_channel::<ProgressSample>();
         let (ckpt_tx, ckpt_rx) = mpsc::unbounded_channel::<Upload>();
-        let fields_tx = ckpt_tx.clone();
         // The outputs go through the same queue, after everything the solver wrote.
         let mut outputs_tx = Some(ckpt_tx.clone());
         let lost_flag = Arc::new(AtomicBool::new(false));
@@ -246,78 +245,21 @@ impl<'a> Attempt<'a> {
                 waiting: waiting.clone(),
             },
         ));
-        let solver = {
-            let (stop, step, t_bits, out) =
-                (stop.clone(), step.clone(), t_bits.clone(), out.clone());
-            let fields_staging = staging.clone();
-            let calibration = config.calibration.clone();
-            let mut staged_files = 0u64;
-            tokio::task::spawn_blocking(move || {
-                let options = RunOptions {
-                    stop,
-                    on_sample: Box::new(move |s, ps| {
-                        let _ = samples_tx.send(shearflow_runner::progress_sample(s, ps));
-                    }),
-                    on_step: Box::new(move |n, t| {
-                        step.store(n, Ordering::Relaxed);
-                        t_bits.store(t.to_bits(), Ordering::Relaxed);
-                    }),
-                    checkpoint: Some(CheckpointPolicy::from_plan(&plan)),
-                    resume_from,
-                    on_checkpoint: Box::new(move |info: &CheckpointInfo| {
-                        // The runner deletes old checkpoints as new ones come; a hard link (or
-                        // a copy) keeps this one for its upload.
-                        let name = info
-                            .path
-                            .file_name()
-                            .map(|n| n.to_string_lossy().into_owned())
-                            .unwrap_or_else(|| shearflow_runner::checkpoint_name(info.step));
-                        let staged = staging.join(&name);
-                        let _ = std::fs::remove_file(&staged);
-                        let kept = std::fs::hard_link(&info.path, &staged)
-                            .or_else(|_| std::fs::copy(&info.path, &staged).map(|_| ()));
-                        match kept {
-                            Ok(()) => {
-                                let _ = ckpt_tx.send(Upload::Checkpoint(info.clone(), staged));
-                            }
-                            Err(e) => tracing::warn!(
-                                run_id, step = info.step, error.message = %e,
-                                "cannot keep a checkpoint for upload"
-                            ),
-                        }
-                    }),
-                    on_fields: Box::new(move |files: &[PathBuf]| {
-                        // Uploaded as written (the .pvd last, rewritten with each snapshot),
-                        // so an attempt that is released or killed keeps the snapshots it
-                        // wrote. Each file is staged under a name of its own: the .pvd of the
-                        // next snapshot must not replace this one's before it is uploaded.
-                        for path in files {
-                            let Some(name) =
-                                path.file_name().map(|n| n.to_string_lossy().into_owned())
-                            else {
-                                continue;
-                            };
-                            staged_files += 1;
-                            let staged =
-                                fields_staging.join(format!("field-{staged_files}-{name}"));
-                            let kept = std::fs::hard_link(path, &staged)
-                                .or_else(|_| std::fs::copy(path, &staged).map(|_| ()));
-                            match kept {
-                                Ok(()) => {
-                                    let _ = fields_tx.send(Upload::Artifact(name, staged));
-                                }
-                                Err(e) => tracing::warn!(
-                                    run_id, file = %name, error.message = %e,
-                                    "cannot keep a field snapshot for upload"
-                                ),
-                            }
-                        }
-                    }),
-                    calibration,
-                };
-                shearflow_runner::run(&plan, &out, options)
-            })
-        };
+        let solver = start_solver(
+            run_id,
+            plan,
+            resume_from,
+            out.clone(),
+            staging,
+            config.calibration.clone(),
+            SolverLinks {
+                stop: stop.clone(),
+                step: step.clone(),
+                t_bits: t_bits.clone(),
+                samples: samples_tx,
+                uploads: ckpt_tx,
+            },
+        );
         tokio::pin!(solver);
         tokio::pin!(uploader);
         // The deadline, as a timer that never fires when there is none.
@@ -379,26 +321,18 @@ impl<'a> Attempt<'a> {
                         t: Some(f64::from_bits(t_bits.load(Ordering::Relaxed))),
                         storage: waiting.report(),
                     };
-                    match api.heartbeat(run_id, &lease.token, &beat).await {
-                        Ok(reply) => {
-                            lease.renewed = Instant::now();
-                            lease.ttl = Duration::from_millis(reply.lease_ttl_ms);
-                            if reply.cancel_requested && !cancelled {
+                    match renew(api, lease, &beat).await {
+                        Renewal::Renewed { cancel_requested } => {
+                            if cancel_requested && !cancelled {
                                 tracing::info!(run_id, "cancel requested: stopping");
                                 cancelled = true;
                                 stop.store(true, Ordering::Relaxed);
                             }
                         }
-                        Err(WorkerError::StaleLease) => {
+                        Renewal::Failed => {}
+                        Renewal::Lost => {
                             lost = true;
                             stop.store(true, Ordering::Relaxed);
-                        }
-                        Err(e) => {
-                            tracing::warn!(run_id, error.message = %e, "heartbeat failed");
-                            if !lease.may_be_live() {
-                                lost = true;
-                                stop.store(true, Ordering::Relaxed);
-                            }
                         }
                     }
                 }
@@ -453,37 +387,11 @@ impl<'a> Attempt<'a> {
         if let Err(e) = flushed {
             return Stage::Finish(Ending::Abandon(e));
         }
-        let report = match result.expect("the loop ends once the solver has returned") {
-            Ok(Ok(report)) => report,
-            Ok(Err(e)) => {
-                return Stage::Finish(Ending::Fail(FailRequest {
-                    reason: FailReason::WorkerError,
-                    message: e.to_string(),
-                    problems: Vec::new(),
-                }));
-            }
-            Err(join) => {
-                return Stage::Finish(Ending::Abandon(WorkerError::Join(join.to_string())));
-            }
-        };
-        match uploaded.expect("the loop ends once the uploads have ended") {
-            Ok(Uploaded::Stored) => {}
-            Ok(Uploaded::Lost) => return Stage::Finish(Ending::Lost),
-            Ok(Uploaded::GaveUp) => return Stage::Finish(Ending::Release),
-            Ok(Uploaded::OutputRefused(req)) => return Stage::Finish(Ending::Fail(req)),
-            Err(join) => return Stage::Finish(Ending::Abandon(WorkerError::Join(join))),
-        }
-        let outcome = match report.outcome {
-            Outcome::Completed => WorkerOutcome::Completed,
-            Outcome::Interrupted if cancelled_at_end => WorkerOutcome::Interrupted,
-            Outcome::Interrupted => return Stage::Finish(Ending::Release),
-            Outcome::Diverged(d) => WorkerOutcome::Diverged(d),
-        };
-        Stage::Finish(Ending::Complete(CompleteRequest {
-            outcome,
-            steps: report.steps,
-            wall_seconds: report.wall_seconds,
-        }))
+        conclude(
+            result.expect("the loop ends once the solver has returned"),
+            uploaded.expect("the loop ends once the uploads have ended"),
+            cancelled_at_end,
+        )
     }
 
     /// Writes the end of the attempt and removes its folder. The only stage that ends an
@@ -951,4 +859,178 @@ where
             Err(e) => return Err(e),
         }
     }
+}
+
+/// What a heartbeat did to the lease.
+enum Renewal {
+    /// Renewed (its new length is in the lease); whether the user asked for a cancel.
+    Renewed { cancel_requested: bool },
+    /// Not renewed this time, but the lease may still be live: try again at the next beat.
+    Failed,
+    /// Gone: the server says the token is stale, or no renewal came within 90 % of its length.
+    Lost,
+}
+
+/// Sends one heartbeat and renews the lease by its answer.
+async fn renew(api: &Api, lease: &mut Lease, beat: &Heartbeat) -> Renewal {
+    match api.heartbeat(lease.run_id, &lease.token, beat).await {
+        Ok(reply) => {
+            lease.renewed = Instant::now();
+            lease.ttl = Duration::from_millis(reply.lease_ttl_ms);
+            Renewal::Renewed {
+                cancel_requested: reply.cancel_requested,
+            }
+        }
+        Err(WorkerError::StaleLease) => Renewal::Lost,
+        Err(e) => {
+            tracing::warn!(run_id = lease.run_id, error.message = %e, "heartbeat failed");
+            if lease.may_be_live() {
+                Renewal::Failed
+            } else {
+                Renewal::Lost
+            }
+        }
+    }
+}
+
+/// How an attempt whose solver returned and whose uploads ended (lease kept, progress
+/// flushed) ends: the solver's error fails the run, an upload given up releases it, an
+/// interruption that no cancel asked for (shutdown, deadline) releases it, and every other
+/// end completes it with its outcome.
+fn conclude(
+    solved: Result<
+        Result<shearflow_runner::RunReport, shearflow_runner::RunError>,
+        tokio::task::JoinError,
+    >,
+    uploaded: Result<Uploaded, String>,
+    cancelled_at_end: bool,
+) -> Stage {
+    let report = match solved {
+        Ok(Ok(report)) => report,
+        Ok(Err(e)) => {
+            return Stage::Finish(Ending::Fail(FailRequest {
+                reason: FailReason::WorkerError,
+                message: e.to_string(),
+                problems: Vec::new(),
+            }));
+        }
+        Err(join) => {
+            return Stage::Finish(Ending::Abandon(WorkerError::Join(join.to_string())));
+        }
+    };
+    match uploaded {
+        Ok(Uploaded::Stored) => {}
+        Ok(Uploaded::Lost) => return Stage::Finish(Ending::Lost),
+        Ok(Uploaded::GaveUp) => return Stage::Finish(Ending::Release),
+        Ok(Uploaded::OutputRefused(req)) => return Stage::Finish(Ending::Fail(req)),
+        Err(join) => return Stage::Finish(Ending::Abandon(WorkerError::Join(join))),
+    }
+    let outcome = match report.outcome {
+        Outcome::Completed => WorkerOutcome::Completed,
+        Outcome::Interrupted if cancelled_at_end => WorkerOutcome::Interrupted,
+        Outcome::Interrupted => return Stage::Finish(Ending::Release),
+        Outcome::Diverged(d) => WorkerOutcome::Diverged(d),
+    };
+    Stage::Finish(Ending::Complete(CompleteRequest {
+        outcome,
+        steps: report.steps,
+        wall_seconds: report.wall_seconds,
+    }))
+}
+
+/// What ties the solver's thread to the attempt: its stop flag, its live counters (read by
+/// the heartbeats), where its samples go and the upload queue.
+struct SolverLinks {
+    stop: Arc<AtomicBool>,
+    step: Arc<AtomicU64>,
+    t_bits: Arc<AtomicU64>,
+    samples: mpsc::UnboundedSender<ProgressSample>,
+    uploads: mpsc::UnboundedSender<Upload>,
+}
+
+/// Starts the solver on a blocking thread: its samples go to `links.samples`, and each
+/// checkpoint it writes and each field snapshot, hard-linked (or copied) into `staging` under
+/// a name of its own, to the upload queue `links.uploads`.
+fn start_solver(
+    run_id: i64,
+    plan: Box<RunPlan>,
+    resume_from: Option<PathBuf>,
+    out: PathBuf,
+    staging: PathBuf,
+    calibration: Option<shearflow_protocol::Calibration>,
+    links: SolverLinks,
+) -> tokio::task::JoinHandle<Result<shearflow_runner::RunReport, shearflow_runner::RunError>> {
+    let SolverLinks {
+        stop,
+        step,
+        t_bits,
+        samples: samples_tx,
+        uploads: ckpt_tx,
+    } = links;
+    let fields_tx = ckpt_tx.clone();
+    let fields_staging = staging.clone();
+    let mut staged_files = 0u64;
+    tokio::task::spawn_blocking(move || {
+        let options = RunOptions {
+            stop,
+            on_sample: Box::new(move |s, ps| {
+                let _ = samples_tx.send(shearflow_runner::progress_sample(s, ps));
+            }),
+            on_step: Box::new(move |n, t| {
+                step.store(n, Ordering::Relaxed);
+                t_bits.store(t.to_bits(), Ordering::Relaxed);
+            }),
+            checkpoint: Some(CheckpointPolicy::from_plan(&plan)),
+            resume_from,
+            on_checkpoint: Box::new(move |info: &CheckpointInfo| {
+                // The runner deletes old checkpoints as new ones come; a hard link (or
+                // a copy) keeps this one for its upload.
+                let name = info
+                    .path
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_else(|| shearflow_runner::checkpoint_name(info.step));
+                let staged = staging.join(&name);
+                let _ = std::fs::remove_file(&staged);
+                let kept = std::fs::hard_link(&info.path, &staged)
+                    .or_else(|_| std::fs::copy(&info.path, &staged).map(|_| ()));
+                match kept {
+                    Ok(()) => {
+                        let _ = ckpt_tx.send(Upload::Checkpoint(info.clone(), staged));
+                    }
+                    Err(e) => tracing::warn!(
+                        run_id, step = info.step, error.message = %e,
+                        "cannot keep a checkpoint for upload"
+                    ),
+                }
+            }),
+            on_fields: Box::new(move |files: &[PathBuf]| {
+                // Uploaded as written (the .pvd last, rewritten with each snapshot),
+                // so an attempt that is released or killed keeps the snapshots it
+                // wrote. Each file is staged under a name of its own: the .pvd of the
+                // next snapshot must not replace this one's before it is uploaded.
+                for path in files {
+                    let Some(name) = path.file_name().map(|n| n.to_string_lossy().into_owned())
+                    else {
+                        continue;
+                    };
+                    staged_files += 1;
+                    let staged = fields_staging.join(format!("field-{staged_files}-{name}"));
+                    let kept = std::fs::hard_link(path, &staged)
+                        .or_else(|_| std::fs::copy(path, &staged).map(|_| ()));
+                    match kept {
+                        Ok(()) => {
+                            let _ = fields_tx.send(Upload::Artifact(name, staged));
+                        }
+                        Err(e) => tracing::warn!(
+                            run_id, file = %name, error.message = %e,
+                            "cannot keep a field snapshot for upload"
+                        ),
+                    }
+                }
+            }),
+            calibration,
+        };
+        shearflow_runner::run(&plan, &out, options)
+    })
 }
