@@ -950,7 +950,7 @@ async fn a_sweep_is_stored_whole_once_per_key_then_cancelled_and_resumed_whole(t
         [(RunState::Queued, 3)]
     );
     let mine: Vec<_> = store.sweeps(Some("u"), None, 10).await.unwrap();
-    assert_eq!(mine, [sweep.clone()]);
+    assert_eq!(mine, std::slice::from_ref(&sweep));
     let all: Vec<_> = store.sweeps(None, None, 10).await.unwrap();
     assert_eq!(
         all.iter().map(|s| s.id).collect::<Vec<_>>(),
@@ -958,7 +958,7 @@ async fn a_sweep_is_stored_whole_once_per_key_then_cancelled_and_resumed_whole(t
     );
     assert_eq!(
         store.sweeps(None, Some(other.id), 10).await.unwrap(),
-        [sweep.clone()]
+        std::slice::from_ref(&sweep)
     );
 
     // One member running: the cancel asks its worker to stop, the queued ones end at once.
