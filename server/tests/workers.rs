@@ -468,3 +468,73 @@ async fn a_newer_workers_unknown_fields_are_ignored_but_a_cases_are_refused() {
         "{problem:?}"
     );
 }
+
+/// The calibration a worker announces with its lease request (`shearflow bench --calibrate`)
+/// is recorded as sent and listed; a request with an unusable one is refused whole, each
+/// problem named by its pointer, and records nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_calibration_announced_with_a_lease_request_is_listed_and_a_bad_one_refused() {
+    use shearflow_protocol::{CALIBRATION_FORMAT, Calibration, CalibrationPoint};
+    let s = start(WINDOW).await;
+    let calibration = Calibration {
+        format: CALIBRATION_FORMAT.into(),
+        version: "0.1.0".into(),
+        git_commit: "unknown".into(),
+        cpu_model: "test cpu".into(),
+        logical_cpus: 2,
+        simd: "generic".into(),
+        threads: 2,
+        measured_at: "2026-12-25T00:00:00+00:00".into(),
+        checkpoint_bytes_per_second: 2e8,
+        points: vec![CalibrationPoint {
+            model: "giesekus".into(),
+            cells: 64,
+            ns_per_cell_step: 47.1,
+            sample_ns_per_cell: 10.0,
+            setup_ns_per_cell: 100.0,
+            particle_nodes: Some(24),
+            particle_ns_per_step: Some(1e5),
+        }],
+        log_points: Vec::new(),
+    };
+    let lease = |id: &str, calibration: serde_json::Value| {
+        s.req(reqwest::Method::POST, "/v1/worker/lease")
+            .json(&serde_json::json!({
+                "worker_id": id, "host": "h", "wait_ms": 0,
+                "capacity": {"cores": 2, "memory_bytes": 1u64 << 30, "calibration": calibration},
+            }))
+            .send()
+    };
+    let r = lease("w-cal", serde_json::to_value(&calibration).unwrap())
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 204, "{}", r.text().await.unwrap());
+    let list: WorkerList = s.get("/v1/workers").await;
+    let w = list.workers.iter().find(|w| w.id == "w-cal").unwrap();
+    let listed = w.capacity.as_ref().and_then(|c| c.calibration.as_ref());
+    assert_eq!(listed, Some(&calibration));
+
+    let mut bad = serde_json::to_value(&calibration).unwrap();
+    bad["format"] = "shearflow-calibration/0".into();
+    bad["checkpoint_bytes_per_second"] = (-1.0).into();
+    let r = lease("w-bad", bad).await.unwrap();
+    assert_eq!(r.status(), 422);
+    let problems: shearflow_protocol::ProblemDetails = r.json().await.unwrap();
+    let pointers: Vec<&str> = problems
+        .problems
+        .iter()
+        .map(|p| p.pointer.as_str())
+        .collect();
+    assert_eq!(
+        pointers,
+        [
+            "/capacity/calibration/format",
+            "/capacity/calibration/checkpoint_bytes_per_second"
+        ]
+    );
+    let list: WorkerList = s.get("/v1/workers").await;
+    assert!(
+        list.workers.iter().all(|w| w.id != "w-bad"),
+        "nothing recorded"
+    );
+}
