@@ -14,8 +14,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use shearflow_protocol::{
-    CALIBRATION_FORMAT, Calibration, CalibrationPoint, LogEvent, ProgressSample, RunEvent,
-    RunOutcome, RunState, StorageWait, SweepWindow, WorkerCapacity,
+    LogEvent, ProgressSample, RunEvent, RunOutcome, RunState, StorageWait, SweepWindow,
+    WorkerCapacity,
 };
 use shearflow_server::store::{
     Finish, NewMember, NewRun, NewSweep, Principal, Role, Store, StoreError, SweepRequeue,
@@ -1009,27 +1009,7 @@ fn capacity(cores: u32, gib: u64, calibrated: bool) -> WorkerCapacity {
     WorkerCapacity {
         cores,
         memory_bytes: gib << 30,
-        calibration: calibrated.then(|| Calibration {
-            format: CALIBRATION_FORMAT.into(),
-            version: "0.0.0".into(),
-            git_commit: "unknown".into(),
-            cpu_model: "test cpu".into(),
-            logical_cpus: 2,
-            simd: "generic".into(),
-            threads: cores,
-            measured_at: "2026-12-25T00:00:00+00:00".into(),
-            checkpoint_bytes_per_second: 1e8,
-            points: vec![CalibrationPoint {
-                model: "giesekus".into(),
-                cells: 64,
-                ns_per_cell_step: 47.1,
-                sample_ns_per_cell: 10.0,
-                setup_ns_per_cell: 100.0,
-                particle_nodes: Some(24),
-                particle_ns_per_step: Some(1e5),
-            }],
-            log_points: Vec::new(),
-        }),
+        calibration: calibrated.then(|| support::calibration(cores)),
     }
 }
 

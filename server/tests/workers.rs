@@ -2,6 +2,8 @@
 //! process (port 0, a real SQLite file in a temp dir). The workers are played by the test:
 //! their capacity announcements, long polls and refusals are reached exactly.
 
+mod support;
+
 use std::time::{Duration, Instant};
 
 use shearflow_protocol::{Health, LeaseGrant, RunState, RunView, WorkerList};
@@ -474,29 +476,8 @@ async fn a_newer_workers_unknown_fields_are_ignored_but_a_cases_are_refused() {
 /// problem named by its pointer, and records nothing.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_calibration_announced_with_a_lease_request_is_listed_and_a_bad_one_refused() {
-    use shearflow_protocol::{CALIBRATION_FORMAT, Calibration, CalibrationPoint};
     let s = start(WINDOW).await;
-    let calibration = Calibration {
-        format: CALIBRATION_FORMAT.into(),
-        version: "0.1.0".into(),
-        git_commit: "unknown".into(),
-        cpu_model: "test cpu".into(),
-        logical_cpus: 2,
-        simd: "generic".into(),
-        threads: 2,
-        measured_at: "2026-12-25T00:00:00+00:00".into(),
-        checkpoint_bytes_per_second: 2e8,
-        points: vec![CalibrationPoint {
-            model: "giesekus".into(),
-            cells: 64,
-            ns_per_cell_step: 47.1,
-            sample_ns_per_cell: 10.0,
-            setup_ns_per_cell: 100.0,
-            particle_nodes: Some(24),
-            particle_ns_per_step: Some(1e5),
-        }],
-        log_points: Vec::new(),
-    };
+    let calibration = support::calibration(2);
     let lease = |id: &str, calibration: serde_json::Value| {
         s.req(reqwest::Method::POST, "/v1/worker/lease")
             .json(&serde_json::json!({

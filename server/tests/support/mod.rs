@@ -9,6 +9,7 @@
 use std::io::Write;
 use std::sync::atomic::{AtomicU64, Ordering};
 
+use shearflow_protocol::{CALIBRATION_FORMAT, Calibration, CalibrationPoint};
 use shearflow_server::Store;
 use sqlx::Connection;
 
@@ -170,4 +171,30 @@ macro_rules! on_both_backends {
             )*
         }
     };
+}
+
+/// A calibration as `shearflow bench --calibrate` writes one, measured with `threads` solver
+/// threads: one Giesekus point at 64 cells (the store's and the lease tests' announcements).
+pub fn calibration(threads: u32) -> Calibration {
+    Calibration {
+        format: CALIBRATION_FORMAT.into(),
+        version: "0.1.0".into(),
+        git_commit: "unknown".into(),
+        cpu_model: "test cpu".into(),
+        logical_cpus: 2,
+        simd: "generic".into(),
+        threads,
+        measured_at: "2026-12-25T00:00:00+00:00".into(),
+        checkpoint_bytes_per_second: 2e8,
+        points: vec![CalibrationPoint {
+            model: "giesekus".into(),
+            cells: 64,
+            ns_per_cell_step: 47.1,
+            sample_ns_per_cell: 10.0,
+            setup_ns_per_cell: 100.0,
+            particle_nodes: Some(24),
+            particle_ns_per_step: Some(1e5),
+        }],
+        log_points: Vec::new(),
+    }
 }
