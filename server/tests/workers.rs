@@ -108,6 +108,13 @@ impl Running {
     }
 }
 
+/// The pointers of the problems a 422 answer lists, in order.
+async fn refused_pointers(r: reqwest::Response) -> Vec<String> {
+    assert_eq!(r.status(), 422);
+    let problems: shearflow_protocol::ProblemDetails = r.json().await.unwrap();
+    problems.problems.into_iter().map(|p| p.pointer).collect()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_capacity_announcement_is_listed_with_liveness() {
     let s = start(WINDOW).await;
@@ -312,13 +319,7 @@ async fn a_refused_run_is_requeued_and_not_leased_to_that_worker_again() {
         .send()
         .await
         .unwrap();
-    assert_eq!(bad.status(), 422);
-    let problems: shearflow_protocol::ProblemDetails = bad.json().await.unwrap();
-    let pointers: Vec<&str> = problems
-        .problems
-        .iter()
-        .map(|p| p.pointer.as_str())
-        .collect();
+    let pointers = refused_pointers(bad).await;
     assert_eq!(
         pointers,
         [
@@ -499,13 +500,7 @@ async fn a_calibration_announced_with_a_lease_request_is_listed_and_a_bad_one_re
     bad["format"] = "shearflow-calibration/0".into();
     bad["checkpoint_bytes_per_second"] = (-1.0).into();
     let r = lease("w-bad", bad).await.unwrap();
-    assert_eq!(r.status(), 422);
-    let problems: shearflow_protocol::ProblemDetails = r.json().await.unwrap();
-    let pointers: Vec<&str> = problems
-        .problems
-        .iter()
-        .map(|p| p.pointer.as_str())
-        .collect();
+    let pointers = refused_pointers(r).await;
     assert_eq!(
         pointers,
         [
