@@ -357,6 +357,138 @@ def calibrated_seconds(cal, model, cells, total_cells, steps):
     return total_cells * steps * ns_per_cell(cal, model, cells) * 1e-9
 
 
+def fig3_grids(de):
+    """The default-numerics Fig. 3 runs at one De for the grid comparison, coarsest first:
+    (name, metadata, [(t, p_z)]), each from validation/results/ or, where no finished run
+    exists, from its partial archive (validation/results/partial/)."""
+    out = []
+    for name in (f"fig3-32-de{de}", f"fig3-48-de{de}", f"fig3-48-de{de}-dt0.002",
+                 f"fig3-64-de{de}", f"fig3-96-de{de}-dt0.002", f"fig3-128-de{de}"):
+        path = RESULTS / f"{name}.csv"
+        if not path.exists():
+            path = RESULTS / "partial" / f"{name}.csv"
+            if not path.exists():
+                continue
+        meta = json.loads(path.with_suffix(".json").read_text())
+        out.append((name, meta, [(float(r["t"]), float(r["pz"]), float(r["px"]))
+                                 for r in rows(path)]))
+    return out
+
+
+def interpolate(ts, ys, t):
+    """ys(t) by linear interpolation between the samples (ts increasing; clamped at the ends):
+    the grids sample at different steps, so a reference is read between its samples."""
+    import bisect
+    i = bisect.bisect_left(ts, t)
+    if i <= 0:
+        return ys[0]
+    if i >= len(ts):
+        return ys[-1]
+    w = (t - ts[i - 1]) / (ts[i] - ts[i - 1])
+    return ys[i - 1] + w * (ys[i] - ys[i - 1])
+
+
+def richardson_ratios(f_coarse, f_mid, f_fine, r21, r32, iterations=200):
+    """Observed order, extrapolated value and the fine grid's GCI (safety 1.25) from three
+    grids refined by the ratios r32 (coarse to mid) and r21 (mid to fine), which may differ:
+    Celik et al. (2008, J. Fluids Eng. 130, 078001), the fixed-point iteration
+    p = |ln|e32/e21| + q(p)| / ln r21 with q(p) = ln((r21^p - s)/(r32^p - s)), s = sign(e32/e21).
+    None where the three values are not monotone (s < 0: oscillatory convergence, no order) or
+    the iteration does not settle."""
+    e21, e32 = f_mid - f_fine, f_coarse - f_mid
+    if e21 == 0 or e32 == 0 or e21 * e32 < 0:
+        return None
+    ratio = abs(e32 / e21)
+    p = math.log(ratio) / math.log(r21)
+    for _ in range(iterations):
+        q = math.log((r21**p - 1.0) / (r32**p - 1.0))
+        new = abs(math.log(ratio) + q) / math.log(r21)
+        if abs(new - p) < 1e-12:
+            p = new
+            break
+        p = new
+    else:
+        return None
+    extrapolated = (r21**p * f_fine - f_mid) / (r21**p - 1.0)
+    gci = 1.25 * abs(e21 / f_fine) / (r21**p - 1.0)
+    return p, extrapolated, gci
+
+
+def whole_run(name, meta):
+    """Whether the archived wall time is the whole run's: a finished run never resumed from a
+    checkpoint (the provenance's `resumed_from`, where the archive kept it, or the CLI runs'
+    `resumed`)."""
+    if meta.get("outcome") != "completed" or meta.get("resumed"):
+        return False
+    for folder in (RESULTS, RESULTS / "partial"):
+        prov = folder / f"{name}.provenance.json"
+        if prov.exists():
+            return json.loads(prov.read_text()).get("resumed_from") is None
+    return True
+
+
+def crosses_axis(t, pz, px, t0, t1):
+    """Whether the axis, oriented by p_z > 0, passes through the vorticity direction between
+    t0 and t1: its signed p_x changes sign (the return of a kayak, not a turn about a tilt)."""
+    sx = [x if z >= 0 else -x for ti, z, x in zip(t, pz, px) if t0 <= ti <= t1]
+    return any(a * b < 0 for a, b in zip(sx, sx[1:]))
+
+
+def first_swing_table(de, grids, head, lines):
+    """The start-up swing of Fig. 3 per grid (analyze.first_swing: the first minimum of |p_z|
+    and the return toward the vorticity axis after it), and Richardson on the three finest
+    grids that have the value."""
+    import analyze  # numpy: validation/requirements.txt
+
+    swings = []
+    for name, meta, series in grids:
+        if "dt0.002" in name and meta["cells"] < 96:
+            continue  # the step knob; the grid rows are the auto-step runs (and 96 at 0.002)
+        t, pz, px = ([r[k] for r in series] for k in range(3))
+        fs = analyze.first_swing(t, pz)
+        # the crossing is at the maximum of |p_z|: look on to the next minimum
+        until = fs["second_min"][0] if fs["second_min"] else t[-1]
+        if fs["first_max"] and not crosses_axis(t, pz, px, fs["first_min"][0], until):
+            # |p_z| turned short of the vorticity axis: a turn about a tilt, not a return
+            fs["turned"], fs["first_max"] = fs["first_max"], None
+        swings.append((meta["cells"], fs))
+    head(f"Fig. 3, De = {de}: the start-up swing per grid (first minimum of |p_z|, and the "
+         "maximum after it: the return toward the vorticity axis)",
+         ["cells", "t of the first minimum", "\\|p_z\\| there", "t of the return",
+          "\\|p_z\\| there"])
+    fmt = lambda v, k: f"{v[k]:.2f}" if k == 0 else f"{v[k]:.4f}"  # noqa: E731
+    for n, fs in swings:
+        lo, hi = fs["first_min"], fs["first_max"]
+        back = (f"{fmt(hi, 0)} | {fmt(hi, 1)}" if hi else
+                f"none: turned at t = {fmt(fs['turned'], 0)} | {fmt(fs['turned'], 1)}"
+                if fs.get("turned") else "– | –")
+        lines.append(f"| {n} | {fmt(lo, 0) if lo else '–'} | {fmt(lo, 1) if lo else '–'} | {back} |")
+    if len(swings) < 3:
+        return
+    (n3, s3), (n2, s2), (n1, s1) = swings[-3:]
+    notes = []
+    for what, key, k in (("t of the first minimum", "first_min", 0),
+                         ("|p_z| at the first minimum", "first_min", 1),
+                         ("t of the return", "first_max", 0)):
+        if not (s1[key] and s2[key] and s3[key]):
+            if key == "first_max" and any(s.get("turned") for s in (s1, s2, s3)):
+                notes.append(f"{what}: none on {n1 if s1.get('turned') else n2} cells, whose axis "
+                             "turns short of the vorticity axis (no order: the regime changes)")
+            continue
+        est = richardson_ratios(s3[key][k], s2[key][k], s1[key][k], n1 / n2, n2 / n3)
+        if est is None:
+            notes.append(f"{what}: not monotone on {n3}/{n2}/{n1} cells (no order)")
+        else:
+            p, ext, gci = est
+            notes.append(f"{what}: observed order {p:.2f}, extrapolated {ext:.{2 if k == 0 else 4}f}, "
+                         f"GCI of {n1} cells {100 * gci:.1f} %")
+    lines.append("")
+    lines.append(f"Richardson on {n3}/{n2}/{n1} cells (ratios {n2 / n3:.3g} and {n1 / n2:.3g}, "
+                 "Celik et al. 2008): " + "; ".join(notes) + ". An observed order far from the "
+                 "schemes' own (2 in space, 1 in time with the auto step ∝ h) says that the three "
+                 "grids are not yet in the asymptotic range, and its GCI is then no error bar.")
+
+
 def table():
     cal = calibration()
     points = []  # (series label, calibrated s, error) for the plot
@@ -457,44 +589,37 @@ def table():
     lines.append("\nNot monotone in h (the node lattice, docs/verification.md): no Richardson "
                  "estimate is meaningful.")
 
-    # 5. Fig. 3, first 30 time units, against the finest grid
+    # 5. Fig. 3, first 30 time units, against the finest grid that reaches t = 30
     for de in ("2", "3"):
-        finest = None
-        for cand in (RESULTS / "partial" / f"fig3-96-de{de}-dt0.002.csv",):
-            if cand.exists():
-                finest = cand
-        if finest is None:
+        grids = fig3_grids(de)
+        ref_name, ref_rows = next(((n, r) for n, _, r in reversed(grids) if r[-1][0] >= 30.0),
+                                  (None, None))
+        if ref_name is None:
             continue
-        ref = {round(float(r["t"]), 6): float(r["pz"]) for r in rows(finest)}
-        head(f"Fig. 3, De = {de}: |p_z(t)| over 0 ≤ t ≤ 30 against 96 cells (Δt = 0.002)",
+        ref_meta = next(m for n, m, _ in grids if n == ref_name)
+        ref_t = [r[0] for r in ref_rows]
+        ref_z = [abs(r[1]) for r in ref_rows]
+        head(f"Fig. 3, De = {de}: |p_z(t)| over 0 ≤ t ≤ 30 against {ref_meta['cells']} cells "
+             f"(Δt = {ref_meta['dt']:.3g})",
              ["cells", "Δt", "steps to t = 30", "max error", "mean error",
               "wall (measured, loaded)", "calibrated"])
-        for name in (f"fig3-32-de{de}", f"fig3-48-de{de}", f"fig3-48-de{de}-dt0.002",
-                     f"fig3-64-de{de}"):
-            path = RESULTS / f"{name}.csv"
-            if not path.exists():
-                # a run archived as far as it got (partial/), when it reached t = 30
-                path = RESULTS / "partial" / f"{name}.csv"
-                if not path.exists():
-                    continue
-            meta = json.loads(path.with_suffix(".json").read_text())
-            errs = []
-            for r in rows(path):
-                t = round(float(r["t"]), 6)
-                if t <= 30.0 and t in ref:
-                    errs.append(abs(abs(float(r["pz"])) - abs(ref[t])))
+        for name, meta, series in grids:
+            if name == ref_name:
+                continue
+            errs = [abs(abs(z) - interpolate(ref_t, ref_z, t)) for t, z, _ in series if t <= 30.0]
             if not errs:
                 continue
             n = meta["cells"]
             steps30 = round(30.0 / meta["dt"])
             c = calibrated_seconds(cal, "giesekus", n, n**3, steps30)
-            # a whole run's wall time, scaled to its first 30 time units; a partial archive
-            # holds only its last attempt's, so none is quoted for it
-            whole = meta.get("outcome") == "completed" and not meta.get("resumed")
-            wall30 = f"{meta['wall'] * steps30 / meta['steps']:.0f} s" if whole else "–"
-            points.append((f"Fig. 3 p_z(t ≤ 30), De = {de} (vs 96 cells)", c, max(errs)))
+            # a whole run's wall time, scaled to its first 30 time units; a partial or resumed
+            # archive holds only its last attempt's, so none is quoted for it
+            wall30 = f"{meta['wall'] * steps30 / meta['steps']:.0f} s" if whole_run(name, meta) else "–"
+            points.append((f"Fig. 3 p_z(t ≤ 30), De = {de} (vs {ref_meta['cells']} cells)", c,
+                           max(errs)))
             lines.append(f"| {n} | {meta['dt']:.2e} | {steps30} | {max(errs):.3f} | "
                          f"{sum(errs) / len(errs):.3f} | {wall30} | {c:.0f} s |")
+        first_swing_table(de, grids, head, lines)
     # 6. The conformation arithmetic
     head("Conformation arithmetic: `f32` against `f64` (the same grid and step), Giesekus "
          f"start-up at t = {T_GIESEKUS}", ["cells", "Δ wall stress (f32 − f64)", "Δ N1",

@@ -36,7 +36,25 @@ def test_richardson_recovers_a_known_order_and_refuses_oscillation():
     assert accuracy.richardson(1.0, 1.1, 1.05, 2.0) is None
 
 
+def test_richardson_with_two_ratios_recovers_the_order_and_the_limit():
+    # 64/96/128 cells: the ratios 1.5 and 4/3 differ
+    for order in (1.0, 2.0, 3.0):
+        f = [0.5 + 7.0 * (1.0 / n) ** order for n in (64, 96, 128)]
+        p, limit, gci = accuracy.richardson_ratios(*f, 128 / 96, 96 / 64)
+        assert abs(p - order) < 1e-9, (order, p)
+        assert abs(limit - 0.5) < 1e-12, limit
+        r = (128 / 96) ** p
+        assert abs(gci - 1.25 * abs(f[1] - f[2]) / f[2] / (r - 1.0)) < 1e-12
+    # equal ratios: the constant-ratio formula
+    f = [1.0 + 0.3 * h**2 for h in (0.4, 0.2, 0.1)]
+    p, _, gci = accuracy.richardson_ratios(*f, 2.0, 2.0)
+    assert abs(p - 2.0) < 1e-9 and abs(gci - accuracy.richardson(*f, 2.0)[1]) < 1e-12
+    # oscillatory: no order
+    assert accuracy.richardson_ratios(1.0, 1.1, 1.05, 4 / 3, 1.5) is None
+
+
 if __name__ == "__main__":
     test_wall_stress_is_the_derivative_of_the_series_at_the_wall()
     test_richardson_recovers_a_known_order_and_refuses_oscillation()
-    print("validation/test_accuracy.py: 2 tests passed")
+    test_richardson_with_two_ratios_recovers_the_order_and_the_limit()
+    print("validation/test_accuracy.py: 3 tests passed")

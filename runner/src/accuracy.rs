@@ -198,26 +198,31 @@ const TUMBLING_PESKIN4: Table = Table {
 };
 
 /// Fig. 3 (the paper's spheroid at the mid-plane of the Giesekus fluid): |p_z(t)| over
-/// 0 ≤ t ≤ 30 against 96 cells, at De = 2 and 3, by semi-minor axis in cells.
+/// 0 ≤ t ≤ 30 against 128 cells (the paper's grid), at De = 2 and 3, by semi-minor axis in
+/// cells.
 const FIG3_FIRST_SWING: Table = Table {
-    measures: "the paper's spheroid in the Giesekus fluid (Fig. 3): max error of |p_z(t)| over t <= 30 against 96 cells, De = 2 / 3 (trilinear kernel, nodes h apart)",
+    measures: "the paper's spheroid in the Giesekus fluid (Fig. 3): max error of |p_z(t)| over t <= 30 against 128 cells (the paper's grid), De = 2 / 3 (trilinear kernel, nodes h apart)",
     knob: "b/h",
     rows: &[
         Row {
             at: 4.0 / 3.0,
-            what: "0.307 / 0.373",
+            what: "0.280 / 0.412",
         },
         Row {
             at: 2.0,
-            what: "0.325 / 0.410",
+            what: "0.337 / 0.436",
         },
         Row {
             at: 8.0 / 3.0,
-            what: "0.210 / 0.287",
+            what: "0.236 / 0.342",
         },
         Row {
             at: 4.0,
-            what: "the reference grid (96 cells; not yet compared with 128 cells)",
+            what: "0.042 / 0.055",
+        },
+        Row {
+            at: 16.0 / 3.0,
+            what: "the reference grid (128 cells; its long-time state, kayak or tilt, is not converged: docs/validation.md)",
         },
     ],
 };
@@ -446,7 +451,7 @@ mod tests {
         // 64 cells of the paper's spheroid: b = H/24 is 2.67 cells.
         let fig3 = FIG3_FIRST_SWING.quote(64.0 / 24.0);
         assert!(
-            fig3.ends_with("0.210 / 0.287 (measured at b/h = 2.67)"),
+            fig3.ends_with("0.236 / 0.342 (measured at b/h = 2.67)"),
             "{fig3}"
         );
     }

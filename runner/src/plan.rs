@@ -336,7 +336,7 @@ impl RunPlan {
     /// Particles too coarse for their measured orientation dynamics to be qualitatively right
     /// (printed by [`RunPlan::describe`]): a semi-minor axis below two cells in any fluid, and
     /// below [`FIG3_RESOLVED_B_CELLS`](crate::accuracy::FIG3_RESOLVED_B_CELLS) in an elastic
-    /// one, where the Fig. 3 orientation's first swing differs from 96 cells' by 0.21–0.41 in
+    /// one, where the Fig. 3 orientation's first swing differs from 128 cells' by 0.24–0.44 in
     /// |p_z| (docs/accuracy.md).
     pub fn resolution_warnings(&self) -> Vec<String> {
         let sizes = self.semi_minor_axes();
@@ -356,7 +356,7 @@ impl RunPlan {
             .filter(|(_, b)| elastic && (2.0..fig3).contains(&(b / h)))
             .map(|(pointer, b)| {
                 format!(
-                    "{pointer}: b = {b} spans {:.2} cells; in an elastic fluid the orientation needs more: with the paper's spheroid, 48 and 64 cells (b = 2 h and 2.67 h) get the first swing of the Fig. 3 cases qualitatively wrong (|p_z(t)| over t <= 30 differs from 96 cells by up to 0.21-0.41, docs/accuracy.md), and 96 cells (b = 4 h) is not yet shown converged; use at least {} cells for elastic orientations",
+                    "{pointer}: b = {b} spans {:.2} cells; in an elastic fluid the orientation needs more: with the paper's spheroid, 48 and 64 cells (b = 2 h and 2.67 h) get the first swing of the Fig. 3 cases qualitatively wrong (|p_z(t)| over t <= 30 differs from 128 cells, the paper's grid, by up to 0.24-0.44, docs/accuracy.md), where 96 cells (b = 4 h) is within 0.06; use at least {} cells for elastic orientations",
                     b / h,
                     (fig3 * ly / b).ceil()
                 )

@@ -685,7 +685,7 @@ fn the_plan_states_the_measured_error_class() {
     );
     assert!(
         plan.accuracy[1].contains("Fig. 3")
-            && plan.accuracy[1].ends_with("0.210 / 0.287 (measured at b/h = 2.67)"),
+            && plan.accuracy[1].ends_with("0.236 / 0.342 (measured at b/h = 2.67)"),
         "{}",
         plan.accuracy[1]
     );
@@ -709,11 +709,17 @@ fn the_plan_states_the_measured_error_class() {
         newtonian.accuracy[1]
     );
 
-    // 96 cells in the elastic fluid is the reference grid itself.
+    // 96 cells in the elastic fluid is measured against 128 cells, the reference grid itself.
     let fine = paper_spheroid_plan(GIESEKUS, 96);
     assert!(
-        fine.accuracy[1].contains("the reference grid"),
+        fine.accuracy[1].ends_with("0.042 / 0.055 (measured at b/h = 4)"),
         "{}",
         fine.accuracy[1]
+    );
+    let paper = paper_spheroid_plan(GIESEKUS, 128);
+    assert!(
+        paper.accuracy[1].contains("the reference grid (128 cells"),
+        "{}",
+        paper.accuracy[1]
     );
 }
