@@ -96,10 +96,11 @@ PARTIAL = ARCHIVE / "partial"
 def archive(run, partial=False):
     """Copies a completed run's particle series and metadata into validation/results/ (a run
     of the same case with the other transport moves to validation/results/conservative/);
-    with `partial`, an unfinished one's series so far into validation/results/partial/."""
+    with `partial`, an unfinished one's series so far into validation/results/partial/.
+    Returns whether it wrote the archive (False: skipped, or a longer partial kept)."""
     if not (run / "provenance.json").exists():
         print(f"skipped {run.name}: no provenance.json (refused or still running)")
-        return
+        return False
     m = meta(run)
     if partial:
         PARTIAL.mkdir(parents=True, exist_ok=True)
@@ -108,12 +109,12 @@ def archive(run, partial=False):
             # an earlier run of the same case got further: keep it
             print(f"kept {kept.name}: it reaches t = {json.loads(kept.read_text())['t']:g}, "
                   f"this run only t = {m['t']:g}")
-            return
+            return False
         write(PARTIAL, run_name(m), run, m)
-        return
+        return True
     if m["outcome"] != "completed":
         print(f"skipped {run.name}: {m['outcome']} at t = {m['t']:g} (run.sh resumes it)")
-        return
+        return False
     ARCHIVE.mkdir(exist_ok=True)
     name = run_name(m)
     before = ARCHIVE / f"{name}.json"
@@ -125,6 +126,7 @@ def archive(run, partial=False):
                 if (ARCHIVE / f"{name}{ext}").exists():
                     (ARCHIVE / f"{name}{ext}").rename(SUPERSEDED / f"{name}{ext}")
     write(ARCHIVE, name, run, m)
+    return True
 
 
 def archive_suspension(run, partial=False):
@@ -134,23 +136,24 @@ def archive_suspension(run, partial=False):
     (fluid and particle means) at every sample; `<name>.particles.csv`, every particle at
     every SUSP_EVERY-th sample and at the last; the runner's window statistics verbatim
     (`<name>.alpha_pdf.csv`, ...; a run archived live from its checkpoint has none yet); the
-    metadata and the provenance."""
+    metadata and the provenance. Returns whether it wrote the archive (False: skipped, or a
+    longer partial kept)."""
     if not (run / "provenance.json").exists():
         print(f"skipped {run.name}: no provenance.json (refused or still running)")
-        return
+        return False
     m = SUSP_NAME.match(run.name)
     meta_ = {"set": m.group(1), "cells": int(m.group(2)), "de": float(m.group(3)), **provenance_meta(run)}
     if meta_["formulation"] != ("log" if m.group(4) else "conformation"):
         raise SystemExit(f"{run}: the name and the run's formulation ({meta_['formulation']}) differ")
     if not partial and meta_["outcome"] != "completed":
         print(f"skipped {run.name}: {meta_['outcome']} at t = {meta_['t']:g}")
-        return
+        return False
     folder = SUSPENSION / "partial" if partial else SUSPENSION
     kept = folder / f"{run.name}.json"
     if partial and kept.exists() and json.loads(kept.read_text())["t"] > meta_["t"]:
         print(f"kept {kept.name}: it reaches t = {json.loads(kept.read_text())['t']:g}, "
               f"this run only t = {meta_['t']:g}")
-        return
+        return False
     folder.mkdir(parents=True, exist_ok=True)
     rows = load(run / "particles.csv")
     times = sorted({r["t"] for r in rows})
@@ -175,6 +178,7 @@ def archive_suspension(run, partial=False):
     (folder / f"{run.name}.json").write_text(json.dumps(meta_, indent=1, sort_keys=True) + "\n")
     prov = json.loads((run / "provenance.json").read_text())
     (folder / f"{run.name}.provenance.json").write_text(json.dumps(prov, indent=1, sort_keys=True) + "\n")
+    return True
 
 
 def write(folder, name, run, m):

@@ -320,9 +320,11 @@ def archive_all(server, partial, live=False):
                                                 "outcome": "running" if going else run["state"]}))
             for stat in archive.SUSPENSION_FILES:
                 (d / stat).unlink(missing_ok=True)  # a checkpoint carries no window statistics
-            store(d, partial=True)
             how = "live" if going else f"({run['state']})"
-            print(f"{name}: run {run['id']} archived {how} from {newest['name']} (t = {out['t']:g})")
+            if store(d, partial=True):
+                print(f"{name}: run {run['id']} archived {how} from {newest['name']} (t = {out['t']:g})")
+            else:
+                print(f"{name}: run {run['id']} NOT archived ({how}, t = {out['t']:g}): see above")
             continue
         if not {"series.csv", "provenance.json"} <= names:
             # cancelled before its first upload (no checkpoint, no series): nothing to keep
@@ -333,8 +335,10 @@ def archive_all(server, partial, live=False):
         for artifact in ["particles.csv", "series.csv", "provenance.json", *archive.SUSPENSION_FILES]:
             if artifact in names:
                 (d / artifact).write_bytes(get(server, f"/v1/runs/{run['id']}/artifacts/{artifact}"))
-        store(d, partial=not done)
-        print(f"{name}: run {run['id']} archived{'' if done else ' (partial)'}")
+        if store(d, partial=not done):
+            print(f"{name}: run {run['id']} archived{'' if done else ' (partial)'}")
+        else:
+            print(f"{name}: run {run['id']} NOT archived: see above")
 
 
 def main(argv):

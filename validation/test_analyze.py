@@ -257,8 +257,13 @@ def test_a_suspension_archive_keeps_every_particle_subsampled_and_the_window_sta
             # a shorter partial never replaces a longer one
             prov["t"], prov["outcome"]["outcome"] = 1.0, "cancelled"
             (run / "provenance.json").write_text(json.dumps(prov))
-            archive.archive_suspension(run, partial=True)
-            archive.archive_suspension(run, partial=True)
+            assert archive.archive_suspension(run, partial=True)
+            assert archive.archive_suspension(run, partial=True)
+            assert json.loads((out / "partial" / "susp18-64-de3.json").read_text())["t"] == 1.0
+            # ... and says so: campaign.py then prints "NOT archived"
+            prov["t"] = 0.5
+            (run / "provenance.json").write_text(json.dumps(prov))
+            assert not archive.archive_suspension(run, partial=True)
             assert json.loads((out / "partial" / "susp18-64-de3.json").read_text())["t"] == 1.0
         finally:
             archive.SUSPENSION = saved
