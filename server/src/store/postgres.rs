@@ -30,6 +30,11 @@ pub(crate) type Pool = PgPool;
 pub(crate) const FOR_UPDATE: &str = " FOR UPDATE";
 /// The claim's lock: the oldest fitting queued run that no other transaction holds.
 pub(crate) const FOR_UPDATE_SKIP_LOCKED: &str = " FOR UPDATE SKIP LOCKED";
+/// The prefix that makes a statement print its query plan (the store's plan tests; only the
+/// SQLite backend's run in unit tests).
+#[cfg(test)]
+#[allow(dead_code)]
+pub(crate) const EXPLAIN: &str = "EXPLAIN ";
 
 /// The channel of event-log growth (payload: the run id).
 const EVENTS_CHANNEL: &str = "shearflow_events";

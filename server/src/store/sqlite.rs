@@ -33,6 +33,9 @@ pub(crate) type Pool = SqlitePool;
 pub(crate) const FOR_UPDATE: &str = "";
 /// The same for the claim, skipping rows other transactions hold: none here.
 pub(crate) const FOR_UPDATE_SKIP_LOCKED: &str = "";
+/// The prefix that makes a statement print its query plan (the store's plan tests).
+#[cfg(test)]
+pub(crate) const EXPLAIN: &str = "EXPLAIN QUERY PLAN ";
 
 /// Announces that run `run_id`'s log grew (and, with `queued`, that it is queued now) to
 /// other servers: there are none on a SQLite file, and this process wakes its own followers.
@@ -136,5 +139,50 @@ impl SqliteBackend {
                 .map_err(StoreError::from)?
                 .to_string())
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use shearflow_protocol::RunState;
+
+    use super::*;
+    use crate::store::RunFilter;
+
+    /// A run list filtered by state or owner is answered from an index on it, never by a
+    /// scan of every run; without either, from the newest run down (the id order, no sort):
+    /// the one statement for every combination that this replaced (`$2 IS NULL OR state =
+    /// $2`) scanned every run ever stored for a page of the queued ones.
+    #[tokio::test]
+    async fn a_run_list_by_state_or_owner_searches_an_index() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = SqliteBackend::open(&dir.path().join("plans.db"))
+            .await
+            .unwrap();
+        for bits in 0u32..32 {
+            let on = |b: u32| bits & (1 << b) != 0;
+            let filter = RunFilter {
+                owner: on(0).then(|| "alice".to_string()),
+                state: on(1).then_some(RunState::Queued),
+                created_after: on(2).then_some(1),
+                created_before: on(3).then_some(2),
+                before_id: on(4).then_some(3),
+                limit: 100,
+            };
+            let plan = queue::list_plan(db.reader(), &filter).await.unwrap();
+            let text = plan.join(" | ");
+            if filter.state.is_some() || filter.owner.is_some() {
+                let indexed = ["runs_state", "runs_owner", "runs_queue"]
+                    .iter()
+                    .any(|i| text.contains(&format!("SEARCH runs USING INDEX {i}")));
+                assert!(
+                    indexed && !text.contains("SCAN runs"),
+                    "{filter:?}: not from the state's or the owner's index: {text}"
+                );
+            } else {
+                assert!(!text.contains("TEMP B-TREE"), "{filter:?}: sorts: {text}");
+            }
+        }
+        db.close().await;
     }
 }

@@ -137,24 +137,76 @@ pub(crate) async fn run(pool: &Pool, id: i64) -> Result<Option<RunRow>> {
     row.as_ref().map(run_from_row).transpose()
 }
 
-/// A page of runs, newest first.
+/// The SQL of [`list`]: a plain comparison with its own placeholder for each filter that
+/// `filter` sets (in this order: owner, state, created after, created before, the id cursor;
+/// then the limit) and nothing for the others. One statement for every combination,
+/// `($1 IS NULL OR state = $1) AND …`, kept the planner from the indexes: a page of the
+/// queued runs scanned every run ever stored, a cost that grew with the table and filled
+/// each reader connection's page cache (docs/reliability.md, "The soak's slope").
+pub(crate) fn list_sql(filter: &RunFilter) -> String {
+    let present = [
+        ("owner =", filter.owner.is_some()),
+        ("state =", filter.state.is_some()),
+        ("created_at >=", filter.created_after.is_some()),
+        ("created_at <", filter.created_before.is_some()),
+        ("id <", filter.before_id.is_some()),
+    ];
+    let clauses: Vec<String> = present
+        .iter()
+        .filter(|(_, set)| *set)
+        .enumerate()
+        .map(|(n, (test, _))| format!("{test} ${}", n + 1))
+        .collect();
+    let condition = if clauses.is_empty() {
+        String::new()
+    } else {
+        format!("WHERE {} ", clauses.join(" AND "))
+    };
+    format!(
+        "SELECT {RUN_COLUMNS} FROM runs {condition}ORDER BY id DESC LIMIT ${}",
+        clauses.len() + 1
+    )
+}
+
+/// A page of runs, newest first ([`list_sql`]).
 pub(crate) async fn list(pool: &Pool, filter: &RunFilter) -> Result<Vec<RunRow>> {
-    let rows = sqlx::query(&format!(
-        "SELECT {RUN_COLUMNS} FROM runs \
-         WHERE ($1 IS NULL OR owner = $1) AND ($2 IS NULL OR state = $2) \
-           AND ($3 IS NULL OR created_at >= $3) AND ($4 IS NULL OR created_at < $4) \
-           AND ($5 IS NULL OR id < $5) \
-         ORDER BY id DESC LIMIT $6"
-    ))
-    .bind(filter.owner.as_deref())
-    .bind(filter.state.map(RunState::as_str))
-    .bind(filter.created_after)
-    .bind(filter.created_before)
-    .bind(filter.before_id)
-    .bind(i64::from(filter.limit))
-    .fetch_all(pool)
-    .await?;
+    let rows = fetch_list(pool, "", filter).await?;
     rows.iter().map(run_from_row).collect()
+}
+
+/// The query plan of [`list`] for `filter`: the last column of each row of `EXPLAIN QUERY
+/// PLAN` (SQLite's `detail`; PostgreSQL's one column of `EXPLAIN`). Unit tests run it on
+/// SQLite only; this module's PostgreSQL copy compiles it unused.
+#[cfg(test)]
+#[allow(dead_code)]
+pub(crate) async fn list_plan(pool: &Pool, filter: &RunFilter) -> Result<Vec<String>> {
+    let rows = fetch_list(pool, super::EXPLAIN, filter).await?;
+    rows.iter()
+        .map(|r| Ok(r.try_get::<String, _>(r.len() - 1)?))
+        .collect()
+}
+
+/// `prefix` and [`list_sql`] with `filter`'s values bound, fetched.
+async fn fetch_list(pool: &Pool, prefix: &str, filter: &RunFilter) -> Result<Vec<DbRow>> {
+    let sql = format!("{prefix}{}", list_sql(filter));
+    let mut query = sqlx::query(&sql);
+    if let Some(owner) = filter.owner.as_deref() {
+        query = query.bind(owner);
+    }
+    if let Some(state) = filter.state {
+        query = query.bind(state.as_str());
+    }
+    for value in [
+        filter.created_after,
+        filter.created_before,
+        filter.before_id,
+    ]
+    .into_iter()
+    .flatten()
+    {
+        query = query.bind(value);
+    }
+    Ok(query.bind(i64::from(filter.limit)).fetch_all(pool).await?)
 }
 
 /// Number of runs in each state.
