@@ -134,15 +134,27 @@ pub(crate) async fn sweeps(
     before_id: Option<i64>,
     limit: u32,
 ) -> Result<Vec<SweepRow>> {
-    let rows = sqlx::query(&format!(
-        "SELECT {SWEEP_COLUMNS} FROM sweeps WHERE ($1 IS NULL OR owner = $1) \
-         AND ($2 IS NULL OR id < $2) ORDER BY id DESC LIMIT $3"
-    ))
-    .bind(owner)
-    .bind(before_id)
-    .bind(i64::from(limit))
-    .fetch_all(pool)
-    .await?;
+    // each present filter a plain comparison (not `$1 IS NULL OR …`, which keeps the
+    // planner off the owner's index), as the run list does (`queue::list_sql`)
+    let condition = match (owner.is_some(), before_id.is_some()) {
+        (true, true) => "WHERE owner = $1 AND id < $2 ",
+        (true, false) => "WHERE owner = $1 ",
+        (false, true) => "WHERE id < $1 ",
+        (false, false) => "",
+    };
+    let placeholders = usize::from(owner.is_some()) + usize::from(before_id.is_some());
+    let sql = format!(
+        "SELECT {SWEEP_COLUMNS} FROM sweeps {condition}ORDER BY id DESC LIMIT ${}",
+        placeholders + 1
+    );
+    let mut query = sqlx::query(&sql);
+    if let Some(owner) = owner {
+        query = query.bind(owner);
+    }
+    if let Some(before_id) = before_id {
+        query = query.bind(before_id);
+    }
+    let rows = query.bind(i64::from(limit)).fetch_all(pool).await?;
     rows.iter().map(sweep_from_row).collect()
 }
 
