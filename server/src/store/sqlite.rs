@@ -37,6 +37,18 @@ pub(crate) const FOR_UPDATE_SKIP_LOCKED: &str = "";
 #[cfg(test)]
 pub(crate) const EXPLAIN: &str = "EXPLAIN QUERY PLAN ";
 
+/// Reader connections of the pool.
+const READERS: u32 = 4;
+/// The writer connection's page cache, `PRAGMA cache_size` (negative: KiB): SQLite's default,
+/// 2 000 KiB, stated. The index and table pages every write walks stay in it.
+const WRITER_CACHE_KIB: i64 = -2000;
+/// Each reader's page cache. A reader's cache is emptied whenever another connection has
+/// committed since its last read (WAL mode), i.e. at almost every read while runs go on, so a
+/// large one buys little; but each filled up to SQLite's default of 2 000 KiB, one scan at a
+/// time, and held it: the soak's slope (docs/reliability.md). With 256 KiB the server's SQLite
+/// memory is bounded by 2 000 + 4 × 256 KiB of pages.
+const READER_CACHE_KIB: i64 = -256;
+
 /// Announces that run `run_id`'s log grew (and, with `queued`, that it is queued now) to
 /// other servers: there are none on a SQLite file, and this process wakes its own followers.
 pub(crate) async fn notify(_tx: &mut Conn, _run_id: i64, _queued: bool) -> Result<()> {
@@ -79,12 +91,16 @@ impl SqliteBackend {
             .busy_timeout(Duration::from_secs(10));
         let writer = SqlitePoolOptions::new()
             .max_connections(1)
-            .connect_with(options.clone())
+            .connect_with(
+                options
+                    .clone()
+                    .pragma("cache_size", WRITER_CACHE_KIB.to_string()),
+            )
             .await?;
         sqlx::migrate!("../migrations").run(&writer).await?;
         let reader = SqlitePoolOptions::new()
-            .max_connections(4)
-            .connect_with(options)
+            .max_connections(READERS)
+            .connect_with(options.pragma("cache_size", READER_CACHE_KIB.to_string()))
             .await?;
         Ok(Self {
             writer: Writer::start(writer.clone()),
@@ -126,19 +142,24 @@ impl SqliteBackend {
 
     /// A pragma's value as a connection of the writer pool sees it.
     pub(crate) async fn pragma(&self, name: &str) -> Result<String> {
-        let row = sqlx::query(&format!("PRAGMA {name}"))
-            .fetch_one(&self.writer_pool)
-            .await?;
-        let value: sqlx::sqlite::SqliteValueRef<'_> = row.try_get_raw(0)?;
-        use sqlx::{TypeInfo, ValueRef};
-        if value.type_info().name() == "TEXT" {
-            Ok(row.try_get::<String, _>(0)?)
-        } else {
-            Ok(row
-                .try_get::<i64, _>(0)
-                .map_err(StoreError::from)?
-                .to_string())
-        }
+        pragma_on(&self.writer_pool, name).await
+    }
+}
+
+/// A pragma's value as a connection of `pool` sees it.
+async fn pragma_on(pool: &SqlitePool, name: &str) -> Result<String> {
+    let row = sqlx::query(&format!("PRAGMA {name}"))
+        .fetch_one(pool)
+        .await?;
+    let value: sqlx::sqlite::SqliteValueRef<'_> = row.try_get_raw(0)?;
+    use sqlx::{TypeInfo, ValueRef};
+    if value.type_info().name() == "TEXT" {
+        Ok(row.try_get::<String, _>(0)?)
+    } else {
+        Ok(row
+            .try_get::<i64, _>(0)
+            .map_err(StoreError::from)?
+            .to_string())
     }
 }
 
@@ -148,6 +169,33 @@ mod tests {
 
     use super::*;
     use crate::store::RunFilter;
+
+    /// Each reader connection's page cache is the small one, the writer's SQLite's default,
+    /// both stated (a reader's once grew to 2 000 KiB and stayed: the soak's slope).
+    #[tokio::test]
+    async fn the_page_caches_are_bounded_as_stated() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = SqliteBackend::open(&dir.path().join("caches.db"))
+            .await
+            .unwrap();
+        assert_eq!(
+            db.pragma("cache_size").await.unwrap(),
+            WRITER_CACHE_KIB.to_string()
+        );
+        // every reader of the pool, each on a connection of its own
+        let mut held = Vec::new();
+        for _ in 0..READERS {
+            let mut conn = db.reader().acquire().await.unwrap();
+            let size: i64 = sqlx::query_scalar("PRAGMA cache_size")
+                .fetch_one(&mut *conn)
+                .await
+                .unwrap();
+            assert_eq!(size, READER_CACHE_KIB);
+            held.push(conn);
+        }
+        drop(held);
+        db.close().await;
+    }
 
     /// A run list filtered by state or owner is answered from an index on it, never by a
     /// scan of every run; without either, from the newest run down (the id order, no sort):
