@@ -142,24 +142,19 @@ impl SqliteBackend {
 
     /// A pragma's value as a connection of the writer pool sees it.
     pub(crate) async fn pragma(&self, name: &str) -> Result<String> {
-        pragma_on(&self.writer_pool, name).await
-    }
-}
-
-/// A pragma's value as a connection of `pool` sees it.
-async fn pragma_on(pool: &SqlitePool, name: &str) -> Result<String> {
-    let row = sqlx::query(&format!("PRAGMA {name}"))
-        .fetch_one(pool)
-        .await?;
-    let value: sqlx::sqlite::SqliteValueRef<'_> = row.try_get_raw(0)?;
-    use sqlx::{TypeInfo, ValueRef};
-    if value.type_info().name() == "TEXT" {
-        Ok(row.try_get::<String, _>(0)?)
-    } else {
-        Ok(row
-            .try_get::<i64, _>(0)
-            .map_err(StoreError::from)?
-            .to_string())
+        let row = sqlx::query(&format!("PRAGMA {name}"))
+            .fetch_one(&self.writer_pool)
+            .await?;
+        let value: sqlx::sqlite::SqliteValueRef<'_> = row.try_get_raw(0)?;
+        use sqlx::{TypeInfo, ValueRef};
+        if value.type_info().name() == "TEXT" {
+            Ok(row.try_get::<String, _>(0)?)
+        } else {
+            Ok(row
+                .try_get::<i64, _>(0)
+                .map_err(StoreError::from)?
+                .to_string())
+        }
     }
 }
 
@@ -170,14 +165,20 @@ mod tests {
     use super::*;
     use crate::store::RunFilter;
 
+    /// A fresh database in a temporary directory (kept alive by the returned guard).
+    async fn fresh() -> (tempfile::TempDir, SqliteBackend) {
+        let dir = tempfile::tempdir().unwrap();
+        let db = SqliteBackend::open(&dir.path().join("test.db"))
+            .await
+            .unwrap();
+        (dir, db)
+    }
+
     /// Each reader connection's page cache is the small one, the writer's SQLite's default,
     /// both stated (a reader's once grew to 2 000 KiB and stayed: the soak's slope).
     #[tokio::test]
     async fn the_page_caches_are_bounded_as_stated() {
-        let dir = tempfile::tempdir().unwrap();
-        let db = SqliteBackend::open(&dir.path().join("caches.db"))
-            .await
-            .unwrap();
+        let (_dir, db) = fresh().await;
         assert_eq!(
             db.pragma("cache_size").await.unwrap(),
             WRITER_CACHE_KIB.to_string()
@@ -203,10 +204,7 @@ mod tests {
     /// $2`) scanned every run ever stored for a page of the queued ones.
     #[tokio::test]
     async fn a_run_list_by_state_or_owner_searches_an_index() {
-        let dir = tempfile::tempdir().unwrap();
-        let db = SqliteBackend::open(&dir.path().join("plans.db"))
-            .await
-            .unwrap();
+        let (_dir, db) = fresh().await;
         for bits in 0u32..32 {
             let on = |b: u32| bits & (1 << b) != 0;
             let filter = RunFilter {
