@@ -340,14 +340,10 @@ def newtonian_wall_stress(t, re=RE_STARTUP, terms=4000):
 
 
 def richardson(f_coarse, f_mid, f_fine, r):
-    """Observed order and the fine grid's GCI (safety 1.25), or None where not monotone."""
-    e21, e32 = f_fine - f_mid, f_mid - f_coarse
-    if e21 == 0 or e32 == 0 or e21 * e32 < 0:
-        return None
-    p = math.log(abs(e32 / e21)) / math.log(r)
-    gci = 1.25 * abs(e21) / (r**p - 1) / abs(f_fine)
-    return p, gci
-
+    """Observed order and the fine grid's GCI (safety 1.25), or None where not monotone: three
+    grids refined by one constant ratio r (richardson_ratios with both ratios r)."""
+    est = richardson_ratios(f_coarse, f_mid, f_fine, r, r)
+    return None if est is None else (est[0], est[2])
 
 def load_acc(name):
     return json.loads((ACC / f"{name}.json").read_text())
