@@ -359,7 +359,8 @@ def fig3_grids(de):
     exists, from its partial archive (validation/results/partial/)."""
     out = []
     for name in (f"fig3-32-de{de}", f"fig3-48-de{de}", f"fig3-48-de{de}-dt0.002",
-                 f"fig3-64-de{de}", f"fig3-96-de{de}-dt0.002", f"fig3-128-de{de}"):
+                 f"fig3-64-de{de}", f"fig3-96-de{de}", f"fig3-96-de{de}-dt0.002",
+                 f"fig3-128-de{de}"):
         path = RESULTS / f"{name}.csv"
         if not path.exists():
             path = RESULTS / "partial" / f"{name}.csv"
@@ -586,7 +587,7 @@ def table():
                  "estimate is meaningful.")
 
     # 5. Fig. 3, first 30 time units, against the finest grid that reaches t = 30
-    for de in ("2", "3"):
+    for de in ("1", "2", "3"):
         grids = fig3_grids(de)
         ref_name, ref_rows = next(((n, r) for n, _, r in reversed(grids) if r[-1][0] >= 30.0),
                                   (None, None))
@@ -665,8 +666,70 @@ def table():
             lines.append(f"| {label} | {cells} | {0.05 / h:.2f} | {ratio:.3g} | {r['dt']:.3g} | "
                          f"{r['period']:.2f} | {r['c0']:.4f} → {r['c1']:.4f} | {100 * drift:+.1f} % | "
                          f"{r['wall']:.0f} s | {c:.1f} s |")
+    migration_table(cal, head, lines, points)
     print("\n".join(lines))
     plot(points)
+
+
+MIGRATION_T = 100.0  # y_p(t) - y_p(0) at this time: the rate of Fig. 4's first phase
+MIGRATION_GRIDS = (32, 48, 64)
+
+
+def migration_table(cal, head, lines, points):
+    """Fig. 4's migration toward the nearer wall, the free spheroid from y = 0.2
+    (validation/results/fig45-CELLS-deDE, the auto step): y_p(100) − 0.2 per grid against the
+    finest grid, and the Richardson estimate (Celik's, the grids' two ratios) where three
+    grids exist."""
+    head(f"Migration toward the wall (Fig. 4), the free spheroid from y = 0.2: "
+         f"y_p({MIGRATION_T:g}) − 0.2 (auto Δt)",
+         ["De", "cells", "b / h", "Δt", "y_p − 0.2", f"vs {MIGRATION_GRIDS[-1]} cells",
+          f"wall (measured, to t = {MIGRATION_T:g})", "calibrated"])
+    notes = []
+    for de in ("1", "3"):
+        got = []
+        for n in MIGRATION_GRIDS:
+            path = RESULTS / f"fig45-{n}-de{de}.csv"
+            if not path.exists():
+                continue
+            meta = json.loads(path.with_suffix(".json").read_text())
+            series = [(float(r["t"]), float(r["y"])) for r in rows(path)]
+            if series[-1][0] < MIGRATION_T:
+                continue
+            y = interpolate([t for t, _ in series], [v for _, v in series], MIGRATION_T)
+            got.append((n, meta, y - series[0][1]))
+        if not got:
+            continue
+        n_ref, _, ref = got[-1]
+        for n, meta, d in got:
+            steps = round(MIGRATION_T / meta["dt"])
+            c = calibrated_seconds(cal, "giesekus", n, n**3, steps)
+            wall = (f"{meta['wall'] * steps / meta['steps']:.0f} s"
+                    if whole_run(f"fig45-{n}-de{de}", meta) else "–")
+            vs = "–" if n == n_ref else f"{100 * (d / ref - 1):+.0f} %"
+            if n != n_ref and n_ref == MIGRATION_GRIDS[-1]:
+                points.append((f"migration y_p(100), De = {de} (vs {n_ref} cells)", c,
+                               abs(d - ref)))
+            lines.append(f"| {de} | {n} | {n / 24:.2f} | {meta['dt']:.3g} | {d:.4f} | {vs} | "
+                         f"{wall} | {c:.0f} s |")
+        if len(got) < 3:
+            continue
+        (n3, _, f3), (n2, _, f2), (n1, _, f1) = got
+        est = richardson_ratios(f3, f2, f1, n1 / n2, n2 / n3)
+        if est is None:
+            notes.append(f"De = {de}: not monotone on {n3}/{n2}/{n1} cells (no order)")
+            continue
+        p, ext, gci = est
+        asymptotic = p >= 0.5 and ext * f1 > 0
+        notes.append(f"De = {de}: observed order {p:.2f}, extrapolated {ext:.4f}, GCI of {n1} "
+                     f"cells {100 * gci:.0f} %"
+                     + ("" if asymptotic else " (not in the asymptotic range: no error bar)"))
+    if notes:
+        lines.append("")
+        lines.append("Richardson on " + "/".join(str(n) for n in MIGRATION_GRIDS) + " cells "
+                     "(ratios 1.5 and 1.33, Celik et al. 2008): " + "; ".join(notes) + ". The "
+                     "schemes are first order in time with the auto step ∝ h and second in "
+                     "space; an observed order far below 1, or an extrapolation of the other "
+                     "sign, says the grids are not yet in the asymptotic range.")
 
 
 def plot(points):
