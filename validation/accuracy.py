@@ -17,7 +17,7 @@ after one orbit (validation/orbit_constant.py's arithmetic) in the same folder.
 
 `table` adds the archived long runs: the in-plane tumbling period of the paper's spheroid
 against Jeffery's (validation/results/tumbling/, per kernel and node spacing) and the first
-30 time units of Fig. 3 at De = 2 and 3 against the finest grid (validation/results/fig3-*).
+30 time units of Fig. 3 at De = 1, 2 and 3 against the finest grid (validation/results/fig3-*).
 Each row states its cost twice: the wall time the run measured (on a shared machine, so
 loaded, and from several sessions), and the *calibrated* cost, cells × steps × the ns per
 cell and step that `shearflow bench` measured on a quiet machine for that model
