@@ -20,6 +20,7 @@ pub mod eigen;
 mod error;
 pub mod fields;
 pub mod grid;
+pub mod lanes;
 pub mod logconf;
 mod model;
 mod momentum;
