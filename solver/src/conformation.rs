@@ -654,7 +654,9 @@ pub(crate) fn gradient<T: Real, const NORTH: bool, const SOUTH: bool>(
 }
 
 /// Calls `$at!(i, im, ip)` for every cell of a row of `$nx`, with its periodic neighbours: the
-/// two ends apart, so that the interior loop vectorises.
+/// two ends apart, so that the interior loop vectorises. The fused per-cell form, now the
+/// tests' reference of the tiled kernels.
+#[cfg(test)]
 macro_rules! for_each_cell {
     ($nx:expr, $at:ident) => {{
         let nx = $nx;
@@ -671,7 +673,6 @@ macro_rules! for_each_cell {
         }
     }};
 }
-pub(crate) use for_each_cell;
 
 /// Velocity gradient (solver.md §4.1) and the pointwise update of one x-row: `o*` receive
 /// `Cⁿ⁺¹` from the rows `c` of `Cⁿ` and the advective divergences `adv` (six rows of `nx`).
@@ -763,7 +764,7 @@ fn update_row_body<T: Real, const NORTH: bool, const SOUTH: bool, const GIESEKUS
 /// update reading them. Each loop streams fewer rows than the fused one did (17 velocity rows
 /// in the first; `Cⁿ`, the divergences and the outputs in the second), so fewer pointers and
 /// live values than registers; the tile's rows sit at fixed offsets from one stack address.
-const TILE: usize = 64;
+pub(crate) const TILE: usize = 64;
 
 /// The velocity gradient of a tile of [`TILE`] cells: `L_ab` of cell `t0 + ii` at
 /// `(3a + b)·TILE + ii`. Part of the per-thread scratch ([`block_scratch_len`]), so that it is
@@ -774,7 +775,7 @@ pub(crate) type GradientTile<T> = [T; 9 * TILE];
 /// `vel.ue.len()` cells (`len ≤ TILE`), with the periodic x-neighbours; the two ends of the row
 /// apart, so that the interior loop vectorises.
 #[inline(always)]
-fn gradient_tile<T: Real, const NORTH: bool, const SOUTH: bool>(
+pub(crate) fn gradient_tile<T: Real, const NORTH: bool, const SOUTH: bool>(
     l: &mut GradientTile<T>,
     vel: &VelRows<'_, T>,
     t0: usize,

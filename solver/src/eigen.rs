@@ -52,7 +52,11 @@ fn scale(a: [f64; 3], s: f64) -> [f64; 3] {
 /// `a` if `c`, else `b`, component by component (selects).
 #[inline(always)]
 fn pick(c: bool, a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    std::array::from_fn(|n| select(c, a[n], b[n]))
+    [
+        select(c, a[0], b[0]),
+        select(c, a[1], b[1]),
+        select(c, a[2], b[2]),
+    ]
 }
 
 /// `M x` for the symmetric `M` of rows `m`.
@@ -69,7 +73,11 @@ pub(crate) fn sym_eigen_lanes(a: &[Lanes; 6]) -> ([Lanes; 3], [[Lanes; 3]; 3]) {
     let mut values = [[0.0; LANES]; 3];
     let mut vectors = [[[0.0; LANES]; 3]; 3];
     for l in 0..LANES {
-        let e = sym_eigen_lane(&std::array::from_fn(|n| a[n][l]));
+        let mut cell = [0.0; 6];
+        for n in 0..6 {
+            cell[n] = a[n][l];
+        }
+        let e = sym_eigen_lane(&cell);
         for i in 0..3 {
             values[i][l] = e.values[i];
             for c in 0..3 {
@@ -134,7 +142,10 @@ pub(crate) fn sym_eigen_lane(input: &[f64; 6]) -> SymEigen {
     // −1, −1), so that no lane divides by a zero p
     let diagonal = off == 0.0;
     const STAND_IN: [f64; 6] = [0.0, 0.0, 0.0, 1.0, 1.0, 1.0];
-    let a: [f64; 6] = std::array::from_fn(|n| select(diagonal, STAND_IN[n], input[n]));
+    let mut a = [0.0; 6];
+    for n in 0..6 {
+        a[n] = select(diagonal, STAND_IN[n], input[n]);
+    }
     let off = a[XY] * a[XY] + a[XZ] * a[XZ] + a[YZ] * a[YZ];
     let q = (a[XX] + a[YY] + a[ZZ]) / 3.0;
     let (dx, dy, dz) = (a[XX] - q, a[YY] - q, a[ZZ] - q);
@@ -210,11 +221,17 @@ pub(crate) fn sym_eigen_lane(input: &[f64; 6]) -> SymEigen {
         q + p * (b00 - t * b01),
         q + p * (b11 + t * b01),
     ];
-    let unit = |i: usize| -> [f64; 3] { std::array::from_fn(|n| if n == i { 1.0 } else { 0.0 }) };
-    let vectors = [v, e1, e2];
     SymEigen {
-        values: std::array::from_fn(|i| select(diagonal, input[i], values[i])),
-        vectors: std::array::from_fn(|i| pick(diagonal, unit(i), vectors[i])),
+        values: [
+            select(diagonal, input[XX], values[0]),
+            select(diagonal, input[YY], values[1]),
+            select(diagonal, input[ZZ], values[2]),
+        ],
+        vectors: [
+            pick(diagonal, [1.0, 0.0, 0.0], v),
+            pick(diagonal, [0.0, 1.0, 0.0], e1),
+            pick(diagonal, [0.0, 0.0, 1.0], e2),
+        ],
     }
 }
 #[cfg(test)]

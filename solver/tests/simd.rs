@@ -4,13 +4,17 @@
 
 use shearflow_solver::particles::{Motion, ParticleSpec, WallContact};
 use shearflow_solver::{
-    ConformationArithmetic, Fluid, Grid, InitialFlow, Model, ModelConfig, Polymer, Scene, State,
-    simd,
+    ConformationArithmetic, Fluid, Formulation, Grid, InitialFlow, Model, ModelConfig, Polymer,
+    Scene, State, simd,
 };
 
 /// A model of `n³` cells with the paper's spheroid, free and tilted, so that after a few steps
 /// every velocity row has mixed signs and the upwind selects of every kernel variant run.
-fn model(n: usize, polymer: Option<Polymer>, conformation: ConformationArithmetic) -> Model {
+fn model(
+    n: usize,
+    polymer: Option<Polymer>,
+    (conformation, formulation): (ConformationArithmetic, Formulation),
+) -> Model {
     let cfg = ModelConfig {
         grid: Grid::new(n, n, n, 1.0 / n as f64),
         fluid: Fluid {
@@ -21,7 +25,7 @@ fn model(n: usize, polymer: Option<Polymer>, conformation: ConformationArithmeti
         initial: InitialFlow::Couette,
         dt: 2e-3,
         conformation,
-        formulation: Default::default(),
+        formulation,
     };
     let scene = Scene {
         particles: vec![ParticleSpec {
@@ -54,6 +58,9 @@ fn state_bits(s: &State) -> Vec<(String, Vec<u64>)> {
     if let Some(c) = &s.conf {
         out.push(("conf".to_string(), bits(c)));
     }
+    if let Some(c) = &s.log_conf {
+        out.push(("log_conf".to_string(), bits(c)));
+    }
     if let Some(g) = &s.g_prev {
         for (n, g) in g.iter().enumerate() {
             out.push((format!("g_prev[{n}]"), bits(g)));
@@ -72,7 +79,7 @@ fn state_bits(s: &State) -> Vec<(String, Vec<u64>)> {
 fn run(
     enabled: bool,
     n: usize,
-    (polymer, conformation): (Option<Polymer>, ConformationArithmetic),
+    (polymer, conformation): (Option<Polymer>, (ConformationArithmetic, Formulation)),
     steps: usize,
 ) -> Vec<(String, Vec<u64>)> {
     simd::set_enabled(enabled);
@@ -96,22 +103,24 @@ fn the_vector_paths_are_bit_identical() {
         de: 1.0,
         alpha: 0.2,
     });
+    let (double, single) = (ConformationArithmetic::F64, ConformationArithmetic::F32);
+    let (conformation, log) = (Formulation::Conformation, Formulation::Log);
+    let oldroyd_b = Some(Polymer {
+        de: 1.0,
+        alpha: 0.0,
+    });
     let fluids = [
-        ("Giesekus", giesekus, ConformationArithmetic::F64),
+        ("Giesekus", giesekus, (double, conformation)),
         (
             "Giesekus in f32 arithmetic",
             giesekus,
-            ConformationArithmetic::F32,
+            (single, conformation),
         ),
-        (
-            "Oldroyd-B",
-            Some(Polymer {
-                de: 1.0,
-                alpha: 0.0,
-            }),
-            ConformationArithmetic::F64,
-        ),
-        ("Newtonian", None, ConformationArithmetic::F64),
+        ("Oldroyd-B", oldroyd_b, (double, conformation)),
+        ("Newtonian", None, (double, conformation)),
+        // the log form's lane-wise decomposition, update and recovery (crate::lanes)
+        ("Giesekus, log form", giesekus, (double, log)),
+        ("Oldroyd-B, log form", oldroyd_b, (double, log)),
     ];
     // 24 cells: rows whose length is not a multiple of the vector width (4 doubles, 8 floats)
     // leave a tail; 25 leaves an odd one.
