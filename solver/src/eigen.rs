@@ -6,8 +6,8 @@
 //! `β³ − 3β − det M = 0`, `2 cos(φ + 2πk/3)` with `φ = acos(det M / 2)/3` (Smith 1961). Of the
 //! largest and the smallest, the one farther from the middle eigenvalue is at least √3 from it
 //! (the largest where `det M ≥ 0`, the smallest otherwise), whatever the spread of the other
-//! two: it is found as the root in `[√3, 2]` of `β³ − 3β − |det M| = 0` by three Newton steps
-//! from a quadratic fit ([`root`]; no `acos`, no `cos`), and its eigenvector, the longest cross
+//! two: it is found as the root in `[√3, 2]` of `β³ − 3β − |det M| = 0` by two Newton steps
+//! from a cubic fit ([`root`]; no `acos`, no `cos`), and its eigenvector, the longest cross
 //! product of two rows of `M − β I`, is well conditioned. The other two are the eigenpairs of
 //! the 2×2 restriction of `M` to the plane orthogonal to it, diagonalised by one Jacobi
 //! rotation, which is exact to rounding for equal, nearly equal and distinct eigenvalues alike
@@ -104,22 +104,27 @@ pub fn sym_eigen(a: &[f64; 6]) -> SymEigen {
     }
 }
 
-/// `(√3, β(½), 2)` interpolated by `√3 + B1 r + B2 r²`, `β(r) = 2 cos(acos(r)/3)` the largest
-/// root of `β³ − 3β − 2r` for `r` in `[0, 1]`: within 1.03e-3 of it, the start of [`root`].
-const B1: f64 = 0.321_388_543_580_634_96;
-const B2: f64 = -0.053_439_351_149_512_15;
+/// The cubic `B[0] + B[1] r + B[2] r² + B[3] r³` nearest (minimax, by Remez exchange) to
+/// `β(r) = 2 cos(acos(r)/3)`, the largest root of `β³ − 3β − 2r` for `r` in `[0, 1]`: within
+/// 6.6e-5 of it, the start of [`root`].
+const B: [f64; 4] = [
+    1.732_115_813_387_33,
+    0.330_950_589_201_945_6,
+    -0.082_140_439_855_705_1,
+    0.019_139_043_084_882_096,
+];
 
-/// Newton steps of [`root`]: from within 1.03e-3, the error after each is at most
-/// `0.87 e²` (`g″/2g′` with `g′ = 3β² − 3 ≥ 6` on `[√3, 2]`): 1e-6, 1e-12, then rounding.
-const NEWTON_STEPS: usize = 3;
+/// Newton steps of [`root`]: from within 6.6e-5, the error after each is at most
+/// `0.87 e²` (`g″/2g′` with `g′ = 3β² − 3 ≥ 6` on `[√3, 2]`): 3.7e-9, then rounding.
+const NEWTON_STEPS: usize = 2;
 
 /// The largest root of the depressed cubic `β³ − 3β − 2r = 0`, `0 ≤ r ≤ 1` (in `[√3, 2]`), by
-/// [`NEWTON_STEPS`] Newton steps from a quadratic fit: no `acos`, no `cos`, no branch. The tests
+/// [`NEWTON_STEPS`] Newton steps from a cubic fit ([`B`]): no `acos`, no `cos`, no branch. The tests
 /// check that one more step changes nothing beyond an ulp and that it is within 2 ulp of
 /// `2 cos(acos(r)/3)` over `[0, 1]`.
 #[inline(always)]
 pub(crate) fn root(r: f64) -> f64 {
-    let mut b = SQRT_3 + r * (B1 + r * B2);
+    let mut b = (B[0] + B[1] * r) + r * r * (B[2] + B[3] * r);
     for _ in 0..NEWTON_STEPS {
         let b2 = b * b;
         let g = b * (b2 - 3.0) - 2.0 * r;
@@ -128,8 +133,6 @@ pub(crate) fn root(r: f64) -> f64 {
     }
     b
 }
-
-const SQRT_3: f64 = 1.732_050_807_568_877_2;
 
 /// The eigen-decomposition of one cell of a group: straight-line and branch-free (every choice
 /// a select), for the lane loops of [`sym_eigen_lanes`] and `logconf`'s group functions; on
@@ -147,10 +150,11 @@ pub(crate) fn sym_eigen_lane(input: &[f64; 6]) -> SymEigen {
         a[n] = select(diagonal, STAND_IN[n], input[n]);
     }
     let off = a[XY] * a[XY] + a[XZ] * a[XZ] + a[YZ] * a[YZ];
-    let q = (a[XX] + a[YY] + a[ZZ]) / 3.0;
+    // multiplications by the rounded 1/3 and 1/6, not divisions: a shorter chain
+    let q = (a[XX] + a[YY] + a[ZZ]) * (1.0 / 3.0);
     let (dx, dy, dz) = (a[XX] - q, a[YY] - q, a[ZZ] - q);
     // off > 0, so p > 0 (p² ≥ off/3)
-    let p = ((dx * dx + dy * dy + dz * dz + 2.0 * off) / 6.0).sqrt();
+    let p = ((dx * dx + dy * dy + dz * dz + 2.0 * off) * (1.0 / 6.0)).sqrt();
     let ip = 1.0 / p;
     let m = [
         [dx * ip, a[XY] * ip, a[XZ] * ip],

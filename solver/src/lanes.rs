@@ -74,12 +74,18 @@ fn exp_reduced(x: f64) -> (f64, f64, f64) {
     let r = hi - lo;
     // r + c = hi − lo to twice the precision
     let c = (hi - r) - lo;
-    let mut q = EXP_TAYLOR[12];
-    for &a in EXP_TAYLOR[..12].iter().rev() {
-        q = q * r + a;
-    }
+    // Estrin's scheme (a short dependency chain: the group's latency, not its operation
+    // count, bounds the kernels)
+    let a = &EXP_TAYLOR;
+    let r2 = r * r;
+    let r4 = r2 * r2;
+    let r8 = r4 * r4;
+    let pair = |i: usize| a[i] + a[i + 1] * r;
+    let q = (pair(0) + pair(2) * r2)
+        + r4 * (pair(4) + pair(6) * r2)
+        + r8 * ((pair(8) + pair(10) * r2) + r4 * a[12]);
     // e^(r + c) − 1 = (e^r − 1) + c e^r, to first order in c
-    let p = r + (r * r * q + (c + c * r));
+    let p = r + (r2 * q + (c + c * r));
     // the integer k from the low bits of t (two's complement), k − 1 + 1023 into the exponent
     let k = t.to_bits().wrapping_sub(MAGIC.to_bits());
     let s = f64::from_bits(k.wrapping_add(1022) << 52);
