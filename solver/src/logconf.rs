@@ -23,6 +23,11 @@
 //! `O(Δt/De)` (the exact relaxation balances an explicit deformation), where the
 //! conformation form's steady state is exact; the tests measure both.
 //!
+//! The per-cell algebra (the decomposition, `exp`, `expm1`, `log1p`, the eigenbasis update
+//! and the recovery) runs four cells at a time in [`crate::lanes`]' branch-free form, inside
+//! [`crate::simd::vectorized`]; a cell's bits are the same in any lane, group or instruction
+//! set, and the scalar entry points ([`update_point`], [`conformation_of`]) have them.
+//!
 //! `f64` only: the `f32` arithmetic is the conformation form's.
 
 use rayon::prelude::*;
