@@ -16,8 +16,9 @@
 //!
 //! This module holds the transcendentals of the log update, [`exp_m1`], [`exp`] and
 //! [`ln_1p`], in that form: within 2 ulp of std's `f64::exp_m1`, `f64::exp` and `f64::ln_1p`
-//! (the tests measure 1 ulp or less over the ranges the solver meets), exact at 0 (signed
-//! zeros kept), relative-accurate for tiny arguments, and NaN in, NaN out.
+//! (the tests measure at most 2 ulp for `exp_m1`, 1 for `exp` and `ln_1p`, over the ranges the
+//! solver meets and beyond), exact at 0 (signed zeros kept), relative-accurate for tiny
+//! arguments, and NaN in, NaN out.
 
 /// Cells per group.
 pub const LANES: usize = 4;
@@ -246,7 +247,7 @@ mod tests {
     }
 
     #[test]
-    fn exp_m1_and_exp_are_within_an_ulp_of_std() {
+    fn exp_m1_and_exp_are_within_two_ulp_of_std() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let mut xs = dense(-45.0, 45.0, 2_000_000);
         xs.extend(dense(-1.0, 1.0, 1_000_000));
@@ -272,7 +273,7 @@ mod tests {
     }
 
     #[test]
-    fn ln_1p_is_within_an_ulp_of_std() {
+    fn ln_1p_is_within_two_ulp_of_std() {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let mut ys = dense(-1.0 + 1e-12, 10.0, 2_000_000);
         ys.extend(dense(-0.3, 0.42, 1_000_000));
