@@ -163,31 +163,19 @@ pub(crate) fn ln_1p_1(y: f64) -> f64 {
 /// [`exp_m1_1`] of each lane.
 #[inline(always)]
 pub fn exp_m1(x: Lanes) -> Lanes {
-    let mut out = [0.0; LANES];
-    for l in 0..LANES {
-        out[l] = exp_m1_1(x[l]);
-    }
-    out
+    x.map(exp_m1_1)
 }
 
 /// [`exp_1`] of each lane.
 #[inline(always)]
 pub fn exp(x: Lanes) -> Lanes {
-    let mut out = [0.0; LANES];
-    for l in 0..LANES {
-        out[l] = exp_1(x[l]);
-    }
-    out
+    x.map(exp_1)
 }
 
 /// [`ln_1p_1`] of each lane.
 #[inline(always)]
 pub fn ln_1p(y: Lanes) -> Lanes {
-    let mut out = [0.0; LANES];
-    for l in 0..LANES {
-        out[l] = ln_1p_1(y[l]);
-    }
-    out
+    y.map(ln_1p_1)
 }
 
 #[cfg(test)]

@@ -136,17 +136,9 @@ fn decompose_lanes(psi: &[Lanes; 6]) -> ([Lanes; EIG_VALUES], [Lanes; 6]) {
     let mut e = [[0.0; LANES]; EIG_VALUES];
     let mut c = [[0.0; LANES]; 6];
     for l in 0..LANES {
-        let mut cell = [0.0; 6];
-        for n in 0..6 {
-            cell[n] = psi[n][l];
-        }
-        let (el, cl) = decompose_lane(&cell);
-        for n in 0..EIG_VALUES {
-            e[n][l] = el[n];
-        }
-        for n in 0..6 {
-            c[n][l] = cl[n];
-        }
+        let (el, cl) = decompose_lane(&lane(psi, l));
+        put_lane(&mut e, l, &el);
+        put_lane(&mut c, l, &cl);
     }
     (e, c)
 }
@@ -239,23 +231,30 @@ fn point_lanes(
 ) -> [Lanes; 6] {
     let mut out = [[0.0; LANES]; 6];
     for ln in 0..LANES {
-        let (mut e, mut p, mut g, mut a) = ([0.0; EIG_VALUES], [0.0; 6], [0.0; 9], [0.0; 6]);
-        for n in 0..EIG_VALUES {
-            e[n] = eig[n][ln];
-        }
-        for n in 0..6 {
-            p[n] = psi[n][ln];
-            a[n] = adv[n][ln];
-        }
-        for n in 0..9 {
-            g[n] = l[n][ln];
-        }
-        let new = point_lane(&e, &p, &g, &a, k);
-        for n in 0..6 {
-            out[n][ln] = new[n];
-        }
+        let new = point_lane(
+            &lane(eig, ln),
+            &lane(psi, ln),
+            &lane(l, ln),
+            &lane(adv, ln),
+            k,
+        );
+        put_lane(&mut out, ln, &new);
     }
     out
+}
+
+/// The values of lane `l` of a group: one cell's components.
+#[inline(always)]
+fn lane<const N: usize>(g: &[Lanes; N], l: usize) -> [f64; N] {
+    std::array::from_fn(|n| g[n][l])
+}
+
+/// Writes one cell's components `v` into lane `l` of a group.
+#[inline(always)]
+fn put_lane<const N: usize>(g: &mut [Lanes; N], l: usize, v: &[f64; N]) {
+    for (g, &v) in g.iter_mut().zip(v) {
+        g[l] = v;
+    }
 }
 
 /// `C = exp Ψ − I` of one cell: `R diag(exp s − 1) Rᵀ` (exactly 0 at `Ψ = 0`). The group
