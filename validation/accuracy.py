@@ -667,8 +667,69 @@ def table():
                          f"{r['period']:.2f} | {r['c0']:.4f} → {r['c1']:.4f} | {100 * drift:+.1f} % | "
                          f"{r['wall']:.0f} s | {c:.1f} s |")
     migration_table(cal, head, lines, points)
+    formulation_table(head, lines)
     print("\n".join(lines))
     plot(points)
+
+
+FORMULATION_WINDOW = (50.0, 106.0)  # the window of the mean |p_z|: the conformation run's end
+
+
+def archived(name):
+    """(metadata, [(t, px, py, pz)]) of an archived Fig. 3 run, finished or partial; None if
+    neither exists."""
+    for folder in (RESULTS, RESULTS / "partial"):
+        path = folder / f"{name}.csv"
+        if path.exists():
+            meta = json.loads(path.with_suffix(".json").read_text())
+            return meta, [(float(r["t"]), float(r["px"]), float(r["py"]), float(r["pz"]))
+                          for r in rows(path)]
+    return None
+
+
+def formulation_table(head, lines):
+    """Fig. 3 at De = 2, 64 cells, in the log form against the conformation form (issue 17
+    §4), beside the grid's own error at the same De (64 against 128 cells): the log run read
+    at the conformation run's sample times (the two auto steps differ by the sampling rule)."""
+    conf, log, fine = (archived(n) for n in ("fig3-64-de2", "fig3-64-de2-log", "fig3-128-de2"))
+    if conf is None or log is None:
+        return
+    t_end = min(conf[1][-1][0], log[1][-1][0])
+    lt = [r[0] for r in log[1]]
+
+    def at(series, ts, t, c):
+        return interpolate(ts, [r[c] for r in series], t)
+
+    def diff(ref, ref_t, t0, t1):
+        """max |Δ|p_z|| and max |Δp| (p and −p the same axis) of the conformation run against
+        ref over t0..t1."""
+        dz, dp = [], []
+        for t, *p in conf[1]:
+            if t0 <= t <= t1:
+                q = [at(ref, ref_t, t, c) for c in (1, 2, 3)]
+                dz.append(abs(abs(p[2]) - abs(q[2])))
+                dp.append(min(math.dist(p, q), math.dist(p, [-c for c in q])))  # ±p: one axis
+        return max(dz), max(dp)
+
+    def mean_pz(series, t0, t1):
+        zs = [abs(r[3]) for r in series if t0 <= r[0] <= t1]
+        return sum(zs) / len(zs)
+
+    w0, w1 = FORMULATION_WINDOW[0], min(FORMULATION_WINDOW[1], t_end)
+    head(f"Formulation: Fig. 3, De = 2, 64 cells, dt = \"auto\", 0 ≤ t ≤ {t_end:.0f}: the log "
+         "form against the conformation form, and the grid's error beside it",
+         ["pair", "over", "max Δ\\|p_z\\|", "max \\|Δp\\|",
+          f"mean \\|p_z\\|, t = {w0:g}–{w1:.0f}", "Δt"])
+    for t1 in (30.0, t_end):
+        dz, dp = diff(log[1], lt, 0.0, t1)
+        lines.append(f"| log − conformation | t ≤ {t1:.0f} | {dz:.3f} | {dp:.3f} | "
+                     f"{mean_pz(log[1], w0, w1):.3f} (log), {mean_pz(conf[1], w0, w1):.3f} "
+                     f"(conformation) | {log[0]['dt']:.4g}, {conf[0]['dt']:.4g} |")
+    if fine is not None:
+        f_end = min(fine[1][-1][0], t_end)
+        dz, dp = diff(fine[1], [r[0] for r in fine[1]], 0.0, f_end)
+        lines.append(f"| 128 cells − 64 cells (conformation) | t ≤ {f_end:.0f} | {dz:.3f} | "
+                     f"{dp:.3f} | – | {fine[0]['dt']:.4g}, {conf[0]['dt']:.4g} |")
 
 
 MIGRATION_T = 100.0  # y_p(t) - y_p(0) at this time: the rate of Fig. 4's first phase

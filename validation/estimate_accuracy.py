@@ -9,15 +9,19 @@ each case with `shearflow run` and reads its `provenance.json`, which records th
 (`uptime`) before and after.
 
     python3 validation/estimate_accuracy.py [--bin target/release/shearflow] [--out DIR]
-        [--threads 1] [--calibration FILE] [--only NAME,NAME]
+        [--threads 1] [--calibration FILE] [--only NAME,NAME] [--repeats 3]
 
 Each case is short: a few hundred steps on the small grids, a few on 96 cells. The target
-(docs/performance.md) is 0.75 <= actual / estimate <= 1.33 for every case.
+(docs/performance.md) is 0.75 <= actual / estimate <= 1.33 for every case. Each case runs
+`--repeats` times: the calibration is the minimum of timed blocks, so the run's minimum wall
+time is the figure it predicts, and the table gives the median beside it (on a shared machine
+one run's wall time varies by more than the band: 0.52-0.85 s for the same 0.6 s case).
 """
 
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -91,6 +95,7 @@ def main():
     ap.add_argument("--threads", default="1")
     ap.add_argument("--calibration", default=None, help="use this calibration, do not measure")
     ap.add_argument("--only", default=None, help="comma-separated case names (default: all)")
+    ap.add_argument("--repeats", type=int, default=3, help="runs per case (min and median)")
     args = ap.parse_args()
     only = set(args.only.split(",")) if args.only else None
     unknown = (only or set()) - {c[0] for c in CASES}
@@ -117,27 +122,35 @@ def main():
         t_end = steps / probe["steps"]
         path.write_text(case_toml(name, model, cells, particle, t_end))
         run_dir = out / name
-        subprocess.run(exe + ["run", str(path), "--out", str(run_dir), "--quiet", "--force"],
-                       check=True, env=env, stderr=subprocess.DEVNULL)
-        prov = json.loads((run_dir / "provenance.json").read_text())
+        walls = []
+        for _ in range(max(1, args.repeats)):
+            subprocess.run(exe + ["run", str(path), "--out", str(run_dir), "--quiet", "--force"],
+                           check=True, env=env, stderr=subprocess.DEVNULL)
+            prov = json.loads((run_dir / "provenance.json").read_text())
+            walls.append(prov["wall_seconds"])
         est = prov["estimate"]
-        actual, estimated = prov["wall_seconds"], est["wall_seconds"]
+        estimated = est["wall_seconds"]
         if estimated is None:
             sys.exit(f"{name}: the run had no calibration (is {calibration} usable?)")
+        actual, median = min(walls), statistics.median(walls)
         rows.append((name, model, cells, particle or "-",
                      sum(prov["plan"]["solver"].get("particle_nodes", [])), prov["steps"],
                      est["samples"], est["checkpoints"], estimated, actual, actual / estimated,
-                     est["error_class"]))
+                     est["error_class"], median / estimated))
     print(f"<!-- after: {uptime()} -->")
+    n = max(1, args.repeats)
     print("| case | model | cells | particle | nodes | steps | samples | checkpoints "
-          "| estimate s | actual s | actual / estimate | error class |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          f"| estimate s | actual s (min of {n}) | actual / estimate | median / estimate "
+          "| error class |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]} | {r[5]} | {r[6]} | {r[7]} "
-              f"| {r[8]:.3f} | {r[9]:.3f} | {r[10]:.2f} | {r[11]} |")
+              f"| {r[8]:.3f} | {r[9]:.3f} | {r[10]:.2f} | {r[12]:.2f} | {r[11]} |")
     ratios = [r[10] for r in rows]
+    medians = [r[12] for r in rows]
     inside = sum(0.75 <= x <= 1.33 for x in ratios)
-    print(f"\n{inside} of {len(ratios)} within 0.75-1.33; range {min(ratios):.2f}-{max(ratios):.2f}")
+    print(f"\n{inside} of {len(ratios)} within 0.75-1.33 (min of {n}); range "
+          f"{min(ratios):.2f}-{max(ratios):.2f}; medians {min(medians):.2f}-{max(medians):.2f}")
     return 0 if inside == len(ratios) else 1
 
 
