@@ -361,14 +361,10 @@ def fig3_grids(de):
     for name in (f"fig3-32-de{de}", f"fig3-48-de{de}", f"fig3-48-de{de}-dt0.002",
                  f"fig3-64-de{de}", f"fig3-96-de{de}", f"fig3-96-de{de}-dt0.002",
                  f"fig3-128-de{de}"):
-        path = RESULTS / f"{name}.csv"
-        if not path.exists():
-            path = RESULTS / "partial" / f"{name}.csv"
-            if not path.exists():
-                continue
-        meta = json.loads(path.with_suffix(".json").read_text())
-        out.append((name, meta, [(float(r["t"]), float(r["pz"]), float(r["px"]))
-                                 for r in rows(path)]))
+        got = archived(name)
+        if got is not None:
+            meta, series = got
+            out.append((name, meta, [(t, pz, px) for t, px, _, pz in series]))
     return out
 
 
