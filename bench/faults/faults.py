@@ -1182,9 +1182,12 @@ def net_cut(binary, trials, seed, cut_s=8.0):
                     if after.get(r, 0) > refused_before.get(r, 0)}
             ok, run, same, attempts, restored, clean = takeover_checks(server.url, run_id, want)
             # the cut worker keeps its process: it must be back to asking for work, and
-            # nothing it wrote late was taken
+            # nothing it wrote late was taken (takeover_checks: the outputs are the last
+            # attempt's only). Either its late writes were refused, or it gave the lease up by
+            # itself before the link came back and wrote nothing late (its lease clock ran out
+            # first: which of the two happens depends on the timing of its last renewal)
             alive = a.poll() is None
-            ok = ok and sum(late.values()) >= 1 and alive
+            ok = ok and (sum(late.values()) >= 1 or gave_up is not None) and alive
             failures += not ok
             for p in (a, b):
                 p.kill()
@@ -1205,7 +1208,7 @@ def net_cut(binary, trials, seed, cut_s=8.0):
         shutil.rmtree(data, ignore_errors=True)
         keep_logs(logdir, "net-cut")
     print(f"net-cut: {trials - failures}/{trials} taken over and byte-identical, with the late "
-          f"writes refused")
+          f"writes refused (or none made)")
     return failures
 
 
