@@ -3,6 +3,7 @@
 
     python3 validation/campaign.py case SET CELLS DE [T_END [KERNEL [SPACING]]]     print the case (TOML)
     python3 validation/campaign.py submit SET CELLS DE... [--t-end T] [--kernel K] [--spacing S] [--dt DT] [--formulation log] [--server URL]
+    python3 validation/campaign.py extend NAME T_END [--server URL]
     python3 validation/campaign.py archive [--partial | --live] [--server URL]
 
 Start the service first (`shearflow up --workers N --data DIR`); its workers lease the runs,
@@ -21,6 +22,9 @@ fig3-p0 (the same from p0 = (0, 0.95, 0.31)), fig45 (free, from (0.5, 0.2, 0.5);
 with the axis 0.4 pi from z, p0 = (0, 0.95, 0.31)), susp18 and susp54 (the paper's §3.2: 18 or 54
 spheroids placed at random from one seed, t = 600 unless told, statistics over every 50 time
 units; archived apart, in validation/results/suspension/).
+`extend` continues the newest finished run named NAME to T_END (`POST /v1/runs/{id}/extend`:
+a new run of the same name that resumes from its newest checkpoint and takes the same steps);
+`archive` then keeps the extension, never the shorter run it supersedes.
 validation/run.sh takes its cases from `case` too (runs without the service). A command line
 that does not fit the lines above prints this text on stderr and exits with status 2; `-h` or
 `--help` prints it on stdout.
@@ -218,6 +222,27 @@ def submit(args, server):
         print(f"{name}: {out.stdout.strip() or out.stderr.strip()}")
 
 
+def extend(args, server):
+    """`shearflow extend` of the newest run named NAME that no other run extends."""
+    if len(args) != 2:
+        raise Usage("extend needs NAME and T_END")
+    name, t_end = args[0], number("T_END", args[1])
+    listed = runs(server)
+    superseded = {r["extends"] for r in listed if r.get("extends") is not None}
+    mine = [r for r in listed if r.get("name") == name and r["id"] not in superseded]
+    if not mine:
+        raise Usage(f"no run named {name!r} on {server}")
+    run = mine[0]
+    out = subprocess.run(
+        [binary(), "extend", str(run["id"]), "--t-end", f"{t_end:g}", "--server", server,
+         "--idempotency-key", f"{name}-extend-{run['id']}-t{t_end:g}"],
+        capture_output=True,
+        text=True,
+    )
+    print(f"{name}: run {run['id']} ({run['state']}, t_end {run.get('t_end')}): "
+          f"{out.stdout.strip() or out.stderr.strip()}")
+
+
 def get(server, path):
     with urllib.request.urlopen(server + path) as r:
         return r.read()
@@ -280,8 +305,15 @@ def archive_all(server, partial, live=False):
     (as a cancelled or failed one whose attempts were all released, which uploaded no series)
     (the run goes on; the metadata are those of its last ended attempt's provenance.json,
     with the checkpoint's t and step, or `live_provenance` where no attempt has ended yet)."""
-    for run in runs(server):
+    listed_runs = runs(server)
+    # a run that another extends (`POST /v1/runs/{id}/extend`) is superseded by it: the
+    # extension's series holds the same rows and goes on
+    superseded = {r["extends"] for r in listed_runs if r.get("extends") is not None}
+    for run in listed_runs:
         name = run.get("name") or ""
+        if run["id"] in superseded:
+            print(f"{name}: run {run['id']} is extended by a later run: skipped")
+            continue
         done = run["state"] == "succeeded"
         going = live and run["state"] in ("queued", "running")
         suspension = bool(archive.SUSP_NAME.match(name))
@@ -362,6 +394,8 @@ def main(argv):
             sys.stdout.write(case(*rest[:3], float(rest[3]) if len(rest) > 3 else None, *rest[4:6]))
         elif verb == "submit":
             submit(rest, server)
+        elif verb == "extend":
+            extend(rest, server)
         elif verb == "archive":
             archive_all(server, "--partial" in rest, "--live" in rest)
         else:

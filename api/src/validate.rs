@@ -310,6 +310,50 @@ impl Case {
     }
 }
 
+impl ResolvedCase {
+    /// The case that continues this one to a later `t_end` (`POST /v1/runs/{id}/extend`):
+    /// the same case with `t_end` moved and `dt` fixed to `dt`, the step this case's run
+    /// took (its plan's, which for `dt = "auto"` depends on `t_end`), so that a run of the
+    /// extended case takes the same steps and writes the same outputs as this one up to this
+    /// one's end, and can resume from its checkpoints. Every run-control limit is checked
+    /// again for the new `t_end` (samples, checkpoints, snapshots, steps); the problems point
+    /// into the case (`/run/t_end`, ...).
+    pub fn extended(&self, t_end: f64, dt: f64) -> Result<ResolvedCase, Vec<Problem>> {
+        let mut c = Checker::default();
+        let run = c.run(&crate::case::Run {
+            t_end,
+            sample_every: Some(self.sample_every),
+            checkpoint_every: Some(self.checkpoint_every),
+        });
+        if run.is_some() {
+            c.check("/run/t_end", t_end > self.t_end, || {
+                format!(
+                    "an extension must end later than the run it continues: t_end = {} is not after {}",
+                    num(t_end),
+                    num(self.t_end)
+                )
+            });
+            if c.finite("/numerics/dt", "dt", dt)
+                && c.check("/numerics/dt", dt > 0.0, || {
+                    format!("dt must be a number > 0; got {}", num(dt))
+                })
+            {
+                c.steps(dt, t_end);
+            }
+            let with_particles = !self.particles.is_empty() || self.random_particles.is_some();
+            c.output(&self.output, t_end, Some(self.cells), with_particles);
+        }
+        if !c.problems.is_empty() {
+            return Err(c.problems);
+        }
+        Ok(ResolvedCase {
+            t_end,
+            dt: TimeStep::Fixed(dt),
+            ..self.clone()
+        })
+    }
+}
+
 /// A number as it appears in messages: shortest form that reads back the same, with an
 /// exponent for very large or small magnitudes (`0.5`, `1e-9`, `NaN`, `inf`).
 fn num(x: f64) -> String {
@@ -1102,6 +1146,51 @@ mod tests {
         let n = normalise([1e-200, 0.0, 1e-200]).unwrap();
         assert!((n[0] - std::f64::consts::FRAC_1_SQRT_2).abs() < 1e-15);
         assert_eq!(normalise([0.0, -3.0, 0.0]), Some([0.0, -1.0, 0.0]));
+    }
+
+    fn resolved(toml: &str) -> ResolvedCase {
+        crate::Case::from_toml_str(toml)
+            .unwrap()
+            .validate()
+            .unwrap()
+    }
+
+    #[test]
+    fn an_extension_moves_t_end_and_fixes_dt_only() {
+        let case = resolved(
+            "[flow]\nre = 0.5\n[fluid]\nmodel = \"giesekus\"\nde = 1.0\nalpha = 0.2\neta_r = 0.091\n[numerics]\ncells = 16\n[run]\nt_end = 2.0\nsample_every = 0.5\n",
+        );
+        let longer = case.extended(5.0, 0.003).unwrap();
+        assert_eq!(longer.t_end, 5.0);
+        assert_eq!(longer.dt, TimeStep::Fixed(0.003));
+        // everything else as it was, defaults included
+        let back = ResolvedCase {
+            t_end: case.t_end,
+            dt: case.dt,
+            ..longer.clone()
+        };
+        assert_eq!(back, case);
+        assert_ne!(longer.hash(), case.hash());
+    }
+
+    #[test]
+    fn an_extension_is_refused_with_every_limit_it_breaks() {
+        let case = resolved(
+            "[flow]\nre = 0.5\n[fluid]\nmodel = \"newtonian\"\n[numerics]\ncells = 16\n[run]\nt_end = 2.0\nsample_every = 0.001\n",
+        );
+        let pointers = |r: Result<ResolvedCase, Vec<Problem>>| -> Vec<String> {
+            r.unwrap_err().into_iter().map(|p| p.pointer).collect()
+        };
+        // not later than the run it continues
+        assert_eq!(pointers(case.extended(2.0, 0.01)), ["/run/t_end"]);
+        assert_eq!(pointers(case.extended(1.0, 0.01)), ["/run/t_end"]);
+        // not a usable t_end at all
+        assert_eq!(pointers(case.extended(f64::NAN, 0.01)), ["/run/t_end"]);
+        // more samples than allowed at the run's sample_every
+        assert_eq!(pointers(case.extended(200.0, 0.01)), ["/run/sample_every"]);
+        // more steps than allowed at the run's step, a step that is no number
+        assert_eq!(pointers(case.extended(50.0, 1e-6)), ["/numerics/dt"]);
+        assert_eq!(pointers(case.extended(50.0, -1.0)), ["/numerics/dt"]);
     }
 
     #[test]

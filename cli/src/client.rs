@@ -79,6 +79,20 @@ pub(crate) struct ResumeArgs {
 }
 
 #[derive(Args, Debug)]
+pub(crate) struct ExtendArgs {
+    /// The run id (succeeded, cancelled or failed, with a checkpoint before its end).
+    run: i64,
+    /// The new end, later than the run's.
+    #[arg(long)]
+    t_end: f64,
+    /// Sent as Idempotency-Key: extending again with the same key gives the same run.
+    #[arg(long)]
+    idempotency_key: Option<String>,
+    #[command(flatten)]
+    server: ServerArgs,
+}
+
+#[derive(Args, Debug)]
 pub(crate) struct FetchArgs {
     /// The run id.
     run: i64,
@@ -526,6 +540,41 @@ pub(crate) fn resume(args: &ResumeArgs) -> Result<ExitCode> {
         }
         let run: RunView = response.json().await.context("reading the answer")?;
         outln!("run {} {}", run.id, run.state.as_str())?;
+        Ok(ExitCode::SUCCESS)
+    })
+}
+
+/// `POST /v1/runs/{id}/extend`: prints the new run's id on stdout, what it continues on stderr.
+pub(crate) fn extend(args: &ExtendArgs) -> Result<ExitCode> {
+    runtime()?.block_on(async {
+        let client = Client::new(&args.server)?;
+        let body = serde_json::to_string(&shearflow_protocol::ExtendRequest { t_end: args.t_end })
+            .context("writing the request")?;
+        let mut req = client
+            .req(
+                reqwest::Method::POST,
+                &format!("/v1/runs/{}/extend", args.run),
+            )
+            .header(reqwest::header::CONTENT_TYPE, "application/json")
+            .body(body);
+        if let Some(key) = &args.idempotency_key {
+            req = req.header("idempotency-key", key);
+        }
+        let response = client.send(req).await?;
+        if !response.status().is_success() {
+            return refused(response).await;
+        }
+        let run: RunView = response.json().await.context("reading the answer")?;
+        outln!("{}", run.id)?;
+        eoutln!(
+            "run {} {}: run {} continued to t_end = {}: {}{}",
+            run.id,
+            run.state.as_str(),
+            args.run,
+            args.t_end,
+            client.base,
+            run.links.this
+        );
         Ok(ExitCode::SUCCESS)
     })
 }

@@ -101,6 +101,9 @@ enum Command {
     Cancel(client::CancelArgs),
     /// Queue a cancelled or failed run again, from its newest checkpoint.
     Resume(client::ResumeArgs),
+    /// Continue a finished run to a later t_end, as a new run that resumes from its newest
+    /// checkpoint before its end (the same steps: the bytes of the longer case run from t = 0).
+    Extend(client::ExtendArgs),
     /// List runs, newest first.
     Runs(client::RunsArgs),
     /// Download a run's artifacts (all, or those named) into a directory, checking each hash.
@@ -189,6 +192,7 @@ fn main() -> ExitCode {
         Command::Watch(args) => client::watch(&args),
         Command::Cancel(args) => client::cancel(&args),
         Command::Resume(args) => client::resume(&args),
+        Command::Extend(args) => client::extend(&args),
         Command::Runs(args) => client::runs(&args),
         Command::Fetch(args) => client::fetch(&args),
         Command::Token(args) => service::token(&args),

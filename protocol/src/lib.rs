@@ -282,6 +282,20 @@ pub struct RunView {
     /// submitted on its own).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sweep: Option<RunSweep>,
+    /// The run this one extends (`POST /v1/runs/{id}/extend`): its case is that run's moved
+    /// to a later `t_end`, and its first attempt resumes from that run's newest checkpoint
+    /// before its end (absent for a run submitted as a case).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub extends: Option<i64>,
+}
+
+/// The body of `POST /v1/runs/{id}/extend`: how far to continue the run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ExtendRequest {
+    /// The new end, later than the run's `t_end`; every run-control limit of a case holds
+    /// for it (samples, checkpoints, snapshots, steps at the run's time step).
+    pub t_end: f64,
 }
 
 /// A running run waiting for storage: uploads its worker keeps (in the attempt's folder) and
@@ -785,6 +799,11 @@ pub struct LeaseGrant {
     /// with its hash and verifies, report the others skipped (`POST .../started`).
     #[serde(default)]
     pub checkpoints: Vec<CheckpointRef>,
+    /// For an extension (`POST /v1/runs/{id}/extend`), the case hash of the run it
+    /// continues: the checkpoints inherited from that run were written under it and are to
+    /// be accepted (`RunPlan::continues`). Absent for every other run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub continues: Option<String>,
 }
 
 /// What an attempt starts from (`POST /v1/worker/runs/{id}/started`), sent once the worker

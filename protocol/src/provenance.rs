@@ -175,6 +175,10 @@ pub struct ProvenanceRun {
     pub attempts: u32,
     /// Leases that expired without the worker finishing.
     pub lost_leases: u32,
+    /// The run this one extends (`POST /v1/runs/{id}/extend`), whose checkpoint its first
+    /// attempt resumed from; absent for a run submitted as a case.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub extends: Option<i64>,
 }
 
 /// The server that composed a provenance record.

@@ -481,7 +481,7 @@ fn read_verified(
             computed: hex(&computed),
         });
     }
-    if case_hash != plan.case_hash {
+    if case_hash != plan.case_hash && plan.continues.as_ref() != Some(&case_hash) {
         return Err(CheckpointError::CaseMismatch {
             path: path.to_path_buf(),
             found: case_hash,

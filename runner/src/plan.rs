@@ -92,6 +92,13 @@ pub struct RunPlan {
     pub case: ResolvedCase,
     /// Its hash (`blake3:` + hex of the canonical JSON).
     pub case_hash: String,
+    /// The case hash of the run this one continues (an extension, `POST
+    /// /v1/runs/{id}/extend`): checkpoints written under it are accepted as well as this
+    /// case's own. Never set by a case: the worker sets it from its grant, the server having
+    /// checked that the two cases differ only in `t_end` with the step fixed to the other's
+    /// (`ResolvedCase::extended`), so that the runs take the same steps up to the earlier end.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub continues: Option<String>,
     /// The solver configuration.
     pub model: ModelConfig,
     /// The particles.
@@ -786,6 +793,7 @@ fn plan_with(case: &ResolvedCase, resources: Option<&Resources>) -> Result<RunPl
     };
     let plan = RunPlan {
         case_hash: case.hash(),
+        continues: None,
         case: case.clone(),
         model,
         scene,

@@ -481,3 +481,73 @@ fn a_checkpoint_of_another_time_step_is_refused() {
     // the plan that wrote it still resumes from it
     assert!(verify_checkpoint(&checkpoint_path(&ckpts, 3), &plan).is_ok());
 }
+
+/// An extension (`POST /v1/runs/{id}/extend`): the case of a finished run moved to a later
+/// `t_end` with the step fixed to the run's own (here an `"auto"` one, which depends on
+/// `t_end`) resumes from the shorter run's newest checkpoint before its end and writes the
+/// bytes of the longer case run from t = 0; without the grant's `continues` the checkpoint is
+/// another case's.
+#[test]
+fn an_extension_resumes_the_shorter_runs_checkpoint_bit_identically() {
+    let toml = r#"
+[flow]
+re = 0.5
+[fluid]
+model = "giesekus"
+de = 1.0
+alpha = 0.2
+eta_r = 0.091
+[initial]
+flow = "rest"
+[numerics]
+cells = 16
+[run]
+t_end = 0.1
+sample_every = 0.02
+checkpoint_every = 0.012
+[[particles]]
+a = 0.25
+b = 0.125
+position = [0.5, 0.1, 0.5]
+orientation = [0.0, 0.31, 0.95]
+motion = "free"
+"#;
+    let short = plan(
+        &Case::from_toml_str(toml).unwrap().validate().unwrap(),
+        &Resources::detect(),
+    )
+    .unwrap();
+    let longer_case = short.case.extended(0.2, short.model.dt).unwrap();
+    let mut longer = plan(&longer_case, &Resources::detect()).unwrap();
+    assert_eq!(longer.model.dt.to_bits(), short.model.dt.to_bits());
+    assert!(longer.total_steps > short.total_steps);
+    let expected = {
+        let dir = tempfile::tempdir().unwrap();
+        run_to(&longer, dir.path(), None, None, None).unwrap();
+        outputs(dir.path())
+    };
+    // the shorter run to its end; its newest checkpoint before the end
+    let first = tempfile::tempdir().unwrap();
+    let (report, infos) = run_to(&short, first.path(), policy(3, 3), None, None).unwrap();
+    assert_eq!(report.outcome, Outcome::Completed);
+    let last = infos
+        .iter()
+        .rfind(|i| i.step < short.total_steps)
+        .expect("a checkpoint before the end");
+    let ckpt = checkpoint_path(&first.path().join(CHECKPOINT_DIR), last.step);
+    // another case's checkpoint until the plan says whose run it continues
+    assert!(matches!(
+        verify_checkpoint(&ckpt, &longer),
+        Err(CheckpointError::CaseMismatch { .. })
+    ));
+    longer.continues = Some(short.case_hash.clone());
+    assert_eq!(verify_checkpoint(&ckpt, &longer).unwrap().step, last.step);
+    let second = tempfile::tempdir().unwrap();
+    let (report, _) = run_to(&longer, second.path(), policy(3, 3), Some(ckpt), None).unwrap();
+    assert_eq!(report.outcome, Outcome::Completed);
+    assert!(
+        outputs(second.path()) == expected,
+        "the extension differs from the longer case run from t = 0"
+    );
+    assert_eq!(provenance(second.path()).case_hash, longer.case_hash);
+}

@@ -21,7 +21,7 @@ use crate::routes::*;
         license(name = "MIT OR Apache-2.0"),
     ),
     paths(
-        submit, estimate, list_runs, get_run, cancel, resume, events, artifacts, artifact, provenance,
+        submit, estimate, list_runs, get_run, cancel, resume, extend, events, artifacts, artifact, provenance,
         bundle, lease, heartbeat, started, progress, upload_artifact, upload_checkpoint,
         download_checkpoint, complete, fail, release, refuse, list_workers,
         healthz, metrics, openapi, index, file,
@@ -39,7 +39,7 @@ use crate::routes::*;
         p::SweepRequest, p::Parameters, p::SweepWindow, p::SweepCounts, p::SweepMember,
         p::SweepLinks, p::SweepView, p::SweepList, p::SweepAction, p::RunSweep,
         p::Calibration, p::CalibrationPoint, p::Estimate, p::EstimateBasis, p::EstimateView,
-        p::ErrorClass,
+        p::ErrorClass, p::ExtendRequest,
         shearflow_api::Case, shearflow_api::ResolvedCase, p::RunProvenance, p::SolverProvenance,
     )),
     modifiers(&Bearer, &Discriminators),

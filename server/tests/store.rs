@@ -35,6 +35,7 @@ on_both_backends!(
     a_storage_wait_is_recorded_by_heartbeats_and_cleared,
     concurrent_writes_keep_their_own_outcomes,
     checkpoints_are_kept_newest_first_and_artifacts_listed_by_name,
+    an_extension_inherits_the_checkpoints_before_the_end_and_names_its_run,
     tokens_are_found_by_hash_listed_and_revoked,
     a_sweep_is_stored_whole_once_per_key_then_cancelled_and_resumed_whole,
     workers_are_live_while_seen_or_polling_with_their_capacity_and_lease,
@@ -779,6 +780,117 @@ async fn checkpoints_are_kept_newest_first_and_artifacts_listed_by_name(t: &Test
             .await
             .unwrap()
     );
+}
+
+async fn an_extension_inherits_the_checkpoints_before_the_end_and_names_its_run(t: &TestStore) {
+    use shearflow_protocol::ArtifactKind;
+    use shearflow_server::store::ArtifactRow;
+    let store = &t.store;
+    let parent = submit(store, 1).await[0];
+    let extension = |key: Option<&'static str>| NewRun {
+        owner: "u",
+        name: Some("longer"),
+        case_json: "{}",
+        case_hash: "longer-case",
+        request_hash: "extend-request",
+        idempotency_key: key,
+        memory_bytes: None,
+    };
+    // queued, then running: not extendable
+    let refused = |r: Result<_, StoreError>| {
+        matches!(
+            r,
+            Err(StoreError::Conflict {
+                kind: "not-extendable",
+                ..
+            })
+        )
+    };
+    assert!(refused(
+        store.extend(parent, "h0", 40, &extension(None)).await
+    ));
+    let token = store
+        .claim("w", "h", None, Duration::from_secs(30))
+        .await
+        .unwrap()
+        .unwrap()
+        .lease_token;
+    assert!(refused(
+        store.extend(parent, "h0", 40, &extension(None)).await
+    ));
+    for step in [20u64, 30, 40] {
+        let name = format!("ckpt-{step:012}.sfck");
+        let a = ArtifactRow {
+            name: name.clone(),
+            kind: ArtifactKind::Checkpoint,
+            step: Some(step),
+            t: Some(step as f64 * 0.5),
+            attempt: 1,
+            bytes: 3,
+            blake3: format!("b3-{name}"),
+            stored_as: format!("blobs/{name}"),
+        };
+        store
+            .register_artifact(parent, &token, &a, 3, None)
+            .await
+            .unwrap();
+    }
+    store
+        .finish(
+            parent,
+            &token,
+            Finish::Terminal(RunState::Succeeded, RunOutcome::Completed),
+        )
+        .await
+        .unwrap();
+    // no checkpoint before step 20: nothing to continue from
+    assert!(matches!(
+        store.extend(parent, "h0", 20, &extension(None)).await,
+        Err(StoreError::Conflict {
+            kind: "no-checkpoint",
+            ..
+        })
+    ));
+    let (child, created) = store
+        .extend(parent, "h0", 40, &extension(Some("k")))
+        .await
+        .unwrap();
+    assert!(created);
+    assert_eq!(child.state, RunState::Queued);
+    assert_eq!(child.extends, Some(parent));
+    assert_eq!(child.case_hash, "longer-case");
+    // the same key and request: the same run, nothing more stored
+    let (again, created) = store
+        .extend(parent, "h0", 40, &extension(Some("k")))
+        .await
+        .unwrap();
+    assert_eq!((again.id, created), (child.id, false));
+    // the checkpoints before step 40, the same blobs, newest first
+    let inherited: Vec<(u64, String)> = store
+        .checkpoints(child.id)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|c| (c.step, c.blake3))
+        .collect();
+    assert_eq!(
+        inherited,
+        [
+            (30, "b3-ckpt-000000000030.sfck".to_string()),
+            (20, "b3-ckpt-000000000020.sfck".to_string())
+        ]
+    );
+    assert_eq!(store.checkpoints(parent).await.unwrap().len(), 3);
+    // its grant carries the parent's case hash; the parent's is unchanged
+    let claim = store
+        .claim("w", "h", None, Duration::from_secs(30))
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(claim.run_id, child.id);
+    assert_eq!(claim.continues.as_deref(), Some("h0"));
+    assert_eq!(claim.checkpoints.len(), 2);
+    assert_eq!(store.run(parent).await.unwrap().unwrap().extends, None);
 }
 
 /// A URL names the backend; anything else is refused by name, with no password shown.

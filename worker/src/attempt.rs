@@ -145,7 +145,11 @@ impl<'a> Attempt<'a> {
     fn prepare(&mut self) -> Stage {
         let run_id = self.lease.run_id;
         let plan = match shearflow_runner::plan_portable(&self.grant.case) {
-            Ok(plan) => plan,
+            // an extension also accepts the checkpoints it inherited from the run it continues
+            Ok(plan) => shearflow_runner::RunPlan {
+                continues: self.grant.continues.clone(),
+                ..plan
+            },
             Err(problems) => {
                 return Stage::Finish(Ending::Fail(FailRequest {
                     reason: FailReason::Invalid,

@@ -131,6 +131,30 @@ def test_a_bad_case_file(client, tmp_path):
         client.submit(tiny_case(de=float("nan")))
 
 
+def test_a_finished_run_is_extended_to_a_later_end(client):
+    """`extend` queues a new run that names the first and resumes from its newest checkpoint
+    before its end; its series goes on to the new end and repeats the first run's rows."""
+    case = tiny_case("extended", t_end=2.5, sample_every=0.1)
+    case["run"]["checkpoint_every"] = 1.0
+    first = client.submit(case).wait(timeout=60)
+    assert first.state == "succeeded"
+    longer = first.extend(5.0, idempotency_key="pyclient-extend-1")
+    assert longer.id != first.id and longer.info["extends"] == first.id
+    assert first.extend(5.0, idempotency_key="pyclient-extend-1").id == longer.id
+    assert longer.wait(timeout=60).state == "succeeded"
+    resumed = longer.refresh()["attempts"][0]["resumed_from"]
+    assert resumed["t"] == pytest.approx(2.0, abs=0.1)  # the step nearest t = 2
+    a, b = first.series(pandas=False), longer.series(pandas=False)
+    assert b["t"][-1] == pytest.approx(5.0)
+    # the rows before the first run's last one are the first run's, bit for bit
+    n = len(a["t"]) - 1
+    assert all(b[k][:n] == a[k][:n] for k in a)
+    with pytest.raises(shearflow.ApiError) as caught:
+        first.extend(2.0)
+    assert caught.value.status == 422
+    assert any(p.pointer == "/run/t_end" for p in caught.value.problems)
+
+
 def test_a_missing_run_is_a_404(client):
     with pytest.raises(shearflow.ApiError) as caught:
         client.get_run(987654321)

@@ -30,8 +30,8 @@ pub(crate) use events::__path_events;
 pub(crate) use meta::{__path_healthz, __path_metrics, __path_openapi};
 pub(crate) use provenance::{__path_bundle, __path_provenance};
 pub(crate) use runs::{
-    __path_artifact, __path_artifacts, __path_cancel, __path_get_run, __path_list_runs,
-    __path_resume, __path_submit,
+    __path_artifact, __path_artifacts, __path_cancel, __path_extend, __path_get_run,
+    __path_list_runs, __path_resume, __path_submit,
 };
 pub(crate) use sweeps::{
     __path_cancel_sweep, __path_get_sweep, __path_list_sweeps, __path_resume_sweep,
@@ -60,6 +60,7 @@ pub(crate) fn router(state: AppState) -> Router {
         .route("/v1/estimates", post(estimates::estimate))
         .route("/v1/runs/{id}/cancel", post(runs::cancel))
         .route("/v1/runs/{id}/resume", post(runs::resume))
+        .route("/v1/runs/{id}/extend", post(runs::extend))
         .route("/v1/runs/{id}/bundle", get(provenance::bundle))
         .route("/v1/runs/{id}/events", get(events::events))
         .route("/v1/runs/{id}/artifacts", get(runs::artifacts))

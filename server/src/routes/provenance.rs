@@ -85,6 +85,7 @@ pub(crate) async fn compose(state: &AppState, row: &RunRow) -> Result<Value, Api
             "ended_at": row.ended_at.map(rfc3339),
             "attempts": row.attempt,
             "lost_leases": row.lost_leases,
+            "extends": row.extends,
         },
         "case": case,
         "case_hash": row.case_hash,

@@ -9,8 +9,8 @@ use axum::response::{IntoResponse, Response};
 use serde::Deserialize;
 use shearflow_api::{Case, CaseError, ResolvedCase};
 use shearflow_protocol::{
-    ArtifactList, ArtifactView, FieldProblem, FieldWarning, ProblemDetails, RunLinks, RunList,
-    RunState, RunStorage, RunView,
+    ArtifactList, ArtifactView, ExtendRequest, FieldProblem, FieldWarning, ProblemDetails,
+    RunLinks, RunList, RunState, RunStorage, RunView,
 };
 use utoipa::IntoParams;
 
@@ -18,7 +18,7 @@ use crate::AppState;
 use crate::auth::Auth;
 use crate::clock::{now_ms, parse_rfc3339, rfc3339};
 use crate::error::ApiError;
-use crate::extract::{body_bytes, require_json};
+use crate::extract::{body_bytes, parse_json, require_json};
 use crate::routes::provenance::media_of;
 use crate::routes::{canonical_id, run_id};
 use crate::store::{NewRun, Role, RunFilter, RunRow};
@@ -96,6 +96,7 @@ async fn view_with(
             }),
         links: RunLinks::of(row.id),
         sweep: row.sweep,
+        extends: row.extends,
     })
 }
 
@@ -513,6 +514,111 @@ pub(crate) async fn resume(
     state.queued.notify_waiters();
     state.changed(row.id);
     Ok((StatusCode::ACCEPTED, Json(view(&state, row).await?)).into_response())
+}
+
+/// Continue a finished run to a later `t_end`, as a new run that extends it.
+///
+/// The new run's case is this run's with `t_end` moved and the time step fixed to the one
+/// this run took (for `dt = "auto"` it depends on `t_end`), so that it takes the same steps:
+/// its outputs are the bytes a run of its case from t = 0 writes. It inherits this run's
+/// checkpoints before its last step and its first attempt resumes from the newest of them
+/// (`RunView.extends` names this run, `attempts[0].resumed_from` the checkpoint). Every
+/// limit of a case is checked again for the new `t_end`. A run that is queued or running
+/// answers 409 `not-extendable`; one that kept no checkpoint before its end, 409
+/// `no-checkpoint` (submit the longer case instead).
+#[utoipa::path(
+    post,
+    path = "/v1/runs/{id}/extend",
+    tag = "runs",
+    request_body(content = ExtendRequest, content_type = "application/json",
+        description = "The new end"),
+    params(
+        ("id" = i64, Path, description = "Run id"),
+        ("Idempotency-Key" = Option<String>, Header,
+            description = "Same key and same request: the same run back; same key, other request: 422"),
+    ),
+    responses(
+        (status = 202, description = "The extension, queued (or the run an earlier request with the same key made)",
+            body = RunView, headers(("Location" = String, description = "/v1/runs/{id}"))),
+        (status = 400, description = "Not JSON", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 401, description = "No or unknown token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Role may not submit", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 404, description = "No such run visible to this token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 409, description = "The run is not finished, or kept no checkpoint before its end", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 413, description = "Body too large", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 415, description = "Not application/json", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 422, description = "Every problem of the body or of the extended case", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 507, description = "The database's disk is full: nothing was stored; retry (with the same Idempotency-Key) once there is space", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = []), ()),
+)]
+pub(crate) async fn extend(
+    State(state): State<AppState>,
+    auth: Auth,
+    path: Result<Path<String>, PathRejection>,
+    req: Request,
+) -> Result<Response, ApiError> {
+    auth.require(&[Role::User, Role::Admin])?;
+    let Path(raw) = path.map_err(path_error)?;
+    let key = idempotency_key(req.headers())?;
+    require_json(req.headers())?;
+    let bytes = body_bytes(req, state.config.max_body_bytes).await?;
+    let request: ExtendRequest = parse_json(&bytes)?;
+    let parent = visible_run(&state, &auth, &raw).await?;
+    let stored = ResolvedCase::from_json_str(&parent.case_json).map_err(|e| {
+        ApiError::Internal(format!(
+            "the stored case of run {} does not read back: {e}",
+            parent.id
+        ))
+    })?;
+    let planned = shearflow_runner::plan_portable(&stored).map_err(|_| {
+        ApiError::Internal(format!(
+            "the stored case of run {} no longer plans",
+            parent.id
+        ))
+    })?;
+    let case = stored
+        .extended(request.t_end, planned.model.dt)
+        .map_err(|ps| ApiError::invalid_case(ps.into_iter().map(Into::into).collect()))?;
+    let plan = shearflow_runner::plan_portable(&case)
+        .map_err(|ps| ApiError::invalid_case(ps.into_iter().map(Into::into).collect()))?;
+    let (case_json, case_hash) = (case.canonical_json(), case.hash());
+    // the request: this run, continued to this case
+    let request_hash = format!(
+        "blake3:{}",
+        blake3::hash(format!("extend {} {case_hash}", parent.id).as_bytes()).to_hex()
+    );
+    let new = NewRun {
+        owner: &auth.0.name,
+        name: case.name.as_deref(),
+        case_json: &case_json,
+        case_hash: &case_hash,
+        request_hash: &request_hash,
+        idempotency_key: key.as_deref(),
+        memory_bytes: Some(plan.memory_bytes()),
+    };
+    let (row, created) = state
+        .store
+        .extend(parent.id, &parent.case_hash, planned.total_steps, &new)
+        .await?;
+    if created {
+        tracing::info!(
+            run_id = row.id,
+            extends = parent.id,
+            t_end = request.t_end,
+            "extension submitted"
+        );
+        state.metrics.run_submitted();
+        state.queued.notify_waiters();
+        state.changed(row.id);
+    }
+    let id = row.id;
+    let mut response = (StatusCode::ACCEPTED, Json(view(&state, row).await?)).into_response();
+    response.headers_mut().insert(
+        header::LOCATION,
+        HeaderValue::from_str(&format!("/v1/runs/{id}")).expect("ascii"),
+    );
+    Ok(response)
 }
 
 /// The artifacts of a run (outputs and checkpoints), each with its size and BLAKE3 hash.

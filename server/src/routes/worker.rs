@@ -187,6 +187,7 @@ pub(crate) async fn lease(
                 heartbeat_interval_ms: state.config.heartbeat_interval.as_millis() as u64,
                 case,
                 checkpoints: claim.checkpoints,
+                continues: claim.continues,
             };
             return Ok(Json(grant).into_response());
         }

@@ -52,6 +52,8 @@ pub struct RunRow {
     pub sweep: Option<shearflow_protocol::RunSweep>,
     /// What its worker could not store yet, as the latest heartbeat reported it.
     pub storage: Option<StorageWait>,
+    /// The run this one extends (`POST /v1/runs/{id}/extend`), if any.
+    pub extends: Option<i64>,
 }
 
 /// A worker's wait for storage as the server records it (`runs.storage_json`): the
@@ -122,6 +124,9 @@ pub struct Claim {
     /// How long the run waited in the queue (since it was submitted, requeued or resumed),
     /// ms.
     pub queued_ms: i64,
+    /// For an extension, the case hash of the run it continues (its inherited checkpoints'
+    /// case).
+    pub continues: Option<String>,
 }
 
 /// What a fenced worker write leaves.
@@ -224,6 +229,25 @@ impl Store {
     pub async fn submit(&self, new: &NewRun<'_>) -> Result<(RunRow, bool)> {
         let new = OwnedNewRun::from(new);
         write_tx!(self, |tx, sql| sql::queue::submit_in(tx, &new).await)
+    }
+
+    /// Queues `new` as the extension of the finished run `parent` (`POST
+    /// /v1/runs/{id}/extend`): it inherits the parent's checkpoints before `below_step` (the
+    /// parent's last step), and its grants carry `parent_case_hash`. 409 `not-extendable`
+    /// where the parent is queued or running, `no-checkpoint` where it holds no such
+    /// checkpoint; the same idempotency key for the same request gives that run back.
+    pub async fn extend(
+        &self,
+        parent: i64,
+        parent_case_hash: &str,
+        below_step: u64,
+        new: &NewRun<'_>,
+    ) -> Result<(RunRow, bool)> {
+        let new = OwnedNewRun::from(new);
+        let parent_case_hash = parent_case_hash.to_owned();
+        write_tx!(self, |tx, sql| {
+            sql::queue::extend_in(tx, parent, &parent_case_hash, below_step, &new).await
+        })
     }
 
     /// One run.

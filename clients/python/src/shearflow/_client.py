@@ -308,6 +308,21 @@ class Run:
         self.info = self.client._json("POST", path)
         return self
 
+    def extend(self, t_end: float, *, idempotency_key: Optional[str] = None) -> "Run":
+        """Continue this finished run to a later `t_end`, as a new run (returned) that resumes
+        from its newest checkpoint before its end and takes the same steps: its outputs are
+        those of the longer case run from t = 0 (docs/artifacts.md). `ApiError` 409
+        `not-extendable` while the run is queued or running, `no-checkpoint` where it kept
+        none before its end; 422 with every problem of the extended case."""
+        headers = {"Content-Type": "application/json"}
+        if idempotency_key is not None:
+            headers[wire.IDEMPOTENCY_KEY] = _check_header_value(
+                idempotency_key, "the Idempotency-Key"
+            )
+        body = dumps({"t_end": t_end}, "the extension")
+        view = self.client._json("POST", self._p(wire.RUN_EXTEND), body=body, headers=headers)
+        return Run(self.client, view["id"], view)
+
     # -- events -------------------------------------------------------------------------
 
     def events(

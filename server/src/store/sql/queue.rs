@@ -27,7 +27,7 @@ use crate::store::{
 pub(crate) const RUN_COLUMNS: &str = "id, owner, name, state, outcome, cancel_requested, \
     case_json, case_hash, attempt, lost_leases, lease_worker, lease_expires_at, progress, \
     created_at, started_at, ended_at, memory_bytes, sweep_id, sweep_index, sweep_params, \
-    storage_json";
+    storage_json, extends";
 
 pub(crate) fn run_from_row(row: &DbRow) -> Result<RunRow> {
     let state: String = row.try_get("state")?;
@@ -60,6 +60,7 @@ pub(crate) fn run_from_row(row: &DbRow) -> Result<RunRow> {
             .as_deref()
             .map(parse_json)
             .transpose()?,
+        extends: row.try_get("extends")?,
     })
 }
 
@@ -68,23 +69,8 @@ pub(crate) fn run_from_row(row: &DbRow) -> Result<RunRow> {
 /// second's insert does nothing and it answers with the first's run.
 pub(crate) async fn submit_in(tx: &mut Conn, new: &OwnedNewRun) -> Result<(RunRow, bool)> {
     loop {
-        if let Some(key) = new.idempotency_key.as_deref() {
-            let existing = sqlx::query(
-                "SELECT id, request_hash FROM runs WHERE owner = $1 AND idempotency_key = $2",
-            )
-            .bind(&new.owner)
-            .bind(key)
-            .fetch_optional(&mut *tx)
-            .await?;
-            if let Some(row) = existing {
-                let id: i64 = row.try_get("id")?;
-                let hash: String = row.try_get("request_hash")?;
-                if hash != new.request_hash {
-                    return Err(StoreError::IdempotencyMismatch);
-                }
-                let run = run_in(tx, id).await?.ok_or(StoreError::NotFound)?;
-                return Ok((run, false));
-            }
+        if let Some(run) = keyed_in(tx, new).await? {
+            return Ok((run, false));
         }
         let now = now_ms();
         let row = sqlx::query(&format!(
@@ -117,6 +103,110 @@ pub(crate) async fn submit_in(tx: &mut Conn, new: &OwnedNewRun) -> Result<(RunRo
         append_state(tx, run.id, None, RunState::Queued, "submitted", 0, now).await?;
         return Ok((run, true));
     }
+}
+
+/// The run an earlier request with `new`'s idempotency key made (none without a key); 422
+/// `IdempotencyMismatch` where that request was another.
+async fn keyed_in(tx: &mut Conn, new: &OwnedNewRun) -> Result<Option<RunRow>> {
+    let Some(key) = new.idempotency_key.as_deref() else {
+        return Ok(None);
+    };
+    let existing =
+        sqlx::query("SELECT id, request_hash FROM runs WHERE owner = $1 AND idempotency_key = $2")
+            .bind(&new.owner)
+            .bind(key)
+            .fetch_optional(&mut *tx)
+            .await?;
+    let Some(row) = existing else {
+        return Ok(None);
+    };
+    let id: i64 = row.try_get("id")?;
+    let hash: String = row.try_get("request_hash")?;
+    if hash != new.request_hash {
+        return Err(StoreError::IdempotencyMismatch);
+    }
+    run_in(tx, id).await?.ok_or(StoreError::NotFound).map(Some)
+}
+
+/// Queues `new`, the case of run `parent` moved to a later `t_end` (`POST
+/// /v1/runs/{id}/extend`), as a run that extends it: it records the parent and the parent's
+/// case hash (`parent_case_hash`, which the grant carries so that the worker accepts the
+/// parent's checkpoints) and inherits, as records of its own naming the same blobs, the
+/// parent's checkpoints before `below_step` (the parent's last step: a checkpoint there
+/// holds the outputs of the parent's end, which the longer run does not write). The parent
+/// must be finished (409 `not-extendable`) and hold such a checkpoint (409 `no-checkpoint`).
+/// With an idempotency key already used for the same request: that run back (`false`).
+pub(crate) async fn extend_in(
+    tx: &mut Conn,
+    parent: i64,
+    parent_case_hash: &str,
+    below_step: u64,
+    new: &OwnedNewRun,
+) -> Result<(RunRow, bool)> {
+    if let Some(run) = keyed_in(tx, new).await? {
+        return Ok((run, false));
+    }
+    let row = sqlx::query(&format!("SELECT state FROM runs WHERE id = $1{FOR_UPDATE}"))
+        .bind(parent)
+        .fetch_optional(&mut *tx)
+        .await?
+        .ok_or(StoreError::NotFound)?;
+    let state: String = row.try_get("state")?;
+    let state =
+        RunState::parse(&state).ok_or_else(|| StoreError::Corrupt(format!("state {state}")))?;
+    if !matches!(
+        state,
+        RunState::Succeeded | RunState::Cancelled | RunState::Failed
+    ) {
+        return Err(StoreError::Conflict {
+            kind: "not-extendable",
+            detail: format!(
+                "run {parent} is {}: only a finished run (succeeded, cancelled or failed) can be extended; cancel it first, or wait for its end",
+                state.as_str()
+            ),
+        });
+    }
+    let below = i64::try_from(below_step).unwrap_or(i64::MAX);
+    let usable: i64 = sqlx::query(
+        "SELECT COUNT(*) FROM artifacts WHERE run_id = $1 AND kind = 'checkpoint' AND step < $2",
+    )
+    .bind(parent)
+    .bind(below)
+    .fetch_one(&mut *tx)
+    .await?
+    .try_get(0)?;
+    if usable == 0 {
+        return Err(StoreError::Conflict {
+            kind: "no-checkpoint",
+            detail: format!(
+                "run {parent} has no checkpoint before its end to continue from: submit the longer case as a new run"
+            ),
+        });
+    }
+    let (run, created) = submit_in(tx, new).await?;
+    if !created {
+        return Ok((run, false));
+    }
+    sqlx::query("UPDATE runs SET extends = $1, extends_case_hash = $2 WHERE id = $3")
+        .bind(parent)
+        .bind(parent_case_hash)
+        .bind(run.id)
+        .execute(&mut *tx)
+        .await?;
+    sqlx::query(
+        "INSERT INTO artifacts (run_id, name, attempt, bytes, blake3, stored_as, created_at, \
+           kind, step, t) \
+         SELECT $1, name, attempt, bytes, blake3, stored_as, $2, kind, step, t FROM artifacts \
+         WHERE run_id = $3 AND kind = 'checkpoint' AND step < $4",
+    )
+    .bind(run.id)
+    .bind(now_ms())
+    .bind(parent)
+    .bind(below)
+    .execute(&mut *tx)
+    .await?;
+    let run = run_in(tx, run.id).await?.ok_or(StoreError::NotFound)?;
+    Ok((run, true))
 }
 
 /// One run, read on `conn` (inside a write transaction: it sees that transaction's writes).
@@ -279,7 +369,7 @@ pub(crate) async fn claim_in(
              AND NOT EXISTS (SELECT 1 FROM attempts a WHERE a.run_id = runs.id \
                              AND a.worker = $2 AND a.exit = 'refused') \
              ORDER BY created_at, id LIMIT 1{FOR_UPDATE_SKIP_LOCKED}) \
-         RETURNING id, attempt, case_json"
+         RETURNING id, attempt, case_json, extends_case_hash"
     ))
     .bind(&token)
     .bind(worker)
@@ -326,6 +416,7 @@ pub(crate) async fn claim_in(
         case_json: row.try_get("case_json")?,
         checkpoints,
         queued_ms: queued_at.map_or(0, |at| now - at),
+        continues: row.try_get("extends_case_hash")?,
     }))
 }
 
