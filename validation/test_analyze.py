@@ -493,6 +493,39 @@ def test_a_live_archive_takes_t_and_step_from_its_checkpoint():
         assert (m["outcome"], m["t"], m["steps"]) == ("cancelled", 30.0, 15000), m
 
 
+def test_an_extension_supersedes_its_run_in_archive_and_extend():
+    """campaign.py: `archive` skips a run that a later one extends (the extension's series
+    holds the same rows and goes on) and never fetches it; `extend` continues the newest run of
+    the name that no other run extends, with an idempotency key naming that run and t_end."""
+    import io
+    import contextlib
+    import types
+
+    import campaign
+
+    listed = [{"id": 4, "name": "fig3-128-de2.7", "state": "succeeded", "extends": 2, "t_end": 420.0},
+              {"id": 3, "name": "fig3-96-de2.7-dt0.002", "state": "cancelled"},
+              {"id": 2, "name": "fig3-128-de2.7", "state": "succeeded", "t_end": 300.0}]
+    fetched, called = [], []
+    saved = campaign.runs, campaign.get, campaign.subprocess
+    try:
+        campaign.runs = lambda server: listed
+        campaign.get = lambda server, path: fetched.append(path) or b'{"artifacts": []}'
+        campaign.subprocess = types.SimpleNamespace(
+            run=lambda argv, **kw: called.append(argv) or types.SimpleNamespace(stdout="5\n", stderr=""))
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            campaign.archive_all("http://x", partial=False)
+            campaign.extend(["fig3-128-de2.7", "500"], "http://x")
+    finally:
+        campaign.runs, campaign.get, campaign.subprocess = saved
+    assert fetched == ["/v1/runs/4/artifacts"], fetched
+    assert "run 2 is extended by a later run: skipped" in out.getvalue(), out.getvalue()
+    (argv,) = called
+    assert argv[1:4] == ["extend", "4", "--t-end"] and argv[4] == "500", argv
+    assert argv[argv.index("--idempotency-key") + 1] == "fig3-128-de2.7-extend-4-t500", argv
+
+
 def test_the_return_time_fit_recovers_a_line_in_one_over_n():
     """analyze.return_time_fit on return times made from 1/t = a/N + b: with b < 0 it gives a
     and b back, predicts the time on a fourth grid, and puts the divergence at N = -a/b; with
