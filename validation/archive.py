@@ -206,8 +206,12 @@ def meta(run):
     prov = provenance_meta(run)
     if prov["kernel"] != (m.group(4) or "trilinear"):
         raise SystemExit(f"{run}: the name says {m.group(4) or 'trilinear'}, the run used {prov['kernel']}")
-    if prov["fixed_dt"] != (float(m.group(6)) if m.group(6) else None):
+    # an extension of an "auto" run fixes the step that run took: still the name's "auto"
+    auto_extended = prov["continues"] is not None and not m.group(6)
+    if not auto_extended and prov["fixed_dt"] != (float(m.group(6)) if m.group(6) else None):
         raise SystemExit(f"{run}: the name says dt {m.group(6) or 'auto'}, the run used {prov['fixed_dt'] or 'auto'}")
+    if auto_extended:
+        prov = {**prov, "fixed_dt": None}
     if prov["spacing"] != float(m.group(5) or 1.0):
         raise SystemExit(f"{run}: the name says node spacing {m.group(5) or 1}, the run used {prov['spacing']:g}")
     if prov["formulation"] != ("log" if m.group(7) else "conformation"):
@@ -307,6 +311,9 @@ def provenance_meta(run):
         "formulation": prov["plan"]["case"].get("formulation", "conformation"),
         # a number when the case fixed the step, None for "auto"
         "fixed_dt": prov["plan"]["case"]["dt"] if isinstance(prov["plan"]["case"].get("dt"), (int, float)) else None,
+        # an extension (`POST /v1/runs/{id}/extend`): the case hash of the run it continues,
+        # whose step its case writes out
+        "continues": prov["plan"].get("continues"),
     }
 
 

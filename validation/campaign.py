@@ -258,6 +258,21 @@ def runs(server):
             return out
 
 
+def extended_case(text, resolved):
+    """The TOML case `text` (as `case` writes it) with `t_end` and `dt` of the resolved case of
+    an extension (`POST /v1/runs/{id}/extend`: the same case with a later t_end and the step
+    written out; Python's repr of a float reads back to the same bits)."""
+    lines = []
+    for line in text.splitlines():
+        key = line.split("=")[0].strip()
+        if key == "t_end":
+            line = f"t_end = {float(resolved['t_end'])!r}"
+        elif key == "dt":
+            line = f"dt = {float(resolved['dt'])!r}"
+        lines.append(line)
+    return "\n".join(lines) + "\n"
+
+
 def live_provenance(server, run):
     """The provenance of a run none of whose attempts has ended with outputs (each was released
     by a stop, which uploads checkpoints only): built from the server's record of the run
@@ -265,18 +280,26 @@ def live_provenance(server, run):
     plan that this machine's binary makes of the case file `submit` wrote
     (validation/runs/cases/NAME.toml), which must hash to the run's case. The wall time is the
     sum of the attempts' lease times so far (queue waits excluded). Marked
-    `"synthesized": true`. None, with a line on stdout, where that case file is missing or
-    plans another case."""
+    `"synthesized": true`. An extension's case is that file with the run's `t_end` and step
+    written in (`extended_case`). None, with a line on stdout, where that case file is missing
+    or plans another case."""
     name, record = run["name"], json.loads(get(server, f"/v1/runs/{run['id']}/provenance"))
     path = HERE / "runs" / "cases" / f"{name}.toml"
     if not path.exists():
         print(f"{name}: run {run['id']}: no ended attempt and no case file {path}: skipped")
         return None
+    if run.get("extends") is not None:
+        extended = HERE / "runs" / "cases" / f"{name}.extended-{run['id']}.toml"
+        extended.write_text(extended_case(path.read_text(), record["case"]))
+        path = extended
     out = subprocess.run([binary(), "validate", "--json", str(path)], capture_output=True, text=True)
     plan = json.loads(out.stdout or "{}")
     if plan.get("case_hash") != record["case_hash"]:
         print(f"{name}: run {run['id']}: {path} plans {plan.get('case_hash')}, the run is {record['case_hash']}: skipped")
         return None
+    if run.get("extends") is not None:
+        # as the worker's plan of an extension says (`RunPlan::continues`)
+        plan["continues"] = json.loads(get(server, f"/v1/runs/{run['extends']}"))["case_hash"]
     attempts = record["attempts"]
     info = attempts[-1]["worker_info"]
     now = datetime.datetime.now(datetime.timezone.utc)

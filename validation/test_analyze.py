@@ -526,6 +526,43 @@ def test_an_extension_supersedes_its_run_in_archive_and_extend():
     assert argv[argv.index("--idempotency-key") + 1] == "fig3-128-de2.7-extend-4-t500", argv
 
 
+def test_an_extension_of_an_auto_run_is_archived_under_the_auto_name():
+    """An extension's case writes out the step its "auto" run took: campaign.extended_case
+    puts t_end and that dt into the case file (so that `validate` plans the extension's
+    hash), and archive.meta names the run as the auto one, not "-dt...", with the step kept;
+    a fixed step that no extension explains is still refused."""
+    import json
+    import tempfile
+
+    import archive
+    import campaign
+
+    text = campaign.case("fig3", 128, 2.7, 300.0)
+    out = campaign.extended_case(text, {"t_end": 420.0, "dt": 0.00156560675089631})
+    lines = out.splitlines()
+    assert "t_end = 420.0" in lines and "dt = 0.00156560675089631" in lines, out
+    assert len(lines) == len(text.splitlines())
+    with tempfile.TemporaryDirectory() as tmp:
+        run = pathlib.Path(tmp) / "fig3-128-de2.7"
+        run.mkdir()
+        prov = {"outcome": {"outcome": "running"}, "t": 300.0, "steps": 191640, "wall_seconds": 60.0,
+                "threads": 2, "host": {"cpu_model": "AMD EPYC"}, "build": {"git_commit": ""},
+                "plan": {"model": {"dt": 0.00156560675089631}, "dt_choice": {},
+                         "case": {"dt": 0.00156560675089631}, "continues": "blake3:parent"}}
+        (run / "provenance.json").write_text(json.dumps(prov))
+        m = archive.meta(run)
+        assert m["fixed_dt"] is None and m["dt"] == 0.00156560675089631, m
+        assert m["continues"] == "blake3:parent"
+        del prov["plan"]["continues"]
+        (run / "provenance.json").write_text(json.dumps(prov))
+        try:
+            archive.meta(run)
+        except SystemExit as e:
+            assert "the name says dt auto" in str(e)
+        else:
+            raise AssertionError("a fixed step under an auto name must be refused")
+
+
 def test_the_return_time_fit_recovers_a_line_in_one_over_n():
     """analyze.return_time_fit on return times made from 1/t = a/N + b: with b < 0 it gives a
     and b back, predicts the time on a fourth grid, and puts the divergence at N = -a/b; with
