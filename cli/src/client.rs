@@ -146,6 +146,23 @@ impl Client {
         }
     }
 
+    /// A JSON `POST` to `path`, with `Idempotency-Key` where one is given.
+    pub(crate) fn post_json(
+        &self,
+        path: &str,
+        body: String,
+        idempotency_key: Option<&str>,
+    ) -> reqwest::RequestBuilder {
+        let req = self
+            .req(reqwest::Method::POST, path)
+            .header(reqwest::header::CONTENT_TYPE, "application/json")
+            .body(body);
+        match idempotency_key {
+            Some(key) => req.header("idempotency-key", key),
+            None => req,
+        }
+    }
+
     pub(crate) async fn send(&self, req: reqwest::RequestBuilder) -> Result<reqwest::Response> {
         req.send()
             .await
@@ -223,13 +240,11 @@ pub(crate) fn submit(args: &SubmitArgs) -> Result<ExitCode> {
     };
     runtime()?.block_on(async {
         let client = Client::new(&args.server)?;
-        let mut req = client
-            .req(reqwest::Method::POST, "/v1/runs")
-            .header(reqwest::header::CONTENT_TYPE, "application/json")
-            .body(case.canonical_json());
-        if let Some(key) = &args.idempotency_key {
-            req = req.header("idempotency-key", key);
-        }
+        let req = client.post_json(
+            "/v1/runs",
+            case.canonical_json(),
+            args.idempotency_key.as_deref(),
+        );
         let response = client.send(req).await?;
         if !response.status().is_success() {
             return refused(response).await;
@@ -550,16 +565,11 @@ pub(crate) fn extend(args: &ExtendArgs) -> Result<ExitCode> {
         let client = Client::new(&args.server)?;
         let body = serde_json::to_string(&shearflow_protocol::ExtendRequest { t_end: args.t_end })
             .context("writing the request")?;
-        let mut req = client
-            .req(
-                reqwest::Method::POST,
-                &format!("/v1/runs/{}/extend", args.run),
-            )
-            .header(reqwest::header::CONTENT_TYPE, "application/json")
-            .body(body);
-        if let Some(key) = &args.idempotency_key {
-            req = req.header("idempotency-key", key);
-        }
+        let req = client.post_json(
+            &format!("/v1/runs/{}/extend", args.run),
+            body,
+            args.idempotency_key.as_deref(),
+        );
         let response = client.send(req).await?;
         if !response.status().is_success() {
             return refused(response).await;
